@@ -1,0 +1,10 @@
+# Thin wrappers around dev.py, which needs nothing but Python 3.11 and pip.
+.PHONY: demo test bench lint
+demo:
+	python3 dev.py demo
+test:
+	python3 dev.py test
+bench:
+	python3 dev.py bench
+lint:
+	.venv/bin/ruff check . && .venv/bin/ruff format --check .

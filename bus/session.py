@@ -1,0 +1,476 @@
+"""The one place that opens Zenoh sessions.
+
+Topology (peer mode, the default): one process, normally the plant or the
+launcher, listens on a fixed loopback endpoint ``tcp/127.0.0.1:PORT`` and
+every other process connects to it. Each process also listens on
+``tcp/127.0.0.1:0`` (an ephemeral loopback port); gossip scouting tells every
+peer the others' endpoints and they connect directly, one link per pair,
+so the run becomes a full mesh (hub + 4 agents: ~10 ms). This matters: a
+Zenoh *peer* does not forward between two peers connected to it, so an
+agent without its own listener receives the plant's data but never another
+agent's shares (measured: nothing arrived in 3 s).
+
+``open_session`` returns before the mesh is complete: a sender waits with
+:func:`wait_matched` (or :func:`wait_for_peers`) before its first message.
+
+Client mode needs a router (:func:`run_router`), which does forward; every
+process connects to it and nothing else listens.
+
+Always: multicast scouting off (nothing leaves loopback, no surprise
+joins), explicit listen endpoints (zenoh's default listens on all
+interfaces), a short link lease (see :class:`BusConfig`), and fast connect
+retries (100 ms doubling to 500 ms) so a process started before the
+listener joins within ~0.5 s of it appearing.
+
+Known traps with eclipse-zenoh 1.10, handled or documented here:
+
+* a process with callback subscribers never exits unless its session is
+  closed: use ``with open_session(cfg) as s:`` or close in ``finally``;
+* a process forked after ``zenoh.open`` hangs in its own ``zenoh.open``:
+  start children with :mod:`subprocess` (or multiprocessing "spawn");
+* a slow callback first delays only its own subscriber (1.10 runs each
+  callback subscriber on its own thread), but once a few hundred samples
+  back up behind it Zenoh's receive path blocks and every subscriber of the
+  session stalls (measured: 1000 queued 2 ms callbacks held another key's
+  sample back 1.6 s). Callbacks must only decode and enqueue;
+* ``session.close()`` does not flush: closing right after a burst of 20000
+  puts lost the last ~5%. Keep the session open until the receiver has
+  acknowledged (e.g. the DONE/STOP handshake).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import threading
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+import zenoh
+
+from bus.keys import BusKeyError, Channel, parse
+
+MODES = ("peer", "client", "router")
+ENV_PREFIX = "FORMATION_ZENOH_"
+EPHEMERAL_LISTEN = "tcp/127.0.0.1:0"
+
+# An agent frozen (SIGSTOP, debugger) is noticed after one lease; 10 s default
+# would stall a BLOCK publisher that long. 1 s measured: token gone in 1.00 s.
+DEFAULT_LEASE_MS = 1000
+
+_UNSPECIFIED_HOSTS = ("0.0.0.0", "[::]", "::", "[0:0:0:0:0:0:0:0]", "")
+
+
+class BusConfigError(ValueError):
+    """A bus configuration value that cannot be used; the text names it."""
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """How a process joins the bus.
+
+    ``listen``/``connect`` are Zenoh endpoints such as ``tcp/127.0.0.1:7447``.
+    ``listen=None`` means the mode's default: an ephemeral loopback listener
+    for peers (needed for the gossip mesh), none for clients. Listening on
+    an unspecified address (``0.0.0.0``, ``[::]``) is refused.
+
+    ``lease_ms`` is the link lease this process announces: a peer that hears
+    nothing from it for that long closes the link and drops its liveliness
+    tokens. Shorter detects frozen processes sooner but a process whose
+    Zenoh threads starve longer than the lease gets disconnected.
+
+    ``lowlatency`` switches Zenoh's unicast transport to its low-latency
+    pipeline; it requires QoS off, so priorities are then ignored. Off by
+    default: on this 2-core machine it gave no consistent gain for small
+    ping-pongs (see benchmarks/bench_bus.py), and priorities are what keep
+    telemetry behind control traffic.
+
+    ``extra`` holds raw Zenoh config entries (``{"path": json value}``)
+    applied last: an escape hatch, not checked.
+    """
+
+    mode: str = "peer"
+    listen: tuple[str, ...] | None = None
+    connect: tuple[str, ...] = ()
+    lease_ms: int = DEFAULT_LEASE_MS
+    keep_alive: int = 4
+    lowlatency: bool = False
+    retry_max_ms: int = 500
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "connect", tuple(self.connect))
+        if self.listen is not None:
+            object.__setattr__(self, "listen", tuple(self.listen))
+        _validate(self)
+
+    @property
+    def listen_endpoints(self) -> tuple[str, ...]:
+        """The listen endpoints actually used (mode default resolved)."""
+        if self.listen is not None:
+            return self.listen
+        return (EPHEMERAL_LISTEN,) if self.mode == "peer" else ()
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any] | None, where: str = "bus") -> BusConfig:
+        """Build from a scenario section such as ``[bus]``; unknown keys are errors."""
+        return cls().merged(d or {}, where)
+
+    @classmethod
+    def from_env(
+        cls, env: Mapping[str, str] | None = None, base: BusConfig | None = None
+    ) -> BusConfig:
+        """Apply ``FORMATION_ZENOH_*`` variables over ``base`` (defaults if None).
+
+        MODE, LISTEN and CONNECT (comma-separated endpoints; LISTEN="" means no
+        listener), LEASE_MS, LOWLATENCY (0/1).
+        """
+        env = os.environ if env is None else env
+        return (base or cls()).merged(_env_section(env), "env " + ENV_PREFIX)
+
+    @classmethod
+    def resolve(
+        cls, section: Mapping[str, Any] | None = None, env: Mapping[str, str] | None = None
+    ) -> BusConfig:
+        """Defaults, then ``section`` (the scenario's ``[bus]`` table), then the environment."""
+        return cls.from_env(env, cls.from_dict(section))
+
+    def merged(self, d: Mapping[str, Any], where: str) -> BusConfig:
+        """A copy with the fields named in ``d`` replaced (values checked)."""
+        known = {f.name for f in fields(self)} - {"extra"}
+        changes: dict[str, Any] = {}
+        for name, value in d.items():
+            if name not in known:
+                raise BusConfigError(f"{where}.{name}: unknown key (known: {sorted(known)})")
+            changes[name] = _coerce(name, value, f"{where}.{name}")
+        try:
+            return replace(self, **changes)
+        except BusConfigError as exc:
+            raise BusConfigError(f"{where}: {exc}") from None
+
+    def to_env(self) -> dict[str, str]:
+        """Environment variables that make a child's :meth:`from_env` equal this."""
+        env = {
+            "MODE": self.mode,
+            "CONNECT": ",".join(self.connect),
+            "LEASE_MS": str(self.lease_ms),
+            "LOWLATENCY": "1" if self.lowlatency else "0",
+        }
+        if self.listen is not None:
+            env["LISTEN"] = ",".join(self.listen)
+        return {ENV_PREFIX + k: v for k, v in env.items()}
+
+    def to_zenoh(self) -> zenoh.Config:
+        """The :class:`zenoh.Config` for this bus configuration."""
+        conf = zenoh.Config()
+        for key, value in self.zenoh_items().items():
+            conf.insert_json5(key, json.dumps(value))
+        return conf
+
+    def zenoh_items(self) -> dict[str, Any]:
+        """The Zenoh config entries this sets, as ``{path: json value}``."""
+        items: dict[str, Any] = {
+            "mode": self.mode,
+            "listen/endpoints": list(self.listen_endpoints),
+            "connect/endpoints": list(self.connect),
+            "scouting/multicast/enabled": False,
+            "scouting/gossip/enabled": True,
+            # Only the peer with the greater id dials: otherwise both dial and
+            # each pair ends up with two links (measured: 26-28 instead of 16).
+            "scouting/gossip/autoconnect_strategy": {"peer": {"to_peer": "greater-zid"}},
+            # open() would otherwise wait 500 ms for scouting; readiness is
+            # checked explicitly instead (wait_matched / wait_for_peers).
+            "scouting/delay": 0,
+            "transport/link/tx/lease": self.lease_ms,
+            "transport/link/tx/keep_alive": self.keep_alive,
+            "connect/retry": {
+                "period_init_ms": min(100, self.retry_max_ms),
+                "period_max_ms": self.retry_max_ms,
+                "period_increase_factor": 2,
+            },
+        }
+        if self.lowlatency:
+            items["transport/unicast/lowlatency"] = True
+            items["transport/unicast/qos/enabled"] = False
+        items.update(self.extra)
+        return items
+
+
+def _env_section(env: Mapping[str, str]) -> dict[str, Any]:
+    names = {
+        "MODE": "mode",
+        "LISTEN": "listen",
+        "CONNECT": "connect",
+        "LEASE_MS": "lease_ms",
+        "LOWLATENCY": "lowlatency",
+    }
+    out: dict[str, Any] = {}
+    for suffix, name in names.items():
+        raw = env.get(ENV_PREFIX + suffix)
+        if raw is None:
+            continue
+        if name in ("listen", "connect"):
+            out[name] = [e.strip() for e in raw.split(",") if e.strip()]
+        elif name == "lease_ms":
+            out[name] = _int_text(raw, ENV_PREFIX + suffix)
+        elif name == "lowlatency":
+            out[name] = _bool_text(raw, ENV_PREFIX + suffix)
+        else:
+            out[name] = raw.strip()
+    return out
+
+
+def _int_text(raw: str, where: str) -> int:
+    try:
+        return int(raw)
+    except ValueError:
+        raise BusConfigError(f"{where}: must be an integer, got {raw!r}") from None
+
+
+def _bool_text(raw: str, where: str) -> bool:
+    low = raw.strip().lower()
+    if low in ("1", "true", "yes", "on"):
+        return True
+    if low in ("0", "false", "no", "off", ""):
+        return False
+    raise BusConfigError(f"{where}: must be 0/1 or true/false, got {raw!r}")
+
+
+def _coerce(name: str, value: Any, where: str) -> Any:
+    """Check the type of one scenario/env value; messages name ``where``."""
+    if name in ("listen", "connect"):
+        if isinstance(value, str):
+            value = [value]
+        if not isinstance(value, Sequence) or not all(isinstance(v, str) for v in value):
+            raise BusConfigError(f"{where}: must be a list of endpoint strings, got {value!r}")
+        return tuple(value)
+    if name in ("lease_ms", "keep_alive", "retry_max_ms"):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise BusConfigError(f"{where}: must be an integer, got {value!r}")
+        return value
+    if name == "lowlatency":
+        if not isinstance(value, bool):
+            raise BusConfigError(f"{where}: must be true or false, got {value!r}")
+        return value
+    if name == "mode" and not isinstance(value, str):
+        raise BusConfigError(f"{where}: must be one of {MODES}, got {value!r}")
+    return value
+
+
+def _validate(cfg: BusConfig) -> None:
+    if cfg.mode not in MODES:
+        raise BusConfigError(f"mode: must be one of {MODES}, got {cfg.mode!r}")
+    if cfg.lease_ms < 100:
+        raise BusConfigError(f"lease_ms: must be >= 100, got {cfg.lease_ms}")
+    if cfg.keep_alive < 1:
+        raise BusConfigError(f"keep_alive: must be >= 1, got {cfg.keep_alive}")
+    if cfg.retry_max_ms < 10:
+        raise BusConfigError(f"retry_max_ms: must be >= 10, got {cfg.retry_max_ms}")
+    for ep in cfg.connect:
+        _check_endpoint(ep, "connect")
+    for ep in cfg.listen or ():
+        if _host(_check_endpoint(ep, "listen")) in _UNSPECIFIED_HOSTS:
+            raise BusConfigError(f"listen: {ep!r} listens on all interfaces; name an address")
+    if cfg.mode == "client" and cfg.listen:
+        raise BusConfigError("listen: a client cannot listen; use peer or router mode")
+    if cfg.mode == "client" and not cfg.connect:
+        raise BusConfigError("connect: client mode needs a router endpoint to connect to")
+    if cfg.mode == "router" and not cfg.listen:
+        raise BusConfigError("listen: router mode needs an explicit listen endpoint")
+
+
+def _check_endpoint(ep: str, where: str) -> str:
+    """Return the address part of ``proto/address``; raise if malformed."""
+    proto, sep, addr = ep.partition("/")
+    if not sep or not proto or not addr:
+        raise BusConfigError(f"{where}: endpoint must look like tcp/127.0.0.1:7447, got {ep!r}")
+    return addr.split("#", 1)[0].split("?", 1)[0]
+
+
+def _host(addr: str) -> str:
+    host, _, _port = addr.rpartition(":")
+    return host
+
+
+def open_session(cfg: BusConfig | None = None) -> zenoh.Session:
+    """Open a Zenoh session for ``cfg`` (defaults + environment if None).
+
+    Use it as a context manager so the session is closed on every path;
+    an unclosed session with callback subscribers keeps the process alive.
+    """
+    cfg = BusConfig.from_env() if cfg is None else cfg
+    return zenoh.open(cfg.to_zenoh())
+
+
+def publisher(
+    session: zenoh.Session,
+    key: str,
+    reliable: bool | None = None,
+    *,
+    priority: zenoh.Priority | None = None,
+    express: bool | None = None,
+) -> zenoh.Publisher:
+    """Declare a publisher on ``key`` with the QoS its traffic needs.
+
+    ``reliable=True`` (sensor, command, share, control): reliable transport
+    and CongestionControl.BLOCK. A lock-step run waits for every message of
+    a tick, so a message dropped on a full queue (DROP lost 10-27% of a
+    flood here; BLOCK none) would stall or desynchronise the run; BLOCK
+    instead slows the sender to the receiver's pace. ``express`` skips
+    batching: these are small, latency-bound messages.
+
+    ``reliable=False`` (telemetry): best effort, DROP, low priority, batched,
+    so a slow dashboard can never hold back the control loop.
+
+    ``reliable=None`` picks by the key's channel: telemetry is unreliable,
+    everything else reliable. All reliable traffic shares one priority so
+    messages between two processes stay in publication order (different
+    priorities use different queues and could overtake each other).
+    """
+    if reliable is None:
+        reliable = _channel_of(key) is not Channel.TELEMETRY
+    if reliable:
+        return session.declare_publisher(
+            key,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+            priority=priority or zenoh.Priority.DATA_HIGH,
+            express=True if express is None else express,
+        )
+    return session.declare_publisher(
+        key,
+        congestion_control=zenoh.CongestionControl.DROP,
+        reliability=zenoh.Reliability.BEST_EFFORT,
+        priority=priority or zenoh.Priority.DATA_LOW,
+        express=False if express is None else express,
+    )
+
+
+def _channel_of(key: str) -> Channel | None:
+    try:
+        return parse(key).channel
+    except BusKeyError:
+        return None
+
+
+def wait_matched(pub: zenoh.Publisher, timeout: float) -> bool:
+    """Wait until some subscriber matches ``pub``; False on timeout.
+
+    Subscriptions propagate asynchronously: a put made before the match is
+    silently lost even with BLOCK, so lock-step senders wait here first.
+    """
+    matched = threading.Event()
+
+    def on_status(status: Any) -> None:
+        if getattr(status, "matching", status):
+            matched.set()
+
+    listener = pub.declare_matching_listener(on_status)
+    try:
+        on_status(pub.matching_status)
+        return matched.wait(timeout)
+    finally:
+        listener.undeclare()
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that was free on ``host`` a moment ago.
+
+    The port is released before returning, so another process could take it
+    in between; good enough for tests and launchers on one machine.
+    """
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def loopback_endpoint(port: int | None = None) -> str:
+    """``tcp/127.0.0.1:<port>``, on a fresh free port if none given."""
+    return f"tcp/127.0.0.1:{free_tcp_port() if port is None else port}"
+
+
+def hub_config(endpoint: str, **kw: Any) -> BusConfig:
+    """Peer config for the process that owns the fixed endpoint (plant/launcher)."""
+    return BusConfig(listen=(endpoint,), **kw)
+
+
+def member_config(endpoint: str, **kw: Any) -> BusConfig:
+    """Peer config for a process that joins through the hub at ``endpoint``."""
+    return BusConfig(connect=(endpoint,), **kw)
+
+
+def client_config(router: str, **kw: Any) -> BusConfig:
+    """Client config for a process that talks only through ``router``."""
+    return BusConfig(mode="client", connect=(router,), **kw)
+
+
+def router_config(listen_endpoint: str, **kw: Any) -> BusConfig:
+    """Router config listening on ``listen_endpoint``."""
+    return BusConfig(mode="router", listen=(listen_endpoint,), **kw)
+
+
+def wait_for_peers(session: zenoh.Session, count: int, timeout: float) -> bool:
+    """Wait until ``session`` has at least ``count`` transports; False on timeout.
+
+    Peers connect in the background, so a publisher that must not lose its
+    first messages waits here (or on a matching listener) before it starts.
+    """
+    done = threading.Event()
+
+    def check(_event: object = None) -> None:
+        info = session.info
+        if len(info.peers_zid()) + len(info.routers_zid()) >= count:
+            done.set()
+
+    listener = session.info.declare_transport_events_listener(check, history=True)
+    try:
+        check()
+        return done.wait(timeout)
+    finally:
+        listener.undeclare()
+
+
+def run_router(
+    listen_endpoint: str,
+    *,
+    lease_ms: int = DEFAULT_LEASE_MS,
+    stop: threading.Event | None = None,
+    ready: Any = None,
+) -> None:
+    """Run a Zenoh router on ``listen_endpoint`` until ``stop`` is set.
+
+    Without ``stop``, runs until SIGTERM or SIGINT (main thread only).
+    ``ready`` (if given) is called once the router listens.
+    """
+    stop = stop or _signal_event()
+    cfg = router_config(listen_endpoint, lease_ms=lease_ms)
+    with open_session(cfg):
+        if ready is not None:
+            ready()
+        stop.wait()
+
+
+def _signal_event() -> threading.Event:
+    ev = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: ev.set())
+    return ev
+
+
+def _main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bus.session")
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    rt = sub.add_parser("router", help="run a Zenoh router")
+    rt.add_argument("listen", help="endpoint, e.g. tcp/127.0.0.1:7447")
+    rt.add_argument("--lease-ms", type=int, default=DEFAULT_LEASE_MS)
+    args = parser.parse_args(argv)
+    run_router(args.listen, lease_ms=args.lease_ms, ready=lambda: print("READY", flush=True))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(_main())

@@ -1,0 +1,58 @@
+#!/usr/bin/env python3
+"""Set-up and everyday commands with nothing but Python 3.11 and pip.
+
+python3 dev.py demo    # create .venv, install, run the paper's scenario (summary + figures)
+python3 dev.py test    # create .venv, install with test extras, lint and run the tests
+python3 dev.py bench   # the benchmarks (they print figures; they are not tests)
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import venv
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent
+VENV = ROOT / ".venv"
+BIN = VENV / ("Scripts" if os.name == "nt" else "bin")
+
+
+def sh(*cmd: str | Path) -> None:
+    print("+", " ".join(map(str, cmd)), flush=True)
+    subprocess.run([str(c) for c in cmd], cwd=ROOT, check=True)
+
+
+def ensure_venv(extras: str = "") -> None:
+    if not (BIN / "python").exists():
+        venv.EnvBuilder(with_pip=True).create(VENV)
+    spec = f".[{extras}]" if extras else "."
+    sh(BIN / "python", "-m", "pip", "install", "--quiet", "--disable-pip-version-check", "-e", spec)
+
+
+def main(argv: list[str]) -> int:
+    what = argv[0] if argv else "help"
+    rest = argv[1:]
+    try:
+        if what == "demo":
+            ensure_venv()
+            sh(BIN / "formation", "run", "paper", *rest)
+        elif what == "test":
+            ensure_venv("test")
+            sh(BIN / "ruff", "check", ".")
+            sh(BIN / "python", "-m", "pytest", "-q", *rest)
+        elif what == "bench":
+            ensure_venv("test")
+            for script in sorted((ROOT / "benchmarks").glob("bench_*.py")):
+                sh(BIN / "python", script)
+        else:
+            print(__doc__)
+            return 0 if what == "help" else 2
+    except subprocess.CalledProcessError as exc:
+        return exc.returncode or 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

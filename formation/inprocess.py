@@ -1,0 +1,118 @@
+"""The in-process reference run: the world and every agent in one Python process.
+
+Messages between agents take the same path as over the bus: a share sent at
+protocol tick k reaches the neighbours before tick k + 1, and each agent only
+ever sees its own sensor reading and its neighbours' shares. The distributed
+runtime in lock-step reproduces this run bit for bit.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agents.agent import RobotAgent, Switch
+from bus.messages import NeighbourShare, SensorReading
+from formation.history import RunHistory
+from formation.scenario import Scenario
+from plant.world import Observation, World, WorldStats
+
+
+@dataclass
+class RunResult:
+    """What any runner hands to the summary."""
+
+    history: RunHistory
+    world_stats: WorldStats
+    final_states: np.ndarray  # (n, 8)
+    switches: list[list[Switch]]  # per agent
+    ticks: int
+    sim_time: float
+    wall_time: float
+    extra: dict = field(default_factory=dict)
+
+
+def readings(obs: Observation) -> list[SensorReading]:
+    """Per-robot sensor messages from a world observation."""
+    return [
+        SensorReading(
+            obs.tick, obs.t, i, bool(obs.fallen[i]), obs.states[i].copy(), obs.detections[i]
+        )
+        for i in range(len(obs.states))
+    ]
+
+
+def record_sample(
+    history: RunHistory,
+    obs: Observation,
+    agents_tel: list,
+    formations: list[int],
+    target: np.ndarray,
+) -> None:
+    """One history sample from the observation and each agent's protocol telemetry."""
+    n = len(obs.states)
+    slots = np.array([tel.slot for tel in agents_tel])
+    errors = np.array(
+        [np.nan if obs.fallen[i] else agents_tel[i].error for i in range(n)], dtype=float
+    )
+    history.add(
+        obs.t,
+        obs.states[:, :2],
+        obs.states[:, 6],
+        slots,
+        errors,
+        formations,
+        target,
+        obs.states[:, 3],
+    )
+
+
+def run_inprocess(
+    scenario: Scenario, seed: int | None = None, progress: Callable[[int, int], None] | None = None
+) -> RunResult:
+    seed = scenario.seed if seed is None else seed
+    world = World(scenario.world)
+    obs = world.reset(seed)
+    agents = [RobotAgent(cfg) for cfg in scenario.agents]
+    history = RunHistory(scenario.n_agents)
+    every = scenario.agents[0].formation_every
+    target_start = scenario.agents[0].target_start
+    target_velocity = scenario.agents[0].target_velocity
+    pending: list[NeighbourShare] = []
+    ticks = scenario.ticks
+    start = time.perf_counter()
+    torques = np.zeros((scenario.n_agents, 2))
+    for tick in range(ticks):
+        for share in pending:
+            for agent in agents:
+                agent.receive(share)
+        pending = []
+        for i, (agent, reading) in enumerate(zip(agents, readings(obs))):
+            cmd, share = agent.step(reading)
+            torques[i] = cmd.torques
+            if share is not None:
+                pending.append(share)
+        if tick % every == 0:
+            record_sample(
+                history,
+                obs,
+                [a.telemetry for a in agents],
+                [a.formation for a in agents],
+                target_start + target_velocity * obs.t,
+            )
+        obs = world.step(torques)
+        if progress is not None and tick % 200 == 0:
+            progress(tick, ticks)
+    wall = time.perf_counter() - start
+    return RunResult(
+        history=history,
+        world_stats=world.stats,
+        final_states=obs.states.copy(),
+        switches=[a.switches for a in agents],
+        ticks=ticks,
+        sim_time=obs.t,
+        wall_time=wall,
+    )

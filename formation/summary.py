@@ -1,0 +1,139 @@
+"""The run summary: a JSON contract (schema "formation.summary/1") and its text form."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+
+from agents.agent import Switch
+from agents.design import channels, design, l1_lambda
+from formation.history import error_stats, team_error
+from formation.inprocess import RunResult
+from formation.scenario import Scenario
+
+SCHEMA = "formation.summary/1"
+
+
+def state_digest(final_states: np.ndarray) -> str:
+    """sha256 of the final states as little-endian float64, row-major."""
+    return hashlib.sha256(np.ascontiguousarray(final_states, dtype="<f8").tobytes()).hexdigest()
+
+
+def team_switches(
+    per_agent: list[list[Switch]], formation_names: list[str], reference: int
+) -> list[dict]:
+    """The team's formation changes: the first robot to switch leads the team.
+
+    Every robot decides for itself (it or a neighbour detected an obstacle);
+    with a connected graph they agree within a protocol tick or two, so the
+    team's formation changes when the first robot's does.
+    """
+    events = sorted((s.t, s.from_formation, s.to_formation) for sw in per_agent for s in sw)
+    current = reference
+    out = []
+    for t, _, to in events:
+        if to != current:
+            out.append(
+                {"t": round(t, 9), "from": formation_names[current], "to": formation_names[to]}
+            )
+            current = to
+    return out
+
+
+def build(
+    scenario: Scenario, result: RunResult, mode: str, seed: int, clock: str | None = None
+) -> dict:
+    h = result.history.arrays()
+    e = team_error(h["errors"])
+    stats = result.world_stats
+    cfg0 = scenario.agents[0]
+    names = [f.name for f in cfg0.formations]
+    A, B, K = cfg0.A, cfg0.B, cfg0.K
+    d = design(A, B, K).to_dict()
+    chans = channels(A, B, K)
+    d["l1_lambda"] = [l1_lambda(c, k, cfg0.l1.theta_max) for c, k in zip(chans, cfg0.l1.k)]
+    d["gains"] = scenario.gains
+    d["pid"] = {"kp": list(cfg0.pid.kp), "ki": list(cfg0.pid.ki), "kd": list(cfg0.pid.kd)}
+    summary = {
+        "schema": SCHEMA,
+        "scenario": scenario.name,
+        "scenario_file": scenario.source,
+        "controller": scenario.controller,
+        "mode": mode,
+        "clock": clock,
+        "seed": seed,
+        "agents": scenario.n_agents,
+        "sim_time_s": result.sim_time,
+        "ticks": result.ticks,
+        "control_period_s": scenario.control_period,
+        "formation_period_s": scenario.formation_period,
+        "wall_time_s": result.wall_time,
+        "real_time_factor": result.sim_time / result.wall_time if result.wall_time > 0 else None,
+        "formation_error_m": error_stats(h["t"], e, scenario.steady_window),
+        "min_clearance_m": _finite_or_none(stats.min_clearance),
+        "min_clearance_obstacle_m": _finite_or_none(stats.min_clearance_obstacle),
+        "min_clearance_robot_m": _finite_or_none(stats.min_clearance_robot),
+        "collisions": stats.collisions,
+        "fallen": stats.falls,
+        "formation_switches": team_switches(result.switches, names, cfg0.reference_formation),
+        "switches_by_agent": [
+            [{"t": s.t, "from": names[s.from_formation], "to": names[s.to_formation]} for s in sw]
+            for sw in result.switches
+        ],
+        "events": [
+            {
+                "t": ev.t,
+                "kind": ev.kind,
+                "robot": ev.robot,
+                "other": ev.other,
+                "other_kind": ev.other_kind,
+                "clearance_m": ev.distance,
+            }
+            for ev in stats.events
+        ],
+        "design": d,
+        "final_states": result.final_states.tolist(),
+        "final_state_digest": state_digest(result.final_states),
+    }
+    summary.update(result.extra)
+    return summary
+
+
+def _finite_or_none(v: float) -> float | None:
+    return float(v) if np.isfinite(v) else None
+
+
+def write(summary: dict, path: str | Path) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(summary, indent=2) + "\n")
+
+
+def text(summary: dict) -> str:
+    """A short readable account of a run."""
+    fe = summary["formation_error_m"]
+    sw = summary["formation_switches"]
+    switches = ", ".join(f"{s['to']}@{s['t']:.2f}s" for s in sw) or "none"
+    lines = [
+        f"{summary['scenario']}: {summary['agents']} robots, {summary['controller']}, "
+        f"{summary['mode']}{'/' + summary['clock'] if summary.get('clock') else ''}, seed {summary['seed']}",
+        f"  simulated {summary['sim_time_s']:.2f} s in {summary['ticks']} ticks, "
+        f"wall {summary['wall_time_s']:.2f} s ({summary['real_time_factor']:.1f}x real time)",
+        f"  formation error: final {fe['final']:.4f} m, rms {fe['rms']:.4f} m, "
+        f"max {fe['max']:.3f} m, rms over last 10 s {fe['rms_steady']:.4f} m",
+        f"  collisions {summary['collisions']}, fallen {summary['fallen']}, "
+        f"min clearance {summary['min_clearance_m']:.3f} m",
+        f"  formation switches: {switches}",
+        f"  final state digest {summary['final_state_digest'][:16]}",
+    ]
+    bus = summary.get("bus")
+    if bus:
+        tot = bus.get("total", {})
+        lines.append(
+            f"  bus: {tot.get('sent', 0)} sent, {tot.get('delivered', 0)} delivered, "
+            f"{tot.get('dropped', 0)} dropped, {bus.get('deadline_misses', 0)} deadline misses, "
+            f"{bus.get('malformed', 0)} malformed"
+        )
+    return "\n".join(lines)

@@ -1,0 +1,102 @@
+"""The two-wheeled balancing robot: eq. 1 of the paper and its linear form eq. 2.
+
+State ``X = [p, theta, p_dot, theta_dot, psi, psi_dot]`` (eq. 2). The model's
+natural inputs are ``v = [C_L + C_R, C_L - C_R]`` (sum and difference of the
+wheel torques, N*m); :func:`torques_from_v` and :func:`v_from_torques` convert
+to and from the wheel torques ``[C_L, C_R]`` that the plant receives.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+LONG = slice(0, 4)  # p, theta, p_dot, theta_dot: driven by C_L + C_R
+YAW = slice(4, 6)  # psi, psi_dot: driven by C_L - C_R
+
+
+@dataclass(frozen=True)
+class RobotParams:
+    """Physical parameters of section 2.1 (SI units)."""
+
+    M: float = 0.8  # wheel mass, kg
+    R: float = 0.1  # wheel radius, m
+    L: float = 0.5  # axle to centre of mass, m
+    J_psi: float = 0.001  # body yaw inertia, kg m^2
+    m: float = 10.0  # body mass, kg
+    J_phi: float = 0.002  # wheel inertia, kg m^2
+    J_P: float = 0.0034  # pendulum inertia, kg m^2
+    D: float = 0.5  # wheel track, m
+    g: float = 9.8  # the paper's value (9.81 moves the unstable pole to 10.806)
+
+    @property
+    def a(self) -> float:
+        """Translational inertia 2M + 2 J_phi / R^2 + m of eq. 1."""
+        return 2 * self.M + 2 * self.J_phi / self.R**2 + self.m
+
+    @property
+    def pendulum_inertia(self) -> float:
+        """J_P + m L^2 of eq. 1."""
+        return self.J_P + self.m * self.L**2
+
+    @property
+    def yaw_inertia(self) -> float:
+        """R (D M + D J_phi / R^2 + 2 J_psi / D): yaw torque per unit psi_ddot, eq. 1."""
+        p = self
+        return p.R * (p.D * p.M + p.D * p.J_phi / p.R**2 + 2 * p.J_psi / p.D)
+
+
+def linear_model(params: RobotParams = RobotParams()) -> tuple[np.ndarray, np.ndarray]:
+    """A (6x6) and B (6x2, inputs v = [C_L + C_R, C_L - C_R]) of eq. 2.
+
+    Eq. 1 linearised about upright (theta = 0) and solved for the accelerations.
+    """
+    p = params
+    mL = p.m * p.L
+    Jt = p.pendulum_inertia
+    det = p.a - mL**2 / Jt  # effective mass once theta_ddot is eliminated
+    A = np.zeros((6, 6))
+    A[0, 2] = A[1, 3] = A[4, 5] = 1.0
+    A[2, 1] = -(mL**2) * p.g / (Jt * det)
+    A[3, 1] = (mL * p.g - mL * A[2, 1]) / Jt
+    B = np.zeros((6, 2))
+    B[2, 0] = 1.0 / (p.R * det)
+    B[3, 0] = -mL * B[2, 0] / Jt
+    B[5, 1] = 1.0 / p.yaw_inertia
+    return A, B
+
+
+def torques_from_v(v: np.ndarray) -> np.ndarray:
+    """[C_L, C_R] from v = [C_L + C_R, C_L - C_R] (works on (..., 2) arrays)."""
+    v = np.asarray(v, dtype=float)
+    return np.stack([(v[..., 0] + v[..., 1]) / 2, (v[..., 0] - v[..., 1]) / 2], axis=-1)
+
+
+def v_from_torques(torques: np.ndarray) -> np.ndarray:
+    """v = [C_L + C_R, C_L - C_R] from wheel torques [C_L, C_R]."""
+    c = np.asarray(torques, dtype=float)
+    return np.stack([c[..., 0] + c[..., 1], c[..., 0] - c[..., 1]], axis=-1)
+
+
+def nonlinear_accelerations(
+    params: RobotParams, X: np.ndarray, v: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """p_ddot, theta_ddot, psi_ddot of eq. 1 with the sin/cos terms kept.
+
+    a p'' + mL cos(th) th'' - mL sin(th) th'^2 = v0 / R
+    mL cos(th) p'' + (J_P + m L^2) th'' - m g L sin(th) = 0
+    yaw as in eq. 1. ``X`` is (n, 6), ``v`` is (n, 2).
+    """
+    p = params
+    mL = p.m * p.L
+    th, thd = X[:, 1], X[:, 3]
+    c, s = np.cos(th), np.sin(th)
+    f1 = v[:, 0] / p.R + mL * s * thd**2
+    f2 = p.m * p.g * p.L * s
+    a11, a12, a22 = p.a, mL * c, p.pendulum_inertia
+    det = a11 * a22 - a12**2
+    p_dd = (a22 * f1 - a12 * f2) / det
+    th_dd = (a11 * f2 - a12 * f1) / det
+    psi_dd = v[:, 1] / p.yaw_inertia
+    return p_dd, th_dd, psi_dd

@@ -1,0 +1,181 @@
+"""bus.keys and bus.session configuration (no network)."""
+
+from __future__ import annotations
+
+import json
+import socket
+
+import pytest
+
+from bus import keys
+from bus.session import (
+    ENV_PREFIX,
+    BusConfig,
+    BusConfigError,
+    client_config,
+    free_tcp_port,
+    hub_config,
+    member_config,
+    router_config,
+)
+
+
+def test_keys_are_namespaced_by_run() -> None:
+    assert keys.sensor("r1", 3) == "formation/r1/sensor/3"
+    assert keys.command("r1", 0) == "formation/r1/command/0"
+    assert keys.share("r1", 12) == "formation/r1/share/12"
+    assert keys.control("r1", "plant") == "formation/r1/control/plant"
+    assert keys.telemetry("r1", 2) == "formation/r1/telemetry/2"
+    assert keys.alive("r1", "agent/4") == "formation/r1/alive/agent/4"
+    assert keys.alive("r1", keys.agent_role(4)) == "formation/r1/alive/agent/4"
+    assert keys.any_share("r1") == "formation/r1/share/*"
+    assert keys.any_alive("r1") == "formation/r1/alive/**"
+    assert keys.everything("r1") == "formation/r1/**"
+
+
+def test_parse_gets_the_sender_back() -> None:
+    assert keys.parse(keys.share("run-7", 12)) == keys.KeyInfo("run-7", keys.Channel.SHARE, 12)
+    assert keys.sender_of(keys.control("x", "launcher")) == "launcher"
+    assert keys.sender_of(keys.command("x", 0)) == 0
+    assert keys.parse(keys.alive("x", "agent/2")).sender == "agent/2"
+    assert keys.parse(keys.alive("x", "recorder")).sender == "recorder"
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        "other/r/share/1",
+        "formation/r/share",
+        "formation/r/radio/1",
+        "formation/r/share/1/2",
+        "formation/r/share/Bob",
+        "formation/r*/share/1",
+        "formation/r/alive/agent/x",
+    ],
+)
+def test_parse_rejects_foreign_keys(bad: str) -> None:
+    with pytest.raises(keys.BusKeyError):
+        keys.parse(bad)
+
+
+@pytest.mark.parametrize("run", ["", "a/b", "a*", "$x", "a b", "-lead", "x" * 65])
+def test_bad_run_ids_are_refused(run: str) -> None:
+    with pytest.raises(keys.BusKeyError):
+        keys.share(run, 0)
+
+
+@pytest.mark.parametrize("who", [-1, True, "Plant", "a/b", "", 1.5])
+def test_bad_ids_are_refused(who) -> None:
+    with pytest.raises(keys.BusKeyError):
+        keys.control("r", who)
+
+
+def test_new_run_ids_are_valid_and_distinct() -> None:
+    a, b = keys.new_run_id(), keys.new_run_id()
+    assert a != b and keys.check_run(a) == a
+
+
+def test_control_sender_numbers_match_messages() -> None:
+    assert keys.control_sender_id("plant") == -1
+    assert keys.control_sender_id("launcher") == -2
+    assert keys.control_sender_id(3) == 3
+
+
+def zenoh_json(cfg: BusConfig, key: str):
+    return json.loads(cfg.to_zenoh().get_json(key))
+
+
+def test_default_peer_listens_on_loopback_only_and_never_multicasts() -> None:
+    cfg = BusConfig()
+    assert cfg.mode == "peer" and cfg.listen_endpoints == ("tcp/127.0.0.1:0",)
+    assert zenoh_json(cfg, "listen/endpoints") == ["tcp/127.0.0.1:0"]
+    assert zenoh_json(cfg, "scouting/multicast/enabled") is False
+    assert zenoh_json(cfg, "scouting/gossip/enabled") is True
+    assert zenoh_json(cfg, "transport/link/tx/lease") == 1000
+    assert zenoh_json(cfg, "transport/unicast/lowlatency") is False
+
+
+def test_lowlatency_turns_qos_off() -> None:
+    cfg = BusConfig(lowlatency=True)
+    assert zenoh_json(cfg, "transport/unicast/lowlatency") is True
+    assert zenoh_json(cfg, "transport/unicast/qos/enabled") is False
+
+
+def test_topology_helpers() -> None:
+    ep = "tcp/127.0.0.1:7447"
+    assert hub_config(ep).listen_endpoints == (ep,)
+    assert member_config(ep).connect == (ep,)
+    assert member_config(ep).listen_endpoints == ("tcp/127.0.0.1:0",)
+    assert client_config(ep).listen_endpoints == ()
+    assert zenoh_json(router_config(ep), "mode") == "router"
+
+
+@pytest.mark.parametrize("listen", ["tcp/0.0.0.0:7447", "tcp/[::]:7447", "udp/0.0.0.0:1"])
+def test_listening_on_all_interfaces_is_refused(listen: str) -> None:
+    with pytest.raises(BusConfigError, match="all interfaces"):
+        BusConfig(listen=(listen,))
+
+
+@pytest.mark.parametrize(
+    ("kw", "message"),
+    [
+        ({"mode": "mesh"}, "mode: must be one of"),
+        ({"lease_ms": 10}, "lease_ms: must be >= 100"),
+        ({"connect": ("127.0.0.1:7447",)}, "connect: endpoint must look like"),
+        ({"mode": "client"}, "connect: client mode needs a router"),
+        (
+            {"mode": "client", "connect": ("tcp/127.0.0.1:1",), "listen": ("tcp/127.0.0.1:2",)},
+            "listen: a client cannot listen",
+        ),
+        ({"mode": "router"}, "listen: router mode needs"),
+    ],
+)
+def test_bad_config_is_refused_with_the_field_named(kw: dict, message: str) -> None:
+    with pytest.raises(BusConfigError, match="^" + message):
+        BusConfig(**kw)
+
+
+def test_from_dict_reads_a_scenario_section() -> None:
+    cfg = BusConfig.from_dict(
+        {"mode": "client", "connect": "tcp/127.0.0.1:7000", "lease_ms": 2000, "lowlatency": True}
+    )
+    assert cfg.mode == "client" and cfg.connect == ("tcp/127.0.0.1:7000",)
+    assert cfg.lease_ms == 2000 and cfg.lowlatency
+
+
+@pytest.mark.parametrize(
+    ("section", "message"),
+    [
+        ({"lease": 5}, "bus.lease: unknown key"),
+        ({"lease_ms": "5"}, "bus.lease_ms: must be an integer"),
+        ({"lowlatency": 1}, "bus.lowlatency: must be true or false"),
+        ({"connect": [7447]}, "bus.connect: must be a list of endpoint strings"),
+        ({"listen": ["tcp/0.0.0.0:7447"]}, "bus: listen: 'tcp/0.0.0.0:7447' listens on all"),
+    ],
+)
+def test_from_dict_errors_name_the_key(section: dict, message: str) -> None:
+    with pytest.raises(BusConfigError) as err:
+        BusConfig.from_dict(section)
+    assert str(err.value).startswith(message), str(err.value)
+
+
+def test_env_overrides_scenario_and_round_trips() -> None:
+    env = {
+        ENV_PREFIX + "CONNECT": "tcp/127.0.0.1:9001, tcp/127.0.0.1:9002",
+        ENV_PREFIX + "LEASE_MS": "750",
+        ENV_PREFIX + "LISTEN": "",
+    }
+    cfg = BusConfig.resolve({"lease_ms": 3000, "lowlatency": True}, env)
+    assert cfg.connect == ("tcp/127.0.0.1:9001", "tcp/127.0.0.1:9002")
+    assert cfg.lease_ms == 750 and cfg.lowlatency and cfg.listen == ()
+    assert BusConfig.from_env(cfg.to_env()) == cfg
+    with pytest.raises(BusConfigError, match=ENV_PREFIX + "LEASE_MS: must be an integer"):
+        BusConfig.from_env({ENV_PREFIX + "LEASE_MS": "soon"})
+    assert BusConfig.from_env({}) == BusConfig()
+
+
+def test_free_tcp_port_is_bindable_on_loopback() -> None:
+    port = free_tcp_port()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", port))
+    assert len({free_tcp_port() for _ in range(5)}) > 1

@@ -1,0 +1,166 @@
+"""bus.messages: bit-exact round trips, and every malformed payload rejected."""
+
+from __future__ import annotations
+
+import contextlib
+import struct
+
+import numpy as np
+import pytest
+
+from bus.messages import (
+    VERSION,
+    Control,
+    ControlKind,
+    MessageError,
+    NeighbourShare,
+    SensorReading,
+    WheelCommand,
+    decode,
+    encode,
+)
+
+RNG = np.random.default_rng(1234)
+AWKWARD = [0.0, -0.0, 5e-324, -1.7976931348623157e308, 0.1, np.pi, 1e-300]
+
+
+def finite_floats(n: int) -> np.ndarray:
+    """Random float64 bit patterns (finite only) plus awkward values."""
+    vals = RNG.integers(0, 2**64, size=4 * n, dtype=np.uint64).view(np.float64)
+    vals = np.concatenate([vals[np.isfinite(vals)], AWKWARD])
+    return RNG.permutation(vals)[:n].copy()
+
+
+def same_bits(a: np.ndarray, b: np.ndarray) -> bool:
+    return np.asarray(a, "<f8").tobytes() == np.asarray(b, "<f8").tobytes()
+
+
+def sensor(n_det: int = 3) -> SensorReading:
+    return SensorReading(
+        tick=2**40 + 3,
+        t=float(finite_floats(1)[0]),
+        agent_id=5,
+        fallen=True,
+        state=finite_floats(8),
+        detections=finite_floats(5 * n_det).reshape(n_det, 5),
+    )
+
+
+def share() -> NeighbourShare:
+    p, v = finite_floats(2), finite_floats(2)
+    return NeighbourShare(-7, -0.0, 2, p, v, True, -3, False)
+
+
+def command() -> WheelCommand:
+    return WheelCommand(123456789, 5e-324, 0, finite_floats(2))
+
+
+@pytest.mark.parametrize("n_det", [0, 1, 17])
+def test_sensor_round_trip_is_bit_exact(n_det: int) -> None:
+    msg = sensor(n_det)
+    out = decode(encode(msg))
+    assert isinstance(out, SensorReading)
+    assert (out.tick, out.agent_id, out.fallen) == (msg.tick, msg.agent_id, msg.fallen)
+    assert struct.pack("<d", out.t) == struct.pack("<d", msg.t)
+    assert same_bits(out.state, msg.state)
+    assert out.detections.shape == (n_det, 5)
+    assert same_bits(out.detections, msg.detections)
+
+
+def test_command_round_trip_is_bit_exact() -> None:
+    msg = command()
+    out = decode(encode(msg))
+    assert isinstance(out, WheelCommand)
+    assert (out.tick, out.agent_id) == (msg.tick, msg.agent_id)
+    assert struct.pack("<d", out.t) == struct.pack("<d", msg.t)
+    assert same_bits(out.torques, msg.torques)
+
+
+def test_share_round_trip_is_bit_exact() -> None:
+    msg = share()
+    out = decode(encode(msg))
+    assert isinstance(out, NeighbourShare)
+    assert (out.tick, out.agent_id, out.detecting, out.formation, out.fallen) == (
+        msg.tick,
+        msg.agent_id,
+        msg.detecting,
+        msg.formation,
+        msg.fallen,
+    )
+    assert struct.pack("<d", out.t) == struct.pack("<d", msg.t)
+    assert same_bits(out.position, msg.position) and same_bits(out.velocity, msg.velocity)
+
+
+@pytest.mark.parametrize("kind", list(ControlKind))
+def test_control_round_trip(kind: ControlKind) -> None:
+    msg = Control(kind, -2, 99, 'json {"é": 1}')
+    assert decode(encode(msg)) == msg
+
+
+ALL = [sensor(2), command(), share(), Control(ControlKind.DONE, 3, 1, "bye")]
+
+
+@pytest.mark.parametrize("msg", ALL, ids=lambda m: type(m).__name__)
+def test_every_truncation_is_rejected(msg) -> None:
+    payload = encode(msg)
+    for cut in range(len(payload)):
+        if isinstance(msg, Control) and cut >= len(payload) - 3:
+            continue  # a shorter text is still a valid control message
+        with pytest.raises(MessageError):
+            decode(payload[:cut])
+
+
+@pytest.mark.parametrize("msg", ALL[:3], ids=lambda m: type(m).__name__)
+def test_trailing_bytes_are_rejected(msg) -> None:
+    with pytest.raises(MessageError):
+        decode(encode(msg) + b"\0")
+
+
+@pytest.mark.parametrize("msg", ALL, ids=lambda m: type(m).__name__)
+def test_wrong_version_and_magic_and_kind_are_rejected(msg) -> None:
+    payload = bytearray(encode(msg))
+    for index, value in [(2, VERSION + 1), (2, 0), (0, ord("X")), (3, 0), (3, 200)]:
+        bad = bytearray(payload)
+        bad[index] = value
+        with pytest.raises(MessageError):
+            decode(bytes(bad))
+
+
+def test_garbage_is_rejected_never_crashes() -> None:
+    rng = np.random.default_rng(7)
+    for n in range(200):
+        blob = rng.integers(0, 256, size=int(rng.integers(0, 120)), dtype=np.uint8).tobytes()
+        if n % 2:
+            blob = b"FM" + bytes([VERSION]) + blob  # past the header checks
+        with contextlib.suppress(MessageError):
+            decode(blob)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_values_are_rejected(bad: float) -> None:
+    s = sensor(1)
+    cases = [
+        SensorReading(s.tick, bad, 1, False, s.state),
+        SensorReading(s.tick, 0.0, 1, False, np.r_[s.state[:7], bad]),
+        SensorReading(s.tick, 0.0, 1, False, s.state, np.array([[0, 1, 2, bad, 4.0]])),
+        WheelCommand(1, 0.0, 1, np.array([bad, 0.0])),
+        NeighbourShare(1, 0.0, 1, np.array([0.0, bad]), np.zeros(2), False, 0, False),
+        NeighbourShare(1, 0.0, 1, np.zeros(2), np.array([bad, 0.0]), False, 0, False),
+    ]
+    for msg in cases:
+        with pytest.raises(MessageError):
+            decode(encode(msg))
+
+
+def test_bad_control_kind_and_text_are_rejected() -> None:
+    payload = bytearray(encode(Control(ControlKind.START, -1, 0, "ok")))
+    bad_kind = bytearray(payload)
+    bad_kind[4] = 99
+    with pytest.raises(MessageError):
+        decode(bytes(bad_kind))
+    with pytest.raises(MessageError):
+        decode(bytes(payload[:-2]) + b"\xff\xfe")
+
+
+def test_message_error_is_a_value_error() -> None:
+    assert issubclass(MessageError, ValueError)

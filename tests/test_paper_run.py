@@ -1,0 +1,120 @@
+"""The paper's scenario end to end, in one process."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from formation import summary as summary_mod
+from formation.inprocess import run_inprocess
+from formation.scenario import load
+
+
+@pytest.fixture(scope="module")
+def paper():
+    return load("paper")
+
+
+@pytest.fixture(scope="module")
+def l1_run(paper):
+    result = run_inprocess(paper, 0)
+    return summary_mod.build(paper, result, "inprocess", 0), result
+
+
+def test_l1_forms_avoids_and_settles(l1_run):
+    s, _ = l1_run
+    assert s["collisions"] == 0
+    assert s["fallen"] == 0
+    assert s["min_clearance_m"] > 0
+    assert s["formation_error_m"]["final"] < 0.05
+    to = [sw["to"] for sw in s["formation_switches"]]
+    assert "line" in to and "triangle" in to
+    assert to.index("line") < len(to) - 1 - to[::-1].index("triangle")  # back after the line
+    first_line = next(sw["t"] for sw in s["formation_switches"] if sw["to"] == "line")
+    assert 20.0 < first_line < 45.0  # when the team reaches the obstacles
+
+
+def test_summary_contract(l1_run, paper):
+    s, result = l1_run
+    for key in (
+        "schema",
+        "scenario",
+        "controller",
+        "mode",
+        "seed",
+        "agents",
+        "sim_time_s",
+        "ticks",
+        "control_period_s",
+        "wall_time_s",
+        "real_time_factor",
+        "formation_error_m",
+        "min_clearance_m",
+        "collisions",
+        "fallen",
+        "formation_switches",
+        "design",
+        "final_states",
+        "final_state_digest",
+    ):
+        assert key in s, key
+    assert s["schema"] == "formation.summary/1"
+    assert s["ticks"] == paper.ticks and s["sim_time_s"] == pytest.approx(paper.duration)
+    assert set(s["formation_error_m"]) >= {"final", "rms", "max", "rms_steady"}
+    assert np.array(s["final_states"]).shape == (3, 8)
+    assert s["final_state_digest"] == summary_mod.state_digest(np.array(s["final_states"]))
+    json.dumps(s)  # serialisable
+    poles = s["design"]["closed_loop_poles"]
+    assert min(abs(complex(*p) - complex(-101.5689, 0)) for p in poles) < 1e-3
+
+
+def test_same_seed_same_digest(paper, l1_run):
+    short = paper.__class__(**{**paper.__dict__, "duration": 5.0})
+    a = summary_mod.state_digest(run_inprocess(short, 7).final_states)
+    b = summary_mod.state_digest(run_inprocess(short, 7).final_states)
+    c = summary_mod.state_digest(run_inprocess(short, 8).final_states)
+    assert a == b != c
+
+
+def test_l1_beats_pid_in_steady_state(paper, l1_run):
+    s_l1, _ = l1_run
+    pid = paper.with_controller("pid")
+    s_pid = summary_mod.build(pid, run_inprocess(pid, 0), "inprocess", 0)
+    assert s_l1["formation_error_m"]["rms_steady"] < s_pid["formation_error_m"]["rms_steady"]
+
+
+def test_cli_run_writes_summary_and_figures(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "formation.cli",
+            "run",
+            "paper",
+            "--mode",
+            "inprocess",
+            "--controller",
+            "lqr",
+            "--seed",
+            "1",
+            "--summary",
+            str(tmp_path / "s.json"),
+            "--plots",
+            str(tmp_path / "plots"),
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["controller"] == "lqr" and s["seed"] == 1 and s["mode"] == "inprocess"
+    for name in ("trajectories.png", "formation_error.png"):
+        data = (tmp_path / "plots" / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10000
+    assert "formation error" in proc.stdout
