@@ -8,6 +8,7 @@ cannot stall it. The same class runs in-process and as its own process.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -111,6 +112,9 @@ class RobotAgent:
         )
         self.neighbours = [j for j in range(config.n_agents) if config.adjacency_row[j] > 0]
         self._points = {}
+        pp, Ts = config.protocol, config.control_period
+        self._heading_decay = math.exp(-Ts / pp.heading_tau)
+        self._speed_gain = 1.0 - math.exp(-Ts / pp.speed_tau)
         self.reset()
 
     def reset(self) -> None:
@@ -293,18 +297,19 @@ class RobotAgent:
         """
         pp = self.cfg.protocol
         Ts = self.cfg.control_period
-        psi = X[4]
+        psi = float(X[4])
         ref = self.X_ref
         self.psi_ref = heading_reference(self.V, ref[4], self.psi_ref, 1e-3)
         # First-order reference filter: psi_ref and its rate. The rate feeds the
         # K[1, 5] psi_dot_ref term, whose zero cancels the slow yaw pole (-0.31).
-        a = np.exp(-Ts / pp.heading_tau)
-        psi_f = self.psi_ref + (ref[4] - self.psi_ref) * a
+        psi_f = self.psi_ref + (ref[4] - self.psi_ref) * self._heading_decay
         ref[5] = (psi_f - ref[4]) / Ts
         ref[4] = psi_f
-        v_cmd = self.V[0] * np.cos(psi) + self.V[1] * np.sin(psi)  # signed, along the heading
+        v_cmd = self.V[0] * math.cos(psi) + self.V[1] * math.sin(psi)  # signed, along the heading
         # Filtered too: a balancing robot first rolls back to accelerate
         # (non-minimum phase), by more the harder it is asked to.
-        dv = (v_cmd - ref[2]) * (1.0 - np.exp(-Ts / pp.speed_tau))
-        ref[2] += np.clip(dv, -pp.accel_max * Ts, pp.accel_max * Ts)
-        ref[0] = np.clip(ref[0] + ref[2] * Ts, X[0] - pp.p_window, X[0] + pp.p_window)
+        dv = (v_cmd - ref[2]) * self._speed_gain
+        a_max = pp.accel_max * Ts
+        ref[2] += min(max(dv, -a_max), a_max)
+        p = float(X[0])
+        ref[0] = min(max(ref[0] + ref[2] * Ts, p - pp.p_window), p + pp.p_window)

@@ -49,11 +49,6 @@ def projection(theta: np.ndarray, y: np.ndarray, theta_max: float, eps: float = 
     return y
 
 
-def _clamp_norm(theta: np.ndarray, bound: float) -> np.ndarray:
-    n = np.sqrt(theta @ theta)
-    return theta * (bound / n) if n > bound else theta
-
-
 @dataclass(frozen=True)
 class L1Params:
     """Section 4's values; k (filter bandwidth) per channel is an assumption (CHECKS.md)."""
@@ -111,8 +106,18 @@ class L1Controller:
         self.u = np.zeros(2)
         self._phi = None
         self.x_tilde = np.zeros(6)
-        self._w_mid = 0.5 * (p.w_bounds[0] + p.w_bounds[1])
-        self._w_half = 0.5 * (p.w_bounds[1] - p.w_bounds[0])
+        # Parameter groups (columns of h): w_hat, theta_hat, sigma_hat; each is
+        # projected on a ball around its centre with its own radius.
+        w_mid = 0.5 * (p.w_bounds[0] + p.w_bounds[1])
+        w_half = 0.5 * (p.w_bounds[1] - p.w_bounds[0])
+        G = np.zeros((8, 3))
+        G[0, 0] = 1.0
+        G[1:7, 1] = 1.0
+        G[7, 2] = 1.0
+        self._groups = G
+        self._bounds2 = np.array([w_half, p.theta_max, p.sigma_max]) ** 2
+        self._centre = np.zeros((2, 8))
+        self._centre[:, 0] = w_mid
 
     def step(self, X: np.ndarray, X_ref: np.ndarray) -> np.ndarray:
         """v = [C_L + C_R, C_L - C_R] for measured X and reference X_ref."""
@@ -135,24 +140,29 @@ class L1Controller:
         return self.u - self.K @ X
 
     def _adapt(self, phi: np.ndarray, e: np.ndarray) -> None:
-        """One implicit gradient step with projection for each channel."""
+        """One implicit gradient step with projection, for both channels at once.
+
+        The parameters form three groups per channel (w, theta, sigma), each
+        with its own bound; ``projection`` is applied group-wise in closed form:
+        Proj(c, y) = y - f c (c.y) / |c|^2 when f(c) > 0 and c.y > 0, since
+        grad f is parallel to c.
+        """
         p = self.params
         g = p.gamma * self.Ts
         norm2 = np.einsum("ij,ij->i", phi, phi)
         step = -(g * e / (1.0 + g * self._beta * norm2))[:, None] * phi
-        h = self.h
-        for c in range(2):
-            # w_hat: projection on the interval, centred so that f() applies.
-            w = np.array([h[c, 0] - self._w_mid])
-            dw = projection(w, step[c, :1], self._w_half, p.eps)
-            h[c, 0] = self._w_mid + _clamp_norm(w + dw, self._w_half)[0]
-            idx = self._channel_states[c]
-            th = h[c, idx]
-            dth = projection(th, step[c, idx], p.theta_max, p.eps)
-            h[c, idx] = _clamp_norm(th + dth, p.theta_max)
-            s = np.array([h[c, 7]])
-            ds = projection(s, step[c, 7:], p.sigma_max, p.eps)
-            h[c, 7] = _clamp_norm(s + ds, p.sigma_max)[0]
+        c = self.h - self._centre
+        G = self._groups
+        n2 = (c * c) @ G
+        dot = (c * step) @ G
+        b2 = self._bounds2
+        f = ((p.eps + 1.0) * n2 - b2) / (p.eps * b2)
+        outward = (f > 0.0) & (dot > 0.0)
+        scale = np.where(outward, f * dot / np.where(n2 > 0, n2, 1.0), 0.0)
+        new = c + step - (scale @ G.T) * c
+        m2 = (new * new) @ G
+        shrink = np.where(m2 > b2, np.sqrt(b2 / np.where(m2 > 0, m2, 1.0)), 1.0)
+        self.h = new * (shrink @ G.T) + self._centre
 
     def telemetry(self) -> dict[str, np.ndarray]:
         """Predictor error and the estimates of w, theta, sigma per channel."""

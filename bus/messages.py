@@ -95,12 +95,33 @@ class Control:
     text: str = ""
 
 
+@dataclass(frozen=True, slots=True)
+class Telemetry:
+    """A batch of samples (rows) of one named stream from one source, for dashboards.
+
+    ``columns`` name the ``values`` columns; each row has a ``tick`` and a
+    time ``t``. ``seq`` counts the batches a source sent on this stream, so a
+    receiver can tell what it missed. ``text`` carries event descriptions
+    (one line per row, newline-separated) and may be empty.
+    """
+
+    source: str
+    stream: str
+    seq: int
+    columns: tuple[str, ...]
+    ticks: np.ndarray  # (n,) int64
+    times: np.ndarray  # (n,) float64
+    values: np.ndarray  # (n, len(columns)) float64
+    text: str = ""
+
+
 _SENSOR = struct.Struct("<qdiB8dI")
 _COMMAND = struct.Struct("<qdi2d")
 _SHARE = struct.Struct("<qdi4dBbB")
 _CONTROL = struct.Struct("<Biq")
+_TELEMETRY = struct.Struct("<IHHHII")
 
-Message = SensorReading | WheelCommand | NeighbourShare | Control
+Message = SensorReading | WheelCommand | NeighbourShare | Control | Telemetry
 
 
 def encode(msg: Message) -> bytes:
@@ -128,6 +149,25 @@ def encode(msg: Message) -> bytes:
         text = msg.text.encode()
         body = _CONTROL.pack(msg.kind, msg.sender, msg.tick)
         return _HEADER.pack(MAGIC, VERSION, Kind.CONTROL) + body + text
+    if isinstance(msg, Telemetry):
+        source, stream, text = msg.source.encode(), msg.stream.encode(), msg.text.encode()
+        cols = "\0".join(msg.columns).encode()
+        n = len(msg.ticks)
+        values = np.ascontiguousarray(msg.values, dtype="<f8").reshape(n, len(msg.columns))
+        body = _TELEMETRY.pack(msg.seq, len(source), len(stream), len(cols), n, len(text))
+        return b"".join(
+            [
+                _HEADER.pack(MAGIC, VERSION, Kind.TELEMETRY),
+                body,
+                source,
+                stream,
+                cols,
+                text,
+                np.ascontiguousarray(msg.ticks, dtype="<i8").tobytes(),
+                np.ascontiguousarray(msg.times, dtype="<f8").tobytes(),
+                values.tobytes(),
+            ]
+        )
     raise TypeError(f"cannot encode {type(msg).__name__}")
 
 
@@ -188,4 +228,29 @@ def decode(payload: bytes) -> Message:
         except (ValueError, UnicodeDecodeError) as exc:
             raise MessageError(f"bad control message: {exc}") from None
         return Control(ckind, sender, tick, text)
+    if kind == Kind.TELEMETRY:
+        return _decode_telemetry(payload)
     raise MessageError(f"unknown message kind {kind}")
+
+
+def _decode_telemetry(payload: bytes) -> Telemetry:
+    seq, ls, lst, lc, n, lt = _unpack(_TELEMETRY, payload, "telemetry")
+    pos = _HEADER.size + _TELEMETRY.size
+    try:
+        source = payload[pos : pos + ls].decode()
+        stream = payload[pos + ls : pos + ls + lst].decode()
+        cols_raw = payload[pos + ls + lst : pos + ls + lst + lc].decode()
+        text = payload[pos + ls + lst + lc : pos + ls + lst + lc + lt].decode()
+    except UnicodeDecodeError as exc:
+        raise MessageError(f"telemetry text is not UTF-8: {exc}") from None
+    columns = tuple(cols_raw.split("\0")) if cols_raw else ()
+    pos += ls + lst + lc + lt
+    need = pos + 8 * n * (2 + len(columns))
+    if len(payload) != need:
+        raise MessageError(f"telemetry holds {len(payload)} bytes, expected {need}")
+    ticks = np.frombuffer(payload, dtype="<i8", count=n, offset=pos).astype(np.int64)
+    times = np.frombuffer(payload, dtype="<f8", count=n, offset=pos + 8 * n).astype(float)
+    values = np.frombuffer(payload, dtype="<f8", offset=pos + 16 * n).reshape(n, len(columns))
+    if not np.all(np.isfinite(times)):
+        raise MessageError("non-finite value in telemetry times")
+    return Telemetry(source, stream, seq, columns, ticks, times, values.astype(float), text)

@@ -16,8 +16,10 @@ import numpy as np
 
 from agents.agent import RobotAgent, Switch
 from bus.messages import NeighbourShare, SensorReading
+from formation import telemetry as tm
 from formation.history import RunHistory
 from formation.scenario import Scenario
+from formation.telemetry import Sink, Telemetrist
 from plant.world import Observation, World, WorldStats
 
 
@@ -70,8 +72,31 @@ def record_sample(
     )
 
 
+class Detections:
+    """Tracks which (robot, obstacle) pairs are in detection range, to report onsets."""
+
+    def __init__(self) -> None:
+        self.active: set[tuple[int, int]] = set()
+
+    def update(self, obs: Observation) -> tuple[set, list[dict]]:
+        now, dist = set(), []
+        for i, det in enumerate(obs.detections):
+            d = {}
+            for kind, k, x, y, _ in det:
+                if kind == 0:
+                    now.add((i, int(k)))
+                    d[int(k)] = float(np.hypot(x - obs.states[i, 0], y - obs.states[i, 1]))
+            dist.append(d)
+        new = now - self.active
+        self.active = now
+        return new, dist
+
+
 def run_inprocess(
-    scenario: Scenario, seed: int | None = None, progress: Callable[[int, int], None] | None = None
+    scenario: Scenario,
+    seed: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    telemetry: Sink | None = None,
 ) -> RunResult:
     seed = scenario.seed if seed is None else seed
     world = World(scenario.world)
@@ -85,6 +110,13 @@ def run_inprocess(
     ticks = scenario.ticks
     start = time.perf_counter()
     torques = np.zeros((scenario.n_agents, 2))
+    if telemetry is not None:
+        plant_tel = Telemetrist("plant", telemetry)
+        agent_tel = [Telemetrist(f"agent/{a.id}", telemetry) for a in agents]
+        names = [f.name for f in scenario.agents[0].formations]
+        switch_counts = [0] * len(agents)
+        detections = Detections()
+        n_events = 0
     for tick in range(ticks):
         for share in pending:
             for agent in agents:
@@ -95,6 +127,15 @@ def run_inprocess(
             torques[i] = cmd.torques
             if share is not None:
                 pending.append(share)
+        if telemetry is not None:
+            plant_tel_tick(plant_tel, world, obs, torques, detections)
+            ev = world.stats.events
+            tm.plant_events(plant_tel, ev[n_events:])
+            n_events = len(ev)
+            if tick % every == 0:
+                for k, (a, at) in enumerate(zip(agents, agent_tel)):
+                    tm.agent_protocol(at, a, tick, obs.t)
+                    switch_counts[k] = tm.agent_switches(at, a, names, switch_counts[k])
         if tick % every == 0:
             record_sample(
                 history,
@@ -107,6 +148,13 @@ def run_inprocess(
         if progress is not None and tick % 200 == 0:
             progress(tick, ticks)
     wall = time.perf_counter() - start
+    extra = {}
+    if telemetry is not None:
+        tm.plant_events(plant_tel, world.stats.events[n_events:])
+        plant_tel.flush()
+        for at in agent_tel:
+            at.flush()
+        extra["telemetry_sent"] = {t.source: t.sent() for t in [plant_tel, *agent_tel]}
     return RunResult(
         history=history,
         world_stats=world.stats,
@@ -115,4 +163,14 @@ def run_inprocess(
         ticks=ticks,
         sim_time=obs.t,
         wall_time=wall,
+        extra=extra,
     )
+
+
+def plant_tel_tick(tel: Telemetrist, world: World, obs: Observation, torques, detections) -> None:
+    """The plant's telemetry for the observation it is about to hand out."""
+    c_obs, c_rob = world.clearances()
+    tm.plant_tick(tel, obs, torques, world.stats, c_obs, c_rob)
+    new, dist = detections.update(obs)
+    if new:
+        tm.detection_events(tel, obs.tick, obs.t, new, dist)

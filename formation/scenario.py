@@ -404,6 +404,7 @@ def parse(data: dict, source: str = "<scenario>") -> Scenario:
         control_period=control_period,
         physics_dt=physics_dt,
         fall_angle=fall_angle,
+        detect_every=int(round(every)),
     )
     agents = [
         AgentConfig(

@@ -70,13 +70,19 @@ def linear_model(params: RobotParams = RobotParams()) -> tuple[np.ndarray, np.nd
 def torques_from_v(v: np.ndarray) -> np.ndarray:
     """[C_L, C_R] from v = [C_L + C_R, C_L - C_R] (works on (..., 2) arrays)."""
     v = np.asarray(v, dtype=float)
-    return np.stack([(v[..., 0] + v[..., 1]) / 2, (v[..., 0] - v[..., 1]) / 2], axis=-1)
+    out = np.empty(v.shape)
+    out[..., 0] = (v[..., 0] + v[..., 1]) / 2
+    out[..., 1] = (v[..., 0] - v[..., 1]) / 2
+    return out
 
 
 def v_from_torques(torques: np.ndarray) -> np.ndarray:
     """v = [C_L + C_R, C_L - C_R] from wheel torques [C_L, C_R]."""
     c = np.asarray(torques, dtype=float)
-    return np.stack([c[..., 0] + c[..., 1], c[..., 0] - c[..., 1]], axis=-1)
+    out = np.empty(c.shape)
+    out[..., 0] = c[..., 0] + c[..., 1]
+    out[..., 1] = c[..., 0] - c[..., 1]
+    return out
 
 
 def nonlinear_accelerations(

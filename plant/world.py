@@ -30,6 +30,8 @@ from plant.uncertainty import BandLimitedNoise, Uncertainty, theta_matrix
 
 # Detection kinds reported to the agents (see bus.messages.SensorReading).
 OBSTACLE, ROBOT, FALLEN_ROBOT = 0, 1, 2
+_NO_DETECTIONS = np.zeros((0, 5))
+_NO_DETECTIONS.flags.writeable = False
 
 
 @dataclass(frozen=True)
@@ -47,6 +49,7 @@ class WorldConfig:
     control_period: float = 0.005
     physics_dt: float = 0.001
     fall_angle: float = 0.6  # rad
+    detect_every: int = 1  # ticks between range-sensor scans (the agents' protocol period)
 
     @property
     def n_robots(self) -> int:
@@ -78,7 +81,7 @@ class Observation:
     t: float
     states: np.ndarray  # (n, 8): x, y, p, theta, p_dot, theta_dot, psi, psi_dot
     fallen: np.ndarray  # (n,) bool
-    detections: list[np.ndarray]  # per robot (k, 5): kind, id, x, y, radius
+    detections: list[np.ndarray]  # per robot (k, 5): kind, id, x, y, radius; empty between scans
 
 
 @dataclass
@@ -152,13 +155,12 @@ class World:
 
     def observe(self) -> Observation:
         states = np.concatenate([self.pos, self.X], axis=1)
-        return Observation(
-            self.tick,
-            self.t,
-            states,
-            self.fallen.copy(),
-            [self._detect(i) for i in range(len(self.X))],
-        )
+        n = len(self.X)
+        if self.tick % self.config.detect_every == 0:
+            detections = [self._detect(i) for i in range(n)]
+        else:
+            detections = [_NO_DETECTIONS] * n
+        return Observation(self.tick, self.t, states, self.fallen.copy(), detections)
 
     # -- physics ----------------------------------------------------------------
     def _applied(self, v: np.ndarray, t: float) -> np.ndarray:

@@ -49,7 +49,7 @@ def test_impossible_values(tmp_path):
         tmp_path, PAPER.replace("control_period_s = 0.005", "control_period_s = -1")
     )
     assert "physics_dt_s: must divide" in bad(
-        tmp_path, PAPER.replace("physics_dt_s = 0.001", "physics_dt_s = 0.003")
+        tmp_path, PAPER.replace("physics_dt_s = 0.005", "physics_dt_s = 0.003")
     )
     assert "robots[1].initial_state: expected 6 numbers" in bad(
         tmp_path, PAPER.replace("initial_state = [1, 0, 0, 0, 10, 0]", "initial_state = [1, 0]")

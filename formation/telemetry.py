@@ -1,0 +1,191 @@
+"""Telemetry: what the plant and each agent report for dashboards, as generic batches.
+
+Producers turn world observations and agent internals into rows of named
+columns (:class:`bus.messages.Telemetry`); a sink takes the finished
+batches. In-process the sink is the recorder itself; in the distributed
+runtime it is a bus publisher on the source's telemetry key. The streams:
+
+======================  ==========================  ==========================================
+source                  stream                      rate, columns
+======================  ==========================  ==========================================
+``plant``               ``robot/<i>``               every tick: the 8 states, C_L, C_R, fallen
+``plant``               ``world``                   every tick: min clearance (obstacle, robot)
+``plant``               ``events``                  per event: collisions, falls, detections
+``agent/<i>``           ``protocol``                every protocol tick: u1, u2, u3, V, the
+                                                    assigned point, error, formation, target
+``agent/<i>``           ``controller``              every protocol tick: L1 x_tilde and
+                                                    estimates, or PID terms
+``agent/<i>``           ``events``                  formation switches
+``agent/<i>``           ``bus``                     per neighbour link: counts and delays
+======================  ==========================  ==========================================
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bus.messages import Telemetry
+
+ROBOT_COLUMNS = (
+    "x", "y", "p", "theta", "p_dot", "theta_dot", "psi", "psi_dot", "C_L", "C_R", "fallen",
+)  # fmt: skip
+WORLD_COLUMNS = ("min_clearance_obstacle", "min_clearance_robot", "min_clearance_so_far")
+PROTOCOL_COLUMNS = (
+    "u1_x", "u1_y", "u2_x", "u2_y", "u3_x", "u3_y", "V_x", "V_y", "slot_x", "slot_y",
+    "point", "error", "formation", "detecting", "target_x", "target_y", "p_ref", "v_ref",
+    "psi_ref",
+)  # fmt: skip
+L1_COLUMNS = (
+    *(f"x_tilde_{k}" for k in range(6)),
+    "w_hat_0", "w_hat_1",
+    *(f"theta_hat_0_{k}" for k in range(6)),
+    *(f"theta_hat_1_{k}" for k in range(6)),
+    "sigma_hat_0", "sigma_hat_1", "u_ad_0", "u_ad_1",
+)  # fmt: skip
+PID_COLUMNS = ("p_0", "p_1", "i_0", "i_1", "d_0", "d_1")
+EVENT_COLUMNS = ("robot", "other", "clearance")
+EVENT_KINDS = ("collision", "fall", "detection", "switch")
+BUS_COLUMNS = ("src", "sent", "delivered", "dropped", "duplicated", "delay_median", "delay_p99",
+               "delay_max")  # fmt: skip
+
+Sink = Callable[[Telemetry], None]
+
+
+@dataclass
+class Stream:
+    """Rows of one stream, flushed to the sink in batches of ``batch`` rows."""
+
+    source: str
+    name: str
+    columns: tuple[str, ...]
+    sink: Sink
+    batch: int = 50
+    seq: int = 0
+    rows_sent: int = 0
+    _ticks: list[int] = field(default_factory=list)
+    _times: list[float] = field(default_factory=list)
+    _values: list[np.ndarray] = field(default_factory=list)
+    _text: list[str] = field(default_factory=list)
+
+    def add(self, tick: int, t: float, values, text: str = "") -> None:
+        self._ticks.append(int(tick))
+        self._times.append(float(t))
+        self._values.append(np.asarray(values, dtype=float))
+        self._text.append(text.replace("\n", " "))
+        if len(self._ticks) >= self.batch:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self._ticks:
+            return
+        text = "\n".join(self._text) if any(self._text) else ""
+        msg = Telemetry(
+            self.source,
+            self.name,
+            self.seq,
+            self.columns,
+            np.array(self._ticks, dtype=np.int64),
+            np.array(self._times),
+            np.array(self._values).reshape(len(self._ticks), len(self.columns)),
+            text,
+        )
+        self.seq += 1
+        self.rows_sent += len(self._ticks)
+        self._ticks, self._times, self._values, self._text = [], [], [], []
+        self.sink(msg)
+
+
+class Telemetrist:
+    """All the streams of one source, with a count of what was sent (for the recorder)."""
+
+    def __init__(self, source: str, sink: Sink, batch: int = 50):
+        self.source, self.sink, self.batch = source, sink, batch
+        self.streams: dict[str, Stream] = {}
+
+    def stream(self, name: str, columns: tuple[str, ...], batch: int | None = None) -> Stream:
+        if name not in self.streams:
+            self.streams[name] = Stream(self.source, name, columns, self.sink, batch or self.batch)
+        return self.streams[name]
+
+    def flush(self) -> None:
+        for s in self.streams.values():
+            s.flush()
+
+    def sent(self) -> dict[str, dict[str, int]]:
+        """Batches and rows sent per stream: what the recorder must have received."""
+        return {n: {"batches": s.seq, "rows": s.rows_sent} for n, s in self.streams.items()}
+
+
+# -- producers ---------------------------------------------------------------------------
+def plant_tick(tel: Telemetrist, obs, torques: np.ndarray, world_stats, c_obs, c_rob) -> None:
+    """The plant's per-tick rows: every robot's state and torques, and the clearances."""
+    n = len(obs.states)
+    for i in range(n):
+        tel.stream(f"robot/{i}", ROBOT_COLUMNS).add(
+            obs.tick, obs.t, [*obs.states[i], *torques[i], float(obs.fallen[i])]
+        )
+    cmin_obs = float(c_obs.min()) if c_obs.size else np.inf
+    cmin_rob = float(c_rob.min()) if n > 1 else np.inf
+    tel.stream("world", WORLD_COLUMNS).add(
+        obs.tick, obs.t, [cmin_obs, cmin_rob, world_stats.min_clearance]
+    )
+
+
+def plant_events(tel: Telemetrist, events) -> None:
+    """Collisions and falls (and detections) as event rows with a text line each."""
+    s = tel.stream("events", ("kind", *EVENT_COLUMNS), batch=1)
+    for ev in events:
+        kind = EVENT_KINDS.index(ev.kind) if ev.kind in EVENT_KINDS else -1
+        text = f"{ev.kind}: robot {ev.robot}"
+        if ev.other >= 0:
+            text += f" with {ev.other_kind} {ev.other}"
+        text += f" (clearance {ev.distance:.3f} m)" if ev.kind == "collision" else ""
+        s.add(ev.tick, ev.t, [kind, ev.robot, ev.other, ev.distance], text)
+
+
+def detection_events(tel: Telemetrist, tick: int, t: float, new: set, det_by_robot) -> None:
+    """A row per (robot, obstacle) pair that starts being detected."""
+    s = tel.stream("events", ("kind", *EVENT_COLUMNS), batch=1)
+    for i, k in sorted(new):
+        row = det_by_robot[i][k]
+        s.add(tick, t, [EVENT_KINDS.index("detection"), i, k, row],
+              f"detection: robot {i} sees obstacle {k} at {row:.2f} m")  # fmt: skip
+
+
+def agent_protocol(tel: Telemetrist, agent, tick: int, t: float) -> None:
+    """An agent's protocol and controller internals at a protocol tick."""
+    tt = agent.telemetry
+    cfg = agent.cfg
+    target = cfg.target_start + cfg.target_velocity * t
+    ref = agent.X_ref if agent.X_ref is not None else np.zeros(6)
+    tel.stream("protocol", PROTOCOL_COLUMNS).add(
+        tick,
+        t,
+        [*tt.u1, *tt.u2, *tt.u3, *tt.V, *tt.slot, tt.point, tt.error, agent.formation,
+         float(tt.detecting), *target, ref[0], ref[2], ref[4]],
+    )  # fmt: skip
+    internals = agent.controller.telemetry()
+    if "w_hat" in internals:
+        tel.stream("controller", L1_COLUMNS).add(
+            tick,
+            t,
+            [*internals["x_tilde"], *internals["w_hat"], *internals["theta_hat"].ravel(),
+             *internals["sigma_hat"], *internals["u_ad"]],
+        )  # fmt: skip
+    elif "p_term" in internals:
+        tel.stream("controller", PID_COLUMNS).add(
+            tick, t, [*internals["p_term"], *internals["i_term"], *internals["d_term"]]
+        )
+
+
+def agent_switches(tel: Telemetrist, agent, names: list[str], already: int) -> int:
+    """Formation switches since the ``already`` first ones; returns the new count."""
+    s = tel.stream("events", ("kind", "from", "to"), batch=1)
+    for sw in agent.switches[already:]:
+        tick = int(round(sw.t / agent.cfg.control_period))
+        s.add(tick, sw.t, [EVENT_KINDS.index("switch"), sw.from_formation, sw.to_formation],
+              f"switch: robot {agent.id} {names[sw.from_formation]} -> {names[sw.to_formation]}")  # fmt: skip
+    return len(agent.switches)
