@@ -83,6 +83,7 @@ class ControlKind(IntEnum):
     START = 2  # the run begins
     STOP = 3  # the run ends; text says why
     DONE = 4  # a process finished and reports (text holds JSON)
+    PROGRESS = 5  # the plant reached ``tick`` (for progress displays)
 
 
 @dataclass(frozen=True, slots=True)

@@ -15,9 +15,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agents.agent import RobotAgent, Switch
-from bus.messages import NeighbourShare, SensorReading
+from bus.faults import FaultInjector
+from bus.messages import SensorReading
 from formation import telemetry as tm
 from formation.history import RunHistory
+from formation.links import ShareInbox
 from formation.scenario import Scenario
 from formation.telemetry import Sink, Telemetrist
 from plant.world import Observation, World, WorldStats
@@ -106,7 +108,8 @@ def run_inprocess(
     every = scenario.agents[0].formation_every
     target_start = scenario.agents[0].target_start
     target_velocity = scenario.agents[0].target_velocity
-    pending: list[NeighbourShare] = []
+    injector = FaultInjector(scenario.fault_config)
+    inboxes = [ShareInbox(a.id, injector, scenario.control_period) for a in agents]
     ticks = scenario.ticks
     start = time.perf_counter()
     torques = np.zeros((scenario.n_agents, 2))
@@ -118,15 +121,15 @@ def run_inprocess(
         detections = Detections()
         n_events = 0
     for tick in range(ticks):
-        for share in pending:
-            for agent in agents:
+        for agent, inbox in zip(agents, inboxes):
+            for share in inbox.release(obs.t):
                 agent.receive(share)
-        pending = []
         for i, (agent, reading) in enumerate(zip(agents, readings(obs))):
             cmd, share = agent.step(reading)
             torques[i] = cmd.torques
             if share is not None:
-                pending.append(share)
+                for j in agent.neighbours:
+                    inboxes[j].offer(share)
         if telemetry is not None:
             plant_tel_tick(plant_tel, world, obs, torques, detections)
             ev = world.stats.events
@@ -148,7 +151,7 @@ def run_inprocess(
         if progress is not None and tick % 200 == 0:
             progress(tick, ticks)
     wall = time.perf_counter() - start
-    extra = {}
+    extra = {"bus": bus_summary(injector.to_dict(), deadline_misses=0, malformed=0)}
     if telemetry is not None:
         tm.plant_events(plant_tel, world.stats.events[n_events:])
         plant_tel.flush()
@@ -165,6 +168,19 @@ def run_inprocess(
         wall_time=wall,
         extra=extra,
     )
+
+
+def bus_summary(faults: dict, deadline_misses: int, malformed: int, **more) -> dict:
+    """The summary's ``bus`` section: per link and in total, measured at the receivers."""
+    totals = dict(faults["totals"])
+    return {
+        "links": faults["links"],
+        "total": totals,
+        "fault_seed": faults["seed"],
+        "deadline_misses": deadline_misses,
+        "malformed": malformed,
+        **more,
+    }
 
 
 def plant_tel_tick(tel: Telemetrist, world: World, obs: Observation, torques, detections) -> None:

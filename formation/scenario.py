@@ -22,6 +22,8 @@ from agents.formations import SHAPES, Formation, smallest_area
 from agents.graph import KINDS, adjacency
 from agents.l1 import L1Params
 from agents.motion import PIDGains
+from bus.faults import FaultConfig, FaultConfigError
+from bus.faults import from_dict as fault_from_dict
 from plant.robot import RobotParams, linear_model
 from plant.uncertainty import ThetaTerm, Uncertainty
 from plant.world import WorldConfig
@@ -132,6 +134,16 @@ def one_of(options) -> Callable:
 
 
 # -- the scenario -------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Runtime:
+    """How the distributed runtime runs a scenario ([runtime])."""
+
+    clock: str = "lockstep"  # or "realtime"
+    deadline_s: float = 2.0  # lock-step: wait this long for a command or share, then go on
+    startup_timeout_s: float = 20.0  # every process must be up by then
+    realtime_speed: float = 1.0  # realtime: simulated seconds per wall second
+
+
 @dataclass
 class Scenario:
     """Everything a run needs, validated."""
@@ -145,8 +157,9 @@ class Scenario:
     controller: str
     gains: str
     formation_period: float
-    faults: dict = field(default_factory=dict)
+    fault_config: FaultConfig = field(default_factory=FaultConfig)
     bus: dict = field(default_factory=dict)
+    runtime: Runtime = field(default_factory=lambda: Runtime())
     steady_window: float = 10.0
 
     @property
@@ -387,7 +400,20 @@ def parse(data: dict, source: str = "<scenario>") -> Scenario:
     un.done()
 
     faults = top.get("faults", dict, {})
+    try:
+        fault_config = fault_from_dict(faults, "faults")
+    except FaultConfigError as exc:
+        raise ScenarioError(f"{source}: {exc}") from None
     bus = top.get("bus", dict, {})
+    rt = top.table("runtime")
+    rd = Runtime()
+    runtime = Runtime(
+        clock=rt.get("clock", str, rd.clock, one_of(("lockstep", "realtime"))),
+        deadline_s=rt.get("deadline_s", float, rd.deadline_s, positive),
+        startup_timeout_s=rt.get("startup_timeout_s", float, rd.startup_timeout_s, positive),
+        realtime_speed=rt.get("realtime_speed", float, rd.realtime_speed, positive),
+    )
+    rt.done()
     top.done()
 
     A, B = linear_model(params)
@@ -442,7 +468,8 @@ def parse(data: dict, source: str = "<scenario>") -> Scenario:
         controller=controller,
         gains=gains_name,
         formation_period=formation_period,
-        faults=faults,
+        fault_config=fault_config,
         bus=bus,
+        runtime=runtime,
         steady_window=steady,
     )

@@ -1,0 +1,304 @@
+"""``formation run --mode processes``: one process for the plant, one per agent.
+
+The launcher is the hub of the peer-to-peer bus (it listens on one loopback
+port; every child connects to it and gossip meshes the rest), or, with
+``--router``/``[bus] mode = "client"``, every process is a client of a Zenoh
+router. It waits until every child is alive and READY (a start-up timeout
+names who is missing), starts the run, collects the reports, and stops every
+child on success, on failure and on Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agents.agent import Switch
+from bus import keys
+from bus.endpoint import Fifo, Subscription
+from bus.liveliness import AliveWatcher
+from bus.messages import Control, ControlKind, encode
+from bus.procs import Child
+from bus.session import (
+    BusConfig,
+    client_config,
+    free_tcp_port,
+    hub_config,
+    loopback_endpoint,
+    member_config,
+    open_session,
+    publisher,
+    wait_matched,
+)
+from formation.history import RunHistory
+from formation.inprocess import RunResult, bus_summary
+from formation.scenario import Scenario
+from plant.world import Event, WorldStats
+
+log = logging.getLogger("formation.launcher")
+
+
+class LaunchError(RuntimeError):
+    """A distributed run that could not complete; the message says why in one line."""
+
+
+@dataclass
+class LaunchOptions:
+    scenario_args: list[str]  # passed to every child: scenario path and overrides
+    seed: int
+    clock: str = "lockstep"
+    router: str | None = None  # client mode through this router endpoint
+    record: bool = False
+    child_extra: dict[str, list[str]] = field(default_factory=dict)  # role -> extra args
+    python: str = sys.executable
+    spawn: bool = True  # False: coordinate processes started elsewhere (containers, by hand)
+    run_id: str | None = None
+
+
+def _children(scenario: Scenario, opts: LaunchOptions, run_id: str, bus_args: list[str]):
+    base = [opts.python, "-m", "formation.cli"]
+    common = [*opts.scenario_args, "--run-id", run_id, "--seed", str(opts.seed),
+              "--clock", opts.clock, *bus_args]  # fmt: skip
+    if opts.record:
+        common.append("--publish-telemetry")
+    roles = {keys.PLANT: [*base, "plant", *common, *opts.child_extra.get(keys.PLANT, [])]}
+    for i in range(scenario.n_agents):
+        role = keys.agent_role(i)
+        roles[role] = [*base, "agent", *common, "--id", str(i), *opts.child_extra.get(role, [])]
+    return roles
+
+
+def run_processes(
+    scenario: Scenario,
+    opts: LaunchOptions,
+    progress: Callable[[int, int], None] | None = None,
+    on_session: Callable | None = None,
+    on_started: Callable | None = None,
+) -> RunResult:
+    """Run the scenario as separate processes; returns what the summary needs.
+
+    ``on_session(session, run_id)`` runs once the bus is up (the recorder
+    attaches there) and may return an object with ``close()``;
+    ``on_started(session, run_id)`` runs right after START (tests inject there).
+    """
+    run_id = opts.run_id or keys.new_run_id()
+    rt = scenario.runtime
+    if opts.router:
+        own_cfg = client_config(opts.router)
+        bus_args = ["--router", opts.router]
+    else:
+        hub = loopback_endpoint(free_tcp_port())
+        own_cfg = hub_config(hub)
+        bus_args = ["--connect", hub]
+    children: dict[str, Child] = {}
+    attached = None
+    start = time.perf_counter()
+    with open_session(own_cfg) as session:
+        control: Fifo[Control] = Fifo()
+        sub = Subscription(session, keys.any_control(run_id), control.sink)
+        watcher = AliveWatcher(session, run_id)
+        pub = publisher(session, keys.control(run_id, keys.LAUNCHER))
+        try:
+            if on_session is not None:
+                attached = on_session(session, run_id)
+            roles = _children(scenario, opts, run_id, bus_args)
+            if opts.spawn:
+                for role, argv in roles.items():
+                    children[role] = Child(argv)
+            ready = _wait_ready(control, list(roles), children, rt.startup_timeout_s)
+            wait_matched(pub, rt.startup_timeout_s)
+            t_start = time.perf_counter()
+            pub.put(encode(Control(ControlKind.START, -2, 0)))
+            if on_started is not None:
+                on_started(session, run_id)
+            reports, gone = _wait_plant(control, children, watcher, scenario, progress)
+            pub.put(encode(Control(ControlKind.STOP, -2, scenario.ticks, "finish")))
+            reports.update(_wait_agents(control, children, scenario, set(reports)))
+            pub.put(encode(Control(ControlKind.STOP, -2, scenario.ticks, "exit")))
+            wall = time.perf_counter() - t_start
+            _let_exit(children, timeout=10.0)
+            del ready
+            malformed_here = sub.snapshot()["rejected"]
+        finally:
+            if attached is not None:
+                attached.close()
+            codes = {role: child.stop() for role, child in children.items()}
+            sub.close()
+            watcher.close()
+    result = _assemble(scenario, reports, wall)
+    result.extra["bus"]["malformed"] += malformed_here
+    result.extra["bus"]["malformed_at_launcher"] = malformed_here
+    result.extra["processes"] = {
+        "run_id": run_id,
+        "exit_codes": codes,
+        "agents_gone": gone,
+        "startup_s": t_start - start,
+        "router": opts.router,
+    }
+    return result
+
+
+def _let_exit(children: dict[str, Child], timeout: float) -> None:
+    """Give the children the chance to exit by themselves after "exit"."""
+    deadline = time.monotonic() + timeout
+    for child in children.values():
+        try:
+            child.proc.wait(max(0.0, deadline - time.monotonic()))
+        except Exception:  # noqa: BLE001 - still running: stop() in finally will end it
+            pass
+
+
+def _wait_ready(control: Fifo[Control], roles: list[str], children: dict[str, Child],
+                timeout: float) -> set:  # fmt: skip
+    want = {keys.control_sender_id(r) if r == keys.PLANT else int(r.split("/")[1]): r
+            for r in roles}  # fmt: skip
+    ready: set[int] = set()
+    deadline = time.monotonic() + timeout
+    while set(want) - ready:
+        left = deadline - time.monotonic()
+        msg = control.wait_for(lambda c: c.kind == ControlKind.READY, max(0.0, min(left, 0.2)))
+        if msg is not None:
+            ready.add(msg.sender)
+            continue
+        for role, child in children.items():
+            if child.proc.poll() is not None:
+                raise LaunchError(f"{role} exited during start-up (code {child.proc.returncode}): "
+                                f"{child.tail(3)}")  # fmt: skip
+        if left <= 0:
+            missing = sorted(want[s] for s in set(want) - ready)
+            raise LaunchError(
+                f"start-up timeout after {timeout:g} s: not ready: {', '.join(missing)}"
+            )
+    return ready
+
+
+def _wait_plant(control, children, watcher, scenario, progress) -> tuple[dict, dict]:
+    plant = children.get(keys.PLANT)
+    reports: dict[str, dict] = {}
+    while True:
+        msg = control.get(timeout=0.5)
+        if msg is None:
+            if plant is not None and plant.proc.poll() is not None:
+                raise LaunchError(f"plant exited (code {plant.proc.returncode}) before it finished: "
+                                f"{plant.tail(3)}")  # fmt: skip
+            if plant is None and keys.PLANT not in watcher.alive():
+                raise LaunchError("the plant is gone (its liveliness token disappeared)")
+            continue
+        if msg.kind == ControlKind.PROGRESS and progress is not None:
+            progress(msg.tick, scenario.ticks)
+        elif msg.kind == ControlKind.DONE:
+            report = json.loads(msg.text)
+            reports[report["role"]] = report
+            if report["role"] == keys.PLANT:
+                gone = {
+                    keys.agent_role(int(i)): t for i, t in report.get("agents_gone", {}).items()
+                }
+                return reports, gone
+
+
+def _wait_agents(control, children, scenario, have: set, timeout: float = 10.0) -> dict:
+    reports: dict[str, dict] = {}
+    want = {keys.agent_role(i) for i in range(scenario.n_agents)} - have
+    deadline = time.monotonic() + timeout
+    while want - set(reports):
+        left = deadline - time.monotonic()
+        if left <= 0:
+            break
+        msg = control.wait_for(lambda c: c.kind == ControlKind.DONE, min(left, 0.2))
+        if msg is not None:
+            report = json.loads(msg.text)
+            reports[report["role"]] = report
+            continue
+        # A dead agent will not report: stop waiting for it.
+        want = {r for r in want if r not in children or children[r].proc.poll() is None}
+    return reports
+
+
+def _assemble(scenario: Scenario, reports: dict[str, dict], wall: float) -> RunResult:
+    plant = reports[keys.PLANT]
+    n = scenario.n_agents
+    ps = plant["samples"]
+    m = len(ps["t"])
+    history = RunHistory(n)
+    agent_reports = [reports.get(keys.agent_role(i)) for i in range(n)]
+    for k in range(m):
+        slots, errors, forms = [], [], []
+        for i, rep in enumerate(agent_reports):
+            s = rep["samples"] if rep else None
+            if s is not None and k < len(s["t"]):
+                slots.append(s["slot"][k])
+                errors.append(np.nan if s["error"][k] is None else s["error"][k])
+                forms.append(s["formation"][k])
+            else:
+                slots.append([np.nan, np.nan])
+                errors.append(np.nan)
+                forms.append(-1)
+            del i
+        cfg = scenario.agents[0]
+        target = cfg.target_start + cfg.target_velocity * ps["t"][k]
+        history.add(ps["t"][k], ps["positions"][k], ps["headings"][k], slots, errors, forms,
+                    target, ps["tilt"][k])  # fmt: skip
+    stats = WorldStats(
+        collisions=plant["collisions"],
+        falls=plant["falls"],
+        min_clearance=_inf(plant["min_clearance"]),
+        min_clearance_obstacle=_inf(plant["min_clearance_obstacle"]),
+        min_clearance_robot=_inf(plant["min_clearance_robot"]),
+        events=[Event(**e) for e in plant["events"]],
+    )
+    switches = [
+        [Switch(t, f, to) for t, f, to in rep["switches"]] if rep else [] for rep in agent_reports
+    ]
+    links: dict = {}
+    seed = scenario.fault_config.seed
+    misses = sum(plant["deadline_misses"].values())
+    malformed = plant["malformed"]
+    for rep in agent_reports:
+        if rep:
+            links.update(rep["bus"]["links"])
+            misses += rep["deadline_misses"]
+            malformed += rep["malformed"]
+    keys_ = ("sent", "delivered", "dropped", "partitioned", "duplicated")
+    totals = {k: sum(d[k] for d in links.values()) for k in keys_}
+    bus = bus_summary({"links": links, "totals": totals, "seed": seed}, misses, malformed,
+                      command_deadline_misses=plant["deadline_misses"],
+                      late_commands=plant["late_commands"],
+                      share_deadline_misses={r["role"]: r["deadline_misses"]
+                                             for r in agent_reports if r})  # fmt: skip
+    result = RunResult(
+        history=history,
+        world_stats=stats,
+        final_states=np.array(plant["final_states"]),
+        switches=switches,
+        ticks=plant["ticks"],
+        sim_time=plant["sim_time"],
+        wall_time=wall,
+        extra={"bus": bus},
+    )
+    result.extra["telemetry_sent"] = {
+        r["role"]: r.get("telemetry_sent", {}) for r in [plant, *agent_reports] if r
+    }
+    return result
+
+
+def _inf(v: float | None) -> float:
+    return np.inf if v is None else v
+
+
+def node_bus_config(
+    connect: str | None, router: str | None, listen: str | None, scenario
+) -> BusConfig:
+    """A child's bus configuration from its flags, else the scenario's [bus], else the env."""
+    if router:
+        return client_config(router)
+    if connect:
+        return member_config(connect)
+    if listen:
+        return hub_config(listen)
+    return BusConfig.resolve(scenario.bus) if scenario.bus else BusConfig.from_env()
