@@ -255,7 +255,9 @@ class RobotAgent:
         target = cfg.target_start + cfg.target_velocity * t
         slot = target + d[0]
         P_i = P[0]
-        u1 = consensus_term(0, P - d, a_row, pp.eps)
+        # Divided by the degree so that the loop gain does not grow with the team.
+        degree = max(float(a_row.sum()), 1.0)
+        u1 = consensus_term(0, P - d, a_row, pp.eps) / degree
         u2 = tracking_term(P_i, slot, pp.eps)
         u3 = self._avoidance(P_i, reading, ids, P)
         V = pp.k_u * (u1 + u2 + pp.k_avoid * u3)

@@ -10,9 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import control
 import numpy as np
-from scipy import signal
 from scipy.linalg import solve_continuous_lyapunov
 
 from plant.robot import LONG, YAW
@@ -34,6 +32,8 @@ CHANNELS = (LONG, YAW)
 
 def lqr_gain(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """K (2x6) from ``control.lqr`` per channel with the weights above."""
+    import control  # imported here: a robot process using the paper's K never needs it
+
     K = np.zeros((2, 6))
     K_long, _, _ = control.lqr(A[LONG, LONG], B[LONG, :1], LQR_Q_LONG, LQR_R)
     K_yaw, _, _ = control.lqr(A[YAW, YAW], B[YAW, 1:], LQR_Q_YAW, LQR_R)
@@ -89,8 +89,10 @@ def kg(Am: np.ndarray, b: np.ndarray, c: np.ndarray) -> float:
     return float(-1.0 / (c @ np.linalg.solve(Am, b)))
 
 
-def l1_norm(sys: signal.StateSpace, t_end: float = 60.0, n: int = 200001) -> float:
-    """L1 norm (integral of |impulse response|) of a stable SISO system."""
+def l1_norm(sys, t_end: float = 60.0, n: int = 200001) -> float:
+    """L1 norm (integral of |impulse response|) of a stable SISO ``signal.StateSpace``."""
+    from scipy import signal
+
     t = np.linspace(0.0, t_end, n)
     _, y = signal.impulse(sys, T=t)
     return float(np.trapezoid(np.abs(y), t))
@@ -116,6 +118,8 @@ def l1_lambda(ch: Channel, k: float, L: float) -> float:
     for i in range(n):
         C = np.zeros((1, n + 1))
         C[0, i] = 1.0
+        from scipy import signal
+
         total = max(total, l1_norm(signal.StateSpace(Ag, Bg, C, np.zeros((1, 1)))))
     return total * L
 

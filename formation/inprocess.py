@@ -151,7 +151,8 @@ def run_inprocess(
         if progress is not None and tick % 200 == 0:
             progress(tick, ticks)
     wall = time.perf_counter() - start
-    extra = {"bus": bus_summary(injector.to_dict(), deadline_misses=0, malformed=0)}
+    delays = [x for st in injector.all_stats().values() for x in st.delays]
+    extra = {"bus": bus_summary(injector.to_dict(), 0, 0, delays)}
     if telemetry is not None:
         tm.plant_events(plant_tel, world.stats.events[n_events:])
         plant_tel.flush()
@@ -170,9 +171,18 @@ def run_inprocess(
     )
 
 
-def bus_summary(faults: dict, deadline_misses: int, malformed: int, **more) -> dict:
-    """The summary's ``bus`` section: per link and in total, measured at the receivers."""
+def bus_summary(faults: dict, deadline_misses: int, malformed: int, delays=(), **more) -> dict:
+    """The summary's ``bus`` section: per link and in total, measured at the receivers.
+
+    ``delays`` are every observed delay (release time - send time) of every link.
+    """
     totals = dict(faults["totals"])
+    d = np.sort(np.asarray(delays, dtype=float))
+    totals.update(
+        median_s=float(np.median(d)) if d.size else None,
+        p99_s=float(np.quantile(d, 0.99)) if d.size else None,
+        max_s=float(d[-1]) if d.size else None,
+    )
     return {
         "links": faults["links"],
         "total": totals,

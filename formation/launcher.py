@@ -256,17 +256,19 @@ def _assemble(scenario: Scenario, reports: dict[str, dict], wall: float) -> RunR
         [Switch(t, f, to) for t, f, to in rep["switches"]] if rep else [] for rep in agent_reports
     ]
     links: dict = {}
+    delays: list[float] = []
     seed = scenario.fault_config.seed
     misses = sum(plant["deadline_misses"].values())
     malformed = plant["malformed"]
     for rep in agent_reports:
         if rep:
             links.update(rep["bus"]["links"])
+            delays.extend(rep["delays"])
             misses += rep["deadline_misses"]
             malformed += rep["malformed"]
     keys_ = ("sent", "delivered", "dropped", "partitioned", "duplicated")
     totals = {k: sum(d[k] for d in links.values()) for k in keys_}
-    bus = bus_summary({"links": links, "totals": totals, "seed": seed}, misses, malformed,
+    bus = bus_summary({"links": links, "totals": totals, "seed": seed}, misses, malformed, delays,
                       command_deadline_misses=plant["deadline_misses"],
                       late_commands=plant["late_commands"],
                       share_deadline_misses={r["role"]: r["deadline_misses"]

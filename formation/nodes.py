@@ -349,9 +349,9 @@ def _agent(node: Node, agent_id: int) -> int:
         for share in inbox.release(reading.t):
             agent.receive(share)
         cmd, share = agent.step(reading)
+        cmd_pub.put(encode(cmd))  # first: the plant is waiting for it
         if share is not None:
             share_pub.put(encode(share))
-        cmd_pub.put(encode(cmd))
         ticks += 1
         if tick % every == 0:
             tt = agent.telemetry
@@ -376,6 +376,7 @@ def _agent(node: Node, agent_id: int) -> int:
         "switches": [[s.t, s.from_formation, s.to_formation] for s in agent.switches],
         "samples": samples,
         "bus": injector.to_dict(),
+        "delays": [x for st in injector.all_stats().values() for x in st.delays],
         "share_waits": share_waits,
         "deadline_misses": share_misses,
         "malformed": node.malformed(),

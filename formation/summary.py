@@ -136,4 +136,15 @@ def text(summary: dict) -> str:
             f"{tot.get('dropped', 0)} dropped, {bus.get('deadline_misses', 0)} deadline misses, "
             f"{bus.get('malformed', 0)} malformed"
         )
+        if tot.get("median_s") is not None:
+            lines.append(
+                f"  bus delays: median {tot['median_s'] * 1e3:.1f} ms, "
+                f"p99 {tot['p99_s'] * 1e3:.1f} ms, max {tot['max_s'] * 1e3:.1f} ms"
+            )
+    procs = summary.get("processes")
+    if procs:
+        for role, t in sorted(procs.get("agents_gone", {}).items()):
+            code = procs["exit_codes"].get(role)
+            lines.append(f"  {role} was gone from t = {t:.2f} s (exit code {code}); "
+                         "its robot got no torque from then on")  # fmt: skip
     return "\n".join(lines)

@@ -184,3 +184,48 @@ def test_no_child_outlives_the_runs():
         if ppid == mine and "formation.cli" in cmd:
             left.append(cmd)
     assert left == []
+
+
+def _children_of(pid: int) -> list[int]:
+    out = []
+    for p in os.listdir("/proc"):
+        if p.isdigit():
+            try:
+                with open(f"/proc/{p}/stat") as f:
+                    if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
+                        out.append(int(p))
+            except OSError:
+                pass
+    return out
+
+
+def test_ctrl_c_stops_every_child(scenario_file, tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    path = scenario_file(60.0)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "formation.cli", "run", path, "--out", str(tmp_path / "run")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 60
+        kids: list[int] = []
+        while len(kids) < 4 and time.monotonic() < deadline:  # plant + 3 agents started
+            kids = _children_of(proc.pid)
+            if proc.poll() is not None:
+                break
+        assert len(kids) >= 4, proc.communicate()
+        os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted" in err.strip().splitlines()[-1]
+    for pid in kids:
+        assert (
+            not os.path.exists(f"/proc/{pid}") or open(f"/proc/{pid}/stat").read().split()[2] == "Z"
+        )
