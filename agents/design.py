@@ -89,7 +89,7 @@ def kg(Am: np.ndarray, b: np.ndarray, c: np.ndarray) -> float:
     return float(-1.0 / (c @ np.linalg.solve(Am, b)))
 
 
-def l1_norm(sys, t_end: float = 60.0, n: int = 200001) -> float:
+def l1_norm(sys, t_end: float = 30.0, n: int = 100001) -> float:
     """L1 norm (integral of |impulse response|) of a stable SISO ``signal.StateSpace``."""
     from scipy import signal
 

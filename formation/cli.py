@@ -106,6 +106,10 @@ def _add_run(sub) -> None:
     p.add_argument("--plots", type=Path, default=None, help="write the figures into this folder")
     p.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<name>)")
     p.add_argument("--quiet", action="store_true", help="print only the summary path")
+    p.add_argument("--record", type=Path, default=None,
+                   help="write the Rerun recording here (default: <run folder>/recording.rrd)")  # fmt: skip
+    p.add_argument("--no-record", action="store_true", help="do not record to Rerun")
+    p.add_argument("--view", action="store_true", help="also show the recording live in a viewer")
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -116,6 +120,7 @@ def _run(args: argparse.Namespace) -> int:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     out = args.out or Path("runs") / f"{stamp}-{scenario.name}-{scenario.controller}-s{seed}"
     out.mkdir(parents=True, exist_ok=True)
+    record = None if args.no_record else (args.record or out / "recording.rrd")
     progress = _progress()
     with progress:
         task = progress.add_task(scenario.name, total=scenario.ticks, sim=0.0, tps=0.0, rtf=0.0)
@@ -127,17 +132,23 @@ def _run(args: argparse.Namespace) -> int:
             progress.update(task, completed=tick, sim=sim, tps=tick / wall, rtf=sim / wall)
 
         if args.mode == "inprocess":
-            from formation.inprocess import run_inprocess
-
-            result = run_inprocess(scenario, seed, progress=update)
             clock = None
+            if record is None:
+                from formation.inprocess import run_inprocess
+
+                result = run_inprocess(scenario, seed, progress=update)
+            else:
+                from dashboards.commands import record_run_inprocess
+
+                result, _ = record_run_inprocess(scenario, seed, record, args.view, progress=update)
         else:
             from formation.launcher import LaunchOptions, run_processes
 
             clock = scenario.runtime.clock
             opts = LaunchOptions(
                 _scenario_argv(args), seed, clock, router=args.router, spawn=not args.attach,
-                run_id=args.run_id,
+                run_id=args.run_id, record=record is not None,
+                record_path=str(record) if record else None, view=args.view,
             )  # fmt: skip
             result = run_processes(scenario, opts, progress=update)
     summary = summary_mod.build(scenario, result, args.mode, seed, clock=clock)
@@ -153,6 +164,10 @@ def _run(args: argparse.Namespace) -> int:
         print(summary_mod.text(summary))
         print(f"  summary: {summary_path}")
         print(f"  figures: {', '.join(str(f) for f in figures)}")
+        rec = summary.get("recording")
+        if rec:
+            state = "complete" if rec.get("complete") else "INCOMPLETE"
+            print(f"  recording: {rec['path']} ({state})")
     return 0
 
 
@@ -212,6 +227,9 @@ def build_parser() -> argparse.ArgumentParser:
     router = sub.add_parser("router", help="run a Zenoh router (for client-mode deployments)")
     router.add_argument("listen", help="endpoint to listen on, e.g. tcp/127.0.0.1:7447")
     router.add_argument("--lease-ms", type=int, default=1000)
+    from dashboards import commands
+
+    commands.add_all(sub)
     return parser
 
 
@@ -236,6 +254,11 @@ def main(argv: list[str] | None = None) -> int:
                 args.listen, lease_ms=args.lease_ms, ready=lambda: print("READY", flush=True)
             )
             return 0
+        if args.command in ("record", "view", "report"):
+            from dashboards import commands
+
+            return {"record": commands.cmd_record, "view": commands.cmd_view,
+                    "report": commands.cmd_report}[args.command](args)  # fmt: skip
         if args.command == "check":
             sc = load(args.scenario)
             print(f"{sc.source}: ok ({sc.n_agents} robots, {sc.duration:g} s, {sc.controller})")

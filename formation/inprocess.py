@@ -77,10 +77,13 @@ def record_sample(
 class Detections:
     """Tracks which (robot, obstacle) pairs are in detection range, to report onsets."""
 
-    def __init__(self) -> None:
+    def __init__(self, scan_every: int = 1) -> None:
         self.active: set[tuple[int, int]] = set()
+        self.scan_every = scan_every
 
     def update(self, obs: Observation) -> tuple[set, list[dict]]:
+        if obs.tick % self.scan_every:
+            return set(), []  # no scan this tick: nothing new is known
         now, dist = set(), []
         for i, det in enumerate(obs.detections):
             d = {}
@@ -118,7 +121,7 @@ def run_inprocess(
         agent_tel = [Telemetrist(f"agent/{a.id}", telemetry) for a in agents]
         names = [f.name for f in scenario.agents[0].formations]
         switch_counts = [0] * len(agents)
-        detections = Detections()
+        detections = Detections(scenario.world.detect_every)
         n_events = 0
     for tick in range(ticks):
         for agent, inbox in zip(agents, inboxes):

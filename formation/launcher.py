@@ -59,6 +59,8 @@ class LaunchOptions:
     python: str = sys.executable
     spawn: bool = True  # False: coordinate processes started elsewhere (containers, by hand)
     run_id: str | None = None
+    record_path: str | None = None  # a recorder process writes the run's Rerun recording here
+    view: bool = False  # ... and streams it to a viewer too
 
 
 def _children(scenario: Scenario, opts: LaunchOptions, run_id: str, bus_args: list[str]):
@@ -108,6 +110,8 @@ def run_processes(
             if on_session is not None:
                 attached = on_session(session, run_id)
             roles = _children(scenario, opts, run_id, bus_args)
+            if opts.record_path and opts.spawn:
+                children[keys.RECORDER] = _start_recorder(opts, run_id, bus_args, rt)
             if opts.spawn:
                 for role, argv in roles.items():
                     children[role] = Child(argv)
@@ -132,6 +136,8 @@ def run_processes(
             sub.close()
             watcher.close()
     result = _assemble(scenario, reports, wall)
+    if keys.RECORDER in children:
+        result.extra["recording"] = _recording(children[keys.RECORDER], opts, result)
     result.extra["bus"]["malformed"] += malformed_here
     result.extra["bus"]["malformed_at_launcher"] = malformed_here
     result.extra["processes"] = {
@@ -142,6 +148,50 @@ def run_processes(
         "router": opts.router,
     }
     return result
+
+
+def _start_recorder(opts: LaunchOptions, run_id: str, bus_args: list[str], rt) -> Child:
+    """The recorder process, subscribed (READY) before the run starts so it misses nothing."""
+    endpoint = bus_args[1]
+    argv = [opts.python, "-m", "formation.cli", "record", opts.scenario_args[0],
+            "--run-id", run_id, "--out", str(opts.record_path), "--connect", endpoint]  # fmt: skip
+    argv += ["--view"] if opts.view else []
+    env = {"FORMATION_ZENOH_MODE": "client"} if opts.router else None
+    child = Child(argv, env=env)
+    try:
+        child.wait_line("READY recorder", rt.startup_timeout_s)
+    except Exception as exc:
+        child.stop()
+        raise LaunchError(f"the recorder did not start: {exc}") from None
+    return child
+
+
+def _recording(child: Child, opts: LaunchOptions, result: RunResult) -> dict:
+    """What the recorder says it logged, against what every process says it sent."""
+    report = {}
+    for line in reversed(child.output):
+        if line.startswith("{"):
+            report = json.loads(line)
+            break
+    sent = result.extra.get("telemetry_sent", {})
+    got = report.get("counts", {})
+    streams = {}
+    for source, per in sent.items():
+        for stream, s in per.items():
+            r = got.get(source, {}).get(stream, {"batches": 0, "rows": 0})
+            streams[f"{source}:{stream}"] = {"sent": s, "received": r}
+    complete = all(
+        v["sent"] == {k: v["received"].get(k) for k in v["sent"]} for v in streams.values()
+    )
+    return {
+        "path": str(opts.record_path),
+        "complete": bool(report) and complete,
+        "rows_sent": sum(v["sent"]["rows"] for v in streams.values()),
+        "rows_received": sum(v["received"].get("rows", 0) for v in streams.values()),
+        "recorder": {k: v for k, v in report.items() if k != "counts"},
+        "streams": streams,
+        "exit_code": child.proc.returncode,
+    }
 
 
 def _let_exit(children: dict[str, Child], timeout: float) -> None:

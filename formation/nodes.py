@@ -158,7 +158,7 @@ def _plant(node: Node) -> int:
     obs = world.reset(opts.seed)
     every = sc.agents[0].formation_every
     tel = Telemetrist("plant", node.publish_telemetry) if opts.record else None
-    detections = Detections()
+    detections = Detections(sc.world.detect_every)
     n_events = 0
     torques = np.zeros((n, 2))
     misses = np.zeros(n, dtype=int)

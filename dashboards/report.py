@@ -1,0 +1,549 @@
+"""Reading recordings back, and the report figures of one or more runs.
+
+:func:`read_recording` loads a .rrd with Rerun's own reader
+(``rerun.chunk.RrdReader(path).stream()``: every row of every chunk, so two
+rows of one entity at the same tick both stay, unlike a latest-at table)
+into per-entity tables. :func:`make_report` draws, for runs given as
+recordings or run folders (``summary.json`` + ``history.npz`` +
+``recording.rrd``):
+
+* ``fig2_fig3.png``: the paper's Fig. 2/3 pair, one column per run (L1 then
+  PID): trajectories with obstacles, detection rings and formation
+  snapshots; the formation error with the switches marked;
+* ``formation_error_compare.png`` (two runs or more): the team errors overlaid;
+* ``faults_<label>.png`` for a run with injected bus faults: the formation
+  error against the partitions, and per link the cut windows and losses.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from dashboards.blueprint import TICK, TIME, Paths
+from dashboards.figures import COLOURS, plot_error, plot_trajectories
+
+CONTROLLER_ORDER = {"l1": 0, "pid": 1, "lqr": 2}
+
+
+class ReportError(ValueError):
+    """A path that holds no run."""
+
+
+# -- reading a recording -------------------------------------------------------------------
+@dataclass
+class Entity:
+    """One entity of a recording: its static components and its temporal rows."""
+
+    path: str
+    static: dict[str, Any] = field(default_factory=dict)  # component -> python value
+    table: pa.Table | None = None  # tick, sim_time (s), components; sorted by tick
+
+    def __len__(self) -> int:
+        return 0 if self.table is None else self.table.num_rows
+
+    @property
+    def ticks(self) -> np.ndarray:
+        return np.zeros(0, np.int64) if self.table is None else self.table[TICK].to_numpy()
+
+    @property
+    def times(self) -> np.ndarray:
+        return np.zeros(0) if self.table is None else self.table[TIME].to_numpy()
+
+    def components(self) -> list[str]:
+        names = [] if self.table is None else self.table.column_names
+        return [c for c in names if c not in (TICK, TIME)]
+
+    def column(self, component: str) -> list:
+        """The component's value in each row (a list per row), [] if absent."""
+        if self.table is None or component not in self.table.column_names:
+            return []
+        return self.table[component].to_pylist()
+
+    def scalars(self, component: str = "Scalars:scalars") -> np.ndarray:
+        """(rows, series) of a Scalars entity."""
+        rows = self.column(component)
+        if not rows:
+            return np.zeros((0, 0))
+        width = max(len(r or ()) for r in rows)
+        out = np.full((len(rows), width), np.nan)
+        for k, r in enumerate(rows):
+            if r:
+                out[k, : len(r)] = [np.nan if v is None else v for v in r]
+        return out
+
+    def vec2(self, component: str = "Points2D:positions") -> np.ndarray:
+        """(rows, 2): the first 2D vector of each row (NaN where empty)."""
+        rows = self.column(component)
+        out = np.full((len(rows), 2), np.nan)
+        for k, r in enumerate(rows):
+            if r:
+                out[k] = r[0]
+        return out
+
+    def texts(self, component: str = "TextLog:text") -> list[str]:
+        return [r[0] if r else "" for r in self.column(component)]
+
+
+@dataclass
+class Recording:
+    """A .rrd read back: entities by path (without the leading slash)."""
+
+    path: Path
+    entities: dict[str, Entity]
+    blueprints: int = 0
+    chunks: int = 0
+
+    def __contains__(self, path: str) -> bool:
+        return path.strip("/") in self.entities
+
+    def entity(self, path: str) -> Entity:
+        """The entity at ``path`` (an empty one if the recording has none)."""
+        return self.entities.get(path.strip("/"), Entity(path.strip("/")))
+
+    def under(self, prefix: str) -> list[str]:
+        p = prefix.strip("/") + "/"
+        return sorted(e for e in self.entities if e.startswith(p))
+
+    def info(self) -> dict[str, Any]:
+        """The JSON facts logged at ``scenario/info`` ({} if absent)."""
+        text = self.entity(Paths.SCENARIO_INFO).static.get("TextDocument:text")
+        if not text:
+            return {}
+        try:
+            return json.loads(text[0] if isinstance(text, list) else text)
+        except (ValueError, TypeError):
+            return {}
+
+    def robots(self) -> list[int]:
+        ids = {int(p.split("/")[2]) for p in self.under(Paths.ROBOTS) if p.count("/") == 2}
+        return sorted(ids)
+
+
+def _plain(rb: pa.RecordBatch) -> dict[str, pa.Array]:
+    """Columns without rerun's metadata, sim_time as float seconds, RowId dropped."""
+    cols: dict[str, pa.Array] = {}
+    for name, col in zip(rb.schema.names, rb.columns):
+        if name.startswith("rerun.controls"):
+            continue
+        if name == TIME:
+            col = pa.array(col.cast(pa.int64()).to_numpy(zero_copy_only=False) / 1e9)
+        cols[name] = col
+    return cols
+
+
+def read_recording(path: str | Path) -> Recording:
+    """Every entity of the recording's first recording store, as tables.
+
+    Works on a file without footer too (a killed writer): the chunks are
+    streamed, not looked up through the footer's manifest.
+    """
+    import rerun.chunk as rrc
+
+    p = Path(path)
+    if not p.exists():
+        raise ReportError(f"{p}: no such recording")
+    reader = rrc.RrdReader(p)
+    temporal: dict[str, list[pa.Table]] = {}
+    static: dict[str, dict[str, Any]] = {}
+    chunks = 0
+    for chunk in reader.stream():
+        chunks += 1
+        ent = chunk.entity_path.strip("/")
+        cols = _plain(chunk.to_record_batch())
+        if chunk.is_static:
+            st = static.setdefault(ent, {})
+            for name, col in cols.items():
+                if len(col):
+                    st[name] = col[len(col) - 1].as_py()
+        elif TICK in cols:
+            temporal.setdefault(ent, []).append(pa.table(cols))
+    entities: dict[str, Entity] = {}
+    for ent in sorted(set(temporal) | set(static)):
+        table = None
+        if ent in temporal:
+            table = pa.concat_tables(temporal[ent], promote_options="default")
+            table = table.take(pa.compute.sort_indices(table[TICK]))  # stable: file order kept
+        entities[ent] = Entity(ent, static.get(ent, {}), table)
+    return Recording(p, entities, len(reader.blueprints()), chunks)
+
+
+# -- runs ------------------------------------------------------------------------------------
+@dataclass
+class Run:
+    """What the figures need of one run, from a folder, a recording, or both."""
+
+    source: Path
+    label: str
+    controller: str
+    history: dict[str, np.ndarray]
+    switches: list[dict]
+    obstacles: np.ndarray
+    detection_radius: float
+    robot_radius: float
+    summary: dict | None = None
+    recording: Recording | None = None
+    faults: dict = field(default_factory=dict)
+
+
+def _at(ent: Entity, ticks: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """``values`` (rows of ``ent``) at ``ticks``; NaN where the entity has no row."""
+    out = np.full((len(ticks), *values.shape[1:]), np.nan)
+    have = ent.ticks
+    if not len(have):
+        return out
+    k = np.clip(np.searchsorted(have, ticks), 0, len(have) - 1)
+    hit = have[k] == ticks
+    out[hit] = values[k[hit]]
+    return out
+
+
+def history_from_recording(rec: Recording) -> dict[str, np.ndarray]:
+    """The :class:`formation.history.RunHistory` arrays, rebuilt at the protocol ticks."""
+    robots = rec.robots()
+    n = len(robots)
+    target = rec.entity(Paths.TARGET)
+    base = target if len(target) else rec.entity(Paths.robot_error(robots[0] if robots else 0))
+    ticks, keep = np.unique(base.ticks, return_index=True)
+    t = base.times[keep]
+    fall_tick = {}
+    falls = rec.entity(Paths.event("fall"))
+    for tick, text in zip(falls.ticks, falls.texts()):
+        m = re.search(r"robot (\d+)", text)
+        if m:
+            fall_tick.setdefault(int(m.group(1)), int(tick))
+    pos = np.full((len(ticks), n, 2), np.nan)
+    slots = np.full((len(ticks), n, 2), np.nan)
+    heads = np.full((len(ticks), n), np.nan)
+    errs = np.full((len(ticks), n), np.nan)
+    forms = np.full((len(ticks), n), -1)
+    tilt = np.full((len(ticks), n), np.nan)
+    for k, i in enumerate(robots):
+        ent = rec.entity(Paths.robot(i))
+        pos[:, k] = _at(ent, ticks, ent.vec2())
+        ent = rec.entity(Paths.slot(i))
+        slots[:, k] = _at(ent, ticks, ent.vec2())
+        ent = rec.entity(Paths.heading(i))
+        v = ent.vec2("Arrows2D:vectors")
+        heads[:, k] = _at(ent, ticks, np.arctan2(v[:, 1], v[:, 0]))
+        ent = rec.entity(Paths.robot_error(i))
+        e = _at(ent, ticks, ent.scalars()[:, 0] if len(ent) else np.zeros(0))
+        if i in fall_tick:
+            e[ticks >= fall_tick[i]] = np.nan
+        errs[:, k] = e
+        ent = rec.entity(Paths.robot_plot(i, "formation"))
+        f = _at(ent, ticks, ent.scalars()[:, 0] if len(ent) else np.zeros(0))
+        forms[:, k] = np.where(np.isfinite(f), f, -1).astype(int)
+        ent = rec.entity(Paths.robot_plot(i, "tilt"))
+        tilt[:, k] = _at(ent, ticks, ent.scalars()[:, 0] if len(ent) else np.zeros(0))
+    tg = target.vec2()[keep] if len(target) else np.full((len(ticks), 2), np.nan)
+    return {
+        "t": t,
+        "positions": pos,
+        "headings": heads,
+        "slots": slots,
+        "errors": errs,
+        "formations": forms,
+        "target": tg,
+        "tilt": tilt,
+    }
+
+
+def switches_from_recording(rec: Recording, info: dict) -> list[dict]:
+    """The team's formation changes (first robot to switch leads), from events/switch."""
+    names = info.get("formations") or []
+    ref = info.get("reference_formation", 0)
+    current = names[ref] if ref < len(names) else None
+    ent = rec.entity(Paths.event("switch"))
+    out = []
+    for t, text in sorted(zip(ent.times, ent.texts())):
+        m = re.search(r"(\S+) -> (\S+)\s*$", text)
+        if not m:
+            continue
+        frm, to = m.groups()
+        if current is None:
+            current = frm
+        if to != current:
+            out.append({"t": round(float(t), 9), "from": current, "to": to})
+            current = to
+    return out
+
+
+def _load_history(path: Path) -> dict[str, np.ndarray]:
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _world_from_scenario(summary: dict | None) -> tuple[Any, dict]:
+    """The scenario named by a summary, if it still loads, and its fault facts."""
+    if not summary or not summary.get("scenario_file"):
+        return None, {}
+    from dashboards.recorder import faults_info
+    from formation.scenario import ScenarioError, load
+
+    try:
+        sc = load(summary["scenario_file"])
+        if summary.get("controller"):
+            sc = sc.with_controller(summary["controller"])
+    except (ScenarioError, OSError, ValueError):
+        return None, {}
+    return sc, faults_info(sc)
+
+
+def load_run(path: str | Path) -> Run:
+    """A run from a run folder or a .rrd (a folder's recording.rrd is used if present)."""
+    p = Path(path)
+    folder = p if p.is_dir() else p.parent
+    rrd = p if p.suffix == ".rrd" else folder / "recording.rrd"
+    summary_path = folder / "summary.json"
+    hist_path = folder / "history.npz"
+    summary = json.loads(summary_path.read_text()) if summary_path.exists() else None
+    if p.suffix == ".rrd" and summary is not None and rrd.name != "recording.rrd":
+        summary = None  # a recording among others: its folder's summary may be another run's
+    rec = read_recording(rrd) if rrd.exists() else None
+    info = rec.info() if rec is not None else {}
+    if summary is None and rec is None:
+        raise ReportError(f"{p}: neither a recording nor a run folder (summary.json)")
+    if p.suffix != ".rrd" and hist_path.exists():
+        history = _load_history(hist_path)
+    elif rec is not None:
+        history = history_from_recording(rec)
+    else:
+        raise ReportError(f"{folder}: no history.npz and no recording.rrd")
+    sc, faults = _world_from_scenario(summary)
+    if info.get("faults"):
+        faults = info["faults"]
+    if summary is not None and isinstance(summary.get("faults"), dict):
+        faults = {**faults, **summary["faults"]}
+    if info.get("obstacles") is not None:
+        obstacles = np.array(info["obstacles"], dtype=float).reshape(-1, 3)
+        det = max(info.get("detection_radii") or [0.0])
+        rad = (info.get("robot_radii") or [0.5])[0]
+    elif sc is not None:
+        obstacles = np.asarray(sc.world.obstacles, dtype=float).reshape(-1, 3)
+        det, rad = float(sc.world.detection_radii[0]), float(sc.world.robot_radii[0])
+    else:
+        obstacles, det, rad = np.zeros((0, 3)), 0.0, 0.5
+    controller = (summary or {}).get("controller") or info.get("controller") or "?"
+    seed = (summary or {}).get("seed", info.get("seed"))
+    if summary is not None:
+        switches = summary.get("formation_switches", [])
+    else:
+        switches = switches_from_recording(rec, info)
+    label = f"{controller.upper()} (seed {seed})"
+    return Run(p, label, controller, history, switches, obstacles, det, rad, summary, rec, faults)
+
+
+def find_runs(paths: list[str | Path]) -> list[Run]:
+    """Runs at ``paths``: recordings, run folders, or folders of those; L1 first, then PID."""
+    runs: list[Run] = []
+    for raw in paths:
+        p = Path(raw)
+        if not p.exists():
+            raise ReportError(f"{p}: no such file or folder")
+        if p.is_dir() and not any((p / f).exists() for f in ("summary.json", "recording.rrd")):
+            found = sorted(
+                [d for d in p.iterdir() if d.is_dir() and (d / "summary.json").exists()]
+                + [f for f in p.glob("*.rrd")]
+            )
+            if not found:
+                raise ReportError(f"{p}: no run folders or recordings in it")
+            runs += [load_run(f) for f in found]
+        else:
+            runs.append(load_run(p))
+    runs.sort(key=lambda r: CONTROLLER_ORDER.get(r.controller, 9))
+    return runs
+
+
+# -- figures ---------------------------------------------------------------------------------
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9]+", "_", text).strip("_").lower()
+
+
+def team_error_of(run: Run) -> tuple[np.ndarray, np.ndarray]:
+    from formation.history import team_error
+
+    return run.history["t"], team_error(run.history["errors"])
+
+
+def fig_pair(runs: list[Run], out: Path) -> Path:
+    """The paper's Fig. 2/3: per run a column, trajectories above, formation error below."""
+    plt = _plt()
+    k = len(runs)
+    fig, axes = plt.subplots(
+        2, k, figsize=(7 * k, 10), squeeze=False, gridspec_kw={"height_ratios": [2.2, 1]}
+    )
+    for col, run in enumerate(runs):
+        plot_trajectories(
+            axes[0, col],
+            run.history,
+            run.obstacles,
+            run.detection_radius,
+            run.robot_radius,
+            title=f"Trajectories, {run.label}",
+        )
+        plot_error(
+            axes[1, col],
+            run.history,
+            run.switches,
+            title=f"Formation error, {run.label}",
+            colour=COLOURS[col % len(COLOURS)],
+        )
+    fig.tight_layout()
+    path = out / "fig2_fig3.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def fig_compare(runs: list[Run], out: Path) -> Path:
+    """The runs' team formation errors on one axis (log scale)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(9, 4))
+    for k, run in enumerate(runs):
+        t, e = team_error_of(run)
+        ax.plot(t, e, lw=1.2, color=COLOURS[k % len(COLOURS)], label=run.label)
+    ax.set_yscale("log")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("formation error (m)")
+    ax.set_title("Formation error: " + " vs ".join(r.label for r in runs))
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = out / "formation_error_compare.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _partitions(faults: dict) -> list[dict]:
+    return list(faults.get("partitions") or [])
+
+
+def has_faults(run: Run) -> bool:
+    """A run whose summary has a bus section and that had faults injected."""
+    bus = (run.summary or {}).get("bus")
+    if not bus and not run.faults:
+        return False
+    dropped = (bus or {}).get("total", {}).get("dropped", 0) or 0
+    injected = bool(run.faults) and not run.faults.get("noop", True)
+    return bool(_partitions(run.faults)) or dropped > 0 or injected
+
+
+def _bus_series(run: Run) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per link, (t, cumulative dropped/sent fraction) from the recording's bus stream."""
+    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    if run.recording is None:
+        return out
+    for ent_path in run.recording.under(Paths.BUS):
+        if not ent_path.endswith("/counts"):
+            continue
+        ent = run.recording.entity(ent_path)
+        v = ent.scalars()
+        if v.shape[1] >= 3 and len(v):
+            with np.errstate(invalid="ignore", divide="ignore"):
+                frac = v[:, 2] / np.maximum(v[:, 0], 1)
+            out[ent_path.split("/")[2].replace("_to_", "->")] = (ent.times, frac)
+    return out
+
+
+def fig_faults(run: Run, out: Path) -> Path:
+    """Formation error against the injected faults: partitions shaded; per link, cuts and loss."""
+    plt = _plt()
+    bus = (run.summary or {}).get("bus") or {}
+    links = dict(bus.get("links") or {})
+    parts = _partitions(run.faults)
+    names = sorted(
+        set(links)
+        | set(run.faults.get("links") or {})
+        | {f"{s}->{d}" for p in parts if p.get("links") != "all" for s, d in p.get("links") or []}
+    )
+    series = _bus_series(run)
+    names = sorted(set(names) | set(series))
+    rows = 3 if series else 2
+    fig, axes = plt.subplots(
+        rows, 1, figsize=(10, 3 + 0.35 * max(4, len(names)) + 2.5 * (rows - 2)), sharex=True,
+        gridspec_kw={"height_ratios": [2, max(1.2, 0.3 * len(names))] + [1.5] * (rows - 2)},
+    )  # fmt: skip
+    t, e = team_error_of(run)
+    ax = axes[0]
+    ax.plot(t, e, color="tab:blue", lw=1.2, label="team error")
+    for k, p in enumerate(parts):
+        ax.axvspan(p["start_s"], p["end_s"], color="tab:red", alpha=0.15,
+                   label="partition" if k == 0 else None)  # fmt: skip
+    for s in run.switches:
+        ax.axvline(s["t"], color="0.4", ls="--", lw=0.7)
+    ax.set_ylabel("formation error (m)")
+    ax.set_title(f"Formation error against injected faults, {run.label}")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper right")
+    ax = axes[1]
+    t_end = float(t[-1]) if len(t) else 1.0
+    default_loss = (run.faults.get("default") or {}).get("loss", 0.0) or 0.0
+    for y, name in enumerate(names):
+        cut = [
+            (p["start_s"], p["end_s"] - p["start_s"])
+            for p in parts
+            if p.get("links") == "all" or name in {f"{s}->{d}" for s, d in p.get("links") or []}
+        ]
+        if cut:
+            ax.broken_barh(cut, (y - 0.35, 0.7), color="tab:red", alpha=0.6)
+        loss = (run.faults.get("links") or {}).get(name, {}).get("loss", default_loss)
+        st = links.get(name, {})
+        text = f"loss {loss:.0%}" if loss else ""
+        if st.get("sent"):
+            text += f"  dropped {st.get('dropped', 0)}/{st['sent']}"
+        if loss:
+            ax.broken_barh([(0, t_end)], (y - 0.12, 0.24), color="tab:orange", alpha=0.5)
+        ax.annotate(text, (1.0, y), xycoords=("axes fraction", "data"), xytext=(4, 0),
+                    textcoords="offset points", va="center", fontsize=7)  # fmt: skip
+    ax.set_yticks(range(len(names)), names, fontsize=7)
+    ax.set_ylim(-0.7, max(len(names), 1) - 0.3)
+    ax.set_ylabel("link")
+    ax.set_title("partitions (red) and loss (orange) per link", fontsize=9)
+    ax.grid(alpha=0.3, axis="x")
+    if series:
+        ax = axes[2]
+        for k, (name, (ts, frac)) in enumerate(sorted(series.items())):
+            ax.plot(ts, frac, lw=1, color=COLOURS[k % len(COLOURS)], label=name)
+        ax.set_ylabel("dropped / sent")
+        ax.legend(fontsize=6, ncol=3)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("t (s)")
+    fig.tight_layout()
+    path = out / f"faults_{_slug(run.label)}.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def make_report(paths: list[str | Path], out: str | Path | None = None) -> list[Path]:
+    """Write the figures of the runs at ``paths`` into ``out``; returns the PNG paths."""
+    runs = find_runs(paths)
+    if not runs:
+        raise ReportError("no runs found")
+    first = Path(paths[0])
+    out_dir = Path(out) if out is not None else (first if first.is_dir() else first.parent)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    figures = [fig_pair(runs, out_dir)]
+    if len(runs) > 1:
+        figures.append(fig_compare(runs, out_dir))
+    for run in runs:
+        if has_faults(run):
+            figures.append(fig_faults(run, out_dir))
+    return figures
