@@ -122,6 +122,7 @@ def run_inprocess(
         names = [f.name for f in scenario.agents[0].formations]
         switch_counts = [0] * len(agents)
         detections = Detections(scenario.world.detect_every)
+        partitions = scenario.fault_config.partitions
         n_events = 0
     for tick in range(ticks):
         for agent, inbox in zip(agents, inboxes):
@@ -138,10 +139,13 @@ def run_inprocess(
             ev = world.stats.events
             tm.plant_events(plant_tel, ev[n_events:])
             n_events = len(ev)
+            tm.partition_events(plant_tel, partitions, obs.t - scenario.control_period, obs.t, tick)
             if tick % every == 0:
                 for k, (a, at) in enumerate(zip(agents, agent_tel)):
                     tm.agent_protocol(at, a, tick, obs.t)
                     switch_counts[k] = tm.agent_switches(at, a, names, switch_counts[k])
+                    tm.agent_bus(at, injector, a.id, a.neighbours, tick, obs.t)
+                    tm.fault_events(at, tick, obs.t, inboxes[k].take_faults())
         if tick % every == 0:
             record_sample(
                 history,

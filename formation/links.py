@@ -29,13 +29,21 @@ class ShareInbox:
         self.queue: DelayQueue[NeighbourShare] = DelayQueue()
         self._raw_tick: dict[int, int] = {}  # newest tick seen per source, before faults
         self._cond = threading.Condition()
+        self._faults: list[tuple[str, int, int, float]] = []  # (what, src, dst, t_send)
 
     def offer(self, share: NeighbourShare) -> None:
         """A share as it arrives (any thread): faults decide if and when it is delivered."""
         src = share.agent_id
-        for due in self.injector.on_send(src, self.dst, share.t):
+        times = self.injector.on_send(src, self.dst, share.t)
+        for due in times:
             due = max(due, share.t + self.min_latency)
             self.queue.push(due, share, t_send=share.t, src=src)
+        if len(times) != 1:
+            lk = (str(src), str(self.dst))
+            cut = any(p.cuts(lk, share.t) for p in self.injector.config.partitions)
+            what = "duplicate" if times else ("partition" if cut else "loss")
+            with self._cond:
+                self._faults.append((what, src, self.dst, share.t))
         with self._cond:
             if share.tick > self._raw_tick.get(src, -1):
                 self._raw_tick[src] = share.tick
@@ -47,6 +55,12 @@ class ShareInbox:
         for h in held:
             self.injector.record_delivery(h.src, self.dst, now - h.t_send)
         return [h.item for h in held]
+
+    def take_faults(self) -> list[tuple[str, int, int, float]]:
+        """The faults injected since the last call (for telemetry)."""
+        with self._cond:
+            out, self._faults = self._faults, []
+        return out
 
     def wait_raw(self, sources, min_tick: int, timeout: float, alive=None) -> set[int]:
         """Wait until every source has sent a share of tick >= ``min_tick`` (lock-step).

@@ -144,8 +144,9 @@ def _plant(node: Node) -> int:
     sc, opts = node.scenario, node.opts
     rt = sc.runtime
     n = sc.n_agents
-    commands: Fifo[WheelCommand] = Fifo()
+    commands = CommandBox()
     node.subscribe(keys.any_command(node.run), commands.sink)
+    node.on_alive.append(lambda _event: commands.wake())
     sensor_pubs = [publisher(node.session, keys.sensor(node.run, i)) for i in range(n)]
     node.ready(rt.startup_timeout_s)
     for pub in sensor_pubs:
@@ -153,6 +154,9 @@ def _plant(node: Node) -> int:
     if node.wait_control(ControlKind.START, rt.startup_timeout_s * 3) is None:
         print("plant: no START from the launcher", file=sys.stderr)
         return 3
+    # The launcher saw every READY, but this session's view of who is alive may lag:
+    # an agent not yet seen would count as gone from tick 0.
+    node.watcher.wait_alive([agent_role(i) for i in range(n)], rt.startup_timeout_s)
 
     world = World(sc.world)
     obs = world.reset(opts.seed)
@@ -162,17 +166,29 @@ def _plant(node: Node) -> int:
     n_events = 0
     torques = np.zeros((n, 2))
     misses = np.zeros(n, dtype=int)
-    late = 0
     gone: dict[int, float] = {}  # agent -> simulated time it was seen gone
     samples = {"t": [], "positions": [], "headings": [], "tilt": []}
     Ts = sc.control_period
     realtime = opts.clock == "realtime"
+    now = [0.0]  # simulated time, for live()
+
+    def live() -> set[int]:
+        alive = node.watcher.alive()
+        for i in range(n):
+            if agent_role(i) not in alive:
+                gone.setdefault(i, now[0])
+        return {i for i in range(n) if i not in gone}
+
     start = time.perf_counter()
     for tick in range(sc.ticks):
         alive = node.watcher.alive()
         for i in range(n):
             if agent_role(i) not in alive and i not in gone:
                 gone[i] = obs.t
+                if tel is not None:
+                    tm.presence_event(tel, obs.tick, obs.t, agent_role(i), joined=False)
+        if tel is not None:
+            tm.partition_events(tel, sc.fault_config.partitions, obs.t - Ts, obs.t, obs.tick)
         for i, pub in enumerate(sensor_pubs):
             if i not in gone:
                 r = SensorReading(
@@ -194,12 +210,14 @@ def _plant(node: Node) -> int:
             deadline = start + (tick + 1) * Ts / rt.realtime_speed
         else:
             deadline = time.perf_counter() + rt.deadline_s
-        got = _collect_commands(commands, tick, n, gone, node, deadline, realtime, torques)
-        late += got["late"]
+        now[0] = obs.t
+        got = commands.wait(tick, live, deadline, realtime)
+        for key, tq in got.items():
+            torques[key if key >= 0 else -1 - key] = tq
         for i in range(n):
             if i in gone:
                 torques[i] = 0.0  # no brain, no torque: the robot will fall
-            elif i not in got["ids"]:
+            elif i not in got:
                 misses[i] += 1
                 if misses[i] <= 5 or misses[i] % 1000 == 0:
                     log.warning("plant: tick %d: no command from agent %d in time", tick, i)
@@ -228,7 +246,7 @@ def _plant(node: Node) -> int:
         "events": [ev.__dict__ for ev in stats.events],
         "samples": samples,
         "deadline_misses": {str(i): int(m) for i, m in enumerate(misses)},
-        "late_commands": late,
+        "late_commands": commands.late,
         "agents_gone": {str(i): t for i, t in gone.items()},
         "malformed": node.malformed(),
         "receive": {s.name: s.snapshot() for s in node.subscriptions},
@@ -238,34 +256,60 @@ def _plant(node: Node) -> int:
     return 0
 
 
-def _collect_commands(commands, tick, n, gone, node, deadline, realtime, torques) -> dict:
-    """Commands of ``tick`` from every live agent, until the deadline."""
-    ids: set[int] = set()
-    late = 0
-    while True:
-        live = {i for i in range(n) if i not in gone}
-        if not realtime and live <= ids:
-            break
-        left = deadline - time.perf_counter()
-        if left <= 0:
-            break
-        msg = commands.get(timeout=min(left, 0.05))
-        if msg is None:
-            alive = node.watcher.alive()
-            for i in live:
-                if agent_role(i) not in alive:
-                    gone.setdefault(i, tick * node.scenario.control_period)
-            continue
-        if msg.tick == tick:
-            ids.add(msg.agent_id)
-            torques[msg.agent_id] = msg.torques
-        elif realtime and msg.tick < tick:
-            # Late but the newest this agent sent: a real actuator applies it now.
-            torques[msg.agent_id] = msg.torques
-            late += 1
-        else:
-            late += 1
-    return {"ids": ids, "late": late}
+class CommandBox:
+    """Wheel commands by tick, filled on Zenoh's thread.
+
+    The plant waits on one condition per tick, woken when the last live
+    agent's command for that tick arrives (not once per command), or when
+    someone joins or leaves.
+    """
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._by_tick: dict[int, dict[int, np.ndarray]] = {}
+        self._newest: dict[int, WheelCommand] = {}
+        self._tick = -1
+        self._need: set[int] = set()
+        self.late = 0
+
+    def sink(self, _sender, msg: WheelCommand) -> None:
+        with self._cond:
+            old = self._newest.get(msg.agent_id)
+            if old is None or msg.tick > old.tick:
+                self._newest[msg.agent_id] = msg
+            if msg.tick < self._tick:
+                self.late += 1
+                return
+            got = self._by_tick.setdefault(msg.tick, {})
+            got[msg.agent_id] = msg.torques
+            if msg.tick == self._tick and self._need <= set(got):
+                self._cond.notify_all()
+
+    def wake(self) -> None:
+        with self._cond:
+            self._cond.notify_all()
+
+    def wait(self, tick: int, live, deadline: float, realtime: bool) -> dict[int, np.ndarray]:
+        """The commands of ``tick``: lock-step returns once every ``live()`` agent's is in
+        (or at the deadline); real time waits for the deadline and adds, for agents that
+        missed it, their newest earlier command (late, as a real actuator applies it)."""
+        with self._cond:
+            self._tick = tick
+            for old in [k for k in self._by_tick if k < tick]:
+                del self._by_tick[old]
+            while True:
+                self._need = live()
+                got = self._by_tick.get(tick, {})
+                left = deadline - time.perf_counter()
+                if left <= 0 or (not realtime and self._need <= set(got)):
+                    break
+                self._cond.wait(min(left, 0.2))
+            got = dict(self._by_tick.pop(tick, {}))
+            if realtime:
+                for i, msg in self._newest.items():
+                    if i not in got and msg.tick < tick:
+                        got[-1 - i] = msg.torques  # marked late: negative key
+            return got
 
 
 def _num(v: float) -> float | None:
@@ -289,8 +333,28 @@ def _agent(node: Node, agent_id: int) -> int:
     injector = FaultInjector(sc.fault_config)
     inbox = ShareInbox(agent_id, injector, sc.control_period)
     neighbours = set(agent.neighbours)
+    lockstep = opts.clock == "lockstep"
+    started = threading.Event()
+    finished = threading.Event()
+    counters = {"ticks": 0, "share_waits": 0, "share_misses": 0, "errors": 0}
     sensors: Fifo[SensorReading] = Fifo()
-    node.subscribe(keys.sensor(node.run, agent_id), sensors.sink)
+
+    def on_reading(_sender, reading: SensorReading) -> None:
+        """Lock-step: the tick runs on the sensor subscriber's own thread, saving the
+        hand-over to the main thread (a thread wake-up per tick on a busy machine)."""
+        # A reading can overtake this process's own START bookkeeping: wait, never drop.
+        if not started.wait(rt.startup_timeout_s * 3) or finished.is_set():
+            return
+        try:
+            tick_once(reading)
+        except Exception:
+            counters["errors"] += 1
+            log.exception("agent %d: tick %d failed", agent_id, reading.tick)
+            finished.set()
+        if reading.tick >= sc.ticks - 1:
+            finished.set()
+
+    node.subscribe(keys.sensor(node.run, agent_id), on_reading if lockstep else sensors.sink)
 
     def on_share(sender, share) -> None:
         if share.agent_id in neighbours:
@@ -300,40 +364,17 @@ def _agent(node: Node, agent_id: int) -> int:
     node.on_alive.append(lambda _event: inbox.wake())
     cmd_pub = publisher(node.session, keys.command(node.run, agent_id))
     share_pub = publisher(node.session, keys.share(node.run, agent_id))
-    node.ready(rt.startup_timeout_s)
-    wait_matched(cmd_pub, rt.startup_timeout_s)
-    if neighbours:
-        wait_matched(share_pub, rt.startup_timeout_s)
-    if node.wait_control(ControlKind.START, rt.startup_timeout_s * 3) is None:
-        print(f"agent {agent_id}: no START from the launcher", file=sys.stderr)
-        return 3
-
     tel = Telemetrist(f"agent/{agent_id}", node.publish_telemetry) if opts.record else None
     names = [f.name for f in cfg.formations]
-    switch_count = 0
+    switches = [0]
     every = cfg.formation_every
-    lockstep = opts.clock == "lockstep"
     samples = {"t": [], "error": [], "slot": [], "formation": [], "fallen": []}
-    share_waits = 0
-    share_misses = 0
-    ticks = 0
-    stop = threading.Event()
     neighbour_roles = {agent_role(j): j for j in neighbours}
 
     def alive_neighbours() -> set[int]:
         return {j for r, j in neighbour_roles.items() if r in node.watcher.alive()}
 
-    while not stop.is_set():
-        reading = sensors.get(timeout=0.05)
-        if reading is None:
-            ctl = node.control_in.wait_for(lambda c: c.kind == ControlKind.STOP, 0)
-            if ctl is not None:
-                stop.set()
-            continue
-        if not lockstep:
-            newer = sensors.drain()  # answer the newest reading; the rest are stale
-            if newer:
-                reading = newer[-1]
+    def tick_once(reading: SensorReading) -> None:
         if opts.fail_at_tick is not None and reading.tick >= opts.fail_at_tick:
             print(f"agent {agent_id}: failing on purpose at tick {reading.tick}", flush=True)
             import os
@@ -341,10 +382,10 @@ def _agent(node: Node, agent_id: int) -> int:
             os._exit(17)
         tick = reading.tick
         if lockstep and tick % every == 0 and tick >= every and neighbours:
-            share_waits += 1
+            counters["share_waits"] += 1
             missing = inbox.wait_raw(neighbours, tick - every, rt.deadline_s, alive_neighbours)
             if missing:
-                share_misses += 1
+                counters["share_misses"] += 1
                 log.warning("agent %d: tick %d: no share from %s in time", agent_id, tick, missing)
         for share in inbox.release(reading.t):
             agent.receive(share)
@@ -352,7 +393,7 @@ def _agent(node: Node, agent_id: int) -> int:
         cmd_pub.put(encode(cmd))  # first: the plant is waiting for it
         if share is not None:
             share_pub.put(encode(share))
-        ticks += 1
+        counters["ticks"] += 1
         if tick % every == 0:
             tt = agent.telemetry
             samples["t"].append(reading.t)
@@ -362,13 +403,48 @@ def _agent(node: Node, agent_id: int) -> int:
             samples["fallen"].append(reading.fallen)
             if tel is not None:
                 tm.agent_protocol(tel, agent, tick, reading.t)
-                switch_count = tm.agent_switches(tel, agent, names, switch_count)
-        if tick == sc.ticks - 1 and lockstep:
-            break
+                switches[0] = tm.agent_switches(tel, agent, names, switches[0])
+                tm.agent_bus(tel, injector, agent_id, sorted(neighbours), tick, reading.t)
+                tm.fault_events(tel, tick, reading.t, inbox.take_faults())
+
+    node.ready(rt.startup_timeout_s)
+    wait_matched(cmd_pub, rt.startup_timeout_s)
+    if neighbours:
+        wait_matched(share_pub, rt.startup_timeout_s)
+    if node.wait_control(ControlKind.START, rt.startup_timeout_s * 3) is None:
+        print(f"agent {agent_id}: no START from the launcher", file=sys.stderr)
+        return 3
+    # Neighbours not yet seen alive would not be waited for at the first barrier.
+    node.watcher.wait_alive(list(neighbour_roles), rt.startup_timeout_s)
+    started.set()
+
+    stop_seen = threading.Event()
+
+    def stopped() -> bool:
+        if node.control_in.wait_for(lambda c: c.kind == ControlKind.STOP, 0) is not None:
+            stop_seen.set()
+        return stop_seen.is_set()
+
+    if lockstep:
+        while not finished.wait(0.2) and not stopped():
+            pass  # the ticks run on the sensor thread; this thread only watches for the end
+        finished.wait(rt.deadline_s)  # a STOP may overtake the last tick's bookkeeping
+    else:
+        while True:
+            reading = sensors.get(timeout=0.05)
+            if reading is None:
+                if stopped():
+                    break
+                continue
+            newer = sensors.drain()  # answer the newest reading; the rest are stale
+            tick_once(newer[-1] if newer else reading)
     if tel is not None:
         tel.flush()
-    if lockstep:
+    if lockstep and not stop_seen.is_set():
         node.wait_control(ControlKind.STOP, rt.startup_timeout_s * 3)
+    ticks, share_waits, share_misses = (
+        counters["ticks"], counters["share_waits"], counters["share_misses"]
+    )  # fmt: skip
     report = {
         "role": agent_role(agent_id),
         "id": agent_id,

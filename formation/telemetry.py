@@ -16,7 +16,11 @@ source                  stream                      rate, columns
 ``agent/<i>``           ``controller``              every protocol tick: L1 x_tilde and
                                                     estimates, or PID terms
 ``agent/<i>``           ``events``                  formation switches
-``agent/<i>``           ``bus``                     per neighbour link: counts and delays
+``agent/<i>``           ``bus``                     every protocol tick, per link into the
+                                                    agent: counts and observed delays
+``agent/<i>``           ``events``                  injected faults seen on its links (loss,
+                                                    partition drops, duplicates)
+``plant``               ``events``                  partition start/end, agent gone/back
 ======================  ==========================  ==========================================
 """
 
@@ -46,8 +50,8 @@ L1_COLUMNS = (
     "sigma_hat_0", "sigma_hat_1", "u_ad_0", "u_ad_1",
 )  # fmt: skip
 PID_COLUMNS = ("p_0", "p_1", "i_0", "i_1", "d_0", "d_1")
-EVENT_COLUMNS = ("robot", "other", "clearance")
-EVENT_KINDS = ("collision", "fall", "detection", "switch")
+EVENT_COLUMNS = ("robot", "other", "value")  # every "events" stream: kind + these
+EVENT_KINDS = ("collision", "fall", "detection", "switch", "fault")
 BUS_COLUMNS = ("src", "sent", "delivered", "dropped", "duplicated", "delay_median", "delay_p99",
                "delay_max")  # fmt: skip
 
@@ -183,9 +187,48 @@ def agent_protocol(tel: Telemetrist, agent, tick: int, t: float) -> None:
 
 def agent_switches(tel: Telemetrist, agent, names: list[str], already: int) -> int:
     """Formation switches since the ``already`` first ones; returns the new count."""
-    s = tel.stream("events", ("kind", "from", "to"), batch=1)
+    s = tel.stream("events", ("kind", *EVENT_COLUMNS), batch=1)
     for sw in agent.switches[already:]:
         tick = int(round(sw.t / agent.cfg.control_period))
-        s.add(tick, sw.t, [EVENT_KINDS.index("switch"), sw.from_formation, sw.to_formation],
+        s.add(tick, sw.t, [EVENT_KINDS.index("switch"), agent.id, sw.from_formation, sw.to_formation],
               f"switch: robot {agent.id} {names[sw.from_formation]} -> {names[sw.to_formation]}")  # fmt: skip
     return len(agent.switches)
+
+
+def agent_bus(tel: Telemetrist, injector, agent_id: int, sources, tick: int, t: float) -> None:
+    """Counters and observed delays of every link into ``agent_id`` (measured here)."""
+    s = tel.stream("bus", BUS_COLUMNS)
+    for src in sources:
+        st = injector.stats(src, agent_id)
+        d = st.delay_summary()
+        s.add(tick, t, [src, st.sent, st.delivered, st.dropped, st.duplicated,
+                        *(np.nan if d[k] is None else d[k] for k in ("median_s", "p99_s", "max_s"))])  # fmt: skip
+
+
+def fault_events(tel: Telemetrist, tick: int, t: float, faults) -> None:
+    """One event per injected fault: (kind, src, dst, t_send) records from a ShareInbox."""
+    s = tel.stream("events", ("kind", *EVENT_COLUMNS), batch=50)
+    for what, src, dst, t_send in faults:
+        s.add(tick, t, [EVENT_KINDS.index("fault"), dst, src, t_send],
+              f"fault: {what} on share {src}->{dst} sent at {t_send:.3f} s")  # fmt: skip
+
+
+def partition_events(tel: Telemetrist, partitions, t_prev: float, t: float, tick: int) -> None:
+    """Partition windows that open or close in (t_prev, t]."""
+    s = tel.stream("events", ("kind", *EVENT_COLUMNS), batch=1)
+    for k, p in enumerate(partitions):
+        links = (
+            "all links" if p.links is None else ", ".join(f"{a}->{b}" for a, b in sorted(p.links))
+        )
+        for edge, name in ((p.start_s, "start"), (p.end_s, "end")):
+            if t_prev < edge <= t:
+                s.add(tick, t, [EVENT_KINDS.index("fault"), -1, k, edge],
+                      f"fault: partition {k} {name} ({links})")  # fmt: skip
+
+
+def presence_event(tel: Telemetrist, tick: int, t: float, role: str, joined: bool) -> None:
+    """An agent process gone (its liveliness token disappeared) or back."""
+    s = tel.stream("events", ("kind", *EVENT_COLUMNS), batch=1)
+    i = int(role.split("/")[1]) if role.startswith("agent/") else -1
+    s.add(tick, t, [EVENT_KINDS.index("fault"), i, -1, float(joined)],
+          f"fault: {role} {'back' if joined else 'gone'}")  # fmt: skip

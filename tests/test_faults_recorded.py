@@ -1,0 +1,49 @@
+"""Injected faults reach the recording: one event per fault, bus counters per link."""
+
+import dataclasses
+
+import pytest
+
+from bus.faults import Partition
+from dashboards.blueprint import Paths
+from dashboards.commands import record_run_inprocess
+from dashboards.report import read_recording
+from formation.scenario import load
+
+
+@pytest.fixture(scope="module")
+def faulty(tmp_path_factory):
+    sc = load("paper")
+    fc = sc.fault_config
+    fc = dataclasses.replace(
+        fc,
+        seed=5,
+        default=dataclasses.replace(fc.default, loss=0.2, duplicate=0.05),
+        partitions=(Partition(2.0, 3.0),),
+    )
+    sc = dataclasses.replace(sc, duration=6.0, fault_config=fc)
+    path = tmp_path_factory.mktemp("rec") / "faulty.rrd"
+    result, _ = record_run_inprocess(sc, 0, path)
+    return sc, result, read_recording(path)
+
+
+def test_every_injected_fault_is_an_event(faulty):
+    _, result, rec = faulty
+    tot = result.extra["bus"]["total"]
+    texts = rec.entity(Paths.event("fault")).texts()
+    lost = sum("fault: loss" in t for t in texts)
+    cut = sum("fault: partition on share" in t for t in texts)
+    dup = sum("fault: duplicate" in t for t in texts)
+    assert cut == tot["partitioned"] == 6 * 20  # 1 s of 20 Hz shares on 6 links
+    assert lost + cut == tot["dropped"] and lost > 0
+    assert dup == tot["duplicated"] > 0
+    edges = [t for t in texts if "partition 0 start" in t or "partition 0 end" in t]
+    assert len(edges) == 2
+
+
+def test_bus_counters_per_link_are_recorded(faulty):
+    _, result, rec = faulty
+    links = result.extra["bus"]["links"]
+    assert len(links) == 6
+    recorded = rec.under(Paths.BUS) if hasattr(Paths, "BUS") else rec.under("plots/bus")
+    assert len({p.split("/")[2] for p in recorded}) == 6
