@@ -202,7 +202,7 @@ def bus_summary(faults: dict, deadline_misses: int, malformed: int, delays=(), *
 
 def plant_tel_tick(tel: Telemetrist, world: World, obs: Observation, torques, detections) -> None:
     """The plant's telemetry for the observation it is about to hand out."""
-    c_obs, c_rob = world.clearances()
+    c_obs, c_rob = world.last_clearances()
     tm.plant_tick(tel, obs, torques, world.stats, c_obs, c_rob)
     new, dist = detections.update(obs)
     if new:

@@ -196,7 +196,7 @@ def _plant(node: Node) -> int:
                 )
                 pub.put(encode(r))
         if tel is not None:
-            c_obs, c_rob = world.clearances()
+            c_obs, c_rob = world.last_clearances()
             tm.plant_tick(tel, obs, torques, world.stats, c_obs, c_rob)
             new, dist = detections.update(obs)
             if new:

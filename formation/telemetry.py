@@ -77,7 +77,7 @@ class Stream:
     def add(self, tick: int, t: float, values, text: str = "") -> None:
         self._ticks.append(int(tick))
         self._times.append(float(t))
-        self._values.append(np.asarray(values, dtype=float))
+        self._values.append(values)  # converted once per batch, in flush()
         self._text.append(text.replace("\n", " "))
         if len(self._ticks) >= self.batch:
             self.flush()
@@ -93,7 +93,7 @@ class Stream:
             self.columns,
             np.array(self._ticks, dtype=np.int64),
             np.array(self._times),
-            np.array(self._values).reshape(len(self._ticks), len(self.columns)),
+            np.array(self._values, dtype=float).reshape(len(self._ticks), len(self.columns)),
             text,
         )
         self.seq += 1
@@ -127,10 +127,9 @@ class Telemetrist:
 def plant_tick(tel: Telemetrist, obs, torques: np.ndarray, world_stats, c_obs, c_rob) -> None:
     """The plant's per-tick rows: every robot's state and torques, and the clearances."""
     n = len(obs.states)
+    rows = np.concatenate([obs.states, torques, obs.fallen[:, None]], axis=1).tolist()
     for i in range(n):
-        tel.stream(f"robot/{i}", ROBOT_COLUMNS).add(
-            obs.tick, obs.t, [*obs.states[i], *torques[i], float(obs.fallen[i])]
-        )
+        tel.stream(f"robot/{i}", ROBOT_COLUMNS).add(obs.tick, obs.t, rows[i])
     cmin_obs = float(c_obs.min()) if c_obs.size else np.inf
     cmin_rob = float(c_rob.min()) if n > 1 else np.inf
     tel.stream("world", WORLD_COLUMNS).add(

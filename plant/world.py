@@ -216,6 +216,10 @@ class World:
             self.stats.events.append(Event(self.t, self.tick, "fall", int(i), -1, "", 0.0))
 
     # -- geometry ---------------------------------------------------------------
+    def last_clearances(self) -> tuple[np.ndarray, np.ndarray]:
+        """The clearances computed for the current state (no recomputation)."""
+        return self._c_obs, self._c_rob
+
     def clearances(self) -> tuple[np.ndarray, np.ndarray]:
         """Surface-to-surface clearance robot-obstacle (n, q) and robot-robot (n, n)."""
         cfg = self.config
