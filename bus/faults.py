@@ -413,6 +413,30 @@ class LinkReceiver(Generic[T]):
         return self.queue.next_due()
 
 
+def describe(fc: FaultConfig) -> dict[str, Any]:
+    """The injected faults as JSON: defaults, per-link overrides, partitions."""
+
+    def lf(f: LinkFaults) -> dict[str, Any]:
+        return {"loss": f.loss, "delay_s": f.delay_s, "jitter_s": f.jitter_s,
+                "duplicate": f.duplicate, "reorder": f.reorder, "burst": f.burst is not None}  # fmt: skip
+
+    return {
+        "noop": fc.is_noop(),
+        "seed": fc.seed,
+        "channels": sorted(fc.channels),
+        "default": lf(fc.default),
+        "links": {link_name(k): lf(v) for k, v in sorted(fc.links.items())},
+        "partitions": [
+            {
+                "start_s": p.start_s,
+                "end_s": p.end_s,
+                "links": "all" if p.links is None else sorted([list(k) for k in p.links]),
+            }
+            for p in fc.partitions
+        ],
+    }
+
+
 # ---------------------------------------------------------------- parsing
 
 _LINK_KEYS = {

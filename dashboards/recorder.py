@@ -975,35 +975,14 @@ def scenario_info(sc, run_id: str = "") -> dict[str, Any]:
 
 def faults_info(sc) -> dict[str, Any]:
     """The injected faults of a scenario as JSON: partitions, loss, delay per link."""
-    from bus.faults import link_name
+    from bus.faults import describe
 
     fc = getattr(sc, "fault_config", None)
     if fc is None and getattr(sc, "faults", None):
         from bus.faults import from_dict
 
         fc = from_dict(sc.faults)
-    if fc is None:
-        return {}
-
-    def lf(f) -> dict[str, Any]:
-        return {"loss": f.loss, "delay_s": f.delay_s, "jitter_s": f.jitter_s,
-                "duplicate": f.duplicate, "reorder": f.reorder, "burst": f.burst is not None}  # fmt: skip
-
-    return {
-        "noop": fc.is_noop(),
-        "seed": fc.seed,
-        "channels": sorted(fc.channels),
-        "default": lf(fc.default),
-        "links": {link_name(k): lf(v) for k, v in sorted(fc.links.items())},
-        "partitions": [
-            {
-                "start_s": p.start_s,
-                "end_s": p.end_s,
-                "links": "all" if p.links is None else sorted([list(k) for k in p.links]),
-            }
-            for p in fc.partitions
-        ],
-    }
+    return {} if fc is None else describe(fc)
 
 
 # -- signals, repair -------------------------------------------------------------------------

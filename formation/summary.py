@@ -10,6 +10,7 @@ import numpy as np
 
 from agents.agent import Switch
 from agents.design import channels, design, l1_lambda
+from bus.faults import describe
 from formation.history import error_stats, team_error
 from formation.inprocess import RunResult
 from formation.scenario import Scenario
@@ -95,6 +96,7 @@ def build(
             for ev in stats.events
         ],
         "design": d,
+        "faults": describe(scenario.fault_config),  # as injected, flags included
         "final_states": result.final_states.tolist(),
         "final_state_digest": state_digest(result.final_states),
     }
