@@ -120,6 +120,9 @@ class RobotAgent:
     def reset(self) -> None:
         cfg = self.cfg
         self.latest: dict[int, NeighbourShare] = {}
+        # Rows [id, t, x, y, vx, vy, fallen] relayed by neighbours: what a robot knows of
+        # robots it does not hear itself (graphs that are not complete).
+        self.relayed: dict[int, np.ndarray] = {}
         self.formation = cfg.reference_formation
         self.last_detection_t = -np.inf
         self.switches: list[Switch] = []
@@ -140,6 +143,19 @@ class RobotAgent:
         old = self.latest.get(j)
         if old is None or share.tick > old.tick:
             self.latest[j] = share
+        for row in share.known:
+            k = int(row[0])
+            if k != self.id and (k not in self.relayed or row[1] > self.relayed[k][1]):
+                self.relayed[k] = row.copy()
+
+    def records(self) -> dict[int, tuple[float, np.ndarray, np.ndarray, bool]]:
+        """The freshest (t, position, velocity, fallen) known of every other robot:
+        its own share if that is newest, else what a neighbour relayed."""
+        out = {k: (float(r[1]), r[2:4], r[4:6], bool(r[6])) for k, r in self.relayed.items()}
+        for j, s in self.latest.items():
+            if j not in out or s.t >= out[j][0]:
+                out[j] = (s.t, s.position, s.velocity, s.fallen)
+        return out
 
     def neighbour_ages(self, t: float) -> dict[int, float]:
         return {j: t - s.t for j, s in self.latest.items()}
@@ -159,6 +175,7 @@ class RobotAgent:
             self._protocol(reading)
             pos = reading.state[:2]
             vel = reading.state[4] * np.array([np.cos(X[4]), np.sin(X[4])])
+            known = [[k, t, *p, *v, float(f)] for k, (t, p, v, f) in sorted(self.records().items())]
             share = NeighbourShare(
                 reading.tick,
                 reading.t,
@@ -168,6 +185,7 @@ class RobotAgent:
                 self.telemetry.detecting,
                 self.formation,
                 reading.fallen,
+                np.array(known, dtype=float).reshape(-1, 7),
             )
         if reading.fallen:
             v = np.zeros(2)
@@ -181,19 +199,21 @@ class RobotAgent:
     def _team_view(self, reading: SensorReading) -> tuple[list[int], np.ndarray, np.ndarray]:
         """Ids and positions of the robots this agent knows of, itself first.
 
-        A neighbour's shared position is extrapolated by its shared velocity
-        over the share's age; neighbours silent for ``stale_after`` are left out.
+        Every robot known, directly or relayed by a neighbour (so that on a ring
+        or a line every agent maps the whole team, and all reach the same map);
+        a position is extrapolated by its velocity over its age; robots not heard
+        of for ``stale_after`` are left out. The graph still decides who pulls whom
+        in u1 (eq. 5): relayed robots enter with a_ij = 0.
         """
         t = reading.t
         ids = [self.id]
         pos = [reading.state[:2]]
-        for j in sorted(self.latest):
-            s = self.latest[j]
-            age = t - s.t
-            if age > self.cfg.protocol.stale_after or s.fallen:
+        for j, (t_j, p_j, v_j, fallen) in sorted(self.records().items()):
+            age = t - t_j
+            if age > self.cfg.protocol.stale_after or fallen:
                 continue
             ids.append(j)
-            pos.append(s.position + s.velocity * age)
+            pos.append(p_j + v_j * age)
         return ids, np.array(pos), np.array([self.cfg.adjacency_row[j] for j in ids])
 
     def _formation_points(self, n_active: int) -> np.ndarray:
@@ -246,7 +266,7 @@ class RobotAgent:
         t = reading.t
         self._switch_formation(reading)
         ids, P, a_row = self._team_view(reading)
-        n_fallen = sum(1 for s in self.latest.values() if s.fallen)
+        n_fallen = sum(1 for rec in self.records().values() if rec[3])
         points = self._formation_points(max(cfg.n_agents - n_fallen, len(ids)))
         if cfg.graph == "distance":
             a_row = distance_limited(a_row, P, 0, pp.graph_radius)

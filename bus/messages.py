@@ -76,6 +76,9 @@ class NeighbourShare:
     detecting: bool  # it sees an obstacle now
     formation: int  # index of the formation it holds
     fallen: bool
+    # What the sender knows of the others, relayed for graphs that are not complete:
+    # rows [id, t, x, y, vx, vy, fallen], each as fresh as the sender had it.
+    known: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
 
 
 class ControlKind(IntEnum):
@@ -118,7 +121,7 @@ class Telemetry:
 
 _SENSOR = struct.Struct("<qdiB8dI")
 _COMMAND = struct.Struct("<qdi2d")
-_SHARE = struct.Struct("<qdi4dBbB")
+_SHARE = struct.Struct("<qdi4dBbBI")
 _CONTROL = struct.Struct("<Biq")
 _TELEMETRY = struct.Struct("<IHHHII")
 
@@ -144,8 +147,10 @@ def encode(msg: Message) -> bytes:
             msg.detecting,
             msg.formation,
             msg.fallen,
+            len(msg.known),
         )
-        return _HEADER.pack(MAGIC, VERSION, Kind.SHARE) + body
+        known = np.ascontiguousarray(msg.known, dtype="<f8").reshape(-1, 7)
+        return _HEADER.pack(MAGIC, VERSION, Kind.SHARE) + body + known.tobytes()
     if isinstance(msg, Control):
         text = msg.text.encode()
         body = _CONTROL.pack(msg.kind, msg.sender, msg.tick)
@@ -214,13 +219,18 @@ def decode(payload: bytes) -> Message:
         _finite([t, cl, cr], "wheel command")
         return WheelCommand(tick, t, agent_id, np.array([cl, cr]))
     if kind == Kind.SHARE:
-        if len(payload) != _HEADER.size + _SHARE.size:
-            raise MessageError(f"neighbour share has {len(payload)} bytes")
-        tick, t, agent_id, x, y, vx, vy, det, form, fallen = _unpack(_SHARE, payload, "share")
+        fields_ = _unpack(_SHARE, payload, "neighbour share")
+        tick, t, agent_id, x, y, vx, vy, det, form, fallen, n = fields_
+        start = _HEADER.size + _SHARE.size
+        if len(payload) != start + 56 * n:
+            raise MessageError(f"neighbour share holds {len(payload) - start} bytes for {n} rows")
+        known = np.frombuffer(payload, dtype="<f8", offset=start).reshape(n, 7).astype(float)
         _finite([t, x, y, vx, vy], "neighbour share")
+        _finite(known.ravel(), "neighbour share relay")
         return NeighbourShare(
-            tick, t, agent_id, np.array([x, y]), np.array([vx, vy]), bool(det), form, bool(fallen)
-        )
+            tick, t, agent_id, np.array([x, y]), np.array([vx, vy]), bool(det), form,
+            bool(fallen), known,
+        )  # fmt: skip
     if kind == Kind.CONTROL:
         ckind, sender, tick = _unpack(_CONTROL, payload, "control")
         try:

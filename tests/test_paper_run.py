@@ -118,3 +118,38 @@ def test_cli_run_writes_summary_and_figures(tmp_path):
         data = (tmp_path / "plots" / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10000
     assert "formation error" in proc.stdout
+
+
+@pytest.mark.parametrize("graph", ["line", "ring"])
+def test_graphs_that_are_not_complete_still_settle(tmp_path, graph):
+    """On a line graph robots 0 and 2 never hear each other: relays let them agree on the map."""
+    text = (load.__globals__["SCENARIO_DIR"] / "paper.toml").read_text()
+    text = text.replace('kind = "complete"', f'kind = "{graph}"')
+    p = tmp_path / f"{graph}.toml"
+    p.write_text(text)
+    sc = load(p)
+    assert sc.agents[0].adjacency_row.sum() == (1 if graph == "line" else 2)
+    s = summary_mod.build(sc, run_inprocess(sc, 0), "inprocess", 0)
+    assert s["collisions"] == 0
+    assert s["formation_error_m"]["final"] < 0.05
+
+
+def test_shares_relay_what_the_sender_knows():
+    import numpy as np
+
+    from bus.messages import NeighbourShare, decode, encode
+
+    known = np.array([[2.0, 0.95, 1.0, 2.0, 0.1, 0.2, 0.0]])
+    share = NeighbourShare(20, 1.0, 1, np.zeros(2), np.zeros(2), False, 0, False, known)
+    back = decode(encode(share))
+    np.testing.assert_array_equal(back.known, known)
+    sc = load("paper")
+    from dataclasses import replace
+
+    from agents.agent import RobotAgent
+
+    cfg = replace(sc.agents[0], adjacency_row=np.array([0.0, 1.0, 0.0]), graph="line")
+    a = RobotAgent(cfg)
+    a.receive(back)  # from neighbour 1, relaying robot 2
+    assert set(a.records()) == {1, 2}
+    assert a.records()[2][0] == 0.95
