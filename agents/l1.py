@@ -95,6 +95,7 @@ class L1Controller:
         self._channel_states = [np.arange(s.start, s.stop) + 1 for s in CHANNELS]
         k = np.asarray(params.k, dtype=float)
         self._k = k
+        self._minus_k_Ts = -k * Ts
         self.reset(np.zeros(n))
 
     def reset(self, X: np.ndarray) -> None:
@@ -105,6 +106,7 @@ class L1Controller:
         self.h[:, 0] = 1.0
         self.u = np.zeros(2)
         self._phi = None
+        self._phi_buf = np.ones((2, 8))
         self.x_tilde = np.zeros(6)
         # Parameter groups (columns of h): w_hat, theta_hat, sigma_hat; each is
         # projected on a ball around its centre with its own radius.
@@ -128,15 +130,15 @@ class L1Controller:
         w_hat = h[:, 0]
         rest = h[:, 1:7] @ X + h[:, 7]  # theta_hat^T x + sigma_hat per channel
         r = self.K @ X_ref
-        decay = np.exp(-self._k * w_hat * self.Ts)
+        decay = np.exp(self._minus_k_Ts * w_hat)
         target = (r - rest) / w_hat
         self.u = target + (self.u - target) * decay
         self.x_hat = self.x_hat @ self._AdT + (w_hat * self.u + rest) @ self._GdT
-        phi = np.empty((2, 8))
+        phi = self._phi_buf  # [u, X (masked per channel), 1]
         phi[:, 0] = self.u
         phi[:, 1:7] = X
-        phi[:, 7] = 1.0
-        self._phi = phi * self._mask
+        phi *= self._mask
+        self._phi = phi
         return self.u - self.K @ X
 
     def _adapt(self, phi: np.ndarray, e: np.ndarray) -> None:

@@ -207,6 +207,8 @@ class World:
         self.pos[:, 1] += 0.5 * dt * (v0 * np.sin(psi0) + v1 * np.sin(psi1))
 
     def _check_falls(self) -> None:
+        if np.abs(self.X[:, 1]).max() <= self.config.fall_angle:
+            return  # the common case, in one reduction
         tilted = (np.abs(self.X[:, 1]) > self.config.fall_angle) & ~self.fallen
         for i in np.flatnonzero(tilted):
             self.fallen[i] = True
@@ -238,11 +240,13 @@ class World:
         c_obs, c_rob = self.clearances()
         self._c_obs, self._c_rob = c_obs, c_rob
         st = self.stats
-        if c_obs.size:
-            st.min_clearance_obstacle = min(st.min_clearance_obstacle, float(c_obs.min()))
-        if len(self.X) > 1:
-            st.min_clearance_robot = min(st.min_clearance_robot, float(c_rob.min()))
+        lo_obs = float(c_obs.min()) if c_obs.size else np.inf
+        lo_rob = float(c_rob.min()) if len(self.X) > 1 else np.inf
+        st.min_clearance_obstacle = min(st.min_clearance_obstacle, lo_obs)
+        st.min_clearance_robot = min(st.min_clearance_robot, lo_rob)
         st.min_clearance = min(st.min_clearance_obstacle, st.min_clearance_robot)
+        if lo_obs >= 0 and lo_rob >= 0 and not self._touching:
+            return  # nothing overlaps, nothing did: the common case
         touching: set[tuple[int, str, int]] = set()
         for i, k in zip(*np.nonzero(c_obs < 0)):
             touching.add((int(i), "obstacle", int(k)))
