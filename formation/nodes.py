@@ -38,7 +38,7 @@ from bus.liveliness import AliveWatcher, declare_alive
 from bus.messages import Control, ControlKind, SensorReading, Telemetry, WheelCommand, encode
 from bus.session import BusConfig, open_session, publisher, wait_matched
 from formation import telemetry as tm
-from formation.inprocess import Detections
+from formation.inprocess import Detections, plant_tel_tick
 from formation.links import ShareInbox
 from formation.scenario import Scenario
 from formation.telemetry import Telemetrist
@@ -196,11 +196,7 @@ def _plant(node: Node) -> int:
                 )
                 pub.put(encode(r))
         if tel is not None:
-            c_obs, c_rob = world.last_clearances()
-            tm.plant_tick(tel, obs, torques, world.stats, c_obs, c_rob)
-            new, dist = detections.update(obs)
-            if new:
-                tm.detection_events(tel, obs.tick, obs.t, new, dist)
+            plant_tel_tick(tel, world, obs, torques, detections)
         if tick % every == 0:
             samples["t"].append(obs.t)
             samples["positions"].append(obs.states[:, :2].tolist())
