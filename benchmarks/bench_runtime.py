@@ -20,7 +20,6 @@ import contextlib
 import dataclasses
 import os
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -49,9 +48,7 @@ def main() -> int:
         s = _pair(stack, False)
         rtt = measure(s, "callback+cond", 2.0)
 
-    t = time.perf_counter()
     inproc = run_inprocess(sc, 0)
-    inproc_wall = time.perf_counter() - t
 
     if args.duration:
         # Children read the file: write the shortened scenario next to a temp copy.
@@ -81,7 +78,6 @@ def main() -> int:
     for controller in ("lqr", "pid", "l1"):
         r = run_inprocess(sc.with_controller(controller), 0)
         print(f"  in-process {controller:>3}: {r.sim_time / r.wall_time:6.1f}x real time")
-    del inproc_wall
     return 0
 
 

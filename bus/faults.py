@@ -244,6 +244,14 @@ class LinkStats:
         }
 
 
+COUNTS = ("sent", "delivered", "dropped", "partitioned", "duplicated")
+
+
+def link_totals(per_link: Mapping[str, Mapping[str, Any]]) -> dict[str, int]:
+    """The counts of :meth:`LinkStats.to_dict` summed over links (from any process)."""
+    return {k: sum(d[k] for d in per_link.values()) for k in COUNTS}
+
+
 def _quantile(sorted_values: list[float], q: float) -> float:
     """Linear-interpolated quantile of an already sorted list."""
     pos = q * (len(sorted_values) - 1)
@@ -307,9 +315,7 @@ class FaultInjector:
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary: per link and totals."""
         per_link = {link_name(lk): s.to_dict() for lk, s in sorted(self.all_stats().items())}
-        keys = ("sent", "delivered", "dropped", "partitioned", "duplicated")
-        totals = {k: sum(d[k] for d in per_link.values()) for k in keys}
-        return {"seed": self.config.seed, "links": per_link, "totals": totals}
+        return {"seed": self.config.seed, "links": per_link, "totals": link_totals(per_link)}
 
     def _state(self, lk: Link) -> _LinkState:
         state = self._links.get(lk)

@@ -229,7 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
     router.add_argument("--lease-ms", type=int, default=1000)
     from dashboards import commands
 
-    commands.add_all(sub)
+    parser.set_defaults(dashboard_handlers=commands.add_all(sub))
     return parser
 
 
@@ -254,11 +254,8 @@ def main(argv: list[str] | None = None) -> int:
                 args.listen, lease_ms=args.lease_ms, ready=lambda: print("READY", flush=True)
             )
             return 0
-        if args.command in ("record", "view", "report"):
-            from dashboards import commands
-
-            return {"record": commands.cmd_record, "view": commands.cmd_view,
-                    "report": commands.cmd_report}[args.command](args)  # fmt: skip
+        if args.command in args.dashboard_handlers:
+            return args.dashboard_handlers[args.command](args)
         if args.command == "check":
             sc = load(args.scenario)
             print(f"{sc.source}: ok ({sc.n_agents} robots, {sc.duration:g} s, {sc.controller})")

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agents.agent import RobotAgent, Switch
-from bus.faults import FaultInjector
+from bus.faults import FaultInjector, link_totals
 from bus.messages import SensorReading
 from formation import telemetry as tm
 from formation.history import RunHistory
@@ -159,7 +159,8 @@ def run_inprocess(
             progress(tick, ticks)
     wall = time.perf_counter() - start
     delays = [x for st in injector.all_stats().values() for x in st.delays]
-    extra = {"bus": bus_summary(injector.to_dict(), 0, 0, delays)}
+    faults = injector.to_dict()
+    extra = {"bus": bus_summary(faults["links"], faults["seed"], 0, 0, delays)}
     if telemetry is not None:
         tm.plant_events(plant_tel, world.stats.events[n_events:])
         plant_tel.flush()
@@ -178,12 +179,15 @@ def run_inprocess(
     )
 
 
-def bus_summary(faults: dict, deadline_misses: int, malformed: int, delays=(), **more) -> dict:
+def bus_summary(
+    links: dict, fault_seed: int, deadline_misses: int, malformed: int, delays=(), **more
+) -> dict:
     """The summary's ``bus`` section: per link and in total, measured at the receivers.
 
-    ``delays`` are every observed delay (release time - send time) of every link.
+    ``links`` maps link names to :meth:`LinkStats.to_dict`; ``delays`` are every observed
+    delay (release time - send time) of every link.
     """
-    totals = dict(faults["totals"])
+    totals = link_totals(links)
     d = np.sort(np.asarray(delays, dtype=float))
     totals.update(
         median_s=float(np.median(d)) if d.size else None,
@@ -191,9 +195,9 @@ def bus_summary(faults: dict, deadline_misses: int, malformed: int, delays=(), *
         max_s=float(d[-1]) if d.size else None,
     )
     return {
-        "links": faults["links"],
+        "links": links,
         "total": totals,
-        "fault_seed": faults["seed"],
+        "fault_seed": fault_seed,
         "deadline_misses": deadline_misses,
         "malformed": malformed,
         **more,

@@ -115,7 +115,7 @@ def run_processes(
             if opts.spawn:
                 for role, argv in roles.items():
                     children[role] = Child(argv)
-            ready = _wait_ready(control, list(roles), children, rt.startup_timeout_s)
+            _wait_ready(control, list(roles), children, rt.startup_timeout_s)
             wait_matched(pub, rt.startup_timeout_s)
             t_start = time.perf_counter()
             pub.put(encode(Control(ControlKind.START, -2, 0)))
@@ -127,7 +127,6 @@ def run_processes(
             pub.put(encode(Control(ControlKind.STOP, -2, scenario.ticks, "exit")))
             wall = time.perf_counter() - t_start
             _let_exit(children, timeout=10.0)
-            del ready
             malformed_here = sub.snapshot()["rejected"]
         finally:
             if attached is not None:
@@ -277,9 +276,10 @@ def _assemble(scenario: Scenario, reports: dict[str, dict], wall: float) -> RunR
     m = len(ps["t"])
     history = RunHistory(n)
     agent_reports = [reports.get(keys.agent_role(i)) for i in range(n)]
+    cfg = scenario.agents[0]
     for k in range(m):
         slots, errors, forms = [], [], []
-        for i, rep in enumerate(agent_reports):
+        for rep in agent_reports:
             s = rep["samples"] if rep else None
             if s is not None and k < len(s["t"]):
                 slots.append(s["slot"][k])
@@ -289,8 +289,6 @@ def _assemble(scenario: Scenario, reports: dict[str, dict], wall: float) -> RunR
                 slots.append([np.nan, np.nan])
                 errors.append(np.nan)
                 forms.append(-1)
-            del i
-        cfg = scenario.agents[0]
         target = cfg.target_start + cfg.target_velocity * ps["t"][k]
         history.add(ps["t"][k], ps["positions"][k], ps["headings"][k], slots, errors, forms,
                     target, ps["tilt"][k])  # fmt: skip
@@ -316,9 +314,7 @@ def _assemble(scenario: Scenario, reports: dict[str, dict], wall: float) -> RunR
             delays.extend(rep["delays"])
             misses += rep["deadline_misses"]
             malformed += rep["malformed"]
-    keys_ = ("sent", "delivered", "dropped", "partitioned", "duplicated")
-    totals = {k: sum(d[k] for d in links.values()) for k in keys_}
-    bus = bus_summary({"links": links, "totals": totals, "seed": seed}, misses, malformed, delays,
+    bus = bus_summary(links, seed, misses, malformed, delays,
                       command_deadline_misses=plant["deadline_misses"],
                       late_commands=plant["late_commands"],
                       share_deadline_misses={r["role"]: r["deadline_misses"]

@@ -107,7 +107,9 @@ class Node:
         """Declare liveliness, wait to be heard by the launcher, say READY."""
         self.token = declare_alive(self.session, self.run, self.role)
         wait_matched(self.control_pub, timeout)
-        self.control_pub.put(encode(Control(ControlKind.READY, _sender_id(self.sender), 0)))
+        self.control_pub.put(
+            encode(Control(ControlKind.READY, keys.control_sender_id(self.sender), 0))
+        )
 
     def wait_control(self, kind: ControlKind, timeout: float | None) -> Control | None:
         return self.control_in.wait_for(lambda c: c.kind == kind, timeout)
@@ -115,7 +117,9 @@ class Node:
     def done(self, report: dict, timeout: float) -> None:
         """Report, then stay until the launcher says "exit" (a close does not flush)."""
         text = json.dumps(report)
-        self.control_pub.put(encode(Control(ControlKind.DONE, _sender_id(self.sender), 0, text)))
+        self.control_pub.put(
+            encode(Control(ControlKind.DONE, keys.control_sender_id(self.sender), 0, text))
+        )
         self.control_in.wait_for(lambda c: c.kind == ControlKind.STOP and c.text == "exit", timeout)
 
     def close(self) -> None:
@@ -125,10 +129,6 @@ class Node:
         if self.token is not None:
             self.token.undeclare()
         self.session.close()
-
-
-def _sender_id(sender: str | int) -> int:
-    return sender if isinstance(sender, int) else keys.control_sender_id(sender)
 
 
 # -- the plant -----------------------------------------------------------------------------
