@@ -4,6 +4,7 @@ WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY agents agents
 COPY plant plant
+COPY model model
 COPY bus bus
 COPY dashboards dashboards
 COPY formation formation

@@ -26,7 +26,7 @@ from agents.protocol import (
     tracking_term,
 )
 from bus.messages import NeighbourShare, SensorReading, WheelCommand
-from plant.robot import torques_from_v
+from model.robot import torques_from_v
 
 OBSTACLE, ROBOT, FALLEN_ROBOT = 0, 1, 2
 

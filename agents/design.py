@@ -13,15 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import solve_continuous_lyapunov
 
-from plant.robot import LONG, YAW
+from model.robot import LONG, PAPER_K, YAW
 
-# The paper's K (section 4), acting on v = [C_L + C_R, C_L - C_R].
-PAPER_K = np.array(
-    [
-        [-3.162, -53.294, -6.067, -13.665, 0.0, 0.0],
-        [0.0, 0.0, 0.0, 0.0, 1.0, 3.241],
-    ]
-)
 # Weights that python-control's lqr turns into (nearly) the paper's K (CHECKS.md).
 LQR_Q_LONG = np.diag([10.0, 100.0, 10.0, 100.0])
 LQR_Q_YAW = np.diag([1.0, 10.0])

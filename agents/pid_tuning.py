@@ -22,7 +22,7 @@ from scipy.optimize import minimize
 
 from agents.design import CHANNELS, PAPER_K
 from agents.motion import RATES, TRACKED, PIDGains
-from plant.robot import linear_model
+from model.robot import linear_model
 
 GAIN_MAX = 10.0
 HORIZON = 10.0

@@ -24,7 +24,7 @@ from agents.l1 import L1Params
 from agents.motion import PIDGains
 from bus.faults import FaultConfig, FaultConfigError
 from bus.faults import from_dict as fault_from_dict
-from plant.robot import RobotParams, linear_model
+from model.robot import RobotParams, linear_model
 from plant.uncertainty import ThetaTerm, Uncertainty
 from plant.world import WorldConfig
 
@@ -202,15 +202,36 @@ def resolve(path: str | Path | None) -> Path:
     raise ScenarioError(f"{path}: no such scenario file (nor scenarios/{path}.toml)")
 
 
-def load(path: str | Path | None = None) -> Scenario:
-    """Read and validate a scenario file."""
+def load(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Scenario:
+    """Read and validate a scenario file, with ``overrides`` applied first.
+
+    ``overrides`` maps dotted keys to values, e.g. ``{"controller.motion": "pid",
+    "faults.loss": 0.1}``: each is set in the file's tables before validation, so a
+    wrong key or value is reported like one written in the file.
+    """
     p = resolve(path)
     source = str(p)
     try:
         data = tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    for key, value in (overrides or {}).items():
+        set_dotted(data, key, value, source)
     return parse(data, source)
+
+
+def set_dotted(data: dict, key: str, value: Any, source: str = "<scenario>") -> None:
+    """Set ``data["a"]["b"] = value`` for ``key = "a.b"``, creating tables on the way."""
+    parts = key.split(".")
+    if not all(parts):
+        raise ScenarioError(f"{source}: override {key!r}: not a dotted key")
+    table = data
+    for i, part in enumerate(parts[:-1]):
+        table = table.setdefault(part, {})
+        if not isinstance(table, dict):
+            where = ".".join(parts[: i + 1])
+            raise ScenarioError(f"{source}: override {key!r}: {where} is not a table")
+    table[parts[-1]] = value
 
 
 def parse(data: dict, source: str = "<scenario>") -> Scenario:

@@ -25,7 +25,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import expm
 
-from plant.robot import RobotParams, linear_model, nonlinear_accelerations, v_from_torques
+from model.robot import RobotParams, linear_model, v_from_torques
+from plant.robot import nonlinear_accelerations
 from plant.uncertainty import BandLimitedNoise, Uncertainty, theta_matrix
 
 # Detection kinds reported to the agents (see bus.messages.SensorReading).

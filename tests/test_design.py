@@ -4,7 +4,7 @@ import numpy as np
 from scipy import signal
 
 from agents.design import PAPER_K, channels, design, kg, l1_lambda, lqr_gain, lyapunov_P
-from plant.robot import linear_model
+from model.robot import linear_model
 
 A, B = linear_model()
 

@@ -5,7 +5,7 @@ import pytest
 
 from agents.design import PAPER_K
 from agents.l1 import L1Controller, L1Params, projection
-from plant.robot import linear_model, torques_from_v
+from model.robot import linear_model, torques_from_v
 from plant.uncertainty import ThetaTerm, Uncertainty
 from plant.world import World, WorldConfig
 

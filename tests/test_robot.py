@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from plant.robot import RobotParams, linear_model, torques_from_v, v_from_torques
+from model.robot import RobotParams, linear_model, torques_from_v, v_from_torques
 
 
 def test_eq2_matrices_match_checks():
