@@ -1,9 +1,15 @@
-"""One robot's brain: formation protocol + formation switching + motion control.
+"""One robot's brain: formation protocol, formation switching, target estimate, motion control.
 
-A :class:`RobotAgent` sees only its own :class:`SensorReading` and the
-:class:`NeighbourShare` messages that reach it. It keeps the latest share of
-each neighbour with its age and never waits for one, so a silent neighbour
-cannot stall it. The same class runs in-process and as its own process.
+A :class:`RobotAgent` sees only its own :class:`SensorReading` (the newest one
+that reached it, possibly late) and the :class:`NeighbourShare` messages that
+reach it. It keeps the latest share of each neighbour with its age and never
+waits for one, so a silent neighbour cannot stall it. The same class runs in
+the in-process run and in its own process.
+
+Two rates: every control tick the motion path (reference filter + motion
+controller, pure Python floats: it is the hot loop) turns the planar command
+into wheel torques; every ``formation_every`` ticks the protocol (eq. 4-9)
+updates the planar command from what the robot knows of the team.
 """
 
 from __future__ import annotations
@@ -15,8 +21,7 @@ import numpy as np
 
 from agents.formations import Formation, world_points
 from agents.graph import distance_limited
-from agents.l1 import L1Params
-from agents.motion import PIDGains, make_controller
+from agents.motion_compat import MotionSpec, make_controller
 from agents.protocol import (
     assign,
     assignment_cost,
@@ -25,10 +30,25 @@ from agents.protocol import (
     heading_reference,
     tracking_term,
 )
-from bus.messages import NeighbourShare, SensorReading, WheelCommand
-from model.robot import torques_from_v
+from bus.messages import (
+    DET_KIND,
+    REL_FALLEN,
+    REL_ID,
+    REL_T,
+    REL_VX,
+    REL_VY,
+    REL_X,
+    REL_Y,
+    Detected,
+    NeighbourShare,
+    SensorReading,
+    WheelCommand,
+)
+from model.discrete import zoh
+from model.robot import P_DOT, PSI, PSI_DOT, THETA, THETA_DOT, P
 
-OBSTACLE, ROBOT, FALLEN_ROBOT = 0, 1, 2
+# Detections that are obstacles for switching and avoidance (eq. 7-8 with the detection radius).
+OBSTACLE_KINDS = (Detected.OBSTACLE, Detected.FALLEN_ROBOT, Detected.INERT_ROBOT)
 
 
 @dataclass(frozen=True)
@@ -48,32 +68,57 @@ class ProtocolParams:
     heading_tau: float = 0.3  # s: time constant of the heading reference filter
     speed_tau: float = 0.2  # s: time constant of the speed reference filter
     accel_max: float = 1.0  # m/s^2: rate limit of the speed reference
-    graph_radius: float = np.inf  # for "distance" graphs
+    graph_radius: float = math.inf  # m: communication range of a "distance" graph
+    target_gain: float = 0.5  # per protocol tick: consensus gain of the target estimate
+
+
+@dataclass(frozen=True)
+class TargetPath:
+    """The virtual navigator: c(t) = start + velocity t."""
+
+    start: tuple[float, float]
+    velocity: tuple[float, float]
+
+    def at(self, t: float) -> tuple[float, float, float, float]:
+        """[x, y, vx, vy] at time t."""
+        vx, vy = self.velocity
+        return (self.start[0] + vx * t, self.start[1] + vy * t, vx, vy)
+
+    @property
+    def heading(self) -> float:
+        return math.atan2(self.velocity[1], self.velocity[0])
 
 
 @dataclass(frozen=True)
 class AgentConfig:
     agent_id: int
     n_agents: int
-    adjacency_row: np.ndarray  # (n,)
+    adjacency_row: tuple[float, ...]  # (n,) a_ij of the fixed graph
     graph: str
     formations: tuple[Formation, ...]
     reference_formation: int
     avoid_formation: int
     switch_hold: float  # s without detection before going back (section 4: 3 s)
-    target_start: np.ndarray  # (2,)
-    target_velocity: np.ndarray  # (2,)
+    target: TargetPath
+    informed: bool  # this robot knows the target; else it estimates it from shares
     robot_radius: float
     detection_radius: float
-    controller: str
-    A: np.ndarray
-    B: np.ndarray
-    K: np.ndarray
+    motion: MotionSpec
     control_period: float
     formation_every: int  # control ticks per protocol update
-    l1: L1Params = L1Params()
-    pid: PIDGains = PIDGains((0.0, 0.0), (0.0, 0.0), (0.0, 0.0))
     protocol: ProtocolParams = ProtocolParams()
+
+    @property
+    def neighbours(self) -> tuple[int, ...]:
+        return tuple(j for j, a in enumerate(self.adjacency_row) if a > 0)
+
+    @property
+    def target_start(self) -> np.ndarray:
+        return np.array(self.target.start)
+
+    @property
+    def target_velocity(self) -> np.ndarray:
+        return np.array(self.target.velocity)
 
 
 @dataclass
@@ -91,126 +136,176 @@ class AgentTelemetry:
     u2: np.ndarray = field(default_factory=lambda: np.zeros(2))
     u3: np.ndarray = field(default_factory=lambda: np.zeros(2))
     V: np.ndarray = field(default_factory=lambda: np.zeros(2))
-    slot: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    slot: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
+    target: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     point: int = -1
-    error: float = 0.0
+    offset: tuple[float, float] = (math.nan, math.nan)  # its point relative to the target
+    error: float = math.nan
     detecting: bool = False
+    team: int = 0  # robots in the formation it computes
 
 
 class RobotAgent:
+    """A robot's brain; :meth:`step` once per control tick."""
+
     def __init__(self, config: AgentConfig):
         self.cfg = config
         self.id = config.agent_id
-        self.controller = make_controller(
-            config.controller,
-            config.A,
-            config.B,
-            config.K,
-            config.control_period,
-            config.l1,
-            config.pid,
-        )
-        self.neighbours = [j for j in range(config.n_agents) if config.adjacency_row[j] > 0]
-        self._points = {}
+        self.neighbours = list(config.neighbours)
+        self._points: dict[tuple[int, int], np.ndarray] = {}
         pp, Ts = config.protocol, config.control_period
         self._heading_decay = math.exp(-Ts / pp.heading_tau)
         self._speed_gain = 1.0 - math.exp(-Ts / pp.speed_tau)
+        Phi, Gamma = zoh(config.motion.A, config.motion.B, Ts)
+        self._Phi = [[float(v) for v in row] for row in Phi]
+        self._Gamma = [[float(v) for v in row] for row in Gamma]
         self.reset()
 
     def reset(self) -> None:
         cfg = self.cfg
+        self.controller = make_controller(cfg.motion)
         self.latest: dict[int, NeighbourShare] = {}
-        # Rows [id, t, x, y, vx, vy, fallen] relayed by neighbours: what a robot knows of
-        # robots it does not hear itself (graphs that are not complete).
+        # Rows RELAY_COLUMNS relayed by neighbours: what a robot knows of robots it does
+        # not hear itself (graphs that are not complete).
         self.relayed: dict[int, np.ndarray] = {}
         self.formation = cfg.reference_formation
-        self.last_detection_t = -np.inf
+        self.last_detection_t = -math.inf
         self.switches: list[Switch] = []
         self.assignment: dict[int, int] = {}
         self._assignment_formation = -1
-        self.X_ref = None
+        self.X_ref = [0.0] * 6
         self.psi_ref = 0.0
-        self.V = np.zeros(2)
+        self.V = (0.0, 0.0)
+        self.v = (0.0, 0.0)  # the last command [C_L + C_R, C_L - C_R]
+        self.target = cfg.target.at(0.0) if cfg.informed else None
+        self.target_t = 0.0
         self.telemetry = AgentTelemetry()
         self.started = False
+        self.predicted_ticks = 0  # ticks run on a predicted state (no fresh reading)
+        self._estimate: list[float] | None = None  # the state it runs on, 8 floats
+        self._estimate_tick = -1
+        self._last_detections = np.zeros((0, 5))
 
     # -- messages -----------------------------------------------------------------
     def receive(self, share: NeighbourShare) -> None:
         """Keep the newest share of each neighbour (older, reordered ones are ignored)."""
         j = share.agent_id
-        if j == self.id or j not in self.neighbours:
+        if j == self.id or j not in self.neighbours or share.blind:
             return
         old = self.latest.get(j)
         if old is None or share.tick > old.tick:
             self.latest[j] = share
         for row in share.known:
-            k = int(row[0])
-            if k != self.id and (k not in self.relayed or row[1] > self.relayed[k][1]):
+            k = int(row[REL_ID])
+            if k != self.id and (k not in self.relayed or row[REL_T] > self.relayed[k][REL_T]):
                 self.relayed[k] = row.copy()
+
+    def forget(self, j: int) -> None:
+        """Drop what is known of robot ``j`` (it left the team)."""
+        self.latest.pop(j, None)
+        self.relayed.pop(j, None)
 
     def records(self) -> dict[int, tuple[float, np.ndarray, np.ndarray, bool]]:
         """The freshest (t, position, velocity, fallen) known of every other robot:
         its own share if that is newest, else what a neighbour relayed."""
-        out = {k: (float(r[1]), r[2:4], r[4:6], bool(r[6])) for k, r in self.relayed.items()}
+        out = {
+            k: (float(r[REL_T]), r[REL_X : REL_Y + 1], r[REL_VX : REL_VY + 1], bool(r[REL_FALLEN]))
+            for k, r in self.relayed.items()
+        }
         for j, s in self.latest.items():
             if j not in out or s.t >= out[j][0]:
-                out[j] = (s.t, s.position, s.velocity, s.fallen)
+                out[j] = (s.t, np.array(s.position), np.array(s.velocity), s.fallen)
         return out
 
-    def neighbour_ages(self, t: float) -> dict[int, float]:
-        return {j: t - s.t for j, s in self.latest.items()}
-
     # -- one control tick -----------------------------------------------------------
-    def step(self, reading: SensorReading) -> tuple[WheelCommand, NeighbourShare | None]:
-        cfg = self.cfg
-        X = reading.state[2:]
+    def step(
+        self, tick: int, t: float, reading: SensorReading | None, members: frozenset[int]
+    ) -> tuple[WheelCommand, NeighbourShare | None]:
+        """The command for ``tick`` (and the share, on protocol ticks).
+
+        ``reading`` is the newest reading that has reached the robot; when it is
+        older than ``tick`` (lost or late on the sensor channel) the robot runs on
+        a prediction from it with its nominal model and the commands it sent.
+        ``members`` are the robots with a live brain at this tick (the roster).
+        """
+        state = self._state_estimate(tick, reading)
+        if state is None:  # nothing sensed yet: nothing to command, nothing to tell
+            share = None
+            if tick % self.cfg.formation_every == 0:
+                share = NeighbourShare(tick, t, self.id, (0.0, 0.0), (0.0, 0.0), False,
+                                       self.formation, False, informed=self.cfg.informed,
+                                       blind=True)  # fmt: skip
+            return WheelCommand(tick, t, self.id, (0.0, 0.0), hold=True), share
+        fresh = reading is not None and reading.tick == tick
+        fallen = bool(reading.fallen)
+        X = state[2:]
         if not self.started:
             self.controller.reset(X)
-            self.psi_ref = X[4]
-            self.X_ref = X.copy()
-            self.X_ref[[1, 2, 3, 5]] = 0.0
+            self.psi_ref = X[PSI]
+            self.X_ref = [X[P], 0.0, 0.0, 0.0, X[PSI], 0.0]
             self.started = True
         share = None
-        if reading.tick % cfg.formation_every == 0:
-            self._protocol(reading)
-            pos = reading.state[:2]
-            vel = reading.state[4] * np.array([np.cos(X[4]), np.sin(X[4])])
-            known = [[k, t, *p, *v, float(f)] for k, (t, p, v, f) in sorted(self.records().items())]
-            share = NeighbourShare(
-                reading.tick,
-                reading.t,
-                self.id,
-                pos.copy(),
-                vel,
-                self.telemetry.detecting,
-                self.formation,
-                reading.fallen,
-                np.array(known, dtype=float).reshape(-1, 7),
-            )
-        if reading.fallen:
-            v = np.zeros(2)
+        if tick % self.cfg.formation_every == 0:
+            detections = reading.detections if fresh else None
+            share = self._protocol(tick, t, state, detections, fallen, members)
+        if fallen:
+            v = (0.0, 0.0)
         else:
             self._advance_reference(X)
             v = self.controller.step(X, self.X_ref)
-        cmd = WheelCommand(reading.tick, reading.t, self.id, torques_from_v(v))
-        return cmd, share
+        self.v = v
+        torques = (0.5 * (v[0] + v[1]), 0.5 * (v[0] - v[1]))
+        return WheelCommand(tick, t, self.id, torques), share
+
+    def _state_estimate(self, tick: int, reading: SensorReading | None) -> list[float] | None:
+        """The state the robot runs on at ``tick``: the reading, or a prediction from it."""
+        if reading is None:
+            return None
+        if reading.tick == tick:
+            self._estimate = list(reading.state)
+            self._estimate_tick = tick
+            return self._estimate
+        if self._estimate is None or self._estimate_tick < reading.tick:
+            self._estimate = list(reading.state)
+            self._estimate_tick = reading.tick
+        while self._estimate_tick < tick:
+            self._predict_one()
+        self.predicted_ticks += 1
+        return self._estimate
+
+    def _predict_one(self) -> None:
+        """One control period ahead with the nominal model (eq. 2) and the last command."""
+        s = self._estimate
+        X = s[2:]
+        Phi, Gamma, v0, v1 = self._Phi, self._Gamma, self.v[0], self.v[1]
+        new = [sum(Phi[r][c] * X[c] for c in range(6)) + Gamma[r][0] * v0 + Gamma[r][1] * v1
+               for r in range(6)]  # fmt: skip
+        Ts = self.cfg.control_period
+        speed = 0.5 * (X[P_DOT] + new[P_DOT])
+        heading = 0.5 * (X[PSI] + new[PSI])
+        s[0] += Ts * speed * math.cos(heading)
+        s[1] += Ts * speed * math.sin(heading)
+        s[2:] = new
+        self._estimate_tick += 1
 
     # -- the formation protocol (eq. 4-9) --------------------------------------------
-    def _team_view(self, reading: SensorReading) -> tuple[list[int], np.ndarray, np.ndarray]:
+    def _team_view(
+        self, t: float, position: np.ndarray, members: frozenset[int]
+    ) -> tuple[list[int], np.ndarray, np.ndarray]:
         """Ids and positions of the robots this agent knows of, itself first.
 
-        Every robot known, directly or relayed by a neighbour (so that on a ring
-        or a line every agent maps the whole team, and all reach the same map);
-        a position is extrapolated by its velocity over its age; robots not heard
-        of for ``stale_after`` are left out. The graph still decides who pulls whom
-        in u1 (eq. 5): relayed robots enter with a_ij = 0.
+        Every member robot known, directly or relayed by a neighbour (so that on
+        a ring or a line every agent maps the whole team, and all reach the same
+        map); a position is extrapolated by its velocity over its age; robots not
+        heard of for ``stale_after``, fallen, or not members (no live brain) are
+        left out. The graph still decides who pulls whom in u1 (eq. 5): relayed
+        robots enter with a_ij = 0.
         """
-        t = reading.t
         ids = [self.id]
-        pos = [reading.state[:2]]
+        pos = [position]
         for j, (t_j, p_j, v_j, fallen) in sorted(self.records().items()):
             age = t - t_j
-            if age > self.cfg.protocol.stale_after or fallen:
+            if age > self.cfg.protocol.stale_after or fallen or j not in members:
                 continue
             ids.append(j)
             pos.append(p_j + v_j * age)
@@ -220,8 +315,7 @@ class RobotAgent:
         key = (self.formation, n_active)
         if key not in self._points:
             f = self.cfg.formations[self.formation]
-            heading = np.arctan2(self.cfg.target_velocity[1], self.cfg.target_velocity[0])
-            self._points[key] = world_points(f.points(n_active), heading)
+            self._points[key] = world_points(f.points(n_active), self.cfg.target.heading)
         return self._points[key]
 
     def _update_assignment(self, ids: list[int], P: np.ndarray, points: np.ndarray) -> None:
@@ -243,15 +337,15 @@ class RobotAgent:
         self.assignment = {j: int(k) for j, k in zip(ids, best)}
         self._assignment_formation = self.formation
 
-    def _switch_formation(self, reading: SensorReading) -> None:
+    def _switch_formation(self, t: float, detections: np.ndarray | None) -> None:
         """To the least-area formation on any detection, back after ``switch_hold`` s."""
         cfg = self.cfg
-        t = reading.t
-        kinds = reading.detections[:, 0] if len(reading.detections) else np.zeros(0)
-        detecting = bool(np.any((kinds == OBSTACLE) | (kinds == FALLEN_ROBOT)))
-        self.telemetry.detecting = detecting
-        if detecting:
-            self.last_detection_t = t
+        if detections is not None:
+            kinds = detections[:, DET_KIND] if len(detections) else ()
+            detecting = any(k in OBSTACLE_KINDS for k in kinds)
+            self.telemetry.detecting = detecting
+            if detecting:
+                self.last_detection_t = t
         for s in self.latest.values():
             if s.detecting and t - s.t <= cfg.protocol.stale_after:
                 self.last_detection_t = max(self.last_detection_t, s.t)
@@ -261,56 +355,119 @@ class RobotAgent:
             self.switches.append(Switch(t, self.formation, want))
             self.formation = want
 
-    def _protocol(self, reading: SensorReading) -> None:
+    def _estimate_target(self, t: float) -> tuple[float, float, float, float]:
+        """The virtual navigator: known (informed robots) or a consensus estimate.
+
+        An uninformed robot predicts its estimate with its velocity estimate and
+        moves it towards what its fresh neighbours estimate (each extrapolated to
+        now): first-order consensus tracking of the leader, gain ``target_gain``
+        per protocol tick. Before it has heard anyone it holds where it is.
+        """
+        cfg = self.cfg
+        if cfg.informed:
+            return cfg.target.at(t)
+        pp = cfg.protocol
+        fresh = [s for s in self.latest.values() if t - s.t <= pp.stale_after]
+        if self.target is None:
+            # Before it has heard anyone its best guess is where it stands, at rest.
+            self.target = (float(self._estimate[0]), float(self._estimate[1]), 0.0, 0.0)
+            self.target_t = t
+        x, y, vx, vy = self.target
+        dt = t - self.target_t
+        x, y = x + vx * dt, y + vy * dt
+        if fresh:
+            # Informed neighbours count as much as the rest: they anchor the estimate.
+            ests = [(s.target[0] + s.target[2] * (t - s.t), s.target[1] + s.target[3] * (t - s.t),
+                     s.target[2], s.target[3]) for s in fresh]  # fmt: skip
+            g = pp.target_gain / len(ests)
+            x += g * sum(e[0] - x for e in ests)
+            y += g * sum(e[1] - y for e in ests)
+            vx += g * sum(e[2] - vx for e in ests)
+            vy += g * sum(e[3] - vy for e in ests)
+        self.target, self.target_t = (x, y, vx, vy), t
+        return self.target
+
+    def _protocol(
+        self,
+        tick: int,
+        t: float,
+        state: list[float],
+        detections: np.ndarray | None,
+        fallen: bool,
+        members: frozenset[int],
+    ) -> NeighbourShare:
+        cfg = self.cfg
+        self._switch_formation(t, detections)
+        target = self._estimate_target(t)
+        position = np.array(state[:2])
+        heading = state[2 + PSI]
+        speed = state[2 + P_DOT]
+        velocity = (speed * math.cos(heading), speed * math.sin(heading))
+        self.telemetry.target = target
+        self._plan(t, position, detections, members, target)
+        known = [[k, t_k, *p_k, *v_k, float(f)] for k, (t_k, p_k, v_k, f)
+                 in sorted(self.records().items())]  # fmt: skip
+        return NeighbourShare(
+            tick, t, self.id, (float(position[0]), float(position[1])), velocity,
+            self.telemetry.detecting, self.formation, fallen, tuple(float(v) for v in target),
+            cfg.informed, np.array(known, dtype=float).reshape(-1, 7),
+        )  # fmt: skip
+
+    def _plan(
+        self,
+        t: float,
+        position: np.ndarray,
+        detections: np.ndarray | None,
+        members: frozenset[int],
+        target: tuple[float, float, float, float],
+    ) -> None:
+        """The planar command V of eq. 9 from the team view, the map and the target."""
         cfg, pp = self.cfg, self.cfg.protocol
-        t = reading.t
-        self._switch_formation(reading)
-        ids, P, a_row = self._team_view(reading)
-        n_fallen = sum(1 for rec in self.records().values() if rec[3])
-        points = self._formation_points(max(cfg.n_agents - n_fallen, len(ids)))
+        ids, P_team, a_row = self._team_view(t, position, members)
+        n_fallen = sum(1 for j, rec in self.records().items() if rec[3] and j in members)
+        n_members = len(members | {self.id})
+        points = self._formation_points(max(n_members - n_fallen, len(ids)))
         if cfg.graph == "distance":
-            a_row = distance_limited(a_row, P, 0, pp.graph_radius)
-        self._update_assignment(ids, P, points)
+            a_row = distance_limited(a_row, P_team, 0, pp.graph_radius)
+        self._update_assignment(ids, P_team, points)
         d = points[[self.assignment[j] for j in ids]]
-        target = cfg.target_start + cfg.target_velocity * t
-        slot = target + d[0]
-        P_i = P[0]
+        slot = np.array(target[:2]) + d[0]
         # Divided by the degree so that the loop gain does not grow with the team.
         degree = max(float(a_row.sum()), 1.0)
-        u1 = consensus_term(0, P - d, a_row, pp.eps) / degree
-        u2 = tracking_term(P_i, slot, pp.eps)
-        u3 = self._avoidance(P_i, reading, ids, P)
+        u1 = consensus_term(0, P_team - d, a_row, pp.eps) / degree
+        u2 = tracking_term(position, slot, pp.eps)
+        u3 = self._avoidance(position, detections)
         V = pp.k_u * (u1 + u2 + pp.k_avoid * u3)
         if pp.feedforward:
-            V = V + cfg.target_velocity
-        speed = np.hypot(*V)
+            V = V + np.array(target[2:])
+        speed = math.hypot(V[0], V[1])
         if speed > pp.v_max:
             V = V * (pp.v_max / speed)
-        self.V = V
+        self.V = (float(V[0]), float(V[1]))
         tel = self.telemetry
         tel.u1, tel.u2, tel.u3, tel.V, tel.slot = u1, u2, u3, V, slot
         tel.point = self.assignment[self.id]
-        tel.error = float(np.hypot(*(P_i - slot)))
+        tel.offset = (float(d[0][0]), float(d[0][1]))
+        tel.error = float(math.hypot(*(position - slot)))
+        tel.team = len(ids)
 
-    def _avoidance(
-        self, P_i: np.ndarray, reading: SensorReading, ids: list[int], P: np.ndarray
-    ) -> np.ndarray:
-        """u3 (eq. 8) over sensed obstacles, fallen robots and the other robots."""
-        cfg, pp = self.cfg, self.cfg.protocol
-        det = reading.detections
-        centres, radii, R = [], [], []
-        for kind, _, x, y, r in det:
-            centres.append((x, y))
-            radii.append(r)
-            R.append(cfg.detection_radius if kind != ROBOT else pp.agent_avoid_radius)
-        if not centres:
+    def _avoidance(self, P_i: np.ndarray, detections: np.ndarray | None) -> np.ndarray:
+        """u3 (eq. 8) over sensed obstacles, robots without a brain and the other robots."""
+        if detections is None:
+            detections = self._last_detections
+        else:
+            self._last_detections = detections
+        if not len(detections):
             return np.zeros(2)
+        cfg, pp = self.cfg, self.cfg.protocol
+        kinds = detections[:, DET_KIND]
+        R = np.where(kinds == Detected.ROBOT, pp.agent_avoid_radius, cfg.detection_radius)
         return avoidance_term(
-            P_i, np.array(centres), cfg.robot_radius, np.array(radii), np.array(R), pp.avoid_limit
+            P_i, detections[:, 2:4], cfg.robot_radius, detections[:, 4], R, pp.avoid_limit
         )
 
     # -- from the planar command to the motion references -------------------------------
-    def _advance_reference(self, X: np.ndarray) -> None:
+    def _advance_reference(self, X: list[float]) -> None:
         """X_ref = [p_ref, 0, v_ref, 0, psi_ref, psi_dot_ref] from the planar command V.
 
         psi_ref is V's direction, v_ref its component along the current heading
@@ -319,19 +476,21 @@ class RobotAgent:
         """
         pp = self.cfg.protocol
         Ts = self.cfg.control_period
-        psi = float(X[4])
+        psi = X[PSI]
         ref = self.X_ref
-        self.psi_ref = heading_reference(self.V, ref[4], self.psi_ref, 1e-3)
+        vx, vy = self.V
+        self.psi_ref = heading_reference(vx, vy, ref[PSI], self.psi_ref, 1e-3)
         # First-order reference filter: psi_ref and its rate. The rate feeds the
         # K[1, 5] psi_dot_ref term, whose zero cancels the slow yaw pole (-0.31).
-        psi_f = self.psi_ref + (ref[4] - self.psi_ref) * self._heading_decay
-        ref[5] = (psi_f - ref[4]) / Ts
-        ref[4] = psi_f
-        v_cmd = self.V[0] * math.cos(psi) + self.V[1] * math.sin(psi)  # signed, along the heading
+        psi_f = self.psi_ref + (ref[PSI] - self.psi_ref) * self._heading_decay
+        ref[PSI_DOT] = (psi_f - ref[PSI]) / Ts
+        ref[PSI] = psi_f
+        v_cmd = vx * math.cos(psi) + vy * math.sin(psi)  # signed, along the heading
         # Filtered too: a balancing robot first rolls back to accelerate
         # (non-minimum phase), by more the harder it is asked to.
-        dv = (v_cmd - ref[2]) * self._speed_gain
+        dv = (v_cmd - ref[P_DOT]) * self._speed_gain
         a_max = pp.accel_max * Ts
-        ref[2] += min(max(dv, -a_max), a_max)
-        p = float(X[0])
-        ref[0] = min(max(ref[0] + ref[2] * Ts, p - pp.p_window), p + pp.p_window)
+        ref[P_DOT] += min(max(dv, -a_max), a_max)
+        p = X[P]
+        ref[P] = min(max(ref[P] + ref[P_DOT] * Ts, p - pp.p_window), p + pp.p_window)
+        ref[THETA] = ref[THETA_DOT] = 0.0

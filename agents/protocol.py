@@ -6,8 +6,21 @@ Every function works on what one robot knows: its own position and the
 
 from __future__ import annotations
 
+import itertools
+import math
+from functools import cache
+
 import numpy as np
-from scipy.optimize import linear_sum_assignment
+
+# Up to this many formation points the optimal map is found by enumeration: cheaper than
+# importing scipy.optimize (about 50 MB and 0.6 s) into every robot process.
+ENUMERATE_UP_TO = 7
+
+
+@cache
+def _maps(m: int, n: int) -> np.ndarray:
+    """Every one-to-one map of m robots onto n points, as rows of point indices."""
+    return np.array(list(itertools.permutations(range(n), m)), dtype=np.intp).reshape(-1, m)
 
 
 def assign(positions: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -26,8 +39,14 @@ def assign(positions: np.ndarray, points: np.ndarray) -> np.ndarray:
     P = positions - positions.mean(axis=0)
     d = points - points.mean(axis=0)
     cost = ((P[:, None, :] - d[None, :, :]) ** 2).sum(axis=2)
+    m, n = cost.shape
+    if n <= ENUMERATE_UP_TO:
+        maps = _maps(m, n)
+        return maps[int(np.argmin(cost[np.arange(m), maps].sum(axis=1)))].astype(int)
+    from scipy.optimize import linear_sum_assignment  # large teams only (see ENUMERATE_UP_TO)
+
     rows, cols = linear_sum_assignment(cost)
-    out = np.empty(len(positions), dtype=int)
+    out = np.empty(m, dtype=int)
     out[rows] = cols
     return out
 
@@ -104,14 +123,15 @@ def avoidance_term(
 
 
 def heading_reference(
-    V: np.ndarray,
+    vx: float,
+    vy: float,
     psi: float,
     psi_ref_prev: float,
     v_min: float,
     v_reverse: float = 0.5,
     hysteresis: float = 0.35,
 ) -> float:
-    """The heading that carries the robot along the planar command V.
+    """The heading that carries the robot along the planar command V = (vx, vy).
 
     At cruising speed (|V| >= ``v_reverse``) the robot faces V. Slower, a
     two-wheeled robot may drive either way, so the reference is V's direction
@@ -119,15 +139,16 @@ def heading_reference(
     robot slightly ahead of its point backs up instead of turning round. The
     choice keeps the previous direction unless the other is nearer by
     ``hysteresis`` rad. Below ``v_min`` the previous reference is held.
-    Angles are unwrapped to the nearest turn from ``psi``.
+    Angles are unwrapped to the nearest turn from ``psi``. (Scalar: it runs
+    every control tick.)
     """
-    speed = np.hypot(V[0], V[1])
+    speed = math.hypot(vx, vy)
     if speed < v_min:
         return psi_ref_prev
-    ahead = psi + (np.arctan2(V[1], V[0]) - psi + np.pi) % (2 * np.pi) - np.pi
+    ahead = psi + (math.atan2(vy, vx) - psi + math.pi) % (2 * math.pi) - math.pi
     if speed >= v_reverse:
         return ahead
-    back = ahead - np.pi if ahead > psi else ahead + np.pi
-    prev_forward = np.cos(psi_ref_prev - ahead) > 0
+    back = ahead - math.pi if ahead > psi else ahead + math.pi
+    prev_forward = math.cos(psi_ref_prev - ahead) > 0
     keep, other = (ahead, back) if prev_forward else (back, ahead)
     return other if abs(other - psi) + hysteresis < abs(keep - psi) else keep

@@ -8,9 +8,12 @@ that arrives on the wrong channel, or whose id disagrees with the sender
 named in the key, is counted, logged on one line naming key and sender,
 and dropped.
 
-Sinks: :class:`Latest` keeps the newest message per sender, read as
-``(message, age)`` without blocking; :class:`Fifo` keeps an in-order stream
-the consumer can wait on with a timeout.
+With ``bounds`` (the run's team size and length) a decoded message is also
+checked by :func:`bus.messages.validate` (ids in range, ticks within the run,
+relay rows naming real robots) before any sink sees it. Rejections are
+counted per key and sender (:meth:`Subscription.snapshot`).
+
+:class:`Fifo` keeps an in-order stream the consumer can wait on with a timeout.
 """
 
 from __future__ import annotations
@@ -20,22 +23,23 @@ import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Generic, Self, TypeVar
 
 import zenoh
 
 from bus import keys
-from bus.faults import LinkReceiver
 from bus.messages import (
     Control,
     Message,
     MessageError,
     NeighbourShare,
+    RunBounds,
     SensorReading,
     WheelCommand,
     decode,
+    validate,
 )
 
 log = logging.getLogger("bus.endpoint")
@@ -89,6 +93,7 @@ class ReceiveStats:
     rejected: int = 0
     ignored: int = 0  # DELETE samples and the like
     reasons: dict[str, int] = field(default_factory=dict)
+    by_sender: dict[str, int] = field(default_factory=dict)  # rejections per "key from sender"
     sink_errors: int = 0
 
     def to_dict(self) -> dict[str, Any]:
@@ -100,6 +105,7 @@ class ReceiveStats:
             "ignored": self.ignored,
             "sink_errors": self.sink_errors,
             "reasons": dict(self.reasons),
+            "rejected_by_key": dict(self.by_sender),
         }
 
 
@@ -121,9 +127,11 @@ class Subscription:
         *,
         decoder: Decoder = decode,
         check: Callable[[keys.KeyInfo, Any], None] | None = check_message,
+        bounds: RunBounds | None = None,
         name: str | None = None,
     ) -> None:
         self.key_expr = key_expr
+        self._bounds = bounds
         self.name = name or key_expr
         self.stats = ReceiveStats()
         self._sink = sink
@@ -145,6 +153,8 @@ class Subscription:
             msg = self._decode(sample.payload.to_bytes())
             if self._check is not None:
                 self._check(info, msg)
+            if self._bounds is not None:
+                validate(msg, self._bounds)
         except (MessageError, MismatchError, keys.BusKeyError) as exc:
             self._reject(key, sender, exc)
             return
@@ -170,6 +180,8 @@ class Subscription:
             self.stats.received += 1
             self.stats.rejected += 1
             self.stats.reasons[reason] = self.stats.reasons.get(reason, 0) + 1
+            who = key if len(self.stats.by_sender) < 1000 else "(other keys)"
+            self.stats.by_sender[who] = self.stats.by_sender.get(who, 0) + 1
             n = self._log_count[key] = self._log_count.get(key, 0) + 1
         if n <= _LOG_FIRST or n % _LOG_EVERY == 0:
             log.warning(
@@ -196,59 +208,6 @@ class Subscription:
 
     def __exit__(self, *_exc: object) -> None:
         self.close()
-
-
-class Latest(Generic[T]):
-    """The newest message per sender, with its age; reads never block.
-
-    With ``by_tick`` (default), a message whose ``tick`` is older than the one
-    held is ignored (counted in ``stale``), so a late or reordered arrival
-    never replaces fresher data.
-    """
-
-    def __init__(self, *, by_tick: bool = True, clock: Clock = time.monotonic) -> None:
-        self._by_tick = by_tick
-        self._clock = clock
-        self._items: dict[keys.Id, tuple[T, float]] = {}
-        self._lock = threading.Lock()
-        self.stale = 0
-
-    def put(self, sender: keys.Id, msg: T) -> None:
-        """Store ``msg`` as the newest from ``sender`` (a :data:`Sink`)."""
-        now = self._clock()
-        with self._lock:
-            old = self._items.get(sender)
-            if old is not None and self._by_tick and _tick(msg) < _tick(old[0]):
-                self.stale += 1
-                return
-            self._items[sender] = (msg, now)
-
-    __call__ = put
-
-    def get(self, sender: keys.Id) -> tuple[T, float] | None:
-        """``(message, age in seconds)`` of ``sender``'s newest, or None."""
-        now = self._clock()
-        with self._lock:
-            item = self._items.get(sender)
-        return None if item is None else (item[0], now - item[1])
-
-    def snapshot(self, senders: Iterable[keys.Id] | None = None) -> dict[keys.Id, tuple[T, float]]:
-        """``{sender: (message, age)}`` for ``senders`` (all if None) that have one."""
-        now = self._clock()
-        with self._lock:
-            items = dict(self._items)
-        wanted = items if senders is None else senders
-        return {s: (items[s][0], now - items[s][1]) for s in wanted if s in items}
-
-    def senders(self) -> set[keys.Id]:
-        """Every sender heard from."""
-        with self._lock:
-            return set(self._items)
-
-
-def _tick(msg: object) -> float:
-    tick = getattr(msg, "tick", None)
-    return float("-inf") if tick is None else tick
 
 
 class Fifo(Generic[T]):
@@ -321,39 +280,3 @@ class Fifo(Generic[T]):
     def __len__(self) -> int:
         with self._cond:
             return len(self._items)
-
-
-def delayed_sink(
-    receiver: LinkReceiver[Any], t_send: Callable[[Any], float] = lambda msg: msg.t
-) -> Sink:
-    """A :data:`Sink` that passes messages through a fault-injecting receiver.
-
-    ``t_send`` gives the send time on the receiver's fault clock: the message's
-    own ``t`` (simulated time) in lock-step; in real time pass something like
-    ``lambda _msg: time.monotonic() - run_start`` (the receive time, as the
-    sender's clock is not ours). The consumer then moves what is due::
-
-        for sender, msg in receiver.release_with_source(now):
-            latest.put(sender, msg)
-    """
-
-    def sink(sender: keys.Id, msg: Any) -> None:
-        receiver.offer(sender, t_send(msg), msg)
-
-    return sink
-
-
-def subscribe_latest(
-    session: zenoh.Session, key_expr: str, **kw: Any
-) -> tuple[Subscription, Latest[Any]]:
-    """A subscription feeding a new :class:`Latest` store."""
-    store: Latest[Any] = Latest()
-    return Subscription(session, key_expr, store.put, **kw), store
-
-
-def subscribe_fifo(
-    session: zenoh.Session, key_expr: str, maxlen: int | None = None, **kw: Any
-) -> tuple[Subscription, Fifo[Any]]:
-    """A subscription feeding a new :class:`Fifo`."""
-    fifo: Fifo[Any] = Fifo(maxlen)
-    return Subscription(session, key_expr, fifo.sink, **kw), fifo

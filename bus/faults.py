@@ -1,11 +1,17 @@
-"""Seeded, per-directed-link network fault injection (pure Python, no Zenoh).
+"""Seeded fault injection per directed link, on every channel (pure Python, no Zenoh).
 
-The injector decides, for each message sent on a directed link ``src -> dst``,
-when (and how many times) it is delivered::
+A run has three channels, each a set of directed links named by their endpoints:
+
+* ``sensor``  plant -> agent i   (``"plant" -> "i"``): the robot's readings;
+* ``command`` agent i -> plant   (``"i" -> "plant"``): its wheel torques;
+* ``share``   agent i -> agent j (``"i" -> "j"``): what neighbours tell each other.
+
+The injector decides, for each message sent on a link, when (and how many
+times) it is delivered::
 
     times = injector.on_send(src, dst, t_send)   # [] dropped, [t] one, [t1, t2] duplicated
 
-Faults per link (each link may override the defaults):
+Faults per link (defaults per channel, overrides per link):
 
 * independent loss with probability ``loss``;
 * bursty Gilbert-Elliott loss: a two-state chain (good/bad) stepped once per
@@ -15,20 +21,18 @@ Faults per link (each link may override the defaults):
 * duplication with probability ``duplicate`` (each copy gets its own delay);
 * reordering: with probability ``reorder`` a copy gets ``reorder_delay_s``
   extra, so messages sent after it overtake it;
-* partitions: some links (or all) cut for sends in ``[start_s, end_s)``.
+* partitions: some links (or every link of some channels) cut for sends in
+  ``[start_s, end_s)``.
 
-Ids are agent numbers or names ("plant"); they are normalised with ``str``
-so ``0`` and ``"0"`` are the same endpoint. Times are floats in seconds of
-whatever clock the caller uses (simulated time in lock-step, monotonic wall
-time in real time).
+Process faults (agents that crash and restart, or pause) are part of the same
+configuration (:class:`Crash`, :class:`Pause`) but carried out by the runners.
 
 Repeatability: every link has its own random streams, seeded from
-``(seed, src, dst)`` through a stable hash, and each fault has its own
-stream. So a link's decisions depend only on the seed and on how many
-messages that link has carried: not on how links interleave, on which
-process evaluates them, nor on whether other faults are switched on.
-Because of that, faults are applied where messages are received: a
-receiver evaluates its incoming links (see :class:`LinkReceiver`).
+``(seed, src, dst, incarnation)`` through a stable hash, and each fault has its
+own stream. A link's decisions depend only on the seed and on how many
+messages that link has carried: not on how links interleave, on which process
+evaluates them, nor on whether other faults are switched on. That is why
+faults are applied where messages are received (see :mod:`bus.delivery`).
 """
 
 from __future__ import annotations
@@ -40,26 +44,23 @@ import math
 import random
 import threading
 from array import array
-from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field, fields, replace
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
 T = TypeVar("T")
 Id = int | str
 Link = tuple[str, str]
 
-CHANNELS = ("share", "sensor", "command")
+PLANT = "plant"
+CHANNELS = ("sensor", "command", "share")
 JITTER_KINDS = ("uniform", "normal")
-
-
-class FaultConfigError(ValueError):
-    """A fault section that cannot be used; the text names the key."""
 
 
 def endpoint_id(who: Id) -> str:
     """Normalise an agent number or name to the str used for links."""
     if isinstance(who, bool) or not isinstance(who, int | str) or who == "":
-        raise FaultConfigError(f"link endpoint must be an int or a name, got {who!r}")
+        raise ValueError(f"link endpoint must be an int or a name, got {who!r}")
     return str(who)
 
 
@@ -71,6 +72,15 @@ def link(src: Id, dst: Id) -> Link:
 def link_name(lk: Link) -> str:
     """``"src->dst"``, the spelling used in JSON summaries."""
     return f"{lk[0]}->{lk[1]}"
+
+
+def channel_of(lk: Link) -> str:
+    """The channel a link belongs to: its endpoints say it."""
+    if lk[0] == PLANT:
+        return "sensor"
+    if lk[1] == PLANT:
+        return "command"
+    return "share"
 
 
 @dataclass(frozen=True)
@@ -118,67 +128,115 @@ class LinkFaults:
         )
 
 
+PERFECT = LinkFaults()
+
+
 @dataclass(frozen=True)
 class Partition:
-    """Links cut for sends in ``[start_s, end_s)``; ``links=None`` cuts all."""
+    """Links cut for sends in ``[start_s, end_s)``.
+
+    ``links`` names the links cut; ``links=None`` cuts every link of ``channels``
+    (by default the share channel: a network partition between robots, while
+    each robot's own sensors and actuators keep working).
+    """
 
     start_s: float
     end_s: float
     links: frozenset[Link] | None = None
+    channels: frozenset[str] = frozenset({"share"})
 
     def cuts(self, lk: Link, t: float) -> bool:
         """Whether a message sent on ``lk`` at ``t`` is lost to this partition."""
-        in_window = self.start_s <= t < self.end_s
-        return in_window and (self.links is None or lk in self.links)
+        if not self.start_s <= t < self.end_s:
+            return False
+        return lk in self.links if self.links is not None else channel_of(lk) in self.channels
+
+
+@dataclass(frozen=True)
+class Crash:
+    """Agent ``agent``'s process dies at ``at_s``; restarted after ``down_s`` (None: never)."""
+
+    agent: int
+    at_s: float
+    down_s: float | None = None
+
+
+@dataclass(frozen=True)
+class Pause:
+    """Agent ``agent``'s process is frozen (SIGSTOP) at ``at_s`` for ``pause_s`` seconds."""
+
+    agent: int
+    at_s: float
+    pause_s: float
 
 
 @dataclass(frozen=True)
 class FaultConfig:
-    """All fault settings of a run: defaults, per-link overrides, partitions.
+    """All fault settings of a run.
 
-    ``channels`` names the traffic the faults apply to: "share" (agent ->
-    agent) by default; "sensor" (plant -> agent) and "command" (agent ->
-    plant) may be added.
+    ``channels`` holds the default faults of each channel ("sensor",
+    "command", "share"; a channel not listed is perfect), ``links`` per-link
+    overrides, ``partitions`` cut windows, ``crashes`` and ``pauses`` the
+    scheduled process faults. ``seed`` pins the fault streams; ``None`` (the
+    default) derives them from the run seed (:meth:`resolved`).
     """
 
-    seed: int = 0
-    default: LinkFaults = field(default_factory=LinkFaults)
+    seed: int | None = None
+    channels: Mapping[str, LinkFaults] = field(default_factory=dict)
     links: Mapping[Link, LinkFaults] = field(default_factory=dict)
     partitions: tuple[Partition, ...] = ()
-    channels: frozenset[str] = frozenset({"share"})
+    crashes: tuple[Crash, ...] = ()
+    pauses: tuple[Pause, ...] = ()
 
     def for_link(self, src: Id, dst: Id) -> LinkFaults:
-        """The faults of ``src -> dst`` (its override, else the default)."""
-        return self.links.get(link(src, dst), self.default)
-
-    def applies_to(self, channel: str) -> bool:
-        """Whether faults are injected on ``channel`` ("share", "sensor", ...)."""
-        return channel in self.channels
+        """The faults of ``src -> dst``: its override, else its channel's default."""
+        lk = link(src, dst)
+        found = self.links.get(lk)
+        return found if found is not None else self.channels.get(channel_of(lk), PERFECT)
 
     def is_noop(self) -> bool:
-        """True when no link is ever faulty (the injector can be skipped)."""
+        """True when no message is ever lost, delayed or duplicated."""
         return (
-            self.default.is_perfect()
-            and not self.partitions
+            all(lf.is_perfect() for lf in self.channels.values())
             and all(lf.is_perfect() for lf in self.links.values())
+            and not self.partitions
         )
 
+    def channel_is_perfect(self, channel: str) -> bool:
+        """True when no link of ``channel`` is ever faulty."""
+        return (
+            self.channels.get(channel, PERFECT).is_perfect()
+            and all(lf.is_perfect() for lk, lf in self.links.items() if channel_of(lk) == channel)
+            and not any(
+                (p.links is None and channel in p.channels)
+                or (p.links is not None and any(channel_of(lk) == channel for lk in p.links))
+                for p in self.partitions
+            )
+        )
 
-def _stream_seed(seed: int, src: str, dst: str, stream: str) -> int:
+    def resolved(self, run_seed: int) -> int:
+        """The fault seed actually used: the pinned one, else derived from the run seed."""
+        if self.seed is not None:
+            return self.seed
+        digest = hashlib.blake2b(f"faults\x1f{run_seed}".encode(), digest_size=4).digest()
+        return int.from_bytes(digest, "little")
+
+
+def _stream_seed(seed: int, src: str, dst: str, stream: str, incarnation: int) -> int:
     # Python's hash() is salted per process; blake2b is stable everywhere.
-    text = f"{seed}\x1f{src}\x1f{dst}\x1f{stream}".encode()
+    text = f"{seed}\x1f{src}\x1f{dst}\x1f{stream}\x1f{incarnation}".encode()
     return int.from_bytes(hashlib.blake2b(text, digest_size=8).digest(), "little")
 
 
 class _LinkState:
     """Random streams and Gilbert-Elliott state of one directed link."""
 
-    def __init__(self, seed: int, lk: Link, faults: LinkFaults) -> None:
+    def __init__(self, seed: int, lk: Link, faults: LinkFaults, incarnation: int) -> None:
         src, dst = lk
         self.faults = faults
         self.bad = False
         names = ("loss", "burst_step", "burst_loss", "dup", "delay", "reorder")
-        self.rng = {n: random.Random(_stream_seed(seed, src, dst, n)) for n in names}
+        self.rng = {n: random.Random(_stream_seed(seed, src, dst, n, incarnation)) for n in names}
 
     def lost(self) -> bool:
         """Draw this message's loss; always consumes the same draws."""
@@ -209,8 +267,11 @@ class _LinkState:
         return max(0.0, f.delay_s + jit) + extra
 
 
+COUNTS = ("sent", "delivered", "dropped", "partitioned", "duplicated", "out_of_range")
+
+
 class LinkStats:
-    """Counts for one directed link, and the delays observed at release."""
+    """Counts for one directed link, and the delays observed at delivery."""
 
     def __init__(self) -> None:
         self.sent = 0  # messages seen by the injector
@@ -218,38 +279,35 @@ class LinkStats:
         self.partitioned = 0  # of the dropped, lost to a partition
         self.duplicated = 0  # messages delivered twice
         self.delivered = 0  # copies released to the receiver
+        self.out_of_range = 0  # copies not delivered: the receiver was beyond range
         self.delays = array("d")
+        self.reported = 0  # delays already reported by telemetry (it reports the new ones)
 
     def record_delivery(self, delay: float) -> None:
-        """Count one released copy, ``delay`` = release time - send time."""
+        """Count one delivered copy, ``delay`` = delivery time - send time."""
         self.delivered += 1
         self.delays.append(delay)
 
     def delay_summary(self) -> dict[str, float | None]:
         """Median, 99th percentile and max of the observed delays (s)."""
-        if not self.delays:
-            return {"median_s": None, "p99_s": None, "max_s": None}
-        d = sorted(self.delays)
-        return {"median_s": _quantile(d, 0.5), "p99_s": _quantile(d, 0.99), "max_s": d[-1]}
+        return delay_summary(self.delays)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary."""
-        return {
-            "sent": self.sent,
-            "delivered": self.delivered,
-            "dropped": self.dropped,
-            "partitioned": self.partitioned,
-            "duplicated": self.duplicated,
-            **self.delay_summary(),
-        }
+        return {**{k: getattr(self, k) for k in COUNTS}, **self.delay_summary()}
 
 
-COUNTS = ("sent", "delivered", "dropped", "partitioned", "duplicated")
+def delay_summary(delays) -> dict[str, float | None]:
+    """Median, 99th percentile and max of ``delays`` (s); None when there are none."""
+    if not len(delays):
+        return {"median_s": None, "p99_s": None, "max_s": None}
+    d = sorted(delays)
+    return {"median_s": _quantile(d, 0.5), "p99_s": _quantile(d, 0.99), "max_s": d[-1]}
 
 
 def link_totals(per_link: Mapping[str, Mapping[str, Any]]) -> dict[str, int]:
     """The counts of :meth:`LinkStats.to_dict` summed over links (from any process)."""
-    return {k: sum(d[k] for d in per_link.values()) for k in COUNTS}
+    return {k: sum(d.get(k, 0) for d in per_link.values()) for k in COUNTS}
 
 
 def _quantile(sorted_values: list[float], q: float) -> float:
@@ -261,16 +319,29 @@ def _quantile(sorted_values: list[float], q: float) -> float:
 
 
 class FaultInjector:
-    """Decides delivery times per message; one instance per process is enough.
+    """Decides delivery times per message for the links into one process.
 
-    Thread-safe: ``on_send`` may be called from Zenoh's callback thread.
+    ``seed`` is the resolved fault seed (:meth:`FaultConfig.resolved`);
+    ``incarnation`` tells a restarted receiver's links from its first life's,
+    so a restarted agent does not replay the losses it saw at start-up.
+    Thread-safe: ``on_send`` may be called from Zenoh's callback threads.
     """
 
-    def __init__(self, config: FaultConfig | None = None) -> None:
+    def __init__(self, config: FaultConfig | None = None, seed: int = 0) -> None:
         self.config = config or FaultConfig()
+        self.seed = seed
         self._links: dict[Link, _LinkState] = {}
         self._stats: dict[Link, LinkStats] = {}
+        self._incarnation: dict[str, int] = {}
         self._lock = threading.Lock()
+
+    def restart(self, dst: Id, incarnation: int) -> None:
+        """Fresh random streams for the links into ``dst`` (its counters carry on)."""
+        dst = endpoint_id(dst)
+        with self._lock:
+            self._incarnation[dst] = incarnation
+            for lk in [lk for lk in self._links if lk[1] == dst]:
+                del self._links[lk]
 
     def on_send(self, src: Id, dst: Id, t_send: float) -> list[float]:
         """Delivery times of a message sent ``src -> dst`` at ``t_send``.
@@ -298,9 +369,14 @@ class FaultInjector:
             return times
 
     def record_delivery(self, src: Id, dst: Id, delay: float) -> None:
-        """Count one copy released on ``src -> dst`` after ``delay`` seconds."""
+        """Count one copy delivered on ``src -> dst`` after ``delay`` seconds."""
         with self._lock:
             self._stats_for(link(src, dst)).record_delivery(delay)
+
+    def record_out_of_range(self, src: Id, dst: Id) -> None:
+        """Count one copy that reached a receiver beyond the communication range."""
+        with self._lock:
+            self._stats_for(link(src, dst)).out_of_range += 1
 
     def stats(self, src: Id, dst: Id) -> LinkStats:
         """The counters of ``src -> dst`` (created empty if unseen)."""
@@ -312,15 +388,15 @@ class FaultInjector:
         with self._lock:
             return dict(self._stats)
 
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready summary: per link and totals."""
-        per_link = {link_name(lk): s.to_dict() for lk, s in sorted(self.all_stats().items())}
-        return {"seed": self.config.seed, "links": per_link, "totals": link_totals(per_link)}
+    def links_dict(self) -> dict[str, dict[str, Any]]:
+        """JSON-ready counters per link, ``"src->dst"`` sorted."""
+        return {link_name(lk): s.to_dict() for lk, s in sorted(self.all_stats().items())}
 
     def _state(self, lk: Link) -> _LinkState:
         state = self._links.get(lk)
         if state is None:
-            state = _LinkState(self.config.seed, lk, self.config.for_link(*lk))
+            incarnation = self._incarnation.get(lk[1], 0)
+            state = _LinkState(self.seed, lk, self.config.for_link(*lk), incarnation)
             self._links[lk] = state
         return state
 
@@ -374,272 +450,34 @@ class DelayQueue(Generic[T]):
             return len(self._heap)
 
 
-class LinkReceiver(Generic[T]):
-    """The receiving end of faulty links into ``dst``.
-
-    ``offer`` (from the receive callback) runs the injector and holds the
-    copies; ``release(now)`` (from the consumer) returns the items due, in
-    delivery-time order, and records their delivery and observed delay
-    (release time - send time, so it includes how often the consumer polls).
-
-    In lock-step, ``t_send`` is the message's simulated time and ``now`` the
-    current tick's time: the run is then repeatable. In real time, use one
-    clock for both, e.g. seconds since the run started, taken at receive
-    time; partition windows are read on that same clock.
-    """
-
-    def __init__(self, injector: FaultInjector, dst: Id) -> None:
-        self.injector = injector
-        self.dst = endpoint_id(dst)
-        self.queue: DelayQueue[T] = DelayQueue()
-
-    def offer(self, src: Id, t_send: float, item: T) -> int:
-        """Pass one message sent by ``src`` at ``t_send``; returns copies held."""
-        times = self.injector.on_send(src, self.dst, t_send)
-        for due in times:
-            self.queue.push(due, item, t_send=t_send, src=src)
-        return len(times)
-
-    def release(self, now: float) -> list[T]:
-        """Items due at ``now``, earliest delivery first."""
-        held = self.queue.pop_due(now)
-        for h in held:
-            self.injector.record_delivery(h.src, self.dst, now - h.t_send)
-        return [h.item for h in held]
-
-    def release_with_source(self, now: float) -> list[tuple[Id, T]]:
-        """Like :meth:`release` but with each item's source id (as offered)."""
-        held = self.queue.pop_due(now)
-        for h in held:
-            self.injector.record_delivery(h.src, self.dst, now - h.t_send)
-        return [(h.src, h.item) for h in held]
-
-    def next_due(self) -> float | None:
-        """When the next held item becomes due, or None."""
-        return self.queue.next_due()
-
-
-def describe(fc: FaultConfig) -> dict[str, Any]:
-    """The injected faults as JSON: defaults, per-link overrides, partitions."""
+def describe(fc: FaultConfig, seed: int | None = None) -> dict[str, Any]:
+    """The injected faults as JSON: per channel, per link, partitions, process faults."""
 
     def lf(f: LinkFaults) -> dict[str, Any]:
-        return {"loss": f.loss, "delay_s": f.delay_s, "jitter_s": f.jitter_s,
-                "duplicate": f.duplicate, "reorder": f.reorder, "burst": f.burst is not None}  # fmt: skip
+        out: dict[str, Any] = {"loss": f.loss, "delay_s": f.delay_s, "jitter_s": f.jitter_s,
+                               "jitter": f.jitter, "duplicate": f.duplicate, "reorder": f.reorder,
+                               "reorder_delay_s": f.reorder_delay_s}  # fmt: skip
+        if f.burst is not None:
+            b = f.burst
+            out["burst"] = {"p_good_to_bad": b.p_good_to_bad, "p_bad_to_good": b.p_bad_to_good,
+                            "loss_in_good": b.loss_in_good, "loss_in_bad": b.loss_in_bad}  # fmt: skip
+        return out
 
     return {
         "noop": fc.is_noop(),
-        "seed": fc.seed,
-        "channels": sorted(fc.channels),
-        "default": lf(fc.default),
+        "seed": seed if seed is not None else fc.seed,
+        "seed_pinned": fc.seed is not None,
+        "channels": {c: lf(fc.channels.get(c, PERFECT)) for c in CHANNELS},
         "links": {link_name(k): lf(v) for k, v in sorted(fc.links.items())},
         "partitions": [
             {
                 "start_s": p.start_s,
                 "end_s": p.end_s,
                 "links": "all" if p.links is None else sorted([list(k) for k in p.links]),
+                "channels": sorted(p.channels),
             }
             for p in fc.partitions
         ],
+        "crashes": [{"agent": c.agent, "at_s": c.at_s, "down_s": c.down_s} for c in fc.crashes],
+        "pauses": [{"agent": p.agent, "at_s": p.at_s, "pause_s": p.pause_s} for p in fc.pauses],
     }
-
-
-# ---------------------------------------------------------------- parsing
-
-_LINK_KEYS = {
-    "loss": "loss",
-    "delay_ms": "delay_s",
-    "jitter_ms": "jitter_s",
-    "jitter": "jitter",
-    "duplicate": "duplicate",
-    "reorder": "reorder",
-    "reorder_ms": "reorder_delay_s",
-    "burst": "burst",
-}
-_TOP_KEYS = {"seed", "links", "partitions", "channels", *_LINK_KEYS}
-_BURST_KEYS = {f.name for f in fields(Burst)}
-_PROB_KEYS = {"loss", "duplicate", "reorder"}
-_MS_KEYS = {"delay_ms", "jitter_ms", "reorder_ms"}
-
-
-def from_dict(d: Mapping[str, Any] | None, where: str = "faults") -> FaultConfig:
-    """Parse the ``[faults]`` section of a scenario (a TOML dict).
-
-    Shape::
-
-        [faults]
-        seed = 1
-        loss = 0.05           # probability, [0, 1]
-        delay_ms = 20         # >= 0
-        jitter_ms = 5         # >= 0
-        jitter = "uniform"    # or "normal"
-        duplicate = 0.01
-        reorder = 0.02
-        reorder_ms = 50       # extra delay of a reordered message
-        channels = ["share"]  # also "sensor", "command"
-        [faults.burst]        # Gilbert-Elliott
-        p_good_to_bad = 0.01
-        p_bad_to_good = 0.3
-        loss_in_good = 0.0
-        loss_in_bad = 1.0
-        [[faults.links]]      # per-link override of any field above
-        src = 0
-        dst = 1
-        loss = 0.5
-        [[faults.partitions]]
-        links = [[0, 1], [1, 0]]   # or "all"
-        start_s = 5.0
-        end_s = 8.0
-
-    Errors name the key, e.g. ``faults.loss: must be in [0, 1], got 1.5``.
-    """
-    if d is None:
-        return FaultConfig()
-    _need_table(d, where)
-    _no_unknown(d, _TOP_KEYS, where)
-    seed = _int(d.get("seed", 0), f"{where}.seed")
-    default = _link_faults(d, LinkFaults(), where)
-    links = _links(d.get("links", []), default, f"{where}.links")
-    partitions = _partitions(d.get("partitions", []), f"{where}.partitions")
-    channels = _channels(d.get("channels", ["share"]), f"{where}.channels")
-    return FaultConfig(seed, default, links, partitions, channels)
-
-
-def _link_faults(d: Mapping[str, Any], base: LinkFaults, where: str) -> LinkFaults:
-    changes: dict[str, Any] = {}
-    for key, attr in _LINK_KEYS.items():
-        if key not in d:
-            continue
-        at = f"{where}.{key}"
-        value = d[key]
-        if key == "burst":
-            changes[attr] = _burst(value, at)
-        elif key == "jitter":
-            if value not in JITTER_KINDS:
-                raise FaultConfigError(f"{at}: must be one of {JITTER_KINDS}, got {value!r}")
-            changes[attr] = value
-        elif key in _PROB_KEYS:
-            changes[attr] = _prob(value, at)
-        else:
-            changes[attr] = _non_negative(value, at) / 1000.0
-    return replace(base, **changes)
-
-
-def _burst(d: Any, where: str) -> Burst:
-    _need_table(d, where)
-    _no_unknown(d, _BURST_KEYS, where)
-    for req in ("p_good_to_bad", "p_bad_to_good"):
-        if req not in d:
-            raise FaultConfigError(f"{where}.{req}: required")
-    return Burst(**{k: _prob(v, f"{where}.{k}") for k, v in d.items()})
-
-
-def _links(items: Any, default: LinkFaults, where: str) -> dict[Link, LinkFaults]:
-    if not isinstance(items, list):
-        raise FaultConfigError(f"{where}: must be an array of tables, got {items!r}")
-    out: dict[Link, LinkFaults] = {}
-    for i, item in enumerate(items):
-        at = f"{where}[{i}]"
-        _need_table(item, at)
-        _no_unknown(item, {"src", "dst", *_LINK_KEYS}, at)
-        lk = (_endpoint(item, "src", at), _endpoint(item, "dst", at))
-        if lk in out:
-            raise FaultConfigError(f"{at}: link {link_name(lk)} given twice")
-        out[lk] = _link_faults(item, default, at)
-    return out
-
-
-def _partitions(items: Any, where: str) -> tuple[Partition, ...]:
-    if not isinstance(items, list):
-        raise FaultConfigError(f"{where}: must be an array of tables, got {items!r}")
-    out = []
-    for i, item in enumerate(items):
-        at = f"{where}[{i}]"
-        _need_table(item, at)
-        _no_unknown(item, {"links", "start_s", "end_s"}, at)
-        for req in ("links", "start_s", "end_s"):
-            if req not in item:
-                raise FaultConfigError(f"{at}.{req}: required")
-        start = _number(item["start_s"], f"{at}.start_s")
-        end = _number(item["end_s"], f"{at}.end_s")
-        if not end > start:
-            raise FaultConfigError(f"{at}.end_s: must be > start_s ({start}), got {end}")
-        out.append(Partition(start, end, _partition_links(item["links"], f"{at}.links")))
-    return tuple(out)
-
-
-def _partition_links(value: Any, where: str) -> frozenset[Link] | None:
-    if value == "all":
-        return None
-    if not isinstance(value, list) or not value:
-        raise FaultConfigError(
-            f'{where}: must be "all" or a list of [src, dst] pairs, got {value!r}'
-        )
-    pairs = set()
-    for j, pair in enumerate(value):
-        if not (isinstance(pair, list) and len(pair) == 2):
-            raise FaultConfigError(f"{where}[{j}]: must be a [src, dst] pair, got {pair!r}")
-        try:
-            pairs.add(link(*pair))
-        except FaultConfigError as exc:
-            raise FaultConfigError(f"{where}[{j}]: {exc}") from None
-    return frozenset(pairs)
-
-
-def _channels(value: Any, where: str) -> frozenset[str]:
-    if isinstance(value, str):
-        value = [value]
-    if not isinstance(value, list) or any(v not in CHANNELS for v in value):
-        raise FaultConfigError(f"{where}: must be a list drawn from {CHANNELS}, got {value!r}")
-    return frozenset(value)
-
-
-def _endpoint(item: Mapping[str, Any], key: str, where: str) -> str:
-    if key not in item:
-        raise FaultConfigError(f"{where}.{key}: required")
-    value = item[key]
-    if isinstance(value, int) and not isinstance(value, bool) and value < 0:
-        raise FaultConfigError(f"{where}.{key}: agent id must be >= 0, got {value}")
-    try:
-        return endpoint_id(value)
-    except FaultConfigError as exc:
-        raise FaultConfigError(f"{where}.{key}: {exc}") from None
-
-
-def _need_table(d: Any, where: str) -> None:
-    if not isinstance(d, Mapping):
-        raise FaultConfigError(f"{where}: must be a table, got {d!r}")
-
-
-def _no_unknown(d: Mapping[str, Any], known: Iterable[str], where: str) -> None:
-    known = set(known)
-    for key in d:
-        if key not in known:
-            raise FaultConfigError(f"{where}.{key}: unknown key (known: {sorted(known)})")
-
-
-def _number(value: Any, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise FaultConfigError(f"{where}: must be a number, got {value!r}")
-    if not math.isfinite(value):
-        raise FaultConfigError(f"{where}: must be finite, got {value!r}")
-    return float(value)
-
-
-def _int(value: Any, where: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise FaultConfigError(f"{where}: must be an integer, got {value!r}")
-    return value
-
-
-def _prob(value: Any, where: str) -> float:
-    p = _number(value, where)
-    if not 0.0 <= p <= 1.0:
-        raise FaultConfigError(f"{where}: must be in [0, 1], got {value!r}")
-    return p
-
-
-def _non_negative(value: Any, where: str) -> float:
-    x = _number(value, where)
-    if x < 0:
-        raise FaultConfigError(f"{where}: must be >= 0, got {value!r}")
-    return x

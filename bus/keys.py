@@ -29,7 +29,7 @@ LAUNCHER = "launcher"
 RECORDER = "recorder"
 
 # Control.sender is an int on the wire; these names are its key-side spelling.
-CONTROL_SENDER_IDS: dict[str, int] = {PLANT: -1, LAUNCHER: -2}
+CONTROL_SENDER_IDS: dict[str, int] = {PLANT: -1, LAUNCHER: -2, RECORDER: -3}
 
 Id = int | str
 

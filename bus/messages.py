@@ -1,28 +1,53 @@
-"""Typed, versioned, compact binary messages.
+"""Typed, versioned, compact binary messages, and the names of their columns.
 
 Every message travels as ``header | body``. The header is
 ``magic (2 bytes, b"FM") | version (u8) | kind (u8)``; the body is a fixed
-little-endian ``struct`` layout followed, for variable-size messages, by a
-count and that many float64 rows. Float64 values are copied bit for bit, so a
+little-endian ``struct`` layout followed, for variable-size messages, by
+counts and that many rows. Float64 values are copied bit for bit, so a
 lock-step run over the bus equals the in-process run exactly.
 
-These records are plain data: they name fields, not control concepts, and
-``decode`` checks what arrives (magic, version, kind, length, finite numbers)
-so a receiver can count and drop garbage instead of crashing.
+Messages are NamedTuples (cheap to build: a run makes one per robot per
+tick). They name fields, not control concepts. ``decode`` checks what
+arrives (magic, version, kind, exact length, bounded counts, finite numbers)
+and :func:`validate` checks it against the run (ids in range, sane ticks), so
+a receiver can count and drop garbage instead of crashing.
 """
 
 from __future__ import annotations
 
 import math
 import struct
-from dataclasses import dataclass, field
 from enum import IntEnum
+from typing import NamedTuple
 
 import numpy as np
 
 MAGIC = b"FM"
-VERSION = 1
+VERSION = 2
 _HEADER = struct.Struct("<2sBB")
+
+# Column names of the arrays carried by messages (one place, used by every reader).
+STATE_COLUMNS = ("x", "y", "p", "theta", "p_dot", "theta_dot", "psi", "psi_dot")
+X, Y = 0, 1  # planar position in SensorReading.state; the eq. 2 state follows at [2:]
+DETECTION_COLUMNS = ("kind", "id", "x", "y", "radius")
+DET_KIND, DET_ID, DET_X, DET_Y, DET_RADIUS = range(5)
+RELAY_COLUMNS = ("id", "t", "x", "y", "vx", "vy", "fallen")
+REL_ID, REL_T, REL_X, REL_Y, REL_VX, REL_VY, REL_FALLEN = range(7)
+
+
+class Detected(IntEnum):
+    """What a detection row is (``DET_KIND``)."""
+
+    OBSTACLE = 0
+    ROBOT = 1  # a robot with a live brain: it avoids you too
+    FALLEN_ROBOT = 2  # fallen: an obstacle
+    INERT_ROBOT = 3  # upright but without a brain (crashed, paused, firmware holding): an obstacle
+
+
+# Bounds that a well-formed message respects (a crafted one cannot make a receiver
+# allocate without limit).
+MAX_ROWS = 4096
+MAX_TEXT = 1 << 20
 
 
 class Kind(IntEnum):
@@ -37,70 +62,88 @@ class MessageError(ValueError):
     """A payload that cannot be accepted; the text says why."""
 
 
-@dataclass(frozen=True, slots=True)
-class SensorReading:
+_NO_DETECTIONS = np.zeros((0, 5))
+_NO_DETECTIONS.flags.writeable = False
+_NO_RELAY = np.zeros((0, 7))
+_NO_RELAY.flags.writeable = False
+
+
+class SensorReading(NamedTuple):
     """Plant -> agent: what robot ``agent_id`` senses at ``tick``.
 
-    ``state`` is [x, y, p, theta, p_dot, theta_dot, psi, psi_dot].
-    ``detections`` rows are [kind, id, x, y, radius] of every object inside the
-    robot's detection range (kind 0: obstacle, 1: robot, 2: fallen robot).
+    ``state`` is [x, y, p, theta, p_dot, theta_dot, psi, psi_dot] (STATE_COLUMNS).
+    ``detections`` rows are DETECTION_COLUMNS of every object inside the
+    robot's detection range (empty between range-sensor scans). ``roster``
+    lists ``(agent, joined_tick)`` of every robot with a live brain at this
+    tick: the run's membership, decided by the plant, so that the plant and
+    every agent agree on who takes part.
     """
 
     tick: int
     t: float
     agent_id: int
     fallen: bool
-    state: np.ndarray
-    detections: np.ndarray = field(default_factory=lambda: np.zeros((0, 5)))
+    state: tuple[float, ...]
+    detections: np.ndarray = _NO_DETECTIONS
+    roster: tuple[tuple[int, int], ...] = ()
 
 
-@dataclass(frozen=True, slots=True)
-class WheelCommand:
-    """Agent -> plant: wheel torques [C_L, C_R] (N*m) to hold from ``tick``."""
+class WheelCommand(NamedTuple):
+    """Agent -> plant: wheel torques [C_L, C_R] (N*m) to hold from ``tick``.
+
+    ``hold`` marks a command without torques (the agent has no reading yet):
+    the plant keeps what it applied before, as if nothing had arrived.
+    """
 
     tick: int
     t: float
     agent_id: int
-    torques: np.ndarray
+    torques: tuple[float, float]
+    hold: bool = False
 
 
-@dataclass(frozen=True, slots=True)
-class NeighbourShare:
+class NeighbourShare(NamedTuple):
     """Agent -> agent: what a robot tells its neighbours at ``tick``."""
 
     tick: int
     t: float
     agent_id: int
-    position: np.ndarray  # [x, y]
-    velocity: np.ndarray  # [vx, vy]
+    position: tuple[float, float]  # [x, y]
+    velocity: tuple[float, float]  # [vx, vy]
     detecting: bool  # it sees an obstacle now
     formation: int  # index of the formation it holds
     fallen: bool
+    # Its estimate of the virtual navigator [x, y, vx, vy] at t, and whether it
+    # knows the target itself (informed) or estimates it from its neighbours.
+    target: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    informed: bool = True
     # What the sender knows of the others, relayed for graphs that are not complete:
-    # rows [id, t, x, y, vx, vy, fallen], each as fresh as the sender had it.
-    known: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
+    # rows RELAY_COLUMNS, each as fresh as the sender had it.
+    known: np.ndarray = _NO_RELAY
+    # The sender has sensed nothing yet (its readings were lost): the share only says it
+    # is there (in lock-step every member shares every protocol tick).
+    blind: bool = False
 
 
 class ControlKind(IntEnum):
     READY = 1  # a process is up and subscribed
     START = 2  # the run begins
     STOP = 3  # the run ends; text says why
-    DONE = 4  # a process finished and reports (text holds JSON)
-    PROGRESS = 5  # the plant reached ``tick`` (for progress displays)
+    DONE = 4  # a process finished and reports (text holds its typed report as JSON)
+    PROGRESS = 5  # the plant reached ``tick`` (for progress displays and the watchdog)
+    FAULT = 6  # a scheduled process fault: plant -> launcher asks, launcher -> plant confirms
 
 
-@dataclass(frozen=True, slots=True)
-class Control:
-    """Clock and lifecycle messages between the launcher, plant and agents."""
+class Control(NamedTuple):
+    """Clock and lifecycle messages between the launcher, plant, agents and recorder."""
 
     kind: ControlKind
-    sender: int  # agent id, or -1 for the plant, -2 for the launcher
+    sender: int  # agent id, or keys.CONTROL_SENDER_IDS for named roles
     tick: int
     text: str = ""
 
 
-@dataclass(frozen=True, slots=True)
-class Telemetry:
+class Telemetry(NamedTuple):
     """A batch of samples (rows) of one named stream from one source, for dashboards.
 
     ``columns`` name the ``values`` columns; each row has a ``tick`` and a
@@ -119,37 +162,37 @@ class Telemetry:
     text: str = ""
 
 
-_SENSOR = struct.Struct("<qdiB8dI")
-_COMMAND = struct.Struct("<qdi2d")
-_SHARE = struct.Struct("<qdi4dBbBI")
+_SENSOR = struct.Struct("<qdiB8dII")
+_ROSTER = struct.Struct("<Iq")
+_COMMAND = struct.Struct("<qdi2dB")
+_SHARE = struct.Struct("<qdi4dBbB4dBBI")
 _CONTROL = struct.Struct("<Biq")
 _TELEMETRY = struct.Struct("<IHHHII")
 
 Message = SensorReading | WheelCommand | NeighbourShare | Control | Telemetry
 
 
+def _rows(a: np.ndarray, width: int) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype="<f8").reshape(-1, width)
+
+
 def encode(msg: Message) -> bytes:
     """Serialise one message to bytes."""
     if isinstance(msg, SensorReading):
-        det = np.ascontiguousarray(msg.detections, dtype="<f8").reshape(-1, 5)
-        body = _SENSOR.pack(msg.tick, msg.t, msg.agent_id, msg.fallen, *msg.state, det.shape[0])
-        return _HEADER.pack(MAGIC, VERSION, Kind.SENSOR) + body + det.tobytes()
+        det = _rows(msg.detections, 5)
+        body = _SENSOR.pack(msg.tick, msg.t, msg.agent_id, msg.fallen, *msg.state, det.shape[0],
+                            len(msg.roster))  # fmt: skip
+        roster = b"".join(_ROSTER.pack(a, j) for a, j in msg.roster)
+        return _HEADER.pack(MAGIC, VERSION, Kind.SENSOR) + body + roster + det.tobytes()
     if isinstance(msg, WheelCommand):
-        body = _COMMAND.pack(msg.tick, msg.t, msg.agent_id, *msg.torques)
+        body = _COMMAND.pack(msg.tick, msg.t, msg.agent_id, *msg.torques, msg.hold)
         return _HEADER.pack(MAGIC, VERSION, Kind.COMMAND) + body
     if isinstance(msg, NeighbourShare):
+        known = _rows(msg.known, 7)
         body = _SHARE.pack(
-            msg.tick,
-            msg.t,
-            msg.agent_id,
-            *msg.position,
-            *msg.velocity,
-            msg.detecting,
-            msg.formation,
-            msg.fallen,
-            len(msg.known),
-        )
-        known = np.ascontiguousarray(msg.known, dtype="<f8").reshape(-1, 7)
+            msg.tick, msg.t, msg.agent_id, *msg.position, *msg.velocity, msg.detecting,
+            msg.formation, msg.fallen, *msg.target, msg.informed, msg.blind, known.shape[0],
+        )  # fmt: skip
         return _HEADER.pack(MAGIC, VERSION, Kind.SHARE) + body + known.tobytes()
     if isinstance(msg, Control):
         text = msg.text.encode()
@@ -159,7 +202,7 @@ def encode(msg: Message) -> bytes:
         source, stream, text = msg.source.encode(), msg.stream.encode(), msg.text.encode()
         cols = "\0".join(msg.columns).encode()
         n = len(msg.ticks)
-        values = np.ascontiguousarray(msg.values, dtype="<f8").reshape(n, len(msg.columns))
+        values = _rows(msg.values, len(msg.columns)) if msg.columns else np.zeros((n, 0))
         body = _TELEMETRY.pack(msg.seq, len(source), len(stream), len(cols), n, len(text))
         return b"".join(
             [
@@ -190,6 +233,13 @@ def _unpack(layout: struct.Struct, payload: bytes, what: str) -> tuple:
     return layout.unpack_from(payload, _HEADER.size)
 
 
+def _float_rows(payload: bytes, offset: int, n: int, width: int, what: str) -> np.ndarray:
+    rows = np.frombuffer(payload, dtype="<f8", count=n * width, offset=offset).reshape(n, width)
+    if n and not np.isfinite(rows).all():
+        raise MessageError(f"non-finite value in {what}")
+    return rows.astype(float)
+
+
 def decode(payload: bytes) -> Message:
     """Parse bytes into a message, or raise :class:`MessageError` saying why."""
     payload = bytes(payload)
@@ -201,38 +251,48 @@ def decode(payload: bytes) -> Message:
     if version != VERSION:
         raise MessageError(f"unsupported version {version} (expected {VERSION})")
     if kind == Kind.SENSOR:
-        fields = _unpack(_SENSOR, payload, "sensor reading")
-        tick, t, agent_id, fallen, *state, n = fields
+        tick, t, agent_id, fallen, *rest = _unpack(_SENSOR, payload, "sensor reading")
+        state, n_det, n_roster = tuple(rest[:8]), rest[8], rest[9]
+        if n_det > MAX_ROWS or n_roster > MAX_ROWS:
+            raise MessageError(f"sensor reading with {n_det} detections, {n_roster} members")
         start = _HEADER.size + _SENSOR.size
-        if len(payload) != start + 40 * n:
+        det_at = start + _ROSTER.size * n_roster
+        if len(payload) != det_at + 40 * n_det:
             raise MessageError(
-                f"sensor reading holds {len(payload) - start} bytes for {n} detections"
+                f"sensor reading holds {len(payload) - start} bytes for {n_det} detections "
+                f"and {n_roster} members"
             )
-        det = np.frombuffer(payload, dtype="<f8", offset=start).reshape(n, 5).astype(float)
         _finite([t, *state], "sensor reading")
-        _finite(det.ravel(), "sensor detections")
-        return SensorReading(tick, t, agent_id, bool(fallen), np.array(state), det)
+        roster = tuple(_ROSTER.unpack_from(payload, start + _ROSTER.size * k)
+                       for k in range(n_roster))  # fmt: skip
+        det = (
+            _float_rows(payload, det_at, n_det, 5, "sensor detections") if n_det else _NO_DETECTIONS
+        )
+        return SensorReading(tick, t, agent_id, bool(fallen), state, det, roster)
     if kind == Kind.COMMAND:
         if len(payload) != _HEADER.size + _COMMAND.size:
             raise MessageError(f"wheel command has {len(payload)} bytes")
-        tick, t, agent_id, cl, cr = _unpack(_COMMAND, payload, "wheel command")
+        tick, t, agent_id, cl, cr, hold = _unpack(_COMMAND, payload, "wheel command")
         _finite([t, cl, cr], "wheel command")
-        return WheelCommand(tick, t, agent_id, np.array([cl, cr]))
+        return WheelCommand(tick, t, agent_id, (cl, cr), bool(hold))
     if kind == Kind.SHARE:
-        fields_ = _unpack(_SHARE, payload, "neighbour share")
-        tick, t, agent_id, x, y, vx, vy, det, form, fallen, n = fields_
+        f = _unpack(_SHARE, payload, "neighbour share")
+        tick, t, agent_id, x, y, vx, vy, det, form, fallen, tx, ty, tvx, tvy, informed, blind, n = f
+        if n > MAX_ROWS:
+            raise MessageError(f"neighbour share with {n} relay rows")
         start = _HEADER.size + _SHARE.size
         if len(payload) != start + 56 * n:
             raise MessageError(f"neighbour share holds {len(payload) - start} bytes for {n} rows")
-        known = np.frombuffer(payload, dtype="<f8", offset=start).reshape(n, 7).astype(float)
-        _finite([t, x, y, vx, vy], "neighbour share")
-        _finite(known.ravel(), "neighbour share relay")
+        _finite([t, x, y, vx, vy, tx, ty, tvx, tvy], "neighbour share")
+        known = _float_rows(payload, start, n, 7, "neighbour share relay") if n else _NO_RELAY
         return NeighbourShare(
-            tick, t, agent_id, np.array([x, y]), np.array([vx, vy]), bool(det), form,
-            bool(fallen), known,
+            tick, t, agent_id, (x, y), (vx, vy), bool(det), form, bool(fallen),
+            (tx, ty, tvx, tvy), bool(informed), known, bool(blind),
         )  # fmt: skip
     if kind == Kind.CONTROL:
         ckind, sender, tick = _unpack(_CONTROL, payload, "control")
+        if len(payload) - _HEADER.size - _CONTROL.size > MAX_TEXT:
+            raise MessageError("control text too long")
         try:
             ckind = ControlKind(ckind)
             text = payload[_HEADER.size + _CONTROL.size :].decode()
@@ -265,3 +325,42 @@ def _decode_telemetry(payload: bytes) -> Telemetry:
     if not np.all(np.isfinite(times)):
         raise MessageError("non-finite value in telemetry times")
     return Telemetry(source, stream, seq, columns, ticks, times, values.astype(float), text)
+
+
+class RunBounds(NamedTuple):
+    """What a message of a run must respect to be used: its team size and length."""
+
+    n_agents: int
+    ticks: int
+
+
+def validate(msg: Message, bounds: RunBounds) -> None:
+    """Raise :class:`MessageError` if ``msg`` cannot belong to the run ``bounds`` describes.
+
+    Ids in range, ticks within the run (one tick of slack at the end), relay
+    and roster rows naming real robots: a crafted message that passes
+    :func:`decode` must still not reach an index or a control loop it could
+    break.
+    """
+    n, ticks = bounds
+    if isinstance(msg, SensorReading | WheelCommand | NeighbourShare):
+        if not 0 <= msg.agent_id < n:
+            raise MessageError(f"agent id {msg.agent_id} outside 0..{n - 1}")
+        if not 0 <= msg.tick <= ticks:
+            raise MessageError(f"tick {msg.tick} outside 0..{ticks}")
+    if isinstance(msg, SensorReading):
+        for agent, joined in msg.roster:
+            if not 0 <= agent < n or not 0 <= joined <= ticks:
+                raise MessageError(f"roster row ({agent}, {joined}) outside the run")
+        if len(msg.detections) and not (np.abs(msg.detections[:, DET_KIND]) < 16).all():
+            raise MessageError("detection of an unknown kind")
+    elif isinstance(msg, NeighbourShare):
+        k = msg.known
+        if len(k):
+            ids = k[:, REL_ID]
+            if not ((ids >= 0) & (ids < n) & (ids == np.floor(ids))).all():
+                raise MessageError(f"relay row naming a robot outside 0..{n - 1}")
+            if len(k) > n:
+                raise MessageError(f"{len(k)} relay rows for a team of {n}")
+        if msg.formation < 0:
+            raise MessageError(f"formation index {msg.formation}")

@@ -9,6 +9,7 @@ parent waits for that line with a timeout instead of sleeping.
 
 from __future__ import annotations
 
+import ctypes
 import os
 import queue
 import signal
@@ -20,6 +21,16 @@ from pathlib import Path
 from typing import Self
 
 ROOT = Path(__file__).resolve().parent.parent
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
+    """Linux: the kernel sends SIGTERM to this child when its parent dies (even by SIGKILL)."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass  # not Linux: the liveliness watch of the launcher still ends the child
 
 
 class ChildError(RuntimeError):
@@ -38,6 +49,7 @@ class Child:
         *,
         env: Mapping[str, str] | None = None,
         cwd: str | os.PathLike[str] | None = None,
+        die_with_parent: bool = True,
     ) -> None:
         full_env = dict(os.environ)
         # Children import bus/ and friends from the project root.
@@ -57,6 +69,7 @@ class Child:
             text=True,
             env=full_env,
             cwd=str(cwd or ROOT),
+            preexec_fn=_die_with_parent if die_with_parent and sys.platform == "linux" else None,
         )
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -97,6 +110,13 @@ class Child:
         if self.proc.poll() is None:
             self.proc.send_signal(sig)
 
+    def kill(self, timeout: float = 5.0) -> int:
+        """SIGKILL the child and wait for it; its exit code."""
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(timeout)
+        return self.proc.returncode
+
     def stop(self, timeout: float = 5.0) -> int:
         """Terminate (then kill) the child; return its exit code."""
         if self.proc.poll() is None:
@@ -129,7 +149,7 @@ def module_child(module: str, *args: str, env: Mapping[str, str] | None = None) 
 
 def start_router(listen_endpoint: str, timeout: float = 10.0, lease_ms: int = 1000) -> Child:
     """A Zenoh router process on ``listen_endpoint``, ready when returned."""
-    child = module_child("bus.session", "router", listen_endpoint, "--lease-ms", str(lease_ms))
+    child = module_child("formation.cli", "router", listen_endpoint, "--lease-ms", str(lease_ms))
     try:
         child.wait_line("READY", timeout)
     except BaseException:

@@ -2,19 +2,26 @@
 
 ``run`` runs a scenario (as processes over Zenoh, or in one process) and
 summarises it; ``plant`` and ``agent`` are the processes of a distributed
-run, for starting by hand; ``check`` validates a scenario file.
+run, for starting by hand; ``check`` validates a scenario file; ``router``
+runs a Zenoh router. Every flag that changes the scenario is a dotted-key
+override of the file (``--set KEY=VALUE`` in general), validated like the
+file and passed on to every child process. Bad input is one line on stderr
+and exit code 2, never a traceback.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
+import math
 import sys
 import time
+import tomllib
 from pathlib import Path
+from typing import Any
 
-from formation.scenario import CONTROLLERS, Scenario, ScenarioError, load, resolve
+from formation.config import ConfigError
+from formation.scenario import CONTROLLERS, Scenario, load
 
 
 class UsageError(ValueError):
@@ -22,57 +29,125 @@ class UsageError(ValueError):
 
 
 # -- arguments shared by run, plant and agent ------------------------------------------------
+CHANNEL_FLAGS = ("sensor", "command", "share")
+
+
 def _add_scenario_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "scenario", nargs="?", default=None, help="scenario file or name (default: paper)"
-    )
-    p.add_argument(
-        "--controller", choices=CONTROLLERS, default=None, help="override [controller].motion"
-    )
-    p.add_argument("--seed", type=int, default=None, help="override scenario.seed")
-    p.add_argument("--loss", type=float, default=None, help="loss probability on every agent link")
-    p.add_argument("--delay-ms", type=float, default=None, help="delay on every agent link")
-    p.add_argument("--jitter-ms", type=float, default=None, help="jitter on every agent link")
+    p.add_argument("scenario", nargs="?", default=None,
+                   help="scenario file or name from scenarios/ (default: paper)")  # fmt: skip
+    p.add_argument("--controller", choices=CONTROLLERS, default=None,
+                   help="override [controller].motion")  # fmt: skip
+    p.add_argument("--seed", type=int, default=None, help="override scenario.seed (>= 0)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="override scenario.duration_s (short runs)")  # fmt: skip
+    p.add_argument("--loss", type=float, default=None,
+                   help="loss probability on the [faults].channels (default: the share links)")  # fmt: skip
+    p.add_argument("--delay-ms", type=float, default=None, help="delay on the [faults].channels")
+    p.add_argument("--jitter-ms", type=float, default=None, help="jitter on the [faults].channels")
+    p.add_argument("--channels", default=None, metavar="LIST",
+                   help="comma-separated channels the --loss/--delay-ms/--jitter-ms defaults "
+                        "apply to: sensor, command, share")  # fmt: skip
+    for c in CHANNEL_FLAGS:
+        p.add_argument(f"--{c}-loss", type=float, default=None, help=f"loss on every {c} link")
+        p.add_argument(f"--{c}-delay-ms", type=float, default=None, help=f"delay on every {c} link")
+    p.add_argument("--crash", action="append", default=[], metavar="AGENT@AT[+DOWN]",
+                   help="kill agent AGENT's process at AT s, restart it DOWN s later "
+                        "(repeatable; without +DOWN it stays down)")  # fmt: skip
+    p.add_argument("--pause", action="append", default=[], metavar="AGENT@AT+PAUSE",
+                   help="freeze agent AGENT's process at AT s for PAUSE s (repeatable)")  # fmt: skip
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="sets",
+                   help="set any scenario key, e.g. --set faults.sensor.jitter_ms=2 "
+                        "(VALUE is TOML; a bare word is a string)")  # fmt: skip
     p.add_argument("--clock", choices=("lockstep", "realtime"), default=None,
                    help="override [runtime].clock")  # fmt: skip
 
 
-def _scenario_argv(args: argparse.Namespace) -> list[str]:
-    """The same scenario and overrides, as flags for a child process."""
-    out = [str(resolve(args.scenario).resolve())]
-    for flag, value in (("--controller", args.controller), ("--loss", args.loss),
-                        ("--delay-ms", args.delay_ms), ("--jitter-ms", args.jitter_ms)):  # fmt: skip
-        if value is not None:
-            out += [flag, str(value)]
+def _value(text: str, flag: str) -> Any:
+    """A --set value: TOML, or a bare string."""
+    try:
+        v = tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        if text and all(ch.isalnum() or ch in "_-./" for ch in text):
+            return text
+        raise UsageError(f"{flag}: {text!r} is not a TOML value") from None
+    if isinstance(v, float) and not math.isfinite(v):
+        raise UsageError(f"{flag}: must be finite, got {text}")
+    return v
+
+
+def _number(value: float | None, flag: str, lo: float = 0.0, hi: float = math.inf) -> float | None:
+    if value is None:
+        return None
+    if not math.isfinite(value) or not lo <= value <= hi:
+        raise UsageError(f"{flag}: must be a finite number in [{lo:g}, {hi:g}], got {value}")
+    return value
+
+
+def _process_faults(specs: list[str], flag: str, pause: bool) -> list[dict]:
+    out = []
+    for spec in specs:
+        agent, at, span = spec.partition("@")[0], spec.partition("@")[2], None
+        if "+" in at:
+            at, span = at.split("+", 1)
+        try:
+            row: dict[str, Any] = {"agent": int(agent), "at_s": float(at)}
+            if span is not None:
+                row["pause_s" if pause else "down_s"] = float(span)
+        except ValueError:
+            form = "AGENT@AT+PAUSE" if pause else "AGENT@AT[+DOWN]"
+            raise UsageError(f"{flag} {spec!r}: expected {form}, e.g. 1@20+5") from None
+        if pause and "pause_s" not in row:
+            raise UsageError(f"{flag} {spec!r}: a pause needs its length, e.g. 1@20+3")
+        out.append(row)
     return out
 
 
-def scenario_from_args(args: argparse.Namespace) -> Scenario:
-    sc = load(args.scenario)
+def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    """The dotted-key overrides the flags ask for (without process faults)."""
+    o: dict[str, Any] = {}
     if args.controller:
-        sc = sc.with_controller(args.controller)
-    changes = {}
+        o["controller.motion"] = args.controller
+    if args.duration is not None:
+        o["scenario.duration_s"] = _number(args.duration, "--duration", 1e-6, 1e6)
+    if args.seed is not None:
+        if not 0 <= args.seed < 2**32:
+            raise UsageError(f"--seed: must be in [0, 2^32), got {args.seed}")
     if args.loss is not None:
-        if not 0.0 <= args.loss <= 1.0:
-            raise UsageError(f"--loss: must be in [0, 1], got {args.loss}")
-        changes["loss"] = args.loss
-    for flag, name, value in (("--delay-ms", "delay_s", args.delay_ms),
-                              ("--jitter-ms", "jitter_s", args.jitter_ms)):  # fmt: skip
-        if value is not None:
-            if value < 0:
-                raise UsageError(f"{flag}: must be >= 0, got {value}")
-            changes[name] = value / 1000.0
-    if changes:
-        fc = sc.fault_config
-        sc = dataclasses.replace(
-            sc,
-            fault_config=dataclasses.replace(
-                fc, default=dataclasses.replace(fc.default, **changes)
-            ),
-        )
+        o["faults.loss"] = _number(args.loss, "--loss", 0.0, 1.0)
+    if args.delay_ms is not None:
+        o["faults.delay_ms"] = _number(args.delay_ms, "--delay-ms", 0.0, 60000.0)
+    if args.jitter_ms is not None:
+        o["faults.jitter_ms"] = _number(args.jitter_ms, "--jitter-ms", 0.0, 60000.0)
+    if args.channels is not None:
+        o["faults.channels"] = [c.strip() for c in args.channels.split(",") if c.strip()]
+    for c in CHANNEL_FLAGS:
+        loss = getattr(args, f"{c}_loss")
+        delay = getattr(args, f"{c}_delay_ms")
+        if loss is not None:
+            o[f"faults.{c}.loss"] = _number(loss, f"--{c}-loss", 0.0, 1.0)
+        if delay is not None:
+            o[f"faults.{c}.delay_ms"] = _number(delay, f"--{c}-delay-ms", 0.0, 60000.0)
     if args.clock:
-        sc = dataclasses.replace(sc, runtime=dataclasses.replace(sc.runtime, clock=args.clock))
-    return sc
+        o["runtime.clock"] = args.clock
+    for item in args.sets:
+        key, eq, text = item.partition("=")
+        if not eq or not key.strip():
+            raise UsageError(f"--set {item!r}: expected KEY=VALUE")
+        o[key.strip()] = _value(text.strip(), f"--set {key.strip()}")
+    return o
+
+
+def scenario_from_args(args: argparse.Namespace) -> Scenario:
+    """The scenario file with every flag applied as an override."""
+    sc = load(args.scenario, overrides_from_args(args))
+    crashes = _process_faults(args.crash, "--crash", pause=False)
+    pauses = _process_faults(args.pause, "--pause", pause=True)
+    more = {}
+    if crashes:  # added to the file's own
+        more["faults.crashes"] = list(sc.data.get("faults", {}).get("crashes", [])) + crashes
+    if pauses:
+        more["faults.pauses"] = list(sc.data.get("faults", {}).get("pauses", [])) + pauses
+    return sc.with_overrides(more) if more else sc
 
 
 def _progress():
@@ -112,15 +187,41 @@ def _add_run(sub) -> None:
     p.add_argument("--view", action="store_true", help="also show the recording live in a viewer")
 
 
+def _writable_folder(path: Path, flag: str) -> Path:
+    path = path.resolve()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"{flag} {path}: cannot create the folder: {exc.strerror}") from None
+    if not path.is_dir():
+        raise UsageError(f"{flag} {path}: not a folder")
+    probe = path / ".formation-write-test"
+    try:
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise UsageError(f"{flag} {path}: not writable: {exc.strerror}") from None
+    return path
+
+
 def _run(args: argparse.Namespace) -> int:
     from formation import summary as summary_mod
 
     scenario = scenario_from_args(args)
     seed = scenario.seed if args.seed is None else args.seed
+    if args.run_id is not None:
+        from bus.keys import check_run
+
+        check_run(args.run_id)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     out = args.out or Path("runs") / f"{stamp}-{scenario.name}-{scenario.controller}-s{seed}"
-    out.mkdir(parents=True, exist_ok=True)
-    record = None if args.no_record else (args.record or out / "recording.rrd")
+    out = _writable_folder(out, "--out")
+    record = None
+    if not args.no_record:
+        record = (args.record or out / "recording.rrd").resolve()
+        _writable_folder(record.parent, "--record")
+    summary_path = (args.summary or out / "summary.json").resolve()
+    _writable_folder(summary_path.parent, "--summary")
     progress = _progress()
     with progress:
         task = progress.add_task(scenario.name, total=scenario.ticks, sim=0.0, tps=0.0, rtf=0.0)
@@ -142,17 +243,16 @@ def _run(args: argparse.Namespace) -> int:
 
                 result, _ = record_run_inprocess(scenario, seed, record, args.view, progress=update)
         else:
-            from formation.launcher import LaunchOptions, run_processes
+            from formation.launcher import LaunchOptions, run_processes, scenario_args
 
             clock = scenario.runtime.clock
             opts = LaunchOptions(
-                _scenario_argv(args), seed, clock, router=args.router, spawn=not args.attach,
+                scenario_args(scenario), seed, clock, router=args.router, spawn=not args.attach,
                 run_id=args.run_id, record=record is not None,
                 record_path=str(record) if record else None, view=args.view,
             )  # fmt: skip
             result = run_processes(scenario, opts, progress=update)
     summary = summary_mod.build(scenario, result, args.mode, seed, clock=clock)
-    summary_path = args.summary or out / "summary.json"
     summary_mod.write(summary, summary_path)
     result.history.save(out / "history.npz")
     from dashboards.figures import run_figures
@@ -184,9 +284,11 @@ def _add_node(sub, name: str, help_: str) -> argparse.ArgumentParser:
 
 
 def _node_options(args: argparse.Namespace, scenario: Scenario):
+    from bus.keys import check_run
     from formation.launcher import node_bus_config
     from formation.nodes import NodeOptions
 
+    check_run(args.run_id)
     seed = scenario.seed if args.seed is None else args.seed
     bus = node_bus_config(args.connect, args.router, args.listen, scenario)
     return NodeOptions(args.run_id, bus, seed, scenario.runtime.clock, args.publish_telemetry)
@@ -208,8 +310,44 @@ def _agent(args: argparse.Namespace) -> int:
             f"--id: {scenario.source} has robots 0..{scenario.n_agents - 1}, got {args.id}"
         )
     opts = _node_options(args, scenario)
-    opts.fail_at_tick = args.fail_at_tick
+    opts.incarnation = args.incarnation
+    opts.joined_tick = args.joined_tick
+    opts.journal = args.journal.resolve() if args.journal else None
+    if args.peers is not None:
+        try:
+            opts.peers = tuple(int(j) for j in args.peers.split(",") if j)
+        except ValueError:
+            raise UsageError(f"--peers: expected agent ids, got {args.peers!r}") from None
+    if not 0 <= args.joined_tick < scenario.ticks or args.incarnation < 0:
+        raise UsageError("--joined-tick/--incarnation: outside the run")
     return run_agent(scenario, args.id, opts)
+
+
+def _check(args: argparse.Namespace) -> int:
+    sc = load(args.scenario)
+    for warning in check_warnings(sc):
+        print(f"{sc.source}: warning: {warning}")
+    print(f"{sc.source}: ok ({sc.n_agents} robots, {sc.duration:g} s, {sc.controller})")
+    return 0
+
+
+def check_warnings(sc: Scenario) -> list[str]:
+    """What is legal but probably not meant: robots that start overlapping."""
+    import numpy as np
+
+    w = sc.world
+    out = []
+    pos, r = w.initial_positions, w.robot_radii
+    for i in range(len(pos)):
+        for j in range(i + 1, len(pos)):
+            gap = float(np.hypot(*(pos[i] - pos[j])) - r[i] - r[j])
+            if gap < 0:
+                out.append(f"robots {i} and {j} start overlapping ({-gap:.2f} m)")
+        for k, (x, y, ro) in enumerate(w.obstacles):
+            gap = float(np.hypot(pos[i][0] - x, pos[i][1] - y) - r[i] - ro)
+            if gap < 0:
+                out.append(f"robot {i} starts inside obstacle {k} ({-gap:.2f} m)")
+    return out
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -221,7 +359,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_node(sub, "plant", "run the world plant process of a distributed run")
     agent = _add_node(sub, "agent", "run one robot agent process of a distributed run")
     agent.add_argument("--id", type=int, required=True, help="the robot this agent drives")
-    agent.add_argument("--fail-at-tick", type=int, default=None, help=argparse.SUPPRESS)
+    agent.add_argument("--incarnation", type=int, default=0, help=argparse.SUPPRESS)
+    agent.add_argument("--joined-tick", type=int, default=0, help=argparse.SUPPRESS)
+    agent.add_argument("--journal", type=Path, default=None, help=argparse.SUPPRESS)
+    agent.add_argument("--peers", default=None, help=argparse.SUPPRESS)
     check = sub.add_parser("check", help="validate a scenario file and exit")
     check.add_argument("scenario", nargs="?", default=None)
     router = sub.add_parser("router", help="run a Zenoh router (for client-mode deployments)")
@@ -236,9 +377,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
     args = build_parser().parse_args(argv)
-    from bus.faults import FaultConfigError
+    from bus.keys import BusKeyError
     from bus.session import BusConfigError
     from formation.launcher import LaunchError
+    from formation.nodes import NodeError
 
     try:
         if args.command == "run":
@@ -257,15 +399,18 @@ def main(argv: list[str] | None = None) -> int:
         if args.command in args.dashboard_handlers:
             return args.dashboard_handlers[args.command](args)
         if args.command == "check":
-            sc = load(args.scenario)
-            print(f"{sc.source}: ok ({sc.n_agents} robots, {sc.duration:g} s, {sc.controller})")
-            return 0
-    except (ScenarioError, UsageError, FaultConfigError, BusConfigError, LaunchError) as exc:
+            return _check(args)
+    except (ConfigError, UsageError, BusConfigError, BusKeyError, LaunchError, NodeError) as exc:
         print(f"formation {args.command}: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"formation {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # noqa: BLE001 - the one place a surprise becomes one line
+        if type(exc).__module__.startswith("zenoh") or type(exc).__name__ == "ZError":
+            print(f"formation {args.command}: the bus refused: {exc}", file=sys.stderr)
+            return 2
+        raise
     return 1
 
 

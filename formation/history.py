@@ -1,14 +1,40 @@
 """What a run leaves behind, whatever ran it: samples per protocol tick and the end state.
 
-Both the in-process runner and the distributed runtime fill a
-:class:`RunHistory`; the summary, the figures and the tests read it.
+The plant and every agent record typed samples at every protocol tick
+(:class:`PlantSample`, :class:`AgentSample`), in either runner; :func:`build`
+joins them by tick into one :class:`RunHistory` that the summary, the figures
+and the tests read.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
+
+
+class PlantSample(NamedTuple):
+    """What the plant knows at a protocol tick: every robot's pose and tilt."""
+
+    tick: int
+    t: float
+    positions: np.ndarray  # (n, 2)
+    headings: np.ndarray  # (n,)
+    tilt: np.ndarray  # (n,)
+
+
+class AgentSample(NamedTuple):
+    """What one agent decided at a protocol tick: its formation point, its formation."""
+
+    tick: int
+    t: float
+    offset: tuple[float, float]  # d_i: its assigned point relative to the target (world frame)
+    formation: int
+    team: int  # robots in the formation it computes (itself and the members it knows)
+    fallen: bool
 
 
 @dataclass
@@ -24,8 +50,10 @@ class RunHistory:
     formations: list[np.ndarray] = field(default_factory=list)  # (n,) formation index
     target: list[np.ndarray] = field(default_factory=list)  # (2,)
     tilt: list[np.ndarray] = field(default_factory=list)  # (n,)
+    team: list[np.ndarray] = field(default_factory=list)  # (n,) team size each agent sees, 0: down
 
-    def add(self, t, positions, headings, slots, errors, formations, target, tilt) -> None:
+    def add(self, t, positions, headings, slots, errors, formations, target, tilt,
+            team=None) -> None:  # fmt: skip
         self.t.append(float(t))
         self.positions.append(np.array(positions, dtype=float))
         self.headings.append(np.array(headings, dtype=float))
@@ -34,6 +62,9 @@ class RunHistory:
         self.formations.append(np.array(formations, dtype=int))
         self.target.append(np.array(target, dtype=float))
         self.tilt.append(np.array(tilt, dtype=float))
+        self.team.append(
+            np.zeros(self.n_agents, dtype=int) if team is None else np.array(team, dtype=int)
+        )
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {
@@ -45,10 +76,49 @@ class RunHistory:
             "formations": np.array(self.formations).reshape(-1, self.n_agents),
             "target": np.array(self.target).reshape(-1, 2),
             "tilt": np.array(self.tilt).reshape(-1, self.n_agents),
+            "team_size": np.array(self.team, dtype=int).reshape(-1, self.n_agents),
         }
 
     def save(self, path) -> None:
         np.savez_compressed(path, **self.arrays())
+
+
+def build(
+    plant: Iterable[PlantSample],
+    agents: Iterable[Iterable[AgentSample]],
+    target: Callable[[float], tuple[float, ...]],
+) -> RunHistory:
+    """Join the plant's samples and each agent's (all its lives) by tick.
+
+    Robot i's slot is the true target c(t) plus the point d_i its agent chose,
+    and its error |P_i - (c(t) + d_i)| with P_i the plant's (true) position: an
+    agent that only estimates the target is measured against the real one. An
+    agent without a sample at a tick (down, paused, not started) gets NaN for
+    its error and slot and formation -1; a fallen robot NaN for its error.
+    """
+    plant = list(plant)
+    per_agent = [{s.tick: s for s in samples} for samples in agents]
+    n = len(per_agent)
+    h = RunHistory(n)
+    nan = (math.nan, math.nan)
+    for ps in plant:
+        got = [a.get(ps.tick) for a in per_agent]
+        c = target(ps.t)
+        slots = np.array([(c[0] + s.offset[0], c[1] + s.offset[1]) if s else nan for s in got])
+        errors = np.hypot(*(ps.positions - slots).T)
+        errors[[bool(s and s.fallen) for s in got]] = math.nan
+        h.add(
+            ps.t,
+            ps.positions,
+            ps.headings,
+            slots,
+            errors,
+            [s.formation if s else -1 for s in got],
+            c[:2],
+            ps.tilt,
+            [s.team if s else 0 for s in got],
+        )
+    return h
 
 
 def team_error(errors: np.ndarray) -> np.ndarray:

@@ -3,27 +3,34 @@
 The launcher is the hub of the peer-to-peer bus (it listens on one loopback
 port; every child connects to it and gossip meshes the rest), or, with
 ``--router``/``[bus] mode = "client"``, every process is a client of a Zenoh
-router. It waits until every child is alive and READY (a start-up timeout
-names who is missing), starts the run, collects the reports, and stops every
-child on success, on failure and on Ctrl-C.
+router. It declares its own liveliness (children stop when it disappears; on
+Linux they also get SIGTERM from the kernel when it dies), waits until every
+child is alive and READY (a start-up timeout names who is missing and its
+last words), starts the run, carries out the scheduled process faults the
+plant asks for (SIGKILL and restart, SIGSTOP and SIGCONT), watches progress
+(a run that stops moving for ``watchdog_s`` is ended with an account of who
+it was waiting for), collects the typed reports, and stops every child on
+success, on failure and on Ctrl-C.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import math
+import signal
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
-import numpy as np
-
-from agents.agent import Switch
 from bus import keys
 from bus.endpoint import Fifo, Subscription
-from bus.liveliness import AliveWatcher
-from bus.messages import Control, ControlKind, encode
+from bus.liveliness import AliveWatcher, declare_alive
+from bus.messages import Control, ControlKind, RunBounds, encode
 from bus.procs import Child
 from bus.session import (
     BusConfig,
@@ -36,10 +43,10 @@ from bus.session import (
     publisher,
     wait_matched,
 )
-from formation.history import RunHistory
-from formation.inprocess import RunResult, bus_summary
+from formation.nodes import read_journal
+from formation.reports import AgentReport, PlantReport, ReportError, parse_report
+from formation.result import RunResult, assemble
 from formation.scenario import Scenario
-from plant.world import Event, WorldStats
 
 log = logging.getLogger("formation.launcher")
 
@@ -50,7 +57,7 @@ class LaunchError(RuntimeError):
 
 @dataclass
 class LaunchOptions:
-    scenario_args: list[str]  # passed to every child: scenario path and overrides
+    scenario_args: list[str]  # passed to every child: scenario path and --set overrides
     seed: int
     clock: str = "lockstep"
     router: str | None = None  # client mode through this router endpoint
@@ -61,19 +68,350 @@ class LaunchOptions:
     run_id: str | None = None
     record_path: str | None = None  # a recorder process writes the run's Rerun recording here
     view: bool = False  # ... and streams it to a viewer too
+    work_dir: str | None = None  # agents' journals go here (default: a temporary folder)
 
 
-def _children(scenario: Scenario, opts: LaunchOptions, run_id: str, bus_args: list[str]):
-    base = [opts.python, "-m", "formation.cli"]
-    common = [*opts.scenario_args, "--run-id", run_id, "--seed", str(opts.seed),
-              "--clock", opts.clock, *bus_args]  # fmt: skip
-    if opts.record:
-        common.append("--publish-telemetry")
-    roles = {keys.PLANT: [*base, "plant", *common, *opts.child_extra.get(keys.PLANT, [])]}
-    for i in range(scenario.n_agents):
+def scenario_args(scenario: Scenario) -> list[str]:
+    """The scenario file and its overrides as flags for a child process."""
+    out = [str(Path(scenario.source).resolve())]
+    for key, value in scenario.overrides.items():
+        out += ["--set", f"{key}={toml_value(value)}"]
+    return out
+
+
+def toml_value(v: Any) -> str:
+    """A TOML value for ``v`` (what ``--set key=value`` reads back)."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ValueError(f"not a finite number: {v!r}")
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {toml_value(x)}" for k, x in v.items()) + "}"
+    raise ValueError(f"cannot pass {type(v).__name__} {v!r} to a child process")
+
+
+class Launcher:
+    """One distributed run: the children, the bus hub, the control traffic."""
+
+    def __init__(self, scenario: Scenario, opts: LaunchOptions,
+                 progress: Callable[[int, int], None] | None = None) -> None:  # fmt: skip
+        self.scenario = sc = scenario
+        self.opts = opts
+        self.progress = progress
+        self.rt = sc.runtime
+        self.run_id = opts.run_id or keys.new_run_id()
+        if opts.router:
+            self.own_cfg = client_config(opts.router)
+            self.bus_args = ["--router", opts.router]
+        else:
+            hub = loopback_endpoint(free_tcp_port())
+            self.own_cfg = hub_config(hub)
+            self.bus_args = ["--connect", hub]
+        self.children: dict[str, Child] = {}
+        self.retired: list[tuple[str, Child]] = []  # killed or replaced incarnations
+        self.pids: dict[str, list[int]] = {}
+        self.incarnation = [0] * sc.n_agents
+        self._tmp = None
+        if opts.work_dir is None:
+            self._tmp = tempfile.TemporaryDirectory(prefix="formation-")
+            self.work = Path(self._tmp.name)
+        else:
+            self.work = Path(opts.work_dir)
+        self.reports: dict[tuple[str, int], PlantReport | AgentReport] = {}
+        self.bad_reports: list[str] = []
+        self.journals: dict[tuple[int, int], Path] = {}
+        self.last_progress = (0, time.monotonic(), "")
+
+    # -- children ------------------------------------------------------------------
+    def _argv(self, role: str, incarnation: int = 0, joined: int = 0,
+              peers: list[int] | None = None) -> list[str]:  # fmt: skip
+        o = self.opts
+        base = [o.python, "-m", "formation.cli"]
+        common = [*o.scenario_args, "--run-id", self.run_id, "--seed", str(o.seed),
+                  "--clock", o.clock, *self.bus_args]  # fmt: skip
+        if o.record:
+            common.append("--publish-telemetry")
+        extra = o.child_extra.get(role, [])
+        if role == keys.PLANT:
+            return [*base, "plant", *common, *extra]
+        i = int(role.split("/")[1])
+        journal = self.work / f"agent-{i}.{incarnation}.jsonl"
+        self.journals[(i, incarnation)] = journal
+        argv = [*base, "agent", *common, "--id", str(i), "--journal", str(journal), *extra]
+        if incarnation:
+            argv += ["--incarnation", str(incarnation), "--joined-tick", str(joined),
+                     "--peers", ",".join(map(str, peers or []))]  # fmt: skip
+        return argv
+
+    def _spawn(self, role: str, argv: list[str]) -> Child:
+        child = Child(argv)
+        self.children[role] = child
+        self.pids.setdefault(role, []).append(child.pid)
+        return child
+
+    def roles(self) -> list[str]:
+        return [keys.PLANT, *(keys.agent_role(i) for i in range(self.scenario.n_agents))]
+
+    # -- the run ----------------------------------------------------------------------
+    def run(
+        self, on_session: Callable | None = None, on_started: Callable | None = None
+    ) -> RunResult:
+        sc, rt, opts = self.scenario, self.rt, self.opts
+        if not opts.spawn and (sc.fault_config.crashes or sc.fault_config.pauses):
+            raise LaunchError("scheduled crashes and pauses need the launcher to start the "
+                              "processes (not --attach)")  # fmt: skip
+        attached = None
+        start = time.perf_counter()
+        with open_session(self.own_cfg) as session:
+            self.control: Fifo[Control] = Fifo()
+            sub = Subscription(session, keys.any_control(self.run_id), self.control.sink,
+                               bounds=RunBounds(sc.n_agents, sc.ticks))  # fmt: skip
+            self.watcher = AliveWatcher(session, self.run_id)
+            token = declare_alive(session, self.run_id, keys.LAUNCHER)
+            self.pub = publisher(session, keys.control(self.run_id, keys.LAUNCHER))
+            try:
+                if on_session is not None:
+                    attached = on_session(session, self.run_id)
+                if opts.record_path and opts.spawn:
+                    self.children[keys.RECORDER] = self._start_recorder()
+                if opts.spawn:
+                    for role in self.roles():
+                        self._spawn(role, self._argv(role))
+                self._wait_ready(set(self.roles()), rt.startup_timeout_s)
+                if not wait_matched(self.pub, rt.startup_timeout_s):
+                    raise LaunchError("no process listens to the launcher")
+                t_start = time.perf_counter()
+                self._send(ControlKind.START)
+                if on_started is not None:
+                    on_started(session, self.run_id)
+                self._until_plant_done()
+                self._send(ControlKind.STOP, sc.ticks, "finish")
+                self._collect_agents(timeout=10.0)
+                self._send(ControlKind.STOP, sc.ticks, "exit")
+                wall = time.perf_counter() - t_start
+                self._let_exit(timeout=10.0)
+                malformed_here = sub.snapshot()
+            finally:
+                if attached is not None:
+                    attached.close()
+                codes = self._stop_all()
+                sub.close()
+                self.watcher.close()
+                token.undeclare()
+        result = self._assemble(wall)
+        if keys.RECORDER in self.children:
+            result.extra["recording"] = _recording(self.children[keys.RECORDER], opts, result)
+        result.extra["bus"]["malformed_at_launcher"] = malformed_here["rejected"]
+        result.extra["bus"]["malformed"] += malformed_here["rejected"]
+        result.extra["processes"] = {
+            "run_id": self.run_id,
+            "exit_codes": codes,
+            "pids": self.pids,
+            "startup_s": t_start - start,
+            "router": opts.router,
+            "bad_reports": self.bad_reports,
+        }
+        if self._tmp is not None:
+            self._tmp.cleanup()
+        return result
+
+    def _send(self, kind: ControlKind, tick: int = 0, text: str = "") -> None:
+        self.pub.put(encode(Control(kind, keys.control_sender_id(keys.LAUNCHER), tick, text)))
+
+    def _start_recorder(self) -> Child:
+        """The recorder process, subscribed (READY) before the run starts so it misses nothing."""
+        o = self.opts
+        argv = [o.python, "-m", "formation.cli", "record", o.scenario_args[0],
+                "--run-id", self.run_id, "--out", str(Path(o.record_path).resolve()),
+                "--connect", self.bus_args[1]]  # fmt: skip
+        argv += ["--view"] if o.view else []
+        env = {"FORMATION_ZENOH_MODE": "client"} if o.router else None
+        child = Child(argv, env=env)
+        try:
+            child.wait_line("READY recorder", self.rt.startup_timeout_s)
+        except Exception as exc:  # noqa: BLE001 - any failure to start is one line
+            child.stop()
+            raise LaunchError(f"the recorder did not start: {exc}") from None
+        return child
+
+    def _wait_ready(self, roles: set[str], timeout: float) -> None:
+        want = {self._sender_role(r): r for r in roles}
+        ready: set[str] = set()
+        deadline = time.monotonic() + timeout
+        while set(want.values()) - ready:
+            left = deadline - time.monotonic()
+            msg = self.control.wait_for(
+                lambda c: c.kind == ControlKind.READY, max(0.0, min(left, 0.2))
+            )
+            if msg is not None:
+                if msg.sender in want:
+                    ready.add(want[msg.sender])
+                continue
+            self._check_children_alive("during start-up")
+            if left <= 0:
+                missing = sorted(set(want.values()) - ready)
+                words = "; ".join(f"{r}: {self._last_words(r)}" for r in missing)
+                raise LaunchError(f"start-up timeout after {timeout:g} s: not ready: "
+                                  f"{', '.join(missing)}" + (f" ({words})" if words else ""))  # fmt: skip
+
+    @staticmethod
+    def _sender_role(role: str) -> int:
+        return keys.control_sender_id(role if role == keys.PLANT else int(role.split("/")[1]))
+
+    def _last_words(self, role: str) -> str:
+        child = self.children.get(role)
+        if child is None:
+            return ""
+        alive = "running" if child.proc.poll() is None else f"exited {child.proc.returncode}"
+        tail = " | ".join(line for line in child.output[-3:] if line.strip())
+        return f"{alive}{', said: ' + tail if tail else ', said nothing'}"
+
+    def _check_children_alive(self, when: str) -> None:
+        for role, child in self.children.items():
+            if role == keys.RECORDER:
+                continue
+            if child.proc.poll() is not None:
+                raise LaunchError(f"{role} exited {when} (code {child.proc.returncode}): "
+                                  f"{child.tail(3)}")  # fmt: skip
+
+    def _until_plant_done(self) -> None:
+        """Serve the plant (progress, process faults) and take reports until it is done."""
+        plant = self.children.get(keys.PLANT)
+        while True:
+            msg = self.control.get(timeout=0.25)
+            if msg is None:
+                if plant is not None and plant.proc.poll() is not None:
+                    raise LaunchError(f"plant exited (code {plant.proc.returncode}) before it "
+                                      f"finished: {plant.tail(3)}")  # fmt: skip
+                if plant is None and keys.PLANT not in self.watcher.alive():
+                    raise LaunchError("the plant is gone (its liveliness token disappeared)")
+                self._watchdog()
+                continue
+            if msg.kind == ControlKind.PROGRESS and msg.sender == self._sender_role(keys.PLANT):
+                self.last_progress = (msg.tick, time.monotonic(), msg.text)
+                if self.progress is not None:
+                    self.progress(msg.tick, self.scenario.ticks)
+            elif msg.kind == ControlKind.FAULT and msg.sender == self._sender_role(keys.PLANT):
+                self._process_fault(msg)
+                self.last_progress = (msg.tick, time.monotonic(), "")
+            elif msg.kind == ControlKind.DONE:
+                rep = self._take_report(msg)
+                if isinstance(rep, PlantReport):
+                    return
+            self._watchdog()
+
+    def _watchdog(self) -> None:
+        tick, when, _ = self.last_progress
+        idle = time.monotonic() - when
+        if idle > self.rt.watchdog_s:
+            alive = self.watcher.alive()
+            missing = [r for r in self.roles() if r not in alive]
+            raise LaunchError(
+                f"watchdog: no progress for {idle:.0f} s at tick {tick}; "
+                + (f"not alive: {', '.join(missing)}" if missing else "every process is alive")
+            )
+
+    def _take_report(self, msg: Control) -> PlantReport | AgentReport | None:
+        try:
+            rep = parse_report(msg.text, self.scenario.n_agents)
+        except ReportError as exc:
+            self.bad_reports.append(f"from sender {msg.sender}: {exc}")
+            log.warning("launcher: refused a report from sender %s: %s", msg.sender, exc)
+            return None
+        expected = self._sender_role(keys.PLANT if isinstance(rep, PlantReport) else rep.role)
+        if msg.sender != expected:
+            self.bad_reports.append(f"sender {msg.sender} sent a report for {rep.role}")
+            return None
+        inc = getattr(rep, "incarnation", 0)
+        self.reports[(rep.role, inc)] = rep
+        return rep
+
+    def _process_fault(self, msg: Control) -> None:
+        """Kill, restart, stop or continue an agent's process, then confirm to the plant."""
+        req = json.loads(msg.text)
+        i, action = int(req["agent"]), req["action"]
         role = keys.agent_role(i)
-        roles[role] = [*base, "agent", *common, "--id", str(i), *opts.child_extra.get(role, [])]
-    return roles
+        child = self.children[role]
+        if action == "kill":
+            child.kill()
+            self.retired.append((role, child))
+        elif action == "restart":
+            self.incarnation[i] = int(req["incarnation"])
+            argv = self._argv(role, self.incarnation[i], int(req["tick"]), list(req["peers"]))
+            self._spawn(role, argv)
+            self._wait_ready({role}, self.rt.startup_timeout_s)
+        elif action == "stop":
+            child.signal(signal.SIGSTOP)
+        elif action == "cont":
+            child.signal(signal.SIGCONT)
+        else:
+            raise LaunchError(f"the plant asked for an unknown process fault {action!r}")
+        self._send(ControlKind.FAULT, msg.tick, msg.text)
+
+    def _collect_agents(self, timeout: float) -> None:
+        """The reports of every agent incarnation still running."""
+        want = {(keys.agent_role(i), self.incarnation[i]) for i in range(self.scenario.n_agents)}
+        deadline = time.monotonic() + timeout
+        while want - set(self.reports):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            msg = self.control.wait_for(lambda c: c.kind == ControlKind.DONE, min(left, 0.2))
+            if msg is not None:
+                self._take_report(msg)
+                continue
+            # A dead agent will not report: stop waiting for it.
+            want = {(r, k) for r, k in want
+                    if r not in self.children or self.children[r].proc.poll() is None}  # fmt: skip
+
+    def _let_exit(self, timeout: float) -> None:
+        """Give the children the chance to exit by themselves after "exit"."""
+        deadline = time.monotonic() + timeout
+        for child in self.children.values():
+            try:
+                child.proc.wait(max(0.0, deadline - time.monotonic()))
+            except Exception:  # noqa: BLE001 - still running: _stop_all will end it
+                pass
+
+    def _stop_all(self) -> dict[str, int | None]:
+        codes = {}
+        for _, child in self.retired:
+            child.stop()
+        for role, child in self.children.items():
+            codes[role] = child.stop()
+        return codes
+
+    def _assemble(self, wall: float) -> RunResult:
+        sc = self.scenario
+        plant = self.reports.get((keys.PLANT, 0))
+        if plant is None:
+            raise LaunchError("the plant sent no valid report")
+        agents: list[AgentReport] = []
+        for i in range(sc.n_agents):
+            for inc in range(self.incarnation[i] + 1):
+                rep = self.reports.get((keys.agent_role(i), inc))
+                if rep is None and (i, inc) in self.journals:
+                    rep = read_journal(self.journals[(i, inc)], i)  # killed: what it wrote
+                if rep is not None:
+                    agents.append(rep)
+        result = assemble(sc, plant, agents, wall)
+        result.extra["bus"].update(
+            deadline_misses=sum(plant.deadline_misses.values()),
+            command_deadline_misses={str(k): v for k, v in plant.deadline_misses.items()},
+            share_deadline_misses={r.role: r.counters.get("share_misses", 0) for r in agents},
+            malformed=_rejected(plant.receive) + sum(_rejected(r.receive) for r in agents),
+        )
+        return result
+
+
+def _rejected(receive: dict[str, dict]) -> int:
+    return sum(int(s.get("rejected", 0)) for s in receive.values())
 
 
 def run_processes(
@@ -89,80 +427,7 @@ def run_processes(
     attaches there) and may return an object with ``close()``;
     ``on_started(session, run_id)`` runs right after START (tests inject there).
     """
-    run_id = opts.run_id or keys.new_run_id()
-    rt = scenario.runtime
-    if opts.router:
-        own_cfg = client_config(opts.router)
-        bus_args = ["--router", opts.router]
-    else:
-        hub = loopback_endpoint(free_tcp_port())
-        own_cfg = hub_config(hub)
-        bus_args = ["--connect", hub]
-    children: dict[str, Child] = {}
-    attached = None
-    start = time.perf_counter()
-    with open_session(own_cfg) as session:
-        control: Fifo[Control] = Fifo()
-        sub = Subscription(session, keys.any_control(run_id), control.sink)
-        watcher = AliveWatcher(session, run_id)
-        pub = publisher(session, keys.control(run_id, keys.LAUNCHER))
-        try:
-            if on_session is not None:
-                attached = on_session(session, run_id)
-            roles = _children(scenario, opts, run_id, bus_args)
-            if opts.record_path and opts.spawn:
-                children[keys.RECORDER] = _start_recorder(opts, run_id, bus_args, rt)
-            if opts.spawn:
-                for role, argv in roles.items():
-                    children[role] = Child(argv)
-            _wait_ready(control, list(roles), children, rt.startup_timeout_s)
-            wait_matched(pub, rt.startup_timeout_s)
-            t_start = time.perf_counter()
-            pub.put(encode(Control(ControlKind.START, -2, 0)))
-            if on_started is not None:
-                on_started(session, run_id)
-            reports, gone = _wait_plant(control, children, watcher, scenario, progress)
-            pub.put(encode(Control(ControlKind.STOP, -2, scenario.ticks, "finish")))
-            reports.update(_wait_agents(control, children, scenario, set(reports)))
-            pub.put(encode(Control(ControlKind.STOP, -2, scenario.ticks, "exit")))
-            wall = time.perf_counter() - t_start
-            _let_exit(children, timeout=10.0)
-            malformed_here = sub.snapshot()["rejected"]
-        finally:
-            if attached is not None:
-                attached.close()
-            codes = {role: child.stop() for role, child in children.items()}
-            sub.close()
-            watcher.close()
-    result = _assemble(scenario, reports, wall)
-    if keys.RECORDER in children:
-        result.extra["recording"] = _recording(children[keys.RECORDER], opts, result)
-    result.extra["bus"]["malformed"] += malformed_here
-    result.extra["bus"]["malformed_at_launcher"] = malformed_here
-    result.extra["processes"] = {
-        "run_id": run_id,
-        "exit_codes": codes,
-        "agents_gone": gone,
-        "startup_s": t_start - start,
-        "router": opts.router,
-    }
-    return result
-
-
-def _start_recorder(opts: LaunchOptions, run_id: str, bus_args: list[str], rt) -> Child:
-    """The recorder process, subscribed (READY) before the run starts so it misses nothing."""
-    endpoint = bus_args[1]
-    argv = [opts.python, "-m", "formation.cli", "record", opts.scenario_args[0],
-            "--run-id", run_id, "--out", str(opts.record_path), "--connect", endpoint]  # fmt: skip
-    argv += ["--view"] if opts.view else []
-    env = {"FORMATION_ZENOH_MODE": "client"} if opts.router else None
-    child = Child(argv, env=env)
-    try:
-        child.wait_line("READY recorder", rt.startup_timeout_s)
-    except Exception as exc:
-        child.stop()
-        raise LaunchError(f"the recorder did not start: {exc}") from None
-    return child
+    return Launcher(scenario, opts, progress).run(on_session, on_started)
 
 
 def _recording(child: Child, opts: LaunchOptions, result: RunResult) -> dict:
@@ -170,7 +435,10 @@ def _recording(child: Child, opts: LaunchOptions, result: RunResult) -> dict:
     report = {}
     for line in reversed(child.output):
         if line.startswith("{"):
-            report = json.loads(line)
+            try:
+                report = json.loads(line)
+            except json.JSONDecodeError:
+                continue
             break
     sent = result.extra.get("telemetry_sent", {})
     got = report.get("counts", {})
@@ -193,154 +461,8 @@ def _recording(child: Child, opts: LaunchOptions, result: RunResult) -> dict:
     }
 
 
-def _let_exit(children: dict[str, Child], timeout: float) -> None:
-    """Give the children the chance to exit by themselves after "exit"."""
-    deadline = time.monotonic() + timeout
-    for child in children.values():
-        try:
-            child.proc.wait(max(0.0, deadline - time.monotonic()))
-        except Exception:  # noqa: BLE001 - still running: stop() in finally will end it
-            pass
-
-
-def _wait_ready(control: Fifo[Control], roles: list[str], children: dict[str, Child],
-                timeout: float) -> set:  # fmt: skip
-    want = {keys.control_sender_id(r) if r == keys.PLANT else int(r.split("/")[1]): r
-            for r in roles}  # fmt: skip
-    ready: set[int] = set()
-    deadline = time.monotonic() + timeout
-    while set(want) - ready:
-        left = deadline - time.monotonic()
-        msg = control.wait_for(lambda c: c.kind == ControlKind.READY, max(0.0, min(left, 0.2)))
-        if msg is not None:
-            ready.add(msg.sender)
-            continue
-        for role, child in children.items():
-            if child.proc.poll() is not None:
-                raise LaunchError(f"{role} exited during start-up (code {child.proc.returncode}): "
-                                f"{child.tail(3)}")  # fmt: skip
-        if left <= 0:
-            missing = sorted(want[s] for s in set(want) - ready)
-            raise LaunchError(
-                f"start-up timeout after {timeout:g} s: not ready: {', '.join(missing)}"
-            )
-    return ready
-
-
-def _wait_plant(control, children, watcher, scenario, progress) -> tuple[dict, dict]:
-    plant = children.get(keys.PLANT)
-    reports: dict[str, dict] = {}
-    while True:
-        msg = control.get(timeout=0.5)
-        if msg is None:
-            if plant is not None and plant.proc.poll() is not None:
-                raise LaunchError(f"plant exited (code {plant.proc.returncode}) before it finished: "
-                                f"{plant.tail(3)}")  # fmt: skip
-            if plant is None and keys.PLANT not in watcher.alive():
-                raise LaunchError("the plant is gone (its liveliness token disappeared)")
-            continue
-        if msg.kind == ControlKind.PROGRESS and progress is not None:
-            progress(msg.tick, scenario.ticks)
-        elif msg.kind == ControlKind.DONE:
-            report = json.loads(msg.text)
-            reports[report["role"]] = report
-            if report["role"] == keys.PLANT:
-                gone = {
-                    keys.agent_role(int(i)): t for i, t in report.get("agents_gone", {}).items()
-                }
-                return reports, gone
-
-
-def _wait_agents(control, children, scenario, have: set, timeout: float = 10.0) -> dict:
-    reports: dict[str, dict] = {}
-    want = {keys.agent_role(i) for i in range(scenario.n_agents)} - have
-    deadline = time.monotonic() + timeout
-    while want - set(reports):
-        left = deadline - time.monotonic()
-        if left <= 0:
-            break
-        msg = control.wait_for(lambda c: c.kind == ControlKind.DONE, min(left, 0.2))
-        if msg is not None:
-            report = json.loads(msg.text)
-            reports[report["role"]] = report
-            continue
-        # A dead agent will not report: stop waiting for it.
-        want = {r for r in want if r not in children or children[r].proc.poll() is None}
-    return reports
-
-
-def _assemble(scenario: Scenario, reports: dict[str, dict], wall: float) -> RunResult:
-    plant = reports[keys.PLANT]
-    n = scenario.n_agents
-    ps = plant["samples"]
-    m = len(ps["t"])
-    history = RunHistory(n)
-    agent_reports = [reports.get(keys.agent_role(i)) for i in range(n)]
-    cfg = scenario.agents[0]
-    for k in range(m):
-        slots, errors, forms = [], [], []
-        for rep in agent_reports:
-            s = rep["samples"] if rep else None
-            if s is not None and k < len(s["t"]):
-                slots.append(s["slot"][k])
-                errors.append(np.nan if s["error"][k] is None else s["error"][k])
-                forms.append(s["formation"][k])
-            else:
-                slots.append([np.nan, np.nan])
-                errors.append(np.nan)
-                forms.append(-1)
-        target = cfg.target_start + cfg.target_velocity * ps["t"][k]
-        history.add(ps["t"][k], ps["positions"][k], ps["headings"][k], slots, errors, forms,
-                    target, ps["tilt"][k])  # fmt: skip
-    stats = WorldStats(
-        collisions=plant["collisions"],
-        falls=plant["falls"],
-        min_clearance=_inf(plant["min_clearance"]),
-        min_clearance_obstacle=_inf(plant["min_clearance_obstacle"]),
-        min_clearance_robot=_inf(plant["min_clearance_robot"]),
-        events=[Event(**e) for e in plant["events"]],
-    )
-    switches = [
-        [Switch(t, f, to) for t, f, to in rep["switches"]] if rep else [] for rep in agent_reports
-    ]
-    links: dict = {}
-    delays: list[float] = []
-    seed = scenario.fault_config.seed
-    misses = sum(plant["deadline_misses"].values())
-    malformed = plant["malformed"]
-    for rep in agent_reports:
-        if rep:
-            links.update(rep["bus"]["links"])
-            delays.extend(rep["delays"])
-            misses += rep["deadline_misses"]
-            malformed += rep["malformed"]
-    bus = bus_summary(links, seed, misses, malformed, delays,
-                      command_deadline_misses=plant["deadline_misses"],
-                      late_commands=plant["late_commands"],
-                      share_deadline_misses={r["role"]: r["deadline_misses"]
-                                             for r in agent_reports if r})  # fmt: skip
-    result = RunResult(
-        history=history,
-        world_stats=stats,
-        final_states=np.array(plant["final_states"]),
-        switches=switches,
-        ticks=plant["ticks"],
-        sim_time=plant["sim_time"],
-        wall_time=wall,
-        extra={"bus": bus},
-    )
-    result.extra["telemetry_sent"] = {
-        r["role"]: r.get("telemetry_sent", {}) for r in [plant, *agent_reports] if r
-    }
-    return result
-
-
-def _inf(v: float | None) -> float:
-    return np.inf if v is None else v
-
-
 def node_bus_config(
-    connect: str | None, router: str | None, listen: str | None, scenario
+    connect: str | None, router: str | None, listen: str | None, scenario: Scenario
 ) -> BusConfig:
     """A child's bus configuration from its flags, else the scenario's [bus], else the env."""
     if router:
@@ -349,4 +471,4 @@ def node_bus_config(
         return member_config(connect)
     if listen:
         return hub_config(listen)
-    return BusConfig.resolve(scenario.bus) if scenario.bus else BusConfig.from_env()
+    return BusConfig.from_env(base=scenario.bus) if scenario.bus else BusConfig.from_env()

@@ -1,57 +1,66 @@
 """The two kinds of process of a distributed run: the world plant and one robot agent.
 
 Each opens one Zenoh session, declares its subscribers and a liveliness
-token, says READY on its control key, waits for START, runs, and reports
-DONE (a JSON text) before it exits on the launcher's STOP. Either can be
-started by hand (``formation plant ...``, ``formation agent ...``) on another
-machine; the bus configuration comes from the scenario's [bus] table, the
-``FORMATION_ZENOH_*`` environment variables or the flags.
+token, says READY on its control key, waits for START, runs the one tick loop
+(:mod:`formation.loop`) and reports DONE (a typed report,
+:mod:`formation.reports`) before it exits on the launcher's STOP. Either can
+be started by hand (``formation plant ...``, ``formation agent ...``) on
+another machine. A process whose launcher disappears (its liveliness token
+goes) stops on its own.
 
 Clocks:
 
-* lock-step: the plant owns simulated time and advances a tick when every
-  live agent's command for it has arrived, or after ``deadline_s`` (then it
-  holds the last command and counts a miss). An agent runs its protocol at
-  tick k once it holds every live neighbour's share of tick k - protocol
-  period (or after the deadline). Reproducible, and equal to the in-process
-  run bit for bit.
+* lock-step: the plant owns simulated time. At tick k it hands out the
+  readings and waits until every member agent's command for tick k has
+  arrived (or its liveliness is gone, or ``deadline_s`` passed: then that agent
+  is taken out of the roster, counted, and its robot's firmware takes over
+  after ``firmware.timeout_s``). A reading is sent again every
+  ``RESEND_S`` while its command is missing, so a process that lost its link
+  for a moment catches up. An agent runs tick k once it holds the shares of
+  the previous protocol tick from every neighbour that was a member then.
+  Scheduled process faults happen at their tick: the plant asks the launcher
+  to kill, restart, stop or continue the agent's process and waits for the
+  answer, so the run equals the in-process run bit for bit.
 * real time: the plant paces ticks by the wall clock and never waits; an
-  agent answers the newest reading it has with the shares that have arrived.
+  agent answers the newest reading it has.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from pathlib import Path
 
-import numpy as np
-
-from agents.agent import RobotAgent
 from bus import keys
 from bus.endpoint import Fifo, Subscription
-from bus.faults import FaultInjector
+from bus.faults import link_name
 from bus.liveliness import AliveWatcher, declare_alive
-from bus.messages import Control, ControlKind, SensorReading, Telemetry, WheelCommand, encode
+from bus.messages import Control, ControlKind, RunBounds, SensorReading, Telemetry, encode
 from bus.session import BusConfig, open_session, publisher, wait_matched
-from formation import telemetry as tm
-from formation.inprocess import Detections, plant_tel_tick
-from formation.links import ShareInbox
+from formation.loop import (
+    AgentLoop,
+    Membership,
+    PlantLoop,
+    ProcessEvent,
+    pause_windows,
+    schedule,
+)
+from formation.reports import AgentReport, PlantReport
 from formation.scenario import Scenario
 from formation.telemetry import Telemetrist
-from plant.world import World
 
 log = logging.getLogger("formation.nodes")
 
-PLANT_ROLE = keys.PLANT
-LAUNCHER = keys.LAUNCHER
-
-
-def agent_role(i: int) -> str:
-    return keys.agent_role(i)
+RESEND_S = 0.25  # lock-step: send a reading again when its command is this late
+# A launcher unseen this long is gone. Not at once: a process stopped (SIGSTOP) for longer
+# than the link lease loses every link, sees every token vanish, and reconnects on SIGCONT.
+LAUNCHER_GRACE_S = 3.0
+PROGRESS_EVERY_S = 0.5  # the plant says where it is at least this often (the watchdog reads it)
 
 
 @dataclass
@@ -61,12 +70,14 @@ class NodeOptions:
     seed: int
     clock: str = "lockstep"
     record: bool = False  # publish telemetry for a recorder
-    fail_at_tick: int | None = None  # tests: an agent that crashes at this tick
-    extra: dict = field(default_factory=dict)
+    incarnation: int = 0  # agents: which life (a restarted agent's is > 0)
+    joined_tick: int = 0  # agents: the tick it (re)joins at; > 0 means no START to wait for
+    peers: tuple[int, ...] | None = None  # agents rejoining: the members to see before READY
+    journal: Path | None = None  # agents: append every protocol sample here (survives SIGKILL)
 
 
 class Node:
-    """What both processes share: the session, control traffic, liveliness."""
+    """What both processes share: the session, control traffic, liveliness, the launcher."""
 
     def __init__(self, scenario: Scenario, opts: NodeOptions, role: str, sender: str | int):
         self.scenario = scenario
@@ -74,10 +85,11 @@ class Node:
         self.run = opts.run_id
         self.role = role
         self.sender = sender
+        self.bounds = RunBounds(scenario.n_agents, scenario.ticks)
         self.session = open_session(opts.bus)
         self.control_in: Fifo[Control] = Fifo()
         self.subscriptions: list[Subscription] = []
-        self.subscribe(keys.control(self.run, LAUNCHER), self.control_in.sink)
+        self.subscribe(keys.control(self.run, keys.LAUNCHER), self.control_in.sink)
         self.control_pub = publisher(self.session, keys.control(self.run, sender))
         self.telemetry_pub = None
         if opts.record:
@@ -86,41 +98,65 @@ class Node:
                 self.session, keys.telemetry(self.run, sender), reliable=opts.clock == "lockstep"
             )
         self.on_alive: list = []  # called (on Zenoh's thread) when someone joins or leaves
-        self.watcher = AliveWatcher(
-            self.session, self.run, on_event=lambda e: [f(e) for f in self.on_alive]
-        )
+        self._launcher_seen = False
+        self._launcher_missing_since: float | None = None
+        self.watcher = AliveWatcher(self.session, self.run, on_event=self._alive_event)
         self.token = None
 
+    def _alive_event(self, event) -> None:
+        if event.role == keys.LAUNCHER:
+            if event.joined:
+                self._launcher_seen = True
+                self._launcher_missing_since = None
+            else:
+                self._launcher_missing_since = time.monotonic()
+        for f in self.on_alive:
+            f(event)
+
+    def launcher_lost(self) -> bool:
+        """The launcher was seen and has been gone for ``LAUNCHER_GRACE_S``."""
+        since = self._launcher_missing_since
+        return (
+            self._launcher_seen
+            and since is not None
+            and time.monotonic() - since > LAUNCHER_GRACE_S
+        )
+
     def subscribe(self, key: str, sink, **kw) -> Subscription:
-        sub = Subscription(self.session, key, sink, **kw)
+        sub = Subscription(self.session, key, sink, bounds=self.bounds, **kw)
         self.subscriptions.append(sub)
         return sub
 
-    def malformed(self) -> int:
-        return sum(s.snapshot()["rejected"] for s in self.subscriptions)
+    def receive_stats(self) -> dict[str, dict]:
+        return {s.name: s.snapshot() for s in self.subscriptions}
 
     def publish_telemetry(self, msg: Telemetry) -> None:
         if self.telemetry_pub is not None:
             self.telemetry_pub.put(encode(msg))
 
+    def control(self, kind: ControlKind, tick: int = 0, text: str = "") -> None:
+        self.control_pub.put(encode(Control(kind, keys.control_sender_id(self.sender), tick, text)))
+
     def ready(self, timeout: float) -> None:
         """Declare liveliness, wait to be heard by the launcher, say READY."""
         self.token = declare_alive(self.session, self.run, self.role)
-        wait_matched(self.control_pub, timeout)
-        self.control_pub.put(
-            encode(Control(ControlKind.READY, keys.control_sender_id(self.sender), 0))
-        )
+        if not wait_matched(self.control_pub, timeout):
+            raise NodeError(
+                f"{self.role}: nobody listens on the run's control key after {timeout:g} s"
+            )
+        self.control(ControlKind.READY, self.opts.incarnation)
 
     def wait_control(self, kind: ControlKind, timeout: float | None) -> Control | None:
         return self.control_in.wait_for(lambda c: c.kind == kind, timeout)
 
-    def done(self, report: dict, timeout: float) -> None:
+    def done(self, report_json: str, timeout: float) -> None:
         """Report, then stay until the launcher says "exit" (a close does not flush)."""
-        text = json.dumps(report)
-        self.control_pub.put(
-            encode(Control(ControlKind.DONE, keys.control_sender_id(self.sender), 0, text))
-        )
-        self.control_in.wait_for(lambda c: c.kind == ControlKind.STOP and c.text == "exit", timeout)
+        self.control(ControlKind.DONE, 0, report_json)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and not self.launcher_lost():
+            if self.control_in.wait_for(lambda c: c.kind == ControlKind.STOP and c.text == "exit",
+                                        0.5) is not None:  # fmt: skip
+                return
 
     def close(self) -> None:
         for s in self.subscriptions:
@@ -131,332 +167,373 @@ class Node:
         self.session.close()
 
 
+class NodeError(RuntimeError):
+    """A process that cannot go on; the message says why in one line."""
+
+
 # -- the plant -----------------------------------------------------------------------------
 def run_plant(scenario: Scenario, opts: NodeOptions) -> int:
-    node = Node(scenario, opts, PLANT_ROLE, PLANT_ROLE)
+    """The world plant process: ticks the world, hands out readings, applies commands."""
+    node = Node(scenario, opts, keys.PLANT, keys.PLANT)
     try:
-        return _plant(node)
+        return PlantProcess(node).run()
     finally:
         node.close()
 
 
-def _plant(node: Node) -> int:
-    sc, opts = node.scenario, node.opts
-    rt = sc.runtime
-    n = sc.n_agents
-    commands = CommandBox()
-    node.subscribe(keys.any_command(node.run), commands.sink)
-    node.on_alive.append(lambda _event: commands.wake())
-    sensor_pubs = [publisher(node.session, keys.sensor(node.run, i)) for i in range(n)]
-    node.ready(rt.startup_timeout_s)
-    for pub in sensor_pubs:
-        wait_matched(pub, rt.startup_timeout_s)
-    if node.wait_control(ControlKind.START, rt.startup_timeout_s * 3) is None:
-        print("plant: no START from the launcher", file=sys.stderr)
-        return 3
-    # The launcher saw every READY, but this session's view of who is alive may lag:
-    # an agent not yet seen would count as gone from tick 0.
-    node.watcher.wait_alive([agent_role(i) for i in range(n)], rt.startup_timeout_s)
+class PlantProcess:
+    def __init__(self, node: Node) -> None:
+        self.node = node
+        sc = self.sc = node.scenario
+        self.rt = sc.runtime
+        self.n = sc.n_agents
+        self.fault_seed = sc.fault_config.resolved(node.opts.seed)
+        tel = Telemetrist("plant", node.publish_telemetry) if node.opts.record else None
+        self.loop = PlantLoop(sc.world, sc.fault_config, node.opts.seed, self.fault_seed,
+                              sc.formation_every, tel)  # fmt: skip
+        self.membership = Membership(self.n, schedule(sc.fault_config, sc.control_period, sc.ticks))
+        self.scheduled_out: set[int] = set()  # crashed or paused by the schedule
+        self.unscheduled_out: set[int] = set()  # seen dead or unresponsive
+        self.misses = {i: 0 for i in range(self.n)}
+        self.agent_control: Fifo[Control] = Fifo()
+        node.subscribe(keys.any_command(node.run), lambda _s, cmd: self.loop.offer_command(cmd))
+        for i in range(self.n):
+            node.subscribe(keys.control(node.run, i), self.agent_control.sink)
+        node.on_alive.append(lambda _event: self.loop.commands.wake())
+        self.sensor_pubs = [
+            publisher(node.session, keys.sensor(node.run, i)) for i in range(self.n)
+        ]
 
-    world = World(sc.world)
-    obs = world.reset(opts.seed)
-    every = sc.agents[0].formation_every
-    tel = Telemetrist("plant", node.publish_telemetry) if opts.record else None
-    detections = Detections(sc.world.detect_every)
-    n_events = 0
-    torques = np.zeros((n, 2))
-    misses = np.zeros(n, dtype=int)
-    gone: dict[int, float] = {}  # agent -> simulated time it was seen gone
-    samples = {"t": [], "positions": [], "headings": [], "tilt": []}
-    Ts = sc.control_period
-    realtime = opts.clock == "realtime"
-    now = [0.0]  # simulated time, for live()
+    def alive_agents(self) -> set[int]:
+        alive = self.node.watcher.alive()
+        return {i for i in range(self.n) if keys.agent_role(i) in alive}
 
-    def live() -> set[int]:
-        alive = node.watcher.alive()
-        for i in range(n):
-            if agent_role(i) not in alive:
-                gone.setdefault(i, now[0])
-        return {i for i in range(n) if i not in gone}
+    def run(self) -> int:
+        node, rt = self.node, self.rt
+        node.ready(rt.startup_timeout_s)
+        for pub in self.sensor_pubs:
+            wait_matched(pub, rt.startup_timeout_s)
+        if node.wait_control(ControlKind.START, rt.startup_timeout_s * 3) is None:
+            print("plant: no START from the launcher", file=sys.stderr)
+            return 3
+        # The launcher saw every READY, but this session's view of who is alive may lag:
+        # an agent not yet seen would count as gone from tick 0.
+        node.watcher.wait_alive([keys.agent_role(i) for i in range(self.n)], rt.startup_timeout_s)
+        start = time.perf_counter()
+        last_progress = 0.0
+        for k in range(self.sc.ticks):
+            if node.launcher_lost():
+                print("plant: the launcher is gone; stopping", file=sys.stderr)
+                return 4
+            self._membership(k)
+            if node.opts.clock == "realtime":
+                self._tick_realtime(k, start)
+            else:
+                self._tick_lockstep(k)
+            self.loop.step()
+            now = time.perf_counter()
+            if k % 200 == 0 or now - last_progress > PROGRESS_EVERY_S:
+                node.control(ControlKind.PROGRESS, k)
+                last_progress = now
+        wall = time.perf_counter() - start
+        if self.loop.tel is not None:
+            self.loop.tel.flush()
+        node.done(self._report(wall).to_json(), rt.startup_timeout_s)
+        return 0
 
-    start = time.perf_counter()
-    for tick in range(sc.ticks):
-        alive = node.watcher.alive()
-        for i in range(n):
-            if agent_role(i) not in alive and i not in gone:
-                gone[i] = obs.t
-                if tel is not None:
-                    tm.presence_event(tel, obs.tick, obs.t, agent_role(i), joined=False)
-        if tel is not None:
-            tm.partition_events(tel, sc.fault_config.partitions, obs.t - Ts, obs.t, obs.tick)
-        for i, pub in enumerate(sensor_pubs):
-            if i not in gone:
-                r = SensorReading(
-                    obs.tick, obs.t, i, bool(obs.fallen[i]), obs.states[i], obs.detections[i]
-                )
-                pub.put(encode(r))
-        if tel is not None:
-            plant_tel_tick(tel, world, obs, torques, detections)
-        if tick % every == 0:
-            samples["t"].append(obs.t)
-            samples["positions"].append(obs.states[:, :2].tolist())
-            samples["headings"].append(obs.states[:, 6].tolist())
-            samples["tilt"].append(obs.states[:, 3].tolist())
-        if realtime:
-            deadline = start + (tick + 1) * Ts / rt.realtime_speed
+    # -- membership -------------------------------------------------------------
+    def _membership(self, k: int) -> None:
+        for ev in self.membership.due(k):
+            self._scheduled(ev)
+        alive = self.alive_agents()
+        members = self.membership.members()
+        for i in sorted(members - self.scheduled_out - alive):
+            self._change(ProcessEvent(k, "gone", i, scheduled=False))
+            self.unscheduled_out.add(i)
+
+    def _change(self, ev: ProcessEvent) -> None:
+        self.membership.apply(ev)
+        self.loop.membership_event(ev, ev.tick * self.sc.control_period)
+        log.warning("plant: tick %d: agent %d %s", ev.tick, ev.agent, ev.kind)
+
+    def _scheduled(self, ev: ProcessEvent) -> None:
+        """Carry out a scheduled process fault through the launcher, then apply it."""
+        i = ev.agent
+        action = {"crash": "kill", "restart": "restart", "pause": "stop", "resume": "cont"}[ev.kind]
+        incarnation = self.membership.incarnation[i] + (ev.kind == "restart")
+        peers = sorted(self.membership.members() - self.scheduled_out - {i})
+        request = json.dumps({"action": action, "agent": i, "incarnation": incarnation,
+                              "tick": ev.tick, "peers": peers})  # fmt: skip
+        self.node.control(ControlKind.FAULT, ev.tick, request)
+        timeout = self.rt.startup_timeout_s * 2
+        ack = self.node.control_in.wait_for(
+            lambda c: c.kind == ControlKind.FAULT and c.tick == ev.tick and c.text == request,
+            timeout,
+        )
+        if ack is None:
+            raise NodeError(f"plant: the launcher did not {action} agent {i} within {timeout:g} s")
+        if ev.kind in ("crash", "pause"):
+            self.scheduled_out.add(i)
         else:
-            deadline = time.perf_counter() + rt.deadline_s
-        now[0] = obs.t
-        got = commands.wait(tick, live, deadline, realtime)
-        for key, tq in got.items():
-            torques[key if key >= 0 else -1 - key] = tq
-        for i in range(n):
-            if i in gone:
-                torques[i] = 0.0  # no brain, no torque: the robot will fall
-            elif i not in got:
-                misses[i] += 1
-                if misses[i] <= 5 or misses[i] % 1000 == 0:
-                    log.warning("plant: tick %d: no command from agent %d in time", tick, i)
-        obs = world.step(torques)
-        if tick % 200 == 0:
-            node.control_pub.put(encode(Control(ControlKind.PROGRESS, -1, tick)))
-        if tel is not None:
-            ev = world.stats.events
-            tm.plant_events(tel, ev[n_events:])
-            n_events = len(ev)
-    wall = time.perf_counter() - start
-    if tel is not None:
-        tel.flush()
-    stats = world.stats
-    report = {
-        "role": "plant",
-        "ticks": sc.ticks,
-        "sim_time": obs.t,
-        "wall_time": wall,
-        "final_states": obs.states.tolist(),
-        "collisions": stats.collisions,
-        "falls": stats.falls,
-        "min_clearance": _num(stats.min_clearance),
-        "min_clearance_obstacle": _num(stats.min_clearance_obstacle),
-        "min_clearance_robot": _num(stats.min_clearance_robot),
-        "events": [ev.__dict__ for ev in stats.events],
-        "samples": samples,
-        "deadline_misses": {str(i): int(m) for i, m in enumerate(misses)},
-        "late_commands": commands.late,
-        "agents_gone": {str(i): t for i, t in gone.items()},
-        "malformed": node.malformed(),
-        "receive": {s.name: s.snapshot() for s in node.subscriptions},
-        "telemetry_sent": tel.sent() if tel is not None else {},
-    }
-    node.done(report, rt.startup_timeout_s)
-    return 0
+            # A process stopped longer than the link lease lost its links: it is a member
+            # again once the bus sees it again.
+            if not self.node.watcher.wait_alive([keys.agent_role(i)], timeout):
+                raise NodeError(f"plant: agent {i} did not come back within {timeout:g} s")
+            self.scheduled_out.discard(i)
+            self.unscheduled_out.discard(i)
+        self._change(ev)
 
+    # -- a tick ------------------------------------------------------------------
+    def _publish(self, readings: list[SensorReading]) -> None:
+        for r in readings:
+            self.sensor_pubs[r.agent_id].put(encode(r))
 
-class CommandBox:
-    """Wheel commands by tick, filled on Zenoh's thread.
+    def _tick_lockstep(self, k: int) -> None:
+        loop, rt = self.loop, self.rt
+        roster = self.membership.roster
+        members = [a for a, _ in roster]
+        # Readings also go to agents seen gone that are alive again, so they catch up.
+        back = sorted(self.unscheduled_out & self.alive_agents())
+        readings = {r.agent_id: r for r in loop.readings(roster, members + back)}
+        self._publish(list(readings.values()))
+        deadline = time.perf_counter() + rt.deadline_s
+        want = {str(i) for i in members}
 
-    The plant waits on one condition per tick, woken when the last live
-    agent's command for that tick arrives (not once per command), or when
-    someone joins or leaves.
-    """
+        def alive() -> set[str]:
+            return {str(i) for i in self.alive_agents()} | {str(i) for i in self.scheduled_out}
 
-    def __init__(self) -> None:
-        self._cond = threading.Condition()
-        self._by_tick: dict[int, dict[int, np.ndarray]] = {}
-        self._newest: dict[int, WheelCommand] = {}
-        self._tick = -1
-        self._need: set[int] = set()
-        self.late = 0
+        while True:
+            left = deadline - time.perf_counter()
+            missing = loop.commands.wait_raw(want, k, max(0.0, min(left, RESEND_S)), alive)
+            if not missing or left <= 0:
+                break
+            self._publish([readings[int(m)] for m in missing])
+        for m in sorted(missing):
+            i = int(m)
+            self.misses[i] += 1
+            log.warning("plant: tick %d: no command from agent %d in %g s", k, i, rt.deadline_s)
+            self._change(ProcessEvent(k + 1, "gone", i, scheduled=False))
+            self.unscheduled_out.add(i)
+        for i in back:
+            if loop.commands.raw_tick(str(i)) >= k:  # it answered this tick: a member again
+                self.unscheduled_out.discard(i)
+                self._change(ProcessEvent(k + 1, "back", i, scheduled=False))
 
-    def sink(self, _sender, msg: WheelCommand) -> None:
-        with self._cond:
-            old = self._newest.get(msg.agent_id)
-            if old is None or msg.tick > old.tick:
-                self._newest[msg.agent_id] = msg
-            if msg.tick < self._tick:
-                self.late += 1
-                return
-            got = self._by_tick.setdefault(msg.tick, {})
-            got[msg.agent_id] = msg.torques
-            if msg.tick == self._tick and self._need <= set(got):
-                self._cond.notify_all()
+    def _tick_realtime(self, k: int, start: float) -> None:
+        roster = self.membership.roster
+        self._publish(self.loop.readings(roster))
+        due = start + (k + 1) * self.sc.control_period / self.rt.realtime_speed
+        left = due - time.perf_counter()
+        if left > 0:
+            time.sleep(left)  # real time: the wall clock paces the ticks
 
-    def wake(self) -> None:
-        with self._cond:
-            self._cond.notify_all()
-
-    def wait(self, tick: int, live, deadline: float, realtime: bool) -> dict[int, np.ndarray]:
-        """The commands of ``tick``: lock-step returns once every ``live()`` agent's is in
-        (or at the deadline); real time waits for the deadline and adds, for agents that
-        missed it, their newest earlier command (late, as a real actuator applies it)."""
-        with self._cond:
-            self._tick = tick
-            for old in [k for k in self._by_tick if k < tick]:
-                del self._by_tick[old]
-            while True:
-                self._need = live()
-                got = self._by_tick.get(tick, {})
-                left = deadline - time.perf_counter()
-                if left <= 0 or (not realtime and self._need <= set(got)):
-                    break
-                self._cond.wait(min(left, 0.2))
-            got = dict(self._by_tick.pop(tick, {}))
-            if realtime:
-                for i, msg in self._newest.items():
-                    if i not in got and msg.tick < tick:
-                        got[-1 - i] = msg.torques  # marked late: negative key
-            return got
-
-
-def _num(v: float) -> float | None:
-    return float(v) if np.isfinite(v) else None
+    def _report(self, wall: float) -> PlantReport:
+        rep = self.loop.report(self.membership.log, wall, self.misses)
+        rep.receive = self.node.receive_stats()
+        return rep
 
 
 # -- an agent -------------------------------------------------------------------------------
 def run_agent(scenario: Scenario, agent_id: int, opts: NodeOptions) -> int:
-    node = Node(scenario, opts, agent_role(agent_id), agent_id)
+    """One robot agent process: its brain, ticked by its readings."""
+    node = Node(scenario, opts, keys.agent_role(agent_id), agent_id)
     try:
-        return _agent(node, agent_id)
+        return AgentProcess(node, agent_id).run()
     finally:
         node.close()
 
 
-def _agent(node: Node, agent_id: int) -> int:
-    sc, opts = node.scenario, node.opts
-    rt = sc.runtime
-    cfg = sc.agents[agent_id]
-    agent = RobotAgent(cfg)
-    injector = FaultInjector(sc.fault_config)
-    inbox = ShareInbox(agent_id, injector, sc.control_period)
-    neighbours = set(agent.neighbours)
-    lockstep = opts.clock == "lockstep"
-    started = threading.Event()
-    finished = threading.Event()
-    counters = {"ticks": 0, "share_waits": 0, "share_misses": 0, "errors": 0}
-    sensors: Fifo[SensorReading] = Fifo()
+class AgentProcess:
+    def __init__(self, node: Node, agent_id: int) -> None:
+        self.node = node
+        sc = self.sc = node.scenario
+        self.rt = sc.runtime
+        self.id = agent_id
+        opts = node.opts
+        tel = Telemetrist(f"agent/{agent_id}", node.publish_telemetry) if opts.record else None
+        events = schedule(sc.fault_config, sc.control_period, sc.ticks)
+        self.loop = AgentLoop(sc.agents[agent_id], sc.fault_config,
+                              sc.fault_config.resolved(opts.seed), opts.incarnation,
+                              opts.joined_tick, tel, pause_windows(events, agent_id))  # fmt: skip
+        self.lockstep = opts.clock == "lockstep"
+        self.started = threading.Event()
+        self.finished = threading.Event()
+        self.last_tick = -1
+        self.last_cmd: bytes | None = None
+        self.share_waits = 0
+        self.share_misses = 0
+        self.errors = 0
+        self.sensors: Fifo[SensorReading] = Fifo()
+        self.journal = _Journal(opts.journal) if opts.journal else None
+        node.subscribe(keys.sensor(node.run, agent_id),
+                       self.on_reading if self.lockstep else self.sensors.sink)  # fmt: skip
+        node.subscribe(keys.any_share(node.run), lambda _s, share: self.loop.offer_share(share))
+        node.on_alive.append(lambda _event: self.loop.shares.wake())
+        self.cmd_pub = publisher(node.session, keys.command(node.run, agent_id))
+        self.share_pub = publisher(node.session, keys.share(node.run, agent_id))
+        self.neighbour_roles = {keys.agent_role(j): str(j) for j in self.loop.hears}
 
-    def on_reading(_sender, reading: SensorReading) -> None:
+    def alive_neighbours(self) -> set[str]:
+        alive = self.node.watcher.alive()
+        return {j for r, j in self.neighbour_roles.items() if r in alive}
+
+    def on_reading(self, _sender, reading: SensorReading) -> None:
         """Lock-step: the tick runs on the sensor subscriber's own thread, saving the
         hand-over to the main thread (a thread wake-up per tick on a busy machine)."""
         # A reading can overtake this process's own START bookkeeping: wait, never drop.
-        if not started.wait(rt.startup_timeout_s * 3) or finished.is_set():
+        if not self.started.wait(self.rt.startup_timeout_s * 3) or self.finished.is_set():
+            return
+        if reading.tick <= self.last_tick:
+            if reading.tick == self.last_tick and self.last_cmd is not None:
+                self.cmd_pub.put(self.last_cmd)  # the plant did not get it: again
             return
         try:
-            tick_once(reading)
+            self.tick_once(reading)
         except Exception:
-            counters["errors"] += 1
-            log.exception("agent %d: tick %d failed", agent_id, reading.tick)
-            finished.set()
-        if reading.tick >= sc.ticks - 1:
-            finished.set()
+            self.errors += 1
+            log.exception("agent %d: tick %d failed", self.id, reading.tick)
+            self.finished.set()
+        if reading.tick >= self.sc.ticks - 1:
+            self.finished.set()
 
-    node.subscribe(keys.sensor(node.run, agent_id), on_reading if lockstep else sensors.sink)
-
-    def on_share(sender, share) -> None:
-        if share.agent_id in neighbours:
-            inbox.offer(share)
-
-    node.subscribe(keys.any_share(node.run), on_share)
-    node.on_alive.append(lambda _event: inbox.wake())
-    cmd_pub = publisher(node.session, keys.command(node.run, agent_id))
-    share_pub = publisher(node.session, keys.share(node.run, agent_id))
-    tel = Telemetrist(f"agent/{agent_id}", node.publish_telemetry) if opts.record else None
-    names = [f.name for f in cfg.formations]
-    switches = [0]
-    every = cfg.formation_every
-    samples = {"t": [], "error": [], "slot": [], "formation": [], "fallen": []}
-    neighbour_roles = {agent_role(j): j for j in neighbours}
-
-    def alive_neighbours() -> set[int]:
-        return {j for r, j in neighbour_roles.items() if r in node.watcher.alive()}
-
-    def tick_once(reading: SensorReading) -> None:
-        if opts.fail_at_tick is not None and reading.tick >= opts.fail_at_tick:
-            print(f"agent {agent_id}: failing on purpose at tick {reading.tick}", flush=True)
-            import os
-
-            os._exit(17)
-        tick = reading.tick
-        if lockstep and tick % every == 0 and tick >= every and neighbours:
-            counters["share_waits"] += 1
-            missing = inbox.wait_raw(neighbours, tick - every, rt.deadline_s, alive_neighbours)
-            if missing:
-                counters["share_misses"] += 1
-                log.warning("agent %d: tick %d: no share from %s in time", agent_id, tick, missing)
-        for share in inbox.release(reading.t):
-            agent.receive(share)
-        cmd, share = agent.step(reading)
-        cmd_pub.put(encode(cmd))  # first: the plant is waiting for it
+    def tick_once(self, reading: SensorReading) -> None:
+        loop = self.loop
+        if self.lockstep:
+            sources = loop.wait_sources(reading)
+            if sources:
+                self.share_waits += 1
+                missing = loop.shares.wait_raw(sources, reading.tick - loop.every,
+                                               self.rt.deadline_s, self.alive_neighbours)  # fmt: skip
+                if missing:
+                    self.share_misses += 1
+                    log.warning("agent %d: tick %d: no share from %s in time", self.id,
+                                reading.tick, sorted(missing))  # fmt: skip
+        loop.offer_reading(reading)
+        cmd, share = loop.tick(reading)
+        if self.journal is not None and reading.tick % loop.every == 0:
+            self.journal.write(loop, reading.tick)
+        self.last_tick = reading.tick
+        self.last_cmd = encode(cmd)
+        self.cmd_pub.put(self.last_cmd)  # first: the plant is waiting for it
         if share is not None:
-            share_pub.put(encode(share))
-        counters["ticks"] += 1
-        if tick % every == 0:
-            tt = agent.telemetry
-            samples["t"].append(reading.t)
-            samples["error"].append(None if reading.fallen else tt.error)
-            samples["slot"].append(tt.slot.tolist())
-            samples["formation"].append(agent.formation)
-            samples["fallen"].append(reading.fallen)
-            if tel is not None:
-                tm.agent_protocol(tel, agent, tick, reading.t)
-                switches[0] = tm.agent_switches(tel, agent, names, switches[0])
-                tm.agent_bus(tel, injector, agent_id, sorted(neighbours), tick, reading.t)
-                tm.fault_events(tel, tick, reading.t, inbox.take_faults())
+            self.share_pub.put(encode(share))
 
-    node.ready(rt.startup_timeout_s)
-    wait_matched(cmd_pub, rt.startup_timeout_s)
-    if neighbours:
-        wait_matched(share_pub, rt.startup_timeout_s)
-    if node.wait_control(ControlKind.START, rt.startup_timeout_s * 3) is None:
-        print(f"agent {agent_id}: no START from the launcher", file=sys.stderr)
-        return 3
-    # Neighbours not yet seen alive would not be waited for at the first barrier.
-    node.watcher.wait_alive(list(neighbour_roles), rt.startup_timeout_s)
-    started.set()
+    def run(self) -> int:
+        node, rt, opts = self.node, self.rt, self.node.opts
+        node.ready(rt.startup_timeout_s)
+        wait_matched(self.cmd_pub, rt.startup_timeout_s)
+        if self.loop.hears:
+            wait_matched(self.share_pub, rt.startup_timeout_s)
+        if opts.joined_tick == 0:
+            if node.wait_control(ControlKind.START, rt.startup_timeout_s * 3) is None:
+                why = "the launcher is gone" if node.launcher_lost() else "no START"
+                print(f"agent {self.id}: {why}", file=sys.stderr)
+                return 3
+        # Neighbours not yet seen alive would not be waited for at the first barrier (and a
+        # neighbour this session has no link to yet would not get its shares).
+        peers = (list(self.neighbour_roles) if opts.peers is None
+                 else [keys.agent_role(j) for j in opts.peers if j in self.loop.hears])  # fmt: skip
+        node.watcher.wait_alive(peers, rt.startup_timeout_s)
+        self.started.set()
+        stop_seen = threading.Event()
 
-    stop_seen = threading.Event()
+        def stopped() -> bool:
+            if node.launcher_lost():
+                return True
+            if node.control_in.wait_for(lambda c: c.kind == ControlKind.STOP, 0) is not None:
+                stop_seen.set()
+            return stop_seen.is_set()
 
-    def stopped() -> bool:
-        if node.control_in.wait_for(lambda c: c.kind == ControlKind.STOP, 0) is not None:
-            stop_seen.set()
-        return stop_seen.is_set()
+        if self.lockstep:
+            while not self.finished.wait(0.2) and not stopped():
+                pass  # the ticks run on the sensor thread; this thread only watches for the end
+            self.finished.wait(rt.deadline_s)  # a STOP may overtake the last tick's bookkeeping
+        else:
+            while True:
+                reading = self.sensors.get(timeout=0.05)
+                if reading is None:
+                    if stopped():
+                        break
+                    continue
+                newer = self.sensors.drain()  # answer the newest reading; the rest are stale
+                newest = newer[-1] if newer else reading
+                if newest.tick > self.last_tick:
+                    self.tick_once(newest)
+        self.finished.set()
+        if node.launcher_lost():
+            print(f"agent {self.id}: the launcher is gone; stopping", file=sys.stderr)
+            return 4
+        if self.loop.tel is not None:
+            self.loop.tel.flush()
+        if self.lockstep and not stop_seen.is_set():
+            node.wait_control(ControlKind.STOP, rt.startup_timeout_s * 3)
+        node.done(self._report().to_json(), rt.startup_timeout_s)
+        return 0
 
-    if lockstep:
-        while not finished.wait(0.2) and not stopped():
-            pass  # the ticks run on the sensor thread; this thread only watches for the end
-        finished.wait(rt.deadline_s)  # a STOP may overtake the last tick's bookkeeping
-    else:
-        while True:
-            reading = sensors.get(timeout=0.05)
-            if reading is None:
-                if stopped():
-                    break
-                continue
-            newer = sensors.drain()  # answer the newest reading; the rest are stale
-            tick_once(newer[-1] if newer else reading)
-    if tel is not None:
-        tel.flush()
-    if lockstep and not stop_seen.is_set():
-        node.wait_control(ControlKind.STOP, rt.startup_timeout_s * 3)
-    ticks, share_waits, share_misses = (
-        counters["ticks"], counters["share_waits"], counters["share_misses"]
-    )  # fmt: skip
-    report = {
-        "role": agent_role(agent_id),
-        "id": agent_id,
-        "ticks": ticks,
-        "switches": [[s.t, s.from_formation, s.to_formation] for s in agent.switches],
-        "samples": samples,
-        "bus": injector.to_dict(),
-        "delays": [x for st in injector.all_stats().values() for x in st.delays],
-        "share_waits": share_waits,
-        "deadline_misses": share_misses,
-        "malformed": node.malformed(),
-        "receive": {s.name: s.snapshot() for s in node.subscriptions},
-        "neighbours_gone": sorted(
-            e.role for e in node.watcher.events() if not e.joined and e.role in neighbour_roles
-        ),
-        "telemetry_sent": tel.sent() if tel is not None else {},
-    }
-    node.done(report, rt.startup_timeout_s)
-    return 0
+    def _report(self) -> AgentReport:
+        rep = self.loop.report(share_waits=self.share_waits, share_misses=self.share_misses,
+                               errors=self.errors)  # fmt: skip
+        rep.receive = self.node.receive_stats()
+        return rep
+
+
+class _Journal:
+    """An agent's protocol samples appended as they are made: a killed process keeps them.
+
+    Each line is a JSON :class:`~formation.reports.AgentReport` of everything so
+    far except the delays, which are appended as they come (the file stays
+    small and a reader needs only the last line plus the delay lines).
+    """
+
+    def __init__(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
+        self._marks: dict[str, int] = {}
+
+    def write(self, loop: AgentLoop, tick: int) -> None:
+        s = loop.samples[-1]
+        new_delays = {}
+        for lk, st in loop.injector.all_stats().items():
+            name = link_name(lk)
+            start = self._marks.get(name, 0)
+            if len(st.delays) > start:
+                new_delays[name] = list(st.delays[start:])
+                self._marks[name] = len(st.delays)
+        line = {
+            "tick": tick,
+            "sample": [s.tick, s.t, [None if v != v else v for v in s.offset], s.formation,
+                       s.team, s.fallen],
+            "switches": [[w.t, w.from_formation, w.to_formation] for w in loop.agent.switches],
+            "links": loop.injector.links_dict(),
+            "delays": new_delays,
+            "counters": {k: v for k, v in loop.counters.__dict__.items() if isinstance(v, int)},
+            "incarnation": loop.incarnation,
+            "joined_tick": loop.joined_tick,
+        }  # fmt: skip
+        os.write(self._fd, (json.dumps(line) + "\n").encode())
+
+
+def read_journal(path: Path, agent: int) -> AgentReport | None:
+    """The report of a killed agent incarnation from its journal (None if it wrote nothing)."""
+    from formation.reports import ReportError, sample_from_row
+
+    try:
+        lines = path.read_text().splitlines()
+    except OSError:
+        return None
+    samples, delays, last = [], {}, None
+    for text in lines:
+        try:
+            line = json.loads(text)
+            samples.append(sample_from_row(line["sample"], str(path)))
+        except (json.JSONDecodeError, KeyError, TypeError, ReportError):
+            continue  # a line cut by the kill
+        for name, values in line["delays"].items():
+            delays.setdefault(name, []).extend(values)
+        last = line
+    if last is None:
+        return None
+    return AgentReport(agent, last["incarnation"], last["joined_tick"], samples,
+                       [tuple(w) for w in last["switches"]], last["links"], delays,
+                       last["counters"])  # fmt: skip

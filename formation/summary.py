@@ -10,7 +10,6 @@ import numpy as np
 
 from agents.agent import Switch
 from agents.design import channels, design, l1_lambda
-from bus.faults import describe
 from formation.history import error_stats, team_error
 from formation.inprocess import RunResult
 from formation.scenario import Scenario
@@ -44,6 +43,15 @@ def team_switches(
     return out
 
 
+def design_section(spec) -> dict:
+    """The controller design: K, poles, L1 lambda, PID gains (agents.design)."""
+    d = design(spec.A, spec.B, spec.K).to_dict()
+    chans = channels(spec.A, spec.B, spec.K)
+    d["l1_lambda"] = [l1_lambda(c, k, spec.l1.theta_max) for c, k in zip(chans, spec.l1.k)]
+    d["pid"] = {"kp": list(spec.pid.kp), "ki": list(spec.pid.ki), "kd": list(spec.pid.kd)}
+    return d
+
+
 def build(
     scenario: Scenario, result: RunResult, mode: str, seed: int, clock: str | None = None
 ) -> dict:
@@ -52,12 +60,8 @@ def build(
     stats = result.world_stats
     cfg0 = scenario.agents[0]
     names = [f.name for f in cfg0.formations]
-    A, B, K = cfg0.A, cfg0.B, cfg0.K
-    d = design(A, B, K).to_dict()
-    chans = channels(A, B, K)
-    d["l1_lambda"] = [l1_lambda(c, k, cfg0.l1.theta_max) for c, k in zip(chans, cfg0.l1.k)]
+    d = design_section(cfg0.motion)
     d["gains"] = scenario.gains
-    d["pid"] = {"kp": list(cfg0.pid.kp), "ki": list(cfg0.pid.ki), "kd": list(cfg0.pid.kd)}
     summary = {
         "schema": SCHEMA,
         "scenario": scenario.name,
@@ -96,7 +100,6 @@ def build(
             for ev in stats.events
         ],
         "design": d,
-        "faults": describe(scenario.fault_config),  # as injected, flags included
         "final_states": result.final_states.tolist(),
         "final_state_digest": state_digest(result.final_states),
     }

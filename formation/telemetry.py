@@ -13,14 +13,17 @@ source                  stream                      rate, columns
 ``plant``               ``events``                  per event: collisions, falls, detections
 ``agent/<i>``           ``protocol``                every protocol tick: u1, u2, u3, V, the
                                                     assigned point, error, formation, target
-``agent/<i>``           ``controller``              every protocol tick: L1 x_tilde and
-                                                    estimates, or PID terms
+``agent/<i>``           ``controller``              every protocol tick: the motion controller's
+                                                    own columns (L1 estimates, PID terms, ...)
 ``agent/<i>``           ``events``                  formation switches
-``agent/<i>``           ``bus``                     every protocol tick, per link into the
-                                                    agent: counts and observed delays
-``agent/<i>``           ``events``                  injected faults seen on its links (loss,
+``agent/<i>``, ``plant``  ``bus``                   every protocol tick, per link into the
+                                                    process (sensor and share links at an agent,
+                                                    command links at the plant): counts and the
+                                                    delays observed since the last row
+``agent/<i>``, ``plant``  ``events``                injected faults seen on its links (loss,
                                                     partition drops, duplicates)
-``plant``               ``events``                  partition start/end, agent gone/back
+``plant``               ``events``                  partition start/end; crash, restart, pause,
+                                                    resume, gone, back; firmware on/off
 ======================  ==========================  ==========================================
 """
 
@@ -31,29 +34,25 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bus.messages import Telemetry
+from bus.faults import CHANNELS, PLANT, channel_of, delay_summary
+from bus.messages import DET_KIND, DET_X, DET_Y, Detected, Telemetry
 
 ROBOT_COLUMNS = (
     "x", "y", "p", "theta", "p_dot", "theta_dot", "psi", "psi_dot", "C_L", "C_R", "fallen",
+    "firmware",
 )  # fmt: skip
 WORLD_COLUMNS = ("min_clearance_obstacle", "min_clearance_robot", "min_clearance_so_far")
 PROTOCOL_COLUMNS = (
     "u1_x", "u1_y", "u2_x", "u2_y", "u3_x", "u3_y", "V_x", "V_y", "slot_x", "slot_y",
     "point", "error", "formation", "detecting", "target_x", "target_y", "p_ref", "v_ref",
-    "psi_ref",
+    "psi_ref", "estimate_x", "estimate_y", "team",
 )  # fmt: skip
-L1_COLUMNS = (
-    *(f"x_tilde_{k}" for k in range(6)),
-    "w_hat_0", "w_hat_1",
-    *(f"theta_hat_0_{k}" for k in range(6)),
-    *(f"theta_hat_1_{k}" for k in range(6)),
-    "sigma_hat_0", "sigma_hat_1", "u_ad_0", "u_ad_1",
-)  # fmt: skip
-PID_COLUMNS = ("p_0", "p_1", "i_0", "i_1", "d_0", "d_1")
 EVENT_COLUMNS = ("robot", "other", "value")  # every "events" stream: kind + these
-EVENT_KINDS = ("collision", "fall", "detection", "switch", "fault")
-BUS_COLUMNS = ("src", "sent", "delivered", "dropped", "duplicated", "delay_median", "delay_p99",
-               "delay_max")  # fmt: skip
+EVENT_KINDS = ("collision", "fall", "detection", "switch", "fault", "crash", "restart", "pause",
+               "resume", "gone", "back", "firmware_on", "firmware_off")  # fmt: skip
+# channel: index into bus.faults.CHANNELS; src, dst: agent ids, -1 for the plant.
+BUS_COLUMNS = ("channel", "src", "dst", "sent", "delivered", "dropped", "duplicated",
+               "partitioned", "out_of_range", "delay_median", "delay_p99", "delay_max")  # fmt: skip
 
 Sink = Callable[[Telemetry], None]
 
@@ -127,7 +126,9 @@ class Telemetrist:
 def plant_tick(tel: Telemetrist, obs, torques: np.ndarray, world_stats, c_obs, c_rob) -> None:
     """The plant's per-tick rows: every robot's state and torques, and the clearances."""
     n = len(obs.states)
-    rows = np.concatenate([obs.states, torques, obs.fallen[:, None]], axis=1).tolist()
+    rows = np.concatenate(
+        [obs.states, torques, obs.fallen[:, None], obs.firmware[:, None]], axis=1
+    ).tolist()
     for i in range(n):
         tel.stream(f"robot/{i}", ROBOT_COLUMNS).add(obs.tick, obs.t, rows[i])
     cmin_obs = float(c_obs.min()) if c_obs.size else np.inf
@@ -137,9 +138,13 @@ def plant_tick(tel: Telemetrist, obs, torques: np.ndarray, world_stats, c_obs, c
     )
 
 
+def _events(tel: Telemetrist) -> Stream:
+    return tel.stream("events", ("kind", *EVENT_COLUMNS), batch=1)
+
+
 def plant_events(tel: Telemetrist, events) -> None:
-    """Collisions and falls (and detections) as event rows with a text line each."""
-    s = tel.stream("events", ("kind", *EVENT_COLUMNS), batch=1)
+    """Collisions, falls and firmware take-overs as event rows with a text line each."""
+    s = _events(tel)
     for ev in events:
         kind = EVENT_KINDS.index(ev.kind) if ev.kind in EVENT_KINDS else -1
         text = f"{ev.kind}: robot {ev.robot}"
@@ -149,9 +154,35 @@ def plant_events(tel: Telemetrist, events) -> None:
         s.add(ev.tick, ev.t, [kind, ev.robot, ev.other, ev.distance], text)
 
 
+class DetectionOnsets:
+    """Tracks which (robot, obstacle) pairs are in detection range, to report onsets."""
+
+    def __init__(self, scan_every: int = 1) -> None:
+        self.active: set[tuple[int, int]] = set()
+        self.scan_every = scan_every
+
+    def update(self, obs) -> tuple[set, list[dict]]:
+        if obs.tick % self.scan_every:
+            return set(), []  # no scan this tick: nothing new is known
+        now, dist = set(), []
+        for i, det in enumerate(obs.detections):
+            d = {}
+            for row in det:
+                if row[DET_KIND] == Detected.OBSTACLE:
+                    k = int(row[1])
+                    now.add((i, k))
+                    d[k] = float(
+                        np.hypot(row[DET_X] - obs.states[i, 0], row[DET_Y] - obs.states[i, 1])
+                    )
+            dist.append(d)
+        new = now - self.active
+        self.active = now
+        return new, dist
+
+
 def detection_events(tel: Telemetrist, tick: int, t: float, new: set, det_by_robot) -> None:
     """A row per (robot, obstacle) pair that starts being detected."""
-    s = tel.stream("events", ("kind", *EVENT_COLUMNS), batch=1)
+    s = _events(tel)
     for i, k in sorted(new):
         row = det_by_robot[i][k]
         s.add(tick, t, [EVENT_KINDS.index("detection"), i, k, row],
@@ -161,32 +192,24 @@ def detection_events(tel: Telemetrist, tick: int, t: float, new: set, det_by_rob
 def agent_protocol(tel: Telemetrist, agent, tick: int, t: float) -> None:
     """An agent's protocol and controller internals at a protocol tick."""
     tt = agent.telemetry
-    cfg = agent.cfg
-    target = cfg.target_start + cfg.target_velocity * t
-    ref = agent.X_ref if agent.X_ref is not None else np.zeros(6)
+    true = agent.cfg.target.at(t)
+    ref = agent.X_ref
+    est = tt.target
     tel.stream("protocol", PROTOCOL_COLUMNS).add(
         tick,
         t,
         [*tt.u1, *tt.u2, *tt.u3, *tt.V, *tt.slot, tt.point, tt.error, agent.formation,
-         float(tt.detecting), *target, ref[0], ref[2], ref[4]],
+         float(tt.detecting), true[0], true[1], ref[0], ref[2], ref[4], est[0], est[1], tt.team],
     )  # fmt: skip
-    internals = agent.controller.telemetry()
-    if "w_hat" in internals:
-        tel.stream("controller", L1_COLUMNS).add(
-            tick,
-            t,
-            [*internals["x_tilde"], *internals["w_hat"], *internals["theta_hat"].ravel(),
-             *internals["sigma_hat"], *internals["u_ad"]],
-        )  # fmt: skip
-    elif "p_term" in internals:
-        tel.stream("controller", PID_COLUMNS).add(
-            tick, t, [*internals["p_term"], *internals["i_term"], *internals["d_term"]]
-        )
+    c = agent.controller
+    if c.columns:
+        tel.stream("controller", tuple(c.columns)).add(tick, t, c.telemetry_row())
 
 
-def agent_switches(tel: Telemetrist, agent, names: list[str], already: int) -> int:
+def agent_switches(tel: Telemetrist, agent, already: int) -> int:
     """Formation switches since the ``already`` first ones; returns the new count."""
-    s = tel.stream("events", ("kind", *EVENT_COLUMNS), batch=1)
+    names = [f.name for f in agent.cfg.formations]
+    s = _events(tel)
     for sw in agent.switches[already:]:
         tick = int(round(sw.t / agent.cfg.control_period))
         s.add(tick, sw.t, [EVENT_KINDS.index("switch"), agent.id, sw.from_formation, sw.to_formation],
@@ -194,40 +217,48 @@ def agent_switches(tel: Telemetrist, agent, names: list[str], already: int) -> i
     return len(agent.switches)
 
 
-def agent_bus(tel: Telemetrist, injector, agent_id: int, sources, tick: int, t: float) -> None:
-    """Counters and observed delays of every link into ``agent_id`` (measured here)."""
+def _endpoint_number(who: str) -> int:
+    return -1 if who == PLANT else int(who)
+
+
+def link_stats(tel: Telemetrist, injector, tick: int, t: float) -> None:
+    """Counters of every link into this process, and the delays observed since the last row."""
     s = tel.stream("bus", BUS_COLUMNS)
-    for src in sources:
-        st = injector.stats(src, agent_id)
-        d = st.delay_summary()
-        s.add(tick, t, [src, st.sent, st.delivered, st.dropped, st.duplicated,
+    for lk, st in sorted(injector.all_stats().items()):
+        d = delay_summary(st.delays[st.reported :])
+        st.reported = len(st.delays)
+        s.add(tick, t, [CHANNELS.index(channel_of(lk)), _endpoint_number(lk[0]),
+                        _endpoint_number(lk[1]), st.sent, st.delivered, st.dropped, st.duplicated,
+                        st.partitioned, st.out_of_range,
                         *(np.nan if d[k] is None else d[k] for k in ("median_s", "p99_s", "max_s"))])  # fmt: skip
 
 
 def fault_events(tel: Telemetrist, tick: int, t: float, faults) -> None:
-    """One event per injected fault: (kind, src, dst, t_send) records from a ShareInbox."""
+    """One event per injected fault: (what, src, dst, t_send) records from an Inbox."""
     s = tel.stream("events", ("kind", *EVENT_COLUMNS), batch=50)
     for what, src, dst, t_send in faults:
-        s.add(tick, t, [EVENT_KINDS.index("fault"), dst, src, t_send],
-              f"fault: {what} on share {src}->{dst} sent at {t_send:.3f} s")  # fmt: skip
+        chan = channel_of((src, dst))
+        s.add(tick, t, [EVENT_KINDS.index("fault"), _endpoint_number(dst), _endpoint_number(src),
+                        t_send], f"fault: {what} on {chan} {src}->{dst} sent at {t_send:.3f} s")  # fmt: skip
 
 
 def partition_events(tel: Telemetrist, partitions, t_prev: float, t: float, tick: int) -> None:
     """Partition windows that open or close in (t_prev, t]."""
-    s = tel.stream("events", ("kind", *EVENT_COLUMNS), batch=1)
+    s = _events(tel)
     for k, p in enumerate(partitions):
-        links = (
-            "all links" if p.links is None else ", ".join(f"{a}->{b}" for a, b in sorted(p.links))
-        )
+        if p.links is None:
+            links = "all " + "/".join(sorted(p.channels)) + " links"
+        else:
+            links = ", ".join(f"{a}->{b}" for a, b in sorted(p.links))
         for edge, name in ((p.start_s, "start"), (p.end_s, "end")):
             if t_prev < edge <= t:
                 s.add(tick, t, [EVENT_KINDS.index("fault"), -1, k, edge],
                       f"fault: partition {k} {name} ({links})")  # fmt: skip
 
 
-def presence_event(tel: Telemetrist, tick: int, t: float, role: str, joined: bool) -> None:
-    """An agent process gone (its liveliness token disappeared) or back."""
-    s = tel.stream("events", ("kind", *EVENT_COLUMNS), batch=1)
-    i = int(role.split("/")[1]) if role.startswith("agent/") else -1
-    s.add(tick, t, [EVENT_KINDS.index("fault"), i, -1, float(joined)],
-          f"fault: {role} {'back' if joined else 'gone'}")  # fmt: skip
+def process_event(tel: Telemetrist, tick: int, t: float, kind: str, agent: int,
+                  scheduled: bool) -> None:  # fmt: skip
+    """A robot's brain leaving or joining: crash, restart, pause, resume, gone, back."""
+    why = "scheduled" if scheduled else "seen by the plant"
+    _events(tel).add(tick, t, [EVENT_KINDS.index(kind), agent, -1, float(scheduled)],
+                     f"{kind}: agent {agent} ({why})")  # fmt: skip

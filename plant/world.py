@@ -25,12 +25,16 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import expm
 
+from bus.messages import Detected
 from model.robot import RobotParams, linear_model, v_from_torques
+from model.robot import torques_from_v as torques_of
+from plant.firmware import Firmware, FirmwareConfig
 from plant.robot import nonlinear_accelerations
 from plant.uncertainty import BandLimitedNoise, Uncertainty, theta_matrix
 
-# Detection kinds reported to the agents (see bus.messages.SensorReading).
-OBSTACLE, ROBOT, FALLEN_ROBOT = 0, 1, 2
+OBSTACLE, ROBOT, FALLEN_ROBOT, INERT_ROBOT = (
+    Detected.OBSTACLE, Detected.ROBOT, Detected.FALLEN_ROBOT, Detected.INERT_ROBOT,
+)  # fmt: skip
 _NO_DETECTIONS = np.zeros((0, 5))
 _NO_DETECTIONS.flags.writeable = False
 
@@ -51,6 +55,8 @@ class WorldConfig:
     physics_dt: float = 0.001
     fall_angle: float = 0.6  # rad
     detect_every: int = 1  # ticks between range-sensor scans (the agents' protocol period)
+    firmware: FirmwareConfig = FirmwareConfig()
+    wheel_torque_max: float = np.inf  # N m per wheel: the motors cannot give more
 
     @property
     def n_robots(self) -> int:
@@ -67,7 +73,7 @@ class Event:
 
     t: float
     tick: int
-    kind: str  # "collision", "fall", "detection"
+    kind: str  # "collision", "fall", "firmware_on", "firmware_off"
     robot: int
     other: int  # obstacle index, robot index, or -1
     other_kind: str  # "obstacle", "robot", ""
@@ -83,6 +89,7 @@ class Observation:
     states: np.ndarray  # (n, 8): x, y, p, theta, p_dot, theta_dot, psi, psi_dot
     fallen: np.ndarray  # (n,) bool
     detections: list[np.ndarray]  # per robot (k, 5): kind, id, x, y, radius; empty between scans
+    firmware: np.ndarray  # (n,) bool: the onboard loop holds the robot (no brain's command)
 
 
 @dataclass
@@ -133,13 +140,34 @@ class World:
         self._bias = np.array(unc.delta_bias, dtype=float)
         self._bias_on = bool(np.any(self._bias))
         self._touching: set[tuple[int, str, int]] = set()
+        self.firmware = Firmware(cfg.firmware, cfg.n_robots)
         self._update_contacts()
         return self.observe()
 
-    def step(self, torques: np.ndarray) -> Observation:
-        """Hold wheel torques ``(n, 2)`` = [C_L, C_R] for one control period."""
+    def step(self, torques: np.ndarray, fresh: np.ndarray | None = None) -> Observation:
+        """Hold wheel torques ``(n, 2)`` = [C_L, C_R] for one control period.
+
+        ``fresh`` marks the robots whose command arrived for this step (default:
+        all); a robot without one for ``firmware.timeout_s`` is held by its
+        firmware (:mod:`plant.firmware`). Wheel torques are clipped at the motors'
+        limit.
+        """
         cfg = self.config
-        v = v_from_torques(np.asarray(torques, dtype=float))
+        fw = self.firmware
+        was = fw.active.copy()
+        fw.commanded(np.ones(cfg.n_robots, dtype=bool) if fresh is None else fresh, self.t)
+        limit = cfg.wheel_torque_max
+        wheels = np.asarray(torques, dtype=float)
+        if limit < np.inf:
+            wheels = np.clip(wheels, -limit, limit)
+        v = v_from_torques(wheels)
+        fw.apply(v, self.X, self.t)
+        if limit < np.inf and fw.active.any():
+            v = v_from_torques(np.clip(torques_of(v), -limit, limit))
+        if (fw.active != was).any():
+            for i in np.flatnonzero(fw.active != was):
+                kind = "firmware_on" if fw.active[i] else "firmware_off"
+                self.stats.events.append(Event(self.t, self.tick, kind, int(i), -1, "", 0.0))
         v[self.fallen] = 0.0
         for _ in range(cfg.substeps):
             applied = self._applied(v, self.t)
@@ -161,7 +189,8 @@ class World:
             detections = [self._detect(i) for i in range(n)]
         else:
             detections = [_NO_DETECTIONS] * n
-        return Observation(self.tick, self.t, states, self.fallen.copy(), detections)
+        return Observation(self.tick, self.t, states, self.fallen.copy(), detections,
+                           self.firmware.active.copy())  # fmt: skip
 
     # -- physics ----------------------------------------------------------------
     def _applied(self, v: np.ndarray, t: float) -> np.ndarray:
@@ -277,7 +306,11 @@ class World:
         out[:k, 0] = OBSTACLE
         out[:k, 1] = seen_obs
         out[:k, 2:] = obs[seen_obs]
-        out[k:, 0] = np.where(self.fallen[seen_rob], FALLEN_ROBOT, ROBOT)
+        out[k:, 0] = np.where(
+            self.fallen[seen_rob],
+            FALLEN_ROBOT,
+            np.where(self.firmware.active[seen_rob], INERT_ROBOT, ROBOT),
+        )
         out[k:, 1] = seen_rob
         out[k:, 2:4] = self.pos[seen_rob]
         out[k:, 4] = r[seen_rob]

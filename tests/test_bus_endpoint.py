@@ -8,42 +8,21 @@ import numpy as np
 import pytest
 
 from bus import keys
-from bus.endpoint import Fifo, Latest, MismatchError, check_message
-from bus.messages import Control, ControlKind, NeighbourShare, WheelCommand
+from bus.endpoint import Fifo, MismatchError, check_message
+from bus.messages import (
+    Control,
+    ControlKind,
+    MessageError,
+    NeighbourShare,
+    RunBounds,
+    SensorReading,
+    WheelCommand,
+    validate,
+)
 
 
 def share(agent: int, tick: int) -> NeighbourShare:
-    return NeighbourShare(tick, tick * 0.1, agent, np.zeros(2), np.zeros(2), False, 0, False)
-
-
-class FakeClock:
-    def __init__(self) -> None:
-        self.now = 100.0
-
-    def __call__(self) -> float:
-        return self.now
-
-
-def test_latest_returns_message_and_age_without_blocking() -> None:
-    clock = FakeClock()
-    store: Latest[NeighbourShare] = Latest(clock=clock)
-    assert store.get(1) is None
-    store.put(1, share(1, 5))
-    clock.now += 0.25
-    msg, age = store.get(1)
-    assert msg.tick == 5 and age == pytest.approx(0.25)
-    store.put(2, share(2, 1))
-    assert set(store.snapshot()) == {1, 2} and set(store.snapshot([2, 3])) == {2}
-    assert store.senders() == {1, 2}
-
-
-def test_latest_ignores_older_ticks() -> None:
-    store: Latest[NeighbourShare] = Latest()
-    store.put(1, share(1, 5))
-    store.put(1, share(1, 4))  # a late arrival must not replace fresher data
-    assert store.get(1)[0].tick == 5 and store.stale == 1
-    store.put(1, share(1, 6))
-    assert store.get(1)[0].tick == 6
+    return NeighbourShare(tick, tick * 0.1, agent, (0.0, 0.0), (0.0, 0.0), False, 0, False)
 
 
 def test_fifo_keeps_order_and_get_times_out() -> None:
@@ -100,10 +79,10 @@ def info(key: str) -> keys.KeyInfo:
 
 def test_check_message_accepts_matching_sender_and_channel() -> None:
     check_message(info(keys.share("r", 3)), share(3, 0))
-    check_message(info(keys.command("r", 2)), WheelCommand(0, 0.0, 2, np.zeros(2)))
+    check_message(info(keys.command("r", 2)), WheelCommand(0, 0.0, 2, (0.0, 0.0)))
     check_message(info(keys.control("r", "plant")), Control(ControlKind.START, -1, 0))
     check_message(info(keys.control("r", 4)), Control(ControlKind.READY, 4, 0))
-    check_message(info(keys.control("r", "recorder")), Control(ControlKind.READY, 9, 0))
+    check_message(info(keys.control("r", "recorder")), Control(ControlKind.READY, -3, 0))
 
 
 @pytest.mark.parametrize(
@@ -113,8 +92,39 @@ def test_check_message_accepts_matching_sender_and_channel() -> None:
         (keys.command("r", 3), share(3, 0)),
         (keys.control("r", "plant"), Control(ControlKind.START, -2, 0)),
         (keys.control("r", 1), Control(ControlKind.READY, 2, 0)),
+        (keys.control("r", "recorder"), Control(ControlKind.STOP, -2, 0)),
     ],
 )
 def test_check_message_rejects_mismatches(key: str, msg) -> None:
     with pytest.raises(MismatchError):
         check_message(info(key), msg)
+
+
+BOUNDS = RunBounds(n_agents=3, ticks=1000)
+
+
+@pytest.mark.parametrize(
+    ("msg", "why"),
+    [
+        (share(99, 0), "agent id 99"),
+        (share(1, 5000), "tick 5000"),
+        (share(1, 0)._replace(known=np.array([[99.0, 0, 0, 0, 0, 0, 0]])), "relay row naming"),
+        (share(1, 0)._replace(known=np.array([[0.5, 0, 0, 0, 0, 0, 0]])), "relay row naming"),
+        (share(1, 0)._replace(known=np.zeros((9, 7))), "9 relay rows"),
+        (share(1, 0)._replace(formation=-1), "formation index"),
+        (WheelCommand(0, 0.0, -1, (0.0, 0.0)), "agent id -1"),
+        (SensorReading(0, 0.0, 1, False, (0.0,) * 8, roster=((7, 0),)), "roster row"),
+        (
+            SensorReading(0, 0.0, 1, False, (0.0,) * 8, np.array([[99.0, 0, 0, 0, 1]])),
+            "unknown kind",
+        ),
+    ],
+)
+def test_hostile_but_well_formed_messages_are_refused(msg, why) -> None:
+    with pytest.raises(MessageError, match=why):
+        validate(msg, BOUNDS)
+
+
+def test_valid_messages_pass_the_run_bounds() -> None:
+    validate(share(2, 1000)._replace(known=np.array([[0.0, 0, 0, 0, 0, 0, 0]])), BOUNDS)
+    validate(SensorReading(5, 0.025, 0, False, (0.0,) * 8, roster=((0, 0), (2, 4))), BOUNDS)

@@ -1,30 +1,29 @@
-"""bus.faults: statistics, determinism, delay queue and scenario parsing."""
+"""bus.faults: statistics, determinism, channels, delay queue."""
 
 from __future__ import annotations
 
 import itertools
-import json
 import statistics
-import tomllib
 
 import pytest
 
 from bus.faults import (
+    CHANNELS,
     Burst,
     DelayQueue,
     FaultConfig,
-    FaultConfigError,
     FaultInjector,
     LinkFaults,
-    LinkReceiver,
     Partition,
-    from_dict,
+    channel_of,
     link,
 )
 
 
 def injector(seed: int = 1, **faults) -> FaultInjector:
-    return FaultInjector(FaultConfig(seed=seed, default=LinkFaults(**faults)))
+    """Every channel with the same faults."""
+    cfg = FaultConfig(channels={c: LinkFaults(**faults) for c in CHANNELS})
+    return FaultInjector(cfg, seed)
 
 
 def decisions(inj: FaultInjector, src, dst, n: int, dt: float = 0.001) -> list[list[float]]:
@@ -83,12 +82,14 @@ def test_duplication_rate_and_stats() -> None:
 
 
 def release_order(inj: FaultInjector, n: int, dt: float = 0.001) -> list[int]:
-    rx: LinkReceiver[int] = LinkReceiver(inj, 1)
+    from bus.delivery import Inbox
+
+    rx: Inbox[int] = Inbox(inj, "1", dt)
     order: list[int] = []
     for i in range(n):
-        rx.offer(0, i * dt, i)
-        order += rx.release(i * dt)
-    order += rx.release(float("inf"))
+        rx.offer("0", i, i * dt, i)
+        order += [item for _, item in rx.release(i * dt)]
+    order += [item for _, item in rx.release(1e6)]
     return order
 
 
@@ -121,12 +122,51 @@ def test_partition_drops_exactly_in_window() -> None:
     assert inj.stats(0, 1).partitioned == sum(1.0 <= t < 2.0 for t in times)
 
 
-def test_partition_all_cuts_every_link() -> None:
-    inj = FaultInjector(FaultConfig(partitions=(Partition(0.5, 0.6),)))
-    for src, dst in [(0, 1), (1, 0), ("plant", 2), (2, "plant")]:
+def test_partition_of_all_links_cuts_its_channels_only() -> None:
+    inj = FaultInjector(FaultConfig(partitions=(Partition(0.5, 0.6),)))  # share links by default
+    for src, dst in [(0, 1), (1, 0)]:
         assert inj.on_send(src, dst, 0.55) == []
         assert inj.on_send(src, dst, 0.6) == [0.6]
         assert inj.on_send(src, dst, 0.49) == [0.49]
+    for src, dst in [("plant", 2), (2, "plant")]:  # a robot's own sensor and motors keep going
+        assert inj.on_send(src, dst, 0.55) == [0.55]
+    every = Partition(0.5, 0.6, channels=frozenset(CHANNELS))
+    inj = FaultInjector(FaultConfig(partitions=(every,)))
+    for src, dst in [(0, 1), ("plant", 2), (2, "plant")]:
+        assert inj.on_send(src, dst, 0.55) == []
+
+
+def test_links_belong_to_the_channel_their_endpoints_say() -> None:
+    assert channel_of(link("plant", 3)) == "sensor"
+    assert channel_of(link(3, "plant")) == "command"
+    assert channel_of(link(3, 1)) == "share"
+    cfg = FaultConfig(
+        channels={"sensor": LinkFaults(loss=0.5)},
+        links={link(2, "plant"): LinkFaults(delay_s=0.01)},
+    )
+    assert cfg.for_link("plant", 0).loss == 0.5
+    assert cfg.for_link(0, "plant").is_perfect() and cfg.for_link(0, 1).is_perfect()
+    assert cfg.for_link(2, "plant").delay_s == 0.01
+    assert not cfg.channel_is_perfect("sensor") and not cfg.channel_is_perfect("command")
+    assert cfg.channel_is_perfect("share")
+
+
+def test_the_fault_seed_follows_the_run_seed_unless_pinned() -> None:
+    free = FaultConfig()
+    assert free.resolved(0) != free.resolved(1)
+    assert free.resolved(5) == FaultConfig().resolved(5)  # stable across processes
+    assert FaultConfig(seed=9).resolved(0) == FaultConfig(seed=9).resolved(1) == 9
+
+
+def test_a_restarted_receiver_draws_fresh_streams() -> None:
+    a = injector(3, loss=0.5)
+    first = [not d for d in decisions(a, "plant", 1, 200)]
+    a.restart(1, incarnation=1)
+    again = [not d for d in decisions(a, "plant", 1, 200)]
+    assert first != again
+    b = injector(3, loss=0.5)
+    b.restart(1, incarnation=1)
+    assert [not d for d in decisions(b, "plant", 1, 200)] == again  # still repeatable
 
 
 def test_gilbert_elliott_matches_stationary_loss_and_is_bursty() -> None:
@@ -197,140 +237,3 @@ def test_delay_queue_releases_in_time_order_and_holds_until_due() -> None:
     assert [h.item for h in q.pop_due(4.99)] == ["c"]
     assert len(q) == 1 and [h.item for h in q.pop_due(5.0)] == ["e"]
     assert q.next_due() is None
-
-
-def test_link_receiver_measures_delays_at_release() -> None:
-    inj = injector(delay_s=0.010, loss=0.1, duplicate=0.05)
-    rx: LinkReceiver[int] = LinkReceiver(inj, "1")
-    got = []
-    for i in range(1000):
-        rx.offer(0, i * 0.001, i)
-        got += rx.release(i * 0.001)
-    got += rx.release(10.0)  # flush late
-    s = inj.stats(0, 1)
-    assert s.delivered == len(got) == s.sent - s.dropped + s.duplicated
-    summary = s.to_dict()
-    assert summary["median_s"] == pytest.approx(0.010, abs=0.0011)
-    assert summary["max_s"] == pytest.approx(10.0 - 0.999, abs=0.01)  # the flushed tail
-    json.dumps(inj.to_dict())
-    assert inj.to_dict()["totals"]["sent"] == 1000
-
-
-def test_link_receiver_release_with_source() -> None:
-    rx: LinkReceiver[str] = LinkReceiver(injector(), 9)
-    rx.offer(0, 0.0, "x")
-    rx.offer("plant", 0.0, "y")
-    assert rx.release_with_source(0.0) == [(0, "x"), ("plant", "y")]
-
-
-SCENARIO = """
-[faults]
-seed = 42
-loss = 0.05
-delay_ms = 20
-jitter_ms = 5
-jitter = "normal"
-duplicate = 0.01
-reorder = 0.02
-reorder_ms = 40
-channels = ["share", "sensor"]
-
-[faults.burst]
-p_good_to_bad = 0.01
-p_bad_to_good = 0.3
-loss_in_bad = 0.8
-
-[[faults.links]]
-src = 0
-dst = 1
-loss = 0.5
-
-[[faults.links]]
-src = "plant"
-dst = 2
-delay_ms = 100
-
-[[faults.partitions]]
-links = [[0, 1], [1, 0]]
-start_s = 5.0
-end_s = 8.0
-
-[[faults.partitions]]
-links = "all"
-start_s = 10
-end_s = 10.5
-"""
-
-
-def test_from_dict_parses_a_full_section() -> None:
-    cfg = from_dict(tomllib.loads(SCENARIO)["faults"])
-    assert cfg.seed == 42 and cfg.channels == {"share", "sensor"}
-    assert cfg.applies_to("sensor") and not cfg.applies_to("command")
-    d = cfg.default
-    assert (d.loss, d.delay_s, d.jitter_s, d.jitter) == (0.05, 0.02, 0.005, "normal")
-    assert (d.duplicate, d.reorder, d.reorder_delay_s) == (0.01, 0.02, 0.04)
-    assert d.burst == Burst(0.01, 0.3, 0.0, 0.8)
-    over = cfg.for_link(0, 1)
-    assert over.loss == 0.5 and over.delay_s == 0.02 and over.burst == d.burst  # inherits
-    assert cfg.for_link("plant", 2).delay_s == pytest.approx(0.1)
-    assert cfg.for_link(1, 0) is d
-    p0, p1 = cfg.partitions
-    assert p0.links == {("0", "1"), ("1", "0")} and (p0.start_s, p0.end_s) == (5.0, 8.0)
-    assert p1.links is None
-    assert from_dict(None).is_noop() and from_dict({}).is_noop()
-
-
-@pytest.mark.parametrize(
-    ("section", "message"),
-    [
-        ({"loss": 1.5}, "faults.loss: must be in [0, 1], got 1.5"),
-        ({"loss": "high"}, "faults.loss: must be a number, got 'high'"),
-        ({"duplicate": True}, "faults.duplicate: must be a number"),
-        ({"delay_ms": -1}, "faults.delay_ms: must be >= 0, got -1"),
-        ({"jitter_ms": float("nan")}, "faults.jitter_ms: must be finite"),
-        ({"jitter": "pareto"}, "faults.jitter: must be one of"),
-        ({"seed": 1.5}, "faults.seed: must be an integer"),
-        ({"lossy": 0.1}, "faults.lossy: unknown key"),
-        ({"channels": ["share", "radio"]}, "faults.channels: must be a list drawn from"),
-        ({"burst": {"p_good_to_bad": 0.1}}, "faults.burst.p_bad_to_good: required"),
-        (
-            {"burst": {"p_good_to_bad": 0.1, "p_bad_to_good": 2}},
-            "faults.burst.p_bad_to_good: must be in [0, 1], got 2",
-        ),
-        ({"burst": 0.3}, "faults.burst: must be a table"),
-        ({"links": [{"src": 0}]}, "faults.links[0].dst: required"),
-        (
-            {"links": [{"src": 0, "dst": 1}, {"src": 0, "dst": 2, "reorder": -0.1}]},
-            "faults.links[1].reorder: must be in [0, 1], got -0.1",
-        ),
-        (
-            {"links": [{"src": 0, "dst": 1}, {"src": "0", "dst": 1}]},
-            "faults.links[1]: link 0->1 given twice",
-        ),
-        ({"links": [{"src": -1, "dst": 1}]}, "faults.links[0].src: agent id must be >= 0"),
-        ({"links": [{"src": 0, "dst": 1, "speed": 3}]}, "faults.links[0].speed: unknown key"),
-        ({"links": {"src": 0}}, "faults.links: must be an array of tables"),
-        (
-            {"partitions": [{"links": "all", "start_s": 3, "end_s": 2}]},
-            "faults.partitions[0].end_s: must be > start_s (3.0), got 2",
-        ),
-        ({"partitions": [{"links": "all", "start_s": 3}]}, "faults.partitions[0].end_s: required"),
-        (
-            {"partitions": [{"links": [[0, 1, 2]], "start_s": 0, "end_s": 1}]},
-            "faults.partitions[0].links[0]: must be a [src, dst] pair",
-        ),
-        (
-            {"partitions": [{"links": "some", "start_s": 0, "end_s": 1}]},
-            'faults.partitions[0].links: must be "all" or a list',
-        ),
-    ],
-)
-def test_from_dict_errors_name_the_key(section: dict, message: str) -> None:
-    with pytest.raises(FaultConfigError) as err:
-        from_dict(section)
-    assert str(err.value).startswith(message), str(err.value)
-
-
-def test_from_dict_uses_the_where_prefix() -> None:
-    with pytest.raises(FaultConfigError, match=r"^scenario\.faults\.loss: "):
-        from_dict({"loss": 2}, "scenario.faults")

@@ -18,8 +18,9 @@ import pytest
 import zenoh
 
 from bus import keys
-from bus.endpoint import Fifo, Subscription, delayed_sink, subscribe_fifo
-from bus.faults import FaultConfig, FaultInjector, LinkFaults, LinkReceiver
+from bus.delivery import Inbox
+from bus.endpoint import Fifo, Subscription
+from bus.faults import FaultConfig, FaultInjector, LinkFaults
 from bus.liveliness import AliveWatcher, declare_alive
 from bus.messages import (
     Control,
@@ -94,6 +95,12 @@ def drain(fifo: Fifo, n: int, timeout: float = WAIT) -> list:
 @pytest.fixture
 def run() -> str:
     return keys.new_run_id()
+
+
+def subscribe_fifo(session, key: str, **kw):
+    """A subscription feeding a new Fifo (what these tests listen with)."""
+    fifo: Fifo = Fifo()
+    return Subscription(session, key, fifo.sink, **kw), fifo
 
 
 @pytest.fixture
@@ -303,14 +310,13 @@ def test_client_mode_through_a_router_process(run) -> None:
 
 def test_faults_at_the_receiver_match_the_pure_injector(hub, run) -> None:
     endpoint, plant = hub
-    config = FaultConfig(seed=11, default=LinkFaults(loss=0.3, delay_s=0.02, duplicate=0.1))
-    rx: LinkReceiver[NeighbourShare] = LinkReceiver(FaultInjector(config), 0)
+    config = FaultConfig(channels={"share": LinkFaults(loss=0.3, delay_s=0.02, duplicate=0.1)})
+    period = 0.01
+    rx: Inbox[NeighbourShare] = Inbox(FaultInjector(config, 11), "0", period)
     seen: Fifo[int] = Fifo()
 
-    to_faults = delayed_sink(rx)  # sim time from the message, so this is repeatable
-
     def on_share(sender: keys.Id, msg: NeighbourShare) -> None:
-        to_faults(sender, msg)
+        rx.offer(str(sender), msg.tick, msg.t, msg)  # sim time from the message: repeatable
         seen.put(msg.tick)
 
     with (
@@ -322,12 +328,12 @@ def test_faults_at_the_receiver_match_the_pure_injector(hub, run) -> None:
         for tick in range(300):
             pub.put(encode(share(1, tick)))
         drain(seen, 300)
-    released = rx.release_with_source(float("inf"))
-    assert {src for src, _ in released} == {1}
+    released = rx.release(1e6)
+    assert {src for src, _ in released} == {"1"}
     delivered = [m.tick for _, m in released]
-    oracle = FaultInjector(config)
-    expected = [(t + 0.02, tick) for tick in range(300) for t in oracle.on_send(1, 0, tick * 0.01)]
-    assert delivered == [tick for _, tick in sorted(expected)]
+    oracle = FaultInjector(config, 11)
+    expected = [(t, tick) for tick in range(300) for t in oracle.on_send(1, 0, tick * period)]
+    assert sorted(delivered) == sorted(tick for _, tick in expected)
     assert 0.6 * 300 < len(delivered) < 0.85 * 300
 
 

@@ -71,7 +71,7 @@ def test_summary_contract(l1_run, paper):
 
 
 def test_same_seed_same_digest(paper, l1_run):
-    short = paper.__class__(**{**paper.__dict__, "duration": 5.0})
+    short = paper.with_overrides({"scenario.duration_s": 5.0})
     a = summary_mod.state_digest(run_inprocess(short, 7).final_states)
     b = summary_mod.state_digest(run_inprocess(short, 7).final_states)
     c = summary_mod.state_digest(run_inprocess(short, 8).final_states)
@@ -128,7 +128,7 @@ def test_graphs_that_are_not_complete_still_settle(tmp_path, graph):
     p = tmp_path / f"{graph}.toml"
     p.write_text(text)
     sc = load(p)
-    assert sc.agents[0].adjacency_row.sum() == (1 if graph == "line" else 2)
+    assert sum(sc.agents[0].adjacency_row) == (1 if graph == "line" else 2)
     s = summary_mod.build(sc, run_inprocess(sc, 0), "inprocess", 0)
     assert s["collisions"] == 0
     assert s["formation_error_m"]["final"] < 0.05
@@ -140,7 +140,7 @@ def test_shares_relay_what_the_sender_knows():
     from bus.messages import NeighbourShare, decode, encode
 
     known = np.array([[2.0, 0.95, 1.0, 2.0, 0.1, 0.2, 0.0]])
-    share = NeighbourShare(20, 1.0, 1, np.zeros(2), np.zeros(2), False, 0, False, known)
+    share = NeighbourShare(20, 1.0, 1, (0.0, 0.0), (0.0, 0.0), False, 0, False, known=known)
     back = decode(encode(share))
     np.testing.assert_array_equal(back.known, known)
     sc = load("paper")
@@ -148,7 +148,7 @@ def test_shares_relay_what_the_sender_knows():
 
     from agents.agent import RobotAgent
 
-    cfg = replace(sc.agents[0], adjacency_row=np.array([0.0, 1.0, 0.0]), graph="line")
+    cfg = replace(sc.agents[0], adjacency_row=(0.0, 1.0, 0.0), graph="line")
     a = RobotAgent(cfg)
     a.receive(back)  # from neighbour 1, relaying robot 2
     assert set(a.records()) == {1, 2}

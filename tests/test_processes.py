@@ -1,15 +1,17 @@
 """The distributed runtime: real processes over real Zenoh on 127.0.0.1.
 
 Every run here starts a plant process and one process per agent through the
-launcher, which stops them all whatever happens; each test checks that none
-is left.
+launcher, which stops them all whatever happens; a fixture checks after every
+test that none is left.
 """
 
-import dataclasses
 import os
+import signal
+import subprocess
+import sys
 import threading
+import time
 
-import numpy as np
 import pytest
 
 from bus import keys
@@ -17,108 +19,144 @@ from bus.procs import start_router
 from bus.session import free_tcp_port, loopback_endpoint
 from formation import summary as summary_mod
 from formation.inprocess import run_inprocess
-from formation.launcher import LaunchOptions, run_processes
-from formation.scenario import SCENARIO_DIR, load
-
-PAPER = str(SCENARIO_DIR / "paper.toml")
+from formation.launcher import LaunchOptions, run_processes, scenario_args
+from formation.scenario import load
 
 
-def short(seconds=5.0, **faults):
-    sc = load(PAPER)
-    sc = dataclasses.replace(sc, duration=seconds)
-    if faults:
-        fc = sc.fault_config
-        sc = dataclasses.replace(sc, fault_config=dataclasses.replace(fc, **faults))
-    return sc
+def _children_of(pid: int) -> list[tuple[int, str]]:
+    out = []
+    for p in os.listdir("/proc"):
+        if not p.isdigit():
+            continue
+        try:
+            with open(f"/proc/{p}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            with open(f"/proc/{p}/cmdline", "rb") as f:
+                cmd = f.read().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            out.append((int(p), cmd))
+    return out
 
 
-def argv_for(sc, extra=()):
-    """Children read the scenario file; the duration is passed as a temp file."""
-    return [sc.source, *extra]
+@pytest.fixture(autouse=True)
+def no_child_outlives_the_test():
+    yield
+    left = [cmd for _, cmd in _children_of(os.getpid()) if "formation.cli" in cmd]
+    assert left == []
 
 
-@pytest.fixture
-def scenario_file(tmp_path):
-    def make(seconds, extra_toml=""):
-        text = open(PAPER).read().replace("duration_s = 90.0", f"duration_s = {seconds}")
-        p = tmp_path / f"s{seconds}.toml"
-        p.write_text(text + "\n" + extra_toml)
-        return str(p)
-
-    return make
+def paper(seconds: float, **overrides):
+    return load("paper", {"scenario.duration_s": seconds, **overrides})
 
 
-def assert_all_stopped(result):
-    codes = result.extra["processes"]["exit_codes"]
-    assert codes and all(c is not None for c in codes.values())
-
-
-def run(path, seed=0, **kw):
-    sc = load(path)
-    opts = LaunchOptions(
-        [path], seed, **{k: v for k, v in kw.items() if k in ("router", "child_extra")}
-    )
+def run(sc, seed=0, **kw):
+    opts = LaunchOptions(scenario_args(sc), seed, **{k: v for k, v in kw.items()
+                                                     if k in ("router", "child_extra")})  # fmt: skip
     hooks = {k: v for k, v in kw.items() if k in ("on_started", "on_session")}
     result = run_processes(sc, opts, **hooks)
-    assert_all_stopped(result)
-    return sc, result
+    codes = result.extra["processes"]["exit_codes"]
+    assert codes and all(c is not None for c in codes.values())
+    return result
 
 
 def digest(result):
     return summary_mod.state_digest(result.final_states)
 
 
-def test_lockstep_processes_equal_inprocess_bit_for_bit(scenario_file):
-    path = scenario_file(6.0)
-    sc, result = run(path, seed=3)
+def test_lockstep_processes_equal_inprocess_bit_for_bit():
+    sc = paper(6.0)
+    result = run(sc, seed=3)
     ref = run_inprocess(sc, 3)
     assert digest(result) == digest(ref)
-    np.testing.assert_array_equal(result.final_states, ref.final_states)
     assert result.extra["bus"]["deadline_misses"] == 0
     assert result.extra["bus"]["malformed"] == 0
     codes = result.extra["processes"]["exit_codes"]
     assert codes == {"plant": 0, "agent/0": 0, "agent/1": 0, "agent/2": 0}
+    s = summary_mod.build(sc, result, "processes", 3)
+    r = summary_mod.build(sc, ref, "inprocess", 3)
+    assert s["formation_error_m"] == r["formation_error_m"]
 
 
-def test_lossy_delayed_run_completes_and_measures_what_was_injected(scenario_file):
-    path = scenario_file(8.0, "[faults]\nseed = 11\nloss = 0.3\ndelay_ms = 100.0\n")
-    sc, result = run(path)
-    bus = result.extra["bus"]
-    tot = bus["total"]
-    assert tot["sent"] == 6 * (sc.ticks // sc.agents[0].formation_every)  # 3 robots, 6 links
-    loss = tot["dropped"] / tot["sent"]
-    assert loss == pytest.approx(0.3, abs=0.05)
-    for link in bus["links"].values():
-        assert link["median_s"] == pytest.approx(0.1, abs=1e-6)  # measured at the receiver
-    ref = run_inprocess(sc, 0)  # faults are seeded: the in-process run drops the same ones
-    assert digest(result) == digest(ref)
+def test_faults_on_every_channel_bite_are_measured_and_keep_the_modes_equal():
+    sc = paper(6.0, **{
+        "faults.seed": 11,
+        "faults.sensor": {"loss": 0.2, "delay_ms": 5.0},
+        "faults.command": {"loss": 0.1, "delay_ms": 10.0, "jitter_ms": 4.0},
+        "faults.share": {"loss": 0.3, "delay_ms": 100.0, "duplicate": 0.05},
+    })  # fmt: skip
+    result = run(sc)
+    ref = run_inprocess(sc, 0)
+    assert digest(result) == digest(ref)  # the same seeded faults, applied by the same code
+    ch = result.extra["bus"]["channels"]
+    n = sc.ticks
+    assert ch["sensor"]["sent"] == 3 * n and ch["command"]["sent"] == 3 * n
+    for name, loss in (("sensor", 0.2), ("command", 0.1), ("share", 0.3)):
+        assert ch[name]["dropped"] / ch[name]["sent"] == pytest.approx(loss, abs=0.04), name
+    assert ch["sensor"]["median_s"] == pytest.approx(0.005, abs=1e-9)  # one tick late
+    assert ch["share"]["median_s"] == pytest.approx(0.1, abs=1e-9)
+    assert 0.010 <= ch["command"]["median_s"] <= 0.015  # 10 +- 4 ms, on the tick grid
+    quiet = run_inprocess(paper(6.0), 0)
+    assert digest(ref) != digest(quiet)  # and the faults changed the run
 
 
-def test_partition_heals_and_the_formation_recovers(scenario_file):
-    path = scenario_file(
-        25.0, '[faults]\n[[faults.partitions]]\nstart_s = 4.0\nend_s = 9.0\nlinks = "all"\n'
-    )
-    sc, result = run(path)
+def test_a_crashed_agent_really_dies_comes_back_and_the_team_reforms():
+    sc = paper(14.0, **{"faults.crashes": [{"agent": 1, "at_s": 5.0, "down_s": 3.0}]})
+    result = run(sc)
+    pids = result.extra["processes"]["pids"]["agent/1"]
+    assert len(pids) == 2 and pids[0] != pids[1]  # killed and started again
     s = summary_mod.build(sc, result, "processes", 0)
-    assert s["bus"]["total"]["partitioned"] == 6 * int(5.0 / sc.formation_period)
-    assert s["collisions"] == 0 and s["fallen"] == 0
-    assert s["formation_error_m"]["final"] < 0.2  # re-formed after the cut
+    assert s["fallen"] == 0  # the firmware held it upright while it was down
+    kinds = [(e["kind"], e["agent"]) for e in s["membership"]]
+    assert kinds == [("crash", 1), ("restart", 1)]
+    h = result.history.arrays()
+    t, team = h["t"], h["team_size"]
+    down = (t > 5.5) & (t < 8.0)
+    assert (team[down][:, [0, 2]] == 2).all()  # the survivors re-formed without it
+    assert (team[down][:, 1] == 0).all()
+    assert (team[t > 9.0] == 3).all()  # and with it once it was back
+    assert digest(result) == digest(run_inprocess(sc, 0))
 
 
-def test_killed_agent_is_seen_gone_and_the_run_still_ends_with_an_account(scenario_file):
-    path = scenario_file(8.0)
-    sc, result = run(path, child_extra={"agent/2": ["--fail-at-tick", "400"]})
-    procs = result.extra["processes"]
-    assert procs["exit_codes"]["agent/2"] == 17
-    assert "agent/2" in procs["agents_gone"]
-    assert 1.9 <= procs["agents_gone"]["agent/2"] <= 3.0  # tick 400 = 2.0 s
+def test_a_scheduled_pause_does_not_slow_the_run_and_is_accounted_for():
+    sc = paper(10.0, **{"faults.pauses": [{"agent": 2, "at_s": 3.0, "pause_s": 3.0}]})
+    t0 = time.perf_counter()
+    result = run(sc)
+    wall = time.perf_counter() - t0
     s = summary_mod.build(sc, result, "processes", 0)
-    assert s["fallen"] >= 1  # no brain, no torque: robot 2 falls and becomes an obstacle
-    assert s["ticks"] == sc.ticks
+    assert [(e["kind"], e["agent"], e["t"]) for e in s["membership"]] == [
+        ("pause", 2, 3.0), ("resume", 2, 6.0)
+    ]  # fmt: skip
+    assert s["fallen"] == 0 and s["bus"]["deadline_misses"] == 0
+    assert wall < 120  # it ran at its pace (a crawl would take many minutes)
+    assert digest(result) == digest(run_inprocess(sc, 0))
 
 
-def test_malformed_messages_on_every_key_are_counted_and_ignored(scenario_file):
-    path = scenario_file(6.0)
+def test_an_agent_frozen_from_outside_does_not_hang_the_run():
+    sc = paper(12.0)
+    frozen = {}
+
+    def freeze(session, run_id):
+        def act():
+            me = os.getpid()
+            agent = next(p for p, cmd in _children_of(me) if "agent" in cmd and "--id 1" in cmd)
+            frozen["pid"] = agent
+            os.kill(agent, signal.SIGSTOP)
+            time.sleep(3.0)  # the fault under test: a 3 s freeze, not synchronisation
+            os.kill(agent, signal.SIGCONT)
+
+        threading.Thread(target=act, daemon=True).start()
+
+    result = run(sc, on_started=freeze)
+    s = summary_mod.build(sc, result, "processes", 0)
+    assert s["ticks"] == sc.ticks and s["fallen"] == 0
+    kinds = [e["kind"] for e in s["membership"] if e["agent"] == 1]
+    assert "gone" in kinds  # seen gone through liveliness, not waited for
+
+
+def test_malformed_messages_on_every_key_are_counted_and_ignored():
+    sc = paper(6.0)
 
     def inject(session, run_id):
         for key in (
@@ -130,93 +168,59 @@ def test_malformed_messages_on_every_key_are_counted_and_ignored(scenario_file):
         ):
             session.put(key, b"\x00garbage")
 
-    sc, result = run(path, on_started=inject)
+    result = run(sc, on_started=inject)
     bus = result.extra["bus"]
     # sensor/0: agent 0; command/1: the plant; share/2: the three agents (all listen on
     # share/*); control/launcher: the plant, three agents and the launcher (control/*);
     # control/plant: the launcher.
     assert bus["malformed"] == 1 + 1 + 3 + 5 + 1
+    assert bus["malformed_at_launcher"] == 2
     assert digest(result) == digest(run_inprocess(sc, 0))  # and nothing else changed
 
 
-def test_two_runs_at_once_do_not_see_each_other(scenario_file):
-    path = scenario_file(5.0)
+def test_two_runs_at_once_do_not_see_each_other():
+    sc = paper(5.0)
     out = {}
 
     def go(seed):
-        out[seed] = run(path, seed=seed)
+        out[seed] = run(sc, seed=seed)
 
     threads = [threading.Thread(target=go, args=(s,)) for s in (1, 2)]
     for t in threads:
         t.start()
     for t in threads:
         t.join(timeout=240)
-    for seed, (sc, result) in out.items():
+    assert len(out) == 2
+    for seed, result in out.items():
         assert digest(result) == digest(run_inprocess(sc, seed))
         assert result.extra["bus"]["malformed"] == 0
-    assert len(out) == 2
 
 
-def test_client_mode_through_a_router(scenario_file):
-    path = scenario_file(4.0)
+def test_client_mode_through_a_router():
+    sc = paper(4.0)
     endpoint = loopback_endpoint(free_tcp_port())
     router = start_router(endpoint)
     try:
-        sc, result = run(path, router=endpoint)
+        result = run(sc, router=endpoint)
     finally:
         router.stop()
     assert digest(result) == digest(run_inprocess(sc, 0))
 
 
-def test_no_child_outlives_the_runs():
-    mine = str(os.getpid())
-    left = []
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit():
-            continue
-        try:
-            with open(f"/proc/{pid}/stat") as f:
-                ppid = f.read().rsplit(")", 1)[1].split()[1]
-            with open(f"/proc/{pid}/cmdline", "rb") as f:
-                cmd = f.read().replace(b"\0", b" ").decode()
-        except OSError:
-            continue
-        if ppid == mine and "formation.cli" in cmd:
-            left.append(cmd)
-    assert left == []
-
-
-def _children_of(pid: int) -> list[int]:
-    out = []
-    for p in os.listdir("/proc"):
-        if p.isdigit():
-            try:
-                with open(f"/proc/{p}/stat") as f:
-                    if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
-                        out.append(int(p))
-            except OSError:
-                pass
-    return out
-
-
-def test_ctrl_c_stops_every_child(scenario_file, tmp_path):
-    import signal
-    import subprocess
-    import sys
-    import time
-
-    path = scenario_file(60.0)
+def test_ctrl_c_stops_every_child(tmp_path):
     proc = subprocess.Popen(
-        [sys.executable, "-m", "formation.cli", "run", path, "--out", str(tmp_path / "run")],
+        [sys.executable, "-m", "formation.cli", "run", "paper", "--duration", "60",
+         "--out", str(tmp_path / "run"), "--no-record"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
     )  # fmt: skip
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 90
         kids: list[int] = []
         while len(kids) < 4 and time.monotonic() < deadline:  # plant + 3 agents started
-            kids = _children_of(proc.pid)
+            kids = [p for p, _ in _children_of(proc.pid)]
             if proc.poll() is not None:
                 break
+            time.sleep(0.1)  # polling /proc for children that appear; no event to wait on
         assert len(kids) >= 4, proc.communicate()
         os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does
         _, err = proc.communicate(timeout=60)

@@ -115,11 +115,9 @@ def test_graphs():
 
 
 def test_heading_reference_faces_the_command_at_speed_and_backs_up_when_slow():
-    assert heading_reference(np.array([0.0, 1.0]), 0.0, 0.0, 1e-3) == pytest.approx(np.pi / 2)
+    assert heading_reference(0.0, 1.0, 0.0, 0.0, 1e-3) == pytest.approx(np.pi / 2)
     # Slow command behind the robot: back up, keep facing forward.
-    assert heading_reference(np.array([-0.2, 0.0]), 0.1, 0.1, 1e-3) == pytest.approx(0.0)
+    assert heading_reference(-0.2, 0.0, 0.1, 0.1, 1e-3) == pytest.approx(0.0)
     # Unwrapped near the current heading.
-    assert heading_reference(np.array([1.0, 0.0]), 4 * np.pi + 0.1, 0.0, 1e-3) == pytest.approx(
-        4 * np.pi
-    )
-    assert heading_reference(np.zeros(2), 1.0, 0.7, 1e-3) == 0.7
+    assert heading_reference(1.0, 0.0, 4 * np.pi + 0.1, 0.0, 1e-3) == pytest.approx(4 * np.pi)
+    assert heading_reference(0.0, 0.0, 1.0, 0.7, 1e-3) == 0.7

@@ -28,10 +28,10 @@ def test_paper_scenario_is_the_papers_example():
     )
     np.testing.assert_allclose(w.obstacles[:, 2], [1, 1.2, 1, 1, 1, 1.5])
     np.testing.assert_allclose(w.detection_radii, 3.5)
-    np.testing.assert_allclose(sc.agents[0].target_velocity, [np.sqrt(0.5)] * 2)
+    np.testing.assert_allclose(sc.agents[0].target.velocity, [np.sqrt(0.5)] * 2)
     assert [f.name for f in sc.agents[0].formations] == ["triangle", "line"]
     assert sc.agents[0].avoid_formation == 1 and sc.agents[0].switch_hold == 3.0
-    assert sc.agents[0].l1.gamma == 5000 and sc.agents[0].l1.k == (90.0, 100.0)
+    assert sc.agents[0].motion.l1.gamma == 5000 and sc.agents[0].motion.l1.k == (90.0, 100.0)
 
 
 def test_unknown_key(tmp_path):
@@ -74,3 +74,190 @@ def test_cli_reports_a_bad_file_in_one_line(tmp_path, capsys):
     assert main(["run", str(p), "--out", str(tmp_path / "run")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "target.speed_m_s: must be >= 0" in err[0]
+
+
+FAULTS = """
+[faults]
+seed = 42
+loss = 0.05
+delay_ms = 20
+jitter_ms = 5
+jitter = "normal"
+duplicate = 0.01
+reorder = 0.02
+reorder_ms = 40
+channels = ["share", "sensor"]
+
+[faults.burst]
+p_good_to_bad = 0.01
+p_bad_to_good = 0.3
+loss_in_bad = 0.8
+
+[faults.command]
+delay_ms = 5
+
+[[faults.links]]
+src = 0
+dst = 1
+loss = 0.5
+
+[[faults.links]]
+src = "plant"
+dst = 2
+delay_ms = 100
+
+[[faults.partitions]]
+links = [[0, 1], [1, 0]]
+start_s = 5.0
+end_s = 8.0
+
+[[faults.partitions]]
+links = "all"
+channels = ["share", "command"]
+start_s = 10
+end_s = 10.5
+
+[[faults.crashes]]
+agent = 1
+at_s = 20
+down_s = 5
+
+[[faults.pauses]]
+agent = 2
+at_s = 30
+pause_s = 3
+"""
+
+
+def test_the_faults_section_per_channel_per_link_and_processes(tmp_path):
+    from bus.faults import Burst, Crash, Pause
+
+    p = tmp_path / "f.toml"
+    p.write_text(PAPER + FAULTS)
+    fc = load(p).fault_config
+    assert fc.seed == 42
+    share, sensor, command = (fc.channels[c] for c in ("share", "sensor", "command"))
+    assert share == sensor  # [faults] applies to the channels it lists
+    assert (share.loss, share.delay_s, share.jitter_s, share.jitter) == (
+        0.05,
+        0.02,
+        0.005,
+        "normal",
+    )
+    assert (share.duplicate, share.reorder, share.reorder_delay_s) == (0.01, 0.02, 0.04)
+    assert share.burst == Burst(0.01, 0.3, 0.0, 0.8)
+    assert command.delay_s == 0.005 and command.loss == 0.0  # not listed: starts perfect
+    over = fc.for_link(0, 1)
+    assert over.loss == 0.5 and over.delay_s == 0.02 and over.burst == share.burst  # inherits
+    assert fc.for_link("plant", 2).delay_s == pytest.approx(0.1)
+    assert fc.for_link(1, 0) is share
+    p0, p1 = fc.partitions
+    assert p0.links == {("0", "1"), ("1", "0")} and (p0.start_s, p0.end_s) == (5.0, 8.0)
+    assert p1.links is None and p1.channels == {"share", "command"}
+    assert fc.crashes == (Crash(1, 20.0, 5.0),) and fc.pauses == (Pause(2, 30.0, 3.0),)
+    assert load("paper").fault_config.is_noop()
+
+
+@pytest.mark.parametrize(
+    ("section", "message"),
+    [
+        ("loss = 1.5", "faults.loss: must be in [0, 1], got 1.5"),
+        ('loss = "high"', "faults.loss: expected a number, got str 'high'"),
+        ("duplicate = true", "faults.duplicate: expected a number, got a boolean"),
+        ("delay_ms = -1", "faults.delay_ms: must be in [0, 60000], got -1.0"),
+        ("jitter_ms = nan", "faults.jitter_ms: must be finite"),
+        ("delay_ms = inf", "faults.delay_ms: must be finite"),
+        ('jitter = "pareto"', "faults.jitter: must be one of"),
+        ("seed = 1.5", "faults.seed: expected an integer"),
+        ("lossy = 0.1", "faults.lossy: unknown key"),
+        ('channels = ["share", "radio"]', "faults.channels: must be distinct names"),
+        ("[faults.burst]\np_good_to_bad = 0.1", "faults.burst.p_bad_to_good: missing"),
+        ("[faults.sensor]\nlosss = 0.1", "faults.sensor.losss: unknown key"),
+        ("[[faults.links]]\nsrc = 0", "faults.links[0].dst: missing"),
+        ("[[faults.links]]\nsrc = 0\ndst = 7", "faults.links[0].dst: agent id must be in 0..2"),
+        ("[[faults.links]]\nsrc = 1\ndst = 1", "faults.links[0].dst: a link from 1 to itself"),
+        (
+            "[[faults.links]]\nsrc = 0\ndst = 1\n[[faults.links]]\nsrc = 0\ndst = 1",
+            "faults.links[1].src: link 0->1 given twice",
+        ),
+        (
+            '[[faults.partitions]]\nlinks = "all"\nstart_s = 3\nend_s = 2',
+            "faults.partitions[0].end_s: must be > start_s (3.0), got 2.0",
+        ),
+        (
+            '[[faults.partitions]]\nlinks = "some"\nstart_s = 0\nend_s = 1',
+            'faults.partitions[0].links: must be "all" or a list',
+        ),
+        ("[[faults.crashes]]\nagent = 5\nat_s = 1", "faults.crashes[0].agent: must be in [0, 2]"),
+        ("[[faults.crashes]]\nagent = 1\nat_s = 200", "faults.crashes[0].at_s: must be in [0, 90]"),
+        ("[[faults.pauses]]\nagent = 1\nat_s = 2", "faults.pauses[0].pause_s: missing"),
+        (
+            "[[faults.crashes]]\nagent = 1\nat_s = 2\ndown_s = 5\n[[faults.pauses]]\nagent = 1\n"
+            "at_s = 4\npause_s = 1",
+            "agent 1: a pause at 4 s overlaps a crash from 2 s",
+        ),
+    ],
+)
+def test_fault_errors_name_the_key(tmp_path, section, message):
+    head = "" if section.startswith("[") else "[faults]\n"
+    assert message in bad(tmp_path, PAPER + "\n" + head + section + "\n")
+
+
+def test_overrides_are_validated_like_the_file():
+    sc = load("paper", {"faults.sensor.loss": 0.1, "controller.motion": "pid"})
+    assert sc.fault_config.channels["sensor"].loss == 0.1 and sc.controller == "pid"
+    assert sc.overrides == {"faults.sensor.loss": 0.1, "controller.motion": "pid"}
+    with pytest.raises(ScenarioError, match="faults.sensor.loss: must be in"):
+        load("paper", {"faults.sensor.loss": 3})
+    with pytest.raises(ScenarioError, match="controller.motoin: unknown key"):
+        load("paper", {"controller.motoin": "pid"})
+    again = sc.with_overrides({"scenario.duration_s": 5.0})
+    assert again.duration == 5.0 and again.controller == "pid"
+
+
+def test_a_team_is_generated_from_a_count(tmp_path):
+    text = PAPER.split("[[robots]]")[0] + '\n[team]\ncount = 7\nlayout = "grid"\nspacing_m = 3.0\n'
+    p = tmp_path / "team.toml"
+    p.write_text(text + PAPER.split("[target]", 1)[1].join(["[target]", ""]))
+    sc = load(p)
+    assert sc.n_agents == 7
+    pos = sc.world.initial_positions
+    gaps = [np.hypot(*(pos[i] - pos[j])) for i in range(7) for j in range(i)]
+    assert min(gaps) == pytest.approx(3.0)
+    assert np.allclose(sc.world.initial_states[:, 4], np.radians(45.0))  # facing the target
+    assert "give either [team] or [[robots]]" in bad(tmp_path, PAPER + "\n[team]\ncount = 3\n")
+
+
+def test_non_finite_and_absurd_numbers_are_refused(tmp_path):
+    assert "scenario.duration_s: must be finite" in bad(
+        tmp_path, PAPER.replace("duration_s = 90.0", "duration_s = inf")
+    )
+    assert "scenario.duration_s: must be <= 1e+06" in bad(
+        tmp_path, PAPER.replace("duration_s = 90.0", "duration_s = 1e18")
+    )
+    assert "robots[0].initial_state: must be finite" in bad(
+        tmp_path,
+        PAPER.replace(
+            "initial_state = [2, 0, 0, 0, 20, 0]", "initial_state = [nan, 0, 0, 0, 20, 0]"
+        ),
+    )
+
+
+def test_the_bus_table_is_checked(tmp_path):
+    assert "bus.mode: must be one of" in bad(tmp_path, PAPER + '\n[bus]\nmode = "hyper"\n')
+    assert "bus.speed: unknown key" in bad(tmp_path, PAPER + "\n[bus]\nspeed = 3\n")
+    sc_text = PAPER + '\n[bus]\nmode = "client"\nconnect = ["tcp/127.0.0.1:7447"]\n'
+    p = tmp_path / "bus.toml"
+    p.write_text(sc_text)
+    assert load(p).bus.mode == "client"
+
+
+def test_files_that_are_not_scenarios(tmp_path):
+    with pytest.raises(ScenarioError, match="is a folder"):
+        load(tmp_path)
+    binary = tmp_path / "b.toml"
+    binary.write_bytes(b"\xff\xfe\x00garbage")
+    with pytest.raises(ScenarioError, match="not a text file"):
+        load(binary)
+    with pytest.raises(ScenarioError, match=r"x\.toml: no such scenario file$"):
+        load("x.toml")

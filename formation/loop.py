@@ -1,0 +1,391 @@
+"""The one tick loop: what reaches each process, what it computes, what it sends.
+
+Both runners call exactly this code, so they apply every fault in the same
+place and order and a lock-step run over the bus equals the in-process run
+bit for bit:
+
+* :class:`Membership` - who has a live brain at each tick (the roster): the
+  schedule of crashes and pauses, plus, in a distributed run, processes the
+  plant sees die or stop answering. The plant decides it and every reading
+  carries it, so the plant and every agent agree on who takes part.
+* :class:`PlantLoop` - commands in (through the command channel's faults),
+  the world's step, readings out; the robots' firmware holds a robot whose
+  commands stop.
+* :class:`AgentLoop` - a reading in (through the sensor channel's faults),
+  shares in (through the share channel's faults and the communication
+  range), the brain's step, a command and a share out.
+
+A tick k, at t_k = k Ts: the plant hands out the readings of its state at
+t_k; each member agent answers with its command for tick k (and, on protocol
+ticks, a share); the plant applies the newest command delivered by t_k and
+steps the world to t_{k+1}. The runners only move messages between these
+objects (a function call in process, Zenoh in a distributed run).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agents.agent import AgentConfig, RobotAgent
+from bus.delivery import Inbox
+from bus.faults import PLANT, FaultConfig, FaultInjector, link_name
+from bus.messages import NeighbourShare, SensorReading, WheelCommand
+from formation import telemetry as tm
+from formation.history import AgentSample, PlantSample
+from formation.reports import AgentReport, PlantReport
+from plant.world import Observation, World, WorldConfig
+
+Roster = tuple[tuple[int, int], ...]  # (agent, tick it joined), sorted by agent
+
+
+# -- membership -----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ProcessEvent:
+    """A change of membership at ``tick``: crash, restart, pause, resume, gone, back."""
+
+    tick: int
+    kind: str
+    agent: int
+    scheduled: bool = True
+
+
+def tick_of(t: float, period: float) -> int:
+    """The first tick at or after time ``t``."""
+    return math.ceil(t / period - 1e-9)
+
+
+def schedule(faults: FaultConfig, period: float, ticks: int) -> list[ProcessEvent]:
+    """The scheduled process faults as membership events, in tick order."""
+    events = []
+    for c in faults.crashes:
+        k = tick_of(c.at_s, period)
+        events.append(ProcessEvent(k, "crash", c.agent))
+        if c.down_s is not None:
+            events.append(ProcessEvent(max(k + 1, tick_of(c.at_s + c.down_s, period)), "restart",
+                                       c.agent))  # fmt: skip
+    for p in faults.pauses:
+        k = tick_of(p.at_s, period)
+        events.append(ProcessEvent(k, "pause", p.agent))
+        events.append(
+            ProcessEvent(max(k + 1, tick_of(p.at_s + p.pause_s, period)), "resume", p.agent)
+        )
+    return sorted((e for e in events if e.tick < ticks), key=lambda e: (e.tick, e.agent, e.kind))
+
+
+class Membership:
+    """Who has a live brain, tick by tick."""
+
+    JOINS = ("restart", "resume", "back")
+    LEAVES = ("crash", "pause", "gone")
+
+    def __init__(self, n: int, events: Iterable[ProcessEvent] = ()) -> None:
+        self.n = n
+        self.joined: dict[int, int] = {i: 0 for i in range(n)}
+        self.incarnation = [0] * n
+        self.pending = sorted(events, key=lambda e: (e.tick, e.agent, e.kind))
+        self.log: list[ProcessEvent] = []
+        self._roster: Roster = tuple(sorted(self.joined.items()))
+
+    def due(self, tick: int) -> list[ProcessEvent]:
+        """The scheduled events of ``tick`` (removed from the schedule, not yet applied)."""
+        out = []
+        while self.pending and self.pending[0].tick <= tick:
+            out.append(self.pending.pop(0))
+        return out
+
+    def apply(self, ev: ProcessEvent) -> None:
+        if ev.kind in self.LEAVES:
+            self.joined.pop(ev.agent, None)
+        elif ev.kind in self.JOINS:
+            self.joined[ev.agent] = ev.tick
+            if ev.kind == "restart":
+                self.incarnation[ev.agent] += 1
+        else:
+            raise ValueError(f"unknown membership event {ev.kind!r}")
+        self.log.append(ev)
+        self._roster = tuple(sorted(self.joined.items()))
+
+    @property
+    def roster(self) -> Roster:
+        return self._roster
+
+    def members(self) -> frozenset[int]:
+        return frozenset(self.joined)
+
+
+def pause_windows(events: Iterable[ProcessEvent], agent: int) -> list[tuple[int, int]]:
+    """The ticks [pause, resume) during which ``agent`` is scheduled to be frozen."""
+    out, start = [], None
+    for ev in events:
+        if ev.agent != agent:
+            continue
+        if ev.kind == "pause":
+            start = ev.tick
+        elif ev.kind == "resume" and start is not None:
+            out.append((start, ev.tick))
+            start = None
+    return out
+
+
+def members_at(roster: Roster, tick: int) -> set[int]:
+    """Members of ``roster`` that were already members at ``tick``."""
+    return {a for a, joined in roster if joined <= tick}
+
+
+# -- the plant ----------------------------------------------------------------------------
+class PlantLoop:
+    """The plant's side of every tick: commands in, the world's step, readings out."""
+
+    def __init__(self, config: WorldConfig, faults: FaultConfig, seed: int, fault_seed: int,
+                 every: int, tel: tm.Telemetrist | None = None) -> None:  # fmt: skip
+        self.world = World(config)
+        self.obs: Observation = self.world.reset(seed)
+        self.n = config.n_robots
+        self.period = config.control_period
+        self.every = every
+        self.faults = faults
+        self.injector = FaultInjector(faults, fault_seed)
+        self.commands: Inbox[WheelCommand] = Inbox(self.injector, PLANT, self.period)
+        self.torques = np.zeros((self.n, 2))
+        self.newest = [-1] * self.n  # newest command tick applied, per robot
+        self.samples: list[PlantSample] = []
+        self.tel = tel
+        self._detections = tm.DetectionOnsets(config.detect_every) if tel is not None else None
+        self._n_events = 0
+
+    def readings(self, roster: Roster, to: Iterable[int] | None = None) -> list[SensorReading]:
+        """The readings of the current state for robots ``to`` (default: the roster)."""
+        obs = self.obs
+        agents = [a for a, _ in roster] if to is None else to
+        return [
+            SensorReading(
+                obs.tick,
+                obs.t,
+                i,
+                bool(obs.fallen[i]),
+                tuple(obs.states[i].tolist()),
+                obs.detections[i],
+                roster,
+            )  # fmt: skip
+            for i in agents
+        ]
+
+    def offer_command(self, cmd: WheelCommand) -> None:
+        """A command as it arrives (any thread)."""
+        self.commands.offer(str(cmd.agent_id), cmd.tick, cmd.t, cmd)
+
+    def step(self) -> Observation:
+        """Apply the commands delivered by now, and step the world one control period."""
+        obs = self.obs
+        fresh = np.zeros(self.n, dtype=bool)
+        for _, cmd in self.commands.release(obs.t):
+            i = cmd.agent_id
+            if cmd.tick > self.newest[i]:
+                self.newest[i] = cmd.tick
+                if not cmd.hold:
+                    self.torques[i] = cmd.torques
+                    fresh[i] = True
+        if obs.tick % self.every == 0:
+            s = obs.states
+            self.samples.append(PlantSample(obs.tick, obs.t, s[:, :2].copy(), s[:, 6].copy(),
+                                            s[:, 3].copy()))  # fmt: skip
+        if self.tel is not None:
+            self._telemetry(obs)
+        self.obs = self.world.step(self.torques, fresh)
+        if self.tel is not None:
+            ev = self.world.stats.events
+            tm.plant_events(self.tel, ev[self._n_events :])
+            self._n_events = len(ev)
+        return self.obs
+
+    def _telemetry(self, obs: Observation) -> None:
+        tel = self.tel
+        c_obs, c_rob = self.world.last_clearances()
+        tm.plant_tick(tel, obs, self.torques, self.world.stats, c_obs, c_rob)
+        new, dist = self._detections.update(obs)
+        if new:
+            tm.detection_events(tel, obs.tick, obs.t, new, dist)
+        tm.partition_events(tel, self.faults.partitions, obs.t - self.period, obs.t, obs.tick)
+        if obs.tick % self.every == 0:
+            tm.link_stats(tel, self.injector, obs.tick, obs.t)
+            tm.fault_events(tel, obs.tick, obs.t, self.commands.take_faults())
+
+    def membership_event(self, ev: ProcessEvent, t: float) -> None:
+        if self.tel is not None:
+            tm.process_event(self.tel, ev.tick, t, ev.kind, ev.agent, ev.scheduled)
+
+    def report(self, membership: list[ProcessEvent], wall: float,
+               deadline_misses: dict[int, int] | None = None) -> PlantReport:  # fmt: skip
+        """The plant's typed report of the run so far."""
+        return PlantReport(
+            ticks=self.obs.tick,
+            sim_time=self.obs.t,
+            wall_time=wall,
+            final_states=self.obs.states.copy(),
+            stats=self.world.stats,
+            samples=self.samples,
+            links=self.injector.links_dict(),
+            delays=link_delays(self.injector),
+            deadline_misses=deadline_misses or {},
+            membership=[
+                {
+                    "tick": e.tick,
+                    "t": e.tick * self.period,
+                    "kind": e.kind,
+                    "agent": e.agent,
+                    "scheduled": e.scheduled,
+                }
+                for e in membership
+            ],  # fmt: skip
+            firmware_takeovers=self.world.firmware.takeovers,
+            fault_seed=self.injector.seed,
+            telemetry_sent=self.tel.sent() if self.tel is not None else {},
+        )
+
+
+def link_delays(injector: FaultInjector) -> dict[str, list[float]]:
+    """Every delivery's delay per link ``"src->dst"`` of an injector."""
+    return {link_name(lk): list(st.delays) for lk, st in sorted(injector.all_stats().items())}
+
+
+# -- an agent -----------------------------------------------------------------------------
+@dataclass
+class AgentCounters:
+    ticks: int = 0
+    stale_readings: int = 0  # ticks run without a reading of that tick (predicted)
+    no_reading: int = 0  # ticks with no reading at all yet (held command)
+    shares_discarded: int = 0  # from robots that were not members, or from before it joined
+    out_of_range: int = 0  # shares from beyond the communication range
+    extra: dict = field(default_factory=dict)
+
+
+class AgentLoop:
+    """One agent's side of every tick: its inboxes, its brain, what it sends."""
+
+    def __init__(self, cfg: AgentConfig, faults: FaultConfig, fault_seed: int,
+                 incarnation: int = 0, joined_tick: int = 0,
+                 tel: tm.Telemetrist | None = None,
+                 paused: list[tuple[int, int]] | None = None) -> None:  # fmt: skip
+        self.cfg = cfg
+        self.id = cfg.agent_id
+        self.period = cfg.control_period
+        self.every = cfg.formation_every
+        me = str(self.id)
+        self.injector = FaultInjector(faults, fault_seed)
+        self.injector.restart(me, incarnation)
+        self.sensor: Inbox[SensorReading] = Inbox(self.injector, me, self.period)
+        self.shares: Inbox[NeighbourShare] = Inbox(self.injector, me, self.period, self.period)
+        self.agent = RobotAgent(cfg)
+        self.hears = frozenset(cfg.neighbours)
+        self.incarnation = incarnation
+        self.joined_tick = joined_tick
+        # Shares sent while it was frozen are dropped on arrival: a process stopped longer
+        # than the link lease loses them anyway, and they are stale when it wakes.
+        self.paused = paused or []
+        self.reading: SensorReading | None = None  # the newest delivered
+        self.samples: list[AgentSample] = []
+        self.counters = AgentCounters()
+        self.range = cfg.protocol.graph_radius if cfg.graph == "distance" else math.inf
+        self.tel = tel
+        self._switches = 0
+
+    def offer_reading(self, reading: SensorReading) -> None:
+        """A reading as it arrives (any thread)."""
+        self.sensor.offer(PLANT, reading.tick, reading.t, reading)
+
+    def offer_share(self, share: NeighbourShare) -> None:
+        """A share as it arrives (any thread); robots it does not hear are ignored.
+
+        Shares from before this incarnation joined, or sent while it was frozen,
+        are dropped before the faults are drawn, so that both runners (which may or
+        may not see them arrive) draw the same random streams.
+        """
+        if share.agent_id not in self.hears:
+            return
+        k = share.tick
+        if k < self.joined_tick or any(a <= k < b for a, b in self.paused):
+            self.counters.shares_discarded += 1
+            return
+        self.shares.offer(str(share.agent_id), k, share.t, share)
+
+    def tick(self, raw: SensorReading) -> tuple[WheelCommand, NeighbourShare | None]:
+        """The command (and share) for the tick of ``raw``, the plant's reading of it.
+
+        ``raw`` carries the tick, its time and the roster; what the brain senses is
+        the newest reading the sensor channel has delivered by then.
+        """
+        k, t = raw.tick, raw.t
+        c = self.counters
+        for _, r in self.sensor.release(t):
+            if self.reading is None or r.tick > self.reading.tick:
+                self.reading = r
+        members = frozenset(a for a, _ in raw.roster)
+        for _, share in self.shares.release(t):
+            self._deliver(share, members)
+        if self.reading is None:
+            c.no_reading += 1
+        elif self.reading.tick != k:
+            c.stale_readings += 1
+        cmd, share = self.agent.step(k, t, self.reading, members)
+        c.ticks += 1
+        if k % self.every == 0:
+            tt = self.agent.telemetry
+            fallen = self.reading is not None and self.reading.fallen
+            self.samples.append(AgentSample(k, t, tt.offset, self.agent.formation, tt.team, fallen))
+            if self.tel is not None:
+                self._telemetry(k, t)
+        return cmd, share
+
+    def _deliver(self, share: NeighbourShare, members: frozenset[int]) -> None:
+        c = self.counters
+        if share.agent_id not in members:
+            c.shares_discarded += 1
+            return
+        if self.range < math.inf and self.reading is not None:
+            x, y = self.reading.state[0], self.reading.state[1]
+            if math.hypot(share.position[0] - x, share.position[1] - y) > self.range:
+                c.out_of_range += 1
+                self.injector.record_out_of_range(share.agent_id, self.id)
+                return
+        self.agent.receive(share)
+
+    def _telemetry(self, k: int, t: float) -> None:
+        tel, a = self.tel, self.agent
+        tm.agent_protocol(tel, a, k, t)
+        self._switches = tm.agent_switches(tel, a, self._switches)
+        tm.link_stats(tel, self.injector, k, t)
+        tm.fault_events(tel, k, t, self.sensor.take_faults() + self.shares.take_faults())
+
+    def report(self, **more_counters: int) -> AgentReport:
+        """This incarnation's typed report of the run so far."""
+        counters = {k: v for k, v in self.counters.__dict__.items() if isinstance(v, int)}
+        counters.update(predicted_ticks=self.agent.predicted_ticks, **more_counters)
+        return AgentReport(
+            agent=self.id,
+            incarnation=self.incarnation,
+            joined_tick=self.joined_tick,
+            samples=self.samples,
+            switches=[(s.t, s.from_formation, s.to_formation) for s in self.agent.switches],
+            links=self.injector.links_dict(),
+            delays=link_delays(self.injector),
+            counters=counters,
+            telemetry_sent=self.tel.sent() if self.tel is not None else {},
+        )
+
+    def wait_sources(self, raw: SensorReading) -> set[str]:
+        """Neighbours whose share of the previous protocol tick this tick must hear (lock-step).
+
+        Only on protocol ticks, only members that were members then, and nothing
+        from before this agent joined (it would discard it).
+        """
+        k = raw.tick
+        if k % self.every or k < self.every or k - self.every < self.joined_tick:
+            return set()
+        if any(a <= k - self.every < b for a, b in self.paused):
+            return set()  # sent while it was frozen: dropped anyway
+        then = members_at(raw.roster, k - self.every)
+        return {str(j) for j in self.hears if j in then and j != self.id}

@@ -1,0 +1,102 @@
+"""What a run leaves behind, whichever runner ran it: :class:`RunResult`, from the typed reports.
+
+Both runners end with one :class:`~formation.reports.PlantReport` and one
+:class:`~formation.reports.AgentReport` per agent incarnation (sent over the
+bus as JSON in a distributed run, handed over directly in process);
+:func:`assemble` joins them the same way for both.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agents.agent import Switch
+from bus.faults import CHANNELS, channel_of, delay_summary, describe, link_totals
+from formation import history
+from formation.history import AgentSample, RunHistory
+from formation.reports import AgentReport, PlantReport
+from formation.scenario import Scenario
+from plant.world import WorldStats
+
+
+@dataclass
+class RunResult:
+    """What any runner hands to the summary."""
+
+    history: RunHistory
+    world_stats: WorldStats
+    final_states: np.ndarray  # (n, 8)
+    switches: list[list[Switch]]  # per agent (all its lives)
+    ticks: int
+    sim_time: float
+    wall_time: float
+    extra: dict = field(default_factory=dict)
+
+
+def assemble(scenario: Scenario, plant: PlantReport, agents: list[AgentReport],
+             wall: float) -> RunResult:  # fmt: skip
+    """The run's result from the plant's report and every agent incarnation's."""
+    n = scenario.n_agents
+    agents = sorted(agents, key=lambda r: (r.agent, r.incarnation))
+    per_agent: list[list[AgentSample]] = [[] for _ in range(n)]
+    switches: list[list[Switch]] = [[] for _ in range(n)]
+    for rep in agents:
+        per_agent[rep.agent].extend(rep.samples)
+        switches[rep.agent].extend(Switch(*s) for s in rep.switches)
+    hist = history.build(plant.samples, per_agent, scenario.agents[0].target.at)
+    links = dict(plant.links)
+    delays = {k: list(v) for k, v in plant.delays.items()}
+    for rep in agents:
+        for name, st in rep.links.items():
+            # A restarted agent's links: its lives' counts add up.
+            links[name] = _add_link(links[name], st) if name in links else st
+            delays.setdefault(name, []).extend(rep.delays.get(name, []))
+    extra = {
+        "bus": bus_summary(links, plant.fault_seed, delays),
+        "faults": describe(scenario.fault_config, plant.fault_seed),
+        "agent_lives": [{"agent": r.agent, "incarnation": r.incarnation, "joined_tick": r.joined_tick,
+                    **r.counters} for r in agents],  # fmt: skip
+        "membership": plant.membership,
+        "firmware_takeovers": plant.firmware_takeovers,
+        "telemetry_sent": {"plant": plant.telemetry_sent,
+                           **{r.role: r.telemetry_sent for r in agents if r.telemetry_sent}},
+    }  # fmt: skip
+    return RunResult(
+        history=hist,
+        world_stats=plant.stats,
+        final_states=plant.final_states.copy(),
+        switches=switches,
+        ticks=plant.ticks,
+        sim_time=plant.sim_time,
+        wall_time=wall,
+        extra=extra,
+    )
+
+
+def _add_link(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k in ("sent", "delivered", "dropped", "partitioned", "duplicated", "out_of_range"):
+        out[k] = a.get(k, 0) + b.get(k, 0)
+    return out
+
+
+def bus_summary(links: dict, fault_seed: int, delays: dict[str, list[float]], **more) -> dict:
+    """The summary's ``bus`` section: per link, per channel and in total, measured at the
+    receivers. ``links`` maps ``"src->dst"`` to :meth:`LinkStats.to_dict`, ``delays`` to
+    every delivery's simulated delay on that link."""
+    by_channel: dict[str, list[str]] = {c: [] for c in CHANNELS}
+    for name in links:
+        src, dst = name.split("->")
+        by_channel[channel_of((src, dst))].append(name)
+    channels = {}
+    for c, names in by_channel.items():
+        totals = link_totals({k: links[k] for k in names})
+        totals.update(
+            delay_summary([d for k in names for d in delays.get(k, ())]), links=len(names)
+        )
+        channels[c] = totals
+    total = link_totals(links)
+    total.update(delay_summary([d for per in delays.values() for d in per]))
+    return {"links": links, "channels": channels, "total": total, "fault_seed": fault_seed, **more}

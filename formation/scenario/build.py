@@ -1,0 +1,178 @@
+"""From the read sections to the system a run needs: the world's and every agent's configuration.
+
+Reading (:mod:`formation.scenario.sections`) only checks and collects; this
+step builds: the linear model and gain, the graph, the per-robot
+configurations, the world.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.agent import AgentConfig, TargetPath
+from agents.design import gain
+from agents.formations import smallest_area
+from agents.graph import adjacency
+from agents.motion_compat import MotionSpec
+from bus.faults import FaultConfig
+from bus.session import BusConfig
+from formation.config import Table
+from formation.scenario import sections as sec
+from model.robot import linear_model
+from plant.firmware import FirmwareConfig
+from plant.world import WorldConfig
+
+
+@dataclass
+class Scenario:
+    """Everything a run needs, validated and built."""
+
+    name: str
+    source: str
+    duration: float
+    seed: int
+    world: WorldConfig
+    agents: list[AgentConfig]
+    controller: str
+    gains: str
+    formation_period: float
+    fault_config: FaultConfig = field(default_factory=FaultConfig)
+    bus: BusConfig | None = None
+    runtime: sec.Runtime = field(default_factory=sec.Runtime)
+    steady_window: float = 10.0
+    target: sec.TargetSection | None = None
+    data: dict[str, Any] = field(default_factory=dict, repr=False)  # the tables it was built from
+    overrides: dict[str, Any] = field(default_factory=dict)  # dotted keys set over the file
+
+    @property
+    def control_period(self) -> float:
+        return self.world.control_period
+
+    @property
+    def ticks(self) -> int:
+        return int(round(self.duration / self.control_period))
+
+    @property
+    def n_agents(self) -> int:
+        return self.world.n_robots
+
+    @property
+    def formation_every(self) -> int:
+        return self.agents[0].formation_every
+
+    def with_overrides(self, overrides: dict[str, Any]) -> Scenario:
+        """The same file with more dotted-key overrides (validated like the file)."""
+        from formation.scenario import parse
+
+        sc = parse(self.data, self.source, overrides)
+        return dataclasses.replace(sc, overrides={**self.overrides, **overrides})
+
+    def with_controller(self, controller: str) -> Scenario:
+        """The same scenario run by another motion controller."""
+        return self.with_overrides({"controller.motion": controller})
+
+
+def build(data: dict[str, Any], source: str, overrides: dict[str, Any]) -> Scenario:
+    """Read every section of ``data`` and build the scenario (``overrides`` already applied)."""
+    top = Table(data, "", source, sec.ScenarioError)
+    meta = sec.read_meta(top.table("scenario"), Path(source).stem)
+    timing = sec.read_timing(top.table("timing"), meta.duration_s)
+    robot = sec.read_robot(top.table("robot"))
+    target = sec.read_target(top.table("target"), meta.to_rad)
+    robot_tables = top.tables("robots")
+    if top.has("team"):
+        if robot_tables:
+            raise top.fail("team", "give either [team] or [[robots]], not both")
+        starts = sec.read_team(top.table("team"), robot, target.heading_rad)
+    else:
+        top.used.add("team")
+        if not robot_tables:
+            raise top.fail("robots", "at least one [[robots]] entry (or a [team]) is needed")
+        starts = sec.read_robots(robot_tables, robot, meta.to_rad)
+    n = len(starts)
+    if target.informed is not None and max(target.informed) >= n:
+        raise top.fail("target", f"informed: robot {max(target.informed)} is not in a team of {n}")
+    obstacles = sec.read_obstacles(top.tables("obstacles"))
+    switching = sec.read_formations(top.table("formations"), top.table("switching"))
+    graph = sec.read_graph(top.table("graph"))
+    control = sec.read_control(top.table("controller"), top.table("l1"), top.table("pid"))
+    protocol = sec.read_protocol(top.table("protocol"), graph.radius_m)
+    uncertainty = sec.read_uncertainty(top.table("uncertainty"))
+    faults = sec.read_faults(top.table("faults"), n, meta.duration_s)
+    firmware = sec.read_firmware(top.table("firmware"), timing.control_period_s)
+    bus = sec.read_bus(top.table("bus"))
+    runtime = sec.read_runtime(top.table("runtime"))
+    top.done()
+
+    A, B = linear_model(robot.params)
+    K = gain(control.gains, A, B)
+    A_graph = adjacency(graph.kind, n)
+    avoid = switching.avoid
+    if avoid is None:
+        avoid = smallest_area(list(switching.formations), n)
+    path = TargetPath(
+        target.start,
+        (target.speed_m_s * math.cos(target.heading_rad),
+         target.speed_m_s * math.sin(target.heading_rad)),
+    )  # fmt: skip
+    world = WorldConfig(
+        initial_states=np.array([s.state for s in starts]),
+        initial_positions=np.array([s.position for s in starts], dtype=float),
+        robot_radii=np.array([s.radius_m for s in starts]),
+        detection_radii=np.array([s.detection_radius_m for s in starts]),
+        obstacles=np.array(obstacles, dtype=float).reshape(-1, 3),
+        params=robot.params,
+        uncertainty=uncertainty,
+        model=robot.model,
+        control_period=timing.control_period_s,
+        physics_dt=timing.physics_dt_s,
+        fall_angle=robot.fall_angle_rad,
+        detect_every=timing.formation_every,
+        firmware=FirmwareConfig(firmware.mode, firmware.timeout_s),
+    )
+    motion = MotionSpec(control.motion, A, B, K, timing.control_period_s, control.l1, control.pid)
+    agents = [
+        AgentConfig(
+            agent_id=i,
+            n_agents=n,
+            adjacency_row=tuple(float(a) for a in A_graph[i]),
+            graph=graph.kind,
+            formations=switching.formations,
+            reference_formation=switching.reference,
+            avoid_formation=avoid,
+            switch_hold=switching.hold_s,
+            target=path,
+            informed=target.informed is None or i in target.informed,
+            robot_radius=starts[i].radius_m,
+            detection_radius=starts[i].detection_radius_m,
+            motion=motion,
+            control_period=timing.control_period_s,
+            formation_every=timing.formation_every,
+            protocol=protocol,
+        )
+        for i in range(n)
+    ]
+    return Scenario(
+        name=meta.name,
+        source=source,
+        duration=meta.duration_s,
+        seed=meta.seed,
+        world=world,
+        agents=agents,
+        controller=control.motion,
+        gains=control.gains,
+        formation_period=timing.formation_period_s,
+        fault_config=faults,
+        bus=bus,
+        runtime=runtime,
+        steady_window=meta.steady_window_s,
+        target=target,
+        data=data,
+        overrides=overrides,
+    )

@@ -1,0 +1,81 @@
+"""bus.delivery: the receiving end of faulty links, in simulated time."""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+
+from bus.delivery import Inbox
+from bus.faults import CHANNELS, FaultConfig, FaultInjector, LinkFaults
+
+TS = 0.005
+
+
+def inbox(min_latency: float = 0.0, seed: int = 1, **faults) -> Inbox[int]:
+    cfg = FaultConfig(channels={c: LinkFaults(**faults) for c in CHANNELS})
+    return Inbox(FaultInjector(cfg, seed), "1", TS, min_latency)
+
+
+def test_a_perfect_link_delivers_in_the_tick_it_was_sent():
+    rx = inbox()
+    rx.offer("0", 3, 3 * TS, "a")
+    assert rx.release(3 * TS) == [("0", "a")]
+    assert rx.injector.stats("0", "1").to_dict()["median_s"] == 0.0
+
+
+def test_shares_take_at_least_one_tick():
+    rx = inbox(min_latency=TS)
+    rx.offer("0", 3, 3 * TS, "a")
+    assert rx.release(3 * TS) == []
+    assert rx.release(4 * TS) == [("0", "a")]
+
+
+def test_a_delay_lands_on_the_tick_it_says_and_is_counted_in_simulated_time():
+    rx = inbox(delay_s=0.012)  # 2.4 periods: due at the 3rd tick after sending
+    rx.offer("0", 10, 10 * TS, "a")
+    for k in (10, 11, 12):
+        assert rx.release(k * TS) == []
+    assert rx.release(13 * TS) == [("0", "a")]
+    st = rx.injector.stats("0", "1").to_dict()
+    assert st["delivered"] == 1 and st["median_s"] == pytest.approx(3 * TS)
+
+
+def test_release_order_does_not_depend_on_arrival_order():
+    a, b = inbox(), inbox()
+    for src in ("2", "0", "3"):
+        a.offer(src, 5, 5 * TS, src)
+    for src in ("3", "2", "0"):
+        b.offer(src, 5, 5 * TS, src)
+    assert a.release(5 * TS) == b.release(5 * TS) == [("0", "0"), ("2", "2"), ("3", "3")]
+
+
+def test_loss_and_duplicates_are_counted_and_reported():
+    rx = inbox(loss=0.3, duplicate=0.1, seed=4)
+    for k in range(2000):
+        rx.offer("0", k, k * TS, k)
+    got = rx.release(2000 * TS)
+    st = rx.injector.stats("0", "1")
+    assert st.sent == 2000 and len(got) == st.delivered == st.sent - st.dropped + st.duplicated
+    assert st.dropped / st.sent == pytest.approx(0.3, abs=0.03)
+    faults = rx.take_faults()
+    assert sum(f[0] == "loss" for f in faults) == st.dropped
+    assert sum(f[0] == "duplicate" for f in faults) == st.duplicated
+    assert rx.take_faults() == []
+
+
+def test_wait_raw_returns_when_every_source_has_sent_and_skips_the_dead():
+    rx = inbox(loss=1.0)  # everything is lost, but raw arrivals still count
+    alive = {"0", "2"}
+    done = []
+
+    def waiter() -> None:
+        done.append(rx.wait_raw({"0", "2", "3"}, 7, timeout=10.0, alive=lambda: alive))
+
+    t = threading.Thread(target=waiter)
+    t.start()
+    rx.offer("0", 7, 7 * TS, "x")
+    rx.offer("2", 8, 8 * TS, "y")
+    t.join(5.0)
+    assert done == [set()]  # "3" is not alive: not waited for
+    assert rx.wait_raw({"0"}, 9, timeout=0.01) == {"0"}
