@@ -16,6 +16,12 @@ agent's shares (measured: nothing arrived in 3 s).
 Client mode needs a router (:func:`run_router`), which does forward; every
 process connects to it and nothing else listens.
 
+Secure mode (``secure=True`` with the run's ``credentials``, see
+:mod:`bus.security`): every link is mutual TLS (``tls/`` endpoints only,
+also for the gossip mesh's ephemeral listeners) with per-role certificates
+of the run's CA, and Zenoh's access control allows each role only its own
+keys; a session without the run's credentials cannot connect.
+
 Always: multicast scouting off (nothing leaves loopback, no surprise
 joins), explicit listen endpoints (zenoh's default listens on all
 interfaces), a short link lease (see :class:`BusConfig`), and fast connect
@@ -53,10 +59,12 @@ from typing import Any
 import zenoh
 
 from bus.keys import BusKeyError, Channel, parse
+from bus.security import CredentialsError, RunCredentials, SecureConfig
 
 MODES = ("peer", "client", "router")
 ENV_PREFIX = "FORMATION_ZENOH_"
 EPHEMERAL_LISTEN = "tcp/127.0.0.1:0"
+EPHEMERAL_LISTEN_TLS = "tls/127.0.0.1:0"
 
 # An agent frozen (SIGSTOP, debugger) is noticed after one lease; 10 s default
 # would stall a BLOCK publisher that long. 1 s measured: token gone in 1.00 s.
@@ -89,6 +97,13 @@ class BusConfig:
     ping-pongs (see benchmarks/bench_bus.py), and priorities are what keep
     telemetry behind control traffic.
 
+    ``secure`` turns on secure mode: mutual TLS and the run's access
+    control (:mod:`bus.security`). Endpoints must then be ``tls/...``. A
+    scenario can ask for it (``[bus] secure = true``) but the credentials
+    are per run: ``credentials`` (a :class:`bus.security.SecureConfig`, see
+    :meth:`with_credentials`) must be set before :meth:`to_zenoh`, which
+    refuses a secure config without them rather than open an unprotected bus.
+
     ``extra`` holds raw Zenoh config entries (``{"path": json value}``)
     applied last: an escape hatch, not checked.
     """
@@ -100,6 +115,8 @@ class BusConfig:
     keep_alive: int = 4
     lowlatency: bool = False
     retry_max_ms: int = 500
+    secure: bool = False
+    credentials: SecureConfig | None = None
     extra: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -113,7 +130,9 @@ class BusConfig:
         """The listen endpoints actually used (mode default resolved)."""
         if self.listen is not None:
             return self.listen
-        return (EPHEMERAL_LISTEN,) if self.mode == "peer" else ()
+        if self.mode != "peer":
+            return ()
+        return (EPHEMERAL_LISTEN_TLS if self.secure else EPHEMERAL_LISTEN,)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any] | None, where: str = "bus") -> BusConfig:
@@ -127,7 +146,9 @@ class BusConfig:
         """Apply ``FORMATION_ZENOH_*`` variables over ``base`` (defaults if None).
 
         MODE, LISTEN and CONNECT (comma-separated endpoints; LISTEN="" means no
-        listener), LEASE_MS, LOWLATENCY (0/1).
+        listener), LEASE_MS, LOWLATENCY (0/1), SECURE (0/1), and CREDENTIALS
+        (a credentials folder) with ROLE (this process's role in it), which
+        imply SECURE=1.
         """
         env = os.environ if env is None else env
         return (base or cls()).merged(_env_section(env), "env " + ENV_PREFIX)
@@ -138,6 +159,21 @@ class BusConfig:
     ) -> BusConfig:
         """Defaults, then ``section`` (the scenario's ``[bus]`` table), then the environment."""
         return cls.from_env(env, cls.from_dict(section))
+
+    def with_credentials(self, folder: str | os.PathLike, role: str) -> BusConfig:
+        """A secure copy using ``role``'s credentials from ``folder`` (made by
+        :meth:`bus.security.RunCredentials.create`); errors name the file."""
+        try:
+            creds = RunCredentials.load(folder).for_role(role)
+        except CredentialsError as exc:
+            raise BusConfigError(str(exc)) from None
+        return replace(self, secure=True, credentials=creds)
+
+    def for_role(self, role: str) -> BusConfig:
+        """The same run's credentials for another role (what a launcher hands a child)."""
+        if self.credentials is None:
+            raise BusConfigError("for_role: this configuration has no credentials")
+        return self.with_credentials(self.credentials.ca.parent, role)
 
     def merged(self, d: Mapping[str, Any], where: str) -> BusConfig:
         """A copy with the fields named in ``d`` replaced (values checked)."""
@@ -162,6 +198,10 @@ class BusConfig:
         }
         if self.listen is not None:
             env["LISTEN"] = ",".join(self.listen)
+        env["SECURE"] = "1" if self.secure else "0"
+        if self.credentials is not None:
+            env["CREDENTIALS"] = str(self.credentials.ca.parent)
+            env["ROLE"] = self.credentials.role
         return {ENV_PREFIX + k: v for k, v in env.items()}
 
     def to_zenoh(self) -> zenoh.Config:
@@ -196,6 +236,13 @@ class BusConfig:
         if self.lowlatency:
             items["transport/unicast/lowlatency"] = True
             items["transport/unicast/qos/enabled"] = False
+        if self.secure:
+            if self.credentials is None:
+                raise BusConfigError(
+                    "secure: secure mode needs the run's credentials "
+                    "(BusConfig.with_credentials, or FORMATION_ZENOH_CREDENTIALS and _ROLE)"
+                )
+            items.update(self.credentials.zenoh_items())
         items.update(self.extra)
         return items
 
@@ -207,6 +254,7 @@ def _env_section(env: Mapping[str, str]) -> dict[str, Any]:
         "CONNECT": "connect",
         "LEASE_MS": "lease_ms",
         "LOWLATENCY": "lowlatency",
+        "SECURE": "secure",
     }
     out: dict[str, Any] = {}
     for suffix, name in names.items():
@@ -217,11 +265,30 @@ def _env_section(env: Mapping[str, str]) -> dict[str, Any]:
             out[name] = [e.strip() for e in raw.split(",") if e.strip()]
         elif name == "lease_ms":
             out[name] = _int_text(raw, ENV_PREFIX + suffix)
-        elif name == "lowlatency":
+        elif name in ("lowlatency", "secure"):
             out[name] = _bool_text(raw, ENV_PREFIX + suffix)
         else:
             out[name] = raw.strip()
+    out.update(_env_credentials(env))
     return out
+
+
+def _env_credentials(env: Mapping[str, str]) -> dict[str, Any]:
+    """CREDENTIALS + ROLE: load that role's credentials (and so imply SECURE)."""
+    folder = env.get(ENV_PREFIX + "CREDENTIALS", "").strip()
+    role = env.get(ENV_PREFIX + "ROLE", "").strip()
+    if not folder and not role:
+        return {}
+    if not folder or not role:
+        have, need = ("CREDENTIALS", "ROLE") if folder else ("ROLE", "CREDENTIALS")
+        raise BusConfigError(f"{ENV_PREFIX}{have} is set but {ENV_PREFIX}{need} is not")
+    if _bool_text(env.get(ENV_PREFIX + "SECURE", "1"), ENV_PREFIX + "SECURE") is False:
+        raise BusConfigError(f"{ENV_PREFIX}CREDENTIALS is set but {ENV_PREFIX}SECURE=0")
+    try:
+        creds = RunCredentials.load(folder).for_role(role)
+    except CredentialsError as exc:
+        raise BusConfigError(f"{ENV_PREFIX}CREDENTIALS: {exc}") from None
+    return {"secure": True, "credentials": creds}
 
 
 def _int_text(raw: str, where: str) -> int:
@@ -252,10 +319,15 @@ def _coerce(name: str, value: Any, where: str) -> Any:
         if isinstance(value, bool) or not isinstance(value, int):
             raise BusConfigError(f"{where}: must be an integer, got {value!r}")
         return value
-    if name == "lowlatency":
+    if name in ("lowlatency", "secure"):
         if not isinstance(value, bool):
             raise BusConfigError(f"{where}: must be true or false, got {value!r}")
         return value
+    if name == "credentials" and not isinstance(value, SecureConfig):
+        raise BusConfigError(
+            f"{where}: credentials are made per run by the launcher (--credentials DIR), "
+            "not set in a scenario"
+        )
     if name == "mode" and not isinstance(value, str):
         raise BusConfigError(f"{where}: must be one of {MODES}, got {value!r}")
     return value
@@ -275,12 +347,29 @@ def _validate(cfg: BusConfig) -> None:
     for ep in cfg.listen or ():
         if _host(_check_endpoint(ep, "listen")) in _UNSPECIFIED_HOSTS:
             raise BusConfigError(f"listen: {ep!r} listens on all interfaces; name an address")
+    _validate_secure(cfg)
     if cfg.mode == "client" and cfg.listen:
         raise BusConfigError("listen: a client cannot listen; use peer or router mode")
     if cfg.mode == "client" and not cfg.connect:
         raise BusConfigError("connect: client mode needs a router endpoint to connect to")
     if cfg.mode == "router" and not cfg.listen:
         raise BusConfigError("listen: router mode needs an explicit listen endpoint")
+
+
+def _validate_secure(cfg: BusConfig) -> None:
+    if cfg.credentials is not None and not isinstance(cfg.credentials, SecureConfig):
+        raise BusConfigError(f"credentials: must be a SecureConfig, got {cfg.credentials!r}")
+    if cfg.credentials is not None and not cfg.secure:
+        raise BusConfigError("credentials: given but secure is false")
+    for where, eps in (("connect", cfg.connect), ("listen", cfg.listen or ())):
+        for ep in eps:
+            is_tls = ep.startswith("tls/")
+            if cfg.secure and not is_tls:
+                raise BusConfigError(
+                    f"{where}: secure mode accepts only tls/ endpoints, got {ep!r}"
+                )
+            if is_tls and not cfg.secure:
+                raise BusConfigError(f"{where}: {ep!r} is a TLS endpoint; set secure = true")
 
 
 def _check_endpoint(ep: str, where: str) -> str:
@@ -388,9 +477,10 @@ def free_tcp_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
-def loopback_endpoint(port: int | None = None) -> str:
-    """``tcp/127.0.0.1:<port>``, on a fresh free port if none given."""
-    return f"tcp/127.0.0.1:{free_tcp_port() if port is None else port}"
+def loopback_endpoint(port: int | None = None, *, secure: bool = False) -> str:
+    """``tcp/127.0.0.1:<port>`` (``tls/`` if ``secure``), on a fresh free port if none given."""
+    proto = "tls" if secure else "tcp"
+    return f"{proto}/127.0.0.1:{free_tcp_port() if port is None else port}"
 
 
 def hub_config(endpoint: str, **kw: Any) -> BusConfig:
@@ -440,14 +530,18 @@ def run_router(
     lease_ms: int = DEFAULT_LEASE_MS,
     stop: threading.Event | None = None,
     ready: Any = None,
+    credentials: SecureConfig | None = None,
 ) -> None:
     """Run a Zenoh router on ``listen_endpoint`` until ``stop`` is set.
 
     Without ``stop``, runs until SIGTERM or SIGINT (main thread only).
-    ``ready`` (if given) is called once the router listens.
+    ``ready`` (if given) is called once the router listens. With
+    ``credentials`` (role ``router``) it is a secure router: TLS only, and
+    it enforces the run's access control on everything it forwards.
     """
     stop = stop or _signal_event()
-    cfg = router_config(listen_endpoint, lease_ms=lease_ms)
+    secure = {"secure": True, "credentials": credentials} if credentials is not None else {}
+    cfg = router_config(listen_endpoint, lease_ms=lease_ms, **secure)
     with open_session(cfg):
         if ready is not None:
             ready()
@@ -467,8 +561,22 @@ def _main(argv: list[str] | None = None) -> int:
     rt = sub.add_parser("router", help="run a Zenoh router")
     rt.add_argument("listen", help="endpoint, e.g. tcp/127.0.0.1:7447")
     rt.add_argument("--lease-ms", type=int, default=DEFAULT_LEASE_MS)
+    rt.add_argument(
+        "--credentials", metavar="DIR", help="secure mode: the run's credentials folder"
+    )
     args = parser.parse_args(argv)
-    run_router(args.listen, lease_ms=args.lease_ms, ready=lambda: print("READY", flush=True))
+    credentials = None
+    try:
+        if args.credentials is not None:
+            credentials = RunCredentials.load(args.credentials).for_role("router")
+        run_router(
+            args.listen,
+            lease_ms=args.lease_ms,
+            ready=lambda: print("READY", flush=True),
+            credentials=credentials,
+        )
+    except (BusConfigError, CredentialsError, zenoh.ZError) as exc:
+        parser.exit(2, f"router: {exc}\n")
     return 0
 
 
