@@ -25,6 +25,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from bus import keys
 from bus.liveliness import AliveWatcher, declare_alive
+from bus.procs import module_child
 from bus.security import (
     CredentialsError,
     RunCredentials,
@@ -37,6 +38,7 @@ from bus.session import (
     ENV_PREFIX,
     BusConfig,
     BusConfigError,
+    client_config,
     hub_config,
     loopback_endpoint,
     member_config,
@@ -521,3 +523,134 @@ def test_agent_1_cannot_publish_for_anyone_else_in_peer_mode(creds, stack) -> No
     assert watcher.wait_alive(["agent/1"], WAIT)
     assert [(e.role, e.joined) for e in watcher.events()] == [("agent/1", True)]
     assert len(tokens) == len(FORGED_TOKENS) + 1
+
+
+# --------------------------------------------------------------------------- legitimate flows
+
+
+def deliver(session: zenoh.Session, key: str, receivers: list[Inbox]) -> None:
+    """Publish ``key`` until every receiver has it (each one's subscription may still
+    be on its way to the sender); fail if one does not within WAIT."""
+    from bus.session import publisher, wait_matched
+
+    pub = publisher(session, key)
+    assert wait_matched(pub, WAIT), f"nobody subscribes to {key}"
+    deadline = time.monotonic() + WAIT
+    pending = list(receivers)
+    while pending and time.monotonic() < deadline:
+        pub.put(b"legit")
+        pending = [box for box in pending if not box.wait_key(key, 0.05)]
+    pub.undeclare()
+    assert not pending, f"{key} did not reach {len(pending)} of {len(receivers)} receivers"
+
+
+def flows(n_agents: int) -> list[tuple[str, str, list[str]]]:
+    """(publisher role, key, receiver roles) for every kind of traffic of a run."""
+    agents = [keys.agent_role(i) for i in range(n_agents)]
+    out = [
+        ("plant", keys.control(RUN, "plant"), ["launcher"]),
+        ("plant", keys.telemetry(RUN, "plant"), ["recorder", "launcher"]),
+        ("launcher", keys.control(RUN, "launcher"), ["plant", "recorder", *agents]),
+        ("recorder", keys.control(RUN, "recorder"), ["launcher"]),
+    ]
+    for i, me in enumerate(agents):
+        others = [a for a in agents if a != me]
+        out += [
+            ("plant", keys.sensor(RUN, i), [me]),
+            (me, keys.command(RUN, i), ["plant"]),
+            (me, keys.share(RUN, i), [*others, "launcher"]),
+            (me, keys.control(RUN, i), ["launcher"]),
+            (me, keys.telemetry(RUN, i), ["recorder", "launcher"]),
+        ]
+    return out
+
+
+def check_legitimate_flows(sessions: dict[str, zenoh.Session], n_agents: int) -> None:
+    watcher_before = AliveWatcher(sessions["agent/0"], RUN)  # sees the joins live
+    tokens = [declare_alive(s, RUN, role) for role, s in sessions.items()]
+    inboxes = subscribe_like_the_run(sessions)
+    try:
+        for sender, key, receivers in flows(n_agents):
+            deliver(sessions[sender], key, [inboxes[r] for r in receivers])
+        roles = set(sessions)
+        assert watcher_before.wait_alive(roles, WAIT)
+        with AliveWatcher(sessions["launcher"], RUN) as watcher_after:  # sees them as history
+            assert watcher_after.wait_alive(roles, WAIT)
+            assert watcher_after.alive() == roles
+    finally:
+        watcher_before.close()
+        for token in tokens:
+            token.undeclare()
+
+
+def test_every_role_can_do_its_job_in_peer_mode(creds, stack) -> None:
+    roles = ["plant", "agent/0", "agent/1", "agent/2", "recorder"]
+    team = PeerTeam(creds, stack, roles)
+    wait_mesh(list(team.s.values()))
+    check_legitimate_flows(team.s, 3)
+
+
+def test_the_recorder_cannot_read_what_it_does_not_record(creds, stack) -> None:
+    team = PeerTeam(creds, stack, ["plant", "agent/0", "recorder"])
+    wait_mesh(list(team.s.values()))
+    snoop = Inbox(team.s["recorder"], keys.any_sensor(RUN), keys.any_command(RUN))
+    recorded = Inbox(team.s["recorder"], keys.any_telemetry(RUN))
+    deliver(team.s["plant"], keys.sensor(RUN, 0), [Inbox(team.s["agent/0"], keys.sensor(RUN, 0))])
+    deliver(team.s["agent/0"], keys.command(RUN, 0), [Inbox(team.s["plant"], keys.command(RUN, 0))])
+    # Markers on the same links, after the readings and commands it must not see.
+    deliver(team.s["plant"], keys.telemetry(RUN, "plant"), [recorded])
+    deliver(team.s["agent/0"], keys.telemetry(RUN, 0), [recorded])
+    assert snoop.items == []
+
+
+# --------------------------------------------------------------------------- router mode
+
+
+@pytest.fixture
+def secure_router(creds) -> Iterator[str]:
+    """``python -m bus.session router tls/... --credentials DIR``, as compose would run it."""
+    endpoint = loopback_endpoint(secure=True)
+    child = module_child("bus.session", "router", endpoint, "--credentials", str(creds.folder))
+    with child:
+        child.wait_line("READY", WAIT)
+        yield endpoint
+
+
+def test_router_mode_keeps_outsiders_and_forgers_out(creds, foreign, secure_router, stack):
+    def client(role: str, folder: Path = creds.folder) -> BusConfig:
+        return client_config(secure_router, secure=True).with_credentials(folder, role)
+
+    port = secure_router.rsplit(":", 1)[1]
+    with pytest.raises(zenoh.ZError):  # a client that cannot connect cannot open at all
+        zenoh.open(client_config(f"tcp/127.0.0.1:{port}").to_zenoh())
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(bypassing_acl(client("agent/2", foreign.folder)).to_zenoh())
+    lurker = close_later(stack, open_session(member_config(f"tcp/127.0.0.1:{port}")))
+    spy = Inbox(lurker, keys.everything(RUN))
+
+    sessions = {r: stack.enter_context(open_session(client(r))) for r in MARKERS}
+    rogue = stack.enter_context(open_session(bypassing_acl(client("agent/1"))))
+    inboxes = subscribe_like_the_run(sessions)
+    watcher = AliveWatcher(sessions["launcher"], RUN)
+    stack.callback(watcher.close)
+    tokens = forge_then_mark(rogue, MARKERS)
+    assert_only_markers(inboxes, MARKERS)
+    assert watcher.wait_alive(["agent/1"], WAIT)
+    assert [(e.role, e.joined) for e in watcher.events()] == [("agent/1", True)]
+    assert len(tokens) == len(FORGED_TOKENS) + 1
+    assert not lurker.info.peers_zid() and not lurker.info.routers_zid() and not spy.items
+
+
+def test_every_role_can_do_its_job_through_a_secure_router(creds, secure_router, stack):
+    roles = ["launcher", "plant", "agent/0", "agent/1", "recorder"]
+    sessions = {
+        r: stack.enter_context(
+            open_session(
+                client_config(secure_router, secure=True).with_credentials(creds.folder, r)
+            )
+        )
+        for r in roles
+    }
+    auth = {link.auth_identifier for link in sessions["plant"].info.links()}
+    assert auth == {f"router@{RUN}"}
+    check_legitimate_flows(sessions, 2)
