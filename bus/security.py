@@ -183,37 +183,33 @@ def acl_rules(run_id: str, roles: Sequence[str]) -> dict[str, Any]:
     roles = list(dict.fromkeys(check_security_role(r) for r in roles))
     if not roles:
         raise CredentialsError("acl_rules: no roles")
-    rules: list[dict] = []
+    # Two rules are the same for every role: shared, so the section (which
+    # Zenoh parses slowly: ~20 ms for 300 rules) stays small for big teams.
+    watch_in = _rule("run:watch-in", _WATCH, "ingress", [keys.any_alive(run)])
+    declare_out = _rule(
+        "run:declare-out", _DECLARE_SUB + _TOKEN + _WATCH, "egress", [keys.everything(run)]
+    )
+    rules: list[dict] = [watch_in, declare_out]
     subjects: list[dict] = []
     policies: list[dict] = []
     for role in roles:
         rights = role_rights(run, role)
         rid = role_file_stem(role)
-        ids = {
-            "pub_in": f"{rid}:publish-in",
-            "sub_in": f"{rid}:subscribe-in",
-            "token_in": f"{rid}:token-in",
-            "watch_in": f"{rid}:watch-in",
-            "put_out": f"{rid}:deliver-out",
-            "decl_out": f"{rid}:declare-out",
-        }
-        rules += [
-            _rule(ids["pub_in"], _PUT, "ingress", rights.publish),
-            _rule(ids["sub_in"], _DECLARE_SUB, "ingress", rights.subscribe),
-            _rule(ids["token_in"], _TOKEN, "ingress", [rights.token]),
-            _rule(ids["watch_in"], _WATCH, "ingress", [keys.any_alive(run)]),
-            _rule(ids["put_out"], _PUT, "egress", rights.subscribe),
-            _rule(
-                ids["decl_out"],
-                _DECLARE_SUB + _TOKEN + _WATCH,
-                "egress",
-                [keys.everything(run)],
-            ),
+        own = [
+            _rule(f"{rid}:publish-in", _PUT, "ingress", rights.publish),
+            _rule(f"{rid}:subscribe-in", _DECLARE_SUB, "ingress", rights.subscribe),
+            _rule(f"{rid}:token-in", _TOKEN, "ingress", [rights.token]),
+            _rule(f"{rid}:deliver-out", _PUT, "egress", rights.subscribe),
         ]
+        rules += own
         subject = f"role:{role}"
         subjects.append({"id": subject, "cert_common_names": [common_name(run, role)]})
         policies.append(
-            {"id": f"policy:{role}", "rules": list(ids.values()), "subjects": [subject]}
+            {
+                "id": f"policy:{role}",
+                "rules": [r["id"] for r in own] + [watch_in["id"], declare_out["id"]],
+                "subjects": [subject],
+            }
         )
     return {
         "enabled": True,
@@ -334,12 +330,19 @@ def _new_key() -> ec.EllipticCurvePrivateKey:
     return ec.generate_private_key(ec.SECP256R1())
 
 
+_HOST_RE = re.compile(r"[A-Za-z0-9]([A-Za-z0-9-]{0,62})(\.[A-Za-z0-9]([A-Za-z0-9-]{0,62}))*")
+
+
 def _san(hosts: Iterable[str]) -> x509.SubjectAlternativeName:
     names: list[x509.GeneralName] = []
     for host in dict.fromkeys(hosts):
         try:
             names.append(x509.IPAddress(ipaddress.ip_address(host)))
         except ValueError:
+            if not (isinstance(host, str) and _HOST_RE.fullmatch(host)):
+                raise CredentialsError(
+                    f"host {host!r} is neither an IP address nor a host name"
+                ) from None
             names.append(x509.DNSName(host))
     return x509.SubjectAlternativeName(names)
 
@@ -472,32 +475,14 @@ class RunCredentials:
             or not (1 <= validity_days <= 3650)
         ):
             raise CredentialsError(f"validity_days must be 1..3650, got {validity_days!r}")
+        hosts = (*DEFAULT_HOSTS, *hosts)
+        _san(hosts)  # refuse a bad name before anything is written
         folder = Path(folder)
         _make_private_dir(folder)
-        now = dt.datetime.now(dt.UTC)
-        ca_key, ca_cert = _issue_ca(run_id, now, validity_days)
-        pem = serialization.Encoding.PEM
-        _write_private(folder / CA_CERT, ca_cert.public_bytes(pem))
-        all_hosts = (*DEFAULT_HOSTS, *hosts)
-        for role in roles:
-            key, cert = _issue_leaf(
-                ca_key, ca_cert, common_name(run_id, role), all_hosts, now, validity_days
-            )
-            stem = role_file_stem(role)
-            _write_private(folder / f"{stem}.pem", cert.public_bytes(pem))
-            _write_private(
-                folder / f"{stem}.key",
-                key.private_bytes(
-                    pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
-                ),
-            )
-        manifest = {
-            "run_id": run_id,
-            "roles": list(roles),
-            "common_names": {r: common_name(run_id, r) for r in roles},
-            "not_after": (now + dt.timedelta(days=validity_days)).isoformat(),
-        }
-        _write_private(folder / MANIFEST, (json.dumps(manifest, indent=2) + "\n").encode())
+        try:
+            _write_credentials(folder, run_id, roles, hosts, validity_days)
+        except OSError as exc:
+            raise CredentialsError(f"credentials: cannot write in {folder}: {exc}") from None
         return cls(folder, run_id, roles)
 
     @classmethod
@@ -540,6 +525,33 @@ class RunCredentials:
         return cfg
 
 
+def _write_credentials(
+    folder: Path, run_id: str, roles: tuple[str, ...], hosts: Sequence[str], validity_days: int
+) -> None:
+    """The CA (its key kept in memory only), each role's certificate and key, the manifest."""
+    now = dt.datetime.now(dt.UTC)
+    ca_key, ca_cert = _issue_ca(run_id, now, validity_days)
+    pem = serialization.Encoding.PEM
+    _write_private(folder / CA_CERT, ca_cert.public_bytes(pem))
+    for role in roles:
+        key, cert = _issue_leaf(
+            ca_key, ca_cert, common_name(run_id, role), hosts, now, validity_days
+        )
+        stem = role_file_stem(role)
+        _write_private(folder / f"{stem}.pem", cert.public_bytes(pem))
+        _write_private(
+            folder / f"{stem}.key",
+            key.private_bytes(pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()),
+        )
+    manifest = {
+        "run_id": run_id,
+        "roles": list(roles),
+        "common_names": {r: common_name(run_id, r) for r in roles},
+        "not_after": (now + dt.timedelta(days=validity_days)).isoformat(),
+    }
+    _write_private(folder / MANIFEST, (json.dumps(manifest, indent=2) + "\n").encode())
+
+
 def _make_private_dir(folder: Path) -> None:
     """Create ``folder`` (mode 0700) or accept an existing empty one; tighten its mode."""
     try:
@@ -551,3 +563,51 @@ def _make_private_dir(folder: Path) -> None:
     if any(folder.iterdir()):
         raise CredentialsError(f"credentials: {folder} is not empty; use a fresh folder per run")
     folder.chmod(0o700)
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def _main(argv: Sequence[str] | None = None) -> int:
+    """``python -m bus.security create|show``: credentials for runs started by hand (compose)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(
+        prog="python -m bus.security", description=__doc__.split("\n")[0]
+    )
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    mk = sub.add_parser("create", help="a CA and one certificate per role, in a new folder")
+    mk.add_argument("folder", help="new or empty folder (created with mode 0700)")
+    mk.add_argument("--run-id", required=True, help="the run the credentials are for")
+    mk.add_argument("--agents", type=int, required=True, help="number of agents (agent/0..n-1)")
+    mk.add_argument("--recorder", action="store_true", help="also a recorder certificate")
+    mk.add_argument("--router", action="store_true", help="also a router certificate")
+    mk.add_argument(
+        "--host", action="append", default=[], help="extra name/address in every certificate"
+    )
+    mk.add_argument("--validity-days", type=int, default=DEFAULT_VALIDITY_DAYS)
+    show = sub.add_parser("show", help="check a credentials folder and print its roles")
+    show.add_argument("folder")
+    args = parser.parse_args(argv)
+    try:
+        if args.cmd == "create":
+            roles = team_roles(args.agents, recorder=args.recorder, router=args.router)
+            creds = RunCredentials.create(
+                args.folder,
+                args.run_id,
+                roles,
+                hosts=args.host,
+                validity_days=args.validity_days,
+            )
+        else:
+            creds = RunCredentials.load(args.folder)
+        for role in creds.roles:
+            creds.for_role(role)  # every file checked
+    except (CredentialsError, keys.BusKeyError) as exc:
+        parser.exit(2, f"{parser.prog}: {exc}\n")
+    print(json.dumps({"folder": str(creds.folder), "run_id": creds.run_id, "roles": creds.roles}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(_main())

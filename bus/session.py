@@ -52,6 +52,7 @@ import os
 import signal
 import socket
 import threading
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
@@ -508,18 +509,29 @@ def wait_for_peers(session: zenoh.Session, count: int, timeout: float) -> bool:
 
     Peers connect in the background, so a publisher that must not lose its
     first messages waits here (or on a matching listener) before it starts.
+    The transport listener only wakes this thread, which does the counting:
+    with ``history=True`` Zenoh calls it while the declaration still holds
+    the session, and touching ``session.info`` there raises "Already mutably
+    borrowed" (measured with 1.10.2).
     """
-    done = threading.Event()
+    changed = threading.Event()
+    deadline = time.monotonic() + timeout
 
-    def check(_event: object = None) -> None:
+    def enough() -> bool:
         info = session.info
-        if len(info.peers_zid()) + len(info.routers_zid()) >= count:
-            done.set()
+        return len(info.peers_zid()) + len(info.routers_zid()) >= count
 
-    listener = session.info.declare_transport_events_listener(check, history=True)
+    listener = session.info.declare_transport_events_listener(
+        lambda _event: changed.set(), history=True
+    )
     try:
-        check()
-        return done.wait(timeout)
+        while not enough():
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return False
+            changed.wait(remaining)
+            changed.clear()
+        return True
     finally:
         listener.undeclare()
 

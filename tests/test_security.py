@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import json
 import stat
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -113,6 +115,7 @@ def test_load_round_trips(creds) -> None:
         ({"roles": ["agent/x"]}, "role must be one of"),
         ({"roles": []}, "no roles"),
         ({"validity_days": 0}, "validity_days must be"),
+        ({"hosts": ["bad host"]}, "host 'bad host' is neither"),
     ],
 )
 def test_create_refuses_bad_arguments(tmp_path, kw, message) -> None:
@@ -164,6 +167,32 @@ def test_bad_credential_files_are_refused_with_the_file_named(creds, foreign, tm
 
     with pytest.raises(CredentialsError, match="credentials are for run 'sec-run', not 'other'"):
         creds.for_role("plant").require_run("other")
+
+
+def run_module(*argv: str) -> subprocess.CompletedProcess:
+    root = Path(__file__).resolve().parent.parent
+    return subprocess.run(
+        [sys.executable, "-m", *argv], cwd=root, capture_output=True, text=True, timeout=60
+    )
+
+
+def test_command_line_creates_and_checks_credentials(tmp_path) -> None:
+    folder = tmp_path / "compose-creds"
+    made = run_module(
+        "bus.security", "create", str(folder), "--run-id", "compose", "--agents", "2",
+        "--router", "--host", "router",
+    )  # fmt: skip
+    assert made.returncode == 0, made.stderr
+    assert json.loads(made.stdout)["roles"] == ["plant", "launcher", "agent/0", "agent/1", "router"]
+    assert RunCredentials.load(folder).for_role("router").role == "router"
+    again = run_module("bus.security", "create", str(folder), "--run-id", "x", "--agents", "1")
+    assert again.returncode == 2 and again.stderr.count("\n") == 1 and "not empty" in again.stderr
+    (folder / "agent-1.key").chmod(0o640)
+    shown = run_module("bus.security", "show", str(folder))
+    assert shown.returncode == 2 and "agent-1.key is readable by others" in shown.stderr
+    router = run_module("bus.session", "router", "tls/127.0.0.1:1", "--credentials", str(tmp_path))
+    assert router.returncode == 2 and router.stderr.startswith("router: credentials: no ")
+    assert "Traceback" not in router.stderr + shown.stderr + again.stderr
 
 
 # --------------------------------------------------------------------------- ACL (pure)
