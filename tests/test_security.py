@@ -10,7 +10,9 @@ arrived, a forged message that had passed would have arrived before it.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import socket
 import stat
 import subprocess
 import sys
@@ -515,6 +517,8 @@ def forge_then_mark(rogue: zenoh.Session, markers: dict[str, str]) -> list:
     tokens.append(declare_alive(rogue, RUN, "agent/1"))  # its own: the liveliness marker
     for key in FORGED_BY_AGENT_1:
         put(rogue, key, b"forged")
+    rogue.delete(keys.command(RUN, 2))
+    rogue.delete(keys.command(RUN, 1))  # its own key, but deleting is nobody's right
     for key in markers.values():
         put(rogue, key, b"marker")
     return tokens
@@ -524,7 +528,7 @@ def assert_only_markers(inboxes: dict[str, Inbox], markers: dict[str, str]) -> N
     for role, key in markers.items():
         assert inboxes[role].wait_key(key), f"{role}: marker {key} lost"
     for role, box in inboxes.items():
-        forged = [k for k, payload in box.items if payload == b"forged"]
+        forged = [(k, p) for k, p in box.items if p != b"marker"]  # a delete has b""
         assert not forged, f"{role} received forged {forged}"
         assert set(box.keys()) <= set(markers.values()), f"{role} received {box.keys()}"
 
@@ -554,10 +558,78 @@ def test_agent_1_cannot_publish_for_anyone_else_in_peer_mode(creds, stack) -> No
     assert len(tokens) == len(FORGED_TOKENS) + 1
 
 
+# --------------------------------------------------------------------------- eavesdropping
+
+
+class RecordingRelay:
+    """A TCP relay on loopback that forwards one connection and keeps every byte:
+    what someone watching the wire (or the loopback interface) would see."""
+
+    def __init__(self, target_port: int) -> None:
+        self.seen = bytearray()
+        self._lock = threading.Lock()
+        self._server = socket.create_server(("127.0.0.1", 0))
+        self.port = self._server.getsockname()[1]
+        self._target = target_port
+        self._socks: list[socket.socket] = [self._server]
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        with contextlib.suppress(OSError):
+            conn, _ = self._server.accept()
+            upstream = socket.create_connection(("127.0.0.1", self._target))
+            self._socks += [conn, upstream]
+            for a, b in ((conn, upstream), (upstream, conn)):
+                threading.Thread(target=self._pump, args=(a, b), daemon=True).start()
+
+    def _pump(self, src: socket.socket, dst: socket.socket) -> None:
+        with contextlib.suppress(OSError):
+            while data := src.recv(65536):
+                with self._lock:
+                    self.seen += data
+                dst.sendall(data)
+
+    def saw(self, needle: bytes) -> bool:
+        with self._lock:
+            return needle in self.seen
+
+    def close(self) -> None:
+        for sock in self._socks:
+            with contextlib.suppress(OSError):
+                sock.shutdown(socket.SHUT_RDWR)
+            sock.close()
+
+
+SECRET = b"formation-secret-reading-" * 4
+
+
+@pytest.mark.parametrize("secure", [False, True], ids=["plain-tcp-control", "secure"])
+def test_an_eavesdropper_on_the_wire_sees_no_payload(creds, stack, secure) -> None:
+    hub = loopback_endpoint(secure=secure)
+    hub_port = int(hub.rsplit(":", 1)[1])
+    relay = RecordingRelay(hub_port)
+    stack.callback(relay.close)
+    via = loopback_endpoint(relay.port, secure=secure)
+    hub_cfg, member_cfg = hub_config(hub, secure=secure), member_config(via, secure=secure)
+    if secure:
+        hub_cfg = hub_cfg.with_credentials(creds.folder, "plant")
+        member_cfg = member_cfg.with_credentials(creds.folder, "agent/0")
+    plant = stack.enter_context(open_session(hub_cfg))
+    agent = stack.enter_context(open_session(member_cfg))
+    readings = Inbox(agent, keys.sensor(RUN, 0))
+    deliver(plant, keys.sensor(RUN, 0), [readings], payload=SECRET)
+    assert [str(link.dst) for link in agent.info.links()] == [via]  # no way around the relay
+    assert relay.seen, "nothing went through the relay"
+    assert relay.saw(SECRET) is not secure  # plain TCP shows it; TLS does not
+    assert relay.saw(keys.sensor(RUN, 0).encode()) is not secure  # nor the key
+
+
 # --------------------------------------------------------------------------- legitimate flows
 
 
-def deliver(session: zenoh.Session, key: str, receivers: list[Inbox]) -> None:
+def deliver(
+    session: zenoh.Session, key: str, receivers: list[Inbox], payload: bytes = b"legit"
+) -> None:
     """Publish ``key`` until every receiver has it (each one's subscription may still
     be on its way to the sender); fail if one does not within WAIT."""
     from bus.session import publisher, wait_matched
@@ -567,7 +639,7 @@ def deliver(session: zenoh.Session, key: str, receivers: list[Inbox]) -> None:
     deadline = time.monotonic() + WAIT
     pending = list(receivers)
     while pending and time.monotonic() < deadline:
-        pub.put(b"legit")
+        pub.put(payload)
         pending = [box for box in pending if not box.wait_key(key, 0.05)]
     pub.undeclare()
     assert not pending, f"{key} did not reach {len(pending)} of {len(receivers)} receivers"
