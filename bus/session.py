@@ -542,18 +542,24 @@ def run_router(
     lease_ms: int = DEFAULT_LEASE_MS,
     stop: threading.Event | None = None,
     ready: Any = None,
-    credentials: SecureConfig | None = None,
+    credentials: SecureConfig | str | os.PathLike | None = None,
 ) -> None:
     """Run a Zenoh router on ``listen_endpoint`` until ``stop`` is set.
 
     Without ``stop``, runs until SIGTERM or SIGINT (main thread only).
     ``ready`` (if given) is called once the router listens. With
-    ``credentials`` (role ``router``) it is a secure router: TLS only, and
-    it enforces the run's access control on everything it forwards.
+    ``credentials`` (role ``router``'s :class:`SecureConfig`, or the run's
+    credentials folder) it is a secure router: TLS only, and it enforces the
+    run's access control on everything it forwards. Bad credentials or
+    endpoints raise :class:`BusConfigError` before anything opens.
     """
+    cfg = router_config(listen_endpoint, lease_ms=lease_ms, secure=credentials is not None)
+    if isinstance(credentials, SecureConfig):
+        cfg = replace(cfg, credentials=credentials)
+    elif credentials is not None:
+        cfg = cfg.with_credentials(credentials, "router")
+    cfg.to_zenoh()  # refuse a bad configuration before installing signal handlers
     stop = stop or _signal_event()
-    secure = {"secure": True, "credentials": credentials} if credentials is not None else {}
-    cfg = router_config(listen_endpoint, lease_ms=lease_ms, **secure)
     with open_session(cfg):
         if ready is not None:
             ready()
@@ -577,17 +583,14 @@ def _main(argv: list[str] | None = None) -> int:
         "--credentials", metavar="DIR", help="secure mode: the run's credentials folder"
     )
     args = parser.parse_args(argv)
-    credentials = None
     try:
-        if args.credentials is not None:
-            credentials = RunCredentials.load(args.credentials).for_role("router")
         run_router(
             args.listen,
             lease_ms=args.lease_ms,
             ready=lambda: print("READY", flush=True),
-            credentials=credentials,
+            credentials=args.credentials,
         )
-    except (BusConfigError, CredentialsError, zenoh.ZError) as exc:
+    except (BusConfigError, zenoh.ZError) as exc:
         parser.exit(2, f"router: {exc}\n")
     return 0
 
