@@ -586,19 +586,27 @@ def _main(argv: Sequence[str] | None = None) -> int:
         "--host", action="append", default=[], help="extra name/address in every certificate"
     )
     mk.add_argument("--validity-days", type=int, default=DEFAULT_VALIDITY_DAYS)
+    mk.add_argument(
+        "--reuse",
+        action="store_true",
+        help="keep an existing folder if it is for this run and has these roles (compose restarts)",
+    )
     show = sub.add_parser("show", help="check a credentials folder and print its roles")
     show.add_argument("folder")
     args = parser.parse_args(argv)
     try:
         if args.cmd == "create":
             roles = team_roles(args.agents, recorder=args.recorder, router=args.router)
-            creds = RunCredentials.create(
-                args.folder,
-                args.run_id,
-                roles,
-                hosts=args.host,
-                validity_days=args.validity_days,
-            )
+            if args.reuse and (Path(args.folder) / MANIFEST).exists():
+                creds = _reusable(args.folder, args.run_id, roles)
+            else:
+                creds = RunCredentials.create(
+                    args.folder,
+                    args.run_id,
+                    roles,
+                    hosts=args.host,
+                    validity_days=args.validity_days,
+                )
         else:
             creds = RunCredentials.load(args.folder)
         for role in creds.roles:
@@ -607,6 +615,19 @@ def _main(argv: Sequence[str] | None = None) -> int:
         parser.exit(2, f"{parser.prog}: {exc}\n")
     print(json.dumps({"folder": str(creds.folder), "run_id": creds.run_id, "roles": creds.roles}))
     return 0
+
+
+def _reusable(folder: str, run_id: str, roles: Sequence[str]) -> RunCredentials:
+    """Existing credentials in ``folder`` if they are for ``run_id`` and hold ``roles``."""
+    creds = RunCredentials.load(folder)
+    if creds.run_id != run_id:
+        raise CredentialsError(
+            f"{folder} holds credentials for run {creds.run_id!r}, not {run_id!r}"
+        )
+    missing = [r for r in roles if r not in creds.roles]
+    if missing:
+        raise CredentialsError(f"{folder} has no credentials for {missing}")
+    return creds
 
 
 if __name__ == "__main__":

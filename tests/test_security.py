@@ -189,6 +189,13 @@ def test_command_line_creates_and_checks_credentials(tmp_path) -> None:
     assert RunCredentials.load(folder).for_role("router").role == "router"
     again = run_module("bus.security", "create", str(folder), "--run-id", "x", "--agents", "1")
     assert again.returncode == 2 and again.stderr.count("\n") == 1 and "not empty" in again.stderr
+    reuse = ["bus.security", "create", str(folder), "--reuse", "--run-id", "compose"]
+    kept = run_module(*reuse, "--agents", "2")
+    assert kept.returncode == 0 and json.loads(kept.stdout) == json.loads(made.stdout)
+    other_run = run_module(*reuse[:-1], "other", "--agents", "2")
+    assert other_run.returncode == 2 and "for run 'compose', not 'other'" in other_run.stderr
+    more = run_module(*reuse, "--agents", "3")
+    assert more.returncode == 2 and "no credentials for ['agent/2']" in more.stderr
     (folder / "agent-1.key").chmod(0o640)
     shown = run_module("bus.security", "show", str(folder))
     assert shown.returncode == 2 and "agent-1.key is readable by others" in shown.stderr
