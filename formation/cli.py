@@ -185,6 +185,11 @@ def _add_run(sub) -> None:
                    help="write the Rerun recording here (default: <run folder>/recording.rrd)")  # fmt: skip
     p.add_argument("--no-record", action="store_true", help="do not record to Rerun")
     p.add_argument("--view", action="store_true", help="also show the recording live in a viewer")
+    p.add_argument("--secure", action="store_true",
+                   help="mutual TLS and access control with credentials made for the run "
+                        "(docs/security.md)")  # fmt: skip
+    p.add_argument("--credentials", type=Path, default=None,
+                   help="secure mode with this credentials folder (python -m bus.security create)")  # fmt: skip
 
 
 def _writable_folder(path: Path, flag: str) -> Path:
@@ -250,6 +255,8 @@ def _run(args: argparse.Namespace) -> int:
                 scenario_args(scenario), seed, clock, router=args.router, spawn=not args.attach,
                 run_id=args.run_id, record=record is not None,
                 record_path=str(record) if record else None, view=args.view,
+                secure=args.secure, credentials=str(args.credentials) if args.credentials else None,
+                credentials_dir=str(out),
             )  # fmt: skip
             result = run_processes(scenario, opts, progress=update)
     summary = summary_mod.build(scenario, result, args.mode, seed, clock=clock)
@@ -280,6 +287,8 @@ def _add_node(sub, name: str, help_: str) -> argparse.ArgumentParser:
     p.add_argument("--listen", default=None, help="peer mode: be the hub on this endpoint")
     p.add_argument("--router", default=None, help="client mode: connect to this router")
     p.add_argument("--publish-telemetry", action="store_true", help="publish telemetry")
+    p.add_argument("--credentials", type=Path, default=None,
+                   help="secure mode: the run's credentials folder")  # fmt: skip
     return p
 
 
@@ -290,7 +299,11 @@ def _node_options(args: argparse.Namespace, scenario: Scenario):
 
     check_run(args.run_id)
     seed = scenario.seed if args.seed is None else args.seed
-    bus = node_bus_config(args.connect, args.router, args.listen, scenario)
+    role = "plant" if args.command == "plant" else f"agent/{args.id}"
+    creds = str(args.credentials.resolve()) if args.credentials else None
+    bus = node_bus_config(args.connect, args.router, args.listen, scenario, creds, role)
+    if bus.credentials is not None:
+        bus.credentials.require_run(args.run_id)
     return NodeOptions(args.run_id, bus, seed, scenario.runtime.clock, args.publish_telemetry)
 
 
@@ -368,6 +381,8 @@ def build_parser() -> argparse.ArgumentParser:
     router = sub.add_parser("router", help="run a Zenoh router (for client-mode deployments)")
     router.add_argument("listen", help="endpoint to listen on, e.g. tcp/127.0.0.1:7447")
     router.add_argument("--lease-ms", type=int, default=1000)
+    router.add_argument("--credentials", type=Path, default=None,
+                        help="secure router: the run's credentials folder (role router)")  # fmt: skip
     from dashboards import commands
 
     parser.set_defaults(dashboard_handlers=commands.add_all(sub))
@@ -378,6 +393,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
     args = build_parser().parse_args(argv)
     from bus.keys import BusKeyError
+    from bus.security import CredentialsError
     from bus.session import BusConfigError
     from formation.launcher import LaunchError
     from formation.nodes import NodeError
@@ -392,15 +408,15 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "router":
             from bus.session import run_router
 
-            run_router(
-                args.listen, lease_ms=args.lease_ms, ready=lambda: print("READY", flush=True)
-            )
+            run_router(args.listen, lease_ms=args.lease_ms, credentials=args.credentials,
+                       ready=lambda: print("READY", flush=True))  # fmt: skip
             return 0
         if args.command in args.dashboard_handlers:
             return args.dashboard_handlers[args.command](args)
         if args.command == "check":
             return _check(args)
-    except (ConfigError, UsageError, BusConfigError, BusKeyError, LaunchError, NodeError) as exc:
+    except (ConfigError, UsageError, BusConfigError, BusKeyError, LaunchError, NodeError,
+            CredentialsError) as exc:  # fmt: skip
         print(f"formation {args.command}: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -69,6 +69,9 @@ class LaunchOptions:
     record_path: str | None = None  # a recorder process writes the run's Rerun recording here
     view: bool = False  # ... and streams it to a viewer too
     work_dir: str | None = None  # agents' journals go here (default: a temporary folder)
+    secure: bool = False  # mutual TLS + access control with per-run credentials (docs/security.md)
+    credentials: str | None = None  # an existing credentials folder (else made for the run)
+    credentials_dir: str | None = None  # where this run's credentials are made
 
 
 def scenario_args(scenario: Scenario) -> list[str]:
@@ -106,12 +109,14 @@ class Launcher:
         self.progress = progress
         self.rt = sc.runtime
         self.run_id = opts.run_id or keys.new_run_id()
+        secure = opts.secure or opts.credentials is not None or bool(sc.bus and sc.bus.secure)
+        self.secure = secure
         if opts.router:
-            self.own_cfg = client_config(opts.router)
+            self.own_cfg = client_config(opts.router, secure=secure)
             self.bus_args = ["--router", opts.router]
         else:
-            hub = loopback_endpoint(free_tcp_port())
-            self.own_cfg = hub_config(hub)
+            hub = loopback_endpoint(free_tcp_port(), secure=secure)
+            self.own_cfg = hub_config(hub, secure=secure)
             self.bus_args = ["--connect", hub]
         self.children: dict[str, Child] = {}
         self.retired: list[tuple[str, Child]] = []  # killed or replaced incarnations
@@ -123,10 +128,28 @@ class Launcher:
             self.work = Path(self._tmp.name)
         else:
             self.work = Path(opts.work_dir)
+        if secure:
+            self.credentials = self._credentials()
+            self.own_cfg = self.own_cfg.with_credentials(self.credentials, keys.LAUNCHER)
+            self.own_cfg.credentials.require_run(self.run_id)
+            self.bus_args += ["--credentials", self.credentials]
         self.reports: dict[tuple[str, int], PlantReport | AgentReport] = {}
         self.bad_reports: list[str] = []
         self.journals: dict[tuple[int, int], Path] = {}
         self.last_progress = (0, time.monotonic(), "")
+
+    def _credentials(self) -> str:
+        """The run's credentials folder: the one given, or a new one with a key per role."""
+        from bus.security import RunCredentials, team_roles
+
+        if self.opts.credentials:
+            return str(Path(self.opts.credentials).resolve())
+        if self.opts.run_id is None and self.opts.router:
+            raise LaunchError("a secure run through a router needs --credentials (the router "
+                              "holds them before the run starts)")  # fmt: skip
+        base = Path(self.opts.credentials_dir) if self.opts.credentials_dir else self.work
+        roles = team_roles(self.scenario.n_agents, recorder=bool(self.opts.record_path))
+        return str(RunCredentials.create(base / "credentials", self.run_id, roles).folder)
 
     # -- children ------------------------------------------------------------------
     def _argv(self, role: str, incarnation: int = 0, joined: int = 0,
@@ -229,7 +252,7 @@ class Launcher:
         o = self.opts
         argv = [o.python, "-m", "formation.cli", "record", o.scenario_args[0],
                 "--run-id", self.run_id, "--out", str(Path(o.record_path).resolve()),
-                "--connect", self.bus_args[1]]  # fmt: skip
+                "--connect", self.bus_args[1], *self.bus_args[2:]]  # fmt: skip
         argv += ["--view"] if o.view else []
         env = {"FORMATION_ZENOH_MODE": "client"} if o.router else None
         child = Child(argv, env=env)
@@ -462,13 +485,24 @@ def _recording(child: Child, opts: LaunchOptions, result: RunResult) -> dict:
 
 
 def node_bus_config(
-    connect: str | None, router: str | None, listen: str | None, scenario: Scenario
+    connect: str | None,
+    router: str | None,
+    listen: str | None,
+    scenario: Scenario,
+    credentials: str | None = None,
+    role: str | None = None,
 ) -> BusConfig:
-    """A child's bus configuration from its flags, else the scenario's [bus], else the env."""
+    """A child's bus configuration from its flags, else the scenario's [bus], else the env;
+    with ``credentials`` (the run's folder) secure as ``role``."""
+    secure = credentials is not None
     if router:
-        return client_config(router)
-    if connect:
-        return member_config(connect)
-    if listen:
-        return hub_config(listen)
-    return BusConfig.from_env(base=scenario.bus) if scenario.bus else BusConfig.from_env()
+        cfg = client_config(router, secure=secure)
+    elif connect:
+        cfg = member_config(connect, secure=secure)
+    elif listen:
+        cfg = hub_config(listen, secure=secure)
+    else:
+        cfg = BusConfig.from_env(base=scenario.bus) if scenario.bus else BusConfig.from_env()
+    if secure:
+        return cfg.with_credentials(credentials, role)
+    return cfg

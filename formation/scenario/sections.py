@@ -559,9 +559,14 @@ def read_bus(t: Table) -> BusConfig | None:
         kw["lease_ms"] = t.get("lease_ms", int, check=in_range(100, 600_000))
     if t.has("lowlatency"):
         kw["lowlatency"] = t.get("lowlatency", bool)
+    if t.has("secure"):
+        kw["secure"] = t.get("secure", bool)
+    if t.has("credentials"):
+        raise t.fail("credentials", "credentials are a run's own, not a scenario's: use "
+                     "--credentials DIR")  # fmt: skip
     t.done()
     try:
-        return BusConfig(**kw)
+        return BusConfig(**kw)  # secure: the credentials are added by the launcher and children
     except BusConfigError as exc:
         raise t.fail_here(str(exc)) from None
 
