@@ -15,12 +15,11 @@ updates the planar command from what the robot knows of the team.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from agents.formations import Formation, world_points
-from agents.graph import distance_limited
 from agents.motion_compat import MotionSpec, make_controller
 from agents.protocol import (
     assign,
@@ -132,11 +131,11 @@ class Switch:
 class AgentTelemetry:
     """What the agent computed at its last protocol update (for dashboards)."""
 
-    u1: np.ndarray = field(default_factory=lambda: np.zeros(2))
-    u2: np.ndarray = field(default_factory=lambda: np.zeros(2))
-    u3: np.ndarray = field(default_factory=lambda: np.zeros(2))
-    V: np.ndarray = field(default_factory=lambda: np.zeros(2))
-    slot: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
+    u1: tuple[float, float] = (0.0, 0.0)
+    u2: tuple[float, float] = (0.0, 0.0)
+    u3: tuple[float, float] = (0.0, 0.0)
+    V: tuple[float, float] = (0.0, 0.0)
+    slot: tuple[float, float] = (math.nan, math.nan)
     target: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     point: int = -1
     offset: tuple[float, float] = (math.nan, math.nan)  # its point relative to the target
@@ -152,6 +151,7 @@ class RobotAgent:
         self.cfg = config
         self.id = config.agent_id
         self.neighbours = list(config.neighbours)
+        self._neighbours = frozenset(config.neighbours)
         self._points: dict[tuple[int, int], np.ndarray] = {}
         pp, Ts = config.protocol, config.control_period
         self._heading_decay = math.exp(-Ts / pp.heading_tau)
@@ -184,37 +184,38 @@ class RobotAgent:
         self.predicted_ticks = 0  # ticks run on a predicted state (no fresh reading)
         self._estimate: list[float] | None = None  # the state it runs on, 8 floats
         self._estimate_tick = -1
-        self._last_detections = np.zeros((0, 5))
+        self._last_detections: tuple = ()
 
     # -- messages -----------------------------------------------------------------
     def receive(self, share: NeighbourShare) -> None:
         """Keep the newest share of each neighbour (older, reordered ones are ignored)."""
         j = share.agent_id
-        if j == self.id or j not in self.neighbours or share.blind:
+        if j == self.id or j not in self._neighbours or share.blind:
             return
         old = self.latest.get(j)
         if old is None or share.tick > old.tick:
             self.latest[j] = share
+        relayed = self.relayed
         for row in share.known:
             k = int(row[REL_ID])
-            if k != self.id and (k not in self.relayed or row[REL_T] > self.relayed[k][REL_T]):
-                self.relayed[k] = row.copy()
+            if k != self.id and (k not in relayed or row[REL_T] > relayed[k][REL_T]):
+                relayed[k] = row
 
     def forget(self, j: int) -> None:
         """Drop what is known of robot ``j`` (it left the team)."""
         self.latest.pop(j, None)
         self.relayed.pop(j, None)
 
-    def records(self) -> dict[int, tuple[float, np.ndarray, np.ndarray, bool]]:
+    def records(self) -> dict[int, tuple[float, tuple[float, float], tuple[float, float], bool]]:
         """The freshest (t, position, velocity, fallen) known of every other robot:
         its own share if that is newest, else what a neighbour relayed."""
         out = {
-            k: (float(r[REL_T]), r[REL_X : REL_Y + 1], r[REL_VX : REL_VY + 1], bool(r[REL_FALLEN]))
+            k: (r[REL_T], (r[REL_X], r[REL_Y]), (r[REL_VX], r[REL_VY]), bool(r[REL_FALLEN]))
             for k, r in self.relayed.items()
         }
         for j, s in self.latest.items():
             if j not in out or s.t >= out[j][0]:
-                out[j] = (s.t, np.array(s.position), np.array(s.velocity), s.fallen)
+                out[j] = (s.t, s.position, s.velocity, s.fallen)
         return out
 
     # -- one control tick -----------------------------------------------------------
@@ -290,8 +291,8 @@ class RobotAgent:
 
     # -- the formation protocol (eq. 4-9) --------------------------------------------
     def _team_view(
-        self, t: float, position: np.ndarray, members: frozenset[int]
-    ) -> tuple[list[int], np.ndarray, np.ndarray]:
+        self, t: float, position: tuple[float, float], records: dict, members: frozenset[int]
+    ) -> tuple[list[int], list[tuple[float, float]], list[float]]:
         """Ids and positions of the robots this agent knows of, itself first.
 
         Every member robot known, directly or relayed by a neighbour (so that on
@@ -299,26 +300,34 @@ class RobotAgent:
         map); a position is extrapolated by its velocity over its age; robots not
         heard of for ``stale_after``, fallen, or not members (no live brain) are
         left out. The graph still decides who pulls whom in u1 (eq. 5): relayed
-        robots enter with a_ij = 0.
+        robots enter with a_ij = 0, and on a "distance" graph so do robots beyond
+        its range (the time-varying graph of section 3.1).
         """
-        ids = [self.id]
-        pos = [position]
-        for j, (t_j, p_j, v_j, fallen) in sorted(self.records().items()):
+        pp = self.cfg.protocol
+        row = self.cfg.adjacency_row
+        ids, pos, a_row = [self.id], [position], [0.0]
+        rng2 = pp.graph_radius**2 if self.cfg.graph == "distance" else math.inf
+        for j in sorted(records):
+            t_j, (x, y), (vx, vy), fallen = records[j]
             age = t - t_j
-            if age > self.cfg.protocol.stale_after or fallen or j not in members:
+            if age > pp.stale_after or fallen or j not in members:
                 continue
+            p = (x + vx * age, y + vy * age)
             ids.append(j)
-            pos.append(p_j + v_j * age)
-        return ids, np.array(pos), np.array([self.cfg.adjacency_row[j] for j in ids])
+            pos.append(p)
+            near = (p[0] - position[0]) ** 2 + (p[1] - position[1]) ** 2 <= rng2
+            a_row.append(row[j] if near else 0.0)
+        return ids, pos, a_row
 
-    def _formation_points(self, n_active: int) -> np.ndarray:
+    def _formation_points(self, n_active: int) -> list[tuple[float, float]]:
         key = (self.formation, n_active)
         if key not in self._points:
             f = self.cfg.formations[self.formation]
-            self._points[key] = world_points(f.points(n_active), self.cfg.target.heading)
+            pts = world_points(f.points(n_active), self.cfg.target.heading)
+            self._points[key] = [(float(x), float(y)) for x, y in pts]
         return self._points[key]
 
-    def _update_assignment(self, ids: list[int], P: np.ndarray, points: np.ndarray) -> None:
+    def _update_assignment(self, ids: list[int], P: list, points: list) -> None:
         """Theorem 3.1's map, kept unless a new one lowers L^F by ``assign_margin``."""
         best = assign(P, points)
         known = [self.assignment.get(j, -1) for j in ids]
@@ -328,21 +337,19 @@ class RobotAgent:
             and len(set(known)) == len(known)
             and all(k < len(points) for k in known)
         )
-        if keep:
-            old = np.array(known)
-            c_old = assignment_cost(P, points, old)
+        if keep and known != best:
+            c_old = assignment_cost(P, points, known)
             c_new = assignment_cost(P, points, best)
             if c_new >= (1.0 - self.cfg.protocol.assign_margin) * c_old:
-                best = old
-        self.assignment = {j: int(k) for j, k in zip(ids, best)}
+                best = known
+        self.assignment = dict(zip(ids, best))
         self._assignment_formation = self.formation
 
-    def _switch_formation(self, t: float, detections: np.ndarray | None) -> None:
+    def _switch_formation(self, t: float, detections) -> None:
         """To the least-area formation on any detection, back after ``switch_hold`` s."""
         cfg = self.cfg
         if detections is not None:
-            kinds = detections[:, DET_KIND] if len(detections) else ()
-            detecting = any(k in OBSTACLE_KINDS for k in kinds)
+            detecting = any(row[DET_KIND] in OBSTACLE_KINDS for row in detections)
             self.telemetry.detecting = detecting
             if detecting:
                 self.last_detection_t = t
@@ -392,79 +399,85 @@ class RobotAgent:
         tick: int,
         t: float,
         state: list[float],
-        detections: np.ndarray | None,
+        detections,
         fallen: bool,
         members: frozenset[int],
     ) -> NeighbourShare:
         cfg = self.cfg
         self._switch_formation(t, detections)
         target = self._estimate_target(t)
-        position = np.array(state[:2])
+        position = (state[0], state[1])
         heading = state[2 + PSI]
         speed = state[2 + P_DOT]
         velocity = (speed * math.cos(heading), speed * math.sin(heading))
         self.telemetry.target = target
-        self._plan(t, position, detections, members, target)
-        known = [[k, t_k, *p_k, *v_k, float(f)] for k, (t_k, p_k, v_k, f)
-                 in sorted(self.records().items())]  # fmt: skip
+        records = self.records()
+        self._plan(t, position, detections, members, target, records)
+        known = tuple((float(k), t_k, p_k[0], p_k[1], v_k[0], v_k[1], float(f))
+                      for k, (t_k, p_k, v_k, f) in sorted(records.items()))  # fmt: skip
         return NeighbourShare(
-            tick, t, self.id, (float(position[0]), float(position[1])), velocity,
-            self.telemetry.detecting, self.formation, fallen, tuple(float(v) for v in target),
-            cfg.informed, np.array(known, dtype=float).reshape(-1, 7),
+            tick, t, self.id, position, velocity, self.telemetry.detecting, self.formation,
+            fallen, target, cfg.informed, known,
         )  # fmt: skip
 
     def _plan(
         self,
         t: float,
-        position: np.ndarray,
-        detections: np.ndarray | None,
+        position: tuple[float, float],
+        detections,
         members: frozenset[int],
         target: tuple[float, float, float, float],
+        records: dict,
     ) -> None:
         """The planar command V of eq. 9 from the team view, the map and the target."""
-        cfg, pp = self.cfg, self.cfg.protocol
-        ids, P_team, a_row = self._team_view(t, position, members)
-        n_fallen = sum(1 for j, rec in self.records().items() if rec[3] and j in members)
+        pp = self.cfg.protocol
+        ids, P_team, a_row = self._team_view(t, position, records, members)
+        n_fallen = sum(1 for j, rec in records.items() if rec[3] and j in members)
         n_members = len(members | {self.id})
         points = self._formation_points(max(n_members - n_fallen, len(ids)))
-        if cfg.graph == "distance":
-            a_row = distance_limited(a_row, P_team, 0, pp.graph_radius)
         self._update_assignment(ids, P_team, points)
-        d = points[[self.assignment[j] for j in ids]]
-        slot = np.array(target[:2]) + d[0]
+        d = [points[self.assignment[j]] for j in ids]
+        dx, dy = d[0]
+        slot = (target[0] + dx, target[1] + dy)
+        P_tilde = [(p[0] - q[0], p[1] - q[1]) for p, q in zip(P_team, d)]
         # Divided by the degree so that the loop gain does not grow with the team.
-        degree = max(float(a_row.sum()), 1.0)
-        u1 = consensus_term(0, P_team - d, a_row, pp.eps) / degree
+        degree = max(sum(a_row), 1.0)
+        u1x, u1y = consensus_term(0, P_tilde, a_row, pp.eps)
+        u1 = (u1x / degree, u1y / degree)
         u2 = tracking_term(position, slot, pp.eps)
         u3 = self._avoidance(position, detections)
-        V = pp.k_u * (u1 + u2 + pp.k_avoid * u3)
+        k = pp.k_u
+        Vx = k * (u1[0] + u2[0] + pp.k_avoid * u3[0])
+        Vy = k * (u1[1] + u2[1] + pp.k_avoid * u3[1])
         if pp.feedforward:
-            V = V + np.array(target[2:])
-        speed = math.hypot(V[0], V[1])
+            Vx += target[2]
+            Vy += target[3]
+        speed = math.hypot(Vx, Vy)
         if speed > pp.v_max:
-            V = V * (pp.v_max / speed)
-        self.V = (float(V[0]), float(V[1]))
+            Vx, Vy = Vx * (pp.v_max / speed), Vy * (pp.v_max / speed)
+        self.V = (Vx, Vy)
         tel = self.telemetry
-        tel.u1, tel.u2, tel.u3, tel.V, tel.slot = u1, u2, u3, V, slot
+        tel.u1, tel.u2, tel.u3, tel.V, tel.slot = u1, u2, u3, self.V, slot
         tel.point = self.assignment[self.id]
-        tel.offset = (float(d[0][0]), float(d[0][1]))
-        tel.error = float(math.hypot(*(position - slot)))
+        tel.offset = (dx, dy)
+        tel.error = math.hypot(position[0] - slot[0], position[1] - slot[1])
         tel.team = len(ids)
 
-    def _avoidance(self, P_i: np.ndarray, detections: np.ndarray | None) -> np.ndarray:
+    def _avoidance(self, P_i: tuple[float, float], detections) -> tuple[float, float]:
         """u3 (eq. 8) over sensed obstacles, robots without a brain and the other robots."""
         if detections is None:
             detections = self._last_detections
         else:
             self._last_detections = detections
-        if not len(detections):
-            return np.zeros(2)
+        if not detections:
+            return (0.0, 0.0)
         cfg, pp = self.cfg, self.cfg.protocol
-        kinds = detections[:, DET_KIND]
-        R = np.where(kinds == Detected.ROBOT, pp.agent_avoid_radius, cfg.detection_radius)
+        R = [pp.agent_avoid_radius if row[DET_KIND] == Detected.ROBOT else cfg.detection_radius
+             for row in detections]  # fmt: skip
         return avoidance_term(
-            P_i, detections[:, 2:4], cfg.robot_radius, detections[:, 4], R, pp.avoid_limit
-        )
+            P_i, [(row[2], row[3]) for row in detections], cfg.robot_radius,
+            [row[4] for row in detections], R, pp.avoid_limit,
+        )  # fmt: skip
 
     # -- from the planar command to the motion references -------------------------------
     def _advance_reference(self, X: list[float]) -> None:

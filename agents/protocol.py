@@ -1,95 +1,129 @@
 """The distributed formation protocol of section 3.1-3.2: eq. 4-9.
 
 Every function works on what one robot knows: its own position and the
-(latest) positions its neighbours shared. Plain numpy arrays in, arrays out.
+(latest) positions its neighbours shared. Points are ``(x, y)`` pairs (tuples,
+lists or rows of an array) and results are tuples of floats: these run every
+protocol tick for every robot, on a handful of points, where plain floats are
+an order of magnitude cheaper than small numpy arrays.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Sequence
 from functools import cache
 
 import numpy as np
 
-# Up to this many formation points the optimal map is found by enumeration: cheaper than
-# importing scipy.optimize (about 50 MB and 0.6 s) into every robot process.
+Point = tuple[float, float]
+Points = Sequence[Sequence[float]]
+
+# Up to this many formation points the optimal map is found by enumeration (in numpy
+# above ENUMERATE_IN_PYTHON_UP_TO): cheaper than importing scipy.optimize (about 50 MB and
+# 0.6 s) into every robot process. Larger teams use scipy's linear_sum_assignment.
+ENUMERATE_IN_PYTHON_UP_TO = 4
 ENUMERATE_UP_TO = 7
 
 
 @cache
-def _maps(m: int, n: int) -> np.ndarray:
-    """Every one-to-one map of m robots onto n points, as rows of point indices."""
-    return np.array(list(itertools.permutations(range(n), m)), dtype=np.intp).reshape(-1, m)
+def _maps(m: int, n: int) -> tuple[tuple[int, ...], ...]:
+    """Every one-to-one map of m robots onto n points."""
+    return tuple(itertools.permutations(range(n), m))
 
 
-def assign(positions: np.ndarray, points: np.ndarray) -> np.ndarray:
+@cache
+def _maps_array(m: int, n: int) -> np.ndarray:
+    return np.array(_maps(m, n), dtype=np.intp).reshape(-1, m)
+
+
+def _centred(P: Points) -> list[Point]:
+    n = len(P)
+    cx = sum(p[0] for p in P) / n
+    cy = sum(p[1] for p in P) / n
+    return [(p[0] - cx, p[1] - cy) for p in P]
+
+
+def assign(positions: Points, points: Points) -> list[int]:
     """The adaptive mapping of robots to formation points, Theorem 3.1 (eq. 4).
 
     Minimises L^F = sum_ij a_ij |dP_ij|^2, dP_ij = (P_j - P_i) - (d_j - d_i),
     over one-to-one maps. For a fully connected graph this sum equals
     2 n sum_i |(P_i - P_bar) - (d_i - d_bar)|^2 (bars: centroids), a linear
-    assignment problem that ``linear_sum_assignment`` solves exactly, so the
-    map depends only on relative positions (eq. 4's dP) and not on labels.
-    With fewer robots than points (``positions`` has m <= n rows) the robots
-    take the m points that fit them best.
+    assignment problem, solved exactly, so the map depends only on relative
+    positions (eq. 4's dP) and not on labels. With fewer robots than points
+    (m <= n) the robots take the m points that fit them best.
 
-    Returns ``a`` with robot i -> point a[i].
+    Returns ``a`` with robot i -> point a[i]. Ties go to the first map in
+    lexicographic order, the same in every process.
     """
-    P = positions - positions.mean(axis=0)
-    d = points - points.mean(axis=0)
-    cost = ((P[:, None, :] - d[None, :, :]) ** 2).sum(axis=2)
-    m, n = cost.shape
+    P = _centred(positions)
+    d = _centred(points)
+    m, n = len(P), len(d)
+    cost = [[(px - dx) ** 2 + (py - dy) ** 2 for dx, dy in d] for px, py in P]
+    if n <= ENUMERATE_IN_PYTHON_UP_TO:
+        best, best_cost = None, math.inf
+        for mp in _maps(m, n):
+            c = sum(cost[i][j] for i, j in enumerate(mp))
+            if c < best_cost:
+                best, best_cost = mp, c
+        return list(best)
+    C = np.array(cost)
     if n <= ENUMERATE_UP_TO:
-        maps = _maps(m, n)
-        return maps[int(np.argmin(cost[np.arange(m), maps].sum(axis=1)))].astype(int)
+        maps = _maps_array(m, n)
+        return maps[int(np.argmin(C[np.arange(m), maps].sum(axis=1)))].tolist()
     from scipy.optimize import linear_sum_assignment  # large teams only (see ENUMERATE_UP_TO)
 
-    rows, cols = linear_sum_assignment(cost)
-    out = np.empty(m, dtype=int)
-    out[rows] = cols
+    rows, cols = linear_sum_assignment(C)
+    out = [0] * m
+    for r, c in zip(rows.tolist(), cols.tolist()):
+        out[r] = c
     return out
 
 
-def assignment_cost(positions: np.ndarray, points: np.ndarray, a: np.ndarray) -> float:
+def assignment_cost(positions: Points, points: Points, a: Sequence[int]) -> float:
     """L^F of eq. 4 (squared, centred form) for the map robot i -> point a[i]."""
-    P = positions - positions.mean(axis=0)
-    d = points[a] - points[a].mean(axis=0)
-    return float(((P - d) ** 2).sum())
+    P = _centred(positions)
+    d = _centred([points[k] for k in a])
+    return sum((p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 for p, q in zip(P, d))
 
 
-def soft_unit(v: np.ndarray, eps: float) -> np.ndarray:
+def soft_unit(vx: float, vy: float, eps: float) -> Point:
     """v / |v| with a boundary layer: v / max(|v|, eps).
 
     Eq. 5 and 6 divide by a norm that vanishes at consensus; inside a ball of
     radius eps the term becomes linear (|v| / eps), so the command is
     continuous and the robots settle instead of chattering.
     """
-    n = np.sqrt((v * v).sum(axis=-1, keepdims=True))
-    return v / np.maximum(n, eps)
+    n = max(math.hypot(vx, vy), eps)
+    return (vx / n, vy / n)
 
 
-def consensus_term(
-    i: int, P_tilde: np.ndarray, adjacency_row: np.ndarray, eps: float
-) -> np.ndarray:
+def consensus_term(i: int, P_tilde: Points, adjacency_row: Sequence[float], eps: float) -> Point:
     """u1 of eq. 5: sum_j a_ij (P~_j - P~_i) / |P~_j - P~_i|, P~ = P - d(P)."""
-    diff = P_tilde - P_tilde[i]
-    return (adjacency_row[:, None] * soft_unit(diff, eps)).sum(axis=0)
+    xi, yi = P_tilde[i][0], P_tilde[i][1]
+    ux = uy = 0.0
+    for j, (p, a) in enumerate(zip(P_tilde, adjacency_row)):
+        if a and j != i:
+            sx, sy = soft_unit(p[0] - xi, p[1] - yi, eps)
+            ux += a * sx
+            uy += a * sy
+    return (ux, uy)
 
 
-def tracking_term(P_i: np.ndarray, P_c: np.ndarray, eps: float) -> np.ndarray:
+def tracking_term(P_i: Sequence[float], P_c: Sequence[float], eps: float) -> Point:
     """u2 of eq. 6: (P^c_i - P_i) / |P^c_i - P_i|, the virtual navigator's pull."""
-    return soft_unit(P_c - P_i, eps)
+    return soft_unit(P_c[0] - P_i[0], P_c[1] - P_i[1], eps)
 
 
 def avoidance_term(
-    P_i: np.ndarray,
-    centres: np.ndarray,
+    P_i: Sequence[float],
+    centres: Points,
     r_self: float,
-    r_ob: np.ndarray,
-    R: np.ndarray,
+    r_ob: Sequence[float],
+    R: Sequence[float],
     limit: float,
-) -> np.ndarray:
+) -> Point:
     """u3 of eq. 8 for every collision object k inside the detection range.
 
     With rho = |P_i - c_k|^2, a = (r + r_ob)^2, b = (R + r_ob)^2 and
@@ -101,25 +135,28 @@ def avoidance_term(
     the detection range, grows without bound at contact, and is capped at
     ``limit`` per object so one obstacle cannot produce an infinite command.
     """
-    total = np.zeros(2)
+    ux = uy = 0.0
+    x, y = P_i[0], P_i[1]
+    log_limit = math.log(limit)
     for c, rob, Rk in zip(centres, r_ob, R):
-        delta = P_i - c
-        rho = float(delta @ delta)
+        dx, dy = x - c[0], y - c[1]
+        rho = dx * dx + dy * dy
         a = (r_self + rob) ** 2
         b = (Rk + rob) ** 2
         if rho >= b:
             continue  # safety range: no action
-        dist = np.sqrt(rho)
-        direction = delta / dist if dist > 0 else np.array([1.0, 0.0])
+        dist = math.sqrt(rho)
+        ex, ey = (dx / dist, dy / dist) if dist > 0 else (1.0, 0.0)
         if rho <= a:
-            total += limit * direction  # inside the obstacle range: push out at the cap
-            continue
-        phi = (b - rho) / (rho - a)
-        # log-magnitude avoids overflow of exp(phi^2) near contact.
-        log_mag = phi * phi + np.log(4 * (b - a) * (b - rho) * dist) - 3 * np.log(rho - a)
-        mag = limit if log_mag > np.log(limit) else float(np.exp(log_mag))
-        total += mag * direction
-    return total
+            mag = limit  # inside the obstacle range: push out at the cap
+        else:
+            phi = (b - rho) / (rho - a)
+            # log-magnitude avoids overflow of exp(phi^2) near contact.
+            log_mag = phi * phi + math.log(4 * (b - a) * (b - rho) * dist) - 3 * math.log(rho - a)
+            mag = limit if log_mag > log_limit else math.exp(log_mag)
+        ux += mag * ex
+        uy += mag * ey
+    return (ux, uy)
 
 
 def heading_reference(
@@ -139,8 +176,7 @@ def heading_reference(
     robot slightly ahead of its point backs up instead of turning round. The
     choice keeps the previous direction unless the other is nearer by
     ``hysteresis`` rad. Below ``v_min`` the previous reference is held.
-    Angles are unwrapped to the nearest turn from ``psi``. (Scalar: it runs
-    every control tick.)
+    Angles are unwrapped to the nearest turn from ``psi``.
     """
     speed = math.hypot(vx, vy)
     if speed < v_min:

@@ -19,6 +19,9 @@ For lock-step runs the inbox also tracks the newest *raw* tick per sender
 (before faults), so a receiver can wait until every sender has sent what it
 must hear (:meth:`wait_raw`): links are FIFO, so once tick k has arrived
 everything sent before it has too.
+
+A perfect link (no fault can touch it) skips the injector's draws and the
+heap: it is the common case, and this runs once per robot per tick.
 """
 
 from __future__ import annotations
@@ -29,13 +32,25 @@ import threading
 from collections.abc import Callable, Iterable
 from typing import Generic, TypeVar
 
-from bus.faults import FaultInjector, link
+from bus.faults import FaultInjector, LinkStats, link
 
 T = TypeVar("T")
 
 _EPS = 1e-9  # tick times are multiples of the control period computed in float
 
 FaultRecord = tuple[str, str, str, float]  # (what, src, dst, t_send): loss, partition, duplicate
+
+
+class _Source:
+    """What an inbox knows of one sender: is its link perfect, its counters, its order."""
+
+    __slots__ = ("perfect", "stats", "seq", "raw_tick")
+
+    def __init__(self, perfect: bool, stats: LinkStats) -> None:
+        self.perfect = perfect
+        self.stats = stats
+        self.seq = 0
+        self.raw_tick = -1
 
 
 class Inbox(Generic[T]):
@@ -48,56 +63,70 @@ class Inbox(Generic[T]):
         self.dst = str(dst)
         self.period = period
         self.min_latency = min_latency
+        self._latency_ticks = math.ceil(min_latency / period - _EPS)
         self._heap: list[tuple[int, float, str, int, T]] = []
-        self._seq: dict[str, int] = {}
-        self._raw_tick: dict[str, int] = {}
+        self._sources: dict[str, _Source] = {}
         self._faults: list[FaultRecord] = []
-        self._perfect: dict[str, bool] = {}
-        self._cond = threading.Condition()
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
+        self._waiting = 0  # threads in wait_raw: only they need a notify
+
+    def _source(self, src: str) -> _Source:
+        s = self._sources.get(src)
+        if s is None:
+            lk = link(src, self.dst)
+            config = self.injector.config
+            perfect = config.for_link(*lk).is_perfect() and not config.partitions
+            s = self._sources[src] = _Source(perfect, self.injector.stats(*lk))
+        return s
 
     def _due_tick(self, due: float) -> int:
         return math.ceil(due / self.period - _EPS)
 
     def offer(self, src: str, tick: int, t_send: float, item: T) -> None:
         """A message as it arrives: faults decide if and when it is delivered."""
-        lk = link(src, self.dst)
-        src = lk[0]
-        perfect = self._perfect.get(src)
-        if perfect is None:
-            perfect = self._perfect[src] = self.injector.config.for_link(*lk).is_perfect() and not (
-                self.injector.config.partitions
-            )
-        if perfect:
-            self.injector.stats(*lk).sent += 1  # counted like any other link
-            times = [t_send]
+        with self._lock:
+            s = self._sources.get(src) or self._source(src)
+            if s.perfect:
+                s.stats.sent += 1
+                heapq.heappush(
+                    self._heap, (tick + self._latency_ticks, t_send, src, 2 * s.seq, item)
+                )
+            else:
+                times = self.injector.on_send(src, self.dst, t_send)
+                for copy, due in enumerate(times):
+                    due_tick = self._due_tick(max(due, t_send + self.min_latency))
+                    heapq.heappush(self._heap, (due_tick, t_send, src, 2 * s.seq + copy, item))
+                if len(times) != 1:
+                    self._record_fault(src, t_send, bool(times))
+            s.seq += 1
+            if tick > s.raw_tick:
+                s.raw_tick = tick
+            if self._waiting:
+                self._cond.notify_all()
+
+    def _record_fault(self, src: str, t_send: float, duplicated: bool) -> None:
+        if duplicated:
+            what = "duplicate"
         else:
-            times = self.injector.on_send(src, self.dst, t_send)
-        with self._cond:
-            seq = self._seq.get(src, 0)
-            self._seq[src] = seq + 1
-            for copy, due in enumerate(times):
-                due_tick = self._due_tick(max(due, t_send + self.min_latency))
-                heapq.heappush(self._heap, (due_tick, t_send, src, 2 * seq + copy, item))
-            if len(times) != 1:
-                if times:
-                    what = "duplicate"
-                else:
-                    cut = any(p.cuts(lk, t_send) for p in self.injector.config.partitions)
-                    what = "partition" if cut else "loss"
-                self._faults.append((what, src, self.dst, t_send))
-            if tick > self._raw_tick.get(src, -1):
-                self._raw_tick[src] = tick
-            self._cond.notify_all()
+            lk = (src, self.dst)
+            cut = any(p.cuts(lk, t_send) for p in self.injector.config.partitions)
+            what = "partition" if cut else "loss"
+        self._faults.append((what, src, self.dst, t_send))
 
     def release(self, now: float) -> list[tuple[str, T]]:
         """``(sender, message)`` due at the tick whose time is ``now``, in a fixed order."""
+        heap = self._heap
+        if not heap:
+            return []
         tick = self._due_tick(now)
         out: list[tuple[str, T]] = []
-        with self._cond:
-            heap = self._heap
+        with self._lock:
             while heap and heap[0][0] <= tick:
                 due_tick, t_send, src, _, item = heapq.heappop(heap)
-                self.injector.record_delivery(src, self.dst, due_tick * self.period - t_send)
+                st = self._sources[src].stats
+                st.delivered += 1
+                st.delays.append(due_tick * self.period - t_send)
                 out.append((src, item))
         return out
 
@@ -115,7 +144,8 @@ class Inbox(Generic[T]):
     def raw_tick(self, src: str) -> int:
         """The newest tick that arrived from ``src`` before faults (-1: none)."""
         with self._cond:
-            return self._raw_tick.get(str(src), -1)
+            s = self._sources.get(str(src))
+            return -1 if s is None else s.raw_tick
 
     def wait_raw(
         self,
@@ -130,13 +160,18 @@ class Inbox(Generic[T]):
         sources still missing when ``timeout`` passed (empty: all arrived).
         """
         wanted = {str(s) for s in sources}
+        srcs = self._sources
 
         def missing() -> set[str]:
             live = wanted if alive is None else wanted & alive()
-            return {s for s in live if self._raw_tick.get(s, -1) < min_tick}
+            return {s for s in live if s not in srcs or srcs[s].raw_tick < min_tick}
 
         with self._cond:
-            self._cond.wait_for(lambda: not missing(), timeout)
+            self._waiting += 1
+            try:
+                self._cond.wait_for(lambda: not missing(), timeout)
+            finally:
+                self._waiting -= 1
             return missing()
 
     def wake(self) -> None:

@@ -62,17 +62,14 @@ class MessageError(ValueError):
     """A payload that cannot be accepted; the text says why."""
 
 
-_NO_DETECTIONS = np.zeros((0, 5))
-_NO_DETECTIONS.flags.writeable = False
-_NO_RELAY = np.zeros((0, 7))
-_NO_RELAY.flags.writeable = False
+Row = tuple[float, ...]  # one row of detections (DETECTION_COLUMNS) or relays (RELAY_COLUMNS)
 
 
 class SensorReading(NamedTuple):
     """Plant -> agent: what robot ``agent_id`` senses at ``tick``.
 
     ``state`` is [x, y, p, theta, p_dot, theta_dot, psi, psi_dot] (STATE_COLUMNS).
-    ``detections`` rows are DETECTION_COLUMNS of every object inside the
+    ``detections`` rows (tuples, DETECTION_COLUMNS) are every object inside the
     robot's detection range (empty between range-sensor scans). ``roster``
     lists ``(agent, joined_tick)`` of every robot with a live brain at this
     tick: the run's membership, decided by the plant, so that the plant and
@@ -84,7 +81,7 @@ class SensorReading(NamedTuple):
     agent_id: int
     fallen: bool
     state: tuple[float, ...]
-    detections: np.ndarray = _NO_DETECTIONS
+    detections: tuple[Row, ...] = ()
     roster: tuple[tuple[int, int], ...] = ()
 
 
@@ -118,8 +115,8 @@ class NeighbourShare(NamedTuple):
     target: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     informed: bool = True
     # What the sender knows of the others, relayed for graphs that are not complete:
-    # rows RELAY_COLUMNS, each as fresh as the sender had it.
-    known: np.ndarray = _NO_RELAY
+    # rows (tuples, RELAY_COLUMNS), each as fresh as the sender had it.
+    known: tuple[Row, ...] = ()
     # The sender has sensed nothing yet (its readings were lost): the share only says it
     # is there (in lock-step every member shares every protocol tick).
     blind: bool = False
@@ -172,28 +169,46 @@ _TELEMETRY = struct.Struct("<IHHHII")
 Message = SensorReading | WheelCommand | NeighbourShare | Control | Telemetry
 
 
-def _rows(a: np.ndarray, width: int) -> np.ndarray:
+def _rows(a, width: int) -> np.ndarray:
     return np.ascontiguousarray(a, dtype="<f8").reshape(-1, width)
+
+
+def _pack_rows(rows, width: int) -> tuple[int, bytes]:
+    """(count, bytes) of float64 rows given as tuples (or an array)."""
+    if isinstance(rows, np.ndarray):
+        a = _rows(rows, width)
+        return a.shape[0], a.tobytes()
+    n = len(rows)
+    if not n:
+        return 0, b""
+    flat = [v for row in rows for v in row]
+    if len(flat) != n * width:
+        raise ValueError(f"rows of {width} numbers expected")
+    return n, struct.pack(f"<{n * width}d", *flat)
+
+
+_ROW5 = struct.Struct("<5d")
+_ROW7 = struct.Struct("<7d")
 
 
 def encode(msg: Message) -> bytes:
     """Serialise one message to bytes."""
     if isinstance(msg, SensorReading):
-        det = _rows(msg.detections, 5)
-        body = _SENSOR.pack(msg.tick, msg.t, msg.agent_id, msg.fallen, *msg.state, det.shape[0],
+        n_det, det = _pack_rows(msg.detections, 5)
+        body = _SENSOR.pack(msg.tick, msg.t, msg.agent_id, msg.fallen, *msg.state, n_det,
                             len(msg.roster))  # fmt: skip
         roster = b"".join(_ROSTER.pack(a, j) for a, j in msg.roster)
-        return _HEADER.pack(MAGIC, VERSION, Kind.SENSOR) + body + roster + det.tobytes()
+        return _HEADER.pack(MAGIC, VERSION, Kind.SENSOR) + body + roster + det
     if isinstance(msg, WheelCommand):
         body = _COMMAND.pack(msg.tick, msg.t, msg.agent_id, *msg.torques, msg.hold)
         return _HEADER.pack(MAGIC, VERSION, Kind.COMMAND) + body
     if isinstance(msg, NeighbourShare):
-        known = _rows(msg.known, 7)
+        n_known, known = _pack_rows(msg.known, 7)
         body = _SHARE.pack(
             msg.tick, msg.t, msg.agent_id, *msg.position, *msg.velocity, msg.detecting,
-            msg.formation, msg.fallen, *msg.target, msg.informed, msg.blind, known.shape[0],
+            msg.formation, msg.fallen, *msg.target, msg.informed, msg.blind, n_known,
         )  # fmt: skip
-        return _HEADER.pack(MAGIC, VERSION, Kind.SHARE) + body + known.tobytes()
+        return _HEADER.pack(MAGIC, VERSION, Kind.SHARE) + body + known
     if isinstance(msg, Control):
         text = msg.text.encode()
         body = _CONTROL.pack(msg.kind, msg.sender, msg.tick)
@@ -233,11 +248,11 @@ def _unpack(layout: struct.Struct, payload: bytes, what: str) -> tuple:
     return layout.unpack_from(payload, _HEADER.size)
 
 
-def _float_rows(payload: bytes, offset: int, n: int, width: int, what: str) -> np.ndarray:
-    rows = np.frombuffer(payload, dtype="<f8", count=n * width, offset=offset).reshape(n, width)
-    if n and not np.isfinite(rows).all():
-        raise MessageError(f"non-finite value in {what}")
-    return rows.astype(float)
+def _float_rows(payload: bytes, offset: int, n: int, layout: struct.Struct, what: str):
+    rows = tuple(layout.iter_unpack(payload[offset : offset + n * layout.size]))
+    for row in rows:
+        _finite(row, what)
+    return rows
 
 
 def decode(payload: bytes) -> Message:
@@ -265,9 +280,7 @@ def decode(payload: bytes) -> Message:
         _finite([t, *state], "sensor reading")
         roster = tuple(_ROSTER.unpack_from(payload, start + _ROSTER.size * k)
                        for k in range(n_roster))  # fmt: skip
-        det = (
-            _float_rows(payload, det_at, n_det, 5, "sensor detections") if n_det else _NO_DETECTIONS
-        )
+        det = _float_rows(payload, det_at, n_det, _ROW5, "sensor detections") if n_det else ()
         return SensorReading(tick, t, agent_id, bool(fallen), state, det, roster)
     if kind == Kind.COMMAND:
         if len(payload) != _HEADER.size + _COMMAND.size:
@@ -284,7 +297,7 @@ def decode(payload: bytes) -> Message:
         if len(payload) != start + 56 * n:
             raise MessageError(f"neighbour share holds {len(payload) - start} bytes for {n} rows")
         _finite([t, x, y, vx, vy, tx, ty, tvx, tvy], "neighbour share")
-        known = _float_rows(payload, start, n, 7, "neighbour share relay") if n else _NO_RELAY
+        known = _float_rows(payload, start, n, _ROW7, "neighbour share relay") if n else ()
         return NeighbourShare(
             tick, t, agent_id, (x, y), (vx, vy), bool(det), form, bool(fallen),
             (tx, ty, tvx, tvy), bool(informed), known, bool(blind),
@@ -327,6 +340,9 @@ def _decode_telemetry(payload: bytes) -> Telemetry:
     return Telemetry(source, stream, seq, columns, ticks, times, values.astype(float), text)
 
 
+_KINDS = frozenset(float(k) for k in Detected)
+
+
 class RunBounds(NamedTuple):
     """What a message of a run must respect to be used: its team size and length."""
 
@@ -352,15 +368,15 @@ def validate(msg: Message, bounds: RunBounds) -> None:
         for agent, joined in msg.roster:
             if not 0 <= agent < n or not 0 <= joined <= ticks:
                 raise MessageError(f"roster row ({agent}, {joined}) outside the run")
-        if len(msg.detections) and not (np.abs(msg.detections[:, DET_KIND]) < 16).all():
-            raise MessageError("detection of an unknown kind")
+        for row in msg.detections:
+            if row[DET_KIND] not in _KINDS:
+                raise MessageError(f"detection of an unknown kind {row[DET_KIND]!r}")
     elif isinstance(msg, NeighbourShare):
-        k = msg.known
-        if len(k):
-            ids = k[:, REL_ID]
-            if not ((ids >= 0) & (ids < n) & (ids == np.floor(ids))).all():
-                raise MessageError(f"relay row naming a robot outside 0..{n - 1}")
-            if len(k) > n:
-                raise MessageError(f"{len(k)} relay rows for a team of {n}")
+        if len(msg.known) > n:
+            raise MessageError(f"{len(msg.known)} relay rows for a team of {n}")
+        for row in msg.known:
+            k = row[REL_ID]
+            if not (0 <= k < n and k == int(k)):
+                raise MessageError(f"relay row naming a robot outside 0..{n - 1}: {k!r}")
         if msg.formation < 0:
             raise MessageError(f"formation index {msg.formation}")

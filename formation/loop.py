@@ -161,18 +161,14 @@ class PlantLoop:
         """The readings of the current state for robots ``to`` (default: the roster)."""
         obs = self.obs
         agents = [a for a, _ in roster] if to is None else to
-        return [
-            SensorReading(
-                obs.tick,
-                obs.t,
-                i,
-                bool(obs.fallen[i]),
-                tuple(obs.states[i].tolist()),
-                obs.detections[i],
-                roster,
-            )  # fmt: skip
-            for i in agents
-        ]
+        states = obs.states.tolist()
+        fallen = obs.fallen.tolist()
+        det = obs.detections
+        out = []
+        for i in agents:
+            rows = tuple(map(tuple, det[i].tolist())) if len(det[i]) else ()
+            out.append(SensorReading(obs.tick, obs.t, i, fallen[i], tuple(states[i]), rows, roster))
+        return out
 
     def offer_command(self, cmd: WheelCommand) -> None:
         """A command as it arrives (any thread)."""
@@ -292,6 +288,8 @@ class AgentLoop:
         self.range = cfg.protocol.graph_radius if cfg.graph == "distance" else math.inf
         self.tel = tel
         self._switches = 0
+        self._roster: Roster | None = None
+        self._members: frozenset[int] = frozenset()
 
     def offer_reading(self, reading: SensorReading) -> None:
         """A reading as it arrives (any thread)."""
@@ -323,7 +321,10 @@ class AgentLoop:
         for _, r in self.sensor.release(t):
             if self.reading is None or r.tick > self.reading.tick:
                 self.reading = r
-        members = frozenset(a for a, _ in raw.roster)
+        if raw.roster is not self._roster:  # a new roster (the plant hands out the same one)
+            self._roster = raw.roster
+            self._members = frozenset(a for a, _ in raw.roster)
+        members = self._members
         for _, share in self.shares.release(t):
             self._deliver(share, members)
         if self.reading is None:

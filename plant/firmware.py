@@ -32,33 +32,44 @@ class Firmware:
 
     def __init__(self, config: FirmwareConfig, n: int) -> None:
         self.config = config
-        self.last_command_t = np.zeros(n)
+        self.last_command_t = [0.0] * n
         self.active = np.zeros(n, dtype=bool)
+        self.any_active = False
         self.hold = np.zeros((n, 6))
         self.takeovers = 0
+        self._KT = np.asarray(config.K, dtype=float).T
+        self._capture: list[int] = []  # taken over at this step: hold where they are
 
-    def commanded(self, fresh: np.ndarray, t: float) -> None:
-        """Robots whose command arrived for the step starting at ``t``."""
-        self.last_command_t[fresh] = t
-        self.active[fresh] = False
+    def update(self, fresh: np.ndarray, t: float) -> list[int]:
+        """Note the robots whose command arrived for the step at ``t``; return the robots
+        the firmware takes over or hands back at this step."""
+        switched = []
+        limit = t - self.config.timeout_s - 1e-9
+        last, active = self.last_command_t, self.active
+        for i, got in enumerate(fresh.tolist()):
+            if got:
+                last[i] = t
+                if active[i]:
+                    active[i] = False
+                    switched.append(i)
+            elif last[i] < limit and not active[i]:
+                active[i] = True
+                self.takeovers += 1
+                self._capture.append(i)
+                switched.append(i)
+        if switched:
+            self.any_active = bool(active.any())
+        return switched
 
-    def apply(self, v: np.ndarray, X: np.ndarray, t: float) -> np.ndarray:
-        """The model inputs v actually applied: the brain's, or the firmware's when it is quiet.
-
-        Returns the mask of robots that the firmware took over at this step.
-        """
-        quiet = t - self.last_command_t > self.config.timeout_s + 1e-9
-        new = quiet & ~self.active
-        if new.any():
-            self.takeovers += int(new.sum())
-            self.hold[new] = 0.0
-            self.hold[new, P] = X[new, P]
-            self.hold[new, PSI] = X[new, PSI]
-            self.active |= new
-        if self.active.any():
-            a = self.active
-            if self.config.mode == "hold":
-                v[a] = -(X[a] - self.hold[a]) @ self.config.K.T
-            else:
-                v[a] = 0.0
-        return new
+    def apply(self, v: np.ndarray, X: np.ndarray) -> None:
+        """Replace the commanded v (in place) for the robots the firmware holds."""
+        for i in self._capture:
+            self.hold[i] = 0.0
+            self.hold[i, P] = X[i, P]
+            self.hold[i, PSI] = X[i, PSI]
+        self._capture = []
+        a = self.active
+        if self.config.mode == "hold":
+            v[a] = -(X[a] - self.hold[a]) @ self._KT
+        else:
+            v[a] = 0.0

@@ -1,7 +1,7 @@
 """The world: robots, obstacles, uncertainties and collisions, behind reset/step.
 
 Gymnasium-like and bus-agnostic: ``reset(seed)`` returns the first
-observation, ``step(torques)`` holds each robot's wheel torques for one
+observation, ``step(torques, fresh)`` holds each robot's wheel torques for one
 control period and returns the next. Deterministic for a given seed.
 
 Integration (a fixed internal step ``physics_dt`` independent of the control
@@ -15,28 +15,42 @@ period):
   state, since there is no closed-form step.
 
 A robot whose tilt |theta| passes ``fall_angle`` has fallen: it stops where it
-is, is counted, and from then on is an obstacle for the others.
+is, is counted, and from then on is an obstacle for the others. A robot whose
+commands stop is held by its firmware (:mod:`plant.firmware`). Wheel torques
+are clipped at the motors' limit.
+
+The step runs once per control tick for the whole team: every robot's state
+lives in one (n, 8) array ``[x, y, p, theta, p_dot, theta_dot, psi, psi_dot]``
+and each stage is a handful of array operations whatever the team size. For
+small teams of the linear model (``SCALAR_UP_TO`` robots) the same formulas run
+robot by robot on Python floats instead: a numpy call on a 3-row array costs
+more than the arithmetic it does, and this loop is the simulation's hot path.
+``tests/test_world.py`` checks that both agree.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import expm
 
 from bus.messages import Detected
-from model.robot import RobotParams, linear_model, v_from_torques
-from model.robot import torques_from_v as torques_of
+from model.discrete import zoh
+from model.robot import RobotParams, linear_model
 from plant.firmware import Firmware, FirmwareConfig
 from plant.robot import nonlinear_accelerations
-from plant.uncertainty import BandLimitedNoise, Uncertainty, theta_matrix
+from plant.uncertainty import BandLimitedNoise, Uncertainty
 
 OBSTACLE, ROBOT, FALLEN_ROBOT, INERT_ROBOT = (
     Detected.OBSTACLE, Detected.ROBOT, Detected.FALLEN_ROBOT, Detected.INERT_ROBOT,
 )  # fmt: skip
 _NO_DETECTIONS = np.zeros((0, 5))
 _NO_DETECTIONS.flags.writeable = False
+# v = [C_L + C_R, C_L - C_R] = torques @ _WHEELS_TO_V
+_WHEELS_TO_V = np.array([[1.0, 1.0], [1.0, -1.0]])
+_V_TO_WHEELS = np.array([[0.5, 0.5], [0.5, -0.5]])
+SCALAR_UP_TO = 12  # robots: above this the vectorised step is cheaper
 
 
 @dataclass(frozen=True)
@@ -110,72 +124,120 @@ class World:
             raise ValueError("control_period must be a whole multiple of physics_dt")
         self.config = config
         A, B = linear_model(config.params)
-        self._A, self._B = A, B
-        dt = config.physics_dt
-        aug = np.zeros((8, 8))
-        aug[:6, :6], aug[:6, 6:] = A, B
-        phi = expm(aug * dt)
-        self._PhiT = phi[:6, :6].T.copy()
-        self._GammaT = phi[:6, 6:].T.copy()
+        Phi, Gamma = zoh(A, B, config.physics_dt)
+        # The ZOH step on the eq. 2 part of the (n, 8) state; x, y are carried over and then
+        # advanced by the planar kinematics.
+        self._PhiT = np.eye(8)
+        self._PhiT[2:, 2:] = Phi.T
+        self._GammaT = np.zeros((2, 8))
+        self._GammaT[:, 2:] = Gamma.T
+        unc = config.uncertainty
+        # theta(t)^T X, entry by entry: (state column in S, channel, amplitude, omega, phase).
+        self._theta = [(t.state + 2, t.channel, t.amplitude, t.omega, t.phase) for t in unc.theta]
+        obs = np.asarray(config.obstacles, dtype=float).reshape(-1, 3)
+        self._obs_xy = obs[:, :2].copy()
+        self._obs_r = obs[:, 2].copy()
+        r = np.asarray(config.robot_radii, dtype=float)
+        self._r = r
+        self._reach_obs = r[:, None] + self._obs_r[None, :]  # contact distance robot-obstacle
+        self._reach_rob = r[:, None] + r[None, :]
+        # The scalar step writes the ZOH out with eq. 2's structure: p and psi do not act on
+        # the dynamics (A's columns 0 and 4 are zero) and yaw is driven by the second input
+        # alone. Any other structure takes the vectorised step.
+        zero = [(r, 0) for r in range(1, 6)] + [(r, c) for r in (0, 1, 2, 3) for c in (4, 5)]
+        zero += [(r, c) for r in (4, 5) for c in (0, 1, 2, 3)] + [(5, 4)]
+        structured = all(Phi[r, c] == 0.0 for r, c in zero) and not Gamma[:4, 1].any()
+        structured = structured and not Gamma[4:, 0].any()
+        self.scalar = config.model == "linear" and config.n_robots <= SCALAR_UP_TO and structured
+        self._Phi = [[float(v) for v in row] for row in Phi]
+        self._Gamma = [[float(v) for v in row] for row in Gamma]
+        self._obs_list = [tuple(float(v) for v in o) for o in obs]
         self.reset(0)
 
     # -- the Gymnasium-like API -------------------------------------------------
     def reset(self, seed: int) -> Observation:
         cfg = self.config
+        n = cfg.n_robots
         self.tick = 0
         self.t = 0.0
-        self.X = np.array(cfg.initial_states, dtype=float).copy()
-        self.pos = np.array(cfg.initial_positions, dtype=float).copy()
-        self.fallen = np.zeros(cfg.n_robots, dtype=bool)
+        self.S = np.concatenate(
+            [
+                np.asarray(cfg.initial_positions, dtype=float),
+                np.asarray(cfg.initial_states, dtype=float),
+            ],
+            axis=1,
+        )
+        self.fallen = np.zeros(n, dtype=bool)
         self.stats = WorldStats()
         unc = cfg.uncertainty
         self._noise = BandLimitedNoise(
             np.array(unc.noise_power),
             unc.noise_sample_time,
             np.random.default_rng([seed, 0xD17A]),
-            cfg.n_robots,
+            n,
         )
         self._w = np.array(unc.w, dtype=float)
+        self._w_on = bool(np.any(self._w != 1.0))
         self._noise_on = any(unc.noise_power)
         self._bias = np.array(unc.delta_bias, dtype=float)
         self._bias_on = bool(np.any(self._bias))
         self._touching: set[tuple[int, str, int]] = set()
-        self.firmware = Firmware(cfg.firmware, cfg.n_robots)
+        self.firmware = Firmware(cfg.firmware, n)
+        self._all_fresh = np.ones(n, dtype=bool)
         self._update_contacts()
         return self.observe()
+
+    @property
+    def X(self) -> np.ndarray:
+        """The eq. 2 states (n, 6), a view."""
+        return self.S[:, 2:]
+
+    @property
+    def pos(self) -> np.ndarray:
+        """The planar positions (n, 2), a view."""
+        return self.S[:, :2]
 
     def step(self, torques: np.ndarray, fresh: np.ndarray | None = None) -> Observation:
         """Hold wheel torques ``(n, 2)`` = [C_L, C_R] for one control period.
 
         ``fresh`` marks the robots whose command arrived for this step (default:
         all); a robot without one for ``firmware.timeout_s`` is held by its
-        firmware (:mod:`plant.firmware`). Wheel torques are clipped at the motors'
-        limit.
+        firmware.
         """
         cfg = self.config
-        fw = self.firmware
-        was = fw.active.copy()
-        fw.commanded(np.ones(cfg.n_robots, dtype=bool) if fresh is None else fresh, self.t)
-        limit = cfg.wheel_torque_max
         wheels = np.asarray(torques, dtype=float)
+        limit = cfg.wheel_torque_max
         if limit < np.inf:
             wheels = np.clip(wheels, -limit, limit)
-        v = v_from_torques(wheels)
-        fw.apply(v, self.X, self.t)
-        if limit < np.inf and fw.active.any():
-            v = v_from_torques(np.clip(torques_of(v), -limit, limit))
-        if (fw.active != was).any():
-            for i in np.flatnonzero(fw.active != was):
-                kind = "firmware_on" if fw.active[i] else "firmware_off"
-                self.stats.events.append(Event(self.t, self.tick, kind, int(i), -1, "", 0.0))
-        v[self.fallen] = 0.0
-        for _ in range(cfg.substeps):
-            applied = self._applied(v, self.t)
-            if cfg.model == "linear":
-                self._step_linear(applied, cfg.physics_dt)
-            else:
-                self._step_nonlinear(applied, cfg.physics_dt)
-            self.t = (self.tick * cfg.substeps + _ + 1) * cfg.physics_dt
+        v = wheels @ _WHEELS_TO_V
+        fw = self.firmware
+        switched = fw.update(self._all_fresh if fresh is None else fresh, self.t)
+        if fw.any_active:
+            fw.apply(v, self.S[:, 2:])
+            if limit < np.inf:
+                v = np.clip(v @ _V_TO_WHEELS, -limit, limit) @ _WHEELS_TO_V
+        for i in switched:
+            kind = "firmware_on" if fw.active[i] else "firmware_off"
+            self.stats.events.append(Event(self.t, self.tick, kind, int(i), -1, "", 0.0))
+        any_fallen = self.stats.falls > 0
+        if any_fallen:
+            v[self.fallen] = 0.0
+        dt = cfg.physics_dt
+        if self.scalar:
+            self._step_scalar(v.tolist(), dt)
+        else:
+            for sub in range(cfg.substeps):
+                applied = self._applied(v, self.tick * cfg.control_period + sub * dt)
+                if any_fallen:
+                    applied[self.fallen] = 0.0
+                if cfg.model == "linear":
+                    S1 = self.S @ self._PhiT + applied @ self._GammaT
+                else:
+                    S1 = self._rk4(applied, dt)
+                self._move_planar(self.S, S1, dt)
+                if any_fallen:
+                    S1[self.fallen] = self.S[self.fallen]
+                self.S = S1
         self.tick += 1
         self.t = self.tick * cfg.control_period
         self._check_falls()
@@ -183,100 +245,167 @@ class World:
         return self.observe()
 
     def observe(self) -> Observation:
-        states = np.concatenate([self.pos, self.X], axis=1)
-        n = len(self.X)
+        n = len(self.S)
         if self.tick % self.config.detect_every == 0:
             detections = [self._detect(i) for i in range(n)]
         else:
             detections = [_NO_DETECTIONS] * n
-        return Observation(self.tick, self.t, states, self.fallen.copy(), detections,
+        return Observation(self.tick, self.t, self.S.copy(), self.fallen.copy(), detections,
                            self.firmware.active.copy())  # fmt: skip
 
     # -- physics ----------------------------------------------------------------
     def _applied(self, v: np.ndarray, t: float) -> np.ndarray:
-        unc = self.config.uncertainty
-        applied = v * self._w
-        if unc.theta:
-            applied = applied + self.X @ theta_matrix(unc.theta, t)
+        """v_applied = w v + theta(t)^T X + delta(t) (eq. 10, plant/uncertainty.py)."""
+        applied = v * self._w if self._w_on else v.copy()
+        S = self.S
+        for col, ch, amp, omega, phase in self._theta:
+            applied[:, ch] += (amp * math.sin(omega * t + phase)) * S[:, col]
         if self._noise_on:
-            applied = applied + self._noise(t)
+            applied += self._noise(t)
         if self._bias_on:
-            applied = applied + self._bias
-        applied[self.fallen] = 0.0
+            applied += self._bias
         return applied
 
-    def _step_linear(self, applied: np.ndarray, dt: float) -> None:
-        X0 = self.X
-        X1 = X0 @ self._PhiT + applied @ self._GammaT
-        X1[self.fallen] = X0[self.fallen]
-        self._move_planar(X0, X1, dt)
-        self.X = X1
+    def _step_scalar(self, v: list[list[float]], dt: float) -> None:
+        """The linear step of every robot on Python floats: the same formulas as the
+        vectorised path (eq. 10's uncertainty, eq. 2's ZOH, the trapezoidal planar rule),
+        without the terms eq. 2's structure makes zero."""
+        cfg = self.config
+        S = self.S.tolist()
+        fallen = self.fallen.tolist()
+        (p00, p01, p02, p03, _, _), (_, p11, p12, p13, _, _), (_, p21, p22, p23, _, _), (
+            _, p31, p32, p33, _, _), (_, _, _, _, p44, p45), (_, _, _, _, _, p55) = self._Phi  # fmt: skip
+        g0, g1, g2, g3 = (row[0] for row in self._Gamma[:4])
+        g4, g5 = (row[1] for row in self._Gamma[4:])
+        w0, w1 = (float(x) for x in self._w)
+        b0, b1 = (float(x) for x in self._bias) if self._bias_on else (0.0, 0.0)
+        half = 0.5 * dt
+        t0 = self.tick * cfg.control_period
+        cos, sin = math.cos, math.sin
+        for sub in range(cfg.substeps):
+            t = t0 + sub * dt
+            theta = [(col, ch, amp * math.sin(omega * t + phase))
+                     for col, ch, amp, omega, phase in self._theta]  # fmt: skip
+            noise = self._noise(t).tolist() if self._noise_on else None
+            for i, s in enumerate(S):
+                if fallen[i]:
+                    continue
+                a0 = v[i][0] * w0
+                a1 = v[i][1] * w1
+                for col, ch, gain in theta:
+                    if ch:
+                        a1 += gain * s[col]
+                    else:
+                        a0 += gain * s[col]
+                if noise is not None:
+                    a0 += noise[i][0]
+                    a1 += noise[i][1]
+                a0 += b0
+                a1 += b1
+                _, _, x0, x1, x2, x3, x4, x5 = s
+                n2 = p21 * x1 + p22 * x2 + p23 * x3 + g2 * a0
+                n4 = p44 * x4 + p45 * x5 + g4 * a1
+                s[0] += half * (x2 * cos(x4) + n2 * cos(n4))
+                s[1] += half * (x2 * sin(x4) + n2 * sin(n4))
+                s[2] = p00 * x0 + p01 * x1 + p02 * x2 + p03 * x3 + g0 * a0
+                s[3] = p11 * x1 + p12 * x2 + p13 * x3 + g1 * a0
+                s[4] = n2
+                s[5] = p31 * x1 + p32 * x2 + p33 * x3 + g3 * a0
+                s[6] = n4
+                s[7] = p55 * x5 + g5 * a1
+        self.S = np.array(S)
 
-    def _step_nonlinear(self, applied: np.ndarray, dt: float) -> None:
+    def _rk4(self, applied: np.ndarray, dt: float) -> np.ndarray:
         params = self.config.params
 
         def deriv(X: np.ndarray) -> np.ndarray:
             p_dd, th_dd, psi_dd = nonlinear_accelerations(params, X, applied)
             return np.stack([X[:, 2], X[:, 3], p_dd, th_dd, X[:, 5], psi_dd], axis=1)
 
-        X0 = self.X
+        X0 = self.S[:, 2:]
         k1 = deriv(X0)
         k2 = deriv(X0 + dt / 2 * k1)
         k3 = deriv(X0 + dt / 2 * k2)
         k4 = deriv(X0 + dt * k3)
-        X1 = X0 + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        X1[self.fallen] = X0[self.fallen]
-        self._move_planar(X0, X1, dt)
-        self.X = X1
+        S1 = self.S.copy()
+        S1[:, 2:] = X0 + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return S1
 
-    def _move_planar(self, X0: np.ndarray, X1: np.ndarray, dt: float) -> None:
-        """x_dot = p_dot cos(psi), y_dot = p_dot sin(psi), trapezoidal rule."""
-        v0, v1 = X0[:, 2], X1[:, 2]
-        psi0, psi1 = X0[:, 4], X1[:, 4]
-        self.pos[:, 0] += 0.5 * dt * (v0 * np.cos(psi0) + v1 * np.cos(psi1))
-        self.pos[:, 1] += 0.5 * dt * (v0 * np.sin(psi0) + v1 * np.sin(psi1))
+    @staticmethod
+    def _move_planar(S0: np.ndarray, S1: np.ndarray, dt: float) -> None:
+        """x_dot = p_dot cos(psi), y_dot = p_dot sin(psi), trapezoidal rule (into S1)."""
+        v0, v1 = S0[:, 4], S1[:, 4]
+        psi0, psi1 = S0[:, 6], S1[:, 6]
+        half = 0.5 * dt
+        S1[:, 0] = S0[:, 0] + half * (v0 * np.cos(psi0) + v1 * np.cos(psi1))
+        S1[:, 1] = S0[:, 1] + half * (v0 * np.sin(psi0) + v1 * np.sin(psi1))
 
     def _check_falls(self) -> None:
-        if np.abs(self.X[:, 1]).max() <= self.config.fall_angle:
+        theta = self.S[:, 3]
+        if np.abs(theta).max() <= self.config.fall_angle:
             return  # the common case, in one reduction
-        tilted = (np.abs(self.X[:, 1]) > self.config.fall_angle) & ~self.fallen
+        tilted = (np.abs(theta) > self.config.fall_angle) & ~self.fallen
         for i in np.flatnonzero(tilted):
             self.fallen[i] = True
-            self.X[i, 2:4] = 0.0
-            self.X[i, 5] = 0.0
+            self.S[i, 4:6] = 0.0
+            self.S[i, 7] = 0.0
             self.stats.falls += 1
             self.stats.events.append(Event(self.t, self.tick, "fall", int(i), -1, "", 0.0))
 
     # -- geometry ---------------------------------------------------------------
-    def last_clearances(self) -> tuple[np.ndarray, np.ndarray]:
-        """The clearances computed for the current state (no recomputation)."""
-        return self._c_obs, self._c_rob
-
     def clearances(self) -> tuple[np.ndarray, np.ndarray]:
         """Surface-to-surface clearance robot-obstacle (n, q) and robot-robot (n, n)."""
-        cfg = self.config
-        r = cfg.robot_radii
-        obs = cfg.obstacles
-        d_obs = np.hypot(
-            self.pos[:, None, 0] - obs[None, :, 0], self.pos[:, None, 1] - obs[None, :, 1]
-        )
-        c_obs = d_obs - r[:, None] - obs[None, :, 2]
-        diff = self.pos[:, None, :] - self.pos[None, :, :]
-        c_rob = np.hypot(diff[..., 0], diff[..., 1]) - r[:, None] - r[None, :]
+        pos = self.S[:, :2]
+        d = pos[:, None, :] - self._obs_xy[None, :, :]
+        c_obs = np.sqrt((d * d).sum(axis=2)) - self._reach_obs
+        d = pos[:, None, :] - pos[None, :, :]
+        c_rob = np.sqrt((d * d).sum(axis=2)) - self._reach_rob
         np.fill_diagonal(c_rob, np.inf)
         return c_obs, c_rob
 
+    def _clearances_scalar(self) -> tuple[list[list[float]], list[list[float]]]:
+        pos = self.S[:, :2].tolist()
+        r = self._r.tolist()
+        n = len(pos)
+        c_obs = [[math.hypot(x - ox, y - oy) - ri - orad for ox, oy, orad in self._obs_list]
+                 for (x, y), ri in zip(pos, r)]  # fmt: skip
+        c_rob = [[math.inf] * n for _ in range(n)]
+        for i in range(n):
+            xi, yi = pos[i]
+            for j in range(i + 1, n):
+                c = math.hypot(xi - pos[j][0], yi - pos[j][1]) - r[i] - r[j]
+                c_rob[i][j] = c_rob[j][i] = c
+        return c_obs, c_rob
+
+    def last_clearances(self) -> tuple[np.ndarray, np.ndarray]:
+        """The clearances computed for the current state (no recomputation)."""
+        if self._c_arrays is None:
+            n, q = len(self.S), len(self._obs_list)
+            self._c_arrays = (np.array(self._c_obs, dtype=float).reshape(n, q),
+                              np.array(self._c_rob, dtype=float).reshape(n, n))  # fmt: skip
+        return self._c_arrays
+
     def _update_contacts(self) -> None:
-        c_obs, c_rob = self.clearances()
-        self._c_obs, self._c_rob = c_obs, c_rob
         st = self.stats
-        lo_obs = float(c_obs.min()) if c_obs.size else np.inf
-        lo_rob = float(c_rob.min()) if len(self.X) > 1 else np.inf
-        st.min_clearance_obstacle = min(st.min_clearance_obstacle, lo_obs)
-        st.min_clearance_robot = min(st.min_clearance_robot, lo_rob)
+        if self.scalar:
+            c_obs, c_rob = self._clearances_scalar()
+            self._c_obs, self._c_rob, self._c_arrays = c_obs, c_rob, None
+            lo_obs = min((min(row) for row in c_obs if row), default=math.inf)
+            lo_rob = min(min(row) for row in c_rob) if len(c_rob) > 1 else math.inf
+        else:
+            c_obs, c_rob = self.clearances()
+            self._c_obs, self._c_rob = c_obs, c_rob
+            self._c_arrays = (c_obs, c_rob)
+            lo_obs = float(c_obs.min()) if c_obs.size else math.inf
+            lo_rob = float(c_rob.min()) if len(c_rob) > 1 else math.inf
+        if lo_obs < st.min_clearance_obstacle:
+            st.min_clearance_obstacle = lo_obs
+        if lo_rob < st.min_clearance_robot:
+            st.min_clearance_robot = lo_rob
         st.min_clearance = min(st.min_clearance_obstacle, st.min_clearance_robot)
         if lo_obs >= 0 and lo_rob >= 0 and not self._touching:
             return  # nothing overlaps, nothing did: the common case
+        c_obs, c_rob = self.last_clearances()
         touching: set[tuple[int, str, int]] = set()
         for i, k in zip(*np.nonzero(c_obs < 0)):
             touching.add((int(i), "obstacle", int(k)))
@@ -292,26 +421,18 @@ class World:
 
     def _detect(self, i: int) -> np.ndarray:
         """Objects inside robot i's detection range (R + r_ob from their centre, eq. 7)."""
-        cfg = self.config
-        R = cfg.detection_radii[i]
-        obs = cfg.obstacles
-        r = cfg.robot_radii
+        R = float(self.config.detection_radii[i])
+        c_obs, c_rob = self.last_clearances()
+        r = self._r
+        rows = []
         # Clearances cached by _update_contacts: centre distance = clearance + r_i + r_ob.
-        d_obs = self._c_obs[i] + r[i] + obs[:, 2]
-        seen_obs = np.flatnonzero(d_obs <= R + obs[:, 2])
-        d_rob = self._c_rob[i] + r[i] + r
-        seen_rob = np.flatnonzero(d_rob <= R + r)
-        out = np.empty((len(seen_obs) + len(seen_rob), 5))
-        k = len(seen_obs)
-        out[:k, 0] = OBSTACLE
-        out[:k, 1] = seen_obs
-        out[:k, 2:] = obs[seen_obs]
-        out[k:, 0] = np.where(
-            self.fallen[seen_rob],
-            FALLEN_ROBOT,
-            np.where(self.firmware.active[seen_rob], INERT_ROBOT, ROBOT),
-        )
-        out[k:, 1] = seen_rob
-        out[k:, 2:4] = self.pos[seen_rob]
-        out[k:, 4] = r[seen_rob]
-        return out
+        for k, c in enumerate(c_obs[i].tolist()):
+            ox, oy, orad = self._obs_list[k]
+            if c + r[i] <= R:
+                rows.append((OBSTACLE, k, ox, oy, orad))
+        fallen, inert = self.fallen, self.firmware.active
+        for j, c in enumerate(c_rob[i].tolist()):
+            if j != i and c + r[i] <= R:
+                kind = FALLEN_ROBOT if fallen[j] else INERT_ROBOT if inert[j] else ROBOT
+                rows.append((kind, j, self.S[j, 0], self.S[j, 1], r[j]))
+        return np.array(rows, dtype=float).reshape(-1, 5) if rows else _NO_DETECTIONS

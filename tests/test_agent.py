@@ -3,7 +3,6 @@ the target estimate of an uninformed robot."""
 
 import math
 
-import numpy as np
 import pytest
 
 from agents.agent import RobotAgent
@@ -19,7 +18,7 @@ def agent(i=0, **overrides):
 
 def reading(tick, t, pos=(0.0, 0.0), detections=None, agent_id=0):
     state = (*pos, 0.0, 0.0, 1.0, 0.0, math.pi / 4, 0.0)
-    det = np.zeros((0, 5)) if detections is None else np.array(detections, dtype=float)
+    det = () if detections is None else tuple(tuple(float(v) for v in row) for row in detections)
     return SensorReading(tick, t, agent_id, False, state, det)
 
 
@@ -70,7 +69,7 @@ def test_a_robot_without_a_brain_is_an_obstacle():
     a = agent()
     step(a, 0, detections=[[Detected.INERT_ROBOT, 1, 2.0, 0.0, 0.5]])
     assert a.formation == a.cfg.avoid_formation
-    assert np.linalg.norm(a.telemetry.u3) > 0  # and it is avoided with the detection radius
+    assert math.hypot(*a.telemetry.u3) > 0  # and it is avoided with the detection radius
 
 
 def test_silent_and_non_member_neighbours_are_left_out_without_stalling():

@@ -41,18 +41,21 @@ def sensor(n_det: int = 3) -> SensorReading:
         t=float(finite_floats(1)[0]),
         agent_id=5,
         fallen=True,
-        state=finite_floats(8),
-        detections=finite_floats(5 * n_det).reshape(n_det, 5),
+        state=tuple(finite_floats(8).tolist()),
+        detections=tuple(map(tuple, finite_floats(5 * n_det).reshape(n_det, 5).tolist())),
+        roster=((0, 0), (5, 2**40)),
     )
 
 
 def share() -> NeighbourShare:
-    p, v = finite_floats(2), finite_floats(2)
-    return NeighbourShare(-7, -0.0, 2, p, v, True, -3, False)
+    p, v = tuple(finite_floats(2).tolist()), tuple(finite_floats(2).tolist())
+    target = tuple(finite_floats(4).tolist())
+    known = tuple(map(tuple, finite_floats(14).reshape(2, 7).tolist()))
+    return NeighbourShare(-7, -0.0, 2, p, v, True, -3, False, target, False, known, True)
 
 
 def command() -> WheelCommand:
-    return WheelCommand(123456789, 5e-324, 0, finite_floats(2))
+    return WheelCommand(123456789, 5e-324, 0, tuple(finite_floats(2).tolist()), True)
 
 
 @pytest.mark.parametrize("n_det", [0, 1, 17])
@@ -63,8 +66,11 @@ def test_sensor_round_trip_is_bit_exact(n_det: int) -> None:
     assert (out.tick, out.agent_id, out.fallen) == (msg.tick, msg.agent_id, msg.fallen)
     assert struct.pack("<d", out.t) == struct.pack("<d", msg.t)
     assert same_bits(out.state, msg.state)
-    assert out.detections.shape == (n_det, 5)
-    assert same_bits(out.detections, msg.detections)
+    assert len(out.detections) == n_det and all(len(r) == 5 for r in out.detections)
+    assert same_bits(
+        np.array(out.detections).reshape(-1, 5), np.array(msg.detections).reshape(-1, 5)
+    )
+    assert out.roster == msg.roster
 
 
 def test_command_round_trip_is_bit_exact() -> None:
@@ -73,7 +79,7 @@ def test_command_round_trip_is_bit_exact() -> None:
     assert isinstance(out, WheelCommand)
     assert (out.tick, out.agent_id) == (msg.tick, msg.agent_id)
     assert struct.pack("<d", out.t) == struct.pack("<d", msg.t)
-    assert same_bits(out.torques, msg.torques)
+    assert same_bits(out.torques, msg.torques) and out.hold is True
 
 
 def test_share_round_trip_is_bit_exact() -> None:
@@ -89,6 +95,8 @@ def test_share_round_trip_is_bit_exact() -> None:
     )
     assert struct.pack("<d", out.t) == struct.pack("<d", msg.t)
     assert same_bits(out.position, msg.position) and same_bits(out.velocity, msg.velocity)
+    assert same_bits(out.target, msg.target) and (out.informed, out.blind) == (False, True)
+    assert same_bits(np.array(out.known), np.array(msg.known))
 
 
 @pytest.mark.parametrize("kind", list(ControlKind))

@@ -24,7 +24,7 @@ def test_assignment_is_invariant_to_relabelling_robots():
         a = assign(P, points)
         perm = rng.permutation(5)
         b = assign(P[perm], points)
-        np.testing.assert_array_equal(b, a[perm])  # robot perm[k] keeps its point
+        np.testing.assert_array_equal(b, np.array(a)[perm])  # robot perm[k] keeps its point
 
 
 def test_assignment_is_optimal_and_translation_invariant():
@@ -47,11 +47,11 @@ def test_assignment_with_missing_robots_uses_distinct_points():
 def test_u3_is_zero_outside_the_detection_range_and_pushes_away_inside():
     c = np.array([[0.0, 0.0]])
     r_ob, R = np.array([1.0]), np.array([3.5])
-    assert np.all(avoidance_term(np.array([4.6, 0.0]), c, 0.5, r_ob, R, 10.0) == 0)
-    assert np.all(avoidance_term(np.array([0.0, -4.5]), c, 0.5, r_ob, R, 10.0) == 0)
+    assert avoidance_term(np.array([4.6, 0.0]), c, 0.5, r_ob, R, 10.0) == (0.0, 0.0)
+    assert avoidance_term(np.array([0.0, -4.5]), c, 0.5, r_ob, R, 10.0) == (0.0, 0.0)
     for P in ([3.0, 0.0], [0.0, 2.0], [-1.7, 1.7]):
         P = np.array(P)
-        u = avoidance_term(P, c, 0.5, r_ob, R, 10.0)
+        u = np.array(avoidance_term(P, c, 0.5, r_ob, R, 10.0))
         assert u @ P > 0  # away from the obstacle
         assert abs(u[0] * P[1] - u[1] * P[0]) < 1e-9  # along the line of centres
     near = np.linalg.norm(avoidance_term(np.array([2.0, 0.0]), c, 0.5, r_ob, R, 1e9))
@@ -77,8 +77,8 @@ def test_u3_matches_minus_the_gradient_of_the_penalty():
 
 
 def test_u1_and_u2_guard_the_vanishing_norm():
-    assert np.all(soft_unit(np.zeros(2), 0.5) == 0)
-    np.testing.assert_allclose(np.linalg.norm(soft_unit(np.array([3.0, 4.0]), 0.5)), 1.0)
+    assert soft_unit(0.0, 0.0, 0.5) == (0.0, 0.0)
+    np.testing.assert_allclose(np.linalg.norm(soft_unit(3.0, 4.0, 0.5)), 1.0)
     np.testing.assert_allclose(tracking_term(np.zeros(2), np.array([0.1, 0.0]), 0.5), [0.2, 0.0])
     P_tilde = np.array([[0.0, 0.0], [2.0, 0.0], [0.0, 0.0]])
     u1 = consensus_term(0, P_tilde, np.array([0.0, 1.0, 1.0]), 0.5)

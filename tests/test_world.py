@@ -88,3 +88,32 @@ def test_nonlinear_model_agrees_with_linear_near_upright():
         a = lin.step(np.full((2, 2), 0.01))
         b = non.step(np.full((2, 2), 0.01))
     np.testing.assert_allclose(a.states, b.states, atol=1e-5)
+
+
+@pytest.mark.parametrize("model_noise", [(0.0, 0.0), (1e-3, 2e-3)])
+def test_the_scalar_step_of_small_teams_agrees_with_the_vectorised_one(model_noise):
+    """Small teams step robot by robot on floats; the vectorised step must give the same."""
+    from plant.uncertainty import PAPER_THETA, Uncertainty
+
+    rng = np.random.default_rng(4)
+    unc = Uncertainty(w=(0.9, 1.1), theta=PAPER_THETA, noise_power=model_noise,
+                      delta_bias=(0.2, -0.1))  # fmt: skip
+    X = rng.normal(scale=0.05, size=(3, 6))
+    cfg = config(initial_states=X, initial_positions=rng.normal(scale=5, size=(3, 2)),
+                 robot_radii=np.full(3, 0.5), detection_radii=np.full(3, 3.5), uncertainty=unc,
+                 physics_dt=0.0025, control_period=0.005)  # fmt: skip
+    fast, slow = World(cfg), World(cfg)
+    assert fast.scalar
+    slow.scalar = False
+    fast.reset(3)
+    slow.reset(3)
+    from model.robot import PAPER_K
+
+    for _ in range(400):  # one step at a time from the same state: the same formulas
+        tq = (-(fast.S[:, 2:]) @ PAPER_K.T) @ np.array([[0.5, 0.5], [0.5, -0.5]])
+        slow.S = fast.S.copy()
+        a, b = fast.step(tq), slow.step(tq)
+        np.testing.assert_allclose(a.states, b.states, rtol=1e-12, atol=1e-12)
+    c_a, c_b = fast.last_clearances(), slow.last_clearances()
+    np.testing.assert_allclose(c_a[0], c_b[0], atol=1e-12)
+    assert [d.tolist() for d in a.detections] == [d.tolist() for d in b.detections]
