@@ -1,0 +1,140 @@
+"""A whole sweep: plan, validate, skip what is done, run the rest, tables, report.
+
+    from formation.sweep import load_experiment, run_sweep
+    result = run_sweep(load_experiment("experiments/loss-delay.toml"), "runs/sweeps/ld")
+
+The same call runs on the embedded cluster (``scheduler=None``) or on a real one
+(``scheduler="tcp://host:8786"``); see :mod:`formation.sweep.engine`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from formation.sweep.aggregate import METHOD
+from formation.sweep.experiment import Experiment
+from formation.sweep.plan import RunSpec, plan, validate
+from formation.sweep.store import Store
+
+
+@dataclass
+class SweepResult:
+    """What a sweep did, for its one-line summary."""
+
+    folder: Path
+    planned: int
+    skipped: int  # already done in an earlier session
+    ran: int = 0
+    failed: int = 0  # of those that ran now
+    interrupted: bool = False
+    elapsed_s: float = 0.0
+    workers: int = 0
+    report: Path | None = None
+    rows: list[dict[str, Any]] = field(default_factory=list)
+
+    def line(self, name: str) -> str:
+        rate = self.ran / self.elapsed_s if self.elapsed_s > 0 else 0.0
+        head = "interrupted" if self.interrupted else "done"
+        where = self.report if self.report else self.folder
+        return (
+            f"{name}: {head}: {self.skipped + self.ran} of {self.planned} runs "
+            f"({self.ran} now, {self.skipped} already done), {self.failed} failed, "
+            f"{rate:.2f} runs/s on {self.workers} workers in {self.elapsed_s:.0f} s -> {where}"
+        )
+
+
+def table_meta(ex: Experiment, specs: list[RunSpec], code: str) -> dict[str, Any]:
+    """The experiment as the table's metadata: enough to rebuild the report from it."""
+    return {
+        "name": ex.name,
+        "description": ex.description,
+        "experiment_file": str(ex.path),
+        "scenario": str(ex.scenario),
+        "mode": ex.mode,
+        "seeds": ex.seeds,
+        "seed": ex.seed,
+        "common_seeds": ex.common_seeds,
+        "sample": ex.sample,
+        "points": ex.points,
+        "set": ex.fixed,
+        "axes": [a.spec() for a in ex.axes],
+        "axes_names": [a.name for a in ex.axes],
+        "metrics": list(ex.metrics),
+        "plots": list(ex.plots),
+        "baseline": ex.baseline,
+        "interval": METHOD,
+        "planned_runs": len(specs),
+        "code": code,
+    }
+
+
+def run_sweep(
+    ex: Experiment,
+    out: str | Path,
+    scheduler: str | None = None,
+    workers: int | None = None,
+    on_start: Callable[[int, int, int], None] | None = None,
+    on_row: Callable[[dict[str, Any], RunSpec], None] | None = None,
+    report: bool = True,
+    runner: str = "formation.api:run",
+) -> SweepResult:
+    """Run ``ex`` into folder ``out``; a second call on the same folder resumes it.
+
+    ``on_start(planned, skipped, workers)`` is called once the cluster is up, ``on_row``
+    after each finished run's row is on disk. Ctrl-C (KeyboardInterrupt) stops the sweep
+    cleanly: the finished rows stay, the tables are rebuilt, the cluster is closed, and
+    the result says ``interrupted``; no report is drawn then (``--report`` does it).
+    """
+    from formation.sweep.engine import RunTask, cluster_size, code_fingerprint, connect, run_tasks
+
+    t0 = time.perf_counter()
+    specs = validate(ex, plan(ex))
+    code = code_fingerprint()
+    meta = table_meta(ex, specs, code)
+    store = Store(out)
+    session = store.open(ex, meta)
+    ids = {s.run_id for s in specs}
+    done = store.done_ids() & ids
+    store.compact(ids, meta)  # a table of what is there, even before anything runs
+    todo = [s for s in specs if s.run_id not in done]
+    result = SweepResult(store.folder, len(specs), len(done))
+    by_id = {s.run_id: s for s in specs}
+    kept: set[str] = set()
+    tasks = [
+        RunTask(s, str(ex.scenario), ex.scenario_text, ex.mode, ex.metrics, session, runner)
+        for s in todo
+    ]
+
+    def keep(row: dict[str, Any]) -> None:
+        if row["run_id"] in kept:  # handed again after a Ctrl-C in the middle of this
+            return
+        store.write_row(row)
+        kept.add(row["run_id"])
+        result.ran += 1
+        result.failed += row["status"] != "ok"
+        result.rows.append(row)
+        if on_row is not None:
+            on_row(row, by_id[row["run_id"]])
+
+    try:
+        if tasks:
+            with connect(scheduler, workers, processes_mode=ex.mode == "processes") as client:
+                result.workers = cluster_size(client)
+                if on_start is not None:
+                    on_start(len(specs), len(done), result.workers)
+                result.interrupted = not run_tasks(client, tasks, keep)
+        elif on_start is not None:
+            on_start(len(specs), len(done), 0)
+    except KeyboardInterrupt:  # during cluster start or shutdown
+        result.interrupted = True
+    result.elapsed_s = time.perf_counter() - t0
+    store.compact(ids, meta)
+    if report and not result.interrupted:
+        from formation.sweep.report import build_report
+
+        result.report = build_report(store.folder)
+    return result

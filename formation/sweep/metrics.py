@@ -1,0 +1,123 @@
+"""The metrics of a run: the ``formation.summary/1`` summary flattened to named numbers.
+
+Nested numbers become dotted names (``formation_error_m.rms_steady``, ``bus.total.dropped``);
+the formation switches become ``switches.count``, ``switches.first_s`` (the first switch
+away from the reference formation) and ``switches.back_s`` (the last switch back to it:
+when the team has re-formed). Per-link bus counts, the design, the final states and the
+event list are left out: they are not one number per run.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import math
+from typing import Any
+
+# Every metric a summary/1 has today; experiment files' `metrics` and `plots` patterns
+# are checked against this list (new numeric summary fields are still kept under "*").
+KNOWN_METRICS: tuple[str, ...] = (
+    "formation_error_m.final",
+    "formation_error_m.rms",
+    "formation_error_m.max",
+    "formation_error_m.rms_steady",
+    "collisions",
+    "fallen",
+    "min_clearance_m",
+    "min_clearance_obstacle_m",
+    "min_clearance_robot_m",
+    "switches.count",
+    "switches.first_s",
+    "switches.back_s",
+    "agents",
+    "sim_time_s",
+    "ticks",
+    "real_time_factor",
+    "bus.total.sent",
+    "bus.total.delivered",
+    "bus.total.dropped",
+    "bus.total.partitioned",
+    "bus.total.duplicated",
+    "bus.total.median_s",
+    "bus.total.p99_s",
+    "bus.total.max_s",
+    "bus.deadline_misses",
+    "bus.malformed",
+)
+
+# Plotted unless an experiment names its own `plots`.
+DEFAULT_PLOTS: tuple[str, ...] = (
+    "formation_error_m.rms_steady",
+    "formation_error_m.max",
+    "collisions",
+    "fallen",
+    "min_clearance_m",
+    "switches.first_s",
+    "switches.back_s",
+)
+
+# Not metrics: identity of the run (in the row's own columns) or not one number per run.
+_SKIP = {
+    "schema",
+    "scenario",
+    "scenario_file",
+    "controller",
+    "mode",
+    "clock",
+    "seed",
+    "control_period_s",
+    "formation_period_s",
+    "wall_time_s",
+    "final_state_digest",
+    "design",
+    "faults",
+    "final_states",
+    "events",
+    "switches_by_agent",
+    "formation_switches",
+    "telemetry_sent",
+    "recording",
+    "bus.links",
+    "bus.fault_seed",
+}
+
+
+def flatten(summary: dict[str, Any]) -> dict[str, float]:
+    """Every numeric leaf of ``summary`` as ``{dotted name: float}`` (None -> NaN)."""
+    out: dict[str, float] = {}
+
+    def walk(d: dict, prefix: str) -> None:
+        for k, v in d.items():
+            key = f"{prefix}.{k}" if prefix else str(k)
+            if key in _SKIP:
+                continue
+            if isinstance(v, dict):
+                walk(v, key)
+            elif isinstance(v, bool):
+                out[key] = float(v)
+            elif isinstance(v, (int, float)):
+                out[key] = float(v)
+            elif v is None and key in KNOWN_METRICS:
+                out[key] = math.nan
+
+    walk(summary, "")
+    out.update(switch_metrics(summary.get("formation_switches", [])))
+    return out
+
+
+def switch_metrics(switches: list[dict]) -> dict[str, float]:
+    """Count, first switch away and last switch back to the reference formation (s)."""
+    nan = math.nan
+    if not switches:
+        return {"switches.count": 0.0, "switches.first_s": nan, "switches.back_s": nan}
+    reference = switches[0]["from"]  # the team starts in its reference formation
+    back = [s["t"] for s in switches if s["to"] == reference]
+    return {
+        "switches.count": float(len(switches)),
+        "switches.first_s": float(switches[0]["t"]),
+        "switches.back_s": float(back[-1]) if back else nan,
+    }
+
+
+def select(metrics: dict[str, float], patterns: tuple[str, ...]) -> dict[str, float]:
+    """The metrics whose names match any of ``patterns`` (fnmatch)."""
+    return {k: v for k, v in metrics.items() if any(fnmatch.fnmatchcase(k, p) for p in patterns)}

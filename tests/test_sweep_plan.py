@@ -1,0 +1,243 @@
+"""formation.sweep without a cluster: experiment files, the plan and its seeds, metrics,
+intervals, the row store, figures; and the shipped experiments parse."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats
+
+from formation.sweep.aggregate import aggregate, interval, paired_differences
+from formation.sweep.experiment import ExperimentError, load_experiment
+from formation.sweep.figures import all_figures
+from formation.sweep.metrics import flatten, switch_metrics
+from formation.sweep.plan import grid_levels, plan, points, validate
+from formation.sweep.store import Store, write_atomic
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def experiment(tmp_path: Path, text: str, name: str = "e"):
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text)
+    return load_experiment(path)
+
+
+def test_grid_is_the_product_of_the_axes_and_ranges_are_cut(tmp_path):
+    ex = experiment(
+        tmp_path,
+        """
+[experiment]
+seeds = 2
+[axes]
+controller.motion = ["l1", "pid", "lqr"]
+faults.delay_ms = { low = 0, high = 100, num = 3 }
+faults.loss = { low = 0.01, high = 1.0, num = 3, log = true }
+""",
+    )
+    assert len(points(ex)) == 27 and len(plan(ex)) == 54
+    assert grid_levels(ex.axes[1]) == [0, 50, 100]  # integer ends: integer levels
+    assert np.allclose(grid_levels(ex.axes[2]), [0.01, 0.1, 1.0])
+    specs = plan(ex)
+    assert [s.replicate for s in specs[:27]] == [0] * 27  # replicate-major
+    assert len({s.run_id for s in specs}) == 54
+
+
+def test_seeds_are_common_by_default_and_stable_across_processes(tmp_path):
+    ex = experiment(tmp_path, "[experiment]\nseeds = 3\n[axes]\nfaults.loss = [0.0, 0.2]\n")
+    specs = plan(ex)
+    by_rep = {}
+    for s in specs:
+        by_rep.setdefault(s.replicate, set()).add(s.seed)
+        assert s.overrides["faults.seed"] == s.seed  # the fault draws follow the run seed
+    assert all(len(v) == 1 for v in by_rep.values()) and len({*map(min, by_rep.values())}) == 3
+    # per point with common_seeds = false
+    per_point = experiment(
+        tmp_path,
+        "[experiment]\nseeds = 2\ncommon_seeds = false\n[axes]\nfaults.loss = [0.0, 0.2]\n",
+        "pp",
+    )
+    assert len({s.seed for s in plan(per_point)}) == 4
+    # Python's hash() is salted per process; the plan's ids and seeds are not.
+    code = f"from formation.sweep.experiment import load_experiment as l; from formation.sweep.plan import plan; print([(s.run_id, s.seed) for s in plan(l({str(ex.path)!r}))])"
+    outs = {
+        subprocess.run(
+            [sys.executable, "-c", code],
+            capture_output=True,
+            text=True,
+            cwd=ROOT,
+            env={**os.environ, "PYTHONHASHSEED": h, "PYTHONPATH": str(ROOT)},
+        ).stdout
+        for h in ("1", "2")
+    }
+    assert outs == {str([(s.run_id, s.seed) for s in specs]) + "\n"}
+
+
+def test_a_larger_random_sample_extends_a_smaller_one(tmp_path):
+    text = """
+[experiment]
+sample = "random"
+points = {n}
+[axes]
+controller.motion = ["l1", "pid"]
+faults.loss = {{ low = 0.0, high = 0.5 }}
+faults.delay_ms = {{ low = 0, high = 100 }}
+"""
+    small = points(experiment(tmp_path, text.format(n=5)))
+    large = points(experiment(tmp_path, text.format(n=9)))
+    assert large[:5] == small and len(large) == 9
+    assert all(
+        0.0 <= p["faults.loss"] <= 0.5 and isinstance(p["faults.delay_ms"], int) for p in large
+    )
+
+
+def test_a_label_axis_picks_which_key_another_axis_sets(tmp_path):
+    ex = experiment(
+        tmp_path,
+        """
+[axes.kind]
+values = ["loss", "duplicate"]
+[axes.p]
+values = [0.1, 0.2]
+keys = ["faults.{kind}"]
+""",
+    )
+    specs = validate(ex, plan(ex))
+    assert [a.keys for a in ex.axes] == [(), ("faults.{kind}",)]
+    overrides = [{k: v for k, v in s.overrides.items() if k != "faults.seed"} for s in specs]
+    assert {"faults.duplicate": 0.2} in overrides and {"faults.loss": 0.1} in overrides
+    assert all(s.params.keys() == {"kind", "p"} for s in specs)
+
+
+def test_the_shipped_experiments_parse_and_plan():
+    claims = load_experiment(ROOT / "experiments" / "paper-claims.toml")
+    assert claims.seeds == 20 and [a.name for a in claims.axes] == ["controller.motion"]
+    assert claims.axes[0].values == ("l1", "pid", "lqr", "dob")
+    assert claims.baseline == {"controller.motion": "l1"} and len(plan(claims)) == 80
+    ld = load_experiment(ROOT / "experiments" / "loss-delay.toml")
+    keys = {k for s in plan(ld) for k in s.overrides}
+    for channel in ("sensor", "command", "share"):
+        assert {f"faults.{channel}.loss", f"faults.{channel}.delay_ms"} <= keys
+
+
+def test_metrics_flatten_the_summary_and_time_the_switches():
+    summary = {
+        "formation_error_m": {"final": 0.1, "rms": 0.2, "max": 1.0, "rms_steady": 0.05},
+        "collisions": 1,
+        "fallen": 0,
+        "min_clearance_m": None,
+        "wall_time_s": 3.0,
+        "bus": {
+            "total": {"sent": 10, "median_s": None},
+            "links": {"0->1": {"sent": 5}},
+            "fault_seed": 3,
+        },
+        "formation_switches": [
+            {"t": 30.0, "from": "triangle", "to": "line"},
+            {"t": 58.5, "from": "line", "to": "triangle"},
+        ],
+        "design": {"poles": [1.0]},
+    }
+    m = flatten(summary)
+    assert m["formation_error_m.rms_steady"] == 0.05 and m["collisions"] == 1.0
+    assert math.isnan(m["min_clearance_m"]) and m["bus.total.sent"] == 10.0
+    assert (m["switches.count"], m["switches.first_s"], m["switches.back_s"]) == (2.0, 30.0, 58.5)
+    assert not any(
+        k.startswith(("bus.links", "design", "wall")) or k == "bus.fault_seed" for k in m
+    )
+    none = switch_metrics([])
+    assert none["switches.count"] == 0 and math.isnan(none["switches.back_s"])
+
+
+def test_interval_is_students_t():
+    x = [1.0, 2.0, 4.0, 8.0, float("nan")]
+    s = interval(x)
+    low, high = stats.t.interval(0.95, 3, loc=np.mean(x[:4]), scale=stats.sem(x[:4]))
+    assert s["n"] == 4 and math.isclose(s["ci_low"], low) and math.isclose(s["ci_high"], high)
+    assert math.isclose(s["std"], np.std(x[:4], ddof=1))
+    one = interval([3.0])
+    assert one["mean"] == 3.0 and math.isnan(one["ci_low"])
+
+
+def _frame():
+    rng = np.random.default_rng(0)
+    rows = []
+    for point, (ctrl, loss) in enumerate([("l1", 0.0), ("pid", 0.0), ("l1", 0.3), ("pid", 0.3)]):
+        for rep in range(5):
+            noise = rng.normal(0, 0.01)
+            base = 0.1 + loss + (0.2 if ctrl == "pid" else 0.0)
+            rows.append(
+                {
+                    "run_id": f"r{point}{rep}",
+                    "point": point,
+                    "replicate": rep,
+                    "seed": rep,
+                    "controller": ctrl,
+                    "status": "ok",
+                    "error": "",
+                    "controller.motion": ctrl,
+                    "faults.loss": loss,
+                    "err": base + noise + 0.05 * rep,
+                }
+            )
+    rows[-1].update(status="failed", err=float("nan"))
+    return pd.DataFrame(rows)
+
+
+def test_aggregate_per_point_and_paired_differences():
+    frame = _frame()
+    axes = ["controller.motion", "faults.loss"]
+    agg = aggregate(frame, axes, ["err"])
+    assert list(agg["n"]) == [5, 5, 5, 4] and list(agg["failed"]) == [0, 0, 0, 1]
+    d = paired_differences(frame, axes, {"controller.motion": "l1"}, ["err"])
+    assert list(d["controller.motion"]) == ["pid", "pid"] and list(d["faults.loss"]) == [0.0, 0.3]
+    # the replicate trend cancels in the pairs: a tight interval around +0.2
+    assert all(lo < 0.2 < hi and hi - lo < 0.1 for lo, hi in zip(d["ci_low"], d["ci_high"]))
+    unpaired = agg[(agg["controller.motion"] == "pid") & (agg["faults.loss"] == 0.0)].iloc[0]
+    assert unpaired["ci_high"] - unpaired["ci_low"] > d["ci_high"].iloc[0] - d["ci_low"].iloc[0]
+
+
+def test_figures_have_a_line_per_controller(tmp_path):
+    import matplotlib.image
+
+    paths = all_figures(_frame(), ["controller.motion", "faults.loss"], ["err"], tmp_path)
+    assert [p.name for p in paths] == ["err--faults-loss.png"]
+    image = matplotlib.image.imread(paths[0])
+    assert image.shape[0] > 300 and image.std() > 0.05  # drawn, not blank
+
+
+def test_rows_are_written_atomically_and_skipped_when_done(tmp_path):
+    ex = experiment(tmp_path, "[axes]\nfaults.loss = [0.0, 0.1]\n")
+    store = Store(tmp_path / "out")
+    assert store.open(ex, {"axes_names": ["faults.loss"]}) == 1
+    (store.rows_dir / ".rdead.json.123.tmp").write_text("{half")  # a write cut by a kill
+    store.write_row(
+        {"run_id": "rabc", "point": 0, "replicate": 0, "status": "ok", "x": float("nan")}
+    )
+    assert store.done_ids() == {"rabc"}
+    assert store.open(ex, {"axes_names": ["faults.loss"]}) == 2  # same experiment: resumed
+    assert not list(store.rows_dir.glob(".*.tmp"))
+    assert math.isnan(store.rows()[0]["x"])
+    path = tmp_path / "f.txt"
+    write_atomic(path, "one")
+    write_atomic(path, "two")
+    assert path.read_text() == "two" and [p.name for p in tmp_path.glob(".f.txt*")] == []
+    assert json.loads((store.folder / "experiment.json").read_text())["sessions"] == 2
+
+
+def test_a_folder_of_another_experiment_is_refused(tmp_path):
+    a = experiment(tmp_path, "[axes]\nfaults.loss = [0.0, 0.1]\n")
+    Store(tmp_path / "out").open(a, {})
+    b = experiment(tmp_path, "[axes]\nfaults.loss = [0.0, 0.2]\n")
+    with pytest.raises(
+        ExperimentError, match=r"out: holds the results of another experiment \(differs in: axes\)"
+    ):
+        Store(tmp_path / "out").open(b, {})
