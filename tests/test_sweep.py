@@ -195,15 +195,14 @@ def test_a_real_scheduler_and_two_workers_give_identical_digests(small, by_hand,
 
         with Client(address, timeout=60) as client:
             client.wait_for_workers(2, timeout=60)  # the run below must see both workers
+            workers = set(client.scheduler_info(n_workers=-1)["workers"])
         result = run_sweep(
             load_experiment(small), tmp_path / "out", scheduler=address, report=False
         )
         assert result.workers == 2 and result.ran == 4
         frame, _ = read_table(tmp_path / "out")
         assert_rows_match(frame, by_hand)
-        assert set(frame["worker"]) <= {
-            w for w in frame["worker"] if w.startswith("tcp://127.0.0.1:")
-        }
+        assert set(frame["worker"]) <= workers  # ran there, not in an embedded cluster
     finally:
         _stop(procs)
 

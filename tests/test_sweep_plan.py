@@ -241,3 +241,13 @@ def test_a_folder_of_another_experiment_is_refused(tmp_path):
         ExperimentError, match=r"out: holds the results of another experiment \(differs in: axes\)"
     ):
         Store(tmp_path / "out").open(b, {})
+
+
+def test_a_random_sample_is_binned_along_a_dense_axis(tmp_path):
+    rng = np.random.default_rng(2)
+    loss = rng.uniform(0, 0.5, 40)
+    frame = pd.DataFrame({"run_id": [f"r{i}" for i in range(40)], "point": range(40),
+                          "replicate": 0, "seed": 0, "controller": "l1", "status": "ok",
+                          "error": "", "faults.loss": loss, "err": loss * 2})  # fmt: skip
+    [path] = all_figures(frame, ["faults.loss"], ["err"], tmp_path)
+    assert path.name == "err--faults-loss.png" and path.stat().st_size > 10_000

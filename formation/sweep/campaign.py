@@ -81,6 +81,7 @@ def run_sweep(
     on_row: Callable[[dict[str, Any], RunSpec], None] | None = None,
     report: bool = True,
     runner: str = "formation.api:run",
+    retry_failed: bool = False,
 ) -> SweepResult:
     """Run ``ex`` into folder ``out``; a second call on the same folder resumes it.
 
@@ -88,6 +89,7 @@ def run_sweep(
     after each finished run's row is on disk. Ctrl-C (KeyboardInterrupt) stops the sweep
     cleanly: the finished rows stay, the tables are rebuilt, the cluster is closed, and
     the result says ``interrupted``; no report is drawn then (``--report`` does it).
+    A failed run counts as done (it would fail again) unless ``retry_failed``.
     """
     from formation.sweep.engine import RunTask, cluster_size, code_fingerprint, connect, run_tasks
 
@@ -98,7 +100,7 @@ def run_sweep(
     store = Store(out)
     session = store.open(ex, meta)
     ids = {s.run_id for s in specs}
-    done = store.done_ids() & ids
+    done = store.done_ids(failed_too=not retry_failed) & ids
     store.compact(ids, meta)  # a table of what is there, even before anything runs
     todo = [s for s in specs if s.run_id not in done]
     result = SweepResult(store.folder, len(specs), len(done))

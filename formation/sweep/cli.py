@@ -69,6 +69,9 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
         help="only rebuild DIR's aggregate, figures and report.md from its table",
     )
     p.add_argument("--no-report", action="store_true", help="tables only, no figures or report")
+    p.add_argument(
+        "--retry-failed", action="store_true", help="run the failed runs of DIR again, too"
+    )
     return p
 
 
@@ -121,6 +124,7 @@ def _sweep(args: argparse.Namespace) -> int:
             on_start=bar.start,
             on_row=bar.row,
             report=not args.no_report,
+            retry_failed=args.retry_failed,
         )
     print(result.line(ex.name))
     if result.interrupted:

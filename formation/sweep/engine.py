@@ -266,6 +266,9 @@ def connect(
             with contextlib.suppress(Exception):
                 client.close(timeout=10)
         if cluster is not None:
+            # Workers still inside a cancelled run (Ctrl-C) do not stop by themselves; the
+            # nanny kills them after a few seconds and says so: expected here, not news.
+            logging.getLogger("distributed.nanny").setLevel(logging.ERROR)
             with contextlib.suppress(Exception):
                 cluster.close(timeout=10)
 

@@ -93,9 +93,10 @@ def metric_figure(
             if cols_axis:
                 cell = cell[cell[cols_axis] == cv]
             for k, lv in enumerate(line_levels):
-                _draw_line(
-                    ax, cell[cell[lines] == lv], metric, k, len(line_levels), str(lv), categorical
-                )
+                # against the controller itself: one point per line, nothing to dodge
+                dodge_lines = 1 if x_axis == lines else len(line_levels)
+                runs = cell[cell[lines] == lv]
+                _draw_line(ax, runs, metric, k, dodge_lines, str(lv), categorical)
             title = ", ".join(f"{a} = {v}" for a, v in ((rows_axis, rv), (cols_axis, cv)) if a)
             ax.set_title(title, fontsize=9)
             ax.grid(True, alpha=0.3)
@@ -133,7 +134,7 @@ def _draw_line(ax, runs, metric: str, k: int, n_lines: int, label: str, categori
     colour = COLOURS[k % len(COLOURS)]
     xs, means, lows, highs = map(np.array, (xs, means, lows, highs))
     if categorical:
-        dodge = (k - (n_lines - 1) / 2) * min(0.6 / max(n_lines, 1), 0.2)
+        dodge = (k - (n_lines - 1) / 2) * min(0.4 / n_lines, 0.12) if n_lines > 1 else 0.0
         err = np.vstack([means - lows, highs - means])
         err = np.where(np.isfinite(err), err, 0.0)
         ax.errorbar(xs + dodge, means, yerr=err, fmt="o", capsize=3, color=colour, label=label)

@@ -73,11 +73,14 @@ class Store:
         return json.loads(path.read_text())
 
     # -- rows ---------------------------------------------------------------------------
-    def done_ids(self) -> set[str]:
-        """Runs with a row file (finished, ok or failed)."""
+    def done_ids(self, failed_too: bool = True) -> set[str]:
+        """Runs with a row file: finished, ok or failed (only ok ones if not ``failed_too``)."""
         if not self.rows_dir.exists():
             return set()
-        return {p.stem for p in self.rows_dir.glob("*.json")}
+        paths = self.rows_dir.glob("*.json")
+        if failed_too:
+            return {p.stem for p in paths}
+        return {p.stem for p in paths if json.loads(p.read_text()).get("status") == "ok"}
 
     def write_row(self, row: dict[str, Any]) -> Path:
         """Write one run's row atomically (temp file, fsync, rename)."""
