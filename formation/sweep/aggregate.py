@@ -33,6 +33,7 @@ _NON_METRICS = {
     "overrides",
     "final_state_digest",
     "finished_at",
+    "code",
 }
 
 

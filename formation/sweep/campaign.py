@@ -35,6 +35,7 @@ class SweepResult:
     workers: int = 0
     report: Path | None = None
     rows: list[dict[str, Any]] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
 
     def line(self, name: str) -> str:
         rate = self.ran / self.elapsed_s if self.elapsed_s > 0 else 0.0
@@ -101,9 +102,16 @@ def run_sweep(
     session = store.open(ex, meta)
     ids = {s.run_id for s in specs}
     done = store.done_ids(failed_too=not retry_failed) & ids
-    store.compact(ids, meta)  # a table of what is there, even before anything runs
+    before = store.compact(ids, meta)  # a table of what is there, even before anything runs
     todo = [s for s in specs if s.run_id not in done]
     result = SweepResult(store.folder, len(specs), len(done))
+    other = before[before["code"].notna() & (before["code"] != code[:12])]
+    if len(other):
+        result.warnings.append(
+            f"{len(other)} of the runs already done in {store.folder} were made by other code "
+            f"(sources {', '.join(sorted(set(other['code'])))}, now {code[:12]}); "
+            "the report marks the table as mixed"
+        )
     by_id = {s.run_id: s for s in specs}
     kept: set[str] = set()
     tasks = [

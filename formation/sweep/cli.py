@@ -126,6 +126,8 @@ def _sweep(args: argparse.Namespace) -> int:
             report=not args.no_report,
             retry_failed=args.retry_failed,
         )
+    for warning in result.warnings:
+        print(f"formation sweep: warning: {warning}", file=sys.stderr)
     print(result.line(ex.name))
     if result.interrupted:
         print(f"  the finished runs are kept; run the same command to continue ({out})")

@@ -22,6 +22,7 @@ import functools
 import hashlib
 import importlib
 import json
+import logging
 import os
 import time
 import traceback
@@ -32,6 +33,7 @@ from typing import Any
 
 from formation.sweep.plan import RunSpec
 
+log = logging.getLogger("formation.sweep")
 PROJECT_PACKAGES = ("agents", "bus", "dashboards", "formation", "model", "plant")
 _ROOT = Path(__file__).resolve().parent.parent.parent
 
@@ -65,7 +67,13 @@ def execute(task: RunTask) -> dict[str, Any]:
         row = failed_row(task, exc, traceback.format_exc())
     row["run_time_s"] = time.perf_counter() - t0
     row["worker"] = _worker_address()
+    row["code"] = _code()[:12]
     return row
+
+
+@functools.lru_cache(maxsize=1)
+def _code() -> str:
+    return code_fingerprint()
 
 
 def scenario_of(source: str, text: str, overrides: dict[str, Any]):
@@ -182,7 +190,13 @@ def warm_up(embedded: bool = False) -> dict[str, Any]:
     import formation.scenario  # noqa: F401
     import formation.summary  # noqa: F401
 
-    return {"pid": os.getpid(), "code": code_fingerprint()}
+    try:
+        from distributed import get_worker
+
+        nthreads = get_worker().state.nthreads
+    except (ImportError, ValueError, AttributeError):
+        nthreads = 1
+    return {"pid": os.getpid(), "code": code_fingerprint(), "nthreads": nthreads}
 
 
 try:
@@ -312,6 +326,12 @@ def check_workers(client) -> dict[str, Any]:
             f"workers cannot import the project: {type(exc).__name__}: {exc}"
         ) from None
     for address, w in sorted(info.items()):
+        if w.get("nthreads", 1) > 1:
+            log.warning(
+                "worker %s runs %d threads: runs are CPU-bound Python and share its interpreter lock; start workers with --nthreads 1",
+                address,
+                w["nthreads"],
+            )  # noqa: E501
         if w["code"] != here:
             raise EngineError(
                 f"worker {address} runs other formation code (sources {w['code'][:12]}, "
@@ -349,21 +369,28 @@ def run_tasks(
     handed: set[str] = set()
     try:
         for future in as_completed(futures):
-            on_row(_row_of(future, by_key[future.key]))
+            row = _row_of(future, by_key[future.key])
+            if row is not None:
+                on_row(row)
             handed.add(future.key)
         return True
     except KeyboardInterrupt:
         for future in futures:
             if future.key not in handed and future.status in ("finished", "error"):
                 with contextlib.suppress(Exception):
-                    on_row(_row_of(future, by_key[future.key]))
+                    row = _row_of(future, by_key[future.key])
+                    if row is not None:
+                        on_row(row)
         with contextlib.suppress(Exception):
             client.cancel(futures, force=True)
         return False
 
 
-def _row_of(future, task: RunTask) -> dict[str, Any]:
-    """The task's row, or a failed row if the task itself failed (e.g. it killed workers)."""
+def _row_of(future, task: RunTask) -> dict[str, Any] | None:
+    """The task's row, a failed row if the task itself failed (e.g. it killed workers), or
+    None if it was cancelled (no row: the run is not done and a resume runs it)."""
+    if future.status == "cancelled":
+        return None
     if future.status == "error":
         exc = future.exception()
         if type(exc).__name__ == "KilledWorker":

@@ -135,9 +135,9 @@ class Experiment:
     def fingerprint_parts(self) -> dict[str, Any]:
         """What a results folder must agree on to be resumed (not the seed count)."""
         return {
-            "scenario_sha256": hashlib.sha256(self.scenario_text.encode()).hexdigest(),
+            "scenario text": hashlib.sha256(self.scenario_text.encode()).hexdigest(),
             "mode": self.mode,
-            "set": self.fixed,
+            "[set]": self.fixed,
             "axes": [a.spec() for a in self.axes],
             "sample": self.sample,
             "seed": self.seed,
@@ -321,7 +321,7 @@ def _flatten(table: dict, where: str, fail, leaf) -> dict[str, Any]:
 
 
 def _is_axis_spec(v: Any) -> bool:
-    return isinstance(v, list) or (isinstance(v, dict) and bool(set(v) & (_AXIS_KEYS - {"keys"})))
+    return isinstance(v, list) or (isinstance(v, dict) and bool(set(v) & _AXIS_KEYS))
 
 
 def _axes(table: dict, fail) -> list[Axis]:
@@ -379,6 +379,8 @@ def _axis(name: str, spec: Any, fail) -> Axis:
         if len({json.dumps(v, sort_keys=True) for v in values}) != len(values):
             raise fail(f"{at}.values", f"repeated value in {values!r}")
         return Axis(name, tuple(keys), values=tuple(values))
+    if "low" not in spec and "high" not in spec:
+        raise fail(at, "needs values = [...] or a range (low, high)")
     low, high = spec.get("low"), spec.get("high")
     for k, v in (("low", low), ("high", high)):
         if isinstance(v, bool) or not isinstance(v, (int, float)):

@@ -105,7 +105,7 @@ def report_text(frame, meta, agg, diffs, axes, plots, figures, folder: Path) -> 
         ["seeds", seed_rule],
         ["interval", METHOD],
         ["time per run", _time_text(frame)],
-        ["code", f"`{str(meta.get('code', ''))[:12]}` (sha256 of the project's sources)"],
+        ["code", _code_text(frame, meta)],
     ]
     lines += _table(["", ""], facts) + [""]
 
@@ -210,6 +210,15 @@ def _levels_text(a: dict) -> str:
         )
     keys = [k for k in a.get("keys", []) if k != a["name"]]
     return levels + (f" (sets {', '.join(f'`{k}`' for k in keys)})" if keys else "")
+
+
+def _code_text(frame, meta) -> str:
+    """The sources' sha256 the runs were made with; a warning if they differ."""
+    codes = frame["code"].dropna().value_counts() if "code" in frame else None
+    if codes is None or len(codes) <= 1:
+        return f"`{str(meta.get('code', ''))[:12]}` (sha256 of the project's Python sources)"
+    mixed = ", ".join(f"`{c}` ({n} runs)" for c, n in codes.items())
+    return f"**mixed**: {mixed}: the runs were made by different code; rerun into a new --out"
 
 
 def _time_text(frame) -> str:

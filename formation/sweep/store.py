@@ -27,7 +27,10 @@ from formation.sweep.experiment import Experiment, ExperimentError
 TABLE_META_KEY = b"formation.sweep"  # parquet key-value metadata: the experiment, as JSON
 # The table's first columns, in order; then the parameters, then the metrics.
 ID_COLUMNS = ("run_id", "point", "replicate", "seed", "controller", "status", "error")
-TAIL_COLUMNS = ("wall_time_s", "run_time_s", "final_state_digest", "worker", "session", "overrides")
+TAIL_COLUMNS = (
+    "wall_time_s", "run_time_s", "final_state_digest", "worker", "session", "code",
+    "finished_at", "overrides",
+)  # fmt: skip
 
 
 class Store:
