@@ -209,8 +209,10 @@ def test_figures_have_a_line_per_controller(tmp_path):
     import matplotlib.image
 
     paths = all_figures(_frame(), ["controller.motion", "faults.loss"], ["err"], tmp_path)
-    assert [p.name for p in paths] == ["err--faults-loss.png"]
-    image = matplotlib.image.imread(paths[0])
+    assert [(f.path.name, f.metric, f.axis) for f in paths] == [
+        ("err--faults-loss.png", "err", "faults.loss")
+    ]
+    image = matplotlib.image.imread(paths[0].path)
     assert image.shape[0] > 300 and image.std() > 0.05  # drawn, not blank
 
 
@@ -249,5 +251,5 @@ def test_a_random_sample_is_binned_along_a_dense_axis(tmp_path):
     frame = pd.DataFrame({"run_id": [f"r{i}" for i in range(40)], "point": range(40),
                           "replicate": 0, "seed": 0, "controller": "l1", "status": "ok",
                           "error": "", "faults.loss": loss, "err": loss * 2})  # fmt: skip
-    [path] = all_figures(frame, ["faults.loss"], ["err"], tmp_path)
-    assert path.name == "err--faults-loss.png" and path.stat().st_size > 10_000
+    [figure] = all_figures(frame, ["faults.loss"], ["err"], tmp_path)
+    assert figure.path.name == "err--faults-loss.png" and figure.path.stat().st_size > 10_000

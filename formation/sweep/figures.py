@@ -10,6 +10,7 @@ A numeric axis with many distinct values (a random sample) is cut into quantile 
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -145,7 +146,16 @@ def _draw_line(ax, runs, metric: str, k: int, n_lines: int, label: str, categori
         ax.fill_between(xs[band], lows[band], highs[band], color=colour, alpha=0.2, linewidth=0)
 
 
-def all_figures(frame, axes: list[str], plots: list[str], outdir: Path) -> list[Path]:
+@dataclass(frozen=True)
+class FigureFile:
+    """A written figure: where, and which metric against which axis."""
+
+    path: Path
+    metric: str
+    axis: str
+
+
+def all_figures(frame, axes: list[str], plots: list[str], outdir: Path) -> list[FigureFile]:
     """Every (plotted metric, axis) figure; the controller gives the lines.
 
     With no axis but the controller (L1 against PID, LQR, ...), each metric is drawn
@@ -162,7 +172,7 @@ def all_figures(frame, axes: list[str], plots: list[str], outdir: Path) -> list[
             path = outdir / f"{slug(metric)}--{slug(x_axis)}.png"
             made = metric_figure(frame, metric, x_axis, others, lines, path)
             if made is not None:
-                out.append(made)
+                out.append(FigureFile(made, metric, x_axis))
     return out
 
 
@@ -172,8 +182,3 @@ def _same_as_controller(frame, axis: str) -> bool:
     if pairs.empty:
         return False
     return bool((pairs[axis].astype(str) == pairs["controller"].astype(str)).all())
-
-
-def panel_count(frame, axes: list[str]) -> int:
-    """How many figures :func:`all_figures` would draw per metric (for the report)."""
-    return max(1, sum(1 for a in axes if not _same_as_controller(frame, a)))

@@ -159,8 +159,13 @@ def report_text(frame, meta, agg, diffs, axes, plots, figures, folder: Path) -> 
     if not figures:
         lines += ["No figure: no finished run has a plotted metric.", ""]
     for f in figures:
-        rel = f.relative_to(folder).as_posix()
-        lines += [f"### {f.stem.replace('--', ' against ')}", "", f"![{f.stem}]({rel})", ""]
+        rel = f.path.relative_to(folder).as_posix()
+        lines += [
+            f"### `{f.metric}` against `{f.axis}`",
+            "",
+            f"![{f.metric} against {f.axis}]({rel})",
+            "",
+        ]
 
     bad = frame[frame["status"] != "ok"]
     if len(bad):
