@@ -384,8 +384,9 @@ def build_parser() -> argparse.ArgumentParser:
     router.add_argument("--credentials", type=Path, default=None,
                         help="secure router: the run's credentials folder (role router)")  # fmt: skip
     from dashboards import commands
+    from formation.sweep import cli as sweep_cli
 
-    parser.set_defaults(dashboard_handlers=commands.add_all(sub))
+    parser.set_defaults(dashboard_handlers={**commands.add_all(sub), **sweep_cli.add_all(sub)})
     return parser
 
 

@@ -104,7 +104,7 @@ def test_embedded_sweep_gives_the_rows_of_the_runs_made_by_hand(small, by_hand, 
 
 def flaky_run(scenario, seed, mode="inprocess"):
     """formation.api.run, but a lossy run raises and the first PID run kills its worker."""
-    if scenario.fault_config.default.loss > 0:
+    if scenario.fault_config.channels["share"].loss > 0:
         raise RuntimeError("injected crash")
     marker = Path(os.environ["SWEEP_TEST_MARKER"])
     if scenario.controller == "pid" and not marker.exists():

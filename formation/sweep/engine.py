@@ -17,7 +17,6 @@ row. Nothing in a row depends on the worker but its ``worker`` column.
 from __future__ import annotations
 
 import contextlib
-import copy
 import functools
 import hashlib
 import importlib
@@ -82,12 +81,10 @@ def scenario_of(source: str, text: str, overrides: dict[str, Any]):
     The same steps as ``load``: the overrides set in the TOML tables, then ``parse``, so a
     bad value names ``source`` and the key exactly as ``formation run`` would.
     """
-    from formation.scenario import parse, set_dotted
+    from formation.scenario import parse
 
-    data = copy.deepcopy(_parsed(source, text))
-    for key, value in overrides.items():
-        set_dotted(data, key, value, source)
-    return parse(data, source)
+    # parse copies the tables and applies (and records) the overrides, as load does.
+    return parse(_parsed(source, text), source, overrides)
 
 
 @functools.lru_cache(maxsize=8)
