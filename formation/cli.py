@@ -400,6 +400,10 @@ def main(argv: list[str] | None = None) -> int:
     from formation.nodes import NodeError
 
     try:
+        if args.command in ("run", "plant", "agent", "record"):
+            from bus.session import BusConfig
+
+            BusConfig.from_env()  # a bad FORMATION_ZENOH_* variable is an error, never ignored
         if args.command == "run":
             return _run(args)
         if args.command == "plant":
@@ -425,7 +429,8 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except Exception as exc:  # noqa: BLE001 - the one place a surprise becomes one line
         if type(exc).__module__.startswith("zenoh") or type(exc).__name__ == "ZError":
-            print(f"formation {args.command}: the bus refused: {exc}", file=sys.stderr)
+            why = str(exc).split(" at /", 1)[0].strip()  # Zenoh appends its source location
+            print(f"formation {args.command}: the bus refused: {why}", file=sys.stderr)
             return 2
         raise
     return 1

@@ -545,6 +545,7 @@ def read_bus(t: Table) -> BusConfig | None:
     """[bus]: checked here (``formation check`` sees it), built into a BusConfig."""
     if not t.data:
         return None
+    t.used.update(("mode", "listen", "connect", "lease_ms", "lowlatency", "secure"))
     kw = {}
     if t.has("mode"):
         kw["mode"] = t.get("mode", str, check=one_of(MODES))

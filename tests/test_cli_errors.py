@@ -1,0 +1,88 @@
+"""Bad input: one clear line on stderr and exit code 2, never a traceback (issue: hardening)."""
+
+import subprocess
+import sys
+
+import pytest
+
+from formation.cli import main
+
+
+@pytest.fixture
+def files(tmp_path):
+    (tmp_path / "bin.toml").write_bytes(b"\xff\xfe\x00\x01binary")
+    (tmp_path / "bad.toml").write_text("[scenario\n")
+    (tmp_path / "folder").mkdir()
+    return tmp_path
+
+
+CASES = [
+    (["run", "{tmp}/folder"], "is a folder, not a scenario file"),
+    (["run", "{tmp}/bin.toml"], "not a text file"),
+    (["run", "{tmp}/bad.toml"], "not valid TOML"),
+    (["run", "x.toml"], "x.toml: no such scenario file"),
+    (["check", "x"], "x: no such scenario file (nor scenarios/x.toml)"),
+    (["run", "paper", "--seed", "-1"], "--seed: must be in [0, 2^32), got -1"),
+    (["run", "paper", "--run-id", "a/b*"], "run id must match"),
+    (["run", "paper", "--out", "/proc/forbidden/x"], "--out /proc/forbidden/x: cannot create"),
+    (["run", "paper", "--record", "/proc/x/y.rrd"], "--record /proc/x: cannot create"),
+    (["run", "paper", "--delay-ms", "inf"], "--delay-ms: must be a finite number"),
+    (["run", "paper", "--jitter-ms", "nan"], "--jitter-ms: must be a finite number"),
+    (["run", "paper", "--loss", "1.5"], "--loss: must be a finite number in [0, 1]"),
+    (["run", "paper", "--duration", "0"], "--duration: must be a finite number"),
+    (
+        ["run", "paper", "--set", "scenario.duration_s=1e18"],
+        "scenario.duration_s: must be <= 1e+06",
+    ),
+    (["run", "paper", "--set", "scenario.duration_s=inf"], "scenario.duration_s: must be finite"),
+    (["run", "paper", "--set", "bus.mode=hyper"], "bus.mode: must be one of"),
+    (["run", "paper", "--set", "bus.speed=1"], "bus.speed: unknown key"),
+    (["run", "paper", "--set", "oops"], "--set 'oops': expected KEY=VALUE"),
+    (["run", "paper", "--set", "faults.sensor.loss=2"], "faults.sensor.loss: must be in [0, 1]"),
+    (["run", "paper", "--crash", "banana"], "--crash 'banana': expected AGENT@AT[+DOWN]"),
+    (["run", "paper", "--crash", "9@1+1"], "faults.crashes[0].agent: must be in [0, 2]"),
+    (["run", "paper", "--pause", "1@2"], "--pause '1@2': a pause needs its length"),
+    (["run", "paper", "--channels", "radio"], "faults.channels: must be distinct names"),
+    (["agent", "paper", "--id", "7", "--run-id", "R1"], "--id: "),
+    (
+        ["run", "paper", "--attach", "--crash", "1@1+1", "--duration", "2"],
+        "scheduled crashes and pauses need the launcher",
+    ),
+]
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"), CASES, ids=lambda v: " ".join(v) if isinstance(v, list) else None
+)
+def test_bad_input_is_one_line(files, capsys, argv, message):
+    argv = [a.replace("{tmp}", str(files)) for a in argv]
+    if argv[0] == "run":
+        argv += [] if "--out" in argv else ["--out", str(files / "run")]
+        argv += [] if "--record" in argv else ["--no-record"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert message in err[0], err[0]
+
+
+def test_an_unreachable_router_is_one_line(files, capsys):
+    assert main(["run", "paper", "--router", "tcp/127.0.0.1:1", "--out", str(files / "r"),
+                 "--no-record"]) == 2  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "the bus refused" in err[0] and " at /" not in err[0]
+
+
+def test_a_bad_environment_variable_is_refused(files, capsys, monkeypatch):
+    monkeypatch.setenv("FORMATION_ZENOH_MODE", "hyper")
+    assert main(["run", "paper", "--out", str(files / "e"), "--no-record"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "mode: must be one of" in err[0]
+
+
+def test_no_traceback_from_the_process_either(files):
+    proc = subprocess.run(
+        [sys.executable, "-m", "formation.cli", "run", str(files / "bin.toml")],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
