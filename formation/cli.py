@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from formation.config import ConfigError
+from formation.result import RunInterrupted
 from formation.scenario import CONTROLLERS, Scenario, load
 
 
@@ -228,37 +229,21 @@ def _run(args: argparse.Namespace) -> int:
     summary_path = (args.summary or out / "summary.json").resolve()
     _writable_folder(summary_path.parent, "--summary")
     progress = _progress()
-    with progress:
-        task = progress.add_task(scenario.name, total=scenario.ticks, sim=0.0, tps=0.0, rtf=0.0)
-        t0 = time.perf_counter()
-
-        def update(tick: int, ticks: int) -> None:
-            wall = max(time.perf_counter() - t0, 1e-9)
-            sim = tick * scenario.control_period
-            progress.update(task, completed=tick, sim=sim, tps=tick / wall, rtf=sim / wall)
-
-        if args.mode == "inprocess":
-            clock = None
-            if record is None:
-                from formation.inprocess import run_inprocess
-
-                result = run_inprocess(scenario, seed, progress=update)
-            else:
-                from dashboards.commands import record_run_inprocess
-
-                result, _ = record_run_inprocess(scenario, seed, record, args.view, progress=update)
-        else:
-            from formation.launcher import LaunchOptions, run_processes, scenario_args
-
-            clock = scenario.runtime.clock
-            opts = LaunchOptions(
-                scenario_args(scenario), seed, clock, router=args.router, spawn=not args.attach,
-                run_id=args.run_id, record=record is not None,
-                record_path=str(record) if record else None, view=args.view,
-                secure=args.secure, credentials=str(args.credentials) if args.credentials else None,
-                credentials_dir=str(out),
-            )  # fmt: skip
-            result = run_processes(scenario, opts, progress=update)
+    try:
+        with progress:
+            result, clock = _run_with_progress(args, scenario, seed, record, out, progress)
+    except RunInterrupted as stop:
+        if stop.result is None:
+            raise KeyboardInterrupt(stop.account) from None
+        summary = summary_mod.build(scenario, stop.result, args.mode, seed,
+                                    clock=scenario.runtime.clock if args.mode != "inprocess" else None)  # fmt: skip
+        summary["interrupted"] = stop.account
+        if record is not None:
+            summary.setdefault("recording", {"path": str(record)})
+        summary_mod.write(summary, summary_path)
+        stop.result.history.save(out / "history.npz")
+        print(f"formation run: {stop.account}; partial summary: {summary_path}", file=sys.stderr)
+        return 130
     summary = summary_mod.build(scenario, result, args.mode, seed, clock=clock)
     summary_mod.write(summary, summary_path)
     result.history.save(out / "history.npz")
@@ -276,6 +261,37 @@ def _run(args: argparse.Namespace) -> int:
             state = "complete" if rec.get("complete") else "INCOMPLETE"
             print(f"  recording: {rec['path']} ({state})")
     return 0
+
+
+def _run_with_progress(args, scenario: Scenario, seed: int, record: Path | None, out: Path,
+                       progress):  # fmt: skip
+    """The run itself, in process or as processes, reporting to ``progress``."""
+    task = progress.add_task(scenario.name, total=scenario.ticks, sim=0.0, tps=0.0, rtf=0.0)
+    t0 = time.perf_counter()
+
+    def update(tick: int, ticks: int) -> None:
+        wall = max(time.perf_counter() - t0, 1e-9)
+        sim = tick * scenario.control_period
+        progress.update(task, completed=tick, sim=sim, tps=tick / wall, rtf=sim / wall)
+
+    if args.mode == "inprocess":
+        if record is None:
+            from formation.inprocess import run_inprocess
+
+            return run_inprocess(scenario, seed, progress=update), None
+        from dashboards.commands import record_run_inprocess
+
+        result, _ = record_run_inprocess(scenario, seed, record, args.view, progress=update)
+        return result, None
+    from formation.launcher import LaunchOptions, run_processes, scenario_args
+
+    opts = LaunchOptions(
+        scenario_args(scenario), seed, scenario.runtime.clock, router=args.router,
+        spawn=not args.attach, run_id=args.run_id, record=record is not None,
+        record_path=str(record) if record else None, view=args.view, secure=args.secure,
+        credentials=str(args.credentials) if args.credentials else None, credentials_dir=str(out),
+    )  # fmt: skip
+    return run_processes(scenario, opts, progress=update), scenario.runtime.clock
 
 
 # -- formation plant / agent -------------------------------------------------------------------

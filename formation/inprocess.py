@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 from formation.loop import AgentLoop, Membership, PlantLoop, ProcessEvent, pause_windows, schedule
 from formation.reports import AgentReport
-from formation.result import RunResult, assemble
+from formation.result import RunInterrupted, RunResult, assemble
 from formation.scenario import Scenario
 from formation.telemetry import Sink, Telemetrist
 
@@ -93,16 +93,31 @@ def run_inprocess(
     progress: Callable[[int, int], None] | None = None,
     telemetry: Sink | None = None,
 ) -> RunResult:
-    """Run ``scenario`` in this process; ``telemetry`` receives every telemetry batch."""
+    """Run ``scenario`` in this process; ``telemetry`` receives every telemetry batch.
+
+    Ctrl-C raises :class:`~formation.result.RunInterrupted` carrying the result of
+    the ticks run so far (``extra["complete"]`` False).
+    """
     seed = scenario.seed if seed is None else seed
     team = Team(scenario, seed, telemetry)
     ticks = scenario.ticks
     start = time.perf_counter()
-    for k in range(ticks):
-        team.tick(k)
-        if progress is not None and k % 200 == 0:
-            progress(k, ticks)
-    wall = time.perf_counter() - start
+    k = 0
+    try:
+        for k in range(ticks):
+            team.tick(k)
+            if progress is not None and k % 200 == 0:
+                progress(k, ticks)
+    except KeyboardInterrupt:
+        result = _finish(scenario, team, time.perf_counter() - start)
+        result.extra["complete"] = False
+        raise RunInterrupted(
+            result, f"interrupted at tick {k} (t = {k * scenario.control_period:.2f} s)"
+        ) from None
+    return _finish(scenario, team, time.perf_counter() - start)
+
+
+def _finish(scenario: Scenario, team: Team, wall: float) -> RunResult:
     agents = team.finish()
     plant = team.plant.report(team.membership.log, wall)
     return assemble(scenario, plant, agents, wall)

@@ -45,7 +45,7 @@ from bus.session import (
 )
 from formation.nodes import read_journal
 from formation.reports import AgentReport, PlantReport, ReportError, parse_report
-from formation.result import RunResult, assemble
+from formation.result import RunInterrupted, RunResult, assemble
 from formation.scenario import Scenario
 
 log = logging.getLogger("formation.launcher")
@@ -191,6 +191,9 @@ class Launcher:
                               "processes (not --attach)")  # fmt: skip
         attached = None
         start = time.perf_counter()
+        t_start = start
+        wall = 0.0
+        interrupted: str | None = None
         with open_session(self.own_cfg) as session:
             self.control: Fifo[Control] = Fifo()
             sub = Subscription(session, keys.any_control(self.run_id), self.control.sink,
@@ -219,14 +222,27 @@ class Launcher:
                 self._send(ControlKind.STOP, sc.ticks, "exit")
                 wall = time.perf_counter() - t_start
                 self._let_exit(timeout=10.0)
-                malformed_here = sub.snapshot()
+            except KeyboardInterrupt:
+                interrupted = self._interrupted()
+                wall = time.perf_counter() - t_start
             finally:
+                malformed_here = sub.snapshot()
                 if attached is not None:
                     attached.close()
                 codes = self._stop_all()
                 sub.close()
                 self.watcher.close()
                 token.undeclare()
+        if interrupted is not None:
+            partial = None
+            if (keys.PLANT, 0) in self.reports:
+                partial = self._assemble(wall)
+                partial.extra["complete"] = False
+                partial.extra["processes"] = {"run_id": self.run_id, "exit_codes": codes,
+                                              "pids": self.pids}  # fmt: skip
+            if self._tmp is not None:
+                self._tmp.cleanup()
+            raise RunInterrupted(partial, interrupted)
         result = self._assemble(wall)
         if keys.RECORDER in self.children:
             result.extra["recording"] = _recording(self.children[keys.RECORDER], opts, result)
@@ -243,6 +259,24 @@ class Launcher:
         if self._tmp is not None:
             self._tmp.cleanup()
         return result
+
+    def _interrupted(self) -> str:
+        """Ctrl-C: tell every process, take the reports that still come (a few seconds)."""
+        tick = self.last_progress[0]
+        account = f"interrupted at tick {tick} (t = {tick * self.scenario.control_period:.2f} s)"
+        try:
+            self._send(ControlKind.STOP, tick, "interrupted")
+            deadline = time.monotonic() + 3.0
+            while time.monotonic() < deadline and (keys.PLANT, 0) not in self.reports:
+                msg = self.control.wait_for(lambda c: c.kind == ControlKind.DONE, 0.2)
+                if msg is not None:
+                    self._take_report(msg)
+                elif all(c.proc.poll() is not None for r, c in self.children.items()
+                         if r != keys.RECORDER):  # fmt: skip
+                    break
+        except KeyboardInterrupt:
+            pass  # a second Ctrl-C: stop now
+        return account
 
     def _send(self, kind: ControlKind, tick: int = 0, text: str = "") -> None:
         self.pub.put(encode(Control(kind, keys.control_sender_id(keys.LAUNCHER), tick, text)))

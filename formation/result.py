@@ -35,6 +35,15 @@ class RunResult:
     extra: dict = field(default_factory=dict)
 
 
+class RunInterrupted(KeyboardInterrupt):
+    """Ctrl-C during a run: ``result`` holds everything known so far (None if nothing is)."""
+
+    def __init__(self, result: RunResult | None, account: str) -> None:
+        super().__init__(account)
+        self.result = result
+        self.account = account
+
+
 def assemble(scenario: Scenario, plant: PlantReport, agents: list[AgentReport],
              wall: float) -> RunResult:  # fmt: skip
     """The run's result from the plant's report and every agent incarnation's."""

@@ -64,6 +64,7 @@ def build(
     d["gains"] = scenario.gains
     summary = {
         "schema": SCHEMA,
+        "complete": result.extra.get("complete", True),
         "scenario": scenario.name,
         "scenario_file": scenario.source,
         "controller": scenario.controller,
