@@ -4,133 +4,66 @@ Each is an ``add_*_parser(subparsers)`` that adds its arguments and a
 ``cmd_*(args) -> int`` that runs it; ``formation/cli.py`` wires them::
 
     from dashboards import commands
-    commands.add_record_parser(sub); commands.add_view_parser(sub)
-    commands.add_report_parser(sub)
-    ...
-    if args.command == "record": return commands.cmd_record(args)
+    handlers = commands.add_all(sub)        # {"record": cmd_record, ...}
 
-:func:`record_run_inprocess` is ``run_inprocess`` with a recorder as its
-telemetry sink (``formation run --mode inprocess --record PATH.rrd``).
+:func:`record_run_inprocess` is ``run_inprocess`` with a recorder child
+process as its telemetry sink (``formation run --mode inprocess --record
+PATH.rrd``). Building the parsers imports neither Rerun nor matplotlib:
+the commands import what they use when they run.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import subprocess
 import sys
-import threading
 from pathlib import Path
 from typing import Any
 
-
-# -- record ----------------------------------------------------------------------------------
-def add_record_parser(subparsers) -> argparse.ArgumentParser:
-    """``formation record SCENARIO --run-id ID --out PATH.rrd [--view]``."""
-    p = subparsers.add_parser(
-        "record",
-        help="record a distributed run's telemetry to a .rrd file until STOP or SIGTERM",
-        description=(
-            "Subscribe to formation/<run>/telemetry/*, log it to Rerun, and stop on the "
-            "launcher's STOP (formation/<run>/control/launcher) or SIGTERM/SIGINT; then "
-            "print the counts as one JSON line. Prints 'READY recorder <run>' once subscribed."
-        ),
-    )
-    p.add_argument(
-        "scenario", nargs="?", default=None, help="scenario file or name (default: paper)"
-    )
-    p.add_argument("--run-id", required=True, help="the run to record (bus key namespace)")
-    p.add_argument("--out", type=Path, required=True, help="the .rrd file to write")
-    p.add_argument("--view", action="store_true", help="also stream to a Rerun viewer if possible")
-    p.add_argument("--controller", default=None, help="override [controller].motion (blueprint)")
-    p.add_argument("--connect", default=None, help="peer mode: the hub endpoint to connect to")
-    p.add_argument("--router", default=None, help="client mode through this Zenoh router")
-    p.add_argument("--listen", default=None, help="peer mode: be the hub, listening here")
-    p.add_argument("--quiet-s", type=float, default=0.3, help="drain until this long silent")
-    p.add_argument(
-        "--finish-timeout-s", type=float, default=10.0,
-        help='after the launcher\'s STOP "finish", wait this long at most for its STOP "exit"',
-    )  # fmt: skip
-    return p
+from bus.keys import new_run_id
+from dashboards.pipe_recorder import PipeRecorder
+from dashboards.recorder_process import add_record_parser, cmd_record
+from dashboards.recording import recording_summary
+from dashboards.signals import install_signal_handlers, restore_signal_handlers
+from dashboards.viewer import has_display, open_in_viewer, rerun_executable
+from formation.inprocess import RunResult, run_inprocess
 
 
-def cmd_record(args: argparse.Namespace) -> int:
-    from bus.session import BusConfig, client_config, hub_config
-    from dashboards.recorder import run_recorder_process
-    from formation.scenario import ScenarioError, load
-
-    try:
-        scenario = load(args.scenario)
-        if args.controller:
-            scenario = scenario.with_controller(args.controller)
-    except ScenarioError as exc:
-        print(f"formation record: {exc}", file=sys.stderr)
-        return 2
-    if args.router:
-        cfg = client_config(args.router)
-    elif args.connect:  # FORMATION_ZENOH_MODE still applies (client + --connect a router)
-        cfg = BusConfig.from_env().merged({"connect": [args.connect]}, "--connect")
-    elif args.listen:
-        cfg = hub_config(args.listen)
-    else:  # the scenario's [bus] table, then FORMATION_ZENOH_* (as the plant and agents)
-        cfg = BusConfig.resolve(scenario.bus) if scenario.bus else BusConfig.from_env()
-
-    def ready(line: str) -> None:
-        print(line, flush=True)
-
-    result = run_recorder_process(
-        scenario, args.run_id, args.out, view=args.view, bus_config=cfg, quiet_s=args.quiet_s,
-        finish_timeout_s=args.finish_timeout_s, ready=ready,
-    )  # fmt: skip
-    print(json.dumps(result), flush=True)
-    return 0 if result["errors"] == 0 else 1
-
-
+# -- record, in process ------------------------------------------------------------------------
 def record_run_inprocess(
-    scenario,
+    scenario: Any,
     seed: int | None,
     rrd_path: str | Path,
     view: bool = False,
     *,
     progress=None,
     run_id: str | None = None,
-):
-    """``run_inprocess`` with a :class:`Recorder` as its sink: ``(RunResult, counts)``.
+) -> tuple[RunResult, dict]:
+    """``run_inprocess`` recorded by a child process: ``(RunResult, counts)``.
 
-    ``counts`` is the recorder's received batches/rows per source and
-    stream; ``result.extra["recording"]`` (so the summary) gets the path,
-    whether everything sent was logged, and the file size. SIGTERM/SIGINT
-    during the run still leave a finalised file.
+    ``counts`` is what the recorder logged per source and stream;
+    ``result.extra["recording"]`` (so the summary) is
+    :func:`dashboards.recording.recording_summary`: the path, whether the
+    recording is complete, rows sent and received per stream, the file size.
+    SIGTERM/SIGINT during the run still leave a finalised file, and so does
+    SIGKILL (the child finalises at the end of its pipe).
     """
-    from bus.keys import new_run_id
-    from dashboards.recorder import Recorder, install_signal_handlers, restore_signal_handlers
-    from formation.inprocess import run_inprocess
-
     rid = run_id or new_run_id()
-    recorder = Recorder(rrd_path, scenario, rid, view=view)
-    previous = {}
-    if threading.current_thread() is threading.main_thread():
-        previous = install_signal_handlers(recorder)
+    recorder = PipeRecorder(rrd_path, scenario, rid, view=view)
+    previous = install_signal_handlers(recorder.close)
     try:
-        result = run_inprocess(scenario, seed, progress=progress, telemetry=recorder.on_telemetry)
+        result = run_inprocess(scenario, seed, progress=progress, telemetry=recorder)
     finally:
-        recorder.close()
-        restore_signal_handlers(recorder, previous)
-    counts = recorder.counts()
-    cmp = recorder.compare(result.extra.get("telemetry_sent", {}))
-    result.extra["recording"] = {
-        "path": str(rrd_path),
-        "run_id": rid,
-        "complete": cmp["ok"],
-        "missing_batches": sum(s["missing"] for s in cmp["streams"].values()),
-        "errors": recorder.stats()["errors"],
-        "file_bytes": Path(rrd_path).stat().st_size,
-    }
-    return result, counts
+        report = recorder.close()
+        restore_signal_handlers(recorder.close, previous)
+    summary = recording_summary(
+        rrd_path, result.extra.get("telemetry_sent", {}), report, exit_code=recorder.exit_code
+    )
+    result.extra["recording"] = {"run_id": rid, **summary}
+    return result, (report.counts if report is not None else {})
 
 
 # -- view ------------------------------------------------------------------------------------
-def add_view_parser(subparsers) -> argparse.ArgumentParser:
+def add_view_parser(subparsers: Any) -> argparse.ArgumentParser:
     """``formation view PATH.rrd``."""
     p = subparsers.add_parser("view", help="open a recording in the Rerun viewer")
     p.add_argument(
@@ -140,8 +73,6 @@ def add_view_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from dashboards.recorder import has_display, rerun_executable
-
     path = Path(args.path)
     if path.is_dir():
         path = path / "recording.rrd"
@@ -155,48 +86,38 @@ def cmd_view(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
-    exe = rerun_executable()
-    if exe is None:
+    if rerun_executable() is None:
         print("formation view: the rerun viewer is not installed", file=sys.stderr)
         return 1
-    argv = [exe, str(path)]
-    rbl = _blueprint_file(path)
-    if rbl is not None:
-        argv.append(str(rbl))
-    subprocess.Popen(
-        argv,
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,  # the viewer outlives this command
-    )
+    open_in_viewer(path, _blueprint_file(path))
     print(f"formation view: opened {path} in the Rerun viewer")
     return 0
 
 
 def _blueprint_file(path: Path) -> Path | None:
     """A .rbl next to a recording that carries no blueprint of its own (older files)."""
-    import rerun.chunk as rrc
+    import rerun.chunk as rrc  # Rerun: only when a recording is opened
+
+    from dashboards.blueprint import blueprint_for
+    from dashboards.report import read_recording
+    from dashboards.runinfo import RunInfo
 
     try:
         if rrc.RrdReader(path).blueprints():
             return None
-    except Exception:
+    except Exception:  # noqa: BLE001 - an unreadable file: let the viewer say why
         return None
-    from dashboards.blueprint import build_blueprint
-    from dashboards.report import read_recording
-
     rec = read_recording(path)
-    info = rec.info()
-    n = int(info.get("n_robots") or len(rec.robots()) or 3)
-    bp = build_blueprint(n, info.get("controller", "l1"))
+    info = RunInfo.from_dict(rec.info())
+    if not info.n_robots:
+        info = RunInfo(n_robots=len(rec.robots()) or 3, controller="l1")
     out = path.with_suffix(".rbl")
-    bp.save("formation", str(out))
+    blueprint_for(info).save("formation", str(out))
     return out
 
 
 # -- report ----------------------------------------------------------------------------------
-def add_report_parser(subparsers) -> argparse.ArgumentParser:
+def add_report_parser(subparsers: Any) -> argparse.ArgumentParser:
     """``formation report PATH [PATH ...] [--out DIR]``."""
     p = subparsers.add_parser(
         "report",
@@ -212,7 +133,7 @@ def add_report_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from dashboards.report import ReportError, make_report
+    from dashboards.report import ReportError, make_report  # matplotlib: only when drawing
 
     try:
         figures = make_report(args.paths, args.out)
@@ -224,7 +145,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_all(subparsers) -> dict[str, Any]:
+def add_all(subparsers: Any) -> dict[str, Any]:
     """Add record, view and report; returns {command: handler}."""
     add_record_parser(subparsers)
     add_view_parser(subparsers)

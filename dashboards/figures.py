@@ -1,11 +1,18 @@
 """The paper's figures (Fig. 2 and 3): trajectories with obstacles, and formation error.
 
 Matplotlib with the Agg backend, so figures are written without a display.
+Robot colours are :mod:`dashboards.palette`'s, the same as in the Rerun
+recording. The trajectories keep an equal aspect (a formation's shape is
+what the figure shows) and the figure takes the shape of the data's
+bounding box, its width/height ratio held within ``ASPECT_LIMITS``; a path
+longer and thinner than that gets an inset, at equal aspect, of where the
+team meets the obstacles (or of its end, without obstacles).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -14,13 +21,87 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Circle  # noqa: E402
 
+from dashboards.palette import mpl, robot_colour  # noqa: E402
+from dashboards.runinfo import RunInfo  # noqa: E402
 from formation.history import team_error  # noqa: E402
 
-COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
+ASPECT_LIMITS = (0.6, 2.5)  # width / height of the trajectories' axes
+MAP_WIDTH_IN = 7.0
+REFERENCE_COLOUR, AVOIDING_COLOUR = "tab:green", "tab:red"
+
+Bounds = tuple[float, float, float, float]  # x_min, x_max, y_min, y_max
 
 
-def _colour(i: int) -> str:
-    return COLOURS[i % len(COLOURS)]
+def colour(i: int) -> tuple[float, float, float]:
+    """Robot ``i``'s colour, as in the recording."""
+    return mpl(robot_colour(i))
+
+
+def trajectory_bounds(
+    h: dict, obstacles: np.ndarray, detection_radius: float, robot_radius: float
+) -> Bounds:
+    """The box around every path, the target's, and the obstacles with their rings."""
+    pts = [h["positions"].reshape(-1, 2), np.asarray(h["target"]).reshape(-1, 2)]
+    obs = np.asarray(obstacles, dtype=float).reshape(-1, 3)
+    if len(obs):
+        r = obs[:, 2:3] + detection_radius
+        pts += [obs[:, :2] - r, obs[:, :2] + r]
+    allp = np.vstack(pts)
+    allp = allp[np.all(np.isfinite(allp), axis=1)]
+    if not len(allp):
+        return -1.0, 1.0, -1.0, 1.0
+    lo, hi = allp.min(axis=0) - 2 * robot_radius, allp.max(axis=0) + 2 * robot_radius
+    return float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1])
+
+
+def data_aspect(b: Bounds) -> float:
+    """Width / height of a bounding box."""
+    return max(b[1] - b[0], 1e-9) / max(b[3] - b[2], 1e-9)
+
+
+def map_aspect(b: Bounds) -> float:
+    """The axes' width / height for bounds ``b``: the data's, within :data:`ASPECT_LIMITS`."""
+    return float(np.clip(data_aspect(b), *ASPECT_LIMITS))
+
+
+def _draw_map(ax, h: dict, obstacles, detection_radius: float, robot_radius: float,
+              snapshots: int, labels: bool) -> None:  # fmt: skip
+    pos = h["positions"]
+    n = pos.shape[1]
+    for x, y, r in np.asarray(obstacles, dtype=float).reshape(-1, 3):
+        ax.add_patch(Circle((x, y), r, color="0.35", zorder=2))
+        ax.add_patch(
+            Circle((x, y), r + detection_radius, fill=False, ls=":", color="0.6", zorder=1)
+        )
+    ax.plot(h["target"][:, 0], h["target"][:, 1], "k--", lw=0.8,
+            label="target" if labels else None)  # fmt: skip
+    for i in range(n):
+        ax.plot(pos[:, i, 0], pos[:, i, 1], color=colour(i), lw=1.2,
+                label=f"robot {i}" if labels else None)  # fmt: skip
+    if not len(pos):
+        return
+    for k in np.linspace(0, len(pos) - 1, snapshots).astype(int):
+        p = pos[k]
+        loop = np.vstack([p, p[:1]])  # the team's outline, robots in index order
+        ax.plot(loop[:, 0], loop[:, 1], color="0.2", lw=0.6, alpha=0.7)
+        for i in range(n):
+            ax.add_patch(Circle(p[i], robot_radius, fill=False, color=colour(i), lw=0.8))
+        if labels:
+            ax.annotate(f"{h['t'][k]:.0f}s", np.nanmean(p, axis=0), fontsize=7, color="0.3",
+                        xytext=(6, -10), textcoords="offset points")  # fmt: skip
+
+
+def _inset_box(h: dict, obstacles, detection_radius: float, b: Bounds) -> Bounds:
+    """Where the inset looks: the obstacle field, else the end of the run; square-ish."""
+    obs = np.asarray(obstacles, dtype=float).reshape(-1, 3)
+    if len(obs):
+        r = obs[:, 2:3] + detection_radius
+        lo, hi = (obs[:, :2] - r).min(axis=0), (obs[:, :2] + r).max(axis=0)
+    else:
+        last = h["positions"][-1]
+        lo, hi = np.nanmin(last, axis=0) - 2.0, np.nanmax(last, axis=0) + 2.0
+    centre, half = (lo + hi) / 2, max(hi[0] - lo[0], hi[1] - lo[1]) / 2 + 1.0
+    return centre[0] - half, centre[0] + half, centre[1] - half, centre[1] + half
 
 
 def plot_trajectories(
@@ -32,38 +113,32 @@ def plot_trajectories(
     snapshots: int = 7,
     title: str = "",
 ) -> None:
-    """Paths, obstacles with detection rings, and formation snapshots (Fig. 2a/3a)."""
-    pos = h["positions"]
-    n = pos.shape[1]
-    for x, y, r in obstacles:
-        ax.add_patch(Circle((x, y), r, color="0.35", zorder=2))
-        ax.add_patch(
-            Circle((x, y), r + detection_radius, fill=False, ls=":", color="0.6", zorder=1)
-        )
-    ax.plot(h["target"][:, 0], h["target"][:, 1], "k--", lw=0.8, label="target")
-    for i in range(n):
-        ax.plot(pos[:, i, 0], pos[:, i, 1], color=_colour(i), lw=1.2, label=f"robot {i}")
-    idx = np.linspace(0, len(pos) - 1, snapshots).astype(int)
-    for k in idx:
-        p = pos[k]
-        order = np.argsort(h["slots"][k][:, 0] * 0 + np.arange(n))
-        loop = np.vstack([p[order], p[order][:1]])
-        ax.plot(loop[:, 0], loop[:, 1], color="0.2", lw=0.6, alpha=0.7)
-        for i in range(n):
-            ax.add_patch(Circle(p[i], robot_radius, fill=False, color=_colour(i), lw=0.8))
-        ax.annotate(
-            f"{h['t'][k]:.0f}s",
-            p.mean(axis=0),
-            fontsize=7,
-            color="0.3",
-            xytext=(6, -10),
-            textcoords="offset points",
-        )
-    ax.set_aspect("equal")
+    """Paths, obstacles with detection rings, and formation snapshots (Fig. 2a/3a).
+
+    Equal aspect; when the paths' box is thinner than :data:`ASPECT_LIMITS`
+    allow, an inset (equal aspect too) shows where the team meets the obstacles.
+    """
+    b = trajectory_bounds(h, obstacles, detection_radius, robot_radius)
+    _draw_map(ax, h, obstacles, detection_radius, robot_radius, snapshots, labels=True)
+    ax.set_xlim(b[0], b[1])
+    ax.set_ylim(b[2], b[3])
+    ax.set_aspect("equal", adjustable="datalim")
+    lo, hi = ASPECT_LIMITS
+    if not lo / 1.5 <= data_aspect(b) <= hi * 1.5:
+        box = _inset_box(h, obstacles, detection_radius, b)
+        inset = ax.inset_axes([0.58, 0.05, 0.4, 0.4] if data_aspect(b) > hi
+                              else [0.55, 0.3, 0.42, 0.42])  # fmt: skip
+        _draw_map(inset, h, obstacles, detection_radius, robot_radius, snapshots, labels=False)
+        inset.set_xlim(box[0], box[1])
+        inset.set_ylim(box[2], box[3])
+        inset.set_aspect("equal", adjustable="datalim")
+        inset.tick_params(labelsize=6)
+        inset.set_facecolor("white")
+        ax.indicate_inset_zoom(inset, edgecolor="0.4")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title(title or "Trajectories")
-    ax.legend(loc="upper left", fontsize=7)
+    ax.legend(loc="upper left", fontsize=7, ncol=1 + h["positions"].shape[1] // 8)
     ax.grid(alpha=0.3)
 
 
@@ -73,50 +148,53 @@ def plot_error(
     switches: list[dict],
     title: str = "",
     label: str | None = None,
-    colour: str = "tab:blue",
+    colour: Any = "tab:blue",
+    reference: str | None = None,
 ) -> None:
-    """Formation error over time with the formation switches marked (Fig. 2b/3b)."""
+    """Formation error over time with the formation switches marked (Fig. 2b/3b).
+
+    A switch back to the ``reference`` formation (the one held when nothing
+    is in the way; default: the one the first switch leaves) is green, a
+    switch away from it red.
+    """
     t = h["t"]
     ax.plot(t, team_error(h["errors"]), color=colour, lw=1.2, label=label or "team")
+    if reference is None and switches:
+        reference = switches[0].get("from")
     for s in switches:
-        ax.axvline(
-            s["t"], color="tab:red" if s["to"] != "triangle" else "tab:green", ls="--", lw=0.8
-        )
-        ax.annotate(
-            f"-> {s['to']}",
-            (s["t"], 0),
-            xytext=(3, 3),
-            textcoords="offset points",
-            fontsize=7,
-            rotation=90,
-            va="bottom",
-        )
+        back = s["to"] == reference
+        ax.axvline(s["t"], color=REFERENCE_COLOUR if back else AVOIDING_COLOUR, ls="--", lw=0.8)
+        ax.annotate(f"-> {s['to']}", (s["t"], 0), xytext=(3, 3), textcoords="offset points",
+                    fontsize=7, rotation=90, va="bottom")  # fmt: skip
     ax.set_xlabel("t (s)")
     ax.set_ylabel("formation error (m)")
     ax.set_title(title or "Formation error")
     ax.grid(alpha=0.3)
 
 
-def run_figures(h: dict, summary: dict, scenario, out_dir: str | Path) -> list[Path]:
+def trajectories_figsize(b: Bounds, width: float = MAP_WIDTH_IN) -> tuple[float, float]:
+    """A figure whose axes follow the data's shape (within limits); room for the labels."""
+    return width, width / map_aspect(b) + 0.9
+
+
+def run_figures(h: dict, summary: dict, scenario: Any, out_dir: str | Path) -> list[Path]:
     """trajectories.png and formation_error.png for one run."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    w = scenario.world
+    info = RunInfo.from_scenario(scenario)
     label = f"{summary['controller'].upper()} (seed {summary['seed']})"
-    fig, ax = plt.subplots(figsize=(7, 7))
-    plot_trajectories(
-        ax,
-        h,
-        w.obstacles,
-        float(w.detection_radii[0]),
-        float(w.robot_radii[0]),
-        title=f"Distributed formation, {label}",
-    )
+    obstacles = np.asarray(info.obstacles, dtype=float).reshape(-1, 3)
+    radius = info.robot_radius(0)
+    b = trajectory_bounds(h, obstacles, info.detection_radius, radius)
+    fig, ax = plt.subplots(figsize=trajectories_figsize(b))
+    plot_trajectories(ax, h, obstacles, info.detection_radius, radius,
+                      title=f"Distributed formation, {label}")  # fmt: skip
     traj = out / "trajectories.png"
     fig.savefig(traj, dpi=120, bbox_inches="tight")
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(8, 3.5))
-    plot_error(ax, h, summary["formation_switches"], title=f"Formation error, {label}")
+    plot_error(ax, h, summary["formation_switches"], title=f"Formation error, {label}",
+               reference=info.reference_name)  # fmt: skip
     err = out / "formation_error.png"
     fig.savefig(err, dpi=120, bbox_inches="tight")
     plt.close(fig)

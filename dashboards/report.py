@@ -26,8 +26,19 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from dashboards.blueprint import TICK, TIME, Paths
-from dashboards.figures import COLOURS, plot_error, plot_trajectories
+from dashboards.figures import (
+    MAP_WIDTH_IN,
+    map_aspect,
+    plot_error,
+    plot_trajectories,
+    plt,
+    trajectory_bounds,
+)
+from dashboards.palette import mpl, robot_colour
+from dashboards.paths import TICK, TIME, Paths
+from dashboards.runinfo import RunInfo
+from formation.history import team_error
+from formation.scenario import ScenarioError, load
 
 CONTROLLER_ORDER = {"l1": 0, "pid": 1, "lqr": 2}
 
@@ -190,6 +201,7 @@ class Run:
     summary: dict | None = None
     recording: Recording | None = None
     faults: dict = field(default_factory=dict)
+    reference: str | None = None  # the formation held when nothing is in the way
 
 
 def _at(ent: Entity, ticks: np.ndarray, values: np.ndarray) -> np.ndarray:
@@ -280,20 +292,15 @@ def _load_history(path: Path) -> dict[str, np.ndarray]:
         return {k: z[k] for k in z.files}
 
 
-def _world_from_scenario(summary: dict | None) -> tuple[Any, dict]:
-    """The scenario named by a summary, if it still loads, and its fault facts."""
+def _scenario_of(summary: dict | None) -> Any:
+    """The scenario a summary names, if it still loads (None otherwise)."""
     if not summary or not summary.get("scenario_file"):
-        return None, {}
-    from dashboards.recorder import faults_info
-    from formation.scenario import ScenarioError, load
-
+        return None
     try:
         sc = load(summary["scenario_file"])
-        if summary.get("controller"):
-            sc = sc.with_controller(summary["controller"])
+        return sc.with_controller(summary["controller"]) if summary.get("controller") else sc
     except (ScenarioError, OSError, ValueError):
-        return None, {}
-    return sc, faults_info(sc)
+        return None
 
 
 def load_run(path: str | Path) -> Run:
@@ -307,7 +314,6 @@ def load_run(path: str | Path) -> Run:
     if p.suffix == ".rrd" and summary is not None and rrd.name != "recording.rrd":
         summary = None  # a recording among others: its folder's summary may be another run's
     rec = read_recording(rrd) if rrd.exists() else None
-    info = rec.info() if rec is not None else {}
     if summary is None and rec is None:
         raise ReportError(f"{p}: neither a recording nor a run folder (summary.json)")
     if p.suffix != ".rrd" and hist_path.exists():
@@ -316,28 +322,27 @@ def load_run(path: str | Path) -> Run:
         history = history_from_recording(rec)
     else:
         raise ReportError(f"{folder}: no history.npz and no recording.rrd")
-    sc, faults = _world_from_scenario(summary)
-    if info.get("faults"):
-        faults = info["faults"]
+    recorded = rec.info() if rec is not None else {}
+    if recorded:
+        info = RunInfo.from_dict(recorded)
+    else:
+        sc = _scenario_of(summary)
+        info = RunInfo.from_scenario(sc) if sc is not None else RunInfo()
+    faults = dict(info.faults)
     if summary is not None and isinstance(summary.get("faults"), dict):
         faults = {**faults, **summary["faults"]}
-    if info.get("obstacles") is not None:
-        obstacles = np.array(info["obstacles"], dtype=float).reshape(-1, 3)
-        det = max(info.get("detection_radii") or [0.0])
-        rad = (info.get("robot_radii") or [0.5])[0]
-    elif sc is not None:
-        obstacles = np.asarray(sc.world.obstacles, dtype=float).reshape(-1, 3)
-        det, rad = float(sc.world.detection_radii[0]), float(sc.world.robot_radii[0])
-    else:
-        obstacles, det, rad = np.zeros((0, 3)), 0.0, 0.5
-    controller = (summary or {}).get("controller") or info.get("controller") or "?"
-    seed = (summary or {}).get("seed", info.get("seed"))
+    obstacles = np.asarray(info.obstacles, dtype=float).reshape(-1, 3)
+    controller = (summary or {}).get("controller") or info.controller or "?"
+    seed = (summary or {}).get("seed", info.seed)
     if summary is not None:
         switches = summary.get("formation_switches", [])
     else:
-        switches = switches_from_recording(rec, info)
+        switches = switches_from_recording(rec, recorded)
     label = f"{controller.upper()} (seed {seed})"
-    return Run(p, label, controller, history, switches, obstacles, det, rad, summary, rec, faults)
+    return Run(
+        p, label, controller, history, switches, obstacles, info.detection_radius,
+        info.robot_radius(0), summary, rec, faults, info.reference_name,
+    )  # fmt: skip
 
 
 def find_runs(paths: list[str | Path]) -> list[Run]:
@@ -362,13 +367,8 @@ def find_runs(paths: list[str | Path]) -> list[Run]:
 
 
 # -- figures ---------------------------------------------------------------------------------
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+def _colour(k: int) -> tuple[float, float, float]:
+    return mpl(robot_colour(k))
 
 
 def _slug(text: str) -> str:
@@ -376,18 +376,21 @@ def _slug(text: str) -> str:
 
 
 def team_error_of(run: Run) -> tuple[np.ndarray, np.ndarray]:
-    from formation.history import team_error
-
     return run.history["t"], team_error(run.history["errors"])
 
 
 def fig_pair(runs: list[Run], out: Path) -> Path:
     """The paper's Fig. 2/3: per run a column, trajectories above, formation error below."""
-    plt = _plt()
     k = len(runs)
+    aspect = min(
+        map_aspect(trajectory_bounds(r.history, r.obstacles, r.detection_radius, r.robot_radius))
+        for r in runs
+    )  # the tallest map sets the row's height
+    map_h = MAP_WIDTH_IN / aspect
     fig, axes = plt.subplots(
-        2, k, figsize=(7 * k, 10), squeeze=False, gridspec_kw={"height_ratios": [2.2, 1]}
-    )
+        2, k, figsize=(MAP_WIDTH_IN * k, map_h + 4.2), squeeze=False,
+        gridspec_kw={"height_ratios": [map_h, 3.0]},
+    )  # fmt: skip
     for col, run in enumerate(runs):
         plot_trajectories(
             axes[0, col],
@@ -402,7 +405,8 @@ def fig_pair(runs: list[Run], out: Path) -> Path:
             run.history,
             run.switches,
             title=f"Formation error, {run.label}",
-            colour=COLOURS[col % len(COLOURS)],
+            colour=_colour(col),
+            reference=run.reference,
         )
     fig.tight_layout()
     path = out / "fig2_fig3.png"
@@ -413,11 +417,10 @@ def fig_pair(runs: list[Run], out: Path) -> Path:
 
 def fig_compare(runs: list[Run], out: Path) -> Path:
     """The runs' team formation errors on one axis (log scale)."""
-    plt = _plt()
     fig, ax = plt.subplots(figsize=(9, 4))
     for k, run in enumerate(runs):
         t, e = team_error_of(run)
-        ax.plot(t, e, lw=1.2, color=COLOURS[k % len(COLOURS)], label=run.label)
+        ax.plot(t, e, lw=1.2, color=_colour(k), label=run.label)
     ax.set_yscale("log")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("formation error (m)")
@@ -464,7 +467,6 @@ def _bus_series(run: Run) -> dict[str, tuple[np.ndarray, np.ndarray]]:
 
 def fig_faults(run: Run, out: Path) -> Path:
     """Formation error against the injected faults: partitions shaded; per link, cuts and loss."""
-    plt = _plt()
     bus = (run.summary or {}).get("bus") or {}
     links = dict(bus.get("links") or {})
     parts = _partitions(run.faults)
@@ -520,7 +522,7 @@ def fig_faults(run: Run, out: Path) -> Path:
     if series:
         ax = axes[2]
         for k, (name, (ts, frac)) in enumerate(sorted(series.items())):
-            ax.plot(ts, frac, lw=1, color=COLOURS[k % len(COLOURS)], label=name)
+            ax.plot(ts, frac, lw=1, color=_colour(k), label=name)
         ax.set_ylabel("dropped / sent")
         ax.legend(fontsize=6, ncol=3)
         ax.grid(alpha=0.3)

@@ -20,8 +20,17 @@ pytestmark = pytest.mark.timeout(120)
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
+NEAR = [{"center": [7.0, 8.5], "radius_m": 1.0}, {"center": [9.5, 6.5], "radius_m": 1.0}]
+
+
 def make_run(folder, controller: str, duration: float, faults: FaultConfig | None = None):
-    sc = dataclasses.replace(load("paper").with_controller(controller), duration=duration)
+    """A short run of the paper's team meeting two obstacles at ~5 s."""
+    overrides = {
+        "scenario.duration_s": duration,
+        "controller.motion": controller,
+        "obstacles": NEAR,
+    }
+    sc = load("paper", overrides)
     if faults is not None:
         sc = dataclasses.replace(sc, fault_config=faults)
     folder.mkdir(parents=True)
@@ -47,14 +56,14 @@ def runs(tmp_path_factory):
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(summary_mod, "l1_lambda", once)
-        make_run(root / "pid", "pid", 20.0)  # made first: the report must still put L1 first
-        make_run(root / "l1", "l1", 20.0)
+        make_run(root / "pid", "pid", 8.0)  # made first: the report must still put L1 first
+        make_run(root / "l1", "l1", 8.0)
         faults = FaultConfig(
             seed=3,
             default=LinkFaults(loss=0.1),
-            partitions=(Partition(4.0, 7.0, None), Partition(9.0, 11.0, frozenset({("0", "1")}))),
+            partitions=(Partition(2.0, 3.5, None), Partition(4.5, 6.0, frozenset({("0", "1")}))),
         )
-        summary, _ = make_run(root / "faulty" / "l1-faults", "l1", 12.0, faults)
+        summary, _ = make_run(root / "faulty" / "l1-faults", "l1", 7.0, faults)
     assert summary["bus"]["total"]["dropped"] > 0
     return root
 
@@ -118,8 +127,8 @@ def test_faults_figure_for_a_run_with_injected_faults(runs, tmp_path, capsys) ->
     check_png(tmp_path / "faults_l1_seed_0.png", 300)
     run = find_runs([runs / "faulty" / "l1-faults"])[0]
     assert [(p["start_s"], p["end_s"]) for p in run.faults["partitions"]] == [
-        (4.0, 7.0),
-        (9.0, 11.0),
+        (2.0, 3.5),
+        (4.5, 6.0),
     ]
     # the faultless runs get no faults figure
     assert report(str(runs / "l1"), "--out", str(tmp_path / "plain")) == 0

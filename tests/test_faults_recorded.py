@@ -5,8 +5,8 @@ import dataclasses
 import pytest
 
 from bus.faults import Partition
-from dashboards.blueprint import Paths
 from dashboards.commands import record_run_inprocess
+from dashboards.paths import Paths
 from dashboards.report import read_recording
 from formation.scenario import load
 
@@ -45,5 +45,4 @@ def test_bus_counters_per_link_are_recorded(faulty):
     _, result, rec = faulty
     links = result.extra["bus"]["links"]
     assert len(links) == 6
-    recorded = rec.under(Paths.BUS) if hasattr(Paths, "BUS") else rec.under("plots/bus")
-    assert len({p.split("/")[2] for p in recorded}) == 6
+    assert len({p.split("/")[2] for p in rec.under(Paths.BUS)}) == 6

@@ -1,0 +1,240 @@
+"""Recording an in-process run on the other core: a recorder child fed through a pipe.
+
+Rerun's batching and encoding cost CPU; inside the simulation's process
+they share its core and its GIL (a recorded run cost 1.4x an unrecorded
+one). :class:`PipeRecorder` is a telemetry sink (``sink(msg) -> None``, what
+``formation.inprocess.run_inprocess(..., telemetry=sink)`` calls) that only
+queues the batch; a feeder thread encodes it (:func:`bus.messages.encode`,
+a few array copies) and writes it to the stdin of ``python -m
+dashboards.pipe_recorder``, which runs the :class:`dashboards.recorder.Recorder`.
+The simulation's process never imports Rerun.
+
+Frames on the pipe: a 4-byte little-endian length, then the payload; the
+first frame is a JSON header (path, run id, :class:`dashboards.runinfo.RunInfo`,
+scenario text, viewer wish), the others encoded telemetry. End of the pipe
+means "finish": the child logs what it has, writes the file's footer,
+prints a :class:`dashboards.recording.RecorderReport` line and exits. So
+every way the parent ends (return, exception, SIGINT, SIGTERM, even
+SIGKILL) leaves a finalised file. The child ignores SIGINT (a terminal's
+Ctrl-C reaches the whole process group; the parent owns it and closes the
+pipe); SIGTERM sent to the child itself finalises what it received.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import signal
+import struct
+import subprocess
+import sys
+import threading
+from collections import deque
+from pathlib import Path
+from typing import Any, BinaryIO
+
+from bus.messages import MessageError, Telemetry, decode, encode
+from dashboards.recording import RecorderReport
+from dashboards.runinfo import RunInfo, scenario_text
+from dashboards.signals import install_signal_handlers
+
+_LENGTH = struct.Struct("<I")
+ROOT = Path(__file__).resolve().parent.parent  # the project, importable by the child
+
+
+class PipeRecorder:
+    """A telemetry sink whose recording runs in a child process (see the module docstring).
+
+    ``close()`` (idempotent) ends the pipe, waits up to ``timeout`` s for the
+    child to finalise the file, and returns its report (None if it died or
+    never started: :func:`dashboards.recording.recording_summary` then
+    inspects the file).
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        scenario: Any,
+        run_id: str,
+        *,
+        view: bool = False,
+        coalesce_s: float = 0.2,
+        python: str = sys.executable,
+    ) -> None:
+        self.path = Path(path)
+        self.run_id = run_id
+        self.exit_code: int | None = None
+        self.dropped = 0  # batches the child could not take (it died)
+        self.report: RecorderReport | None = None
+        header = {
+            "path": str(self.path.absolute()),  # the caller's directory, not the child's
+            "run_id": run_id,
+            "view": view,
+            "coalesce_s": coalesce_s,
+            "info": RunInfo.from_scenario(scenario, run_id).to_dict(),
+            "scenario_text": scenario_text(scenario),
+        }
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
+        read_end, self._w = os.pipe()
+        _widen(self._w)
+        try:
+            self._proc = subprocess.Popen(
+                [python, "-m", "dashboards.pipe_recorder"],
+                stdin=read_end,
+                stdout=subprocess.PIPE,  # the report line; stderr is the caller's
+                env=env,
+            )
+        finally:
+            os.close(read_end)
+        self._queue: deque[Telemetry | bytes] = deque([json.dumps(header).encode()])
+        self._cond = threading.Condition()
+        self._closing = False
+        self._closed = False
+        self._feeder = threading.Thread(target=self._feed, name="pipe-recorder", daemon=True)
+        self._feeder.start()
+
+    def __call__(self, msg: Telemetry) -> None:
+        """Queue one batch (never blocks, never raises)."""
+        with self._cond:
+            self._queue.append(msg)
+            self._cond.notify()
+
+    on_telemetry = __call__
+
+    @property
+    def pid(self) -> int:
+        """The recorder child's process id."""
+        return self._proc.pid
+
+    def _feed(self) -> None:
+        alive = True
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: self._queue or self._closing)
+                items = list(self._queue)
+                self._queue.clear()
+                done = self._closing
+            if alive and items:
+                frames = []
+                for item in items:
+                    payload = item if isinstance(item, bytes) else encode(item)
+                    frames += [_LENGTH.pack(len(payload)), payload]
+                alive = _write_all(self._w, b"".join(frames))
+            if not alive:
+                self.dropped += sum(isinstance(item, Telemetry) for item in items)
+            if done:
+                return
+
+    def close(self, timeout: float = 120.0) -> RecorderReport | None:
+        """End the pipe, wait for the child to finalise the file; its report (or None)."""
+        if self._closed:
+            return self.report
+        self._closed = True
+        try:
+            with self._cond:
+                self._closing = True
+                self._cond.notify()
+            self._feeder.join()
+        finally:
+            os.close(self._w)  # end of pipe: the child finalises (also if we are interrupted)
+        try:
+            out, _ = self._proc.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            out, _ = self._proc.communicate()
+        self.exit_code = self._proc.returncode
+        self.report = RecorderReport.from_output(out.decode(errors="replace").splitlines())
+        return self.report
+
+
+def _widen(fd: int, size: int = 1 << 20) -> None:
+    """Grow the pipe's buffer (Linux; 1 MB is the default limit): while the child starts
+    (imports Rerun), batches wait in the kernel, not in this process, and so survive its
+    death."""
+    with contextlib.suppress(AttributeError, OSError):
+        fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, size)
+
+
+def _write_all(fd: int, data: bytes) -> bool:
+    """Write everything; False once the reader is gone."""
+    view = memoryview(data)
+    try:
+        while view:
+            view = view[os.write(fd, view) :]
+    except (BrokenPipeError, OSError):
+        return False
+    return True
+
+
+def _read_frame(stream: BinaryIO) -> bytes | None:
+    head = stream.read(_LENGTH.size)
+    if len(head) < _LENGTH.size:
+        return None  # end of pipe
+    (n,) = _LENGTH.unpack(head)
+    body = stream.read(n)
+    return body if len(body) == n else None
+
+
+def child_main(stream: BinaryIO) -> int:
+    """The child: record the frames on ``stream`` until its end; print the report line."""
+    from dashboards.recorder import Recorder  # Rerun: here, in the child only
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent owns Ctrl-C, and closes the pipe
+    first = _read_frame(stream)
+    if first is None:
+        print("dashboards.pipe_recorder: no header on stdin", file=sys.stderr)
+        return 2
+    header = json.loads(first)
+    recorder = Recorder(
+        header["path"],
+        RunInfo.from_dict(header["info"]),
+        header["run_id"],
+        view=bool(header.get("view")),
+        scenario_text=header.get("scenario_text", ""),
+        coalesce_s=float(header.get("coalesce_s", 0.2)),
+    )
+    install_signal_handlers(recorder.close)  # SIGTERM: SystemExit -> finally -> close
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # ... but still not SIGINT
+    malformed = 0
+    stopped_by = "end of pipe"
+    try:
+        while (frame := _read_frame(stream)) is not None:
+            try:
+                msg = decode(frame)
+            except MessageError:
+                malformed += 1
+                continue
+            if isinstance(msg, Telemetry):
+                recorder.on_telemetry(msg)
+            else:
+                malformed += 1
+    except SystemExit:
+        stopped_by = "SIGTERM"
+    finally:
+        recorder.close()
+    st = recorder.stats()
+    path = Path(header["path"])
+    report = RecorderReport(
+        run_id=header["run_id"],
+        path=str(path),
+        stopped_by=stopped_by,
+        counts=recorder.counts(),
+        errors=st["errors"],
+        duplicates=st["duplicates"],
+        late=st["late"],
+        malformed=malformed,
+        missing_seq={k: v["missing_seq"] for k, v in st["streams"].items() if v["missing"]},
+        file_bytes=path.stat().st_size if path.exists() else 0,
+    )
+    try:
+        print(report.to_json(), flush=True)
+    except BrokenPipeError:  # the parent is gone (killed): the file is what it leaves
+        return 0
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(child_main(sys.stdin.buffer))

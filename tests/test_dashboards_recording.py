@@ -1,0 +1,126 @@
+"""One definition of a complete recording, and what a recording cut by SIGKILL holds."""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+
+import numpy as np
+import pytest
+
+from bus.procs import Child
+from dashboards.paths import Paths
+from dashboards.recording import (
+    RecorderReport,
+    RecordingStatus,
+    ReportFormatError,
+    recording_summary,
+)
+from dashboards.report import read_recording
+from dashboards.rrd import inspect_recording, repair_recording, verify_recording
+
+pytestmark = pytest.mark.timeout(120)
+
+SENT = {
+    "plant": {"robot/0": {"batches": 3, "rows": 150}, "events": {"batches": 0, "rows": 0}},
+    "agent/0": {"protocol": {"batches": 2, "rows": 20}},
+}
+
+
+def test_complete_means_every_sent_batch_and_row_and_nothing_else() -> None:
+    received = {"plant": {"robot/0": {"batches": 3, "rows": 150}},
+                "agent/0": {"protocol": {"batches": 2, "rows": 20}}}  # fmt: skip
+    status = RecordingStatus.from_counts(SENT, received)
+    assert status.complete and status.rows_sent == status.rows_received == 170
+    assert set(status.streams) == {"plant:robot/0", "agent/0:protocol"}  # unused: not a stream
+    short = json.loads(json.dumps(received))
+    short["plant"]["robot/0"] = {"batches": 2, "rows": 100}
+    assert RecordingStatus.from_counts(SENT, short).missing == ("plant:robot/0",)
+    forged = {**received, "agent/7": {"protocol": {"batches": 1, "rows": 5}}}
+    status = RecordingStatus.from_counts(SENT, forged)
+    assert not status.complete and status.unexpected == ("agent/7:protocol",)
+    assert not RecordingStatus.from_counts(SENT, received, errors=1).complete
+    assert not RecordingStatus.from_counts(SENT, received, finalised=False).complete
+
+
+def test_status_and_report_round_trip_and_refuse_garbage() -> None:
+    status = RecordingStatus.from_counts(SENT, {"plant": {"robot/0": {"batches": 1, "rows": 50}}})
+    assert RecordingStatus.from_json(status.to_json()) == status
+    report = RecorderReport("r1", "/x.rrd", "signal SIGTERM", {"plant": {"world": {"batches": 1,
+                            "rows": 50}}}, control_ignored=2, missing_seq={"plant:world": [3]})  # fmt: skip
+    assert RecorderReport.from_json(report.to_json()) == report
+    line = report.to_json()
+    assert line.startswith('{"recorder": "r1"') and json.loads(line)["rows"] == 50
+    assert RecorderReport.from_output(["READY recorder r1", line, "bye"]) == report
+    assert RecorderReport.from_output(["READY", '{"recorder": 1']) is None
+    for bad in ('{"recorder": "r", "path": "p", "counts": {"plant": {"x": {"rows": -1}}}}',
+                '{"path": "p"}', "not json", '{"recorder": "r"}'):  # fmt: skip
+        with pytest.raises(ReportFormatError):
+            RecorderReport.from_json(bad)
+    with pytest.raises(ReportFormatError):
+        RecordingStatus.from_counts({"plant": {"x": {"batches": "3", "rows": 1}}}, {})
+
+
+# A recorder process killed by SIGKILL once its data is on disk (flush writes the
+# received-checkpoint too): what a launcher finds when its recorder died.
+KILLED = r"""
+import os, signal, sys
+import numpy as np
+from bus.messages import Telemetry
+from dashboards.recorder import Recorder
+from formation.telemetry import ROBOT_COLUMNS
+rec = Recorder(sys.argv[1], None, "killed", coalesce_s=0)
+for seq in range(4):
+    ticks = np.arange(seq * 50, seq * 50 + 50)
+    values = np.zeros((50, len(ROBOT_COLUMNS)))
+    values[:, ROBOT_COLUMNS.index("x")] = ticks
+    rec.on_telemetry(Telemetry("plant", "robot/0", seq, ROBOT_COLUMNS, ticks, ticks * 0.005, values))
+rec.flush()
+print("FLUSHED", flush=True)
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+@pytest.fixture(scope="module")
+def killed(tmp_path_factory):
+    path = tmp_path_factory.mktemp("killed") / "killed.rrd"
+    with Child([sys.executable, "-c", KILLED, str(path)]) as child:
+        child.wait_line("FLUSHED", 60)
+        assert child.proc.wait(60) == -signal.SIGKILL
+    return path
+
+
+def test_a_killed_recorders_file_is_inspected_and_repaired(killed) -> None:
+    ok, _ = verify_recording(killed)
+    assert not ok  # no footer
+    insp = inspect_recording(killed)
+    assert insp.readable and not insp.has_footer
+    assert insp.received == {"plant": {"robot/0": {"batches": 4, "rows": 200}}} and insp.rows == 200
+    with pytest.warns(Warning):  # rerun warns about the missing footer, then scans
+        ticks = read_recording(killed).entity(Paths.robot(0)).ticks
+    assert np.array_equal(ticks, np.arange(200))
+    fixed = repair_recording(killed, killed.with_name("fixed.rrd"))
+    assert verify_recording(fixed)[0]
+    assert inspect_recording(fixed).has_footer
+    assert np.array_equal(read_recording(fixed).entity(Paths.robot(0)).ticks, ticks)
+
+
+def test_the_summary_of_a_dead_recorder_says_what_its_file_holds(killed) -> None:
+    sent = {"plant": {"robot/0": {"batches": 6, "rows": 300}}}
+    rec = recording_summary(killed, sent, None, exit_code=-9)
+    assert not rec["complete"] and not rec["finalised"]
+    assert rec["rows_received"] == 200 and rec["rows_sent"] == 300
+    assert rec["note"].startswith("recorder died (exit code -9); the file holds 200 telemetry rows")
+    assert rec["repaired"] and rec["note"].endswith(f"repaired to {rec['repaired']}")
+    assert verify_recording(rec["repaired"])[0]
+
+
+def test_the_summary_of_a_live_recorder_is_its_report(tmp_path) -> None:
+    path = tmp_path / "x.rrd"
+    path.write_bytes(b"x" * 10)
+    counts = {"plant": {"robot/0": {"batches": 6, "rows": 300}}}
+    report = RecorderReport("r", str(path), "STOP from launcher at tick 9: exit", counts)
+    rec = recording_summary(path, counts, report, exit_code=0)
+    assert rec["complete"] and rec["file_bytes"] == 10 and "note" not in rec
+    assert rec["recorder"]["stopped_by"].endswith("exit")
