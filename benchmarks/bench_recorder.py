@@ -1,35 +1,38 @@
 """The Rerun recorder's cost (a benchmark, not a test).
 
-Prints, for the paper scenario (90 s simulated unless ``--duration``):
+Prints, for the paper scenario (90 s simulated unless ``--duration``), all
+measured in this one run, interleaved when ``--repeat`` > 1 (the minimum of
+each kind counts):
 
-* the slowdown of a recorded in-process run against an unrecorded one (one
-  run each, same process) and, to tell the costs apart, a run whose
-  telemetry goes to a sink that drops it (what producing telemetry costs,
-  outside the recorder);
-* the .rrd size and whether every batch sent was logged;
+* unrecorded: ``run_inprocess`` alone;
+* telemetry to a list: the producers' cost (``formation/telemetry.py``),
+  no recorder at all;
+* recorded, off-core: ``record_run_inprocess`` (what ``formation run
+  --record`` does): a recorder child process fed through a pipe, so Rerun's
+  encoding runs on another core; the whole call, child start-up and the
+  file's footer included;
+* recorded in the same process: a :class:`dashboards.recorder.Recorder` as
+  the sink directly (the way before the pipe), for comparison;
+* the .rrd size and whether the recording is complete;
 * the recorder's throughput on the captured telemetry fed as fast as
-  possible (rows and samples = rows x columns per second, ``send_columns``
-  calls), with coalescing (the default) and with one call per batch.
+  possible, with coalescing (the default) and with one call per batch.
 
-Run: ``.venv/bin/python benchmarks/bench_recorder.py [--duration 90]``.
+Run: ``.venv/bin/python benchmarks/bench_recorder.py [--duration 90] [--repeat 3]``.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from dashboards.commands import record_run_inprocess  # noqa: E402
-from dashboards.recorder import Recorder  # noqa: E402
-from formation.inprocess import run_inprocess  # noqa: E402
-from formation.scenario import load  # noqa: E402
+from dashboards.commands import record_run_inprocess
+from dashboards.recorder import Recorder
+from formation.inprocess import run_inprocess
+from formation.scenario import load
 
 
 def timed(fn):
@@ -38,10 +41,18 @@ def timed(fn):
     return time.perf_counter() - t0, out
 
 
+def same_process(sc, path: Path) -> None:
+    rec = Recorder.for_scenario(path, sc, "bench-same-process")
+    try:
+        run_inprocess(sc, 0, telemetry=rec.on_telemetry)
+    finally:
+        rec.close()
+
+
 def feed(msgs, path: Path, scenario, **kw) -> dict:
     """Log ``msgs`` as fast as they come; the time includes closing (flush + footer)."""
     t0 = time.perf_counter()
-    rec = Recorder(path, scenario, "bench-feed", **kw)
+    rec = Recorder.for_scenario(path, scenario, "bench-feed", **kw)
     t_init = time.perf_counter() - t0
     t0 = time.perf_counter()
     for m in msgs:
@@ -72,14 +83,15 @@ def main(argv: list[str] | None = None) -> int:
         "--repeat", type=int, default=1, help="runs of each kind, interleaved; the minimum counts"
     )
     args = ap.parse_args(argv)
-    sc = dataclasses.replace(load("paper").with_controller(args.controller), duration=args.duration)
+    sc = load("paper", {"scenario.duration_s": args.duration, "controller.motion": args.controller})
     tmp = Path(tempfile.mkdtemp(prefix="bench_recorder_"))
     rrd = tmp / "recorded.rrd"
 
-    warm = dataclasses.replace(sc, duration=1.0)  # imports, caches: not part of any figure
-    run_inprocess(warm, 0)
+    warm = load("paper", {"scenario.duration_s": 1.0, "controller.motion": args.controller})
+    run_inprocess(warm, 0)  # imports, caches: not part of any figure
     record_run_inprocess(warm, 0, tmp / "warm.rrd")
-    plain, tel, rec = [], [], []
+    same_process(warm, tmp / "warm_same.rrd")
+    plain, tel, rec, same = [], [], [], []
     for _ in range(max(1, args.repeat)):
         plain.append(timed(lambda: run_inprocess(sc, 0))[0])
         captured: list = []
@@ -87,7 +99,8 @@ def main(argv: list[str] | None = None) -> int:
         tel.append(timed(lambda sink=sink: run_inprocess(sc, 0, telemetry=sink))[0])
         t, (result, counts) = timed(lambda: record_run_inprocess(sc, 0, rrd))
         rec.append(t)
-    t_plain, t_tel, t_rec = min(plain), min(tel), min(rec)
+        same.append(timed(lambda: same_process(sc, tmp / "same.rrd"))[0])
+    t_plain, t_tel, t_rec, t_same = min(plain), min(tel), min(rec), min(same)
     info = result.extra["recording"]
 
     runs = f", min of {args.repeat} interleaved runs each" if args.repeat > 1 else ""
@@ -96,9 +109,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(f"  unrecorded run               {t_plain:6.2f} s")
     print(f"  telemetry to a list          {t_tel:6.2f} s  ({t_tel / t_plain:.2f}x: producing it)")
-    print(f"  recorded run (.rrd)          {t_rec:6.2f} s  ({t_rec / t_plain:.2f}x)  <- slowdown")
+    print(f"  recorded, off-core (pipe)    {t_rec:6.2f} s  ({t_rec / t_plain:.2f}x)  <- slowdown")
+    print(f"  recorded, same process       {t_same:6.2f} s  ({t_same / t_plain:.2f}x)  (before)")
     print(f"  recording: {info['file_bytes'] / 1e6:.1f} MB, complete={info['complete']}, "
-          f"{sum(c['rows'] for per in counts.values() for c in per.values())} rows")  # fmt: skip
+          f"{info['rows_received']} rows")  # fmt: skip
 
     fast = feed(captured, tmp / "feed_coalesced.rrd", sc)
     each = feed(captured, tmp / "feed_each.rrd", sc, coalesce_s=0)
@@ -113,7 +127,9 @@ def main(argv: list[str] | None = None) -> int:
                 "plain_s": round(t_plain, 3),
                 "telemetry_only_s": round(t_tel, 3),
                 "recorded_s": round(t_rec, 3),
-                "slowdown": round(t_rec / t_plain, 3),
+                "recorded_same_process_s": round(t_same, 3),
+                "recorded_ratio": round(t_rec / t_plain, 3),
+                "same_process_ratio": round(t_same / t_plain, 3),
                 "file_mb": round(info["file_bytes"] / 1e6, 2),
                 "complete": info["complete"],
                 "throughput_coalesced": fast,

@@ -91,6 +91,20 @@ def _draw_map(ax, h: dict, obstacles, detection_radius: float, robot_radius: flo
                         xytext=(6, -10), textcoords="offset points")  # fmt: skip
 
 
+def _inset_slot(aspect: float, min_free: float = 0.3) -> list[float] | None:
+    """Where an inset fits (axes fraction [x, y, w, h]) beside the paths of a box of
+    ``aspect``, drawn at equal aspect in axes of :func:`map_aspect`; None: no room, or the
+    paths fill the axes well enough without one."""
+    lo, hi = ASPECT_LIMITS
+    if aspect > hi:  # wide: the paths are a horizontal band; room below it
+        free = (1 - hi / aspect) / 2
+        return [0.56, 0.06, 0.42, free - 0.1] if free >= min_free else None
+    if aspect < lo:  # tall: a vertical band; room right of it
+        free = (1 - aspect / lo) / 2
+        return [1 - free + 0.1, 0.3, free - 0.12, 0.45] if free >= min_free else None  # ticks
+    return None
+
+
 def _inset_box(h: dict, obstacles, detection_radius: float, b: Bounds) -> Bounds:
     """Where the inset looks: the obstacle field, else the end of the run; square-ish."""
     obs = np.asarray(obstacles, dtype=float).reshape(-1, 3)
@@ -120,18 +134,17 @@ def plot_trajectories(
     """
     b = trajectory_bounds(h, obstacles, detection_radius, robot_radius)
     _draw_map(ax, h, obstacles, detection_radius, robot_radius, snapshots, labels=True)
-    ax.set_xlim(b[0], b[1])
-    ax.set_ylim(b[2], b[3])
-    ax.set_aspect("equal", adjustable="datalim")
-    lo, hi = ASPECT_LIMITS
-    if not lo / 1.5 <= data_aspect(b) <= hi * 1.5:
+    ax.set_aspect("equal", adjustable="datalim")  # limits grow to fill the axes: no clipping
+    ax.update_datalim(np.array([[b[0], b[2]], [b[1], b[3]]]))
+    ax.autoscale_view()
+    slot = _inset_slot(data_aspect(b))
+    if slot is not None:
         box = _inset_box(h, obstacles, detection_radius, b)
-        inset = ax.inset_axes([0.58, 0.05, 0.4, 0.4] if data_aspect(b) > hi
-                              else [0.55, 0.3, 0.42, 0.42])  # fmt: skip
+        inset = ax.inset_axes(slot)
         _draw_map(inset, h, obstacles, detection_radius, robot_radius, snapshots, labels=False)
         inset.set_xlim(box[0], box[1])
         inset.set_ylim(box[2], box[3])
-        inset.set_aspect("equal", adjustable="datalim")
+        inset.set_aspect("equal", adjustable="box")
         inset.tick_params(labelsize=6)
         inset.set_facecolor("white")
         ax.indicate_inset_zoom(inset, edgecolor="0.4")
