@@ -13,6 +13,8 @@ each kind counts):
   file's footer included;
 * recorded in the same process: a :class:`dashboards.recorder.Recorder` as
   the sink directly (the way before the pipe), for comparison;
+* the CPU seconds of the simulation's process (less noisy than wall time on
+  a shared machine) for each, and of the recorder child;
 * the .rrd size and whether the recording is complete;
 * the recorder's throughput on the captured telemetry fed as fast as
   possible, with coalescing (the default) and with one call per batch.
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import sys
 import tempfile
 import time
@@ -36,9 +39,22 @@ from formation.scenario import load
 
 
 def timed(fn):
+    """(wall s, result); the CPU seconds of this process and of its waited-for children
+    are appended to ``CPU`` (a shared machine makes wall time noisy, CPU time less so)."""
+    c0, k0 = time.process_time(), _children_cpu()
     t0 = time.perf_counter()
     out = fn()
-    return time.perf_counter() - t0, out
+    wall = time.perf_counter() - t0
+    CPU.append((time.process_time() - c0, _children_cpu() - k0))
+    return wall, out
+
+
+CPU: list[tuple[float, float]] = []
+
+
+def _children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
 
 
 def same_process(sc, path: Path) -> None:
@@ -92,15 +108,22 @@ def main(argv: list[str] | None = None) -> int:
     record_run_inprocess(warm, 0, tmp / "warm.rrd")
     same_process(warm, tmp / "warm_same.rrd")
     plain, tel, rec, same = [], [], [], []
+    cpu: dict[str, list[tuple[float, float]]] = {"plain": [], "tel": [], "rec": [], "same": []}
     for _ in range(max(1, args.repeat)):
         plain.append(timed(lambda: run_inprocess(sc, 0))[0])
+        cpu["plain"].append(CPU[-1])
         captured: list = []
         sink = captured.append
         tel.append(timed(lambda sink=sink: run_inprocess(sc, 0, telemetry=sink))[0])
+        cpu["tel"].append(CPU[-1])
         t, (result, counts) = timed(lambda: record_run_inprocess(sc, 0, rrd))
         rec.append(t)
+        cpu["rec"].append(CPU[-1])
         same.append(timed(lambda: same_process(sc, tmp / "same.rrd"))[0])
+        cpu["same"].append(CPU[-1])
     t_plain, t_tel, t_rec, t_same = min(plain), min(tel), min(rec), min(same)
+    own = {k: min(c for c, _ in v) for k, v in cpu.items()}  # this process's CPU s
+    child = min(k for _, k in cpu["rec"])  # the recorder child's CPU s
     info = result.extra["recording"]
 
     runs = f", min of {args.repeat} interleaved runs each" if args.repeat > 1 else ""
@@ -113,6 +136,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  recorded, same process       {t_same:6.2f} s  ({t_same / t_plain:.2f}x)  (before)")
     print(f"  recording: {info['file_bytes'] / 1e6:.1f} MB, complete={info['complete']}, "
           f"{info['rows_received']} rows")  # fmt: skip
+    print(f"  CPU of the simulation's process: unrecorded {own['plain']:.2f} s, telemetry to a "
+          f"list {own['tel'] / own['plain']:.2f}x, off-core {own['rec'] / own['plain']:.2f}x "
+          f"(+ {child:.2f} s in the recorder child), same process "
+          f"{own['same'] / own['plain']:.2f}x")  # fmt: skip
+    print(f"  of which the pipe recorder's sink and feeder thread: {info['sink_cpu_s']:.3f} s "
+          f"({info['sink_cpu_s'] / own['plain']:.1%} of the unrecorded run's CPU)")  # fmt: skip
 
     fast = feed(captured, tmp / "feed_coalesced.rrd", sc)
     each = feed(captured, tmp / "feed_each.rrd", sc, coalesce_s=0)
@@ -130,6 +159,11 @@ def main(argv: list[str] | None = None) -> int:
                 "recorded_same_process_s": round(t_same, 3),
                 "recorded_ratio": round(t_rec / t_plain, 3),
                 "same_process_ratio": round(t_same / t_plain, 3),
+                "cpu_s": {k: round(v, 3) for k, v in own.items()},
+                "cpu_ratio_offcore": round(own["rec"] / own["plain"], 3),
+                "cpu_ratio_same_process": round(own["same"] / own["plain"], 3),
+                "recorder_child_cpu_s": round(child, 3),
+                "pipe_sink_cpu_s": info["sink_cpu_s"],
                 "file_mb": round(info["file_bytes"] / 1e6, 2),
                 "complete": info["complete"],
                 "throughput_coalesced": fast,

@@ -58,7 +58,7 @@ def record_run_inprocess(
     summary = recording_summary(
         rrd_path, result.extra.get("telemetry_sent", {}), report, exit_code=recorder.exit_code
     )
-    result.extra["recording"] = {"run_id": rid, **summary}
+    result.extra["recording"] = {"run_id": rid, **summary, "sink_cpu_s": round(recorder.cpu_s, 4)}
     return result, (report.counts if report is not None else {})
 
 

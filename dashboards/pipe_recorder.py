@@ -31,12 +31,14 @@ import struct
 import subprocess
 import sys
 import threading
+import time
 from collections import deque
 from pathlib import Path
 from typing import Any, BinaryIO
 
 from bus.messages import MessageError, Telemetry, decode, encode
 from dashboards.recording import RecorderReport
+from dashboards.rrd import check_writable
 from dashboards.runinfo import RunInfo, scenario_text
 from dashboards.signals import install_signal_handlers
 
@@ -63,10 +65,11 @@ class PipeRecorder:
         coalesce_s: float = 0.2,
         python: str = sys.executable,
     ) -> None:
-        self.path = Path(path)
+        self.path = check_writable(path)  # before the run: a bad path is one line, not a death
         self.run_id = run_id
         self.exit_code: int | None = None
         self.dropped = 0  # batches the child could not take (it died)
+        self.cpu_s = 0.0  # CPU this process spent on recording (queueing, encoding, writing)
         self.report: RecorderReport | None = None
         header = {
             "path": str(self.path.absolute()),  # the caller's directory, not the child's
@@ -98,9 +101,11 @@ class PipeRecorder:
 
     def __call__(self, msg: Telemetry) -> None:
         """Queue one batch (never blocks, never raises)."""
+        t0 = time.thread_time()
         with self._cond:
             self._queue.append(msg)
             self._cond.notify()
+        self.cpu_s += time.thread_time() - t0
 
     on_telemetry = __call__
 
@@ -110,6 +115,12 @@ class PipeRecorder:
         return self._proc.pid
 
     def _feed(self) -> None:
+        try:
+            self._feed_until_closed()
+        finally:
+            self.cpu_s += time.thread_time()  # this thread's CPU, all of it recording's
+
+    def _feed_until_closed(self) -> None:
         alive = True
         while True:
             with self._cond:
@@ -188,14 +199,18 @@ def child_main(stream: BinaryIO) -> int:
         print("dashboards.pipe_recorder: no header on stdin", file=sys.stderr)
         return 2
     header = json.loads(first)
-    recorder = Recorder(
-        header["path"],
-        RunInfo.from_dict(header["info"]),
-        header["run_id"],
-        view=bool(header.get("view")),
-        scenario_text=header.get("scenario_text", ""),
-        coalesce_s=float(header.get("coalesce_s", 0.2)),
-    )
+    try:
+        recorder = Recorder(
+            header["path"],
+            RunInfo.from_dict(header["info"]),
+            header["run_id"],
+            view=bool(header.get("view")),
+            scenario_text=header.get("scenario_text", ""),
+            coalesce_s=float(header.get("coalesce_s", 0.2)),
+        )
+    except Exception as exc:  # noqa: BLE001 - one line; the run's summary reports the death
+        print(f"formation: cannot record to {header['path']}: {exc}", file=sys.stderr)
+        return 2
     install_signal_handlers(recorder.close)  # SIGTERM: SystemExit -> finally -> close
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # ... but still not SIGINT
     malformed = 0

@@ -40,6 +40,7 @@ from bus.liveliness import AliveEvent, AliveWatcher, declare_alive
 from bus.messages import Control, ControlKind, Telemetry, decode
 from bus.session import BusConfig, client_config, hub_config, open_session
 from dashboards.recording import RecorderReport
+from dashboards.rrd import RecordingPathError, check_writable
 from dashboards.signals import install_signal_handlers, restore_signal_handlers
 from formation.scenario import ScenarioError, load
 
@@ -303,7 +304,8 @@ def cmd_record(args: argparse.Namespace) -> int:
         scenario = load(args.scenario)
         if args.controller:
             scenario = scenario.with_controller(args.controller)
-    except ScenarioError as exc:
+        check_writable(args.out)
+    except (ScenarioError, RecordingPathError) as exc:
         print(f"formation record: {exc}", file=sys.stderr)
         return 2
     report = run_recorder_process(

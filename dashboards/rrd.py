@@ -11,6 +11,7 @@ reads the recorder's last ``recording/received`` checkpoint (see
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import warnings
 from dataclasses import dataclass, field
@@ -20,6 +21,24 @@ from dashboards.paths import Paths
 from dashboards.viewer import rerun_executable
 
 Counts = dict[str, dict[str, dict[str, int]]]  # {source: {stream: {"batches": b, "rows": r}}}
+
+
+class RecordingPathError(ValueError):
+    """A recording path that cannot be written; the message names it and says why."""
+
+
+def check_writable(path: str | Path) -> Path:
+    """``path`` if a recording can be written there (its folder is created), else raise."""
+    p = Path(path)
+    if p.is_dir():
+        raise RecordingPathError(f"{p}: is a folder, not a .rrd file")
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise RecordingPathError(f"{p}: cannot create its folder: {exc.strerror}") from None
+    if not os.access(p.parent, os.W_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        raise RecordingPathError(f"{p}: not writable")
+    return p
 
 
 def verify_recording(path: str | Path) -> tuple[bool, str]:

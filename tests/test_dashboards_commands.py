@@ -48,6 +48,7 @@ def test_record_run_inprocess_records_everything_off_the_simulations_process(rec
     assert rec["rows_received"] == rec["rows_sent"] > 0
     assert rec["file_bytes"] == path.stat().st_size > 10_000
     assert rec["recorder"]["stopped_by"] == "end of pipe"
+    assert 0 < rec["sink_cpu_s"] < 1.0  # what recording cost the simulation's process
     ok, out = verify_recording(path)
     assert ok, out
     assert np.array_equal(read_recording(path).entity(Paths.robot(2)).ticks, np.arange(sc.ticks))

@@ -124,3 +124,23 @@ def test_the_summary_of_a_live_recorder_is_its_report(tmp_path) -> None:
     rec = recording_summary(path, counts, report, exit_code=0)
     assert rec["complete"] and rec["file_bytes"] == 10 and "note" not in rec
     assert rec["recorder"]["stopped_by"].endswith("exit")
+
+
+def test_a_path_a_recording_cannot_be_written_to_is_one_clear_line(tmp_path, capsys) -> None:
+    import argparse
+
+    from dashboards.recorder_process import add_record_parser, cmd_record
+    from dashboards.rrd import RecordingPathError, check_writable
+
+    assert check_writable(tmp_path / "new" / "r.rrd") == tmp_path / "new" / "r.rrd"
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    for bad, why in ((tmp_path, "is a folder"), (blocker / "r.rrd", "cannot create its folder")):
+        with pytest.raises(RecordingPathError, match=why):
+            check_writable(bad)
+    parser = argparse.ArgumentParser()
+    add_record_parser(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["record", "paper", "--run-id", "r", "--out", str(blocker / "x.rrd")])
+    assert cmd_record(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "cannot create its folder" in err
