@@ -10,9 +10,11 @@ import numpy as np
 import pytest
 
 from bus.faults import FaultConfig, LinkFaults, Partition
-from dashboards.commands import add_report_parser, cmd_report, record_run_inprocess
+from dashboards.commands import add_report_parser, cmd_report
+from dashboards.recorder import Recorder
 from dashboards.report import find_runs, history_from_recording, read_recording
 from formation import summary as summary_mod
+from formation.inprocess import run_inprocess
 from formation.scenario import load
 
 pytestmark = pytest.mark.timeout(120)
@@ -34,7 +36,8 @@ def make_run(folder, controller: str, duration: float, faults: FaultConfig | Non
     if faults is not None:
         sc = dataclasses.replace(sc, fault_config=faults)
     folder.mkdir(parents=True)
-    result, _ = record_run_inprocess(sc, 0, folder / "recording.rrd")
+    with Recorder.for_scenario(folder / "recording.rrd", sc, f"report-{controller}") as recorder:
+        result = run_inprocess(sc, 0, telemetry=recorder)  # in this process: no child to start
     summary = summary_mod.build(sc, result, "inprocess", 0)
     summary_mod.write(summary, folder / "summary.json")
     result.history.save(folder / "history.npz")
