@@ -8,9 +8,11 @@ the run's process as a user's would, and every file is checked with
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import signal
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,7 +23,8 @@ from dashboards.commands import add_view_parser, cmd_view, record_run_inprocess
 from dashboards.paths import Paths
 from dashboards.report import read_recording
 from dashboards.rrd import verify_recording
-from formation.scenario import load
+from formation.inprocess import RunResult
+from formation.scenario import Scenario, load
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -32,16 +35,24 @@ def nonzero(sent: dict) -> dict:
     return {s: {k: c for k, c in per.items() if c["batches"]} for s, per in sent.items()}
 
 
+@dataclasses.dataclass
+class Recorded:
+    scenario: Scenario
+    result: RunResult
+    counts: dict
+    path: Path
+
+
 @pytest.fixture(scope="module")
-def recorded(tmp_path_factory):
+def recorded(tmp_path_factory) -> Recorded:
     sc = load("paper", {"scenario.duration_s": 2.0})
     path = tmp_path_factory.mktemp("rec") / "r.rrd"
     result, counts = record_run_inprocess(sc, 0, path)
-    return sc, result, counts, path
+    return Recorded(sc, result, counts, path)
 
 
 def test_record_run_inprocess_records_everything_off_the_simulations_process(recorded):
-    sc, result, counts, path = recorded
+    sc, result, counts, path = recorded.scenario, recorded.result, recorded.counts, recorded.path
     assert counts == nonzero(result.extra["telemetry_sent"])
     rec = result.extra["recording"]
     assert rec["complete"] and rec["errors"] == 0 and rec["exit_code"] == 0
@@ -69,7 +80,8 @@ def test_the_simulation_process_does_not_import_rerun(tmp_path) -> None:
 
 CUT_CHILD = r"""
 import sys
-from formation.scenario import load
+from formation.inprocess import RunResult
+from formation.scenario import Scenario, load
 from dashboards.commands import record_run_inprocess
 said, at = [], int(sys.argv[2])
 def progress(tick, ticks):
@@ -118,7 +130,8 @@ def test_a_killed_run_still_leaves_a_finalised_recording(tmp_path) -> None:
 
 KILL_RECORDER_CHILD = r"""
 import json, os, signal, sys
-from formation.scenario import load
+from formation.inprocess import RunResult
+from formation.scenario import Scenario, load
 from dashboards.commands import record_run_inprocess
 from dashboards import pipe_recorder
 started = []
@@ -160,7 +173,7 @@ def view(*argv: str) -> int:
 def test_formation_view_without_display_says_so(recorded, monkeypatch, capsys) -> None:
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    assert view(str(recorded[3])) == 1
+    assert view(str(recorded.path)) == 1
     err = capsys.readouterr().err.strip()
     assert "no display" in err and len(err.splitlines()) == 1
     assert view("/nonexistent.rrd") == 2
@@ -170,7 +183,7 @@ def test_formation_view_with_a_display_spawns_the_viewer(recorded, monkeypatch) 
     started = []
     monkeypatch.setenv("DISPLAY", ":99")
     monkeypatch.setattr(viewer.subprocess, "Popen", lambda argv, **kw: started.append(argv))
-    path = recorded[3]
+    path = recorded.path
     assert view(str(path.parent)) == 2  # no recording.rrd in that folder
     assert view(str(path)) == 0
     (argv,) = started
