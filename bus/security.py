@@ -1,5 +1,8 @@
 """Secure mode: per-run credentials (mutual TLS) and the run's access control.
 
+(It is over 600 lines because the credentials, their checks and the access-control rules they
+name are one contract: split, each half would repeat the other's role names and file layout.)
+
 Only the run's own processes can join the bus, and each can publish only what
 its role may (see ``docs/security.md`` for the threat model):
 

@@ -38,7 +38,7 @@ from bus import keys
 from bus.endpoint import Fifo, MismatchError, Subscription
 from bus.liveliness import AliveEvent, AliveWatcher, declare_alive
 from bus.messages import Control, ControlKind, Telemetry, decode
-from bus.session import BusConfig, client_config, hub_config, open_session
+from bus.session import BusConfig, client_config, hub_config, member_config, open_session
 from dashboards.recording import RecorderReport
 from dashboards.rrd import RecordingPathError, check_writable
 from dashboards.signals import install_signal_handlers, restore_signal_handlers
@@ -279,6 +279,8 @@ def add_record_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--connect", default=None, help="peer mode: the hub endpoint to connect to")
     p.add_argument("--router", default=None, help="client mode through this Zenoh router")
     p.add_argument("--listen", default=None, help="peer mode: be the hub, listening here")
+    p.add_argument("--credentials", type=Path, default=None,
+                   help="secure mode: the run's credentials folder (role recorder)")  # fmt: skip
     p.add_argument("--quiet-s", type=float, default=0.3, help="drain until this long silent")
     p.add_argument(
         "--finish-timeout-s", type=float, default=10.0,
@@ -288,14 +290,21 @@ def add_record_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def _bus_config(args: argparse.Namespace, scenario: Any) -> BusConfig:
+    secure = args.credentials is not None
     if args.router:
-        return client_config(args.router)
-    if args.connect:  # FORMATION_ZENOH_MODE still applies (client + --connect a router)
-        return BusConfig.from_env().merged({"connect": [args.connect]}, "--connect")
-    if args.listen:
-        return hub_config(args.listen)
-    # the scenario's [bus] table, then FORMATION_ZENOH_* (as the plant and agents)
-    return BusConfig.resolve(scenario.bus) if scenario.bus else BusConfig.from_env()
+        cfg = client_config(args.router, secure=secure)
+    elif args.connect:  # FORMATION_ZENOH_MODE=client: --connect names a router
+        env = BusConfig.from_env()
+        make = client_config if env.mode == "client" else member_config
+        cfg = make(args.connect, secure=secure)
+    elif args.listen:
+        cfg = hub_config(args.listen, secure=secure)
+    else:  # the scenario's [bus] table, then FORMATION_ZENOH_* (as the plant and agents)
+        cfg = BusConfig.from_env(base=scenario.bus) if scenario.bus else BusConfig.from_env()
+    if secure:
+        cfg = cfg.with_credentials(args.credentials, "recorder")
+        cfg.credentials.require_run(args.run_id)
+    return cfg
 
 
 def cmd_record(args: argparse.Namespace) -> int:

@@ -24,4 +24,9 @@ def run(scenario: Scenario, seed: int | None = None, mode: str = "inprocess") ->
 
         result = run_inprocess(scenario, seed)
         return summary.build(scenario, result, mode, seed)
-    raise ValueError(f"mode {mode!r}: only 'inprocess' is available from formation.api for now")
+    if mode == "processes":
+        from formation.launcher import LaunchOptions, run_processes, scenario_args
+
+        result = run_processes(scenario, LaunchOptions(scenario_args(scenario), seed))
+        return summary.build(scenario, result, mode, seed, clock=scenario.runtime.clock)
+    raise ValueError(f"mode {mode!r}: expected 'inprocess' or 'processes'")

@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Any
 
 from formation.config import ConfigError
-from formation.result import RunInterrupted
 from formation.scenario import CONTROLLERS, Scenario, load
 
 
@@ -232,16 +231,17 @@ def _run(args: argparse.Namespace) -> int:
     try:
         with progress:
             result, clock = _run_with_progress(args, scenario, seed, record, out, progress)
-    except RunInterrupted as stop:
-        if stop.result is None:
-            raise KeyboardInterrupt(stop.account) from None
-        summary = summary_mod.build(scenario, stop.result, args.mode, seed,
+    except KeyboardInterrupt as stop:
+        partial = getattr(stop, "partial", None)
+        if partial is None:
+            raise
+        summary = summary_mod.build(scenario, partial, args.mode, seed,
                                     clock=scenario.runtime.clock if args.mode != "inprocess" else None)  # fmt: skip
         summary["interrupted"] = stop.account
         if record is not None:
             summary.setdefault("recording", {"path": str(record)})
         summary_mod.write(summary, summary_path)
-        stop.result.history.save(out / "history.npz")
+        partial.history.save(out / "history.npz")
         print(f"formation run: {stop.account}; partial summary: {summary_path}", file=sys.stderr)
         return 130
     summary = summary_mod.build(scenario, result, args.mode, seed, clock=clock)
@@ -412,6 +412,7 @@ def main(argv: list[str] | None = None) -> int:
     from bus.keys import BusKeyError
     from bus.security import CredentialsError
     from bus.session import BusConfigError
+    from dashboards.rrd import RecordingPathError
     from formation.launcher import LaunchError
     from formation.nodes import NodeError
 
@@ -437,7 +438,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "check":
             return _check(args)
     except (ConfigError, UsageError, BusConfigError, BusKeyError, LaunchError, NodeError,
-            CredentialsError) as exc:  # fmt: skip
+            CredentialsError, RecordingPathError) as exc:  # fmt: skip
         print(f"formation {args.command}: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 from formation.loop import AgentLoop, Membership, PlantLoop, ProcessEvent, pause_windows, schedule
 from formation.reports import AgentReport
-from formation.result import RunInterrupted, RunResult, assemble
+from formation.result import RunResult, assemble, interrupted
 from formation.scenario import Scenario
 from formation.telemetry import Sink, Telemetrist
 
@@ -95,8 +95,9 @@ def run_inprocess(
 ) -> RunResult:
     """Run ``scenario`` in this process; ``telemetry`` receives every telemetry batch.
 
-    Ctrl-C raises :class:`~formation.result.RunInterrupted` carrying the result of
-    the ticks run so far (``extra["complete"]`` False).
+    Ctrl-C raises the KeyboardInterrupt on, carrying the result of the ticks run so
+    far (``exc.partial``, with ``extra["complete"]`` False; see
+    :func:`formation.result.interrupted`).
     """
     seed = scenario.seed if seed is None else seed
     team = Team(scenario, seed, telemetry)
@@ -108,12 +109,13 @@ def run_inprocess(
             team.tick(k)
             if progress is not None and k % 200 == 0:
                 progress(k, ticks)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         result = _finish(scenario, team, time.perf_counter() - start)
         result.extra["complete"] = False
-        raise RunInterrupted(
-            result, f"interrupted at tick {k} (t = {k * scenario.control_period:.2f} s)"
-        ) from None
+        interrupted(
+            exc, result, f"interrupted at tick {k} (t = {k * scenario.control_period:.2f} s)"
+        )
+        raise
     return _finish(scenario, team, time.perf_counter() - start)
 
 

@@ -45,7 +45,7 @@ from bus.session import (
 )
 from formation.nodes import read_journal
 from formation.reports import AgentReport, PlantReport, ReportError, parse_report
-from formation.result import RunInterrupted, RunResult, assemble
+from formation.result import RunResult, assemble, interrupted
 from formation.scenario import Scenario
 
 log = logging.getLogger("formation.launcher")
@@ -193,7 +193,8 @@ class Launcher:
         start = time.perf_counter()
         t_start = start
         wall = 0.0
-        interrupted: str | None = None
+        stopped: KeyboardInterrupt | None = None
+        account = ""
         with open_session(self.own_cfg) as session:
             self.control: Fifo[Control] = Fifo()
             sub = Subscription(session, keys.any_control(self.run_id), self.control.sink,
@@ -222,8 +223,9 @@ class Launcher:
                 self._send(ControlKind.STOP, sc.ticks, "exit")
                 wall = time.perf_counter() - t_start
                 self._let_exit(timeout=10.0)
-            except KeyboardInterrupt:
-                interrupted = self._interrupted()
+            except KeyboardInterrupt as exc:
+                stopped = exc
+                account = self._interrupted()
                 wall = time.perf_counter() - t_start
             finally:
                 malformed_here = sub.snapshot()
@@ -233,7 +235,7 @@ class Launcher:
                 sub.close()
                 self.watcher.close()
                 token.undeclare()
-        if interrupted is not None:
+        if stopped is not None:
             partial = None
             if (keys.PLANT, 0) in self.reports:
                 partial = self._assemble(wall)
@@ -242,7 +244,7 @@ class Launcher:
                                               "pids": self.pids}  # fmt: skip
             if self._tmp is not None:
                 self._tmp.cleanup()
-            raise RunInterrupted(partial, interrupted)
+            raise interrupted(stopped, partial, account) from None
         result = self._assemble(wall)
         if keys.RECORDER in self.children:
             result.extra["recording"] = _recording(self.children[keys.RECORDER], opts, result)
@@ -488,34 +490,16 @@ def run_processes(
 
 
 def _recording(child: Child, opts: LaunchOptions, result: RunResult) -> dict:
-    """What the recorder says it logged, against what every process says it sent."""
-    report = {}
-    for line in reversed(child.output):
-        if line.startswith("{"):
-            try:
-                report = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            break
-    sent = result.extra.get("telemetry_sent", {})
-    got = report.get("counts", {})
-    streams = {}
-    for source, per in sent.items():
-        for stream, s in per.items():
-            r = got.get(source, {}).get(stream, {"batches": 0, "rows": 0})
-            streams[f"{source}:{stream}"] = {"sent": s, "received": r}
-    complete = all(
-        v["sent"] == {k: v["received"].get(k) for k in v["sent"]} for v in streams.values()
+    """The summary's ``recording`` section: one definition of complete for every mode
+    (dashboards.recording), from the recorder's report or, if it died, from its file."""
+    from dashboards.recording import RecorderReport, recording_summary
+
+    return recording_summary(
+        opts.record_path,
+        result.extra.get("telemetry_sent", {}),
+        RecorderReport.from_output(child.output),
+        exit_code=child.proc.returncode,
     )
-    return {
-        "path": str(opts.record_path),
-        "complete": bool(report) and complete,
-        "rows_sent": sum(v["sent"]["rows"] for v in streams.values()),
-        "rows_received": sum(v["received"].get("rows", 0) for v in streams.values()),
-        "recorder": {k: v for k, v in report.items() if k != "counts"},
-        "streams": streams,
-        "exit_code": child.proc.returncode,
-    }
 
 
 def node_bus_config(

@@ -35,13 +35,15 @@ class RunResult:
     extra: dict = field(default_factory=dict)
 
 
-class RunInterrupted(KeyboardInterrupt):
-    """Ctrl-C during a run: ``result`` holds everything known so far (None if nothing is)."""
-
-    def __init__(self, result: RunResult | None, account: str) -> None:
-        super().__init__(account)
-        self.result = result
-        self.account = account
+def interrupted(
+    exc: KeyboardInterrupt, result: RunResult | None, account: str
+) -> KeyboardInterrupt:
+    """Ctrl-C during a run: the same KeyboardInterrupt, carrying everything known so far
+    (``exc.partial``: the result, or None) and a one-line ``exc.account``. Raised on, it
+    still ends a program like any Ctrl-C."""
+    exc.partial = result
+    exc.account = account
+    return exc
 
 
 def assemble(scenario: Scenario, plant: PlantReport, agents: list[AgentReport],

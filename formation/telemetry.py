@@ -2,8 +2,9 @@
 
 Producers turn world observations and agent internals into rows of named
 columns (:class:`bus.messages.Telemetry`); a sink takes the finished
-batches. In-process the sink is the recorder itself; in the distributed
-runtime it is a bus publisher on the source's telemetry key. The streams:
+batches. In process the sink feeds a recorder in its own process (a pipe,
+dashboards.pipe_recorder); in the distributed runtime it is a bus publisher on
+the source's telemetry key. The streams:
 
 ======================  ==========================  ==========================================
 source                  stream                      rate, columns
@@ -36,6 +37,8 @@ import numpy as np
 
 from bus.faults import CHANNELS, PLANT, channel_of, delay_summary
 from bus.messages import DET_KIND, DET_X, DET_Y, Detected, Telemetry
+
+BUS_CHANNELS = CHANNELS  # the bus stream's "channel" column indexes these
 
 ROBOT_COLUMNS = (
     "x", "y", "p", "theta", "p_dot", "theta_dot", "psi", "psi_dot", "C_L", "C_R", "fallen",

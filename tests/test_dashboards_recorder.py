@@ -177,7 +177,9 @@ def test_team_error_is_formation_history_team_error(recorded: Recorded) -> None:
 def test_protocol_controller_and_world_series(recorded: Recorded) -> None:
     sc, result, rec = recorded.scenario, recorded.result, recorded.rec
     n_proto = result.ticks // sc.agents[0].formation_every
-    groups = column_groups(tm.L1_COLUMNS)
+    from agents.motion_compat import make_controller
+
+    groups = column_groups(make_controller(sc.agents[0].motion).columns)
     for i in range(sc.n_agents):
         assert rec.entity(Paths.slot(i)).vec2().shape == (n_proto, 2)
         for q in ("u1", "u2", "u3", "V"):
@@ -326,13 +328,23 @@ def test_any_controller_columns_are_grouped_by_their_prefix(tmp_path) -> None:
 
 def test_bus_links_with_and_without_a_channel_column(tmp_path) -> None:
     rec = Recorder(tmp_path / "b.rrd", None, "bus", coalesce_s=0)
+    # An older stream without the channel column (the share links of an agent) ...
+    legacy = ("src", "sent", "delivered", "dropped", "duplicated", "delay_median", "delay_p99",
+              "delay_max")  # fmt: skip
     rows = [[1, 10, 9, 1, 0, 0.01, 0.02, 0.03], [2, 10, 10, 0, 0, 0.01, 0.01, 0.01]]
-    rec.on_telemetry(synthetic("agent/0", "bus", 0, tm.BUS_COLUMNS, [20, 20], rows))
-    with_channel = ("channel", *tm.BUS_COLUMNS)
-    rows = [[2, 1, 10, 9, 1, 0, 0.01, 0.02, 0.03], [0, -1, 5, 5, 0, 0, 0.0, 0.0, 0.0]]
-    rec.on_telemetry(synthetic("agent/0", "bus", 1, with_channel, [40, 40], rows))
-    commands = [[1, 0, 7, 6, 1, 0, 0.0, 0.0, 0.0], [1, 2, 7, 7, 0, 0, 0.0, 0.0, 0.0]]
-    rec.on_telemetry(synthetic("plant", "bus", 0, with_channel, [40, 40], commands))
+    rec.on_telemetry(synthetic("agent/0", "bus", 0, legacy, [20, 20], rows))
+    # ... and today's: channel, src, dst, counts, delays (formation.telemetry.BUS_COLUMNS).
+    assert tm.BUS_COLUMNS[:3] == ("channel", "src", "dst")
+    rows = [
+        [2, 1, 0, 10, 9, 1, 0, 0, 0, 0.01, 0.02, 0.03],
+        [0, -1, 0, 5, 5, 0, 0, 0, 0, 0.0, 0.0, 0.0],
+    ]
+    rec.on_telemetry(synthetic("agent/0", "bus", 1, tm.BUS_COLUMNS, [40, 40], rows))
+    commands = [
+        [1, 0, -1, 7, 6, 1, 0, 0, 0, 0.0, 0.0, 0.0],
+        [1, 2, -1, 7, 7, 0, 0, 0, 0, 0.0, 0.0, 0.0],
+    ]
+    rec.on_telemetry(synthetic("plant", "bus", 0, tm.BUS_COLUMNS, [40, 40], commands))
     rec.close()
     r = read_recording(tmp_path / "b.rrd")
     assert r.entity(Paths.bus_link(1, 0, "counts")).scalars().tolist() == [[10, 9, 1, 0]]

@@ -63,7 +63,7 @@ def runs(tmp_path_factory):
         make_run(root / "l1", "l1", 8.0)
         faults = FaultConfig(
             seed=3,
-            default=LinkFaults(loss=0.1),
+            channels={"share": LinkFaults(loss=0.1)},
             partitions=(Partition(2.0, 3.5, None), Partition(4.5, 6.0, frozenset({("0", "1")}))),
         )
         summary, _ = make_run(root / "faulty" / "l1-faults", "l1", 7.0, faults)

@@ -1,10 +1,7 @@
 """Injected faults reach the recording: one event per fault, bus counters per link."""
 
-import dataclasses
-
 import pytest
 
-from bus.faults import Partition
 from dashboards.commands import record_run_inprocess
 from dashboards.paths import Paths
 from dashboards.report import read_recording
@@ -13,15 +10,13 @@ from formation.scenario import load
 
 @pytest.fixture(scope="module")
 def faulty(tmp_path_factory):
-    sc = load("paper")
-    fc = sc.fault_config
-    fc = dataclasses.replace(
-        fc,
-        seed=5,
-        default=dataclasses.replace(fc.default, loss=0.2, duplicate=0.05),
-        partitions=(Partition(2.0, 3.0),),
-    )
-    sc = dataclasses.replace(sc, duration=6.0, fault_config=fc)
+    sc = load("paper", {
+        "scenario.duration_s": 6.0,
+        "faults.seed": 5,
+        "faults.loss": 0.2,
+        "faults.duplicate": 0.05,
+        "faults.partitions": [{"links": "all", "start_s": 2.0, "end_s": 3.0}],
+    })  # fmt: skip
     path = tmp_path_factory.mktemp("rec") / "faulty.rrd"
     result, _ = record_run_inprocess(sc, 0, path)
     return sc, result, read_recording(path)
@@ -43,6 +38,6 @@ def test_every_injected_fault_is_an_event(faulty):
 
 def test_bus_counters_per_link_are_recorded(faulty):
     _, result, rec = faulty
-    links = result.extra["bus"]["links"]
-    assert len(links) == 6
-    assert len({p.split("/")[2] for p in rec.under(Paths.BUS)}) == 6
+    links = {k: v for k, v in result.extra["bus"]["links"].items() if "plant" not in k}
+    assert len(links) == 6  # the share links; the sensor and command links are perfect here
+    assert len({p.split("/")[3] for p in rec.under(f"{Paths.BUS}/share")}) == 6

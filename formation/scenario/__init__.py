@@ -14,13 +14,13 @@ agent's configuration (:mod:`formation.scenario.build`). Any problem raises
 
 from __future__ import annotations
 
-import copy
 import tomllib
 from pathlib import Path
 from typing import Any
 
 from formation.config import ConfigError
-from formation.scenario.build import Scenario, build
+from formation.scenario.build import Scenario, build_with_overrides
+from formation.scenario.overrides import set_dotted
 from formation.scenario.sections import CONTROLLERS, Runtime, ScenarioError
 
 __all__ = [
@@ -86,26 +86,4 @@ def parse(
     data: dict[str, Any], source: str = "<scenario>", overrides: dict[str, Any] | None = None
 ) -> Scenario:
     """Validate scenario tables (as ``tomllib`` returns them) and build the system."""
-    data = copy.deepcopy(data)
-    for key, value in (overrides or {}).items():
-        set_dotted(data, key, value, source)
-    try:
-        return build(data, source, dict(overrides or {}))
-    except ConfigError as exc:
-        if isinstance(exc, ScenarioError):
-            raise
-        raise ScenarioError(str(exc)) from None
-
-
-def set_dotted(data: dict, key: str, value: Any, source: str = "<scenario>") -> None:
-    """Set ``data["a"]["b"] = value`` for ``key = "a.b"``, creating tables on the way."""
-    parts = key.split(".")
-    if not all(parts):
-        raise ScenarioError(f"{source}: override {key!r}: not a dotted key")
-    table = data
-    for i, part in enumerate(parts[:-1]):
-        table = table.setdefault(part, {})
-        if not isinstance(table, dict):
-            where = ".".join(parts[: i + 1])
-            raise ScenarioError(f"{source}: override {key!r}: {where} is not a table")
-    table[parts[-1]] = value
+    return build_with_overrides(data, source, overrides or {})

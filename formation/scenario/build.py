@@ -7,6 +7,7 @@ configurations, the world.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from dataclasses import dataclass, field
@@ -15,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+import formation.scenario.sections as sec
 from agents.agent import AgentConfig, TargetPath
 from agents.design import gain
 from agents.formations import smallest_area
@@ -22,8 +24,8 @@ from agents.graph import adjacency
 from agents.motion_compat import MotionSpec
 from bus.faults import FaultConfig
 from bus.session import BusConfig
-from formation.config import Table
-from formation.scenario import sections as sec
+from formation.config import ConfigError, Table
+from formation.scenario.overrides import set_dotted
 from model.robot import linear_model
 from plant.firmware import FirmwareConfig
 from plant.world import WorldConfig
@@ -68,14 +70,26 @@ class Scenario:
 
     def with_overrides(self, overrides: dict[str, Any]) -> Scenario:
         """The same file with more dotted-key overrides (validated like the file)."""
-        from formation.scenario import parse
-
-        sc = parse(self.data, self.source, overrides)
+        sc = build_with_overrides(self.data, self.source, overrides)
         return dataclasses.replace(sc, overrides={**self.overrides, **overrides})
 
     def with_controller(self, controller: str) -> Scenario:
         """The same scenario run by another motion controller."""
         return self.with_overrides({"controller.motion": controller})
+
+
+def build_with_overrides(data: dict[str, Any], source: str, overrides: dict[str, Any]) -> Scenario:
+    """A copy of ``data`` with ``overrides`` set, read and built; any problem is one
+    :class:`ScenarioError` line naming the file and the key."""
+    data = copy.deepcopy(data)
+    for key, value in overrides.items():
+        set_dotted(data, key, value, source)
+    try:
+        return build(data, source, dict(overrides))
+    except ConfigError as exc:
+        if isinstance(exc, sec.ScenarioError):
+            raise
+        raise sec.ScenarioError(str(exc)) from None
 
 
 def build(data: dict[str, Any], source: str, overrides: dict[str, Any]) -> Scenario:
