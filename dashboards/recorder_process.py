@@ -307,6 +307,16 @@ def _bus_config(args: argparse.Namespace, scenario: Any) -> BusConfig:
     return cfg
 
 
+_SAY = threading.Lock()
+
+
+def _say(line: str) -> None:
+    """One whole line on stdout: the watcher's thread and the main thread both speak."""
+    with _SAY:
+        sys.stdout.write(line + "\n")
+        sys.stdout.flush()
+
+
 def cmd_record(args: argparse.Namespace) -> int:
     """Run the recorder process; prints READY, then the report line. Exit 0 if all logged."""
     try:
@@ -320,7 +330,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     report = run_recorder_process(
         scenario, args.run_id, args.out, view=args.view, bus_config=_bus_config(args, scenario),
         quiet_s=args.quiet_s, finish_timeout_s=args.finish_timeout_s,
-        ready=lambda line: print(line, flush=True),
+        ready=_say,
     )  # fmt: skip
     print(report.to_json(), flush=True)
     return 0 if report.errors == 0 else 1
