@@ -1,0 +1,528 @@
+"""No deadlock: a way round obstacles when the straight route to the slot is blocked.
+
+The paper's u3 (eq. 7-8) and the safety filter both act along the obstacle's normal,
+so a robot whose slot lies straight behind an obstacle is pushed back exactly against
+its pull: a local minimum of the potential fields, or a command the filter reduces to
+zero. :class:`Navigator` sits between the protocol's nominal command V_nom and the
+safety filter (agents/safety.py) and changes V_nom only while the straight route to
+the slot is blocked:
+
+* **Blocked?** The obstacles, walls and fallen robots the robot senses are inflated
+  by its radius plus ``clearance`` (the filter's margin): the free directions are
+  those whose ray, up to ``reach`` m (or to the slot, if nearer), misses every
+  inflated object. A gap narrower than the robot's diameter plus twice the margin is
+  closed. Each object blocks an interval of directions, computed exactly for discs
+  (walls: their visible part as a chain of discs).
+* **Which way.** The robot turns from the slot's direction to the first free
+  direction on one side, a rotating-ray rule that is boundary following with a fixed
+  turning sense (the Bug family's way out of concave traps): once the side is chosen,
+  it is kept until the route to the slot has been clear for ``release_s`` s. The side
+  is the one with the smaller turn, unless a neighbour already detours round the same
+  object: then its side (``side_bias`` rad of preference), so the team passes an
+  obstacle on one side and re-forms behind it. What a robot shares: ``(kind, id, side)``
+  of its detour (:meth:`Navigator.share`).
+* **Robots.** Two robots closing on each other head-on both steer to their right
+  (``pass_side``), the traffic rule that breaks the symmetric deadlock of two filters.
+* **Stalls.** Independently, :class:`StallDetector` flags a robot that is far from its
+  slot, is not getting closer, and has barely moved over ``stall_window_s``: the
+  summary counts these (time, robot). A stall also forces a side choice and a detour.
+
+Plain numpy; no scipy.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from agents.safety import FALLEN_ROBOT, OBSTACLE, ROBOT, Sensed
+from model.geometry import WALL
+
+TWO_PI = 2 * np.pi
+
+
+@dataclass(frozen=True)
+class NavigationParams:
+    """Parameters of the detour and the stall detector (``[protocol.navigation]``)."""
+
+    clearance: float = 0.1  # m: inflation beyond the radii (match the filter's margin)
+    reach: float = 3.0  # m: how far ahead a direction must be free
+    escape_angle: float = 0.2  # rad: aim this far inside a free gap (at most half of it)
+    hug_angle: float = 0.35  # rad per tick: the ray turns back towards the obstacle this far
+    side_bias: float = 0.6  # rad: preference for the side a neighbour detours on
+    release_s: float = 1.0  # s: route clear this long before the detour ends
+    catch_up: float = 0.75  # m/s: detour and re-forming speed above the slot's speed
+    reform_s: float = 20.0  # s after a detour during which a robot catches up
+    reform_speed: float = 1.0  # m/s above the slot's speed while catching up
+    reform_error: float = 0.5  # m: catching up stops this close to the slot
+    v_max: float = 2.0  # m/s
+    pass_side: int = -1  # robots closing head-on steer to their right (-1) or left (+1)
+    pass_range: float = 2.0  # m of clearance within which the pass rule acts
+    pass_gain: float = 0.6  # lateral speed per closing speed at contact
+    stall_window_s: float = 4.0  # s
+    stall_speed: float = 0.1  # m/s: net speed over the window below which the robot sits
+    stall_error: float = 1.0  # m: stalls are counted only this far from the slot
+    stall_progress: float = 0.05  # m/s: error decrease over the window that is progress
+    memory_s: float = 20.0  # s: static obstacles and walls seen are remembered this long
+    progress_fraction: float = 0.5  # V_nom closing on the slot below this x its speed: held back
+
+    def __post_init__(self):
+        for name in ("reach", "release_s", "stall_window_s", "v_max"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"navigation.{name}: must be > 0, got {getattr(self, name)}")
+        if self.pass_side not in (-1, 1):
+            raise ValueError(f"navigation.pass_side: must be -1 or 1, got {self.pass_side}")
+
+
+@dataclass(frozen=True)
+class Stall:
+    """A robot that stopped short of its slot: from ``t`` (s), at ``position``."""
+
+    t: float
+    robot: int
+    position: tuple[float, float]
+    error: float  # m from its slot when detected
+
+
+class StallDetector:
+    """Far from the slot, not closing in, and hardly moving, for a whole window."""
+
+    def __init__(self, robot: int, params: NavigationParams = NavigationParams()):
+        self.robot = robot
+        self.params = params
+        self.history: deque[tuple[float, np.ndarray, float]] = deque()
+        self.stalled = False
+        self.stalls: list[Stall] = []
+
+    def update(self, t: float, p: np.ndarray, error: float) -> bool:
+        """Add a sample; True while stalled (a :class:`Stall` is recorded when it starts)."""
+        pp = self.params
+        self.history.append((t, np.array(p, dtype=float), float(error)))
+        while len(self.history) > 2 and t - self.history[1][0] >= pp.stall_window_s:
+            self.history.popleft()
+        t0, p0, e0 = self.history[0]
+        span = t - t0
+        if span < pp.stall_window_s - 1e-9:
+            return self.stalled
+        moved = float(np.hypot(*(np.asarray(p) - p0)))
+        stalled = (
+            error > pp.stall_error
+            and moved < pp.stall_speed * span
+            and e0 - error < pp.stall_progress * span
+        )
+        if stalled and not self.stalled:
+            self.stalls.append(Stall(t, self.robot, (float(p[0]), float(p[1])), float(error)))
+        self.stalled = stalled
+        return stalled
+
+
+@dataclass
+class NavigationResult:
+    """What the navigator did at one protocol tick."""
+
+    V: np.ndarray  # (2,) command for the safety filter
+    mode: str  # "direct" (V_nom, maybe with the pass rule), "detour" or "reform" (catching up)
+    side: int  # +1 counter-clockwise (obstacle on the right), -1 clockwise, 0 none
+    blocking: tuple[int, int] | None  # (kind, id) first blocking the route, if any
+    stalled: bool
+
+
+def blocked_intervals(
+    p: np.ndarray, centres: np.ndarray, radii: np.ndarray, reach: float | np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Directions blocked by inflated discs for rays from ``p`` of length ``reach``.
+
+    Returns ``(intervals, seen)``: rows [centre angle, half width] (rad) for the discs
+    within reach, and the (k,) mask of those discs. A ray of length L at angle phi from
+    the centre direction meets a disc (distance d, radius rho) iff phi < asin(rho / d)
+    when the tangent point is within L, else phi < acos((L^2 + d^2 - rho^2) / (2 L d)).
+    A robot inside an inflated disc is blocked towards it over a half plane.
+    """
+    delta = centres - p
+    d = np.hypot(delta[:, 0], delta[:, 1])
+    rho = radii
+    L = np.broadcast_to(np.asarray(reach, dtype=float), d.shape)
+    beta = np.arctan2(delta[:, 1], delta[:, 0])
+    inside = d <= rho
+    tangent_len = np.sqrt(np.maximum(d * d - rho * rho, 0.0))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        full = np.arcsin(np.clip(rho / np.where(d > 0, d, 1.0), 0.0, 1.0))
+        Lf = np.where(np.isfinite(L), L, 1.0)
+        partial = np.arccos(np.clip((Lf * Lf + d * d - rho * rho) / (2 * Lf * d), -1.0, 1.0))
+    half = np.where(tangent_len <= L, full, partial)
+    half = np.where(inside, np.pi / 2, half)
+    seen = inside | (d - rho < L)
+    return np.column_stack([beta[seen], half[seen]]), seen
+
+
+def wall_chain(
+    walls: np.ndarray, rho: np.ndarray, spacing: float = 0.5
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Walls [x1, y1, x2, y2] as chains of discs of radius ``rho`` (the inflated half
+    thickness), ``spacing * rho`` apart: the capsule less slivers 3 % of rho deep.
+
+    Returns ``(centres (q, 2), radii (q,), wall (q,) index of the wall of each disc)``.
+    """
+    centres, radii, owner = [], [], []
+    for w, ((x1, y1, x2, y2), r) in enumerate(zip(walls, rho)):
+        length = float(np.hypot(x2 - x1, y2 - y1))
+        k = max(2, int(np.ceil(length / max(spacing * r, 1e-3))) + 1)
+        s = np.linspace(0.0, 1.0, k)
+        centres.append(np.column_stack([x1 + s * (x2 - x1), y1 + s * (y2 - y1)]))
+        radii.append(np.full(k, r))
+        owner.append(np.full(k, w))
+    if not centres:
+        return np.zeros((0, 2)), np.zeros(0), np.zeros(0, int)
+    return np.vstack(centres), np.concatenate(radii), np.concatenate(owner)
+
+
+def _contains(intervals: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """(len(angles),) True where an angle lies strictly inside any interval."""
+    if len(intervals) == 0:
+        return np.zeros(len(angles), bool)
+    off = (angles[:, None] - intervals[None, :, 0] + np.pi) % TWO_PI - np.pi
+    half = intervals[None, :, 1]
+    return ((np.abs(off) < half - 1e-9) | (half >= np.pi)).any(axis=1)
+
+
+def first_free(
+    intervals: np.ndarray, theta0: float, side: int, inset: float = 0.0
+) -> tuple[float, float] | None:
+    """The first direction not blocked, turning from ``theta0`` by ``side`` (+1 ccw).
+
+    Returns (direction, turn) with the direction ``inset`` rad inside the free gap (at
+    most half of it) and turn >= 0 the rotation from theta0 to the gap's edge; None if
+    every direction is blocked.
+    """
+    if not _contains(intervals, np.array([theta0]))[0]:
+        return theta0, 0.0
+    edges = intervals[:, 0] + side * intervals[:, 1]
+    free = ~_contains(intervals, edges)
+    if not free.any():
+        return None
+    edges = edges[free]
+    turn = (side * (edges - theta0)) % TWO_PI
+    k = int(np.argmin(turn))
+    edge = float(edges[k])
+    # Width of the gap beyond this edge: up to the next interval's near edge.
+    near = intervals[:, 0] - side * intervals[:, 1]
+    gap = (side * (near - edge)) % TWO_PI
+    gap = float(gap[gap > 1e-9].min()) if (gap > 1e-9).any() else TWO_PI
+    return edge + side * min(inset, 0.5 * gap), float(turn[k])
+
+
+class Navigator:
+    """One agent's detour logic and stall detector (stateful, one per robot)."""
+
+    def __init__(self, robot: int, r_self: float, params: NavigationParams = NavigationParams()):
+        self.robot = robot
+        self.r_self = float(r_self)
+        self.params = params
+        self.stall = StallDetector(robot, params)
+        self.reset()
+
+    def reset(self) -> None:
+        self.side = 0
+        self.blocking: tuple[int, int] | None = None
+        self.clear_since = -np.inf
+        self.stall = StallDetector(self.robot, self.params)
+        self._aim: float | None = None  # last detour direction (rad)
+        self._detour_end = -np.inf
+        self._discs: dict[tuple, tuple] = {}  # remembered static discs: key -> (x, y, r, t)
+        self._walls: dict[int, tuple] = {}  # remembered walls: id -> (origin, u, s0, s1, th, t)
+
+    @property
+    def stalls(self) -> list[Stall]:
+        return self.stall.stalls
+
+    def share(self) -> tuple[int, int, int]:
+        """What to tell neighbours: (kind, id, side) of the current detour, (-1, -1, 0) if none."""
+        if self.side == 0 or self.blocking is None:
+            return (-1, -1, 0)
+        return (self.blocking[0], self.blocking[1], self.side)
+
+    # -- one protocol tick ---------------------------------------------------------------
+    def step(
+        self,
+        t: float,
+        p: np.ndarray,
+        v_self: np.ndarray,
+        V_nom: np.ndarray,
+        goal: np.ndarray,
+        goal_velocity: np.ndarray,
+        objects: Sensed,
+        walls: np.ndarray | None = None,
+        neighbour_sides: list[tuple[int, int, int]] = (),
+    ) -> NavigationResult:
+        """The command to hand to the safety filter.
+
+        ``goal`` is the robot's slot and ``goal_velocity`` its velocity (the target's);
+        ``objects`` what it senses (obstacles, fallen robots, robots with their
+        velocities, walls as closest points); ``walls`` the visible wall segments, rows
+        [id, x1, y1, x2, y2, thickness] (model.geometry.visible_walls), for the gap
+        search; ``neighbour_sides`` the neighbours' :meth:`share`.
+        """
+        pp = self.params
+        p = np.asarray(p, float)
+        V_nom = np.asarray(V_nom, float)
+        goal = np.asarray(goal, float)
+        to_goal = goal - p
+        dist_goal = float(np.hypot(*to_goal))
+        stalled = self.stall.update(t, p, dist_goal)
+        theta_goal = float(np.arctan2(to_goal[1], to_goal[0])) if dist_goal > 1e-9 else 0.0
+
+        intervals, goal_blockers = self._blocking(t, p, goal, goal_velocity, objects, walls)
+        blocked = dist_goal > 1e-9 and bool(goal_blockers)
+        # Held back near obstacles: far from the slot and the nominal command does not
+        # close in on it (u3 balancing u2: a local minimum of the fields), or stalled.
+        goal_speed = float(np.hypot(*goal_velocity))
+        closing = float(V_nom @ to_goal) / dist_goal if dist_goal > 1e-9 else 0.0
+        held = (
+            len(intervals) > 0
+            and dist_goal > pp.stall_error
+            and (closing < pp.progress_fraction * goal_speed + pp.stall_progress or stalled)
+        )
+        pressing = blocked or held
+        if pressing:
+            self.clear_since = np.inf
+        elif self.clear_since == np.inf:
+            self.clear_since = t
+
+        detouring = self.side != 0
+        if pressing and not detouring:
+            self.blocking = goal_blockers[0] if goal_blockers else None
+            self.side = self._choose_side(intervals, theta_goal, neighbour_sides)
+            detouring = self.side != 0
+        elif detouring and not pressing and t - self.clear_since >= pp.release_s:
+            self.side, self.blocking, self._aim = 0, None, None
+            self._detour_end = t
+            detouring = False
+
+        if not detouring:
+            V = self._catch_up(t, V_nom, to_goal, dist_goal, goal_velocity)
+            V = self._pass_rule(p, v_self, V, objects)
+            mode = "reform" if V is not V_nom and t - self._detour_end < pp.reform_s else "direct"
+            return NavigationResult(V, mode, 0, None, stalled)
+        aim = first_free(
+            intervals, self._search_start(theta_goal, blocked), self.side, pp.escape_angle
+        )
+        if aim is None:  # boxed in: leave it to the filter
+            return NavigationResult(V_nom.copy(), "detour", self.side, self.blocking, stalled)
+        self._aim = aim[0]
+        speed = max(float(np.hypot(*V_nom)), float(np.hypot(*goal_velocity)) + pp.catch_up)
+        speed = min(speed, pp.v_max)
+        V = speed * np.array([np.cos(aim[0]), np.sin(aim[0])])
+        V = self._pass_rule(p, v_self, V, objects)
+        return NavigationResult(V, "detour", self.side, self.blocking, stalled)
+
+    # -- pieces ----------------------------------------------------------------------------
+    def _catch_up(self, t, V_nom, to_goal, dist_goal, goal_velocity) -> np.ndarray:
+        """For ``reform_s`` after a detour, close in on the slot at ``reform_speed`` m/s at least.
+
+        The paper's law closes at k_u = 0.25 m/s at most, so a robot that a detour left
+        metres behind would take half a minute to re-form; this only acts after a detour.
+        """
+        pp = self.params
+        if t - self._detour_end >= pp.reform_s or dist_goal <= pp.reform_error:
+            return V_nom
+        u = to_goal / dist_goal
+        want = float(goal_velocity @ u) + pp.reform_speed * min(1.0, dist_goal - pp.reform_error)
+        have = float(V_nom @ u)
+        if have >= want:
+            return V_nom
+        V = V_nom + (want - have) * u
+        speed = float(np.hypot(*V))
+        return V if speed <= pp.v_max else V * (pp.v_max / speed)
+
+    def _search_start(self, theta_goal: float, blocked: bool) -> float:
+        """Where the rotating ray starts: the slot's direction if the route is clear, else
+        the last aim turned back towards the obstacle by ``hug_angle`` (never past the
+        slot's direction). Starting from the last aim, not from the slot, makes the ray
+        follow the boundary of a concave trap round and out of it instead of swinging
+        back into it (the boundary following of the Bug algorithms)."""
+        if not blocked or self._aim is None:
+            return theta_goal
+        back = -self.side
+        to_goal = (back * (theta_goal - self._aim)) % TWO_PI
+        if to_goal <= self.params.hug_angle:
+            return theta_goal
+        return self._aim + back * self.params.hug_angle
+
+    def _remember(self, t: float, objects: Sensed, walls: np.ndarray | None) -> None:
+        """Keep what was seen of static obstacles and walls for ``memory_s`` s.
+
+        A range sensor sees a concave trap only piece by piece; remembering the pieces is
+        what lets the rotating ray follow the trap's boundary out instead of turning back
+        into it when the far wall drops out of range.
+        """
+        pp = self.params
+        still = np.hypot(objects.velocities[:, 0], objects.velocities[:, 1]) < 1e-3
+        static = ((objects.kinds == OBSTACLE) | (objects.kinds == FALLEN_ROBOT)) & still
+        if walls is None:  # walls known only by closest points: remember a trail of them
+            static |= objects.kinds == WALL
+        for kind, oid, (cx, cy), r in zip(
+            objects.kinds[static],
+            objects.ids[static],
+            objects.centres[static],
+            objects.radii[static],
+        ):
+            key = (int(kind), int(oid))
+            if kind == WALL:
+                key = (WALL, int(oid), int(round(cx / 0.5)), int(round(cy / 0.5)))
+            self._discs[key] = (float(cx), float(cy), float(r), t)
+        if walls is not None:
+            for wid, x1, y1, x2, y2, th in np.asarray(walls, float).reshape(-1, 6):
+                self._merge_wall(int(wid), np.array([x1, y1]), np.array([x2, y2]), th, t)
+        for store in (self._discs, self._walls):
+            for key in [k for k, v in store.items() if t - v[-1] > pp.memory_s]:
+                del store[key]
+
+    def _merge_wall(self, wid: int, a: np.ndarray, b: np.ndarray, th: float, t: float) -> None:
+        """The union of the parts of wall ``wid`` seen so far (one line, an interval on it)."""
+        if wid in self._walls:
+            origin, u, s0, s1, _, _ = self._walls[wid]
+            sa, sb = float((a - origin) @ u), float((b - origin) @ u)
+            self._walls[wid] = (origin, u, min(s0, sa, sb), max(s1, sa, sb), th, t)
+            return
+        length = float(np.hypot(*(b - a)))
+        u = (b - a) / length if length > 0 else np.array([1.0, 0.0])
+        self._walls[wid] = (a.copy(), u, 0.0, length, th, t)
+
+    def _known(self) -> tuple[np.ndarray, np.ndarray, list]:
+        """Remembered discs and wall chains: centres, inflated radii, keys."""
+        pp = self.params
+        centres = [v[:2] for v in self._discs.values()]
+        rho = [v[2] + self.r_self + pp.clearance for v in self._discs.values()]
+        keys = [k[:2] for k in self._discs]
+        if self._walls:
+            segs = np.array(
+                [[*(o + s0 * u), *(o + s1 * u)] for o, u, s0, s1, _, _ in self._walls.values()]
+            )
+            th = np.array([v[4] for v in self._walls.values()])
+            c, r, owner = wall_chain(segs, 0.5 * th + self.r_self + pp.clearance)
+            ids = list(self._walls)
+            centres += list(c)
+            rho += list(r)
+            keys += [(WALL, ids[k]) for k in owner]
+        if not centres:
+            return np.zeros((0, 2)), np.zeros(0), []
+        return np.array(centres, float).reshape(-1, 2), np.array(rho, float), keys
+
+    def _blocking(self, t, p, goal, goal_velocity, objects, walls):
+        """Blocked direction intervals, their objects' keys, and the goal ray's blockers
+        (indices into the intervals, nearest first), from what is sensed and remembered."""
+        pp = self.params
+        self._remember(t, objects, walls)
+        moving = ((objects.kinds == OBSTACLE) | (objects.kinds == FALLEN_ROBOT)) & (
+            np.hypot(objects.velocities[:, 0], objects.velocities[:, 1]) >= 1e-3
+        )
+        centres, rho, keys = self._known()
+        centres = np.vstack([centres, objects.centres[moving]])
+        rho = np.concatenate([rho, objects.radii[moving] + self.r_self + pp.clearance])
+        keys += [(int(k), int(i)) for k, i in zip(objects.kinds[moving], objects.ids[moving])]
+        if len(rho) == 0:
+            return np.zeros((0, 2)), []
+        to_goal = goal - p
+        dist_goal = float(np.hypot(*to_goal))
+        # The goal ray: blocked by a known object met before the slot. An object holding
+        # a slot that stands still is where the robot waits, not a blocker.
+        blockers, hits = [], np.zeros(len(rho), bool)
+        if dist_goal > 1e-9:
+            u = to_goal / dist_goal
+            rel = centres - p
+            along = rel @ u
+            perp = np.abs(rel @ np.array([-u[1], u[0]]))
+            hit_at = along - np.sqrt(np.maximum(rho * rho - perp * perp, 0.0))
+            inside_self = np.hypot(rel[:, 0], rel[:, 1]) <= rho
+            hits = (perp < rho) & (along > 0) & (hit_at <= dist_goal)
+            hits |= inside_self & (along > 0)
+            goal_inside = np.hypot(*(goal[None] - centres).T) < rho
+            if float(np.hypot(*goal_velocity)) <= 0.05:
+                hits &= ~goal_inside
+            order = np.argsort(np.where(hits, hit_at, np.inf))
+            blockers = [keys[i] for i in order if hits[i]]
+        # What blocks the route to the slot counts at any distance (its whole tangent
+        # cone), the rest within reach: so the direction search never calls the slot's
+        # direction free while the route is known to be blocked (no dithering at reach).
+        reach = np.where(hits, np.inf, pp.reach)
+        intervals, _ = blocked_intervals(p, centres, rho, reach)
+        return intervals, blockers
+
+    def _choose_side(self, intervals, theta_goal, neighbour_sides) -> int:
+        """The side with the smaller turn, unless neighbours already detour.
+
+        A neighbour going round the same obstacle, or one joined to it by gaps too narrow
+        to pass (one cluster, as far as this robot knows it), decides: the team passes
+        it on one side and re-forms behind. Other detouring neighbours only bias the
+        choice by ``side_bias`` rad. An exact tie goes to the side opposite ``pass_side``.
+        """
+        pp = self.params
+        turns = {}
+        for side in (1, -1):
+            aim = first_free(intervals, theta_goal, side)
+            turns[side] = np.inf if aim is None else aim[1]
+        if not np.isfinite(turns[1]) and not np.isfinite(turns[-1]):
+            return 0
+        same, other = 0, 0
+        for kind, oid, side in neighbour_sides:
+            if side not in (1, -1):
+                continue
+            if self._same_cluster((int(kind), int(oid))):
+                same += side
+            else:
+                other += side
+        if same and np.isfinite(turns[int(np.sign(same))]):
+            return int(np.sign(same))
+        if other:
+            turns[int(np.sign(other))] -= pp.side_bias
+        if abs(turns[1] - turns[-1]) < 1e-6:
+            return -pp.pass_side
+        return 1 if turns[1] < turns[-1] else -1
+
+    def _same_cluster(self, key: tuple[int, int]) -> bool:
+        """Whether ``key`` is the object this robot is blocked by, or touches it once both
+        are inflated (no passable gap between them), among the objects it knows."""
+        if self.blocking is None:
+            return False
+        if key == self.blocking:
+            return True
+        centres, rho, keys = self._known()
+        mine = [i for i, k in enumerate(keys) if k == self.blocking]
+        theirs = [i for i, k in enumerate(keys) if k == key]
+        if not mine or not theirs:
+            return False
+        cluster = set(mine)
+        frontier = list(mine)
+        # Grow my obstacle's cluster through overlapping inflated discs (few dozen discs).
+        while frontier:
+            i = frontier.pop()
+            gap = np.hypot(*(centres - centres[i]).T) - rho - rho[i]
+            for j in np.flatnonzero(gap < 0):
+                if int(j) not in cluster:
+                    cluster.add(int(j))
+                    frontier.append(int(j))
+        return any(j in cluster for j in theirs)
+
+    def _pass_rule(self, p, v_self, V, objects) -> np.ndarray:
+        """Steer to ``pass_side`` of robots that are closing head-on."""
+        pp = self.params
+        robots = objects.kinds == ROBOT
+        if not robots.any():
+            return V
+        speed = float(np.hypot(*V))
+        if speed < 1e-6:
+            return V
+        out = V.copy()
+        delta = objects.centres[robots] - p
+        d = np.hypot(delta[:, 0], delta[:, 1])
+        e = delta / np.maximum(d, 1e-9)[:, None]
+        clearance = d - self.r_self - objects.radii[robots]
+        closing = ((np.asarray(v_self) - objects.velocities[robots]) * e).sum(axis=1)
+        heading_at = (V @ e.T) / speed
+        act = (clearance < pp.pass_range) & (closing > 0.1) & (heading_at > 0.7)
+        for ei, ci, ri in zip(e[act], closing[act], clearance[act]):
+            lateral = pp.pass_side * np.array([-ei[1], ei[0]])  # +1: left of the other robot
+            out = out + pp.pass_gain * ci * (1 - max(ri, 0.0) / pp.pass_range) * lateral
+        return out

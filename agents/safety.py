@@ -1,0 +1,309 @@
+"""A control-barrier-function safety filter on the planar velocity command (eq. 9's V).
+
+Each agent filters its own command from what it senses and hears, nothing global
+(the barrier certificates of the Robotarium, Wang, Ames and Egerstedt 2017, and of
+ChoiRbot): it solves
+
+    min |V - V_nom|^2  s.t.  dh_k/dt >= -alpha(h_k) for every sensed object k,  |V| <= v_max
+
+a QP in two variables. The barrier of object k (centre c, radius r_k, velocity v_k) is
+
+    h_k = |p - c| - (r + r_k + margin) - lag * max(0, closing speed),
+
+the clearance left once the robot's tracking lag is paid for: a balancing robot's
+velocity follows its command late (agents/agent.py ``_advance_reference``: a 0.2 s
+speed filter, a 1 m/s^2 rate limit, then the LQR loop), so while it approaches at
+speed s it will still travel about ``lag * s`` after the command changes
+(docs/safety.md, "Margin", gives the measured figures). With n the unit normal from
+the object to the robot, dh/dt = n . (V - v_k), so each barrier is one linear
+constraint on V. ``alpha(h) = min(gamma h, sqrt(2 decel h))``: linear near contact,
+and far away the braking curve, so the commanded approach speed never asks for a
+deceleration above ``decel`` (below the robot's 1 m/s^2).
+
+Robot-robot barriers are shared: a robot that runs this filter too takes half,
+    n . V_i >= 1/2 n . (v_i + v_j) - 1/2 alpha(h_ij),
+with the velocities it measures and hears (both robots use the same two), so the
+two halves add up to the full barrier; a robot of unknown velocity, a fallen robot,
+an obstacle and a wall get the whole responsibility.
+
+Never raises on geometry: an infeasible set first gets one slack shared by the robot
+constraints (obstacles and walls stay hard), then, if it is still infeasible, a
+heavily weighted slack on the obstacles too (the least-violating command).
+
+Solver: DAQP (dual active set for small dense QPs, MIT; benchmarks/bench_safety.py
+and docs/safety.md compare it with quadprog, OSQP, Clarabel, ProxQP, PIQP and
+qpsolvers): about 16 us per solve, 0.5 ms to import, under 1 MB, no scipy.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import daqp
+import numpy as np
+
+from model.geometry import WALL, wall_as_discs
+
+OBSTACLE, ROBOT, FALLEN_ROBOT = 0, 1, 2  # detection kinds (bus.messages.SensorReading)
+_INF = 1e30  # DAQP's "no lower bound"
+
+
+@dataclass(frozen=True)
+class SafetyParams:
+    """Parameters of the filter (``[protocol.safety]``, docs/safety.md)."""
+
+    gamma: float = 1.0  # 1/s: alpha(h) = gamma h near contact
+    decel: float = 0.5  # m/s^2: alpha(h) <= sqrt(2 decel h), the braking curve
+    margin: float = 0.1  # m: clearance kept on top of the radii
+    lag: float = 0.3  # s: the robot's tracking lag, times its closing speed, is kept too
+    v_max: float = 2.0  # m/s: |V| <= v_max (an inscribed polygon)
+    robot_share: float = 0.5  # responsibility for a robot-robot barrier with a robot heard of
+    speed_sides: int = 16  # sides of the polygon inscribed in |V| = v_max
+    robot_slack_weight: float = 1e3  # cost of violating robot barriers when infeasible
+    obstacle_slack_weight: float = 1e6  # cost of violating obstacle barriers, last resort
+
+    def __post_init__(self):
+        for name in ("gamma", "decel", "v_max"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"safety.{name}: must be > 0, got {getattr(self, name)}")
+        for name in ("margin", "lag"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"safety.{name}: must be >= 0, got {getattr(self, name)}")
+        if not 0 < self.robot_share <= 1:
+            raise ValueError(f"safety.robot_share: must be in (0, 1], got {self.robot_share}")
+        if self.speed_sides < 4:
+            raise ValueError(f"safety.speed_sides: must be >= 4, got {self.speed_sides}")
+
+
+@dataclass(frozen=True)
+class Sensed:
+    """The objects one agent filters against, one row each.
+
+    ``kinds`` and ``ids`` as in the detection rows (0 obstacle, 1 robot, 2 fallen robot,
+    3 wall); ``share`` is this robot's responsibility for the barrier (1: all of it).
+    """
+
+    centres: np.ndarray  # (k, 2)
+    radii: np.ndarray  # (k,)
+    velocities: np.ndarray  # (k, 2)
+    kinds: np.ndarray  # (k,) int
+    ids: np.ndarray  # (k,) int
+    share: np.ndarray  # (k,)
+
+    def __len__(self) -> int:
+        return len(self.radii)
+
+    @staticmethod
+    def empty() -> Sensed:
+        z = np.zeros(0)
+        return Sensed(np.zeros((0, 2)), z, np.zeros((0, 2)), z.astype(int), z.astype(int), z)
+
+
+def sensed_from_detections(
+    detections: np.ndarray,
+    robot_velocities: dict[int, np.ndarray] | None = None,
+    obstacle_velocities: dict[int, np.ndarray] | None = None,
+    robot_share: float = 0.5,
+) -> Sensed:
+    """:class:`Sensed` from SensorReading rows [kind, id, x, y, r] (walls as their closest
+    point, model.geometry.wall_detection_rows) and what the agent heard.
+
+    A robot whose velocity is in ``robot_velocities`` (its latest share) gets
+    ``robot_share``; one not heard of gets the whole barrier with velocity 0, a fallen
+    one likewise. ``obstacle_velocities`` maps a moving obstacle's id to its velocity.
+    """
+    det = np.asarray(detections, dtype=float).reshape(-1, 5)
+    k = len(det)
+    kinds = det[:, 0].astype(int)
+    ids = det[:, 1].astype(int)
+    vel = np.zeros((k, 2))
+    share = np.ones(k)
+    robot_velocities = robot_velocities or {}
+    obstacle_velocities = obstacle_velocities or {}
+    for row in range(k):
+        if kinds[row] == ROBOT and ids[row] in robot_velocities:
+            vel[row] = robot_velocities[ids[row]]
+            share[row] = robot_share
+        elif kinds[row] == OBSTACLE and ids[row] in obstacle_velocities:
+            vel[row] = obstacle_velocities[ids[row]]
+    return Sensed(det[:, 2:4].copy(), det[:, 4].copy(), vel, kinds, ids, share)
+
+
+def sensed_walls(point: np.ndarray, walls: np.ndarray, thickness: np.ndarray) -> Sensed:
+    """Walls as barrier objects: each one's closest point, radius thickness / 2."""
+    discs, _ = wall_as_discs(point, walls, thickness)
+    m = len(discs)
+    ids = np.arange(m)
+    return Sensed(discs[:, :2], discs[:, 2], np.zeros((m, 2)), np.full(m, WALL), ids, np.ones(m))
+
+
+@dataclass
+class SafetyResult:
+    """What the filter did at one protocol tick."""
+
+    V: np.ndarray  # (2,) the command to follow
+    active: bool  # False: V is V_nom unchanged
+    mode: str  # "nominal", "filtered", "robot_slack" or "least_violation"
+    active_constraints: list[tuple[int, int]] = field(default_factory=list)  # (kind, id)
+    min_barrier: float = np.inf  # smallest h_k (m)
+    A: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # barrier rows A V <= b
+    b: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    def speed_interval(self, heading: float) -> tuple[float, float]:
+        """The speeds s along ``heading`` for which s (cos, sin)(heading) meets every barrier.
+
+        A two-wheeled robot moves along its heading, not along V: while it turns towards
+        V, the agent clips its speed reference into this interval (docs/safety.md).
+        (lo, hi) with lo <= 0 <= hi when standing still is safe; if the barriers leave
+        no such speed, the one that violates them least, as (s, s).
+        """
+        return speed_interval(self.A, self.b, heading)
+
+
+def speed_interval(A: np.ndarray, b: np.ndarray, heading: float) -> tuple[float, float]:
+    """See :meth:`SafetyResult.speed_interval`. Plain floats: it runs every control tick."""
+    c, s = math.cos(heading), math.sin(heading)
+    lo, hi, violated = -math.inf, math.inf, False
+    for (ax, ay), bk in zip(A.tolist(), b.tolist()):
+        a = ax * c + ay * s
+        if a > 1e-12:
+            hi = min(hi, bk / a)
+        elif a < -1e-12:
+            lo = max(lo, bk / a)
+        elif bk < 0:
+            violated = True
+    if violated or lo > hi:
+        # No safe speed along this heading: the least-violating one (a 1-D minimax).
+        v = 0.5 * (lo + hi) if math.isfinite(lo) and math.isfinite(hi) else 0.0
+        return v, v
+    return lo, hi
+
+
+def stopping_distance(closing: np.ndarray, lag: float, decel: float) -> np.ndarray:
+    """How far a robot closing at ``closing`` m/s still travels once told to stop.
+
+    D(s) = lag s + s^2 / (2 decel) for s > 0 (0 when opening): the reaction of the
+    reference filter and the balancing loop (a balancing robot first rolls forward to
+    lean back), then braking at ``decel``. Measured on the paper's robot (docs/safety.md):
+    0.44 m from 0.5 m/s, 1.09 m from 1 m/s, 3.0 m from 2 m/s; lag 0.6 s and decel 1 m/s^2
+    fit those within 0.1 m.
+    """
+    s = np.maximum(np.asarray(closing, dtype=float), 0.0)
+    return lag * s + s * s / (2 * decel)
+
+
+def barrier_rows(
+    p: np.ndarray, v_self: np.ndarray, r_self: float, objects: Sensed, params: SafetyParams
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The barrier constraints A V <= b of every object, and the barriers h (k,).
+
+    n_k . V >= (1 - s_k) n_k . v_self + s_k n_k . v_k - s_k alpha(h_k), with s_k the
+    robot's share (1 for obstacles and walls).
+    """
+    delta = np.asarray(p, float)[None, :] - objects.centres
+    d = np.hypot(delta[:, 0], delta[:, 1])
+    n = np.where(d[:, None] > 1e-12, delta / np.maximum(d, 1e-12)[:, None], [1.0, 0.0])
+    closing = -((v_self[None, :] - objects.velocities) * n).sum(axis=1)
+    clearance = d - (r_self + objects.radii + params.margin)
+    h = clearance - stopping_distance(closing, params.lag, params.decel)
+    s = objects.share
+    nv_self = n @ v_self
+    nv_obj = (n * objects.velocities).sum(axis=1)
+    b = s * params.gamma * h - (1 - s) * nv_self - s * nv_obj
+    return -n, b, h
+
+
+class SafetyFilter:
+    """One agent's filter: ``filter(p, v_self, V_nom, objects)`` at every protocol tick."""
+
+    def __init__(self, r_self: float, params: SafetyParams = SafetyParams()):
+        if not r_self > 0:
+            raise ValueError(f"safety: robot radius must be > 0, got {r_self}")
+        self.r_self = float(r_self)
+        self.params = params
+        k = np.arange(params.speed_sides)
+        ang = 2 * np.pi * k / params.speed_sides
+        self._speed_A = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        self._speed_b = np.full(
+            params.speed_sides, params.v_max * np.cos(np.pi / params.speed_sides)
+        )
+
+    def filter(
+        self, p: np.ndarray, v_self: np.ndarray, V_nom: np.ndarray, objects: Sensed
+    ) -> SafetyResult:
+        """The safe command closest to ``V_nom`` (2,), given the robot's position ``p``, its
+        measured planar velocity ``v_self`` and the sensed ``objects``."""
+        pp = self.params
+        V_nom = np.asarray(V_nom, dtype=float).reshape(2)
+        v_self = np.asarray(v_self, dtype=float).reshape(2)
+        if not np.isfinite(V_nom).all():
+            V_nom = np.zeros(2)  # a broken nominal command: stand still, safely filtered below
+        if len(objects):
+            A, b, h = barrier_rows(p, v_self, self.r_self, objects, pp)
+        else:
+            A, b, h = np.zeros((0, 2)), np.zeros(0), np.zeros(0)
+        min_h = float(h.min()) if len(h) else np.inf
+        speed = float(np.hypot(*V_nom))
+        if speed <= pp.v_max and (A @ V_nom <= b + 1e-9).all():
+            return SafetyResult(V_nom.copy(), False, "nominal", [], min_h, A, b)
+        is_robot = objects.share < 1.0 if len(objects) else np.zeros(0, bool)
+        V, mode = self._solve(V_nom, A, b, is_robot)
+        tight = A @ V >= b - 1e-6
+        active = [(int(objects.kinds[i]), int(objects.ids[i])) for i in np.flatnonzero(tight)]
+        return SafetyResult(V, True, mode, active, min_h, A, b)
+
+    # -- the QP, with graceful degradation ---------------------------------------------------
+    def _solve(
+        self, V_nom: np.ndarray, A: np.ndarray, b: np.ndarray, is_robot: np.ndarray
+    ) -> tuple[np.ndarray, str]:
+        pp = self.params
+        V = _qp(np.eye(2), -V_nom, A, b)
+        if V is not None and float(np.hypot(*V)) > pp.v_max * (1 + 1e-9):
+            V = _qp(
+                np.eye(2), -V_nom, np.vstack([A, self._speed_A]), np.concatenate([b, self._speed_b])
+            )
+        if V is not None:
+            return V, "filtered"
+        # Infeasible: one slack t >= 0 on the robot barriers (a V - t <= b), then on all.
+        for mode, soft in (("robot_slack", is_robot), ("least_violation", np.ones(len(b), bool))):
+            if mode == "robot_slack" and not soft.any():
+                continue
+            x = self._solve_soft(V_nom, A, b, soft, is_robot)
+            if x is not None:
+                return x, mode
+        return np.zeros(2), "least_violation"  # unreachable in practice: V = 0, t large is feasible
+
+    def _solve_soft(self, V_nom, A, b, soft, is_robot) -> np.ndarray | None:
+        """min |V - V_nom|^2 + w_r t_r^2 + w_o t_o^2 with slacks t_r (robots), t_o (others)."""
+        pp = self.params
+        m = len(b)
+        soft_obst = soft & ~is_robot
+        cols = 2 + 1 + int(soft_obst.any())
+        G = np.zeros((m + pp.speed_sides + cols - 2, cols))
+        G[:m, :2] = A
+        G[:m, 2] = -(soft & is_robot).astype(float)
+        if cols == 4:
+            G[:m, 3] = -soft_obst.astype(float)
+        G[m : m + pp.speed_sides, :2] = self._speed_A
+        hb = np.concatenate([b, self._speed_b, np.zeros(cols - 2)])
+        for j in range(2, cols):  # t >= 0
+            G[m + pp.speed_sides + j - 2, j] = -1.0
+        H = np.diag([1.0, 1.0, pp.robot_slack_weight, pp.obstacle_slack_weight][:cols])
+        f = np.zeros(cols)
+        f[:2] = -V_nom
+        x = _qp(H, f, G, hb)
+        return None if x is None else x[:2]
+
+
+def _qp(H: np.ndarray, f: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+    """min 1/2 x'Hx + f'x s.t. A x <= b with DAQP; None if infeasible or failed."""
+    if len(b) == 0:
+        return np.linalg.solve(H, -f)
+    try:
+        x, _, flag, _ = daqp.solve(H, f, np.ascontiguousarray(A), b, np.full(len(b), -_INF))
+    except Exception:  # a solver error must not take the robot down: treat as infeasible
+        return None
+    if flag < 1 or not np.isfinite(x).all():
+        return None
+    return np.asarray(x, dtype=float)
