@@ -52,10 +52,11 @@ class NavigationParams:
     escape_angle: float = 0.2  # rad: aim this far inside a free gap (at most half of it)
     hug_angle: float = 0.35  # rad per tick: the ray turns back towards the obstacle this far
     side_bias: float = 0.6  # rad: preference for the side a neighbour detours on
+    side_tie: float = 1e-6  # rad: turns this close count as a tie (the team's convention)
     release_s: float = 1.0  # s: route clear this long before the detour ends
     catch_up: float = 0.75  # m/s: detour and re-forming speed above the slot's speed
     reform_s: float = 20.0  # s after a detour during which a robot catches up
-    reform_speed: float = 1.0  # m/s above the slot's speed while catching up
+    reform_speed: float = 0.75  # m/s above the slot's speed while catching up
     reform_error: float = 0.5  # m: catching up stops this close to the slot
     v_max: float = 2.0  # m/s
     pass_side: int = -1  # robots closing head-on steer to their right (-1) or left (+1)
@@ -456,7 +457,9 @@ class Navigator:
         A neighbour going round the same obstacle, or one joined to it by gaps too narrow
         to pass (one cluster, as far as this robot knows it), decides: the team passes
         it on one side and re-forms behind. Other detouring neighbours only bias the
-        choice by ``side_bias`` rad. An exact tie goes to the side opposite ``pass_side``.
+        choice by ``side_bias`` rad. Turns within ``side_tie`` rad of each other (robots
+        meeting a symmetric obstacle at the same tick, before any share arrives) go to the
+        side opposite ``pass_side``: a fixed convention, so they agree without talking.
         """
         pp = self.params
         turns = {}
@@ -477,8 +480,8 @@ class Navigator:
             return int(np.sign(same))
         if other:
             turns[int(np.sign(other))] -= pp.side_bias
-        if abs(turns[1] - turns[-1]) < 1e-6:
-            return -pp.pass_side
+        if abs(turns[1] - turns[-1]) < pp.side_tie:
+            return -pp.pass_side  # near-symmetric: one convention for the whole team
         return 1 if turns[1] < turns[-1] else -1
 
     def _same_cluster(self, key: tuple[int, int]) -> bool:

@@ -53,10 +53,15 @@ _INF = 1e30  # DAQP's "no lower bound"
 class SafetyParams:
     """Parameters of the filter (``[protocol.safety]``, docs/safety.md)."""
 
-    gamma: float = 1.0  # 1/s: alpha(h) = gamma h near contact
-    decel: float = 0.5  # m/s^2: alpha(h) <= sqrt(2 decel h), the braking curve
-    margin: float = 0.1  # m: clearance kept on top of the radii
-    lag: float = 0.3  # s: the robot's tracking lag, times its closing speed, is kept too
+    gamma: float = 1.0  # 1/s: dh/dt >= -gamma h
+    margin: float = 0.1  # m: clearance kept on top of the radii (obstacles, walls)
+    robot_margin: float = 0.3  # m: the same between two moving robots (both lag)
+    lag: float = 0.65  # s: reaction part of the stopping distance (measured, docs/safety.md)
+    decel: float = 1.0  # m/s^2: braking part of it (agents/agent.py accel_max)
+    escape: float = 0.3  # m/s: the fastest retreat a violated barrier asks for
+    accel_lead: float = 0.5  # s: the stopping distance is taken from v + accel_lead dv/dt
+    accel_max: float = 2.0  # m/s^2: bound of that acceleration estimate
+    period: float = 0.05  # s between filter calls (the protocol period), for dv/dt
     v_max: float = 2.0  # m/s: |V| <= v_max (an inscribed polygon)
     robot_share: float = 0.5  # responsibility for a robot-robot barrier with a robot heard of
     speed_sides: int = 16  # sides of the polygon inscribed in |V| = v_max
@@ -174,13 +179,19 @@ def speed_interval(A: np.ndarray, b: np.ndarray, heading: float) -> tuple[float,
         elif bk < 0:
             violated = True
     if violated or lo > hi:
-        # No safe speed along this heading: the least-violating one (a 1-D minimax).
-        v = 0.5 * (lo + hi) if math.isfinite(lo) and math.isfinite(hi) else 0.0
+        # No safe speed along this heading: the one that violates the rows least.
+        cands = [0.0] + [v for v in (lo, hi, 0.5 * (lo + hi)) if math.isfinite(v)]
+        rows = list(zip(A.tolist(), b.tolist()))
+
+        def worst(v: float) -> float:
+            return max((ax * c + ay * s) * v - bk for (ax, ay), bk in rows)
+
+        v = min(cands, key=worst)
         return v, v
     return lo, hi
 
 
-def stopping_distance(closing: np.ndarray, lag: float, decel: float) -> np.ndarray:
+def stopping_distance(closing: np.ndarray, lag: float, decel: float | np.ndarray) -> np.ndarray:
     """How far a robot closing at ``closing`` m/s still travels once told to stop.
 
     D(s) = lag s + s^2 / (2 decel) for s > 0 (0 when opening): the reaction of the
@@ -194,23 +205,37 @@ def stopping_distance(closing: np.ndarray, lag: float, decel: float) -> np.ndarr
 
 
 def barrier_rows(
-    p: np.ndarray, v_self: np.ndarray, r_self: float, objects: Sensed, params: SafetyParams
+    p: np.ndarray,
+    v_self: np.ndarray,
+    r_self: float,
+    objects: Sensed,
+    params: SafetyParams,
+    v_ahead: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The barrier constraints A V <= b of every object, and the barriers h (k,).
 
     n_k . V >= (1 - s_k) n_k . v_self + s_k n_k . v_k - s_k alpha(h_k), with s_k the
-    robot's share (1 for obstacles and walls).
+    robot's share (1 for obstacles and walls) and alpha(h) = gamma h. For a shared
+    robot-robot barrier alpha is bounded below by -escape: once the pair's stopping
+    distance no longer fits (h < 0), both braking is what helps, and asking each to back
+    away faster only makes the sets of robots pressed between others infeasible.
+    Two robots that share a barrier both brake, so their stopping distance uses twice
+    the deceleration.
     """
     delta = np.asarray(p, float)[None, :] - objects.centres
     d = np.hypot(delta[:, 0], delta[:, 1])
     n = np.where(d[:, None] > 1e-12, delta / np.maximum(d, 1e-12)[:, None], [1.0, 0.0])
-    closing = -((v_self[None, :] - objects.velocities) * n).sum(axis=1)
-    clearance = d - (r_self + objects.radii + params.margin)
-    h = clearance - stopping_distance(closing, params.lag, params.decel)
+    v_stop = v_self if v_ahead is None else v_ahead  # what the stopping distance is taken from
+    closing = -((v_stop[None, :] - objects.velocities) * n).sum(axis=1)
     s = objects.share
+    margin = np.where(objects.kinds == ROBOT, params.robot_margin, params.margin)
+    clearance = d - (r_self + objects.radii + margin)
+    decel = params.decel * np.where(s < 1.0, 2.0, 1.0)
+    h = clearance - stopping_distance(closing, params.lag, decel)
     nv_self = n @ v_self
     nv_obj = (n * objects.velocities).sum(axis=1)
-    b = s * params.gamma * h - (1 - s) * nv_self - s * nv_obj
+    alpha = np.where(s < 1.0, np.maximum(params.gamma * h, -params.escape), params.gamma * h)
+    b = s * alpha - (1 - s) * nv_self - s * nv_obj
     return -n, b, h
 
 
@@ -228,6 +253,31 @@ class SafetyFilter:
         self._speed_b = np.full(
             params.speed_sides, params.v_max * np.cos(np.pi / params.speed_sides)
         )
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the last velocity (the acceleration estimate starts again)."""
+        self._v_prev: np.ndarray | None = None
+
+    def committed_velocity(self, v_self: np.ndarray) -> np.ndarray:
+        """The velocity the robot is already committed to: v + accel_lead * dv/dt.
+
+        A balancing robot that has been accelerating keeps accelerating for a while after
+        its command drops (its speed lags the rate-limited reference by about
+        ``accel_lead`` times its acceleration), so the stopping distance is taken from
+        this, not from the measured velocity. dv/dt is differenced over ``period``.
+        """
+        pp = self.params
+        v_self = np.asarray(v_self, dtype=float)
+        if self._v_prev is None or pp.accel_lead == 0:
+            self._v_prev = v_self.copy()
+            return v_self
+        a = (v_self - self._v_prev) / pp.period
+        self._v_prev = v_self.copy()
+        norm = float(np.hypot(*a))
+        if norm > pp.accel_max:
+            a *= pp.accel_max / norm
+        return v_self + pp.accel_lead * a
 
     def filter(
         self, p: np.ndarray, v_self: np.ndarray, V_nom: np.ndarray, objects: Sensed
@@ -239,8 +289,9 @@ class SafetyFilter:
         v_self = np.asarray(v_self, dtype=float).reshape(2)
         if not np.isfinite(V_nom).all():
             V_nom = np.zeros(2)  # a broken nominal command: stand still, safely filtered below
+        v_ahead = self.committed_velocity(v_self)
         if len(objects):
-            A, b, h = barrier_rows(p, v_self, self.r_self, objects, pp)
+            A, b, h = barrier_rows(p, v_self, self.r_self, objects, pp, v_ahead)
         else:
             A, b, h = np.zeros((0, 2)), np.zeros(0), np.zeros(0)
         min_h = float(h.min()) if len(h) else np.inf

@@ -163,7 +163,9 @@ class ContactResolver:
         u = speed[:, None] * heading  # planar velocity, eq. 2 kinematics
 
         c_disc, c_wall, c_rob = self._clearances(X, discs, segs, th)
-        if not self.touching and _all_clear(c_disc, c_wall, c_rob):
+        step = X - before
+        short = float((step * step).sum(axis=1).max(initial=0.0)) <= self.max_substep**2
+        if short and not self.touching and _all_clear(c_disc, c_wall, c_rob):
             return ContactResult(X, speed.copy(), np.zeros(n), [], c_disc, c_wall, c_rob)
 
         pushed: dict[tuple[int, str, int], float] = {}
@@ -242,7 +244,7 @@ class ContactResolver:
                         np.where(fixed[None, :], 1.0, np.where(fixed[:, None], 0.0, 0.5))
                         * movable[:, None]
                     )
-                    push = np.where(hit, overlap * share, 0.0)
+                    push = np.where(hit, overlap, 0.0) * share
                     count = np.maximum((push > 0).sum(axis=1), 1)
                     X = X + (push[..., None] * normal).sum(axis=1) / count[:, None]
                     for i, j in zip(*np.nonzero(np.triu(hit))):

@@ -209,6 +209,7 @@ EVERY = 10  # control ticks per protocol tick (50 ms)
 DETECTION = 3.5  # m (the paper's)
 AGENT_AVOID_R = 1.5  # R for other robots in u3
 K_U, EPS, AVOID_LIMIT, V_MAX = 0.25, 1.0, 4.0, 2.0
+BRAKE_FIRST = True
 
 
 @dataclass
@@ -334,7 +335,14 @@ def run_scene(
             errors.append(np.hypot(*(pos - slots).T))
         # The agent's reference chain (agents/agent.py _advance_reference), per robot.
         for i in range(n):
-            psi_ref[i] = heading_reference(V[i], ref[i, 4], psi_ref[i], 1e-3)
+            # Brake before turning: a robot still rolling faster than v_reverse that is told
+            # to slow down keeps its heading (see docs/safety.md, "Steering").
+            if not (
+                BRAKE_FIRST
+                and abs(X[i, 2]) > 0.5
+                and (V[i] @ heading[i]) * X[i, 2] < 0.5 * X[i, 2] ** 2
+            ):
+                psi_ref[i] = heading_reference(V[i], ref[i, 4], psi_ref[i], 1e-3)
             psi_f = psi_ref[i] + (ref[i, 4] - psi_ref[i]) * decay
             ref[i, 5] = (psi_f - ref[i, 4]) / TS
             ref[i, 4] = psi_f
