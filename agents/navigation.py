@@ -56,7 +56,7 @@ class NavigationParams:
     release_s: float = 1.0  # s: route clear this long before the detour ends
     catch_up: float = 0.75  # m/s: detour and re-forming speed above the slot's speed
     reform_s: float = 20.0  # s after a detour during which a robot catches up
-    reform_speed: float = 0.75  # m/s above the slot's speed while catching up
+    reform_speed: float = 1.0  # m/s above the slot's speed while catching up
     reform_error: float = 0.5  # m: catching up stops this close to the slot
     v_max: float = 2.0  # m/s
     pass_side: int = -1  # robots closing head-on steer to their right (-1) or left (+1)

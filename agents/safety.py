@@ -55,7 +55,7 @@ class SafetyParams:
 
     gamma: float = 1.0  # 1/s: dh/dt >= -gamma h
     margin: float = 0.1  # m: clearance kept on top of the radii (obstacles, walls)
-    robot_margin: float = 0.3  # m: the same between two moving robots (both lag)
+    robot_margin: float = 0.2  # m: the same between two moving robots (both lag)
     lag: float = 0.65  # s: reaction part of the stopping distance (measured, docs/safety.md)
     decel: float = 1.0  # m/s^2: braking part of it (agents/agent.py accel_max)
     escape: float = 0.3  # m/s: the fastest retreat a violated barrier asks for

@@ -25,6 +25,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -292,13 +293,24 @@ def bench_filter(repeat: int) -> None:
         assert not f.filter(np.zeros(2), v, safe, objects).active
         res = f.filter(np.zeros(2), v, unsafe, objects)
         assert res.active
-        a = _per_call(lambda: f.filter(np.zeros(2), v, safe, objects), repeat)
-        b = _per_call(lambda: f.filter(np.zeros(2), v, unsafe, objects), repeat)
-        c = _per_call(lambda: res.speed_interval(0.3), repeat)
+        a = _per_call(partial(f.filter, np.zeros(2), v, safe, objects), repeat)
+        b = _per_call(partial(f.filter, np.zeros(2), v, unsafe, objects), repeat)
+        c = _per_call(partial(res.speed_interval, 0.3), repeat)
         print(
             f"{k:>8}{a[0]:>13.1f} (p99 {a[1]:4.0f}){b[0]:>13.1f} (p99 {b[1]:4.0f})"
             f"{c[0]:>9.1f} (p99 {c[1]:3.0f})"
         )
+
+
+def _navigation_step(nav, objects, walls) -> Callable[[], None]:
+    """One protocol tick of a robot blocked by ``objects`` on its way to a slot 10 m ahead."""
+    goal, gv, t = np.array([10.0, 0.0]), np.array([1.0, 0.0]), [0.0]
+
+    def step() -> None:
+        t[0] += 0.05
+        nav.step(t[0], np.zeros(2), np.zeros(2), np.array([1.0, 0.0]), goal, gv, objects, walls)
+
+    return step
 
 
 def bench_navigation(repeat: int) -> None:
@@ -313,15 +325,7 @@ def bench_navigation(repeat: int) -> None:
             centres, np.full(k, 0.8), np.zeros((k, 2)), np.zeros(k, int), np.arange(k), np.ones(k)
         )
         w = np.array([[0, 0.0, 2.0, 5.0, 2.0, 0.2], [1, 0.0, -2.0, 5.0, -2.0, 0.2]])[:walls]
-        nav = Navigator(0, 0.5)
-        goal, gv = np.array([10.0, 0.0]), np.array([1.0, 0.0])
-        t = [0.0]
-
-        def step():
-            t[0] += 0.05
-            nav.step(t[0], np.zeros(2), np.zeros(2), np.array([1.0, 0.0]), goal, gv, objects, w)
-
-        a = _per_call(step, repeat)
+        a = _per_call(_navigation_step(Navigator(0, 0.5), objects, w), repeat)
         print(f"{k} discs, {walls} walls: {a[0]:.1f} us (p99 {a[1]:.0f})")
 
 
@@ -348,12 +352,12 @@ def bench_contacts(repeat: int) -> None:
         v = np.full(n, 1.0)
         step = 0.005 * v[:, None] * np.column_stack([np.cos(psi), np.sin(psi)])
         r = ContactResolver(np.full(n, 0.5), walls)
-        quiet = _per_call(lambda: r.resolve(pos, pos + step, psi, v, obstacles), repeat)
+        quiet = _per_call(partial(r.resolve, pos, pos + step, psi, v, obstacles), repeat)
         # Half the robots pressed into a neighbour or an obstacle.
         pressed = pos.copy()
         pressed[1::2] = pressed[0::2][: len(pressed[1::2])] + [0.99, 0.0]
         r2 = ContactResolver(np.full(n, 0.5), walls)
-        busy = _per_call(lambda: r2.resolve(pressed, pressed + step, psi, v, obstacles), repeat)
+        busy = _per_call(partial(r2.resolve, pressed, pressed + step, psi, v, obstacles), repeat)
         print(
             f"{n:>3} robots, {len(obstacles)} obstacles, 4 walls: nobody touching {quiet[0]:7.1f}"
             f" (p99 {quiet[1]:5.0f}); {n // 2} pairs touching {busy[0]:7.1f} (p99 {busy[1]:5.0f})"

@@ -208,6 +208,7 @@ TS = 0.005  # control period and physics step (as the paper's scenario)
 EVERY = 10  # control ticks per protocol tick (50 ms)
 DETECTION = 3.5  # m (the paper's)
 AGENT_AVOID_R = 1.5  # R for other robots in u3
+SAFETY_RANGE = 6.0  # m: robots known from their shares within this enter the filter
 K_U, EPS, AVOID_LIMIT, V_MAX = 0.25, 1.0, 4.0, 2.0
 BRAKE_FIRST = True
 
@@ -272,7 +273,6 @@ def run_scene(
     assignment = None
     new_contacts, min_clear, detours = 0, np.inf, 0
     times, errors = [], []
-    adjacency = np.ones(n) - 0  # complete graph: a_ij = 1
     steps = int(round(scene.duration / TS))
     for k in range(steps):
         t = k * TS
@@ -411,7 +411,7 @@ def _brain(
     u2 = tracking_term(P_i, slot, EPS)
     # u3 over sensed obstacles and walls (closest point, radius = half thickness) and robots.
     centres, radii, R = [], [], []
-    for kind, _, x, y, r in rows:
+    for _kind, _, x, y, r in rows:
         centres.append((x, y))
         radii.append(r)
         R.append(DETECTION)
@@ -434,6 +434,8 @@ def _brain(
     obs_rows = rows[rows[:, 0] == 0]
     ids = obs_rows[:, 1].astype(int)
     wall_rows = rows[rows[:, 0] == WALL]
+    # Robots for the filter: every one the agent knows (shares) within SAFETY_RANGE.
+    near = [j for j, dj in zip(others, dist) if dj <= SAFETY_RANGE]
     centres = np.vstack([obs_rows[:, 2:4], wall_rows[:, 2:4], pos[near].reshape(-1, 2)])
     radii = np.concatenate([obs_rows[:, 4], wall_rows[:, 4], np.full(len(near), R_SELF)])
     velocities = np.vstack([disc_vel[ids], np.zeros((len(wall_rows), 2)), vel[near].reshape(-1, 2)])
@@ -451,3 +453,100 @@ def _brain(
         detoured = int(res.mode == "detour")
     out = filt.filter(P_i, vel[i], V, objects)
     return out.V, out, detoured
+
+
+# -- the scenes -------------------------------------------------------------------------------
+def _start(n: int) -> np.ndarray:
+    return _formations(n, 0.0)[0]  # in the triangle (wedge), the target at the origin
+
+
+def head_on(radius: float = 2.5, n: int = 3) -> Scene:
+    """An obstacle of ``radius`` straight on the target's path (issue 9's first case)."""
+    return Scene(
+        _start(n), np.array([1.0, 0.0]), Obstacles.fixed([[25.0, 0.0, radius]]), duration=65.0
+    )
+
+
+def u_trap(walls: bool) -> Scene:
+    """A U 8 m wide and 6 m deep opening towards the team, on the target's path."""
+    if walls:
+        w = np.array([[28, -4, 28, 4], [22, 4, 28, 4], [22, -4, 28, -4]], float)
+        return Scene(
+            _start(3), np.array([1.0, 0.0]), Obstacles.fixed(np.zeros((0, 3))), w, duration=90.0
+        )
+    discs = [[28.0, y, 0.6] for y in np.arange(-4.0, 4.01, 1.0)]
+    discs += [[x, s * 4.0, 0.6] for x in np.arange(22.0, 28.0, 1.0) for s in (1, -1)]
+    return Scene(_start(3), np.array([1.0, 0.0]), Obstacles.fixed(discs), duration=90.0)
+
+
+def dense_field(n: int = 3, seed: int = 0) -> Scene:
+    """14 obstacles of radius 0.8 on a jittered staggered grid: gaps of 1.8-2.5 m."""
+    rng = np.random.default_rng(seed)
+    discs = []
+    for row in range(4):
+        for col in range(4 if row % 2 == 0 else 3):
+            if len(discs) < 14:
+                y = (col - (1.5 if row % 2 == 0 else 1.0)) * 3.7
+                discs.append(
+                    [22 + 3.2 * row + rng.uniform(-0.1, 0.1), y + rng.uniform(-0.1, 0.1), 0.8]
+                )
+    return Scene(_start(n), np.array([1.0, 0.0]), Obstacles.fixed(discs), duration=75.0)
+
+
+def corridor() -> Scene:
+    """Two walls 3.2 m apart and 20 m long along the path (3 m free: room for one robot)."""
+    w = np.array([[20, 1.6, 40, 1.6], [20, -1.6, 40, -1.6]], float)
+    return Scene(
+        _start(3), np.array([1.0, 0.0]), Obstacles.fixed(np.zeros((0, 3))), w, duration=75.0
+    )
+
+
+def crossing() -> Scene:
+    """Three obstacles crossing the path at 0.6-0.7 m/s as the team gets there."""
+    motions = (
+        Motion.constant([25, -9], [0, 0.6]),
+        Motion.constant([33, 10], [0, -0.6]),
+        Motion.constant([41, -10], [0, 0.7]),
+    )
+    return Scene(
+        _start(3),
+        np.array([1.0, 0.0]),
+        Obstacles(np.array([1.0, 1.2, 1.0]), motions),
+        duration=60.0,
+    )
+
+
+def _gaps(discs: np.ndarray) -> np.ndarray:
+    d = np.hypot(*(discs[:, None, :2] - discs[None, :, :2]).transpose(2, 0, 1))
+    d = d - discs[:, None, 2] - discs[None, :, 2]
+    np.fill_diagonal(d, np.inf)
+    return d.min(axis=1)
+
+
+def test_the_dense_field_has_the_gaps_it_claims():
+    gaps = _gaps(dense_field().obstacles.at(0.0)[0])
+    assert len(gaps) == 14 and gaps.min() >= 1.8 and gaps.max() <= 2.5
+    assert gaps.min() > 2 * (R_SELF + NavigationParams().clearance)  # passable
+
+
+SCENES = {
+    "head_on": (head_on, 15.0),
+    "u_walls": (lambda: u_trap(True), 25.0),
+    "u_discs": (lambda: u_trap(False), 25.0),
+    "dense": (dense_field, 15.0),
+    "corridor": (corridor, 15.0),
+    "crossing": (crossing, 15.0),
+    "head_on_5": (lambda: head_on(2.5, 5), 15.0),
+}
+
+
+@pytest.mark.parametrize("name", list(SCENES))
+def test_the_team_passes_without_contact_or_stall_and_re_forms(name):
+    make, settle = SCENES[name]
+    out = run_scene(make())
+    assert out.contacts == 0, name
+    assert out.min_clearance > -1e-6
+    assert out.stalled_at_end == []
+    assert np.isfinite(out.last_detection_t)  # the scene did put obstacles in the way
+    errors = out.worst_error_after(out.last_detection_t + settle)
+    assert (errors < 0.5).all(), (name, errors)
