@@ -223,8 +223,10 @@ def barrier_rows(
     the deceleration.
     """
     delta = np.asarray(p, float)[None, :] - objects.centres
-    d = np.hypot(delta[:, 0], delta[:, 1])
-    n = np.where(d[:, None] > 1e-12, delta / np.maximum(d, 1e-12)[:, None], [1.0, 0.0])
+    d = np.sqrt((delta * delta).sum(axis=1))
+    n = delta / np.maximum(d, 1e-12)[:, None]
+    if (d <= 1e-12).any():  # on top of its centre: push along +x (any direction will do)
+        n[d <= 1e-12] = (1.0, 0.0)
     v_stop = v_self if v_ahead is None else v_ahead  # what the stopping distance is taken from
     closing = -((v_stop[None, :] - objects.velocities) * n).sum(axis=1)
     s = objects.share

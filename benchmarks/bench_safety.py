@@ -370,6 +370,10 @@ def main() -> int:
     ap.add_argument("--only", choices=("solvers", "filter", "navigation", "contacts"))
     args = ap.parse_args()
     count = 200 if args.quick else 1000
+    # How fast this machine is now (it is often shared): one small numpy call.
+    probe = np.ones(3)
+    ref = _per_call(partial(np.hypot, probe, probe), 5000)
+    print(f"reference: np.hypot on (3,) arrays takes {ref[0]:.2f} us here now (about 0.7 us idle)")
     if args.only in (None, "solvers"):
         bench_solvers([1, 2, 5, 10, 20], count)
     if args.only in (None, "filter"):
