@@ -67,6 +67,7 @@ class NavigationParams:
     stall_error: float = 1.0  # m: stalls are counted only this far from the slot
     stall_progress: float = 0.05  # m/s: error decrease over the window that is progress
     memory_s: float = 20.0  # s: static obstacles and walls seen are remembered this long
+    predict_s: float = 2.0  # s: a moving obstacle blocks the path it sweeps over this long
     progress_fraction: float = 0.5  # V_nom closing on the slot below this x its speed: held back
 
     def __post_init__(self):
@@ -420,9 +421,14 @@ class Navigator:
             np.hypot(objects.velocities[:, 0], objects.velocities[:, 1]) >= 1e-3
         )
         centres, rho, keys = self._known()
-        centres = np.vstack([centres, objects.centres[moving]])
-        rho = np.concatenate([rho, objects.radii[moving] + self.r_self + pp.clearance])
-        keys += [(int(k), int(i)) for k, i in zip(objects.kinds[moving], objects.ids[moving])]
+        if moving.any():  # a moving obstacle blocks where it is and where it goes next
+            c0 = objects.centres[moving]
+            swept = np.column_stack([c0, c0 + pp.predict_s * objects.velocities[moving]])
+            c, r, owner = wall_chain(swept, objects.radii[moving] + self.r_self + pp.clearance)
+            centres = np.vstack([centres, c])
+            rho = np.concatenate([rho, r])
+            mk = [(int(k), int(i)) for k, i in zip(objects.kinds[moving], objects.ids[moving])]
+            keys += [mk[k] for k in owner]
         if len(rho) == 0:
             return np.zeros((0, 2)), []
         to_goal = goal - p

@@ -6,19 +6,20 @@ ChoiRbot): it solves
 
     min |V - V_nom|^2  s.t.  dh_k/dt >= -alpha(h_k) for every sensed object k,  |V| <= v_max
 
-a QP in two variables. The barrier of object k (centre c, radius r_k, velocity v_k) is
+a QP in two variables, with alpha(h) = gamma h. The barrier of object k (centre c,
+radius r_k, velocity v_k) is
 
-    h_k = |p - c| - (r + r_k + margin) - lag * max(0, closing speed),
+    h_k = |p - c| - (r + r_k + margin) - D(closing speed),  D(s) = lag s + s^2 / (2 decel),
 
-the clearance left once the robot's tracking lag is paid for: a balancing robot's
+the clearance left once the robot's stopping distance is paid for: a balancing robot's
 velocity follows its command late (agents/agent.py ``_advance_reference``: a 0.2 s
-speed filter, a 1 m/s^2 rate limit, then the LQR loop), so while it approaches at
-speed s it will still travel about ``lag * s`` after the command changes
-(docs/safety.md, "Margin", gives the measured figures). With n the unit normal from
-the object to the robot, dh/dt = n . (V - v_k), so each barrier is one linear
-constraint on V. ``alpha(h) = min(gamma h, sqrt(2 decel h))``: linear near contact,
-and far away the braking curve, so the commanded approach speed never asks for a
-deceleration above ``decel`` (below the robot's 1 m/s^2).
+speed filter, a 1 m/s^2 rate limit, then the non-minimum-phase LQR loop), and D(s)
+bounds how far it still travels once told to stop (docs/safety.md, "Margin", has the
+measured figures). The closing speed is taken from the velocity the robot is already
+committed to (:meth:`SafetyFilter.committed_velocity`). With n the unit normal from the
+object to the robot, dh/dt = n . (V - v_k) for a robot that follows V, so each barrier
+is one linear constraint on V; :meth:`SafetyResult.speed_interval` carries it over to
+the speed along the robot's heading, which is what a two-wheeled robot can follow.
 
 Robot-robot barriers are shared: a robot that runs this filter too takes half,
     n . V_i >= 1/2 n . (v_i + v_j) - 1/2 alpha(h_ij),
@@ -32,7 +33,8 @@ heavily weighted slack on the obstacles too (the least-violating command).
 
 Solver: DAQP (dual active set for small dense QPs, MIT; benchmarks/bench_safety.py
 and docs/safety.md compare it with quadprog, OSQP, Clarabel, ProxQP, PIQP and
-qpsolvers): about 16 us per solve, 0.5 ms to import, under 1 MB, no scipy.
+qpsolvers): the fastest measured (about 18 us per solve), 0.7 ms to import, 0.4 MB,
+no scipy.
 """
 
 from __future__ import annotations

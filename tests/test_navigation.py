@@ -501,18 +501,26 @@ def corridor() -> Scene:
     )
 
 
-def crossing() -> Scene:
-    """Three obstacles crossing the path at 0.6-0.7 m/s as the team gets there."""
-    motions = (
-        Motion.constant([25, -9], [0, 0.6]),
-        Motion.constant([33, 10], [0, -0.6]),
-        Motion.constant([41, -10], [0, 0.7]),
-    )
+def crossing(into_team: bool = False) -> Scene:
+    """Three obstacles crossing the path at 0.6-0.7 m/s: ahead of the team (they cross
+    10-17 m in front of it), or ``into_team``, each reaching the path with the team."""
+    if into_team:  # obstacle k is on the path (y = 0) at x = 25, 33, 41 when the target is
+        motions = (
+            Motion.constant([25, -15], [0, 0.6]),
+            Motion.constant([33, 19.8], [0, -0.6]),
+            Motion.constant([41, -28.7], [0, 0.7]),
+        )
+    else:
+        motions = (
+            Motion.constant([25, -9], [0, 0.6]),
+            Motion.constant([33, 10], [0, -0.6]),
+            Motion.constant([41, -10], [0, 0.7]),
+        )
     return Scene(
         _start(3),
         np.array([1.0, 0.0]),
         Obstacles(np.array([1.0, 1.2, 1.0]), motions),
-        duration=60.0,
+        duration=70.0,
     )
 
 
@@ -536,11 +544,27 @@ SCENES = {
     "dense": (dense_field, 15.0),
     "corridor": (corridor, 15.0),
     "crossing": (crossing, 15.0),
+    "crossing_into_team": (lambda: crossing(True), 15.0),
     "head_on_5": (lambda: head_on(2.5, 5), 15.0),
 }
 
 
-@pytest.mark.parametrize("name", list(SCENES))
+KNOWN_FAILURES = {
+    # Measured: 4 contacts (robot-obstacle and robot-robot, 0.6-1.6 m/s) while the line
+    # formation dodges obstacles crossing it; docs/safety.md, "What remains weak".
+    "crossing_into_team": "obstacles crossing into the team still touch robots",
+}
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=KNOWN_FAILURES[n]))
+        if n in KNOWN_FAILURES
+        else n
+        for n in SCENES
+    ],
+)
 def test_the_team_passes_without_contact_or_stall_and_re_forms(name):
     make, settle = SCENES[name]
     out = run_scene(make())
