@@ -9,18 +9,21 @@ the in-process run and in its own process.
 Two rates: every control tick the motion path (reference filter + motion
 controller, pure Python floats: it is the hot loop) turns the planar command
 into wheel torques; every ``formation_every`` ticks the protocol (eq. 4-9)
-updates the planar command from what the robot knows of the team.
+updates the planar command from what the robot knows of the team, and the
+safety layer (agents/safe_motion.py: navigation, then the CBF filter) makes it
+safe and free of deadlocks.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from agents.formations import Formation, world_points
 from agents.motion_compat import MotionSpec, make_controller
+from agents.navigation import NavigationParams
 from agents.protocol import (
     assign,
     assignment_cost,
@@ -29,6 +32,8 @@ from agents.protocol import (
     heading_reference,
     tracking_term,
 )
+from agents.safe_motion import make as make_safe_motion
+from agents.safety import SafetyParams
 from bus.messages import (
     DET_KIND,
     REL_FALLEN,
@@ -45,9 +50,10 @@ from bus.messages import (
 )
 from model.discrete import zoh
 from model.robot import P_DOT, PSI, PSI_DOT, THETA, THETA_DOT, P
+from model.trajectory import Motion
 
 # Detections that are obstacles for switching and avoidance (eq. 7-8 with the detection radius).
-OBSTACLE_KINDS = (Detected.OBSTACLE, Detected.FALLEN_ROBOT, Detected.INERT_ROBOT)
+OBSTACLE_KINDS = (Detected.OBSTACLE, Detected.FALLEN_ROBOT, Detected.INERT_ROBOT, Detected.WALL)
 
 
 @dataclass(frozen=True)
@@ -69,23 +75,51 @@ class ProtocolParams:
     accel_max: float = 1.0  # m/s^2: rate limit of the speed reference
     graph_radius: float = math.inf  # m: communication range of a "distance" graph
     target_gain: float = 0.5  # per protocol tick: consensus gain of the target estimate
+    # The safety layer (agents/safe_motion.py, docs/safety.md): "cbf" | "none", "gap" | "none".
+    safety: str = "cbf"
+    navigation: str = "gap"
+    safety_params: SafetyParams = field(default_factory=SafetyParams)
+    navigation_params: NavigationParams = field(default_factory=NavigationParams)
+    safety_range: float = 6.0  # m: robots heard of within this enter the filter
 
 
 @dataclass(frozen=True)
 class TargetPath:
-    """The virtual navigator: c(t) = start + velocity t."""
+    """The virtual navigator: c(t) = start + velocity t, or along ``motion``
+    (model.trajectory.Motion: waypoints with a speed per leg, rounded corners).
+
+    The formation is held in the frame of the path: its heading is the direction the
+    target moves (on a corner arc it turns at the arc's rate, and every slot moves with
+    the rotation: the slot's velocity is v_target + omega x d_i)."""
 
     start: tuple[float, float]
     velocity: tuple[float, float]
+    motion: Motion | None = None
 
     def at(self, t: float) -> tuple[float, float, float, float]:
         """[x, y, vx, vy] at time t."""
+        if self.motion is not None:
+            return self.motion.at(t)
         vx, vy = self.velocity
         return (self.start[0] + vx * t, self.start[1] + vy * t, vx, vy)
 
+    def frame(self, t: float) -> tuple[float, float]:
+        """(heading, turn rate) of the path at time t."""
+        if self.motion is None:
+            return self.heading, 0.0
+        return self.motion.pose(t)[4:]
+
     @property
     def heading(self) -> float:
+        """The heading at the start."""
+        if self.motion is not None:
+            return self.motion.pose(0.0)[4]
         return math.atan2(self.velocity[1], self.velocity[0])
+
+    @property
+    def turns(self) -> bool:
+        """Whether the heading ever changes (a path of waypoints)."""
+        return self.motion is not None and self.motion.waypoints is not None
 
 
 @dataclass(frozen=True)
@@ -142,6 +176,9 @@ class AgentTelemetry:
     error: float = math.nan
     detecting: bool = False
     team: int = 0  # robots in the formation it computes
+    V_nom: tuple[float, float] = (0.0, 0.0)  # eq. 9's command, before the safety layer
+    navigation: str = "off"  # the navigator's mode: direct, detour, reform (off: none)
+    safety: str = "off"  # the filter's mode: nominal, filtered, robot_slack, least_violation
 
 
 class RobotAgent:
@@ -180,6 +217,10 @@ class RobotAgent:
         self.target = cfg.target.at(0.0) if cfg.informed else None
         self.target_t = 0.0
         self.telemetry = AgentTelemetry()
+        self.safe = make_safe_motion(self.id, cfg.robot_radius, cfg.protocol,
+                                     cfg.control_period * cfg.formation_every)  # fmt: skip
+        self._last_walls: tuple = ()
+        self._heading = cfg.target.heading  # the formation's heading (uninformed, turning path)
         self.started = False
         self.predicted_ticks = 0  # ticks run on a predicted state (no fresh reading)
         self._estimate: list[float] | None = None  # the state it runs on, 8 floats
@@ -248,6 +289,8 @@ class RobotAgent:
         share = None
         if tick % self.cfg.formation_every == 0:
             detections = reading.detections if fresh else None
+            if fresh:
+                self._last_walls = reading.walls
             share = self._protocol(tick, t, state, detections, fallen, members)
         if fallen:
             v = (0.0, 0.0)
@@ -319,13 +362,28 @@ class RobotAgent:
             a_row.append(row[j] if near else 0.0)
         return ids, pos, a_row
 
-    def _formation_points(self, n_active: int) -> list[tuple[float, float]]:
+    def _formation_points(self, n_active: int, heading: float) -> list[tuple[float, float]]:
+        """The formation's points for ``n_active`` robots, turned to ``heading`` (cached for
+        the last heading: it changes only where the target's path turns)."""
         key = (self.formation, n_active)
-        if key not in self._points:
+        cached = self._points.get(key)
+        if cached is None or cached[0] != heading:
             f = self.cfg.formations[self.formation]
-            pts = world_points(f.points(n_active), self.cfg.target.heading)
-            self._points[key] = [(float(x), float(y)) for x, y in pts]
-        return self._points[key]
+            pts = world_points(f.points(n_active), heading)
+            cached = self._points[key] = (heading, [(float(x), float(y)) for x, y in pts])
+        return cached[1]
+
+    def _frame(self, t: float, target: tuple[float, float, float, float]) -> tuple[float, float]:
+        """(heading, turn rate) of the formation: the path's, known to an informed robot; an
+        uninformed one on a turning path takes its estimate's direction of motion."""
+        path = self.cfg.target
+        if not path.turns:
+            return path.heading, 0.0
+        if self.cfg.informed:
+            return path.frame(t)
+        if math.hypot(target[2], target[3]) > 0.05:
+            self._heading = math.atan2(target[3], target[2])
+        return self._heading, 0.0
 
     def _update_assignment(self, ids: list[int], P: list, points: list) -> None:
         """Theorem 3.1's map, kept unless a new one lowers L^F by ``assign_margin``."""
@@ -412,12 +470,12 @@ class RobotAgent:
         velocity = (speed * math.cos(heading), speed * math.sin(heading))
         self.telemetry.target = target
         records = self.records()
-        self._plan(t, position, detections, members, target, records)
+        self._plan(t, position, detections, members, target, records, velocity)
         known = tuple((float(k), t_k, p_k[0], p_k[1], v_k[0], v_k[1], float(f))
                       for k, (t_k, p_k, v_k, f) in sorted(records.items()))  # fmt: skip
         return NeighbourShare(
             tick, t, self.id, position, velocity, self.telemetry.detecting, self.formation,
-            fallen, target, cfg.informed, known,
+            fallen, target, cfg.informed, known, False, self.safe.share(),
         )  # fmt: skip
 
     def _plan(
@@ -428,13 +486,16 @@ class RobotAgent:
         members: frozenset[int],
         target: tuple[float, float, float, float],
         records: dict,
+        velocity: tuple[float, float] = (0.0, 0.0),
     ) -> None:
-        """The planar command V of eq. 9 from the team view, the map and the target."""
+        """The planar command V of eq. 9 from the team view, the map and the target, then
+        made safe (agents/safe_motion.py)."""
         pp = self.cfg.protocol
         ids, P_team, a_row = self._team_view(t, position, records, members)
         n_fallen = sum(1 for j, rec in records.items() if rec[3] and j in members)
         n_members = len(members | {self.id})
-        points = self._formation_points(max(n_members - n_fallen, len(ids)))
+        heading, turn_rate = self._frame(t, target)
+        points = self._formation_points(max(n_members - n_fallen, len(ids)), heading)
         self._update_assignment(ids, P_team, points)
         d = [points[self.assignment[j]] for j in ids]
         dx, dy = d[0]
@@ -449,19 +510,48 @@ class RobotAgent:
         k = pp.k_u
         Vx = k * (u1[0] + u2[0] + pp.k_avoid * u3[0])
         Vy = k * (u1[1] + u2[1] + pp.k_avoid * u3[1])
+        # The slot's velocity: the target's, and the formation's turn about it (omega x d).
+        slot_v = (target[2] - turn_rate * dy, target[3] + turn_rate * dx)
         if pp.feedforward:
-            Vx += target[2]
-            Vy += target[3]
+            Vx += slot_v[0]
+            Vy += slot_v[1]
         speed = math.hypot(Vx, Vy)
         if speed > pp.v_max:
             Vx, Vy = Vx * (pp.v_max / speed), Vy * (pp.v_max / speed)
-        self.V = (Vx, Vy)
         tel = self.telemetry
+        tel.V_nom = (Vx, Vy)
+        safe = self.safe
+        if safe.on:
+            robots = self._heard(t, position, records, members)
+            detections_fresh = detections is not None
+            detections = self._last_detections  # this scan's, or the last one's (see _avoidance)
+            Vx, Vy = safe.plan(t, position, velocity, (Vx, Vy), slot, slot_v, detections,
+                               self._last_walls, robots, self._detours(t),
+                               detections_fresh)  # fmt: skip
+            tel.navigation = safe.nav_result.mode if safe.nav_result is not None else "off"
+            tel.safety = safe.result.mode if safe.result is not None else "off"
+        self.V = (Vx, Vy)
         tel.u1, tel.u2, tel.u3, tel.V, tel.slot = u1, u2, u3, self.V, slot
         tel.point = self.assignment[self.id]
         tel.offset = (dx, dy)
         tel.error = math.hypot(position[0] - slot[0], position[1] - slot[1])
         tel.team = len(ids)
+
+    def _heard(self, t: float, position, records: dict, members: frozenset[int]) -> list:
+        """(id, x, y, vx, vy) of the robots this agent hears of (directly or relayed), fresh,
+        upright and members, extrapolated to ``t``: the robots of the safety filter."""
+        stale = self.cfg.protocol.stale_after
+        out = []
+        for j, (t_j, (x, y), (vx, vy), fallen) in records.items():
+            age = t - t_j
+            if age <= stale and not fallen and j in members:
+                out.append((j, x + vx * age, y + vy * age, vx, vy))
+        return out
+
+    def _detours(self, t: float) -> list[tuple[int, int, int]]:
+        """The fresh neighbours' detours (NeighbourShare.detour)."""
+        stale = self.cfg.protocol.stale_after
+        return [s.detour for s in self.latest.values() if s.detour[2] and t - s.t <= stale]
 
     def _avoidance(self, P_i: tuple[float, float], detections) -> tuple[float, float]:
         """u3 (eq. 8) over sensed obstacles, robots without a brain and the other robots."""
@@ -492,13 +582,22 @@ class RobotAgent:
         psi = X[PSI]
         ref = self.X_ref
         vx, vy = self.V
-        self.psi_ref = heading_reference(vx, vy, ref[PSI], self.psi_ref, 1e-3)
+        safe = self.safe
+        if safe.filter is None:
+            self.psi_ref = heading_reference(vx, vy, ref[PSI], self.psi_ref, 1e-3)
+            c, s = math.cos(psi), math.sin(psi)
+            v_cmd = vx * c + vy * s  # signed, along the heading
+        else:
+            c, s = math.cos(psi), math.sin(psi)
+            v_cmd = vx * c + vy * s
+            if not safe.hold_heading(X[P_DOT], v_cmd):  # brake before turning, near anything
+                self.psi_ref = heading_reference(vx, vy, ref[PSI], self.psi_ref, 1e-3)
+            v_cmd = safe.clip_speed(v_cmd, c, s)  # the speeds along the heading that are safe
         # First-order reference filter: psi_ref and its rate. The rate feeds the
         # K[1, 5] psi_dot_ref term, whose zero cancels the slow yaw pole (-0.31).
         psi_f = self.psi_ref + (ref[PSI] - self.psi_ref) * self._heading_decay
         ref[PSI_DOT] = (psi_f - ref[PSI]) / Ts
         ref[PSI] = psi_f
-        v_cmd = vx * math.cos(psi) + vy * math.sin(psi)  # signed, along the heading
         # Filtered too: a balancing robot first rolls back to accelerate
         # (non-minimum phase), by more the harder it is asked to.
         dv = (v_cmd - ref[P_DOT]) * self._speed_gain

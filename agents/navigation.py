@@ -32,13 +32,14 @@ Plain numpy; no scipy.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
-from agents.safety import FALLEN_ROBOT, OBSTACLE, ROBOT, Sensed
-from model.geometry import WALL
+from agents.safety import FALLEN_ROBOT, OBSTACLE, ROBOT, Obj, Sensed
+from model.geometry import WALL, point_segment_distance, segment_distance
 
 TWO_PI = 2 * np.pi
 
@@ -94,28 +95,29 @@ class StallDetector:
     def __init__(self, robot: int, params: NavigationParams = NavigationParams()):
         self.robot = robot
         self.params = params
-        self.history: deque[tuple[float, np.ndarray, float]] = deque()
+        self.history: deque[tuple[float, float, float, float]] = deque()  # t, x, y, error
         self.stalled = False
         self.stalls: list[Stall] = []
 
-    def update(self, t: float, p: np.ndarray, error: float) -> bool:
+    def update(self, t: float, p, error: float) -> bool:
         """Add a sample; True while stalled (a :class:`Stall` is recorded when it starts)."""
         pp = self.params
-        self.history.append((t, np.array(p, dtype=float), float(error)))
-        while len(self.history) > 2 and t - self.history[1][0] >= pp.stall_window_s:
-            self.history.popleft()
-        t0, p0, e0 = self.history[0]
+        x, y = float(p[0]), float(p[1])
+        hist = self.history
+        hist.append((t, x, y, float(error)))
+        while len(hist) > 2 and t - hist[1][0] >= pp.stall_window_s:
+            hist.popleft()
+        t0, x0, y0, e0 = hist[0]
         span = t - t0
         if span < pp.stall_window_s - 1e-9:
             return self.stalled
-        moved = float(np.hypot(*(np.asarray(p) - p0)))
         stalled = (
             error > pp.stall_error
-            and moved < pp.stall_speed * span
+            and math.hypot(x - x0, y - y0) < pp.stall_speed * span
             and e0 - error < pp.stall_progress * span
         )
         if stalled and not self.stalled:
-            self.stalls.append(Stall(t, self.robot, (float(p[0]), float(p[1])), float(error)))
+            self.stalls.append(Stall(t, self.robot, (x, y), float(error)))
         self.stalled = stalled
         return stalled
 
@@ -124,7 +126,7 @@ class StallDetector:
 class NavigationResult:
     """What the navigator did at one protocol tick."""
 
-    V: np.ndarray  # (2,) command for the safety filter
+    V: tuple[float, float]  # command for the safety filter
     mode: str  # "direct" (V_nom, maybe with the pass rule), "detour" or "reform" (catching up)
     side: int  # +1 counter-clockwise (obstacle on the right), -1 clockwise, 0 none
     blocking: tuple[int, int] | None  # (kind, id) first blocking the route, if any
@@ -231,6 +233,8 @@ class Navigator:
         self.clear_since = -np.inf
         self.stall = StallDetector(self.robot, self.params)
         self._aim: float | None = None  # last detour direction (rad)
+        self._turned = 0.0  # how far (rad, >= 0, unwrapped) _aim is turned from the slot's side
+        self._start_turn = 0.0
         self._detour_end = -np.inf
         self._discs: dict[tuple, tuple] = {}  # remembered static discs: key -> (x, y, r, t)
         self._walls: dict[int, tuple] = {}  # remembered walls: id -> (origin, u, s0, s1, th, t)
@@ -249,47 +253,56 @@ class Navigator:
     def step(
         self,
         t: float,
-        p: np.ndarray,
-        v_self: np.ndarray,
-        V_nom: np.ndarray,
-        goal: np.ndarray,
-        goal_velocity: np.ndarray,
-        objects: Sensed,
-        walls: np.ndarray | None = None,
-        neighbour_sides: list[tuple[int, int, int]] = (),
+        p,
+        v_self,
+        V_nom,
+        goal,
+        goal_velocity,
+        objects: Sensed | list[Obj],
+        walls=None,
+        neighbour_sides=(),
     ) -> NavigationResult:
         """The command to hand to the safety filter.
 
-        ``goal`` is the robot's slot and ``goal_velocity`` its velocity (the target's);
-        ``objects`` what it senses (obstacles, fallen robots, robots with their
-        velocities, walls as closest points); ``walls`` the visible wall segments, rows
-        [id, x1, y1, x2, y2, thickness] (model.geometry.visible_walls), for the gap
-        search; ``neighbour_sides`` the neighbours' :meth:`share`.
+        ``goal`` is the robot's slot and ``goal_velocity`` its velocity; ``objects`` what it
+        senses (a :class:`Sensed` or a list of :data:`agents.safety.Obj`: obstacles with
+        their velocities, fallen robots, robots, walls as closest points); ``walls`` the
+        visible wall segments, rows [id, x1, y1, x2, y2, thickness]
+        (model.geometry.visible_walls), for the gap search; ``neighbour_sides`` the
+        neighbours' :meth:`share`. While the route is clear and nothing holds the robot
+        back, this is a few floats per known object (the gap search's numpy only runs
+        while it detours or may have to).
         """
         pp = self.params
-        p = np.asarray(p, float)
-        V_nom = np.asarray(V_nom, float)
-        goal = np.asarray(goal, float)
-        to_goal = goal - p
-        dist_goal = float(np.hypot(*to_goal))
-        stalled = self.stall.update(t, p, dist_goal)
-        theta_goal = float(np.arctan2(to_goal[1], to_goal[0])) if dist_goal > 1e-9 else 0.0
-
-        intervals, goal_blockers = self._blocking(t, p, goal, goal_velocity, objects, walls)
+        px, py = float(p[0]), float(p[1])
+        Vn = (float(V_nom[0]), float(V_nom[1]))
+        gx, gy = float(goal[0]), float(goal[1])
+        gvx, gvy = float(goal_velocity[0]), float(goal_velocity[1])
+        objs = objects.rows() if isinstance(objects, Sensed) else objects
+        wall_rows = None if walls is None else [tuple(map(float, w)) for w in walls]
+        tx, ty = gx - px, gy - py
+        dist_goal = math.hypot(tx, ty)
+        stalled = self.stall.update(t, (px, py), dist_goal)
+        self._remember(t, objs, wall_rows)
+        goal_speed = math.hypot(gvx, gvy)
+        closing = (Vn[0] * tx + Vn[1] * ty) / dist_goal if dist_goal > 1e-9 else 0.0
+        slow = closing < pp.progress_fraction * goal_speed + pp.stall_progress or stalled
+        if self.side == 0:
+            maybe_blocked, near = self._quick_look(px, py, gx, gy, dist_goal, objs)
+            if not maybe_blocked and not (near and dist_goal > pp.stall_error and slow):
+                return self._direct(t, (px, py), v_self, Vn, (tx, ty), dist_goal, (gvx, gvy),
+                                    objs, stalled)  # fmt: skip
+        p_arr, goal_arr = np.array([px, py]), np.array([gx, gy])
+        theta_goal = math.atan2(ty, tx) if dist_goal > 1e-9 else 0.0
+        intervals, goal_blockers = self._blocking(p_arr, goal_arr, (gvx, gvy), objs)
         blocked = dist_goal > 1e-9 and bool(goal_blockers)
         # Held back near obstacles: far from the slot and the nominal command does not
         # close in on it (u3 balancing u2: a local minimum of the fields), or stalled.
-        goal_speed = float(np.hypot(*goal_velocity))
-        closing = float(V_nom @ to_goal) / dist_goal if dist_goal > 1e-9 else 0.0
-        held = (
-            len(intervals) > 0
-            and dist_goal > pp.stall_error
-            and (closing < pp.progress_fraction * goal_speed + pp.stall_progress or stalled)
-        )
+        held = len(intervals) > 0 and dist_goal > pp.stall_error and slow
         pressing = blocked or held
         if pressing:
-            self.clear_since = np.inf
-        elif self.clear_since == np.inf:
+            self.clear_since = math.inf
+        elif self.clear_since == math.inf:
             self.clear_since = t
 
         detouring = self.side != 0
@@ -298,29 +311,36 @@ class Navigator:
             self.side = self._choose_side(intervals, theta_goal, neighbour_sides)
             detouring = self.side != 0
         elif detouring and not pressing and t - self.clear_since >= pp.release_s:
-            self.side, self.blocking, self._aim = 0, None, None
+            self.side, self.blocking, self._aim, self._turned = 0, None, None, 0.0
             self._detour_end = t
             detouring = False
 
         if not detouring:
-            V = self._catch_up(t, V_nom, to_goal, dist_goal, goal_velocity)
-            V = self._pass_rule(p, v_self, V, objects)
-            mode = "reform" if V is not V_nom and t - self._detour_end < pp.reform_s else "direct"
-            return NavigationResult(V, mode, 0, None, stalled)
-        aim = first_free(
-            intervals, self._search_start(theta_goal, blocked), self.side, pp.escape_angle
-        )
+            return self._direct(t, (px, py), v_self, Vn, (tx, ty), dist_goal, (gvx, gvy), objs,
+                                stalled)  # fmt: skip
+        start = self._search_start(theta_goal, blocked)
+        aim = first_free(intervals, start, self.side, pp.escape_angle)
         if aim is None:  # boxed in: leave it to the filter
-            return NavigationResult(V_nom.copy(), "detour", self.side, self.blocking, stalled)
+            return NavigationResult(Vn, "detour", self.side, self.blocking, stalled)
+        self._turned = self._start_turn + (self.side * (aim[0] - start)) % TWO_PI
         self._aim = aim[0]
-        speed = max(float(np.hypot(*V_nom)), float(np.hypot(*goal_velocity)) + pp.catch_up)
-        speed = min(speed, pp.v_max)
-        V = speed * np.array([np.cos(aim[0]), np.sin(aim[0])])
-        V = self._pass_rule(p, v_self, V, objects)
+        speed = min(max(math.hypot(*Vn), goal_speed + pp.catch_up), pp.v_max)
+        V = (speed * math.cos(aim[0]), speed * math.sin(aim[0]))
+        V = self._pass_rule((px, py), v_self, V, objs)
         return NavigationResult(V, "detour", self.side, self.blocking, stalled)
 
+    def _direct(self, t, p, v_self, V_nom, to_goal, dist_goal, goal_velocity, objs, stalled):
+        """Not detouring: V_nom, caught up after a detour, with the pass rule."""
+        if self.clear_since == math.inf:
+            self.clear_since = t
+        V = self._catch_up(t, V_nom, to_goal, dist_goal, goal_velocity)
+        caught = V is not V_nom
+        V = self._pass_rule(p, v_self, V, objs)
+        mode = "reform" if caught and t - self._detour_end < self.params.reform_s else "direct"
+        return NavigationResult(V, mode, 0, None, stalled)
+
     # -- pieces ----------------------------------------------------------------------------
-    def _catch_up(self, t, V_nom, to_goal, dist_goal, goal_velocity) -> np.ndarray:
+    def _catch_up(self, t, V_nom, to_goal, dist_goal, goal_velocity) -> tuple[float, float]:
         """For ``reform_s`` after a detour, close in on the slot at ``reform_speed`` m/s at least.
 
         The paper's law closes at k_u = 0.25 m/s at most, so a robot that a detour left
@@ -329,30 +349,59 @@ class Navigator:
         pp = self.params
         if t - self._detour_end >= pp.reform_s or dist_goal <= pp.reform_error:
             return V_nom
-        u = to_goal / dist_goal
-        want = float(goal_velocity @ u) + pp.reform_speed * min(1.0, dist_goal - pp.reform_error)
-        have = float(V_nom @ u)
+        ux, uy = to_goal[0] / dist_goal, to_goal[1] / dist_goal
+        want = goal_velocity[0] * ux + goal_velocity[1] * uy
+        want += pp.reform_speed * min(1.0, dist_goal - pp.reform_error)
+        have = V_nom[0] * ux + V_nom[1] * uy
         if have >= want:
             return V_nom
-        V = V_nom + (want - have) * u
-        speed = float(np.hypot(*V))
-        return V if speed <= pp.v_max else V * (pp.v_max / speed)
+        Vx, Vy = V_nom[0] + (want - have) * ux, V_nom[1] + (want - have) * uy
+        speed = math.hypot(Vx, Vy)
+        return (Vx, Vy) if speed <= pp.v_max else (Vx * pp.v_max / speed, Vy * pp.v_max / speed)
+
+    def _capsules(self, objs: list[Obj]) -> list[tuple[float, float, float, float, float]]:
+        """Everything the gap search would see, as capsules (ax, ay, bx, by, inflated radius):
+        remembered discs and walls, and moving obstacles over the path they sweep."""
+        pp = self.params
+        grow = self.r_self + pp.clearance
+        out = [(x, y, x, y, r + grow) for x, y, r, _ in self._discs.values()]
+        for ox, oy, ux, uy, s0, s1, th, _ in self._walls.values():
+            out.append((ox + s0 * ux, oy + s0 * uy, ox + s1 * ux, oy + s1 * uy, 0.5 * th + grow))
+        for cx, cy, r, vx, vy, kind, _, _ in objs:
+            if kind in (OBSTACLE, FALLEN_ROBOT) and math.hypot(vx, vy) >= 1e-3:
+                out.append((cx, cy, cx + pp.predict_s * vx, cy + pp.predict_s * vy, r + grow))
+        return out
+
+    def _quick_look(self, px, py, gx, gy, dist_goal, objs) -> tuple[bool, bool]:
+        """(the route to the slot may be blocked, something is within reach), conservatively:
+        capsules contain the gap search's chains of discs, so "no" here is "no" there."""
+        maybe_blocked = near = False
+        reach = self.params.reach
+        for ax, ay, bx, by, rho in self._capsules(objs):
+            if not near and point_segment_distance(px, py, ax, ay, bx, by) - rho < reach:
+                near = True
+            if dist_goal > 1e-9 and segment_distance(px, py, gx, gy, ax, ay, bx, by) < rho:
+                maybe_blocked = True
+                break
+        return maybe_blocked, near
 
     def _search_start(self, theta_goal: float, blocked: bool) -> float:
         """Where the rotating ray starts: the slot's direction if the route is clear, else
-        the last aim turned back towards the obstacle by ``hug_angle`` (never past the
-        slot's direction). Starting from the last aim, not from the slot, makes the ray
+        the last aim turned back towards the obstacle by ``hug_angle``, never past the
+        slot's direction. Starting from the last aim, not from the slot, makes the ray
         follow the boundary of a concave trap round and out of it instead of swinging
-        back into it (the boundary following of the Bug algorithms)."""
+        back into it (the boundary following of the Bug algorithms). How far the aim is
+        turned from the slot's direction is kept unwrapped (it can pass half a turn in a
+        trap), so "past the slot's direction" is never mistaken for "nearly a full turn"."""
+        self._start_turn = 0.0
         if not blocked or self._aim is None:
             return theta_goal
-        back = -self.side
-        to_goal = (back * (theta_goal - self._aim)) % TWO_PI
-        if to_goal <= self.params.hug_angle:
-            return theta_goal
-        return self._aim + back * self.params.hug_angle
+        raw = self.side * (self._aim - theta_goal)  # the aim's turn, as the slot moved
+        turned = self._turned + (raw - self._turned + np.pi) % TWO_PI - np.pi
+        self._start_turn = max(turned - self.params.hug_angle, 0.0)
+        return theta_goal + self.side * self._start_turn
 
-    def _remember(self, t: float, objects: Sensed, walls: np.ndarray | None) -> None:
+    def _remember(self, t: float, objs: list[Obj], walls: list | None) -> None:
         """Keep what was seen of static obstacles and walls for ``memory_s`` s.
 
         A range sensor sees a concave trap only piece by piece; remembering the pieces is
@@ -360,37 +409,31 @@ class Navigator:
         into it when the far wall drops out of range.
         """
         pp = self.params
-        still = np.hypot(objects.velocities[:, 0], objects.velocities[:, 1]) < 1e-3
-        static = ((objects.kinds == OBSTACLE) | (objects.kinds == FALLEN_ROBOT)) & still
-        if walls is None:  # walls known only by closest points: remember a trail of them
-            static |= objects.kinds == WALL
-        for kind, oid, (cx, cy), r in zip(
-            objects.kinds[static],
-            objects.ids[static],
-            objects.centres[static],
-            objects.radii[static],
-        ):
-            key = (int(kind), int(oid))
-            if kind == WALL:
+        for cx, cy, r, vx, vy, kind, oid, _ in objs:
+            still = math.hypot(vx, vy) < 1e-3
+            if kind in (OBSTACLE, FALLEN_ROBOT) and still:
+                self._discs[(int(kind), int(oid))] = (cx, cy, r, t)
+            elif kind == WALL and walls is None:  # walls known by closest points: a trail
                 key = (WALL, int(oid), int(round(cx / 0.5)), int(round(cy / 0.5)))
-            self._discs[key] = (float(cx), float(cy), float(r), t)
-        if walls is not None:
-            for wid, x1, y1, x2, y2, th in np.asarray(walls, float).reshape(-1, 6):
-                self._merge_wall(int(wid), np.array([x1, y1]), np.array([x2, y2]), th, t)
+                self._discs[key] = (cx, cy, r, t)
+        for wid, x1, y1, x2, y2, th in walls or ():
+            self._merge_wall(int(wid), x1, y1, x2, y2, th, t)
         for store in (self._discs, self._walls):
-            for key in [k for k, v in store.items() if t - v[-1] > pp.memory_s]:
-                del store[key]
+            if store:
+                for key in [k for k, v in store.items() if t - v[-1] > pp.memory_s]:
+                    del store[key]
 
-    def _merge_wall(self, wid: int, a: np.ndarray, b: np.ndarray, th: float, t: float) -> None:
+    def _merge_wall(self, wid: int, x1, y1, x2, y2, th: float, t: float) -> None:
         """The union of the parts of wall ``wid`` seen so far (one line, an interval on it)."""
         if wid in self._walls:
-            origin, u, s0, s1, _, _ = self._walls[wid]
-            sa, sb = float((a - origin) @ u), float((b - origin) @ u)
-            self._walls[wid] = (origin, u, min(s0, sa, sb), max(s1, sa, sb), th, t)
+            ox, oy, ux, uy, s0, s1, _, _ = self._walls[wid]
+            sa = (x1 - ox) * ux + (y1 - oy) * uy
+            sb = (x2 - ox) * ux + (y2 - oy) * uy
+            self._walls[wid] = (ox, oy, ux, uy, min(s0, sa, sb), max(s1, sa, sb), th, t)
             return
-        length = float(np.hypot(*(b - a)))
-        u = (b - a) / length if length > 0 else np.array([1.0, 0.0])
-        self._walls[wid] = (a.copy(), u, 0.0, length, th, t)
+        length = math.hypot(x2 - x1, y2 - y1)
+        ux, uy = ((x2 - x1) / length, (y2 - y1) / length) if length > 0 else (1.0, 0.0)
+        self._walls[wid] = (x1, y1, ux, uy, 0.0, length, th, t)
 
     def _known(self) -> tuple[np.ndarray, np.ndarray, list]:
         """Remembered discs and wall chains: centres, inflated radii, keys."""
@@ -400,23 +443,24 @@ class Navigator:
         keys = [k[:2] for k in self._discs]
         if self._walls:
             segs = np.array(
-                [[*(o + s0 * u), *(o + s1 * u)] for o, u, s0, s1, _, _ in self._walls.values()]
-            )
-            th = np.array([v[4] for v in self._walls.values()])
+                [[ox + s0 * ux, oy + s0 * uy, ox + s1 * ux, oy + s1 * uy]
+                 for ox, oy, ux, uy, s0, s1, _, _ in self._walls.values()]
+            )  # fmt: skip
+            th = np.array([v[6] for v in self._walls.values()])
             c, r, owner = wall_chain(segs, 0.5 * th + self.r_self + pp.clearance)
             ids = list(self._walls)
-            centres += list(c)
-            rho += list(r)
+            centres += list(map(tuple, c))
+            rho += r.tolist()
             keys += [(WALL, ids[k]) for k in owner]
         if not centres:
             return np.zeros((0, 2)), np.zeros(0), []
         return np.array(centres, float).reshape(-1, 2), np.array(rho, float), keys
 
-    def _blocking(self, t, p, goal, goal_velocity, objects, walls):
+    def _blocking(self, p, goal, goal_velocity, objs: list[Obj]):
         """Blocked direction intervals, their objects' keys, and the goal ray's blockers
         (indices into the intervals, nearest first), from what is sensed and remembered."""
         pp = self.params
-        self._remember(t, objects, walls)
+        objects = Sensed.from_rows(objs)
         moving = ((objects.kinds == OBSTACLE) | (objects.kinds == FALLEN_ROBOT)) & (
             np.hypot(objects.velocities[:, 0], objects.velocities[:, 1]) >= 1e-3
         )
@@ -446,14 +490,17 @@ class Navigator:
             hits = (perp < rho) & (along > 0) & (hit_at <= dist_goal)
             hits |= inside_self & (along > 0)
             goal_inside = np.hypot(*(goal[None] - centres).T) < rho
-            if float(np.hypot(*goal_velocity)) <= 0.05:
+            if math.hypot(*goal_velocity) <= 0.05:
                 hits &= ~goal_inside
             order = np.argsort(np.where(hits, hit_at, np.inf))
             blockers = [keys[i] for i in order if hits[i]]
-        # What blocks the route to the slot counts at any distance (its whole tangent
-        # cone), the rest within reach: so the direction search never calls the slot's
-        # direction free while the route is known to be blocked (no dithering at reach).
-        reach = np.where(hits, np.inf, pp.reach)
+        # The nearest object blocking the route to the slot counts at any distance (all of
+        # it: its whole tangent cone), the rest within reach: so the direction search never
+        # calls the slot's direction free while the route is known to be blocked (no
+        # dithering at reach), and in a field the robot weaves round one object at a time
+        # instead of taking the cones of every object behind it as one wall.
+        whole = np.array([k == blockers[0] for k in keys]) if blockers else hits
+        reach = np.where(whole, np.inf, pp.reach)
         intervals, _ = blocked_intervals(p, centres, rho, reach)
         return intervals, blockers
 
@@ -514,24 +561,26 @@ class Navigator:
                     frontier.append(int(j))
         return any(j in cluster for j in theirs)
 
-    def _pass_rule(self, p, v_self, V, objects) -> np.ndarray:
+    def _pass_rule(self, p, v_self, V, objs: list[Obj]) -> tuple[float, float]:
         """Steer to ``pass_side`` of robots that are closing head-on."""
         pp = self.params
-        robots = objects.kinds == ROBOT
-        if not robots.any():
-            return V
-        speed = float(np.hypot(*V))
+        speed = math.hypot(V[0], V[1])
         if speed < 1e-6:
             return V
-        out = V.copy()
-        delta = objects.centres[robots] - p
-        d = np.hypot(delta[:, 0], delta[:, 1])
-        e = delta / np.maximum(d, 1e-9)[:, None]
-        clearance = d - self.r_self - objects.radii[robots]
-        closing = ((np.asarray(v_self) - objects.velocities[robots]) * e).sum(axis=1)
-        heading_at = (V @ e.T) / speed
-        act = (clearance < pp.pass_range) & (closing > 0.1) & (heading_at > 0.7)
-        for ei, ci, ri in zip(e[act], closing[act], clearance[act]):
-            lateral = pp.pass_side * np.array([-ei[1], ei[0]])  # +1: left of the other robot
-            out = out + pp.pass_gain * ci * (1 - max(ri, 0.0) / pp.pass_range) * lateral
+        px, py = p
+        vsx, vsy = float(v_self[0]), float(v_self[1])
+        Vx, Vy = V
+        out = V
+        for cx, cy, r, vx, vy, kind, _, _ in objs:
+            if kind != ROBOT:
+                continue
+            dx, dy = cx - px, cy - py
+            d = max(math.hypot(dx, dy), 1e-9)
+            ex, ey = dx / d, dy / d
+            clearance = d - self.r_self - r
+            closing = (vsx - vx) * ex + (vsy - vy) * ey
+            if clearance < pp.pass_range and closing > 0.1 and (Vx * ex + Vy * ey) / speed > 0.7:
+                g = pp.pass_gain * closing * (1 - max(clearance, 0.0) / pp.pass_range)
+                # pass_side -1: to the right of the other robot.
+                out = (out[0] - pp.pass_side * g * ey, out[1] + pp.pass_side * g * ex)
         return out

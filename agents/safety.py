@@ -47,7 +47,8 @@ import numpy as np
 
 from model.geometry import WALL, wall_as_discs
 
-OBSTACLE, ROBOT, FALLEN_ROBOT = 0, 1, 2  # detection kinds (bus.messages.SensorReading)
+# Detection kinds (bus.messages.Detected): 3 (a robot without a brain) is an obstacle here.
+OBSTACLE, ROBOT, FALLEN_ROBOT = 0, 1, 2
 _INF = 1e30  # DAQP's "no lower bound"
 
 
@@ -83,12 +84,18 @@ class SafetyParams:
             raise ValueError(f"safety.speed_sides: must be >= 4, got {self.speed_sides}")
 
 
+# One object the filter sees, as plain floats: centre, radius, velocity, kind, id, and this
+# robot's share of the barrier (1: all of it). The filter's hot path works on these.
+Obj = tuple[float, float, float, float, float, int, int, float]
+
+
 @dataclass(frozen=True)
 class Sensed:
-    """The objects one agent filters against, one row each.
+    """The objects one agent filters against, one row each (the array form of a list of
+    :data:`Obj`, for tests and the navigator's gap search).
 
     ``kinds`` and ``ids`` as in the detection rows (0 obstacle, 1 robot, 2 fallen robot,
-    3 wall); ``share`` is this robot's responsibility for the barrier (1: all of it).
+    4 wall); ``share`` is this robot's responsibility for the barrier (1: all of it).
     """
 
     centres: np.ndarray  # (k, 2)
@@ -105,6 +112,23 @@ class Sensed:
     def empty() -> Sensed:
         z = np.zeros(0)
         return Sensed(np.zeros((0, 2)), z, np.zeros((0, 2)), z.astype(int), z.astype(int), z)
+
+    @staticmethod
+    def from_rows(rows: list[Obj]) -> Sensed:
+        if not rows:
+            return Sensed.empty()
+        a = np.array(rows, dtype=float).reshape(-1, 8)
+        return Sensed(a[:, 0:2].copy(), a[:, 2].copy(), a[:, 3:5].copy(), a[:, 5].astype(int),
+                      a[:, 6].astype(int), a[:, 7].copy())  # fmt: skip
+
+    def rows(self) -> list[Obj]:
+        return [
+            (cx, cy, r, vx, vy, int(k), int(i), s)
+            for (cx, cy), r, (vx, vy), k, i, s in zip(
+                self.centres.tolist(), self.radii.tolist(), self.velocities.tolist(),
+                self.kinds.tolist(), self.ids.tolist(), self.share.tolist(),
+            )
+        ]  # fmt: skip
 
 
 def sensed_from_detections(
@@ -145,17 +169,20 @@ def sensed_walls(point: np.ndarray, walls: np.ndarray, thickness: np.ndarray) ->
     return Sensed(discs[:, :2], discs[:, 2], np.zeros((m, 2)), np.full(m, WALL), ids, np.ones(m))
 
 
+Rows = list[tuple[float, float]]  # barrier rows a (a . V <= b)
+
+
 @dataclass
 class SafetyResult:
-    """What the filter did at one protocol tick."""
+    """What the filter did at one protocol tick (plain floats)."""
 
-    V: np.ndarray  # (2,) the command to follow
+    V: tuple[float, float]  # the command to follow
     active: bool  # False: V is V_nom unchanged
     mode: str  # "nominal", "filtered", "robot_slack" or "least_violation"
     active_constraints: list[tuple[int, int]] = field(default_factory=list)  # (kind, id)
-    min_barrier: float = np.inf  # smallest h_k (m)
-    A: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # barrier rows A V <= b
-    b: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    min_barrier: float = math.inf  # smallest h_k (m)
+    A: Rows = field(default_factory=list)  # barrier rows: A V <= b
+    b: list[float] = field(default_factory=list)
 
     def speed_interval(self, heading: float) -> tuple[float, float]:
         """The speeds s along ``heading`` for which s (cos, sin)(heading) meets every barrier.
@@ -167,12 +194,19 @@ class SafetyResult:
         """
         return speed_interval(self.A, self.b, heading)
 
+    def binding_rows(self, v_max: float) -> list[tuple[float, float, float]]:
+        """The rows (ax, ay, b) that can bind a speed |s| <= v_max along some heading
+        (|a| = 1, so a row with b >= v_max never does): what the agent clips against at
+        every control tick."""
+        return [(ax, ay, bk) for (ax, ay), bk in zip(self.A, self.b) if bk < v_max]
 
-def speed_interval(A: np.ndarray, b: np.ndarray, heading: float) -> tuple[float, float]:
+
+def speed_interval(A, b, heading: float) -> tuple[float, float]:
     """See :meth:`SafetyResult.speed_interval`. Plain floats: it runs every control tick."""
     c, s = math.cos(heading), math.sin(heading)
+    rows = list(zip(_as_rows(A), _as_list(b)))
     lo, hi, violated = -math.inf, math.inf, False
-    for (ax, ay), bk in zip(A.tolist(), b.tolist()):
+    for (ax, ay), bk in rows:
         a = ax * c + ay * s
         if a > 1e-12:
             hi = min(hi, bk / a)
@@ -183,7 +217,6 @@ def speed_interval(A: np.ndarray, b: np.ndarray, heading: float) -> tuple[float,
     if violated or lo > hi:
         # No safe speed along this heading: the one that violates the rows least.
         cands = [0.0] + [v for v in (lo, hi, 0.5 * (lo + hi)) if math.isfinite(v)]
-        rows = list(zip(A.tolist(), b.tolist()))
 
         def worst(v: float) -> float:
             return max((ax * c + ay * s) * v - bk for (ax, ay), bk in rows)
@@ -193,17 +226,75 @@ def speed_interval(A: np.ndarray, b: np.ndarray, heading: float) -> tuple[float,
     return lo, hi
 
 
-def stopping_distance(closing: np.ndarray, lag: float, decel: float | np.ndarray) -> np.ndarray:
+def clip_speed(rows: list[tuple[float, float, float]], heading: float, v: float) -> float:
+    """``v`` clipped into the speed interval of ``rows`` (ax, ay, b) along ``heading``."""
+    if not rows:
+        return v
+    lo, hi = speed_interval([(ax, ay) for ax, ay, _ in rows], [bk for _, _, bk in rows], heading)
+    return min(max(v, lo), hi)
+
+
+def _as_rows(A) -> Rows:
+    return A.tolist() if isinstance(A, np.ndarray) else A
+
+
+def _as_list(b) -> list[float]:
+    return b.tolist() if isinstance(b, np.ndarray) else b
+
+
+def stopping_distance(closing, lag: float, decel):
     """How far a robot closing at ``closing`` m/s still travels once told to stop.
 
     D(s) = lag s + s^2 / (2 decel) for s > 0 (0 when opening): the reaction of the
     reference filter and the balancing loop (a balancing robot first rolls forward to
     lean back), then braking at ``decel``. Measured on the paper's robot (docs/safety.md):
     0.44 m from 0.5 m/s, 1.09 m from 1 m/s, 3.0 m from 2 m/s; lag 0.6 s and decel 1 m/s^2
-    fit those within 0.1 m.
+    fit those within 0.1 m. Floats or arrays.
     """
+    if isinstance(closing, int | float):
+        s = max(float(closing), 0.0)
+        return lag * s + s * s / (2 * decel)
     s = np.maximum(np.asarray(closing, dtype=float), 0.0)
     return lag * s + s * s / (2 * decel)
+
+
+def barrier_floats(
+    p: tuple[float, float],
+    v_self: tuple[float, float],
+    r_self: float,
+    objects: list[Obj],
+    params: SafetyParams,
+    v_ahead: tuple[float, float] | None = None,
+) -> tuple[Rows, list[float], list[float]]:
+    """The barrier constraints a_k . V <= b_k of every object, and the barriers h_k.
+
+    n_k . V >= (1 - s_k) n_k . v_self + s_k n_k . v_k - s_k alpha(h_k), with s_k the
+    robot's share (1 for obstacles and walls) and alpha(h) = gamma h. For a shared
+    robot-robot barrier alpha is bounded below by -escape: once the pair's stopping
+    distance no longer fits (h < 0), both braking is what helps, and asking each to back
+    away faster only makes the sets of robots pressed between others infeasible.
+    Two robots that share a barrier both brake, so their stopping distance uses twice
+    the deceleration. Plain floats: a handful of objects per protocol tick.
+    """
+    px, py = p
+    vsx, vsy = v_self
+    vax, vay = v_ahead if v_ahead is not None else v_self  # the stopping distance's velocity
+    gamma, lag, escape = params.gamma, params.lag, params.escape
+    A, b, h = [], [], []
+    for cx, cy, rk, vx, vy, kind, _, s in objects:
+        dx, dy = px - cx, py - cy
+        d = math.hypot(dx, dy)
+        nx, ny = (dx / d, dy / d) if d > 1e-12 else (1.0, 0.0)  # on its centre: any way out
+        closing = -((vax - vx) * nx + (vay - vy) * ny)
+        margin = params.robot_margin if kind == ROBOT else params.margin
+        decel = params.decel * (2.0 if s < 1.0 else 1.0)
+        c = max(closing, 0.0)
+        hk = d - (r_self + rk + margin) - (lag * c + c * c / (2 * decel))
+        alpha = max(gamma * hk, -escape) if s < 1.0 else gamma * hk
+        A.append((-nx, -ny))
+        b.append(s * alpha - (1 - s) * (nx * vsx + ny * vsy) - s * (nx * vx + ny * vy))
+        h.append(hk)
+    return A, b, h
 
 
 def barrier_rows(
@@ -214,33 +305,14 @@ def barrier_rows(
     params: SafetyParams,
     v_ahead: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The barrier constraints A V <= b of every object, and the barriers h (k,).
+    """:func:`barrier_floats` as arrays ``A (k, 2)``, ``b (k,)``, ``h (k,)``."""
+    A, b, h = barrier_floats(_pair(p), _pair(v_self), r_self, objects.rows(), params,
+                             None if v_ahead is None else _pair(v_ahead))  # fmt: skip
+    return np.array(A, dtype=float).reshape(-1, 2), np.array(b, dtype=float), np.array(h)
 
-    n_k . V >= (1 - s_k) n_k . v_self + s_k n_k . v_k - s_k alpha(h_k), with s_k the
-    robot's share (1 for obstacles and walls) and alpha(h) = gamma h. For a shared
-    robot-robot barrier alpha is bounded below by -escape: once the pair's stopping
-    distance no longer fits (h < 0), both braking is what helps, and asking each to back
-    away faster only makes the sets of robots pressed between others infeasible.
-    Two robots that share a barrier both brake, so their stopping distance uses twice
-    the deceleration.
-    """
-    delta = np.asarray(p, float)[None, :] - objects.centres
-    d = np.sqrt((delta * delta).sum(axis=1))
-    n = delta / np.maximum(d, 1e-12)[:, None]
-    if (d <= 1e-12).any():  # on top of its centre: push along +x (any direction will do)
-        n[d <= 1e-12] = (1.0, 0.0)
-    v_stop = v_self if v_ahead is None else v_ahead  # what the stopping distance is taken from
-    closing = -((v_stop[None, :] - objects.velocities) * n).sum(axis=1)
-    s = objects.share
-    margin = np.where(objects.kinds == ROBOT, params.robot_margin, params.margin)
-    clearance = d - (r_self + objects.radii + margin)
-    decel = params.decel * np.where(s < 1.0, 2.0, 1.0)
-    h = clearance - stopping_distance(closing, params.lag, decel)
-    nv_self = n @ v_self
-    nv_obj = (n * objects.velocities).sum(axis=1)
-    alpha = np.where(s < 1.0, np.maximum(params.gamma * h, -params.escape), params.gamma * h)
-    b = s * alpha - (1 - s) * nv_self - s * nv_obj
-    return -n, b, h
+
+def _pair(v) -> tuple[float, float]:
+    return float(v[0]), float(v[1])
 
 
 class SafetyFilter:
@@ -261,9 +333,9 @@ class SafetyFilter:
 
     def reset(self) -> None:
         """Forget the last velocity (the acceleration estimate starts again)."""
-        self._v_prev: np.ndarray | None = None
+        self._v_prev: tuple[float, float] | None = None
 
-    def committed_velocity(self, v_self: np.ndarray) -> np.ndarray:
+    def committed_velocity(self, v_self) -> tuple[float, float]:
         """The velocity the robot is already committed to: v + accel_lead * dv/dt.
 
         A balancing robot that has been accelerating keeps accelerating for a while after
@@ -272,41 +344,40 @@ class SafetyFilter:
         this, not from the measured velocity. dv/dt is differenced over ``period``.
         """
         pp = self.params
-        v_self = np.asarray(v_self, dtype=float)
-        if self._v_prev is None or pp.accel_lead == 0:
-            self._v_prev = v_self.copy()
-            return v_self
-        a = (v_self - self._v_prev) / pp.period
-        self._v_prev = v_self.copy()
-        norm = float(np.hypot(*a))
+        vx, vy = _pair(v_self)
+        prev, self._v_prev = self._v_prev, (vx, vy)
+        if prev is None or pp.accel_lead == 0:
+            return vx, vy
+        ax, ay = (vx - prev[0]) / pp.period, (vy - prev[1]) / pp.period
+        norm = math.hypot(ax, ay)
         if norm > pp.accel_max:
-            a *= pp.accel_max / norm
-        return v_self + pp.accel_lead * a
+            ax, ay = ax * (pp.accel_max / norm), ay * (pp.accel_max / norm)
+        return vx + pp.accel_lead * ax, vy + pp.accel_lead * ay
 
-    def filter(
-        self, p: np.ndarray, v_self: np.ndarray, V_nom: np.ndarray, objects: Sensed
-    ) -> SafetyResult:
-        """The safe command closest to ``V_nom`` (2,), given the robot's position ``p``, its
-        measured planar velocity ``v_self`` and the sensed ``objects``."""
+    def filter(self, p, v_self, V_nom, objects: Sensed | list[Obj]) -> SafetyResult:
+        """The safe command closest to ``V_nom``, given the robot's position ``p``, its
+        measured planar velocity ``v_self`` and the sensed ``objects`` (a :class:`Sensed`
+        or a list of :data:`Obj`). A safe ``V_nom`` costs a few floats per object: no
+        numpy, no QP."""
         pp = self.params
-        V_nom = np.asarray(V_nom, dtype=float).reshape(2)
-        v_self = np.asarray(v_self, dtype=float).reshape(2)
-        if not np.isfinite(V_nom).all():
-            V_nom = np.zeros(2)  # a broken nominal command: stand still, safely filtered below
+        objs = objects.rows() if isinstance(objects, Sensed) else objects
+        Vx, Vy = _pair(V_nom)
+        if not (math.isfinite(Vx) and math.isfinite(Vy)):
+            Vx = Vy = 0.0  # a broken nominal command: stand still, safely filtered below
+        v_self = _pair(v_self)
         v_ahead = self.committed_velocity(v_self)
-        if len(objects):
-            A, b, h = barrier_rows(p, v_self, self.r_self, objects, pp, v_ahead)
-        else:
-            A, b, h = np.zeros((0, 2)), np.zeros(0), np.zeros(0)
-        min_h = float(h.min()) if len(h) else np.inf
-        speed = float(np.hypot(*V_nom))
-        if speed <= pp.v_max and (A @ V_nom <= b + 1e-9).all():
-            return SafetyResult(V_nom.copy(), False, "nominal", [], min_h, A, b)
-        is_robot = objects.share < 1.0 if len(objects) else np.zeros(0, bool)
-        V, mode = self._solve(V_nom, A, b, is_robot)
-        tight = A @ V >= b - 1e-6
-        active = [(int(objects.kinds[i]), int(objects.ids[i])) for i in np.flatnonzero(tight)]
-        return SafetyResult(V, True, mode, active, min_h, A, b)
+        A, b, h = barrier_floats(_pair(p), v_self, self.r_self, objs, pp, v_ahead)
+        min_h = min(h, default=math.inf)
+        if math.hypot(Vx, Vy) <= pp.v_max and all(
+            ax * Vx + ay * Vy <= bk + 1e-9 for (ax, ay), bk in zip(A, b)
+        ):
+            return SafetyResult((Vx, Vy), False, "nominal", [], min_h, A, b)
+        A_np, b_np = np.array(A, dtype=float).reshape(-1, 2), np.array(b, dtype=float)
+        is_robot = np.array([o[7] < 1.0 for o in objs], dtype=bool)
+        V, mode = self._solve(np.array([Vx, Vy]), A_np, b_np, is_robot)
+        tight = A_np @ V >= b_np - 1e-6
+        active = [(int(objs[i][5]), int(objs[i][6])) for i in np.flatnonzero(tight)]
+        return SafetyResult((float(V[0]), float(V[1])), True, mode, active, min_h, A, b)
 
     # -- the QP, with graceful degradation ---------------------------------------------------
     def _solve(

@@ -23,7 +23,7 @@ from typing import NamedTuple
 import numpy as np
 
 MAGIC = b"FM"
-VERSION = 2
+VERSION = 3  # 3: SensorReading.walls, NeighbourShare.detour (issue 9)
 _HEADER = struct.Struct("<2sBB")
 
 # Column names of the arrays carried by messages (one place, used by every reader).
@@ -33,6 +33,8 @@ DETECTION_COLUMNS = ("kind", "id", "x", "y", "radius")
 DET_KIND, DET_ID, DET_X, DET_Y, DET_RADIUS = range(5)
 RELAY_COLUMNS = ("id", "t", "x", "y", "vx", "vy", "fallen")
 REL_ID, REL_T, REL_X, REL_Y, REL_VX, REL_VY, REL_FALLEN = range(7)
+WALL_COLUMNS = ("id", "x1", "y1", "x2", "y2", "thickness")  # SensorReading.walls: parts seen
+NO_DETOUR = (-1, -1, 0)  # NeighbourShare.detour when the sender is not detouring
 
 
 class Detected(IntEnum):
@@ -42,6 +44,7 @@ class Detected(IntEnum):
     ROBOT = 1  # a robot with a live brain: it avoids you too
     FALLEN_ROBOT = 2  # fallen: an obstacle
     INERT_ROBOT = 3  # upright but without a brain (crashed, paused, firmware holding): an obstacle
+    WALL = 4  # a wall segment: the row is its closest point, radius half its thickness
 
 
 # Bounds that a well-formed message respects (a crafted one cannot make a receiver
@@ -83,6 +86,9 @@ class SensorReading(NamedTuple):
     state: tuple[float, ...]
     detections: tuple[Row, ...] = ()
     roster: tuple[tuple[int, int], ...] = ()
+    # The parts of the walls the robot senses (rows WALL_COLUMNS: each wall's centre line
+    # clipped to the detection range), on the scans that detect them: for the gap search.
+    walls: tuple[Row, ...] = ()
 
 
 class WheelCommand(NamedTuple):
@@ -120,6 +126,9 @@ class NeighbourShare(NamedTuple):
     # The sender has sensed nothing yet (its readings were lost): the share only says it
     # is there (in lock-step every member shares every protocol tick).
     blind: bool = False
+    # (kind, id, side) of the obstacle it is detouring round (side +1: counter-clockwise,
+    # -1: clockwise), NO_DETOUR if none: neighbours pass it on the same side.
+    detour: tuple[int, int, int] = NO_DETOUR
 
 
 class ControlKind(IntEnum):
@@ -159,10 +168,10 @@ class Telemetry(NamedTuple):
     text: str = ""
 
 
-_SENSOR = struct.Struct("<qdiB8dII")
+_SENSOR = struct.Struct("<qdiB8dIII")
 _ROSTER = struct.Struct("<Iq")
 _COMMAND = struct.Struct("<qdi2dB")
-_SHARE = struct.Struct("<qdi4dBbB4dBBI")
+_SHARE = struct.Struct("<qdi4dBbB4dBBIiib")
 _CONTROL = struct.Struct("<Biq")
 _TELEMETRY = struct.Struct("<IHHHII")
 
@@ -188,6 +197,7 @@ def _pack_rows(rows, width: int) -> tuple[int, bytes]:
 
 
 _ROW5 = struct.Struct("<5d")
+_ROW6 = struct.Struct("<6d")
 _ROW7 = struct.Struct("<7d")
 
 
@@ -195,10 +205,11 @@ def encode(msg: Message) -> bytes:
     """Serialise one message to bytes."""
     if isinstance(msg, SensorReading):
         n_det, det = _pack_rows(msg.detections, 5)
+        n_walls, walls = _pack_rows(msg.walls, 6)
         body = _SENSOR.pack(msg.tick, msg.t, msg.agent_id, msg.fallen, *msg.state, n_det,
-                            len(msg.roster))  # fmt: skip
+                            len(msg.roster), n_walls)  # fmt: skip
         roster = b"".join(_ROSTER.pack(a, j) for a, j in msg.roster)
-        return _HEADER.pack(MAGIC, VERSION, Kind.SENSOR) + body + roster + det
+        return _HEADER.pack(MAGIC, VERSION, Kind.SENSOR) + body + roster + det + walls
     if isinstance(msg, WheelCommand):
         body = _COMMAND.pack(msg.tick, msg.t, msg.agent_id, *msg.torques, msg.hold)
         return _HEADER.pack(MAGIC, VERSION, Kind.COMMAND) + body
@@ -206,7 +217,7 @@ def encode(msg: Message) -> bytes:
         n_known, known = _pack_rows(msg.known, 7)
         body = _SHARE.pack(
             msg.tick, msg.t, msg.agent_id, *msg.position, *msg.velocity, msg.detecting,
-            msg.formation, msg.fallen, *msg.target, msg.informed, msg.blind, n_known,
+            msg.formation, msg.fallen, *msg.target, msg.informed, msg.blind, n_known, *msg.detour,
         )  # fmt: skip
         return _HEADER.pack(MAGIC, VERSION, Kind.SHARE) + body + known
     if isinstance(msg, Control):
@@ -267,21 +278,24 @@ def decode(payload: bytes) -> Message:
         raise MessageError(f"unsupported version {version} (expected {VERSION})")
     if kind == Kind.SENSOR:
         tick, t, agent_id, fallen, *rest = _unpack(_SENSOR, payload, "sensor reading")
-        state, n_det, n_roster = tuple(rest[:8]), rest[8], rest[9]
-        if n_det > MAX_ROWS or n_roster > MAX_ROWS:
-            raise MessageError(f"sensor reading with {n_det} detections, {n_roster} members")
+        state, n_det, n_roster, n_walls = tuple(rest[:8]), rest[8], rest[9], rest[10]
+        if n_det > MAX_ROWS or n_roster > MAX_ROWS or n_walls > MAX_ROWS:
+            raise MessageError(f"sensor reading with {n_det} detections, {n_roster} members, "
+                               f"{n_walls} walls")  # fmt: skip
         start = _HEADER.size + _SENSOR.size
         det_at = start + _ROSTER.size * n_roster
-        if len(payload) != det_at + 40 * n_det:
+        walls_at = det_at + 40 * n_det
+        if len(payload) != walls_at + 48 * n_walls:
             raise MessageError(
-                f"sensor reading holds {len(payload) - start} bytes for {n_det} detections "
-                f"and {n_roster} members"
+                f"sensor reading holds {len(payload) - start} bytes for {n_det} detections, "
+                f"{n_roster} members and {n_walls} walls"
             )
         _finite([t, *state], "sensor reading")
         roster = tuple(_ROSTER.unpack_from(payload, start + _ROSTER.size * k)
                        for k in range(n_roster))  # fmt: skip
         det = _float_rows(payload, det_at, n_det, _ROW5, "sensor detections") if n_det else ()
-        return SensorReading(tick, t, agent_id, bool(fallen), state, det, roster)
+        walls = _float_rows(payload, walls_at, n_walls, _ROW6, "sensor walls") if n_walls else ()
+        return SensorReading(tick, t, agent_id, bool(fallen), state, det, roster, walls)
     if kind == Kind.COMMAND:
         if len(payload) != _HEADER.size + _COMMAND.size:
             raise MessageError(f"wheel command has {len(payload)} bytes")
@@ -290,7 +304,8 @@ def decode(payload: bytes) -> Message:
         return WheelCommand(tick, t, agent_id, (cl, cr), bool(hold))
     if kind == Kind.SHARE:
         f = _unpack(_SHARE, payload, "neighbour share")
-        tick, t, agent_id, x, y, vx, vy, det, form, fallen, tx, ty, tvx, tvy, informed, blind, n = f
+        (tick, t, agent_id, x, y, vx, vy, det, form, fallen, tx, ty, tvx, tvy, informed, blind, n,
+         d_kind, d_id, d_side) = f  # fmt: skip
         if n > MAX_ROWS:
             raise MessageError(f"neighbour share with {n} relay rows")
         start = _HEADER.size + _SHARE.size
@@ -300,7 +315,7 @@ def decode(payload: bytes) -> Message:
         known = _float_rows(payload, start, n, _ROW7, "neighbour share relay") if n else ()
         return NeighbourShare(
             tick, t, agent_id, (x, y), (vx, vy), bool(det), form, bool(fallen),
-            (tx, ty, tvx, tvy), bool(informed), known, bool(blind),
+            (tx, ty, tvx, tvy), bool(informed), known, bool(blind), (d_kind, d_id, d_side),
         )  # fmt: skip
     if kind == Kind.CONTROL:
         ckind, sender, tick = _unpack(_CONTROL, payload, "control")
@@ -380,3 +395,5 @@ def validate(msg: Message, bounds: RunBounds) -> None:
                 raise MessageError(f"relay row naming a robot outside 0..{n - 1}: {k!r}")
         if msg.formation < 0:
             raise MessageError(f"formation index {msg.formation}")
+        if msg.detour[2] not in (-1, 0, 1):
+            raise MessageError(f"detour side {msg.detour[2]!r}")

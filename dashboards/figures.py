@@ -19,17 +19,19 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from matplotlib.patches import Circle  # noqa: E402
+from matplotlib.patches import Circle, Polygon  # noqa: E402
 
 from dashboards.palette import mpl, robot_colour  # noqa: E402
 from dashboards.runinfo import RunInfo  # noqa: E402
 from formation.history import team_error  # noqa: E402
+from model.geometry import capsule_outline  # noqa: E402
 
 ASPECT_LIMITS = (0.6, 2.5)  # width / height of the trajectories' axes
 MAP_WIDTH_IN = 7.0
 REFERENCE_COLOUR, AVOIDING_COLOUR = "tab:green", "tab:red"
 
 Bounds = tuple[float, float, float, float]  # x_min, x_max, y_min, y_max
+Tracks = dict[int, np.ndarray]  # moving obstacle -> (T, 2) where it is at each history sample
 
 
 def colour(i: int) -> tuple[float, float, float]:
@@ -38,14 +40,25 @@ def colour(i: int) -> tuple[float, float, float]:
 
 
 def trajectory_bounds(
-    h: dict, obstacles: np.ndarray, detection_radius: float, robot_radius: float
+    h: dict,
+    obstacles: np.ndarray,
+    detection_radius: float,
+    robot_radius: float,
+    walls: np.ndarray | None = None,
+    tracks: Tracks | None = None,
 ) -> Bounds:
-    """The box around every path, the target's, and the obstacles with their rings."""
+    """The box around every path, the target's, the obstacles with their rings (the moving
+    ones along their tracks) and the walls."""
     pts = [h["positions"].reshape(-1, 2), np.asarray(h["target"]).reshape(-1, 2)]
     obs = np.asarray(obstacles, dtype=float).reshape(-1, 3)
     if len(obs):
         r = obs[:, 2:3] + detection_radius
         pts += [obs[:, :2] - r, obs[:, :2] + r]
+    for k, track in (tracks or {}).items():
+        pts += [track - obs[k, 2], track + obs[k, 2]]
+    w = np.asarray(walls if walls is not None else [], dtype=float).reshape(-1, 5)
+    if len(w):
+        pts += [w[:, 0:2], w[:, 2:4]]
     allp = np.vstack(pts)
     allp = allp[np.all(np.isfinite(allp), axis=1)]
     if not len(allp):
@@ -64,15 +77,39 @@ def map_aspect(b: Bounds) -> float:
     return float(np.clip(data_aspect(b), *ASPECT_LIMITS))
 
 
+def _draw_walls(ax, walls, detection_radius: float) -> None:
+    for x1, y1, x2, y2, th in np.asarray(walls, dtype=float).reshape(-1, 5):
+        if th > 0:
+            ax.add_patch(Polygon(capsule_outline(x1, y1, x2, y2, th / 2), color="0.35", zorder=2))
+        else:
+            ax.plot([x1, x2], [y1, y2], color="0.35", lw=1.5, zorder=2)
+        ring = capsule_outline(x1, y1, x2, y2, th / 2 + detection_radius)
+        ax.add_patch(Polygon(ring, fill=False, ls=":", color="0.6", zorder=1))
+
+
+def _draw_moving(ax, h: dict, obstacles, tracks: Tracks, frames: np.ndarray) -> None:
+    """A moving obstacle's track, and the obstacle where it is at each snapshot."""
+    obs = np.asarray(obstacles, dtype=float).reshape(-1, 3)
+    for k, track in tracks.items():
+        ax.plot(track[:, 0], track[:, 1], color="0.45", lw=0.8, ls="-.", zorder=1)
+        for f in frames:
+            ax.add_patch(Circle(track[f], obs[k, 2], color="0.35", alpha=0.35, zorder=2))
+
+
 def _draw_map(ax, h: dict, obstacles, detection_radius: float, robot_radius: float,
-              snapshots: int, labels: bool) -> None:  # fmt: skip
+              snapshots: int, labels: bool, walls=None, tracks: Tracks | None = None) -> None:  # fmt: skip
     pos = h["positions"]
     n = pos.shape[1]
-    for x, y, r in np.asarray(obstacles, dtype=float).reshape(-1, 3):
+    tracks = tracks or {}
+    for k, (x, y, r) in enumerate(np.asarray(obstacles, dtype=float).reshape(-1, 3)):
+        if k in tracks:
+            continue
         ax.add_patch(Circle((x, y), r, color="0.35", zorder=2))
         ax.add_patch(
             Circle((x, y), r + detection_radius, fill=False, ls=":", color="0.6", zorder=1)
         )
+    if walls is not None:
+        _draw_walls(ax, walls, detection_radius)
     ax.plot(h["target"][:, 0], h["target"][:, 1], "k--", lw=0.8,
             label="target" if labels else None)  # fmt: skip
     for i in range(n):
@@ -80,7 +117,10 @@ def _draw_map(ax, h: dict, obstacles, detection_radius: float, robot_radius: flo
                 label=f"robot {i}" if labels else None)  # fmt: skip
     if not len(pos):
         return
-    for k in np.linspace(0, len(pos) - 1, snapshots).astype(int):
+    frames = np.linspace(0, len(pos) - 1, snapshots).astype(int)
+    if tracks:
+        _draw_moving(ax, h, obstacles, tracks, frames)
+    for k in frames:
         p = pos[k]
         loop = np.vstack([p, p[:1]])  # the team's outline, robots in index order
         ax.plot(loop[:, 0], loop[:, 1], color="0.2", lw=0.6, alpha=0.7)
@@ -126,14 +166,20 @@ def plot_trajectories(
     robot_radius: float,
     snapshots: int = 7,
     title: str = "",
+    walls: np.ndarray | None = None,
+    tracks: Tracks | None = None,
 ) -> None:
-    """Paths, obstacles with detection rings, and formation snapshots (Fig. 2a/3a).
+    """Paths, obstacles and walls with detection rings, moving obstacles along their tracks
+    (where they are at each snapshot), and formation snapshots (Fig. 2a/3a).
 
     Equal aspect; when the paths' box is thinner than :data:`ASPECT_LIMITS`
     allow, an inset (equal aspect too) shows where the team meets the obstacles.
+    ``walls`` rows [x1, y1, x2, y2, thickness]; ``tracks`` {obstacle: (T, 2)} positions of
+    the moving obstacles at the history's samples.
     """
-    b = trajectory_bounds(h, obstacles, detection_radius, robot_radius)
-    _draw_map(ax, h, obstacles, detection_radius, robot_radius, snapshots, labels=True)
+    b = trajectory_bounds(h, obstacles, detection_radius, robot_radius, walls, tracks)
+    _draw_map(ax, h, obstacles, detection_radius, robot_radius, snapshots, labels=True,
+              walls=walls, tracks=tracks)  # fmt: skip
     ax.set_aspect("equal", adjustable="datalim")  # limits grow to fill the axes: no clipping
     ax.update_datalim(np.array([[b[0], b[2]], [b[1], b[3]]]))
     ax.autoscale_view()
@@ -141,7 +187,8 @@ def plot_trajectories(
     if slot is not None:
         box = _inset_box(h, obstacles, detection_radius, b)
         inset = ax.inset_axes(slot)
-        _draw_map(inset, h, obstacles, detection_radius, robot_radius, snapshots, labels=False)
+        _draw_map(inset, h, obstacles, detection_radius, robot_radius, snapshots, labels=False,
+                  walls=walls, tracks=tracks)  # fmt: skip
         inset.set_xlim(box[0], box[1])
         inset.set_ylim(box[2], box[3])
         inset.set_aspect("equal", adjustable="box")
@@ -198,10 +245,11 @@ def run_figures(h: dict, summary: dict, scenario: Any, out_dir: str | Path) -> l
     label = f"{summary['controller'].upper()} (seed {summary['seed']})"
     obstacles = np.asarray(info.obstacles, dtype=float).reshape(-1, 3)
     radius = info.robot_radius(0)
-    b = trajectory_bounds(h, obstacles, info.detection_radius, radius)
+    walls, tracks = np.asarray(info.walls, dtype=float).reshape(-1, 5), info.obstacle_tracks(h["t"])
+    b = trajectory_bounds(h, obstacles, info.detection_radius, radius, walls, tracks)
     fig, ax = plt.subplots(figsize=trajectories_figsize(b))
     plot_trajectories(ax, h, obstacles, info.detection_radius, radius,
-                      title=f"Distributed formation, {label}")  # fmt: skip
+                      title=f"Distributed formation, {label}", walls=walls, tracks=tracks)  # fmt: skip
     traj = out / "trajectories.png"
     fig.savefig(traj, dpi=120, bbox_inches="tight")
     plt.close(fig)

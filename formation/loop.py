@@ -163,11 +163,13 @@ class PlantLoop:
         agents = [a for a, _ in roster] if to is None else to
         states = obs.states.tolist()
         fallen = obs.fallen.tolist()
-        det = obs.detections
+        det, walls = obs.detections, obs.walls
         out = []
         for i in agents:
             rows = tuple(map(tuple, det[i].tolist())) if len(det[i]) else ()
-            out.append(SensorReading(obs.tick, obs.t, i, fallen[i], tuple(states[i]), rows, roster))
+            seen = tuple(map(tuple, walls[i].tolist())) if walls and len(walls[i]) else ()
+            out.append(SensorReading(obs.tick, obs.t, i, fallen[i], tuple(states[i]), rows, roster,
+                                     seen))  # fmt: skip
         return out
 
     def offer_command(self, cmd: WheelCommand) -> None:

@@ -10,6 +10,7 @@ import numpy as np
 
 from agents.agent import Switch
 from agents.design import channels, design, l1_lambda
+from agents.navigation import NavigationParams, StallDetector
 from formation.history import error_stats, team_error
 from formation.inprocess import RunResult
 from formation.scenario import Scenario
@@ -43,6 +44,35 @@ def team_switches(
     return out
 
 
+def stalls(h: dict, params: NavigationParams | None = None) -> tuple[list[dict], list[int]]:
+    """Stalls measured on the run's history: a robot far from its slot (> stall_error_m),
+    not getting closer and hardly moving over stall_window_s (agents.navigation's
+    StallDetector, the rule each agent's navigator applies to itself, here on the true
+    positions and slots). Returns (every stall's start {t, robot, error_m}, the robots
+    stalled at the end)."""
+    params = params or NavigationParams()
+    out, at_end = [], []
+    t, pos, err = h["t"], h["positions"], h["errors"]
+    for i in range(pos.shape[1] if pos.ndim == 3 else 0):
+        det = StallDetector(i, params)
+        for k in range(len(t)):
+            if np.isfinite(err[k, i]):  # fallen or down: not stalled, not counted
+                det.update(float(t[k]), pos[k, i], float(err[k, i]))
+        out += [{"t": round(s.t, 9), "robot": i, "error_m": s.error} for s in det.stalls]
+        if det.stalled:
+            at_end.append(i)
+    return sorted(out, key=lambda s: (s["t"], s["robot"])), at_end
+
+
+def contacts(events) -> list[dict]:
+    """The world's contact events (kind "collision"): time, pair, approach speed."""
+    return [
+        {"t": ev.t, "robot": ev.robot, "other": ev.other, "other_kind": ev.other_kind,
+         "approach_speed_m_s": ev.speed, "penetration_m": max(0.0, -ev.distance)}
+        for ev in events if ev.kind == "collision"
+    ]  # fmt: skip
+
+
 def design_section(spec) -> dict:
     """The controller design: K, poles, L1 lambda, PID gains (agents.design)."""
     d = design(spec.A, spec.B, spec.K).to_dict()
@@ -62,6 +92,7 @@ def build(
     names = [f.name for f in cfg0.formations]
     d = design_section(cfg0.motion)
     d["gains"] = scenario.gains
+    stall_list, stalled_at_end = stalls(h, cfg0.protocol.navigation_params)
     summary = {
         "schema": SCHEMA,
         "complete": result.extra.get("complete", True),
@@ -83,6 +114,11 @@ def build(
         "min_clearance_obstacle_m": _finite_or_none(stats.min_clearance_obstacle),
         "min_clearance_robot_m": _finite_or_none(stats.min_clearance_robot),
         "collisions": stats.collisions,
+        "contacts": contacts(stats.events),
+        "stalls": stall_list,
+        "stalled_at_end": stalled_at_end,
+        "safety": cfg0.protocol.safety,
+        "navigation": cfg0.protocol.navigation,
         "fallen": stats.falls,
         "formation_switches": team_switches(result.switches, names, cfg0.reference_formation),
         "switches_by_agent": [
@@ -97,6 +133,7 @@ def build(
                 "other": ev.other,
                 "other_kind": ev.other_kind,
                 "clearance_m": ev.distance,
+                "approach_speed_m_s": ev.speed,
             }
             for ev in stats.events
         ],
@@ -106,6 +143,10 @@ def build(
     }
     summary.update(result.extra)
     return summary
+
+
+def _m(v: float | None) -> str:
+    return "none" if v is None else f"{v:.3f} m"
 
 
 def _finite_or_none(v: float) -> float | None:
@@ -129,8 +170,9 @@ def text(summary: dict) -> str:
         f"wall {summary['wall_time_s']:.2f} s ({summary['real_time_factor']:.1f}x real time)",
         f"  formation error: final {fe['final']:.4f} m, rms {fe['rms']:.4f} m, "
         f"max {fe['max']:.3f} m, rms over last 10 s {fe['rms_steady']:.4f} m",
-        f"  collisions {summary['collisions']}, fallen {summary['fallen']}, "
-        f"min clearance {summary['min_clearance_m']:.3f} m",
+        f"  collisions {summary['collisions']}, stalls {len(summary.get('stalls', ()))}"
+        f" (at the end: {summary.get('stalled_at_end') or 'none'}), fallen {summary['fallen']}, "
+        f"min clearance {_m(summary['min_clearance_m'])}",
         f"  formation switches: {switches}",
         f"  final state digest {summary['final_state_digest'][:16]}",
     ]

@@ -7,8 +7,8 @@
   centred on the segment's point closest to the robot, which is how the avoidance
   term u3 (eq. 7-8, one centre and one radius per object) and the detection rows see
   it: :func:`wall_detection_rows`.
-* A **moving obstacle** follows a :class:`Motion`: a constant velocity, or a polyline
-  of waypoints with a speed per leg (the same class drives a target along waypoints).
+* A **moving obstacle** follows a :class:`model.trajectory.Motion`: a constant velocity,
+  or a polyline of waypoints with a speed per leg (the same class drives the target).
 
 Distances are signed: positive outside, negative inside (overlap). Normals are unit
 vectors pointing from the object towards the point, the direction that increases the
@@ -19,20 +19,22 @@ Plain numpy: no scipy, so a robot process can import this cheaply.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
 
-# Detection kinds (bus.messages.SensorReading rows: kind, id, x, y, radius). 0-2 are the
-# world's (obstacle, robot, fallen robot); a wall is reported as its closest point.
-WALL = 3
+from model.trajectory import GeometryError, Motion
+
+__all__ = ["GeometryError", "Motion", "Obstacles", "WALL"]
+
+# Detection kinds (bus.messages.SensorReading rows: kind, id, x, y, radius; bus.messages.Detected
+# has the same numbers, tests/test_geometry.py checks it): 0 obstacle, 1 robot, 2 fallen robot,
+# 3 robot without a brain; a wall is reported as its closest point.
+WALL = 4
 
 _EMPTY2 = np.zeros((0, 2))
-
-
-class GeometryError(ValueError):
-    """An obstacle, wall or path given in a shape or with values that cannot be used."""
 
 
 # -- input checks --------------------------------------------------------------------------
@@ -205,112 +207,7 @@ def detect(
     return out
 
 
-# -- moving objects --------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Motion:
-    """How a point moves: a constant ``velocity``, or along ``waypoints`` at ``speeds``.
-
-    * constant velocity: position(t) = start + velocity t.
-    * waypoints ``(w, 2)`` (the first is the start) with one speed per leg (``(w - 1,)``,
-      or one for all, m/s > 0); after the last waypoint the point ``then`` does
-      "stop" (stays there), "loop" (drives back to the first waypoint at the first
-      leg's speed and starts again) or "reverse" (drives the polyline back and forth).
-
-    Velocities are piecewise constant (exact for the polyline); the time ``t0`` at which
-    the motion starts shifts everything (before it the point is at its start).
-    """
-
-    start: np.ndarray
-    velocity: np.ndarray | None = None
-    waypoints: np.ndarray | None = None
-    speeds: np.ndarray | None = None
-    then: str = "stop"
-    t0: float = 0.0
-
-    @staticmethod
-    def still(point) -> Motion:
-        return Motion(np.asarray(point, dtype=float), velocity=np.zeros(2))
-
-    @staticmethod
-    def constant(start, velocity, t0: float = 0.0) -> Motion:
-        start = _point(start, "start")
-        return Motion(start, velocity=_point(velocity, "velocity"), t0=t0)
-
-    @staticmethod
-    def along(waypoints, speeds, then: str = "stop", t0: float = 0.0) -> Motion:
-        """A polyline motion; bad waypoints, speeds or ``then`` give a one-line error."""
-        w = np.asarray(waypoints, dtype=float)
-        if w.ndim != 2 or w.shape[1] != 2 or len(w) < 2:
-            raise GeometryError(f"waypoints: need at least two [x, y] rows, got shape {w.shape}")
-        if not np.isfinite(w).all():
-            raise GeometryError("waypoints: values must be finite")
-        if then not in ("stop", "loop", "reverse"):
-            raise GeometryError(f"waypoints: then must be stop, loop or reverse, got {then!r}")
-        legs = len(w) - 1
-        s = np.asarray(speeds, dtype=float)
-        if s.ndim == 0:
-            s = np.full(legs, float(s))
-        if s.shape != (legs,):
-            raise GeometryError(f"speeds: need one per leg ({legs}) or one for all, got {s.shape}")
-        if not (np.isfinite(s).all() and (s > 0).all()):
-            raise GeometryError(f"speeds: must be > 0 m/s, got {s.tolist()}")
-        if then == "loop":  # close the polyline: back to the start at the first leg's speed
-            w = np.vstack([w, w[:1]])
-            s = np.append(s, s[0])
-        elif then == "reverse":  # the polyline there and back, one period
-            w = np.vstack([w, w[-2::-1]])
-            s = np.concatenate([s, s[::-1]])
-        seg = np.diff(w, axis=0)
-        length = np.hypot(seg[:, 0], seg[:, 1])
-        keep = length > 0
-        if not keep.any():
-            raise GeometryError("waypoints: all the same point")
-        return Motion(w[0].copy(), waypoints=w, speeds=s, then=then, t0=t0)
-
-    def state(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """Position (2,) and velocity (2,) at time t."""
-        tau = t - self.t0
-        if self.waypoints is None:
-            v = self.velocity if self.velocity is not None else np.zeros(2)
-            if tau <= 0:
-                return self.start.copy(), np.zeros(2)
-            return self.start + v * tau, v.copy()
-        times, vel = self._schedule()
-        if tau <= 0:
-            return self.start.copy(), np.zeros(2)
-        period = times[-1]
-        if tau >= period:
-            if self.then == "stop":
-                return self.waypoints[-1].copy(), np.zeros(2)
-            tau = tau % period
-        k = int(np.searchsorted(times, tau, side="right")) - 1
-        k = min(max(k, 0), len(vel) - 1)
-        return self.waypoints[k] + vel[k] * (tau - times[k]), vel[k].copy()
-
-    def _schedule(self) -> tuple[np.ndarray, np.ndarray]:
-        """Leg start times (w,) (the last: the period) and leg velocities (w - 1, 2)."""
-        seg = np.diff(self.waypoints, axis=0)
-        length = np.hypot(seg[:, 0], seg[:, 1])
-        duration = length / self.speeds
-        with np.errstate(invalid="ignore", divide="ignore"):
-            vel = np.where(length[:, None] > 0, seg / length[:, None], 0.0) * self.speeds[:, None]
-        return np.concatenate([[0.0], np.cumsum(duration)]), vel
-
-    @property
-    def end_time(self) -> float:
-        """When the motion ends (inf for constant velocity, loops and reversals)."""
-        if self.waypoints is None or self.then != "stop":
-            return np.inf
-        return self.t0 + float(self._schedule()[0][-1])
-
-
-def _point(v, what: str) -> np.ndarray:
-    a = np.asarray(v, dtype=float)
-    if a.shape != (2,) or not np.isfinite(a).all():
-        raise GeometryError(f"{what}: need [x, y] finite, got {np.asarray(v).tolist()}")
-    return a
-
-
+# -- moving objects (model.trajectory.Motion) ------------------------------------------------
 @dataclass(frozen=True)
 class Obstacles:
     """Disc obstacles, some of them moving: their discs and velocities at any time.
@@ -347,12 +244,47 @@ class Obstacles:
     @cached_property
     def moving(self) -> np.ndarray:
         """(k,) bool: which obstacles ever move."""
-        return np.array(
-            [m.waypoints is not None or bool(np.any(m.velocity)) for m in self.motions], dtype=bool
-        )
+        return np.array([m.moving for m in self.motions], dtype=bool)
 
 
-# -- small helpers used by contacts and navigation ----------------------------------------------
+# -- small helpers used by contacts and navigation (floats: the navigator's quick look) ------
+def point_segment_distance(px, py, ax, ay, bx, by) -> float:
+    """Distance from (px, py) to the segment a-b (a point if a == b)."""
+    abx, aby = bx - ax, by - ay
+    len2 = abx * abx + aby * aby
+    t = 0.0 if len2 <= 0 else min(max(((px - ax) * abx + (py - ay) * aby) / len2, 0.0), 1.0)
+    return math.hypot(px - ax - t * abx, py - ay - t * aby)
+
+
+def segment_distance(ax, ay, bx, by, cx, cy, dx, dy) -> float:
+    """Distance between the segments a-b and c-d (0 if they cross)."""
+
+    def orient(px, py, qx, qy, rx, ry):
+        return (qx - px) * (ry - py) - (qy - py) * (rx - px)
+
+    o1, o2 = orient(ax, ay, bx, by, cx, cy), orient(ax, ay, bx, by, dx, dy)
+    o3, o4 = orient(cx, cy, dx, dy, ax, ay), orient(cx, cy, dx, dy, bx, by)
+    if o1 * o2 < 0 and o3 * o4 < 0:
+        return 0.0
+    return min(
+        point_segment_distance(ax, ay, cx, cy, dx, dy),
+        point_segment_distance(bx, by, cx, cy, dx, dy),
+        point_segment_distance(cx, cy, ax, ay, bx, by),
+        point_segment_distance(dx, dy, ax, ay, bx, by),
+    )
+
+
+def capsule_outline(
+    x1: float, y1: float, x2: float, y2: float, r: float, n: int = 16
+) -> np.ndarray:
+    """The outline (k, 2) of every point within ``r`` of the segment (a wall's shape)."""
+    a = np.arctan2(y2 - y1, x2 - x1)
+    cap = np.linspace(-np.pi / 2, np.pi / 2, n)
+    end = np.column_stack([x2 + r * np.cos(a + cap), y2 + r * np.sin(a + cap)])
+    start = np.column_stack([x1 + r * np.cos(a + np.pi + cap), y1 + r * np.sin(a + np.pi + cap)])
+    return np.vstack([end, start])
+
+
 def unit(v: np.ndarray) -> np.ndarray:
     """v / |v| along the last axis (zero vectors stay zero)."""
     n = np.sqrt((v * v).sum(axis=-1, keepdims=True))

@@ -19,6 +19,15 @@ is, is counted, and from then on is an obstacle for the others. A robot whose
 commands stop is held by its firmware (:mod:`plant.firmware`). Wheel torques
 are clipped at the motors' limit.
 
+Obstacles are discs, still or moving (:class:`model.trajectory.Motion`: a velocity or
+waypoints); walls are segments with a thickness. **Contacts** (:mod:`plant.contacts`,
+docs/safety.md): a robot cannot enter an obstacle, a wall or another robot. After every
+control period the overlaps the step made are removed along the contact normal (the
+tangential motion is kept) and the wheel speed loses the closing part; each new contact is
+a collision event with its time, pair and approach speed. The broad phase is the
+clearances the world computes every tick anyway: when nothing overlaps and nothing was
+touching, the resolver is not called at all (the common case costs nothing extra).
+
 The step runs once per control tick for the whole team: every robot's state
 lives in one (n, 8) array ``[x, y, p, theta, p_dot, theta_dot, psi, psi_dot]``
 and each stage is a handful of array operations whatever the team size. For
@@ -38,15 +47,20 @@ import numpy as np
 from bus.messages import Detected
 from model.discrete import zoh
 from model.robot import RobotParams, linear_model
+from model.trajectory import Motion
+from plant.contacts import ContactResolver
 from plant.firmware import Firmware, FirmwareConfig
+from plant.obstacles import Surroundings
 from plant.robot import nonlinear_accelerations
 from plant.uncertainty import BandLimitedNoise, Uncertainty
 
-OBSTACLE, ROBOT, FALLEN_ROBOT, INERT_ROBOT = (
-    Detected.OBSTACLE, Detected.ROBOT, Detected.FALLEN_ROBOT, Detected.INERT_ROBOT,
+OBSTACLE, ROBOT, FALLEN_ROBOT, INERT_ROBOT, WALL = (
+    Detected.OBSTACLE, Detected.ROBOT, Detected.FALLEN_ROBOT, Detected.INERT_ROBOT, Detected.WALL,
 )  # fmt: skip
 _NO_DETECTIONS = np.zeros((0, 5))
 _NO_DETECTIONS.flags.writeable = False
+_NO_WALLS = np.zeros((0, 6))
+_NO_WALLS.flags.writeable = False
 # v = [C_L + C_R, C_L - C_R] = torques @ _WHEELS_TO_V
 _WHEELS_TO_V = np.array([[1.0, 1.0], [1.0, -1.0]])
 _V_TO_WHEELS = np.array([[0.5, 0.5], [0.5, -0.5]])
@@ -71,6 +85,11 @@ class WorldConfig:
     detect_every: int = 1  # ticks between range-sensor scans (the agents' protocol period)
     firmware: FirmwareConfig = FirmwareConfig()
     wheel_torque_max: float = np.inf  # N m per wheel: the motors cannot give more
+    walls: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))  # (m, 4): x1, y1, x2, y2
+    wall_thickness: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (m,) m
+    # One per obstacle (None: it stands still), or empty: every obstacle stands still. A
+    # moving obstacle's ``obstacles`` row gives its radius; its motion, where it is.
+    obstacle_motions: tuple[Motion | None, ...] = ()
 
     @property
     def n_robots(self) -> int:
@@ -89,9 +108,10 @@ class Event:
     tick: int
     kind: str  # "collision", "fall", "firmware_on", "firmware_off"
     robot: int
-    other: int  # obstacle index, robot index, or -1
-    other_kind: str  # "obstacle", "robot", ""
-    distance: float  # surface-to-surface clearance (negative: overlap)
+    other: int  # obstacle, wall or robot index, or -1
+    other_kind: str  # "obstacle", "wall", "robot", ""
+    distance: float  # surface-to-surface clearance (negative: overlap) before the correction
+    speed: float = 0.0  # collisions: approach speed along the contact normal, m/s
 
 
 @dataclass
@@ -104,11 +124,12 @@ class Observation:
     fallen: np.ndarray  # (n,) bool
     detections: list[np.ndarray]  # per robot (k, 5): kind, id, x, y, radius; empty between scans
     firmware: np.ndarray  # (n,) bool: the onboard loop holds the robot (no brain's command)
+    walls: list[np.ndarray] = field(default_factory=list)  # per robot (w, 6): the parts it sees
 
 
 @dataclass
 class WorldStats:
-    collisions: int = 0
+    collisions: int = 0  # new contacts (events of kind "collision")
     falls: int = 0
     min_clearance: float = np.inf
     min_clearance_obstacle: float = np.inf
@@ -134,13 +155,12 @@ class World:
         unc = config.uncertainty
         # theta(t)^T X, entry by entry: (state column in S, channel, amplitude, omega, phase).
         self._theta = [(t.state + 2, t.channel, t.amplitude, t.omega, t.phase) for t in unc.theta]
-        obs = np.asarray(config.obstacles, dtype=float).reshape(-1, 3)
-        self._obs_xy = obs[:, :2].copy()
-        self._obs_r = obs[:, 2].copy()
         r = np.asarray(config.robot_radii, dtype=float)
         self._r = r
-        self._reach_obs = r[:, None] + self._obs_r[None, :]  # contact distance robot-obstacle
+        self._r_list = r.tolist()
         self._reach_rob = r[:, None] + r[None, :]
+        self._walls = (np.asarray(config.walls, dtype=float).reshape(-1, 4),
+                       np.asarray(config.wall_thickness, dtype=float).reshape(-1))  # fmt: skip
         # The scalar step writes the ZOH out with eq. 2's structure: p and psi do not act on
         # the dynamics (A's columns 0 and 4 are zero) and yaw is driven by the second input
         # alone. Any other structure takes the vectorised step.
@@ -151,7 +171,6 @@ class World:
         self.scalar = config.model == "linear" and config.n_robots <= SCALAR_UP_TO and structured
         self._Phi = [[float(v) for v in row] for row in Phi]
         self._Gamma = [[float(v) for v in row] for row in Gamma]
-        self._obs_list = [tuple(float(v) for v in o) for o in obs]
         self.reset(0)
 
     # -- the Gymnasium-like API -------------------------------------------------
@@ -181,10 +200,11 @@ class World:
         self._noise_on = any(unc.noise_power)
         self._bias = np.array(unc.delta_bias, dtype=float)
         self._bias_on = bool(np.any(self._bias))
-        self._touching: set[tuple[int, str, int]] = set()
+        self.surroundings = Surroundings(cfg.obstacles, cfg.obstacle_motions, *self._walls)
+        self.contacts = ContactResolver(self._r, *self._walls)
         self.firmware = Firmware(cfg.firmware, n)
         self._all_fresh = np.ones(n, dtype=bool)
-        self._update_contacts()
+        self._update_contacts(None)
         return self.observe()
 
     @property
@@ -222,6 +242,7 @@ class World:
         any_fallen = self.stats.falls > 0
         if any_fallen:
             v[self.fallen] = 0.0
+        before = self.S[:, :2].copy()
         dt = cfg.physics_dt
         if self.scalar:
             self._step_scalar(v.tolist(), dt)
@@ -240,18 +261,22 @@ class World:
                 self.S = S1
         self.tick += 1
         self.t = self.tick * cfg.control_period
+        self.surroundings.move_to(self.t)
         self._check_falls()
-        self._update_contacts()
+        self._update_contacts(before)
         return self.observe()
 
     def observe(self) -> Observation:
         n = len(self.S)
+        walls = [_NO_WALLS] * n
         if self.tick % self.config.detect_every == 0:
             detections = [self._detect(i) for i in range(n)]
+            if self.surroundings.m:
+                walls = [self._visible_walls(i) for i in range(n)]
         else:
             detections = [_NO_DETECTIONS] * n
         return Observation(self.tick, self.t, self.S.copy(), self.fallen.copy(), detections,
-                           self.firmware.active.copy())  # fmt: skip
+                           self.firmware.active.copy(), walls)  # fmt: skip
 
     # -- physics ----------------------------------------------------------------
     def _applied(self, v: np.ndarray, t: float) -> np.ndarray:
@@ -352,12 +377,12 @@ class World:
             self.stats.falls += 1
             self.stats.events.append(Event(self.t, self.tick, "fall", int(i), -1, "", 0.0))
 
-    # -- geometry ---------------------------------------------------------------
+    # -- geometry and contacts -----------------------------------------------------------
     def clearances(self) -> tuple[np.ndarray, np.ndarray]:
-        """Surface-to-surface clearance robot-obstacle (n, q) and robot-robot (n, n)."""
+        """Surface-to-surface clearance robot-object (n, q + m: the obstacles, then the
+        walls) and robot-robot (n, n), computed now."""
         pos = self.S[:, :2]
-        d = pos[:, None, :] - self._obs_xy[None, :, :]
-        c_obs = np.sqrt((d * d).sum(axis=2)) - self._reach_obs
+        c_obs = self.surroundings.clearances(pos, self._r)
         d = pos[:, None, :] - pos[None, :, :]
         c_rob = np.sqrt((d * d).sum(axis=2)) - self._reach_rob
         np.fill_diagonal(c_rob, np.inf)
@@ -365,10 +390,9 @@ class World:
 
     def _clearances_scalar(self) -> tuple[list[list[float]], list[list[float]]]:
         pos = self.S[:, :2].tolist()
-        r = self._r.tolist()
+        r = self._r_list
         n = len(pos)
-        c_obs = [[math.hypot(x - ox, y - oy) - ri - orad for ox, oy, orad in self._obs_list]
-                 for (x, y), ri in zip(pos, r)]  # fmt: skip
+        c_obs = self.surroundings.clearances_scalar(pos, r)
         c_rob = [[math.inf] * n for _ in range(n)]
         for i in range(n):
             xi, yi = pos[i]
@@ -378,15 +402,16 @@ class World:
         return c_obs, c_rob
 
     def last_clearances(self) -> tuple[np.ndarray, np.ndarray]:
-        """The clearances computed for the current state (no recomputation)."""
+        """The clearances computed for the current state (no recomputation): robot-object
+        (n, q + m: obstacles, then walls) and robot-robot (n, n)."""
         if self._c_arrays is None:
-            n, q = len(self.S), len(self._obs_list)
-            self._c_arrays = (np.array(self._c_obs, dtype=float).reshape(n, q),
+            n, k = len(self.S), self.surroundings.q + self.surroundings.m
+            self._c_arrays = (np.array(self._c_obs, dtype=float).reshape(n, k),
                               np.array(self._c_rob, dtype=float).reshape(n, n))  # fmt: skip
         return self._c_arrays
 
-    def _update_contacts(self) -> None:
-        st = self.stats
+    def _measure(self) -> tuple[float, float]:
+        """Compute and cache the clearances; their minima (objects, robots)."""
         if self.scalar:
             c_obs, c_rob = self._clearances_scalar()
             self._c_obs, self._c_rob, self._c_arrays = c_obs, c_rob, None
@@ -398,41 +423,80 @@ class World:
             self._c_arrays = (c_obs, c_rob)
             lo_obs = float(c_obs.min()) if c_obs.size else math.inf
             lo_rob = float(c_rob.min()) if len(c_rob) > 1 else math.inf
+        return lo_obs, lo_rob
+
+    def _update_contacts(self, before: np.ndarray | None) -> None:
+        """Resolve the contacts of the step that started at ``before`` (positions), count the
+        new ones, and keep the clearances. The broad phase is the clearances themselves:
+        nothing overlapping and nothing touching, the resolver is not called."""
+        st = self.stats
+        lo_obs, lo_rob = self._measure()
+        if before is None:
+            self._initial_overlaps(lo_obs, lo_rob)
+        elif lo_obs < 0 or lo_rob < 0 or self.contacts.touching:
+            self._resolve(before)
+            lo_obs, lo_rob = self._measure()
         if lo_obs < st.min_clearance_obstacle:
             st.min_clearance_obstacle = lo_obs
         if lo_rob < st.min_clearance_robot:
             st.min_clearance_robot = lo_rob
         st.min_clearance = min(st.min_clearance_obstacle, st.min_clearance_robot)
-        if lo_obs >= 0 and lo_rob >= 0 and not self._touching:
-            return  # nothing overlaps, nothing did: the common case
+
+    def _resolve(self, before: np.ndarray) -> None:
+        """plant.contacts on this step: positions out of every overlap, wheel speeds without
+        the closing part, wheel travel with the displacement removed; new contacts counted."""
+        S, sur = self.S, self.surroundings
+        res = self.contacts.resolve(before, S[:, :2], S[:, 6], S[:, 4], sur.discs,
+                                    sur.velocities, self.fallen)  # fmt: skip
+        S[:, :2] = res.positions
+        S[:, 4] = res.p_dot
+        S[:, 2] += res.p_shift
+        for e in res.events:
+            if e.new:
+                self.stats.collisions += 1
+                self.stats.events.append(Event(self.t, self.tick, "collision", e.robot, e.other,
+                                               e.other_kind, -e.penetration, e.approach_speed))  # fmt: skip
+
+    def _initial_overlaps(self, lo_obs: float, lo_rob: float) -> None:
+        """Robots that start overlapping something: one collision each (``formation check``
+        warns); the contact is continuing from then on, so the first step's push is not a
+        second one."""
+        self.contacts.reset()
+        if lo_obs >= 0 and lo_rob >= 0:
+            return
         c_obs, c_rob = self.last_clearances()
-        touching: set[tuple[int, str, int]] = set()
+        q = self.surroundings.q
         for i, k in zip(*np.nonzero(c_obs < 0)):
-            touching.add((int(i), "obstacle", int(k)))
+            kind, other = ("obstacle", int(k)) if k < q else ("wall", int(k) - q)
+            self.contacts.touching.add((int(i), kind, other))
         for i, j in zip(*np.nonzero(c_rob < 0)):
             if i < j:
-                touching.add((int(i), "robot", int(j)))
-        # A collision is counted once, when a pair starts to overlap.
-        for i, kind, k in sorted(touching - self._touching):
-            dist = c_obs[i, k] if kind == "obstacle" else c_rob[i, k]
-            st.collisions += 1
-            st.events.append(Event(self.t, self.tick, "collision", i, k, kind, float(dist)))
-        self._touching = touching
+                self.contacts.touching.add((int(i), "robot", int(j)))
+        for i, kind, k in sorted(self.contacts.touching):
+            dist = c_rob[i, k] if kind == "robot" else c_obs[i, k + (q if kind == "wall" else 0)]
+            self.stats.collisions += 1
+            self.stats.events.append(Event(self.t, self.tick, "collision", i, k, kind, float(dist)))
 
     def _detect(self, i: int) -> np.ndarray:
-        """Objects inside robot i's detection range (R + r_ob from their centre, eq. 7)."""
+        """Objects inside robot i's detection range (R + r_ob from their centre, eq. 7; a
+        wall: its surface within R, reported at its closest point) and the other robots."""
         R = float(self.config.detection_radii[i])
         c_obs, c_rob = self.last_clearances()
-        r = self._r
-        rows = []
+        r = self._r_list
+        x, y = self.S[i, 0], self.S[i, 1]
         # Clearances cached by _update_contacts: centre distance = clearance + r_i + r_ob.
-        for k, c in enumerate(c_obs[i].tolist()):
-            ox, oy, orad = self._obs_list[k]
-            if c + r[i] <= R:
-                rows.append((OBSTACLE, k, ox, oy, orad))
+        row = self._c_obs[i] if self.scalar else c_obs[i].tolist()
+        rows = self.surroundings.detect(x, y, R, r[i], row)
         fallen, inert = self.fallen, self.firmware.active
         for j, c in enumerate(c_rob[i].tolist()):
             if j != i and c + r[i] <= R:
                 kind = FALLEN_ROBOT if fallen[j] else INERT_ROBOT if inert[j] else ROBOT
                 rows.append((kind, j, self.S[j, 0], self.S[j, 1], r[j]))
         return np.array(rows, dtype=float).reshape(-1, 5) if rows else _NO_DETECTIONS
+
+    def _visible_walls(self, i: int) -> np.ndarray:
+        R = float(self.config.detection_radii[i])
+        c_obs = self.last_clearances()[0][i].tolist()
+        rows = self.surroundings.visible_walls(self.S[i, 0], self.S[i, 1], R, c_obs,
+                                               self._r_list[i])  # fmt: skip
+        return np.array(rows, dtype=float).reshape(-1, 6) if rows else _NO_WALLS

@@ -135,7 +135,10 @@ def test_obstacles_give_discs_and_velocities_at_any_time():
         (lambda: Motion.along([[0, 0]], 1.0), "at least two"),
         (lambda: Motion.along([[0, 0], [1, 0]], [1.0, 2.0]), "one per leg"),
         (lambda: Motion.along([[0, 0], [1, 0]], 0.0), "must be > 0"),
-        (lambda: Motion.along([[0, 0], [1, 0]], 1.0, then="bounce"), "stop, loop or reverse"),
+        (
+            lambda: Motion.along([[0, 0], [1, 0]], 1.0, then="bounce"),
+            "stop, continue, loop, reverse",
+        ),
         (lambda: Motion.along([[1, 1], [1, 1]], 1.0), "all the same point"),
         (lambda: Motion.constant([0, 0], [1, float("nan")]), "velocity"),
     ],

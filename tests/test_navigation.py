@@ -98,7 +98,7 @@ def test_navigator_leaves_a_clear_route_alone():
     V = np.array([1.0, 0.2])
     obj = sensed([[3.0, 4.0]], [1.0])  # off to the side
     res = nav.step(0.0, np.zeros(2), np.zeros(2), V, np.array([10.0, 0.0]), np.zeros(2), obj)
-    assert res.mode == "direct" and res.V.tolist() == V.tolist()
+    assert res.mode == "direct" and list(res.V) == V.tolist()
 
 
 def test_navigator_detours_round_a_blocking_obstacle_and_shares_its_side():
@@ -186,7 +186,7 @@ def test_pass_rule_steers_right_of_an_oncoming_robot_only():
         np.ones(2),
         ahead,
     )
-    assert res.V.tolist() == [1.0, 0.0]  # a robot ahead going the same way is no reason
+    assert list(res.V) == [1.0, 0.0]  # a robot ahead going the same way is no reason
 
 
 def test_stall_detector_flags_a_robot_that_sits_far_from_its_slot():
@@ -342,7 +342,7 @@ def run_scene(
                 and abs(X[i, 2]) > 0.5
                 and (V[i] @ heading[i]) * X[i, 2] < 0.5 * X[i, 2] ** 2
             ):
-                psi_ref[i] = heading_reference(V[i], ref[i, 4], psi_ref[i], 1e-3)
+                psi_ref[i] = heading_reference(V[i, 0], V[i, 1], ref[i, 4], psi_ref[i], 1e-3)
             psi_f = psi_ref[i] + (ref[i, 4] - psi_ref[i]) * decay
             ref[i, 5] = (psi_f - ref[i, 4]) / TS
             ref[i, 4] = psi_f
@@ -449,7 +449,7 @@ def _brain(
     if use_nav:
         vis = visible_walls(P_i, DETECTION, walls, thick)
         res = nav.step(t, P_i, vel[i], V, slot, v_target, objects, vis, sides)
-        V = res.V
+        V = np.array(res.V)
         detoured = int(res.mode == "detour")
     out = filt.filter(P_i, vel[i], V, objects)
     return out.V, out, detoured

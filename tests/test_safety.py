@@ -45,10 +45,10 @@ def test_a_safe_nominal_command_is_returned_unchanged():
     f = SafetyFilter(R)
     V = np.array([0.7, -0.3])
     res = f.filter(np.zeros(2), np.zeros(2), V, objects([[0.0, 3.0]], [1.0]))
-    assert not res.active and res.mode == "nominal" and res.V.tolist() == V.tolist()
+    assert not res.active and res.mode == "nominal" and list(res.V) == V.tolist()
     assert res.active_constraints == []
     res = f.filter(np.zeros(2), np.zeros(2), V, Sensed.empty())
-    assert not res.active and res.V.tolist() == V.tolist()
+    assert not res.active and list(res.V) == V.tolist()
 
 
 def test_an_unsafe_command_is_cut_to_the_barrier_and_reports_it():
@@ -99,7 +99,7 @@ def test_the_barrier_stays_non_negative_for_a_single_integrator():
         for _ in range(800):  # 40 s at 20 Hz, straight at the goal through the field
             V_nom = np.array([1.5, 0.0])
             res = f.filter(p, np.zeros(2), V_nom, obj)
-            p = p + 0.05 * res.V
+            p = p + 0.05 * np.array(res.V)
             clearance = np.hypot(*(centres - p).T) - radii - R
             worst = min(worst, float(clearance.min()))
         assert worst >= params.margin * (1 - 0.05 * params.gamma) - 1e-6, trial
@@ -207,8 +207,8 @@ def approach(speed, offset, heading_of_command, seconds=8.0):
             seen = np.hypot(*(pos - obs[0, :2])) <= 3.5 + 1.0
             rows = np.array([[OBSTACLE, 0, *obs[0]]]) if seen else np.zeros((0, 5))
             res = f.filter(pos, X[2] * h, V_nom, sensed_from_detections(rows))
-            V = res.V
-        psi_ref = heading_reference(V, ref[4], psi_ref, 1e-3)
+            V = np.array(res.V)
+        psi_ref = heading_reference(V[0], V[1], ref[4], psi_ref, 1e-3)
         psi_f = psi_ref + (ref[4] - psi_ref) * decay
         ref[5], ref[4] = (psi_f - ref[4]) / Ts, psi_f
         lo, hi = res.speed_interval(X[4])

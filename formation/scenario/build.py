@@ -113,10 +113,11 @@ def build(data: dict[str, Any], source: str, overrides: dict[str, Any]) -> Scena
     if target.informed is not None and max(target.informed) >= n:
         raise top.fail("target", f"informed: robot {max(target.informed)} is not in a team of {n}")
     obstacles = sec.read_obstacles(top.tables("obstacles"))
+    walls = np.array(sec.read_walls(top.tables("walls")), dtype=float).reshape(-1, 5)
     switching = sec.read_formations(top.table("formations"), top.table("switching"))
     graph = sec.read_graph(top.table("graph"))
     control = sec.read_control(top.table("controller"), top.table("l1"), top.table("pid"))
-    protocol = sec.read_protocol(top.table("protocol"), graph.radius_m)
+    protocol = sec.read_protocol(top.table("protocol"), graph.radius_m, timing.formation_period_s)
     uncertainty = sec.read_uncertainty(top.table("uncertainty"))
     faults = sec.read_faults(top.table("faults"), n, meta.duration_s)
     firmware = sec.read_firmware(top.table("firmware"), timing.control_period_s)
@@ -134,13 +135,14 @@ def build(data: dict[str, Any], source: str, overrides: dict[str, Any]) -> Scena
         target.start,
         (target.speed_m_s * math.cos(target.heading_rad),
          target.speed_m_s * math.sin(target.heading_rad)),
+        target.motion,
     )  # fmt: skip
     world = WorldConfig(
         initial_states=np.array([s.state for s in starts]),
         initial_positions=np.array([s.position for s in starts], dtype=float),
         robot_radii=np.array([s.radius_m for s in starts]),
         detection_radii=np.array([s.detection_radius_m for s in starts]),
-        obstacles=np.array(obstacles, dtype=float).reshape(-1, 3),
+        obstacles=np.array(obstacles.discs, dtype=float).reshape(-1, 3),
         params=robot.params,
         uncertainty=uncertainty,
         model=robot.model,
@@ -149,6 +151,9 @@ def build(data: dict[str, Any], source: str, overrides: dict[str, Any]) -> Scena
         fall_angle=robot.fall_angle_rad,
         detect_every=timing.formation_every,
         firmware=FirmwareConfig(firmware.mode, firmware.timeout_s),
+        walls=walls[:, :4].copy(),
+        wall_thickness=walls[:, 4].copy(),
+        obstacle_motions=obstacles.motions,
     )
     motion = MotionSpec(control.motion, A, B, K, timing.control_period_s, control.l1, control.pid)
     agents = [

@@ -15,6 +15,7 @@ from agents.formations import SHAPES, Formation
 from agents.graph import KINDS
 from agents.l1 import L1Params
 from agents.motion import PIDGains
+from agents.safe_motion import NAVIGATION_MODES, SAFETY_MODES
 from bus.faults import (
     CHANNELS,
     JITTER_KINDS,
@@ -39,6 +40,15 @@ from formation.config import (
     one_of,
     positive,
     probability,
+)
+from formation.scenario.scene import (  # noqa: F401 - the scene's tables, read there
+    Obstacles,
+    TargetSection,
+    read_cbf,
+    read_gap,
+    read_obstacles,
+    read_target,
+    read_walls,
 )
 from model.robot import STATE_NAMES, RobotParams
 from plant.uncertainty import ThetaTerm, Uncertainty
@@ -205,42 +215,6 @@ def read_team(t: Table, robot: RobotDefaults, heading: float) -> list[RobotStart
     ]
 
 
-# -- [target], [[obstacles]] ---------------------------------------------------------------
-@dataclass(frozen=True)
-class TargetSection:
-    start: tuple[float, float]
-    speed_m_s: float
-    heading_rad: float
-    informed: tuple[int, ...] | None  # robots that know the target; None: all
-
-
-def read_target(t: Table, to_rad: float) -> TargetSection:
-    default_heading = 45.0 if to_rad != 1.0 else math.pi / 4
-    informed = t.get("informed", list, None)
-    if informed is not None:
-        if not informed or not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0
-                                   for i in informed):  # fmt: skip
-            raise t.fail("informed", f"must be a non-empty list of robot ids, got {informed!r}")
-        informed = tuple(sorted(set(informed)))
-    target = TargetSection(
-        start=t.numbers("start", 2, (0.0, 0.0)),
-        speed_m_s=t.number("speed_m_s", 1.0, all_of(non_negative, at_most(100.0))),
-        heading_rad=t.number("heading", default_heading) * to_rad,
-        informed=informed,
-    )
-    t.done()
-    return target
-
-
-def read_obstacles(tables: list[Table]) -> tuple[tuple[float, float, float], ...]:
-    out = []
-    for o in tables:
-        x, y = o.numbers("center", 2, required=True)
-        out.append((x, y, o.number("radius_m", required=True, check=positive)))
-        o.done()
-    return tuple(out)
-
-
 # -- [formations], [switching], [graph] ----------------------------------------------------
 @dataclass(frozen=True)
 class Switching:
@@ -327,8 +301,15 @@ def read_control(ct: Table, lt: Table, pt: Table) -> Control:
     return Control(motion, gains, l1, pid)
 
 
-def read_protocol(t: Table, graph_radius: float) -> ProtocolParams:
+def read_protocol(t: Table, graph_radius: float, period: float) -> ProtocolParams:
     d = ProtocolParams()
+    safety = t.get("safety", str, d.safety, one_of(SAFETY_MODES))
+    navigation = t.get("navigation", str, d.navigation, one_of(NAVIGATION_MODES))
+    cbf, gap = t.table("cbf"), t.table("gap")
+    if safety == "none" and cbf.data:
+        raise t.fail("cbf", 'the filter\'s parameters, but safety = "none"')
+    if navigation == "none" and gap.data:
+        raise t.fail("gap", 'the navigator\'s parameters, but navigation = "none"')
     p = ProtocolParams(
         k_u=t.number("k_u", d.k_u, positive),
         eps=t.number("eps_m", d.eps, positive),
@@ -342,6 +323,11 @@ def read_protocol(t: Table, graph_radius: float) -> ProtocolParams:
         p_window=t.number("p_window_m", d.p_window, positive),
         target_gain=t.number("target_gain", d.target_gain, in_range(0.0, 1.0)),
         graph_radius=graph_radius,
+        safety=safety,
+        navigation=navigation,
+        safety_params=read_cbf(cbf, period),
+        navigation_params=read_gap(gap),
+        safety_range=t.number("safety_range_m", d.safety_range, positive),
     )
     t.done()
     return p

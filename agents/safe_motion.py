@@ -1,0 +1,225 @@
+"""One agent's safety layer: navigation and the CBF filter between eq. 9 and the reference chain.
+
+Per protocol tick, :meth:`SafeMotion.plan` takes the paper's command V_nom (eq. 9,
+unchanged) and hands on
+
+    V_nom -> Navigator.step (agents/navigation.py: a way round when the route to the slot
+             is blocked or the fields hold the robot back; no deadlock)
+          -> SafetyFilter.filter (agents/safety.py: the closest command that keeps every
+             barrier; no collision)
+
+from what this robot senses and hears only (distributed: nothing global):
+
+* obstacles, walls (their closest points) and robots without a brain from the sensor
+  reading; a moving obstacle's velocity is estimated from two scans of it (a range sensor
+  that tracks what it sees; the first scan assumes it stands still);
+* the robots it knows of from shares (its own and relayed, extrapolated by their age, as
+  the protocol's team view), within ``safety_range`` m, with their shared velocity: a
+  robot heard of takes half of the pair's barrier, one only seen the whole of it;
+* the neighbours' detour sides (NeighbourShare.detour), so the team passes an obstacle
+  on one side.
+
+Per control tick the agent clips its speed reference along its heading into the
+barriers (:meth:`clip_speed`: a two-wheeled robot moves along its heading, not along V)
+and, near anything, brakes before it turns (:meth:`hold_heading`). Both are plain floats
+and cost nothing while nothing is in reach (no rows), so neither does the paper's
+scenario between obstacles: the filter solves its QP (DAQP) only when V_nom breaks a
+barrier, and the navigator's gap search runs only while a detour is possible.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+from agents.navigation import NavigationParams, NavigationResult, Navigator
+from agents.safety import (
+    FALLEN_ROBOT,
+    OBSTACLE,
+    ROBOT,
+    Obj,
+    SafetyFilter,
+    SafetyParams,
+    SafetyResult,
+    speed_interval,
+)
+from model.geometry import WALL
+
+SAFETY_MODES = ("cbf", "none")
+NAVIGATION_MODES = ("gap", "none")
+INERT_ROBOT = 3  # bus.messages.Detected.INERT_ROBOT: upright, no brain, standing still
+TRACK_S = 0.5  # s: two scans of an obstacle this close in time give its velocity
+BRAKE_SPEED = 0.5  # m/s: above this a robot told to slow down brakes before it turns
+DEFAULT_SAFETY, DEFAULT_NAVIGATION = SafetyParams(), NavigationParams()
+
+
+class SafeMotion:
+    """Navigator + safety filter of robot ``robot`` (radius ``r_self``); ``safety`` and
+    ``navigation`` select them ("cbf" / "gap", or "none")."""
+
+    def __init__(
+        self,
+        robot: int,
+        r_self: float,
+        safety: str = "cbf",
+        navigation: str = "gap",
+        safety_params: SafetyParams = DEFAULT_SAFETY,
+        navigation_params: NavigationParams = DEFAULT_NAVIGATION,
+        safety_range: float = 6.0,
+    ):
+        if safety not in SAFETY_MODES:
+            raise ValueError(f"safety must be one of {', '.join(SAFETY_MODES)}, got {safety!r}")
+        if navigation not in NAVIGATION_MODES:
+            raise ValueError(
+                f"navigation must be one of {', '.join(NAVIGATION_MODES)}, got {navigation!r}"
+            )
+        self.robot = robot
+        self.r_self = float(r_self)
+        self.safety, self.navigation = safety, navigation
+        self.safety_params, self.navigation_params = safety_params, navigation_params
+        self.safety_range = float(safety_range)
+        self.v_max = safety_params.v_max
+        self.reset()
+
+    def reset(self) -> None:
+        self.filter = (
+            SafetyFilter(self.r_self, self.safety_params) if self.safety == "cbf" else None
+        )
+        self.navigator = (
+            Navigator(self.robot, self.r_self, self.navigation_params)
+            if self.navigation == "gap"
+            else None
+        )
+        self.rows: list[tuple[float, float, float]] = []  # barrier rows for the control ticks
+        self.near = False  # anything in reach at the last protocol tick
+        self.result: SafetyResult | None = None
+        self.nav_result: NavigationResult | None = None
+        self._tracks: dict[int, tuple[float, float, float, float, float]] = {}  # t, x, y, vx, vy
+
+    @property
+    def on(self) -> bool:
+        return self.filter is not None or self.navigator is not None
+
+    @property
+    def stalls(self) -> list:
+        return self.navigator.stalls if self.navigator is not None else []
+
+    def share(self) -> tuple[int, int, int]:
+        """(kind, id, side) of the current detour for NeighbourShare.detour."""
+        return self.navigator.share() if self.navigator is not None else (-1, -1, 0)
+
+    # -- per protocol tick ---------------------------------------------------------------------
+    def plan(
+        self,
+        t: float,
+        position: tuple[float, float],
+        velocity: tuple[float, float],
+        V_nom: tuple[float, float],
+        slot: tuple[float, float],
+        slot_velocity: tuple[float, float],
+        detections,
+        walls,
+        robots: list[tuple[int, float, float, float, float]],
+        neighbour_detours: list[tuple[int, int, int]],
+        fresh: bool,
+    ) -> tuple[float, float]:
+        """The command to follow this protocol tick.
+
+        ``detections`` are the reading's rows (kind, id, x, y, r), ``walls`` its visible wall
+        parts, ``robots`` (id, x, y, vx, vy) the robots heard of (extrapolated to ``t``),
+        ``fresh`` whether the detections are this tick's scan (else the last one's).
+        """
+        objs = self.objects(t, position, detections, robots, fresh)
+        self.near = bool(objs)
+        V = V_nom
+        if self.navigator is not None:
+            self.nav_result = self.navigator.step(t, position, velocity, V, slot, slot_velocity,
+                                                  objs, walls, neighbour_detours)  # fmt: skip
+            V = self.nav_result.V
+        if self.filter is not None:
+            self.result = self.filter.filter(position, velocity, V, objs)
+            V = self.result.V
+            self.rows = self.result.binding_rows(self.v_max)
+        return V
+
+    def objects(self, t, position, detections, robots, fresh: bool) -> list[Obj]:
+        """What the filter and the navigator see, as :data:`agents.safety.Obj` rows."""
+        out: list[Obj] = []
+        heard = {j: (x, y, vx, vy) for j, x, y, vx, vy in robots}
+        share = self.safety_params.robot_share
+        seen = set()
+        for kind, oid, x, y, r in detections or ():
+            k, i = int(kind), int(oid)
+            if k == OBSTACLE:
+                vx, vy = self._track(t, i, x, y) if fresh else self._tracks.get(i, (0,) * 5)[3:]
+                out.append((x, y, r, vx, vy, OBSTACLE, i, 1.0))
+            elif k == WALL:
+                out.append((x, y, r, 0.0, 0.0, WALL, i, 1.0))
+            elif k == ROBOT:
+                seen.add(i)
+                if i in heard:  # where it is, as sensed; how it moves, as it said
+                    out.append((x, y, r, heard[i][2], heard[i][3], ROBOT, i, share))
+                else:
+                    out.append((x, y, r, 0.0, 0.0, ROBOT, i, 1.0))
+            elif k in (FALLEN_ROBOT, INERT_ROBOT):
+                seen.add(i)
+                out.append((x, y, r, 0.0, 0.0, FALLEN_ROBOT, i, 1.0))
+        px, py = position
+        reach = self.safety_range
+        for j, (x, y, vx, vy) in heard.items():
+            if j not in seen and math.hypot(x - px, y - py) <= reach:
+                out.append((x, y, self.r_self, vx, vy, ROBOT, j, share))
+        return out
+
+    def _track(self, t: float, oid: int, x: float, y: float) -> tuple[float, float]:
+        """An obstacle's velocity from this scan and the last one that saw it."""
+        last = self._tracks.get(oid)
+        vx = vy = 0.0
+        if last is not None and 0 < t - last[0] <= TRACK_S:
+            vx, vy = (x - last[1]) / (t - last[0]), (y - last[2]) / (t - last[0])
+        self._tracks[oid] = (t, x, y, vx, vy)
+        return vx, vy
+
+    # -- per control tick ------------------------------------------------------------------------
+    def clip_speed(self, v: float, c: float, s: float) -> float:
+        """``v`` along the heading (cos c, sin s) clipped into the barriers' speed interval."""
+        rows = self.rows
+        if not rows:
+            return v
+        lo, hi = -math.inf, math.inf
+        for ax, ay, b in rows:
+            a = ax * c + ay * s
+            if a > 1e-12:
+                q = b / a
+                if q < hi:
+                    hi = q
+            elif a < -1e-12:
+                q = b / a
+                if q > lo:
+                    lo = q
+            elif b < 0:
+                lo, hi = math.inf, -math.inf  # violated whatever the speed
+                break
+        if lo > hi:  # no safe speed along this heading: the least violating one
+            lo, hi = speed_interval([r[:2] for r in rows], [r[2] for r in rows],
+                                    math.atan2(s, c))  # fmt: skip
+        return hi if v > hi else lo if v < lo else v
+
+    def hold_heading(self, p_dot: float, v_along: float) -> bool:
+        """Brake before turning: near anything, a robot rolling faster than BRAKE_SPEED that
+        is told to slow to less than half its speed keeps its heading until it has braked
+        (turning while still rolling fast swings its velocity into what it avoids)."""
+        return (
+            self.filter is not None
+            and self.near
+            and abs(p_dot) > BRAKE_SPEED
+            and v_along * p_dot < 0.5 * p_dot * p_dot
+        )
+
+
+def make(robot: int, r_self: float, protocol, period: float) -> SafeMotion:
+    """The safety layer of an agent from its ProtocolParams (agents/agent.py)."""
+    sp = replace(protocol.safety_params, v_max=protocol.v_max, period=period)
+    nav = replace(protocol.navigation_params, v_max=protocol.v_max)
+    return SafeMotion(robot, r_self, protocol.safety, protocol.navigation, sp, nav,
+                      protocol.safety_range)  # fmt: skip
