@@ -419,6 +419,8 @@ class RobotAgent:
         if want != self.formation:
             self.switches.append(Switch(t, self.formation, want))
             self.formation = want
+            if want == cfg.reference_formation and self.safe.navigator is not None:
+                self.safe.navigator.reform_from(t)  # past the obstacles: re-form without delay
 
     def _estimate_target(self, t: float) -> tuple[float, float, float, float]:
         """The virtual navigator: known (informed robots) or a consensus estimate.
@@ -470,7 +472,7 @@ class RobotAgent:
         velocity = (speed * math.cos(heading), speed * math.sin(heading))
         self.telemetry.target = target
         records = self.records()
-        self._plan(t, position, detections, members, target, records, velocity)
+        self._plan(t, position, detections, members, target, records, velocity, heading)
         known = tuple((float(k), t_k, p_k[0], p_k[1], v_k[0], v_k[1], float(f))
                       for k, (t_k, p_k, v_k, f) in sorted(records.items()))  # fmt: skip
         return NeighbourShare(
@@ -487,6 +489,7 @@ class RobotAgent:
         target: tuple[float, float, float, float],
         records: dict,
         velocity: tuple[float, float] = (0.0, 0.0),
+        heading_now: float | None = None,
     ) -> None:
         """The planar command V of eq. 9 from the team view, the map and the target, then
         made safe (agents/safe_motion.py)."""
@@ -527,7 +530,7 @@ class RobotAgent:
             detections = self._last_detections  # this scan's, or the last one's (see _avoidance)
             Vx, Vy = safe.plan(t, position, velocity, (Vx, Vy), slot, slot_v, detections,
                                self._last_walls, robots, self._detours(t),
-                               detections_fresh)  # fmt: skip
+                               detections_fresh, heading_now)  # fmt: skip
             tel.navigation = safe.nav_result.mode if safe.nav_result is not None else "off"
             tel.safety = safe.result.mode if safe.result is not None else "off"
         self.V = (Vx, Vy)
@@ -589,10 +592,11 @@ class RobotAgent:
             v_cmd = vx * c + vy * s  # signed, along the heading
         else:
             c, s = math.cos(psi), math.sin(psi)
-            v_cmd = vx * c + vy * s
-            if not safe.hold_heading(X[P_DOT], v_cmd):  # brake before turning, near anything
+            v_along = vx * c + vy * s
+            if not safe.hold_heading(X[P_DOT], v_along, c, s):  # brake first, if that is safe
                 self.psi_ref = heading_reference(vx, vy, ref[PSI], self.psi_ref, 1e-3)
-            v_cmd = safe.clip_speed(v_cmd, c, s)  # the speeds along the heading that are safe
+            # The speeds that are safe along the heading and the headings it turns through.
+            v_cmd = safe.clip_speed(v_along, psi, self.psi_ref)
         # First-order reference filter: psi_ref and its rate. The rate feeds the
         # K[1, 5] psi_dot_ref term, whose zero cancels the slow yaw pole (-0.31).
         psi_f = self.psi_ref + (ref[PSI] - self.psi_ref) * self._heading_decay

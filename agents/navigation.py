@@ -56,7 +56,7 @@ class NavigationParams:
     side_tie: float = 1e-6  # rad: turns this close count as a tie (the team's convention)
     release_s: float = 1.0  # s: route clear this long before the detour ends
     catch_up: float = 0.75  # m/s: detour and re-forming speed above the slot's speed
-    reform_s: float = 20.0  # s after a detour during which a robot catches up
+    reform_s: float = 20.0  # s after a detour or the switch back during which it catches up
     reform_speed: float = 1.0  # m/s above the slot's speed while catching up
     reform_error: float = 0.5  # m: catching up stops this close to the slot
     v_max: float = 2.0  # m/s
@@ -243,6 +243,10 @@ class Navigator:
     def stalls(self) -> list[Stall]:
         return self.stall.stalls
 
+    def reform_from(self, t: float) -> None:
+        """The team switched back to its formation at ``t``: catch up for ``reform_s``."""
+        self._detour_end = max(self._detour_end, t)
+
     def share(self) -> tuple[int, int, int]:
         """What to tell neighbours: (kind, id, side) of the current detour, (-1, -1, 0) if none."""
         if self.side == 0 or self.blocking is None:
@@ -324,7 +328,9 @@ class Navigator:
             return NavigationResult(Vn, "detour", self.side, self.blocking, stalled)
         self._turned = self._start_turn + (self.side * (aim[0] - start)) % TWO_PI
         self._aim = aim[0]
-        speed = min(max(math.hypot(*Vn), goal_speed + pp.catch_up), pp.v_max)
+        # At the slot's speed and a little more: not at V_nom's, which saturates at v_max when
+        # the robot is far behind (its stopping distance would be most of the sensing range).
+        speed = min(goal_speed + pp.catch_up, pp.v_max)
         V = (speed * math.cos(aim[0]), speed * math.sin(aim[0]))
         V = self._pass_rule((px, py), v_self, V, objs)
         return NavigationResult(V, "detour", self.side, self.blocking, stalled)
@@ -336,15 +342,17 @@ class Navigator:
         V = self._catch_up(t, V_nom, to_goal, dist_goal, goal_velocity)
         caught = V is not V_nom
         V = self._pass_rule(p, v_self, V, objs)
-        mode = "reform" if caught and t - self._detour_end < self.params.reform_s else "direct"
+        mode = "reform" if caught else "direct"
         return NavigationResult(V, mode, 0, None, stalled)
 
     # -- pieces ----------------------------------------------------------------------------
     def _catch_up(self, t, V_nom, to_goal, dist_goal, goal_velocity) -> tuple[float, float]:
-        """For ``reform_s`` after a detour, close in on the slot at ``reform_speed`` m/s at least.
+        """For ``reform_s`` after a detour or a formation switch (:meth:`reform_from`), close in
+        on the slot at ``reform_speed`` m/s at least.
 
-        The paper's law closes at k_u = 0.25 m/s at most, so a robot that a detour left
-        metres behind would take half a minute to re-form; this only acts after a detour.
+        The paper's law closes at k_u = 0.25 m/s per term at most, so a robot that a detour
+        left metres behind, or the rear of a long line that must spread into a wedge, would
+        take half a minute to re-form; this only acts then, not while the formation is held.
         """
         pp = self.params
         if t - self._detour_end >= pp.reform_s or dist_goal <= pp.reform_error:

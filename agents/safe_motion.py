@@ -20,10 +20,12 @@ from what this robot senses and hears only (distributed: nothing global):
   on one side.
 
 Per control tick the agent clips its speed reference along its heading into the
-barriers (:meth:`clip_speed`: a two-wheeled robot moves along its heading, not along V)
-and, near anything, brakes before it turns (:meth:`hold_heading`). Both are plain floats
-and cost nothing while nothing is in reach (no rows), so neither does the paper's
-scenario between obstacles: the filter solves its QP (DAQP) only when V_nom breaks a
+barriers (:meth:`clip_speed`: a two-wheeled robot moves along its heading, not along V),
+along the heading it has and the ones it turns through (it brakes while it turns when its
+present speed would not be safe once turned), and, told to slow down or reverse at speed,
+brakes before it turns when braking straight on is safe (:meth:`hold_heading`). Plain
+floats, and nothing at all while nothing is in reach (no rows), so the paper's scenario
+between obstacles pays nothing: the filter solves its QP (DAQP) only when V_nom breaks a
 barrier, and the navigator's gap search runs only while a detour is possible.
 """
 
@@ -46,10 +48,10 @@ from agents.safety import (
 from model.geometry import WALL
 
 SAFETY_MODES = ("cbf", "none")
+BRAKE_SPEED = 0.5  # m/s: above this a robot told to slow down brakes before it turns
 NAVIGATION_MODES = ("gap", "none")
 INERT_ROBOT = 3  # bus.messages.Detected.INERT_ROBOT: upright, no brain, standing still
 TRACK_S = 0.5  # s: two scans of an obstacle this close in time give its velocity
-BRAKE_SPEED = 0.5  # m/s: above this a robot told to slow down brakes before it turns
 DEFAULT_SAFETY, DEFAULT_NAVIGATION = SafetyParams(), NavigationParams()
 
 
@@ -91,7 +93,6 @@ class SafeMotion:
             else None
         )
         self.rows: list[tuple[float, float, float]] = []  # barrier rows for the control ticks
-        self.near = False  # anything in reach at the last protocol tick
         self.result: SafetyResult | None = None
         self.nav_result: NavigationResult | None = None
         self._tracks: dict[int, tuple[float, float, float, float, float]] = {}  # t, x, y, vx, vy
@@ -122,22 +123,23 @@ class SafeMotion:
         robots: list[tuple[int, float, float, float, float]],
         neighbour_detours: list[tuple[int, int, int]],
         fresh: bool,
+        heading: float | None = None,
     ) -> tuple[float, float]:
         """The command to follow this protocol tick.
 
         ``detections`` are the reading's rows (kind, id, x, y, r), ``walls`` its visible wall
         parts, ``robots`` (id, x, y, vx, vy) the robots heard of (extrapolated to ``t``),
-        ``fresh`` whether the detections are this tick's scan (else the last one's).
+        ``fresh`` whether the detections are this tick's scan (else the last one's),
+        ``heading`` the robot's (it moves along it).
         """
         objs = self.objects(t, position, detections, robots, fresh)
-        self.near = bool(objs)
         V = V_nom
         if self.navigator is not None:
             self.nav_result = self.navigator.step(t, position, velocity, V, slot, slot_velocity,
                                                   objs, walls, neighbour_detours)  # fmt: skip
             V = self.nav_result.V
         if self.filter is not None:
-            self.result = self.filter.filter(position, velocity, V, objs)
+            self.result = self.filter.filter(position, velocity, V, objs, heading)
             V = self.result.V
             self.rows = self.result.binding_rows(self.v_max)
         return V
@@ -181,40 +183,55 @@ class SafeMotion:
         return vx, vy
 
     # -- per control tick ------------------------------------------------------------------------
-    def clip_speed(self, v: float, c: float, s: float) -> float:
-        """``v`` along the heading (cos c, sin s) clipped into the barriers' speed interval."""
+    def clip_speed(self, v: float, psi: float, psi_to: float) -> float:
+        """``v`` along the heading ``psi`` clipped into the barriers' speed interval along
+        ``psi``, the heading ``psi_to`` it turns to, and half-way: a two-wheeled robot moves
+        along its heading, so a speed that is safe now but not once it has turned (backing up
+        while it turns round; rolling fast while the command swings away) is braked while it
+        turns, not after. If those headings leave no common speed, the present one rules."""
         rows = self.rows
         if not rows:
             return v
-        lo, hi = -math.inf, math.inf
-        for ax, ay, b in rows:
-            a = ax * c + ay * s
-            if a > 1e-12:
-                q = b / a
-                if q < hi:
-                    hi = q
-            elif a < -1e-12:
-                q = b / a
-                if q > lo:
-                    lo = q
-            elif b < 0:
-                lo, hi = math.inf, -math.inf  # violated whatever the speed
-                break
+        lo, hi = _interval(rows, math.cos(psi), math.sin(psi))
         if lo > hi:  # no safe speed along this heading: the least violating one
-            lo, hi = speed_interval([r[:2] for r in rows], [r[2] for r in rows],
-                                    math.atan2(s, c))  # fmt: skip
+            lo, hi = speed_interval([r[:2] for r in rows], [r[2] for r in rows], psi)
+            return min(max(v, lo), hi)
+        if abs(psi_to - psi) > 1e-3:
+            for h in (0.5 * (psi + psi_to), psi_to):
+                lo2, hi2 = _interval(rows, math.cos(h), math.sin(h))
+                if max(lo, lo2) <= min(hi, hi2):
+                    lo, hi = max(lo, lo2), min(hi, hi2)
         return hi if v > hi else lo if v < lo else v
 
-    def hold_heading(self, p_dot: float, v_along: float) -> bool:
-        """Brake before turning: near anything, a robot rolling faster than BRAKE_SPEED that
-        is told to slow to less than half its speed keeps its heading until it has braked
-        (turning while still rolling fast swings its velocity into what it avoids)."""
-        return (
-            self.filter is not None
-            and self.near
-            and abs(p_dot) > BRAKE_SPEED
-            and v_along * p_dot < 0.5 * p_dot * p_dot
-        )
+    def hold_heading(self, p_dot: float, v_along: float, c: float, s: float) -> bool:
+        """Brake before turning: a robot rolling faster than BRAKE_SPEED that is told to slow
+        to less than half its speed (or to reverse) keeps its heading until it has braked,
+        if braking straight on is safe (its speed is inside the barriers' interval along
+        it): turning round at speed swings the velocity through everything beside the path.
+        If straight on is what is unsafe (a robot ahead), it turns: the approach becomes an
+        arc away."""
+        if not self.rows or abs(p_dot) <= BRAKE_SPEED or v_along * p_dot >= 0.5 * p_dot * p_dot:
+            return False
+        lo, hi = _interval(self.rows, c, s)
+        return lo <= p_dot <= hi
+
+
+def _interval(rows: list[tuple[float, float, float]], c: float, s: float) -> tuple[float, float]:
+    """The speeds along (c, s) that meet every row a . V <= b; (inf, -inf) if none."""
+    lo, hi = -math.inf, math.inf
+    for ax, ay, b in rows:
+        a = ax * c + ay * s
+        if a > 1e-12:
+            q = b / a
+            if q < hi:
+                hi = q
+        elif a < -1e-12:
+            q = b / a
+            if q > lo:
+                lo = q
+        elif b < 0:
+            return math.inf, -math.inf
+    return lo, hi
 
 
 def make(robot: int, r_self: float, protocol, period: float) -> SafeMotion:

@@ -61,7 +61,8 @@ class SafetyParams:
     robot_margin: float = 0.2  # m: the same between two moving robots (both lag)
     lag: float = 0.65  # s: reaction part of the stopping distance (measured, docs/safety.md)
     decel: float = 1.0  # m/s^2: braking part of it (agents/agent.py accel_max)
-    escape: float = 0.3  # m/s: the fastest retreat a violated barrier asks for
+    escape: float = 0.3  # m/s: the fastest retreat a violated robot barrier (h < 0) asks for
+    obstacle_escape: float = 1.0  # m/s: the same for obstacles and walls
     accel_lead: float = 0.5  # s: the stopping distance is taken from v + accel_lead dv/dt
     accel_max: float = 2.0  # m/s^2: bound of that acceleration estimate
     period: float = 0.05  # s between filter calls (the protocol period), for dv/dt
@@ -269,17 +270,22 @@ def barrier_floats(
     """The barrier constraints a_k . V <= b_k of every object, and the barriers h_k.
 
     n_k . V >= (1 - s_k) n_k . v_self + s_k n_k . v_k - s_k alpha(h_k), with s_k the
-    robot's share (1 for obstacles and walls) and alpha(h) = gamma h. For a shared
-    robot-robot barrier alpha is bounded below by -escape: once the pair's stopping
-    distance no longer fits (h < 0), both braking is what helps, and asking each to back
-    away faster only makes the sets of robots pressed between others infeasible.
+    robot's share (1 for obstacles and walls) and alpha(h) = gamma h, bounded below by
+    -escape (robots) or -obstacle_escape: once the stopping distance no longer fits
+    (h < 0) a fast retreat does not stop the robot sooner (the reference chain brakes at
+    its rate limit), and asking for one only makes a robot in a corner or pressed between
+    others infeasible (two walls each asking for 1.5 m/s away is more than v_max), the
+    least-violating commands then jumping from tick to tick. From an obstacle the retreat
+    may be fast enough (above v_reverse) to turn the robot away: its approach becomes an
+    arc, which stops it closer than braking straight (measured: tests/test_safety.py).
     Two robots that share a barrier both brake, so their stopping distance uses twice
     the deceleration. Plain floats: a handful of objects per protocol tick.
     """
     px, py = p
     vsx, vsy = v_self
     vax, vay = v_ahead if v_ahead is not None else v_self  # the stopping distance's velocity
-    gamma, lag, escape = params.gamma, params.lag, params.escape
+    gamma, lag = params.gamma, params.lag
+    escape, obstacle_escape = params.escape, params.obstacle_escape
     A, b, h = [], [], []
     for cx, cy, rk, vx, vy, kind, _, s in objects:
         dx, dy = px - cx, py - cy
@@ -290,7 +296,7 @@ def barrier_floats(
         decel = params.decel * (2.0 if s < 1.0 else 1.0)
         c = max(closing, 0.0)
         hk = d - (r_self + rk + margin) - (lag * c + c * c / (2 * decel))
-        alpha = max(gamma * hk, -escape) if s < 1.0 else gamma * hk
+        alpha = max(gamma * hk, -escape if s < 1.0 else -obstacle_escape)
         A.append((-nx, -ny))
         b.append(s * alpha - (1 - s) * (nx * vsx + ny * vsy) - s * (nx * vx + ny * vy))
         h.append(hk)
@@ -335,16 +341,28 @@ class SafetyFilter:
         """Forget the last velocity (the acceleration estimate starts again)."""
         self._v_prev: tuple[float, float] | None = None
 
-    def committed_velocity(self, v_self) -> tuple[float, float]:
+    def committed_velocity(self, v_self, heading: float | None = None) -> tuple[float, float]:
         """The velocity the robot is already committed to: v + accel_lead * dv/dt.
 
         A balancing robot that has been accelerating keeps accelerating for a while after
         its command drops (its speed lags the rate-limited reference by about
         ``accel_lead`` times its acceleration), so the stopping distance is taken from
-        this, not from the measured velocity. dv/dt is differenced over ``period``.
+        this, not from the measured velocity. dv/dt is differenced over ``period``. Given
+        the robot's ``heading`` (a two-wheeled robot moves along it), only its speed is
+        differenced and the lead is along the heading: turning is not an acceleration
+        that commits it to anything (differencing the velocity vector of a robot that
+        turns gives a phantom acceleration sideways, and the barriers jump).
         """
         pp = self.params
         vx, vy = _pair(v_self)
+        if heading is not None:
+            c, s = math.cos(heading), math.sin(heading)
+            speed = vx * c + vy * s
+            prev, self._v_prev = self._v_prev, (speed, 0.0)
+            if prev is None or pp.accel_lead == 0:
+                return vx, vy
+            a = min(max((speed - prev[0]) / pp.period, -pp.accel_max), pp.accel_max)
+            return (speed + pp.accel_lead * a) * c, (speed + pp.accel_lead * a) * s
         prev, self._v_prev = self._v_prev, (vx, vy)
         if prev is None or pp.accel_lead == 0:
             return vx, vy
@@ -354,10 +372,13 @@ class SafetyFilter:
             ax, ay = ax * (pp.accel_max / norm), ay * (pp.accel_max / norm)
         return vx + pp.accel_lead * ax, vy + pp.accel_lead * ay
 
-    def filter(self, p, v_self, V_nom, objects: Sensed | list[Obj]) -> SafetyResult:
+    def filter(
+        self, p, v_self, V_nom, objects: Sensed | list[Obj], heading: float | None = None
+    ) -> SafetyResult:
         """The safe command closest to ``V_nom``, given the robot's position ``p``, its
-        measured planar velocity ``v_self`` and the sensed ``objects`` (a :class:`Sensed`
-        or a list of :data:`Obj`). A safe ``V_nom`` costs a few floats per object: no
+        measured planar velocity ``v_self``, the sensed ``objects`` (a :class:`Sensed`
+        or a list of :data:`Obj`) and, for a two-wheeled robot, its ``heading``
+        (:meth:`committed_velocity`). A safe ``V_nom`` costs a few floats per object: no
         numpy, no QP."""
         pp = self.params
         objs = objects.rows() if isinstance(objects, Sensed) else objects
@@ -365,7 +386,7 @@ class SafetyFilter:
         if not (math.isfinite(Vx) and math.isfinite(Vy)):
             Vx = Vy = 0.0  # a broken nominal command: stand still, safely filtered below
         v_self = _pair(v_self)
-        v_ahead = self.committed_velocity(v_self)
+        v_ahead = self.committed_velocity(v_self, heading)
         A, b, h = barrier_floats(_pair(p), v_self, self.r_self, objs, pp, v_ahead)
         min_h = min(h, default=math.inf)
         if math.hypot(Vx, Vy) <= pp.v_max and all(

@@ -12,9 +12,17 @@ Prints, measured in this one run on this machine:
   8 and 20 sensed objects, nominal command safe (fast path) and unsafe (QP);
 * **navigation**: ``agents.navigation.Navigator.step`` per agent per protocol tick;
 * **contacts**: ``plant.contacts.ContactResolver.resolve`` per plant step for 3 and 50
-  robots with 10 obstacles and 4 walls, nobody touching and with contacts.
+  robots with 10 obstacles and 4 walls, nobody touching and with contacts;
+* **world**: ``plant.world.World.step`` for the paper's three robots (its scalar path with
+  the clearances as the broad phase), nothing near and one robot pressed on an obstacle;
+* **run**: the paper's scenario in process (``formation.inprocess.run_inprocess``) with the
+  safety layer on (``cbf`` + ``gap``, the defaults) and off (``none`` + ``none``),
+  interleaved, their wall times and ratio; and, in one run with it on, the time spent in
+  the safety layer per protocol tick per agent (``SafeMotion.plan``) and per control tick
+  (``SafeMotion.clip_speed``).
 
-Run: ``.venv/bin/python benchmarks/bench_safety.py [--quick]``. A benchmark, not a test.
+Run: ``.venv/bin/python benchmarks/bench_safety.py [--quick] [--only run]``. A benchmark,
+not a test.
 """
 
 from __future__ import annotations
@@ -364,10 +372,89 @@ def bench_contacts(repeat: int) -> None:
         )
 
 
+def bench_world(repeat: int) -> None:
+    from formation.scenario import load
+    from plant.world import World
+
+    print("\n== world: World.step, the paper's 3 robots (us per control tick) ==")
+    cfg = load("paper").world
+    for what, shift in (
+        ("nothing near (the broad phase only)", None),
+        ("one robot pressed on an obstacle", 0),
+    ):
+        w = World(cfg)
+        w.reset(0)
+        if shift is not None:  # robot 0 against obstacle 0, driven into it
+            x, y, r = cfg.obstacles[0]
+            w.S[0, :2] = (x - r - 0.5 - 1e-4, y)
+            w.S[0, 6] = 0.0
+        torques = np.zeros((3, 2))
+        torques[0] = (0.3, 0.3) if shift is not None else (0.0, 0.0)
+        a = _per_call(partial(w.step, torques), repeat)
+        print(f"{what:<40}{a[0]:8.1f} (p99 {a[1]:5.0f})  collisions {w.stats.collisions}")
+
+
+def bench_run(repeats: int, duration: float) -> None:
+    """The paper's scenario with the safety layer on and off, interleaved."""
+    from agents import safe_motion
+    from formation.inprocess import run_inprocess
+    from formation.scenario import load
+
+    print(f"\n== run: the paper's scenario in process, {duration:g} s, L1 (wall s) ==")
+    on = load("paper", {"scenario.duration_s": duration})
+    off = on.with_overrides({"protocol.safety": "none", "protocol.navigation": "none"})
+    times = {"on": [], "off": []}
+    for _ in range(repeats):
+        for name, sc in (("off", off), ("on", on)):
+            t = time.perf_counter()
+            run_inprocess(sc, 0)
+            times[name].append(time.perf_counter() - t)
+    m = {k: float(np.median(v)) for k, v in times.items()}
+    print(f"off {m['off']:.2f} s, on {m['on']:.2f} s (medians of {repeats}); on / off = "
+          f"{m['on'] / m['off']:.3f}; runs: off {[round(x, 2) for x in times['off']]}, "
+          f"on {[round(x, 2) for x in times['on']]}")  # fmt: skip
+    # Where the time goes with it on: the layer's own calls, timed inside one run.
+    spent = {"plan": [0.0, 0], "clip_speed": [0.0, 0]}
+    originals = {k: getattr(safe_motion.SafeMotion, k) for k in spent}
+
+    def timed(name):
+        fn = originals[name]
+
+        def wrapper(self, *a, **kw):
+            t = time.perf_counter()
+            out = fn(self, *a, **kw)
+            spent[name][0] += time.perf_counter() - t
+            spent[name][1] += 1
+            return out
+
+        return wrapper
+
+    for k in spent:
+        setattr(safe_motion.SafeMotion, k, timed(k))
+    try:
+        t = time.perf_counter()
+        run_inprocess(on, 0)
+        wall = time.perf_counter() - t
+    finally:
+        for k, fn in originals.items():
+            setattr(safe_motion.SafeMotion, k, fn)
+    total = spent["plan"][0] + spent["clip_speed"][0]
+    for k, (s, n) in spent.items():
+        print(f"  SafeMotion.{k}: {n} calls, {1e6 * s / max(n, 1):.1f} us per call")
+    print(
+        f"  the safety layer: {total:.2f} s of {wall:.2f} s ({100 * total / wall:.1f} %, "
+        "timer overhead included)"
+    )
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repetitions")
-    ap.add_argument("--only", choices=("solvers", "filter", "navigation", "contacts"))
+    ap.add_argument(
+        "--only", choices=("solvers", "filter", "navigation", "contacts", "world", "run")
+    )
+    ap.add_argument("--repeats", type=int, default=3, help="runs of each in the run benchmark")
+    ap.add_argument("--duration", type=float, default=90.0, help="seconds of the paper's run")
     args = ap.parse_args()
     count = 200 if args.quick else 1000
     # How fast this machine is now (it is often shared): one small numpy call.
@@ -382,6 +469,10 @@ def main() -> int:
         bench_navigation(count)
     if args.only in (None, "contacts"):
         bench_contacts(count)
+    if args.only in (None, "world"):
+        bench_world(count)
+    if args.only in (None, "run"):
+        bench_run(args.repeats, args.duration)
     return 0
 
 

@@ -361,12 +361,18 @@ def _check(args: argparse.Namespace) -> int:
 
 
 def check_warnings(sc: Scenario) -> list[str]:
-    """What is legal but probably not meant: robots that start overlapping."""
+    """What is legal but probably not meant: robots that start overlapping each other, an
+    obstacle (where a moving one is at t = 0) or a wall; a moving obstacle's path that
+    crosses a robot's start is not warned about (it moves)."""
     import numpy as np
+
+    from model.geometry import point_segment_distance
 
     w = sc.world
     out = []
     pos, r = w.initial_positions, w.robot_radii
+    walls = np.asarray(w.walls, dtype=float).reshape(-1, 4)
+    thick = np.asarray(w.wall_thickness, dtype=float).reshape(-1)
     for i in range(len(pos)):
         for j in range(i + 1, len(pos)):
             gap = float(np.hypot(*(pos[i] - pos[j])) - r[i] - r[j])
@@ -376,6 +382,11 @@ def check_warnings(sc: Scenario) -> list[str]:
             gap = float(np.hypot(pos[i][0] - x, pos[i][1] - y) - r[i] - ro)
             if gap < 0:
                 out.append(f"robot {i} starts inside obstacle {k} ({-gap:.2f} m)")
+        for k, ((x1, y1, x2, y2), th) in enumerate(zip(walls, thick)):
+            d = point_segment_distance(float(pos[i][0]), float(pos[i][1]), x1, y1, x2, y2)
+            gap = d - float(r[i]) - th / 2
+            if gap < 0:
+                out.append(f"robot {i} starts inside wall {k} ({-gap:.2f} m)")
     return out
 
 

@@ -138,3 +138,94 @@ def test_an_uninformed_robot_that_heard_nobody_holds_still():
     a = agent(1, **{"target.informed": [0]})
     step(a, 0, agent_id=1)
     assert a.telemetry.target == (0.0, 0.0, 0.0, 0.0)  # it forms around where it stands
+
+
+# -- the safety layer wired in (agents/safe_motion.py, issue 9) --------------------------------
+def moving_reading(tick, t, pos=(0.0, 0.0), speed=1.0, detections=(), agent_id=0, walls=()):
+    state = (*pos, 0.0, 0.0, speed, 0.0, math.pi / 4, 0.0)
+    det = tuple(tuple(float(v) for v in row) for row in detections)
+    return SensorReading(tick, t, agent_id, False, state, det, (), walls)
+
+
+def test_with_nothing_in_reach_the_command_is_eq9s_and_nothing_is_clipped():
+    a = agent()
+    a.step(0, 0.0, moving_reading(0, 0.0), frozenset({0}))
+    assert a.V == a.telemetry.V_nom and a.telemetry.safety == "nominal"
+    assert a.safe.rows == []  # no barrier: the control ticks clip nothing
+
+
+def test_the_filter_cuts_a_command_that_heads_into_an_obstacle():
+    a = agent(**{"protocol.k_avoid": 0.0})  # without u3 the paper's law drives straight at it
+    obstacle = [(Detected.OBSTACLE, 0, 2.0, 2.0, 1.0)]  # 1.3 m ahead, closing at 1 m/s
+    for k in range(3):  # two scans: the obstacle stands still
+        tick = k * a.cfg.formation_every
+        a.step(tick, tick * a.cfg.control_period, moving_reading(tick, 0.0, detections=obstacle),
+               frozenset({0}))  # fmt: skip
+    n = (math.sqrt(0.5), math.sqrt(0.5))  # towards the obstacle
+    closing = a.V[0] * n[0] + a.V[1] * n[1]
+    closing_nom = a.telemetry.V_nom[0] * n[0] + a.telemetry.V_nom[1] * n[1]
+    assert a.telemetry.safety == "filtered" and closing < closing_nom - 0.3
+    assert a.safe.result.active_constraints == [(Detected.OBSTACLE, 0)]
+
+
+def test_safety_and_navigation_none_leave_the_papers_law_alone():
+    a = agent(**{"protocol.safety": "none", "protocol.navigation": "none"})
+    obstacle = [(Detected.OBSTACLE, 0, 2.0, 2.0, 1.0)]
+    a.step(0, 0.0, moving_reading(0, 0.0, detections=obstacle), frozenset({0}))
+    assert not a.safe.on and a.V == a.telemetry.V_nom
+    assert a.telemetry.safety == "off" and a.telemetry.navigation == "off"
+
+
+def test_a_detour_is_shared_and_a_neighbour_hears_it():
+    a = agent()
+    every = a.cfg.formation_every
+    ahead = [(Detected.OBSTACLE, 4, -8.0, -8.0, 3.0)]  # between the robot and its slot
+    share_out = None
+    for k in range(4):
+        tick = k * every
+        _, share_out = a.step(tick, tick * a.cfg.control_period,
+                              moving_reading(tick, 0.0, (-12.0, -12.0), 0.0, ahead), ALL)  # fmt: skip
+    kind, oid, side = share_out.detour
+    assert (kind, oid) == (Detected.OBSTACLE, 4) and side in (-1, 1)
+    b = agent(1)
+    b.receive(share_out)
+    assert b._detours(share_out.t) == [share_out.detour]
+
+
+def test_a_moving_obstacles_velocity_comes_from_two_scans():
+    a = agent()
+    objs = a.safe.objects(0.0, (0.0, 0.0), [(0, 3, 5.0, 0.0, 1.0)], [], True)
+    assert objs[0][3:5] == (0.0, 0.0)  # first scan: assumed still
+    objs = a.safe.objects(0.05, (0.0, 0.0), [(0, 3, 5.0, 0.03, 1.0)], [], True)
+    assert objs[0][3:5] == pytest.approx((0.0, 0.6))
+
+
+def test_robots_heard_of_enter_the_filter_with_half_the_barrier():
+    a = agent()
+    a.receive(NeighbourShare(0, 0.0, 1, (3.0, 0.0), (-0.5, 0.0), False, 0, False))
+    records = a.records()
+    heard = a._heard(0.0, (0.0, 0.0), records, ALL)
+    objs = a.safe.objects(0.0, (0.0, 0.0), [], heard, True)
+    assert objs == [(3.0, 0.0, a.cfg.robot_radius, -0.5, 0.0, Detected.ROBOT, 1, 0.5)]
+    seen_not_heard = a.safe.objects(0.0, (0.0, 0.0), [(Detected.ROBOT, 2, 0, 3.0, 0.5)], [], True)
+    assert seen_not_heard[0][7] == 1.0  # a robot only seen takes the whole barrier
+
+
+def test_the_formation_turns_with_a_path_of_waypoints():
+    from dataclasses import replace
+
+    from agents.agent import TargetPath
+    from model.trajectory import Motion
+
+    motion = Motion.along([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]], 1.0, corner_radius=2.0)
+    cfg = load("paper").agents[0]
+    a = RobotAgent(replace(cfg, target=TargetPath((0.0, 0.0), (1.0, 0.0), motion)))
+    path = a.cfg.target
+    assert path.turns and path.at(5.0) == pytest.approx((5.0, 0.0, 1.0, 0.0))
+    heading, rate = path.frame(9.0)  # on the corner arc: turning left at 1 m/s / 2 m
+    assert rate == pytest.approx(0.5) and 0 < heading < math.pi / 2
+    far = path.frame(30.0)
+    assert far[0] == pytest.approx(math.pi / 2) and far[1] == 0.0
+    pts0 = a._formation_points(3, 0.0)
+    pts90 = a._formation_points(3, math.pi / 2)
+    assert pts90[0] == pytest.approx((-pts0[0][1], pts0[0][0]))  # turned a quarter

@@ -172,3 +172,25 @@ def test_bad_control_kind_and_text_are_rejected() -> None:
 
 def test_message_error_is_a_value_error() -> None:
     assert issubclass(MessageError, ValueError)
+
+
+def test_wall_parts_and_detours_round_trip_bit_for_bit():
+    """Issue 9's additions: SensorReading.walls (rows of 6), NeighbourShare.detour."""
+    from bus.messages import NO_DETOUR, RunBounds, validate
+
+    walls = tuple(map(tuple, finite_floats(12).reshape(2, 6).tolist()))
+    msg = sensor()._replace(walls=walls)
+    back = decode(encode(msg))
+    assert back == msg and all(same_bits(a, b) for a, b in zip(back.walls, walls))
+    assert decode(encode(sensor())).walls == ()  # none sensed: nothing sent
+    s = share()._replace(detour=(0, 17, -1))
+    assert decode(encode(s)).detour == (0, 17, -1)
+    assert share().detour == NO_DETOUR == decode(encode(share())).detour
+    with pytest.raises(MessageError, match="detour side"):
+        validate(
+            share()._replace(agent_id=0, tick=0, known=(), formation=0, detour=(0, 1, 2)),
+            RunBounds(3, 10),
+        )
+    cut = encode(msg)[:-8]  # a wall row short
+    with pytest.raises(MessageError, match="walls"):
+        decode(cut)

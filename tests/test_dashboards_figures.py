@@ -86,3 +86,35 @@ def test_switch_markers_take_the_scenarios_reference_formation() -> None:
     away, back = (mcolors.to_hex(c) for c in (figures.AVOIDING_COLOUR, figures.REFERENCE_COLOUR))
     assert colours == [away, back]  # to "wedge" leaves the reference; to "column" returns
     plt.close(fig)
+
+
+def test_walls_and_moving_obstacles_are_drawn_and_bound_the_map() -> None:
+    from matplotlib.patches import Circle, Polygon
+
+    path = np.stack([np.linspace(0, 40, 50), np.zeros(50)], axis=1)
+    h = history(path)
+    obstacles = np.array([[20.0, 3.0, 1.0], [30.0, -12.0, 0.8]])
+    tracks = {1: np.stack([np.full(50, 30.0), np.linspace(-12, 12, 50)], axis=1)}
+    walls = np.array([[10.0, 2.0, 25.0, 2.0, 0.3], [10.0, -2.0, 25.0, -2.0, 0.0]])
+    b = figures.trajectory_bounds(h, obstacles, 3.5, 0.5, walls, tracks)
+    assert b[3] >= 12.0 + 0.8  # the moving obstacle's whole track is on the map
+    fig, ax = plt.subplots(figsize=figures.trajectories_figsize(b))
+    plot_trajectories(ax, h, obstacles, 3.5, 0.5, walls=walls, tracks=tracks)
+    polys = [p for p in ax.patches if isinstance(p, Polygon)]
+    assert len(polys) == 1 + 2  # the thick wall's body, and both walls' detection bands
+    discs = [p for p in ax.patches if isinstance(p, Circle) and p.get_alpha() == 0.35]
+    assert len(discs) == 7  # the moving obstacle at each of the 7 snapshots
+    assert any(tuple(ln.get_xdata()[:2]) == (10.0, 25.0) for ln in ax.lines)  # the thin wall
+    plt.close(fig)
+
+
+def test_run_figures_draw_a_scene_with_walls_and_moving_obstacles(tmp_path) -> None:
+    from formation import summary as summary_mod
+    from formation.inprocess import run_inprocess
+    from formation.scenario import load
+
+    sc = load("crossing", {"scenario.duration_s": 2.0, "controller.motion": "lqr"})
+    result = run_inprocess(sc, 0)
+    s = summary_mod.build(sc, result, "inprocess", 0)
+    paths = figures.run_figures(result.history.arrays(), s, sc, tmp_path)
+    assert all(p.stat().st_size > 10000 for p in paths)

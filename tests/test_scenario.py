@@ -261,3 +261,132 @@ def test_files_that_are_not_scenarios(tmp_path):
         load(binary)
     with pytest.raises(ScenarioError, match=r"x\.toml: no such scenario file$"):
         load("x.toml")
+
+
+# -- scenes and the safety layer (issue 9) -------------------------------------------------------
+SCENE = """
+[[walls]]
+start = [10.0, -1.0]
+end = [10.0, 1.0]
+thickness_m = 0.4
+[[obstacles]]
+center = [0.0, 20.0]
+radius_m = 1.0
+velocity = [0.5, 0.0]
+[[obstacles]]
+center = [5.0, 20.0]
+radius_m = 1.0
+waypoints = [[5.0, 25.0], [0.0, 25.0]]
+speeds_m_s = [0.5, 1.0]
+then = "loop"
+"""
+
+
+def test_walls_moving_obstacles_and_a_waypoint_target_are_read(tmp_path):
+    text = PAPER.replace("speed_m_s = 1.0\nheading = 45.0", "waypoints = [[20.0, 0.0], [20.0, 20.0]]\n"
+                         "speeds_m_s = [1.0, 0.5]\ncorner_radius_m = 3.0\nthen = \"continue\"")  # fmt: skip
+    p = tmp_path / "scene.toml"
+    p.write_text(text + SCENE)
+    sc = load(p)
+    w = sc.world
+    np.testing.assert_allclose(w.walls, [[10.0, -1.0, 10.0, 1.0]])
+    np.testing.assert_allclose(w.wall_thickness, [0.4])
+    m = w.obstacle_motions
+    assert m[:6] == (None,) * 6  # the paper's six stand still
+    assert m[6].at(2.0)[:2] == pytest.approx((1.0, 20.0))
+    assert m[7].at(12.0)[:2] == pytest.approx((3.0, 25.0))  # 10 s up, 2 s along at 1 m/s
+    path = sc.agents[0].target
+    assert path.turns and path.at(5.0) == pytest.approx((5.0, 0.0, 1.0, 0.0))
+    assert path.at(200.0)[3] == pytest.approx(0.5)  # then "continue": on up the last leg
+    assert sc.target.heading_rad == 0.0  # the first leg's
+
+
+def test_the_safety_layer_is_on_by_default_and_its_keys_are_read(tmp_path):
+    p = sc_default = load("paper").agents[0].protocol
+    assert (p.safety, p.navigation) == ("cbf", "gap")
+    text = PAPER + (
+        '\n[protocol]\nsafety = "cbf"\nnavigation = "gap"\nsafety_range_m = 8.0\n'
+        "[protocol.cbf]\nmargin_m = 0.2\nlag_s = 0.7\n"
+        '[protocol.gap]\nreach_m = 2.5\npass_side = "left"\nstall_window_s = 5.0\n'
+    )
+    f = tmp_path / "p.toml"
+    f.write_text(text)
+    p = load(f).agents[0].protocol
+    assert p.safety_range == 8.0 and p.safety_params.margin == 0.2 and p.safety_params.lag == 0.7
+    assert p.safety_params.period == pytest.approx(0.05)  # the protocol period, for dv/dt
+    assert p.navigation_params.reach == 2.5 and p.navigation_params.pass_side == 1
+    assert p.navigation_params.stall_window_s == 5.0
+    assert sc_default.safety_params.margin == 0.1
+    off = load("paper", {"protocol.safety": "none", "protocol.navigation": "none"})
+    assert off.agents[0].protocol.safety == "none"
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        ("[[walls]]\nstart = [0, 0]\n", "walls[0].end: missing"),
+        (
+            "[[walls]]\nstart = [0, 0]\nend = [1, 0]\nthickness_m = -1\n",
+            "walls[0].thickness_m: must be >= 0",
+        ),
+        (
+            "[[obstacles]]\ncenter = [0, 0]\nradius_m = 1\nvelocity = [1, 0]\nwaypoints = [[1, 1]]\n"
+            "speeds_m_s = 1\n",
+            "obstacles[6].velocity: give either velocity or waypoints",
+        ),
+        (
+            "[[obstacles]]\ncenter = [0, 0]\nradius_m = 1\nwaypoints = [[1, 1]]\n",
+            "obstacles[6].speeds_m_s: missing",
+        ),
+        (
+            "[[obstacles]]\ncenter = [0, 0]\nradius_m = 1\nspeeds_m_s = 1\n",
+            "obstacles[6].speeds_m_s: only with waypoints",
+        ),
+        (
+            "[[obstacles]]\ncenter = [0, 0]\nradius_m = 1\nwaypoints = [[1, 1], [2]]\nspeeds_m_s = 1\n",
+            "obstacles[6].waypoints: must be a non-empty list of [x, y] points",
+        ),
+        (
+            "[[obstacles]]\ncenter = [0, 0]\nradius_m = 1\nwaypoints = [[1, 1], [2, 2]]\n"
+            "speeds_m_s = [1, 2, 3]\n",
+            "obstacles[6].speeds_m_s: need one speed per leg (2)",
+        ),
+        ('[protocol]\nsafety = "qp"\n', "protocol.safety: must be one of cbf, none"),
+        ('[protocol]\nnavigation = "astar"\n', "protocol.navigation: must be one of gap, none"),
+        (
+            '[protocol]\nsafety = "none"\n[protocol.cbf]\nmargin_m = 0.2\n',
+            'protocol.cbf: the filter\'s parameters, but safety = "none"',
+        ),
+        ("[protocol.cbf]\nmargins = 0.2\n", "protocol.cbf.margins: unknown key"),
+        (
+            '[protocol.gap]\npass_side = "middle"\n',
+            "protocol.gap.pass_side: must be one of right, left",
+        ),
+    ],
+)
+def test_scene_and_safety_errors_name_the_key(tmp_path, extra, message):
+    assert message in bad(tmp_path, PAPER + "\n" + extra)
+
+
+def test_target_waypoints_errors_name_the_key(tmp_path):
+    both = PAPER.replace(
+        "heading = 45.0", "heading = 45.0\nwaypoints = [[1.0, 1.0]]\nspeeds_m_s = 1"
+    )
+    assert "target.speed_m_s: give either speed_m_s and heading, or waypoints" in bad(
+        tmp_path, both
+    )
+    tight = PAPER.replace("speed_m_s = 1.0\nheading = 45.0", "waypoints = [[4.0, 0.0], [4.0, 4.0]]\n"
+                          "speeds_m_s = 1.0\ncorner_radius_m = 9.0")  # fmt: skip
+    msg = bad(tmp_path, tight)
+    assert "target.waypoints: corner radius 9 m does not fit leg 0" in msg and "\n" not in msg
+
+
+def test_check_warns_about_starts_inside_walls_and_obstacles(tmp_path):
+    from formation.cli import check_warnings
+
+    text = PAPER + "\n[[walls]]\nstart = [-5.0, 0.6]\nend = [5.0, 0.6]\nthickness_m = 0.2\n"
+    p = tmp_path / "w.toml"
+    p.write_text(text)
+    warnings = check_warnings(load(p))
+    assert any("starts inside wall 0" in w for w in warnings)
+    assert check_warnings(load("paper")) == []

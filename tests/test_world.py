@@ -1,5 +1,6 @@
 """The plant: determinism, band-limited noise, collisions, falls, nonlinear model."""
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -117,3 +118,133 @@ def test_the_scalar_step_of_small_teams_agrees_with_the_vectorised_one(model_noi
     c_a, c_b = fast.last_clearances(), slow.last_clearances()
     np.testing.assert_allclose(c_a[0], c_b[0], atol=1e-12)
     assert [d.tolist() for d in a.detections] == [d.tolist() for d in b.detections]
+
+
+# -- contacts, walls and moving obstacles (issue 9) -------------------------------------------
+def _drive(w, refs, steps, v_ref):
+    """Every robot under the paper's LQR, its reference ramped to v_ref[i] along its heading
+    (the agent's p_window anti-windup); per step the clearances seen."""
+    from model.robot import PAPER_K
+
+    n = w.config.n_robots
+    ref = np.zeros((n, 6))
+    ref[:, 4] = w.S[:, 6]
+    worst = np.inf
+    for k in range(steps):
+        ref[:, 2] = np.minimum(np.asarray(v_ref), k * 0.005)  # 1 m/s^2
+        ref[:, 0] = np.clip(ref[:, 0] + ref[:, 2] * 0.005, w.S[:, 2] - 1, w.S[:, 2] + 1)
+        v = (ref - w.S[:, 2:]) @ PAPER_K.T
+        w.step(v @ np.array([[0.5, 0.5], [0.5, -0.5]]))
+        c_obs, c_rob = w.last_clearances()
+        worst = min(worst, float(c_obs.min()) if c_obs.size else np.inf, float(c_rob.min()))
+    return worst
+
+
+def one_robot(pos=(0.0, 0.0), psi=0.0, **kw):
+    X = np.zeros((1, 6))
+    X[0, 4] = psi
+    base = dict(initial_states=X, initial_positions=np.array([pos]), robot_radii=np.array([0.5]),
+                detection_radii=np.array([3.5]), obstacles=np.zeros((0, 3)),
+                control_period=0.005, physics_dt=0.005)  # fmt: skip
+    base.update(kw)
+    return WorldConfig(**base)
+
+
+def test_a_robot_driven_straight_at_an_obstacle_stops_at_its_surface():
+    w = World(one_robot(obstacles=np.array([[5.0, 0.0, 1.0]])))
+    w.reset(0)
+    worst = _drive(w, None, 2000, [1.0])
+    assert worst > -1e-9  # never inside it, not even for a step
+    assert w.S[0, 0] == pytest.approx(3.5, abs=1e-3)  # at its surface
+    assert not w.fallen[0] and abs(w.S[0, 3]) < 0.6  # pushing, still upright
+    first = w.stats.events[0]
+    assert first.kind == "collision" and first.other_kind == "obstacle" and first.other == 0
+    assert first.speed == pytest.approx(1.0, abs=0.15)  # the approach speed, along the normal
+    assert w.stats.collisions == sum(e.kind == "collision" for e in w.stats.events) >= 1
+    assert w.stats.min_clearance > -1e-9
+
+
+def test_two_robots_driven_at_each_other_do_not_overlap():
+    X = np.zeros((2, 6))
+    X[1, 4] = math.pi
+    w = World(config(initial_states=X, initial_positions=np.array([[0.0, 0.0], [6.0, 0.0]]),
+                     obstacles=np.zeros((0, 3)), control_period=0.005, physics_dt=0.005))  # fmt: skip
+    w.reset(0)
+    worst = _drive(w, None, 1600, [1.0, 1.0])
+    assert worst > -1e-9
+    assert np.hypot(*(w.S[1, :2] - w.S[0, :2])) == pytest.approx(1.0, abs=1e-3)
+    robot_hits = [e for e in w.stats.events if e.kind == "collision"]
+    assert robot_hits and all(e.other_kind == "robot" for e in robot_hits)
+    assert 1.7 < robot_hits[0].speed < 2.8  # both closing at about 1 m/s (with overshoot)
+
+
+def test_a_wall_is_sensed_at_its_closest_point_and_stops_a_robot_that_slides_along_it():
+    from bus.messages import Detected
+
+    walls = np.array([[-10.0, 2.0, 40.0, 2.0]])
+    cfg = one_robot(psi=math.radians(30), walls=walls, wall_thickness=np.array([0.4]))
+    w = World(cfg)
+    obs = w.reset(0)
+    (row,) = obs.detections[0]
+    assert row.tolist() == [Detected.WALL, 0, 0.0, 2.0, 0.2]  # closest point, half thickness
+    (part,) = obs.walls[0]
+    half = math.sqrt((3.5 + 0.2) ** 2 - 2.0**2)
+    np.testing.assert_allclose(part, [0, -half, 2.0, half, 2.0, 0.4])  # what it sees of it
+    worst = _drive(w, None, 1600, [1.0])
+    assert worst > -1e-9
+    assert w.S[0, 1] == pytest.approx(2.0 - 0.2 - 0.5, abs=1e-3)  # pressed against its surface
+    assert w.S[0, 0] > 1.3 / math.tan(math.radians(30)) + 0.1  # and slid on after it met it
+    assert [e.other_kind for e in w.stats.events if e.kind == "collision"][0] == "wall"
+
+
+def test_a_moving_obstacle_is_sensed_where_it_is_and_pushes_a_robot_aside():
+    from model.trajectory import Motion
+
+    cfg = one_robot(obstacles=np.array([[0.0, -4.0, 1.0]]),
+                    obstacle_motions=(Motion.constant([0.0, -4.0], [0.0, 1.0]),))  # fmt: skip
+    w = World(cfg)
+    w.reset(0)
+    for _ in range(200):  # 1 s: it has come 1 m closer
+        obs = w.step(np.zeros((1, 2)))
+    assert obs.detections[0][0, 2:4] == pytest.approx([0.0, -3.0])
+    for _ in range(800):  # it drives through where the robot stands
+        w.step(np.zeros((1, 2)))
+        assert w.last_clearances()[0].min() > -1e-9
+    assert w.S[0, 1] > 1.0 or abs(w.S[0, 0]) >= 1.5 - 1e-6  # pushed ahead or aside
+    assert w.stats.collisions >= 1
+
+
+def test_the_broad_phase_leaves_the_resolver_alone_when_nothing_is_near():
+    w = World(config(obstacles=np.array([[0.0, 30.0, 1.0]]),
+                     walls=np.array([[50.0, -5.0, 50.0, 5.0]]), wall_thickness=np.array([0.2])))  # fmt: skip
+    w.reset(0)
+    calls = []
+    w.contacts.resolve = lambda *a, **k: calls.append(1)
+    for _ in range(100):
+        w.step(np.zeros((2, 2)))
+    assert calls == []
+
+
+def test_the_scalar_and_vectorised_steps_agree_with_walls_and_moving_obstacles():
+    from model.trajectory import Motion
+
+    motions = (None, Motion.along([[1.0, -2.0], [1.0, 2.0]], 0.5, "reverse"))
+    cfg = config(initial_positions=np.array([[0.0, 0.0], [1.0, 0.9]]),
+                 obstacles=np.array([[0.0, 3.0, 1.0], [1.0, -2.0, 0.3]]), obstacle_motions=motions,
+                 walls=np.array([[-3.0, -1.2, 3.0, -1.2]]), wall_thickness=np.array([0.2]))  # fmt: skip
+    fast, slow = World(cfg), World(cfg)
+    slow.scalar = False
+    fast.reset(0)
+    slow.reset(0)
+    from model.robot import PAPER_K
+
+    for k in range(600):  # balancing, and driven into each other, the wall and the obstacles
+        ref = np.array([[0.002 * k, 0, 0.4, 0, 0, 0], [-0.002 * k, 0, -0.4, 0, 0, 0]])
+        v = (ref - fast.S[:, 2:]) @ PAPER_K.T
+        push = v @ np.array([[0.5, 0.5], [0.5, -0.5]])
+        slow.S = fast.S.copy()  # one step at a time from the same state: the same formulas
+        a, b = fast.step(push), slow.step(push)
+        np.testing.assert_allclose(a.states, b.states, rtol=1e-12, atol=1e-12)
+    for da, db in zip(a.detections, b.detections):
+        np.testing.assert_allclose(da, db, atol=1e-9)
+    assert fast.stats.collisions == slow.stats.collisions

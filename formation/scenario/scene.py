@@ -142,6 +142,7 @@ def read_cbf(t: Table, period: float) -> SafetyParams:
         lag=t.number("lag_s", d.lag, in_range(0.0, 10.0)),
         decel=t.number("decel_m_s2", d.decel, all_of(positive, at_most(100.0))),
         escape=t.number("escape_m_s", d.escape, in_range(0.0, 10.0)),
+        obstacle_escape=t.number("obstacle_escape_m_s", d.obstacle_escape, in_range(0.0, 10.0)),
         accel_lead=t.number("accel_lead_s", d.accel_lead, in_range(0.0, 10.0)),
         robot_share=t.number(
             "robot_share", d.robot_share, lambda v: None if 0 < v <= 1 else "must be in (0, 1]"

@@ -1,0 +1,112 @@
+"""Safe motion end to end, in process: the plant stops robots at surfaces, the filter keeps the
+team off everything, the navigator gets it past a local minimum, and the scene kinds work.
+
+Short scenes (the obstacle 12 m ahead, LQR motion control for speed; the shipped scenes in
+scenarios/ are the long versions, measured in docs/scenes.md)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from formation import summary as summary_mod
+from formation.inprocess import run_inprocess
+from formation.scenario import load
+
+HEAD = """
+[scenario]
+duration_s = {duration}
+[timing]
+control_period_s = 0.005
+physics_dt_s = 0.005
+formation_period_s = 0.05
+[[robots]]
+initial_state = [0, 0, 0, 0, 0, 0]
+position = [1.9, 0.7]
+[[robots]]
+initial_state = [0, 0, 0, 0, 0, 0]
+position = [1.0, -1.5]
+[[robots]]
+initial_state = [0, 0, 0, 0, 0, 0]
+position = [-2.8, 1.0]
+[controller]
+motion = "lqr"
+"""
+TARGET = "[target]\nspeed_m_s = 1.0\nheading = 0.0\n"
+
+
+def run(tmp_path, body: str, duration: float = 40.0, **overrides):
+    p = tmp_path / "scene.toml"
+    p.write_text(HEAD.format(duration=duration) + body)
+    sc = load(p, overrides or None)
+    result = run_inprocess(sc, 0)
+    return sc, summary_mod.build(sc, result, "inprocess", 0), result.history.arrays()
+
+
+def worst_error_after(h: dict, t0: float) -> float:
+    return float(np.nanmax(h["errors"][h["t"] >= t0]))
+
+
+def test_a_wide_obstacle_head_on_is_passed_without_contact_and_the_team_re_forms(tmp_path):
+    """The paper's fields hold the team in front of it (the slot right behind it: a local
+    minimum); the navigator takes it round on one side, the filter keeps it off."""
+    body = TARGET + "[[obstacles]]\ncenter = [14.0, 0.0]\nradius_m = 3.0\n"
+    sc, s, h = run(tmp_path, body, 45.0)
+    assert s["collisions"] == 0 and s["min_clearance_m"] > 0.05
+    assert s["stalled_at_end"] == [] and s["fallen"] == 0
+    assert (h["positions"][-1, :, 0] > 14.0 + 3.0).all()  # every robot is past it
+    assert worst_error_after(h, 38.0) < 0.5  # and back in its slot
+
+
+def test_without_the_safety_layer_the_plant_still_stops_robots_at_the_surface(tmp_path):
+    """No u3, no filter, no navigator: the slot drives through the obstacle, the robots
+    cannot: contacts are resolved by the plant and counted, never an overlap."""
+    body = TARGET + "[[obstacles]]\ncenter = [12.0, 0.0]\nradius_m = 2.0\n"
+    sc, s, h = run(tmp_path, body, 25.0, **{"protocol.safety": "none",
+                                             "protocol.navigation": "none",
+                                             "protocol.k_avoid": 0.0})  # fmt: skip
+    assert s["collisions"] >= 1 and s["contacts"][0]["other_kind"] == "obstacle"
+    assert s["contacts"][0]["approach_speed_m_s"] > 0.2
+    assert s["min_clearance_obstacle_m"] > -1e-6  # nobody ever inside it
+    pos = h["positions"][:, :, :]
+    d = np.hypot(pos[..., 0] - 12.0, pos[..., 1]) - 2.5
+    assert d.min() > -1e-6
+
+
+def test_a_corridor_between_walls_is_passed_in_the_line(tmp_path):
+    body = TARGET + (
+        "[[walls]]\nstart = [10.0, 1.6]\nend = [22.0, 1.6]\n"
+        "[[walls]]\nstart = [10.0, -1.6]\nend = [22.0, -1.6]\n"
+    )
+    sc, s, h = run(tmp_path, body, 40.0)
+    assert s["collisions"] == 0 and s["min_clearance_m"] > 0.05
+    assert [sw["to"] for sw in s["formation_switches"]][:1] == ["line"]  # walls are detected
+    inside = (h["positions"][..., 0] > 11.0) & (h["positions"][..., 0] < 21.0)
+    assert (np.abs(h["positions"][..., 1][inside]) < 1.6 - 0.1 - 0.5 + 1e-6).all()
+    assert worst_error_after(h, 36.0) < 0.5
+
+
+def test_an_obstacle_crossing_the_path_is_let_by(tmp_path):
+    body = TARGET + (
+        "[[obstacles]]\ncenter = [14.0, -8.0]\nradius_m = 1.0\nvelocity = [0.0, 0.7]\n"
+    )
+    sc, s, h = run(tmp_path, body, 35.0)
+    assert s["collisions"] == 0 and s["min_clearance_m"] > 0.05
+    assert worst_error_after(h, 32.0) < 0.5
+
+
+def test_the_team_follows_a_turning_path_of_waypoints_in_formation(tmp_path):
+    body = (
+        "[target]\nwaypoints = [[15.0, 0.0], [15.0, 15.0]]\nspeeds_m_s = [1.0, 0.8]\n"
+        "corner_radius_m = 5.0\n"
+    )
+    sc, s, h = run(tmp_path, body, 45.0)
+    assert s["collisions"] == 0 and s["formation_switches"] == []
+    assert s["formation_error_m"]["final"] < 0.1  # at the end, in the triangle, turned north
+    slots = h["slots"][-1] - h["target"][-1]
+    heading = sc.agents[0].target.frame(45.0)[0]
+    assert heading == pytest.approx(math.pi / 2)
+    apex = slots[np.argmax(slots[:, 1])]  # the wedge's apex leads: it points north now
+    assert abs(apex[0]) < 0.5
