@@ -46,7 +46,6 @@ Known traps with eclipse-zenoh 1.10, handled or documented here:
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import signal
@@ -571,29 +570,3 @@ def _signal_event() -> threading.Event:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: ev.set())
     return ev
-
-
-def _main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bus.session")
-    sub = parser.add_subparsers(dest="cmd", required=True)
-    rt = sub.add_parser("router", help="run a Zenoh router")
-    rt.add_argument("listen", help="endpoint, e.g. tcp/127.0.0.1:7447")
-    rt.add_argument("--lease-ms", type=int, default=DEFAULT_LEASE_MS)
-    rt.add_argument(
-        "--credentials", metavar="DIR", help="secure mode: the run's credentials folder"
-    )
-    args = parser.parse_args(argv)
-    try:
-        run_router(
-            args.listen,
-            lease_ms=args.lease_ms,
-            ready=lambda: print("READY", flush=True),
-            credentials=args.credentials,
-        )
-    except (BusConfigError, zenoh.ZError) as exc:
-        parser.exit(2, f"router: {exc}\n")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(_main())

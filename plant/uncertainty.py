@@ -8,7 +8,7 @@ This reading of eq. 10 keeps w as actuator effectiveness on the whole command
 (the paper's w = [1, 1] makes it moot) and theta, delta as matched
 disturbances. ``theta(t)`` is a (6 x 2) matrix whose non-zero entries are
 ``amplitude * sin(omega * t)``; the paper's ``sin(pi*u/2)`` is read with u the
-simulation clock (CHECKS.md). ``delta(t)`` is band-limited white noise as in
+simulation clock (docs/paper-checks.md). ``delta(t)`` is band-limited white noise as in
 Simulink: a Gaussian sample held for ``sample_time`` with variance
 ``noise_power / sample_time``, from a seeded generator.
 """

@@ -199,7 +199,7 @@ def test_command_line_creates_and_checks_credentials(tmp_path) -> None:
     (folder / "agent-1.key").chmod(0o640)
     shown = run_module("bus.security", "show", str(folder))
     assert shown.returncode == 2 and "agent-1.key is readable by others" in shown.stderr
-    router = run_module("bus.session", "router", "tls/127.0.0.1:1", "--credentials", str(tmp_path))
+    router = run_module("formation.cli", "router", "tls/127.0.0.1:1", "--credentials", str(tmp_path))
     assert router.returncode == 2 and router.stderr.startswith("router: credentials: no ")
     assert "Traceback" not in router.stderr + shown.stderr + again.stderr
 
@@ -716,9 +716,9 @@ def test_the_recorder_cannot_read_what_it_does_not_record(creds, stack) -> None:
 
 @pytest.fixture
 def secure_router(creds) -> Iterator[str]:
-    """``python -m bus.session router tls/... --credentials DIR``, as compose would run it."""
+    """``formation router tls/... --credentials DIR``, as compose runs it."""
     endpoint = loopback_endpoint(secure=True)
-    child = module_child("bus.session", "router", endpoint, "--credentials", str(creds.folder))
+    child = module_child("formation.cli", "router", endpoint, "--credentials", str(creds.folder))
     with child:
         child.wait_line("READY", WAIT)
         yield endpoint
