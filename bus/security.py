@@ -1,8 +1,5 @@
 """Secure mode: per-run credentials (mutual TLS) and the run's access control.
 
-(It is over 600 lines because the credentials, their checks and the access-control rules they
-name are one contract: split, each half would repeat the other's role names and file layout.)
-
 Only the run's own processes can join the bus, and each can publish only what
 its role may (see ``docs/security.md`` for the threat model):
 
@@ -34,13 +31,13 @@ router      forwards what it has already checked       the whole run
 =========== ========================================== ==========================================
 
 Every role also holds the liveliness token ``alive/<role>`` and watches
-``alive/**``.
+``alive/**``. The certificates themselves (``cryptography``) are made and
+checked in :mod:`bus.certificates`, imported only when needed, so a process
+that does not run secure never loads it.
 """
 
 from __future__ import annotations
 
-import datetime as dt
-import ipaddress
 import json
 import os
 import re
@@ -48,12 +45,6 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-
-from cryptography import x509
-from cryptography.exceptions import InvalidSignature
-from cryptography.hazmat.primitives import hashes, serialization
-from cryptography.hazmat.primitives.asymmetric import ec
-from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from bus import keys
 
@@ -267,26 +258,9 @@ class SecureConfig:
             raise CredentialsError(
                 f"private key {self.key} is readable by others (mode {mode:o}); chmod 600 it"
             )
-        ca, cert = _read_cert(self.ca), _read_cert(self.cert)
-        key = _read_key(self.key)
-        want = common_name(self.run_id, self.role)
-        cns = [a.value for a in cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)]
-        if cns != [want]:
-            raise CredentialsError(f"certificate {self.cert}: CN {cns} is not {want!r}")
-        try:
-            cert.verify_directly_issued_by(ca)
-        except (ValueError, TypeError, InvalidSignature):
-            raise CredentialsError(
-                f"certificate {self.cert} is not signed by the run's CA {self.ca}"
-            ) from None
-        now = dt.datetime.now(dt.UTC)
-        if not cert.not_valid_before_utc <= now <= cert.not_valid_after_utc:
-            raise CredentialsError(
-                f"certificate {self.cert} is valid only from {cert.not_valid_before_utc} "
-                f"to {cert.not_valid_after_utc}"
-            )
-        if key.public_key().public_numbers() != cert.public_key().public_numbers():
-            raise CredentialsError(f"private key {self.key} does not match {self.cert}")
+        from bus import certificates  # cryptography is imported only when it is needed
+
+        certificates.check(self)
 
     def require_run(self, run_id: str) -> None:
         """Raise unless these credentials are for ``run_id`` (else every key is denied)."""
@@ -312,131 +286,6 @@ class SecureConfig:
             tls + "verify_name_on_connect": False,
             "access_control": acl_rules(self.run_id, self.roles),
         }
-
-
-def _read_cert(path: Path) -> x509.Certificate:
-    try:
-        return x509.load_pem_x509_certificate(path.read_bytes())
-    except (OSError, ValueError) as exc:
-        raise CredentialsError(f"cannot read certificate {path}: {exc}") from None
-
-
-def _read_key(path: Path):
-    try:
-        return serialization.load_pem_private_key(path.read_bytes(), password=None)
-    except (OSError, ValueError, TypeError) as exc:
-        raise CredentialsError(f"cannot read private key {path}: {exc}") from None
-
-
-def _new_key() -> ec.EllipticCurvePrivateKey:
-    # P-256: fast TLS handshakes, supported by rustls (Zenoh's TLS).
-    return ec.generate_private_key(ec.SECP256R1())
-
-
-_HOST_RE = re.compile(r"[A-Za-z0-9]([A-Za-z0-9-]{0,62})(\.[A-Za-z0-9]([A-Za-z0-9-]{0,62}))*")
-
-
-def _san(hosts: Iterable[str]) -> x509.SubjectAlternativeName:
-    names: list[x509.GeneralName] = []
-    for host in dict.fromkeys(hosts):
-        try:
-            names.append(x509.IPAddress(ipaddress.ip_address(host)))
-        except ValueError:
-            if not (isinstance(host, str) and _HOST_RE.fullmatch(host)):
-                raise CredentialsError(
-                    f"host {host!r} is neither an IP address nor a host name"
-                ) from None
-            names.append(x509.DNSName(host))
-    return x509.SubjectAlternativeName(names)
-
-
-def _name(cn: str) -> x509.Name:
-    return x509.Name(
-        [
-            x509.NameAttribute(NameOID.ORGANIZATION_NAME, "formation"),
-            x509.NameAttribute(NameOID.COMMON_NAME, cn),
-        ]
-    )
-
-
-def _issue_ca(run_id: str, now: dt.datetime, days: int):
-    key = _new_key()
-    name = _name(f"formation run CA {run_id}")
-    cert = (
-        x509.CertificateBuilder()
-        .subject_name(name)
-        .issuer_name(name)
-        .public_key(key.public_key())
-        .serial_number(x509.random_serial_number())
-        .not_valid_before(now - dt.timedelta(minutes=5))  # tolerate small clock skew
-        .not_valid_after(now + dt.timedelta(days=days))
-        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-        .add_extension(
-            x509.KeyUsage(
-                digital_signature=False,
-                content_commitment=False,
-                key_encipherment=False,
-                data_encipherment=False,
-                key_agreement=False,
-                key_cert_sign=True,
-                crl_sign=True,
-                encipher_only=False,
-                decipher_only=False,
-            ),
-            critical=True,
-        )
-        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
-        .sign(key, hashes.SHA256())
-    )
-    return key, cert
-
-
-def _issue_leaf(ca_key, ca_cert, cn: str, hosts: Iterable[str], now: dt.datetime, days: int):
-    key = _new_key()
-    cert = (
-        x509.CertificateBuilder()
-        .subject_name(_name(cn))
-        .issuer_name(ca_cert.subject)
-        .public_key(key.public_key())
-        .serial_number(x509.random_serial_number())
-        .not_valid_before(now - dt.timedelta(minutes=5))
-        .not_valid_after(now + dt.timedelta(days=days))
-        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-        .add_extension(
-            x509.KeyUsage(
-                digital_signature=True,
-                content_commitment=False,
-                key_encipherment=False,
-                data_encipherment=False,
-                key_agreement=False,
-                key_cert_sign=False,
-                crl_sign=False,
-                encipher_only=False,
-                decipher_only=False,
-            ),
-            critical=True,
-        )
-        # Every process is both a TLS server (it listens) and a client (it dials).
-        .add_extension(
-            x509.ExtendedKeyUsage(
-                [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
-            ),
-            critical=False,
-        )
-        .add_extension(_san(hosts), critical=False)
-        .add_extension(
-            x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False
-        )
-        .sign(ca_key, hashes.SHA256())
-    )
-    return key, cert
-
-
-def _write_private(path: Path, data: bytes) -> None:
-    """Write ``data`` to a new file created with mode 0600 (never briefly wider)."""
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
 
 
 @dataclass(frozen=True)
@@ -478,12 +327,14 @@ class RunCredentials:
             or not (1 <= validity_days <= 3650)
         ):
             raise CredentialsError(f"validity_days must be 1..3650, got {validity_days!r}")
+        from bus import certificates  # cryptography is imported only when it is needed
+
         hosts = (*DEFAULT_HOSTS, *hosts)
-        _san(hosts)  # refuse a bad name before anything is written
+        certificates.san(hosts)  # refuse a bad name before anything is written
         folder = Path(folder)
         _make_private_dir(folder)
         try:
-            _write_credentials(folder, run_id, roles, hosts, validity_days)
+            certificates.write_credentials(folder, run_id, roles, hosts, validity_days)
         except OSError as exc:
             raise CredentialsError(f"credentials: cannot write in {folder}: {exc}") from None
         return cls(folder, run_id, roles)
@@ -526,33 +377,6 @@ class RunCredentials:
         )
         cfg.check_files()
         return cfg
-
-
-def _write_credentials(
-    folder: Path, run_id: str, roles: tuple[str, ...], hosts: Sequence[str], validity_days: int
-) -> None:
-    """The CA (its key kept in memory only), each role's certificate and key, the manifest."""
-    now = dt.datetime.now(dt.UTC)
-    ca_key, ca_cert = _issue_ca(run_id, now, validity_days)
-    pem = serialization.Encoding.PEM
-    _write_private(folder / CA_CERT, ca_cert.public_bytes(pem))
-    for role in roles:
-        key, cert = _issue_leaf(
-            ca_key, ca_cert, common_name(run_id, role), hosts, now, validity_days
-        )
-        stem = role_file_stem(role)
-        _write_private(folder / f"{stem}.pem", cert.public_bytes(pem))
-        _write_private(
-            folder / f"{stem}.key",
-            key.private_bytes(pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()),
-        )
-    manifest = {
-        "run_id": run_id,
-        "roles": list(roles),
-        "common_names": {r: common_name(run_id, r) for r in roles},
-        "not_after": (now + dt.timedelta(days=validity_days)).isoformat(),
-    }
-    _write_private(folder / MANIFEST, (json.dumps(manifest, indent=2) + "\n").encode())
 
 
 def _make_private_dir(folder: Path) -> None:

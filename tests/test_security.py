@@ -200,7 +200,7 @@ def test_command_line_creates_and_checks_credentials(tmp_path) -> None:
     shown = run_module("bus.security", "show", str(folder))
     assert shown.returncode == 2 and "agent-1.key is readable by others" in shown.stderr
     router = run_module("formation.cli", "router", "tls/127.0.0.1:1", "--credentials", str(tmp_path))
-    assert router.returncode == 2 and router.stderr.startswith("router: credentials: no ")
+    assert router.returncode == 2 and router.stderr.startswith("formation router: credentials: no ")
     assert "Traceback" not in router.stderr + shown.stderr + again.stderr
 
 
