@@ -395,12 +395,12 @@ def _make_private_dir(folder: Path) -> None:
 # --------------------------------------------------------------------------- CLI
 
 
-def _main(argv: Sequence[str] | None = None) -> int:
-    """``python -m bus.security create|show``: credentials for runs started by hand (compose)."""
+def main(argv: Sequence[str] | None = None) -> int:
+    """``formation credentials create|show``: credentials for runs started by hand (compose)."""
     import argparse
 
     parser = argparse.ArgumentParser(
-        prog="python -m bus.security", description=__doc__.split("\n")[0]
+        prog="formation credentials", description=__doc__.split("\n")[0]
     )
     sub = parser.add_subparsers(dest="cmd", required=True)
     mk = sub.add_parser("create", help="a CA and one certificate per role, in a new folder")
@@ -458,4 +458,4 @@ def _reusable(folder: str, run_id: str, roles: Sequence[str]) -> RunCredentials:
 
 
 if __name__ == "__main__":
-    raise SystemExit(_main())
+    raise SystemExit(main())

@@ -397,6 +397,9 @@ def build_parser() -> argparse.ArgumentParser:
     router = sub.add_parser("router", help="run a Zenoh router (for client-mode deployments)")
     router.add_argument("listen", help="endpoint to listen on, e.g. tcp/127.0.0.1:7447")
     router.add_argument("--lease-ms", type=int, default=1000)
+    cred = sub.add_parser("credentials", add_help=False,
+                          help="make or check the credentials of a secure run (docs/security.md)")  # fmt: skip
+    cred.add_argument("rest", nargs=argparse.REMAINDER)
     router.add_argument("--credentials", type=Path, default=None,
                         help="secure router: the run's credentials folder (role router)")  # fmt: skip
     from dashboards import commands
@@ -427,6 +430,10 @@ def main(argv: list[str] | None = None) -> int:
             return _plant(args)
         if args.command == "agent":
             return _agent(args)
+        if args.command == "credentials":
+            from bus.security import main as credentials_main
+
+            return credentials_main(args.rest)
         if args.command == "router":
             from bus.session import run_router
 

@@ -20,7 +20,17 @@ def services():
 
 def test_compose_has_the_topology():
     s = services()
-    assert {"router", "plant", "agent0", "agent1", "agent2", "recorder", "coordinator"} <= set(s)
+    want = {
+        "credentials",
+        "router",
+        "plant",
+        "agent0",
+        "agent1",
+        "agent2",
+        "recorder",
+        "coordinator",
+    }
+    assert want <= set(s)
     assert (ROOT / "Dockerfile").read_text().count("ENTRYPOINT") == 1
 
 
@@ -29,6 +39,21 @@ def test_every_service_command_is_a_valid_formation_invocation(name):
     cmd = services()[name]["command"]
     parser = build_parser()
     args = parser.parse_args(cmd)  # SystemExit on an invalid command
-    assert args.command in {"router", "plant", "agent", "run", "record"}
-    if args.command != "router":
-        assert getattr(args, "router", None) == "tcp/router:7447"
+    assert args.command in {"credentials", "router", "plant", "agent", "run", "record"}
+    if args.command not in ("router", "credentials"):
+        assert getattr(args, "router", None) == "tls/router:7447"  # secure, through the router
+        assert str(args.credentials) == "runs/compose/credentials"
+
+
+def test_the_credentials_service_makes_what_the_others_use(tmp_path, monkeypatch):
+    """Run the compose credentials command for real; every role the services name exists."""
+    from bus.security import RunCredentials
+    from formation.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(services()["credentials"]["command"]) == 0
+    creds = RunCredentials.load(tmp_path / "runs/compose/credentials")
+    assert set(creds.roles) == {"plant", "launcher", "recorder", "router", "agent/0", "agent/1",
+                                "agent/2"}  # fmt: skip
+    for role in creds.roles:
+        creds.for_role(role)

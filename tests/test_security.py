@@ -181,15 +181,24 @@ def run_module(*argv: str) -> subprocess.CompletedProcess:
 def test_command_line_creates_and_checks_credentials(tmp_path) -> None:
     folder = tmp_path / "compose-creds"
     made = run_module(
-        "bus.security", "create", str(folder), "--run-id", "compose", "--agents", "2",
+        "formation.cli", "credentials", "create", str(folder), "--run-id", "compose", "--agents", "2",
         "--router", "--host", "router",
     )  # fmt: skip
     assert made.returncode == 0, made.stderr
     assert json.loads(made.stdout)["roles"] == ["plant", "launcher", "agent/0", "agent/1", "router"]
     assert RunCredentials.load(folder).for_role("router").role == "router"
-    again = run_module("bus.security", "create", str(folder), "--run-id", "x", "--agents", "1")
+    again = run_module("formation.cli", "credentials", "create", str(folder), "--run-id", "x",
+                       "--agents", "1")  # fmt: skip
     assert again.returncode == 2 and again.stderr.count("\n") == 1 and "not empty" in again.stderr
-    reuse = ["bus.security", "create", str(folder), "--reuse", "--run-id", "compose"]
+    reuse = [
+        "formation.cli",
+        "credentials",
+        "create",
+        str(folder),
+        "--reuse",
+        "--run-id",
+        "compose",
+    ]
     kept = run_module(*reuse, "--agents", "2")
     assert kept.returncode == 0 and json.loads(kept.stdout) == json.loads(made.stdout)
     other_run = run_module(*reuse[:-1], "other", "--agents", "2")
@@ -197,9 +206,11 @@ def test_command_line_creates_and_checks_credentials(tmp_path) -> None:
     more = run_module(*reuse, "--agents", "3")
     assert more.returncode == 2 and "no credentials for ['agent/2']" in more.stderr
     (folder / "agent-1.key").chmod(0o640)
-    shown = run_module("bus.security", "show", str(folder))
+    shown = run_module("formation.cli", "credentials", "show", str(folder))
     assert shown.returncode == 2 and "agent-1.key is readable by others" in shown.stderr
-    router = run_module("formation.cli", "router", "tls/127.0.0.1:1", "--credentials", str(tmp_path))
+    router = run_module(
+        "formation.cli", "router", "tls/127.0.0.1:1", "--credentials", str(tmp_path)
+    )
     assert router.returncode == 2 and router.stderr.startswith("formation router: credentials: no ")
     assert "Traceback" not in router.stderr + shown.stderr + again.stderr
 
