@@ -36,6 +36,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from bus import keys
 from bus.endpoint import Fifo, Subscription
 from bus.faults import link_name
@@ -171,6 +173,67 @@ class NodeError(RuntimeError):
     """A process that cannot go on; the message says why in one line."""
 
 
+# -- tracing ---------------------------------------------------------------------------------
+TRACE_ENV = "FORMATION_TRACE"  # a folder: every process writes its per-tick timestamps there
+
+PLANT_MARKS = ("start", "built", "sent", "woke", "stepped")
+AGENT_MARKS = ("received", "ready", "computed", "command_sent", "share_sent")
+
+
+class TickTrace:
+    """Per-tick timestamps of one process, for ``benchmarks/trace_ticks.py``.
+
+    ``time.perf_counter_ns`` is CLOCK_MONOTONIC on Linux: one clock for every
+    process of the machine, so the files of a run merge into one timeline.
+    The arrays are allocated up front (a mark is one clock read and one
+    store) and written as ``<folder>/<name>.npz`` by :meth:`dump`.
+    ``per_agent`` columns hold one timestamp per tick and robot (the plant's
+    reading publications and command arrivals).
+    """
+
+    def __init__(self, folder: Path, name: str, ticks: int, marks: tuple[str, ...],
+                 per_agent: tuple[str, ...] = (), n: int = 0) -> None:  # fmt: skip
+        self.path = Path(folder) / f"{name}.npz"
+        self.ticks = ticks
+        self.marks = marks
+        self.t = np.zeros((ticks + 1, len(marks)), np.int64)
+        self.per_agent = {c: np.zeros((ticks + 1, n), np.int64) for c in per_agent}
+        self.cpu_ns = np.zeros(2, np.int64)  # process CPU time at the first and the last tick
+
+    @classmethod
+    def from_env(cls, name: str, ticks: int, marks: tuple[str, ...],
+                 per_agent: tuple[str, ...] = (), n: int = 0) -> TickTrace | None:  # fmt: skip
+        folder = os.environ.get(TRACE_ENV)
+        if not folder:
+            return None
+        Path(folder).mkdir(parents=True, exist_ok=True)
+        return cls(Path(folder), name, ticks, marks, per_agent, n)
+
+    def mark(self, tick: int, column: int) -> None:
+        """The time now, as mark ``column`` of ``tick``."""
+        if 0 <= tick <= self.ticks:
+            self.t[tick, column] = time.perf_counter_ns()
+
+    def mark_once(self, tick: int, column: int) -> None:
+        """:meth:`mark`, unless ``tick`` has that mark already (a reading sent again)."""
+        if 0 <= tick <= self.ticks and not self.t[tick, column]:
+            self.t[tick, column] = time.perf_counter_ns()
+
+    def cpu(self, which: int) -> None:
+        """The process's CPU time now: 0 at the start of the ticks, 1 at their end."""
+        self.cpu_ns[which] = time.process_time_ns()
+
+    def mark_first(self, name: str, tick: int, agent: int) -> None:
+        """The time now in ``per_agent[name]`` of ``tick`` and ``agent``, unless set already."""
+        a = self.per_agent[name]
+        if 0 <= tick <= self.ticks and 0 <= agent < a.shape[1] and not a[tick, agent]:
+            a[tick, agent] = time.perf_counter_ns()
+
+    def dump(self) -> None:
+        np.savez(self.path, marks=np.array(self.marks), t=self.t, cpu_ns=self.cpu_ns,
+                 **self.per_agent)  # fmt: skip
+
+
 # -- the plant -----------------------------------------------------------------------------
 def run_plant(scenario: Scenario, opts: NodeOptions) -> int:
     """The world plant process: ticks the world, hands out readings, applies commands."""
@@ -196,13 +259,20 @@ class PlantProcess:
         self.unscheduled_out: set[int] = set()  # seen dead or unresponsive
         self.misses = {i: 0 for i in range(self.n)}
         self.agent_control: Fifo[Control] = Fifo()
-        node.subscribe(keys.any_command(node.run), lambda _s, cmd: self.loop.offer_command(cmd))
+        self.trace = TickTrace.from_env("plant", sc.ticks, PLANT_MARKS,
+                                        ("sensor_put", "command_rx"), self.n)  # fmt: skip
+        node.subscribe(keys.any_command(node.run), self.on_command)
         for i in range(self.n):
             node.subscribe(keys.control(node.run, i), self.agent_control.sink)
         node.on_alive.append(lambda _event: self.loop.commands.wake())
         self.sensor_pubs = [
             publisher(node.session, keys.sensor(node.run, i)) for i in range(self.n)
         ]
+
+    def on_command(self, _sender, cmd) -> None:
+        if self.trace is not None:
+            self.trace.mark_first("command_rx", cmd.tick, cmd.agent_id)
+        self.loop.offer_command(cmd)
 
     def alive_agents(self) -> set[int]:
         alive = self.node.watcher.alive()
@@ -221,7 +291,12 @@ class PlantProcess:
         node.watcher.wait_alive([keys.agent_role(i) for i in range(self.n)], rt.startup_timeout_s)
         start = time.perf_counter()
         last_progress = 0.0
+        trace = self.trace
+        if trace is not None:
+            trace.cpu(0)
         for k in range(self.sc.ticks):
+            if trace is not None:
+                trace.mark(k, 0)
             if node.launcher_lost():
                 print("plant: the launcher is gone; stopping", file=sys.stderr)
                 return 4
@@ -231,11 +306,16 @@ class PlantProcess:
             else:
                 self._tick_lockstep(k)
             self.loop.step()
+            if trace is not None:
+                trace.mark(k, 4)
             now = time.perf_counter()
             if k % 200 == 0 or now - last_progress > PROGRESS_EVERY_S:
                 node.control(ControlKind.PROGRESS, k)
                 last_progress = now
         wall = time.perf_counter() - start
+        if trace is not None:
+            trace.cpu(1)
+            trace.dump()
         if self.loop.tel is not None:
             self.loop.tel.flush()
         node.done(self._report(wall).to_json(), rt.startup_timeout_s)
@@ -285,7 +365,10 @@ class PlantProcess:
 
     # -- a tick ------------------------------------------------------------------
     def _publish(self, readings: list[SensorReading]) -> None:
+        trace = self.trace
         for r in readings:
+            if trace is not None:
+                trace.mark_first("sensor_put", r.tick, r.agent_id)
             self.sensor_pubs[r.agent_id].put(encode(r))
 
     def _tick_lockstep(self, k: int) -> None:
@@ -295,7 +378,11 @@ class PlantProcess:
         # Readings also go to agents seen gone that are alive again, so they catch up.
         back = sorted(self.unscheduled_out & self.alive_agents())
         readings = {r.agent_id: r for r in loop.readings(roster, members + back)}
+        if self.trace is not None:
+            self.trace.mark(k, 1)
         self._publish(list(readings.values()))
+        if self.trace is not None:
+            self.trace.mark(k, 2)
         deadline = time.perf_counter() + rt.deadline_s
         want = {str(i) for i in members}
 
@@ -308,6 +395,8 @@ class PlantProcess:
             if not missing or left <= 0:
                 break
             self._publish([readings[int(m)] for m in missing])
+        if self.trace is not None:
+            self.trace.mark(k, 3)
         for m in sorted(missing):
             i = int(m)
             self.misses[i] += 1
@@ -365,6 +454,8 @@ class AgentProcess:
         self.errors = 0
         self.sensors: Fifo[SensorReading] = Fifo()
         self.journal = _Journal(opts.journal) if opts.journal else None
+        self.trace = TickTrace.from_env(f"agent-{agent_id}.{opts.incarnation}", sc.ticks,
+                                        AGENT_MARKS)  # fmt: skip
         node.subscribe(keys.sensor(node.run, agent_id),
                        self.on_reading if self.lockstep else self.sensors.sink)  # fmt: skip
         node.subscribe(keys.any_share(node.run), lambda _s, share: self.loop.offer_share(share))
@@ -380,6 +471,8 @@ class AgentProcess:
     def on_reading(self, _sender, reading: SensorReading) -> None:
         """Lock-step: the tick runs on the sensor subscriber's own thread, saving the
         hand-over to the main thread (a thread wake-up per tick on a busy machine)."""
+        if self.trace is not None:
+            self.trace.mark_once(reading.tick, 0)
         # A reading can overtake this process's own START bookkeeping: wait, never drop.
         if not self.started.wait(self.rt.startup_timeout_s * 3) or self.finished.is_set():
             return
@@ -408,15 +501,24 @@ class AgentProcess:
                     self.share_misses += 1
                     log.warning("agent %d: tick %d: no share from %s in time", self.id,
                                 reading.tick, sorted(missing))  # fmt: skip
+        trace = self.trace
+        if trace is not None:
+            trace.mark(reading.tick, 1)
         loop.offer_reading(reading)
         cmd, share = loop.tick(reading)
+        if trace is not None:
+            trace.mark(reading.tick, 2)
         if self.journal is not None and reading.tick % loop.every == 0:
             self.journal.write(loop, reading.tick)
         self.last_tick = reading.tick
         self.last_cmd = encode(cmd)
         self.cmd_pub.put(self.last_cmd)  # first: the plant is waiting for it
+        if trace is not None:
+            trace.mark(reading.tick, 3)
         if share is not None:
             self.share_pub.put(encode(share))
+            if trace is not None:
+                trace.mark(reading.tick, 4)
 
     def run(self) -> int:
         node, rt, opts = self.node, self.rt, self.node.opts
@@ -434,6 +536,8 @@ class AgentProcess:
         peers = (list(self.neighbour_roles) if opts.peers is None
                  else [keys.agent_role(j) for j in opts.peers if j in self.loop.hears])  # fmt: skip
         node.watcher.wait_alive(peers, rt.startup_timeout_s)
+        if self.trace is not None:
+            self.trace.cpu(0)
         self.started.set()
         stop_seen = threading.Event()
 
@@ -460,6 +564,9 @@ class AgentProcess:
                 if newest.tick > self.last_tick:
                     self.tick_once(newest)
         self.finished.set()
+        if self.trace is not None:
+            self.trace.cpu(1)
+            self.trace.dump()
         if node.launcher_lost():
             print(f"agent {self.id}: the launcher is gone; stopping", file=sys.stderr)
             return 4
