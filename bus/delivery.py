@@ -18,7 +18,9 @@ simulated delay, the same in both runners.
 For lock-step runs the inbox also tracks the newest *raw* tick per sender
 (before faults), so a receiver can wait until every sender has sent what it
 must hear (:meth:`wait_raw`): links are FIFO, so once tick k has arrived
-everything sent before it has too.
+everything sent before it has too. A waiter is woken once, by the arrival
+that completes what it waits for (not by every message), so a lock-step tick
+costs the plant one thread wake-up, not one per robot.
 
 A perfect link (no fault can touch it) skips the injector's draws and the
 heap: it is the common case, and this runs once per robot per tick.
@@ -29,6 +31,7 @@ from __future__ import annotations
 import heapq
 import math
 import threading
+import time
 from collections.abc import Callable, Iterable
 from typing import Generic, TypeVar
 
@@ -70,6 +73,9 @@ class Inbox(Generic[T]):
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
         self._waiting = 0  # threads in wait_raw: only they need a notify
+        # What the waiters still miss: (sources, min_tick) each; an arrival that empties
+        # one wakes the waiters.
+        self._awaited: list[tuple[set[str], int]] = []
 
     def _source(self, src: str) -> _Source:
         s = self._sources.get(src)
@@ -103,7 +109,16 @@ class Inbox(Generic[T]):
             if tick > s.raw_tick:
                 s.raw_tick = tick
             if self._waiting:
-                self._cond.notify_all()
+                self._arrived(src, tick)
+
+    def _arrived(self, src: str, tick: int) -> None:
+        """Wake the waiters if ``src`` at ``tick`` was the last source one of them missed."""
+        for left, min_tick in self._awaited:
+            if tick >= min_tick and src in left:
+                left.discard(src)
+                if not left:
+                    self._cond.notify_all()
+                    return
 
     def _record_fault(self, src: str, t_send: float, duplicated: bool) -> None:
         if duplicated:
@@ -156,8 +171,9 @@ class Inbox(Generic[T]):
     ) -> set[str]:
         """Wait until every source has sent a message of tick >= ``min_tick`` (lock-step).
 
-        Sources ``alive()`` no longer reports are not waited for. Returns the
-        sources still missing when ``timeout`` passed (empty: all arrived).
+        Sources ``alive()`` no longer reports are not waited for (it is asked
+        again on every :meth:`wake`). Returns the sources still missing when
+        ``timeout`` passed (empty: all arrived).
         """
         wanted = {str(s) for s in sources}
         srcs = self._sources
@@ -166,12 +182,28 @@ class Inbox(Generic[T]):
             live = wanted if alive is None else wanted & alive()
             return {s for s in live if s not in srcs or srcs[s].raw_tick < min_tick}
 
+        deadline = time.monotonic() + timeout
         with self._cond:
+            left = missing()
+            if not left or timeout <= 0:
+                return left
+            entry = (left, min_tick)
+            self._awaited.append(entry)
             self._waiting += 1
             try:
-                self._cond.wait_for(lambda: not missing(), timeout)
+                while True:
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0:
+                        break
+                    self._cond.wait(remaining)
+                    now_missing = missing()  # also after a wake(): who is alive may have changed
+                    left.clear()
+                    left.update(now_missing)
+                    if not left:
+                        break
             finally:
                 self._waiting -= 1
+                self._awaited = [e for e in self._awaited if e is not entry]
             return missing()
 
     def wake(self) -> None:

@@ -1,9 +1,11 @@
 """Receiving helpers that never block the caller and never crash on garbage.
 
-:class:`Subscription` wraps a Zenoh subscriber. Its callback runs on Zenoh's
-receive thread, which every subscriber of the session shares, so it only
-decodes (a few microseconds for these fixed layouts) and hands the message
-to a sink that enqueues. A payload that fails :func:`bus.messages.decode`,
+:class:`Subscription` wraps a Zenoh subscriber. Its callback runs on a thread
+of its own (zenoh-python's default), or with ``direct=True`` on Zenoh's
+network thread itself, one thread hand-over less per message (what the
+lock-step tick loop uses); either way it only decodes (a few microseconds
+for these fixed layouts) and hands the message to a sink that must not
+block for long. A payload that fails :func:`bus.messages.decode`,
 that arrives on the wrong channel, or whose id disagrees with the sender
 named in the key, is counted, logged on one line naming key and sender,
 and dropped.
@@ -60,6 +62,9 @@ _EXPECTED: dict[keys.Channel, type] = {
 # garbage cannot flood the log too.
 _LOG_FIRST = 5
 _LOG_EVERY = 1000
+# Parsed keys kept per subscription: a run has a few dozen keys; parsing one costs
+# more than decoding its message.
+_KEY_CACHE = 1024
 
 
 class MismatchError(ValueError):
@@ -112,11 +117,13 @@ class ReceiveStats:
 class Subscription:
     """A subscriber that decodes, checks and hands good messages to ``sink``.
 
-    ``sink(sender, message)`` runs on Zenoh's thread: it must only enqueue.
-    ``decoder`` defaults to :func:`bus.messages.decode`; ``check`` to
-    :func:`check_message` (pass ``None`` to skip, e.g. for raw telemetry).
-    Keys outside the ``bus.keys`` namespace are rejected. Counters are in
-    ``stats``; :meth:`snapshot` copies them consistently.
+    ``sink(sender, message)`` runs on the subscriber's thread (with
+    ``direct=True``, Zenoh's network thread: the sink must then return in
+    microseconds and never wait for another message). ``decoder`` defaults
+    to :func:`bus.messages.decode`; ``check`` to :func:`check_message` (pass
+    ``None`` to skip, e.g. for raw telemetry). Keys outside the ``bus.keys``
+    namespace are rejected. Counters are in ``stats``; :meth:`snapshot`
+    copies them consistently.
     """
 
     def __init__(
@@ -129,6 +136,7 @@ class Subscription:
         check: Callable[[keys.KeyInfo, Any], None] | None = check_message,
         bounds: RunBounds | None = None,
         name: str | None = None,
+        direct: bool = False,
     ) -> None:
         self.key_expr = key_expr
         self._bounds = bounds
@@ -139,7 +147,17 @@ class Subscription:
         self._check = check
         self._lock = threading.Lock()
         self._log_count: dict[str, int] = {}
-        self._sub = session.declare_subscriber(key_expr, self._on_sample)
+        self._keys: dict[str, keys.KeyInfo] = {}
+        handler = zenoh.handlers.Callback(self._on_sample, indirect=not direct)
+        self._sub = session.declare_subscriber(key_expr, handler)
+
+    def _key_info(self, key: str) -> keys.KeyInfo:
+        info = self._keys.get(key)
+        if info is None:
+            info = keys.parse(key)  # raises on a foreign key: never cached
+            if len(self._keys) < _KEY_CACHE:
+                self._keys[key] = info
+        return info
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -148,7 +166,7 @@ class Subscription:
             return
         sender: keys.Id | str = "?"
         try:
-            info = keys.parse(key)
+            info = self._key_info(key)
             sender = info.sender
             msg = self._decode(sample.payload.to_bytes())
             if self._check is not None:
@@ -161,7 +179,9 @@ class Subscription:
         except Exception as exc:  # a custom decoder's bug must not kill Zenoh's thread either
             self._reject(key, sender, exc)
             return
-        self._count("accepted")
+        with self._lock:
+            self.stats.received += 1
+            self.stats.accepted += 1
         try:
             self._sink(info.sender, msg)
         except Exception:  # a broken sink must not kill Zenoh's thread

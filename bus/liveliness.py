@@ -56,6 +56,7 @@ class AliveWatcher:
         self._clock = clock
         self._on_event = on_event
         self._alive: set[str] = set()
+        self._snapshot: frozenset[str] = frozenset()
         self._events: list[AliveEvent] = []
         self._cond = threading.Condition()
         self._sub = session.liveliness().declare_subscriber(
@@ -74,6 +75,7 @@ class AliveWatcher:
                 self._alive.add(role)
             else:
                 self._alive.discard(role)
+            self._snapshot = frozenset(self._alive)
             self._events.append(event)
             self._cond.notify_all()
         if self._on_event is not None:
@@ -83,6 +85,11 @@ class AliveWatcher:
         """Roles alive now."""
         with self._cond:
             return set(self._alive)
+
+    def snapshot(self) -> frozenset[str]:
+        """Roles alive now, without a copy: the same object until someone joins or leaves,
+        so a caller asking every tick can keep what it derived from it (``is`` check)."""
+        return self._snapshot
 
     def events(self) -> list[AliveEvent]:
         """Every join and leave seen so far, in arrival order."""

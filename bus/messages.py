@@ -190,25 +190,63 @@ def _pack_rows(rows, width: int) -> tuple[int, bytes]:
 _ROW5 = struct.Struct("<5d")
 _ROW7 = struct.Struct("<7d")
 
+# The header of each kind, made once: a run sends one reading and one command per
+# robot per tick, so encode and decode are on the lock-step critical path.
+_H_SENSOR = _HEADER.pack(MAGIC, VERSION, Kind.SENSOR)
+_H_COMMAND = _HEADER.pack(MAGIC, VERSION, Kind.COMMAND)
+_H_SHARE = _HEADER.pack(MAGIC, VERSION, Kind.SHARE)
+_COMMAND_BYTES = _HEADER.size + _COMMAND.size
+_SENSOR_AT = _HEADER.size + _SENSOR.size  # where the roster starts
+_SHARE_AT = _HEADER.size + _SHARE.size  # where the relay rows start
+
+# A run's roster changes a handful of times, and every reading carries it: the bytes
+# of each roster seen (encode) and the tuple of each roster's bytes (decode) are kept,
+# so a receiver also gets the same tuple object tick after tick.
+_ROSTER_CACHE = 256
+_roster_bytes: dict[tuple[tuple[int, int], ...], bytes] = {}
+_roster_tuples: dict[bytes, tuple[tuple[int, int], ...]] = {}
+
+
+def _encode_roster(roster: tuple[tuple[int, int], ...]) -> bytes:
+    try:
+        return _roster_bytes[roster]
+    except (KeyError, TypeError):  # TypeError: not hashable (a list)
+        pass
+    out = b"".join(_ROSTER.pack(a, j) for a, j in roster)
+    if isinstance(roster, tuple):
+        if len(_roster_bytes) >= _ROSTER_CACHE:
+            _roster_bytes.clear()
+        _roster_bytes[roster] = out
+    return out
+
+
+def _decode_roster(raw: bytes) -> tuple[tuple[int, int], ...]:
+    roster = _roster_tuples.get(raw)
+    if roster is None:
+        roster = tuple(_ROSTER.iter_unpack(raw))
+        if len(_roster_tuples) >= _ROSTER_CACHE:
+            _roster_tuples.clear()
+        _roster_tuples[raw] = roster
+    return roster
+
 
 def encode(msg: Message) -> bytes:
     """Serialise one message to bytes."""
     if isinstance(msg, SensorReading):
         n_det, det = _pack_rows(msg.detections, 5)
+        roster = msg.roster
         body = _SENSOR.pack(msg.tick, msg.t, msg.agent_id, msg.fallen, *msg.state, n_det,
-                            len(msg.roster))  # fmt: skip
-        roster = b"".join(_ROSTER.pack(a, j) for a, j in msg.roster)
-        return _HEADER.pack(MAGIC, VERSION, Kind.SENSOR) + body + roster + det
+                            len(roster))  # fmt: skip
+        return _H_SENSOR + body + _encode_roster(roster) + det
     if isinstance(msg, WheelCommand):
-        body = _COMMAND.pack(msg.tick, msg.t, msg.agent_id, *msg.torques, msg.hold)
-        return _HEADER.pack(MAGIC, VERSION, Kind.COMMAND) + body
+        return _H_COMMAND + _COMMAND.pack(msg.tick, msg.t, msg.agent_id, *msg.torques, msg.hold)
     if isinstance(msg, NeighbourShare):
         n_known, known = _pack_rows(msg.known, 7)
         body = _SHARE.pack(
             msg.tick, msg.t, msg.agent_id, *msg.position, *msg.velocity, msg.detecting,
             msg.formation, msg.fallen, *msg.target, msg.informed, msg.blind, n_known,
         )  # fmt: skip
-        return _HEADER.pack(MAGIC, VERSION, Kind.SHARE) + body + known
+        return _H_SHARE + body + known
     if isinstance(msg, Control):
         text = msg.text.encode()
         body = _CONTROL.pack(msg.kind, msg.sender, msg.tick)
@@ -235,10 +273,12 @@ def encode(msg: Message) -> bytes:
     raise TypeError(f"cannot encode {type(msg).__name__}")
 
 
+_isfinite = math.isfinite
+
+
 def _finite(values, what: str) -> None:
-    for v in values:
-        if not math.isfinite(v):
-            raise MessageError(f"non-finite value in {what}")
+    if not all(map(_isfinite, values)):
+        raise MessageError(f"non-finite value in {what}")
 
 
 def _unpack(layout: struct.Struct, payload: bytes, what: str) -> tuple:
@@ -258,6 +298,14 @@ def _float_rows(payload: bytes, offset: int, n: int, layout: struct.Struct, what
 def decode(payload: bytes) -> Message:
     """Parse bytes into a message, or raise :class:`MessageError` saying why."""
     payload = bytes(payload)
+    head = payload[: _HEADER.size]
+    # The three tick messages first, by their whole header (one comparison each).
+    if head == _H_COMMAND:
+        return _decode_command(payload)
+    if head == _H_SENSOR:
+        return _decode_sensor(payload)
+    if head == _H_SHARE:
+        return _decode_share(payload)
     if len(payload) < _HEADER.size:
         raise MessageError(f"too short for a header: {len(payload)} bytes")
     magic, version, kind = _HEADER.unpack_from(payload)
@@ -265,43 +313,6 @@ def decode(payload: bytes) -> Message:
         raise MessageError(f"bad magic {magic!r}")
     if version != VERSION:
         raise MessageError(f"unsupported version {version} (expected {VERSION})")
-    if kind == Kind.SENSOR:
-        tick, t, agent_id, fallen, *rest = _unpack(_SENSOR, payload, "sensor reading")
-        state, n_det, n_roster = tuple(rest[:8]), rest[8], rest[9]
-        if n_det > MAX_ROWS or n_roster > MAX_ROWS:
-            raise MessageError(f"sensor reading with {n_det} detections, {n_roster} members")
-        start = _HEADER.size + _SENSOR.size
-        det_at = start + _ROSTER.size * n_roster
-        if len(payload) != det_at + 40 * n_det:
-            raise MessageError(
-                f"sensor reading holds {len(payload) - start} bytes for {n_det} detections "
-                f"and {n_roster} members"
-            )
-        _finite([t, *state], "sensor reading")
-        roster = tuple(_ROSTER.unpack_from(payload, start + _ROSTER.size * k)
-                       for k in range(n_roster))  # fmt: skip
-        det = _float_rows(payload, det_at, n_det, _ROW5, "sensor detections") if n_det else ()
-        return SensorReading(tick, t, agent_id, bool(fallen), state, det, roster)
-    if kind == Kind.COMMAND:
-        if len(payload) != _HEADER.size + _COMMAND.size:
-            raise MessageError(f"wheel command has {len(payload)} bytes")
-        tick, t, agent_id, cl, cr, hold = _unpack(_COMMAND, payload, "wheel command")
-        _finite([t, cl, cr], "wheel command")
-        return WheelCommand(tick, t, agent_id, (cl, cr), bool(hold))
-    if kind == Kind.SHARE:
-        f = _unpack(_SHARE, payload, "neighbour share")
-        tick, t, agent_id, x, y, vx, vy, det, form, fallen, tx, ty, tvx, tvy, informed, blind, n = f
-        if n > MAX_ROWS:
-            raise MessageError(f"neighbour share with {n} relay rows")
-        start = _HEADER.size + _SHARE.size
-        if len(payload) != start + 56 * n:
-            raise MessageError(f"neighbour share holds {len(payload) - start} bytes for {n} rows")
-        _finite([t, x, y, vx, vy, tx, ty, tvx, tvy], "neighbour share")
-        known = _float_rows(payload, start, n, _ROW7, "neighbour share relay") if n else ()
-        return NeighbourShare(
-            tick, t, agent_id, (x, y), (vx, vy), bool(det), form, bool(fallen),
-            (tx, ty, tvx, tvy), bool(informed), known, bool(blind),
-        )  # fmt: skip
     if kind == Kind.CONTROL:
         ckind, sender, tick = _unpack(_CONTROL, payload, "control")
         if len(payload) - _HEADER.size - _CONTROL.size > MAX_TEXT:
@@ -315,6 +326,49 @@ def decode(payload: bytes) -> Message:
     if kind == Kind.TELEMETRY:
         return _decode_telemetry(payload)
     raise MessageError(f"unknown message kind {kind}")
+
+
+def _decode_sensor(payload: bytes) -> SensorReading:
+    f = _unpack(_SENSOR, payload, "sensor reading")
+    tick, t, agent_id, fallen = f[0], f[1], f[2], f[3]
+    state, n_det, n_roster = f[4:12], f[12], f[13]
+    if n_det > MAX_ROWS or n_roster > MAX_ROWS:
+        raise MessageError(f"sensor reading with {n_det} detections, {n_roster} members")
+    det_at = _SENSOR_AT + _ROSTER.size * n_roster
+    if len(payload) != det_at + 40 * n_det:
+        raise MessageError(
+            f"sensor reading holds {len(payload) - _SENSOR_AT} bytes for {n_det} detections "
+            f"and {n_roster} members"
+        )
+    if not (_isfinite(t) and all(map(_isfinite, state))):
+        raise MessageError("non-finite value in sensor reading")
+    roster = _decode_roster(payload[_SENSOR_AT:det_at]) if n_roster else ()
+    det = _float_rows(payload, det_at, n_det, _ROW5, "sensor detections") if n_det else ()
+    return SensorReading(tick, t, agent_id, fallen != 0, state, det, roster)
+
+
+def _decode_command(payload: bytes) -> WheelCommand:
+    if len(payload) != _COMMAND_BYTES:
+        raise MessageError(f"wheel command has {len(payload)} bytes")
+    tick, t, agent_id, cl, cr, hold = _COMMAND.unpack_from(payload, _HEADER.size)
+    if not (_isfinite(t) and _isfinite(cl) and _isfinite(cr)):
+        raise MessageError("non-finite value in wheel command")
+    return WheelCommand(tick, t, agent_id, (cl, cr), hold != 0)
+
+
+def _decode_share(payload: bytes) -> NeighbourShare:
+    f = _unpack(_SHARE, payload, "neighbour share")
+    tick, t, agent_id, x, y, vx, vy, det, form, fallen, tx, ty, tvx, tvy, informed, blind, n = f
+    if n > MAX_ROWS:
+        raise MessageError(f"neighbour share with {n} relay rows")
+    if len(payload) != _SHARE_AT + 56 * n:
+        raise MessageError(f"neighbour share holds {len(payload) - _SHARE_AT} bytes for {n} rows")
+    _finite((t, x, y, vx, vy, tx, ty, tvx, tvy), "neighbour share")
+    known = _float_rows(payload, _SHARE_AT, n, _ROW7, "neighbour share relay") if n else ()
+    return NeighbourShare(
+        tick, t, agent_id, (x, y), (vx, vy), det != 0, form, fallen != 0,
+        (tx, ty, tvx, tvy), informed != 0, known, blind != 0,
+    )  # fmt: skip
 
 
 def _decode_telemetry(payload: bytes) -> Telemetry:
@@ -341,6 +395,8 @@ def _decode_telemetry(payload: bytes) -> Telemetry:
 
 
 _KINDS = frozenset(float(k) for k in Detected)
+_TICKED = (SensorReading, WheelCommand, NeighbourShare)
+_valid_rosters: dict[tuple[tuple[int, int], ...], tuple[int, int]] = {}
 
 
 class RunBounds(NamedTuple):
@@ -359,15 +415,24 @@ def validate(msg: Message, bounds: RunBounds) -> None:
     break.
     """
     n, ticks = bounds
-    if isinstance(msg, SensorReading | WheelCommand | NeighbourShare):
+    if isinstance(msg, _TICKED):
         if not 0 <= msg.agent_id < n:
             raise MessageError(f"agent id {msg.agent_id} outside 0..{n - 1}")
         if not 0 <= msg.tick <= ticks:
             raise MessageError(f"tick {msg.tick} outside 0..{ticks}")
+        if type(msg) is WheelCommand:
+            return
     if isinstance(msg, SensorReading):
-        for agent, joined in msg.roster:
-            if not 0 <= agent < n or not 0 <= joined <= ticks:
-                raise MessageError(f"roster row ({agent}, {joined}) outside the run")
+        roster = msg.roster
+        # The same roster tick after tick: checked once per run (tuples only: hashable).
+        if not (isinstance(roster, tuple) and _valid_rosters.get(roster) == bounds):
+            for agent, joined in roster:
+                if not 0 <= agent < n or not 0 <= joined <= ticks:
+                    raise MessageError(f"roster row ({agent}, {joined}) outside the run")
+            if isinstance(roster, tuple):
+                if len(_valid_rosters) >= _ROSTER_CACHE:
+                    _valid_rosters.clear()
+                _valid_rosters[roster] = bounds
         for row in msg.detections:
             if row[DET_KIND] not in _KINDS:
                 raise MessageError(f"detection of an unknown kind {row[DET_KIND]!r}")

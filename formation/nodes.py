@@ -258,25 +258,32 @@ class PlantProcess:
         self.scheduled_out: set[int] = set()  # crashed or paused by the schedule
         self.unscheduled_out: set[int] = set()  # seen dead or unresponsive
         self.misses = {i: 0 for i in range(self.n)}
-        self.agent_control: Fifo[Control] = Fifo()
         self.trace = TickTrace.from_env("plant", sc.ticks, PLANT_MARKS,
                                         ("sensor_put", "command_rx"), self.n)  # fmt: skip
-        node.subscribe(keys.any_command(node.run), self.on_command)
-        for i in range(self.n):
-            node.subscribe(keys.control(node.run, i), self.agent_control.sink)
+        # Commands are offered on Zenoh's own thread (direct): the arrival that completes
+        # a tick wakes the tick loop, one thread hand-over per tick instead of one more
+        # per command. The offer is short (an inbox push under a lock), never a wait.
+        node.subscribe(keys.any_command(node.run), self.on_command, direct=True)
         node.on_alive.append(lambda _event: self.loop.commands.wake())
         self.sensor_pubs = [
             publisher(node.session, keys.sensor(node.run, i)) for i in range(self.n)
         ]
+        self.roles = [keys.agent_role(i) for i in range(self.n)]
+        self._alive_seen: frozenset[str] | None = None
+        self._alive_agents: frozenset[int] = frozenset()
 
     def on_command(self, _sender, cmd) -> None:
         if self.trace is not None:
             self.trace.mark_first("command_rx", cmd.tick, cmd.agent_id)
         self.loop.offer_command(cmd)
 
-    def alive_agents(self) -> set[int]:
-        alive = self.node.watcher.alive()
-        return {i for i in range(self.n) if keys.agent_role(i) in alive}
+    def alive_agents(self) -> frozenset[int]:
+        """The agents whose liveliness the bus reports (kept until someone joins or leaves)."""
+        alive = self.node.watcher.snapshot()
+        if alive is not self._alive_seen:
+            self._alive_agents = frozenset(i for i, r in enumerate(self.roles) if r in alive)
+            self._alive_seen = alive
+        return self._alive_agents
 
     def run(self) -> int:
         node, rt = self.node, self.rt
@@ -384,10 +391,10 @@ class PlantProcess:
         if self.trace is not None:
             self.trace.mark(k, 2)
         deadline = time.perf_counter() + rt.deadline_s
-        want = {str(i) for i in members}
+        want = [str(i) for i in members]
 
         def alive() -> set[str]:
-            return {str(i) for i in self.alive_agents()} | {str(i) for i in self.scheduled_out}
+            return {str(i) for i in self.alive_agents() | self.scheduled_out}
 
         while True:
             left = deadline - time.perf_counter()
@@ -447,6 +454,11 @@ class AgentProcess:
         self.lockstep = opts.clock == "lockstep"
         self.started = threading.Event()
         self.finished = threading.Event()
+        # Lock-step: the network thread runs a tick itself when it need not wait, else hands
+        # the reading to the main thread; the lock keeps ticks (and their bookkeeping) whole.
+        self.tick_lock = threading.Lock()
+        self.handover: Fifo[SensorReading] = Fifo()
+        self.handed_tick = -1  # the newest tick handed to the main thread
         self.last_tick = -1
         self.last_cmd: bytes | None = None
         self.share_waits = 0
@@ -456,30 +468,77 @@ class AgentProcess:
         self.journal = _Journal(opts.journal) if opts.journal else None
         self.trace = TickTrace.from_env(f"agent-{agent_id}.{opts.incarnation}", sc.ticks,
                                         AGENT_MARKS)  # fmt: skip
+        # Readings and shares are taken on Zenoh's network thread (direct): see on_reading.
         node.subscribe(keys.sensor(node.run, agent_id),
-                       self.on_reading if self.lockstep else self.sensors.sink)  # fmt: skip
-        node.subscribe(keys.any_share(node.run), lambda _s, share: self.loop.offer_share(share))
+                       self.on_reading if self.lockstep else self.sensors.sink,
+                       direct=True)  # fmt: skip
+        node.subscribe(keys.any_share(node.run), lambda _s, share: self.loop.offer_share(share),
+                       direct=True)  # fmt: skip
         node.on_alive.append(lambda _event: self.loop.shares.wake())
         self.cmd_pub = publisher(node.session, keys.command(node.run, agent_id))
         self.share_pub = publisher(node.session, keys.share(node.run, agent_id))
         self.neighbour_roles = {keys.agent_role(j): str(j) for j in self.loop.hears}
+        self._alive_seen: frozenset[str] | None = None
+        self._alive_neighbours: set[str] = set()
 
     def alive_neighbours(self) -> set[str]:
-        alive = self.node.watcher.alive()
-        return {j for r, j in self.neighbour_roles.items() if r in alive}
+        """Neighbours whose liveliness the bus reports (kept until someone joins or leaves)."""
+        alive = self.node.watcher.snapshot()
+        if alive is not self._alive_seen:
+            self._alive_neighbours = {j for r, j in self.neighbour_roles.items() if r in alive}
+            self._alive_seen = alive
+        return self._alive_neighbours
 
     def on_reading(self, _sender, reading: SensorReading) -> None:
-        """Lock-step: the tick runs on the sensor subscriber's own thread, saving the
-        hand-over to the main thread (a thread wake-up per tick on a busy machine)."""
+        """Lock-step, on Zenoh's network thread: run the tick right here when it need not
+        wait (no thread hand-over at all: the common case), else hand it to the main thread.
+
+        A tick waits before START (a reading can overtake this process's own START
+        bookkeeping: never drop it) and at a protocol tick whose neighbours' shares
+        have not all arrived. Zenoh's thread itself never blocks.
+        """
         if self.trace is not None:
             self.trace.mark_once(reading.tick, 0)
-        # A reading can overtake this process's own START bookkeeping: wait, never drop.
-        if not self.started.wait(self.rt.startup_timeout_s * 3) or self.finished.is_set():
-            return
-        if reading.tick <= self.last_tick:
-            if reading.tick == self.last_tick and self.last_cmd is not None:
-                self.cmd_pub.put(self.last_cmd)  # the plant did not get it: again
-            return
+        k = reading.tick
+        with self.tick_lock:
+            if self.finished.is_set():
+                return
+            if k <= self.last_tick:
+                if k == self.last_tick and self.last_cmd is not None:
+                    self.cmd_pub.put(self.last_cmd)  # the plant did not get it: again
+                return
+            if k <= self.handed_tick:
+                return  # the main thread has it (this is the plant sending it again)
+            if self.started.is_set():
+                loop = self.loop
+                sources = loop.wait_sources(reading)
+                if not sources or not loop.shares.wait_raw(sources, k - loop.every, 0.0,
+                                                           self.alive_neighbours):  # fmt: skip
+                    self.share_waits += bool(sources)
+                    self._tick(reading)
+                    return
+            self.handed_tick = k
+        self.handover.put(reading)
+
+    def _handed(self, reading: SensorReading) -> None:
+        """Lock-step, on the main thread: wait for the shares this tick needs, then run it."""
+        loop = self.loop
+        sources = loop.wait_sources(reading)
+        if sources:
+            missing = loop.shares.wait_raw(sources, reading.tick - loop.every,
+                                           self.rt.deadline_s, self.alive_neighbours)  # fmt: skip
+            if missing:
+                log.warning("agent %d: tick %d: no share from %s in time", self.id,
+                            reading.tick, sorted(missing))  # fmt: skip
+        with self.tick_lock:
+            if sources:
+                self.share_waits += 1
+                self.share_misses += bool(missing)
+            if reading.tick > self.last_tick and not self.finished.is_set():
+                self._tick(reading)
+
+    def _tick(self, reading: SensorReading) -> None:
+        """One tick: the brain's step, then the command (the plant waits for it) and share."""
         try:
             self.tick_once(reading)
         except Exception:
@@ -491,16 +550,6 @@ class AgentProcess:
 
     def tick_once(self, reading: SensorReading) -> None:
         loop = self.loop
-        if self.lockstep:
-            sources = loop.wait_sources(reading)
-            if sources:
-                self.share_waits += 1
-                missing = loop.shares.wait_raw(sources, reading.tick - loop.every,
-                                               self.rt.deadline_s, self.alive_neighbours)  # fmt: skip
-                if missing:
-                    self.share_misses += 1
-                    log.warning("agent %d: tick %d: no share from %s in time", self.id,
-                                reading.tick, sorted(missing))  # fmt: skip
         trace = self.trace
         if trace is not None:
             trace.mark(reading.tick, 1)
@@ -508,8 +557,6 @@ class AgentProcess:
         cmd, share = loop.tick(reading)
         if trace is not None:
             trace.mark(reading.tick, 2)
-        if self.journal is not None and reading.tick % loop.every == 0:
-            self.journal.write(loop, reading.tick)
         self.last_tick = reading.tick
         self.last_cmd = encode(cmd)
         self.cmd_pub.put(self.last_cmd)  # first: the plant is waiting for it
@@ -519,6 +566,8 @@ class AgentProcess:
             self.share_pub.put(encode(share))
             if trace is not None:
                 trace.mark(reading.tick, 4)
+        if self.journal is not None and reading.tick % loop.every == 0:
+            self.journal.write(loop, reading.tick)  # after the sends: off the critical path
 
     def run(self) -> int:
         node, rt, opts = self.node, self.rt, self.node.opts
@@ -549,8 +598,11 @@ class AgentProcess:
             return stop_seen.is_set()
 
         if self.lockstep:
-            while not self.finished.wait(0.2) and not stopped():
-                pass  # the ticks run on the sensor thread; this thread only watches for the end
+            # Most ticks run on the network thread; this one takes those that must wait.
+            while not self.finished.is_set() and not stopped():
+                reading = self.handover.get(timeout=0.2)
+                if reading is not None:
+                    self._handed(reading)
             self.finished.wait(rt.deadline_s)  # a STOP may overtake the last tick's bookkeeping
         else:
             while True:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import pytest
 
@@ -79,3 +80,83 @@ def test_wait_raw_returns_when_every_source_has_sent_and_skips_the_dead():
     t.join(5.0)
     assert done == [set()]  # "3" is not alive: not waited for
     assert rx.wait_raw({"0"}, 9, timeout=0.01) == {"0"}
+
+
+def until(pred, timeout: float = 5.0) -> None:
+    """Poll ``pred`` (a waiter registering in another thread has no event to wait on)."""
+    deadline = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < deadline, "timed out"
+        threading.Event().wait(0.001)
+
+
+def counting_notifies(rx: Inbox) -> list[int]:
+    """Count the wake-ups an inbox sends its waiters."""
+    calls = [0]
+    notify_all = rx._cond.notify_all
+
+    def counted() -> None:
+        calls[0] += 1
+        notify_all()
+
+    rx._cond.notify_all = counted
+    return calls
+
+
+def test_a_waiter_is_woken_once_by_the_arrival_that_completes_its_tick():
+    rx = inbox()
+    calls = counting_notifies(rx)
+    done = []
+    t = threading.Thread(target=lambda: done.append(rx.wait_raw({"0", "1", "2"}, 4, 10.0)))
+    t.start()
+    until(lambda: rx._waiting)  # the waiter is inside wait_raw (it registers under the lock)
+    rx.offer("0", 3, 3 * TS, "old")  # an older tick does not count
+    rx.offer("0", 4, 4 * TS, "a")
+    rx.offer("1", 4, 4 * TS, "b")
+    assert t.is_alive() and calls[0] == 0  # two of three: nobody woken
+    rx.offer("2", 5, 5 * TS, "c")  # a newer tick counts (links are FIFO)
+    t.join(5)
+    assert done == [set()] and calls[0] == 1
+
+
+def test_wait_raw_without_time_only_says_who_is_missing():
+    rx = inbox()
+    rx.offer("0", 2, 2 * TS, "a")
+    assert rx.wait_raw({"0", "1"}, 2, timeout=0.0) == {"1"}
+    assert rx.wait_raw({"0"}, 2, timeout=0.0) == set()
+    assert rx._awaited == []  # nothing left registered
+
+
+def test_two_waiters_on_one_inbox_are_both_released():
+    rx = inbox()
+    out: dict[str, set[str]] = {}
+
+    def wait(name: str, sources: set[str]) -> None:
+        out[name] = rx.wait_raw(sources, 1, timeout=10.0)
+
+    threads = [threading.Thread(target=wait, args=("a", {"0"})),
+               threading.Thread(target=wait, args=("b", {"0", "1"}))]  # fmt: skip
+    for t in threads:
+        t.start()
+    until(lambda: rx._waiting == 2)
+    rx.offer("0", 1, TS, "x")
+    threads[0].join(5)
+    assert out == {"a": set()} and threads[1].is_alive()
+    rx.offer("1", 1, TS, "y")
+    threads[1].join(5)
+    assert out == {"a": set(), "b": set()} and rx._awaited == []
+
+
+def test_a_wake_makes_the_waiter_ask_again_who_is_alive():
+    rx = inbox()
+    alive = {"0", "1"}
+    done = []
+    t = threading.Thread(target=lambda: done.append(rx.wait_raw({"0", "1"}, 1, 10.0,
+                                                                lambda: set(alive))))  # fmt: skip
+    t.start()
+    until(lambda: rx._waiting)
+    rx.offer("0", 1, TS, "x")
+    alive.discard("1")  # "1" died: the liveliness watcher wakes the inbox
+    rx.wake()
+    t.join(5)
+    assert done == [set()]

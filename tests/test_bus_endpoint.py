@@ -1,4 +1,5 @@
-"""bus.endpoint stores and checks (no network; the Zenoh path is in test_bus_zenoh)."""
+"""bus.endpoint stores and checks; at the end, its Zenoh path with real sessions on 127.0.0.1
+(direct delivery, the key cache) and the liveliness snapshot (more in test_bus_zenoh)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,8 @@ import numpy as np
 import pytest
 
 from bus import keys
-from bus.endpoint import Fifo, MismatchError, check_message
+from bus.endpoint import Fifo, MismatchError, Subscription, check_message
+from bus.liveliness import AliveWatcher, declare_alive
 from bus.messages import (
     Control,
     ControlKind,
@@ -17,7 +19,16 @@ from bus.messages import (
     RunBounds,
     SensorReading,
     WheelCommand,
+    encode,
     validate,
+)
+from bus.session import (
+    hub_config,
+    loopback_endpoint,
+    member_config,
+    open_session,
+    publisher,
+    wait_matched,
 )
 
 
@@ -128,3 +139,76 @@ def test_hostile_but_well_formed_messages_are_refused(msg, why) -> None:
 def test_valid_messages_pass_the_run_bounds() -> None:
     validate(share(2, 1000)._replace(known=np.array([[0.0, 0, 0, 0, 0, 0, 0]])), BOUNDS)
     validate(SensorReading(5, 0.025, 0, False, (0.0,) * 8, roster=((0, 0), (2, 4))), BOUNDS)
+
+
+# -- real sessions on 127.0.0.1 -----------------------------------------------------------
+WAIT = 10.0  # generous: the 2-core machine may be busy
+
+
+@pytest.fixture
+def pair():
+    """Two peer sessions in this process, the second joined through the first."""
+    endpoint = loopback_endpoint()
+    with open_session(hub_config(endpoint)) as a, open_session(member_config(endpoint)) as b:
+        yield a, b
+
+
+@pytest.mark.parametrize("direct", [False, True])
+def test_a_subscription_delivers_in_order_on_the_thread_it_was_asked_for(pair, direct) -> None:
+    plant, agent = pair
+    run = keys.new_run_id()
+    got: list[WheelCommand] = []
+    threads: set[bool] = set()
+    done = threading.Event()
+
+    def sink(_sender, msg) -> None:
+        # Zenoh's own threads are not Python's: they show as dummy threads.
+        threads.add(isinstance(threading.current_thread(), threading._DummyThread))
+        got.append(msg)
+        if len(got) == 50:
+            done.set()
+
+    sub = Subscription(plant, keys.any_command(run), sink, bounds=BOUNDS, direct=direct)
+    pub = publisher(agent, keys.command(run, 1))
+    assert wait_matched(pub, WAIT)
+    sent = [WheelCommand(k, k * 0.005, 1, (0.1 * k, -1e-300)) for k in range(50)]
+    for msg in sent:
+        pub.put(encode(msg))
+    assert done.wait(WAIT)
+    assert got == sent and threads == {direct}
+    assert sub.snapshot()["accepted"] == 50 and sub.snapshot()["received"] == 50
+    sub.close()
+
+
+def test_foreign_keys_are_refused_every_time_and_never_cached(pair) -> None:
+    plant, agent = pair
+    run = keys.new_run_id()
+    fifo: Fifo = Fifo()
+    sub = Subscription(plant, f"{keys.ROOT}/{run}/command/**", fifo.sink, direct=True)
+    good, bad = keys.command(run, 2), f"{keys.ROOT}/{run}/command/2/extra"
+    pub_bad, pub_good = publisher(agent, bad), publisher(agent, good)
+    assert wait_matched(pub_bad, WAIT) and wait_matched(pub_good, WAIT)
+    for _ in range(3):
+        pub_bad.put(encode(WheelCommand(0, 0.0, 2, (0.0, 0.0))))
+    pub_good.put(encode(WheelCommand(0, 0.0, 2, (0.0, 0.0))))
+    assert fifo.get(WAIT) == WheelCommand(0, 0.0, 2, (0.0, 0.0))
+    stats = sub.snapshot()
+    assert stats["rejected"] == 3 and stats["accepted"] == 1
+    assert list(sub._keys) == [good]
+    sub.close()
+
+
+def test_the_liveliness_snapshot_is_one_object_until_someone_joins_or_leaves(pair) -> None:
+    plant, agent = pair
+    run = keys.new_run_id()
+    watcher = AliveWatcher(plant, run)
+    before = watcher.snapshot()
+    assert watcher.snapshot() is before and before == frozenset()
+    token = declare_alive(agent, run, keys.agent_role(3))
+    assert watcher.wait_alive([keys.agent_role(3)], WAIT)
+    joined = watcher.snapshot()
+    assert joined == {"agent/3"} and joined is not before and watcher.snapshot() is joined
+    token.undeclare()
+    assert watcher.wait_gone([keys.agent_role(3)], WAIT)
+    assert watcher.snapshot() == frozenset() and watcher.snapshot() is not joined
+    watcher.close()

@@ -14,10 +14,12 @@ from bus.messages import (
     ControlKind,
     MessageError,
     NeighbourShare,
+    RunBounds,
     SensorReading,
     WheelCommand,
     decode,
     encode,
+    validate,
 )
 
 RNG = np.random.default_rng(1234)
@@ -172,3 +174,25 @@ def test_bad_control_kind_and_text_are_rejected() -> None:
 
 def test_message_error_is_a_value_error() -> None:
     assert issubclass(MessageError, ValueError)
+
+
+def test_a_receiver_gets_the_same_roster_object_tick_after_tick() -> None:
+    # The agent loop rebuilds its member set only when the roster object changes.
+    a = SensorReading(1, 0.005, 0, False, (0.0,) * 8, (), ((0, 0), (1, 0), (2, 7)))
+    b = a._replace(tick=2, t=0.01)
+    ra, rb = decode(encode(a)).roster, decode(encode(b)).roster
+    assert ra == a.roster and ra is rb
+    other = decode(encode(a._replace(roster=((0, 0), (2, 7))))).roster
+    assert other == ((0, 0), (2, 7)) and other is not ra
+
+
+def test_a_roster_given_as_a_list_still_encodes() -> None:
+    msg = SensorReading(1, 0.0, 0, False, (0.0,) * 8, (), [(0, 0), (1, 3)])
+    assert decode(encode(msg)).roster == ((0, 0), (1, 3))
+
+
+def test_a_roster_valid_in_one_run_is_checked_again_in_another() -> None:
+    msg = decode(encode(SensorReading(1, 0.0, 0, False, (0.0,) * 8, (), ((0, 0), (4, 0)))))
+    validate(msg, RunBounds(5, 100))  # cached as valid for a team of 5
+    with pytest.raises(MessageError, match="roster row"):
+        validate(msg, RunBounds(3, 100))  # not for a team of 3
