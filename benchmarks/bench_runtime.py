@@ -168,7 +168,9 @@ def recorded_ratio(sc: Scenario, repeats: int = 2) -> float:
     plain, recorded = [], []
     with tempfile.TemporaryDirectory(prefix="formation-bench-") as folder:
         for r in range(repeats):  # interleaved: the machine's load drifts
-            plain.append(run_inprocess(sc, 0).wall_time)
+            t0 = time.perf_counter()  # both timed whole: set-up, ticks, closing the recording
+            run_inprocess(sc, 0)
+            plain.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
             record_run_inprocess(sc, 0, Path(folder) / f"run{r}.rrd")
             recorded.append(time.perf_counter() - t0)
@@ -252,7 +254,7 @@ def scaling(ns: tuple[int, ...], inproc_s: float, procs_s: float, procs_max: int
     return rows
 
 
-def plot(rows: list[dict], path: Path, load_avg: float) -> None:
+def plot(rows: list[dict], path: Path, note: str) -> None:
     """Cost per tick (ms) against N, in process and as processes, log-log."""
     import matplotlib
 
@@ -266,9 +268,10 @@ def plot(rows: list[dict], path: Path, load_avg: float) -> None:
             ax.plot(*zip(*pts, strict=True), style, label=mode)
     ax.axhline(5.0, color="grey", lw=0.8, ls=":", label="real time (Ts = 5 ms)")
     ax.set(xscale="log", yscale="log", xlabel="robots N", ylabel="wall time per tick (ms)",
-           title=f"Cost per tick against team size (2 cores, load {load_avg:.1f})")  # fmt: skip
-    ax.set_xticks([r["n"] for r in rows if r["mode"] == "inprocess"])
-    ax.get_xaxis().set_major_formatter(matplotlib.ticker.ScalarFormatter())
+           title=f"Cost per tick against team size ({note})")  # fmt: skip
+    ax.set_xticks(sorted({r["n"] for r in rows}))
+    ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax.legend()
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
@@ -296,6 +299,8 @@ def main() -> int:
     ap.add_argument("--json", type=Path, default=None, help="write the figures here")
     ap.add_argument("--plot", type=Path, default=ROOT / "docs" / "speed-scaling.png",
                     help="the cost-per-tick plot (PNG)")  # fmt: skip
+    ap.add_argument("--repeat", type=int, default=2,
+                    help="processes runs of the paper scenario (the median is reported)")  # fmt: skip
     ap.add_argument("--scaling-n", default=",".join(map(str, SCALING_N)),
                     help="team sizes for the scaling rows")  # fmt: skip
     ap.add_argument("--scaling-s", type=float, default=4.0,
@@ -304,16 +309,29 @@ def main() -> int:
                     help="simulated s per scaling run as processes")  # fmt: skip
     ap.add_argument("--scaling-processes-max", type=int, default=50,
                     help="largest team run as processes")  # fmt: skip
+    ap.add_argument("--replot", type=Path, default=None, metavar="JSON",
+                    help="only draw --plot again from a --json file's scaling rows")  # fmt: skip
     args = ap.parse_args()
+    if args.replot:
+        plot(json.loads(args.replot.read_text())["scaling"], args.plot, f"{os.cpu_count()} cores")
+        return 0
     sc = _load("paper")
     if args.duration:
         sc = _load("paper", **{"scenario.duration_s": args.duration})
     loads = [os.getloadavg()[0]]
 
-    rtt = round_trips(2.0)
-    plant_us, agent_us = step_costs(sc)
+    # The limit's parts and the processes runs interleaved: the machine's load drifts.
+    rtts, plants, agents, rates = [], [], [], []
+    for _ in range(max(1, args.repeat)):
+        rtts.append(round_trips(2.0))
+        p_us, a_us = step_costs(sc)
+        plants.append(p_us)
+        agents.append(a_us)
+        procs, tps = traced_processes(sc)
+        rates.append(tps)
+    rtt, plant_us, agent_us = (statistics.median(v) for v in (rtts, plants, agents))
+    tps_proc = statistics.median(rates)
     limit = 1e6 / (1e6 / rtt + plant_us + agent_us)
-    procs, tps_proc = traced_processes(sc)
     inproc = run_inprocess(sc, 0)
     same = state_digest(procs.final_states) == state_digest(inproc.final_states)
     loads.append(os.getloadavg()[0])
@@ -329,8 +347,7 @@ def main() -> int:
     ns = tuple(int(x) for x in args.scaling_n.split(",") if x)
     rows = scaling(ns, args.scaling_s, args.scaling_processes_s, args.scaling_processes_max)
     loads.append(os.getloadavg()[0])
-    load_avg = statistics.mean(loads)
-    plot(rows, args.plot, load_avg)
+    plot(rows, args.plot, f"{os.cpu_count()} cores, load {min(loads):.0f}-{max(loads):.0f}")
 
     print(f"paper scenario: {sc.ticks} ticks of {sc.control_period * 1e3:g} ms, "
           f"{sc.n_agents} agents; 1-min load average {', '.join(f'{x:.1f}' for x in loads)} "
@@ -341,7 +358,8 @@ def main() -> int:
     print(f"  lock-step limit                  : {limit:8.0f} ticks/s")
     print(f"  processes, lock-step             : {tps_proc:8.0f} ticks/s "
           f"({tps_proc * sc.control_period:.1f}x real time), {tps_proc / limit:.2f} of the "
-          f"limit; launcher's wall incl. teardown: {procs.ticks / procs.wall_time:.0f} ticks/s")  # fmt: skip
+          f"limit (runs: {', '.join(f'{r:.0f}' for r in rates)}; the last by the launcher's "
+          f"wall, teardown included: {procs.ticks / procs.wall_time:.0f})")  # fmt: skip
     print(f"  same final state digest          : {same}")
     for c, v in rtf.items():
         print(f"  in process, {c:>4}                : {v:8.1f}x real time")

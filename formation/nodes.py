@@ -23,6 +23,17 @@ Clocks:
   answer, so the run equals the in-process run bit for bit.
 * real time: the plant paces ticks by the wall clock and never waits; an
   agent answers the newest reading it has.
+
+Threads (lock-step): commands, readings and shares are taken on Zenoh's own
+network thread (direct callbacks: no hand-over to a Python thread per
+message). The plant's tick loop is woken once per tick, by the command that
+completes it. An agent runs its tick on the network thread that brought the
+reading, unless it must wait (before START, or for late shares at a protocol
+tick): then its main thread takes it, so Zenoh's thread never blocks.
+
+``FORMATION_TRACE=FOLDER`` makes each process record per-tick timestamps
+(:class:`TickTrace`); ``benchmarks/trace_ticks.py FOLDER`` shows where a
+tick's time goes (docs/speed.md).
 """
 
 from __future__ import annotations
@@ -177,7 +188,9 @@ class NodeError(RuntimeError):
 TRACE_ENV = "FORMATION_TRACE"  # a folder: every process writes its per-tick timestamps there
 
 PLANT_MARKS = ("start", "built", "sent", "woke", "stepped")
+P_START, P_BUILT, P_SENT, P_WOKE, P_STEPPED = range(len(PLANT_MARKS))
 AGENT_MARKS = ("received", "ready", "computed", "command_sent", "share_sent")
+A_RECEIVED, A_READY, A_COMPUTED, A_COMMAND_SENT, A_SHARE_SENT = range(len(AGENT_MARKS))
 
 
 class TickTrace:
@@ -303,7 +316,7 @@ class PlantProcess:
             trace.cpu(0)
         for k in range(self.sc.ticks):
             if trace is not None:
-                trace.mark(k, 0)
+                trace.mark(k, P_START)
             if node.launcher_lost():
                 print("plant: the launcher is gone; stopping", file=sys.stderr)
                 return 4
@@ -314,7 +327,7 @@ class PlantProcess:
                 self._tick_lockstep(k)
             self.loop.step()
             if trace is not None:
-                trace.mark(k, 4)
+                trace.mark(k, P_STEPPED)
             now = time.perf_counter()
             if k % 200 == 0 or now - last_progress > PROGRESS_EVERY_S:
                 node.control(ControlKind.PROGRESS, k)
@@ -386,10 +399,10 @@ class PlantProcess:
         back = sorted(self.unscheduled_out & self.alive_agents())
         readings = {r.agent_id: r for r in loop.readings(roster, members + back)}
         if self.trace is not None:
-            self.trace.mark(k, 1)
+            self.trace.mark(k, P_BUILT)
         self._publish(list(readings.values()))
         if self.trace is not None:
-            self.trace.mark(k, 2)
+            self.trace.mark(k, P_SENT)
         deadline = time.perf_counter() + rt.deadline_s
         want = [str(i) for i in members]
 
@@ -403,7 +416,7 @@ class PlantProcess:
                 break
             self._publish([readings[int(m)] for m in missing])
         if self.trace is not None:
-            self.trace.mark(k, 3)
+            self.trace.mark(k, P_WOKE)
         for m in sorted(missing):
             i = int(m)
             self.misses[i] += 1
@@ -498,7 +511,7 @@ class AgentProcess:
         have not all arrived. Zenoh's thread itself never blocks.
         """
         if self.trace is not None:
-            self.trace.mark_once(reading.tick, 0)
+            self.trace.mark_once(reading.tick, A_RECEIVED)
         k = reading.tick
         with self.tick_lock:
             if self.finished.is_set():
@@ -552,20 +565,20 @@ class AgentProcess:
         loop = self.loop
         trace = self.trace
         if trace is not None:
-            trace.mark(reading.tick, 1)
+            trace.mark(reading.tick, A_READY)
         loop.offer_reading(reading)
         cmd, share = loop.tick(reading)
         if trace is not None:
-            trace.mark(reading.tick, 2)
+            trace.mark(reading.tick, A_COMPUTED)
         self.last_tick = reading.tick
         self.last_cmd = encode(cmd)
         self.cmd_pub.put(self.last_cmd)  # first: the plant is waiting for it
         if trace is not None:
-            trace.mark(reading.tick, 3)
+            trace.mark(reading.tick, A_COMMAND_SENT)
         if share is not None:
             self.share_pub.put(encode(share))
             if trace is not None:
-                trace.mark(reading.tick, 4)
+                trace.mark(reading.tick, A_SHARE_SENT)
         if self.journal is not None and reading.tick % loop.every == 0:
             self.journal.write(loop, reading.tick)  # after the sends: off the critical path
 
