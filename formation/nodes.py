@@ -23,6 +23,17 @@ Clocks:
   answer, so the run equals the in-process run bit for bit.
 * real time: the plant paces ticks by the wall clock and never waits; an
   agent answers the newest reading it has.
+
+Threads (lock-step): commands, readings and shares are taken on Zenoh's own
+network thread (direct callbacks: no hand-over to a Python thread per
+message). The plant's tick loop is woken once per tick, by the command that
+completes it. An agent runs its tick on the network thread that brought the
+reading, unless it must wait (before START, or for late shares at a protocol
+tick): then its main thread takes it, so Zenoh's thread never blocks.
+
+``FORMATION_TRACE=FOLDER`` makes each process record per-tick timestamps
+(:class:`TickTrace`); ``benchmarks/trace_ticks.py FOLDER`` shows where a
+tick's time goes (docs/speed.md).
 """
 
 from __future__ import annotations
@@ -35,6 +46,8 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 from bus import keys
 from bus.endpoint import Fifo, Subscription
@@ -171,6 +184,69 @@ class NodeError(RuntimeError):
     """A process that cannot go on; the message says why in one line."""
 
 
+# -- tracing ---------------------------------------------------------------------------------
+TRACE_ENV = "FORMATION_TRACE"  # a folder: every process writes its per-tick timestamps there
+
+PLANT_MARKS = ("start", "built", "sent", "woke", "stepped")
+P_START, P_BUILT, P_SENT, P_WOKE, P_STEPPED = range(len(PLANT_MARKS))
+AGENT_MARKS = ("received", "ready", "computed", "command_sent", "share_sent")
+A_RECEIVED, A_READY, A_COMPUTED, A_COMMAND_SENT, A_SHARE_SENT = range(len(AGENT_MARKS))
+
+
+class TickTrace:
+    """Per-tick timestamps of one process, for ``benchmarks/trace_ticks.py``.
+
+    ``time.perf_counter_ns`` is CLOCK_MONOTONIC on Linux: one clock for every
+    process of the machine, so the files of a run merge into one timeline.
+    The arrays are allocated up front (a mark is one clock read and one
+    store) and written as ``<folder>/<name>.npz`` by :meth:`dump`.
+    ``per_agent`` columns hold one timestamp per tick and robot (the plant's
+    reading publications and command arrivals).
+    """
+
+    def __init__(self, folder: Path, name: str, ticks: int, marks: tuple[str, ...],
+                 per_agent: tuple[str, ...] = (), n: int = 0) -> None:  # fmt: skip
+        self.path = Path(folder) / f"{name}.npz"
+        self.ticks = ticks
+        self.marks = marks
+        self.t = np.zeros((ticks + 1, len(marks)), np.int64)
+        self.per_agent = {c: np.zeros((ticks + 1, n), np.int64) for c in per_agent}
+        self.cpu_ns = np.zeros(2, np.int64)  # process CPU time at the first and the last tick
+
+    @classmethod
+    def from_env(cls, name: str, ticks: int, marks: tuple[str, ...],
+                 per_agent: tuple[str, ...] = (), n: int = 0) -> TickTrace | None:  # fmt: skip
+        folder = os.environ.get(TRACE_ENV)
+        if not folder:
+            return None
+        Path(folder).mkdir(parents=True, exist_ok=True)
+        return cls(Path(folder), name, ticks, marks, per_agent, n)
+
+    def mark(self, tick: int, column: int) -> None:
+        """The time now, as mark ``column`` of ``tick``."""
+        if 0 <= tick <= self.ticks:
+            self.t[tick, column] = time.perf_counter_ns()
+
+    def mark_once(self, tick: int, column: int) -> None:
+        """:meth:`mark`, unless ``tick`` has that mark already (a reading sent again)."""
+        if 0 <= tick <= self.ticks and not self.t[tick, column]:
+            self.t[tick, column] = time.perf_counter_ns()
+
+    def cpu(self, which: int) -> None:
+        """The process's CPU time now: 0 at the start of the ticks, 1 at their end."""
+        self.cpu_ns[which] = time.process_time_ns()
+
+    def mark_first(self, name: str, tick: int, agent: int) -> None:
+        """The time now in ``per_agent[name]`` of ``tick`` and ``agent``, unless set already."""
+        a = self.per_agent[name]
+        if 0 <= tick <= self.ticks and 0 <= agent < a.shape[1] and not a[tick, agent]:
+            a[tick, agent] = time.perf_counter_ns()
+
+    def dump(self) -> None:
+        np.savez(self.path, marks=np.array(self.marks), t=self.t, cpu_ns=self.cpu_ns,
+                 **self.per_agent)  # fmt: skip
+
+
 # -- the plant -----------------------------------------------------------------------------
 def run_plant(scenario: Scenario, opts: NodeOptions) -> int:
     """The world plant process: ticks the world, hands out readings, applies commands."""
@@ -195,18 +271,32 @@ class PlantProcess:
         self.scheduled_out: set[int] = set()  # crashed or paused by the schedule
         self.unscheduled_out: set[int] = set()  # seen dead or unresponsive
         self.misses = {i: 0 for i in range(self.n)}
-        self.agent_control: Fifo[Control] = Fifo()
-        node.subscribe(keys.any_command(node.run), lambda _s, cmd: self.loop.offer_command(cmd))
-        for i in range(self.n):
-            node.subscribe(keys.control(node.run, i), self.agent_control.sink)
+        self.trace = TickTrace.from_env("plant", sc.ticks, PLANT_MARKS,
+                                        ("sensor_put", "command_rx"), self.n)  # fmt: skip
+        # Commands are offered on Zenoh's own thread (direct): the arrival that completes
+        # a tick wakes the tick loop, one thread hand-over per tick instead of one more
+        # per command. The offer is short (an inbox push under a lock), never a wait.
+        node.subscribe(keys.any_command(node.run), self.on_command, direct=True)
         node.on_alive.append(lambda _event: self.loop.commands.wake())
         self.sensor_pubs = [
             publisher(node.session, keys.sensor(node.run, i)) for i in range(self.n)
         ]
+        self.roles = [keys.agent_role(i) for i in range(self.n)]
+        self._alive_seen: frozenset[str] | None = None
+        self._alive_agents: frozenset[int] = frozenset()
 
-    def alive_agents(self) -> set[int]:
-        alive = self.node.watcher.alive()
-        return {i for i in range(self.n) if keys.agent_role(i) in alive}
+    def on_command(self, _sender, cmd) -> None:
+        if self.trace is not None:
+            self.trace.mark_first("command_rx", cmd.tick, cmd.agent_id)
+        self.loop.offer_command(cmd)
+
+    def alive_agents(self) -> frozenset[int]:
+        """The agents whose liveliness the bus reports (kept until someone joins or leaves)."""
+        alive = self.node.watcher.snapshot()
+        if alive is not self._alive_seen:
+            self._alive_agents = frozenset(i for i, r in enumerate(self.roles) if r in alive)
+            self._alive_seen = alive
+        return self._alive_agents
 
     def run(self) -> int:
         node, rt = self.node, self.rt
@@ -221,7 +311,12 @@ class PlantProcess:
         node.watcher.wait_alive([keys.agent_role(i) for i in range(self.n)], rt.startup_timeout_s)
         start = time.perf_counter()
         last_progress = 0.0
+        trace = self.trace
+        if trace is not None:
+            trace.cpu(0)
         for k in range(self.sc.ticks):
+            if trace is not None:
+                trace.mark(k, P_START)
             if node.launcher_lost():
                 print("plant: the launcher is gone; stopping", file=sys.stderr)
                 return 4
@@ -231,11 +326,16 @@ class PlantProcess:
             else:
                 self._tick_lockstep(k)
             self.loop.step()
+            if trace is not None:
+                trace.mark(k, P_STEPPED)
             now = time.perf_counter()
             if k % 200 == 0 or now - last_progress > PROGRESS_EVERY_S:
                 node.control(ControlKind.PROGRESS, k)
                 last_progress = now
         wall = time.perf_counter() - start
+        if trace is not None:
+            trace.cpu(1)
+            trace.dump()
         if self.loop.tel is not None:
             self.loop.tel.flush()
         node.done(self._report(wall).to_json(), rt.startup_timeout_s)
@@ -285,7 +385,10 @@ class PlantProcess:
 
     # -- a tick ------------------------------------------------------------------
     def _publish(self, readings: list[SensorReading]) -> None:
+        trace = self.trace
         for r in readings:
+            if trace is not None:
+                trace.mark_first("sensor_put", r.tick, r.agent_id)
             self.sensor_pubs[r.agent_id].put(encode(r))
 
     def _tick_lockstep(self, k: int) -> None:
@@ -295,12 +398,16 @@ class PlantProcess:
         # Readings also go to agents seen gone that are alive again, so they catch up.
         back = sorted(self.unscheduled_out & self.alive_agents())
         readings = {r.agent_id: r for r in loop.readings(roster, members + back)}
+        if self.trace is not None:
+            self.trace.mark(k, P_BUILT)
         self._publish(list(readings.values()))
+        if self.trace is not None:
+            self.trace.mark(k, P_SENT)
         deadline = time.perf_counter() + rt.deadline_s
-        want = {str(i) for i in members}
+        want = [str(i) for i in members]
 
         def alive() -> set[str]:
-            return {str(i) for i in self.alive_agents()} | {str(i) for i in self.scheduled_out}
+            return {str(i) for i in self.alive_agents() | self.scheduled_out}
 
         while True:
             left = deadline - time.perf_counter()
@@ -308,6 +415,8 @@ class PlantProcess:
             if not missing or left <= 0:
                 break
             self._publish([readings[int(m)] for m in missing])
+        if self.trace is not None:
+            self.trace.mark(k, P_WOKE)
         for m in sorted(missing):
             i = int(m)
             self.misses[i] += 1
@@ -358,6 +467,11 @@ class AgentProcess:
         self.lockstep = opts.clock == "lockstep"
         self.started = threading.Event()
         self.finished = threading.Event()
+        # Lock-step: the network thread runs a tick itself when it need not wait, else hands
+        # the reading to the main thread; the lock keeps ticks (and their bookkeeping) whole.
+        self.tick_lock = threading.Lock()
+        self.handover: Fifo[SensorReading] = Fifo()
+        self.handed_tick = -1  # the newest tick handed to the main thread
         self.last_tick = -1
         self.last_cmd: bytes | None = None
         self.share_waits = 0
@@ -365,28 +479,79 @@ class AgentProcess:
         self.errors = 0
         self.sensors: Fifo[SensorReading] = Fifo()
         self.journal = _Journal(opts.journal) if opts.journal else None
+        self.trace = TickTrace.from_env(f"agent-{agent_id}.{opts.incarnation}", sc.ticks,
+                                        AGENT_MARKS)  # fmt: skip
+        # Readings and shares are taken on Zenoh's network thread (direct): see on_reading.
         node.subscribe(keys.sensor(node.run, agent_id),
-                       self.on_reading if self.lockstep else self.sensors.sink)  # fmt: skip
-        node.subscribe(keys.any_share(node.run), lambda _s, share: self.loop.offer_share(share))
+                       self.on_reading if self.lockstep else self.sensors.sink,
+                       direct=True)  # fmt: skip
+        node.subscribe(keys.any_share(node.run), lambda _s, share: self.loop.offer_share(share),
+                       direct=True)  # fmt: skip
         node.on_alive.append(lambda _event: self.loop.shares.wake())
         self.cmd_pub = publisher(node.session, keys.command(node.run, agent_id))
         self.share_pub = publisher(node.session, keys.share(node.run, agent_id))
         self.neighbour_roles = {keys.agent_role(j): str(j) for j in self.loop.hears}
+        self._alive_seen: frozenset[str] | None = None
+        self._alive_neighbours: set[str] = set()
 
     def alive_neighbours(self) -> set[str]:
-        alive = self.node.watcher.alive()
-        return {j for r, j in self.neighbour_roles.items() if r in alive}
+        """Neighbours whose liveliness the bus reports (kept until someone joins or leaves)."""
+        alive = self.node.watcher.snapshot()
+        if alive is not self._alive_seen:
+            self._alive_neighbours = {j for r, j in self.neighbour_roles.items() if r in alive}
+            self._alive_seen = alive
+        return self._alive_neighbours
 
     def on_reading(self, _sender, reading: SensorReading) -> None:
-        """Lock-step: the tick runs on the sensor subscriber's own thread, saving the
-        hand-over to the main thread (a thread wake-up per tick on a busy machine)."""
-        # A reading can overtake this process's own START bookkeeping: wait, never drop.
-        if not self.started.wait(self.rt.startup_timeout_s * 3) or self.finished.is_set():
-            return
-        if reading.tick <= self.last_tick:
-            if reading.tick == self.last_tick and self.last_cmd is not None:
-                self.cmd_pub.put(self.last_cmd)  # the plant did not get it: again
-            return
+        """Lock-step, on Zenoh's network thread: run the tick right here when it need not
+        wait (no thread hand-over at all: the common case), else hand it to the main thread.
+
+        A tick waits before START (a reading can overtake this process's own START
+        bookkeeping: never drop it) and at a protocol tick whose neighbours' shares
+        have not all arrived. Zenoh's thread itself never blocks.
+        """
+        if self.trace is not None:
+            self.trace.mark_once(reading.tick, A_RECEIVED)
+        k = reading.tick
+        with self.tick_lock:
+            if self.finished.is_set():
+                return
+            if k <= self.last_tick:
+                if k == self.last_tick and self.last_cmd is not None:
+                    self.cmd_pub.put(self.last_cmd)  # the plant did not get it: again
+                return
+            if k <= self.handed_tick:
+                return  # the main thread has it (this is the plant sending it again)
+            if self.started.is_set():
+                loop = self.loop
+                sources = loop.wait_sources(reading)
+                if not sources or not loop.shares.wait_raw(sources, k - loop.every, 0.0,
+                                                           self.alive_neighbours):  # fmt: skip
+                    self.share_waits += bool(sources)
+                    self._tick(reading)
+                    return
+            self.handed_tick = k
+        self.handover.put(reading)
+
+    def _handed(self, reading: SensorReading) -> None:
+        """Lock-step, on the main thread: wait for the shares this tick needs, then run it."""
+        loop = self.loop
+        sources = loop.wait_sources(reading)
+        if sources:
+            missing = loop.shares.wait_raw(sources, reading.tick - loop.every,
+                                           self.rt.deadline_s, self.alive_neighbours)  # fmt: skip
+            if missing:
+                log.warning("agent %d: tick %d: no share from %s in time", self.id,
+                            reading.tick, sorted(missing))  # fmt: skip
+        with self.tick_lock:
+            if sources:
+                self.share_waits += 1
+                self.share_misses += bool(missing)
+            if reading.tick > self.last_tick and not self.finished.is_set():
+                self._tick(reading)
+
+    def _tick(self, reading: SensorReading) -> None:
+        """One tick: the brain's step, then the command (the plant waits for it) and share."""
         try:
             self.tick_once(reading)
         except Exception:
@@ -398,25 +563,24 @@ class AgentProcess:
 
     def tick_once(self, reading: SensorReading) -> None:
         loop = self.loop
-        if self.lockstep:
-            sources = loop.wait_sources(reading)
-            if sources:
-                self.share_waits += 1
-                missing = loop.shares.wait_raw(sources, reading.tick - loop.every,
-                                               self.rt.deadline_s, self.alive_neighbours)  # fmt: skip
-                if missing:
-                    self.share_misses += 1
-                    log.warning("agent %d: tick %d: no share from %s in time", self.id,
-                                reading.tick, sorted(missing))  # fmt: skip
+        trace = self.trace
+        if trace is not None:
+            trace.mark(reading.tick, A_READY)
         loop.offer_reading(reading)
         cmd, share = loop.tick(reading)
-        if self.journal is not None and reading.tick % loop.every == 0:
-            self.journal.write(loop, reading.tick)
+        if trace is not None:
+            trace.mark(reading.tick, A_COMPUTED)
         self.last_tick = reading.tick
         self.last_cmd = encode(cmd)
         self.cmd_pub.put(self.last_cmd)  # first: the plant is waiting for it
+        if trace is not None:
+            trace.mark(reading.tick, A_COMMAND_SENT)
         if share is not None:
             self.share_pub.put(encode(share))
+            if trace is not None:
+                trace.mark(reading.tick, A_SHARE_SENT)
+        if self.journal is not None and reading.tick % loop.every == 0:
+            self.journal.write(loop, reading.tick)  # after the sends: off the critical path
 
     def run(self) -> int:
         node, rt, opts = self.node, self.rt, self.node.opts
@@ -434,6 +598,8 @@ class AgentProcess:
         peers = (list(self.neighbour_roles) if opts.peers is None
                  else [keys.agent_role(j) for j in opts.peers if j in self.loop.hears])  # fmt: skip
         node.watcher.wait_alive(peers, rt.startup_timeout_s)
+        if self.trace is not None:
+            self.trace.cpu(0)
         self.started.set()
         stop_seen = threading.Event()
 
@@ -445,8 +611,11 @@ class AgentProcess:
             return stop_seen.is_set()
 
         if self.lockstep:
-            while not self.finished.wait(0.2) and not stopped():
-                pass  # the ticks run on the sensor thread; this thread only watches for the end
+            # Most ticks run on the network thread; this one takes those that must wait.
+            while not self.finished.is_set() and not stopped():
+                reading = self.handover.get(timeout=0.2)
+                if reading is not None:
+                    self._handed(reading)
             self.finished.wait(rt.deadline_s)  # a STOP may overtake the last tick's bookkeeping
         else:
             while True:
@@ -460,6 +629,9 @@ class AgentProcess:
                 if newest.tick > self.last_tick:
                     self.tick_once(newest)
         self.finished.set()
+        if self.trace is not None:
+            self.trace.cpu(1)
+            self.trace.dump()
         if node.launcher_lost():
             print(f"agent {self.id}: the launcher is gone; stopping", file=sys.stderr)
             return 4
