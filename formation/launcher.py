@@ -111,12 +111,24 @@ class Launcher:
         self.run_id = opts.run_id or keys.new_run_id()
         secure = opts.secure or opts.credentials is not None or bool(sc.bus and sc.bus.secure)
         self.secure = secure
-        if opts.router:
-            self.own_cfg = client_config(opts.router, secure=secure)
-            self.bus_args = ["--router", opts.router]
+        tuning = bus_tuning(sc)
+        router, hub = opts.router, None
+        if sc.bus is not None and router is None:
+            # The scenario's [bus] picks the topology when no flag does.
+            if sc.bus.mode == "client":
+                router = sc.bus.connect[0]
+            elif sc.bus.mode == "router":
+                raise LaunchError("[bus] mode = \"router\" is for `formation router`; a run is "
+                                  "peer (the launcher is the hub) or client of a router")  # fmt: skip
+            elif sc.bus.listen:
+                hub = sc.bus.listen[0]
+        self.router = router
+        if router:
+            self.own_cfg = client_config(router, secure=secure, **tuning)
+            self.bus_args = ["--router", router]
         else:
-            hub = loopback_endpoint(free_tcp_port(), secure=secure)
-            self.own_cfg = hub_config(hub, secure=secure)
+            hub = hub or loopback_endpoint(free_tcp_port(), secure=secure)
+            self.own_cfg = hub_config(hub, secure=secure, **tuning)
             self.bus_args = ["--connect", hub]
         self.children: dict[str, Child] = {}
         self.retired: list[tuple[str, Child]] = []  # killed or replaced incarnations
@@ -144,7 +156,7 @@ class Launcher:
 
         if self.opts.credentials:
             return str(Path(self.opts.credentials).resolve())
-        if self.opts.run_id is None and self.opts.router:
+        if self.opts.run_id is None and self.router:
             raise LaunchError("a secure run through a router needs --credentials (the router "
                               "holds them before the run starts)")  # fmt: skip
         base = Path(self.opts.credentials_dir) if self.opts.credentials_dir else self.work
@@ -215,6 +227,7 @@ class Launcher:
                     raise LaunchError("no process listens to the launcher")
                 t_start = time.perf_counter()
                 self._send(ControlKind.START)
+                self.last_progress = (0, time.monotonic(), "")  # the watchdog counts from START
                 if on_started is not None:
                     on_started(session, self.run_id)
                 self._until_plant_done()
@@ -255,7 +268,7 @@ class Launcher:
             "exit_codes": codes,
             "pids": self.pids,
             "startup_s": t_start - start,
-            "router": opts.router,
+            "router": self.router,
             "bad_reports": self.bad_reports,
         }
         if self._tmp is not None:
@@ -290,7 +303,7 @@ class Launcher:
                 "--run-id", self.run_id, "--out", str(Path(o.record_path).resolve()),
                 "--connect", self.bus_args[1], *self.bus_args[2:]]  # fmt: skip
         argv += ["--view"] if o.view else []
-        env = {"FORMATION_ZENOH_MODE": "client"} if o.router else None
+        env = {"FORMATION_ZENOH_MODE": "client"} if self.router else None
         child = Child(argv, env=env)
         try:
             child.wait_line("READY recorder", self.rt.startup_timeout_s)
@@ -502,6 +515,14 @@ def _recording(child: Child, opts: LaunchOptions, result: RunResult) -> dict:
     )
 
 
+def bus_tuning(scenario: Scenario) -> dict[str, Any]:
+    """The scenario's [bus] settings that apply whoever picks the topology (the launcher's
+    hub or router): the link lease and the low-latency transport."""
+    if scenario.bus is None:
+        return {}
+    return {"lease_ms": scenario.bus.lease_ms, "lowlatency": scenario.bus.lowlatency}
+
+
 def node_bus_config(
     connect: str | None,
     router: str | None,
@@ -513,12 +534,13 @@ def node_bus_config(
     """A child's bus configuration from its flags, else the scenario's [bus], else the env;
     with ``credentials`` (the run's folder) secure as ``role``."""
     secure = credentials is not None
+    tuning = bus_tuning(scenario)
     if router:
-        cfg = client_config(router, secure=secure)
+        cfg = client_config(router, secure=secure, **tuning)
     elif connect:
-        cfg = member_config(connect, secure=secure)
+        cfg = member_config(connect, secure=secure, **tuning)
     elif listen:
-        cfg = hub_config(listen, secure=secure)
+        cfg = hub_config(listen, secure=secure, **tuning)
     else:
         cfg = BusConfig.from_env(base=scenario.bus) if scenario.bus else BusConfig.from_env()
     if secure:

@@ -111,7 +111,7 @@ def test_hostile_messages_on_every_key_are_refused_counted_and_change_nothing():
     assert result.extra["processes"]["exit_codes"] == {"plant": 0, "agent/0": 0, "agent/1": 0,
                                                        "agent/2": 0}  # fmt: skip
     # Every one was refused by every subscriber that heard it: sensor/i by agent i; command/i
-    # by the plant; share/i by the 3 agents; control/i by the plant (and the launcher, control/*);
+    # by the plant; share/i by the 3 agents; control/i by the launcher (control/*);
     # control/launcher by the plant, 3 agents and the launcher; telemetry by nobody (no
     # recorder). The forged DONE on control/plant is well formed: the launcher refuses the
     # report itself (a bad report, counted) and carries on.
@@ -121,7 +121,7 @@ def test_hostile_messages_on_every_key_are_refused_counted_and_change_nothing():
         channel = keys.parse(key).channel.value
         sender = keys.parse(key).sender
         if channel == "control":
-            expected += count * (5 if sender == keys.LAUNCHER else 0 if sender == keys.PLANT else 2)
+            expected += count * (5 if sender == keys.LAUNCHER else 0 if sender == keys.PLANT else 1)
         else:
             expected += count * per_key.get(channel, 0)
     assert result.extra["bus"]["malformed"] == expected
