@@ -1,9 +1,11 @@
-"""Controller design on the nominal model: LQR gains, poles, Lyapunov P, kg, lambda.
+"""Controller design on the nominal model: LQR gains, poles, Lyapunov P, kg, lambda, margins.
 
 Section 4 of the paper. The two channels of eq. 2 decouple: longitudinal
 ``[p, theta, p_dot, theta_dot]`` driven by ``C_L + C_R`` and yaw
-``[psi, psi_dot]`` driven by ``C_L - C_R``. Every function here takes plain
-numpy arrays.
+``[psi, psi_dot]`` driven by ``C_L - C_R``. Everything here is numpy alone: a
+robot process builds its controller from these functions and must not import
+scipy or python-control (memory budget, start-up time). The tests check every
+function against scipy / python-control.
 """
 
 from __future__ import annotations
@@ -11,8 +13,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import solve_continuous_lyapunov
 
+from model.discrete import expm, zoh
 from model.robot import LONG, PAPER_K, YAW
 
 # Weights that python-control's lqr turns into (nearly) the paper's K (CHECKS.md).
@@ -20,18 +22,45 @@ LQR_Q_LONG = np.diag([10.0, 100.0, 10.0, 100.0])
 LQR_Q_YAW = np.diag([1.0, 10.0])
 LQR_R = 1.0
 
+# control.lqr with the weights above on the paper's model (tests/test_design.py recomputes it).
+K_LQR = np.array(
+    [
+        [-3.162277660168371, -53.29773698900266, -6.066869847103035, -13.664605711825324, 0, 0],
+        [0.0, 0.0, 0.0, 0.0, 1.0000000000000044, 3.178175577277002],
+    ]
+)
+
 CHANNELS = (LONG, YAW)
+CHANNEL_NAMES = ("longitudinal", "yaw")
+# Per channel, the positions (inside the channel's states) of the tracked output and its rate:
+# p and p_dot for the longitudinal channel, psi and psi_dot for yaw.
+TRACKED = (0, 0)
+RATES = (2, 1)
+
+
+def care(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """X solving A^T X + X A - X B R^-1 B^T X + Q = 0, from the Hamiltonian's stable subspace.
+
+    The textbook method (Laub 1979) in numpy; exact to ~1e-12 for these small systems.
+    """
+    n = len(A)
+    Rinv = np.linalg.inv(np.atleast_2d(R))
+    H = np.block([[A, -B @ Rinv @ B.T], [-Q, -A.T]])
+    w, V = np.linalg.eig(H)
+    stable = V[:, w.real < 0]
+    if stable.shape[1] != n:
+        raise ValueError("care: the Hamiltonian has eigenvalues on the imaginary axis")
+    X = np.real(stable[n:] @ np.linalg.inv(stable[:n]))
+    return 0.5 * (X + X.T)
 
 
 def lqr_gain(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """K (2x6) from ``control.lqr`` per channel with the weights above."""
-    import control  # imported here: a robot process using the paper's K never needs it
-
+    """K (2x6) of the LQR per channel with the weights above (what ``control.lqr`` gives)."""
     K = np.zeros((2, 6))
-    K_long, _, _ = control.lqr(A[LONG, LONG], B[LONG, :1], LQR_Q_LONG, LQR_R)
-    K_yaw, _, _ = control.lqr(A[YAW, YAW], B[YAW, 1:], LQR_Q_YAW, LQR_R)
-    K[0, LONG] = np.ravel(K_long)
-    K[1, YAW] = np.ravel(K_yaw)
+    for c, (s, Q) in enumerate(zip(CHANNELS, (LQR_Q_LONG, LQR_Q_YAW))):
+        b = B[s, c : c + 1]
+        X = care(A[s, s], b, Q, np.array([[LQR_R]]))
+        K[c, s] = (b.T @ X / LQR_R).ravel()
     return K
 
 
@@ -72,9 +101,17 @@ def channels(A: np.ndarray, B: np.ndarray, K: np.ndarray) -> tuple[Channel, Chan
 
 
 def lyapunov_P(Am: np.ndarray, Q: np.ndarray | None = None) -> np.ndarray:
-    """P solving Am^T P + P Am = -Q (section 3.3), Q = I by default."""
-    Q = np.eye(len(Am)) if Q is None else Q
-    return solve_continuous_lyapunov(Am.T, -Q)
+    """P solving Am^T P + P Am = -Q (section 3.3), Q = I by default.
+
+    Solved as the linear system (I kron Am^T + Am^T kron I) vec(P) = -vec(Q): at most
+    16 unknowns here, so the direct solve is exact and needs no scipy.
+    """
+    n = len(Am)
+    Q = np.eye(n) if Q is None else np.asarray(Q, dtype=float)
+    eye = np.eye(n)
+    M = np.kron(eye, Am.T) + np.kron(Am.T, eye)
+    P = np.linalg.solve(M, -Q.reshape(-1)).reshape(n, n)
+    return 0.5 * (P + P.T)
 
 
 def kg(Am: np.ndarray, b: np.ndarray, c: np.ndarray) -> float:
@@ -82,39 +119,105 @@ def kg(Am: np.ndarray, b: np.ndarray, c: np.ndarray) -> float:
     return float(-1.0 / (c @ np.linalg.solve(Am, b)))
 
 
-def l1_norm(sys, t_end: float = 30.0, n: int = 100001) -> float:
-    """L1 norm (integral of |impulse response|) of a stable SISO ``signal.StateSpace``."""
-    from scipy import signal
+@dataclass(frozen=True)
+class SampledChannel:
+    """A channel sampled at the control period Ts with a zero-order hold.
 
-    t = np.linspace(0.0, t_end, n)
-    _, y = signal.impulse(sys, T=t)
-    return float(np.trapezoid(np.abs(y), t))
+    ``x[k+1] = Phi x[k] + Gd v[k]``; ``Ad = Phi - Gd K`` is the sampled nominal loop
+    (the discrete A_m); ``P`` solves Am^T P + P Am = -I and ``beta = b^T P Gd`` is how
+    much one period of a constant input error moves the L1 error signal x_tilde^T P b.
+    """
+
+    index: int  # 0: longitudinal, 1: yaw
+    states: tuple[int, ...]  # indices into X
+    A: np.ndarray
+    b: np.ndarray
+    K: np.ndarray
+    Ts: float
+    Phi: np.ndarray
+    Gd: np.ndarray
+    P: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return len(self.b)
+
+    @property
+    def Am(self) -> np.ndarray:
+        return self.A - np.outer(self.b, self.K)
+
+    @property
+    def Ad(self) -> np.ndarray:
+        return self.Phi - np.outer(self.Gd, self.K)
+
+    @property
+    def Pb(self) -> np.ndarray:
+        return self.P @ self.b
+
+    @property
+    def beta(self) -> float:
+        return float(self.Pb @ self.Gd)
+
+    @property
+    def tracked(self) -> int:
+        return TRACKED[self.index]
+
+    @property
+    def rate(self) -> int:
+        return RATES[self.index]
+
+
+def sampled_channels(
+    A: np.ndarray, B: np.ndarray, K: np.ndarray, Ts: float
+) -> tuple[SampledChannel, SampledChannel]:
+    """Both channels of (A, B, K) sampled at Ts."""
+    out = []
+    for c, s in enumerate(CHANNELS):
+        a, b, k = A[s, s].copy(), B[s, c].copy(), K[c, s].copy()
+        Phi, Gd = zoh(a, b[:, None], Ts)
+        P = lyapunov_P(a - np.outer(b, k))
+        states = tuple(range(s.start, s.stop))
+        out.append(SampledChannel(c, states, a, b, k, Ts, Phi, Gd[:, 0], P))
+    return tuple(out)
+
+
+def impulse_l1_norm(
+    A: np.ndarray, b: np.ndarray, C: np.ndarray, t_end: float = 30.0, dt: float = 5e-4
+) -> np.ndarray:
+    """Integral of |C e^(At) b| over [0, t_end] per output row of C (L1 norms), numpy only.
+
+    The states on the grid t_j = j dt are built by doubling: with E = e^(A dt), the block
+    [x_0 .. x_{m-1}] gives [x_m .. x_{2m-1}] = E^m [x_0 .. x_{m-1}], so 2^17 samples cost
+    17 small matrix products (about 10 ms) instead of 150 000 Python steps. Trapezoidal rule.
+    """
+    n_steps = int(round(t_end / dt))
+    E = expm(A * dt)
+    X = b[:, None].astype(float)
+    power = E
+    while X.shape[1] < n_steps + 1:
+        X = np.concatenate([X, power @ X], axis=1)
+        power = power @ power
+    Y = np.abs(C @ X[:, : n_steps + 1])
+    return dt * (Y.sum(axis=1) - 0.5 * (Y[:, 0] + Y[:, -1]))
 
 
 def l1_lambda(ch: Channel, k: float, L: float) -> float:
     """lambda = ||G||_L1 L with G = H (1 - C), H = (sI - Am)^-1 b, C = k / (s + k).
 
     The L1 stability condition of section 3.3 (w = 1, so C(s) = w k / (s + w k)).
-    The output is the sum of absolute impulse responses of every state.
+    ||G||_L1 of the vector G is the largest of its states' L1 norms.
     """
     n = len(ch.A)
-    # G(s) = H(s) s / (s + k): augment H with the filter's state.
+    # G(s) = H(s) s / (s + k): drive H with u - k z, z' = -k z + u.
     Ag = np.zeros((n + 1, n + 1))
     Ag[:n, :n] = ch.Am
-    Ag[n, n] = -k
-    Bg = np.zeros((n + 1, 1))
-    Bg[:n, 0] = ch.b
-    Bg[n, 0] = 1.0
-    # s/(s+k) u = u - k/(s+k) u: drive H with (u - k z) where z' = -k z + u.
     Ag[:n, n] = -k * ch.b
-    total = 0.0
-    for i in range(n):
-        C = np.zeros((1, n + 1))
-        C[0, i] = 1.0
-        from scipy import signal
-
-        total = max(total, l1_norm(signal.StateSpace(Ag, Bg, C, np.zeros((1, 1)))))
-    return total * L
+    Ag[n, n] = -k
+    bg = np.zeros(n + 1)
+    bg[:n] = ch.b
+    bg[n] = 1.0
+    norms = impulse_l1_norm(Ag, bg, np.eye(n + 1)[:n])
+    return float(norms.max() * L)
 
 
 @dataclass(frozen=True)
@@ -138,7 +241,7 @@ class Design:
 
 
 def design(A: np.ndarray, B: np.ndarray, K: np.ndarray) -> Design:
-    """Poles of the open loop, of A - B K, and of python-control's LQR for comparison."""
+    """Poles of the open loop, of A - B K, and of the LQR for comparison."""
     K_lqr = lqr_gain(A, B)
     return Design(
         K=K,
@@ -147,3 +250,27 @@ def design(A: np.ndarray, B: np.ndarray, K: np.ndarray) -> Design:
         closed_loop_poles=np.linalg.eigvals(A - B @ K),
         closed_loop_poles_lqr=np.linalg.eigvals(A - B @ K_lqr),
     )
+
+
+def design_report(spec) -> dict:
+    """The run summary's ``design`` section for a :class:`agents.motion.MotionSpec`.
+
+    K and the LQR comparison, closed-loop poles, the L1 lambda per channel, and
+    ``margins[controller][channel] = {"ms", "delay_margin_s", ...}`` for l1, pid, lqr and
+    dob at the plant input of the sampled loop (``agents.margins``), plus the margins of
+    the continuous L1 reference system (the limit of fast adaptation). About 20 ms.
+    """
+    from agents.margins import all_margins, l1_reference_margins
+
+    A, B, K = spec.A, spec.B, spec.K
+    d = design(A, B, K).to_dict()
+    chans = channels(A, B, K)
+    d["l1_lambda"] = [l1_lambda(c, k, spec.l1.theta_max) for c, k in zip(chans, spec.l1.k)]
+    d["margins"] = all_margins(spec)
+    d["l1_reference_margins"] = l1_reference_margins(spec)
+    d["margins_at"] = (
+        "plant input of the sampled loop (zero-order hold at the control period); "
+        "ms = max |1 / (1 + L)|, delay_margin_s = min over crossovers of phase margin / "
+        "crossover frequency"
+    )
+    return d

@@ -1,41 +1,58 @@
 """L1 adaptive motion control, eq. 10-11 of the paper (Hovakimyan & Cao's architecture).
 
-Per channel c (longitudinal, yaw) with state x_c, input gain b_c and the
-nominal loop Am = A - b K:
+The augmentation acts in tracking-error coordinates. Per channel c (longitudinal,
+yaw), with the channel's state x, its reference x_ref, the error e = x - x_ref, the
+input gain b and the nominal loop Am = A - b K:
 
-* state predictor (eq. 11)  x_hat' = Am x_hat + b (w_hat u + theta_hat^T x + sigma_hat)
-* adaptive laws             h_hat' = Gamma Proj(h_hat, -phi x_tilde^T P b),
-  with h = [w, theta, sigma], regressor phi = [u, x, 1], x_tilde = x_hat - x,
-  Am^T P + P Am = -Q
-* control law               u = -k D(s) (w_hat u + theta_hat^T x + sigma_hat - r),
-  D(s) = 1/s, r = K x_ref (for a position step this is the paper's kg r).
+* command           v = -K e + u                     (the LQR tracking loop plus L1's u)
+* plant (eq. 10)    x' = A x + b (w v + theta^T x + delta)
+* predictor (eq. 11) x_hat' = Am x_hat + b K x_ref + b (w_hat v - v_lqr + theta_hat^T e + sigma_hat)
+* adaptive laws     [w_hat, theta_hat, sigma_hat]' = Gamma Proj(., -phi x_tilde^T P b),
+  regressor phi = [v / v_max, e, 1], x_tilde = x_hat - x, Am^T P + P Am = -I
+* control law       u = -k D(s) (w_hat v - v_lqr + theta_hat^T e + sigma_hat), D(s) = 1/s,
+  so u = -C(s) eta_hat with C(s) = w_hat k / (s + w_hat k) (eq. 10-11's low-pass filter).
 
-Discretisation at the control period Ts (sound at any Ts, see docs/model.md):
+Why these coordinates (issue 8): written on the absolute state, the regressor held p
+(~90 m) and the whole torque including K x_ref (~290 N m); the normalised step then
+cancelled Gamma and w_hat, theta_hat adapted on huge signals and ran away under one
+period of actuation delay. Here every regressor entry is of the size of the disturbance
+or smaller. theta(t)^T x_ref, the part of theta(t)^T x that the reference carries (0.1 p
+with p ~ 90 m is ~9 N m), is a matched time-varying disturbance that sigma_hat takes;
+theta_hat models the state-proportional uncertainty about the trajectory.
 
-* predictor: exact zero-order hold of the sampled loop (Phi - Gamma_d K), so
-  with no uncertainty and the estimates at their nominal values x_tilde stays 0;
-* adaptation: the gradient law integrated implicitly (backward Euler in the
-  predictor error), which gives the normalised step
-  ``dh = -Gamma Ts phi e / (1 + Gamma Ts beta |phi|^2)``, ``beta = b^T P Gamma_d``.
-  Forward Euler with Gamma = 5000 diverges above Ts ~ 1e-4 s (CHECKS.md); this
-  step never overshoots the error it corrects, whatever Gamma and Ts;
-* projection: the operator of section 3.3 on the gradient, then a clamp to
-  the outer bound so a discrete step can never leave the set;
-* filter: exact discretisation of u' = -k w_hat u + k (r - theta_hat^T x - sigma_hat).
+Discretisation at the control period Ts (docs/model.md):
+
+* predictor: exact zero-order hold of the sampled loop (Ad = Phi - Gd K): with no
+  uncertainty and nominal estimates x_tilde stays exactly 0;
+* adaptation: the gradient law integrated implicitly in the prediction error, the
+  normalised step ``dh = -Ts Gamma phi e / (1 + Ts beta phi^T Gamma phi)``,
+  ``e = x_tilde^T P b``, ``beta = b^T P Gd``. With the small regressors here
+  Ts Gamma beta is 0.03-0.08, so Gamma sets the adaptation rate (it no longer cancels);
+  the step still never overshoots the error it corrects;
+* projection: the operator of section 3.3 on the step per parameter group, then a clamp
+  to the outer bound, so the estimates never leave their sets;
+* filter: exact discretisation of u' = -k w_hat u - k ((w_hat - 1) v_lqr + theta_hat^T e +
+  sigma_hat) over the period;
+* torque limit: the command is brought inside the wheel limit, the predictor is driven by
+  the limited command and the filter state is reset to what was applied (anti-windup).
+
+``step`` is plain float arithmetic (no numpy): see issue 10 and benchmarks/bench_controllers.py.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm
 
-from agents.design import CHANNELS, lyapunov_P
+from agents.design import SampledChannel, sampled_channels
+from model.robot import limit_v
 
 
 def projection(theta: np.ndarray, y: np.ndarray, theta_max: float, eps: float = 0.1) -> np.ndarray:
-    """The projection operator Proj(theta, y) of section 3.3.
+    """The projection operator Proj(theta, y) of section 3.3 (reference form, numpy).
 
     With f(theta) = ((eps + 1) |theta|^2 - theta_max^2) / (eps theta_max^2),
     Proj = y - grad f (grad f . y) f / |grad f|^2 when f > 0 and y points
@@ -49,129 +66,362 @@ def projection(theta: np.ndarray, y: np.ndarray, theta_max: float, eps: float = 
     return y
 
 
+def _pair(value, name: str) -> tuple[float, float]:
+    """A per-channel pair from a pair or one number for both channels."""
+    if isinstance(value, int | float):
+        return (float(value), float(value))
+    pair = tuple(float(v) for v in value)
+    if len(pair) != 2:
+        raise ValueError(f"L1Params.{name}: expected one number or two (per channel), got {value}")
+    return pair
+
+
 @dataclass(frozen=True)
 class L1Params:
-    """Section 4's values; k (filter bandwidth) per channel is an assumption (CHECKS.md)."""
+    """Parameters of the L1 augmentation; per-channel pairs are (longitudinal, yaw).
 
-    gamma: float = 5000.0
+    ``k``: the filter bandwidths k1, k2 = 90, 100 rad/s of section 4 (CHECKS.md: reading
+    k = diag(k1, k2) is an assumption). ``gamma``: adaptation gain of theta_hat and
+    sigma_hat. The paper's 5000 is kept for the longitudinal channel; yaw uses 1000 so
+    that Gamma b^T P b, the rate at which the predictor error is absorbed, is the same in
+    both channels (3330 and 3220 s^-2): with 5000 in yaw the loop's delay margin is 5.3 ms
+    and one control period of delay nearly destabilises it (docs/model.md, the table).
+    ``adapt_w``: adapt w_hat (actuator effectiveness, regressor v / v_max with v_max the
+    largest channel command, gain ``gamma``) or keep it at 1 when w is known (the
+    scenario's w = [1 1]). ``theta_max``, ``w_bounds``, ``sigma_max``: projection sets;
+    ``sigma_max = None`` is the most the wheels can apply (2 wheel_torque_max). ``eps``:
+    the projection's boundary layer.
+    """
+
+    gamma: tuple[float, float] = (3911.0, 1317.0)
     theta_max: float = 0.6
     k: tuple[float, float] = (90.0, 100.0)
     w_bounds: tuple[float, float] = (0.5, 1.5)
-    sigma_max: float = 20.0  # N m
+    sigma_max: float | None = None  # N m
     eps: float = 0.1
+    adapt_w: bool = False
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "gamma", _pair(self.gamma, "gamma"))
+        object.__setattr__(self, "k", _pair(self.k, "k"))
+        lo, hi = self.w_bounds
+        if not 0.0 < lo < 1.0 < hi:
+            raise ValueError(
+                f"L1Params.w_bounds: must satisfy 0 < lo < 1 < hi, got {self.w_bounds}"
+            )
+        if min(self.gamma) < 0 or min(self.k) <= 0 or self.theta_max <= 0 or self.eps <= 0:
+            raise ValueError(f"L1Params: gamma >= 0, k > 0, theta_max > 0, eps > 0 ({self})")
+
+
+@dataclass(frozen=True)
+class L1Channel:
+    """The constants of one channel's L1 augmentation (numpy; see :class:`L1Controller`)."""
+
+    ch: SampledChannel
+    gamma: float
+    k: float
+    v_max: float  # N m: the channel's largest command, scales w_hat's regressor
+    sigma_max: float
+    theta_max: float
+    w_bounds: tuple[float, float]
+    eps: float
+    adapt_w: bool
+
+    @property
+    def decay(self) -> float:
+        """e^(-k Ts): the filter's decay over one period with w_hat = 1."""
+        return math.exp(-self.k * self.ch.Ts)
+
+    @property
+    def sigma_gain(self) -> float:
+        """The normalised step's gain on sigma_hat when only sigma adapts (linearisation)."""
+        g = self.gamma * self.ch.Ts
+        return g / (1.0 + g * self.ch.beta)
+
+
+def l1_channels(
+    A: np.ndarray,
+    B: np.ndarray,
+    K: np.ndarray,
+    Ts: float,
+    params: L1Params,
+    wheel_torque_max: float,
+) -> tuple[L1Channel, L1Channel]:
+    """Both channels' constants."""
+    v_max = 2.0 * wheel_torque_max
+    sigma_max = v_max if params.sigma_max is None else params.sigma_max
+    return tuple(
+        L1Channel(
+            ch=ch,
+            gamma=params.gamma[c],
+            k=params.k[c],
+            v_max=v_max,
+            sigma_max=sigma_max,
+            theta_max=params.theta_max,
+            w_bounds=params.w_bounds,
+            eps=params.eps,
+            adapt_w=params.adapt_w,
+        )
+        for c, ch in enumerate(sampled_channels(A, B, K, Ts))
+    )
+
+
+def _project_scalar(value: float, step: float, centre: float, bound: float, eps: float) -> float:
+    """value + Proj(value, step) on the interval |value - centre| <= bound, then clamped."""
+    c = value - centre
+    f = ((eps + 1.0) * c * c - bound * bound) / (eps * bound * bound)
+    if f > 0.0 and c * step > 0.0:
+        step *= 1.0 - f  # the outward part, scaled by f as Proj does (grad f is parallel to c)
+    c += step
+    if c > bound:
+        c = bound
+    elif c < -bound:
+        c = -bound
+    return centre + c
+
+
+class _ChannelBase:
+    """Constants and estimates common to both channels (plain floats)."""
+
+    __slots__ = (
+        "K", "Gd", "Pb", "Ad", "beta", "g", "g_w", "k_Ts", "decay", "v_scale", "sigma_max",
+        "theta_max", "w_mid", "w_half", "eps", "w", "theta", "sigma", "u", "x_hat", "x_tilde",
+        "phi_v", "phi_e", "ready", "e", "v_lqr", "u_des", "ref_ff",
+    )  # fmt: skip
+
+    def __init__(self, d: L1Channel):
+        ch = d.ch
+        self.K = tuple(float(k) for k in ch.K)
+        self.Gd = tuple(float(g) for g in ch.Gd)
+        self.Pb = tuple(float(p) for p in ch.Pb)
+        self.Ad = tuple(float(a) for a in ch.Ad.ravel())  # row major
+        self.beta = ch.beta
+        self.g = d.gamma * ch.Ts  # theta_hat, sigma_hat
+        self.g_w = self.g if d.adapt_w else 0.0
+        self.k_Ts = d.k * ch.Ts
+        self.decay = d.decay
+        self.v_scale = 1.0 / d.v_max
+        self.sigma_max = d.sigma_max
+        self.theta_max = d.theta_max
+        self.w_mid = 0.5 * (d.w_bounds[0] + d.w_bounds[1])
+        self.w_half = 0.5 * (d.w_bounds[1] - d.w_bounds[0])
+        self.eps = d.eps
+        self.reset((0.0,) * ch.n)
+
+    def reset(self, x: Sequence[float]) -> None:
+        n = len(x)
+        self.x_hat = tuple(float(v) for v in x)
+        self.w = 1.0
+        self.theta = (0.0,) * n
+        self.sigma = 0.0
+        self.u = 0.0
+        self.x_tilde = (0.0,) * n
+        self.phi_v = 0.0
+        self.phi_e = (0.0,) * n
+        self.ready = False  # no regressor yet: nothing to adapt on the first tick
+        self.e = (0.0,) * n
+        self.v_lqr = self.u_des = self.ref_ff = 0.0
+
+    def _filter(self, v_lqr: float, theta_e: float) -> float:
+        """u' = -k (w_hat u + (w_hat - 1) v_lqr + theta_hat^T e + sigma_hat), exact over Ts."""
+        w = self.w
+        rest = (w - 1.0) * v_lqr + theta_e + self.sigma
+        decay = self.decay if w == 1.0 else math.exp(-self.k_Ts * w)
+        target = -rest / w
+        self.u_des = target + (self.u - target) * decay
+        self.v_lqr = v_lqr
+        return v_lqr + self.u_des
+
+    def _applied(self, v: float, theta_e: float) -> float:
+        """Anti-windup (u is what went out) and the predictor's drive K x_ref + u + eta_hat."""
+        u = self.u_des if v == self.v_lqr + self.u_des else v - self.v_lqr
+        self.u = u
+        self.phi_v = v * self.v_scale
+        self.phi_e = self.e
+        self.ready = True
+        return self.ref_ff + u + (self.w - 1.0) * v + theta_e + self.sigma
+
+    def _adapt_scalars(self, s: float) -> None:
+        """The normalised step s's part on w_hat and sigma_hat, with projection."""
+        eps = self.eps
+        if self.g_w:
+            step = -self.g_w * self.phi_v * s
+            self.w = _project_scalar(self.w, step, self.w_mid, self.w_half, eps)
+        self.sigma = _project_scalar(self.sigma, -self.g * s, 0.0, self.sigma_max, eps)
+
+    def _normalised(self, err: float, e2: float) -> float:
+        """err / (1 + beta phi^T Gamma phi): the implicit gradient step's common factor."""
+        pv = self.phi_v
+        return err / (1.0 + self.beta * (self.g_w * pv * pv + self.g * (e2 + 1.0)))
+
+
+class _Longitudinal(_ChannelBase):
+    """[p, theta, p_dot, theta_dot] driven by C_L + C_R; the maths of _ChannelBase unrolled."""
+
+    __slots__ = ()
+
+    def command(self, X: Sequence[float], R: Sequence[float]) -> float:
+        h0, h1, h2, h3 = self.x_hat
+        x0, x1, x2, x3 = X[0], X[1], X[2], X[3]
+        t0, t1, t2, t3 = h0 - x0, h1 - x1, h2 - x2, h3 - x3
+        self.x_tilde = (t0, t1, t2, t3)
+        if self.ready:
+            p0, p1, p2, p3 = self.Pb
+            self._adapt(p0 * t0 + p1 * t1 + p2 * t2 + p3 * t3)
+        r0, r1, r2, r3 = R[0], R[1], R[2], R[3]
+        e0, e1, e2, e3 = x0 - r0, x1 - r1, x2 - r2, x3 - r3
+        self.e = (e0, e1, e2, e3)
+        k0, k1, k2, k3 = self.K
+        self.ref_ff = k0 * r0 + k1 * r1 + k2 * r2 + k3 * r3
+        q0, q1, q2, q3 = self.theta
+        v_lqr = -(k0 * e0 + k1 * e1 + k2 * e2 + k3 * e3)
+        return self._filter(v_lqr, q0 * e0 + q1 * e1 + q2 * e2 + q3 * e3)
+
+    def commit(self, v: float) -> None:
+        e0, e1, e2, e3 = self.e
+        q0, q1, q2, q3 = self.theta
+        drive = self._applied(v, q0 * e0 + q1 * e1 + q2 * e2 + q3 * e3)
+        h0, h1, h2, h3 = self.x_hat
+        a00, a01, a02, a03, a10, a11, a12, a13, a20, a21, a22, a23, a30, a31, a32, a33 = self.Ad
+        g0, g1, g2, g3 = self.Gd
+        self.x_hat = (
+            a00 * h0 + a01 * h1 + a02 * h2 + a03 * h3 + g0 * drive,
+            a10 * h0 + a11 * h1 + a12 * h2 + a13 * h3 + g1 * drive,
+            a20 * h0 + a21 * h1 + a22 * h2 + a23 * h3 + g2 * drive,
+            a30 * h0 + a31 * h1 + a32 * h2 + a33 * h3 + g3 * drive,
+        )
+
+    def _adapt(self, err: float) -> None:
+        """One implicit gradient step with projection on [w_hat, theta_hat, sigma_hat]."""
+        f0, f1, f2, f3 = self.phi_e
+        s = self._normalised(err, f0 * f0 + f1 * f1 + f2 * f2 + f3 * f3)
+        self._adapt_scalars(s)
+        gs = -self.g * s
+        d0, d1, d2, d3 = gs * f0, gs * f1, gs * f2, gs * f3
+        q0, q1, q2, q3 = self.theta
+        # theta_hat's ball |theta| <= theta_max: Proj removes the outward part of the step.
+        tmax2 = self.theta_max * self.theta_max
+        n2 = q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3
+        f = ((self.eps + 1.0) * n2 - tmax2) / (self.eps * tmax2)
+        dot = q0 * d0 + q1 * d1 + q2 * d2 + q3 * d3
+        if f > 0.0 and dot > 0.0:
+            c = f * dot / n2
+            d0, d1, d2, d3 = d0 - c * q0, d1 - c * q1, d2 - c * q2, d3 - c * q3
+        q0, q1, q2, q3 = q0 + d0, q1 + d1, q2 + d2, q3 + d3
+        m2 = q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3
+        if m2 > tmax2:
+            c = math.sqrt(tmax2 / m2)
+            q0, q1, q2, q3 = q0 * c, q1 * c, q2 * c, q3 * c
+        self.theta = (q0, q1, q2, q3)
+
+
+class _Yaw(_ChannelBase):
+    """[psi, psi_dot] driven by C_L - C_R; the maths of _ChannelBase unrolled."""
+
+    __slots__ = ()
+
+    def command(self, X: Sequence[float], R: Sequence[float]) -> float:
+        h0, h1 = self.x_hat
+        x0, x1 = X[4], X[5]
+        t0, t1 = h0 - x0, h1 - x1
+        self.x_tilde = (t0, t1)
+        if self.ready:
+            p0, p1 = self.Pb
+            self._adapt(p0 * t0 + p1 * t1)
+        r0, r1 = R[4], R[5]
+        e0, e1 = x0 - r0, x1 - r1
+        self.e = (e0, e1)
+        k0, k1 = self.K
+        self.ref_ff = k0 * r0 + k1 * r1
+        q0, q1 = self.theta
+        return self._filter(-(k0 * e0 + k1 * e1), q0 * e0 + q1 * e1)
+
+    def commit(self, v: float) -> None:
+        e0, e1 = self.e
+        q0, q1 = self.theta
+        drive = self._applied(v, q0 * e0 + q1 * e1)
+        h0, h1 = self.x_hat
+        a00, a01, a10, a11 = self.Ad
+        g0, g1 = self.Gd
+        self.x_hat = (a00 * h0 + a01 * h1 + g0 * drive, a10 * h0 + a11 * h1 + g1 * drive)
+
+    def _adapt(self, err: float) -> None:
+        f0, f1 = self.phi_e
+        s = self._normalised(err, f0 * f0 + f1 * f1)
+        self._adapt_scalars(s)
+        gs = -self.g * s
+        d0, d1 = gs * f0, gs * f1
+        q0, q1 = self.theta
+        tmax2 = self.theta_max * self.theta_max
+        n2 = q0 * q0 + q1 * q1
+        f = ((self.eps + 1.0) * n2 - tmax2) / (self.eps * tmax2)
+        dot = q0 * d0 + q1 * d1
+        if f > 0.0 and dot > 0.0:
+            c = f * dot / n2
+            d0, d1 = d0 - c * q0, d1 - c * q1
+        q0, q1 = q0 + d0, q1 + d1
+        m2 = q0 * q0 + q1 * q1
+        if m2 > tmax2:
+            c = math.sqrt(tmax2 / m2)
+            q0, q1 = q0 * c, q1 * c
+        self.theta = (q0, q1)
 
 
 class L1Controller:
-    """The L1 adaptive augmentation of the state feedback -K x for both channels."""
+    """The L1 adaptive augmentation of the LQR tracking loop, both channels (eq. 10-11)."""
 
     name = "l1"
 
-    def __init__(self, A: np.ndarray, B: np.ndarray, K: np.ndarray, Ts: float, params: L1Params):
+    def __init__(
+        self,
+        A: np.ndarray,
+        B: np.ndarray,
+        K: np.ndarray,
+        Ts: float,
+        params: L1Params = L1Params(),
+        wheel_torque_max: float = 15.0,
+    ):
         self.params = params
-        self.K = K
-        self.Ts = Ts
-        n = 6
-        aug = np.zeros((n + 2, n + 2))
-        aug[:n, :n], aug[:n, n:] = A, B
-        phi = expm(aug * Ts)
-        Phi, Gd = phi[:n, :n], phi[:n, n:]
-        self._Ad = Phi - Gd @ K  # sampled nominal loop
-        self._AdT = self._Ad.T.copy()
-        self._GdT = Gd.T.copy()
-        # Block-diagonal P (one Lyapunov solve per channel, Q = I).
-        P = np.zeros((n, n))
-        for c, s in enumerate(CHANNELS):
-            Am = A[s, s] - np.outer(B[s, c], K[c, s])
-            P[s, s] = lyapunov_P(Am)
-        self.P = P
-        self._PB = P @ B  # e = x_tilde^T P b per channel
-        self._beta = np.einsum("ic,ic->c", self._PB, Gd)  # b^T P Gamma_d
-        # Each channel's regressor is [u_c, its own states, 1]: a mask over (2, 8).
-        mask = np.zeros((2, 8))
-        mask[:, 0] = mask[:, 7] = 1.0
-        for c, s in enumerate(CHANNELS):
-            mask[c, 1 + s.start : 1 + s.stop] = 1.0
-        self._mask = mask
-        self._channel_states = [np.arange(s.start, s.stop) + 1 for s in CHANNELS]
-        k = np.asarray(params.k, dtype=float)
-        self._k = k
-        self._minus_k_Ts = -k * Ts
-        self.reset(np.zeros(n))
+        self.design = l1_channels(A, B, K, Ts, params, wheel_torque_max)
+        self.wheel_torque_max = float(wheel_torque_max)
+        self._long, self._yaw = _Longitudinal(self.design[0]), _Yaw(self.design[1])
+        self.columns = (
+            *(f"x_tilde_{i}" for i in range(6)),
+            "w_hat_0", "w_hat_1",
+            *(f"theta_hat_0_{i}" for i in range(4)),
+            *(f"theta_hat_1_{i}" for i in range(4, 6)),
+            "sigma_hat_0", "sigma_hat_1", "u_ad_0", "u_ad_1",
+        )  # fmt: skip
 
-    def reset(self, X: np.ndarray) -> None:
-        p = self.params
-        self.x_hat = np.array(X, dtype=float)
-        # h rows: [w_hat, theta_hat (6, masked), sigma_hat] per channel.
-        self.h = np.zeros((2, 8))
-        self.h[:, 0] = 1.0
-        self.u = np.zeros(2)
-        self._phi = None
-        self._phi_buf = np.ones((2, 8))
-        self.x_tilde = np.zeros(6)
-        # Parameter groups (columns of h): w_hat, theta_hat, sigma_hat; each is
-        # projected on a ball around its centre with its own radius.
-        w_mid = 0.5 * (p.w_bounds[0] + p.w_bounds[1])
-        w_half = 0.5 * (p.w_bounds[1] - p.w_bounds[0])
-        G = np.zeros((8, 3))
-        G[0, 0] = 1.0
-        G[1:7, 1] = 1.0
-        G[7, 2] = 1.0
-        self._groups = G
-        self._bounds2 = np.array([w_half, p.theta_max, p.sigma_max]) ** 2
-        self._centre = np.zeros((2, 8))
-        self._centre[:, 0] = w_mid
+    def reset(self, X: Sequence[float]) -> None:
+        self._long.reset(X[0:4])
+        self._yaw.reset(X[4:6])
 
-    def step(self, X: np.ndarray, X_ref: np.ndarray) -> np.ndarray:
-        """v = [C_L + C_R, C_L - C_R] for measured X and reference X_ref."""
-        self.x_tilde = self.x_hat - X
-        if self._phi is not None:
-            self._adapt(self._phi, self.x_tilde @ self._PB)
-        h = self.h
-        w_hat = h[:, 0]
-        rest = h[:, 1:7] @ X + h[:, 7]  # theta_hat^T x + sigma_hat per channel
-        r = self.K @ X_ref
-        decay = np.exp(self._minus_k_Ts * w_hat)
-        target = (r - rest) / w_hat
-        self.u = target + (self.u - target) * decay
-        self.x_hat = self.x_hat @ self._AdT + (w_hat * self.u + rest) @ self._GdT
-        phi = self._phi_buf  # [u, X (masked per channel), 1]
-        phi[:, 0] = self.u
-        phi[:, 1:7] = X
-        phi *= self._mask
-        self._phi = phi
-        return self.u - self.K @ X
+    def step(self, X: Sequence[float], X_ref: Sequence[float]) -> tuple[float, float]:
+        """v = (C_L + C_R, C_L - C_R) for measured X and reference X_ref, within the limits."""
+        lo, ya = self._long, self._yaw
+        v0 = lo.command(X, X_ref)
+        v1 = ya.command(X, X_ref)
+        v0, v1 = limit_v(v0, v1, self.wheel_torque_max)
+        lo.commit(v0)
+        ya.commit(v1)
+        return v0, v1
 
-    def _adapt(self, phi: np.ndarray, e: np.ndarray) -> None:
-        """One implicit gradient step with projection, for both channels at once.
+    def telemetry_row(self) -> list[float]:
+        lo, ya = self._long, self._yaw
+        return [
+            *lo.x_tilde, *ya.x_tilde, lo.w, ya.w, *lo.theta, *ya.theta,
+            lo.sigma, ya.sigma, lo.u, ya.u,
+        ]  # fmt: skip
 
-        The parameters form three groups per channel (w, theta, sigma), each
-        with its own bound; ``projection`` is applied group-wise in closed form:
-        Proj(c, y) = y - f c (c.y) / |c|^2 when f(c) > 0 and c.y > 0, since
-        grad f is parallel to c.
-        """
-        p = self.params
-        g = p.gamma * self.Ts
-        norm2 = np.einsum("ij,ij->i", phi, phi)
-        step = -(g * e / (1.0 + g * self._beta * norm2))[:, None] * phi
-        c = self.h - self._centre
-        G = self._groups
-        n2 = (c * c) @ G
-        dot = (c * step) @ G
-        b2 = self._bounds2
-        f = ((p.eps + 1.0) * n2 - b2) / (p.eps * b2)
-        outward = (f > 0.0) & (dot > 0.0)
-        scale = np.where(outward, f * dot / np.where(n2 > 0, n2, 1.0), 0.0)
-        new = c + step - (scale @ G.T) * c
-        m2 = (new * new) @ G
-        shrink = np.where(m2 > b2, np.sqrt(b2 / np.where(m2 > 0, m2, 1.0)), 1.0)
-        self.h = new * (shrink @ G.T) + self._centre
-
-    def telemetry(self) -> dict[str, np.ndarray]:
-        """Predictor error and the estimates of w, theta, sigma per channel."""
+    # Read-only views for tests and dashboards.
+    @property
+    def estimates(self) -> dict[str, tuple]:
+        lo, ya = self._long, self._yaw
         return {
-            "x_tilde": self.x_tilde.copy(),
-            "w_hat": self.h[:, 0].copy(),
-            "theta_hat": self.h[:, 1:7].copy(),
-            "sigma_hat": self.h[:, 7].copy(),
-            "u_ad": self.u.copy(),
+            "w_hat": (lo.w, ya.w),
+            "theta_hat": (tuple(lo.theta), tuple(ya.theta)),
+            "sigma_hat": (lo.sigma, ya.sigma),
+            "x_tilde": (*lo.x_tilde, *ya.x_tilde),
+            "u_ad": (lo.u, ya.u),
         }

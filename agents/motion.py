@@ -1,121 +1,241 @@
-"""Motion controllers behind one interface: LQR, PID and L1 adaptive.
+"""Motion controllers behind one interface: LQR, PID, L1 adaptive and LQR + DOB.
 
-Each controller maps the robot's measured state X (eq. 2) and a reference
-state X_ref = [p_ref, 0, p_dot_ref, 0, psi_ref, 0] to the torque command
-v = [C_L + C_R, C_L - C_R]. The balancing state feedback -K (X - X_ref) is
-common to all three; PID and L1 add their own action on top of it.
+Each controller maps the robot's measured state X (eq. 2) and a reference state
+X_ref = [p_ref, 0, p_dot_ref, 0, psi_ref, psi_dot_ref] to the torque command
+v = (C_L + C_R, C_L - C_R), inside the wheel torque limit. The balancing and tracking
+feedback -K (X - X_ref) is common to all four; PID, L1 and DOB add their own action.
+
+``step`` is plain float arithmetic on sequences of six floats (no numpy): it runs once
+per robot per 5 ms tick, where a numpy call on a small array costs more than the whole
+controller (issue 10), and pure floats in a fixed order keep the in-process and the
+one-process-per-robot runs equal bit for bit. Matrices are computed once, in numpy, when
+a controller is built (:func:`make_controller`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
 
+from agents.design import RATES, TRACKED
+from agents.dob import DOBController, DOBParams
 from agents.l1 import L1Controller, L1Params
+from model.robot import RobotParams, limit_v
 
-# Indices of the tracked outputs per channel: position p and heading psi,
-# and of their rates.
-TRACKED = (0, 4)
-RATES = (2, 5)
+CONTROLLERS = ("l1", "pid", "lqr", "dob")
 
 
 class MotionController(Protocol):
     name: str
+    columns: tuple[str, ...]  # names of the telemetry_row() values
 
-    def reset(self, X: np.ndarray) -> None: ...
+    def reset(self, X: Sequence[float]) -> None: ...
 
-    def step(self, X: np.ndarray, X_ref: np.ndarray) -> np.ndarray: ...
+    def step(self, X: Sequence[float], X_ref: Sequence[float]) -> tuple[float, float]: ...
 
-    def telemetry(self) -> dict[str, np.ndarray]: ...
-
-
-class LQRController:
-    """v = -K (X - X_ref): the paper's state feedback alone."""
-
-    name = "lqr"
-
-    def __init__(self, K: np.ndarray):
-        self.K = K
-
-    def reset(self, X: np.ndarray) -> None:
-        pass
-
-    def step(self, X: np.ndarray, X_ref: np.ndarray) -> np.ndarray:
-        return self.K @ (X_ref - X)
-
-    def telemetry(self) -> dict[str, np.ndarray]:
-        return {}
+    def telemetry_row(self) -> list[float]: ...
 
 
 @dataclass(frozen=True)
 class PIDGains:
     """Per channel (position, heading): kp, ki, kd scale the LQR's own P and D gains.
 
-    u_pid = K[c, pos] (kp e + ki integral(e)) + K[c, rate] kd e_dot, e = ref - y,
-    so PID with zero gains is the LQR, and the integral removes the steady
-    error an LQR leaves under a persistent disturbance. Tuned by
-    ``agents.pid_tuning`` (ITAE of the nominal unit step).
+    u_pid = K[c, pos] (kp e + ki integral(e)) + K[c, rate] kd e_dot, e = ref - y, on top of
+    the LQR's -K (X - X_ref): PID with zero gains is the LQR. The defaults are the tuned
+    gains of ``agents.pid_tuning`` (the scenario's disturbance, Ms <= 2, delay margin
+    >= 11 ms). ``integral_limit`` bounds |integral(e)| (m s, rad s); with the wheel
+    torque limit the integral also stops while it would push the command further out
+    (conditional integration).
     """
 
-    kp: tuple[float, float]
-    ki: tuple[float, float]
-    kd: tuple[float, float]
+    kp: tuple[float, float] = (11.42, 133.0)
+    ki: tuple[float, float] = (0.0, 2350.0)
+    kd: tuple[float, float] = (2.459, 0.41)
+    integral_limit: float = 5.0
+
+    def __post_init__(self) -> None:
+        for name in ("kp", "ki", "kd"):
+            pair = tuple(float(v) for v in getattr(self, name))
+            if len(pair) != 2:
+                raise ValueError(f"PIDGains.{name}: two values (per channel), got {pair}")
+            object.__setattr__(self, name, pair)
+
+
+@dataclass(frozen=True)
+class MotionSpec:
+    """Everything needed to build a robot's motion controller."""
+
+    controller: str  # "l1" | "pid" | "lqr" | "dob"
+    A: np.ndarray  # nominal model (model.robot.linear_model)
+    B: np.ndarray
+    K: np.ndarray  # state-feedback gain (2 x 6)
+    control_period: float  # s
+    l1: L1Params = field(default_factory=L1Params)
+    pid: PIDGains = field(default_factory=PIDGains)
+    dob: DOBParams = field(default_factory=DOBParams)
+    wheel_torque_max: float = RobotParams().wheel_torque_max  # N m per wheel
+
+
+def _channel_rows(K: np.ndarray) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    return tuple(float(k) for k in K[0, 0:4]), tuple(float(k) for k in K[1, 4:6])
+
+
+class LQRController:
+    """v = -K (X - X_ref): the paper's state feedback alone, within the torque limit."""
+
+    name = "lqr"
+    columns: tuple[str, ...] = ()
+
+    def __init__(self, K: np.ndarray, wheel_torque_max: float = RobotParams().wheel_torque_max):
+        self.K = K
+        self._k0, self._k1 = _channel_rows(K)
+        self.wheel_torque_max = float(wheel_torque_max)
+
+    def reset(self, X: Sequence[float]) -> None:
+        pass
+
+    def step(self, X: Sequence[float], X_ref: Sequence[float]) -> tuple[float, float]:
+        a, b, c, d = self._k0
+        v0 = -(
+            a * (X[0] - X_ref[0])
+            + b * (X[1] - X_ref[1])
+            + c * (X[2] - X_ref[2])
+            + d * (X[3] - X_ref[3])
+        )
+        e, f = self._k1
+        v1 = -(e * (X[4] - X_ref[4]) + f * (X[5] - X_ref[5]))
+        return limit_v(v0, v1, self.wheel_torque_max)
+
+    def telemetry_row(self) -> list[float]:
+        return []
 
 
 class PIDController:
-    """The PID baseline of section 4 on top of the balancing feedback."""
+    """The PID baseline of section 4 on top of the balancing feedback, with anti-windup."""
 
     name = "pid"
+    columns = ("p_0", "p_1", "i_0", "i_1", "d_0", "d_1")
 
-    def __init__(self, K: np.ndarray, Ts: float, gains: PIDGains, integral_limit: float = 5.0):
+    def __init__(
+        self,
+        K: np.ndarray,
+        Ts: float,
+        gains: PIDGains = PIDGains(),
+        wheel_torque_max: float = RobotParams().wheel_torque_max,
+    ):
         self.K = K
-        self.Ts = Ts
+        self.Ts = float(Ts)
         self.gains = gains
-        self._kp = np.array(gains.kp)
-        self._ki = np.array(gains.ki)
-        self._kd = np.array(gains.kd)
-        self._Kpos = np.array([K[0, TRACKED[0]], K[1, TRACKED[1]]])
-        self._Krate = np.array([K[0, RATES[0]], K[1, RATES[1]]])
-        self.integral_limit = integral_limit
-        self.reset(np.zeros(6))
+        self.wheel_torque_max = float(wheel_torque_max)
+        self._k0, self._k1 = _channel_rows(K)
+        # Per channel: X index of the tracked output and of its rate, their LQR gains.
+        pos = (TRACKED[0], 4 + TRACKED[1])
+        rate = (RATES[0], 4 + RATES[1])
+        self._pos, self._rate = pos, rate
+        self._kp = tuple(float(K[c, pos[c]]) * gains.kp[c] for c in range(2))
+        self._ki = tuple(float(K[c, pos[c]]) * gains.ki[c] for c in range(2))
+        self._kd = tuple(float(K[c, rate[c]]) * gains.kd[c] for c in range(2))
+        self.reset([0.0] * 6)
+
+    def reset(self, X: Sequence[float]) -> None:
+        self.integral = [0.0, 0.0]
+        self.terms = [0.0] * 6  # p_0, p_1, i_0, i_1, d_0, d_1
+
+    def step(self, X: Sequence[float], X_ref: Sequence[float]) -> tuple[float, float]:
+        a, b, c, d = self._k0
+        v0 = -(
+            a * (X[0] - X_ref[0])
+            + b * (X[1] - X_ref[1])
+            + c * (X[2] - X_ref[2])
+            + d * (X[3] - X_ref[3])
+        )
+        e, f = self._k1
+        v1 = -(e * (X[4] - X_ref[4]) + f * (X[5] - X_ref[5]))
+        (p0, p1), (r0, r1) = self._pos, self._rate
+        e0, e1 = X_ref[p0] - X[p0], X_ref[p1] - X[p1]
+        i0 = self.integral[0] + self.Ts * e0
+        i1 = self.integral[1] + self.Ts * e1
+        lim = self.gains.integral_limit
+        i0 = lim if i0 > lim else (-lim if i0 < -lim else i0)
+        i1 = lim if i1 > lim else (-lim if i1 < -lim else i1)
+        kp, ki, kd = self._kp, self._ki, self._kd
+        t = [
+            kp[0] * e0,
+            kp[1] * e1,
+            ki[0] * i0,
+            ki[1] * i1,
+            kd[0] * (X_ref[r0] - X[r0]),
+            kd[1] * (X_ref[r1] - X[r1]),
+        ]
+        want0 = v0 + t[0] + t[2] + t[4]
+        want1 = v1 + t[1] + t[3] + t[5]
+        out0, out1 = limit_v(want0, want1, self.wheel_torque_max)
+        # Conditional integration: keep the new integral unless the command saturated and
+        # the integral's step points further out.
+        if out0 == want0 or (want0 - out0) * ki[0] * e0 < 0.0:
+            self.integral[0] = i0
+        if out1 == want1 or (want1 - out1) * ki[1] * e1 < 0.0:
+            self.integral[1] = i1
+        self.terms = t
+        return out0, out1
+
+    def telemetry_row(self) -> list[float]:
+        return list(self.terms)
+
+
+def make_controller(spec, *legacy) -> MotionController:
+    """The controller a :class:`MotionSpec` names: "l1", "pid", "lqr" or "dob".
+
+    ``make_controller(name, A, B, K, Ts, l1, pid)``, the call of the runtime before
+    MotionSpec, is still accepted and returns a :class:`LegacyController` (numpy arrays
+    in and out, ``telemetry()`` as a dict); it uses the default DOB parameters and
+    wheel torque limit.
+    """
+    if isinstance(spec, str):
+        A, B, K, Ts, l1, pid = legacy
+        return LegacyController(make_controller(MotionSpec(spec, A, B, K, Ts, l1=l1, pid=pid)))
+    name, torque = spec.controller, spec.wheel_torque_max
+    if torque <= 0:
+        raise ValueError(f"wheel_torque_max: must be > 0 N m, got {torque}")
+    if name == "lqr":
+        return LQRController(spec.K, torque)
+    if name == "pid":
+        return PIDController(spec.K, spec.control_period, spec.pid, torque)
+    if name == "l1":
+        return L1Controller(spec.A, spec.B, spec.K, spec.control_period, spec.l1, torque)
+    if name == "dob":
+        return DOBController(spec.A, spec.B, spec.K, spec.control_period, spec.dob, torque)
+    raise ValueError(f"unknown controller {name!r} (expected {', '.join(CONTROLLERS)})")
+
+
+class LegacyController:
+    """The numpy interface of the runtime before MotionSpec, around a new controller."""
+
+    def __init__(self, inner: MotionController):
+        self.inner = inner
+        self.name = inner.name
 
     def reset(self, X: np.ndarray) -> None:
-        self.integral = np.zeros(2)
-        self.terms = np.zeros((3, 2))
+        self.inner.reset([float(v) for v in X])
 
     def step(self, X: np.ndarray, X_ref: np.ndarray) -> np.ndarray:
-        e = X_ref[list(TRACKED)] - X[list(TRACKED)]
-        e_dot = X_ref[list(RATES)] - X[list(RATES)]
-        # Clamped integrator: a simple anti-windup for long saturating manoeuvres.
-        self.integral = np.clip(
-            self.integral + e * self.Ts, -self.integral_limit, self.integral_limit
-        )
-        p_term = self._Kpos * self._kp * e
-        i_term = self._Kpos * self._ki * self.integral
-        d_term = self._Krate * self._kd * e_dot
-        self.terms = np.stack([p_term, i_term, d_term])
-        return self.K @ (X_ref - X) + p_term + i_term + d_term
+        return np.array(self.inner.step(X.tolist(), X_ref.tolist()))
 
     def telemetry(self) -> dict[str, np.ndarray]:
-        return {"p_term": self.terms[0], "i_term": self.terms[1], "d_term": self.terms[2]}
-
-
-def make_controller(
-    name: str,
-    A: np.ndarray,
-    B: np.ndarray,
-    K: np.ndarray,
-    Ts: float,
-    l1: L1Params,
-    pid: PIDGains,
-) -> MotionController:
-    """The controller a scenario names: "lqr", "pid" or "l1"."""
-    if name == "lqr":
-        return LQRController(K)
-    if name == "pid":
-        return PIDController(K, Ts, pid)
-    if name == "l1":
-        return L1Controller(A, B, K, Ts, l1)
-    raise ValueError(f"unknown controller {name!r} (expected lqr, pid or l1)")
+        row = np.array(self.inner.telemetry_row())
+        if self.name == "pid":
+            return {"p_term": row[0:2], "i_term": row[2:4], "d_term": row[4:6]}
+        if self.name == "l1":
+            theta = np.zeros((2, 6))
+            theta[0, 0:4], theta[1, 4:6] = row[8:12], row[12:14]
+            return {
+                "x_tilde": row[0:6],
+                "w_hat": row[6:8],
+                "theta_hat": theta,
+                "sigma_hat": row[14:16],
+                "u_ad": row[16:18],
+            }
+        return {}

@@ -44,6 +44,12 @@ class RobotParams:
     J_P: float = 0.0034  # pendulum inertia, kg m^2
     D: float = 0.5  # wheel track, m
     g: float = 9.8  # the paper's value (9.81 moves the unstable pole to 10.806)
+    # Peak torque of one wheel motor, N m (not in the paper). A 10 kg robot on 0.1 m wheels is
+    # hoverboard class: direct-drive 6.5 in (0.083 m) hub motors, 250-350 W, rated 5-10 N m
+    # continuous and 10-15 N m peak (ODrive "HoverArm" and SimpleFOC forum measurements). The
+    # peak, 15 N m per wheel (30 N m on C_L + C_R), is about three times what the paper's
+    # disturbance needs at the end of its run (0.1 p with p ~ 90 m: 9 N m in all).
+    wheel_torque_max: float = 15.0
 
     @property
     def a(self) -> float:
@@ -80,6 +86,27 @@ def linear_model(params: RobotParams = RobotParams()) -> tuple[np.ndarray, np.nd
     B[3, 0] = -mL * B[2, 0] / Jt
     B[5, 1] = 1.0 / p.yaw_inertia
     return A, B
+
+
+def limit_v(v_sum: float, v_diff: float, wheel_torque_max: float) -> tuple[float, float]:
+    """(C_L + C_R, C_L - C_R) brought inside |C_L|, |C_R| <= wheel_torque_max.
+
+    Both wheels are within the limit exactly when |v_sum| + |v_diff| <= 2 wheel_torque_max.
+    Balance comes first: v_sum (which holds the robot upright) is clipped to the whole
+    range, and the heading command v_diff gets what is left. Plain floats (it runs in every
+    controller's step).
+    """
+    total = 2.0 * wheel_torque_max
+    if v_sum > total:
+        v_sum = total
+    elif v_sum < -total:
+        v_sum = -total
+    left = total - abs(v_sum)
+    if v_diff > left:
+        v_diff = left
+    elif v_diff < -left:
+        v_diff = -left
+    return v_sum, v_diff
 
 
 def torques_from_v(v: np.ndarray) -> np.ndarray:

@@ -1,43 +1,99 @@
-"""L1 adaptive control (eq. 10-11): projection, nominal behaviour, convergence, soundness."""
+"""L1 adaptive control (eq. 10-11): projection, nominal behaviour, convergence, delay, soundness."""
+
+import math
 
 import numpy as np
 import pytest
+from closed_loop import LinearPlant, cruise, one_robot, simulate, steady_rms
 
-from agents.design import PAPER_K
+from agents.design import sampled_channels
 from agents.l1 import L1Controller, L1Params, projection
-from model.robot import linear_model, torques_from_v
-from plant.uncertainty import ThetaTerm, Uncertainty
-from plant.world import World, WorldConfig
+from model.robot import PAPER_K, linear_model
+from plant.uncertainty import PAPER_THETA, ThetaTerm, Uncertainty
 
 A, B = linear_model()
 TS = 0.005
+TORQUE = 15.0
+
+# CHECKS.md: unit steps of the nominal L1 loop at t = 1..4 s (position p, heading psi).
+STEP_P = (0.17165, 0.60456, 0.86367, 0.96068)
+STEP_PSI = (0.26072, 0.45780, 0.60234, 0.70835)
 
 
-def one_robot(uncertainty=Uncertainty(), physics_dt=0.001):
-    cfg = WorldConfig(
-        initial_states=np.zeros((1, 6)),
-        initial_positions=np.zeros((1, 2)),
-        robot_radii=np.array([0.5]),
-        detection_radii=np.array([3.5]),
-        obstacles=np.zeros((0, 3)),
-        uncertainty=uncertainty,
-        control_period=TS,
-        physics_dt=physics_dt,
-        fall_angle=10.0,
-    )
-    return World(cfg)
+class ReferenceL1:
+    """The L1 law of agents/l1.py's docstring written plainly in numpy, any channel size.
 
+    An independent implementation: the controller's unrolled float code must agree with it.
+    """
 
-def run(ctrl, world, seconds, reference):
-    obs = world.reset(0)
-    ctrl.reset(obs.states[0, 2:])
-    out = []
-    for k in range(int(round(seconds / TS))):
-        X = obs.states[0, 2:]
-        v = ctrl.step(X, reference(k * TS))
-        out.append((k * TS, X.copy(), ctrl.x_tilde.copy(), ctrl.h.copy(), ctrl.u.copy()))
-        obs = world.step(torques_from_v(v)[None])
-    return out
+    def __init__(self, params: L1Params, wheel_torque_max: float = TORQUE):
+        self.p = params
+        self.torque = wheel_torque_max
+        self.ch = sampled_channels(A, B, PAPER_K, TS)
+        self.reset(np.zeros(6))
+
+    def reset(self, X):
+        X = np.asarray(X, dtype=float)
+        self.x_hat = [X[list(c.states)].copy() for c in self.ch]
+        self.w, self.sigma, self.u = [1.0, 1.0], [0.0, 0.0], [0.0, 0.0]
+        self.theta = [np.zeros(c.n) for c in self.ch]
+        self.phi = [None, None]
+
+    def _proj_step(self, value, step, centre, bound):
+        c = np.atleast_1d(value - centre).astype(float)
+        y = np.atleast_1d(step).astype(float)
+        eps = self.p.eps
+        f = ((eps + 1) * c @ c - bound**2) / (eps * bound**2)
+        if f > 0 and c @ y > 0:
+            y = y - c * (c @ y) * f / (c @ c)
+        new = c + y
+        norm = np.linalg.norm(new)
+        if norm > bound:
+            new = new * bound / norm
+        return centre + (new if np.ndim(value) else new[0])
+
+    def step(self, X, R):
+        X, R = np.asarray(X, dtype=float), np.asarray(R, dtype=float)
+        want, saved = [], []
+        v_max = 2 * self.torque
+        for c, ch in enumerate(self.ch):
+            x, r = X[list(ch.states)], R[list(ch.states)]
+            g = self.p.gamma[c] * TS
+            if self.phi[c] is not None:
+                v_prev, e_prev = self.phi[c]
+                err = (self.x_hat[c] - x) @ ch.Pb
+                g_w = g if self.p.adapt_w else 0.0
+                s = err / (1 + ch.beta * (g_w * (v_prev / v_max) ** 2 + g * (e_prev @ e_prev + 1)))
+                if self.p.adapt_w:
+                    lo, hi = self.p.w_bounds
+                    self.w[c] = self._proj_step(
+                        self.w[c], -g_w * v_prev / v_max * s, (lo + hi) / 2, (hi - lo) / 2
+                    )
+                sigma_max = v_max if self.p.sigma_max is None else self.p.sigma_max
+                self.sigma[c] = self._proj_step(self.sigma[c], -g * s, 0.0, sigma_max)
+                self.theta[c] = self._proj_step(
+                    self.theta[c], -g * e_prev * s, np.zeros(ch.n), self.p.theta_max
+                )
+            e = x - r
+            v_lqr = -ch.K @ e
+            w = self.w[c]
+            rest = (w - 1) * v_lqr + self.theta[c] @ e + self.sigma[c]
+            target = -rest / w
+            u = target + (self.u[c] - target) * math.exp(-self.p.k[c] * w * TS)
+            want.append(v_lqr + u)
+            saved.append((x, r, e, v_lqr, u))
+        v0, v1 = want
+        lim = 2 * self.torque
+        v0 = min(max(v0, -lim), lim)
+        v1 = min(max(v1, -(lim - abs(v0))), lim - abs(v0))
+        for c, (ch, v) in enumerate(zip(self.ch, (v0, v1))):
+            x, r, e, v_lqr, u = saved[c]
+            u = v - v_lqr if v != want[c] else u
+            self.u[c] = u
+            eta = (self.w[c] - 1) * v + self.theta[c] @ e + self.sigma[c]
+            self.x_hat[c] = ch.Ad @ self.x_hat[c] + ch.Gd * (ch.K @ r + u + eta)
+            self.phi[c] = (v, e)
+        return v0, v1
 
 
 def test_projection_keeps_estimates_inside_the_bound():
@@ -58,79 +114,145 @@ def test_projection_keeps_estimates_inside_the_bound():
     )
 
 
-def test_controller_estimates_stay_in_bounds_under_huge_disturbance():
-    unc = Uncertainty(delta_bias=(80.0, -80.0))
-    ctrl = L1Controller(A, B, PAPER_K, TS, L1Params())
-    out = run(ctrl, one_robot(unc), 3.0, lambda t: np.zeros(6))
-    p = L1Params()
-    for _, _, _, h, _ in out:
-        assert np.all((h[:, 0] >= p.w_bounds[0] - 1e-9) & (h[:, 0] <= p.w_bounds[1] + 1e-9))
-        assert np.all(np.linalg.norm(h[:, 1:7], axis=1) <= p.theta_max + 1e-9)
-        assert np.all(np.abs(h[:, 7]) <= p.sigma_max + 1e-9)
+@pytest.mark.parametrize("adapt_w", [False, True])
+def test_the_float_code_equals_a_plain_numpy_implementation(adapt_w):
+    """Closed loop with the paper's theta(t), noise and torque saturation: both agree."""
+    params = L1Params(adapt_w=adapt_w, theta_max=0.05)
+    torque = 3.0  # low enough for the cruise to saturate now and then
+    fast, ref = L1Controller(A, B, PAPER_K, TS, params, torque), ReferenceL1(params, torque)
+    unc = Uncertainty(theta=PAPER_THETA, noise_power=(1e-3, 1e-3), delta_bias=(3.0, -1.0))
+    run = simulate(fast, LinearPlant(unc), 5.0, cruise, delay=1)
+    ref.reset(run["X"][0])
+    saturated = 0
+    for X, R, v in zip(run["X"], run["X_ref"], run["v"]):
+        want = ref.step(X, R)
+        np.testing.assert_allclose(want, v, rtol=1e-9, atol=1e-9)
+        saturated += abs(abs(v[0]) + abs(v[1]) - 2 * torque) < 1e-9
+    assert saturated > 0  # the limit was exercised
+
+
+def test_estimates_stay_inside_their_projection_bounds():
+    """Disturbances far outside every set: each estimate reaches its bound and stays within."""
+    params = L1Params(adapt_w=True, w_bounds=(0.8, 1.2), theta_max=0.05, sigma_max=3.0)
+    unc = Uncertainty(
+        w=(0.6, 1.4),
+        theta=(ThetaTerm(state=4, channel=1, amplitude=2.0, omega=0.0, phase=math.pi / 2),),
+        delta_bias=(8.0, -2.0),
+    )
+    ctrl = L1Controller(A, B, PAPER_K, TS, params, TORQUE)
+    run = simulate(ctrl, one_robot(unc), 6.0, cruise)
+    tel = run["telemetry"]
+    cols = ctrl.columns
+    w = tel[:, [cols.index("w_hat_0"), cols.index("w_hat_1")]]
+    sigma = tel[:, [cols.index("sigma_hat_0"), cols.index("sigma_hat_1")]]
+    theta0 = tel[:, [cols.index(f"theta_hat_0_{i}") for i in range(4)]]
+    theta1 = tel[:, [cols.index(f"theta_hat_1_{i}") for i in (4, 5)]]
+    assert np.all((w >= 0.8 - 1e-12) & (w <= 1.2 + 1e-12))
+    assert np.all(np.abs(sigma) <= 3.0 + 1e-12)
+    assert np.all(np.linalg.norm(theta0, axis=1) <= 0.05 + 1e-12)
+    assert np.all(np.linalg.norm(theta1, axis=1) <= 0.05 + 1e-12)
+    assert np.abs(sigma).max() > 3.0 - 1e-6  # the bound was reached
+    assert np.abs(w - 1.0).max() > 0.2 - 1e-6
 
 
 def test_nominal_predictor_error_stays_zero_and_matches_the_step_oracle():
-    """No uncertainty, estimates at w=1, theta=sigma=0: x_tilde = 0 and the CHECKS.md steps."""
-    ctrl = L1Controller(A, B, PAPER_K, TS, L1Params())
-    ref = np.array([1.0, 0, 0, 0, 1.0, 0])
-    out = run(ctrl, one_robot(), 5.0, lambda t: ref)
-    assert max(np.abs(x_tilde).max() for _, _, x_tilde, _, _ in out) < 1e-9
-    assert max(np.abs(h[:, 1:]).max() for *_, h, _ in out) < 1e-9
-    p = {round(t, 6): X[0] for t, X, *_ in out}
-    psi = {round(t, 6): X[4] for t, X, *_ in out}
-    # Sampled at 5 ms against the continuous oracle: within 1% of the unit step.
-    for t, want in zip((1, 2, 3, 4), (0.17165, 0.60456, 0.86367, 0.96068)):
-        assert p[t] == pytest.approx(want, abs=0.01)
-    for t, want in zip((1, 2, 3, 4), (0.26072, 0.45780, 0.60234, 0.70835)):
-        assert psi[t] == pytest.approx(want, abs=0.01)
+    """No uncertainty: x_tilde = 0, the estimates stay nominal, the command is the LQR's.
+
+    In tracking-error coordinates the reference enters through K directly rather than
+    through C(s), so the unit steps are the LQR's: within the filter's lag (1/k ~ 10 ms)
+    of the CHECKS.md L1 oracle.
+    """
+    ctrl = L1Controller(A, B, PAPER_K, TS, L1Params(), TORQUE)
+    ref = [1.0, 0, 0, 0, 1.0, 0]
+    run = simulate(ctrl, one_robot(), 5.0, lambda t: ref)
+    tel = run["telemetry"]
+    assert np.abs(tel[:, 0:6]).max() < 1e-9  # x_tilde
+    assert np.abs(tel[:, 8:16]).max() < 1e-9  # theta_hat, sigma_hat
+    lqr = PAPER_K @ (np.array(ref)[None] - run["X"]).T
+    np.testing.assert_allclose(run["v"].T, lqr, atol=1e-9)
+    at = {round(t, 6): X for t, X in zip(run["t"], run["X"])}
+    for t, p, psi in zip((1, 2, 3, 4), STEP_P, STEP_PSI):
+        assert at[t][0] == pytest.approx(p, abs=0.01)
+        assert at[t][4] == pytest.approx(psi, abs=0.01)
 
 
 def test_estimates_converge_on_constant_unknowns():
-    """Constant theta (on psi) and delta: the estimated uncertainty converges to the true one.
+    """Constant theta (on psi) and delta: the lumped estimate converges to the true one.
 
-    What the control law cancels is the lumped estimate w_hat u + theta_hat^T x + sigma_hat;
-    it converges to w u + theta^T x + delta and x_tilde vanishes. (The individual
-    parameters are identifiable only with persistent excitation, and slowly: see docs.)
+    What the control law cancels is eta_hat = (w_hat - 1) v + theta_hat^T e + sigma_hat; it
+    converges to the true matched uncertainty theta^T x + delta and x_tilde vanishes.
     """
     theta_psi, bias = 0.3, np.array([0.4, -0.2])
     unc = Uncertainty(
         theta=(ThetaTerm(state=4, channel=1, amplitude=theta_psi, omega=0.0, phase=np.pi / 2),),
         delta_bias=tuple(bias),
     )
-    ctrl = L1Controller(A, B, PAPER_K, TS, L1Params())
+    ctrl = L1Controller(A, B, PAPER_K, TS, L1Params(), TORQUE)
 
     def reference(t):
-        return np.array([0.0, 0, 0, 0, 1.0 + 0.5 * np.sin(1.3 * t), 0])
+        return [0.0, 0, 0, 0, 1.0 + 0.5 * np.sin(1.3 * t), 0.65 * np.cos(1.3 * t)]
 
-    out = run(ctrl, one_robot(unc), 20.0, reference)
-    early, late = [], []
-    for t, X, x_tilde, h, u in out:
-        true = u + np.array([0.0, theta_psi * X[4]]) + bias
-        est = h[:, 0] * u + h[:, 1:7] @ X + h[:, 7]
-        (late if t > 10.0 else early).append(np.abs(est - true).max())
-        if t > 10.0:
-            assert np.abs(x_tilde).max() < 1e-3
-    assert early[0] > 0.3  # it starts wrong ...
-    assert max(late) < 0.02  # ... and ends right
+    run = simulate(ctrl, one_robot(unc), 20.0, reference)
+    tel, cols = run["telemetry"], ctrl.columns
+    e = run["X"] - run["X_ref"]
+    theta = [tel[:, cols.index(f"theta_hat_0_{i}")] for i in range(4)]
+    est0 = tel[:, cols.index("sigma_hat_0")] + sum(th * e[:, i] for i, th in enumerate(theta))
+    est1 = (
+        tel[:, cols.index("sigma_hat_1")]
+        + tel[:, cols.index("theta_hat_1_4")] * e[:, 4]
+        + tel[:, cols.index("theta_hat_1_5")] * e[:, 5]
+    )
+    err = np.abs(np.stack([est0 - bias[0], est1 - (theta_psi * run["X"][:, 4] + bias[1])]))
+    late = run["t"] > 10.0
+    assert err[:, 0].max() > 0.3  # it starts wrong ...
+    assert err[:, late].max() < 0.02  # ... and ends right
+    assert np.abs(tel[late, 0:6]).max() < 1e-3
+
+
+def test_gamma_sets_the_adaptation_rate():
+    """The estimate of a constant bias converges faster with a larger Gamma (issue 8: the
+    shipped law's normalised step cancelled Gamma; with small regressors it does not)."""
+    times = []
+    for gamma in (500.0, 5000.0):
+        ctrl = L1Controller(A, B, PAPER_K, TS, L1Params(gamma=gamma), TORQUE)
+        run = simulate(ctrl, one_robot(Uncertainty(delta_bias=(2.0, 0.5))), 2.0, lambda t: [0] * 6)
+        sigma = run["telemetry"][:, ctrl.columns.index("sigma_hat_0")]
+        times.append(run["t"][np.argmax(np.abs(sigma - 2.0) < 0.2)])
+    assert times[1] < 0.5 * times[0]
+
+
+def test_one_and_two_periods_of_actuation_delay():
+    """The paper's theta(t) on a 30 s cruise: one period of delay keeps the steady tracking
+    error within 3x of the delay-free one, two periods keep the robot upright."""
+    unc = Uncertainty(theta=PAPER_THETA, noise_power=(1e-4, 1e-4))
+    runs = {}
+    for delay in (0, 1, 2):
+        ctrl = L1Controller(A, B, PAPER_K, TS, L1Params(), TORQUE)
+        runs[delay] = simulate(ctrl, LinearPlant(unc), 30.0, cruise, delay=delay)
+    rms = {d: steady_rms(r, 10.0) for d, r in runs.items()}
+    tilt = {d: np.degrees(np.abs(r["X"][:, 1]).max()) for d, r in runs.items()}
+    assert rms[0] < 0.05
+    assert rms[1] < 3.0 * rms[0]
+    assert tilt[1] < 35.0 and tilt[2] < 35.0
+    assert rms[2] < 0.1
+    # An L1 at the paper's Gamma with w_hat adapting drifts under two periods (docs/model.md).
+    drifting = L1Controller(A, B, PAPER_K, TS, L1Params(gamma=5000.0, adapt_w=True), TORQUE)
+    run = simulate(drifting, LinearPlant(unc), 30.0, cruise, delay=2)
+    w = run["telemetry"][:, drifting.columns.index("w_hat_0")]
+    assert w.min() < 0.8
 
 
 @pytest.mark.parametrize("Ts", [0.001, 0.005, 0.01])
 def test_adaptation_is_sound_at_the_control_period(Ts):
-    """Gamma = 5000 with the paper's sinusoidal theta: bounded, small tracking error.
+    """The paper's sinusoidal theta: bounded, small tracking error at 1, 5 and 10 ms.
 
-    Forward Euler diverges at these periods (CHECKS.md); the implicit step does not.
+    Forward Euler with the paper's Gamma diverges at these periods (CHECKS.md); the
+    implicit step does not.
     """
-    global TS
-    old, TS = TS, Ts
-    try:
-        from plant.uncertainty import PAPER_THETA
-
-        ctrl = L1Controller(A, B, PAPER_K, Ts, L1Params())
-        world = one_robot(Uncertainty(theta=PAPER_THETA), physics_dt=Ts / 5 if Ts > 0.001 else Ts)
-        out = run(ctrl, world, 20.0, lambda t: np.array([5.0, 0, 0, 0, 1.0, 0]))
-    finally:
-        TS = old
-    late = np.array([X for t, X, *_ in out if t > 15.0])
+    ctrl = L1Controller(A, B, PAPER_K, Ts, L1Params(), TORQUE)
+    plant = LinearPlant(Uncertainty(theta=PAPER_THETA), Ts=Ts)
+    run = simulate(ctrl, plant, 16.0, lambda t: [5.0, 0, 0, 0, 1.0, 0])
+    late = run["X"][run["t"] > 12.0]
     assert np.all(np.isfinite(late))
     assert np.abs(late[:, 0] - 5.0).max() < 0.05
     assert np.abs(late[:, 4] - 1.0).max() < 0.05
