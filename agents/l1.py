@@ -82,18 +82,20 @@ class L1Params:
 
     ``k``: the filter bandwidths k1, k2 = 90, 100 rad/s of section 4 (CHECKS.md: reading
     k = diag(k1, k2) is an assumption). ``gamma``: adaptation gain of theta_hat and
-    sigma_hat. The paper's 5000 is kept for the longitudinal channel; yaw uses 1000 so
-    that Gamma b^T P b, the rate at which the predictor error is absorbed, is the same in
-    both channels (3330 and 3220 s^-2): with 5000 in yaw the loop's delay margin is 5.3 ms
-    and one control period of delay nearly destabilises it (docs/model.md, the table).
-    ``adapt_w``: adapt w_hat (actuator effectiveness, regressor v / v_max with v_max the
-    largest channel command, gain ``gamma``) or keep it at 1 when w is known (the
-    scenario's w = [1 1]). ``theta_max``, ``w_bounds``, ``sigma_max``: projection sets;
-    ``sigma_max = None`` is the most the wheels can apply (2 wheel_torque_max). ``eps``:
-    the projection's boundary layer.
+    sigma_hat, per channel. It sets how fast the predictor error is absorbed, hence the
+    loop's delay margin: the defaults are the largest gains whose linearised loop keeps a
+    delay margin of 11 ms and Ms <= 2 (``python -m agents.pid_tuning``, the constraints the
+    PID and the DOB are tuned under). The paper's 5000 gives 10.6 ms in the longitudinal
+    channel and 5.3 ms in yaw, where one control period of delay nearly destabilises it
+    (docs/model.md). ``adapt_w``: adapt w_hat (actuator effectiveness, regressor
+    v / v_max, v_max the largest channel command, gain ``gamma``) or keep it at 1 when w
+    is known (the scenario's w = [1 1]); under actuation delay w_hat's gradient is biased
+    low and it drifts (docs/model.md). ``theta_max``, ``w_bounds``, ``sigma_max``:
+    projection sets; ``sigma_max = None`` is the most the wheels can apply
+    (2 wheel_torque_max). ``eps``: the projection's boundary layer.
     """
 
-    gamma: tuple[float, float] = (3911.0, 1317.0)
+    gamma: tuple[float, float] = (3912.0, 1317.0)
     theta_max: float = 0.6
     k: tuple[float, float] = (90.0, 100.0)
     w_bounds: tuple[float, float] = (0.5, 1.5)

@@ -18,7 +18,7 @@ Delays in the command path multiply L by z^-d, so
   min over crossovers of ((pi + arg L) mod 2 pi) / omega_c. A loop stable at zero delay
   stays stable for any delay below it.
 
-numpy only, and about 2 ms per loop: a 1500-point log grid up to the Nyquist frequency
+numpy only, and a few ms per loop: a 300-point log grid (3.7 % apart) up to the Nyquist frequency
 with batched solves, then bisection on each crossover and a local refinement of the peak.
 python-control computes the same figures in the tests (``control.stability_margins``).
 """
@@ -155,15 +155,17 @@ def loop_at_plant_input(ch: SampledChannel, ctrl: ChannelController) -> Loop:
     return Loop(A, b, c, ch.Ts)
 
 
-def _crossing(loop: Loop, lo: float, hi: float, rounds: int = 3) -> float:
-    """The frequency in [lo, hi] where |L| crosses 1: nested 17-point grids, then linear."""
+def _crossing(loop: Loop, lo: float, hi: float, rounds: int = 2) -> tuple[float, complex]:
+    """(omega, L(omega)) where |L| crosses 1 in [lo, hi]: nested 33-point grids, then linear
+    interpolation of log |L| (relative error in omega ~1e-9)."""
     for _ in range(rounds):
-        w = np.linspace(lo, hi, 17)
-        g = np.log(np.abs(loop.response(w)))
+        w = np.linspace(lo, hi, 33)
+        L = loop.response(w)
+        g = np.log(np.abs(L))
         j = int(np.flatnonzero(np.sign(g[1:]) != np.sign(g[:-1]))[0])
-        lo, hi = w[j], w[j + 1]
-    g_lo, g_hi = np.log(np.abs(loop.response(np.array([lo, hi]))))
-    return float(lo + (hi - lo) * g_lo / (g_lo - g_hi))
+        lo, hi, L_lo, L_hi, g_lo, g_hi = w[j], w[j + 1], L[j], L[j + 1], g[j], g[j + 1]
+    f = g_lo / (g_lo - g_hi)
+    return float(lo + (hi - lo) * f), complex(L_lo + (L_hi - L_lo) * f)
 
 
 def _peak(loop: Loop, w: np.ndarray, S: np.ndarray, rounds: int = 2) -> float:
@@ -172,15 +174,15 @@ def _peak(loop: Loop, w: np.ndarray, S: np.ndarray, rounds: int = 2) -> float:
     best = float(S[i])
     lo, hi = w[max(i - 1, 0)], w[min(i + 1, len(w) - 1)]
     for _ in range(rounds):
-        fine = np.linspace(lo, hi, 17)
+        fine = np.linspace(lo, hi, 33)
         Sf = 1.0 / np.abs(1.0 + loop.response(fine))
         j = int(np.argmax(Sf))
         best = max(best, float(Sf[j]))
-        lo, hi = fine[max(j - 1, 0)], fine[min(j + 1, 16)]
+        lo, hi = fine[max(j - 1, 0)], fine[min(j + 1, 32)]
     return best
 
 
-def margins(loop: Loop, points: int = 1000, omega_min: float = 1e-2) -> dict:
+def margins(loop: Loop, points: int = 300, omega_min: float = 1e-2) -> dict:
     """Ms, the delay margin and the crossovers of a loop (module docstring).
 
     A closed loop unstable at zero delay has ms = None and delay_margin_s = 0. A loop
@@ -195,9 +197,8 @@ def margins(loop: Loop, points: int = 1000, omega_min: float = 1e-2) -> dict:
     crossovers = []
     above = np.abs(L) > 1.0
     for j in np.flatnonzero(above[1:] != above[:-1]):
-        wc = _crossing(loop, w[j], w[j + 1])
-        phase = float(np.angle(loop.response(np.array([wc]))[0]))
-        lag = (math.pi + phase) % (2.0 * math.pi)  # phase to lose before L hits -1
+        wc, Lc = _crossing(loop, w[j], w[j + 1])
+        lag = (math.pi + math.atan2(Lc.imag, Lc.real)) % (2.0 * math.pi)  # phase left to -1
         crossovers.append(
             {"omega_rad_s": wc, "phase_margin_deg": math.degrees(lag), "delay_s": lag / wc}
         )
@@ -243,7 +244,7 @@ class ContinuousLoop:
         self.response = response
 
 
-def l1_reference_margins(spec, points: int = 1000) -> dict:
+def l1_reference_margins(spec, points: int = 300) -> dict:
     """Margins of the continuous L1 reference system (the limit of fast adaptation).
 
     With the uncertainty estimated exactly, u = -C(s) eta, C = k / (s + k), and the loop at
@@ -270,8 +271,8 @@ def l1_reference_margins(spec, points: int = 1000) -> dict:
         above = np.abs(L) > 1.0
         delays = []
         for j in np.flatnonzero(above[1:] != above[:-1]):
-            wc = _crossing(loop, w[j], w[j + 1])
-            lag = (math.pi + float(np.angle(response(wc)[0]))) % (2.0 * math.pi)
+            wc, Lc = _crossing(loop, w[j], w[j + 1])
+            lag = (math.pi + math.atan2(Lc.imag, Lc.real)) % (2.0 * math.pi)
             delays.append(lag / wc)
         out[CHANNEL_NAMES[c]] = {"ms": ms, "delay_margin_s": min(delays, default=None)}
     return out

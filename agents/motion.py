@@ -51,9 +51,9 @@ class PIDGains:
     (conditional integration).
     """
 
-    kp: tuple[float, float] = (11.42, 133.0)
-    ki: tuple[float, float] = (0.0, 2350.0)
-    kd: tuple[float, float] = (2.459, 0.41)
+    kp: tuple[float, float] = (11.42, 134.4)
+    ki: tuple[float, float] = (0.0, 2358.0)
+    kd: tuple[float, float] = (2.46, 0.4063)
     integral_limit: float = 5.0
 
     def __post_init__(self) -> None:

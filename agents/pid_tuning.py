@@ -276,18 +276,37 @@ def main() -> None:
         gm = tune_l1_gamma(problem, c)
         gamma.append(gm)
         print(_row(f"L1 k {L1Params().k[c]:g} gamma {gm:.4g}", problem.l1(c, gm)))
-    # Stored rounded: to 4 significant digits, bandwidth and gamma rounded down (the largest
-    # feasible values), and checked feasible once rounded.
-    r = [[float(f"{v:.4g}") for v in g] for g in pid]
-    for c in range(2):
-        assert problem.pid(c, r[c]).feasible, (c, r[c])
-    bw = [math.floor(w * 10) / 10 for w in dob]
+    r = [stored_pid(problem, c, g) for c, g in enumerate(pid)]
+    bw = [math.floor(w * 10) / 10 for w in dob]  # rounded down: the largest feasible values
     gm = [float(math.floor(g)) for g in gamma]
     print(
         f"PIDGains(kp=({r[0][0]}, {r[1][0]}), ki=({r[0][1]}, {r[1][1]}), kd=({r[0][2]}, {r[1][2]}))"
     )
     print(f"DOBParams(bandwidth=({bw[0]}, {bw[1]}))")
     print(f"L1Params(gamma=({gm[0]}, {gm[1]}))")
+
+
+def stored_pid(problem: Problem, c: int, gains, digits: int = 4) -> list[float]:
+    """The gains rounded to ``digits`` significant digits, each up or down, whichever
+    feasible combination costs least (the optimum sits on a constraint)."""
+    best = None
+    while best is None:
+        if digits > 15:
+            raise ValueError(f"channel {c}: the gains {gains} are not feasible")
+        options = []
+        for g in gains:
+            if g == 0.0:
+                options.append((0.0,))
+                continue
+            scale = 10.0 ** (math.floor(math.log10(abs(g))) - digits + 1)
+            options.append((math.floor(g / scale) * scale, math.ceil(g / scale) * scale))
+        for combo in itertools.product(*options):
+            combo = [float(f"{v:.{digits + 2}g}") for v in combo]
+            ev = problem.pid(c, combo)
+            if ev.feasible and (best is None or ev.cost < best[0]):
+                best = (ev.cost, combo)
+        digits += 1
+    return best[1]
 
 
 if __name__ == "__main__":

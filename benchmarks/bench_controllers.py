@@ -3,7 +3,8 @@
 Each controller steps a single robot in closed loop with the linear plant (the paper's
 theta(t) disturbance, a 1 m/s ramp reference), so the estimates and filters work on
 realistic signals. Prints the median and the 10-90 % range of ``step`` in microseconds,
-and, for comparison, the numpy L1 shipped before issue 8 (``git show 6026dff:agents/l1.py``,
+the cost of the summary's design section (``design_report``), and, for comparison, the
+numpy L1 shipped before issue 8 (``git show 6026dff:agents/l1.py``,
 skipped when git or that commit is not available).
 
 Run: ``.venv/bin/python benchmarks/bench_controllers.py [--ticks N]``. A benchmark, not a test.
@@ -25,6 +26,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from agents.design import design_report  # noqa: E402
 from agents.motion import CONTROLLERS, MotionSpec, make_controller  # noqa: E402
 from model.discrete import zoh  # noqa: E402
 from model.robot import PAPER_K, linear_model  # noqa: E402
@@ -114,6 +116,18 @@ def main() -> int:
     if old is not None:
         new = np.median(rows[0][1])
         print(f"  l1 now / l1 numpy: {new / np.median(rows[-1][1]):.3f}")
+    spec = MotionSpec("l1", A, B, PAPER_K, TS)
+    design_report(spec)  # first call: imports
+    wall, cpu = [], []
+    for _ in range(7):
+        t0, c0 = time.perf_counter(), time.process_time()
+        design_report(spec)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    print(
+        f"design_report (the summary's design section): median {np.median(wall) * 1e3:.1f} ms "
+        f"wall, {np.median(cpu) * 1e3:.1f} ms CPU"
+    )
     return 0
 
 
