@@ -27,8 +27,8 @@ Discretisation at the control period Ts (docs/model.md):
 * adaptation: the gradient law integrated implicitly in the prediction error, the
   normalised step ``dh = -Ts Gamma phi e / (1 + Ts beta phi^T Gamma phi)``,
   ``e = x_tilde^T P b``, ``beta = b^T P Gd``. With the small regressors here
-  Ts Gamma beta is 0.03-0.08, so Gamma sets the adaptation rate (it no longer cancels);
-  the step still never overshoots the error it corrects;
+  Ts Gamma beta phi^T phi is about 0.07 (longitudinal) and 0.1 (yaw), so Gamma sets the
+  adaptation rate (it no longer cancels); the step still never overshoots the error;
 * projection: the operator of section 3.3 on the step per parameter group, then a clamp
   to the outer bound, so the estimates never leave their sets;
 * filter: exact discretisation of u' = -k w_hat u - k ((w_hat - 1) v_lqr + theta_hat^T e +
@@ -113,6 +113,8 @@ class L1Params:
             )
         if min(self.gamma) < 0 or min(self.k) <= 0 or self.theta_max <= 0 or self.eps <= 0:
             raise ValueError(f"L1Params: gamma >= 0, k > 0, theta_max > 0, eps > 0 ({self})")
+        if self.sigma_max is not None and self.sigma_max <= 0:
+            raise ValueError(f"L1Params.sigma_max: must be > 0 N m (or None), got {self.sigma_max}")
 
 
 @dataclass(frozen=True)
@@ -258,7 +260,10 @@ class _ChannelBase:
 
 
 class _Longitudinal(_ChannelBase):
-    """[p, theta, p_dot, theta_dot] driven by C_L + C_R; the maths of _ChannelBase unrolled."""
+    """[p, theta, p_dot, theta_dot] driven by C_L + C_R: the module's law unrolled for 4 states.
+
+    tests/test_l1.py checks it against a plain numpy implementation of the same law.
+    """
 
     __slots__ = ()
 
@@ -318,7 +323,7 @@ class _Longitudinal(_ChannelBase):
 
 
 class _Yaw(_ChannelBase):
-    """[psi, psi_dot] driven by C_L - C_R; the maths of _ChannelBase unrolled."""
+    """[psi, psi_dot] driven by C_L - C_R: the module's law unrolled for 2 states."""
 
     __slots__ = ()
 

@@ -158,11 +158,11 @@ def main() -> int:
         }
         for c in args.controllers for d in args.delays for s in range(args.seeds)
     ]  # fmt: skip
-    if args.jobs > 1:
-        with ProcessPoolExecutor(args.jobs) as pool:
-            rows = list(pool.map(run_one, jobs))
-    else:
-        rows = [run_one(j) for j in jobs]
+    rows = []
+    with ProcessPoolExecutor(max(args.jobs, 1)) as pool:
+        for i, row in enumerate(pool.map(run_one, jobs)):
+            rows.append(row)
+            print(f"  {i + 1}/{len(jobs)} {row}", file=sys.stderr, flush=True)
     if args.json:
         with open(args.json, "a") as f:
             for r in rows:

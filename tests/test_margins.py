@@ -6,7 +6,7 @@ import control
 import numpy as np
 import pytest
 
-from agents.design import sampled_channels
+from agents.design import design_report, sampled_channels
 from agents.margins import (
     controller_channels,
     l1_reference_margins,
@@ -68,7 +68,7 @@ def _python_control_margins(loop):
 
 
 @pytest.mark.parametrize("channel", [0, 1])
-def test_lqr_margins_match_python_control(channel):
+def test_the_summarys_lqr_margins_match_python_control(channel):
     ch = sampled_channels(A, B, PAPER_K, TS)[channel]
     # python-control builds the loop itself: its own ZOH of the plant, the static gain K.
     Pd = control.c2d(control.ss(ch.A, ch.b[:, None], np.eye(ch.n), 0), TS, "zoh")
@@ -77,7 +77,7 @@ def test_lqr_margins_match_python_control(channel):
     ok = [(p, w) for p, w in zip(pm, wgc) if abs(abs(L(np.exp(1j * w * TS))) - 1) < 1e-6]
     dm_pc = min(math.radians(p % 360.0) / w for p, w in ok)
     ms_pc = 1.0 / float(np.min(sm))
-    ours = margins(loop_at_plant_input(*controller_channels(SPEC)["lqr"][channel]))
+    ours = design_report(SPEC)["margins"]["lqr"][("longitudinal", "yaw")[channel]]
     assert ours["ms"] == pytest.approx(ms_pc, rel=1e-6)
     assert ours["delay_margin_s"] == pytest.approx(dm_pc, rel=1e-6)
     # The figures of the paper's K: 1.358 / 11.95 ms (longitudinal), 1.192 / 21.75 ms (yaw).
