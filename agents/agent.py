@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agents.formations import Formation, world_points
-from agents.motion_compat import MotionSpec, make_controller
+from agents.motion import MotionSpec, make_controller
 from agents.protocol import (
     assign,
     assignment_cost,

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.agent import Switch
-from agents.design import channels, design, l1_lambda
+from agents.design import design_report
 from formation.history import error_stats, team_error
 from formation.inprocess import RunResult
 from formation.scenario import Scenario
@@ -44,11 +44,13 @@ def team_switches(
 
 
 def design_section(spec) -> dict:
-    """The controller design: K, poles, L1 lambda, PID gains (agents.design)."""
-    d = design(spec.A, spec.B, spec.K).to_dict()
-    chans = channels(spec.A, spec.B, spec.K)
-    d["l1_lambda"] = [l1_lambda(c, k, spec.l1.theta_max) for c, k in zip(chans, spec.l1.k)]
+    """The controller design (agents.design.design_report): K, poles, L1 lambda, the
+    margins of every controller, and the gains of this run's controller."""
+    d = design_report(spec)
     d["pid"] = {"kp": list(spec.pid.kp), "ki": list(spec.pid.ki), "kd": list(spec.pid.kd)}
+    d["l1"] = {"gamma": list(spec.l1.gamma), "k": list(spec.l1.k), "adapt_w": spec.l1.adapt_w}
+    d["dob"] = {"bandwidth_rad_s": list(spec.dob.bandwidth)}
+    d["wheel_torque_max_nm"] = spec.wheel_torque_max
     return d
 
 

@@ -177,7 +177,7 @@ def test_team_error_is_formation_history_team_error(recorded: Recorded) -> None:
 def test_protocol_controller_and_world_series(recorded: Recorded) -> None:
     sc, result, rec = recorded.scenario, recorded.result, recorded.rec
     n_proto = result.ticks // sc.agents[0].formation_every
-    from agents.motion_compat import make_controller
+    from agents.motion import make_controller
 
     groups = column_groups(make_controller(sc.agents[0].motion).columns)
     for i in range(sc.n_agents):

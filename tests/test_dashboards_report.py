@@ -47,26 +47,14 @@ def make_run(folder, controller: str, duration: float, faults: FaultConfig | Non
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("runs")
-    # The summary's L1 design figure takes ~2.7 s and is the same for the three runs
-    # (same A, B, K and L1 parameters): computed once.
-    cache: dict = {}
-    real = summary_mod.l1_lambda
-
-    def once(channel, k, theta_max):
-        if (k, theta_max) not in cache:
-            cache[k, theta_max] = real(channel, k, theta_max)
-        return cache[k, theta_max]
-
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(summary_mod, "l1_lambda", once)
-        make_run(root / "pid", "pid", 8.0)  # made first: the report must still put L1 first
-        make_run(root / "l1", "l1", 8.0)
-        faults = FaultConfig(
-            seed=3,
-            channels={"share": LinkFaults(loss=0.1)},
-            partitions=(Partition(2.0, 3.5, None), Partition(4.5, 6.0, frozenset({("0", "1")}))),
-        )
-        summary, _ = make_run(root / "faulty" / "l1-faults", "l1", 7.0, faults)
+    make_run(root / "pid", "pid", 8.0)  # made first: the report must still put L1 first
+    make_run(root / "l1", "l1", 8.0)
+    faults = FaultConfig(
+        seed=3,
+        channels={"share": LinkFaults(loss=0.1)},
+        partitions=(Partition(2.0, 3.5, None), Partition(4.5, 6.0, frozenset({("0", "1")}))),
+    )
+    summary, _ = make_run(root / "faulty" / "l1-faults", "l1", 7.0, faults)
     assert summary["bus"]["total"]["dropped"] > 0
     return root
 

@@ -31,7 +31,8 @@ def test_paper_scenario_is_the_papers_example():
     np.testing.assert_allclose(sc.agents[0].target.velocity, [np.sqrt(0.5)] * 2)
     assert [f.name for f in sc.agents[0].formations] == ["triangle", "line"]
     assert sc.agents[0].avoid_formation == 1 and sc.agents[0].switch_hold == 3.0
-    assert sc.agents[0].motion.l1.gamma == 5000 and sc.agents[0].motion.l1.k == (90.0, 100.0)
+    assert sc.agents[0].motion.l1.gamma == (3912.0, 1317.0)  # tuned for delay (paper.toml)
+    assert sc.agents[0].motion.l1.k == (90.0, 100.0)
 
 
 def test_unknown_key(tmp_path):

@@ -21,7 +21,7 @@ from agents.agent import AgentConfig, TargetPath
 from agents.design import gain
 from agents.formations import smallest_area
 from agents.graph import adjacency
-from agents.motion_compat import MotionSpec
+from agents.motion import MotionSpec
 from bus.faults import FaultConfig
 from bus.session import BusConfig
 from formation.config import ConfigError, Table
@@ -115,7 +115,9 @@ def build(data: dict[str, Any], source: str, overrides: dict[str, Any]) -> Scena
     obstacles = sec.read_obstacles(top.tables("obstacles"))
     switching = sec.read_formations(top.table("formations"), top.table("switching"))
     graph = sec.read_graph(top.table("graph"))
-    control = sec.read_control(top.table("controller"), top.table("l1"), top.table("pid"))
+    control = sec.read_control(
+        top.table("controller"), top.table("l1"), top.table("pid"), top.table("dob")
+    )
     protocol = sec.read_protocol(top.table("protocol"), graph.radius_m)
     uncertainty = sec.read_uncertainty(top.table("uncertainty"))
     faults = sec.read_faults(top.table("faults"), n, meta.duration_s)
@@ -149,8 +151,10 @@ def build(data: dict[str, Any], source: str, overrides: dict[str, Any]) -> Scena
         fall_angle=robot.fall_angle_rad,
         detect_every=timing.formation_every,
         firmware=FirmwareConfig(firmware.mode, firmware.timeout_s),
+        wheel_torque_max=robot.params.wheel_torque_max,
     )
-    motion = MotionSpec(control.motion, A, B, K, timing.control_period_s, control.l1, control.pid)
+    motion = MotionSpec(control.motion, A, B, K, timing.control_period_s, control.l1, control.pid,
+                        control.dob, robot.params.wheel_torque_max)  # fmt: skip
     agents = [
         AgentConfig(
             agent_id=i,

@@ -11,10 +11,11 @@ import math
 from dataclasses import dataclass, fields, replace
 
 from agents.agent import ProtocolParams
+from agents.dob import DOBParams
 from agents.formations import SHAPES, Formation
 from agents.graph import KINDS
 from agents.l1 import L1Params
-from agents.motion import PIDGains
+from agents.motion import CONTROLLERS, PIDGains
 from bus.faults import (
     CHANNELS,
     JITTER_KINDS,
@@ -42,8 +43,6 @@ from formation.config import (
 )
 from model.robot import STATE_NAMES, RobotParams
 from plant.uncertainty import ThetaTerm, Uncertainty
-
-CONTROLLERS = ("l1", "pid", "lqr")
 
 
 class ScenarioError(ConfigError):
@@ -125,8 +124,11 @@ class RobotDefaults:
 
 def read_robot(t: Table) -> RobotDefaults:
     d = RobotParams()
+    physical = {f.name: t.number(f.name, getattr(d, f.name), positive)
+                for f in fields(RobotParams) if f.name != "wheel_torque_max"}  # fmt: skip
     params = RobotParams(
-        **{f.name: t.number(f.name, getattr(d, f.name), positive) for f in fields(RobotParams)}
+        **physical,
+        wheel_torque_max=t.number("wheel_torque_max_nm", d.wheel_torque_max, positive),
     )
     robot = RobotDefaults(
         params=params,
@@ -298,33 +300,48 @@ class Control:
     gains: str  # "paper" or "lqr"
     l1: L1Params
     pid: PIDGains
+    dob: DOBParams
 
 
-def read_control(ct: Table, lt: Table, pt: Table) -> Control:
+def _pair(t: Table, key: str, default: tuple[float, float], check=positive) -> tuple[float, float]:
+    """A per-channel pair [longitudinal, yaw]; a single number means both."""
+    if t.has(key) and not isinstance(t.data[key], list):
+        v = t.number(key, check=check)
+        return (v, v)
+    return t.numbers(key, 2, default, check)
+
+
+def read_control(ct: Table, lt: Table, pt: Table, dt: Table) -> Control:
     motion = ct.get("motion", str, "l1", one_of(CONTROLLERS))
     gains = ct.get("gains", str, "paper", one_of(("paper", "lqr")))
     ct.done()
     ld = L1Params()
+    sigma_max = lt.number("sigma_max", None, positive)
     l1 = L1Params(
-        gamma=lt.number("gamma", ld.gamma, positive),
+        gamma=_pair(lt, "gamma", ld.gamma, non_negative),
         theta_max=lt.number("theta_max", ld.theta_max, positive),
-        k=lt.numbers("k", 2, ld.k, positive),
+        k=_pair(lt, "k", ld.k),
         w_bounds=lt.numbers("w_bounds", 2, ld.w_bounds, positive),
-        sigma_max=lt.number("sigma_max", ld.sigma_max, positive),
+        sigma_max=sigma_max,
         eps=lt.number("eps", ld.eps, positive),
+        adapt_w=lt.get("adapt_w", bool, ld.adapt_w),
     )
     if not l1.w_bounds[0] < 1.0 < l1.w_bounds[1]:
         raise lt.fail("w_bounds", f"must bracket 1, got {list(l1.w_bounds)}")
     lt.done()
-    from agents.pid_tuning import TUNED
-
+    pd = PIDGains()
     pid = PIDGains(
-        kp=pt.numbers("kp", 2, TUNED.kp, non_negative),
-        ki=pt.numbers("ki", 2, TUNED.ki, non_negative),
-        kd=pt.numbers("kd", 2, TUNED.kd, non_negative),
+        kp=pt.numbers("kp", 2, pd.kp, non_negative),
+        ki=pt.numbers("ki", 2, pd.ki, non_negative),
+        kd=pt.numbers("kd", 2, pd.kd, non_negative),
+        integral_limit=pt.number("integral_limit", pd.integral_limit, positive),
     )
     pt.done()
-    return Control(motion, gains, l1, pid)
+    dd = DOBParams()
+    dob = DOBParams(bandwidth=dt.numbers("bandwidth_rad_s", 2, dd.bandwidth, positive),
+                    d_max=dt.number("d_max", None, positive))  # fmt: skip
+    dt.done()
+    return Control(motion, gains, l1, pid, dob)
 
 
 def read_protocol(t: Table, graph_radius: float) -> ProtocolParams:
