@@ -276,3 +276,27 @@ def l1_reference_margins(spec, points: int = 300) -> dict:
             delays.append(lag / wc)
         out[CHANNEL_NAMES[c]] = {"ms": ms, "delay_margin_s": min(delays, default=None)}
     return out
+
+
+def design_report(spec) -> dict:
+    """The run summary's ``design`` section for a :class:`agents.motion.MotionSpec`.
+
+    K and the LQR comparison, closed-loop poles, the L1 lambda per channel, and
+    ``margins[controller][channel] = {"ms", "delay_margin_s", ...}`` for l1, pid, lqr and
+    dob at the plant input of the sampled loop (``agents.margins``), plus the margins of
+    the continuous L1 reference system (the limit of fast adaptation). About 20 ms.
+    """
+    from agents.design import channels, design, l1_lambda
+
+    A, B, K = spec.A, spec.B, spec.K
+    d = design(A, B, K).to_dict()
+    chans = channels(A, B, K)
+    d["l1_lambda"] = [l1_lambda(c, k, spec.l1.theta_max) for c, k in zip(chans, spec.l1.k)]
+    d["margins"] = all_margins(spec)
+    d["l1_reference_margins"] = l1_reference_margins(spec)
+    d["margins_at"] = (
+        "plant input of the sampled loop (zero-order hold at the control period); "
+        "ms = max |1 / (1 + L)|, delay_margin_s = min over crossovers of phase margin / "
+        "crossover frequency"
+    )
+    return d

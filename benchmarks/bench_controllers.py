@@ -26,7 +26,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from agents.design import design_report  # noqa: E402
+from agents.margins import design_report  # noqa: E402
 from agents.motion import CONTROLLERS, MotionSpec, make_controller  # noqa: E402
 from model.discrete import zoh  # noqa: E402
 from model.robot import PAPER_K, linear_model  # noqa: E402

@@ -52,9 +52,9 @@ from bench_bus import _pair, measure  # noqa: E402
 
 from formation.inprocess import Team, run_inprocess  # noqa: E402
 from formation.launcher import LaunchOptions, run_processes, scenario_args  # noqa: E402
-from formation.nodes import TRACE_ENV  # noqa: E402
 from formation.scenario import Scenario, ScenarioError, load  # noqa: E402
 from formation.summary import state_digest  # noqa: E402
+from formation.trace import TRACE_ENV  # noqa: E402
 
 CONTROLLERS = ("l1", "pid", "lqr", "dob")
 SCALING_N = (3, 10, 20, 50)

@@ -1,7 +1,9 @@
 """Certificates of secure mode (``cryptography``): made per run, checked per role.
 
 Imported by :mod:`bus.security` only when a run is secure, so other processes do not pay
-for loading ``cryptography``.
+for loading ``cryptography``. It knows files and names only as it is given them (no import of
+:mod:`bus.security`); its problems are :class:`CertificateError`, which bus.security reports as
+its own ``CertificateError``.
 """
 
 from __future__ import annotations
@@ -20,53 +22,48 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from bus.security import (
-    CA_CERT,
-    MANIFEST,
-    CredentialsError,
-    SecureConfig,
-    common_name,
-    role_file_stem,
-)
+
+class CertificateError(ValueError):
+    """A certificate or key that cannot be read or does not fit; the text names the file."""
 
 
-def check(cfg: SecureConfig) -> None:
-    """The certificate is ``cfg``'s role's (its CN), signed by the CA, valid now, and
-    matches the key; else :class:`CredentialsError` naming the file."""
-    ca, cert = _read_cert(cfg.ca), _read_cert(cfg.cert)
-    key = _read_key(cfg.key)
-    want = common_name(cfg.run_id, cfg.role)
+def check(ca_path: Path, cert_path: Path, key_path: Path, want: str) -> None:
+    """The certificate's CN is ``want``, it is signed by the CA, valid now, and matches the
+    key; else :class:`CertificateError` naming the file."""
+
+    ca, cert = _read_cert(ca_path), _read_cert(cert_path)
+    key = _read_key(key_path)
     cns = [a.value for a in cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)]
     if cns != [want]:
-        raise CredentialsError(f"certificate {cfg.cert}: CN {cns} is not {want!r}")
+        raise CertificateError(f"certificate {cert_path}: CN {cns} is not {want!r}")
     try:
         cert.verify_directly_issued_by(ca)
     except (ValueError, TypeError, InvalidSignature):
-        raise CredentialsError(
-            f"certificate {cfg.cert} is not signed by the run's CA {cfg.ca}"
+        raise CertificateError(
+            f"certificate {cert_path} is not signed by the run's CA {ca_path}"
         ) from None
     now = dt.datetime.now(dt.UTC)
     if not cert.not_valid_before_utc <= now <= cert.not_valid_after_utc:
-        raise CredentialsError(
-            f"certificate {cfg.cert} is valid only from {cert.not_valid_before_utc} "
+        raise CertificateError(
+            f"certificate {cert_path} is valid only from {cert.not_valid_before_utc} "
             f"to {cert.not_valid_after_utc}"
         )
     if key.public_key().public_numbers() != cert.public_key().public_numbers():
-        raise CredentialsError(f"private key {cfg.key} does not match {cfg.cert}")
+        raise CertificateError(f"private key {key_path} does not match {cert_path}")
 
 
 def _read_cert(path: Path) -> x509.Certificate:
     try:
         return x509.load_pem_x509_certificate(path.read_bytes())
     except (OSError, ValueError) as exc:
-        raise CredentialsError(f"cannot read certificate {path}: {exc}") from None
+        raise CertificateError(f"cannot read certificate {path}: {exc}") from None
 
 
 def _read_key(path: Path):
     try:
         return serialization.load_pem_private_key(path.read_bytes(), password=None)
     except (OSError, ValueError, TypeError) as exc:
-        raise CredentialsError(f"cannot read private key {path}: {exc}") from None
+        raise CertificateError(f"cannot read private key {path}: {exc}") from None
 
 
 def _new_key() -> ec.EllipticCurvePrivateKey:
@@ -84,7 +81,7 @@ def san(hosts: Iterable[str]) -> x509.SubjectAlternativeName:
             names.append(x509.IPAddress(ipaddress.ip_address(host)))
         except ValueError:
             if not (isinstance(host, str) and _HOST_RE.fullmatch(host)):
-                raise CredentialsError(
+                raise CertificateError(
                     f"host {host!r} is neither an IP address nor a host name"
                 ) from None
             names.append(x509.DNSName(host))
@@ -181,18 +178,24 @@ def _write_private(path: Path, data: bytes) -> None:
 
 
 def write_credentials(
-    folder: Path, run_id: str, roles: tuple[str, ...], hosts: Sequence[str], validity_days: int
+    folder: Path,
+    run_id: str,
+    roles: Sequence[tuple[str, str, str]],
+    hosts: Sequence[str],
+    validity_days: int,
+    ca_file: str,
+    manifest_file: str,
 ) -> None:
-    """The CA (its key kept in memory only), each role's certificate and key, the manifest."""
+    """The CA (its key kept in memory only), each role's certificate and key, the manifest.
+
+    ``roles`` are (role, common name, file stem) triples.
+    """
     now = dt.datetime.now(dt.UTC)
     ca_key, ca_cert = _issue_ca(run_id, now, validity_days)
     pem = serialization.Encoding.PEM
-    _write_private(folder / CA_CERT, ca_cert.public_bytes(pem))
-    for role in roles:
-        key, cert = _issue_leaf(
-            ca_key, ca_cert, common_name(run_id, role), hosts, now, validity_days
-        )
-        stem = role_file_stem(role)
+    _write_private(folder / ca_file, ca_cert.public_bytes(pem))
+    for _role, cn, stem in roles:
+        key, cert = _issue_leaf(ca_key, ca_cert, cn, hosts, now, validity_days)
         _write_private(folder / f"{stem}.pem", cert.public_bytes(pem))
         _write_private(
             folder / f"{stem}.key",
@@ -200,8 +203,8 @@ def write_credentials(
         )
     manifest = {
         "run_id": run_id,
-        "roles": list(roles),
-        "common_names": {r: common_name(run_id, r) for r in roles},
+        "roles": [r for r, _, _ in roles],
+        "common_names": {r: cn for r, cn, _ in roles},
         "not_after": (now + dt.timedelta(days=validity_days)).isoformat(),
     }
-    _write_private(folder / MANIFEST, (json.dumps(manifest, indent=2) + "\n").encode())
+    _write_private(folder / manifest_file, (json.dumps(manifest, indent=2) + "\n").encode())

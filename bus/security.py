@@ -260,7 +260,10 @@ class SecureConfig:
             )
         from bus import certificates  # cryptography is imported only when it is needed
 
-        certificates.check(self)
+        try:
+            certificates.check(self.ca, self.cert, self.key, common_name(self.run_id, self.role))
+        except certificates.CertificateError as exc:
+            raise CredentialsError(str(exc)) from None
 
     def require_run(self, run_id: str) -> None:
         """Raise unless these credentials are for ``run_id`` (else every key is denied)."""
@@ -330,11 +333,16 @@ class RunCredentials:
         from bus import certificates  # cryptography is imported only when it is needed
 
         hosts = (*DEFAULT_HOSTS, *hosts)
-        certificates.san(hosts)  # refuse a bad name before anything is written
+        try:
+            certificates.san(hosts)  # refuse a bad name before anything is written
+        except certificates.CertificateError as exc:
+            raise CredentialsError(str(exc)) from None
         folder = Path(folder)
         _make_private_dir(folder)
         try:
-            certificates.write_credentials(folder, run_id, roles, hosts, validity_days)
+            entries = [(r, common_name(run_id, r), role_file_stem(r)) for r in roles]
+            certificates.write_credentials(folder, run_id, entries, hosts, validity_days, CA_CERT,
+                                           MANIFEST)  # fmt: skip
         except OSError as exc:
             raise CredentialsError(f"credentials: cannot write in {folder}: {exc}") from None
         return cls(folder, run_id, roles)

@@ -43,7 +43,7 @@ from bus.session import (
     publisher,
     wait_matched,
 )
-from formation.nodes import read_journal
+from formation.journal import read_journal
 from formation.reports import AgentReport, PlantReport, ReportError, parse_report
 from formation.result import RunResult, assemble, interrupted
 from formation.scenario import Scenario

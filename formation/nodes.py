@@ -40,21 +40,18 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import sys
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from bus import keys
 from bus.endpoint import Fifo, Subscription
-from bus.faults import link_name
 from bus.liveliness import AliveWatcher, declare_alive
 from bus.messages import Control, ControlKind, RunBounds, SensorReading, Telemetry, encode
 from bus.session import BusConfig, open_session, publisher, wait_matched
+from formation.journal import Journal
 from formation.loop import (
     AgentLoop,
     Membership,
@@ -66,6 +63,21 @@ from formation.loop import (
 from formation.reports import AgentReport, PlantReport
 from formation.scenario import Scenario
 from formation.telemetry import Telemetrist
+from formation.trace import (
+    A_COMMAND_SENT,
+    A_COMPUTED,
+    A_READY,
+    A_RECEIVED,
+    A_SHARE_SENT,
+    AGENT_MARKS,
+    P_BUILT,
+    P_SENT,
+    P_START,
+    P_STEPPED,
+    P_WOKE,
+    PLANT_MARKS,
+    TickTrace,
+)
 
 log = logging.getLogger("formation.nodes")
 
@@ -185,69 +197,6 @@ class NodeError(RuntimeError):
 
 
 # -- tracing ---------------------------------------------------------------------------------
-TRACE_ENV = "FORMATION_TRACE"  # a folder: every process writes its per-tick timestamps there
-
-PLANT_MARKS = ("start", "built", "sent", "woke", "stepped")
-P_START, P_BUILT, P_SENT, P_WOKE, P_STEPPED = range(len(PLANT_MARKS))
-AGENT_MARKS = ("received", "ready", "computed", "command_sent", "share_sent")
-A_RECEIVED, A_READY, A_COMPUTED, A_COMMAND_SENT, A_SHARE_SENT = range(len(AGENT_MARKS))
-
-
-class TickTrace:
-    """Per-tick timestamps of one process, for ``benchmarks/trace_ticks.py``.
-
-    ``time.perf_counter_ns`` is CLOCK_MONOTONIC on Linux: one clock for every
-    process of the machine, so the files of a run merge into one timeline.
-    The arrays are allocated up front (a mark is one clock read and one
-    store) and written as ``<folder>/<name>.npz`` by :meth:`dump`.
-    ``per_agent`` columns hold one timestamp per tick and robot (the plant's
-    reading publications and command arrivals).
-    """
-
-    def __init__(self, folder: Path, name: str, ticks: int, marks: tuple[str, ...],
-                 per_agent: tuple[str, ...] = (), n: int = 0) -> None:  # fmt: skip
-        self.path = Path(folder) / f"{name}.npz"
-        self.ticks = ticks
-        self.marks = marks
-        self.t = np.zeros((ticks + 1, len(marks)), np.int64)
-        self.per_agent = {c: np.zeros((ticks + 1, n), np.int64) for c in per_agent}
-        self.cpu_ns = np.zeros(2, np.int64)  # process CPU time at the first and the last tick
-
-    @classmethod
-    def from_env(cls, name: str, ticks: int, marks: tuple[str, ...],
-                 per_agent: tuple[str, ...] = (), n: int = 0) -> TickTrace | None:  # fmt: skip
-        folder = os.environ.get(TRACE_ENV)
-        if not folder:
-            return None
-        Path(folder).mkdir(parents=True, exist_ok=True)
-        return cls(Path(folder), name, ticks, marks, per_agent, n)
-
-    def mark(self, tick: int, column: int) -> None:
-        """The time now, as mark ``column`` of ``tick``."""
-        if 0 <= tick <= self.ticks:
-            self.t[tick, column] = time.perf_counter_ns()
-
-    def mark_once(self, tick: int, column: int) -> None:
-        """:meth:`mark`, unless ``tick`` has that mark already (a reading sent again)."""
-        if 0 <= tick <= self.ticks and not self.t[tick, column]:
-            self.t[tick, column] = time.perf_counter_ns()
-
-    def cpu(self, which: int) -> None:
-        """The process's CPU time now: 0 at the start of the ticks, 1 at their end."""
-        self.cpu_ns[which] = time.process_time_ns()
-
-    def mark_first(self, name: str, tick: int, agent: int) -> None:
-        """The time now in ``per_agent[name]`` of ``tick`` and ``agent``, unless set already."""
-        a = self.per_agent[name]
-        if 0 <= tick <= self.ticks and 0 <= agent < a.shape[1] and not a[tick, agent]:
-            a[tick, agent] = time.perf_counter_ns()
-
-    def dump(self) -> None:
-        np.savez(self.path, marks=np.array(self.marks), t=self.t, cpu_ns=self.cpu_ns,
-                 **self.per_agent)  # fmt: skip
-
-
-# -- the plant -----------------------------------------------------------------------------
 def run_plant(scenario: Scenario, opts: NodeOptions) -> int:
     """The world plant process: ticks the world, hands out readings, applies commands."""
     node = Node(scenario, opts, keys.PLANT, keys.PLANT)
@@ -478,7 +427,7 @@ class AgentProcess:
         self.share_misses = 0
         self.errors = 0
         self.sensors: Fifo[SensorReading] = Fifo()
-        self.journal = _Journal(opts.journal) if opts.journal else None
+        self.journal = Journal(opts.journal) if opts.journal else None
         self.trace = TickTrace.from_env(f"agent-{agent_id}.{opts.incarnation}", sc.ticks,
                                         AGENT_MARKS)  # fmt: skip
         # Readings and shares are taken on Zenoh's network thread (direct): see on_reading.
@@ -647,65 +596,3 @@ class AgentProcess:
                                errors=self.errors)  # fmt: skip
         rep.receive = self.node.receive_stats()
         return rep
-
-
-class _Journal:
-    """An agent's protocol samples appended as they are made: a killed process keeps them.
-
-    Each line is a JSON :class:`~formation.reports.AgentReport` of everything so
-    far except the delays, which are appended as they come (the file stays
-    small and a reader needs only the last line plus the delay lines).
-    """
-
-    def __init__(self, path: Path) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self.path = path
-        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
-        self._marks: dict[str, int] = {}
-
-    def write(self, loop: AgentLoop, tick: int) -> None:
-        s = loop.samples[-1]
-        new_delays = {}
-        for lk, st in loop.injector.all_stats().items():
-            name = link_name(lk)
-            start = self._marks.get(name, 0)
-            if len(st.delays) > start:
-                new_delays[name] = list(st.delays[start:])
-                self._marks[name] = len(st.delays)
-        line = {
-            "tick": tick,
-            "sample": [s.tick, s.t, [None if v != v else v for v in s.offset], s.formation,
-                       s.team, s.fallen],
-            "switches": [[w.t, w.from_formation, w.to_formation] for w in loop.agent.switches],
-            "links": loop.injector.links_dict(),
-            "delays": new_delays,
-            "counters": {k: v for k, v in loop.counters.__dict__.items() if isinstance(v, int)},
-            "incarnation": loop.incarnation,
-            "joined_tick": loop.joined_tick,
-        }  # fmt: skip
-        os.write(self._fd, (json.dumps(line) + "\n").encode())
-
-
-def read_journal(path: Path, agent: int) -> AgentReport | None:
-    """The report of a killed agent incarnation from its journal (None if it wrote nothing)."""
-    from formation.reports import ReportError, sample_from_row
-
-    try:
-        lines = path.read_text().splitlines()
-    except OSError:
-        return None
-    samples, delays, last = [], {}, None
-    for text in lines:
-        try:
-            line = json.loads(text)
-            samples.append(sample_from_row(line["sample"], str(path)))
-        except (json.JSONDecodeError, KeyError, TypeError, ReportError):
-            continue  # a line cut by the kill
-        for name, values in line["delays"].items():
-            delays.setdefault(name, []).extend(values)
-        last = line
-    if last is None:
-        return None
-    return AgentReport(agent, last["incarnation"], last["joined_tick"], samples,
-                       [tuple(w) for w in last["switches"]], last["links"], delays,
-                       last["counters"])  # fmt: skip

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.agent import Switch
-from agents.design import design_report
+from agents.margins import design_report
 from formation.history import error_stats, team_error
 from formation.inprocess import RunResult
 from formation.scenario import Scenario

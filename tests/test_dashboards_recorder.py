@@ -231,8 +231,9 @@ def test_static_world_scenario_and_blueprint(recorded: Recorded) -> None:
     for f in sc.agents[0].formations:
         pts = rec.entity(Paths.formation(f.name)).static["Points2D:positions"]
         assert np.allclose(pts, f.points(sc.n_agents), atol=1e-6)
-    # the layout, then again once the controller's groups are known from its first batch
-    assert rec.blueprints == 2
+    # the layout, then again once the controller's groups are known from its first batch,
+    # and once the plant's bus stream shows the command links
+    assert rec.blueprints == 3
     assert len(rec.entity(Paths.robot(0))) and not rec.entity(Paths.OBSTACLES).table
 
 

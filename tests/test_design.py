@@ -18,12 +18,12 @@ from agents.design import (
     PAPER_K,
     channels,
     design,
-    design_report,
     kg,
     l1_lambda,
     lqr_gain,
     lyapunov_P,
 )
+from agents.margins import design_report
 from agents.motion import CONTROLLERS, MotionSpec
 from model.robot import linear_model
 
@@ -125,7 +125,7 @@ def test_a_robot_process_needs_neither_scipy_nor_python_control():
     code = (
         "import sys\n"
         "from agents.motion import MotionSpec, make_controller, CONTROLLERS\n"
-        "from agents.design import design_report\n"
+        "from agents.margins import design_report\n"
         "from model.robot import linear_model, PAPER_K\n"
         "A, B = linear_model()\n"
         "for name in CONTROLLERS:\n"

@@ -6,9 +6,10 @@ import control
 import numpy as np
 import pytest
 
-from agents.design import design_report, sampled_channels
+from agents.design import sampled_channels
 from agents.margins import (
     controller_channels,
+    design_report,
     l1_reference_margins,
     loop_at_plant_input,
     margins,

@@ -1,0 +1,80 @@
+"""An agent's protocol samples appended to a file as they are made: a killed process keeps them.
+
+The launcher reads the journal of an agent incarnation that never sent its report (a crash
+scheduled by the run kills it with SIGKILL).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from bus.faults import link_name
+from formation.reports import AgentReport
+
+if TYPE_CHECKING:
+    from formation.loop import AgentLoop
+
+
+class Journal:
+    """An agent's protocol samples appended as they are made: a killed process keeps them.
+
+    Each line is a JSON :class:`~formation.reports.AgentReport` of everything so
+    far except the delays, which are appended as they come (the file stays
+    small and a reader needs only the last line plus the delay lines).
+    """
+
+    def __init__(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
+        self._marks: dict[str, int] = {}
+
+    def write(self, loop: AgentLoop, tick: int) -> None:
+        s = loop.samples[-1]
+        new_delays = {}
+        for lk, st in loop.injector.all_stats().items():
+            name = link_name(lk)
+            start = self._marks.get(name, 0)
+            if len(st.delays) > start:
+                new_delays[name] = list(st.delays[start:])
+                self._marks[name] = len(st.delays)
+        line = {
+            "tick": tick,
+            "sample": [s.tick, s.t, [None if v != v else v for v in s.offset], s.formation,
+                       s.team, s.fallen],
+            "switches": [[w.t, w.from_formation, w.to_formation] for w in loop.agent.switches],
+            "links": loop.injector.links_dict(),
+            "delays": new_delays,
+            "counters": {k: v for k, v in loop.counters.__dict__.items() if isinstance(v, int)},
+            "incarnation": loop.incarnation,
+            "joined_tick": loop.joined_tick,
+        }  # fmt: skip
+        os.write(self._fd, (json.dumps(line) + "\n").encode())
+
+
+def read_journal(path: Path, agent: int) -> AgentReport | None:
+    """The report of a killed agent incarnation from its journal (None if it wrote nothing)."""
+    from formation.reports import ReportError, sample_from_row
+
+    try:
+        lines = path.read_text().splitlines()
+    except OSError:
+        return None
+    samples, delays, last = [], {}, None
+    for text in lines:
+        try:
+            line = json.loads(text)
+            samples.append(sample_from_row(line["sample"], str(path)))
+        except (json.JSONDecodeError, KeyError, TypeError, ReportError):
+            continue  # a line cut by the kill
+        for name, values in line["delays"].items():
+            delays.setdefault(name, []).extend(values)
+        last = line
+    if last is None:
+        return None
+    return AgentReport(agent, last["incarnation"], last["joined_tick"], samples,
+                       [tuple(w) for w in last["switches"]], last["links"], delays,
+                       last["counters"])  # fmt: skip
