@@ -153,6 +153,9 @@ class PlantLoop:
         self.torques = np.zeros((self.n, 2))
         self.newest = [-1] * self.n  # newest command tick applied, per robot
         self.samples: list[PlantSample] = []
+        # Every tick: the largest tilt and the wheel torques' sum of squares (per robot).
+        self.tilt_max = np.zeros(self.n)
+        self.torque_sq = np.zeros(self.n)
         self.tel = tel
         self._detections = tm.DetectionOnsets(config.detect_every) if tel is not None else None
         self._n_events = 0
@@ -192,6 +195,8 @@ class PlantLoop:
         if self.tel is not None:
             self._telemetry(obs)
         self.obs = self.world.step(self.torques, fresh)
+        np.maximum(self.tilt_max, np.abs(self.obs.states[:, 3]), out=self.tilt_max)
+        self.torque_sq += np.einsum("ij,ij->i", self.torques, self.torques)
         if self.tel is not None:
             ev = self.world.stats.events
             tm.plant_events(self.tel, ev[self._n_events :])
@@ -239,6 +244,10 @@ class PlantLoop:
             ],  # fmt: skip
             firmware_takeovers=self.world.firmware.takeovers,
             fault_seed=self.injector.seed,
+            motion={
+                "tilt_max_rad": [float(v) for v in self.tilt_max],
+                "torque_rms_nm": [math.sqrt(v / max(2 * self.obs.tick, 1)) for v in self.torque_sq],
+            },
             telemetry_sent=self.tel.sent() if self.tel is not None else {},
         )
 

@@ -70,6 +70,7 @@ class PlantReport:
     membership: list[dict]
     firmware_takeovers: int
     fault_seed: int
+    motion: dict[str, list[float]] = field(default_factory=dict)  # per robot: tilt, torque
     receive: dict[str, dict] = field(default_factory=dict)  # per subscription: counters
     telemetry_sent: dict = field(default_factory=dict)
     role: str = "plant"
@@ -89,7 +90,7 @@ class PlantReport:
             "links": self.links, "delays": self.delays,
             "deadline_misses": {str(k): v for k, v in self.deadline_misses.items()},
             "membership": self.membership, "firmware_takeovers": self.firmware_takeovers,
-            "fault_seed": self.fault_seed, "receive": self.receive,
+            "fault_seed": self.fault_seed, "motion": self.motion, "receive": self.receive,
             "telemetry_sent": self.telemetry_sent,
         })  # fmt: skip
 
@@ -132,6 +133,7 @@ class PlantReport:
             membership=_need(d, "membership", list, w),
             firmware_takeovers=_need(d, "firmware_takeovers", int, w),
             fault_seed=_need(d, "fault_seed", int, w),
+            motion=_motion(d.get("motion", {}), n_agents, w),
             receive=d.get("receive", {}),
             telemetry_sent=d.get("telemetry_sent", {}),
         )
@@ -221,6 +223,16 @@ def parse_report(text: str, n_agents: int) -> PlantReport | AgentReport:
     if isinstance(role, str) and role.startswith("agent/"):
         return AgentReport.from_json(text, n_agents)
     raise ReportError(f"report of an unknown role {role!r}")
+
+
+def _motion(d: Any, n: int, where: str) -> dict[str, list[float]]:
+    if not isinstance(d, dict):
+        raise ReportError(f"{where}: motion must be a table")
+    out = {}
+    for key in ("tilt_max_rad", "torque_rms_nm"):
+        if key in d:
+            out[key] = _array(d[key], (n,), where).tolist()
+    return out
 
 
 def _loads(text: str, where: str) -> dict:

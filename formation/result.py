@@ -71,6 +71,9 @@ def assemble(scenario: Scenario, plant: PlantReport, agents: list[AgentReport],
                     **r.counters} for r in agents],  # fmt: skip
         "membership": plant.membership,
         "firmware_takeovers": plant.firmware_takeovers,
+        "motion": {**plant.motion,
+                   "tilt_max_rad_all": max(plant.motion.get("tilt_max_rad", [0.0])),
+                   "torque_rms_nm_mean": float(np.mean(plant.motion.get("torque_rms_nm", [0.0])))},
         "telemetry_sent": {"plant": plant.telemetry_sent,
                            **{r.role: r.telemetry_sent for r in agents if r.telemetry_sent}},
     }  # fmt: skip

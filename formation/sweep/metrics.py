@@ -42,6 +42,14 @@ KNOWN_METRICS: tuple[str, ...] = (
     "bus.total.max_s",
     "bus.deadline_misses",
     "bus.malformed",
+    "motion.tilt_max_rad_all",
+    "motion.torque_rms_nm_mean",
+    "firmware_takeovers",
+    *(
+        f"bus.channels.{c}.{k}"
+        for c in ("sensor", "command", "share")
+        for k in ("sent", "delivered", "dropped", "duplicated", "out_of_range", "median_s", "max_s")
+    ),
 )
 
 # Plotted unless an experiment names its own `plots`.
@@ -78,6 +86,11 @@ _SKIP = {
     "recording",
     "bus.links",
     "bus.fault_seed",
+    "agent_lives",
+    "membership",
+    "motion.tilt_max_rad",
+    "motion.torque_rms_nm",
+    "complete",
 }
 
 
