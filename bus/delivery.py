@@ -68,6 +68,10 @@ class Inbox(Generic[T]):
         self.min_latency = min_latency
         self._latency_ticks = math.ceil(min_latency / period - _EPS)
         self._heap: list[tuple[int, float, str, int, T]] = []
+        # Perfect links without a minimum latency (readings, commands): what arrives is due
+        # at its own tick, kept in arrival order here instead of the heap (the common case).
+        self._now: list[tuple[int, float, str, int, T]] = []
+        self._now_max = -1
         self._sources: dict[str, _Source] = {}
         self._faults: list[FaultRecord] = []
         self._lock = threading.Lock()
@@ -93,7 +97,12 @@ class Inbox(Generic[T]):
         """A message as it arrives: faults decide if and when it is delivered."""
         with self._lock:
             s = self._sources.get(src) or self._source(src)
-            if s.perfect:
+            if s.perfect and not self._latency_ticks:
+                s.stats.sent += 1
+                self._now.append((tick, t_send, src, 2 * s.seq, item))
+                if tick > self._now_max:
+                    self._now_max = tick
+            elif s.perfect:
                 s.stats.sent += 1
                 heapq.heappush(
                     self._heap, (tick + self._latency_ticks, t_send, src, 2 * s.seq, item)
@@ -132,11 +141,18 @@ class Inbox(Generic[T]):
     def release(self, now: float) -> list[tuple[str, T]]:
         """``(sender, message)`` due at the tick whose time is ``now``, in a fixed order."""
         heap = self._heap
-        if not heap:
+        if not heap and not self._now:
             return []
         tick = self._due_tick(now)
-        out: list[tuple[str, T]] = []
         with self._lock:
+            if self._now and not heap and self._now_max <= tick:
+                return self._release_now()
+            if self._now:  # mixed: through the heap, in the one fixed order
+                for entry in self._now:
+                    heapq.heappush(heap, entry)
+                self._now = []
+                self._now_max = -1
+            out: list[tuple[str, T]] = []
             while heap and heap[0][0] <= tick:
                 due_tick, t_send, src, _, item = heapq.heappop(heap)
                 st = self._sources[src].stats
@@ -145,10 +161,24 @@ class Inbox(Generic[T]):
                 out.append((src, item))
         return out
 
+    def _release_now(self) -> list[tuple[str, T]]:
+        """Everything in ``_now`` (all due): the fixed order, at zero simulated delay."""
+        now, self._now, self._now_max = self._now, [], -1
+        if len(now) > 1:
+            now.sort()
+        sources = self._sources
+        out = []
+        for due_tick, t_send, src, _, item in now:
+            st = sources[src].stats
+            st.delivered += 1
+            st.delays.append(due_tick * self.period - t_send)
+            out.append((src, item))
+        return out
+
     def pending(self) -> int:
         """Copies held, not yet due."""
         with self._cond:
-            return len(self._heap)
+            return len(self._heap) + len(self._now)
 
     def take_faults(self) -> list[FaultRecord]:
         """The faults injected since the last call (for telemetry)."""
