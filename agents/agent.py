@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agents.formations import Formation, world_points
-from agents.motion_compat import MotionSpec, make_controller
+from agents.motion import MotionSpec, make_controller
 from agents.navigation import NavigationParams
 from agents.protocol import (
     assign,

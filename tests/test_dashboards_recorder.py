@@ -177,7 +177,7 @@ def test_team_error_is_formation_history_team_error(recorded: Recorded) -> None:
 def test_protocol_controller_and_world_series(recorded: Recorded) -> None:
     sc, result, rec = recorded.scenario, recorded.result, recorded.rec
     n_proto = result.ticks // sc.agents[0].formation_every
-    from agents.motion_compat import make_controller
+    from agents.motion import make_controller
 
     groups = column_groups(make_controller(sc.agents[0].motion).columns)
     for i in range(sc.n_agents):
@@ -231,8 +231,9 @@ def test_static_world_scenario_and_blueprint(recorded: Recorded) -> None:
     for f in sc.agents[0].formations:
         pts = rec.entity(Paths.formation(f.name)).static["Points2D:positions"]
         assert np.allclose(pts, f.points(sc.n_agents), atol=1e-6)
-    # the layout, then again once the controller's groups are known from its first batch
-    assert rec.blueprints == 2
+    # the layout, then again once the controller's groups are known from its first batch,
+    # and once the plant's bus stream shows the command links
+    assert rec.blueprints == 3
     assert len(rec.entity(Paths.robot(0))) and not rec.entity(Paths.OBSTACLES).table
 
 

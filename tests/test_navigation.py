@@ -180,8 +180,6 @@ def test_stall_detector_flags_a_robot_that_sits_far_from_its_slot():
         assert not det.update(0.05 * k, np.array([0.05 * k, 0.0]), 5.0 - 0.05 * k)
 
 
-
-
 def test_the_quick_look_never_misses_what_the_gap_search_would_see():
     """Conservative: where the float pre-check says "route clear, nothing in reach", the
     full search agrees (so skipping it changes nothing), on random fields."""
