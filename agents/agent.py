@@ -34,6 +34,7 @@ from agents.protocol import (
 )
 from agents.safe_motion import make as make_safe_motion
 from agents.safety import SafetyParams
+from agents.target import TargetPath
 from bus.messages import (
     DET_KIND,
     REL_FALLEN,
@@ -50,7 +51,6 @@ from bus.messages import (
 )
 from model.discrete import zoh
 from model.robot import P_DOT, PSI, PSI_DOT, THETA, THETA_DOT, P
-from model.trajectory import Motion
 
 # Detections that are obstacles for switching and avoidance (eq. 7-8 with the detection radius).
 OBSTACLE_KINDS = (Detected.OBSTACLE, Detected.FALLEN_ROBOT, Detected.INERT_ROBOT, Detected.WALL)
@@ -81,45 +81,6 @@ class ProtocolParams:
     safety_params: SafetyParams = field(default_factory=SafetyParams)
     navigation_params: NavigationParams = field(default_factory=NavigationParams)
     safety_range: float = 6.0  # m: robots heard of within this enter the filter
-
-
-@dataclass(frozen=True)
-class TargetPath:
-    """The virtual navigator: c(t) = start + velocity t, or along ``motion``
-    (model.trajectory.Motion: waypoints with a speed per leg, rounded corners).
-
-    The formation is held in the frame of the path: its heading is the direction the
-    target moves (on a corner arc it turns at the arc's rate, and every slot moves with
-    the rotation: the slot's velocity is v_target + omega x d_i)."""
-
-    start: tuple[float, float]
-    velocity: tuple[float, float]
-    motion: Motion | None = None
-
-    def at(self, t: float) -> tuple[float, float, float, float]:
-        """[x, y, vx, vy] at time t."""
-        if self.motion is not None:
-            return self.motion.at(t)
-        vx, vy = self.velocity
-        return (self.start[0] + vx * t, self.start[1] + vy * t, vx, vy)
-
-    def frame(self, t: float) -> tuple[float, float]:
-        """(heading, turn rate) of the path at time t."""
-        if self.motion is None:
-            return self.heading, 0.0
-        return self.motion.pose(t)[4:]
-
-    @property
-    def heading(self) -> float:
-        """The heading at the start."""
-        if self.motion is not None:
-            return self.motion.pose(0.0)[4]
-        return math.atan2(self.velocity[1], self.velocity[0])
-
-    @property
-    def turns(self) -> bool:
-        """Whether the heading ever changes (a path of waypoints)."""
-        return self.motion is not None and self.motion.waypoints is not None
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """A point that moves: at a constant velocity, or along waypoints with a speed per leg.
 
 One class, :class:`Motion`, drives the virtual target along ``target.waypoints``
-(agents/agent.py ``TargetPath``) and moving obstacles in the world (plant/world.py),
+(agents/target.py ``TargetPath``) and moving obstacles in the world (plant/world.py),
 so the brain and the world read the same path the same way.
 
 * **Constant velocity**: position(t) = start + velocity (t - t0).

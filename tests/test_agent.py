@@ -214,7 +214,7 @@ def test_robots_heard_of_enter_the_filter_with_half_the_barrier():
 def test_the_formation_turns_with_a_path_of_waypoints():
     from dataclasses import replace
 
-    from agents.agent import TargetPath
+    from agents.target import TargetPath
     from model.trajectory import Motion
 
     motion = Motion.along([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]], 1.0, corner_radius=2.0)

@@ -3,7 +3,8 @@
 Every check reads the .rrd with rerun's own Python API (``rerun.chunk``
 through ``dashboards.report.read_recording``) or its CLI (``rerun rrd
 verify``). The run is the paper's team with two obstacles moved onto its
-path, so it detects, switches to the line and collides within 10 s.
+path, so it detects, switches to the line and, with the safety layer off
+(the paper's protocol alone), collides within 10 s.
 """
 
 from __future__ import annotations
@@ -36,8 +37,18 @@ NEAR = [{"center": [7.0, 8.5], "radius_m": 1.0}, {"center": [9.5, 6.5], "radius_
 
 
 def short_run(duration: float = 10.0, **overrides: Any) -> Scenario:
-    """The paper's team meeting two obstacles at ~5 s (it switches to the line at 5.25 s)."""
-    return load("paper", {"scenario.duration_s": duration, "obstacles": NEAR, **overrides})
+    """The paper's team meeting two obstacles at ~5 s (it switches to the line at 5.25 s),
+    with the paper's protocol alone (no CBF filter, no navigator) so that it collides."""
+    return load(
+        "paper",
+        {
+            "scenario.duration_s": duration,
+            "obstacles": NEAR,
+            "protocol.safety": "none",
+            "protocol.navigation": "none",
+            **overrides,
+        },
+    )
 
 
 def nonzero(sent: dict) -> dict:

@@ -80,21 +80,23 @@ def test_a_corridor_between_walls_is_passed_in_the_line(tmp_path):
         "[[walls]]\nstart = [10.0, 1.6]\nend = [22.0, 1.6]\n"
         "[[walls]]\nstart = [10.0, -1.6]\nend = [22.0, -1.6]\n"
     )
-    sc, s, h = run(tmp_path, body, 40.0)
+    sc, s, h = run(tmp_path, body, 45.0)
     assert s["collisions"] == 0 and s["min_clearance_m"] > 0.05
-    assert [sw["to"] for sw in s["formation_switches"]][:1] == ["line"]  # walls are detected
+    # The walls are detected: the line until 3 s after the last robot stops seeing them
+    # (about 31.7 s), then the triangle again, re-formed some 8 s later.
+    assert [sw["to"] for sw in s["formation_switches"]][:2] == ["line", "triangle"]
     inside = (h["positions"][..., 0] > 11.0) & (h["positions"][..., 0] < 21.0)
     assert (np.abs(h["positions"][..., 1][inside]) < 1.6 - 0.1 - 0.5 + 1e-6).all()
-    assert worst_error_after(h, 36.0) < 0.5
+    assert worst_error_after(h, 42.0) < 0.5
 
 
 def test_an_obstacle_crossing_the_path_is_let_by(tmp_path):
     body = TARGET + (
         "[[obstacles]]\ncenter = [14.0, -8.0]\nradius_m = 1.0\nvelocity = [0.0, 0.7]\n"
     )
-    sc, s, h = run(tmp_path, body, 35.0)
+    sc, s, h = run(tmp_path, body, 40.0)
     assert s["collisions"] == 0 and s["min_clearance_m"] > 0.05
-    assert worst_error_after(h, 32.0) < 0.5
+    assert worst_error_after(h, 37.0) < 0.5
 
 
 def test_the_team_follows_a_turning_path_of_waypoints_in_formation(tmp_path):

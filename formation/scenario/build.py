@@ -17,11 +17,12 @@ from typing import Any
 import numpy as np
 
 import formation.scenario.sections as sec
-from agents.agent import AgentConfig, TargetPath
+from agents.agent import AgentConfig
 from agents.design import gain
 from agents.formations import smallest_area
 from agents.graph import adjacency
 from agents.motion import MotionSpec
+from agents.target import TargetPath
 from bus.faults import FaultConfig
 from bus.session import BusConfig
 from formation.config import ConfigError, Table
