@@ -23,7 +23,7 @@ from typing import NamedTuple
 import numpy as np
 
 MAGIC = b"FM"
-VERSION = 2
+VERSION = 3  # 3: SensorReading.walls, NeighbourShare.detour (issue 9)
 _HEADER = struct.Struct("<2sBB")
 
 # Column names of the arrays carried by messages (one place, used by every reader).
@@ -33,6 +33,8 @@ DETECTION_COLUMNS = ("kind", "id", "x", "y", "radius")
 DET_KIND, DET_ID, DET_X, DET_Y, DET_RADIUS = range(5)
 RELAY_COLUMNS = ("id", "t", "x", "y", "vx", "vy", "fallen")
 REL_ID, REL_T, REL_X, REL_Y, REL_VX, REL_VY, REL_FALLEN = range(7)
+WALL_COLUMNS = ("id", "x1", "y1", "x2", "y2", "thickness")  # SensorReading.walls: parts seen
+NO_DETOUR = (-1, -1, 0)  # NeighbourShare.detour when the sender is not detouring
 
 
 class Detected(IntEnum):
@@ -42,6 +44,7 @@ class Detected(IntEnum):
     ROBOT = 1  # a robot with a live brain: it avoids you too
     FALLEN_ROBOT = 2  # fallen: an obstacle
     INERT_ROBOT = 3  # upright but without a brain (crashed, paused, firmware holding): an obstacle
+    WALL = 4  # a wall segment: the row is its closest point, radius half its thickness
 
 
 # Bounds that a well-formed message respects (a crafted one cannot make a receiver
@@ -83,6 +86,9 @@ class SensorReading(NamedTuple):
     state: tuple[float, ...]
     detections: tuple[Row, ...] = ()
     roster: tuple[tuple[int, int], ...] = ()
+    # The parts of the walls the robot senses (rows WALL_COLUMNS: each wall's centre line
+    # clipped to the detection range), on the scans that detect them: for the gap search.
+    walls: tuple[Row, ...] = ()
 
 
 class WheelCommand(NamedTuple):
@@ -120,6 +126,9 @@ class NeighbourShare(NamedTuple):
     # The sender has sensed nothing yet (its readings were lost): the share only says it
     # is there (in lock-step every member shares every protocol tick).
     blind: bool = False
+    # (kind, id, side) of the obstacle it is detouring round (side +1: counter-clockwise,
+    # -1: clockwise), NO_DETOUR if none: neighbours pass it on the same side.
+    detour: tuple[int, int, int] = NO_DETOUR
 
 
 class ControlKind(IntEnum):
@@ -159,10 +168,10 @@ class Telemetry(NamedTuple):
     text: str = ""
 
 
-_SENSOR = struct.Struct("<qdiB8dII")
+_SENSOR = struct.Struct("<qdiB8dIII")
 _ROSTER = struct.Struct("<Iq")
 _COMMAND = struct.Struct("<qdi2dB")
-_SHARE = struct.Struct("<qdi4dBbB4dBBI")
+_SHARE = struct.Struct("<qdi4dBbB4dBBIiib")
 _CONTROL = struct.Struct("<Biq")
 _TELEMETRY = struct.Struct("<IHHHII")
 
@@ -188,6 +197,7 @@ def _pack_rows(rows, width: int) -> tuple[int, bytes]:
 
 
 _ROW5 = struct.Struct("<5d")
+_ROW6 = struct.Struct("<6d")
 _ROW7 = struct.Struct("<7d")
 
 # The header of each kind, made once: a run sends one reading and one command per
@@ -234,17 +244,18 @@ def encode(msg: Message) -> bytes:
     """Serialise one message to bytes."""
     if isinstance(msg, SensorReading):
         n_det, det = _pack_rows(msg.detections, 5)
+        n_walls, walls = _pack_rows(msg.walls, 6)
         roster = msg.roster
         body = _SENSOR.pack(msg.tick, msg.t, msg.agent_id, msg.fallen, *msg.state, n_det,
-                            len(roster))  # fmt: skip
-        return _H_SENSOR + body + _encode_roster(roster) + det
+                            len(roster), n_walls)  # fmt: skip
+        return _H_SENSOR + body + _encode_roster(roster) + det + walls
     if isinstance(msg, WheelCommand):
         return _H_COMMAND + _COMMAND.pack(msg.tick, msg.t, msg.agent_id, *msg.torques, msg.hold)
     if isinstance(msg, NeighbourShare):
         n_known, known = _pack_rows(msg.known, 7)
         body = _SHARE.pack(
             msg.tick, msg.t, msg.agent_id, *msg.position, *msg.velocity, msg.detecting,
-            msg.formation, msg.fallen, *msg.target, msg.informed, msg.blind, n_known,
+            msg.formation, msg.fallen, *msg.target, msg.informed, msg.blind, n_known, *msg.detour,
         )  # fmt: skip
         return _H_SHARE + body + known
     if isinstance(msg, Control):
@@ -331,20 +342,24 @@ def decode(payload: bytes) -> Message:
 def _decode_sensor(payload: bytes) -> SensorReading:
     f = _unpack(_SENSOR, payload, "sensor reading")
     tick, t, agent_id, fallen = f[0], f[1], f[2], f[3]
-    state, n_det, n_roster = f[4:12], f[12], f[13]
-    if n_det > MAX_ROWS or n_roster > MAX_ROWS:
-        raise MessageError(f"sensor reading with {n_det} detections, {n_roster} members")
-    det_at = _SENSOR_AT + _ROSTER.size * n_roster
-    if len(payload) != det_at + 40 * n_det:
+    state, n_det, n_roster, n_walls = f[4:12], f[12], f[13], f[14]
+    if n_det > MAX_ROWS or n_roster > MAX_ROWS or n_walls > MAX_ROWS:
         raise MessageError(
-            f"sensor reading holds {len(payload) - _SENSOR_AT} bytes for {n_det} detections "
-            f"and {n_roster} members"
+            f"sensor reading with {n_det} detections, {n_roster} members, {n_walls} walls"
+        )
+    det_at = _SENSOR_AT + _ROSTER.size * n_roster
+    walls_at = det_at + 40 * n_det
+    if len(payload) != walls_at + 48 * n_walls:
+        raise MessageError(
+            f"sensor reading holds {len(payload) - _SENSOR_AT} bytes for {n_det} detections, "
+            f"{n_roster} members and {n_walls} walls"
         )
     if not (_isfinite(t) and all(map(_isfinite, state))):
         raise MessageError("non-finite value in sensor reading")
     roster = _decode_roster(payload[_SENSOR_AT:det_at]) if n_roster else ()
     det = _float_rows(payload, det_at, n_det, _ROW5, "sensor detections") if n_det else ()
-    return SensorReading(tick, t, agent_id, fallen != 0, state, det, roster)
+    walls = _float_rows(payload, walls_at, n_walls, _ROW6, "sensor walls") if n_walls else ()
+    return SensorReading(tick, t, agent_id, fallen != 0, state, det, roster, walls)
 
 
 def _decode_command(payload: bytes) -> WheelCommand:
@@ -358,7 +373,8 @@ def _decode_command(payload: bytes) -> WheelCommand:
 
 def _decode_share(payload: bytes) -> NeighbourShare:
     f = _unpack(_SHARE, payload, "neighbour share")
-    tick, t, agent_id, x, y, vx, vy, det, form, fallen, tx, ty, tvx, tvy, informed, blind, n = f
+    (tick, t, agent_id, x, y, vx, vy, det, form, fallen, tx, ty, tvx, tvy, informed, blind, n,
+     d_kind, d_id, d_side) = f  # fmt: skip
     if n > MAX_ROWS:
         raise MessageError(f"neighbour share with {n} relay rows")
     if len(payload) != _SHARE_AT + 56 * n:
@@ -367,7 +383,7 @@ def _decode_share(payload: bytes) -> NeighbourShare:
     known = _float_rows(payload, _SHARE_AT, n, _ROW7, "neighbour share relay") if n else ()
     return NeighbourShare(
         tick, t, agent_id, (x, y), (vx, vy), det != 0, form, fallen != 0,
-        (tx, ty, tvx, tvy), informed != 0, known, blind != 0,
+        (tx, ty, tvx, tvy), informed != 0, known, blind != 0, (d_kind, d_id, d_side),
     )  # fmt: skip
 
 
@@ -445,3 +461,5 @@ def validate(msg: Message, bounds: RunBounds) -> None:
                 raise MessageError(f"relay row naming a robot outside 0..{n - 1}: {k!r}")
         if msg.formation < 0:
             raise MessageError(f"formation index {msg.formation}")
+        if msg.detour[2] not in (-1, 0, 1):
+            raise MessageError(f"detour side {msg.detour[2]!r}")
