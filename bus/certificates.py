@@ -20,6 +20,7 @@ from cryptography import x509
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.hazmat.primitives.asymmetric.types import PrivateKeyTypes
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 
@@ -48,7 +49,8 @@ def check(ca_path: Path, cert_path: Path, key_path: Path, want: str) -> None:
             f"certificate {cert_path} is valid only from {cert.not_valid_before_utc} "
             f"to {cert.not_valid_after_utc}"
         )
-    if key.public_key().public_numbers() != cert.public_key().public_numbers():
+    # Public keys compare by value (cryptography >= 41), whatever their algorithm.
+    if key.public_key() != cert.public_key():
         raise CertificateError(f"private key {key_path} does not match {cert_path}")
 
 
@@ -59,7 +61,7 @@ def _read_cert(path: Path) -> x509.Certificate:
         raise CertificateError(f"cannot read certificate {path}: {exc}") from None
 
 
-def _read_key(path: Path):
+def _read_key(path: Path) -> PrivateKeyTypes:
     try:
         return serialization.load_pem_private_key(path.read_bytes(), password=None)
     except (OSError, ValueError, TypeError) as exc:
@@ -97,7 +99,10 @@ def _name(cn: str) -> x509.Name:
     )
 
 
-def _issue_ca(run_id: str, now: dt.datetime, days: int):
+_KeyAndCert = tuple[ec.EllipticCurvePrivateKey, x509.Certificate]
+
+
+def _issue_ca(run_id: str, now: dt.datetime, days: int) -> _KeyAndCert:
     key = _new_key()
     name = _name(f"formation run CA {run_id}")
     cert = (
@@ -129,7 +134,14 @@ def _issue_ca(run_id: str, now: dt.datetime, days: int):
     return key, cert
 
 
-def _issue_leaf(ca_key, ca_cert, cn: str, hosts: Iterable[str], now: dt.datetime, days: int):
+def _issue_leaf(
+    ca_key: ec.EllipticCurvePrivateKey,
+    ca_cert: x509.Certificate,
+    cn: str,
+    hosts: Iterable[str],
+    now: dt.datetime,
+    days: int,
+) -> _KeyAndCert:
     key = _new_key()
     cert = (
         x509.CertificateBuilder()

@@ -44,7 +44,7 @@ import math
 import random
 import threading
 from array import array
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
@@ -297,7 +297,7 @@ class LinkStats:
         return {**{k: getattr(self, k) for k in COUNTS}, **self.delay_summary()}
 
 
-def delay_summary(delays) -> dict[str, float | None]:
+def delay_summary(delays: Sequence[float]) -> dict[str, float | None]:
     """Median, 99th percentile and max of ``delays`` (s); None when there are none."""
     if not len(delays):
         return {"median_s": None, "p99_s": None, "max_s": None}

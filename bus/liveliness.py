@@ -20,6 +20,7 @@ import zenoh
 from bus import keys
 
 Clock = Callable[[], float]
+Token = zenoh.LivelinessToken  # what declare_alive returns; undeclare() withdraws it
 
 
 @dataclass(frozen=True, slots=True)
@@ -31,7 +32,7 @@ class AliveEvent:
     t: float
 
 
-def declare_alive(session: zenoh.Session, run: str, role: str) -> zenoh.LivelinessToken:
+def declare_alive(session: zenoh.Session, run: str, role: str) -> Token:
     """Declare that ``role`` is alive in ``run`` for as long as ``session`` is."""
     return session.liveliness().declare_token(keys.alive(run, role))
 

@@ -17,10 +17,12 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Iterable, Sequence
 from enum import IntEnum
 from typing import NamedTuple
 
 import numpy as np
+import numpy.typing as npt
 
 MAGIC = b"FM"
 VERSION = 2
@@ -169,11 +171,11 @@ _TELEMETRY = struct.Struct("<IHHHII")
 Message = SensorReading | WheelCommand | NeighbourShare | Control | Telemetry
 
 
-def _rows(a, width: int) -> np.ndarray:
+def _rows(a: npt.ArrayLike, width: int) -> np.ndarray:
     return np.ascontiguousarray(a, dtype="<f8").reshape(-1, width)
 
 
-def _pack_rows(rows, width: int) -> tuple[int, bytes]:
+def _pack_rows(rows: np.ndarray | Sequence[Row], width: int) -> tuple[int, bytes]:
     """(count, bytes) of float64 rows given as tuples (or an array)."""
     if isinstance(rows, np.ndarray):
         a = _rows(rows, width)
@@ -276,7 +278,7 @@ def encode(msg: Message) -> bytes:
 _isfinite = math.isfinite
 
 
-def _finite(values, what: str) -> None:
+def _finite(values: Iterable[float], what: str) -> None:
     if not all(map(_isfinite, values)):
         raise MessageError(f"non-finite value in {what}")
 
@@ -288,7 +290,9 @@ def _unpack(layout: struct.Struct, payload: bytes, what: str) -> tuple:
     return layout.unpack_from(payload, _HEADER.size)
 
 
-def _float_rows(payload: bytes, offset: int, n: int, layout: struct.Struct, what: str):
+def _float_rows(
+    payload: bytes, offset: int, n: int, layout: struct.Struct, what: str
+) -> tuple[Row, ...]:
     rows = tuple(layout.iter_unpack(payload[offset : offset + n * layout.size]))
     for row in rows:
         _finite(row, what)

@@ -113,16 +113,17 @@ def role_rights(run_id: str, role: str) -> RoleRights:
     """What ``role`` may do in ``run_id`` (the table in the module docstring)."""
     role = check_security_role(role)
     run = keys.check_run(run_id)
-    own_control = keys.control(run, role) if role in (PLANT, LAUNCHER, RECORDER) else None
     from_launcher = keys.control(run, LAUNCHER)
+    pub: tuple[str, ...]
+    sub: tuple[str, ...]
     if role == PLANT:
-        pub = (keys.any_sensor(run), own_control, keys.telemetry(run, PLANT))
+        pub = (keys.any_sensor(run), keys.control(run, PLANT), keys.telemetry(run, PLANT))
         sub = (keys.any_command(run), from_launcher)
     elif role == LAUNCHER:
-        pub = (own_control,)
+        pub = (from_launcher,)
         sub = (keys.everything(run),)
     elif role == RECORDER:
-        pub = (own_control,)
+        pub = (keys.control(run, RECORDER),)
         sub = (keys.any_telemetry(run), from_launcher)
     elif role == ROUTER:
         pub = (keys.everything(run),)

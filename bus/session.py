@@ -160,14 +160,20 @@ class BusConfig:
         """Defaults, then ``section`` (the scenario's ``[bus]`` table), then the environment."""
         return cls.from_env(env, cls.from_dict(section))
 
-    def with_credentials(self, folder: str | os.PathLike, role: str) -> BusConfig:
+    def with_credentials(
+        self, folder: str | os.PathLike[str], role: str, run_id: str | None = None
+    ) -> BusConfig:
         """A secure copy using ``role``'s credentials from ``folder`` (made by
-        :meth:`bus.security.RunCredentials.create`); errors name the file."""
+        :meth:`bus.security.RunCredentials.create`); errors name the file. With ``run_id``,
+        credentials made for another run raise :class:`bus.security.CredentialsError`."""
         try:
             creds = RunCredentials.load(folder).for_role(role)
         except CredentialsError as exc:
             raise BusConfigError(str(exc)) from None
-        return replace(self, secure=True, credentials=creds)
+        cfg = replace(self, secure=True, credentials=creds)
+        if run_id is not None:
+            creds.require_run(run_id)
+        return cfg
 
     def for_role(self, role: str) -> BusConfig:
         """The same run's credentials for another role (what a launcher hands a child)."""

@@ -31,6 +31,7 @@ import logging
 import sys
 import threading
 import time
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -153,7 +154,9 @@ class Recorder:
         if self.enabled:
             self._rec.log(path, archetype, static=True)
 
-    def _send(self, path: str, ix: list, columns: Any) -> None:
+    def _send(
+        self, path: str, ix: Sequence[rr.TimeColumnLike], columns: Iterable[rr.ComponentColumn]
+    ) -> None:
         self.sends += 1
         if self.enabled:
             self._rec.send_columns(path, indexes=ix, columns=columns)

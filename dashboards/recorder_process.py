@@ -302,8 +302,7 @@ def _bus_config(args: argparse.Namespace, scenario: Any) -> BusConfig:
     else:  # the scenario's [bus] table, then FORMATION_ZENOH_* (as the plant and agents)
         cfg = BusConfig.from_env(base=scenario.bus) if scenario.bus else BusConfig.from_env()
     if secure:
-        cfg = cfg.with_credentials(args.credentials, "recorder")
-        cfg.credentials.require_run(args.run_id)
+        cfg = cfg.with_credentials(args.credentials, "recorder", run_id=args.run_id)
     return cfg
 
 

@@ -224,7 +224,7 @@ def history_from_recording(rec: Recording) -> dict[str, np.ndarray]:
     base = target if len(target) else rec.entity(Paths.robot_error(robots[0] if robots else 0))
     ticks, keep = np.unique(base.ticks, return_index=True)
     t = base.times[keep]
-    fall_tick = {}
+    fall_tick: dict[int, int] = {}  # robot -> the tick it fell
     falls = rec.entity(Paths.event("fall"))
     for tick, text in zip(falls.ticks, falls.texts()):
         m = re.search(r"robot (\d+)", text)
@@ -334,10 +334,10 @@ def load_run(path: str | Path) -> Run:
     obstacles = np.asarray(info.obstacles, dtype=float).reshape(-1, 3)
     controller = (summary or {}).get("controller") or info.controller or "?"
     seed = (summary or {}).get("seed", info.seed)
-    if summary is not None:
-        switches = summary.get("formation_switches", [])
-    else:
+    if summary is None and rec is not None:  # a recording alone (neither at all is refused above)
         switches = switches_from_recording(rec, recorded)
+    else:
+        switches = (summary or {}).get("formation_switches", [])
     label = f"{controller.upper()} (seed {seed})"
     return Run(
         p, label, controller, history, switches, obstacles, info.detection_radius,

@@ -33,7 +33,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 import numpy as np
@@ -48,7 +48,8 @@ from dashboards.runinfo import RunInfo
 from formation import telemetry as tm
 from formation.history import team_error
 
-Send = Callable[[str, list, list], None]  # (entity, index columns, component columns)
+# (entity, index columns, component columns): RecordingStream.send_columns's arguments
+Send = Callable[[str, Sequence[rr.TimeColumnLike], Iterable[rr.ComponentColumn]], None]
 
 TRAIL_DT = 0.2  # s between trail points (the trail is re-sent whole, once per batch)
 HEADING_ARROW = 1.0  # m

@@ -211,6 +211,7 @@ def _writable_folder(path: Path, flag: str) -> Path:
 
 def _run(args: argparse.Namespace) -> int:
     from formation import summary as summary_mod
+    from formation.result import RunInterrupted
 
     scenario = scenario_from_args(args)
     seed = scenario.seed if args.seed is None else args.seed
@@ -231,8 +232,8 @@ def _run(args: argparse.Namespace) -> int:
     try:
         with progress:
             result, clock = _run_with_progress(args, scenario, seed, record, out, progress)
-    except KeyboardInterrupt as stop:
-        partial = getattr(stop, "partial", None)
+    except RunInterrupted as stop:
+        partial = stop.partial
         if partial is None:
             raise
         summary = summary_mod.build(scenario, partial, args.mode, seed,

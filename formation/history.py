@@ -9,6 +9,7 @@ and the tests read.
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -79,8 +80,9 @@ class RunHistory:
             "team_size": np.array(self.team, dtype=int).reshape(-1, self.n_agents),
         }
 
-    def save(self, path) -> None:
-        np.savez_compressed(path, **self.arrays())
+    def save(self, path: str | os.PathLike[str]) -> None:
+        # allow_pickle named so that **arrays cannot fill it; every array is numeric.
+        np.savez_compressed(path, allow_pickle=False, **self.arrays())
 
 
 def build(

@@ -95,9 +95,8 @@ def run_inprocess(
 ) -> RunResult:
     """Run ``scenario`` in this process; ``telemetry`` receives every telemetry batch.
 
-    Ctrl-C raises the KeyboardInterrupt on, carrying the result of the ticks run so
-    far (``exc.partial``, with ``extra["complete"]`` False; see
-    :func:`formation.result.interrupted`).
+    Ctrl-C raises :class:`formation.result.RunInterrupted` (a KeyboardInterrupt), carrying
+    the result of the ticks run so far (``exc.partial``, with ``extra["complete"]`` False).
     """
     seed = scenario.seed if seed is None else seed
     team = Team(scenario, seed, telemetry)
@@ -112,10 +111,8 @@ def run_inprocess(
     except KeyboardInterrupt as exc:
         result = _finish(scenario, team, time.perf_counter() - start)
         result.extra["complete"] = False
-        interrupted(
-            exc, result, f"interrupted at tick {k} (t = {k * scenario.control_period:.2f} s)"
-        )
-        raise
+        account = f"interrupted at tick {k} (t = {k * scenario.control_period:.2f} s)"
+        raise interrupted(exc, result, account) from None
     return _finish(scenario, team, time.perf_counter() - start)
 
 

@@ -9,9 +9,10 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from bus.faults import link_name
+from formation.history import AgentSample
 from formation.reports import AgentReport
 
 if TYPE_CHECKING:
@@ -63,7 +64,9 @@ def read_journal(path: Path, agent: int) -> AgentReport | None:
         lines = path.read_text().splitlines()
     except OSError:
         return None
-    samples, delays, last = [], {}, None
+    samples: list[AgentSample] = []
+    delays: dict[str, list[float]] = {}
+    last: dict[str, Any] | None = None  # the last whole line
     for text in lines:
         try:
             line = json.loads(text)

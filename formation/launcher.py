@@ -34,6 +34,7 @@ from bus.messages import Control, ControlKind, RunBounds, encode
 from bus.procs import Child
 from bus.session import (
     BusConfig,
+    BusConfigError,
     client_config,
     free_tcp_port,
     hub_config,
@@ -142,8 +143,9 @@ class Launcher:
             self.work = Path(opts.work_dir)
         if secure:
             self.credentials = self._credentials()
-            self.own_cfg = self.own_cfg.with_credentials(self.credentials, keys.LAUNCHER)
-            self.own_cfg.credentials.require_run(self.run_id)
+            self.own_cfg = self.own_cfg.with_credentials(
+                self.credentials, keys.LAUNCHER, run_id=self.run_id
+            )
             self.bus_args += ["--credentials", self.credentials]
         self.reports: dict[tuple[str, int], PlantReport | AgentReport] = {}
         self.bad_reports: list[str] = []
@@ -218,7 +220,7 @@ class Launcher:
                 if on_session is not None:
                     attached = on_session(session, self.run_id)
                 if opts.record_path and opts.spawn:
-                    self.children[keys.RECORDER] = self._start_recorder()
+                    self.children[keys.RECORDER] = self._start_recorder(opts.record_path)
                 if opts.spawn:
                     for role in self.roles():
                         self._spawn(role, self._argv(role))
@@ -259,8 +261,9 @@ class Launcher:
                 self._tmp.cleanup()
             raise interrupted(stopped, partial, account) from None
         result = self._assemble(wall)
-        if keys.RECORDER in self.children:
-            result.extra["recording"] = _recording(self.children[keys.RECORDER], opts, result)
+        if keys.RECORDER in self.children and opts.record_path:  # it is started with a path
+            recorder = self.children[keys.RECORDER]
+            result.extra["recording"] = _recording(recorder, opts.record_path, result)
         result.extra["bus"]["malformed_at_launcher"] = malformed_here["rejected"]
         result.extra["bus"]["malformed"] += malformed_here["rejected"]
         result.extra["processes"] = {
@@ -296,11 +299,12 @@ class Launcher:
     def _send(self, kind: ControlKind, tick: int = 0, text: str = "") -> None:
         self.pub.put(encode(Control(kind, keys.control_sender_id(keys.LAUNCHER), tick, text)))
 
-    def _start_recorder(self) -> Child:
-        """The recorder process, subscribed (READY) before the run starts so it misses nothing."""
+    def _start_recorder(self, path: str) -> Child:
+        """The recorder process writing ``path``, subscribed (READY) before the run starts so
+        it misses nothing."""
         o = self.opts
         argv = [o.python, "-m", "formation.cli", "record", o.scenario_args[0],
-                "--run-id", self.run_id, "--out", str(Path(o.record_path).resolve()),
+                "--run-id", self.run_id, "--out", str(Path(path).resolve()),
                 "--connect", self.bus_args[1], *self.bus_args[2:]]  # fmt: skip
         argv += ["--view"] if o.view else []
         env = {"FORMATION_ZENOH_MODE": "client"} if self.router else None
@@ -452,7 +456,7 @@ class Launcher:
                 pass
 
     def _stop_all(self) -> dict[str, int | None]:
-        codes = {}
+        codes: dict[str, int | None] = {}
         for _, child in self.retired:
             child.stop()
         for role, child in self.children.items():
@@ -462,7 +466,7 @@ class Launcher:
     def _assemble(self, wall: float) -> RunResult:
         sc = self.scenario
         plant = self.reports.get((keys.PLANT, 0))
-        if plant is None:
+        if not isinstance(plant, PlantReport):  # None: the plant's key holds only its report
             raise LaunchError("the plant sent no valid report")
         agents: list[AgentReport] = []
         for i in range(sc.n_agents):
@@ -470,7 +474,7 @@ class Launcher:
                 rep = self.reports.get((keys.agent_role(i), inc))
                 if rep is None and (i, inc) in self.journals:
                     rep = read_journal(self.journals[(i, inc)], i)  # killed: what it wrote
-                if rep is not None:
+                if isinstance(rep, AgentReport):  # not None: an agent's key holds only its reports
                     agents.append(rep)
         result = assemble(sc, plant, agents, wall)
         result.extra["bus"].update(
@@ -502,13 +506,13 @@ def run_processes(
     return Launcher(scenario, opts, progress).run(on_session, on_started)
 
 
-def _recording(child: Child, opts: LaunchOptions, result: RunResult) -> dict:
+def _recording(child: Child, path: str, result: RunResult) -> dict:
     """The summary's ``recording`` section: one definition of complete for every mode
     (dashboards.recording), from the recorder's report or, if it died, from its file."""
     from dashboards.recording import RecorderReport, recording_summary
 
     return recording_summary(
-        opts.record_path,
+        path,
         result.extra.get("telemetry_sent", {}),
         RecorderReport.from_output(child.output),
         exit_code=child.proc.returncode,
@@ -534,6 +538,8 @@ def node_bus_config(
     """A child's bus configuration from its flags, else the scenario's [bus], else the env;
     with ``credentials`` (the run's folder) secure as ``role``."""
     secure = credentials is not None
+    if secure and role is None:
+        raise BusConfigError("secure mode needs the process's role for its credentials")
     tuning = bus_tuning(scenario)
     if router:
         cfg = client_config(router, secure=secure, **tuning)
@@ -543,6 +549,6 @@ def node_bus_config(
         cfg = hub_config(listen, secure=secure, **tuning)
     else:
         cfg = BusConfig.from_env(base=scenario.bus) if scenario.bus else BusConfig.from_env()
-    if secure:
+    if credentials is not None and role is not None:  # secure
         return cfg.with_credentials(credentials, role)
     return cfg

@@ -48,7 +48,7 @@ from pathlib import Path
 
 from bus import keys
 from bus.endpoint import Fifo, Subscription
-from bus.liveliness import AliveWatcher, declare_alive
+from bus.liveliness import AliveWatcher, Token, declare_alive
 from bus.messages import Control, ControlKind, RunBounds, SensorReading, Telemetry, encode
 from bus.session import BusConfig, open_session, publisher, wait_matched
 from formation.journal import Journal
@@ -126,7 +126,7 @@ class Node:
         self._launcher_seen = False
         self._launcher_missing_since: float | None = None
         self.watcher = AliveWatcher(self.session, self.run, on_event=self._alive_event)
-        self.token = None
+        self.token: Token | None = None  # declared by ready()
 
     def _alive_event(self, event) -> None:
         if event.role == keys.LAUNCHER:

@@ -207,8 +207,8 @@ def sample_from_row(row: Any, where: str) -> AgentSample:
             and len(row[2]) == 2):  # fmt: skip
         raise ReportError(f"{where}: bad sample row")
     try:
-        offset = tuple(math.nan if v is None else float(v) for v in row[2])
-        return AgentSample(int(row[0]), float(row[1]), offset, int(row[3]), int(row[4]),
+        ox, oy = (math.nan if v is None else float(v) for v in row[2])
+        return AgentSample(int(row[0]), float(row[1]), (ox, oy), int(row[3]), int(row[4]),
                            bool(row[5]))  # fmt: skip
     except (TypeError, ValueError):
         raise ReportError(f"{where}: bad sample row") from None

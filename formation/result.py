@@ -35,15 +35,20 @@ class RunResult:
     extra: dict = field(default_factory=dict)
 
 
-def interrupted(
-    exc: KeyboardInterrupt, result: RunResult | None, account: str
-) -> KeyboardInterrupt:
-    """Ctrl-C during a run: the same KeyboardInterrupt, carrying everything known so far
-    (``exc.partial``: the result, or None) and a one-line ``exc.account``. Raised on, it
-    still ends a program like any Ctrl-C."""
-    exc.partial = result
-    exc.account = account
-    return exc
+class RunInterrupted(KeyboardInterrupt):
+    """Ctrl-C during a run, carrying everything known so far: ``partial`` (the result of the
+    ticks run, or None) and a one-line ``account``. A KeyboardInterrupt: uncaught, it still
+    ends a program like any Ctrl-C."""
+
+    def __init__(self, partial: RunResult | None, account: str) -> None:
+        super().__init__(account)
+        self.partial = partial
+        self.account = account
+
+
+def interrupted(exc: KeyboardInterrupt, result: RunResult | None, account: str) -> RunInterrupted:
+    """The :class:`RunInterrupted` to raise for ``exc`` (its traceback kept)."""
+    return RunInterrupted(result, account).with_traceback(exc.__traceback__)
 
 
 def assemble(scenario: Scenario, plant: PlantReport, agents: list[AgentReport],
@@ -104,13 +109,12 @@ def bus_summary(links: dict, fault_seed: int, delays: dict[str, list[float]], **
     for name in links:
         src, dst = name.split("->")
         by_channel[channel_of((src, dst))].append(name)
-    channels = {}
+    channels: dict[str, dict[str, float | None]] = {}  # counts, delay statistics, links
     for c, names in by_channel.items():
-        totals = link_totals({k: links[k] for k in names})
-        totals.update(
-            delay_summary([d for k in names for d in delays.get(k, ())]), links=len(names)
-        )
-        channels[c] = totals
-    total = link_totals(links)
-    total.update(delay_summary([d for per in delays.values() for d in per]))
+        channels[c] = {
+            **link_totals({k: links[k] for k in names}),
+            **delay_summary([d for k in names for d in delays.get(k, ())]),
+            "links": len(names),
+        }
+    total = {**link_totals(links), **delay_summary([d for per in delays.values() for d in per])}
     return {"links": links, "channels": channels, "total": total, "fault_seed": fault_seed, **more}

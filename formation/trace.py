@@ -68,8 +68,9 @@ class TickTrace:
             a[tick, agent] = time.perf_counter_ns()
 
     def dump(self) -> None:
+        # allow_pickle named so that **per_agent cannot fill it; every array is numeric or text.
         np.savez(self.path, marks=np.array(self.marks), t=self.t, cpu_ns=self.cpu_ns,
-                 **self.per_agent)  # fmt: skip
+                 allow_pickle=False, **self.per_agent)  # fmt: skip
 
 
 # -- the plant -----------------------------------------------------------------------------

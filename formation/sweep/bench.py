@@ -24,6 +24,7 @@ import statistics
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 DEFAULT = """
 [experiment]
@@ -86,11 +87,16 @@ def main(argv: list[str] | None = None) -> int:
 
         store = Store(Path(tmp) / "out")
         store.open(ex, {})
-        rows = []
+        rows: list[dict[str, Any]] = []
+
+        def keep(row: dict[str, Any]) -> None:
+            store.write_row(row)
+            rows.append(row)
+
         t0 = time.perf_counter()
         with connect(workers=1) as client:
             started = time.perf_counter()
-            run_tasks(client, tasks, lambda row: (store.write_row(row), rows.append(row)))
+            run_tasks(client, tasks, keep)
             swept = time.perf_counter() - started
         startup = started - t0
 

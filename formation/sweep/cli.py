@@ -18,7 +18,10 @@ import argparse
 import logging
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from rich.progress import TaskID
 
 DEFAULT_OUT = Path("runs") / "sweeps"
 
@@ -161,7 +164,7 @@ class _Progress:
             TimeElapsedColumn(),
             disable=not self.tty,
         )
-        self.task = None
+        self.task: TaskID | None = None  # the bar's task, from start()
         self.done = self.failed = self.fresh = 0
         self.t0 = 0.0
 
@@ -194,7 +197,8 @@ class _Progress:
         self.fresh += 1
         self.failed += row["status"] != "ok"
         rate = self.fresh / max(time.perf_counter() - self.t0, 1e-9)
-        self.progress.update(self.task, completed=self.done, failed=self.failed, rate=rate)
+        if self.task is not None:
+            self.progress.update(self.task, completed=self.done, failed=self.failed, rate=rate)
         if not self.tty:
             total = self.progress.tasks[0].total if self.progress.tasks else "?"
             state = "ok" if row["status"] == "ok" else f"FAILED {row['error']}"

@@ -81,10 +81,17 @@ class Axis:
     name: str
     keys: tuple[str, ...]
     values: tuple[Value, ...] | None = None
-    low: float | None = None
-    high: float | None = None
+    low: int | float | None = None  # ints stay ints: an integer range draws integers
+    high: int | float | None = None
     num: int | None = None
     log: bool = False
+
+    @property
+    def bounds(self) -> tuple[float, float]:
+        """``(low, high)`` of a range axis; a ValueError on an axis of values."""
+        if self.low is None or self.high is None:
+            raise ValueError(f"axes.{self.name} is a list of values, not a range")
+        return self.low, self.high
 
     @property
     def integer(self) -> bool:
@@ -236,7 +243,8 @@ def parse_experiment(
     for key, value in baseline.items():
         if key not in names:
             raise fail(f"experiment.baseline.{key}", f"not an axis (axes: {', '.join(names)})")
-        if names[key].values is None or value not in names[key].values:
+        levels = names[key].values
+        if levels is None or value not in levels:
             raise fail(f"experiment.baseline.{key}", f"not one of the axis' values, got {value!r}")
     return Experiment(
         path=path,

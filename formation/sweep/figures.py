@@ -121,19 +121,16 @@ def _draw_line(ax, runs, metric: str, k: int, n_lines: int, label: str, categori
     """Mean and 95 % band of ``metric`` at each x of ``runs``; dodged points if categorical."""
     if runs.empty:
         return
-    xs, means, lows, highs = [], [], [], []
+    points: list[tuple[float, float, float, float]] = []  # x, mean, band low, band high
     for x, group in runs.groupby("__x", sort=True):
         s = interval(group[metric])
         if s["n"] == 0:
             continue
-        xs.append(float(x))
-        means.append(s["mean"])
-        lows.append(s["ci_low"])
-        highs.append(s["ci_high"])
-    if not xs:
+        points.append((float(x), s["mean"], s["ci_low"], s["ci_high"]))
+    if not points:
         return
     colour = COLOURS[k % len(COLOURS)]
-    xs, means, lows, highs = map(np.array, (xs, means, lows, highs))
+    xs, means, lows, highs = np.array(points, dtype=float).T
     if categorical:
         dodge = (k - (n_lines - 1) / 2) * min(0.4 / n_lines, 0.12) if n_lines > 1 else 0.0
         err = np.vstack([means - lows, highs - means])

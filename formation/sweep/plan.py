@@ -67,8 +67,10 @@ def grid_levels(axis: Axis) -> list[Value]:
     """An axis' levels in a grid: its values, or ``num`` points from low to high."""
     if axis.values is not None:
         return list(axis.values)
+    if axis.num is None:  # the experiment reader refuses such a grid: a caller's mistake
+        raise ValueError(f"axes.{axis.name}: a range in a grid needs a number of points")
     space = np.geomspace if axis.log else np.linspace
-    levels = space(axis.low, axis.high, axis.num)
+    levels = space(*axis.bounds, axis.num)
     if axis.integer:
         return sorted({int(round(v)) for v in levels})
     return [float(v) for v in levels]
@@ -81,12 +83,14 @@ def random_point(ex: Experiment, i: int) -> dict[str, Value]:
     for a in ex.axes:
         if a.values is not None:
             point[a.name] = a.values[int(rng.integers(len(a.values)))]
-        elif a.integer:
-            point[a.name] = int(rng.integers(a.low, a.high + 1))
+            continue
+        low, high = a.bounds
+        if a.integer:
+            point[a.name] = int(rng.integers(int(low), int(high) + 1))
         elif a.log:
-            point[a.name] = float(np.exp(rng.uniform(np.log(a.low), np.log(a.high))))
+            point[a.name] = float(np.exp(rng.uniform(np.log(low), np.log(high))))
         else:
-            point[a.name] = float(rng.uniform(a.low, a.high))
+            point[a.name] = float(rng.uniform(low, high))
     return point
 
 
