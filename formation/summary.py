@@ -178,6 +178,11 @@ def text(summary: dict) -> str:
         f"  formation switches: {switches}",
         f"  final state digest {summary['final_state_digest'][:16]}",
     ]
+    events = summary.get("membership") or ()
+    if events:
+        told = ", ".join(f"agent {e['agent']} {e['kind']}@{e['t']:.2f}s" for e in events)
+        takeovers = summary.get("firmware_takeovers", 0)
+        lines.append(f"  membership: {told}; firmware took over {takeovers} time(s)")
     bus = summary.get("bus")
     if bus:
         tot = bus.get("total", {})
