@@ -34,11 +34,12 @@ import fnmatch
 import hashlib
 import json
 import string
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from formation.config import ConfigError
+from formation.scenario import read_toml
 from formation.sweep.metrics import DEFAULT_PLOTS, KNOWN_METRICS
 
 MODES = ("inprocess", "processes")
@@ -61,7 +62,7 @@ _AXIS_KEYS = {"values", "low", "high", "num", "log", "keys"}
 _RANGE_KEYS = {"low", "high", "num", "log"}
 
 
-class ExperimentError(ValueError):
+class ExperimentError(ConfigError):
     """An experiment that cannot be run; the message names the file and the key."""
 
 
@@ -170,11 +171,7 @@ def load_experiment(
     p = Path(path)
     if not p.is_file():
         raise ExperimentError(f"{p}: no such experiment file")
-    try:
-        data = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ExperimentError(f"{p}: not valid TOML: {exc}") from None
-    return parse_experiment(data, p, seeds=seeds, duration=duration)
+    return parse_experiment(read_toml(p, ExperimentError), p, seeds=seeds, duration=duration)
 
 
 def parse_experiment(
