@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, Literal, overload
 
 Check = Callable[[Any], str | None]
 
@@ -101,6 +101,16 @@ class Table:
                required: bool = False) -> float:  # fmt: skip
         return self.get(key, float, default, check, required)
 
+    @overload
+    def numbers(self, key: str, length: int | None, default: Sequence[float],
+                check: Check | None = None, required: bool = False) -> tuple[float, ...]: ...  # fmt: skip
+    @overload
+    def numbers(self, key: str, length: int | None, default: None = None,
+                check: Check | None = None, *, required: Literal[True]) -> tuple[float, ...]: ...  # fmt: skip
+    @overload
+    def numbers(self, key: str, length: int | None, default: None = None,
+                check: Check | None = None, required: bool = False) -> tuple[float, ...] | None: ...  # fmt: skip
+
     def numbers(
         self,
         key: str,
@@ -109,7 +119,10 @@ class Table:
         check: Check | None = None,
         required: bool = False,
     ) -> tuple[float, ...] | None:
-        """A list of finite numbers (of fixed ``length`` if given), as a tuple."""
+        """A list of finite numbers (of fixed ``length`` if given), as a tuple.
+
+        None only when the key is absent, not required and without a default.
+        """
         self.used.add(key)
         if key not in self.data:
             if required:
@@ -121,6 +134,27 @@ class Table:
         if length is not None and len(value) != length:
             raise self.fail(key, f"expected {length} numbers, got {len(value)}")
         return tuple(self.value(key, v, float, check) for v in value)
+
+    @overload
+    def pair(self, key: str, default: tuple[float, float], check: Check | None = None,
+             required: bool = False) -> tuple[float, float]: ...  # fmt: skip
+    @overload
+    def pair(self, key: str, default: None = None, check: Check | None = None, *,
+             required: Literal[True]) -> tuple[float, float]: ...  # fmt: skip
+    @overload
+    def pair(self, key: str, default: None = None, check: Check | None = None,
+             required: bool = False) -> tuple[float, float] | None: ...  # fmt: skip
+
+    def pair(
+        self,
+        key: str,
+        default: tuple[float, float] | None = None,
+        check: Check | None = None,
+        required: bool = False,
+    ) -> tuple[float, float] | None:
+        """Two finite numbers (a point, a per-channel pair), typed as a pair."""
+        v = self.numbers(key, 2, default, check, required=required)
+        return None if v is None else (v[0], v[1])
 
     def table(self, key: str) -> Table:
         """The sub-table ``key`` (empty if absent)."""

@@ -33,9 +33,7 @@ MAX_LINES = 600
 LONG_REASON = re.compile(r"over\s+600\s+lines\s+because", re.IGNORECASE)
 
 # (rule, module or cycle) -> why it is accepted for now. Rules: "cycle", "brain", "long".
-KNOWN_OFFENDERS: dict[tuple[str, str], str] = {
-    ("long", "formation.scenario.sections"): "split by table group once the scene keys land",
-}
+KNOWN_OFFENDERS: dict[tuple[str, str], str] = {}
 
 
 def module_name(path: Path) -> str:

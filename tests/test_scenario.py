@@ -189,6 +189,14 @@ def test_the_faults_section_per_channel_per_link_and_processes(tmp_path):
             '[[faults.partitions]]\nlinks = "some"\nstart_s = 0\nend_s = 1',
             'faults.partitions[0].links: must be "all" or a list',
         ),
+        (
+            '[[faults.partitions]]\nlinks = [[0, 1]]\nchannels = ["sensor"]\nstart_s = 0\nend_s = 1',
+            'faults.partitions[0].channels: only with links = "all"',
+        ),
+        (
+            "[[faults.partitions]]\nlinks = [[0, 9]]\nstart_s = 0\nend_s = 1",
+            'faults.partitions[0].links: 9 is not "plant" or an agent id in 0..2',
+        ),
         ("[[faults.crashes]]\nagent = 5\nat_s = 1", "faults.crashes[0].agent: must be in [0, 2]"),
         ("[[faults.crashes]]\nagent = 1\nat_s = 200", "faults.crashes[0].at_s: must be in [0, 90]"),
         ("[[faults.pauses]]\nagent = 1\nat_s = 2", "faults.pauses[0].pause_s: missing"),

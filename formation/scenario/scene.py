@@ -35,7 +35,7 @@ def _speeds(t: Table, legs: int) -> float | tuple[float, ...]:
         if not 0 < value <= 100:
             raise t.fail("speeds_m_s", f"must be in (0, 100] m/s, got {value!r}")
         return value
-    speeds = t.numbers("speeds_m_s", None, check=all_of(positive, at_most(100.0)))
+    speeds = t.numbers("speeds_m_s", None, check=all_of(positive, at_most(100.0)), required=True)
     if len(speeds) != legs:
         raise t.fail("speeds_m_s", f"need one speed per leg ({legs}) or one for all, "
                      f"got {len(speeds)}")  # fmt: skip
@@ -77,7 +77,7 @@ def read_target(t: Table, to_rad: float) -> TargetSection:
                                    for i in informed):  # fmt: skip
             raise t.fail("informed", f"must be a non-empty list of robot ids, got {informed!r}")
         informed = tuple(sorted(set(informed)))
-    start = t.numbers("start", 2, (0.0, 0.0))
+    start = t.pair("start", (0.0, 0.0))
     motion = _route(t, start, THEN)
     if motion is not None:
         for key in ("speed_m_s", "heading"):
@@ -107,9 +107,9 @@ class Obstacles:
 def read_obstacles(tables: list[Table]) -> Obstacles:
     discs, motions = [], []
     for o in tables:
-        x, y = o.numbers("center", 2, required=True)
+        x, y = o.pair("center", required=True)
         discs.append((x, y, o.number("radius_m", required=True, check=positive)))
-        velocity = o.numbers("velocity", 2)
+        velocity = o.pair("velocity")
         motion = _route(o, (x, y), ("stop", "loop", "reverse", "continue"))
         if velocity is not None:
             if motion is not None:
@@ -124,8 +124,8 @@ def read_walls(tables: list[Table]) -> tuple[tuple[float, float, float, float, f
     """[[walls]]: segments ``start`` - ``end`` with ``thickness_m`` (default 0.2)."""
     out = []
     for w in tables:
-        x1, y1 = w.numbers("start", 2, required=True)
-        x2, y2 = w.numbers("end", 2, required=True)
+        x1, y1 = w.pair("start", required=True)
+        x2, y2 = w.pair("end", required=True)
         out.append((x1, y1, x2, y2, w.number("thickness_m", 0.2, all_of(non_negative,
                                                                           at_most(100.0)))))  # fmt: skip
         w.done()

@@ -1,0 +1,162 @@
+"""The brain's tables: [formations], [switching], [graph], [controller], [l1], [pid], [dob],
+[protocol] (with the scene's [protocol.cbf] and [protocol.gap], read in
+:mod:`formation.scenario.scene`). One reader per table group, each returning a frozen dataclass."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from agents.agent import ProtocolParams
+from agents.dob import DOBParams
+from agents.formations import SHAPES, Formation
+from agents.graph import KINDS
+from agents.l1 import L1Params
+from agents.motion import CONTROLLERS, PIDGains
+from agents.safe_motion import NAVIGATION_MODES, SAFETY_MODES
+from formation.config import (
+    Check,
+    Table,
+    in_range,
+    non_negative,
+    one_of,
+    positive,
+    probability,
+)
+from formation.scenario.scene import read_cbf, read_gap
+
+__all__ = ["CONTROLLERS", "Control", "Graph", "Switching"]
+
+
+# -- [formations], [switching], [graph] ----------------------------------------------------
+@dataclass(frozen=True)
+class Switching:
+    formations: tuple[Formation, ...]
+    reference: int
+    avoid: int | None  # None: the smallest-area formation for the team size
+    hold_s: float
+
+
+def read_formations(ft: Table, sw: Table) -> Switching:
+    formations = []
+    for name in ft.data:
+        f = ft.table(name)
+        formations.append(
+            Formation(
+                name,
+                f.get("shape", str, required=True, check=one_of(tuple(SHAPES))),
+                f.number("spacing_m", required=True, check=positive),
+                f.number(
+                    "apex_angle_deg",
+                    120.0,
+                    lambda v: None if 0 < v < 180 else "must be in (0, 180)",
+                ),
+            )
+        )
+        f.done()
+    ft.done()
+    if not formations:
+        formations = [Formation("triangle", "wedge", 4.0, 120.0), Formation("line", "line", 3.0)]
+    names = [f.name for f in formations]
+    ref = sw.get("reference", str, names[0], one_of(names))
+    avoid = sw.get("avoid", str, "smallest", one_of((*names, "smallest")))
+    hold = sw.number("hold_s", 3.0, non_negative)
+    sw.done()
+    return Switching(tuple(formations), names.index(ref),
+                     None if avoid == "smallest" else names.index(avoid), hold)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Graph:
+    kind: str
+    radius_m: float  # communication range of a "distance" graph
+
+
+def read_graph(t: Table) -> Graph:
+    g = Graph(t.get("kind", str, "complete", one_of(KINDS)), t.number("radius_m", 10.0, positive))
+    t.done()
+    return g
+
+
+# -- [controller], [l1], [pid], [protocol] -------------------------------------------------
+@dataclass(frozen=True)
+class Control:
+    motion: str
+    gains: str  # "paper" or "lqr"
+    l1: L1Params
+    pid: PIDGains
+    dob: DOBParams
+
+
+def _pair(
+    t: Table, key: str, default: tuple[float, float], check: Check = positive
+) -> tuple[float, float]:
+    """A per-channel pair [longitudinal, yaw]; a single number means both."""
+    if t.has(key) and not isinstance(t.data[key], list):
+        v = t.number(key, check=check)
+        return (v, v)
+    return t.pair(key, default, check)
+
+
+def read_control(ct: Table, lt: Table, pt: Table, dt: Table) -> Control:
+    motion = ct.get("motion", str, "l1", one_of(CONTROLLERS))
+    gains = ct.get("gains", str, "paper", one_of(("paper", "lqr")))
+    ct.done()
+    ld = L1Params()
+    sigma_max = lt.number("sigma_max", None, positive)
+    l1 = L1Params(
+        gamma=_pair(lt, "gamma", ld.gamma, non_negative),
+        theta_max=lt.number("theta_max", ld.theta_max, positive),
+        k=_pair(lt, "k", ld.k),
+        w_bounds=lt.pair("w_bounds", ld.w_bounds, positive),
+        sigma_max=sigma_max,
+        eps=lt.number("eps", ld.eps, positive),
+        adapt_w=lt.get("adapt_w", bool, ld.adapt_w),
+    )
+    if not l1.w_bounds[0] < 1.0 < l1.w_bounds[1]:
+        raise lt.fail("w_bounds", f"must bracket 1, got {list(l1.w_bounds)}")
+    lt.done()
+    pd = PIDGains()
+    pid = PIDGains(
+        kp=pt.pair("kp", pd.kp, non_negative),
+        ki=pt.pair("ki", pd.ki, non_negative),
+        kd=pt.pair("kd", pd.kd, non_negative),
+        integral_limit=pt.number("integral_limit", pd.integral_limit, positive),
+    )
+    pt.done()
+    dd = DOBParams()
+    dob = DOBParams(bandwidth=dt.pair("bandwidth_rad_s", dd.bandwidth, positive),
+                    d_max=dt.number("d_max", None, positive))  # fmt: skip
+    dt.done()
+    return Control(motion, gains, l1, pid, dob)
+
+
+def read_protocol(t: Table, graph_radius: float, period: float) -> ProtocolParams:
+    d = ProtocolParams()
+    safety = t.get("safety", str, d.safety, one_of(SAFETY_MODES))
+    navigation = t.get("navigation", str, d.navigation, one_of(NAVIGATION_MODES))
+    cbf, gap = t.table("cbf"), t.table("gap")
+    if safety == "none" and cbf.data:
+        raise t.fail("cbf", 'the filter\'s parameters, but safety = "none"')
+    if navigation == "none" and gap.data:
+        raise t.fail("gap", 'the navigator\'s parameters, but navigation = "none"')
+    p = ProtocolParams(
+        k_u=t.number("k_u", d.k_u, positive),
+        eps=t.number("eps_m", d.eps, positive),
+        k_avoid=t.number("k_avoid", d.k_avoid, non_negative),
+        avoid_limit=t.number("avoid_limit", d.avoid_limit, positive),
+        agent_avoid_radius=t.number("agent_avoid_radius_m", d.agent_avoid_radius, non_negative),
+        v_max=t.number("v_max_m_s", d.v_max, positive),
+        feedforward=t.get("feedforward", bool, d.feedforward),
+        assign_margin=t.number("assign_margin", d.assign_margin, probability),
+        stale_after=t.number("stale_after_s", d.stale_after, positive),
+        p_window=t.number("p_window_m", d.p_window, positive),
+        target_gain=t.number("target_gain", d.target_gain, in_range(0.0, 1.0)),
+        graph_radius=graph_radius,
+        safety=safety,
+        navigation=navigation,
+        safety_params=read_cbf(cbf, period),
+        navigation_params=read_gap(gap),
+        safety_range=t.number("safety_range_m", d.safety_range, positive),
+    )
+    t.done()
+    return p

@@ -1,0 +1,193 @@
+"""[faults]: the bus's faults per channel and per link, partitions, crashes and pauses
+(bus/faults.py, docs/faults.md), read into a frozen :class:`bus.faults.FaultConfig`."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from typing import Any
+
+from bus.faults import (
+    CHANNELS,
+    JITTER_KINDS,
+    PERFECT,
+    Burst,
+    Crash,
+    FaultConfig,
+    Link,
+    LinkFaults,
+    Partition,
+    Pause,
+    channel_of,
+    link,
+    link_name,
+)
+from formation.config import Table, in_range, non_negative, one_of, positive, probability
+from formation.scenario.sections.base import MAX_SEED
+
+# -- [faults] --------------------------------------------------------------------------------
+_LINK_KEYS = ("loss", "delay_ms", "jitter_ms", "jitter", "duplicate", "reorder", "reorder_ms",
+              "burst")  # fmt: skip
+MAX_DELAY_MS = 60_000.0  # a minute: a longer delay is a lost message
+
+
+def _read_link_faults(t: Table, base: LinkFaults) -> LinkFaults:
+    """The link keys of ``t`` over ``base`` (keys absent keep base's value)."""
+    changes: dict[str, Any] = {}  # LinkFaults' fields, for replace()
+    for key, attr in (("loss", "loss"), ("duplicate", "duplicate"), ("reorder", "reorder")):
+        if t.has(key):
+            changes[attr] = t.number(key, check=probability)
+    for key, attr in (("delay_ms", "delay_s"), ("jitter_ms", "jitter_s"),
+                      ("reorder_ms", "reorder_delay_s")):  # fmt: skip
+        if t.has(key):
+            changes[attr] = t.number(key, check=in_range(0.0, MAX_DELAY_MS)) / 1000.0
+    if t.has("jitter"):
+        changes["jitter"] = t.get("jitter", str, check=one_of(JITTER_KINDS))
+    if t.has("burst"):
+        b = t.table("burst")
+        changes["burst"] = Burst(
+            p_good_to_bad=b.number("p_good_to_bad", required=True, check=probability),
+            p_bad_to_good=b.number("p_bad_to_good", required=True, check=probability),
+            loss_in_good=b.number("loss_in_good", 0.0, probability),
+            loss_in_bad=b.number("loss_in_bad", 1.0, probability),
+        )
+        b.done()
+    for key in _LINK_KEYS:
+        t.used.add(key)
+    return replace(base, **changes)
+
+
+def _endpoint(t: Table, key: str, n_agents: int) -> str:
+    value = t.get(key, (int, str), required=True)
+    if isinstance(value, str) and value != "plant":
+        raise t.fail(key, f'must be an agent id or "plant", got {value!r}')
+    if isinstance(value, int) and not 0 <= value < n_agents:
+        raise t.fail(key, f"agent id must be in 0..{n_agents - 1}, got {value}")
+    return str(value)
+
+
+def _check_link(t: Table, lk: tuple[str, str]) -> None:
+    if lk[0] == lk[1]:
+        raise t.fail("dst", f"a link from {lk[0]} to itself")
+    if lk[0] == "plant" == lk[1]:
+        raise t.fail("dst", "no link from the plant to itself")
+
+
+def read_faults(t: Table, n_agents: int, duration_s: float) -> FaultConfig:
+    """[faults]: per-channel defaults, per-link overrides, partitions, crashes and pauses.
+
+    ``[faults]``'s own link keys are the defaults of the channels it lists in
+    ``channels`` (default ["share"]); ``[faults.sensor]``, ``[faults.command]``
+    and ``[faults.share]`` override them per channel (a channel not listed
+    starts perfect); ``[[faults.links]]`` override one link over its channel's
+    default.
+    """
+    seed = t.get("seed", int, None, in_range(0, MAX_SEED))
+    channels = t.get("channels", list, ["share"])
+    if not all(c in CHANNELS for c in channels) or len(set(channels)) != len(channels):
+        raise t.fail(
+            "channels", f"must be distinct names from {', '.join(CHANNELS)}, got {channels!r}"
+        )
+    top = _read_link_faults(t, PERFECT)
+    per_channel: dict[str, LinkFaults] = {}
+    for c in CHANNELS:
+        base = top if c in channels else PERFECT
+        if t.has(c):
+            ct = t.table(c)
+            per_channel[c] = _read_link_faults(ct, base)
+            ct.done()
+        else:
+            t.used.add(c)
+            per_channel[c] = base
+    links = _read_links(t.tables("links"), per_channel, n_agents)
+    partitions = [_read_partition(pt, n_agents) for pt in t.tables("partitions")]
+    crashes = [_read_crash(ct, n_agents, duration_s) for ct in t.tables("crashes")]
+    pauses = [_read_pause(pt, n_agents, duration_s) for pt in t.tables("pauses")]
+    _no_overlap(t, crashes, pauses)
+    t.done()
+    return FaultConfig(seed, per_channel, links, tuple(partitions), tuple(crashes), tuple(pauses))
+
+
+def _read_links(
+    tables: list[Table], per_channel: dict[str, LinkFaults], n_agents: int
+) -> dict[Link, LinkFaults]:
+    """[[faults.links]]: one link's faults over its channel's default."""
+    links: dict[Link, LinkFaults] = {}
+    for lt in tables:
+        lk = link(_endpoint(lt, "src", n_agents), _endpoint(lt, "dst", n_agents))
+        _check_link(lt, lk)
+        if lk in links:
+            raise lt.fail("src", f"link {link_name(lk)} given twice")
+        links[lk] = _read_link_faults(lt, per_channel[channel_of(lk)])
+        lt.done()
+    return links
+
+
+def _partition_end(pt: Table, value: Any, n_agents: int) -> int | str:
+    """One end of a cut link: "plant" or an agent id."""
+    if isinstance(value, bool) or not (
+        value == "plant" or (isinstance(value, int) and 0 <= value < n_agents)
+    ):
+        raise pt.fail("links", f'{value!r} is not "plant" or an agent id in 0..{n_agents - 1}')
+    return value
+
+
+def _read_partition(pt: Table, n_agents: int) -> Partition:
+    """[[faults.partitions]]: ``links`` = "all" (every link of ``channels``) or [src, dst] pairs."""
+    start = pt.number("start_s", required=True, check=non_negative)
+    end = pt.number("end_s", required=True)
+    if not end > start:
+        raise pt.fail("end_s", f"must be > start_s ({start}), got {end}")
+    cut = pt.get("links", (str, list), required=True)
+    channels = pt.get("channels", list, ["share"])
+    if not all(c in CHANNELS for c in channels):
+        raise pt.fail("channels", f"must be names from {', '.join(CHANNELS)}, got {channels!r}")
+    if cut == "all":
+        pt.done()
+        return Partition(start, end, None, frozenset(channels))
+    if not (isinstance(cut, list) and cut):
+        raise pt.fail("links", f'must be "all" or a list of [src, dst] pairs, got {cut!r}')
+    if pt.has("channels"):  # a listed link names its own channel: channels would do nothing
+        raise pt.fail("channels", 'only with links = "all" (a listed link is on its own channel)')
+    pairs = set()
+    for pair in cut:
+        if not (isinstance(pair, list) and len(pair) == 2):
+            raise pt.fail("links", f'must be "all" or a list of [src, dst] pairs, got {pair!r}')
+        src, dst = (_partition_end(pt, e, n_agents) for e in pair)
+        pairs.add(link(src, dst))
+    pt.done()
+    return Partition(start, end, frozenset(pairs))
+
+
+def _read_crash(ct: Table, n_agents: int, duration_s: float) -> Crash:
+    """[[faults.crashes]]: an agent's process killed at ``at_s``, restarted after ``down_s``."""
+    agent = ct.get("agent", int, required=True, check=in_range(0, n_agents - 1))
+    at = ct.number("at_s", required=True, check=in_range(0.0, duration_s))
+    down = ct.number("down_s", None, positive)
+    ct.done()
+    return Crash(agent, at, down)
+
+
+def _read_pause(pt: Table, n_agents: int, duration_s: float) -> Pause:
+    """[[faults.pauses]]: an agent's process stopped (SIGSTOP) for ``pause_s``."""
+    agent = pt.get("agent", int, required=True, check=in_range(0, n_agents - 1))
+    at = pt.number("at_s", required=True, check=in_range(0.0, duration_s))
+    pause = Pause(agent, at, pt.number("pause_s", required=True, check=positive))
+    pt.done()
+    return pause
+
+
+def _no_overlap(t: Table, crashes: list[Crash], pauses: list[Pause]) -> None:
+    """One process fault at a time per agent: windows must not overlap."""
+    windows: dict[int, list[tuple[float, float, str]]] = {}
+    for c in crashes:
+        end = math.inf if c.down_s is None else c.at_s + c.down_s
+        windows.setdefault(c.agent, []).append((c.at_s, end, "crash"))
+    for p in pauses:
+        windows.setdefault(p.agent, []).append((p.at_s, p.at_s + p.pause_s, "pause"))
+    for agent, ws in windows.items():
+        ws.sort()
+        for (a0, a1, ka), (b0, _, kb) in zip(ws, ws[1:]):
+            if b0 < a1:
+                raise t.fail("crashes" if "crash" in (ka, kb) else "pauses",
+                             f"agent {agent}: a {kb} at {b0:g} s overlaps a {ka} from {a0:g} s")  # fmt: skip
