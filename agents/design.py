@@ -96,9 +96,10 @@ class Channel:
 
 def channels(A: np.ndarray, B: np.ndarray, K: np.ndarray) -> tuple[Channel, Channel]:
     """The longitudinal and yaw channels of (A, B, K)."""
-    return tuple(
+    lon, yaw = (
         Channel(A[s, s].copy(), B[s, c].copy(), K[c, s].copy()) for c, s in enumerate(CHANNELS)
     )
+    return lon, yaw
 
 
 def lyapunov_P(Am: np.ndarray, Q: np.ndarray | None = None) -> np.ndarray:
@@ -191,7 +192,8 @@ def _sample(A, B, K, Ts) -> tuple[SampledChannel, SampledChannel]:
         P = lyapunov_P(a - np.outer(b, k))
         states = tuple(range(s.start, s.stop))
         out.append(SampledChannel(c, states, a, b, k, Ts, Phi, Gd[:, 0], P))
-    return tuple(out)
+    lon, yaw = out
+    return lon, yaw
 
 
 def impulse_l1_norm(

@@ -76,10 +76,11 @@ def dob_channels(
     A: np.ndarray, B: np.ndarray, K: np.ndarray, Ts: float, params: DOBParams, wheel_torque_max
 ) -> tuple[DOBChannel, DOBChannel]:
     d_max = 2.0 * wheel_torque_max if params.d_max is None else params.d_max
-    return tuple(
+    lon, yaw = (
         DOBChannel(ch, params.bandwidth[c], d_max)
         for c, ch in enumerate(sampled_channels(A, B, K, Ts))
     )
+    return lon, yaw
 
 
 class _Longitudinal:

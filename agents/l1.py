@@ -154,7 +154,7 @@ def l1_channels(
     """Both channels' constants."""
     v_max = 2.0 * wheel_torque_max
     sigma_max = v_max if params.sigma_max is None else params.sigma_max
-    return tuple(
+    lon, yaw = (
         L1Channel(
             ch=ch,
             gamma=params.gamma[c],
@@ -168,6 +168,7 @@ def l1_channels(
         )
         for c, ch in enumerate(sampled_channels(A, B, K, Ts))
     )
+    return lon, yaw
 
 
 def _project_scalar(value: float, step: float, centre: float, bound: float, eps: float) -> float:

@@ -26,7 +26,9 @@ python-control computes the same figures in the tests (``control.stability_margi
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -155,7 +157,13 @@ def loop_at_plant_input(ch: SampledChannel, ctrl: ChannelController) -> Loop:
     return Loop(A, b, c, ch.Ts)
 
 
-def _crossing(loop: Loop, lo: float, hi: float, rounds: int = 2) -> tuple[float, complex]:
+class FrequencyResponse(Protocol):
+    """What the margin search needs of a loop: L at an array of frequencies (rad/s)."""
+
+    def response(self, omega: np.ndarray) -> np.ndarray: ...
+
+
+def _crossing(loop: FrequencyResponse, lo: float, hi: float, rounds: int = 2) -> tuple[float, complex]:
     """(omega, L(omega)) where |L| crosses 1 in [lo, hi]: nested 33-point grids, then linear
     interpolation of log |L| (relative error in omega ~1e-9)."""
     for _ in range(rounds):
@@ -168,7 +176,7 @@ def _crossing(loop: Loop, lo: float, hi: float, rounds: int = 2) -> tuple[float,
     return float(lo + (hi - lo) * f), complex(L_lo + (L_hi - L_lo) * f)
 
 
-def _peak(loop: Loop, w: np.ndarray, S: np.ndarray, rounds: int = 2) -> float:
+def _peak(loop: FrequencyResponse, w: np.ndarray, S: np.ndarray, rounds: int = 2) -> float:
     """max |1 / (1 + L)| refined around the grid's maximum."""
     i = int(np.argmax(S))
     best = float(S[i])
@@ -206,8 +214,11 @@ def margins(loop: Loop, points: int = 300, omega_min: float = 1e-2) -> dict:
     return {"ms": ms, "delay_margin_s": dm, "stable": True, "crossovers": crossovers}
 
 
-def controller_channels(spec) -> dict[str, tuple[SampledChannel, ChannelController]]:
-    """Every controller's linearised channels for a MotionSpec: {name: (per channel)}."""
+def controller_channels(
+    spec,
+) -> dict[str, tuple[tuple[SampledChannel, ChannelController], ...]]:
+    """Every controller's linearised channels for a MotionSpec: {name: ((channel, controller)
+    per channel)}."""
     from agents.dob import dob_channels
     from agents.l1 import l1_channels
 
@@ -240,8 +251,11 @@ def all_margins(spec) -> dict:
 class ContinuousLoop:
     """A loop given by its frequency response L(j omega) (for the continuous reference)."""
 
-    def __init__(self, response):
-        self.response = response
+    def __init__(self, response: Callable[[np.ndarray], np.ndarray]) -> None:
+        self._response = response
+
+    def response(self, omega: np.ndarray) -> np.ndarray:
+        return self._response(omega)
 
 
 def l1_reference_margins(spec, points: int = 300) -> dict:

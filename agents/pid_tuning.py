@@ -94,7 +94,8 @@ def disturbances(
             if channel == c
         )
         out.append(Disturbance(sines, float(noise_power[c])))
-    return tuple(out)
+    lon, yaw = out
+    return lon, yaw
 
 
 def output_response(loop: Loop, output: int, omega: np.ndarray) -> np.ndarray:
@@ -109,8 +110,8 @@ def output_response(loop: Loop, output: int, omega: np.ndarray) -> np.ndarray:
 def rms_output(loop: Loop, output: int, dist: Disturbance, points: int = 400) -> float:
     """The cost: steady-state rms of the output under the disturbance (module docstring)."""
     var = 0.0
-    for a, w in dist.sinusoids:
-        var += 0.5 * (a * abs(output_response(loop, output, np.array([w]))[0])) ** 2
+    for a, omega in dist.sinusoids:
+        var += 0.5 * (a * abs(output_response(loop, output, np.array([omega]))[0])) ** 2
     if dist.noise_power:
         w = np.linspace(0.0, math.pi / loop.Ts, points)
         T2 = np.abs(output_response(loop, output, w)) ** 2
@@ -122,7 +123,7 @@ def rms_output(loop: Loop, output: int, dist: Disturbance, points: int = 400) ->
 class Evaluation:
     cost: float  # m or rad
     ms: float | None
-    delay_margin_s: float | None
+    delay_margin_s: float  # inf: no crossover
     feasible: bool
 
 
@@ -174,14 +175,14 @@ class Problem:
     def dob(self, c: int, bandwidth: float) -> Evaluation:
         bw = [1.0, 1.0]
         bw[c] = float(bandwidth)
-        d = dob_channels(self.A, self.B, self.K, self.Ts, DOBParams(tuple(bw)), self.torque)[c]
+        d = dob_channels(self.A, self.B, self.K, self.Ts, DOBParams((bw[0], bw[1])), self.torque)[c]
         return evaluate(d.ch, dob_channel(d), self.dist[c], self.cons)
 
     def l1(self, c: int, gamma: float, params: L1Params | None = None) -> Evaluation:
         params = L1Params() if params is None else params
         g = list(params.gamma)
         g[c] = float(gamma)
-        p = replace(params, gamma=tuple(g))
+        p = replace(params, gamma=(g[0], g[1]))
         d = l1_channels(self.A, self.B, self.K, self.Ts, p, self.torque)[c]
         return evaluate(d.ch, l1_channel(d), self.dist[c], self.cons)
 
@@ -229,7 +230,10 @@ def tune_pid(problem: Problem, c: int, polish: int = 10) -> tuple[float, float, 
         e = ev(x)
         if e.feasible and e.cost < best_cost:
             best, best_cost = x, e.cost
-    return tuple(float(v) for v in best)
+    if best is None:
+        raise ValueError(f"channel {c}: no feasible PID gains on the grid")
+    kp_best, ki_best, kd_best = (float(v) for v in best)
+    return kp_best, ki_best, kd_best
 
 
 def largest_feasible(evaluate_at, lo: float, hi: float, rel_tol: float = 1e-4) -> float:
@@ -256,7 +260,7 @@ def tune_l1_gamma(problem: Problem, c: int) -> float:
 
 
 def _row(name: str, ev: Evaluation) -> str:
-    dm = ev.delay_margin_s * 1e3 if ev.delay_margin_s is not None else math.nan
+    dm = ev.delay_margin_s * 1e3
     ms = ev.ms if ev.ms is not None else math.nan
     return f"    {name:<34} cost {ev.cost:.5f}  Ms {ms:.3f}  DM {dm:.2f} ms  ok {ev.feasible}"
 
@@ -278,22 +282,22 @@ def main() -> None:
         print(_row(f"L1 k {L1Params().k[c]:g} gamma {gm:.4g}", problem.l1(c, gm)))
     r = [stored_pid(problem, c, g) for c, g in enumerate(pid)]
     bw = [math.floor(w * 10) / 10 for w in dob]  # rounded down: the largest feasible values
-    gm = [float(math.floor(g)) for g in gamma]
+    gms = [float(math.floor(g)) for g in gamma]
     print(
         f"PIDGains(kp=({r[0][0]}, {r[1][0]}), ki=({r[0][1]}, {r[1][1]}), kd=({r[0][2]}, {r[1][2]}))"
     )
     print(f"DOBParams(bandwidth=({bw[0]}, {bw[1]}))")
-    print(f"L1Params(gamma=({gm[0]}, {gm[1]}))")
+    print(f"L1Params(gamma=({gms[0]}, {gms[1]}))")
 
 
 def stored_pid(problem: Problem, c: int, gains, digits: int = 4) -> list[float]:
     """The gains rounded to ``digits`` significant digits, each up or down, whichever
     feasible combination costs least (the optimum sits on a constraint)."""
-    best = None
+    best: tuple[float, list[float]] | None = None
     while best is None:
         if digits > 15:
             raise ValueError(f"channel {c}: the gains {gains} are not feasible")
-        options = []
+        options: list[tuple[float, ...]] = []
         for g in gains:
             if g == 0.0:
                 options.append((0.0,))
@@ -301,10 +305,10 @@ def stored_pid(problem: Problem, c: int, gains, digits: int = 4) -> list[float]:
             scale = 10.0 ** (math.floor(math.log10(abs(g))) - digits + 1)
             options.append((math.floor(g / scale) * scale, math.ceil(g / scale) * scale))
         for combo in itertools.product(*options):
-            combo = [float(f"{v:.{digits + 2}g}") for v in combo]
-            ev = problem.pid(c, combo)
+            rounded = [float(f"{v:.{digits + 2}g}") for v in combo]
+            ev = problem.pid(c, rounded)
             if ev.feasible and (best is None or ev.cost < best[0]):
-                best = (ev.cost, combo)
+                best = (ev.cost, rounded)
         digits += 1
     return best[1]
 

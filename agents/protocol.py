@@ -62,7 +62,8 @@ def assign(positions: Points, points: Points) -> list[int]:
     m, n = len(P), len(d)
     cost = [[(px - dx) ** 2 + (py - dy) ** 2 for dx, dy in d] for px, py in P]
     if n <= ENUMERATE_IN_PYTHON_UP_TO:
-        best, best_cost = None, math.inf
+        best: tuple[int, ...] = ()  # no robots: the empty assignment
+        best_cost = math.inf
         for mp in _maps(m, n):
             c = sum(cost[i][j] for i, j in enumerate(mp))
             if c < best_cost:

@@ -194,6 +194,8 @@ def detect(
     points = np.atleast_2d(np.asarray(points, dtype=float))
     R = np.broadcast_to(np.asarray(detection_radii, dtype=float), (len(points),))
     d_disc, _ = disc_distances(points, discs) if len(discs) else (np.zeros((len(points), 0)), None)
+    if walls is not None and thickness is None:
+        thickness = np.zeros(len(walls))  # walls without a thickness: bare segments
     out = []
     for i, p in enumerate(points):
         seen = np.flatnonzero(d_disc[i] <= R[i])
@@ -201,7 +203,7 @@ def detect(
         rows[:, 0] = disc_kind
         rows[:, 1] = seen
         rows[:, 2:] = discs[seen]
-        if walls is not None and len(walls):
+        if walls is not None and thickness is not None and len(walls):
             rows = np.vstack([rows, wall_detection_rows(p, R[i], walls, thickness)])
         out.append(rows)
     return out

@@ -152,7 +152,7 @@ class Motion:
 
     # -- description (JSON) ---------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        if self.waypoints is None:
+        if self.waypoints is None or self.speeds is None:  # along() sets both, or neither
             return {"start": self.start.tolist(), "velocity": self._velocity_list, "t0": self.t0}
         return {
             "waypoints": self.waypoints.tolist(),
@@ -208,6 +208,8 @@ class Motion:
         """The waypoints of one period (loop: back to the start; reverse: there and back),
         without zero-length legs, and their legs' speeds."""
         w, s = self.waypoints, self.speeds
+        if w is None or s is None:
+            raise ValueError("a Motion without waypoints has no polyline")
         if self.then == "loop":
             w, s = np.vstack([w, w[:1]]), np.append(s, s[0])
         elif self.then == "reverse":
