@@ -163,7 +163,9 @@ class FrequencyResponse(Protocol):
     def response(self, omega: np.ndarray) -> np.ndarray: ...
 
 
-def _crossing(loop: FrequencyResponse, lo: float, hi: float, rounds: int = 2) -> tuple[float, complex]:
+def _crossing(
+    loop: FrequencyResponse, lo: float, hi: float, rounds: int = 2
+) -> tuple[float, complex]:
     """(omega, L(omega)) where |L| crosses 1 in [lo, hi]: nested 33-point grids, then linear
     interpolation of log |L| (relative error in omega ~1e-9)."""
     for _ in range(rounds):
