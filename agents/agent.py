@@ -150,7 +150,7 @@ class RobotAgent:
         self.id = config.agent_id
         self.neighbours = list(config.neighbours)
         self._neighbours = frozenset(config.neighbours)
-        self._points: dict[tuple[int, int], np.ndarray] = {}
+        self._points: dict[tuple[int, int], tuple[float, list[tuple[float, float]]]] = {}
         pp, Ts = config.protocol, config.control_period
         self._heading_decay = math.exp(-Ts / pp.heading_tau)
         self._speed_gain = 1.0 - math.exp(-Ts / pp.speed_tau)
@@ -165,7 +165,7 @@ class RobotAgent:
         self.latest: dict[int, NeighbourShare] = {}
         # Rows RELAY_COLUMNS relayed by neighbours: what a robot knows of robots it does
         # not hear itself (graphs that are not complete).
-        self.relayed: dict[int, np.ndarray] = {}
+        self.relayed: dict[int, tuple[float, ...]] = {}
         self.formation = cfg.reference_formation
         self.last_detection_t = -math.inf
         self.switches: list[Switch] = []
@@ -239,6 +239,7 @@ class RobotAgent:
                                        self.formation, False, informed=self.cfg.informed,
                                        blind=True)  # fmt: skip
             return WheelCommand(tick, t, self.id, (0.0, 0.0), hold=True), share
+        assert reading is not None  # a state estimate exists only from a reading
         fresh = reading is not None and reading.tick == tick
         fallen = bool(reading.fallen)
         X = state[2:]
@@ -281,6 +282,7 @@ class RobotAgent:
     def _predict_one(self) -> None:
         """One control period ahead with the nominal model (eq. 2) and the last command."""
         s = self._estimate
+        assert s is not None  # _state_estimate set it before predicting
         X = s[2:]
         Phi, Gamma, v0, v1 = self._Phi, self._Gamma, self.v[0], self.v[1]
         new = [sum(Phi[r][c] * X[c] for c in range(6)) + Gamma[r][0] * v0 + Gamma[r][1] * v1
@@ -398,6 +400,7 @@ class RobotAgent:
         fresh = [s for s in self.latest.values() if t - s.t <= pp.stale_after]
         if self.target is None:
             # Before it has heard anyone its best guess is where it stands, at rest.
+            assert self._estimate is not None  # the protocol runs on a state estimate
             self.target = (float(self._estimate[0]), float(self._estimate[1]), 0.0, 0.0)
             self.target_t = t
         x, y, vx, vy = self.target

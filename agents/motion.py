@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol, overload
 
 import numpy as np
 
@@ -30,7 +30,9 @@ CONTROLLERS = ("l1", "pid", "lqr", "dob")
 
 class MotionController(Protocol):
     name: str
-    columns: tuple[str, ...]  # names of the telemetry_row() values
+
+    @property
+    def columns(self) -> tuple[str, ...]: ...  # names of the telemetry_row() values
 
     def reset(self, X: Sequence[float]) -> None: ...
 
@@ -186,7 +188,11 @@ class PIDController:
         return list(self.terms)
 
 
-def make_controller(spec, *legacy) -> MotionController:
+@overload
+def make_controller(spec: MotionSpec) -> MotionController: ...
+@overload
+def make_controller(spec: str, *legacy: Any) -> LegacyController: ...
+def make_controller(spec, *legacy) -> MotionController | LegacyController:
     """The controller a :class:`MotionSpec` names: "l1", "pid", "lqr" or "dob".
 
     ``make_controller(name, A, B, K, Ts, l1, pid)``, the call of the runtime before

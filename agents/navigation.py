@@ -35,6 +35,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -426,7 +427,8 @@ class Navigator:
                 self._discs[key] = (cx, cy, r, t)
         for wid, x1, y1, x2, y2, th in walls or ():
             self._merge_wall(int(wid), x1, y1, x2, y2, th, t)
-        for store in (self._discs, self._walls):
+        stores: tuple[dict[Any, tuple], ...] = (self._discs, self._walls)  # keys differ: any
+        for store in stores:
             if store:
                 for key in [k for k, v in store.items() if t - v[-1] > pp.memory_s]:
                     del store[key]

@@ -207,6 +207,7 @@ class PlantLoop:
 
     def _telemetry(self, obs: Observation) -> None:
         tel = self.tel
+        assert tel is not None and self._detections is not None  # called with telemetry only
         c_obs, c_rob = self.world.last_clearances()
         tm.plant_tick(tel, obs, self.torques, self.world.stats, c_obs, c_rob)
         new, dist = self._detections.update(obs)
@@ -336,8 +337,8 @@ class AgentLoop:
             self._roster = raw.roster
             self._members = frozenset(a for a, _ in raw.roster)
         members = self._members
-        for _, share in self.shares.release(t):
-            self._deliver(share, members)
+        for _, released in self.shares.release(t):
+            self._deliver(released, members)
         if self.reading is None:
             c.no_reading += 1
         elif self.reading.tick != k:
@@ -367,6 +368,7 @@ class AgentLoop:
 
     def _telemetry(self, k: int, t: float) -> None:
         tel, a = self.tel, self.agent
+        assert tel is not None  # called with telemetry only
         tm.agent_protocol(tel, a, k, t)
         self._switches = tm.agent_switches(tel, a, self._switches)
         tm.link_stats(tel, self.injector, k, t)

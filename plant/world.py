@@ -171,6 +171,10 @@ class World:
         self.scalar = config.model == "linear" and config.n_robots <= SCALAR_UP_TO and structured
         self._Phi = [[float(v) for v in row] for row in Phi]
         self._Gamma = [[float(v) for v in row] for row in Gamma]
+        # The clearances of the current state: lists (scalar step) or arrays, kept by _measure.
+        self._c_obs: list[list[float]] | np.ndarray = []
+        self._c_rob: list[list[float]] | np.ndarray = []
+        self._c_arrays: tuple[np.ndarray, np.ndarray] | None = None
         self.reset(0)
 
     # -- the Gymnasium-like API -------------------------------------------------
@@ -418,11 +422,11 @@ class World:
             lo_obs = min((min(row) for row in c_obs if row), default=math.inf)
             lo_rob = min(min(row) for row in c_rob) if len(c_rob) > 1 else math.inf
         else:
-            c_obs, c_rob = self.clearances()
-            self._c_obs, self._c_rob = c_obs, c_rob
-            self._c_arrays = (c_obs, c_rob)
-            lo_obs = float(c_obs.min()) if c_obs.size else math.inf
-            lo_rob = float(c_rob.min()) if len(c_rob) > 1 else math.inf
+            a_obs, a_rob = self.clearances()
+            self._c_obs, self._c_rob = a_obs, a_rob
+            self._c_arrays = (a_obs, a_rob)
+            lo_obs = float(a_obs.min()) if a_obs.size else math.inf
+            lo_rob = float(a_rob.min()) if len(a_rob) > 1 else math.inf
         return lo_obs, lo_rob
 
     def _update_contacts(self, before: np.ndarray | None) -> None:
