@@ -2,7 +2,8 @@
 """Set-up and everyday commands with nothing but Python 3.11 and pip.
 
 python3 dev.py demo    # create .venv, install, run the paper's scenario (summary + figures)
-python3 dev.py test    # create .venv, install with test extras, lint and run the tests
+python3 dev.py test    # create .venv, install with test extras; ruff, ruff format, mypy, pytest
+python3 dev.py check   # the static checks alone: ruff, ruff format --check, mypy
 python3 dev.py bench   # the benchmarks (they print figures; they are not tests)
 """
 
@@ -31,6 +32,13 @@ def ensure_venv(extras: str = "") -> None:
     sh(BIN / "python", "-m", "pip", "install", "--quiet", "--disable-pip-version-check", "-e", spec)
 
 
+def check() -> None:
+    """The static checks CI runs before the tests (configured in pyproject.toml)."""
+    sh(BIN / "ruff", "check", ".")
+    sh(BIN / "ruff", "format", "--check", ".")
+    sh(BIN / "python", "-m", "mypy")
+
+
 def main(argv: list[str]) -> int:
     what = argv[0] if argv else "help"
     rest = argv[1:]
@@ -40,8 +48,11 @@ def main(argv: list[str]) -> int:
             sh(BIN / "formation", "run", "paper", *rest)
         elif what == "test":
             ensure_venv("test")
-            sh(BIN / "ruff", "check", ".")
+            check()
             sh(BIN / "python", "-m", "pytest", "-q", *rest)
+        elif what == "check":
+            ensure_venv("test")
+            check()
         elif what == "bench":
             ensure_venv("test")
             for script in sorted((ROOT / "benchmarks").glob("bench_*.py")):

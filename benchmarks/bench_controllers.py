@@ -23,13 +23,12 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from agents.margins import design_report
+from agents.motion import CONTROLLERS, MotionSpec, make_controller
+from model.discrete import zoh
+from model.robot import PAPER_K, linear_model
 
-from agents.margins import design_report  # noqa: E402
-from agents.motion import CONTROLLERS, MotionSpec, make_controller  # noqa: E402
-from model.discrete import zoh  # noqa: E402
-from model.robot import PAPER_K, linear_model  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 OLD_COMMIT = "6026dff"
 TS = 0.005
@@ -66,6 +65,17 @@ def time_steps(step, inputs, as_array: bool = False) -> np.ndarray:
     return times / 1e3
 
 
+def _load_module(name: str, path: Path):
+    """Import the file ``path`` as module ``name`` (registered: dataclasses look it up)."""
+    spec = importlib.util.spec_from_file_location(name, path)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"cannot load {path}")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def old_l1():
     """The numpy L1 of commit OLD_COMMIT, loaded from git (None if unavailable)."""
     try:
@@ -84,11 +94,8 @@ def old_l1():
     (tmp / "old_l1.py").write_text(
         src.replace("from agents.design import", "from old_design import")
     )
-    sys.path.insert(0, str(tmp))
-    spec = importlib.util.spec_from_file_location("old_l1", tmp / "old_l1.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["old_l1"] = mod  # dataclasses look their module up
-    spec.loader.exec_module(mod)
+    _load_module("old_design", tmp / "old_design.py")  # what old_l1 imports
+    mod = _load_module("old_l1", tmp / "old_l1.py")
     A, B = linear_model()
     return mod.L1Controller(A, B, PAPER_K, TS, mod.L1Params())
 

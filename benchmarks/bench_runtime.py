@@ -43,18 +43,15 @@ import time
 from pathlib import Path
 
 import numpy as np
+from bench_bus import _pair, measure
+
+from formation.inprocess import Team, run_inprocess
+from formation.launcher import LaunchOptions, run_processes, scenario_args
+from formation.scenario import Scenario, ScenarioError, load
+from formation.summary import state_digest
+from formation.trace import TRACE_ENV
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
-
-from bench_bus import _pair, measure  # noqa: E402
-
-from formation.inprocess import Team, run_inprocess  # noqa: E402
-from formation.launcher import LaunchOptions, run_processes, scenario_args  # noqa: E402
-from formation.scenario import Scenario, ScenarioError, load  # noqa: E402
-from formation.summary import state_digest  # noqa: E402
-from formation.trace import TRACE_ENV  # noqa: E402
 
 CONTROLLERS = ("l1", "pid", "lqr", "dob")
 SCALING_N = (3, 10, 20, 50)

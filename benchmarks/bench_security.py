@@ -32,8 +32,6 @@ import threading
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
 import zenoh
 
 from bus import keys, session

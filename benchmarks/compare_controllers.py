@@ -25,18 +25,17 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+import agents.agent
+import formation.inprocess as inprocess
+from agents.dob import DOBParams
+from agents.l1 import L1Params
+from agents.motion import LegacyController, MotionSpec, PIDGains, make_controller
+from formation.scenario import load
+from formation.summary import error_stats, team_error
+from plant.uncertainty import ThetaTerm
+from plant.world import World
 
-import agents.agent  # noqa: E402
-import formation.inprocess as inprocess  # noqa: E402
-from agents.dob import DOBParams  # noqa: E402
-from agents.l1 import L1Params  # noqa: E402
-from agents.motion import LegacyController, MotionSpec, PIDGains, make_controller  # noqa: E402
-from formation.scenario import load  # noqa: E402
-from formation.summary import error_stats, team_error  # noqa: E402
-from plant.uncertainty import ThetaTerm  # noqa: E402
-from plant.world import World  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def delayed_world(delay: int, torque_max: float, log: list):
