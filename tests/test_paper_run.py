@@ -100,6 +100,8 @@ def test_cli_run_writes_summary_and_figures(tmp_path):
             "lqr",
             "--seed",
             "1",
+            "--duration",
+            "5",  # what is checked is the command's outputs, not the run (the fixture's)
             "--summary",
             str(tmp_path / "s.json"),
             "--plots",
@@ -120,6 +122,11 @@ def test_cli_run_writes_summary_and_figures(tmp_path):
     assert "formation error" in proc.stdout
 
 
+# Two obstacles the team meets at ~5 s (the paper's at ~35 s): it switches to the line and
+# back by ~22 s and settles by 40 s, the same test of the protocol in less than half the run.
+NEAR = [{"center": [7.0, 8.5], "radius_m": 1.0}, {"center": [9.5, 6.5], "radius_m": 1.0}]
+
+
 @pytest.mark.parametrize("graph", ["line", "ring"])
 def test_graphs_that_are_not_complete_still_settle(tmp_path, graph):
     """On a line graph robots 0 and 2 never hear each other: relays let them agree on the map."""
@@ -127,7 +134,7 @@ def test_graphs_that_are_not_complete_still_settle(tmp_path, graph):
     text = text.replace('kind = "complete"', f'kind = "{graph}"')
     p = tmp_path / f"{graph}.toml"
     p.write_text(text)
-    sc = load(p)
+    sc = load(p, {"scenario.duration_s": 40.0, "obstacles": NEAR})
     assert sum(sc.agents[0].adjacency_row) == (1 if graph == "line" else 2)
     s = summary_mod.build(sc, run_inprocess(sc, 0), "inprocess", 0)
     assert s["collisions"] == 0
