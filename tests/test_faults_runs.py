@@ -129,8 +129,16 @@ def test_uninformed_robots_with_a_partition_degrade_and_recover():
 def test_a_robot_that_never_hears_of_a_detection_keeps_its_formation():
     """Robot 2 is cut off from everyone for the whole run: when the others see obstacles
     and switch to the line, it keeps the triangle until it detects them itself."""
-    sc = load("paper", {"scenario.duration_s": 40.0, "faults.partitions": [
-        {"links": [[0, 2], [1, 2]], "start_s": 0.0, "end_s": 40.0}]})  # fmt: skip
+    # Two obstacles met at ~5 s (the paper's at ~34 s): the same switch, a third of the run.
+    near = [{"center": [7.0, 8.5], "radius_m": 1.0}, {"center": [9.5, 6.5], "radius_m": 1.0}]
+    sc = load(
+        "paper",
+        {
+            "scenario.duration_s": 12.0,
+            "obstacles": near,
+            "faults.partitions": [{"links": [[0, 2], [1, 2]], "start_s": 0.0, "end_s": 12.0}],
+        },
+    )
     r = run_inprocess(sc, 0)
     first = {i: next((s.t for s in sw if s.to_formation == 1), None)
              for i, sw in enumerate(r.switches)}  # fmt: skip
