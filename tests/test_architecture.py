@@ -166,3 +166,20 @@ def test_the_dashboards_form_no_cycle_with_the_application() -> None:
     dash = {m for m in graph if m.startswith("dashboards.")}
     assert not [c for c in cycles(graph) if dash & set(c)]
     assert "dashboards.recorder" not in graph["dashboards.report"]
+
+
+SYS_PATH_EDIT = re.compile(r"sys\.path\.(insert|append|extend)\b|sys\.path\s*[+]?=")
+
+
+def test_no_sys_path_edits() -> None:
+    """The editable install and pytest's ``pythonpath`` find the code: a script or test that
+    edits ``sys.path`` hides a packaging bug and imports a different tree than CI does."""
+    folders = (*PACKAGES, "tests", "benchmarks")
+    found = [
+        f"{path.relative_to(ROOT)}:{i}"
+        for folder in folders
+        for path in sorted((ROOT / folder).rglob("*.py"))
+        for i, line in enumerate(path.read_text().splitlines(), 1)
+        if SYS_PATH_EDIT.search(line) and path.name != "test_architecture.py"
+    ]
+    assert not found, found
