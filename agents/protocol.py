@@ -62,13 +62,12 @@ def assign(positions: Points, points: Points) -> list[int]:
     m, n = len(P), len(d)
     cost = [[(px - dx) ** 2 + (py - dy) ** 2 for dx, dy in d] for px, py in P]
     if n <= ENUMERATE_IN_PYTHON_UP_TO:
-        best: tuple[int, ...] = ()  # no robots: the empty assignment
-        best_cost = math.inf
+        best, best_cost = None, math.inf
         for mp in _maps(m, n):
             c = sum(cost[i][j] for i, j in enumerate(mp))
             if c < best_cost:
                 best, best_cost = mp, c
-        return list(best)
+        return [] if best is None else list(best)  # _maps always yields: never None
     C = np.array(cost)
     if n <= ENUMERATE_UP_TO:
         maps = _maps_array(m, n)

@@ -206,8 +206,8 @@ class PlantLoop:
         return self.obs
 
     def _telemetry(self, obs: Observation) -> None:
+        assert self.tel is not None and self._detections is not None  # with telemetry only
         tel = self.tel
-        assert tel is not None and self._detections is not None  # called with telemetry only
         c_obs, c_rob = self.world.last_clearances()
         tm.plant_tick(tel, obs, self.torques, self.world.stats, c_obs, c_rob)
         new, dist = self._detections.update(obs)
