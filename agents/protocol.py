@@ -67,7 +67,7 @@ def assign(positions: Points, points: Points) -> list[int]:
             c = sum(cost[i][j] for i, j in enumerate(mp))
             if c < best_cost:
                 best, best_cost = mp, c
-        return list(best)
+        return [] if best is None else list(best)  # _maps always yields: never None
     C = np.array(cost)
     if n <= ENUMERATE_UP_TO:
         maps = _maps_array(m, n)
