@@ -211,7 +211,7 @@ def _writable_folder(path: Path, flag: str) -> Path:
 
 def _run(args: argparse.Namespace) -> int:
     from formation import summary as summary_mod
-    from formation.result import RunInterrupted
+    from formation.result import interruption_of
 
     scenario = scenario_from_args(args)
     seed = scenario.seed if args.seed is None else args.seed
@@ -232,9 +232,10 @@ def _run(args: argparse.Namespace) -> int:
     try:
         with progress:
             result, clock = _run_with_progress(args, scenario, seed, record, out, progress)
-    except RunInterrupted as stop:
-        partial = stop.partial
-        if partial is None:
+    except KeyboardInterrupt as exc:
+        stop = interruption_of(exc)
+        partial = None if stop is None else stop.partial
+        if stop is None or partial is None:
             raise
         summary = summary_mod.build(scenario, partial, args.mode, seed,
                                     clock=scenario.runtime.clock if args.mode != "inprocess" else None)  # fmt: skip

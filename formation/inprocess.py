@@ -95,8 +95,8 @@ def run_inprocess(
 ) -> RunResult:
     """Run ``scenario`` in this process; ``telemetry`` receives every telemetry batch.
 
-    Ctrl-C raises :class:`formation.result.RunInterrupted` (a KeyboardInterrupt), carrying
-    the result of the ticks run so far (``exc.partial``, with ``extra["complete"]`` False).
+    Ctrl-C raises a KeyboardInterrupt carrying the result of the ticks run so far
+    (``formation.result.interruption_of(exc).partial``, with ``extra["complete"]`` False).
     """
     seed = scenario.seed if seed is None else seed
     team = Team(scenario, seed, telemetry)

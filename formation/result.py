@@ -35,20 +35,30 @@ class RunResult:
     extra: dict = field(default_factory=dict)
 
 
-class RunInterrupted(KeyboardInterrupt):
-    """Ctrl-C during a run, carrying everything known so far: ``partial`` (the result of the
-    ticks run, or None) and a one-line ``account``. A KeyboardInterrupt: uncaught, it still
-    ends a program like any Ctrl-C."""
+@dataclass(frozen=True)
+class Interruption:
+    """What a run interrupted by Ctrl-C knew: ``partial`` (the result of the ticks run, with
+    ``extra["complete"]`` False, or None) and a one-line ``account``."""
 
-    def __init__(self, partial: RunResult | None, account: str) -> None:
-        super().__init__(account)
-        self.partial = partial
-        self.account = account
+    partial: RunResult | None
+    account: str
 
 
-def interrupted(exc: KeyboardInterrupt, result: RunResult | None, account: str) -> RunInterrupted:
-    """The :class:`RunInterrupted` to raise for ``exc`` (its traceback kept)."""
-    return RunInterrupted(result, account).with_traceback(exc.__traceback__)
+def interrupted(
+    exc: KeyboardInterrupt, result: RunResult | None, account: str
+) -> KeyboardInterrupt:
+    """The KeyboardInterrupt to raise for ``exc``, carrying the run's :class:`Interruption`
+    (read it with :func:`interruption_of`). Exactly a KeyboardInterrupt, not a subclass:
+    uncaught, only that type ends a Python program as Ctrl-C does (by SIGINT, status 130)."""
+    out = KeyboardInterrupt(account).with_traceback(exc.__traceback__)
+    out.interruption = Interruption(result, account)  # type: ignore[attr-defined]
+    return out
+
+
+def interruption_of(exc: BaseException) -> Interruption | None:
+    """The :class:`Interruption` a run's KeyboardInterrupt carries, or None."""
+    found = getattr(exc, "interruption", None)
+    return found if isinstance(found, Interruption) else None
 
 
 def assemble(scenario: Scenario, plant: PlantReport, agents: list[AgentReport],
