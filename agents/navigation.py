@@ -42,6 +42,12 @@ from agents.safety import FALLEN_ROBOT, OBSTACLE, ROBOT, Obj, Sensed
 from model.geometry import WALL, point_segment_distance, segment_distance
 
 TWO_PI = 2 * np.pi
+HALF_PI = 0.5 * np.pi
+
+
+def _off(a: float, b: float) -> float:
+    """|a - b| wrapped to [0, pi]."""
+    return abs((a - b + np.pi) % TWO_PI - np.pi)
 
 
 @dataclass(frozen=True)
@@ -70,6 +76,7 @@ class NavigationParams:
     memory_s: float = 20.0  # s: static obstacles and walls seen are remembered this long
     predict_s: float = 2.0  # s: a moving obstacle blocks the path it sweeps over this long
     progress_fraction: float = 0.5  # V_nom closing on the slot below this x its speed: held back
+    flip_speed: float = 0.3  # m/s: slower than this, a detour may take a gap on the other side
 
     def __post_init__(self):
         for name in ("reach", "release_s", "stall_window_s", "v_max"):
@@ -234,6 +241,7 @@ class Navigator:
         self.stall = StallDetector(self.robot, self.params)
         self._aim: float | None = None  # last detour direction (rad)
         self._turned = 0.0  # how far (rad, >= 0, unwrapped) _aim is turned from the slot's side
+        self._following = False  # no short look gets through: follow the boundary (a trap)
         self._start_turn = 0.0
         self._detour_end = -np.inf
         self._discs: dict[tuple, tuple] = {}  # remembered static discs: key -> (x, y, r, t)
@@ -316,6 +324,7 @@ class Navigator:
             detouring = self.side != 0
         elif detouring and not pressing and t - self.clear_since >= pp.release_s:
             self.side, self.blocking, self._aim, self._turned = 0, None, None, 0.0
+            self._following = False
             self._detour_end = t
             detouring = False
 
@@ -324,6 +333,10 @@ class Navigator:
                                 stalled)  # fmt: skip
         start = self._search_start(theta_goal, blocked)
         aim = first_free(intervals, start, self.side, pp.escape_angle)
+        if not self._following and (aim is None or _off(aim[0], theta_goal) > HALF_PI):
+            flip = stalled or math.hypot(float(v_self[0]), float(v_self[1])) < pp.flip_speed
+            aim, start = self._short_look(p_arr, goal_arr, (gvx, gvy), objs, start, theta_goal,
+                                          aim, flip)  # fmt: skip
         if aim is None:  # boxed in: leave it to the filter
             return NavigationResult(Vn, "detour", self.side, self.blocking, stalled)
         self._turned = self._start_turn + (self.side * (aim[0] - start)) % TWO_PI
@@ -464,10 +477,39 @@ class Navigator:
             return np.zeros((0, 2)), np.zeros(0), []
         return np.array(centres, float).reshape(-1, 2), np.array(rho, float), keys
 
-    def _blocking(self, p, goal, goal_velocity, objs: list[Obj]):
+    def _short_look(self, p, goal, goal_velocity, objs, start: float, theta_goal: float, aim,
+                    flip: bool):  # fmt: skip
+        """Through the gap ahead instead of round the whole field: when no direction within
+        a right angle of the slot's is free for ``reach`` m (a dense field, where every long
+        ray through a gap meets the next row), look ``reach`` / 2 and then a passable gap's
+        width (2 (r + clearance)) ahead, and take the first that opens a way forward. If
+        none does, the robot is at a wall or in a trap: it follows the boundary (the long
+        look) until the detour ends, so it cannot swing back into a U it is leaving. The
+        committed side is tried first, then, if ``flip`` (the robot is held: slower than
+        ``flip_speed`` or stalled), the other one from the slot's direction: in a field the
+        next gap is as often on the other side of the disc in front. A robot on its way
+        round one large obstacle never flips (it would swing back across its front)."""
+        short = 2 * (self.r_self + self.params.clearance)
+        for reach in (0.5 * self.params.reach, short):
+            if reach >= self.params.reach:
+                continue
+            intervals, _ = self._blocking(p, goal, goal_velocity, objs, reach)
+            for side in (self.side, -self.side) if flip else (self.side,):
+                near = first_free(intervals, theta_goal if side != self.side else start, side,
+                                  self.params.escape_angle)  # fmt: skip
+                if near is not None and _off(near[0], theta_goal) <= HALF_PI:
+                    if side != self.side:
+                        self.side, self._start_turn, start = side, 0.0, theta_goal
+                    return near, start
+        self._following = True
+        return aim, start
+
+    def _blocking(self, p, goal, goal_velocity, objs: list[Obj], reach: float | None = None):
         """Blocked direction intervals, their objects' keys, and the goal ray's blockers
-        (indices into the intervals, nearest first), from what is sensed and remembered."""
+        (indices into the intervals, nearest first), from what is sensed and remembered;
+        directions are free when clear for ``reach`` m (default ``params.reach``)."""
         pp = self.params
+        reach = pp.reach if reach is None else reach
         objects = Sensed.from_rows(objs)
         moving = ((objects.kinds == OBSTACLE) | (objects.kinds == FALLEN_ROBOT)) & (
             np.hypot(objects.velocities[:, 0], objects.velocities[:, 1]) >= 1e-3
@@ -508,8 +550,7 @@ class Navigator:
         # dithering at reach), and in a field the robot weaves round one object at a time
         # instead of taking the cones of every object behind it as one wall.
         whole = np.array([k == blockers[0] for k in keys]) if blockers else hits
-        reach = np.where(whole, np.inf, pp.reach)
-        intervals, _ = blocked_intervals(p, centres, rho, reach)
+        intervals, _ = blocked_intervals(p, centres, rho, np.where(whole, np.inf, reach))
         return intervals, blockers
 
     def _choose_side(self, intervals, theta_goal, neighbour_sides) -> int:

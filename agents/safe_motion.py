@@ -48,7 +48,7 @@ from agents.safety import (
 from model.geometry import WALL
 
 SAFETY_MODES = ("cbf", "none")
-BRAKE_SPEED = 0.5  # m/s: above this a robot told to slow down brakes before it turns
+BRAKE_SPEED = 0.2  # m/s: above this a robot told to slow down brakes before it turns
 NAVIGATION_MODES = ("gap", "none")
 INERT_ROBOT = 3  # bus.messages.Detected.INERT_ROBOT: upright, no brain, standing still
 TRACK_S = 0.5  # s: two scans of an obstacle this close in time give its velocity

@@ -1,0 +1,239 @@
+"""Probe the safety layer on obstacle fields the tests and the shipped scenes do not contain
+(issue 9, "What will be checked"), in process, and print one table.
+
+    .venv/bin/python experiments/probe_safety.py                  # every case, LQR
+    .venv/bin/python experiments/probe_safety.py --jobs 2 --controller l1
+    .venv/bin/python experiments/probe_safety.py head_r3 dense_gap13   # some cases
+
+The cases: a head-on obstacle of radius 1-4 m; a U of walls (a trap: the local minimum of
+the fields, open towards the team); head-on and offset obstacles approached at
+1.5 m/s from headings 60, 120 and 200 degrees; staggered fields whose gaps are barely wider
+than a robot's diameter plus twice the filter's margin (1.2 m for the paper's robots);
+teams of 5 and 8. Every case is generated in the target's frame (x along its heading) and
+turned to the heading, the starts with it. Per case: collisions (contact events), stalls
+and robots stalled at the end, falls, the minimum clearance, and the worst robot error
+from 15 s after the last obstacle left every robot's detection range to the end (the
+issue's check: 0 collisions, none stalled, < 0.5 m). The columns are those of
+experiments/scenes.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from experiments.scenes import row, table  # noqa: E402
+from formation import summary as summary_mod  # noqa: E402
+from formation.inprocess import run_inprocess  # noqa: E402
+from formation.scenario import load  # noqa: E402
+
+PAPER_STARTS = ((1.9, 0.7), (1.0, -1.5), (-2.8, 1.0))  # the paper's, in the target's frame
+ROBOT_R, MARGIN = 0.5, 0.1  # the paper's robot radius, the filter's margin to obstacles
+PASSABLE = 2 * (ROBOT_R + MARGIN)  # 1.2 m: a route this wide must be passed
+
+TIMING = """
+[scenario]
+name = "{name}"
+duration_s = {duration}
+seed = {seed}
+[timing]
+control_period_s = 0.005
+physics_dt_s = 0.005
+formation_period_s = 0.05
+[controller]
+motion = "{controller}"
+[target]
+start = [0.0, 0.0]
+speed_m_s = {speed}
+heading = {heading}
+"""
+FORMATIONS = """
+[formations.triangle]
+shape = "wedge"
+spacing_m = {spacing}
+apex_angle_deg = 120.0
+[formations.line]
+shape = "line"
+spacing_m = 3.0
+[switching]
+reference = "triangle"
+avoid = "smallest"
+hold_s = 3.0
+"""
+
+
+@dataclass(frozen=True)
+class Case:
+    """One probe: obstacles (x, y, r) in the target's frame, ``speed`` m/s at ``heading``
+    degrees, ``n`` robots; ``duration`` s."""
+
+    name: str
+    what: str
+    obstacles: tuple[tuple[float, float, float], ...]
+    heading: float = 0.0
+    speed: float = 1.0
+    n: int = 3
+    duration: float = 60.0
+    walls: tuple[tuple[float, float, float, float], ...] = ()  # x1, y1, x2, y2 (0.2 m thick)
+
+
+def starts(n: int) -> list[tuple[float, float]]:
+    """The paper's three starts, then a scattered block behind the target (2.4 m apart)."""
+    if n <= 3:
+        return list(PAPER_STARTS[:n])
+    out = list(PAPER_STARTS)
+    k = 0
+    while len(out) < n:
+        x, y = -5.0 - 2.4 * (k // 3), (k % 3 - 1) * 2.4 + 0.3 * (k % 2)
+        out.append((x, y))
+        k += 1
+    return out
+
+
+def staggered(
+    x0: float, columns: int, gap: float, r: float, rows: int = 4, seed: int = 0, jitter: float = 0.0
+) -> tuple[tuple[float, float, float], ...]:
+    """A staggered field: columns of discs of radius ``r`` whose surfaces are ``gap`` apart
+    along a column and between neighbouring columns' discs (the diagonal), shifted by
+    half a pitch every other column; ``jitter`` m moves each disc at random (never closing
+    a gap below ``gap - jitter``)."""  # fmt: skip
+    rng = np.random.default_rng(seed)
+    pitch = 2 * r + gap  # centre to centre along a column
+    dx = math.sqrt(max(pitch**2 - (pitch / 2) ** 2, 0.0))  # diagonal neighbour at pitch too
+    out = []
+    for c in range(columns):
+        offset = 0.0 if c % 2 == 0 else pitch / 2
+        m = rows if c % 2 == 0 else rows - 1
+        for i in range(m):
+            y = (i - (rows - 1) / 2) * pitch + offset
+            j = rng.uniform(-jitter / 2, jitter / 2, 2) if jitter else (0.0, 0.0)
+            out.append((round(x0 + c * dx + j[0], 3), round(y + j[1], 3), r))
+    return tuple(out)
+
+
+def cases() -> list[Case]:
+    out = [
+        Case(
+            f"head_r{r:g}",
+            f"head-on, radius {r:g} m, 1 m/s",
+            ((18.0 + r, 0.0, r),),
+            duration=50.0 + 2 * r,
+        )  # fmt: skip
+        for r in (1.0, 2.0, 3.0, 4.0)
+    ]
+    for h in (60.0, 120.0, 200.0):
+        out.append(Case(f"head_r2_h{h:g}_v1.5", f"head-on r 2 m, 1.5 m/s at {h:g} deg",
+                        ((28.0, 0.0, 2.0),), heading=h, speed=1.5, duration=45.0))  # fmt: skip
+    out.append(Case("offset_h120_v1.5", "r 1-1.5 m offset 1-2.5 m from the path, 1.5 m/s, 120 deg",
+                    ((22.0, 1.0, 1.0), (34.0, -2.5, 1.5), (46.0, 1.8, 1.2)),
+                    heading=120.0, speed=1.5, duration=55.0))  # fmt: skip
+    out.append(Case("offset_h0_v1.5", "r 1-1.5 m offset 1-2.5 m from the path, 1.5 m/s, 0 deg",
+                    ((22.0, -1.0, 1.0), (34.0, 2.5, 1.5), (46.0, -1.8, 1.2)),
+                    speed=1.5, duration=55.0))  # fmt: skip
+    out.append(Case("dense_gap13", f"staggered r 0.8 m, gaps 1.3 m ({PASSABLE:.1f} needed)",
+                    staggered(22.0, 4, 1.3, 0.8), duration=70.0))  # fmt: skip
+    out.append(Case("dense_gap15_j", "staggered r 0.6 m, gaps 1.5 m +- 0.2 m jitter",
+                    staggered(22.0, 5, 1.5, 0.6, rows=5, seed=1, jitter=0.2),
+                    duration=70.0))  # fmt: skip
+    out.append(Case("dense_gap14_h60", "staggered r 0.8 m, gaps 1.4 m, 60 deg",
+                    staggered(22.0, 4, 1.4, 0.8), heading=60.0, duration=70.0))  # fmt: skip
+    u = ((24.0, -4.0, 30.0, -4.0), (30.0, -4.0, 30.0, 4.0), (30.0, 4.0, 24.0, 4.0))
+    out.append(Case("u_walls", "a U of walls 8 m wide, 6 m deep, open towards the team", (),
+                    walls=u, duration=80.0))  # fmt: skip
+    out.append(Case("u_walls_h120_v1.5", "the same U, 1.5 m/s at 120 deg", (), walls=u,
+                    heading=120.0, speed=1.5, duration=70.0))  # fmt: skip
+    out.append(Case("five_head_r2.5", "5 robots, head-on r 2.5 m", ((26.0, 0.0, 2.5),), n=5,
+                    duration=65.0))  # fmt: skip
+    out.append(Case("five_dense_h200_v1.5", "5 robots, staggered r 0.8 m, gaps 1.6 m, 1.5 m/s",
+                    staggered(26.0, 3, 1.6, 0.8), n=5, heading=200.0, speed=1.5,
+                    duration=60.0))  # fmt: skip
+    out.append(Case("eight_head_r3", "8 robots, head-on r 3 m", ((28.0, 0.0, 3.0),), n=8,
+                    duration=75.0))  # fmt: skip
+    out.append(Case("eight_dense_gap16", "8 robots, staggered r 0.8 m, gaps 1.6 m",
+                    staggered(26.0, 3, 1.6, 0.8), n=8, duration=80.0))  # fmt: skip
+    return out
+
+
+def toml(case: Case, controller: str, seed: int) -> str:
+    """The case as a scenario file: everything turned to ``case.heading``."""
+    a = math.radians(case.heading)
+    c, s = math.cos(a), math.sin(a)
+
+    def turn(x: float, y: float) -> str:
+        return f"[{c * x - s * y:.3f}, {s * x + c * y:.3f}]"
+
+    text = TIMING.format(name=case.name, duration=case.duration, seed=seed,
+                         controller=controller, speed=case.speed, heading=case.heading)  # fmt: skip
+    for x, y in starts(case.n):
+        text += (f"[[robots]]\ninitial_state = [0, 0, 0, 0, {case.heading}, 0]\n"
+                 f"position = {turn(x, y)}\n")  # fmt: skip
+    for x, y, r in case.obstacles:
+        text += f"[[obstacles]]\ncenter = {turn(x, y)}\nradius_m = {r}\n"
+    for x1, y1, x2, y2 in case.walls:
+        text += f"[[walls]]\nstart = {turn(x1, y1)}\nend = {turn(x2, y2)}\n"
+    if case.n > 3:
+        text += FORMATIONS.format(spacing=4.0 if case.n <= 5 else 3.0)
+    return text
+
+
+def run_case(args: tuple[Case, str, int]) -> dict:
+    case, controller, seed = args
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / f"{case.name}.toml"
+        path.write_text(toml(case, controller, seed))
+        sc = load(path)
+        start = time.perf_counter()
+        result = run_inprocess(sc, seed)
+        wall = time.perf_counter() - start
+    s = summary_mod.build(sc, result, "inprocess", seed)
+    out = row(case.name, sc, s, result.history.arrays(), wall)
+    print(f"{case.name}: {out}", file=sys.stderr, flush=True)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("cases", nargs="*", help="case names (default: all)")
+    ap.add_argument("--controller", default="lqr", choices=("lqr", "l1", "pid"))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--print-toml", metavar="CASE", help="print one case's scenario file")
+    args = ap.parse_args(argv)
+    every = {c.name: c for c in cases()}
+    if args.print_toml:
+        print(toml(every[args.print_toml], args.controller, args.seed))
+        return 0
+    unknown = [n for n in args.cases if n not in every]
+    if unknown:
+        print(f"unknown case(s) {', '.join(unknown)}; known: {', '.join(every)}",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    chosen = [every[n] for n in args.cases] if args.cases else list(every.values())
+    jobs = [(c, args.controller, args.seed) for c in chosen]
+    if args.jobs > 1:
+        from multiprocessing import Pool
+
+        with Pool(args.jobs) as pool:
+            rows = pool.map(run_case, jobs, chunksize=1)
+    else:
+        rows = [run_case(j) for j in jobs]
+    print(table(rows))
+    bad = [r["scene"] for r in rows if r["collisions"] or r["stalled_at_end"] or r["falls"]
+           or not r["worst_after_15s_m"] < 0.5]  # fmt: skip
+    print(f"\n{len(rows) - len(bad)}/{len(rows)} pass" + (f"; failing: {', '.join(bad)}"
+                                                          if bad else ""))  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
