@@ -76,7 +76,7 @@ class NavigationParams:
     memory_s: float = 20.0  # s: static obstacles and walls seen are remembered this long
     predict_s: float = 2.0  # s: a moving obstacle blocks the path it sweeps over this long
     progress_fraction: float = 0.5  # V_nom closing on the slot below this x its speed: held back
-    flip_speed: float = 0.3  # m/s: slower than this, a detour may take a gap on the other side
+    flip_speed: float = 0.5  # m/s: slower than this, a detour is held up: look through the gap
 
     def __post_init__(self):
         for name in ("reach", "release_s", "stall_window_s", "v_max"):
@@ -333,10 +333,11 @@ class Navigator:
                                 stalled)  # fmt: skip
         start = self._search_start(theta_goal, blocked)
         aim = first_free(intervals, start, self.side, pp.escape_angle)
-        if not self._following and (aim is None or _off(aim[0], theta_goal) > HALF_PI):
-            flip = stalled or math.hypot(float(v_self[0]), float(v_self[1])) < pp.flip_speed
+        held_up = stalled or math.hypot(float(v_self[0]), float(v_self[1])) < pp.flip_speed
+        if (held_up and not self._following
+                and (aim is None or _off(aim[0], theta_goal) > HALF_PI)):  # fmt: skip
             aim, start = self._short_look(p_arr, goal_arr, (gvx, gvy), objs, start, theta_goal,
-                                          aim, flip)  # fmt: skip
+                                          aim)  # fmt: skip
         if aim is None:  # boxed in: leave it to the filter
             return NavigationResult(Vn, "detour", self.side, self.blocking, stalled)
         self._turned = self._start_turn + (self.side * (aim[0] - start)) % TWO_PI
@@ -477,24 +478,25 @@ class Navigator:
             return np.zeros((0, 2)), np.zeros(0), []
         return np.array(centres, float).reshape(-1, 2), np.array(rho, float), keys
 
-    def _short_look(self, p, goal, goal_velocity, objs, start: float, theta_goal: float, aim,
-                    flip: bool):  # fmt: skip
-        """Through the gap ahead instead of round the whole field: when no direction within
-        a right angle of the slot's is free for ``reach`` m (a dense field, where every long
-        ray through a gap meets the next row), look ``reach`` / 2 and then a passable gap's
+    def _short_look(self, p, goal, goal_velocity, objs, start: float, theta_goal: float, aim):
+        """Through the gap ahead instead of round the whole field: when a robot is held up
+        (slower than ``flip_speed``, or stalled) and no direction within a right angle of
+        the slot's is free for ``reach`` m (a dense field, where every long ray through a
+        gap meets the next row), look ``reach`` / 2 and then a passable gap's
         width (2 (r + clearance)) ahead, and take the first that opens a way forward. If
         none does, the robot is at a wall or in a trap: it follows the boundary (the long
         look) until the detour ends, so it cannot swing back into a U it is leaving. The
-        committed side is tried first, then, if ``flip`` (the robot is held: slower than
-        ``flip_speed`` or stalled), the other one from the slot's direction: in a field the
-        next gap is as often on the other side of the disc in front. A robot on its way
-        round one large obstacle never flips (it would swing back across its front)."""
+        committed side is tried first, then the other one from the slot's direction: in a
+        field the next gap is as often on the other side of the disc in front. A robot on
+        its way round one large obstacle is not held up, so it never flips (it would swing
+        back across the obstacle's front); a robot that is moving keeps the long look, which
+        takes it round a field rather than creeping through it."""
         short = 2 * (self.r_self + self.params.clearance)
         for reach in (0.5 * self.params.reach, short):
             if reach >= self.params.reach:
                 continue
             intervals, _ = self._blocking(p, goal, goal_velocity, objs, reach)
-            for side in (self.side, -self.side) if flip else (self.side,):
+            for side in (self.side, -self.side):
                 near = first_free(intervals, theta_goal if side != self.side else start, side,
                                   self.params.escape_angle)  # fmt: skip
                 if near is not None and _off(near[0], theta_goal) <= HALF_PI:

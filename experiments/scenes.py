@@ -1,6 +1,6 @@
-"""Run the scenes of issue 9 (in process) and print their results table (docs/scenes.md).
+"""Run the scenes of issue 9 (in process) and print their results table (docs/safety.md).
 
-    .venv/bin/python experiments/scenes.py                      # every scene, L1, figures
+    .venv/bin/python experiments/scenes.py                      # every scene, figures
     .venv/bin/python experiments/scenes.py head_on corridor     # some of them
     .venv/bin/python experiments/scenes.py --set protocol.safety=none head_on
     .venv/bin/python experiments/scenes.py --file my_scene.toml
@@ -9,8 +9,8 @@ For each scene: collisions (contact events), stalls (and robots stalled at the e
 falls, the formation error at the end, the minimum clearance, when the last obstacle or
 wall was in any robot's detection range, how long after it every robot was back within
 0.5 m of its slot for good ("re-formed"), and the worst robot error from 15 s after it to
-the end (the issue's check: < 0.5 m). Figures go to ``--figures`` (trajectories.png and
-formation_error.png per scene).
+the end (the issue's check: < 0.5 m). Figures go to ``--figures`` (docs/figures/scenes/: <scene>.png,
+the trajectories, and <scene>_error.png, the formation error).
 """
 
 from __future__ import annotations
@@ -100,11 +100,28 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def save_figures(h: dict, s: dict, sc, folder: Path) -> list[Path]:
+    """``<folder>/<scene>.png`` (the trajectories) and ``<scene>_error.png`` (the formation
+    error), as dashboards.figures.run_figures draws them for ``formation run``."""
+    import shutil
+    import tempfile
+
+    from dashboards.figures import run_figures
+
+    folder.mkdir(parents=True, exist_ok=True)
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        traj, err = run_figures(h, s, sc, tmp)
+        for src, name in ((traj, f"{sc.name}.png"), (err, f"{sc.name}_error.png")):
+            out.append(Path(shutil.move(str(src), folder / name)))
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scenes", nargs="*", default=list(SCENES))
     ap.add_argument("--file", action="append", default=[], help="a scenario file to run too")
-    ap.add_argument("--controller", default="l1")
+    ap.add_argument("--controller", default=None, help="override the scene's motion controller")
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--figures", type=Path, default=ROOT / "docs" / "figures" / "scenes")
@@ -112,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     import tomllib
 
-    overrides = {"controller.motion": args.controller}
+    overrides = {"controller.motion": args.controller} if args.controller else {}
     for item in args.set:
         key, _, value = item.partition("=")
         try:
@@ -121,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
             overrides[key] = value
     rows = []
     for name in [*args.scenes, *args.file]:
-        sc = load(name, overrides)
+        sc = load(name, overrides or None)
         seed = sc.seed if args.seed is None else args.seed
         start = time.perf_counter()
         result = run_inprocess(sc, seed)
@@ -131,9 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(row(sc.name, sc, s, h, wall))
         print(f"{sc.name}: {rows[-1]}", file=sys.stderr)
         if not args.no_figures:
-            from dashboards.figures import run_figures
-
-            run_figures(h, s, sc, args.figures / sc.name)
+            save_figures(h, s, sc, args.figures)
     print(table(rows))
     return 0
 
