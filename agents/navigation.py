@@ -334,8 +334,8 @@ class Navigator:
         start = self._search_start(theta_goal, blocked)
         aim = first_free(intervals, start, self.side, pp.escape_angle)
         held_up = stalled or math.hypot(float(v_self[0]), float(v_self[1])) < pp.flip_speed
-        if (held_up and not self._following
-                and (aim is None or _off(aim[0], theta_goal) > HALF_PI)):  # fmt: skip
+        boxed = aim is None
+        if held_up and (boxed or (not self._following and _off(aim[0], theta_goal) > HALF_PI)):
             aim, start = self._short_look(p_arr, goal_arr, (gvx, gvy), objs, start, theta_goal,
                                           aim)  # fmt: skip
         if aim is None:  # boxed in: leave it to the filter
@@ -486,27 +486,36 @@ class Navigator:
         width (2 (r + clearance)) ahead, and take the first that opens a way forward. If
         none does, the robot is at a wall or in a trap: it follows the boundary (the long
         look) until the detour ends, so it cannot swing back into a U it is leaving. The
+        A robot **boxed in** (every long ray blocked: a pocket between three discs of a
+        field) takes any direction free for the short look, the object on its route counted
+        within it only (else its whole cone closes the pocket's exits); it never gives up
+        the short look for that. The
         committed side is tried first, then the other one from the slot's direction: in a
         field the next gap is as often on the other side of the disc in front. A robot on
         its way round one large obstacle is not held up, so it never flips (it would swing
         back across the obstacle's front); a robot that is moving keeps the long look, which
         takes it round a field rather than creeping through it."""
         short = 2 * (self.r_self + self.params.clearance)
+        boxed = aim is None
         for reach in (0.5 * self.params.reach, short):
             if reach >= self.params.reach:
                 continue
-            intervals, _ = self._blocking(p, goal, goal_velocity, objs, reach)
+            intervals, _ = self._blocking(p, goal, goal_velocity, objs, reach, whole=not boxed)
             for side in (self.side, -self.side):
                 near = first_free(intervals, theta_goal if side != self.side else start, side,
                                   self.params.escape_angle)  # fmt: skip
-                if near is not None and _off(near[0], theta_goal) <= HALF_PI:
+                if near is not None and (boxed or _off(near[0], theta_goal) <= HALF_PI):
                     if side != self.side:
                         self.side, self._start_turn, start = side, 0.0, theta_goal
                     return near, start
-        self._following = True
+        if not boxed:
+            self._following = True
         return aim, start
 
-    def _blocking(self, p, goal, goal_velocity, objs: list[Obj], reach: float | None = None):
+    def _blocking(
+        self, p, goal, goal_velocity, objs: list[Obj], reach: float | None = None,
+        whole: bool = True,
+    ):  # fmt: skip
         """Blocked direction intervals, their objects' keys, and the goal ray's blockers
         (indices into the intervals, nearest first), from what is sensed and remembered;
         directions are free when clear for ``reach`` m (default ``params.reach``)."""
@@ -551,8 +560,11 @@ class Navigator:
         # calls the slot's direction free while the route is known to be blocked (no
         # dithering at reach), and in a field the robot weaves round one object at a time
         # instead of taking the cones of every object behind it as one wall.
-        whole = np.array([k == blockers[0] for k in keys]) if blockers else hits
-        intervals, _ = blocked_intervals(p, centres, rho, np.where(whole, np.inf, reach))
+        if not whole:  # boxed in (_short_look): everything counts within reach only
+            cone = np.zeros(len(rho), bool)
+        else:
+            cone = np.array([k == blockers[0] for k in keys]) if blockers else hits
+        intervals, _ = blocked_intervals(p, centres, rho, np.where(cone, np.inf, reach))
         return intervals, blockers
 
     def _choose_side(self, intervals, theta_goal, neighbour_sides) -> int:

@@ -214,3 +214,24 @@ def test_a_detour_that_has_turned_past_the_slots_direction_starts_again_from_it(
     res = nav.step(0.05, z, z, np.array([1.0, 0.0]), goal, np.ones(2), block)
     aim = math.atan2(res.V[1], res.V[0])
     assert side * aim > 0  # it turns on its own side of the obstacle
+
+
+def test_a_held_up_robot_looks_through_the_gap_ahead_instead_of_turning_back():
+    """A disc on the route and two more pairs 3-4 m out on both sides: no direction within a
+    right angle of the slot's is free for 3 m (the long look turns back, 131 degrees), but
+    the gap beside the first disc is free for 1.5 m. A robot that is held up takes it (a
+    dense field's next gap); one still moving (1 m/s) keeps the long look (round a field)."""
+    discs = [(2.0, 0.0), (1.8, 3.0), (-0.5, 3.6), (1.8, -3.0), (-0.5, -3.6)]
+    objs = [(x, y, 0.8, 0.0, 0.0, 0, i, 1.0) for i, (x, y) in enumerate(discs)]
+
+    def aim(v: float, flip_speed: float = 0.5) -> float:
+        nav = Navigator(0, R_SELF, NavigationParams(flip_speed=flip_speed))
+        for k in range(3):
+            res = nav.step(10 + 0.05 * k, (0.0, 0.0), (v, 0.0), (0.3, 0.0), (6.0, 0.0),
+                           (1.0, 0.0), objs)  # fmt: skip
+        assert res.mode == "detour"
+        return math.degrees(math.atan2(res.V[1], res.V[0]))
+
+    assert 44 < abs(aim(0.0)) < 90  # beside the first disc, through the gap
+    assert abs(aim(1.0)) > 90  # moving: the long look, round the outside
+    assert abs(aim(0.0, flip_speed=0.0)) > 90  # the short look off: turned back

@@ -112,3 +112,35 @@ def test_the_team_follows_a_turning_path_of_waypoints_in_formation(tmp_path):
     assert heading == pytest.approx(math.pi / 2)
     apex = slots[np.argmax(slots[:, 1])]  # the wedge's apex leads: it points north now
     assert abs(apex[0]) < 0.5
+
+
+# -- cases of experiments/probe_safety.py (fields the other tests do not contain) -----------------
+def run_probe(tmp_path, name: str):
+    from experiments.probe_safety import cases, toml
+
+    case = {c.name: c for c in cases()}[name]
+    p = tmp_path / f"{name}.toml"
+    p.write_text(toml(case, "lqr", 0))
+    sc = load(p)
+    result = run_inprocess(sc, 0)
+    s = summary_mod.build(sc, result, "inprocess", 0)
+    from experiments.scenes import row
+
+    return s, row(name, sc, s, result.history.arrays(), 0.0)
+
+
+@pytest.mark.long
+def test_a_jittered_field_with_gaps_of_1_5_m_is_passed_and_the_team_re_forms(tmp_path):
+    """Five staggered columns of 0.6 m discs, gaps 1.4-1.6 m (1.2 m needed): through it."""
+    s, r = run_probe(tmp_path, "dense_gap15_j")
+    assert s["collisions"] == 0 and s["stalled_at_end"] == [] and s["fallen"] == 0
+    assert r["worst_after_15s_m"] < 0.5
+
+
+@pytest.mark.long
+def test_a_fast_head_on_approach_from_120_degrees_is_passed(tmp_path):
+    """1.5 m/s at 120 degrees onto a 2 m obstacle: the stopping distance is most of the
+    sensing range, the filter must still keep the team off it."""
+    s, r = run_probe(tmp_path, "head_r2_h120_v1.5")
+    assert s["collisions"] == 0 and s["stalled_at_end"] == [] and s["fallen"] == 0
+    assert s["min_clearance_m"] > 0.05 and r["worst_after_15s_m"] < 0.5
