@@ -172,6 +172,7 @@ def read_gap(t: Table) -> NavigationParams:
         ),
         stall_speed=t.number("stall_speed_m_s", d.stall_speed, in_range(0.0, 10.0)),
         stall_error=t.number("stall_error_m", d.stall_error, in_range(0.0, 1e3)),
+        flip_speed=t.number("flip_speed_m_s", d.flip_speed, in_range(0.0, 10.0)),
         pass_side=-1 if side == "right" else 1,
     )
     t.done()
