@@ -1,5 +1,5 @@
 """No deadlock: the navigator's pieces (the team on hard scenes, in the real system:
-tests/test_safe_scenes.py, experiments/scenes.py and docs/scenes.md)."""
+tests/test_safe_scenes.py, experiments/scenes.py and docs/safety.md)."""
 
 from __future__ import annotations
 

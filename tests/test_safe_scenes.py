@@ -2,7 +2,7 @@
 team off everything, the navigator gets it past a local minimum, and the scene kinds work.
 
 Short scenes (the obstacle 12 m ahead, LQR motion control for speed; the shipped scenes in
-scenarios/ are the long versions, measured in docs/scenes.md)."""
+scenarios/ are the long versions, measured in docs/safety.md)."""
 
 from __future__ import annotations
 
