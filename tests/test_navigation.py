@@ -8,14 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from agents.navigation import (
-    NavigationParams,
-    Navigator,
-    StallDetector,
-    blocked_intervals,
-    first_free,
-    wall_chain,
-)
+from agents.directions import blocked_intervals, first_free, wall_chain
+from agents.navigation import NavigationParams, Navigator, StallDetector
 from agents.safety import ROBOT, Sensed
 
 R_SELF = 0.5
