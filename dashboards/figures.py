@@ -239,9 +239,14 @@ def trajectories_figsize(b: Bounds, width: float = MAP_WIDTH_IN) -> tuple[float,
 
 def run_figures(h: dict, summary: dict, scenario: Any, out_dir: str | Path) -> list[Path]:
     """trajectories.png and formation_error.png for one run."""
+    return write_figures(h, summary, RunInfo.from_scenario(scenario), out_dir)
+
+
+def write_figures(h: dict, summary: dict, info: RunInfo, out_dir: str | Path) -> list[Path]:
+    """trajectories.png and formation_error.png of the run ``info`` describes (what
+    :mod:`dashboards.figure_worker` draws; no scenario object needed)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    info = RunInfo.from_scenario(scenario)
     label = f"{summary['controller'].upper()} (seed {summary['seed']})"
     obstacles = np.asarray(info.obstacles, dtype=float).reshape(-1, 3)
     radius = info.robot_radius(0)

@@ -150,8 +150,26 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
     return sc.with_overrides(more) if more else sc
 
 
+class _NoProgress:
+    """What :func:`_progress` returns without a terminal: rich is not even imported."""
+
+    def __enter__(self) -> _NoProgress:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+    def add_task(self, *args: Any, **kwargs: Any) -> int:
+        return 0
+
+    def update(self, *args: Any, **kwargs: Any) -> None:
+        return None
+
+
 def _progress():
-    """A rich progress bar: simulated time, ticks per second, real-time factor."""
+    """A rich progress bar on a terminal: simulated time, ticks per second, real-time factor."""
+    if not sys.stderr.isatty():
+        return _NoProgress()
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     return Progress(
@@ -229,9 +247,14 @@ def _run(args: argparse.Namespace) -> int:
     summary_path = (args.summary or out / "summary.json").resolve()
     _writable_folder(summary_path.parent, "--summary")
     progress = _progress()
+    from dashboards.figure_worker import FigureWorker
+
+    figure_worker = FigureWorker()  # imports matplotlib on the other core while the run goes on
     try:
-        with progress:
-            result, clock = _run_with_progress(args, scenario, seed, record, out, progress)
+        with figure_worker:
+            with progress:
+                result, clock = _run_with_progress(args, scenario, seed, record, out, progress)
+            return _finish(args, scenario, seed, result, clock, out, summary_path, figure_worker)
     except RunInterrupted as stop:
         partial = stop.partial
         if partial is None:
@@ -245,12 +268,17 @@ def _run(args: argparse.Namespace) -> int:
         partial.history.save(out / "history.npz")
         print(f"formation run: {stop.account}; partial summary: {summary_path}", file=sys.stderr)
         return 130
+
+
+def _finish(args: argparse.Namespace, scenario: Scenario, seed: int, result, clock, out: Path,
+            summary_path: Path, figure_worker) -> int:  # fmt: skip
+    """Summary, history and figures of a finished run; the summary printed."""
+    from formation import summary as summary_mod
+
     summary = summary_mod.build(scenario, result, args.mode, seed, clock=clock)
     summary_mod.write(summary, summary_path)
     result.history.save(out / "history.npz")
-    from dashboards.figures import run_figures
-
-    figures = run_figures(result.history.arrays(), summary, scenario, args.plots or out)
+    figures = figure_worker.draw(result.history.arrays(), summary, scenario, args.plots or out)
     if args.quiet:
         print(summary_path)
     else:

@@ -1,0 +1,95 @@
+"""The run's figures drawn by a child process that imports matplotlib while the run goes on.
+
+Importing matplotlib costs about 0.7 s of CPU and drawing the two figures
+about 0.5 s: in the command's own process both would come after the
+simulation. :class:`FigureWorker` starts ``python -m dashboards.figure_worker``
+before the simulation; the child imports :mod:`dashboards.figures` (on the
+other core) and waits on its stdin for one pickled job ``(history, summary,
+RunInfo, folder)``; it writes the PNGs and prints their paths as one JSON line.
+The command's process never imports matplotlib.
+
+A worker that cannot start or that fails is not fatal to the run: the
+figures are then drawn in this process (:meth:`FigureWorker.draw` says why on
+the log).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import pickle
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+from dashboards.runinfo import RunInfo
+
+ROOT = Path(__file__).resolve().parent.parent
+log = logging.getLogger(__name__)
+
+
+class FigureWorker:
+    """A child process, started early, that draws :func:`dashboards.figures.write_figures`."""
+
+    def __init__(self, python: str = sys.executable) -> None:
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
+        self._proc: subprocess.Popen[bytes] | None
+        try:
+            self._proc = subprocess.Popen(
+                [python, "-m", "dashboards.figure_worker"],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                env=env,
+            )
+        except OSError as exc:  # drawn in this process instead
+            log.warning("figure worker did not start (%s); drawing in this process", exc)
+            self._proc = None
+
+    def draw(self, h: dict, summary: dict, scenario: Any, out_dir: str | Path) -> list[Path]:
+        """trajectories.png and formation_error.png of one run, in ``out_dir``."""
+        info = RunInfo.from_scenario(scenario)
+        job = pickle.dumps((h, summary, info, str(out_dir)), protocol=pickle.HIGHEST_PROTOCOL)
+        proc, self._proc = self._proc, None
+        if proc is not None:
+            out, err = proc.communicate(job)
+            if proc.returncode == 0:
+                return [Path(p) for p in json.loads(out)]
+            why = (err.decode(errors="replace").strip().splitlines() or ["no message"])[-1]
+            log.warning("figure worker failed (%s); drawing in this process", why)
+        from dashboards.figures import write_figures
+
+        return write_figures(h, summary, info, out_dir)
+
+    def close(self) -> None:
+        """Stop the child if no figures were asked of it (an interrupted run)."""
+        proc, self._proc = self._proc, None
+        if proc is not None:
+            proc.kill()
+            proc.communicate()
+
+    def __enter__(self) -> FigureWorker:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def main() -> int:
+    """The child: import matplotlib first, then draw the one job read from stdin."""
+    from dashboards.figures import write_figures  # the slow part, while the run goes on
+
+    data = sys.stdin.buffer.read()
+    if not data:  # the parent closed without a job (an interrupted run)
+        return 0
+    h, summary, info, out_dir = pickle.loads(data)
+    paths = write_figures(h, summary, info, out_dir)
+    sys.stdout.write(json.dumps([str(p) for p in paths]) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
