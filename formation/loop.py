@@ -154,8 +154,8 @@ class PlantLoop:
         self.newest = [-1] * self.n  # newest command tick applied, per robot
         self.samples: list[PlantSample] = []
         # Every tick: the largest tilt and the wheel torques' sum of squares (per robot).
-        self.tilt_max = np.zeros(self.n)
-        self.torque_sq = np.zeros(self.n)
+        self.tilt_max = [0.0] * self.n
+        self.torque_sq = [0.0] * self.n
         self.tel = tel
         self._detections = tm.DetectionOnsets(config.detect_every) if tel is not None else None
         self._n_events = 0
@@ -182,13 +182,14 @@ class PlantLoop:
     def step(self) -> Observation:
         """Apply the commands delivered by now, and step the world one control period."""
         obs = self.obs
-        fresh = np.zeros(self.n, dtype=bool)
+        fresh = [False] * self.n
+        newest, torques = self.newest, self.torques
         for _, cmd in self.commands.release(obs.t):
             i = cmd.agent_id
-            if cmd.tick > self.newest[i]:
-                self.newest[i] = cmd.tick
+            if cmd.tick > newest[i]:
+                newest[i] = cmd.tick
                 if not cmd.hold:
-                    self.torques[i] = cmd.torques
+                    torques[i] = cmd.torques
                     fresh[i] = True
         if obs.tick % self.every == 0:
             s = obs.states
@@ -196,9 +197,14 @@ class PlantLoop:
                                             s[:, 3].copy()))  # fmt: skip
         if self.tel is not None:
             self._telemetry(obs)
-        self.obs = self.world.step(self.torques, fresh)
-        np.maximum(self.tilt_max, np.abs(self.obs.states[:, 3]), out=self.tilt_max)
-        self.torque_sq += np.einsum("ij,ij->i", self.torques, self.torques)
+        self.obs = self.world.step(torques, fresh)
+        # Per robot on Python floats: numpy calls on 3-row arrays cost more than they do.
+        tilt_max, torque_sq = self.tilt_max, self.torque_sq
+        for i, (theta, (a, b)) in enumerate(zip(self.obs.states[:, 3].tolist(), torques.tolist())):
+            theta = abs(theta)
+            if theta > tilt_max[i]:
+                tilt_max[i] = theta
+            torque_sq[i] += a * a + b * b
         if self.tel is not None:
             ev = self.world.stats.events
             tm.plant_events(self.tel, ev[self._n_events :])

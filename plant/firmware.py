@@ -40,13 +40,13 @@ class Firmware:
         self._KT = np.asarray(config.K, dtype=float).T
         self._capture: list[int] = []  # taken over at this step: hold where they are
 
-    def update(self, fresh: np.ndarray, t: float) -> list[int]:
-        """Note the robots whose command arrived for the step at ``t``; return the robots
-        the firmware takes over or hands back at this step."""
+    def update(self, fresh: np.ndarray | list[bool], t: float) -> list[int]:
+        """Note the robots whose command arrived for the step at ``t`` (``fresh``, per
+        robot); return the robots the firmware takes over or hands back at this step."""
         switched = []
         limit = t - self.config.timeout_s - 1e-9
         last, active = self.last_command_t, self.active
-        for i, got in enumerate(fresh.tolist()):
+        for i, got in enumerate(fresh if isinstance(fresh, list) else fresh.tolist()):
             if got:
                 last[i] = t
                 if active[i]:

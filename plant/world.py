@@ -217,7 +217,9 @@ class World:
         """The planar positions (n, 2), a view."""
         return self.S[:, :2]
 
-    def step(self, torques: np.ndarray, fresh: np.ndarray | None = None) -> Observation:
+    def step(
+        self, torques: np.ndarray, fresh: np.ndarray | list[bool] | None = None
+    ) -> Observation:
         """Hold wheel torques ``(n, 2)`` = [C_L, C_R] for one control period.
 
         ``fresh`` marks the robots whose command arrived for this step (default:
@@ -225,13 +227,15 @@ class World:
         firmware.
         """
         cfg = self.config
+        fw = self.firmware
+        switched = fw.update(self._all_fresh if fresh is None else fresh, self.t)
+        if self.scalar and not fw.any_active and not switched:
+            return self._step_small(torques)
         wheels = np.asarray(torques, dtype=float)
         limit = cfg.wheel_torque_max
         if limit < np.inf:
             wheels = np.clip(wheels, -limit, limit)
         v = wheels @ _WHEELS_TO_V
-        fw = self.firmware
-        switched = fw.update(self._all_fresh if fresh is None else fresh, self.t)
         if fw.any_active:
             fw.apply(v, self.S[:, 2:])
             if limit < np.inf:
@@ -266,6 +270,29 @@ class World:
         self._update_contacts(before)
         return self.observe()
 
+    def _step_small(self, torques: np.ndarray) -> Observation:
+        """:meth:`step` of a small team (``self.scalar``) with no firmware in the loop, on
+        Python floats from the torques to the clearances: the same arithmetic as the general
+        path (clip, v = [C_L + C_R, C_L - C_R], the scalar ZOH), without a numpy call on a
+        3-row array at every stage."""
+        cfg = self.config
+        limit = cfg.wheel_torque_max
+        rows = torques.tolist() if isinstance(torques, np.ndarray) else torques
+        if limit < math.inf:
+            lo = -limit
+            rows = [[min(max(a, lo), limit), min(max(b, lo), limit)] for a, b in rows]
+        v = [[a + b, a - b] for a, b in rows]  # exact: the products by +-1 of _WHEELS_TO_V
+        before = self.S  # _step_scalar makes a new array: this one keeps the positions
+        S = self._step_scalar(v, cfg.physics_dt)
+        self.tick += 1
+        self.t = self.tick * cfg.control_period
+        self.surroundings.move_to(self.t)
+        if max(abs(s[3]) for s in S) > cfg.fall_angle:
+            self._check_falls()
+            S = self.S.tolist()
+        self._update_contacts(before[:, :2], [(s[0], s[1]) for s in S])
+        return self.observe()
+
     def observe(self) -> Observation:
         n = len(self.S)
         walls = [_NO_WALLS] * n
@@ -291,7 +318,7 @@ class World:
             applied += self._bias
         return applied
 
-    def _step_scalar(self, v: list[list[float]], dt: float) -> None:
+    def _step_scalar(self, v: list[list[float]], dt: float) -> list[list[float]]:
         """The linear step of every robot on Python floats: the same formulas as the
         vectorised path (eq. 10's uncertainty, eq. 2's ZOH, the trapezoidal planar rule),
         without the terms eq. 2's structure makes zero."""
@@ -339,6 +366,7 @@ class World:
                 s[6] = n4
                 s[7] = p55 * x5 + g5 * a1
         self.S = np.array(S)
+        return S
 
     def _rk4(self, applied: np.ndarray, dt: float) -> np.ndarray:
         params = self.config.params
@@ -388,8 +416,12 @@ class World:
         np.fill_diagonal(c_rob, np.inf)
         return c_obs, c_rob
 
-    def _clearances_scalar(self) -> tuple[list[list[float]], list[list[float]]]:
-        pos = self.S[:, :2].tolist()
+    def _clearances_scalar(
+        self, pos: list | None = None
+    ) -> tuple[list[list[float]], list[list[float]]]:
+        """:meth:`clearances` on Python floats, at ``pos`` (default: the positions now)."""
+        if pos is None:
+            pos = self.S[:, :2].tolist()
         r = self._r_list
         n = len(pos)
         c_obs = self.surroundings.clearances_scalar(pos, r)
@@ -410,10 +442,11 @@ class World:
                               np.array(self._c_rob, dtype=float).reshape(n, n))  # fmt: skip
         return self._c_arrays
 
-    def _measure(self) -> tuple[float, float]:
-        """Compute and cache the clearances; their minima (objects, robots)."""
+    def _measure(self, pos: list | None = None) -> tuple[float, float]:
+        """Compute and cache the clearances; their minima (objects, robots). ``pos``: the
+        positions now as Python floats, when the caller has them (the scalar step)."""
         if self.scalar:
-            c_obs, c_rob = self._clearances_scalar()
+            c_obs, c_rob = self._clearances_scalar(pos)
             self._c_obs, self._c_rob, self._c_arrays = c_obs, c_rob, None
             lo_obs = min((min(row) for row in c_obs if row), default=math.inf)
             lo_rob = min(min(row) for row in c_rob) if len(c_rob) > 1 else math.inf
@@ -425,12 +458,13 @@ class World:
             lo_rob = float(c_rob.min()) if len(c_rob) > 1 else math.inf
         return lo_obs, lo_rob
 
-    def _update_contacts(self, before: np.ndarray | None) -> None:
+    def _update_contacts(self, before: np.ndarray | None, pos: list | None = None) -> None:
         """Resolve the contacts of the step that started at ``before`` (positions), count the
         new ones, and keep the clearances. The broad phase is the clearances themselves:
-        nothing overlapping and nothing touching, the resolver is not called."""
+        nothing overlapping and nothing touching, the resolver is not called. ``pos``: the
+        positions now as Python floats, when the caller has them."""
         st = self.stats
-        lo_obs, lo_rob = self._measure()
+        lo_obs, lo_rob = self._measure(pos)
         if before is None:
             self._initial_overlaps(lo_obs, lo_rob)
         elif lo_obs < 0 or lo_rob < 0 or self.contacts.touching:
