@@ -197,11 +197,13 @@ class RobotAgent:
         old = self.latest.get(j)
         if old is None or share.tick > old.tick:
             self.latest[j] = share
-        relayed = self.relayed
-        for row in share.known:
+        relayed, me = self.relayed, self.id
+        for row in share.known:  # O(team) per share: the hot loop of a large team
             k = int(row[REL_ID])
-            if k != self.id and (k not in relayed or row[REL_T] > relayed[k][REL_T]):
-                relayed[k] = row
+            if k != me:
+                old_row = relayed.get(k)
+                if old_row is None or row[REL_T] > old_row[REL_T]:
+                    relayed[k] = row
 
     def forget(self, j: int) -> None:
         """Drop what is known of robot ``j`` (it left the team)."""

@@ -60,15 +60,18 @@ def assign(positions: Points, points: Points) -> list[int]:
     P = _centred(positions)
     d = _centred(points)
     m, n = len(P), len(d)
-    cost = [[(px - dx) ** 2 + (py - dy) ** 2 for dx, dy in d] for px, py in P]
     if n <= ENUMERATE_IN_PYTHON_UP_TO:
+        cost = [[(px - dx) ** 2 + (py - dy) ** 2 for dx, dy in d] for px, py in P]
         best, best_cost = None, math.inf
         for mp in _maps(m, n):
             c = sum(cost[i][j] for i, j in enumerate(mp))
             if c < best_cost:
                 best, best_cost = mp, c
         return list(best)
-    C = np.array(cost)
+    # The same cost matrix, element by element the same float operations, as arrays: m x n
+    # Python expressions cost more than the assignment itself for a large team.
+    Pa, da = np.array(P), np.array(d)
+    C = (Pa[:, None, 0] - da[None, :, 0]) ** 2 + (Pa[:, None, 1] - da[None, :, 1]) ** 2
     if n <= ENUMERATE_UP_TO:
         maps = _maps_array(m, n)
         return maps[int(np.argmin(C[np.arange(m), maps].sum(axis=1)))].tolist()

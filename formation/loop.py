@@ -32,7 +32,7 @@ import numpy as np
 
 from agents.agent import AgentConfig, RobotAgent
 from bus.delivery import Inbox
-from bus.faults import PLANT, FaultConfig, FaultInjector, link_name
+from bus.faults import PLANT, FaultConfig, FaultInjector, LinkStats, link_name
 from bus.messages import NeighbourShare, SensorReading, WheelCommand
 from formation import telemetry as tm
 from formation.history import AgentSample, PlantSample
@@ -307,6 +307,7 @@ class AgentLoop:
         self._switches = 0
         self._roster: Roster | None = None
         self._members: frozenset[int] = frozenset()
+        self._range_stats: dict[int, LinkStats] = {}  # per sender: shares beyond the range
 
     def offer_reading(self, reading: SensorReading) -> None:
         """A reading as it arrives (any thread)."""
@@ -367,7 +368,11 @@ class AgentLoop:
             x, y = self.reading.state[0], self.reading.state[1]
             if math.hypot(share.position[0] - x, share.position[1] - y) > self.range:
                 c.out_of_range += 1
-                self.injector.record_out_of_range(share.agent_id, self.id)
+                j = share.agent_id
+                st = self._range_stats.get(j)
+                if st is None:  # the link's counters, looked up once (this is per share)
+                    st = self._range_stats[j] = self.injector.stats(j, self.id)
+                st.out_of_range += 1
                 return
         self.agent.receive(share)
 
