@@ -213,8 +213,7 @@ class PlantLoop:
 
     def _telemetry(self, obs: Observation) -> None:
         tel = self.tel
-        c_obs, c_rob = self.world.last_clearances()
-        tm.plant_tick(tel, obs, self.torques, self.world.stats, c_obs, c_rob)
+        tm.plant_tick(tel, obs, self.torques, self.world.stats, *self.world.last_minima)
         new, dist = self._detections.update(obs)
         if new:
             tm.detection_events(tel, obs.tick, obs.t, new, dist)

@@ -80,7 +80,7 @@ class Stream:
         self._ticks.append(int(tick))
         self._times.append(float(t))
         self._values.append(values)  # converted once per batch, in flush()
-        self._text.append(text.replace("\n", " "))
+        self._text.append(text.replace("\n", " ") if text else "")
         if len(self._ticks) >= self.batch:
             self.flush()
 
@@ -126,16 +126,16 @@ class Telemetrist:
 
 
 # -- producers ---------------------------------------------------------------------------
-def plant_tick(tel: Telemetrist, obs, torques: np.ndarray, world_stats, c_obs, c_rob) -> None:
-    """The plant's per-tick rows: every robot's state and torques, and the clearances."""
+def plant_tick(tel: Telemetrist, obs, torques: np.ndarray, world_stats, cmin_obs: float,
+               cmin_rob: float) -> None:  # fmt: skip
+    """The plant's per-tick rows: every robot's state and torques, and the smallest
+    clearances now (robot-object, robot-robot: :meth:`plant.world.World.last_minima`)."""
     n = len(obs.states)
     rows = np.concatenate(
         [obs.states, torques, obs.fallen[:, None], obs.firmware[:, None]], axis=1
     ).tolist()
     for i in range(n):
         tel.stream(f"robot/{i}", ROBOT_COLUMNS).add(obs.tick, obs.t, rows[i])
-    cmin_obs = float(c_obs.min()) if c_obs.size else np.inf
-    cmin_rob = float(c_rob.min()) if n > 1 else np.inf
     tel.stream("world", WORLD_COLUMNS).add(
         obs.tick, obs.t, [cmin_obs, cmin_rob, world_stats.min_clearance]
     )

@@ -470,6 +470,7 @@ class World:
         elif lo_obs < 0 or lo_rob < 0 or self.contacts.touching:
             self._resolve(before)
             lo_obs, lo_rob = self._measure()
+        self.last_minima = (lo_obs, lo_rob)  # of last_clearances(): robot-object, robot-robot
         if lo_obs < st.min_clearance_obstacle:
             st.min_clearance_obstacle = lo_obs
         if lo_rob < st.min_clearance_robot:

@@ -118,6 +118,8 @@ def test_the_scalar_step_of_small_teams_agrees_with_the_vectorised_one(model_noi
     c_a, c_b = fast.last_clearances(), slow.last_clearances()
     np.testing.assert_allclose(c_a[0], c_b[0], atol=1e-12)
     assert [d.tolist() for d in a.detections] == [d.tolist() for d in b.detections]
+    for w, (c_obs, c_rob) in ((fast, c_a), (slow, c_b)):  # what the telemetry reports
+        assert w.last_minima == (float(c_obs.min()) if c_obs.size else np.inf, float(c_rob.min()))
 
 
 # -- contacts, walls and moving obstacles (issue 9) -------------------------------------------
