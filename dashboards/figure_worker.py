@@ -10,7 +10,8 @@ The command's process never imports matplotlib.
 
 A worker that cannot start or that fails is not fatal to the run: the
 figures are then drawn in this process (:meth:`FigureWorker.draw` says why on
-the log).
+the log). A short run (:data:`WORKER_FROM_ROBOT_TICKS`) would end before the
+child has imported matplotlib: :func:`figure_drawer` then draws in this process.
 """
 
 from __future__ import annotations
@@ -28,6 +29,34 @@ from dashboards.runinfo import RunInfo
 
 ROOT = Path(__file__).resolve().parent.parent
 log = logging.getLogger(__name__)
+# A run shorter than this many robot-ticks (robots x ticks) ends before the child has
+# imported matplotlib (about 1 s of CPU, 0.5-1.2 s of simulation here): its figures are drawn
+# in this process instead, which then costs one interpreter less.
+WORKER_FROM_ROBOT_TICKS = 20_000
+
+
+def figure_drawer(robot_ticks: int) -> FigureWorker | InlineFigures:
+    """What draws the figures of a run of ``robot_ticks`` (robots x ticks): a
+    :class:`FigureWorker` started now if the run is long enough to hide its start."""
+    return FigureWorker() if robot_ticks >= WORKER_FROM_ROBOT_TICKS else InlineFigures()
+
+
+class InlineFigures:
+    """The figures drawn in this process (short runs): the same interface as FigureWorker."""
+
+    def draw(self, h: dict, summary: dict, scenario: Any, out_dir: str | Path) -> list[Path]:
+        from dashboards.figures import write_figures
+
+        return write_figures(h, summary, RunInfo.from_scenario(scenario), out_dir)
+
+    def close(self) -> None:
+        return None
+
+    def __enter__(self) -> InlineFigures:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
 
 
 class FigureWorker:

@@ -247,9 +247,10 @@ def _run(args: argparse.Namespace) -> int:
     summary_path = (args.summary or out / "summary.json").resolve()
     _writable_folder(summary_path.parent, "--summary")
     progress = _progress()
-    from dashboards.figure_worker import FigureWorker
+    from dashboards.figure_worker import figure_drawer
 
-    figure_worker = FigureWorker()  # imports matplotlib on the other core while the run goes on
+    # A long run: a child imports matplotlib on the other core while the run goes on.
+    figure_worker = figure_drawer(scenario.ticks * scenario.n_agents)
     try:
         with figure_worker:
             with progress:

@@ -4,7 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from dashboards.figure_worker import FigureWorker
+from dashboards.figure_worker import (
+    WORKER_FROM_ROBOT_TICKS,
+    FigureWorker,
+    InlineFigures,
+    figure_drawer,
+)
 from formation.scenario import load
 
 
@@ -40,3 +45,11 @@ def test_a_worker_closed_without_a_job_exits(tmp_path) -> None:
     worker.close()
     assert child is not None and child.poll() is not None
     assert not list(tmp_path.iterdir())
+
+
+def test_a_short_run_draws_its_figures_itself_and_a_long_one_starts_the_worker(tmp_path) -> None:
+    short = figure_drawer(WORKER_FROM_ROBOT_TICKS - 1)
+    assert isinstance(short, InlineFigures)
+    assert all(p.is_file() for p in short.draw(history(), SUMMARY, load("paper", {}), tmp_path))
+    with figure_drawer(WORKER_FROM_ROBOT_TICKS) as long:
+        assert isinstance(long, FigureWorker)
