@@ -32,6 +32,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -71,36 +72,34 @@ class Stream:
     batch: int = 50
     seq: int = 0
     rows_sent: int = 0
-    _ticks: list[int] = field(default_factory=list)
-    _times: list[float] = field(default_factory=list)
-    _values: list[np.ndarray] = field(default_factory=list)
-    _text: list[str] = field(default_factory=list)
+    # One tuple per row (tick, t, values, text): a row is added by one append, so a signal
+    # raised between two bytecodes (Ctrl-C while a row is added) leaves whole rows only.
+    _rows: list[tuple[int, float, Any, str]] = field(default_factory=list)
 
     def add(self, tick: int, t: float, values, text: str = "") -> None:
-        self._ticks.append(int(tick))
-        self._times.append(float(t))
-        self._values.append(values)  # converted once per batch, in flush()
-        self._text.append(text.replace("\n", " ") if text else "")
-        if len(self._ticks) >= self.batch:
+        # values are converted once per batch, in flush()
+        self._rows.append((int(tick), float(t), values, text.replace("\n", " ") if text else ""))
+        if len(self._rows) >= self.batch:
             self.flush()
 
     def flush(self) -> None:
-        if not self._ticks:
+        rows = self._rows
+        if not rows:
             return
-        text = "\n".join(self._text) if any(self._text) else ""
+        ticks, times, values, texts = zip(*rows, strict=True)
         msg = Telemetry(
             self.source,
             self.name,
             self.seq,
             self.columns,
-            np.array(self._ticks, dtype=np.int64),
-            np.array(self._times),
-            np.array(self._values, dtype=float).reshape(len(self._ticks), len(self.columns)),
-            text,
+            np.array(ticks, dtype=np.int64),
+            np.array(times),
+            np.array(values, dtype=float).reshape(len(rows), len(self.columns)),
+            "\n".join(texts) if any(texts) else "",
         )
         self.seq += 1
-        self.rows_sent += len(self._ticks)
-        self._ticks, self._times, self._values, self._text = [], [], [], []
+        self.rows_sent += len(rows)
+        self._rows = []
         self.sink(msg)
 
 
