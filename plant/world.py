@@ -426,11 +426,13 @@ class World:
         n = len(pos)
         c_obs = self.surroundings.clearances_scalar(pos, r)
         c_rob = [[math.inf] * n for _ in range(n)]
+        hypot = math.hypot
         for i in range(n):
             xi, yi = pos[i]
+            ri, row = r[i], c_rob[i]
             for j in range(i + 1, n):
-                c = math.hypot(xi - pos[j][0], yi - pos[j][1]) - r[i] - r[j]
-                c_rob[i][j] = c_rob[j][i] = c
+                xj, yj = pos[j]
+                row[j] = c_rob[j][i] = hypot(xi - xj, yi - yj) - ri - r[j]
         return c_obs, c_rob
 
     def last_clearances(self) -> tuple[np.ndarray, np.ndarray]:
@@ -448,8 +450,9 @@ class World:
         if self.scalar:
             c_obs, c_rob = self._clearances_scalar(pos)
             self._c_obs, self._c_rob, self._c_arrays = c_obs, c_rob, None
-            lo_obs = min((min(row) for row in c_obs if row), default=math.inf)
-            lo_rob = min(min(row) for row in c_rob) if len(c_rob) > 1 else math.inf
+            # Every row has the q + m objects; the minimum of the row minima is exact.
+            lo_obs = min(map(min, c_obs)) if c_obs and c_obs[0] else math.inf
+            lo_rob = min(map(min, c_rob)) if len(c_rob) > 1 else math.inf
         else:
             c_obs, c_rob = self.clearances()
             self._c_obs, self._c_rob = c_obs, c_rob
