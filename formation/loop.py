@@ -32,7 +32,7 @@ import numpy as np
 
 from agents.agent import AgentConfig, RobotAgent
 from bus.delivery import Inbox
-from bus.faults import PLANT, FaultConfig, FaultInjector, link_name
+from bus.faults import PLANT, FaultConfig, FaultInjector, LinkStats, link_name
 from bus.messages import NeighbourShare, SensorReading, WheelCommand
 from formation import telemetry as tm
 from formation.history import AgentSample, PlantSample
@@ -154,8 +154,8 @@ class PlantLoop:
         self.newest = [-1] * self.n  # newest command tick applied, per robot
         self.samples: list[PlantSample] = []
         # Every tick: the largest tilt and the wheel torques' sum of squares (per robot).
-        self.tilt_max = np.zeros(self.n)
-        self.torque_sq = np.zeros(self.n)
+        self.tilt_max = [0.0] * self.n
+        self.torque_sq = [0.0] * self.n
         self.tel = tel
         self._detections = tm.DetectionOnsets(config.detect_every) if tel is not None else None
         self._n_events = 0
@@ -182,13 +182,14 @@ class PlantLoop:
     def step(self) -> Observation:
         """Apply the commands delivered by now, and step the world one control period."""
         obs = self.obs
-        fresh = np.zeros(self.n, dtype=bool)
+        fresh = [False] * self.n
+        newest, torques = self.newest, self.torques
         for _, cmd in self.commands.release(obs.t):
             i = cmd.agent_id
-            if cmd.tick > self.newest[i]:
-                self.newest[i] = cmd.tick
+            if cmd.tick > newest[i]:
+                newest[i] = cmd.tick
                 if not cmd.hold:
-                    self.torques[i] = cmd.torques
+                    torques[i] = cmd.torques
                     fresh[i] = True
         if obs.tick % self.every == 0:
             s = obs.states
@@ -196,9 +197,14 @@ class PlantLoop:
                                             s[:, 3].copy()))  # fmt: skip
         if self.tel is not None:
             self._telemetry(obs)
-        self.obs = self.world.step(self.torques, fresh)
-        np.maximum(self.tilt_max, np.abs(self.obs.states[:, 3]), out=self.tilt_max)
-        self.torque_sq += np.einsum("ij,ij->i", self.torques, self.torques)
+        self.obs = self.world.step(torques, fresh)
+        # Per robot on Python floats: numpy calls on 3-row arrays cost more than they do.
+        tilt_max, torque_sq = self.tilt_max, self.torque_sq
+        for i, (theta, (a, b)) in enumerate(zip(self.obs.states[:, 3].tolist(), torques.tolist())):
+            theta = abs(theta)
+            if theta > tilt_max[i]:
+                tilt_max[i] = theta
+            torque_sq[i] += a * a + b * b
         if self.tel is not None:
             ev = self.world.stats.events
             tm.plant_events(self.tel, ev[self._n_events :])
@@ -208,8 +214,7 @@ class PlantLoop:
     def _telemetry(self, obs: Observation) -> None:
         assert self.tel is not None and self._detections is not None  # with telemetry only
         tel = self.tel
-        c_obs, c_rob = self.world.last_clearances()
-        tm.plant_tick(tel, obs, self.torques, self.world.stats, c_obs, c_rob)
+        tm.plant_tick(tel, obs, self.torques, self.world.stats, *self.world.last_minima)
         new, dist = self._detections.update(obs)
         if new:
             tm.detection_events(tel, obs.tick, obs.t, new, dist)
@@ -302,6 +307,7 @@ class AgentLoop:
         self._switches = 0
         self._roster: Roster | None = None
         self._members: frozenset[int] = frozenset()
+        self._range_stats: dict[int, LinkStats] = {}  # per sender: shares beyond the range
 
     def offer_reading(self, reading: SensorReading) -> None:
         """A reading as it arrives (any thread)."""
@@ -362,7 +368,11 @@ class AgentLoop:
             x, y = self.reading.state[0], self.reading.state[1]
             if math.hypot(share.position[0] - x, share.position[1] - y) > self.range:
                 c.out_of_range += 1
-                self.injector.record_out_of_range(share.agent_id, self.id)
+                j = share.agent_id
+                st = self._range_stats.get(j)
+                if st is None:  # the link's counters, looked up once (this is per share)
+                    st = self._range_stats[j] = self.injector.stats(j, self.id)
+                st.out_of_range += 1
                 return
         self.agent.receive(share)
 
