@@ -26,6 +26,17 @@ ENUMERATE_IN_PYTHON_UP_TO = 4
 ENUMERATE_UP_TO = 7
 
 
+def prepare(n_points: int) -> None:
+    """Import now what :func:`assign` needs for up to ``n_points`` (scipy for large teams).
+
+    A robot process calls it before it reports READY: imported at the first protocol tick,
+    scipy.optimize costs seconds of CPU inside the tick when every process of a large team
+    imports it at once, and the plant's deadline for that tick runs out.
+    """
+    if n_points > ENUMERATE_UP_TO:
+        import scipy.optimize  # noqa: F401
+
+
 @cache
 def _maps(m: int, n: int) -> tuple[tuple[int, ...], ...]:
     """Every one-to-one map of m robots onto n points."""

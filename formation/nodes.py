@@ -46,6 +46,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from agents.protocol import prepare as prepare_protocol
 from bus import keys
 from bus.endpoint import Fifo, Subscription
 from bus.liveliness import AliveWatcher, Token, declare_alive
@@ -533,6 +534,7 @@ class AgentProcess:
 
     def run(self) -> int:
         node, rt, opts = self.node, self.rt, self.node.opts
+        prepare_protocol(self.sc.n_agents)  # before READY: not in the first tick
         node.ready(rt.startup_timeout_s)
         wait_matched(self.cmd_pub, rt.startup_timeout_s)
         if self.loop.hears:

@@ -79,6 +79,17 @@ def test_lockstep_processes_equal_inprocess_bit_for_bit():
     assert s["formation_error_m"] == r["formation_error_m"]
 
 
+def test_a_team_large_enough_for_scipys_assignment_keeps_every_agent():
+    """Nine robots: the assignment uses scipy (agents.protocol.ENUMERATE_UP_TO). Imported at
+    the first protocol tick, every agent of the team missed the plant's deadline and was
+    counted gone for the whole run; the import now happens before READY."""
+    sc = paper(0.5, **{"robots": [], "team.count": 9, "obstacles": []})
+    result = run(sc)
+    assert result.extra["membership"] == []
+    assert result.extra["bus"]["deadline_misses"] == 0
+    assert digest(result) == digest(run_inprocess(sc, 0))
+
+
 def test_faults_on_every_channel_bite_are_measured_and_keep_the_modes_equal():
     sc = paper(6.0, **{
         "faults.seed": 11,
