@@ -273,12 +273,19 @@ class RobotAgent:
             self._estimate = list(reading.state)
             self._estimate_tick = tick
             return self._estimate
+        if reading.fallen:
+            # Lying where it fell: the balancing model (eq. 2) says nothing of it, and
+            # predicting with it diverges (to inf within seconds of a fall).
+            self._estimate, self._estimate_tick = list(reading.state), tick
+            return self._estimate
         if self._estimate is None or self._estimate_tick < reading.tick:
             self._estimate = list(reading.state)
             self._estimate_tick = reading.tick
         while self._estimate_tick < tick:
             self._predict_one()
         self.predicted_ticks += 1
+        if not all(map(math.isfinite, self._estimate)):  # never run on an overflowed guess
+            self._estimate, self._estimate_tick = list(reading.state), tick
         return self._estimate
 
     def _predict_one(self) -> None:

@@ -118,6 +118,19 @@ def test_a_lost_reading_is_predicted_with_the_nominal_model():
     assert all(math.isfinite(v) for v in cmd.torques)
 
 
+def test_a_fallen_robots_late_readings_are_not_predicted_into_overflow():
+    """100 ms sensor delay and a fall: predicting a lying robot with the balancing model
+    diverged to inf within seconds, and the protocol then raised on the NaN position."""
+    a = agent()
+    Ts = a.cfg.control_period
+    lying = (1.0, 2.0, 0.3, 1.4, -0.8, 0.0, 0.7, 0.0)  # tilted past the fall angle
+    late = SensorReading(0, 0.0, 0, True, lying, ())
+    for k in range(0, 4000, 1):  # 20 s on the one reading of tick 0
+        cmd, _ = a.step(k, k * Ts, late, ALL)
+        assert all(math.isfinite(v) for v in cmd.torques)
+    assert a._estimate == list(lying)  # where it lies
+
+
 def test_an_uninformed_robot_learns_the_target_from_its_neighbours():
     a = agent(1, **{"target.informed": [0]})
     assert not a.cfg.informed
