@@ -14,7 +14,9 @@ Run::
     .venv/bin/python benchmarks/compare_controllers.py --table runs/sweeps/controllers
 
 (``--table DIR`` only prints the table of a sweep folder already made, e.g. by
-``formation sweep experiments/controllers.toml --out DIR``.) A benchmark, not a test.
+``formation sweep experiments/controllers.toml --out DIR``; ``--figure PNG`` also draws
+it: the four metrics per controller on one page, the formation error on a log axis, since
+the controllers differ by orders of magnitude.) A benchmark, not a test.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ COLUMNS = {  # metric -> (column title, format)
     "motion.torque_rms_nm_mean": ("torque rms (N m)", "{:.3f}"),
     "fallen": ("falls", "{:.2f}"),
 }
+AXIS_LABELS = {"faults.command.delay_ms": "actuation delay (command channel), ms"}
 
 
 def cell(row, fmt: str) -> str:
@@ -52,16 +55,18 @@ def cell(row, fmt: str) -> str:
     return f"{mean} [{fmt.format(row['ci_low'])}, {fmt.format(row['ci_high'])}]"
 
 
-def table(folder: str | Path) -> str:
-    """The controllers' table (markdown) of a sweep folder, one row per point.
-
-    Read from the row files, so that it also shows a sweep still running (or stopped).
-    """
+def aggregated(folder: str | Path):
+    """``(aggregate, axes)`` of a sweep folder, from its row files (also while it runs)."""
     store = Store(folder)
     axes = store.meta().get("axes_names", [])
     frame = table_frame(store.rows(), axes)
-    agg = aggregate(frame, axes, [m for m in COLUMNS if m in frame.columns])
-    head = [*axes, "n", *(COLUMNS[m][0] for m in COLUMNS if m in frame.columns)]
+    return aggregate(frame, axes, [m for m in COLUMNS if m in frame.columns]), axes
+
+
+def table(folder: str | Path) -> str:
+    """The controllers' table (markdown) of a sweep folder, one row per point."""
+    agg, axes = aggregated(folder)
+    head = [*axes, "n", *(COLUMNS[m][0] for m in COLUMNS if m in set(agg["metric"]))]
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for _, group in agg.groupby("point", sort=False):
         first = group.iloc[0]
@@ -72,6 +77,40 @@ def table(folder: str | Path) -> str:
     return "\n".join(lines)
 
 
+def figure(folder: str | Path, path: str | Path) -> None:
+    """Mean and 95 % interval of every metric, per controller, against the other axis."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    agg, axes = aggregated(folder)
+    other = [a for a in axes if a != "controller.motion"]
+    x_axis = other[0] if other else "controller.motion"
+    metrics = [m for m in COLUMNS if m in set(agg["metric"])]
+    fig, panels = plt.subplots(1, len(metrics), figsize=(3.6 * len(metrics), 3.4))
+    controllers = list(dict.fromkeys(agg["controller.motion"]))
+    for ax, metric in zip(panels, metrics, strict=True):
+        for i, c in enumerate(controllers):
+            rows = agg[(agg["metric"] == metric) & (agg["controller.motion"] == c)]
+            x = rows[x_axis] if other else [i] * len(rows)
+            err = [rows["mean"] - rows["ci_low"], rows["ci_high"] - rows["mean"]]
+            ax.errorbar(x, rows["mean"], yerr=err, marker="o", capsize=3, label=c.upper())
+        if metric == "formation_error_m.rms_steady":
+            ax.set_yscale("log")
+        if not other:
+            ax.set_xticks(range(len(controllers)), [c.upper() for c in controllers])
+        ax.set_xlabel(AXIS_LABELS.get(x_axis, x_axis) if other else "controller")
+        ax.set_title(COLUMNS[metric][0], fontsize=10)
+        ax.grid(alpha=0.3, which="both")
+    panels[0].legend(fontsize=8)
+    name = Store(folder).meta().get("name", "")
+    fig.suptitle(f"{name}: mean and 95 % interval over seeds", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--nonlinear", action="store_true", help="controllers-nonlinear.toml")
@@ -80,10 +119,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, help="embedded cluster size (default: one per core)")
     ap.add_argument("--out", help="sweep folder (default: runs/sweeps/<experiment name>)")
     ap.add_argument("--table", metavar="DIR", help="only print the table of sweep folder DIR")
+    ap.add_argument("--figure", metavar="PNG", help="also draw the table into this file")
     args = ap.parse_args(argv)
     try:
         if args.table:
             print(table(args.table))
+            if args.figure:
+                figure(args.table, args.figure)
             return 0
         ex = load_experiment(EXPERIMENTS[args.nonlinear], seeds=args.seeds, duration=args.duration)
     except ExperimentError as exc:
@@ -93,6 +135,8 @@ def main(argv: list[str] | None = None) -> int:
     result = run_sweep(ex, out, workers=args.workers)
     print(result.line(ex.name))
     print(table(out))
+    if args.figure:
+        figure(out, args.figure)
     return 130 if result.interrupted else 0
 
 
