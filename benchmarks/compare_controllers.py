@@ -11,7 +11,7 @@ Run::
 
     .venv/bin/python benchmarks/compare_controllers.py --seeds 20 --workers 2
     .venv/bin/python benchmarks/compare_controllers.py --nonlinear --seeds 20
-    .venv/bin/python benchmarks/compare_controllers.py --table runs/sweeps/controllers
+    .venv/bin/python benchmarks/compare_controllers.py --table runs/sweeps/controllers --ratios
 
 (``--table DIR`` only prints the table of a sweep folder already made, e.g. by
 ``formation sweep experiments/controllers.toml --out DIR``; ``--figure PNG`` also draws
@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from formation.sweep import ExperimentError, load_experiment, run_sweep  # noqa: E402
-from formation.sweep.aggregate import aggregate  # noqa: E402
+from formation.sweep.aggregate import aggregate, interval  # noqa: E402
 from formation.sweep.store import Store, table_frame  # noqa: E402
 
 EXPERIMENTS = {
@@ -77,6 +77,26 @@ def table(folder: str | Path) -> str:
     return "\n".join(lines)
 
 
+def ratios(folder: str | Path, metric: str = "formation_error_m.rms_steady") -> str:
+    """``metric(controller) / metric(L1)`` paired by seed, per point: mean [95 % interval]."""
+    store = Store(folder)
+    axes = store.meta().get("axes_names", [])
+    frame = table_frame(store.rows(), axes)
+    frame = frame[frame["status"] == "ok"]
+    other = [a for a in axes if a != "controller.motion"]
+    lines = []
+    for key, group in frame.groupby(other) if other else [((), frame)]:
+        by = {c: g.set_index("replicate")[metric] for c, g in group.groupby("controller.motion")}
+        where = ", ".join(f"{a} = {v:g}" for a, v in zip(other, key, strict=True))
+        for c in [c for c in by if c != "l1"]:
+            s = interval((by[c] / by["l1"]).dropna())
+            lines.append(
+                f"{where + ': ' if where else ''}{c} / l1 = {s['mean']:.2f} "
+                f"[{s['ci_low']:.2f}, {s['ci_high']:.2f}] (n = {s['n']})"
+            )
+    return "\n".join(lines)
+
+
 def figure(folder: str | Path, path: str | Path) -> None:
     """Mean and 95 % interval of every metric, per controller, against the other axis."""
     import matplotlib
@@ -120,10 +140,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", help="sweep folder (default: runs/sweeps/<experiment name>)")
     ap.add_argument("--table", metavar="DIR", help="only print the table of sweep folder DIR")
     ap.add_argument("--figure", metavar="PNG", help="also draw the table into this file")
+    ap.add_argument("--ratios", action="store_true", help="also print rms_steady / L1's, by seed")
     args = ap.parse_args(argv)
     try:
         if args.table:
             print(table(args.table))
+            if args.ratios:
+                print(ratios(args.table))
             if args.figure:
                 figure(args.table, args.figure)
             return 0
@@ -135,6 +158,8 @@ def main(argv: list[str] | None = None) -> int:
     result = run_sweep(ex, out, workers=args.workers)
     print(result.line(ex.name))
     print(table(out))
+    if args.ratios:
+        print(ratios(out))
     if args.figure:
         figure(out, args.figure)
     return 130 if result.interrupted else 0
