@@ -90,10 +90,9 @@ def ratios(folder: str | Path, metric: str = "formation_error_m.rms_steady") -> 
         where = ", ".join(f"{a} = {v:g}" for a, v in zip(other, key, strict=True))
         for c in [c for c in by if c != "l1"]:
             s = interval((by[c] / by["l1"]).dropna())
-            lines.append(
-                f"{where + ': ' if where else ''}{c} / l1 = {s['mean']:.2f} "
-                f"[{s['ci_low']:.2f}, {s['ci_high']:.2f}] (n = {s['n']})"
-            )
+            band = f" [{s['ci_low']:.2f}, {s['ci_high']:.2f}]" if s["n"] >= 2 else ""
+            head = f"{where}: " if where else ""
+            lines.append(f"{head}{c} / l1 = {s['mean']:.2f}{band} (n = {s['n']})")
     return "\n".join(lines)
 
 
