@@ -1,192 +1,167 @@
-"""L1, PID, LQR and DOB on a scenario with actuation delay: rms_steady, max tilt, torque rms.
+"""L1, PID, LQR and DOB side by side: a thin wrapper around ``formation sweep``.
 
-The in-process runner with two substitutions, until the runtime has per-channel command
-delays of its own: every robot's controller is built from a :class:`MotionSpec` with the
-parameters given here, and the world holds each wheel command for ``--delays`` extra
-control periods (a delay line in front of ``World.step``) and clips it to the wheel
-torque limit. Prints mean and 95 % interval (t distribution) over the seeds.
+The comparison itself is an experiment file run by the sweep tool (docs/sweeps.md):
+``experiments/controllers.toml`` (the paper's scenario with 0, 5 and 10 ms of actuation
+delay on the command channel) or ``experiments/controllers-nonlinear.toml`` (the nonlinear
+model with twice the paper's theta(t) amplitudes). This script runs one of them (resumable,
+in ``--out``) and prints the controllers' table: rms_steady of the formation error, the
+largest tilt, the wheel torques' rms and the falls, as mean [95 % interval] over the seeds.
 
-Run: ``.venv/bin/python benchmarks/compare_controllers.py --seeds 20 --delays 0 1 2``
-(``--model nonlinear --theta-scale 2`` for the nonlinear model with twice the paper's
-theta amplitudes; ``--l1-k 60 70 --l1-gamma 5000 1000`` to vary the L1). A benchmark,
-not a test.
+Run::
+
+    .venv/bin/python benchmarks/compare_controllers.py --seeds 20 --workers 2
+    .venv/bin/python benchmarks/compare_controllers.py --nonlinear --seeds 20
+    .venv/bin/python benchmarks/compare_controllers.py --table runs/sweeps/controllers --ratios
+
+(``--table DIR`` only prints the table of a sweep folder already made, e.g. by
+``formation sweep experiments/controllers.toml --out DIR``; ``--figure PNG`` also draws
+it: the four metrics per controller on one page, the formation error on a log axis, since
+the controllers differ by orders of magnitude.) A benchmark, not a test.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
-import math
 import sys
-from collections import deque
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-import numpy as np
-
-import agents.agent
-import formation.inprocess as inprocess
-from agents.dob import DOBParams
-from agents.l1 import L1Params
-from agents.motion import LegacyController, MotionSpec, PIDGains, make_controller
-from formation.scenario import load
-from formation.summary import error_stats, team_error
-from plant.uncertainty import ThetaTerm
-from plant.world import World
+from formation.sweep import ExperimentError, load_experiment, run_sweep
+from formation.sweep.aggregate import aggregate, interval
+from formation.sweep.store import Store, table_frame
 
 ROOT = Path(__file__).resolve().parent.parent
 
-
-def delayed_world(delay: int, torque_max: float, log: list):
-    """A World whose step applies the command of ``delay`` periods ago, clipped per wheel."""
-
-    class DelayedWorld(World):
-        def reset(self, seed):
-            self._line = deque(np.zeros((self.config.n_robots, 2)) for _ in range(delay))
-            return super().reset(seed)
-
-        def step(self, torques):
-            self._line.append(np.clip(np.asarray(torques, dtype=float), -torque_max, torque_max))
-            applied = self._line.popleft()
-            log.append(applied.copy())
-            return super().step(applied)
-
-    return DelayedWorld
+EXPERIMENTS = {
+    False: ROOT / "experiments" / "controllers.toml",
+    True: ROOT / "experiments" / "controllers-nonlinear.toml",
+}
+COLUMNS = {  # metric -> (column title, format)
+    "formation_error_m.rms_steady": ("rms_steady (m)", "{:.4f}"),
+    "motion.tilt_max_rad_all": ("max tilt (rad)", "{:.4f}"),
+    "motion.torque_rms_nm_mean": ("torque rms (N m)", "{:.3f}"),
+    "fallen": ("falls", "{:.2f}"),
+}
+AXIS_LABELS = {"faults.command.delay_ms": "actuation delay (command channel), ms"}
 
 
-def run_one(job: dict) -> dict:
-    """One run: controller, seed, delay and parameters in ``job``; metrics out."""
-    sc = load(job["scenario"])
-    if job["duration"]:
-        sc = dataclasses.replace(sc, duration=job["duration"])
-    world = sc.world
-    if job["model"] != world.model or job["theta_scale"] != 1.0:
-        unc = world.uncertainty
-        theta = tuple(
-            ThetaTerm(t.state, t.channel, t.amplitude * job["theta_scale"], t.omega, t.phase)
-            for t in unc.theta
-        )
-        world = dataclasses.replace(
-            world, model=job["model"], uncertainty=dataclasses.replace(unc, theta=theta)
-        )
-        sc = dataclasses.replace(sc, world=world)
-    torque_max = job["torque_max"]
-    spec_args = {
-        "l1": L1Params(**job["l1"]),
-        "pid": PIDGains(**job["pid"]),
-        "dob": DOBParams(**job["dob"]),
-        "wheel_torque_max": torque_max,
-    }
-    name = job["controller"]
-
-    def factory(_name, A, B, K, Ts, _l1, _pid):
-        return LegacyController(make_controller(MotionSpec(name, A, B, K, Ts, **spec_args)))
-
-    log: list = []
-    agents.agent.make_controller = factory
-    inprocess.World = delayed_world(job["delay"], torque_max, log)
-    try:
-        sc = dataclasses.replace(
-            sc, agents=[dataclasses.replace(a, controller=name) for a in sc.agents]
-        )
-        r = inprocess.run_inprocess(sc, job["seed"])
-    finally:
-        inprocess.World = World
-    h = r.history.arrays()
-    stats = error_stats(h["t"], team_error(h["errors"]), sc.steady_window)
-    torques = np.array(log)
-    return {
-        **{k: job[k] for k in ("controller", "seed", "delay", "label")},
-        "rms_steady": stats["rms_steady"],
-        "max_tilt_deg": float(np.degrees(np.nanmax(np.abs(h["tilt"])))),
-        "torque_rms": float(np.sqrt(np.mean(torques**2))),
-        "torque_peak": float(np.abs(torques).max()),
-        "falls": r.world_stats.falls,
-        "wall_s": r.wall_time,
-    }
+def cell(row, fmt: str) -> str:
+    """``mean [ci_low, ci_high]`` (the Student t interval of the sweep's aggregate)."""
+    if row["n"] == 0:
+        return "-"
+    mean = fmt.format(row["mean"])
+    if row["n"] < 2:
+        return mean
+    return f"{mean} [{fmt.format(row['ci_low'])}, {fmt.format(row['ci_high'])}]"
 
 
-def interval(x: list[float]) -> tuple[float, float]:
-    """Mean and half-width of the 95 % t interval."""
-    a = np.asarray(x, dtype=float)
-    if len(a) < 2:
-        return float(a.mean()), float("nan")
-    t975 = {2: 12.71, 3: 4.30, 4: 3.18, 5: 2.78, 10: 2.26, 20: 2.09, 30: 2.05}
-    t = t975.get(len(a), 2.0 if len(a) > 30 else 2.1)
-    return float(a.mean()), float(t * a.std(ddof=1) / math.sqrt(len(a)))
+def aggregated(folder: str | Path):
+    """``(aggregate, axes)`` of a sweep folder, from its row files (also while it runs)."""
+    store = Store(folder)
+    axes = store.meta().get("axes_names", [])
+    frame = table_frame(store.rows(), axes)
+    return aggregate(frame, axes, [m for m in COLUMNS if m in frame.columns]), axes
 
 
-def main() -> int:
+def table(folder: str | Path) -> str:
+    """The controllers' table (markdown) of a sweep folder, one row per point."""
+    agg, axes = aggregated(folder)
+    head = [*axes, "n", *(COLUMNS[m][0] for m in COLUMNS if m in set(agg["metric"]))]
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for _, group in agg.groupby("point", sort=False):
+        first = group.iloc[0]
+        by_metric = {r["metric"]: r for _, r in group.iterrows()}
+        cells = [str(first[a]) for a in axes] + [str(int(first["n"]))]
+        cells += [cell(by_metric[m], COLUMNS[m][1]) for m in COLUMNS if m in by_metric]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def ratios(folder: str | Path, metric: str = "formation_error_m.rms_steady") -> str:
+    """``metric(controller) / metric(L1)`` paired by seed, per point: mean [95 % interval]."""
+    store = Store(folder)
+    axes = store.meta().get("axes_names", [])
+    frame = table_frame(store.rows(), axes)
+    frame = frame[frame["status"] == "ok"]
+    other = [a for a in axes if a != "controller.motion"]
+    lines = []
+    for key, group in frame.groupby(other) if other else [((), frame)]:
+        by = {c: g.set_index("replicate")[metric] for c, g in group.groupby("controller.motion")}
+        where = ", ".join(f"{a} = {v:g}" for a, v in zip(other, key, strict=True))
+        for c in [c for c in by if c != "l1"]:
+            s = interval((by[c] / by["l1"]).dropna())
+            band = f" [{s['ci_low']:.2f}, {s['ci_high']:.2f}]" if s["n"] >= 2 else ""
+            head = f"{where}: " if where else ""
+            lines.append(f"{head}{c} / l1 = {s['mean']:.2f}{band} (n = {s['n']})")
+    return "\n".join(lines)
+
+
+def figure(folder: str | Path, path: str | Path) -> None:
+    """Mean and 95 % interval of every metric, per controller, against the other axis."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    agg, axes = aggregated(folder)
+    other = [a for a in axes if a != "controller.motion"]
+    x_axis = other[0] if other else "controller.motion"
+    metrics = [m for m in COLUMNS if m in set(agg["metric"])]
+    fig, panels = plt.subplots(1, len(metrics), figsize=(3.6 * len(metrics), 3.4))
+    controllers = list(dict.fromkeys(agg["controller.motion"]))
+    for ax, metric in zip(panels, metrics, strict=True):
+        for i, c in enumerate(controllers):
+            rows = agg[(agg["metric"] == metric) & (agg["controller.motion"] == c)]
+            x = rows[x_axis] if other else [i] * len(rows)
+            err = [rows["mean"] - rows["ci_low"], rows["ci_high"] - rows["mean"]]
+            ax.errorbar(x, rows["mean"], yerr=err, marker="o", capsize=3, label=c.upper())
+        if metric == "formation_error_m.rms_steady":
+            ax.set_yscale("log")
+        if not other:
+            ax.set_xticks(range(len(controllers)), [c.upper() for c in controllers])
+        ax.set_xlabel(AXIS_LABELS.get(x_axis, x_axis) if other else "controller")
+        ax.set_title(COLUMNS[metric][0], fontsize=10)
+        ax.grid(alpha=0.3, which="both")
+    panels[0].legend(fontsize=8)
+    name = Store(folder).meta().get("name", "")
+    fig.suptitle(f"{name}: mean and 95 % interval over seeds", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenario", default="paper")
-    ap.add_argument("--controllers", nargs="+", default=["l1", "pid", "lqr", "dob"])
-    ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--delays", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--model", default="linear", choices=("linear", "nonlinear"))
-    ap.add_argument("--theta-scale", type=float, default=1.0)
-    ap.add_argument("--duration", type=float, default=None)
-    ap.add_argument("--torque-max", type=float, default=15.0)
-    ap.add_argument("--l1-k", type=float, nargs=2, default=None)
-    ap.add_argument("--l1-gamma", type=float, nargs=2, default=None)
-    ap.add_argument("--l1-adapt-w", type=int, default=None, choices=(0, 1))
-    ap.add_argument("--dob-bandwidth", type=float, nargs=2, default=None)
-    ap.add_argument("--pid", type=float, nargs=6, default=None, help="kp0 kp1 ki0 ki1 kd0 kd1")
-    ap.add_argument("--label", default="")
-    ap.add_argument("--jobs", type=int, default=1)
-    ap.add_argument("--json", default=None, help="append the per-run rows to this file")
-    args = ap.parse_args()
-    l1 = {}
-    if args.l1_k:
-        l1["k"] = tuple(args.l1_k)
-    if args.l1_gamma:
-        l1["gamma"] = tuple(args.l1_gamma)
-    if args.l1_adapt_w is not None:
-        l1["adapt_w"] = bool(args.l1_adapt_w)
-    dob = {"bandwidth": tuple(args.dob_bandwidth)} if args.dob_bandwidth else {}
-    pid = {}
-    if args.pid:
-        g = args.pid
-        pid = {"kp": (g[0], g[1]), "ki": (g[2], g[3]), "kd": (g[4], g[5])}
-    jobs = [
-        {
-            "scenario": args.scenario, "duration": args.duration, "model": args.model,
-            "theta_scale": args.theta_scale, "torque_max": args.torque_max, "l1": l1,
-            "pid": pid, "dob": dob, "controller": c, "seed": s, "delay": d,
-            "label": args.label,
-        }
-        for c in args.controllers for d in args.delays for s in range(args.seeds)
-    ]  # fmt: skip
-    rows = []
-    with ProcessPoolExecutor(max(args.jobs, 1)) as pool:
-        for i, row in enumerate(pool.map(run_one, jobs)):
-            rows.append(row)
-            print(f"  {i + 1}/{len(jobs)} {row}", file=sys.stderr, flush=True)
-    if args.json:
-        with open(args.json, "a") as f:
-            for r in rows:
-                f.write(json.dumps(r) + "\n")
-    print(
-        f"{args.scenario}, {args.model} model, theta x{args.theta_scale:g}, {args.seeds} seeds, "
-        f"wheel torque <= {args.torque_max:g} N m {args.label}"
-    )
-    print(f"{'ctrl':<5} {'delay':>5} {'rms_steady m':>18} {'max tilt deg':>16} "
-          f"{'torque rms N m':>16} {'peak':>6} {'falls':>5}")  # fmt: skip
-    for c in args.controllers:
-        for d in args.delays:
-            sel = [r for r in rows if r["controller"] == c and r["delay"] == d]
-            ok = [r for r in sel if r["falls"] == 0]
-            rms = interval([r["rms_steady"] for r in ok]) if ok else (math.nan, math.nan)
-            tilt = interval([r["max_tilt_deg"] for r in sel])
-            trms = interval([r["torque_rms"] for r in sel])
-            peak = max(r["torque_peak"] for r in sel)
-            falls = sum(r["falls"] for r in sel)
-            print(
-                f"{c:<5} {d:>5} {rms[0]:9.4f} +- {rms[1]:6.4f} {tilt[0]:8.2f} +- {tilt[1]:5.2f} "
-                f"{trms[0]:8.3f} +- {trms[1]:5.3f} {peak:6.1f} {falls:5d}"
-            )
-    return 0
+    ap.add_argument("--nonlinear", action="store_true", help="controllers-nonlinear.toml")
+    ap.add_argument("--seeds", type=int, help="seeds per point (default: the file's, 20)")
+    ap.add_argument("--duration", type=float, metavar="S", help="shorter runs (quick looks)")
+    ap.add_argument("--workers", type=int, help="embedded cluster size (default: one per core)")
+    ap.add_argument("--out", help="sweep folder (default: runs/sweeps/<experiment name>)")
+    ap.add_argument("--table", metavar="DIR", help="only print the table of sweep folder DIR")
+    ap.add_argument("--figure", metavar="PNG", help="also draw the table into this file")
+    ap.add_argument("--ratios", action="store_true", help="also print rms_steady / L1's, by seed")
+    args = ap.parse_args(argv)
+    try:
+        if args.table:
+            print(table(args.table))
+            if args.ratios:
+                print(ratios(args.table))
+            if args.figure:
+                figure(args.table, args.figure)
+            return 0
+        ex = load_experiment(EXPERIMENTS[args.nonlinear], seeds=args.seeds, duration=args.duration)
+    except ExperimentError as exc:
+        print(f"compare_controllers: {exc}", file=sys.stderr)
+        return 2
+    out = args.out or ROOT / "runs" / "sweeps" / ex.name
+    result = run_sweep(ex, out, workers=args.workers)
+    print(result.line(ex.name))
+    print(table(out))
+    if args.ratios:
+        print(ratios(out))
+    if args.figure:
+        figure(out, args.figure)
+    return 130 if result.interrupted else 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(main())
