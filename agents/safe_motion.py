@@ -49,8 +49,6 @@ from model.geometry import WALL
 
 SAFETY_MODES = ("cbf", "none")
 BRAKE_SPEED = 0.2  # m/s: above this a robot told to slow down brakes before it turns
-TURN_CHECK = 0.5  # rad: a turn larger than this is checked against the barriers first
-SETTLE_TICKS = 300  # control ticks (1.5 s at 5 ms): the longest a robot waits before turning
 NAVIGATION_MODES = ("gap", "none")
 INERT_ROBOT = 3  # bus.messages.Detected.INERT_ROBOT: upright, no brain, standing still
 TRACK_S = 0.5  # s: two scans of an obstacle this close in time give its velocity
@@ -98,10 +96,6 @@ class SafeMotion:
         self.result: SafetyResult | None = None
         self.nav_result: NavigationResult | None = None
         self._tracks: dict[int, tuple[float, float, float, float, float]] = {}  # t, x, y, vx, vy
-        self._speed_prev: float | None = None  # speed along the heading at the last tick
-        self.committed_speed = 0.0  # speed + accel_lead * its rate (SafetyFilter's lead)
-        self._settle: tuple[float, float] | None = None  # speeds to settle into before turning
-        self._settling = 0  # control ticks spent settling
 
     @property
     def on(self) -> bool:
@@ -139,8 +133,6 @@ class SafeMotion:
         ``heading`` the robot's (it moves along it).
         """
         objs = self.objects(t, position, detections, robots, fresh)
-        if heading is not None:
-            self._commit(velocity, heading)
         V = V_nom
         if self.navigator is not None:
             self.nav_result = self.navigator.step(t, position, velocity, V, slot, slot_velocity,
@@ -151,17 +143,6 @@ class SafeMotion:
             V = self.result.V
             self.rows = self.result.binding_rows(self.v_max)
         return V
-
-    def _commit(self, velocity: tuple[float, float], heading: float) -> None:
-        """The speed along the heading the robot is committed to (as
-        SafetyFilter.committed_velocity): a balancing robot braking at its rate limit
-        keeps braking for about ``accel_lead`` s after its reference turns back."""
-        sp = self.safety_params
-        speed = velocity[0] * math.cos(heading) + velocity[1] * math.sin(heading)
-        prev, self._speed_prev = self._speed_prev, speed
-        a = 0.0 if prev is None else (speed - prev) / sp.period
-        a = min(max(a, -sp.accel_max), sp.accel_max)
-        self.committed_speed = speed + sp.accel_lead * a
 
     def objects(self, t, position, detections, robots, fresh: bool) -> list[Obj]:
         """What the filter and the navigator see, as :data:`agents.safety.Obj` rows."""
@@ -215,13 +196,6 @@ class SafeMotion:
         if lo > hi:  # no safe speed along this heading: the least violating one
             lo, hi = speed_interval([r[:2] for r in rows], [r[2] for r in rows], psi)
             return min(max(v, lo), hi)
-        if self._settle is not None:  # held before a turn: towards the speeds safe once turned
-            slo, shi = self._settle
-            if max(lo, slo) <= min(hi, shi):
-                lo, hi = max(lo, slo), min(hi, shi)
-            else:  # none is safe straight on too: stop, then turn on the spot
-                lo = hi = 0.0
-            return hi if v > hi else lo if v < lo else v
         if abs(psi_to - psi) > 1e-3:
             for h in (0.5 * (psi + psi_to), psi_to):
                 lo2, hi2 = _interval(rows, math.cos(h), math.sin(h))
@@ -236,54 +210,10 @@ class SafeMotion:
         it): turning round at speed swings the velocity through everything beside the path.
         If straight on is what is unsafe (a robot ahead), it turns: the approach becomes an
         arc away."""
-        self._settle = None
-        if not self.rows:
-            self._settling = 0
+        if not self.rows or abs(p_dot) <= BRAKE_SPEED or v_along * p_dot >= 0.5 * p_dot * p_dot:
             return False
         lo, hi = _interval(self.rows, c, s)
-        if abs(p_dot) > BRAKE_SPEED and v_along * p_dot < 0.5 * p_dot * p_dot:
-            return lo <= p_dot <= hi
-        return self._settle_before_turn(p_dot, c, s, lo, hi)
-
-    def _settle_before_turn(self, p_dot: float, c: float, s: float, lo: float, hi: float) -> bool:
-        """Hold the heading while the speed the robot has and is committed to would break a
-        barrier once turned: a two-wheeled robot's velocity turns with it, so a robot
-        backing along an obstacle's edge that turns to drive away swings its backing-up
-        speed (still growing: the balancing loop lags its reference) into the obstacle
-        (probe case offset_h120_v1.5). Its speed is steered first into the speeds safe along
-        every heading of the turn (:meth:`clip_speed`), then it turns; at most
-        SETTLE_TICKS control ticks."""
-        result = self.result
-        if result is None or self._settling >= SETTLE_TICKS:
-            self._settling = 0 if result is None else self._settling
-            return False
-        Vx, Vy = result.V
-        speed = math.hypot(Vx, Vy)
-        if speed < 1e-3:
-            self._settling = 0
-            return False
-        psi = math.atan2(s, c)
-        turn = (math.atan2(Vy, Vx) - psi + math.pi) % (2 * math.pi) - math.pi
-        if speed < 0.5 and abs(turn) > 0.5 * math.pi:  # heading_reference: it may back up
-            turn -= math.copysign(math.pi, turn)
-        if abs(turn) <= TURN_CHECK:
-            self._settling = 0
-            return False
-        tlo, thi = -math.inf, math.inf
-        for frac in (1 / 3, 2 / 3, 1.0):
-            h = psi + frac * turn
-            lo2, hi2 = _interval(self.rows, math.cos(h), math.sin(h))
-            tlo, thi = max(tlo, lo2), min(thi, hi2)
-        if tlo > thi:  # no speed is safe along the whole turn: turning is the way out
-            self._settling = 0
-            return False
-        backing = min(p_dot, self.committed_speed)
-        if not (backing < 0 and backing < tlo - 0.02):  # a speed too high, clip_speed brakes
-            self._settling = 0
-            return False
-        self._settle = (tlo, thi)
-        self._settling += 1
-        return True
+        return lo <= p_dot <= hi
 
 
 def _interval(rows: list[tuple[float, float, float]], c: float, s: float) -> tuple[float, float]:
