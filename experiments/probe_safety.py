@@ -186,8 +186,8 @@ def toml(case: Case, controller: str, seed: int) -> str:
     return text
 
 
-def run_case(args: tuple[Case, str, int]) -> dict:
-    case, controller, seed = args
+def run_case(args: tuple[Case, str, int, bool]) -> dict:
+    case, controller, seed, contacts = args
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / f"{case.name}.toml"
         path.write_text(toml(case, controller, seed))
@@ -198,6 +198,11 @@ def run_case(args: tuple[Case, str, int]) -> dict:
     s = summary_mod.build(sc, result, "inprocess", seed)
     out = row(case.name, sc, s, result.history.arrays(), wall)
     print(f"{case.name}: {out}", file=sys.stderr, flush=True)
+    if contacts:
+        for e in result.world_stats.events:
+            if e.kind == "collision":
+                print(f"{case.name}: contact t={e.t:.3f} s robot {e.robot} {e.other_kind} "
+                      f"{e.other} at {e.speed:.2f} m/s", file=sys.stderr, flush=True)  # fmt: skip
     return out
 
 
@@ -208,6 +213,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--print-toml", metavar="CASE", help="print one case's scenario file")
+    ap.add_argument("--contacts", action="store_true",
+                    help="print every contact event (time, robot, what, approach speed)")  # fmt: skip
     args = ap.parse_args(argv)
     every = {c.name: c for c in cases()}
     if args.print_toml:
@@ -219,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)  # fmt: skip
         return 2
     chosen = [every[n] for n in args.cases] if args.cases else list(every.values())
-    jobs = [(c, args.controller, args.seed) for c in chosen]
+    jobs = [(c, args.controller, args.seed, args.contacts) for c in chosen]
     if args.jobs > 1:
         from multiprocessing import Pool
 
