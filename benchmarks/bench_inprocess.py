@@ -32,8 +32,7 @@ SWARM = ROOT / "scenarios" / "swarm50.toml"
 
 RATE = r"""
 import json, sys, time
-root, name, ctrl, dur, swarm = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4]), sys.argv[5]
-sys.path.insert(0, root)
+name, ctrl, dur, swarm = sys.argv[2], sys.argv[3], float(sys.argv[4]), sys.argv[5]
 from formation.inprocess import run_inprocess
 from formation.scenario import load
 from formation.summary import state_digest
@@ -54,7 +53,6 @@ print(json.dumps({"cpu_rtf": r.sim_time / cpu, "wall_rtf": r.sim_time / r.wall_t
 
 PARTS = r"""
 import json, sys, time
-sys.path.insert(0, sys.argv[1])
 from formation.inprocess import Team
 from formation.scenario import load
 sc = load("paper", {"scenario.duration_s": float(sys.argv[2]), "controller.motion": sys.argv[3]})
@@ -96,8 +94,11 @@ print(json.dumps({k: v / sc.ticks / 1e3 for k, v in acc.items()}))
 """
 
 
-def _run(code: str, *args: str) -> dict:
-    out = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True)
+def _run(code: str, root: str, *args: str) -> dict:
+    """``code`` in a fresh interpreter importing the checkout at ``root`` (its argv[1])."""
+    env = {**os.environ, "PYTHONPATH": str(Path(root).resolve())}
+    out = subprocess.run([sys.executable, "-c", code, root, *args], capture_output=True,
+                         text=True, env=env)  # fmt: skip
     if out.returncode:
         raise SystemExit(f"bench_inprocess: {args}: {out.stderr.strip().splitlines()[-1]}")
     return json.loads(out.stdout)
