@@ -453,7 +453,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["credentials"]:
+        # bus.security parses its own arguments: argparse's REMAINDER would keep a leading -h
+        args = argparse.Namespace(command="credentials", rest=argv[1:], dashboard_handlers={})
+    else:
+        args = build_parser().parse_args(argv)
     from bus.keys import BusKeyError
     from bus.security import CredentialsError
     from bus.session import BusConfigError

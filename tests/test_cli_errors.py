@@ -86,3 +86,12 @@ def test_no_traceback_from_the_process_either(files):
     )  # fmt: skip
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_every_command_has_its_help(capsys) -> None:
+    """``formation credentials -h`` once failed with "unrecognized arguments: -h"."""
+    for command in ("run", "check", "sweep", "credentials", "router", "record", "report"):
+        with pytest.raises(SystemExit) as exit_:
+            main([command, "-h"])
+        assert exit_.value.code == 0, command
+        assert capsys.readouterr().out.startswith(f"usage: formation {command}"), command
