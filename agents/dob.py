@@ -26,8 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agents.channels import ChannelPair
 from agents.design import SampledChannel, sampled_channels
-from model.robot import limit_v
 
 
 @dataclass(frozen=True)
@@ -162,9 +162,11 @@ class _Yaw(_Longitudinal):
         )
 
 
-class DOBController:
+class DOBController(ChannelPair):
     """LQR tracking + disturbance observer, both channels."""
 
+    _long: _Longitudinal
+    _yaw: _Yaw
     name = "dob"
     columns = ("d_hat_0", "d_hat_1")
 
@@ -181,19 +183,6 @@ class DOBController:
         self.design = dob_channels(A, B, K, Ts, params, wheel_torque_max)
         self.wheel_torque_max = float(wheel_torque_max)
         self._long, self._yaw = _Longitudinal(self.design[0]), _Yaw(self.design[1])
-
-    def reset(self, X: Sequence[float]) -> None:
-        self._long.reset(X[0:4])
-        self._yaw.reset(X[4:6])
-
-    def step(self, X: Sequence[float], X_ref: Sequence[float]) -> tuple[float, float]:
-        lo, ya = self._long, self._yaw
-        v0 = lo.command(X, X_ref)
-        v1 = ya.command(X, X_ref)
-        v0, v1 = limit_v(v0, v1, self.wheel_torque_max)
-        lo.commit(v0)
-        ya.commit(v1)
-        return v0, v1
 
     def telemetry_row(self) -> list[float]:
         return [self._long.d, self._yaw.d]

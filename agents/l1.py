@@ -47,8 +47,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agents.channels import ChannelPair
 from agents.design import SampledChannel, sampled_channels
-from model.robot import limit_v
 
 
 def projection(theta: np.ndarray, y: np.ndarray, theta_max: float, eps: float = 0.1) -> np.ndarray:
@@ -375,9 +375,11 @@ class _Yaw(_ChannelBase):
         self.theta = (q0, q1)
 
 
-class L1Controller:
+class L1Controller(ChannelPair):
     """The L1 adaptive augmentation of the LQR tracking loop, both channels (eq. 10-11)."""
 
+    _long: _Longitudinal
+    _yaw: _Yaw
     name = "l1"
 
     def __init__(
@@ -400,20 +402,6 @@ class L1Controller:
             *(f"theta_hat_1_{i}" for i in range(4, 6)),
             "sigma_hat_0", "sigma_hat_1", "u_ad_0", "u_ad_1",
         )  # fmt: skip
-
-    def reset(self, X: Sequence[float]) -> None:
-        self._long.reset(X[0:4])
-        self._yaw.reset(X[4:6])
-
-    def step(self, X: Sequence[float], X_ref: Sequence[float]) -> tuple[float, float]:
-        """v = (C_L + C_R, C_L - C_R) for measured X and reference X_ref, within the limits."""
-        lo, ya = self._long, self._yaw
-        v0 = lo.command(X, X_ref)
-        v1 = ya.command(X, X_ref)
-        v0, v1 = limit_v(v0, v1, self.wheel_torque_max)
-        lo.commit(v0)
-        ya.commit(v1)
-        return v0, v1
 
     def telemetry_row(self) -> list[float]:
         lo, ya = self._long, self._yaw

@@ -85,6 +85,21 @@ def _channel_rows(K: np.ndarray) -> tuple[tuple[float, ...], tuple[float, ...]]:
     return tuple(float(k) for k in K[0, 0:4]), tuple(float(k) for k in K[1, 4:6])
 
 
+def _lqr_feedback(
+    k0: tuple[float, ...], k1: tuple[float, ...], X: Sequence[float], X_ref: Sequence[float]
+) -> tuple[float, float]:
+    """v = -K (X - X_ref) channel by channel (``_channel_rows``: K's zero blocks skipped)."""
+    a, b, c, d = k0
+    v0 = -(
+        a * (X[0] - X_ref[0])
+        + b * (X[1] - X_ref[1])
+        + c * (X[2] - X_ref[2])
+        + d * (X[3] - X_ref[3])
+    )
+    e, f = k1
+    return v0, -(e * (X[4] - X_ref[4]) + f * (X[5] - X_ref[5]))
+
+
 class LQRController:
     """v = -K (X - X_ref): the paper's state feedback alone, within the torque limit."""
 
@@ -100,15 +115,7 @@ class LQRController:
         pass
 
     def step(self, X: Sequence[float], X_ref: Sequence[float]) -> tuple[float, float]:
-        a, b, c, d = self._k0
-        v0 = -(
-            a * (X[0] - X_ref[0])
-            + b * (X[1] - X_ref[1])
-            + c * (X[2] - X_ref[2])
-            + d * (X[3] - X_ref[3])
-        )
-        e, f = self._k1
-        v1 = -(e * (X[4] - X_ref[4]) + f * (X[5] - X_ref[5]))
+        v0, v1 = _lqr_feedback(self._k0, self._k1, X, X_ref)
         return limit_v(v0, v1, self.wheel_torque_max)
 
     def telemetry_row(self) -> list[float]:
@@ -147,15 +154,7 @@ class PIDController:
         self.terms = [0.0] * 6  # p_0, p_1, i_0, i_1, d_0, d_1
 
     def step(self, X: Sequence[float], X_ref: Sequence[float]) -> tuple[float, float]:
-        a, b, c, d = self._k0
-        v0 = -(
-            a * (X[0] - X_ref[0])
-            + b * (X[1] - X_ref[1])
-            + c * (X[2] - X_ref[2])
-            + d * (X[3] - X_ref[3])
-        )
-        e, f = self._k1
-        v1 = -(e * (X[4] - X_ref[4]) + f * (X[5] - X_ref[5]))
+        v0, v1 = _lqr_feedback(self._k0, self._k1, X, X_ref)
         (p0, p1), (r0, r1) = self._pos, self._rate
         e0, e1 = X_ref[p0] - X[p0], X_ref[p1] - X[p1]
         i0 = self.integral[0] + self.Ts * e0

@@ -1,0 +1,38 @@
+"""The two decoupled channels of eq. 2 run as one motion controller: what the L1 (eq. 10-11)
+and the LQR + disturbance observer share. Each channel proposes its wheel-torque combination,
+the torque limit applies to the pair, and each channel then learns the command it got."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Protocol
+
+from model.robot import limit_v
+
+
+class Channel(Protocol):
+    def reset(self, x: Sequence[float]) -> None: ...
+
+    def command(self, X: Sequence[float], R: Sequence[float]) -> float: ...
+
+    def commit(self, v: float) -> None: ...
+
+
+class ChannelPair:
+    """A controller made of ``_long`` (p, theta: X[0:4]) and ``_yaw`` (psi: X[4:6])."""
+
+    _long: Channel
+    _yaw: Channel
+    wheel_torque_max: float
+
+    def reset(self, X: Sequence[float]) -> None:
+        self._long.reset(X[0:4])
+        self._yaw.reset(X[4:6])
+
+    def step(self, X: Sequence[float], X_ref: Sequence[float]) -> tuple[float, float]:
+        """v = (C_L + C_R, C_L - C_R) for measured X and reference X_ref, within the limits."""
+        lo, ya = self._long, self._yaw
+        v0, v1 = limit_v(lo.command(X, X_ref), ya.command(X, X_ref), self.wheel_torque_max)
+        lo.commit(v0)
+        ya.commit(v1)
+        return v0, v1
