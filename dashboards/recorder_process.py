@@ -43,6 +43,7 @@ from dashboards.recording import RecorderReport
 from dashboards.rrd import RecordingPathError, check_writable
 from dashboards.signals import install_signal_handlers, restore_signal_handlers
 from formation.scenario import ScenarioError, load
+from formation.scenario.overrides import parse_set
 
 if TYPE_CHECKING:
     from dashboards.recorder import Recorder
@@ -276,6 +277,8 @@ def add_record_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="the .rrd file to write")
     p.add_argument("--view", action="store_true", help="also stream to a Rerun viewer if possible")
     p.add_argument("--controller", default=None, help="override [controller].motion (blueprint)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="sets",
+                   help="a scenario key, as the run's processes get it (the team, the map)")  # fmt: skip
     p.add_argument("--connect", default=None, help="peer mode: the hub endpoint to connect to")
     p.add_argument("--router", default=None, help="client mode through this Zenoh router")
     p.add_argument("--listen", default=None, help="peer mode: be the hub, listening here")
@@ -319,7 +322,7 @@ def _say(line: str) -> None:
 def cmd_record(args: argparse.Namespace) -> int:
     """Run the recorder process; prints READY, then the report line. Exit 0 if all logged."""
     try:
-        scenario = load(args.scenario)
+        scenario = load(args.scenario, dict(parse_set(item) for item in args.sets) or None)
         if args.controller:
             scenario = scenario.with_controller(args.controller)
         check_writable(args.out)

@@ -16,12 +16,12 @@ import logging
 import math
 import sys
 import time
-import tomllib
 from pathlib import Path
 from typing import Any
 
 from formation.config import ConfigError
 from formation.scenario import CONTROLLERS, Scenario, load
+from formation.scenario.overrides import parse_set
 
 
 class UsageError(ValueError):
@@ -60,19 +60,6 @@ def _add_scenario_args(p: argparse.ArgumentParser) -> None:
                         "(VALUE is TOML; a bare word is a string)")  # fmt: skip
     p.add_argument("--clock", choices=("lockstep", "realtime"), default=None,
                    help="override [runtime].clock")  # fmt: skip
-
-
-def _value(text: str, flag: str) -> Any:
-    """A --set value: TOML, or a bare string."""
-    try:
-        v = tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        if text and all(ch.isalnum() or ch in "_-./" for ch in text):
-            return text
-        raise UsageError(f"{flag}: {text!r} is not a TOML value") from None
-    if isinstance(v, float) and not math.isfinite(v):
-        raise UsageError(f"{flag}: must be finite, got {text}")
-    return v
 
 
 def _number(value: float | None, flag: str, lo: float = 0.0, hi: float = math.inf) -> float | None:
@@ -129,11 +116,7 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
             o[f"faults.{c}.delay_ms"] = _number(delay, f"--{c}-delay-ms", 0.0, 60000.0)
     if args.clock:
         o["runtime.clock"] = args.clock
-    for item in args.sets:
-        key, eq, text = item.partition("=")
-        if not eq or not key.strip():
-            raise UsageError(f"--set {item!r}: expected KEY=VALUE")
-        o[key.strip()] = _value(text.strip(), f"--set {key.strip()}")
+    o.update(parse_set(item) for item in args.sets)
     return o
 
 

@@ -303,7 +303,7 @@ class Launcher:
         """The recorder process writing ``path``, subscribed (READY) before the run starts so
         it misses nothing."""
         o = self.opts
-        argv = [o.python, "-m", "formation.cli", "record", o.scenario_args[0],
+        argv = [o.python, "-m", "formation.cli", "record", *o.scenario_args,
                 "--run-id", self.run_id, "--out", str(Path(path).resolve()),
                 "--connect", self.bus_args[1], *self.bus_args[2:]]  # fmt: skip
         argv += ["--view"] if o.view else []

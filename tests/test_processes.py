@@ -53,7 +53,7 @@ def paper(seconds: float, **overrides):
 
 def run(sc, seed=0, **kw):
     opts = LaunchOptions(scenario_args(sc), seed, **{k: v for k, v in kw.items()
-                                                     if k in ("router", "child_extra")})  # fmt: skip
+                                                     if k in ("router", "child_extra", "record_path")})  # fmt: skip
     hooks = {k: v for k, v in kw.items() if k in ("on_started", "on_session")}
     result = run_processes(sc, opts, **hooks)
     codes = result.extra["processes"]["exit_codes"]
@@ -88,6 +88,19 @@ def test_a_team_large_enough_for_scipys_assignment_keeps_every_agent():
     assert result.extra["membership"] == []
     assert result.extra["bus"]["deadline_misses"] == 0
     assert digest(result) == digest(run_inprocess(sc, 0))
+
+
+def test_the_recorder_gets_the_scenario_the_run_got(tmp_path):
+    """--set overrides reach the recorder process too: it once got the bare file, and the
+    recording of a 4-robot team had the paper's 3 robots in its views and its map."""
+    from dashboards.report import read_recording
+
+    sc = paper(0.5, **{"robots": [], "team.count": 4, "obstacles": []})
+    path = tmp_path / "run.rrd"
+    result = run(sc, record_path=str(path))
+    assert result.extra["recording"]["complete"]
+    info = read_recording(path).info()
+    assert info["n_robots"] == 4 and info["duration_s"] == 0.5
 
 
 def test_faults_on_every_channel_bite_are_measured_and_keep_the_modes_equal():
