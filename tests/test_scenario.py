@@ -317,6 +317,7 @@ def test_the_safety_layer_is_on_by_default_and_its_keys_are_read(tmp_path):
         '\n[protocol]\nsafety = "cbf"\nnavigation = "gap"\nsafety_range_m = 8.0\n'
         "[protocol.cbf]\nmargin_m = 0.2\nlag_s = 0.7\n"
         '[protocol.gap]\nreach_m = 2.5\npass_side = "left"\nstall_window_s = 5.0\n'
+        "flip_speed_m_s = 0.0\n"
     )
     f = tmp_path / "p.toml"
     f.write_text(text)
@@ -325,6 +326,8 @@ def test_the_safety_layer_is_on_by_default_and_its_keys_are_read(tmp_path):
     assert p.safety_params.period == pytest.approx(0.05)  # the protocol period, for dv/dt
     assert p.navigation_params.reach == 2.5 and p.navigation_params.pass_side == 1
     assert p.navigation_params.stall_window_s == 5.0
+    # flip_speed 0 turns the short look off (tests/test_navigation.py shows what it changes)
+    assert p.navigation_params.flip_speed == 0.0 and sc_default.navigation_params.flip_speed == 0.5
     assert sc_default.safety_params.margin == 0.1
     off = load("paper", {"protocol.safety": "none", "protocol.navigation": "none"})
     assert off.agents[0].protocol.safety == "none"
