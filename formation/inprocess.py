@@ -13,7 +13,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
-from formation.loop import AgentLoop, Membership, PlantLoop, ProcessEvent, pause_windows, schedule
+from formation.loop import AgentLoop, Membership, PlantLoop, ProcessEvent, schedule, silent_windows
 from formation.reports import AgentReport
 from formation.result import RunResult, assemble, interrupted
 from formation.scenario import Scenario
@@ -41,7 +41,7 @@ class Team:
         tel = Telemetrist(f"agent/{i}", self.sink) if self.sink is not None else None
         sc = self.scenario
         return AgentLoop(sc.agents[i], sc.fault_config, self.fault_seed, incarnation, joined, tel,
-                         pause_windows(self.events, i))  # fmt: skip
+                         silent_windows(self.events, sc.formation_every))  # fmt: skip
 
     def process_event(self, ev: ProcessEvent) -> None:
         """A scheduled crash, restart, pause or resume at the start of its tick."""

@@ -117,18 +117,33 @@ class Membership:
         return frozenset(self.joined)
 
 
-def pause_windows(events: Iterable[ProcessEvent], agent: int) -> list[tuple[int, int]]:
-    """The ticks [pause, resume) during which ``agent`` is scheduled to be frozen."""
-    out, start = [], None
+NEVER = 2**62  # the end of a window that does not end (a crash without a restart)
+
+
+def silent_windows(events: Iterable[ProcessEvent], every: int) -> dict[int, list[tuple[int, int]]]:
+    """Per agent, the share ticks [start, end) around its scheduled crashes and pauses.
+
+    A share of such a tick is dropped by every receiver, in both runners: shares sent
+    while an agent is frozen, and its last protocol tick's share before it is stopped
+    or killed (a process stopped right after its command may not have flushed that
+    share, and one stopped longer than the link lease loses what was in flight to it).
+    Without this, what arrives across a pause or crash depends on timing, and a
+    distributed run would not reproduce the in-process run bit for bit.
+    """
+    out: dict[int, list[tuple[int, int]]] = {}
+    start: dict[int, int] = {}
     for ev in events:
-        if ev.agent != agent:
-            continue
-        if ev.kind == "pause":
-            start = ev.tick
-        elif ev.kind == "resume" and start is not None:
-            out.append((start, ev.tick))
-            start = None
+        if ev.kind in ("pause", "crash"):
+            start[ev.agent] = ev.tick - every
+        elif ev.kind in ("resume", "restart") and ev.agent in start:
+            out.setdefault(ev.agent, []).append((start.pop(ev.agent), ev.tick))
+    for agent, a in start.items():  # never back
+        out.setdefault(agent, []).append((a, NEVER))
     return out
+
+
+def _in_windows(k: int, windows: list[tuple[int, int]]) -> bool:
+    return any(a <= k < b for a, b in windows)
 
 
 def members_at(roster: Roster, tick: int) -> set[int]:
@@ -282,7 +297,7 @@ class AgentLoop:
     def __init__(self, cfg: AgentConfig, faults: FaultConfig, fault_seed: int,
                  incarnation: int = 0, joined_tick: int = 0,
                  tel: tm.Telemetrist | None = None,
-                 paused: list[tuple[int, int]] | None = None) -> None:  # fmt: skip
+                 silent: dict[int, list[tuple[int, int]]] | None = None) -> None:  # fmt: skip
         self.cfg = cfg
         self.id = cfg.agent_id
         self.period = cfg.control_period
@@ -296,9 +311,10 @@ class AgentLoop:
         self.hears = frozenset(cfg.neighbours)
         self.incarnation = incarnation
         self.joined_tick = joined_tick
-        # Shares sent while it was frozen are dropped on arrival: a process stopped longer
-        # than the link lease loses them anyway, and they are stale when it wakes.
-        self.paused = paused or []
+        # Shares sent around a scheduled crash or pause (its own or the sender's) are
+        # dropped on arrival: see silent_windows.
+        self.silent = silent or {}
+        self.own_silent = self.silent.get(self.id, [])
         self.reading: SensorReading | None = None  # the newest delivered
         self.samples: list[AgentSample] = []
         self.counters = AgentCounters()
@@ -316,14 +332,16 @@ class AgentLoop:
     def offer_share(self, share: NeighbourShare) -> None:
         """A share as it arrives (any thread); robots it does not hear are ignored.
 
-        Shares from before this incarnation joined, or sent while it was frozen,
-        are dropped before the faults are drawn, so that both runners (which may or
-        may not see them arrive) draw the same random streams.
+        Shares from before this incarnation joined, or of a tick around a scheduled
+        crash or pause (:func:`silent_windows`), are dropped before the faults are
+        drawn, so that both runners (which may or may not see them arrive) draw the
+        same random streams.
         """
         if share.agent_id not in self.hears:
             return
         k = share.tick
-        if k < self.joined_tick or any(a <= k < b for a, b in self.paused):
+        silent = self.own_silent + self.silent.get(share.agent_id, [])
+        if k < self.joined_tick or _in_windows(k, silent):
             self.counters.shares_discarded += 1
             return
         self.shares.offer(str(share.agent_id), k, share.t, share)
@@ -409,7 +427,10 @@ class AgentLoop:
         k = raw.tick
         if k % self.every or k < self.every or k - self.every < self.joined_tick:
             return set()
-        if any(a <= k - self.every < b for a, b in self.paused):
+        q = k - self.every
+        if _in_windows(q, self.own_silent):
             return set()  # sent while it was frozen: dropped anyway
-        then = members_at(raw.roster, k - self.every)
-        return {str(j) for j in self.hears if j in then and j != self.id}
+        then = members_at(raw.roster, q)
+        silent = self.silent
+        return {str(j) for j in self.hears
+                if j in then and j != self.id and not _in_windows(q, silent.get(j, []))}  # fmt: skip

@@ -58,8 +58,8 @@ from formation.loop import (
     Membership,
     PlantLoop,
     ProcessEvent,
-    pause_windows,
     schedule,
+    silent_windows,
 )
 from formation.reports import AgentReport, PlantReport
 from formation.scenario import Scenario
@@ -413,7 +413,8 @@ class AgentProcess:
         events = schedule(sc.fault_config, sc.control_period, sc.ticks)
         self.loop = AgentLoop(sc.agents[agent_id], sc.fault_config,
                               sc.fault_config.resolved(opts.seed), opts.incarnation,
-                              opts.joined_tick, tel, pause_windows(events, agent_id))  # fmt: skip
+                              opts.joined_tick, tel,
+                              silent_windows(events, sc.formation_every))  # fmt: skip
         self.lockstep = opts.clock == "lockstep"
         self.started = threading.Event()
         self.finished = threading.Event()

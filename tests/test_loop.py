@@ -1,0 +1,66 @@
+"""formation/loop.py: the tick loop both runners share (membership, what an agent drops)."""
+
+from __future__ import annotations
+
+from bus.messages import NeighbourShare, SensorReading
+from formation.loop import NEVER, AgentLoop, ProcessEvent, schedule, silent_windows
+from formation.scenario import load
+
+
+def share(sender: int, tick: int) -> NeighbourShare:
+    return NeighbourShare(tick, tick * 0.005, sender, (0.0, 0.0), (0.0, 0.0), False, 0, False)
+
+
+def test_silent_windows_start_one_protocol_period_before_a_crash_or_a_pause() -> None:
+    events = [
+        ProcessEvent(600, "pause", 2),
+        ProcessEvent(1200, "resume", 2),
+        ProcessEvent(300, "crash", 1),
+        ProcessEvent(500, "restart", 1),
+        ProcessEvent(900, "crash", 0),  # never back
+    ]
+    windows = silent_windows(sorted(events, key=lambda e: e.tick), every=10)
+    assert windows == {1: [(290, 500)], 2: [(590, 1200)], 0: [(890, NEVER)]}
+
+
+def test_the_schedule_of_a_scenario_gives_the_windows_of_its_faults() -> None:
+    sc = load("paper", {"faults.pauses": [{"agent": 2, "at_s": 3.0, "pause_s": 3.0}]})
+    events = schedule(sc.fault_config, sc.control_period, sc.ticks)
+    a, b = (e.tick for e in events)
+    assert silent_windows(events, sc.formation_every) == {2: [(a - sc.formation_every, b)]}
+
+
+def test_shares_around_a_senders_pause_and_around_its_own_are_dropped_in_both_runners() -> None:
+    """The last share before a pause may or may not reach anyone in a distributed run
+    (the sender can be stopped before it is flushed): both runners drop it."""
+    sc = load("paper", {"faults.pauses": [{"agent": 2, "at_s": 3.0, "pause_s": 3.0}]})
+    every = sc.formation_every
+    events = schedule(sc.fault_config, sc.control_period, sc.ticks)
+    a, b = (e.tick for e in events)
+    windows = silent_windows(events, every)
+    q = (a - 1) // every * every  # agent 2's last protocol tick before it is stopped
+
+    hearer = AgentLoop(sc.agents[0], sc.fault_config, 0, silent=windows)
+    for tick in (q - every, q, b):
+        hearer.offer_share(share(2, tick))
+    assert hearer.counters.shares_discarded == 1  # only the share of q
+    frozen = AgentLoop(sc.agents[2], sc.fault_config, 0, silent=windows)
+    for tick in (q - every, q, a + every, b):
+        frozen.offer_share(share(0, tick))
+    assert frozen.counters.shares_discarded == 2  # what it may have missed while stopped
+
+
+def test_a_hearer_does_not_wait_for_a_share_the_sender_may_not_have_sent() -> None:
+    sc = load("paper", {"faults.crashes": [{"agent": 1, "at_s": 3.0, "down_s": 2.0}]})
+    every = sc.formation_every
+    events = schedule(sc.fault_config, sc.control_period, sc.ticks)
+    crash = events[0].tick
+    q = (crash - 1) // every * every
+    loop = AgentLoop(sc.agents[0], sc.fault_config, 0, silent=silent_windows(events, every))
+    roster = tuple((i, 0) for i in range(sc.n_agents))  # agent 1 a member at both ticks
+
+    def raw(tick: int) -> SensorReading:
+        return SensorReading(tick, tick * sc.control_period, 0, False, (0.0,) * 8, roster=roster)
+
+    assert loop.wait_sources(raw(q + every)) == {"2"}
+    assert loop.wait_sources(raw(q)) == {"1", "2"}
