@@ -1,7 +1,7 @@
 """Where a lock-step tick's time goes in a processes run, from per-tick timestamps.
 
 Every process of a run started with ``FORMATION_TRACE=FOLDER`` writes its
-timestamps there (:class:`formation.nodes.TickTrace`, one clock for every
+timestamps there (:class:`formation.trace.TickTrace`, one clock for every
 process of the machine). This merges them and follows each tick along its
 critical path, the agent whose command reached the plant last:
 

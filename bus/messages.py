@@ -440,30 +440,37 @@ def validate(msg: Message, bounds: RunBounds) -> None:
             raise MessageError(f"agent id {msg.agent_id} outside 0..{n - 1}")
         if not 0 <= msg.tick <= ticks:
             raise MessageError(f"tick {msg.tick} outside 0..{ticks}")
-        if type(msg) is WheelCommand:
-            return
     if isinstance(msg, SensorReading):
-        roster = msg.roster
-        # The same roster tick after tick: checked once per run (tuples only: hashable).
-        if not (isinstance(roster, tuple) and _valid_rosters.get(roster) == bounds):
-            for agent, joined in roster:
-                if not 0 <= agent < n or not 0 <= joined <= ticks:
-                    raise MessageError(f"roster row ({agent}, {joined}) outside the run")
-            if isinstance(roster, tuple):
-                if len(_valid_rosters) >= _ROSTER_CACHE:
-                    _valid_rosters.clear()
-                _valid_rosters[roster] = bounds
-        for row in msg.detections:
-            if row[DET_KIND] not in _KINDS:
-                raise MessageError(f"detection of an unknown kind {row[DET_KIND]!r}")
+        _validate_reading(msg, bounds)
     elif isinstance(msg, NeighbourShare):
-        if len(msg.known) > n:
-            raise MessageError(f"{len(msg.known)} relay rows for a team of {n}")
-        for row in msg.known:
-            k = row[REL_ID]
-            if not (0 <= k < n and k == int(k)):
-                raise MessageError(f"relay row naming a robot outside 0..{n - 1}: {k!r}")
-        if msg.formation < 0:
-            raise MessageError(f"formation index {msg.formation}")
-        if msg.detour[2] not in (-1, 0, 1):
-            raise MessageError(f"detour side {msg.detour[2]!r}")
+        _validate_share(msg, n)
+
+
+def _validate_reading(msg: SensorReading, bounds: RunBounds) -> None:
+    n, ticks = bounds
+    roster = msg.roster
+    # The same roster tick after tick: checked once per run (tuples only: hashable).
+    if not (isinstance(roster, tuple) and _valid_rosters.get(roster) == bounds):
+        for agent, joined in roster:
+            if not 0 <= agent < n or not 0 <= joined <= ticks:
+                raise MessageError(f"roster row ({agent}, {joined}) outside the run")
+        if isinstance(roster, tuple):
+            if len(_valid_rosters) >= _ROSTER_CACHE:
+                _valid_rosters.clear()
+            _valid_rosters[roster] = bounds
+    for row in msg.detections:
+        if row[DET_KIND] not in _KINDS:
+            raise MessageError(f"detection of an unknown kind {row[DET_KIND]!r}")
+
+
+def _validate_share(msg: NeighbourShare, n: int) -> None:
+    if len(msg.known) > n:
+        raise MessageError(f"{len(msg.known)} relay rows for a team of {n}")
+    for row in msg.known:
+        k = row[REL_ID]
+        if not (0 <= k < n and k == int(k)):
+            raise MessageError(f"relay row naming a robot outside 0..{n - 1}: {k!r}")
+    if msg.formation < 0:
+        raise MessageError(f"formation index {msg.formation}")
+    if msg.detour[2] not in (-1, 0, 1):
+        raise MessageError(f"detour side {msg.detour[2]!r}")

@@ -338,14 +338,14 @@ def _node_options(args: argparse.Namespace, scenario: Scenario):
 
 
 def _plant(args: argparse.Namespace) -> int:
-    from formation.nodes import run_plant
+    from formation.plant_node import run_plant
 
     scenario = scenario_from_args(args)
     return run_plant(scenario, _node_options(args, scenario))
 
 
 def _agent(args: argparse.Namespace) -> int:
-    from formation.nodes import run_agent
+    from formation.agent_node import run_agent
 
     scenario = scenario_from_args(args)
     if not 0 <= args.id < scenario.n_agents:

@@ -199,7 +199,7 @@ class Launcher:
     def run(
         self, on_session: Callable | None = None, on_started: Callable | None = None
     ) -> RunResult:
-        sc, rt, opts = self.scenario, self.rt, self.opts
+        sc, opts = self.scenario, self.opts
         if not opts.spawn and (sc.fault_config.crashes or sc.fault_config.pauses):
             raise LaunchError("scheduled crashes and pauses need the launcher to start the "
                               "processes (not --attach)")  # fmt: skip
@@ -219,17 +219,7 @@ class Launcher:
             try:
                 if on_session is not None:
                     attached = on_session(session, self.run_id)
-                if opts.record_path and opts.spawn:
-                    self.children[keys.RECORDER] = self._start_recorder(opts.record_path)
-                if opts.spawn:
-                    for role in self.roles():
-                        self._spawn(role, self._argv(role))
-                self._wait_ready(set(self.roles()), rt.startup_timeout_s)
-                if not wait_matched(self.pub, rt.startup_timeout_s):
-                    raise LaunchError("no process listens to the launcher")
-                t_start = time.perf_counter()
-                self._send(ControlKind.START)
-                self.last_progress = (0, time.monotonic(), "")  # the watchdog counts from START
+                t_start = self._start_everyone()
                 if on_started is not None:
                     on_started(session, self.run_id)
                 self._until_plant_done()
@@ -277,6 +267,22 @@ class Launcher:
         if self._tmp is not None:
             self._tmp.cleanup()
         return result
+
+    def _start_everyone(self) -> float:
+        """Spawn the processes (unless attached), wait for every READY, send START; its time."""
+        opts, rt = self.opts, self.rt
+        if opts.record_path and opts.spawn:
+            self.children[keys.RECORDER] = self._start_recorder(opts.record_path)
+        if opts.spawn:
+            for role in self.roles():
+                self._spawn(role, self._argv(role))
+        self._wait_ready(set(self.roles()), rt.startup_timeout_s)
+        if not wait_matched(self.pub, rt.startup_timeout_s):
+            raise LaunchError("no process listens to the launcher")
+        t_start = time.perf_counter()
+        self._send(ControlKind.START)
+        self.last_progress = (0, time.monotonic(), "")  # the watchdog counts from START
+        return t_start
 
     def _interrupted(self) -> str:
         """Ctrl-C: tell every process, take the reports that still come (a few seconds)."""

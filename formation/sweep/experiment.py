@@ -215,34 +215,15 @@ def parse_experiment(
         n_seeds = seeds
     sample = get("sample", str, "grid", lambda v: None if v in SAMPLES else _one_of(SAMPLES))
     points = get("points", int, None, lambda v: None if v >= 1 else "must be >= 1")
-    if sample == "random" and points is None:
-        raise fail("experiment.points", "missing: a random sample needs a number of points")
-    if sample == "grid" and points is not None:
-        raise fail("experiment.points", 'only for sample = "random"')
     metrics = _patterns(get("metrics", list, ["*"]), "experiment.metrics", fail)
     plots = _patterns(get("plots", list, list(DEFAULT_PLOTS)), "experiment.plots", fail)
 
-    fixed = _flatten(_table(data, "set", fail), "set", fail, leaf=lambda v: not isinstance(v, dict))
-    if duration is not None:
-        if not duration > 0:
-            raise ExperimentError(f"--duration: must be > 0, got {duration}")
-        fixed["scenario.duration_s"] = float(duration)
+    fixed = _fixed(data, duration, fail)
     axes = _axes(_table(data, "axes", fail), fail)
     _check_keys(axes, fixed, path, duration is not None)
-    if sample == "random" and not axes:
-        raise fail("axes", "a random sample needs at least one axis")
-    for a in axes:
-        if a.values is None and sample == "grid" and a.num is None:
-            raise fail(f"axes.{a.name}.num", "missing: a range in a grid needs a number of points")
-
+    _check_sample(sample, points, axes, fail)
     baseline = get("baseline", dict, {})
-    names = {a.name: a for a in axes}
-    for key, value in baseline.items():
-        if key not in names:
-            raise fail(f"experiment.baseline.{key}", f"not an axis (axes: {', '.join(names)})")
-        levels = names[key].values
-        if levels is None or value not in levels:
-            raise fail(f"experiment.baseline.{key}", f"not one of the axis' values, got {value!r}")
+    _check_baseline(baseline, axes, fail)
     return Experiment(
         path=path,
         name=name,
@@ -261,6 +242,39 @@ def parse_experiment(
         plots=plots,
         baseline=dict(baseline),
     )
+
+
+def _fixed(data: dict, duration: float | None, fail) -> dict[str, Any]:
+    """The [set] table as dotted keys; ``duration`` (the --duration flag) overrides it."""
+    fixed = _flatten(_table(data, "set", fail), "set", fail, leaf=lambda v: not isinstance(v, dict))
+    if duration is not None:
+        if not duration > 0:
+            raise ExperimentError(f"--duration: must be > 0, got {duration}")
+        fixed["scenario.duration_s"] = float(duration)
+    return fixed
+
+
+def _check_sample(sample: str, points: int | None, axes: list[Axis], fail) -> None:
+    if sample == "random" and points is None:
+        raise fail("experiment.points", "missing: a random sample needs a number of points")
+    if sample == "grid" and points is not None:
+        raise fail("experiment.points", 'only for sample = "random"')
+    if sample == "random" and not axes:
+        raise fail("axes", "a random sample needs at least one axis")
+    for a in axes:
+        if a.values is None and sample == "grid" and a.num is None:
+            raise fail(f"axes.{a.name}.num", "missing: a range in a grid needs a number of points")
+
+
+def _check_baseline(baseline: dict, axes: list[Axis], fail) -> None:
+    """Each baseline key is an axis and its value one of that axis' values."""
+    names = {a.name: a for a in axes}
+    for key, value in baseline.items():
+        if key not in names:
+            raise fail(f"experiment.baseline.{key}", f"not an axis (axes: {', '.join(names)})")
+        levels = names[key].values
+        if levels is None or value not in levels:
+            raise fail(f"experiment.baseline.{key}", f"not one of the axis' values, got {value!r}")
 
 
 def _table(data: dict, key: str, fail) -> dict:
@@ -376,16 +390,24 @@ def _axis(name: str, spec: Any, fail) -> Axis:
     if "values" in spec:
         if set(spec) & _RANGE_KEYS:
             raise fail(at, "give values or a range (low, high, num), not both")
-        values = spec["values"]
-        if not isinstance(values, list) or not values:
-            raise fail(f"{at}.values", f"expected a non-empty list, got {values!r}")
-        if any(isinstance(v, dict) for v in values):
-            raise fail(f"{at}.values", "values must be plain values, not tables")
-        if len({json.dumps(v, sort_keys=True) for v in values}) != len(values):
-            raise fail(f"{at}.values", f"repeated value in {values!r}")
-        return Axis(name, tuple(keys), values=tuple(values))
+        return Axis(name, tuple(keys), values=_axis_values(spec["values"], at, fail))
     if "low" not in spec and "high" not in spec:
         raise fail(at, "needs values = [...] or a range (low, high)")
+    return _axis_range(name, tuple(keys), spec, fail)
+
+
+def _axis_values(values: Any, at: str, fail) -> tuple:
+    if not isinstance(values, list) or not values:
+        raise fail(f"{at}.values", f"expected a non-empty list, got {values!r}")
+    if any(isinstance(v, dict) for v in values):
+        raise fail(f"{at}.values", "values must be plain values, not tables")
+    if len({json.dumps(v, sort_keys=True) for v in values}) != len(values):
+        raise fail(f"{at}.values", f"repeated value in {values!r}")
+    return tuple(values)
+
+
+def _axis_range(name: str, keys: tuple[str, ...], spec: Any, fail) -> Axis:
+    at = f"axes.{name}"
     low, high = spec.get("low"), spec.get("high")
     for k, v in (("low", low), ("high", high)):
         if isinstance(v, bool) or not isinstance(v, (int, float)):
@@ -400,7 +422,7 @@ def _axis(name: str, spec: Any, fail) -> Axis:
         raise fail(f"{at}.log", f"expected a boolean, got {log!r}")
     if log and low <= 0:
         raise fail(f"{at}.low", f"must be > 0 on a log range, got {low}")
-    return Axis(name, tuple(keys), low=low, high=high, num=num, log=log)
+    return Axis(name, keys, low=low, high=high, num=num, log=log)
 
 
 def _check_keys(axes: list[Axis], fixed: dict, path: Path, duration_flag: bool) -> None:
