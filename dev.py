@@ -18,6 +18,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent
 VENV = ROOT / ".venv"
 BIN = VENV / ("Scripts" if os.name == "nt" else "bin")
+PACKAGES = ("formation", "agents", "plant", "bus", "dashboards", "model")
 
 
 def sh(*cmd: str | Path) -> None:
@@ -30,6 +31,10 @@ def ensure_venv(extras: str = "") -> None:
         venv.EnvBuilder(with_pip=True).create(VENV)
     spec = f".[{extras}]" if extras else "."
     sh(BIN / "python", "-m", "pip", "install", "--quiet", "--disable-pip-version-check", "-e", spec)
+    # An editable install leaves the project's modules uncompiled, and with
+    # PYTHONDONTWRITEBYTECODE set no process caches them: every plant and agent process
+    # of a run would compile them again (0.2 s of its start-up). Compiled once here.
+    sh(BIN / "python", "-m", "compileall", "-q", *PACKAGES)
 
 
 def check() -> None:
@@ -49,7 +54,10 @@ def main(argv: list[str]) -> int:
         elif what == "test":
             ensure_venv("test")
             check()
-            sh(BIN / "python", "-m", "pytest", "-q", *rest)
+            # Test files run in parallel on up to 4 cores (pytest-xdist), a file on one
+            # worker so that its module fixtures are computed once.
+            sh(BIN / "python", "-m", "pytest", "-q", "-n", "auto", "--maxprocesses", "4",
+               "--dist", "loadfile", *rest)  # fmt: skip
         elif what == "check":
             ensure_venv("test")
             check()

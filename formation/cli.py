@@ -404,7 +404,9 @@ def check_warnings(sc: Scenario) -> list[str]:
     return out
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(everything: bool = True) -> argparse.ArgumentParser:
+    """The ``formation`` command line; without ``everything``, not the dashboard and sweep
+    commands (a plant or agent process need not import them: 0.1 s of its start-up)."""
     parser = argparse.ArgumentParser(
         prog="formation", description="Distributed cooperative formation control of robot teams."
     )
@@ -427,6 +429,9 @@ def build_parser() -> argparse.ArgumentParser:
     cred.add_argument("rest", nargs=argparse.REMAINDER)
     router.add_argument("--credentials", type=Path, default=None,
                         help="secure router: the run's credentials folder (role router)")  # fmt: skip
+    if not everything:
+        parser.set_defaults(dashboard_handlers={})
+        return parser
     from dashboards import commands
     from formation.sweep import cli as sweep_cli
 
@@ -441,7 +446,7 @@ def main(argv: list[str] | None = None) -> int:
         # bus.security parses its own arguments: argparse's REMAINDER would keep a leading -h
         args = argparse.Namespace(command="credentials", rest=argv[1:], dashboard_handlers={})
     else:
-        args = build_parser().parse_args(argv)
+        args = build_parser(everything=argv[:1] not in (["plant"], ["agent"])).parse_args(argv)
     from bus.keys import BusKeyError
     from bus.security import CredentialsError
     from bus.session import BusConfigError

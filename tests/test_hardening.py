@@ -190,8 +190,8 @@ def test_ctrl_c_of_an_in_process_run_writes_a_partial_summary(tmp_path):
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
     )  # fmt: skip
     try:
-        # Imports cost about 1-2 s of CPU; 4 s of CPU means it is well inside the run.
-        _wait(lambda: _cpu_seconds(proc.pid) > 4.0, 120, "the run to be under way")
+        # Imports and set-up cost about 0.5-1 s of CPU; 2.5 s means it is inside the run.
+        _wait(lambda: _cpu_seconds(proc.pid) > 2.5, 120, "the run to be under way")
         os.killpg(proc.pid, signal.SIGINT)
         _, err = proc.communicate(timeout=180)  # the partial summary: a bound, not a wait
     finally:

@@ -14,6 +14,7 @@ import time
 
 import pytest
 
+from agents.protocol import ENUMERATE_UP_TO
 from bus import keys
 from bus.procs import start_router
 from bus.session import free_tcp_port, loopback_endpoint
@@ -80,10 +81,11 @@ def test_lockstep_processes_equal_inprocess_bit_for_bit():
 
 
 def test_a_team_large_enough_for_scipys_assignment_keeps_every_agent():
-    """Nine robots: the assignment uses scipy (agents.protocol.ENUMERATE_UP_TO). Imported at
+    """Eight robots: the assignment uses scipy (agents.protocol.ENUMERATE_UP_TO). Imported at
     the first protocol tick, every agent of the team missed the plant's deadline and was
     counted gone for the whole run; the import now happens before READY."""
-    sc = paper(0.5, **{"robots": [], "team.count": 9, "obstacles": []})
+    n = ENUMERATE_UP_TO + 1
+    sc = paper(0.5, **{"robots": [], "team.count": n, "obstacles": []})
     result = run(sc)
     assert result.extra["membership"] == []
     assert result.extra["bus"]["deadline_misses"] == 0
@@ -126,7 +128,7 @@ def test_faults_on_every_channel_bite_are_measured_and_keep_the_modes_equal():
 
 
 def test_a_crashed_agent_really_dies_comes_back_and_the_team_reforms():
-    sc = paper(14.0, **{"faults.crashes": [{"agent": 1, "at_s": 5.0, "down_s": 3.0}]})
+    sc = paper(7.0, **{"faults.crashes": [{"agent": 1, "at_s": 2.5, "down_s": 2.0}]})
     result = run(sc)
     pids = result.extra["processes"]["pids"]["agent/1"]
     assert len(pids) == 2 and pids[0] != pids[1]  # killed and started again
@@ -136,21 +138,22 @@ def test_a_crashed_agent_really_dies_comes_back_and_the_team_reforms():
     assert kinds == [("crash", 1), ("restart", 1)]
     h = result.history.arrays()
     t, team = h["t"], h["team_size"]
-    down = (t > 5.5) & (t < 8.0)
+    down = (t > 3.0) & (t < 4.5)
     assert (team[down][:, [0, 2]] == 2).all()  # the survivors re-formed without it
     assert (team[down][:, 1] == 0).all()
-    assert (team[t > 9.0] == 3).all()  # and with it once it was back
+    assert (team[t > 5.5] == 3).all()  # and with it once it was back
     assert digest(result) == digest(run_inprocess(sc, 0))
 
 
 def test_a_scheduled_pause_does_not_slow_the_run_and_is_accounted_for():
-    sc = paper(10.0, **{"faults.pauses": [{"agent": 2, "at_s": 3.0, "pause_s": 3.0}]})
+    # 2 s: longer than the link lease (1 s), so the stopped process loses its links
+    sc = paper(6.0, **{"faults.pauses": [{"agent": 2, "at_s": 2.0, "pause_s": 2.0}]})
     t0 = time.perf_counter()
     result = run(sc)
     wall = time.perf_counter() - t0
     s = summary_mod.build(sc, result, "processes", 0)
     assert [(e["kind"], e["agent"], e["t"]) for e in s["membership"]] == [
-        ("pause", 2, 3.0), ("resume", 2, 6.0)
+        ("pause", 2, 2.0), ("resume", 2, 4.0)
     ]  # fmt: skip
     assert s["fallen"] == 0 and s["bus"]["deadline_misses"] == 0
     assert wall < 120  # it ran at its pace (a crawl would take many minutes)
@@ -180,7 +183,7 @@ def test_an_agent_frozen_from_outside_does_not_hang_the_run():
 
 
 def test_malformed_messages_on_every_key_are_counted_and_ignored():
-    sc = paper(6.0)
+    sc = paper(3.0)
 
     def inject(session, run_id):
         for key in (
@@ -203,7 +206,7 @@ def test_malformed_messages_on_every_key_are_counted_and_ignored():
 
 
 def test_two_runs_at_once_do_not_see_each_other():
-    sc = paper(5.0)
+    sc = paper(3.0)
     out = {}
 
     def go(seed):
@@ -221,7 +224,7 @@ def test_two_runs_at_once_do_not_see_each_other():
 
 
 def test_client_mode_through_a_router():
-    sc = paper(4.0)
+    sc = paper(3.0)
     endpoint = loopback_endpoint(free_tcp_port())
     router = start_router(endpoint)
     try:

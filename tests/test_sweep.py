@@ -237,6 +237,8 @@ def test_an_interrupted_sweep_resumes_with_only_the_missing_runs(small, by_hand,
         "--out",
         str(out),
         "--no-report",
+        "--workers",
+        "1",  # a nanny and its worker: enough to see the cluster go with the command
     ]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     first = subprocess.Popen(
@@ -251,7 +253,7 @@ def test_an_interrupted_sweep_resumes_with_only_the_missing_runs(small, by_hand,
     stdout, stderr = first.communicate(timeout=60)
     assert first.returncode == 130, stderr
     assert "interrupted" in stdout and "run the same command to continue" in stdout
-    assert len(family) >= 2  # the embedded cluster's worker processes ...
+    assert len(family) >= 2  # the embedded cluster's nanny and worker processes ...
     _, alive = psutil.wait_procs(family, timeout=10)
     assert not alive  # ... are gone with it
     kept = {p.name: p.read_text() for p in (out / "rows").glob("*.json")}
