@@ -146,14 +146,15 @@ def test_a_crashed_agent_really_dies_comes_back_and_the_team_reforms():
 
 
 def test_a_scheduled_pause_does_not_slow_the_run_and_is_accounted_for():
-    # 2 s: longer than the link lease (1 s), so the stopped process loses its links
-    sc = paper(6.0, **{"faults.pauses": [{"agent": 2, "at_s": 2.0, "pause_s": 2.0}]})
+    # 2 s: longer than the link lease (1 s), so the stopped process loses its links; one
+    # tick after a protocol tick, so that its share of that tick may not be flushed yet
+    sc = paper(6.0, **{"faults.pauses": [{"agent": 2, "at_s": 2.005, "pause_s": 2.0}]})
     t0 = time.perf_counter()
     result = run(sc)
     wall = time.perf_counter() - t0
     s = summary_mod.build(sc, result, "processes", 0)
     assert [(e["kind"], e["agent"], e["t"]) for e in s["membership"]] == [
-        ("pause", 2, 2.0), ("resume", 2, 4.0)
+        ("pause", 2, 2.005), ("resume", 2, 4.005)
     ]  # fmt: skip
     assert s["fallen"] == 0 and s["bus"]["deadline_misses"] == 0
     assert wall < 120  # it ran at its pace (a crawl would take many minutes)
