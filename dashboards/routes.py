@@ -63,13 +63,14 @@ ROBOT_SERIES = (
     ("C_R", "C_R"),
 )
 WORLD_SERIES = ("min_clearance_obstacle", "min_clearance_robot", "min_clearance_so_far")
+# Text-log level per event kind (formation.telemetry.EVENT_KINDS; the rest are INFO). A
+# collision is a contact event of the plant (robot-obstacle, robot-wall or robot-robot).
 EVENT_LEVELS = {
-    "collision": "ERROR", "contact": "ERROR", "fall": "ERROR", "crash": "ERROR",
-    "fault": "WARN", "stall": "WARN", "restart": "WARN", "firmware": "WARN",
+    "collision": "ERROR", "fall": "ERROR", "crash": "ERROR", "gone": "ERROR",
+    "fault": "WARN", "restart": "WARN", "pause": "WARN", "firmware_on": "WARN",
 }  # fmt: skip
-MARKERS = {"collision": Paths.COLLISIONS, "contact": Paths.COLLISIONS, "fall": Paths.FALLS}
-# The bus stream's channel column; formation.telemetry.BUS_CHANNELS when it defines them.
-CHANNELS = getattr(tm, "BUS_CHANNELS", ("sensor", "command", "share"))
+MARKERS = {"collision": Paths.COLLISIONS, "fall": Paths.FALLS}
+CHANNELS = tm.BUS_CHANNELS  # the bus stream's channel column
 
 
 def agent_index(source: str) -> int | None:
@@ -86,7 +87,7 @@ def robot_index(stream: str) -> int | None:
 
 def event_kind(code: float) -> str:
     """The name of event kind ``code`` in ``formation.telemetry.EVENT_KINDS``, else "other"."""
-    kinds = tm.EVENT_KINDS  # looked up now: the runtime may have appended kinds
+    kinds = tm.EVENT_KINDS
     k = int(code) if np.isfinite(code) else -1
     return kinds[k] if 0 <= k < len(kinds) else "other"
 

@@ -9,8 +9,10 @@ traceback.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -96,6 +98,11 @@ class PlantReport:
 
     @classmethod
     def from_json(cls, text: str, n_agents: int) -> PlantReport:
+        with _refusing("plant report"):
+            return cls._from_json(text, n_agents)
+
+    @classmethod
+    def _from_json(cls, text: str, n_agents: int) -> PlantReport:
         w = "plant report"
         d = _loads(text, w)
         n = n_agents
@@ -130,12 +137,12 @@ class PlantReport:
             deadline_misses={
                 int(k): int(v) for k, v in _need(d, "deadline_misses", dict, w).items()
             },
-            membership=_need(d, "membership", list, w),
+            membership=_membership(_need(d, "membership", list, w), n_agents, w),
             firmware_takeovers=_need(d, "firmware_takeovers", int, w),
             fault_seed=_need(d, "fault_seed", int, w),
             motion=_motion(d.get("motion", {}), n_agents, w),
-            receive=d.get("receive", {}),
-            telemetry_sent=d.get("telemetry_sent", {}),
+            receive=_receive(d.get("receive", {}), w),
+            telemetry_sent=_stream_counts(d.get("telemetry_sent", {}), w),
         )
 
 
@@ -171,6 +178,11 @@ class AgentReport:
 
     @classmethod
     def from_json(cls, text: str, n_agents: int) -> AgentReport:
+        with _refusing("agent report"):
+            return cls._from_json(text, n_agents)
+
+    @classmethod
+    def _from_json(cls, text: str, n_agents: int) -> AgentReport:
         w = "agent report"
         d = _loads(text, w)
         agent = _need(d, "agent", int, w)
@@ -196,8 +208,8 @@ class AgentReport:
             links=_links(_need(d, "links", dict, w), w),
             delays=_delays(_need(d, "delays", dict, w), w),
             counters=counters,
-            receive=d.get("receive", {}),
-            telemetry_sent=d.get("telemetry_sent", {}),
+            receive=_receive(d.get("receive", {}), w),
+            telemetry_sent=_stream_counts(d.get("telemetry_sent", {}), w),
         )
 
 
@@ -233,6 +245,48 @@ def _motion(d: Any, n: int, where: str) -> dict[str, list[float]]:
         if key in d:
             out[key] = _array(d[key], (n,), where).tolist()
     return out
+
+
+@contextlib.contextmanager
+def _refusing(where: str) -> Iterator[None]:
+    """A value of the wrong type deep inside a report (``int("x")``) is a ReportError too."""
+    try:
+        yield
+    except ReportError:
+        raise
+    except (TypeError, ValueError, KeyError, AttributeError) as exc:
+        raise ReportError(f"{where}: {type(exc).__name__}: {exc}") from None
+
+
+def _membership(events: list, n: int, where: str) -> list[dict]:
+    """Membership events: ``{"tick", "t", "kind", "agent", "scheduled"}`` each."""
+    for e in events:
+        if not (isinstance(e, dict) and isinstance(e.get("tick"), int)
+                and isinstance(e.get("t"), int | float) and isinstance(e.get("kind"), str)
+                and isinstance(e.get("agent"), int) and 0 <= e["agent"] < n):  # fmt: skip
+            raise ReportError(f"{where}: bad membership event {e!r}")
+    return events
+
+
+def _receive(d: Any, where: str) -> dict[str, dict]:
+    """What each subscription received: ``{key: {counter: value}}``."""
+    if not (isinstance(d, dict) and all(isinstance(v, dict) for v in d.values())):
+        raise ReportError(f"{where}: receive must be a table of tables")
+    return d
+
+
+def _stream_counts(d: Any, where: str) -> dict[str, dict[str, int]]:
+    """Telemetry sent: ``{stream: {"batches": int, "rows": int}}`` (what the recorder checks)."""
+
+    def count(v: Any) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+    if not (isinstance(d, dict) and all(
+        isinstance(c, dict) and count(c.get("batches")) and count(c.get("rows"))
+        for c in d.values()
+    )):  # fmt: skip
+        raise ReportError(f"{where}: telemetry_sent must be {{stream: {{batches, rows}}}}")
+    return d
 
 
 def _loads(text: str, where: str) -> dict:

@@ -418,3 +418,13 @@ def test_view_without_display_only_records(tmp_path, monkeypatch, capsys) -> Non
     rec.close()
     assert "not viewing live" in capsys.readouterr().err
     assert len(read_recording(tmp_path / "v.rrd").entity(Paths.robot(0))) == sc.ticks
+
+
+def test_event_levels_and_markers_name_kinds_the_runtime_emits() -> None:
+    """A level or marker keyed by a kind no event has never applies (it once named
+    "contact", "stall" and "firmware", which are not event kinds)."""
+    from dashboards.routes import EVENT_LEVELS, MARKERS
+    from formation.telemetry import EVENT_KINDS
+
+    assert set(EVENT_LEVELS) <= set(EVENT_KINDS)
+    assert set(MARKERS) <= set(EVENT_KINDS)

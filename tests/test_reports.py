@@ -1,0 +1,84 @@
+"""formation/reports.py: the DONE reports of the plant and the agents, and what they refuse."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from formation.loop import AgentLoop, Membership, PlantLoop, ProcessEvent
+from formation.reports import AgentReport, PlantReport, ReportError, parse_report
+from formation.scenario import load
+
+
+@pytest.fixture(scope="module")
+def texts() -> dict[str, str]:
+    """A plant's and an agent's report after a few ticks of the paper's team."""
+    sc = load("paper", {"scenario.duration_s": 0.2})
+    plant = PlantLoop(sc.world, sc.fault_config, 0, 0, sc.formation_every)
+    agent = AgentLoop(sc.agents[1], sc.fault_config, 0)
+    roster = Membership(sc.n_agents).roster
+    for _ in range(20):
+        (reading,) = plant.readings(roster, [1])
+        agent.offer_reading(reading)
+        cmd, _ = agent.tick(reading)
+        plant.offer_command(cmd)
+        plant.step()
+    membership = [ProcessEvent(3, "pause", 2), ProcessEvent(9, "resume", 2)]
+    return {
+        "plant": plant.report(membership, 0.1, {2: 1}).to_json(),
+        "agent": agent.report(share_waits=0).to_json(),
+    }
+
+
+def test_reports_round_trip_through_json(texts) -> None:
+    plant = parse_report(texts["plant"], 3)
+    agent = parse_report(texts["agent"], 3)
+    assert isinstance(plant, PlantReport) and isinstance(agent, AgentReport)
+    assert plant.ticks == 20 and plant.deadline_misses == {2: 1}
+    assert [e["kind"] for e in plant.membership] == ["pause", "resume"]
+    assert agent.agent == 1 and agent.samples and agent.samples[0].tick == 0
+    assert PlantReport.from_json(plant.to_json(), 3).to_json() == plant.to_json()
+    assert AgentReport.from_json(agent.to_json(), 3).to_json() == agent.to_json()
+
+
+AGENT_DEFECTS = [
+    ({"switches": [["x", 1, 2]]}, "ValueError"),  # float("x") once escaped as a traceback
+    ({"samples": [[0, 0.0, [0, 0], 0, 3, False, 7]]}, "bad sample row"),
+    ({"agent": 5}, "agent 5 outside 0..2"),
+    ({"counters": {"ticks": "many"}}, "counters must be integers"),
+    ({"telemetry_sent": "junk"}, "telemetry_sent must be"),
+    ({"telemetry_sent": {"robot": {"batches": -1, "rows": 3}}}, "telemetry_sent must be"),
+    ({"receive": {"key": 3}}, "receive must be a table of tables"),
+    ({"links": {"0->1": {"sent": 1.5}}}, "counts must be integers"),
+]
+
+
+@pytest.mark.parametrize(("change", "message"), AGENT_DEFECTS)
+def test_a_malformed_agent_report_is_refused_with_what_is_wrong(texts, change, message) -> None:
+    d = {**json.loads(texts["agent"]), **change}
+    with pytest.raises(ReportError, match=message):
+        parse_report(json.dumps(d), 3)
+
+
+PLANT_DEFECTS = [
+    ({"deadline_misses": {"two": 1}}, "ValueError"),
+    ({"membership": [{"tick": 3, "t": 0.0, "kind": "pause", "agent": 9}]}, "bad membership"),
+    ({"membership": ["pause"]}, "bad membership"),
+    ({"samples": [[0, 0.0, [[0, 0]], [0], [0]]]}, "shape"),
+    ({"final_states": "none"}, "final_states must be"),
+    ({"telemetry_sent": {"plant": {"rows": 3}}}, "telemetry_sent must be"),
+]
+
+
+@pytest.mark.parametrize(("change", "message"), PLANT_DEFECTS)
+def test_a_malformed_plant_report_is_refused_with_what_is_wrong(texts, change, message) -> None:
+    d = {**json.loads(texts["plant"]), **change}
+    with pytest.raises(ReportError, match=message):
+        parse_report(json.dumps(d), 3)
+
+
+@pytest.mark.parametrize("text", ["", "[1, 2]", '{"role": "router"}', "\x00"])
+def test_what_is_no_report_at_all_is_refused(text) -> None:
+    with pytest.raises(ReportError):
+        parse_report(text, 3)
