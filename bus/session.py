@@ -504,6 +504,45 @@ def client_config(router: str, **kw: Any) -> BusConfig:
     return BusConfig(mode="client", connect=(router,), **kw)
 
 
+def tuning_of(base: BusConfig | None) -> dict[str, Any]:
+    """What a process takes from a run's base configuration (a scenario's ``[bus]``)
+    whatever its place in the topology (member, hub or router client): the link lease and
+    the low-latency transport."""
+    if base is None:
+        return {}
+    return {"lease_ms": base.lease_ms, "lowlatency": base.lowlatency}
+
+
+def process_config(
+    connect: str | None,
+    router: str | None,
+    listen: str | None,
+    base: BusConfig | None,
+    credentials: str | os.PathLike[str] | None = None,
+    role: str | None = None,
+    run_id: str | None = None,
+) -> BusConfig:
+    """The bus configuration of one process of a run (plant, agent, recorder): from its
+    flags (``--router``, ``--connect``, ``--listen``) with the base's tuning, else the base
+    (a scenario's ``[bus]``), else the ``FORMATION_ZENOH_*`` environment; with
+    ``credentials`` (the run's folder) secure as ``role``, for ``run_id`` if given."""
+    if credentials is not None and role is None:
+        raise BusConfigError("secure mode needs the process's role for its credentials")
+    secure = credentials is not None
+    tuning = tuning_of(base)
+    if router:
+        cfg = client_config(router, secure=secure, **tuning)
+    elif connect:
+        cfg = member_config(connect, secure=secure, **tuning)
+    elif listen:
+        cfg = hub_config(listen, secure=secure, **tuning)
+    else:
+        cfg = BusConfig.from_env(base=base) if base else BusConfig.from_env()
+    if credentials is not None and role is not None:
+        return cfg.with_credentials(credentials, role, run_id=run_id)
+    return cfg
+
+
 def router_config(listen_endpoint: str, **kw: Any) -> BusConfig:
     """Router config listening on ``listen_endpoint``."""
     return BusConfig(mode="router", listen=(listen_endpoint,), **kw)

@@ -38,7 +38,7 @@ from bus import keys
 from bus.endpoint import Fifo, MismatchError, Subscription
 from bus.liveliness import AliveEvent, AliveWatcher, declare_alive
 from bus.messages import Control, ControlKind, Telemetry, decode
-from bus.session import BusConfig, client_config, hub_config, member_config, open_session
+from bus.session import BusConfig, open_session, process_config
 from dashboards.recording import RecorderReport
 from dashboards.rrd import RecordingPathError, check_writable
 from dashboards.signals import install_signal_handlers, restore_signal_handlers
@@ -293,20 +293,10 @@ def add_record_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def _bus_config(args: argparse.Namespace, scenario: Any) -> BusConfig:
-    secure = args.credentials is not None
-    if args.router:
-        cfg = client_config(args.router, secure=secure)
-    elif args.connect:  # FORMATION_ZENOH_MODE=client: --connect names a router
-        env = BusConfig.from_env()
-        make = client_config if env.mode == "client" else member_config
-        cfg = make(args.connect, secure=secure)
-    elif args.listen:
-        cfg = hub_config(args.listen, secure=secure)
-    else:  # the scenario's [bus] table, then FORMATION_ZENOH_* (as the plant and agents)
-        cfg = BusConfig.from_env(base=scenario.bus) if scenario.bus else BusConfig.from_env()
-    if secure:
-        cfg = cfg.with_credentials(args.credentials, "recorder", run_id=args.run_id)
-    return cfg
+    """As the plant's and the agents' (the same flags, the scenario's [bus] tuning)."""
+    creds = str(args.credentials) if args.credentials is not None else None
+    return process_config(args.connect, args.router, args.listen, scenario.bus, creds,
+                          "recorder", run_id=args.run_id)  # fmt: skip
 
 
 _SAY = threading.Lock()

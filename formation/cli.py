@@ -324,16 +324,15 @@ def _add_node(sub, name: str, help_: str) -> argparse.ArgumentParser:
 
 def _node_options(args: argparse.Namespace, scenario: Scenario):
     from bus.keys import check_run
-    from formation.launcher import node_bus_config
+    from bus.session import process_config
     from formation.nodes import NodeOptions
 
     check_run(args.run_id)
     seed = scenario.seed if args.seed is None else args.seed
     role = "plant" if args.command == "plant" else f"agent/{args.id}"
     creds = str(args.credentials.resolve()) if args.credentials else None
-    bus = node_bus_config(args.connect, args.router, args.listen, scenario, creds, role)
-    if bus.credentials is not None:
-        bus.credentials.require_run(args.run_id)
+    bus = process_config(args.connect, args.router, args.listen, scenario.bus, creds, role,
+                         run_id=args.run_id)  # fmt: skip
     return NodeOptions(args.run_id, bus, seed, scenario.runtime.clock, args.publish_telemetry)
 
 

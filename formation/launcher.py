@@ -33,15 +33,13 @@ from bus.liveliness import AliveWatcher, declare_alive
 from bus.messages import Control, ControlKind, RunBounds, encode
 from bus.procs import Child
 from bus.session import (
-    BusConfig,
-    BusConfigError,
     client_config,
     free_tcp_port,
     hub_config,
     loopback_endpoint,
-    member_config,
     open_session,
     publisher,
+    tuning_of,
     wait_matched,
 )
 from formation.journal import read_journal
@@ -112,7 +110,7 @@ class Launcher:
         self.run_id = opts.run_id or keys.new_run_id()
         secure = opts.secure or opts.credentials is not None or bool(sc.bus and sc.bus.secure)
         self.secure = secure
-        tuning = bus_tuning(sc)
+        tuning = tuning_of(sc.bus)
         router, hub = opts.router, None
         if sc.bus is not None and router is None:
             # The scenario's [bus] picks the topology when no flag does.
@@ -310,11 +308,9 @@ class Launcher:
         it misses nothing."""
         o = self.opts
         argv = [o.python, "-m", "formation.cli", "record", *o.scenario_args,
-                "--run-id", self.run_id, "--out", str(Path(path).resolve()),
-                "--connect", self.bus_args[1], *self.bus_args[2:]]  # fmt: skip
+                "--run-id", self.run_id, "--out", str(Path(path).resolve()), *self.bus_args]  # fmt: skip
         argv += ["--view"] if o.view else []
-        env = {"FORMATION_ZENOH_MODE": "client"} if self.router else None
-        child = Child(argv, env=env)
+        child = Child(argv)
         try:
             child.wait_line("READY recorder", self.rt.startup_timeout_s)
         except Exception as exc:  # noqa: BLE001 - any failure to start is one line
@@ -523,38 +519,3 @@ def _recording(child: Child, path: str, result: RunResult) -> dict:
         RecorderReport.from_output(child.output),
         exit_code=child.proc.returncode,
     )
-
-
-def bus_tuning(scenario: Scenario) -> dict[str, Any]:
-    """The scenario's [bus] settings that apply whoever picks the topology (the launcher's
-    hub or router): the link lease and the low-latency transport."""
-    if scenario.bus is None:
-        return {}
-    return {"lease_ms": scenario.bus.lease_ms, "lowlatency": scenario.bus.lowlatency}
-
-
-def node_bus_config(
-    connect: str | None,
-    router: str | None,
-    listen: str | None,
-    scenario: Scenario,
-    credentials: str | None = None,
-    role: str | None = None,
-) -> BusConfig:
-    """A child's bus configuration from its flags, else the scenario's [bus], else the env;
-    with ``credentials`` (the run's folder) secure as ``role``."""
-    secure = credentials is not None
-    if secure and role is None:
-        raise BusConfigError("secure mode needs the process's role for its credentials")
-    tuning = bus_tuning(scenario)
-    if router:
-        cfg = client_config(router, secure=secure, **tuning)
-    elif connect:
-        cfg = member_config(connect, secure=secure, **tuning)
-    elif listen:
-        cfg = hub_config(listen, secure=secure, **tuning)
-    else:
-        cfg = BusConfig.from_env(base=scenario.bus) if scenario.bus else BusConfig.from_env()
-    if credentials is not None and role is not None:  # secure
-        return cfg.with_credentials(credentials, role)
-    return cfg

@@ -16,6 +16,7 @@ from bus.session import (
     free_tcp_port,
     hub_config,
     member_config,
+    process_config,
     router_config,
 )
 
@@ -179,3 +180,21 @@ def test_free_tcp_port_is_bindable_on_loopback() -> None:
     with socket.socket() as s:
         s.bind(("127.0.0.1", port))
     assert len({free_tcp_port() for _ in range(5)}) > 1
+
+
+def test_every_process_of_a_run_takes_the_bases_tuning_whatever_its_flags() -> None:
+    """The plant, the agents and the recorder resolve their configuration the same way
+    (the recorder once dropped the scenario's lease and low-latency transport)."""
+    base = BusConfig(lease_ms=2500, lowlatency=True)
+    hub = "tcp/127.0.0.1:7000"
+    member = process_config(hub, None, None, base)
+    client = process_config(None, hub, None, base)
+    owner = process_config(None, None, hub, base)
+    assert (member.mode, member.connect) == ("peer", (hub,))
+    assert (client.mode, client.connect) == ("client", (hub,))
+    assert owner.listen == (hub,)
+    for cfg in (member, client, owner):
+        assert (cfg.lease_ms, cfg.lowlatency) == (2500, True)
+    assert process_config(hub, None, None, None).lease_ms == BusConfig().lease_ms
+    with pytest.raises(BusConfigError, match="role"):
+        process_config(hub, None, None, base, credentials="/nowhere")
