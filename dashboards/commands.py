@@ -73,6 +73,7 @@ def add_view_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
+    """``formation view PATH``: a recording (or a run folder's) in the viewer, its blueprint."""
     path = Path(args.path)
     if path.is_dir():
         path = path / "recording.rrd"
@@ -133,6 +134,7 @@ def add_report_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    """``formation report RUN...``: the paper's figures and a table of several runs."""
     from dashboards.report import ReportError, make_report  # matplotlib: only when drawing
 
     try:

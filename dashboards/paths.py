@@ -126,14 +126,6 @@ class Paths:
         return f"plots/robots/{i}/{controller}/{group}"
 
     @staticmethod
-    def l1(i: int, name: str) -> str:
-        return Paths.controller(i, "l1", name)
-
-    @staticmethod
-    def pid(i: int, name: str) -> str:
-        return Paths.controller(i, "pid", name)
-
-    @staticmethod
     def bus_link(src: int | str, dst: int | str, name: str, channel: str | None = None) -> str:
         """``plots/bus/[<channel>/]<src>_to_<dst>/<name>``; name is ``counts`` or ``delay``."""
         where = f"{channel}/" if channel else ""

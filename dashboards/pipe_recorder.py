@@ -227,27 +227,13 @@ def child_main(stream: BinaryIO) -> int:
             else:
                 malformed += 1
     except SystemExit:
-        stopped_by = "SIGTERM"
+        stopped_by = "signal SIGTERM"  # as the recorder process says it
     finally:
         recorder.close()
-    st = recorder.stats()
-    path = Path(header["path"])
-    report = RecorderReport(
-        run_id=header["run_id"],
-        path=str(path),
-        stopped_by=stopped_by,
-        counts=recorder.counts(),
-        errors=st["errors"],
-        duplicates=st["duplicates"],
-        late=st["late"],
-        malformed=malformed,
-        missing_seq={k: v["missing_seq"] for k, v in st["streams"].items() if v["missing"]},
-        file_bytes=path.stat().st_size if path.exists() else 0,
-    )
-    try:
+    report = RecorderReport.of(recorder, header["run_id"], header["path"], stopped_by,
+                               malformed=malformed)  # fmt: skip
+    with contextlib.suppress(BrokenPipeError):  # the parent is gone (killed): the file stays
         print(report.to_json(), flush=True)
-    except BrokenPipeError:  # the parent is gone (killed): the file is what it leaves
-        return 0
     return 0
 
 

@@ -316,10 +316,6 @@ class Recorder:
             return out
 
     # -- closing -------------------------------------------------------------------------------
-    @property
-    def closed(self) -> bool:
-        return self._closed
-
     def flush(self) -> None:
         """Log what is held, checkpoint, and push it all to the file (which stays open)."""
         with self._lock:

@@ -240,21 +240,12 @@ def run_recorder_process(
     finally:
         recorder.close()
         restore_signal_handlers(recorder.close, previous)
-    st = recorder.stats()
-    return RecorderReport(
-        run_id=run_id,
-        path=str(out),
-        stopped_by=watch.reason or "error",
-        counts=recorder.counts(),
-        errors=st["errors"],
-        duplicates=st["duplicates"],
-        late=st["late"],
+    return RecorderReport.of(
+        recorder, run_id, out, watch.reason or "error",
         malformed=bus_stats["subscription"]["rejected"],
         control_ignored=watch.ignored + rejected_control,
-        missing_seq={k: v["missing_seq"] for k, v in st["streams"].items() if v["missing"]},
-        file_bytes=Path(out).stat().st_size if Path(out).exists() else 0,
         wall_s=round(time.monotonic() - t0, 3),
-    )
+    )  # fmt: skip
 
 
 # -- the command line ------------------------------------------------------------------------

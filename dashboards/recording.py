@@ -20,9 +20,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dashboards.rrd import RecordingInspection, inspect_recording, repair_recording
-
-Counts = dict[str, dict[str, dict[str, int]]]  # {source: {stream: {"batches": b, "rows": r}}}
+from dashboards.rrd import Counts, RecordingInspection, inspect_recording, repair_recording
 
 
 class ReportFormatError(ValueError):
@@ -158,7 +156,7 @@ class RecorderReport:
     run_id: str
     path: str
     stopped_by: str
-    counts: Counts  # batches and rows logged per source and stream
+    counts: Counts  # distinct batches and rows received per source and stream (as sent)
     errors: int = 0  # batches that could not be logged
     duplicates: int = 0  # batches received twice (logged once)
     late: int = 0  # batches that came after the file was closed
@@ -167,6 +165,26 @@ class RecorderReport:
     missing_seq: dict[str, list[int]] = field(default_factory=dict)  # per stream, seq gaps
     file_bytes: int = 0
     wall_s: float = 0.0
+
+    @classmethod
+    def of(cls, recorder: Any, run_id: str, path: str | Path, stopped_by: str,
+           **more: Any) -> RecorderReport:  # fmt: skip
+        """The report of a closed ``recorder`` (:class:`dashboards.recorder.Recorder`) that
+        wrote ``path``; ``more``: what only its process knows (malformed payloads, ...)."""
+        st = recorder.stats()
+        p = Path(path)
+        return cls(
+            run_id=run_id,
+            path=str(p),
+            stopped_by=stopped_by,
+            counts=recorder.counts(),
+            errors=st["errors"],
+            duplicates=st["duplicates"],
+            late=st["late"],
+            missing_seq={k: v["missing_seq"] for k, v in st["streams"].items() if v["missing"]},
+            file_bytes=p.stat().st_size if p.exists() else 0,
+            **more,
+        )
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

@@ -28,13 +28,13 @@ import pyarrow as pa
 
 from dashboards.figures import (
     MAP_WIDTH_IN,
+    colour,
     map_aspect,
     plot_error,
     plot_trajectories,
     plt,
     trajectory_bounds,
 )
-from dashboards.palette import mpl, robot_colour
 from dashboards.paths import TICK, TIME, Paths
 from dashboards.runinfo import RunInfo
 from formation.history import team_error
@@ -367,10 +367,6 @@ def find_runs(paths: list[str | Path]) -> list[Run]:
 
 
 # -- figures ---------------------------------------------------------------------------------
-def _colour(k: int) -> tuple[float, float, float]:
-    return mpl(robot_colour(k))
-
-
 def _slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9]+", "_", text).strip("_").lower()
 
@@ -405,7 +401,7 @@ def fig_pair(runs: list[Run], out: Path) -> Path:
             run.history,
             run.switches,
             title=f"Formation error, {run.label}",
-            colour=_colour(col),
+            colour=colour(col),
             reference=run.reference,
         )
     fig.tight_layout()
@@ -420,7 +416,7 @@ def fig_compare(runs: list[Run], out: Path) -> Path:
     fig, ax = plt.subplots(figsize=(9, 4))
     for k, run in enumerate(runs):
         t, e = team_error_of(run)
-        ax.plot(t, e, lw=1.2, color=_colour(k), label=run.label)
+        ax.plot(t, e, lw=1.2, color=colour(k), label=run.label)
     ax.set_yscale("log")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("formation error (m)")
@@ -522,7 +518,7 @@ def fig_faults(run: Run, out: Path) -> Path:
     if series:
         ax = axes[2]
         for k, (name, (ts, frac)) in enumerate(sorted(series.items())):
-            ax.plot(ts, frac, lw=1, color=_colour(k), label=name)
+            ax.plot(ts, frac, lw=1, color=colour(k), label=name)
         ax.set_ylabel("dropped / sent")
         ax.legend(fontsize=6, ncol=3)
         ax.grid(alpha=0.3)

@@ -25,8 +25,8 @@ def install_signal_handlers(
 
     With ``on_signal``, a signal only calls it with the signal number (the
     caller's loop ends and closes). Without, SIGINT raises ``KeyboardInterrupt`` and SIGTERM
-    ``SystemExit(143)`` in the main thread, so ``finally`` blocks run, and
-    ``close`` is also registered to run at exit whatever the caller does.
+    ``SystemExit(143)`` in the main thread, so ``finally`` blocks run. Either way ``close``
+    is also registered to run at exit, whatever the caller does (it must be idempotent).
     Main thread only (returns {} elsewhere: signals cannot be handled there).
     """
     if threading.current_thread() is not threading.main_thread():

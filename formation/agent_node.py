@@ -49,6 +49,8 @@ def run_agent(scenario: Scenario, agent_id: int, opts: NodeOptions) -> int:
 
 
 class AgentProcess:
+    """One agent's side of a distributed run: its brain, ticked by the readings it gets."""
+
     def __init__(self, node: Node, agent_id: int) -> None:
         self.node = node
         sc = self.sc = node.scenario
@@ -159,6 +161,7 @@ class AgentProcess:
             self.finished.set()
 
     def tick_once(self, reading: SensorReading) -> None:
+        """The brain's tick for ``reading``, then its command (first) and share out."""
         loop = self.loop
         trace = self.trace
         if trace is not None:
@@ -180,6 +183,8 @@ class AgentProcess:
             self.journal.write(loop, reading.tick)  # after the sends: off the critical path
 
     def run(self) -> int:
+        """READY, START, ticks until the run ends (lock-step or real time), then DONE with
+        this incarnation's report; the process's exit status."""
         node, rt = self.node, self.rt
         why = self._start()
         if why is not None:

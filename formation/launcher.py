@@ -56,6 +56,8 @@ class LaunchError(RuntimeError):
 
 @dataclass
 class LaunchOptions:
+    """How ``formation run`` starts a distributed run (from the CLI's flags)."""
+
     scenario_args: list[str]  # passed to every child: scenario path and --set overrides
     seed: int
     clock: str = "lockstep"
@@ -197,6 +199,9 @@ class Launcher:
     def run(
         self, on_session: Callable | None = None, on_started: Callable | None = None
     ) -> RunResult:
+        """The whole run: spawn, START, the plant's progress, the reports, STOP; every child
+        stopped however it ends. ``on_session``/``on_started``: hooks for tests (a session
+        of the launcher's, its run id)."""
         sc, opts = self.scenario, self.opts
         if not opts.spawn and (sc.fault_config.crashes or sc.fault_config.pauses):
             raise LaunchError("scheduled crashes and pauses need the launcher to start the "
@@ -319,7 +324,7 @@ class Launcher:
         return child
 
     def _wait_ready(self, roles: set[str], timeout: float) -> None:
-        want = {self._sender_role(r): r for r in roles}
+        want = {self._sender_id(r): r for r in roles}
         ready: set[str] = set()
         deadline = time.monotonic() + timeout
         while set(want.values()) - ready:
@@ -339,7 +344,7 @@ class Launcher:
                                   f"{', '.join(missing)}" + (f" ({words})" if words else ""))  # fmt: skip
 
     @staticmethod
-    def _sender_role(role: str) -> int:
+    def _sender_id(role: str) -> int:
         return keys.control_sender_id(role if role == keys.PLANT else int(role.split("/")[1]))
 
     def _last_words(self, role: str) -> str:
@@ -371,11 +376,11 @@ class Launcher:
                     raise LaunchError("the plant is gone (its liveliness token disappeared)")
                 self._watchdog()
                 continue
-            if msg.kind == ControlKind.PROGRESS and msg.sender == self._sender_role(keys.PLANT):
+            if msg.kind == ControlKind.PROGRESS and msg.sender == self._sender_id(keys.PLANT):
                 self.last_progress = (msg.tick, time.monotonic(), msg.text)
                 if self.progress is not None:
                     self.progress(msg.tick, self.scenario.ticks)
-            elif msg.kind == ControlKind.FAULT and msg.sender == self._sender_role(keys.PLANT):
+            elif msg.kind == ControlKind.FAULT and msg.sender == self._sender_id(keys.PLANT):
                 self._process_fault(msg)
                 self.last_progress = (msg.tick, time.monotonic(), "")
             elif msg.kind == ControlKind.DONE:
@@ -402,7 +407,7 @@ class Launcher:
             self.bad_reports.append(f"from sender {msg.sender}: {exc}")
             log.warning("launcher: refused a report from sender %s: %s", msg.sender, exc)
             return None
-        expected = self._sender_role(keys.PLANT if isinstance(rep, PlantReport) else rep.role)
+        expected = self._sender_id(keys.PLANT if isinstance(rep, PlantReport) else rep.role)
         if msg.sender != expected:
             self.bad_reports.append(f"sender {msg.sender} sent a report for {rep.role}")
             return None

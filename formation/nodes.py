@@ -33,7 +33,7 @@ reading, unless it must wait (before START, or for late shares at a protocol
 tick): then its main thread takes it, so Zenoh's thread never blocks.
 
 ``FORMATION_TRACE=FOLDER`` makes each process record per-tick timestamps
-(:class:`TickTrace`); ``benchmarks/trace_ticks.py FOLDER`` shows where a
+(:class:`formation.trace.TickTrace`); ``benchmarks/trace_ticks.py FOLDER`` shows where a
 tick's time goes (docs/speed.md).
 """
 
@@ -60,6 +60,8 @@ LAUNCHER_GRACE_S = 3.0
 
 @dataclass
 class NodeOptions:
+    """How a plant or agent process runs: its run, bus, seed and clock (from its flags)."""
+
     run_id: str
     bus: BusConfig
     seed: int

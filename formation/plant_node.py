@@ -50,6 +50,8 @@ def run_plant(scenario: Scenario, opts: NodeOptions) -> int:
 
 
 class PlantProcess:
+    """The plant's side of a distributed run: the world's tick loop over the bus."""
+
     def __init__(self, node: Node) -> None:
         self.node = node
         sc = self.sc = node.scenario
@@ -91,6 +93,8 @@ class PlantProcess:
         return self._alive_agents
 
     def run(self) -> int:
+        """READY, START, every tick (membership, readings out, commands in, the world's
+        step), then DONE with the plant's report; the process's exit status."""
         node, rt = self.node, self.rt
         node.ready(rt.startup_timeout_s)
         for pub in self.sensor_pubs:

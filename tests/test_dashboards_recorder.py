@@ -196,7 +196,7 @@ def test_protocol_controller_and_world_series(recorded: Recorded) -> None:
         for q in ("u1", "u2", "u3", "V"):
             assert rec.entity(Paths.robot_plot(i, q)).scalars().shape == (n_proto, 2)
         for group, columns in groups.items():
-            ent = rec.entity(Paths.l1(i, group))
+            ent = rec.entity(Paths.controller(i, "l1", group))
             assert ent.scalars().shape == (n_proto, len(columns)), group
             assert ent.static["SeriesLines:names"] == [f"{c} {i}" for c in columns]
         for q, _ in ROBOT_SERIES:

@@ -201,7 +201,7 @@ def read_uncertainty(t: Table) -> Uncertainty:
     return u
 
 
-# -- [firmware], [bus], [runtime] ------------------------------------------------------------
+# -- [firmware] ([bus] and [runtime]: runtime.py) ------------------------------------
 @dataclass(frozen=True)
 class Firmware:
     """The robot's onboard loop: what it does when no command arrives (docs/model.md)."""
