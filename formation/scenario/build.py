@@ -1,8 +1,9 @@
-"""From the read sections to the system a run needs: the world's and every agent's configuration.
+"""From a scenario file's tables to the system a run needs, in two steps.
 
-Reading (:mod:`formation.scenario.sections`) only checks and collects; this
-step builds: the linear model and gain, the graph, the per-robot
-configurations, the world.
+:func:`read_sections` reads and checks every table (one reader per table in
+:mod:`formation.scenario.sections`) into a frozen :class:`Sections`;
+:func:`build_system` builds from it: the linear model and gain, the graph, the
+per-robot configurations, the world. :func:`build` is both.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from typing import Any
 import numpy as np
 
 import formation.scenario.sections as sec
-from agents.agent import AgentConfig
+from agents.agent import AgentConfig, ProtocolParams
 from agents.design import gain
 from agents.formations import smallest_area
 from agents.graph import adjacency
@@ -29,6 +30,7 @@ from formation.config import ConfigError, Table
 from formation.scenario.overrides import set_dotted
 from model.robot import linear_model
 from plant.firmware import FirmwareConfig
+from plant.uncertainty import Uncertainty
 from plant.world import WorldConfig
 
 
@@ -93,8 +95,30 @@ def build_with_overrides(data: dict[str, Any], source: str, overrides: dict[str,
         raise sec.ScenarioError(str(exc)) from None
 
 
-def build(data: dict[str, Any], source: str, overrides: dict[str, Any]) -> Scenario:
-    """Read every section of ``data`` and build the scenario (``overrides`` already applied)."""
+@dataclass(frozen=True)
+class Sections:
+    """Every table of a scenario file, read and checked; nothing built yet."""
+
+    meta: sec.Meta
+    timing: sec.Timing
+    robot: sec.RobotDefaults
+    target: sec.TargetSection
+    starts: tuple[sec.RobotStart, ...]
+    obstacles: sec.Obstacles
+    walls: np.ndarray  # k x 5: x1, y1, x2, y2, thickness
+    switching: sec.Switching
+    graph: sec.Graph
+    control: sec.Control
+    protocol: ProtocolParams
+    uncertainty: Uncertainty
+    faults: FaultConfig
+    firmware: sec.Firmware
+    bus: BusConfig | None
+    runtime: sec.Runtime
+
+
+def read_sections(data: dict[str, Any], source: str) -> Sections:
+    """Read and check every table of ``data`` (unknown keys and tables refused)."""
     top = Table(data, "", source, sec.ScenarioError)
     meta = sec.read_meta(top.table("scenario"), Path(source).stem)
     timing = sec.read_timing(top.table("timing"), meta.duration_s)
@@ -106,27 +130,55 @@ def build(data: dict[str, Any], source: str, overrides: dict[str, Any]) -> Scena
             raise top.fail("team", "give either [team] or [[robots]], not both")
         starts = sec.read_team(top.table("team"), robot, target.heading_rad)
     else:
-        top.used.add("team")
+        top.used.add("team")  # not there: only so that no "unknown table" lists it
         if not robot_tables:
             raise top.fail("robots", "at least one [[robots]] entry (or a [team]) is needed")
         starts = sec.read_robots(robot_tables, robot, meta.to_rad)
     n = len(starts)
     if target.informed is not None and max(target.informed) >= n:
         raise top.fail("target", f"informed: robot {max(target.informed)} is not in a team of {n}")
-    obstacles = sec.read_obstacles(top.tables("obstacles"))
-    walls = np.array(sec.read_walls(top.tables("walls")), dtype=float).reshape(-1, 5)
-    switching = sec.read_formations(top.table("formations"), top.table("switching"))
     graph = sec.read_graph(top.table("graph"))
-    control = sec.read_control(
-        top.table("controller"), top.table("l1"), top.table("pid"), top.table("dob")
+    sections = Sections(
+        meta=meta,
+        timing=timing,
+        robot=robot,
+        target=target,
+        starts=starts,
+        obstacles=sec.read_obstacles(top.tables("obstacles")),
+        walls=np.array(sec.read_walls(top.tables("walls")), dtype=float).reshape(-1, 5),
+        switching=sec.read_formations(top.table("formations"), top.table("switching")),
+        graph=graph,
+        control=sec.read_control(
+            top.table("controller"), top.table("l1"), top.table("pid"), top.table("dob")
+        ),
+        protocol=sec.read_protocol(
+            top.table("protocol"), graph.radius_m, timing.formation_period_s
+        ),  # fmt: skip
+        uncertainty=sec.read_uncertainty(top.table("uncertainty")),
+        faults=sec.read_faults(top.table("faults"), n, meta.duration_s),
+        firmware=sec.read_firmware(top.table("firmware"), timing.control_period_s),
+        bus=sec.read_bus(top.table("bus")),
+        runtime=sec.read_runtime(top.table("runtime")),
     )
-    protocol = sec.read_protocol(top.table("protocol"), graph.radius_m, timing.formation_period_s)
-    uncertainty = sec.read_uncertainty(top.table("uncertainty"))
-    faults = sec.read_faults(top.table("faults"), n, meta.duration_s)
-    firmware = sec.read_firmware(top.table("firmware"), timing.control_period_s)
-    bus = sec.read_bus(top.table("bus"))
-    runtime = sec.read_runtime(top.table("runtime"))
     top.done()
+    return sections
+
+
+def build(data: dict[str, Any], source: str, overrides: dict[str, Any]) -> Scenario:
+    """Read every section of ``data`` and build the scenario (``overrides`` already applied)."""
+    return build_system(read_sections(data, source), data, source, overrides)
+
+
+def build_system(
+    sections: Sections, data: dict[str, Any], source: str, overrides: dict[str, Any]
+) -> Scenario:
+    """The system a run needs from its read sections: the linear model and LQR gain, the
+    graph, the world's configuration and every agent's."""
+    x = sections
+    meta, timing, robot, target, starts = x.meta, x.timing, x.robot, x.target, x.starts
+    switching, graph, control, protocol = x.switching, x.graph, x.control, x.protocol
+    obstacles, walls = x.obstacles, x.walls
+    n = len(starts)
 
     A, B = linear_model(robot.params)
     K = gain(control.gains, A, B)
@@ -147,13 +199,13 @@ def build(data: dict[str, Any], source: str, overrides: dict[str, Any]) -> Scena
         detection_radii=np.array([s.detection_radius_m for s in starts]),
         obstacles=np.array(obstacles.discs, dtype=float).reshape(-1, 3),
         params=robot.params,
-        uncertainty=uncertainty,
+        uncertainty=x.uncertainty,
         model=robot.model,
         control_period=timing.control_period_s,
         physics_dt=timing.physics_dt_s,
         fall_angle=robot.fall_angle_rad,
         detect_every=timing.formation_every,
-        firmware=FirmwareConfig(firmware.mode, firmware.timeout_s),
+        firmware=FirmwareConfig(x.firmware.mode, x.firmware.timeout_s),
         walls=walls[:, :4].copy(),
         wall_thickness=walls[:, 4].copy(),
         obstacle_motions=obstacles.motions,
@@ -192,9 +244,9 @@ def build(data: dict[str, Any], source: str, overrides: dict[str, Any]) -> Scena
         controller=control.motion,
         gains=control.gains,
         formation_period=timing.formation_period_s,
-        fault_config=faults,
-        bus=bus,
-        runtime=runtime,
+        fault_config=x.faults,
+        bus=x.bus,
+        runtime=x.runtime,
         steady_window=meta.steady_window_s,
         target=target,
         data=data,
