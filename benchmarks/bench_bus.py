@@ -26,7 +26,7 @@ import time
 import numpy as np
 import zenoh
 
-from bus import keys, session
+from bus import keys, session, topology
 from bus.endpoint import Fifo
 from bus.messages import WheelCommand, encode
 from bus.procs import Child
@@ -39,7 +39,7 @@ PAYLOAD = encode(WheelCommand(0, 0.0, 0, np.array([0.1, -0.2])))
 
 def pong(endpoint: str, lowlatency: bool) -> None:
     """Child: echo every ping from the callback until stdin-less parent kills us."""
-    cfg = session.member_config(endpoint, lowlatency=lowlatency)
+    cfg = topology.member_config(endpoint, lowlatency=lowlatency)
     with session.open_session(cfg) as s:
         pub = session.publisher(s, PONG)
         sub = s.declare_subscriber(PING, lambda sample: pub.put(sample.payload))
@@ -189,8 +189,8 @@ def main() -> int:
 
 def _pair(stack: contextlib.ExitStack, low: bool) -> zenoh.Session:
     """A hub session and its pong child, both with ``lowlatency=low``."""
-    endpoint = session.loopback_endpoint()
-    s = stack.enter_context(session.open_session(session.hub_config(endpoint, lowlatency=low)))
+    endpoint = topology.loopback_endpoint()
+    s = stack.enter_context(session.open_session(topology.hub_config(endpoint, lowlatency=low)))
     argv = [sys.executable, __file__, "--pong", endpoint] + (["--lowlatency"] * low)
     child = stack.enter_context(Child(argv))
     child.wait_line("READY", 15.0)

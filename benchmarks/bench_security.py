@@ -34,7 +34,7 @@ from pathlib import Path
 
 import zenoh
 
-from bus import keys, session
+from bus import keys, session, topology
 from bus.endpoint import Fifo
 from bus.procs import Child
 from bus.security import RunCredentials, team_roles
@@ -62,7 +62,7 @@ def bus_config(kind: str, role: str, folder: str, *, listen=None, connect=()) ->
 
 
 def endpoint(kind: str) -> str:
-    return session.loopback_endpoint(secure=kind != "plain")
+    return topology.loopback_endpoint(secure=kind != "plain")
 
 
 def pong(kind: str, hub: str, folder: str) -> None:

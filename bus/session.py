@@ -49,7 +49,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import threading
 import time
 from collections.abc import Mapping, Sequence
@@ -470,77 +469,6 @@ def wait_matched(pub: zenoh.Publisher, timeout: float) -> bool:
         return matched.wait(timeout)
     finally:
         listener.undeclare()
-
-
-def free_tcp_port(host: str = "127.0.0.1") -> int:
-    """A TCP port that was free on ``host`` a moment ago.
-
-    The port is released before returning, so another process could take it
-    in between; good enough for tests and launchers on one machine.
-    """
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
-
-
-def loopback_endpoint(port: int | None = None, *, secure: bool = False) -> str:
-    """``tcp/127.0.0.1:<port>`` (``tls/`` if ``secure``), on a fresh free port if none given."""
-    proto = "tls" if secure else "tcp"
-    return f"{proto}/127.0.0.1:{free_tcp_port() if port is None else port}"
-
-
-def hub_config(endpoint: str, **kw: Any) -> BusConfig:
-    """Peer config for the process that owns the fixed endpoint (plant/launcher)."""
-    return BusConfig(listen=(endpoint,), **kw)
-
-
-def member_config(endpoint: str, **kw: Any) -> BusConfig:
-    """Peer config for a process that joins through the hub at ``endpoint``."""
-    return BusConfig(connect=(endpoint,), **kw)
-
-
-def client_config(router: str, **kw: Any) -> BusConfig:
-    """Client config for a process that talks only through ``router``."""
-    return BusConfig(mode="client", connect=(router,), **kw)
-
-
-def tuning_of(base: BusConfig | None) -> dict[str, Any]:
-    """What a process takes from a run's base configuration (a scenario's ``[bus]``)
-    whatever its place in the topology (member, hub or router client): the link lease and
-    the low-latency transport."""
-    if base is None:
-        return {}
-    return {"lease_ms": base.lease_ms, "lowlatency": base.lowlatency}
-
-
-def process_config(
-    connect: str | None,
-    router: str | None,
-    listen: str | None,
-    base: BusConfig | None,
-    credentials: str | os.PathLike[str] | None = None,
-    role: str | None = None,
-    run_id: str | None = None,
-) -> BusConfig:
-    """The bus configuration of one process of a run (plant, agent, recorder): from its
-    flags (``--router``, ``--connect``, ``--listen``) with the base's tuning, else the base
-    (a scenario's ``[bus]``), else the ``FORMATION_ZENOH_*`` environment; with
-    ``credentials`` (the run's folder) secure as ``role``, for ``run_id`` if given."""
-    if credentials is not None and role is None:
-        raise BusConfigError("secure mode needs the process's role for its credentials")
-    secure = credentials is not None
-    tuning = tuning_of(base)
-    if router:
-        cfg = client_config(router, secure=secure, **tuning)
-    elif connect:
-        cfg = member_config(connect, secure=secure, **tuning)
-    elif listen:
-        cfg = hub_config(listen, secure=secure, **tuning)
-    else:
-        cfg = BusConfig.from_env(base=base) if base else BusConfig.from_env()
-    if credentials is not None and role is not None:
-        return cfg.with_credentials(credentials, role, run_id=run_id)
-    return cfg
 
 
 def router_config(listen_endpoint: str, **kw: Any) -> BusConfig:

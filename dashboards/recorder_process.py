@@ -38,7 +38,8 @@ from bus import keys
 from bus.endpoint import Fifo, MismatchError, Subscription
 from bus.liveliness import AliveEvent, AliveWatcher, declare_alive
 from bus.messages import Control, ControlKind, Telemetry, decode
-from bus.session import BusConfig, open_session, process_config
+from bus.session import BusConfig, open_session
+from bus.topology import process_config
 from dashboards.recording import RecorderReport
 from dashboards.rrd import RecordingPathError, check_writable
 from dashboards.signals import install_signal_handlers, restore_signal_handlers

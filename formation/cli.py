@@ -324,7 +324,7 @@ def _add_node(sub, name: str, help_: str) -> argparse.ArgumentParser:
 
 def _node_options(args: argparse.Namespace, scenario: Scenario):
     from bus.keys import check_run
-    from bus.session import process_config
+    from bus.topology import process_config
     from formation.nodes import NodeOptions
 
     check_run(args.run_id)

@@ -32,16 +32,8 @@ from bus.endpoint import Fifo, Subscription
 from bus.liveliness import AliveWatcher, declare_alive
 from bus.messages import Control, ControlKind, RunBounds, encode
 from bus.procs import Child
-from bus.session import (
-    client_config,
-    free_tcp_port,
-    hub_config,
-    loopback_endpoint,
-    open_session,
-    publisher,
-    tuning_of,
-    wait_matched,
-)
+from bus.session import open_session, publisher, wait_matched
+from bus.topology import client_config, free_tcp_port, hub_config, loopback_endpoint, tuning_of
 from formation.journal import read_journal
 from formation.reports import AgentReport, PlantReport, ReportError, parse_report
 from formation.result import RunResult, assemble, interrupted

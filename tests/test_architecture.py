@@ -160,6 +160,25 @@ def test_no_import_cycle_no_world_in_the_brain_no_giant_module() -> None:
     assert not fixed, f"no longer offending, remove from KNOWN_OFFENDERS: {fixed}"
 
 
+# Modules no other module imports, because they are run: ``python -m ...`` or the command.
+ENTRY_POINTS = {
+    "formation.cli": "the `formation` command (pyproject [project.scripts])",
+    "formation.sweep.bench": "python -m formation.sweep.bench (the sweep's overhead)",
+    "agents.pid_tuning": "python -m agents.pid_tuning (derives the PID, DOB and L1 defaults)",
+}
+
+
+def test_every_module_is_imported_or_run() -> None:
+    """A module nothing imports and nobody runs is dead code (formation/links.py was:
+    the in-process runner's old share inbox, kept alive only by its own docstring)."""
+    graph = import_graph()
+    imported = set().union(*graph.values())
+    packages = {m for m in graph if (ROOT / m.replace(".", "/") / "__init__.py").exists()}
+    orphans = sorted(set(graph) - imported - packages - set(ENTRY_POINTS))
+    assert not orphans, f"imported by no module and not an entry point: {orphans}"
+    assert set(ENTRY_POINTS) <= set(graph)  # an entry point that is gone leaves the list
+
+
 def test_the_dashboards_form_no_cycle_with_the_application() -> None:
     """What issue 13 found: dashboards.recorder <-> commands <-> report, hidden by lazy imports."""
     graph = import_graph()

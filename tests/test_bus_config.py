@@ -8,16 +8,13 @@ import socket
 import pytest
 
 from bus import keys
-from bus.session import (
-    ENV_PREFIX,
-    BusConfig,
-    BusConfigError,
+from bus.session import ENV_PREFIX, BusConfig, BusConfigError, router_config
+from bus.topology import (
     client_config,
     free_tcp_port,
     hub_config,
     member_config,
     process_config,
-    router_config,
 )
 
 

@@ -22,14 +22,8 @@ from bus.messages import (
     encode,
     validate,
 )
-from bus.session import (
-    hub_config,
-    loopback_endpoint,
-    member_config,
-    open_session,
-    publisher,
-    wait_matched,
-)
+from bus.session import open_session, publisher, wait_matched
+from bus.topology import hub_config, loopback_endpoint, member_config
 
 
 def share(agent: int, tick: int) -> NeighbourShare:

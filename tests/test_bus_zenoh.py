@@ -32,17 +32,8 @@ from bus.messages import (
     encode,
 )
 from bus.procs import python_child, start_router
-from bus.session import (
-    BusConfig,
-    client_config,
-    hub_config,
-    loopback_endpoint,
-    member_config,
-    open_session,
-    publisher,
-    wait_for_peers,
-    wait_matched,
-)
+from bus.session import BusConfig, open_session, publisher, wait_for_peers, wait_matched
+from bus.topology import client_config, hub_config, loopback_endpoint, member_config
 
 pytestmark = pytest.mark.timeout(60)
 

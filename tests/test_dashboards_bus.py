@@ -20,14 +20,8 @@ from bus import keys
 from bus.liveliness import AliveWatcher
 from bus.messages import Control, ControlKind, Telemetry, WheelCommand, encode
 from bus.procs import Child, python_child
-from bus.session import (
-    hub_config,
-    loopback_endpoint,
-    member_config,
-    open_session,
-    publisher,
-    wait_matched,
-)
+from bus.session import open_session, publisher, wait_matched
+from bus.topology import hub_config, loopback_endpoint, member_config
 from dashboards.paths import Paths
 from dashboards.recording import RecorderReport, RecordingStatus
 from dashboards.report import read_recording
@@ -44,7 +38,8 @@ LAUNCHER = keys.control_sender_id(keys.LAUNCHER)
 LAUNCHER_CHILD = r"""
 import sys, threading
 from bus.liveliness import declare_alive
-from bus.session import member_config, open_session
+from bus.session import open_session
+from bus.topology import member_config
 with open_session(member_config(sys.argv[1])) as s:
     token = declare_alive(s, sys.argv[2], "launcher")
     print("READY launcher", flush=True)

@@ -20,7 +20,8 @@ from bus.messages import (
     WheelCommand,
     encode,
 )
-from bus.session import member_config, open_session, publisher
+from bus.session import open_session, publisher
+from bus.topology import member_config
 from formation import summary as summary_mod
 from formation.inprocess import run_inprocess
 from formation.launcher import Launcher, LaunchOptions, scenario_args

@@ -17,7 +17,7 @@ import pytest
 from agents.protocol import ENUMERATE_UP_TO
 from bus import keys
 from bus.procs import start_router
-from bus.session import free_tcp_port, loopback_endpoint
+from bus.topology import free_tcp_port, loopback_endpoint
 from formation import summary as summary_mod
 from formation.inprocess import run_inprocess
 from formation.launcher import LaunchOptions, run_processes, scenario_args

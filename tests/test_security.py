@@ -38,17 +38,8 @@ from bus.security import (
     role_rights,
     team_roles,
 )
-from bus.session import (
-    ENV_PREFIX,
-    BusConfig,
-    BusConfigError,
-    client_config,
-    hub_config,
-    loopback_endpoint,
-    member_config,
-    open_session,
-    wait_for_peers,
-)
+from bus.session import ENV_PREFIX, BusConfig, BusConfigError, open_session, wait_for_peers
+from bus.topology import client_config, hub_config, loopback_endpoint, member_config
 
 WAIT = 10.0  # generous: the 2-core machine may be busy
 ABSENT = 1.5  # how long an outsider gets to (fail to) join

@@ -165,7 +165,7 @@ def _stop(procs: list[subprocess.Popen]) -> None:
 
 
 def test_a_real_scheduler_and_two_workers_give_identical_digests(small, by_hand, tmp_path):
-    from bus.session import free_tcp_port
+    from bus.topology import free_tcp_port
 
     dask = str(Path(sys.executable).parent / "dask")
     address = f"tcp://127.0.0.1:{free_tcp_port()}"
@@ -208,7 +208,7 @@ def test_a_real_scheduler_and_two_workers_give_identical_digests(small, by_hand,
 
 
 def test_an_unreachable_scheduler_is_one_line(small, tmp_path, capsys):
-    from bus.session import free_tcp_port
+    from bus.topology import free_tcp_port
 
     code = sweep_main(
         [
