@@ -5,6 +5,7 @@ launcher, which stops them all whatever happens; a fixture checks after every
 test that none is left.
 """
 
+import json
 import os
 import signal
 import subprocess
@@ -261,3 +262,49 @@ def test_ctrl_c_stops_every_child(tmp_path):
         assert (
             not os.path.exists(f"/proc/{pid}") or open(f"/proc/{pid}/stat").read().split()[2] == "Z"
         )
+
+
+def test_the_real_time_clock_paces_the_run_by_the_wall_clock():
+    sc = paper(2.0, **{"runtime.clock": "realtime"})
+    result = run(sc)
+    s = summary_mod.build(sc, result, "processes", 0)
+    assert s["ticks"] == sc.ticks
+    # Paced, never ahead of the wall clock (lock-step runs this team at several times it).
+    assert s["wall_time_s"] >= 0.95 * sc.duration
+    assert s["real_time_factor"] <= 1.05
+    assert result.extra["bus"]["channels"]["command"]["delivered"] > 0.5 * 3 * sc.ticks
+
+
+def test_hand_started_processes_through_a_router_are_coordinated_by_attach(tmp_path):
+    """The README's by-hand deployment: a router, the plant and each agent started on their
+    own, then `formation run --attach` with the same run id; lock-step, so the result is the
+    in-process run's bit for bit."""
+    endpoint = loopback_endpoint(free_tcp_port())
+    router = start_router(endpoint)
+    common = ["paper", "--duration", "2", "--run-id", "byhand1", "--router", endpoint]
+    cli = [sys.executable, "-m", "formation.cli"]
+    children = []
+    try:
+        children.append(subprocess.Popen([*cli, "plant", *common], stderr=subprocess.PIPE))
+        for i in range(3):
+            children.append(
+                subprocess.Popen([*cli, "agent", *common, "--id", str(i)], stderr=subprocess.PIPE)
+            )
+        out = tmp_path / "run"
+        launcher = subprocess.run(
+            [*cli, "run", *common, "--attach", "--no-record", "--out", str(out)],
+            capture_output=True, text=True, timeout=180,
+        )  # fmt: skip
+        assert launcher.returncode == 0, launcher.stderr
+        codes = [c.wait(timeout=30) for c in children]
+    finally:
+        for c in children:
+            if c.poll() is None:
+                c.kill()
+                c.wait()
+        router.stop()
+    assert codes == [0, 0, 0, 0]
+    s = json.loads((out / "summary.json").read_text())
+    sc = paper(2.0)
+    assert s["ticks"] == sc.ticks and s["mode"] == "processes"
+    assert s["final_state_digest"] == digest(run_inprocess(sc, 0))

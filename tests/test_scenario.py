@@ -1,5 +1,7 @@
 """Scenario files: the paper's loads; bad ones fail naming the file, the key and the problem."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -402,3 +404,28 @@ def test_check_warns_about_starts_inside_walls_and_obstacles(tmp_path):
     warnings = check_warnings(load(p))
     assert any("starts inside wall 0" in w for w in warnings)
     assert check_warnings(load("paper")) == []
+
+
+SHIPPED = sorted(
+    p.stem for p in (Path(__file__).resolve().parent.parent / "scenarios").glob("*.toml")
+)
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_every_shipped_scenario_loads_and_checks_without_warnings(name):
+    from formation.cli import check_warnings
+
+    sc = load(name)
+    assert sc.n_agents >= 3 and sc.ticks > 0
+    assert check_warnings(sc) == []
+
+
+def test_the_five_robot_scenario_runs_as_five_robots_and_forms():
+    from formation import summary as summary_mod
+    from formation.inprocess import run_inprocess
+
+    sc = load("five", {"scenario.duration_s": 8.0})
+    s = summary_mod.build(sc, run_inprocess(sc, 0), "inprocess", 0)
+    assert sc.n_agents == 5 and s["agents"] == 5
+    assert s["fallen"] == 0 and s["collisions"] == 0
+    assert s["formation_error_m"]["final"] < s["formation_error_m"]["max"] / 2
