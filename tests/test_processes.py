@@ -308,3 +308,21 @@ def test_hand_started_processes_through_a_router_are_coordinated_by_attach(tmp_p
     sc = paper(2.0)
     assert s["ticks"] == sc.ticks and s["mode"] == "processes"
     assert s["final_state_digest"] == digest(run_inprocess(sc, 0))
+
+
+def test_a_default_formation_run_records_to_the_end(tmp_path):
+    """`formation run` with no flags but a short duration: processes, lock-step, and the
+    recorder process writing a complete recording into the run folder."""
+    out = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, "-m", "formation.cli", "run", "--duration", "1", "--out", str(out)],
+        capture_output=True, text=True, timeout=180,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["mode"] == "processes" and s["scenario"] == "paper" and s["ticks"] == 200
+    assert s["recording"]["complete"] is True
+    assert s["recording"]["path"] == str((out / "recording.rrd").resolve())
+    assert (out / "recording.rrd").stat().st_size > 10_000
+    assert "(complete)" in proc.stdout
+    assert {p.name for p in out.iterdir()} >= {"history.npz", "trajectories.png"}
