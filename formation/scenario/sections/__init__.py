@@ -7,7 +7,7 @@ the file and the key. ``docs/scenario.md`` lists every key. The readers live
 by table group:
 
 * :mod:`.world`: [scenario], [timing], [robot], [[robots]] / [team], [uncertainty], [firmware];
-* :mod:`formation.scenario.scene`: [target], [[obstacles]], [[walls]], [protocol.cbf], [protocol.gap];
+* :mod:`.scene`: [target], [[obstacles]], [[walls]], [protocol.cbf], [protocol.gap];
 * :mod:`.control`: [formations], [switching], [graph], [controller], [l1], [pid], [dob], [protocol];
 * :mod:`.faults`: [faults];
 * :mod:`.runtime`: [bus], [runtime].
@@ -15,13 +15,6 @@ by table group:
 
 from __future__ import annotations
 
-from formation.scenario.scene import (
-    Obstacles,
-    TargetSection,
-    read_obstacles,
-    read_target,
-    read_walls,
-)
 from formation.scenario.sections.base import MAX_DURATION_S, MAX_SEED, ScenarioError
 from formation.scenario.sections.control import (
     CONTROLLERS,
@@ -35,6 +28,13 @@ from formation.scenario.sections.control import (
 )
 from formation.scenario.sections.faults import read_faults
 from formation.scenario.sections.runtime import Runtime, read_bus, read_runtime
+from formation.scenario.sections.scene import (
+    Obstacles,
+    TargetSection,
+    read_obstacles,
+    read_target,
+    read_walls,
+)
 from formation.scenario.sections.world import (
     TEAM_LAYOUTS,
     Firmware,

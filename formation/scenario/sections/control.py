@@ -1,6 +1,6 @@
 """The brain's tables: [formations], [switching], [graph], [controller], [l1], [pid], [dob],
 [protocol] (with the scene's [protocol.cbf] and [protocol.gap], read in
-:mod:`formation.scenario.scene`). One reader per table group, each returning a frozen dataclass."""
+:mod:`.scene`). One reader per table group, each returning a frozen dataclass."""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ from formation.config import (
     positive,
     probability,
 )
-from formation.scenario.scene import read_cbf, read_gap
+from formation.scenario.sections.scene import read_cbf, read_gap
 
 __all__ = ["CONTROLLERS", "Control", "Graph", "Switching"]
 

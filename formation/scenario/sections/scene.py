@@ -70,6 +70,8 @@ class TargetSection:
 
 
 def read_target(t: Table, to_rad: float) -> TargetSection:
+    """[target]: a straight path (start, speed, heading) or waypoints; who is informed."""
+    # The paper's numerical example: the target leaves the origin at 45 degrees.
     default_heading = 45.0 if to_rad != 1.0 else math.pi / 4
     informed = t.get("informed", list, None)
     if informed is not None:
@@ -83,7 +85,7 @@ def read_target(t: Table, to_rad: float) -> TargetSection:
         for key in ("speed_m_s", "heading"):
             if t.has(key):
                 raise t.fail(key, "give either speed_m_s and heading, or waypoints")
-        x, y, vx, vy, heading, _ = motion.pose(0.0)
+        _, _, vx, vy, heading, _ = motion.pose(0.0)
         target = TargetSection(start, math.hypot(vx, vy), heading, informed, motion)
     else:
         target = TargetSection(
