@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol, overload
+from typing import Protocol
 
 import numpy as np
 
@@ -187,21 +187,8 @@ class PIDController:
         return list(self.terms)
 
 
-@overload
-def make_controller(spec: MotionSpec) -> MotionController: ...
-@overload
-def make_controller(spec: str, *legacy: Any) -> LegacyController: ...
-def make_controller(spec, *legacy) -> MotionController | LegacyController:
-    """The controller a :class:`MotionSpec` names: "l1", "pid", "lqr" or "dob".
-
-    ``make_controller(name, A, B, K, Ts, l1, pid)``, the call of the runtime before
-    MotionSpec, is still accepted and returns a :class:`LegacyController` (numpy arrays
-    in and out, ``telemetry()`` as a dict); it uses the default DOB parameters and
-    wheel torque limit.
-    """
-    if isinstance(spec, str):
-        A, B, K, Ts, l1, pid = legacy
-        return LegacyController(make_controller(MotionSpec(spec, A, B, K, Ts, l1=l1, pid=pid)))
+def make_controller(spec: MotionSpec) -> MotionController:
+    """The controller a :class:`MotionSpec` names: "l1", "pid", "lqr" or "dob"."""
     name, torque = spec.controller, spec.wheel_torque_max
     if torque <= 0:
         raise ValueError(f"wheel_torque_max: must be > 0 N m, got {torque}")
@@ -214,33 +201,3 @@ def make_controller(spec, *legacy) -> MotionController | LegacyController:
     if name == "dob":
         return DOBController(spec.A, spec.B, spec.K, spec.control_period, spec.dob, torque)
     raise ValueError(f"unknown controller {name!r} (expected {', '.join(CONTROLLERS)})")
-
-
-class LegacyController:
-    """The numpy interface of the runtime before MotionSpec, around a new controller."""
-
-    def __init__(self, inner: MotionController):
-        self.inner = inner
-        self.name = inner.name
-
-    def reset(self, X: np.ndarray) -> None:
-        self.inner.reset([float(v) for v in X])
-
-    def step(self, X: np.ndarray, X_ref: np.ndarray) -> np.ndarray:
-        return np.array(self.inner.step(X.tolist(), X_ref.tolist()))
-
-    def telemetry(self) -> dict[str, np.ndarray]:
-        row = np.array(self.inner.telemetry_row())
-        if self.name == "pid":
-            return {"p_term": row[0:2], "i_term": row[2:4], "d_term": row[4:6]}
-        if self.name == "l1":
-            theta = np.zeros((2, 6))
-            theta[0, 0:4], theta[1, 4:6] = row[8:12], row[12:14]
-            return {
-                "x_tilde": row[0:6],
-                "w_hat": row[6:8],
-                "theta_hat": theta,
-                "sigma_hat": row[14:16],
-                "u_ad": row[16:18],
-            }
-        return {}

@@ -1,6 +1,4 @@
-"""The MotionSpec interface, the wheel torque limit, PID anti-windup, the legacy adapter."""
-
-import math
+"""The MotionSpec interface, the wheel torque limit, PID anti-windup."""
 
 import numpy as np
 import pytest
@@ -10,7 +8,6 @@ from agents.dob import DOBParams
 from agents.l1 import L1Params
 from agents.motion import (
     CONTROLLERS,
-    LegacyController,
     MotionSpec,
     PIDController,
     PIDGains,
@@ -118,24 +115,3 @@ def test_pid_integral_stops_while_the_command_is_saturated():
     for _ in range(200):
         free.step([0.0] * 6, [0.01, 0.0, 0.0, 0.0, 0.0, 0.0])
     assert free.integral[0] == pytest.approx(200 * TS * 0.01)
-
-
-def test_the_legacy_call_still_works():
-    """make_controller(name, A, B, K, Ts, l1, pid): numpy in and out, telemetry as a dict."""
-    old = make_controller("l1", A, B, PAPER_K, TS, L1Params(), PIDGains())
-    new = make_controller(spec("l1"))
-    assert isinstance(old, LegacyController)
-    X0 = np.array([0.1, 0.01, 0.0, 0.0, 0.2, 0.0])
-    old.reset(X0)
-    new.reset(X0.tolist())
-    for k in range(50):
-        X = X0 * math.cos(0.1 * k)
-        R = np.array([0.2, 0, 0, 0, 0.3, 0])
-        np.testing.assert_array_equal(old.step(X, R), new.step(X.tolist(), R.tolist()))
-    tel = old.telemetry()
-    assert tel["theta_hat"].shape == (2, 6) and tel["w_hat"].shape == (2,)
-    pid = make_controller("pid", A, B, PAPER_K, TS, L1Params(), PIDGains())
-    pid.reset(X0)
-    pid.step(X0, X0 * 0)
-    assert set(pid.telemetry()) == {"p_term", "i_term", "d_term"}
-    assert make_controller("dob", A, B, PAPER_K, TS, L1Params(), PIDGains()).telemetry() == {}
