@@ -97,8 +97,10 @@ print(json.dumps({k: v / sc.ticks / 1e3 for k, v in acc.items()}))
 def _run(code: str, root: str, *args: str) -> dict:
     """``code`` in a fresh interpreter importing the checkout at ``root`` (its argv[1])."""
     env = {**os.environ, "PYTHONPATH": str(Path(root).resolve())}
+    # In ``root``: ``python -c`` puts the working directory first on sys.path, ahead of
+    # PYTHONPATH, so run from elsewhere every root would import the caller's checkout.
     out = subprocess.run([sys.executable, "-c", code, root, *args], capture_output=True,
-                         text=True, env=env)  # fmt: skip
+                         text=True, env=env, cwd=root)  # fmt: skip
     if out.returncode:
         raise SystemExit(f"bench_inprocess: {args}: {out.stderr.strip().splitlines()[-1]}")
     return json.loads(out.stdout)

@@ -143,7 +143,7 @@ class Inbox(Generic[T]):
         heap = self._heap
         if not heap and not self._now:
             return []
-        tick = self._due_tick(now)
+        tick = math.ceil(now / self.period - _EPS)  # _due_tick, inlined: once per tick
         with self._lock:
             if self._now and not heap and self._now_max <= tick:
                 return self._release_now()
@@ -164,8 +164,13 @@ class Inbox(Generic[T]):
     def _release_now(self) -> list[tuple[str, T]]:
         """Everything in ``_now`` (all due): the fixed order, at zero simulated delay."""
         now, self._now, self._now_max = self._now, [], -1
-        if len(now) > 1:
-            now.sort()
+        if len(now) == 1:  # one sender (a reading): the loop below for one entry
+            due_tick, t_send, src, _, item = now[0]
+            st = self._sources[src].stats
+            st.delivered += 1
+            st.delays.append(due_tick * self.period - t_send)
+            return [(src, item)]
+        now.sort()
         sources = self._sources
         out = []
         for due_tick, t_send, src, _, item in now:

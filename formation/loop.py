@@ -28,8 +28,6 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from agents.agent import AgentConfig, RobotAgent
 from bus.delivery import Inbox
 from bus.faults import PLANT, FaultConfig, FaultInjector, LinkStats, link_name
@@ -150,7 +148,9 @@ class PlantLoop:
         self.faults = faults
         self.injector = FaultInjector(faults, fault_seed)
         self.commands: Inbox[WheelCommand] = Inbox(self.injector, PLANT, self.period)
-        self.torques = np.zeros((self.n, 2))
+        # Per robot the wheel torques (C_L, C_R) it holds: a list of pairs, read by the world's
+        # float step as they are (an (n, 2) array costs a conversion each way per tick).
+        self.torques: list[tuple[float, float]] = [(0.0, 0.0)] * self.n
         self.newest = [-1] * self.n  # newest command tick applied, per robot
         self.samples: list[PlantSample] = []
         # Every tick: the largest tilt and the wheel torques' sum of squares (per robot).
@@ -159,11 +159,18 @@ class PlantLoop:
         self.tel = tel
         self._detections = tm.DetectionOnsets(config.detect_every) if tel is not None else None
         self._n_events = 0
+        self._roster_ids: tuple[Roster | None, list[int]] = (None, [])
 
     def readings(self, roster: Roster, to: Iterable[int] | None = None) -> list[SensorReading]:
         """The readings of the current state for robots ``to`` (default: the roster)."""
         obs = self.obs
-        agents = [a for a, _ in roster] if to is None else to
+        if to is not None:
+            agents = to
+        elif roster is self._roster_ids[0]:  # the same roster tuple, tick after tick
+            agents = self._roster_ids[1]
+        else:
+            agents = [a for a, _ in roster]
+            self._roster_ids = (roster, agents)
         states = obs.states.tolist()
         fallen = obs.fallen.tolist()
         det, walls = obs.detections, obs.walls
@@ -189,7 +196,8 @@ class PlantLoop:
             if cmd.tick > newest[i]:
                 newest[i] = cmd.tick
                 if not cmd.hold:
-                    torques[i] = cmd.torques
+                    a, b = cmd.torques
+                    torques[i] = (float(a), float(b))  # what the (n, 2) array stored
                     fresh[i] = True
         if obs.tick % self.every == 0:
             s = obs.states
@@ -200,7 +208,7 @@ class PlantLoop:
         self.obs = self.world.step(torques, fresh)
         # Per robot on Python floats: numpy calls on 3-row arrays cost more than they do.
         tilt_max, torque_sq = self.tilt_max, self.torque_sq
-        for i, (theta, (a, b)) in enumerate(zip(self.obs.states[:, 3].tolist(), torques.tolist())):
+        for i, (theta, (a, b)) in enumerate(zip(self.obs.states[:, 3].tolist(), torques)):
             theta = abs(theta)
             if theta > tilt_max[i]:
                 tilt_max[i] = theta
@@ -323,7 +331,7 @@ class AgentLoop:
         if share.agent_id not in self.hears:
             return
         k = share.tick
-        if k < self.joined_tick or any(a <= k < b for a, b in self.paused):
+        if k < self.joined_tick or (self.paused and any(a <= k < b for a, b in self.paused)):
             self.counters.shares_discarded += 1
             return
         self.shares.offer(str(share.agent_id), k, share.t, share)

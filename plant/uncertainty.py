@@ -82,6 +82,16 @@ class BandLimitedNoise:
         self.noise_power = np.asarray(self.noise_power, dtype=float)
         self._value = np.zeros((self.n_robots, 2))
         self._std = np.sqrt(self.noise_power / self.sample_time)
+        self._rows: list[list[float]] = []
+        self._rows_of: np.ndarray | None = None  # the sample ``_rows`` was taken from
+
+    def rows(self, t: float) -> list[list[float]]:
+        """:meth:`__call__` as Python floats (the world's float step), converted once per
+        sample: a sample is held for several steps. Do not modify the lists."""
+        value = self(t)
+        if value is not self._rows_of:
+            self._rows, self._rows_of = value.tolist(), value
+        return self._rows
 
     def __call__(self, t: float) -> np.ndarray:
         """The held sample at time t for every robot, shape (n_robots, 2)."""

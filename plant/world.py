@@ -204,6 +204,7 @@ class World:
         self._noise_on = any(unc.noise_power)
         self._bias = np.array(unc.delta_bias, dtype=float)
         self._bias_on = bool(np.any(self._bias))
+        self._scalar_constants()
         self.surroundings = Surroundings(cfg.obstacles, cfg.obstacle_motions, *self._walls)
         self.contacts = ContactResolver(self._r, *self._walls)
         self.firmware = Firmware(cfg.firmware, n)
@@ -282,16 +283,23 @@ class World:
         cfg = self.config
         limit = cfg.wheel_torque_max
         rows = torques.tolist() if isinstance(torques, np.ndarray) else torques
+        # v = [C_L + C_R, C_L - C_R]: exact, the products by +-1 of _WHEELS_TO_V.
         if limit < math.inf:
             lo = -limit
-            rows = [[min(max(a, lo), limit), min(max(b, lo), limit)] for a, b in rows]
-        v = [[a + b, a - b] for a, b in rows]  # exact: the products by +-1 of _WHEELS_TO_V
+            v = []
+            for a, b in rows:
+                a = lo if a < lo else limit if a > limit else a  # min(max(a, lo), limit)
+                b = lo if b < lo else limit if b > limit else b
+                v.append((a + b, a - b))
+        else:
+            v = [(a + b, a - b) for a, b in rows]
         before = self.S  # _step_scalar makes a new array: this one keeps the positions
         S = self._step_scalar(v, cfg.physics_dt)
         self.tick += 1
         self.t = self.tick * cfg.control_period
         self.surroundings.move_to(self.t)
-        if max(abs(s[3]) for s in S) > cfg.fall_angle:
+        fall = cfg.fall_angle
+        if any(s[3] > fall or s[3] < -fall for s in S):
             self._check_falls()
             S = self.S.tolist()
         self._update_contacts(before[:, :2], [(s[0], s[1]) for s in S])
@@ -322,6 +330,24 @@ class World:
             applied += self._bias
         return applied
 
+    def _scalar_constants(self) -> None:
+        """What :meth:`_step_scalar` multiplies by, unpacked once per reset (not per step):
+        eq. 2's non-zero ZOH entries, eq. 10's w and bias, theta(t)'s terms per channel."""
+        (p00, p01, p02, p03, _, _), (_, p11, p12, p13, _, _), (_, p21, p22, p23, _, _), (
+            _, p31, p32, p33, _, _), (_, _, _, _, p44, p45), (_, _, _, _, _, p55) = self._Phi  # fmt: skip
+        g0, g1, g2, g3 = (row[0] for row in self._Gamma[:4])
+        g4, g5 = (row[1] for row in self._Gamma[4:])
+        self._zoh = (p00, p01, p02, p03, p11, p12, p13, p21, p22, p23, p31, p32, p33, p44, p45,
+                     p55, g0, g1, g2, g3, g4, g5)  # fmt: skip
+        w0, w1 = (float(x) for x in self._w)
+        b0, b1 = (float(x) for x in self._bias) if self._bias_on else (0.0, 0.0)
+        self._wb = (w0, w1, b0, b1)
+        # theta(t)^T X per channel, in the order of the terms (the sums' order is kept).
+        self._theta_by_channel = tuple(
+            tuple((col, amp, omega, phase) for col, c, amp, omega, phase in self._theta if c == ch)
+            for ch in (0, 1)
+        )
+
     def _step_scalar(self, v: list[list[float]], dt: float) -> list[list[float]]:
         """The linear step of every robot on Python floats: the same formulas as the
         vectorised path (eq. 10's uncertainty, eq. 2's ZOH, the trapezoidal planar rule),
@@ -329,33 +355,33 @@ class World:
         cfg = self.config
         S = self.S.tolist()
         fallen = self.fallen.tolist()
-        (p00, p01, p02, p03, _, _), (_, p11, p12, p13, _, _), (_, p21, p22, p23, _, _), (
-            _, p31, p32, p33, _, _), (_, _, _, _, p44, p45), (_, _, _, _, _, p55) = self._Phi  # fmt: skip
-        g0, g1, g2, g3 = (row[0] for row in self._Gamma[:4])
-        g4, g5 = (row[1] for row in self._Gamma[4:])
-        w0, w1 = (float(x) for x in self._w)
-        b0, b1 = (float(x) for x in self._bias) if self._bias_on else (0.0, 0.0)
+        (p00, p01, p02, p03, p11, p12, p13, p21, p22, p23, p31, p32, p33, p44, p45, p55,
+         g0, g1, g2, g3, g4, g5) = self._zoh  # fmt: skip
+        w0, w1, b0, b1 = self._wb
+        th0, th1 = self._theta_by_channel
         half = 0.5 * dt
         t0 = self.tick * cfg.control_period
         cos, sin = math.cos, math.sin
+        noise_on = self._noise_on
         for sub in range(cfg.substeps):
             t = t0 + sub * dt
-            theta = [(col, ch, amp * math.sin(omega * t + phase))
-                     for col, ch, amp, omega, phase in self._theta]  # fmt: skip
-            noise = self._noise(t).tolist() if self._noise_on else None
+            theta0 = [(col, amp * sin(omega * t + phase)) for col, amp, omega, phase in th0]
+            theta1 = [(col, amp * sin(omega * t + phase)) for col, amp, omega, phase in th1]
+            noise = self._noise.rows(t) if noise_on else None
             for i, s in enumerate(S):
                 if fallen[i]:
                     continue
-                a0 = v[i][0] * w0
-                a1 = v[i][1] * w1
-                for col, ch, gain in theta:
-                    if ch:
-                        a1 += gain * s[col]
-                    else:
-                        a0 += gain * s[col]
+                vi = v[i]
+                a0 = vi[0] * w0
+                a1 = vi[1] * w1
+                for col, gain in theta0:
+                    a0 += gain * s[col]
+                for col, gain in theta1:
+                    a1 += gain * s[col]
                 if noise is not None:
-                    a0 += noise[i][0]
-                    a1 += noise[i][1]
+                    ni = noise[i]
+                    a0 += ni[0]
+                    a1 += ni[1]
                 a0 += b0
                 a1 += b1
                 _, _, x0, x1, x2, x3, x4, x5 = s
