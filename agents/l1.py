@@ -186,12 +186,18 @@ def _project_scalar(value: float, step: float, centre: float, bound: float, eps:
 
 
 class _ChannelBase:
-    """Constants and estimates common to both channels (plain floats)."""
+    """Constants and estimates common to both channels (plain floats).
+
+    The channels' ``command`` and ``commit`` write the law out in full, without calls to
+    helpers: this runs twice per robot per control tick. Every product and sum is the one
+    the law's helpers (:func:`_project_scalar`) compute, in the same order, so the
+    results are the same bit for bit (tests/test_l1.py checks them against numpy)."""
 
     __slots__ = (
         "K", "Gd", "Pb", "Ad", "beta", "g", "g_w", "k_Ts", "decay", "v_scale", "sigma_max",
         "theta_max", "w_mid", "w_half", "eps", "w", "theta", "sigma", "u", "x_hat", "x_tilde",
-        "phi_v", "phi_e", "ready", "e", "v_lqr", "u_des", "ref_ff",
+        "phi_v", "phi_e", "ready", "e", "v_lqr", "u_des", "ref_ff", "theta_e", "eps1",
+        "sigma2", "eps_sigma2", "theta2", "eps_theta2",
     )  # fmt: skip
 
     def __init__(self, d: L1Channel):
@@ -211,6 +217,12 @@ class _ChannelBase:
         self.w_mid = 0.5 * (d.w_bounds[0] + d.w_bounds[1])
         self.w_half = 0.5 * (d.w_bounds[1] - d.w_bounds[0])
         self.eps = d.eps
+        # The projections' constants, as _project_scalar and the theta ball compute them.
+        self.eps1 = d.eps + 1.0
+        self.sigma2 = d.sigma_max * d.sigma_max
+        self.eps_sigma2 = d.eps * d.sigma_max * d.sigma_max
+        self.theta2 = d.theta_max * d.theta_max
+        self.eps_theta2 = d.eps * self.theta2
         self.reset((0.0,) * ch.n)
 
     def reset(self, x: Sequence[float]) -> None:
@@ -226,38 +238,51 @@ class _ChannelBase:
         self.ready = False  # no regressor yet: nothing to adapt on the first tick
         self.e = (0.0,) * n
         self.v_lqr = self.u_des = self.ref_ff = 0.0
+        self.theta_e = 0.0  # theta_hat^T e of the last command
+
+    def _adapt_scalars(self, err: float, e2: float) -> float:
+        """The normalised step s = err / (1 + beta phi^T Gamma phi) (the implicit gradient
+        step's common factor), and its part on w_hat and sigma_hat, with projection
+        (:func:`_project_scalar` written out for sigma_hat, centred on 0). Returns s."""
+        pv, g, g_w = self.phi_v, self.g, self.g_w
+        s = err / (1.0 + self.beta * (g_w * pv * pv + g * (e2 + 1.0)))
+        if g_w:
+            self.w = _project_scalar(self.w, -g_w * pv * s, self.w_mid, self.w_half, self.eps)
+        c = self.sigma  # - 0.0: the centre
+        step = -g * s
+        if c * step > 0.0:  # outwards: f > 0 near the bound scales it down
+            f = (self.eps1 * c * c - self.sigma2) / self.eps_sigma2
+            if f > 0.0:
+                step *= 1.0 - f
+        c += step
+        bound = self.sigma_max
+        if c > bound:
+            c = bound
+        elif c < -bound:
+            c = -bound
+        self.sigma = 0.0 + c  # centre + c (turns -0.0 into 0.0, as it did)
+        return s
 
     def _filter(self, v_lqr: float, theta_e: float) -> float:
-        """u' = -k (w_hat u + (w_hat - 1) v_lqr + theta_hat^T e + sigma_hat), exact over Ts."""
+        """u' = -k (w_hat u + (w_hat - 1) v_lqr + theta_hat^T e + sigma_hat), exact over Ts;
+        returns v = v_lqr + u."""
         w = self.w
         rest = (w - 1.0) * v_lqr + theta_e + self.sigma
         decay = self.decay if w == 1.0 else math.exp(-self.k_Ts * w)
         target = -rest / w
-        self.u_des = target + (self.u - target) * decay
+        u_des = self.u_des = target + (self.u - target) * decay
         self.v_lqr = v_lqr
-        return v_lqr + self.u_des
+        self.theta_e = theta_e
+        return v_lqr + u_des
 
-    def _applied(self, v: float, theta_e: float) -> float:
+    def _applied(self, v: float) -> float:
         """Anti-windup (u is what went out) and the predictor's drive K x_ref + u + eta_hat."""
         u = self.u_des if v == self.v_lqr + self.u_des else v - self.v_lqr
         self.u = u
         self.phi_v = v * self.v_scale
         self.phi_e = self.e
         self.ready = True
-        return self.ref_ff + u + (self.w - 1.0) * v + theta_e + self.sigma
-
-    def _adapt_scalars(self, s: float) -> None:
-        """The normalised step s's part on w_hat and sigma_hat, with projection."""
-        eps = self.eps
-        if self.g_w:
-            step = -self.g_w * self.phi_v * s
-            self.w = _project_scalar(self.w, step, self.w_mid, self.w_half, eps)
-        self.sigma = _project_scalar(self.sigma, -self.g * s, 0.0, self.sigma_max, eps)
-
-    def _normalised(self, err: float, e2: float) -> float:
-        """err / (1 + beta phi^T Gamma phi): the implicit gradient step's common factor."""
-        pv = self.phi_v
-        return err / (1.0 + self.beta * (self.g_w * pv * pv + self.g * (e2 + 1.0)))
+        return self.ref_ff + u + (self.w - 1.0) * v + self.theta_e + self.sigma
 
 
 class _Longitudinal(_ChannelBase):
@@ -273,22 +298,38 @@ class _Longitudinal(_ChannelBase):
         x0, x1, x2, x3 = X[0], X[1], X[2], X[3]
         t0, t1, t2, t3 = h0 - x0, h1 - x1, h2 - x2, h3 - x3
         self.x_tilde = (t0, t1, t2, t3)
-        if self.ready:
+        q0, q1, q2, q3 = self.theta
+        if self.ready:  # one implicit gradient step with projection on the estimates
             p0, p1, p2, p3 = self.Pb
-            self._adapt(p0 * t0 + p1 * t1 + p2 * t2 + p3 * t3)
+            f0, f1, f2, f3 = self.phi_e
+            s = self._adapt_scalars(p0 * t0 + p1 * t1 + p2 * t2 + p3 * t3,
+                                    f0 * f0 + f1 * f1 + f2 * f2 + f3 * f3)  # fmt: skip
+            gs = -self.g * s
+            d0, d1, d2, d3 = gs * f0, gs * f1, gs * f2, gs * f3
+            # theta_hat's ball |theta| <= theta_max: Proj removes the outward part of the step.
+            tmax2 = self.theta2
+            n2 = q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3
+            f = (self.eps1 * n2 - tmax2) / self.eps_theta2
+            dot = q0 * d0 + q1 * d1 + q2 * d2 + q3 * d3
+            if f > 0.0 and dot > 0.0:
+                c = f * dot / n2
+                d0, d1, d2, d3 = d0 - c * q0, d1 - c * q1, d2 - c * q2, d3 - c * q3
+            q0, q1, q2, q3 = q0 + d0, q1 + d1, q2 + d2, q3 + d3
+            m2 = q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3
+            if m2 > tmax2:
+                c = math.sqrt(tmax2 / m2)
+                q0, q1, q2, q3 = q0 * c, q1 * c, q2 * c, q3 * c
+            self.theta = (q0, q1, q2, q3)
         r0, r1, r2, r3 = R[0], R[1], R[2], R[3]
         e0, e1, e2, e3 = x0 - r0, x1 - r1, x2 - r2, x3 - r3
         self.e = (e0, e1, e2, e3)
         k0, k1, k2, k3 = self.K
         self.ref_ff = k0 * r0 + k1 * r1 + k2 * r2 + k3 * r3
-        q0, q1, q2, q3 = self.theta
         v_lqr = -(k0 * e0 + k1 * e1 + k2 * e2 + k3 * e3)
         return self._filter(v_lqr, q0 * e0 + q1 * e1 + q2 * e2 + q3 * e3)
 
     def commit(self, v: float) -> None:
-        e0, e1, e2, e3 = self.e
-        q0, q1, q2, q3 = self.theta
-        drive = self._applied(v, q0 * e0 + q1 * e1 + q2 * e2 + q3 * e3)
+        drive = self._applied(v)
         h0, h1, h2, h3 = self.x_hat
         a00, a01, a02, a03, a10, a11, a12, a13, a20, a21, a22, a23, a30, a31, a32, a33 = self.Ad
         g0, g1, g2, g3 = self.Gd
@@ -298,29 +339,6 @@ class _Longitudinal(_ChannelBase):
             a20 * h0 + a21 * h1 + a22 * h2 + a23 * h3 + g2 * drive,
             a30 * h0 + a31 * h1 + a32 * h2 + a33 * h3 + g3 * drive,
         )
-
-    def _adapt(self, err: float) -> None:
-        """One implicit gradient step with projection on [w_hat, theta_hat, sigma_hat]."""
-        f0, f1, f2, f3 = self.phi_e
-        s = self._normalised(err, f0 * f0 + f1 * f1 + f2 * f2 + f3 * f3)
-        self._adapt_scalars(s)
-        gs = -self.g * s
-        d0, d1, d2, d3 = gs * f0, gs * f1, gs * f2, gs * f3
-        q0, q1, q2, q3 = self.theta
-        # theta_hat's ball |theta| <= theta_max: Proj removes the outward part of the step.
-        tmax2 = self.theta_max * self.theta_max
-        n2 = q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3
-        f = ((self.eps + 1.0) * n2 - tmax2) / (self.eps * tmax2)
-        dot = q0 * d0 + q1 * d1 + q2 * d2 + q3 * d3
-        if f > 0.0 and dot > 0.0:
-            c = f * dot / n2
-            d0, d1, d2, d3 = d0 - c * q0, d1 - c * q1, d2 - c * q2, d3 - c * q3
-        q0, q1, q2, q3 = q0 + d0, q1 + d1, q2 + d2, q3 + d3
-        m2 = q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3
-        if m2 > tmax2:
-            c = math.sqrt(tmax2 / m2)
-            q0, q1, q2, q3 = q0 * c, q1 * c, q2 * c, q3 * c
-        self.theta = (q0, q1, q2, q3)
 
 
 class _Yaw(_ChannelBase):
@@ -333,46 +351,39 @@ class _Yaw(_ChannelBase):
         x0, x1 = X[4], X[5]
         t0, t1 = h0 - x0, h1 - x1
         self.x_tilde = (t0, t1)
+        q0, q1 = self.theta
         if self.ready:
             p0, p1 = self.Pb
-            self._adapt(p0 * t0 + p1 * t1)
+            f0, f1 = self.phi_e
+            s = self._adapt_scalars(p0 * t0 + p1 * t1, f0 * f0 + f1 * f1)
+            gs = -self.g * s
+            d0, d1 = gs * f0, gs * f1
+            tmax2 = self.theta2
+            n2 = q0 * q0 + q1 * q1
+            f = (self.eps1 * n2 - tmax2) / self.eps_theta2
+            dot = q0 * d0 + q1 * d1
+            if f > 0.0 and dot > 0.0:
+                c = f * dot / n2
+                d0, d1 = d0 - c * q0, d1 - c * q1
+            q0, q1 = q0 + d0, q1 + d1
+            m2 = q0 * q0 + q1 * q1
+            if m2 > tmax2:
+                c = math.sqrt(tmax2 / m2)
+                q0, q1 = q0 * c, q1 * c
+            self.theta = (q0, q1)
         r0, r1 = R[4], R[5]
         e0, e1 = x0 - r0, x1 - r1
         self.e = (e0, e1)
         k0, k1 = self.K
         self.ref_ff = k0 * r0 + k1 * r1
-        q0, q1 = self.theta
         return self._filter(-(k0 * e0 + k1 * e1), q0 * e0 + q1 * e1)
 
     def commit(self, v: float) -> None:
-        e0, e1 = self.e
-        q0, q1 = self.theta
-        drive = self._applied(v, q0 * e0 + q1 * e1)
+        drive = self._applied(v)
         h0, h1 = self.x_hat
         a00, a01, a10, a11 = self.Ad
         g0, g1 = self.Gd
         self.x_hat = (a00 * h0 + a01 * h1 + g0 * drive, a10 * h0 + a11 * h1 + g1 * drive)
-
-    def _adapt(self, err: float) -> None:
-        f0, f1 = self.phi_e
-        s = self._normalised(err, f0 * f0 + f1 * f1)
-        self._adapt_scalars(s)
-        gs = -self.g * s
-        d0, d1 = gs * f0, gs * f1
-        q0, q1 = self.theta
-        tmax2 = self.theta_max * self.theta_max
-        n2 = q0 * q0 + q1 * q1
-        f = ((self.eps + 1.0) * n2 - tmax2) / (self.eps * tmax2)
-        dot = q0 * d0 + q1 * d1
-        if f > 0.0 and dot > 0.0:
-            c = f * dot / n2
-            d0, d1 = d0 - c * q0, d1 - c * q1
-        q0, q1 = q0 + d0, q1 + d1
-        m2 = q0 * q0 + q1 * q1
-        if m2 > tmax2:
-            c = math.sqrt(tmax2 / m2)
-            q0, q1 = q0 * c, q1 * c
-        self.theta = (q0, q1)
 
 
 class L1Controller(ChannelPair):

@@ -3,10 +3,11 @@
 For each checkout (``--root``, default: this one), interleaved so that the
 machine's load drifts over all of them alike, in a fresh interpreter each:
 
-* ``parts``: the CPU (thread time) of one tick of the paper scenario split into
-  its stages (plant readings, offering them, the agents' ``RobotAgent.step``, the
-  rest of ``AgentLoop.tick``, commands and shares offered, ``PlantLoop.step``
-  around the world, ``World.step``), in us per tick;
+* ``parts``: the CPU (thread time) of one tick of a scenario (``--parts``, default the
+  paper's with LQR) split into its stages (plant readings, offering them, the agents'
+  ``RobotAgent.step``, their ``RobotAgent.receive`` of shares, the rest of
+  ``AgentLoop.tick``, commands and shares offered, ``PlantLoop.step`` around the world,
+  ``World.step``), in us per tick;
 * ``rates``: the real-time factor of ``run_inprocess`` per case ``NAME:CONTROLLER:S``
   (``NAME`` a scenario, or ``teamN``: scenarios/swarm50.toml with ``team.count = N``),
   by CPU time (what the code costs) and by wall time (what the loaded machine gave),
@@ -55,10 +56,17 @@ PARTS = r"""
 import json, sys, time
 from formation.inprocess import Team
 from formation.scenario import load
-sc = load("paper", {"scenario.duration_s": float(sys.argv[2]), "controller.motion": sys.argv[3]})
+name, over = sys.argv[4], {"scenario.duration_s": float(sys.argv[2])}
+if sys.argv[3] != "-":
+    over["controller.motion"] = sys.argv[3]
+if name.startswith("team"):
+    name, over["team.count"] = sys.argv[5], int(name[4:])
+sc = load(name, over)
+if sc.n_agents > 7:
+    import scipy.optimize  # noqa: F401  the large team's assignment: an import, not the loop
 team = Team(sc, 0)
 clock = time.thread_time_ns
-acc = dict.fromkeys(("readings", "offer reading", "agent step", "agent loop rest",
+acc = dict.fromkeys(("readings", "offer reading", "agent step", "agent receive", "agent loop rest",
                      "offer command", "offer shares", "plant loop rest", "world step"), 0)
 plant, loops = team.plant, team.loops
 def timed(fn, key):
@@ -68,6 +76,7 @@ def timed(fn, key):
     return run
 for loop in loops.values():
     loop.agent.step = timed(loop.agent.step, "agent step")
+    loop.agent.receive = timed(loop.agent.receive, "agent receive")
 plant.world.step = timed(plant.world.step, "world step")
 t_start = clock()
 for k in range(sc.ticks):
@@ -87,7 +96,7 @@ for k in range(sc.ticks):
         acc["offer command"] += t3 - t2; acc["offer shares"] += clock() - t3
     t0 = clock(); plant.step(); acc["plant loop rest"] += clock() - t0
 total = clock() - t_start
-acc["agent loop rest"] -= acc["agent step"]
+acc["agent loop rest"] -= acc["agent step"] + acc["agent receive"]
 acc["plant loop rest"] -= acc["world step"]
 acc["tick"] = total
 print(json.dumps({k: v / sc.ticks / 1e3 for k, v in acc.items()}))
@@ -112,6 +121,8 @@ def main() -> int:
     ap.add_argument("--cases", default="paper:l1:20,paper:pid:20,paper:lqr:20",
                     help="NAME:CONTROLLER:S,... (CONTROLLER '-': the scenario's)")  # fmt: skip
     ap.add_argument("--parts-s", type=float, default=20.0, help="simulated s of the parts run")
+    ap.add_argument("--parts", default="lqr:paper",
+                    help="CONTROLLER:NAME of the parts run (NAME a scenario or teamN)")  # fmt: skip
     ap.add_argument("--repeat", type=int, default=2, help="interleaved repetitions (medians)")
     args = ap.parse_args()
     roots = [str(Path(r).resolve()) for r in (args.root or [ROOT])]
@@ -120,12 +131,13 @@ def main() -> int:
     rates: dict[tuple, list[dict]] = {}
     for _ in range(max(1, args.repeat)):
         for r in roots:
-            parts[r].append(_run(PARTS, r, f"{args.parts_s:g}", "lqr"))
+            parts[r].append(_run(PARTS, r, f"{args.parts_s:g}", *args.parts.split(":"), str(SWARM)))
         for case in cases:
             for r in roots:
                 rates.setdefault((case, r), []).append(_run(RATE, r, *case, str(SWARM)))
     print(f"1-min load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (at the end)")
-    print(f"CPU us per tick, paper scenario, LQR, {args.parts_s:g} s (medians):")
+    ctrl, name = args.parts.split(":")
+    print(f"CPU us per tick, {name}, controller {ctrl}, {args.parts_s:g} s (medians):")
     keys = list(parts[roots[0]][0])
     print(f"  {'stage':16s}" + "".join(f"{Path(r).name[-14:]:>16s}" for r in roots))
     for k in keys:

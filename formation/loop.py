@@ -171,7 +171,7 @@ class PlantLoop:
         else:
             agents = [a for a, _ in roster]
             self._roster_ids = (roster, agents)
-        states = obs.states.tolist()
+        states = obs.rows if obs.rows is not None else obs.states.tolist()
         fallen = obs.fallen.tolist()
         det, walls = obs.detections, obs.walls
         out = []
@@ -208,8 +208,9 @@ class PlantLoop:
         self.obs = self.world.step(torques, fresh)
         # Per robot on Python floats: numpy calls on 3-row arrays cost more than they do.
         tilt_max, torque_sq = self.tilt_max, self.torque_sq
-        for i, (theta, (a, b)) in enumerate(zip(self.obs.states[:, 3].tolist(), torques)):
-            theta = abs(theta)
+        rows = self.obs.rows if self.obs.rows is not None else self.obs.states.tolist()
+        for i, (state, (a, b)) in enumerate(zip(rows, torques)):
+            theta = abs(state[3])
             if theta > tilt_max[i]:
                 tilt_max[i] = theta
             torque_sq[i] += a * a + b * b

@@ -125,6 +125,9 @@ class Observation:
     detections: list[np.ndarray]  # per robot (k, 5): kind, id, x, y, radius; empty between scans
     firmware: np.ndarray  # (n,) bool: the onboard loop holds the robot (no brain's command)
     walls: list[np.ndarray] = field(default_factory=list)  # per robot (w, 6): the parts it sees
+    # ``states`` as Python floats (rows of 8), when the step had them (the float step of a
+    # small team): the plant's loop reads them without converting the array again.
+    rows: list[list[float]] | None = None
 
 
 @dataclass
@@ -302,10 +305,13 @@ class World:
         if any(s[3] > fall or s[3] < -fall for s in S):
             self._check_falls()
             S = self.S.tolist()
-        self._update_contacts(before[:, :2], [(s[0], s[1]) for s in S])
-        return self.observe()
+        if self._update_contacts(before[:, :2], [(s[0], s[1]) for s in S]):
+            S = self.S.tolist()  # moved out of a contact
+        return self.observe(S)
 
-    def observe(self) -> Observation:
+    def observe(self, rows: list[list[float]] | None = None) -> Observation:
+        """What every robot senses now; ``rows``: the states as floats, if the caller has
+        them (they become the observation's ``rows``: do not modify them afterwards)."""
         n = len(self.S)
         walls = [_NO_WALLS] * n
         if self.tick % self.config.detect_every == 0:
@@ -315,7 +321,7 @@ class World:
         else:
             detections = [_NO_DETECTIONS] * n
         return Observation(self.tick, self.t, self.S.copy(), self.fallen.copy(), detections,
-                           self.firmware.active.copy(), walls)  # fmt: skip
+                           self.firmware.active.copy(), walls, rows)  # fmt: skip
 
     # -- physics ----------------------------------------------------------------
     def _applied(self, v: np.ndarray, t: float) -> np.ndarray:
@@ -491,24 +497,28 @@ class World:
             lo_rob = float(a_rob.min()) if len(a_rob) > 1 else math.inf
         return lo_obs, lo_rob
 
-    def _update_contacts(self, before: np.ndarray | None, pos: list | None = None) -> None:
+    def _update_contacts(self, before: np.ndarray | None, pos: list | None = None) -> bool:
         """Resolve the contacts of the step that started at ``before`` (positions), count the
         new ones, and keep the clearances. The broad phase is the clearances themselves:
         nothing overlapping and nothing touching, the resolver is not called. ``pos``: the
-        positions now as Python floats, when the caller has them."""
+        positions now as Python floats, when the caller has them. True: the resolver ran
+        (the state changed)."""
         st = self.stats
         lo_obs, lo_rob = self._measure(pos)
+        resolved = False
         if before is None:
             self._initial_overlaps(lo_obs, lo_rob)
         elif lo_obs < 0 or lo_rob < 0 or self.contacts.touching:
             self._resolve(before)
             lo_obs, lo_rob = self._measure()
+            resolved = True
         self.last_minima = (lo_obs, lo_rob)  # of last_clearances(): robot-object, robot-robot
         if lo_obs < st.min_clearance_obstacle:
             st.min_clearance_obstacle = lo_obs
         if lo_rob < st.min_clearance_robot:
             st.min_clearance_robot = lo_rob
         st.min_clearance = min(st.min_clearance_obstacle, st.min_clearance_robot)
+        return resolved
 
     def _resolve(self, before: np.ndarray) -> None:
         """plant.contacts on this step: positions out of every overlap, wheel speeds without
