@@ -68,10 +68,12 @@ class Inbox(Generic[T]):
         self.min_latency = min_latency
         self._latency_ticks = math.ceil(min_latency / period - _EPS)
         self._heap: list[tuple[int, float, str, int, T]] = []
-        # Perfect links without a minimum latency (readings, commands): what arrives is due
-        # at its own tick, kept in arrival order here instead of the heap (the common case).
+        # Perfect links: what arrives is due at its own tick plus the minimum latency (in
+        # ticks), kept in arrival order here instead of the heap (the common case); sorted
+        # when released, which is the heap's order (the entries' keys are unique).
         self._now: list[tuple[int, float, str, int, T]] = []
-        self._now_max = -1
+        self._now_max = -1  # the latest and earliest due tick in _now
+        self._now_min = math.inf
         self._sources: dict[str, _Source] = {}
         self._faults: list[FaultRecord] = []
         self._lock = threading.Lock()
@@ -97,16 +99,14 @@ class Inbox(Generic[T]):
         """A message as it arrives: faults decide if and when it is delivered."""
         with self._lock:
             s = self._sources.get(src) or self._source(src)
-            if s.perfect and not self._latency_ticks:
+            if s.perfect:
                 s.stats.sent += 1
-                self._now.append((tick, t_send, src, 2 * s.seq, item))
-                if tick > self._now_max:
-                    self._now_max = tick
-            elif s.perfect:
-                s.stats.sent += 1
-                heapq.heappush(
-                    self._heap, (tick + self._latency_ticks, t_send, src, 2 * s.seq, item)
-                )
+                due_tick = tick + self._latency_ticks
+                self._now.append((due_tick, t_send, src, 2 * s.seq, item))
+                if due_tick > self._now_max:
+                    self._now_max = due_tick
+                if due_tick < self._now_min:
+                    self._now_min = due_tick
             else:
                 times = self.injector.on_send(src, self.dst, t_send)
                 for copy, due in enumerate(times):
@@ -145,13 +145,17 @@ class Inbox(Generic[T]):
             return []
         tick = math.ceil(now / self.period - _EPS)  # _due_tick, inlined: once per tick
         with self._lock:
-            if self._now and not heap and self._now_max <= tick:
-                return self._release_now()
+            if not heap:  # perfect links only
+                if self._now_max <= tick:
+                    return self._release_now()
+                if self._now_min > tick:
+                    return []
+                return self._release_now(tick)
             if self._now:  # mixed: through the heap, in the one fixed order
                 for entry in self._now:
                     heapq.heappush(heap, entry)
                 self._now = []
-                self._now_max = -1
+                self._now_max, self._now_min = -1, math.inf
             out: list[tuple[str, T]] = []
             while heap and heap[0][0] <= tick:
                 due_tick, t_send, src, _, item = heapq.heappop(heap)
@@ -161,9 +165,17 @@ class Inbox(Generic[T]):
                 out.append((src, item))
         return out
 
-    def _release_now(self) -> list[tuple[str, T]]:
-        """Everything in ``_now`` (all due): the fixed order, at zero simulated delay."""
-        now, self._now, self._now_max = self._now, [], -1
+    def _release_now(self, tick: int | None = None) -> list[tuple[str, T]]:
+        """What in ``_now`` is due at ``tick`` (None: all of it), in the fixed order."""
+        now = self._now
+        if tick is None:
+            self._now, self._now_max, self._now_min = [], -1, math.inf
+        else:
+            later = [e for e in now if e[0] > tick]
+            now = [e for e in now if e[0] <= tick]
+            self._now = later
+            self._now_max = max(e[0] for e in later)
+            self._now_min = min(e[0] for e in later)
         if len(now) == 1:  # one sender (a reading): the loop below for one entry
             due_tick, t_send, src, _, item = now[0]
             st = self._sources[src].stats

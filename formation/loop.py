@@ -352,7 +352,8 @@ class AgentLoop:
             self._roster = raw.roster
             self._members = frozenset(a for a, _ in raw.roster)
         members = self._members
-        for _, released in self.shares.release(t):
+        released = self.shares.release(t)
+        if released:
             self._deliver(released, members)
         if self.reading is None:
             c.no_reading += 1
@@ -368,22 +369,28 @@ class AgentLoop:
                 self._telemetry(k, t)
         return cmd, share
 
-    def _deliver(self, share: NeighbourShare, members: frozenset[int]) -> None:
+    def _deliver(self, released: list[tuple[str, NeighbourShare]], members: frozenset[int]) -> None:
+        """The shares released at this tick, in their order: to the brain, unless from a
+        non-member or (a "distance" graph) from beyond the range of the newest reading."""
         c = self.counters
-        if share.agent_id not in members:
-            c.shares_discarded += 1
-            return
-        if self.range < math.inf and self.reading is not None:
+        rng = self.range
+        ranged = rng < math.inf and self.reading is not None
+        if ranged:
             x, y = self.reading.state[0], self.reading.state[1]
-            if math.hypot(share.position[0] - x, share.position[1] - y) > self.range:
+        hypot, receive = math.hypot, self.agent.receive
+        for _, share in released:
+            if share.agent_id not in members:
+                c.shares_discarded += 1
+                continue
+            if ranged and hypot(share.position[0] - x, share.position[1] - y) > rng:
                 c.out_of_range += 1
                 j = share.agent_id
                 st = self._range_stats.get(j)
                 if st is None:  # the link's counters, looked up once (this is per share)
                     st = self._range_stats[j] = self.injector.stats(j, self.id)
                 st.out_of_range += 1
-                return
-        self.agent.receive(share)
+                continue
+            receive(share)
 
     def _telemetry(self, k: int, t: float) -> None:
         tel, a = self.tel, self.agent

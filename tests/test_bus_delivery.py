@@ -160,3 +160,30 @@ def test_a_wake_makes_the_waiter_ask_again_who_is_alive():
     rx.wake()
     t.join(5)
     assert done == [set()]
+
+
+def test_perfect_links_with_a_latency_keep_later_shares_for_their_tick():
+    """Shares of two ticks on perfect links (the in-process runner offers a tick's shares
+    before every receiver has released the previous tick's): each tick gets its own, in the
+    fixed order, whatever the arrival order."""
+    rx = inbox(min_latency=TS)
+    for src in ("10", "2", "7"):
+        rx.offer(src, 4, 4 * TS, f"{src}@4")
+    rx.offer("3", 5, 5 * TS, "3@5")  # due at tick 6
+    rx.offer("1", 5, 5 * TS, "1@5")
+    assert rx.release(4 * TS) == []
+    assert rx.release(5 * TS) == [("10", "10@4"), ("2", "2@4"), ("7", "7@4")]  # str order
+    assert rx.pending() == 2
+    assert rx.release(6 * TS) == [("1", "1@5"), ("3", "3@5")]
+    assert rx.release(7 * TS) == [] and rx.pending() == 0
+
+
+def test_perfect_and_faulty_links_into_one_inbox_release_in_the_one_order():
+    """A faulty link next to perfect ones (per-link faults): the perfect links' shares and
+    the faulty one's go out together in the order (tick, send time, sender, send order)."""
+    faulty = LinkFaults(delay_s=0.002)  # under the one-tick minimum latency: no effect on it
+    cfg = FaultConfig(links={("5", "1"): faulty}, channels={})
+    rx = Inbox(FaultInjector(cfg, 0), "1", TS, TS)
+    for src in ("9", "5", "0"):
+        rx.offer(src, 8, 8 * TS, src)
+    assert rx.release(9 * TS) == [("0", "0"), ("5", "5"), ("9", "9")]
