@@ -84,8 +84,10 @@ class Surroundings:
 
     def clearances(self, pos: np.ndarray, radii: np.ndarray) -> np.ndarray:
         """(n, q + m): the same as :meth:`clearances_scalar`, vectorised."""
-        d = pos[:, None, :] - self.discs[None, :, :2]
-        c_obs = np.sqrt((d * d).sum(axis=2)) - radii[:, None] - self.discs[None, :, 2]
+        # dx^2 + dy^2 as two planes: the same addition as a sum over a last axis of 2, faster.
+        dx = pos[:, 0, None] - self.discs[None, :, 0]
+        dy = pos[:, 1, None] - self.discs[None, :, 1]
+        c_obs = np.sqrt(dx * dx + dy * dy) - radii[:, None] - self.discs[None, :, 2]
         if not self.m:
             return c_obs
         a = self.walls[:, :2]

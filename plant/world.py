@@ -315,7 +315,10 @@ class World:
         n = len(self.S)
         walls = [_NO_WALLS] * n
         if self.tick % self.config.detect_every == 0:
-            detections = [self._detect(i) for i in range(n)]
+            if self.scalar:
+                detections = [self._detect(i) for i in range(n)]
+            else:
+                detections = self._detect_all()
             if self.surroundings.m:
                 walls = [self._visible_walls(i) for i in range(n)]
         else:
@@ -447,8 +450,12 @@ class World:
         walls) and robot-robot (n, n), computed now."""
         pos = self.S[:, :2]
         c_obs = self.surroundings.clearances(pos, self._r)
-        d = pos[:, None, :] - pos[None, :, :]
-        c_rob = np.sqrt((d * d).sum(axis=2)) - self._reach_rob
+        # dx^2 + dy^2 as two planes: the sum over a last axis of 2 is the same addition,
+        # slower (numpy's reduction over a short axis).
+        x, y = pos[:, 0], pos[:, 1]
+        dx = x[:, None] - x[None, :]
+        dy = y[:, None] - y[None, :]
+        c_rob = np.sqrt(dx * dx + dy * dy) - self._reach_rob
         np.fill_diagonal(c_rob, np.inf)
         return c_obs, c_rob
 
@@ -571,6 +578,30 @@ class World:
                 kind = FALLEN_ROBOT if fallen[j] else INERT_ROBOT if inert[j] else ROBOT
                 rows.append((kind, j, self.S[j, 0], self.S[j, 1], r[j]))
         return np.array(rows, dtype=float).reshape(-1, 5) if rows else _NO_DETECTIONS
+
+    def _detect_all(self) -> list[np.ndarray]:
+        """:meth:`_detect` of every robot of a large team: who sees which robot in one array
+        comparison (the same c + r_i <= R_i), the rows built from Python floats."""
+        c_obs, c_rob = self.last_clearances()
+        n = len(self.S)
+        R = np.asarray(self.config.detection_radii, dtype=float)
+        seen = (c_rob + self._r[:, None]) <= R[:, None]
+        np.fill_diagonal(seen, False)
+        sees: list[list[int]] = [[] for _ in range(n)]
+        for i, j in zip(*(a.tolist() for a in np.nonzero(seen))):  # row-major: j ascending
+            sees[i].append(j)
+        S, r, R_list = self.S.tolist(), self._r_list, R.tolist()
+        fallen, inert = self.fallen.tolist(), self.firmware.active.tolist()
+        obj = c_obs.tolist()
+        out = []
+        for i in range(n):
+            x, y = S[i][0], S[i][1]
+            rows = self.surroundings.detect(x, y, R_list[i], r[i], obj[i])
+            for j in sees[i]:
+                kind = FALLEN_ROBOT if fallen[j] else INERT_ROBOT if inert[j] else ROBOT
+                rows.append((kind, j, S[j][0], S[j][1], r[j]))
+            out.append(np.array(rows, dtype=float).reshape(-1, 5) if rows else _NO_DETECTIONS)
+        return out
 
     def _visible_walls(self, i: int) -> np.ndarray:
         R = float(self.config.detection_radii[i])

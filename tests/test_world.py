@@ -250,3 +250,24 @@ def test_the_scalar_and_vectorised_steps_agree_with_walls_and_moving_obstacles()
     for da, db in zip(a.detections, b.detections):
         np.testing.assert_allclose(da, db, atol=1e-9)
     assert fast.stats.collisions == slow.stats.collisions
+
+
+def test_a_large_teams_detections_equal_the_per_robot_ones():
+    """The vectorised step's detections (one array comparison for who sees whom) are the
+    rows the per-robot scan gives, bit for bit, fallen and firmware-held robots included."""
+    rng = np.random.default_rng(7)
+    n = 30
+    cfg = config(initial_states=np.zeros((n, 6)), initial_positions=rng.uniform(-8, 8, (n, 2)),
+                 robot_radii=rng.uniform(0.3, 0.6, n), detection_radii=rng.uniform(2, 4, n),
+                 obstacles=np.array([[0.0, 3.0, 1.0], [4.0, -2.0, 0.5]]),
+                 walls=np.array([[-6.0, 5.0, 6.0, 5.0]]), wall_thickness=np.array([0.2]))  # fmt: skip
+    w = World(cfg)
+    assert not w.scalar
+    w.reset(0)
+    w.fallen[3] = True
+    w.firmware.active[5] = True
+    mine = w._detect_all()
+    theirs = [w._detect(i) for i in range(n)]
+    assert sum(len(d) for d in mine) > n  # robots and objects were seen
+    for a, b in zip(mine, theirs, strict=True):
+        assert a.shape == b.shape and a.tobytes() == b.tobytes()
