@@ -120,6 +120,33 @@ class Inbox(Generic[T]):
             if self._waiting:
                 self._arrived(src, tick)
 
+    def offer_release(self, src: str, tick: int, t_send: float, item: T, now: float) -> list:
+        """:meth:`offer` then :meth:`release` at ``now``, in one call (the in-process runner
+        hands a reading over and ticks at once). An empty inbox and a perfect link without
+        latency (the common case) take a short path with the same counts and result;
+        anything else is the two calls."""
+        s = self._sources.get(src)
+        if (
+            s is None
+            or not s.perfect
+            or self._latency_ticks
+            or self._heap
+            or self._now
+            or self._waiting
+            or tick > math.ceil(now / self.period - _EPS)
+        ):
+            self.offer(src, tick, t_send, item)
+            return self.release(now)
+        with self._lock:
+            st = s.stats
+            st.sent += 1
+            s.seq += 1
+            if tick > s.raw_tick:
+                s.raw_tick = tick
+            st.delivered += 1
+            st.delays.append(tick * self.period - t_send)
+        return [(src, item)]
+
     def _arrived(self, src: str, tick: int) -> None:
         """Wake the waiters if ``src`` at ``tick`` was the last source one of them missed."""
         for left, min_tick in self._awaited:

@@ -68,9 +68,7 @@ class Team:
         plant, loops = self.plant, self.loops
         for reading in plant.readings(self.membership.roster):
             i = reading.agent_id
-            loop = loops[i]
-            loop.offer_reading(reading)
-            cmd, share = loop.tick(reading)
+            cmd, share = loops[i].offer_and_tick(reading)
             plant.offer_command(cmd)
             if share is not None:
                 for j, other in loops.items():

@@ -343,9 +343,19 @@ class AgentLoop:
         ``raw`` carries the tick, its time and the roster; what the brain senses is
         the newest reading the sensor channel has delivered by then.
         """
+        return self._tick(raw, self.sensor.release(raw.t))
+
+    def offer_and_tick(self, reading: SensorReading) -> tuple[WheelCommand, NeighbourShare | None]:
+        """:meth:`offer_reading` then :meth:`tick` on it (the in-process runner's hand-over)."""
+        released = self.sensor.offer_release(PLANT, reading.tick, reading.t, reading, reading.t)
+        return self._tick(reading, released)
+
+    def _tick(
+        self, raw: SensorReading, readings: list[tuple[str, SensorReading]]
+    ) -> tuple[WheelCommand, NeighbourShare | None]:
         k, t = raw.tick, raw.t
         c = self.counters
-        for _, r in self.sensor.release(t):
+        for _, r in readings:
             if self.reading is None or r.tick > self.reading.tick:
                 self.reading = r
         if raw.roster is not self._roster:  # a new roster (the plant hands out the same one)

@@ -187,3 +187,19 @@ def test_perfect_and_faulty_links_into_one_inbox_release_in_the_one_order():
     for src in ("9", "5", "0"):
         rx.offer(src, 8, 8 * TS, src)
     assert rx.release(9 * TS) == [("0", "0"), ("5", "5"), ("9", "9")]
+
+
+@pytest.mark.parametrize("faults", [{}, {"loss": 0.3, "delay_s": 0.006}])
+def test_offer_release_is_offer_then_release(faults):
+    """The in-process hand-over (one call) leaves the counts, delays and results of the
+    two calls, on a perfect link (its short path) and a faulty one alike."""
+    one, two = inbox(seed=3, **faults), inbox(seed=3, **faults)
+    got_one, got_two = [], []
+    for k in range(300):
+        got_one += one.offer_release("plant", k, k * TS, k, k * TS)
+        two.offer("plant", k, k * TS, k)
+        got_two += two.release(k * TS)
+    assert got_one == got_two and len(got_one) > 150
+    assert one.raw_tick("plant") == two.raw_tick("plant") == 299
+    a, b = one.injector.stats("plant", "1"), two.injector.stats("plant", "1")
+    assert a.to_dict() == b.to_dict() and list(a.delays) == list(b.delays)
