@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import heapq
 import math
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -40,6 +41,7 @@ from bus.faults import FaultInjector, LinkStats, link
 T = TypeVar("T")
 
 _EPS = 1e-9  # tick times are multiples of the control period computed in float
+_NEVER = sys.maxsize  # a due tick later than any (an int: tick arithmetic stays in ints)
 
 FaultRecord = tuple[str, str, str, float]  # (what, src, dst, t_send): loss, partition, duplicate
 
@@ -73,7 +75,7 @@ class Inbox(Generic[T]):
         # when released, which is the heap's order (the entries' keys are unique).
         self._now: list[tuple[int, float, str, int, T]] = []
         self._now_max = -1  # the latest and earliest due tick in _now
-        self._now_min = math.inf
+        self._now_min = _NEVER
         self._sources: dict[str, _Source] = {}
         self._faults: list[FaultRecord] = []
         self._lock = threading.Lock()
@@ -182,7 +184,7 @@ class Inbox(Generic[T]):
                 for entry in self._now:
                     heapq.heappush(heap, entry)
                 self._now = []
-                self._now_max, self._now_min = -1, math.inf
+                self._now_max, self._now_min = -1, _NEVER
             out: list[tuple[str, T]] = []
             while heap and heap[0][0] <= tick:
                 due_tick, t_send, src, _, item = heapq.heappop(heap)
@@ -196,7 +198,7 @@ class Inbox(Generic[T]):
         """What in ``_now`` is due at ``tick`` (None: all of it), in the fixed order."""
         now = self._now
         if tick is None:
-            self._now, self._now_max, self._now_min = [], -1, math.inf
+            self._now, self._now_max, self._now_min = [], -1, _NEVER
         else:
             later = [e for e in now if e[0] > tick]
             now = [e for e in now if e[0] <= tick]

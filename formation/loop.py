@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 from agents.agent import AgentConfig, RobotAgent
 from bus.delivery import Inbox
@@ -383,10 +383,11 @@ class AgentLoop:
         """The shares released at this tick, in their order: to the brain, unless from a
         non-member or (a "distance" graph) from beyond the range of the newest reading."""
         c = self.counters
-        rng = self.range
-        ranged = rng < math.inf and self.reading is not None
-        if ranged:
-            x, y = self.reading.state[0], self.reading.state[1]
+        rng, reading = self.range, self.reading
+        ranged = rng < math.inf and reading is not None
+        x = y = 0.0
+        if reading is not None:
+            x, y = reading.state[0], reading.state[1]
         hypot, receive = math.hypot, self.agent.receive
         for _, share in released:
             if share.agent_id not in members:
@@ -412,7 +413,8 @@ class AgentLoop:
 
     def report(self, **more_counters: int) -> AgentReport:
         """This incarnation's typed report of the run so far."""
-        counters = {k: v for k, v in self.counters.__dict__.items() if isinstance(v, int)}
+        values = ((f.name, getattr(self.counters, f.name)) for f in fields(self.counters))
+        counters = {k: v for k, v in values if isinstance(v, int)}
         counters.update(predicted_ticks=self.agent.predicted_ticks, **more_counters)
         return AgentReport(
             agent=self.id,

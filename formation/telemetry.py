@@ -30,7 +30,7 @@ source                  stream                      rate, columns
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -125,8 +125,8 @@ class Telemetrist:
 
 
 # -- producers ---------------------------------------------------------------------------
-def plant_tick(tel: Telemetrist, obs, torques: np.ndarray, world_stats, cmin_obs: float,
-               cmin_rob: float) -> None:  # fmt: skip
+def plant_tick(tel: Telemetrist, obs, torques: np.ndarray | Sequence[Sequence[float]],
+               world_stats, cmin_obs: float, cmin_rob: float) -> None:  # fmt: skip
     """The plant's per-tick rows: every robot's state and torques, and the smallest
     clearances now (robot-object, robot-robot: :meth:`plant.world.World.last_minima`)."""
     n = len(obs.states)

@@ -76,11 +76,12 @@ class BandLimitedNoise:
     rng: np.random.Generator
     n_robots: int
     _value: np.ndarray = field(init=False)
-    _next_sample_t: float = field(init=False, default=-np.inf)
+    _next_sample_t: float = field(init=False)
 
     def __post_init__(self) -> None:
         self.noise_power = np.asarray(self.noise_power, dtype=float)
         self._value = np.zeros((self.n_robots, 2))
+        self._next_sample_t = -np.inf  # no sample drawn yet
         self._std = np.sqrt(self.noise_power / self.sample_time)
         self._rows: list[list[float]] = []
         self._rows_of: np.ndarray | None = None  # the sample ``_rows`` was taken from

@@ -40,6 +40,7 @@ more than the arithmetic it does, and this loop is the simulation's hot path.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -226,7 +227,9 @@ class World:
         return self.S[:, :2]
 
     def step(
-        self, torques: np.ndarray, fresh: np.ndarray | list[bool] | None = None
+        self,
+        torques: np.ndarray | Sequence[Sequence[float]],
+        fresh: np.ndarray | list[bool] | None = None,
     ) -> Observation:
         """Hold wheel torques ``(n, 2)`` = [C_L, C_R] for one control period.
 
@@ -278,7 +281,7 @@ class World:
         self._update_contacts(before)
         return self.observe()
 
-    def _step_small(self, torques: np.ndarray) -> Observation:
+    def _step_small(self, torques: np.ndarray | Sequence[Sequence[float]]) -> Observation:
         """:meth:`step` of a small team (``self.scalar``) with no firmware in the loop, on
         Python floats from the torques to the clearances: the same arithmetic as the general
         path (clip, v = [C_L + C_R, C_L - C_R], the scalar ZOH), without a numpy call on a
@@ -357,7 +360,7 @@ class World:
             for ch in (0, 1)
         )
 
-    def _step_scalar(self, v: list[list[float]], dt: float) -> list[list[float]]:
+    def _step_scalar(self, v: Sequence[Sequence[float]], dt: float) -> list[list[float]]:
         """The linear step of every robot on Python floats: the same formulas as the
         vectorised path (eq. 10's uncertainty, eq. 2's ZOH, the trapezoidal planar rule),
         without the terms eq. 2's structure makes zero."""
