@@ -120,7 +120,8 @@ def main() -> int:
     ap.add_argument("--root", action="append", default=None, help="a checkout (repeatable)")
     ap.add_argument("--cases", default="paper:l1:20,paper:pid:20,paper:lqr:20",
                     help="NAME:CONTROLLER:S,... (CONTROLLER '-': the scenario's)")  # fmt: skip
-    ap.add_argument("--parts-s", type=float, default=20.0, help="simulated s of the parts run")
+    ap.add_argument("--parts-s", type=float, default=20.0,
+                    help="simulated s of the parts run (0: no parts run)")  # fmt: skip
     ap.add_argument("--parts", default="lqr:paper",
                     help="CONTROLLER:NAME of the parts run (NAME a scenario or teamN)")  # fmt: skip
     ap.add_argument("--repeat", type=int, default=2, help="interleaved repetitions (medians)")
@@ -130,19 +131,19 @@ def main() -> int:
     parts: dict[str, list[dict]] = {r: [] for r in roots}
     rates: dict[tuple, list[dict]] = {}
     for _ in range(max(1, args.repeat)):
-        for r in roots:
+        for r in roots if args.parts_s > 0 else ():
             parts[r].append(_run(PARTS, r, f"{args.parts_s:g}", *args.parts.split(":"), str(SWARM)))
         for case in cases:
             for r in roots:
                 rates.setdefault((case, r), []).append(_run(RATE, r, *case, str(SWARM)))
     print(f"1-min load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (at the end)")
-    ctrl, name = args.parts.split(":")
-    print(f"CPU us per tick, {name}, controller {ctrl}, {args.parts_s:g} s (medians):")
-    keys = list(parts[roots[0]][0])
-    print(f"  {'stage':16s}" + "".join(f"{Path(r).name[-14:]:>16s}" for r in roots))
-    for k in keys:
-        row = (statistics.median(p[k] for p in parts[r]) for r in roots)
-        print(f"  {k:16s}" + "".join(f"{v:16.1f}" for v in row))
+    if args.parts_s > 0:
+        ctrl, name = args.parts.split(":")
+        print(f"CPU us per tick, {name}, controller {ctrl}, {args.parts_s:g} s (medians):")
+        print(f"  {'stage':16s}" + "".join(f"{Path(r).name[-14:]:>16s}" for r in roots))
+        for k in parts[roots[0]][0]:
+            row = (statistics.median(p[k] for p in parts[r]) for r in roots)
+            print(f"  {k:16s}" + "".join(f"{v:16.1f}" for v in row))
     print("real-time factor, by CPU time (by wall time) [digest]:")
     for case in cases:
         cells = []
