@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import heapq
 import math
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -40,6 +41,7 @@ from bus.faults import FaultInjector, LinkStats, link
 T = TypeVar("T")
 
 _EPS = 1e-9  # tick times are multiples of the control period computed in float
+_NEVER = sys.maxsize  # a due tick later than any (an int: tick arithmetic stays in ints)
 
 FaultRecord = tuple[str, str, str, float]  # (what, src, dst, t_send): loss, partition, duplicate
 
@@ -68,10 +70,12 @@ class Inbox(Generic[T]):
         self.min_latency = min_latency
         self._latency_ticks = math.ceil(min_latency / period - _EPS)
         self._heap: list[tuple[int, float, str, int, T]] = []
-        # Perfect links without a minimum latency (readings, commands): what arrives is due
-        # at its own tick, kept in arrival order here instead of the heap (the common case).
+        # Perfect links: what arrives is due at its own tick plus the minimum latency (in
+        # ticks), kept in arrival order here instead of the heap (the common case); sorted
+        # when released, which is the heap's order (the entries' keys are unique).
         self._now: list[tuple[int, float, str, int, T]] = []
-        self._now_max = -1
+        self._now_max = -1  # the latest and earliest due tick in _now
+        self._now_min = _NEVER
         self._sources: dict[str, _Source] = {}
         self._faults: list[FaultRecord] = []
         self._lock = threading.Lock()
@@ -97,16 +101,14 @@ class Inbox(Generic[T]):
         """A message as it arrives: faults decide if and when it is delivered."""
         with self._lock:
             s = self._sources.get(src) or self._source(src)
-            if s.perfect and not self._latency_ticks:
+            if s.perfect:
                 s.stats.sent += 1
-                self._now.append((tick, t_send, src, 2 * s.seq, item))
-                if tick > self._now_max:
-                    self._now_max = tick
-            elif s.perfect:
-                s.stats.sent += 1
-                heapq.heappush(
-                    self._heap, (tick + self._latency_ticks, t_send, src, 2 * s.seq, item)
-                )
+                due_tick = tick + self._latency_ticks
+                self._now.append((due_tick, t_send, src, 2 * s.seq, item))
+                if due_tick > self._now_max:
+                    self._now_max = due_tick
+                if due_tick < self._now_min:
+                    self._now_min = due_tick
             else:
                 times = self.injector.on_send(src, self.dst, t_send)
                 for copy, due in enumerate(times):
@@ -119,6 +121,33 @@ class Inbox(Generic[T]):
                 s.raw_tick = tick
             if self._waiting:
                 self._arrived(src, tick)
+
+    def offer_release(self, src: str, tick: int, t_send: float, item: T, now: float) -> list:
+        """:meth:`offer` then :meth:`release` at ``now``, in one call (the in-process runner
+        hands a reading over and ticks at once). An empty inbox and a perfect link without
+        latency (the common case) take a short path with the same counts and result;
+        anything else is the two calls."""
+        s = self._sources.get(src)
+        if (
+            s is None
+            or not s.perfect
+            or self._latency_ticks
+            or self._heap
+            or self._now
+            or self._waiting
+            or tick > math.ceil(now / self.period - _EPS)
+        ):
+            self.offer(src, tick, t_send, item)
+            return self.release(now)
+        with self._lock:
+            st = s.stats
+            st.sent += 1
+            s.seq += 1
+            if tick > s.raw_tick:
+                s.raw_tick = tick
+            st.delivered += 1
+            st.delays.append(tick * self.period - t_send)
+        return [(src, item)]
 
     def _arrived(self, src: str, tick: int) -> None:
         """Wake the waiters if ``src`` at ``tick`` was the last source one of them missed."""
@@ -143,15 +172,19 @@ class Inbox(Generic[T]):
         heap = self._heap
         if not heap and not self._now:
             return []
-        tick = self._due_tick(now)
+        tick = math.ceil(now / self.period - _EPS)  # _due_tick, inlined: once per tick
         with self._lock:
-            if self._now and not heap and self._now_max <= tick:
-                return self._release_now()
+            if not heap:  # perfect links only
+                if self._now_max <= tick:
+                    return self._release_now()
+                if self._now_min > tick:
+                    return []
+                return self._release_now(tick)
             if self._now:  # mixed: through the heap, in the one fixed order
                 for entry in self._now:
                     heapq.heappush(heap, entry)
                 self._now = []
-                self._now_max = -1
+                self._now_max, self._now_min = -1, _NEVER
             out: list[tuple[str, T]] = []
             while heap and heap[0][0] <= tick:
                 due_tick, t_send, src, _, item = heapq.heappop(heap)
@@ -161,11 +194,24 @@ class Inbox(Generic[T]):
                 out.append((src, item))
         return out
 
-    def _release_now(self) -> list[tuple[str, T]]:
-        """Everything in ``_now`` (all due): the fixed order, at zero simulated delay."""
-        now, self._now, self._now_max = self._now, [], -1
-        if len(now) > 1:
-            now.sort()
+    def _release_now(self, tick: int | None = None) -> list[tuple[str, T]]:
+        """What in ``_now`` is due at ``tick`` (None: all of it), in the fixed order."""
+        now = self._now
+        if tick is None:
+            self._now, self._now_max, self._now_min = [], -1, _NEVER
+        else:
+            later = [e for e in now if e[0] > tick]
+            now = [e for e in now if e[0] <= tick]
+            self._now = later
+            self._now_max = max(e[0] for e in later)
+            self._now_min = min(e[0] for e in later)
+        if len(now) == 1:  # one sender (a reading): the loop below for one entry
+            due_tick, t_send, src, _, item = now[0]
+            st = self._sources[src].stats
+            st.delivered += 1
+            st.delays.append(due_tick * self.period - t_send)
+            return [(src, item)]
+        now.sort()
         sources = self._sources
         out = []
         for due_tick, t_send, src, _, item in now:

@@ -34,7 +34,6 @@ class Team:
         self.events = schedule(sc.fault_config, sc.control_period, sc.ticks)
         self.membership = Membership(sc.n_agents, self.events)
         self.loops: dict[int, AgentLoop] = {i: self._new_agent(i, 0, 0) for i in range(sc.n_agents)}
-        self.paused: set[int] = set()
         self.reports: list[AgentReport] = []
 
     def _new_agent(self, i: int, incarnation: int, joined: int) -> AgentLoop:
@@ -44,17 +43,14 @@ class Team:
                          silent_windows(self.events, sc.formation_every))  # fmt: skip
 
     def process_event(self, ev: ProcessEvent) -> None:
-        """A scheduled crash, restart, pause or resume at the start of its tick."""
+        """A scheduled crash, restart, pause or resume at the start of its tick (a paused
+        agent is out of the roster: no reading, so no tick; its inboxes keep receiving)."""
         i = ev.agent
         self.membership.apply(ev)
         if ev.kind == "crash":
             self._close(self.loops.pop(i))
         elif ev.kind == "restart":
             self.loops[i] = self._new_agent(i, self.membership.incarnation[i], ev.tick)
-        elif ev.kind == "pause":
-            self.paused.add(i)
-        elif ev.kind == "resume":
-            self.paused.discard(i)
         self.plant.membership_event(ev, ev.tick * self.scenario.control_period)
 
     def _close(self, loop: AgentLoop) -> None:
@@ -68,9 +64,7 @@ class Team:
         plant, loops = self.plant, self.loops
         for reading in plant.readings(self.membership.roster):
             i = reading.agent_id
-            loop = loops[i]
-            loop.offer_reading(reading)
-            cmd, share = loop.tick(reading)
+            cmd, share = loops[i].offer_and_tick(reading)
             plant.offer_command(cmd)
             if share is not None:
                 for j, other in loops.items():

@@ -26,9 +26,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass, field
-
-import numpy as np
+from dataclasses import dataclass, field, fields
 
 from agents.agent import AgentConfig, RobotAgent
 from bus.delivery import Inbox
@@ -165,7 +163,9 @@ class PlantLoop:
         self.faults = faults
         self.injector = FaultInjector(faults, fault_seed)
         self.commands: Inbox[WheelCommand] = Inbox(self.injector, PLANT, self.period)
-        self.torques = np.zeros((self.n, 2))
+        # Per robot the wheel torques (C_L, C_R) it holds: a list of pairs, read by the world's
+        # float step as they are (an (n, 2) array costs a conversion each way per tick).
+        self.torques: list[tuple[float, float]] = [(0.0, 0.0)] * self.n
         self.newest = [-1] * self.n  # newest command tick applied, per robot
         self.samples: list[PlantSample] = []
         # Every tick: the largest tilt and the wheel torques' sum of squares (per robot).
@@ -174,12 +174,19 @@ class PlantLoop:
         self.tel = tel
         self._detections = tm.DetectionOnsets(config.detect_every) if tel is not None else None
         self._n_events = 0
+        self._roster_ids: tuple[Roster | None, list[int]] = (None, [])
 
     def readings(self, roster: Roster, to: Iterable[int] | None = None) -> list[SensorReading]:
         """The readings of the current state for robots ``to`` (default: the roster)."""
         obs = self.obs
-        agents = [a for a, _ in roster] if to is None else to
-        states = obs.states.tolist()
+        if to is not None:
+            agents = to
+        elif roster is self._roster_ids[0]:  # the same roster tuple, tick after tick
+            agents = self._roster_ids[1]
+        else:
+            agents = [a for a, _ in roster]
+            self._roster_ids = (roster, agents)
+        states = obs.rows if obs.rows is not None else obs.states.tolist()
         fallen = obs.fallen.tolist()
         det, walls = obs.detections, obs.walls
         out = []
@@ -204,7 +211,8 @@ class PlantLoop:
             if cmd.tick > newest[i]:
                 newest[i] = cmd.tick
                 if not cmd.hold:
-                    torques[i] = cmd.torques
+                    a, b = cmd.torques
+                    torques[i] = (float(a), float(b))  # what the (n, 2) array stored
                     fresh[i] = True
         if obs.tick % self.every == 0:
             s = obs.states
@@ -215,8 +223,9 @@ class PlantLoop:
         self.obs = self.world.step(torques, fresh)
         # Per robot on Python floats: numpy calls on 3-row arrays cost more than they do.
         tilt_max, torque_sq = self.tilt_max, self.torque_sq
-        for i, (theta, (a, b)) in enumerate(zip(self.obs.states[:, 3].tolist(), torques.tolist())):
-            theta = abs(theta)
+        rows = self.obs.rows if self.obs.rows is not None else self.obs.states.tolist()
+        for i, (state, (a, b)) in enumerate(zip(rows, torques)):
+            theta = abs(state[3])
             if theta > tilt_max[i]:
                 tilt_max[i] = theta
             torque_sq[i] += a * a + b * b
@@ -340,8 +349,11 @@ class AgentLoop:
         if share.agent_id not in self.hears:
             return
         k = share.tick
-        silent = self.own_silent + self.silent.get(share.agent_id, [])
-        if k < self.joined_tick or _in_windows(k, silent):
+        silent = self.silent  # empty unless crashes or pauses are scheduled
+        if k < self.joined_tick or (
+            silent
+            and (_in_windows(k, self.own_silent) or _in_windows(k, silent.get(share.agent_id, [])))
+        ):
             self.counters.shares_discarded += 1
             return
         self.shares.offer(str(share.agent_id), k, share.t, share)
@@ -352,16 +364,27 @@ class AgentLoop:
         ``raw`` carries the tick, its time and the roster; what the brain senses is
         the newest reading the sensor channel has delivered by then.
         """
+        return self._tick(raw, self.sensor.release(raw.t))
+
+    def offer_and_tick(self, reading: SensorReading) -> tuple[WheelCommand, NeighbourShare | None]:
+        """:meth:`offer_reading` then :meth:`tick` on it (the in-process runner's hand-over)."""
+        released = self.sensor.offer_release(PLANT, reading.tick, reading.t, reading, reading.t)
+        return self._tick(reading, released)
+
+    def _tick(
+        self, raw: SensorReading, readings: list[tuple[str, SensorReading]]
+    ) -> tuple[WheelCommand, NeighbourShare | None]:
         k, t = raw.tick, raw.t
         c = self.counters
-        for _, r in self.sensor.release(t):
+        for _, r in readings:
             if self.reading is None or r.tick > self.reading.tick:
                 self.reading = r
         if raw.roster is not self._roster:  # a new roster (the plant hands out the same one)
             self._roster = raw.roster
             self._members = frozenset(a for a, _ in raw.roster)
         members = self._members
-        for _, released in self.shares.release(t):
+        released = self.shares.release(t)
+        if released:
             self._deliver(released, members)
         if self.reading is None:
             c.no_reading += 1
@@ -377,22 +400,29 @@ class AgentLoop:
                 self._telemetry(k, t)
         return cmd, share
 
-    def _deliver(self, share: NeighbourShare, members: frozenset[int]) -> None:
+    def _deliver(self, released: list[tuple[str, NeighbourShare]], members: frozenset[int]) -> None:
+        """The shares released at this tick, in their order: to the brain, unless from a
+        non-member or (a "distance" graph) from beyond the range of the newest reading."""
         c = self.counters
-        if share.agent_id not in members:
-            c.shares_discarded += 1
-            return
-        if self.range < math.inf and self.reading is not None:
-            x, y = self.reading.state[0], self.reading.state[1]
-            if math.hypot(share.position[0] - x, share.position[1] - y) > self.range:
+        rng, reading = self.range, self.reading
+        ranged = rng < math.inf and reading is not None
+        x = y = 0.0
+        if reading is not None:
+            x, y = reading.state[0], reading.state[1]
+        hypot, receive = math.hypot, self.agent.receive
+        for _, share in released:
+            if share.agent_id not in members:
+                c.shares_discarded += 1
+                continue
+            if ranged and hypot(share.position[0] - x, share.position[1] - y) > rng:
                 c.out_of_range += 1
                 j = share.agent_id
                 st = self._range_stats.get(j)
                 if st is None:  # the link's counters, looked up once (this is per share)
                     st = self._range_stats[j] = self.injector.stats(j, self.id)
                 st.out_of_range += 1
-                return
-        self.agent.receive(share)
+                continue
+            receive(share)
 
     def _telemetry(self, k: int, t: float) -> None:
         tel, a = self.tel, self.agent
@@ -404,7 +434,8 @@ class AgentLoop:
 
     def report(self, **more_counters: int) -> AgentReport:
         """This incarnation's typed report of the run so far."""
-        counters = {k: v for k, v in self.counters.__dict__.items() if isinstance(v, int)}
+        values = ((f.name, getattr(self.counters, f.name)) for f in fields(self.counters))
+        counters = {k: v for k, v in values if isinstance(v, int)}
         counters.update(predicted_ticks=self.agent.predicted_ticks, **more_counters)
         return AgentReport(
             agent=self.id,

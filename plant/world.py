@@ -40,6 +40,7 @@ more than the arithmetic it does, and this loop is the simulation's hot path.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -125,6 +126,9 @@ class Observation:
     detections: list[np.ndarray]  # per robot (k, 5): kind, id, x, y, radius; empty between scans
     firmware: np.ndarray  # (n,) bool: the onboard loop holds the robot (no brain's command)
     walls: list[np.ndarray] = field(default_factory=list)  # per robot (w, 6): the parts it sees
+    # ``states`` as Python floats (rows of 8), when the step had them (the float step of a
+    # small team): the plant's loop reads them without converting the array again.
+    rows: list[list[float]] | None = None
 
 
 @dataclass
@@ -204,6 +208,7 @@ class World:
         self._noise_on = any(unc.noise_power)
         self._bias = np.array(unc.delta_bias, dtype=float)
         self._bias_on = bool(np.any(self._bias))
+        self._scalar_constants()
         self.surroundings = Surroundings(cfg.obstacles, cfg.obstacle_motions, *self._walls)
         self.contacts = ContactResolver(self._r, *self._walls)
         self.firmware = Firmware(cfg.firmware, n)
@@ -222,7 +227,9 @@ class World:
         return self.S[:, :2]
 
     def step(
-        self, torques: np.ndarray, fresh: np.ndarray | list[bool] | None = None
+        self,
+        torques: np.ndarray | Sequence[Sequence[float]],
+        fresh: np.ndarray | list[bool] | None = None,
     ) -> Observation:
         """Hold wheel torques ``(n, 2)`` = [C_L, C_R] for one control period.
 
@@ -274,7 +281,7 @@ class World:
         self._update_contacts(before)
         return self.observe()
 
-    def _step_small(self, torques: np.ndarray) -> Observation:
+    def _step_small(self, torques: np.ndarray | Sequence[Sequence[float]]) -> Observation:
         """:meth:`step` of a small team (``self.scalar``) with no firmware in the loop, on
         Python floats from the torques to the clearances: the same arithmetic as the general
         path (clip, v = [C_L + C_R, C_L - C_R], the scalar ZOH), without a numpy call on a
@@ -282,32 +289,45 @@ class World:
         cfg = self.config
         limit = cfg.wheel_torque_max
         rows = torques.tolist() if isinstance(torques, np.ndarray) else torques
+        # v = [C_L + C_R, C_L - C_R]: exact, the products by +-1 of _WHEELS_TO_V.
         if limit < math.inf:
             lo = -limit
-            rows = [[min(max(a, lo), limit), min(max(b, lo), limit)] for a, b in rows]
-        v = [[a + b, a - b] for a, b in rows]  # exact: the products by +-1 of _WHEELS_TO_V
+            v = []
+            for a, b in rows:
+                a = lo if a < lo else limit if a > limit else a  # min(max(a, lo), limit)
+                b = lo if b < lo else limit if b > limit else b
+                v.append((a + b, a - b))
+        else:
+            v = [(a + b, a - b) for a, b in rows]
         before = self.S  # _step_scalar makes a new array: this one keeps the positions
         S = self._step_scalar(v, cfg.physics_dt)
         self.tick += 1
         self.t = self.tick * cfg.control_period
         self.surroundings.move_to(self.t)
-        if max(abs(s[3]) for s in S) > cfg.fall_angle:
+        fall = cfg.fall_angle
+        if any(s[3] > fall or s[3] < -fall for s in S):
             self._check_falls()
             S = self.S.tolist()
-        self._update_contacts(before[:, :2], [(s[0], s[1]) for s in S])
-        return self.observe()
+        if self._update_contacts(before[:, :2], [(s[0], s[1]) for s in S]):
+            S = self.S.tolist()  # moved out of a contact
+        return self.observe(S)
 
-    def observe(self) -> Observation:
+    def observe(self, rows: list[list[float]] | None = None) -> Observation:
+        """What every robot senses now; ``rows``: the states as floats, if the caller has
+        them (they become the observation's ``rows``: do not modify them afterwards)."""
         n = len(self.S)
         walls = [_NO_WALLS] * n
         if self.tick % self.config.detect_every == 0:
-            detections = [self._detect(i) for i in range(n)]
+            if self.scalar:
+                detections = [self._detect(i) for i in range(n)]
+            else:
+                detections = self._detect_all()
             if self.surroundings.m:
                 walls = [self._visible_walls(i) for i in range(n)]
         else:
             detections = [_NO_DETECTIONS] * n
         return Observation(self.tick, self.t, self.S.copy(), self.fallen.copy(), detections,
-                           self.firmware.active.copy(), walls)  # fmt: skip
+                           self.firmware.active.copy(), walls, rows)  # fmt: skip
 
     # -- physics ----------------------------------------------------------------
     def _applied(self, v: np.ndarray, t: float) -> np.ndarray:
@@ -322,40 +342,58 @@ class World:
             applied += self._bias
         return applied
 
-    def _step_scalar(self, v: list[list[float]], dt: float) -> list[list[float]]:
+    def _scalar_constants(self) -> None:
+        """What :meth:`_step_scalar` multiplies by, unpacked once per reset (not per step):
+        eq. 2's non-zero ZOH entries, eq. 10's w and bias, theta(t)'s terms per channel."""
+        (p00, p01, p02, p03, _, _), (_, p11, p12, p13, _, _), (_, p21, p22, p23, _, _), (
+            _, p31, p32, p33, _, _), (_, _, _, _, p44, p45), (_, _, _, _, _, p55) = self._Phi  # fmt: skip
+        g0, g1, g2, g3 = (row[0] for row in self._Gamma[:4])
+        g4, g5 = (row[1] for row in self._Gamma[4:])
+        self._zoh = (p00, p01, p02, p03, p11, p12, p13, p21, p22, p23, p31, p32, p33, p44, p45,
+                     p55, g0, g1, g2, g3, g4, g5)  # fmt: skip
+        w0, w1 = (float(x) for x in self._w)
+        b0, b1 = (float(x) for x in self._bias) if self._bias_on else (0.0, 0.0)
+        self._wb = (w0, w1, b0, b1)
+        # theta(t)^T X per channel, in the order of the terms (the sums' order is kept).
+        self._theta_by_channel = tuple(
+            tuple((col, amp, omega, phase) for col, c, amp, omega, phase in self._theta if c == ch)
+            for ch in (0, 1)
+        )
+
+    def _step_scalar(self, v: Sequence[Sequence[float]], dt: float) -> list[list[float]]:
         """The linear step of every robot on Python floats: the same formulas as the
         vectorised path (eq. 10's uncertainty, eq. 2's ZOH, the trapezoidal planar rule),
         without the terms eq. 2's structure makes zero."""
         cfg = self.config
         S = self.S.tolist()
         fallen = self.fallen.tolist()
-        (p00, p01, p02, p03, _, _), (_, p11, p12, p13, _, _), (_, p21, p22, p23, _, _), (
-            _, p31, p32, p33, _, _), (_, _, _, _, p44, p45), (_, _, _, _, _, p55) = self._Phi  # fmt: skip
-        g0, g1, g2, g3 = (row[0] for row in self._Gamma[:4])
-        g4, g5 = (row[1] for row in self._Gamma[4:])
-        w0, w1 = (float(x) for x in self._w)
-        b0, b1 = (float(x) for x in self._bias) if self._bias_on else (0.0, 0.0)
+        (p00, p01, p02, p03, p11, p12, p13, p21, p22, p23, p31, p32, p33, p44, p45, p55,
+         g0, g1, g2, g3, g4, g5) = self._zoh  # fmt: skip
+        w0, w1, b0, b1 = self._wb
+        th0, th1 = self._theta_by_channel
         half = 0.5 * dt
         t0 = self.tick * cfg.control_period
         cos, sin = math.cos, math.sin
+        noise_on = self._noise_on
         for sub in range(cfg.substeps):
             t = t0 + sub * dt
-            theta = [(col, ch, amp * math.sin(omega * t + phase))
-                     for col, ch, amp, omega, phase in self._theta]  # fmt: skip
-            noise = self._noise(t).tolist() if self._noise_on else None
+            theta0 = [(col, amp * sin(omega * t + phase)) for col, amp, omega, phase in th0]
+            theta1 = [(col, amp * sin(omega * t + phase)) for col, amp, omega, phase in th1]
+            noise = self._noise.rows(t) if noise_on else None
             for i, s in enumerate(S):
                 if fallen[i]:
                     continue
-                a0 = v[i][0] * w0
-                a1 = v[i][1] * w1
-                for col, ch, gain in theta:
-                    if ch:
-                        a1 += gain * s[col]
-                    else:
-                        a0 += gain * s[col]
+                vi = v[i]
+                a0 = vi[0] * w0
+                a1 = vi[1] * w1
+                for col, gain in theta0:
+                    a0 += gain * s[col]
+                for col, gain in theta1:
+                    a1 += gain * s[col]
                 if noise is not None:
-                    a0 += noise[i][0]
-                    a1 += noise[i][1]
+                    ni = noise[i]
+                    a0 += ni[0]
+                    a1 += ni[1]
                 a0 += b0
                 a1 += b1
                 _, _, x0, x1, x2, x3, x4, x5 = s
@@ -415,8 +453,12 @@ class World:
         walls) and robot-robot (n, n), computed now."""
         pos = self.S[:, :2]
         c_obs = self.surroundings.clearances(pos, self._r)
-        d = pos[:, None, :] - pos[None, :, :]
-        c_rob = np.sqrt((d * d).sum(axis=2)) - self._reach_rob
+        # dx^2 + dy^2 as two planes: the sum over a last axis of 2 is the same addition,
+        # slower (numpy's reduction over a short axis).
+        x, y = pos[:, 0], pos[:, 1]
+        dx = x[:, None] - x[None, :]
+        dy = y[:, None] - y[None, :]
+        c_rob = np.sqrt(dx * dx + dy * dy) - self._reach_rob
         np.fill_diagonal(c_rob, np.inf)
         return c_obs, c_rob
 
@@ -465,24 +507,28 @@ class World:
             lo_rob = float(a_rob.min()) if len(a_rob) > 1 else math.inf
         return lo_obs, lo_rob
 
-    def _update_contacts(self, before: np.ndarray | None, pos: list | None = None) -> None:
+    def _update_contacts(self, before: np.ndarray | None, pos: list | None = None) -> bool:
         """Resolve the contacts of the step that started at ``before`` (positions), count the
         new ones, and keep the clearances. The broad phase is the clearances themselves:
         nothing overlapping and nothing touching, the resolver is not called. ``pos``: the
-        positions now as Python floats, when the caller has them."""
+        positions now as Python floats, when the caller has them. True: the resolver ran
+        (the state changed)."""
         st = self.stats
         lo_obs, lo_rob = self._measure(pos)
+        resolved = False
         if before is None:
             self._initial_overlaps(lo_obs, lo_rob)
         elif lo_obs < 0 or lo_rob < 0 or self.contacts.touching:
             self._resolve(before)
             lo_obs, lo_rob = self._measure()
+            resolved = True
         self.last_minima = (lo_obs, lo_rob)  # of last_clearances(): robot-object, robot-robot
         if lo_obs < st.min_clearance_obstacle:
             st.min_clearance_obstacle = lo_obs
         if lo_rob < st.min_clearance_robot:
             st.min_clearance_robot = lo_rob
         st.min_clearance = min(st.min_clearance_obstacle, st.min_clearance_robot)
+        return resolved
 
     def _resolve(self, before: np.ndarray) -> None:
         """plant.contacts on this step: positions out of every overlap, wheel speeds without
@@ -535,6 +581,30 @@ class World:
                 kind = FALLEN_ROBOT if fallen[j] else INERT_ROBOT if inert[j] else ROBOT
                 rows.append((kind, j, self.S[j, 0], self.S[j, 1], r[j]))
         return np.array(rows, dtype=float).reshape(-1, 5) if rows else _NO_DETECTIONS
+
+    def _detect_all(self) -> list[np.ndarray]:
+        """:meth:`_detect` of every robot of a large team: who sees which robot in one array
+        comparison (the same c + r_i <= R_i), the rows built from Python floats."""
+        c_obs, c_rob = self.last_clearances()
+        n = len(self.S)
+        R = np.asarray(self.config.detection_radii, dtype=float)
+        seen = (c_rob + self._r[:, None]) <= R[:, None]
+        np.fill_diagonal(seen, False)
+        sees: list[list[int]] = [[] for _ in range(n)]
+        for i, j in zip(*(a.tolist() for a in np.nonzero(seen))):  # row-major: j ascending
+            sees[i].append(j)
+        S, r, R_list = self.S.tolist(), self._r_list, R.tolist()
+        fallen, inert = self.fallen.tolist(), self.firmware.active.tolist()
+        obj = c_obs.tolist()
+        out = []
+        for i in range(n):
+            x, y = S[i][0], S[i][1]
+            rows = self.surroundings.detect(x, y, R_list[i], r[i], obj[i])
+            for j in sees[i]:
+                kind = FALLEN_ROBOT if fallen[j] else INERT_ROBOT if inert[j] else ROBOT
+                rows.append((kind, j, S[j][0], S[j][1], r[j]))
+            out.append(np.array(rows, dtype=float).reshape(-1, 5) if rows else _NO_DETECTIONS)
+        return out
 
     def _visible_walls(self, i: int) -> np.ndarray:
         R = float(self.config.detection_radii[i])
