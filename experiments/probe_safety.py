@@ -36,6 +36,8 @@ from experiments.scenes import row, table  # noqa: E402
 from formation import summary as summary_mod  # noqa: E402
 from formation.inprocess import run_inprocess  # noqa: E402
 from formation.scenario import load  # noqa: E402
+from formation.scenario.overrides import parse_set  # noqa: E402
+from formation.scenario.sections import ScenarioError  # noqa: E402
 
 PAPER_STARTS = ((1.9, 0.7), (1.0, -1.5), (-2.8, 1.0))  # the paper's, in the target's frame
 ROBOT_R, MARGIN = 0.5, 0.1  # the paper's robot radius, the filter's margin to obstacles
@@ -186,12 +188,12 @@ def toml(case: Case, controller: str, seed: int) -> str:
     return text
 
 
-def run_case(args: tuple[Case, str, int, bool]) -> dict:
-    case, controller, seed, contacts = args
+def run_case(args: tuple[Case, str, int, bool, dict]) -> dict:
+    case, controller, seed, contacts, overrides = args
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / f"{case.name}.toml"
         path.write_text(toml(case, controller, seed))
-        sc = load(path)
+        sc = load(path, overrides)
         start = time.perf_counter()
         result = run_inprocess(sc, seed)
         wall = time.perf_counter() - start
@@ -215,7 +217,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--print-toml", metavar="CASE", help="print one case's scenario file")
     ap.add_argument("--contacts", action="store_true",
                     help="print every contact event (time, robot, what, approach speed)")  # fmt: skip
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a scenario key in every case, e.g. protocol.turn_guard=none")  # fmt: skip
     args = ap.parse_args(argv)
+    try:
+        overrides = dict(parse_set(item) for item in args.set)
+    except ScenarioError as e:
+        print(e, file=sys.stderr)
+        return 2
     every = {c.name: c for c in cases()}
     if args.print_toml:
         print(toml(every[args.print_toml], args.controller, args.seed))
@@ -226,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)  # fmt: skip
         return 2
     chosen = [every[n] for n in args.cases] if args.cases else list(every.values())
-    jobs = [(c, args.controller, args.seed, args.contacts) for c in chosen]
+    jobs = [(c, args.controller, args.seed, args.contacts, overrides) for c in chosen]
     if args.jobs > 1:
         from multiprocessing import Pool
 
