@@ -81,9 +81,6 @@ class ProtocolParams:
     safety_params: SafetyParams = field(default_factory=SafetyParams)
     navigation_params: NavigationParams = field(default_factory=NavigationParams)
     safety_range: float = 6.0  # m: robots heard of within this enter the filter
-    # The heading reference turns only where the robot's speed stays safe (docs/safety.md,
-    # "Turn guard"): "speed" (along the heading it turns to), "none" (off).
-    turn_guard: str = "speed"
 
 
 @dataclass(frozen=True)
@@ -576,8 +573,6 @@ class RobotAgent:
         # First-order reference filter: psi_ref and its rate. The rate feeds the
         # K[1, 5] psi_dot_ref term, whose zero cancels the slow yaw pole (-0.31).
         psi_f = self.psi_ref + (ref[PSI] - self.psi_ref) * self._heading_decay
-        if safe.filter is not None:  # turn only where the present speed stays safe
-            psi_f = safe.guard_turn(ref[PSI], psi_f, (X[P_DOT],))
         ref[PSI_DOT] = (psi_f - ref[PSI]) / Ts
         ref[PSI] = psi_f
         # Filtered too: a balancing robot first rolls back to accelerate

@@ -50,7 +50,6 @@ from model.geometry import WALL
 SAFETY_MODES = ("cbf", "none")
 BRAKE_SPEED = 0.2  # m/s: above this a robot told to slow down brakes before it turns
 NAVIGATION_MODES = ("gap", "none")
-TURN_GUARDS = ("speed", "none")  # [protocol] turn_guard: see SafeMotion.guard_turn
 INERT_ROBOT = 3  # bus.messages.Detected.INERT_ROBOT: upright, no brain, standing still
 TRACK_S = 0.5  # s: two scans of an obstacle this close in time give its velocity
 DEFAULT_SAFETY, DEFAULT_NAVIGATION = SafetyParams(), NavigationParams()
@@ -58,8 +57,7 @@ DEFAULT_SAFETY, DEFAULT_NAVIGATION = SafetyParams(), NavigationParams()
 
 class SafeMotion:
     """Navigator + safety filter of robot ``robot`` (radius ``r_self``); ``safety`` and
-    ``navigation`` select them ("cbf" / "gap", or "none"), ``turn_guard`` whether the
-    heading reference waits for the speed to be safe along it ("speed" / "none")."""
+    ``navigation`` select them ("cbf" / "gap", or "none")."""
 
     def __init__(
         self,
@@ -70,7 +68,6 @@ class SafeMotion:
         safety_params: SafetyParams = DEFAULT_SAFETY,
         navigation_params: NavigationParams = DEFAULT_NAVIGATION,
         safety_range: float = 6.0,
-        turn_guard: str = "speed",
     ):
         if safety not in SAFETY_MODES:
             raise ValueError(f"safety must be one of {', '.join(SAFETY_MODES)}, got {safety!r}")
@@ -78,12 +75,7 @@ class SafeMotion:
             raise ValueError(
                 f"navigation must be one of {', '.join(NAVIGATION_MODES)}, got {navigation!r}"
             )
-        if turn_guard not in TURN_GUARDS:
-            raise ValueError(
-                f"turn_guard must be one of {', '.join(TURN_GUARDS)}, got {turn_guard!r}"
-            )
         self.robot = robot
-        self.turn_guard = turn_guard
         self.r_self = float(r_self)
         self.safety, self.navigation = safety, navigation
         self.safety_params, self.navigation_params = safety_params, navigation_params
@@ -211,22 +203,6 @@ class SafeMotion:
                     lo, hi = max(lo, lo2), min(hi, hi2)
         return hi if v > hi else lo if v < lo else v
 
-    def guard_turn(self, psi_from: float, psi_to: float, speeds: tuple[float, ...]) -> float:
-        """The heading reference's next value: ``psi_to``, unless the robot's ``speeds``
-        (its present speed, and what it is committed to) along ``psi_to`` break a barrier
-        row that they do not break as much along ``psi_from``; then ``psi_from`` (the turn
-        waits while :meth:`clip_speed` brakes). A two-wheeled robot moves along its heading:
-        a robot that turns while still rolling swings that speed into what it avoids, and
-        the rows see it only at the next protocol tick (docs/safety.md, "Turn guard")."""
-        rows = self.rows
-        if not rows or psi_to == psi_from or self.turn_guard == "none":
-            return psi_to
-        c0, s0, c1, s1 = math.cos(psi_from), math.sin(psi_from), math.cos(psi_to), math.sin(psi_to)
-        for v in speeds:
-            if _violation(rows, c0, s0, v) <= 0.0 < _violation(rows, c1, s1, v):
-                return psi_from
-        return psi_to
-
     def hold_heading(self, p_dot: float, v_along: float, c: float, s: float) -> bool:
         """Brake before turning: a robot rolling faster than BRAKE_SPEED that is told to slow
         to less than half its speed (or to reverse) keeps its heading until it has braked,
@@ -238,11 +214,6 @@ class SafeMotion:
             return False
         lo, hi = _interval(self.rows, c, s)
         return lo <= p_dot <= hi
-
-
-def _violation(rows: list[tuple[float, float, float]], c: float, s: float, v: float) -> float:
-    """How far the speed ``v`` along (c, s) breaks the worst row a . V <= b (<= 0: safe)."""
-    return max((ax * c + ay * s) * v - b for ax, ay, b in rows)
 
 
 def _interval(rows: list[tuple[float, float, float]], c: float, s: float) -> tuple[float, float]:
@@ -268,4 +239,4 @@ def make(robot: int, r_self: float, protocol, period: float) -> SafeMotion:
     sp = replace(protocol.safety_params, v_max=protocol.v_max, period=period)
     nav = replace(protocol.navigation_params, v_max=protocol.v_max)
     return SafeMotion(robot, r_self, protocol.safety, protocol.navigation, sp, nav,
-                      protocol.safety_range, protocol.turn_guard)  # fmt: skip
+                      protocol.safety_range)  # fmt: skip

@@ -12,7 +12,7 @@ from agents.formations import SHAPES, Formation
 from agents.graph import KINDS
 from agents.l1 import L1Params
 from agents.motion import CONTROLLERS, PIDGains
-from agents.safe_motion import NAVIGATION_MODES, SAFETY_MODES, TURN_GUARDS
+from agents.safe_motion import NAVIGATION_MODES, SAFETY_MODES
 from formation.config import (
     Check,
     Table,
@@ -157,7 +157,6 @@ def read_protocol(t: Table, graph_radius: float, period: float) -> ProtocolParam
         safety_params=read_cbf(cbf, period),
         navigation_params=read_gap(gap),
         safety_range=t.number("safety_range_m", d.safety_range, positive),
-        turn_guard=t.get("turn_guard", str, d.turn_guard, one_of(TURN_GUARDS)),
     )
     t.done()
     return p
