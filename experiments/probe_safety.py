@@ -4,6 +4,8 @@
     .venv/bin/python experiments/probe_safety.py                  # every case, LQR
     .venv/bin/python experiments/probe_safety.py --jobs 2 --controller l1
     .venv/bin/python experiments/probe_safety.py head_r3 dense_gap13   # some cases
+    .venv/bin/python experiments/probe_safety.py --set protocol.cbf.lag_s=0.8   # a variant
+    .venv/bin/python experiments/probe_safety.py --trace 1 45.4 46.3 dense_gap15_j  # robot 1
 
 The cases: a head-on obstacle of radius 1-4 m; a U of walls (a trap: the local minimum of
 the fields, open towards the team); head-on and offset obstacles approached at
@@ -24,6 +26,7 @@ import math
 import sys
 import tempfile
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -188,15 +191,59 @@ def toml(case: Case, controller: str, seed: int) -> str:
     return text
 
 
-def run_case(args: tuple[Case, str, int, bool, dict]) -> dict:
-    case, controller, seed, contacts, overrides = args
+@contextmanager
+def traced(robot: int, t0: float, t1: float, out=sys.stderr):
+    """Print robot ``robot``'s reference chain at every protocol tick from ``t0`` to ``t1`` s:
+    position, heading, the filtered and the wanted heading reference, p_dot, the speed
+    reference, p_ref - p, the command V, the filter's mode and smallest barrier, the
+    navigator's mode, and the speed interval of the barrier rows along the heading (the
+    round-4 traces of docs/safety.md). Wraps RobotAgent.step while the block runs."""
+    from agents.agent import RobotAgent
+    from agents.safety import speed_interval
+    from model.robot import P_DOT, PSI, P
+
+    step = RobotAgent.step
+
+    def traced_step(self, tick, t, reading, members):
+        result = step(self, tick, t, reading, members)
+        if (self.id == robot and t0 <= t <= t1 and reading is not None
+                and tick % self.cfg.formation_every == 0):  # fmt: skip
+            X, ref, safe = reading.state[2:], self.X_ref, self.safe
+            rows = safe.rows
+            lo, hi = (speed_interval([r[:2] for r in rows], [r[2] for r in rows], X[PSI])
+                      if rows else (-math.inf, math.inf))  # fmt: skip
+            res, nav = safe.result, safe.nav_result
+            print(f"t={t:7.3f} p=({reading.state[0]:6.2f},{reading.state[1]:6.2f}) "
+                  f"psi={math.degrees(X[PSI]):7.1f} ref={math.degrees(ref[PSI]):7.1f} "
+                  f"want={math.degrees(self.psi_ref):7.1f} p_dot={X[P_DOT]:5.2f} "
+                  f"v_ref={ref[P_DOT]:5.2f} p_ref-p={ref[P] - X[P]:5.2f} "
+                  f"V=({self.V[0]:5.2f},{self.V[1]:5.2f}) "
+                  f"{res.mode if res else '-'} h={res.min_barrier if res else math.inf:.3f} "
+                  f"{nav.mode if nav else '-'} rows={len(rows)} along psi [{lo:.2f}, {hi:.2f}]",
+                  file=out)  # fmt: skip
+        return result
+
+    RobotAgent.step = traced_step
+    try:
+        yield
+    finally:
+        RobotAgent.step = step
+
+
+def scenario(case: Case, controller: str, seed: int, overrides: dict):
+    """The case loaded as a scenario, with ``overrides`` (dotted keys) applied."""
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / f"{case.name}.toml"
         path.write_text(toml(case, controller, seed))
-        sc = load(path, overrides)
-        start = time.perf_counter()
-        result = run_inprocess(sc, seed)
-        wall = time.perf_counter() - start
+        return load(path, overrides)
+
+
+def run_case(args: tuple[Case, str, int, bool, dict]) -> dict:
+    case, controller, seed, contacts, overrides = args
+    sc = scenario(case, controller, seed, overrides)
+    start = time.perf_counter()
+    result = run_inprocess(sc, seed)
+    wall = time.perf_counter() - start
     s = summary_mod.build(sc, result, "inprocess", seed)
     out = row(case.name, sc, s, result.history.arrays(), wall)
     print(f"{case.name}: {out}", file=sys.stderr, flush=True)
@@ -219,13 +266,18 @@ def main(argv: list[str] | None = None) -> int:
                     help="print every contact event (time, robot, what, approach speed)")  # fmt: skip
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a scenario key in every case, e.g. protocol.turn_guard=none")  # fmt: skip
+    ap.add_argument("--trace", nargs=3, metavar=("ROBOT", "T0", "T1"), type=float,
+                    help="print one robot's reference chain every protocol tick (runs in this "
+                         "process)")  # fmt: skip
     args = ap.parse_args(argv)
+    every = {c.name: c for c in cases()}
     try:
         overrides = dict(parse_set(item) for item in args.set)
+        if overrides:  # a wrong key or value: one line now, not a traceback per worker
+            scenario(next(iter(every.values())), args.controller, args.seed, overrides)
     except ScenarioError as e:
         print(e, file=sys.stderr)
         return 2
-    every = {c.name: c for c in cases()}
     if args.print_toml:
         print(toml(every[args.print_toml], args.controller, args.seed))
         return 0
@@ -236,7 +288,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     chosen = [every[n] for n in args.cases] if args.cases else list(every.values())
     jobs = [(c, args.controller, args.seed, args.contacts, overrides) for c in chosen]
-    if args.jobs > 1:
+    if args.trace:
+        robot, t0, t1 = args.trace
+        with traced(int(robot), t0, t1):
+            rows = [run_case(j) for j in jobs]
+    elif args.jobs > 1:
         from multiprocessing import Pool
 
         with Pool(args.jobs) as pool:

@@ -129,6 +129,33 @@ def run_probe(tmp_path, name: str):
     return s, row(name, sc, s, result.history.arrays(), 0.0)
 
 
+def test_the_probes_set_reaches_every_case_and_a_wrong_key_is_one_line(capsys):
+    from experiments.probe_safety import cases, main, scenario
+
+    case = cases()[0]
+    sc = scenario(case, "lqr", 0, {"protocol.cbf.lag_s": 0.8})
+    assert sc.agents[0].protocol.safety_params.lag == 0.8
+    assert scenario(case, "lqr", 0, {}).agents[0].protocol.safety_params.lag == 0.65
+    assert main(["--set", "protocol.bogus=1", case.name]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "protocol.bogus: unknown key" in err and "\n" not in err
+
+
+def test_the_probes_trace_prints_one_robots_chain_and_unwraps_the_agent(tmp_path):
+    import io
+
+    from agents.agent import RobotAgent
+    from experiments.probe_safety import traced
+
+    step, out = RobotAgent.step, io.StringIO()
+    with traced(1, 0.05, 0.15, out):
+        run(tmp_path, TARGET, 0.3)
+    lines = out.getvalue().splitlines()
+    assert [line.split()[0] for line in lines] == ["t=", "t=", "t="]  # 0.05, 0.10, 0.15 s
+    assert "p_dot=" in lines[0] and "along psi" in lines[0]
+    assert RobotAgent.step is step
+
+
 @pytest.mark.long
 def test_a_jittered_field_with_gaps_of_1_5_m_is_passed_and_the_team_re_forms(tmp_path):
     """Five staggered columns of 0.6 m discs, gaps 1.4-1.6 m (1.2 m needed): through it."""
