@@ -32,6 +32,7 @@ from agents.protocol import (
     heading_reference,
     tracking_term,
 )
+from agents.safe_motion import BRAKE_SPEED
 from agents.safe_motion import make as make_safe_motion
 from agents.safety import SafetyParams
 from agents.target import TargetPath
@@ -81,6 +82,9 @@ class ProtocolParams:
     safety_params: SafetyParams = field(default_factory=SafetyParams)
     navigation_params: NavigationParams = field(default_factory=NavigationParams)
     safety_range: float = 6.0  # m: robots heard of within this enter the filter
+    # How a robot near barriers turns at speed (agents/safe_motion.py choose_turn):
+    # "rollout" (the short way, the long way or brake first, by a 1.2 s rollout), "none".
+    turn_plan: str = "rollout"
 
 
 @dataclass(frozen=True)
@@ -173,6 +177,8 @@ class RobotAgent:
         self._assignment_formation = -1
         self.X_ref = [0.0] * 6
         self.psi_ref = 0.0
+        self._turn = "asked"  # SafeMotion.choose_turn's choice at the last protocol tick
+        self._turn_way = 1.0
         self.V = (0.0, 0.0)
         self.v = (0.0, 0.0)  # the last command [C_L + C_R, C_L - C_R]
         self.target = cfg.target.at(0.0) if cfg.informed else None
@@ -505,6 +511,13 @@ class RobotAgent:
                                self._last_walls, robots, self._detours(t),
                                detections_fresh, heading_now)  # fmt: skip
             tel.navigation = safe.nav_result.mode if safe.nav_result is not None else "off"
+            if safe.filter is not None and heading_now is not None:
+                ref = self.X_ref
+                psi_to = heading_reference(Vx, Vy, ref[PSI], self.psi_ref, 1e-3)
+                p_dot = velocity[0] * math.cos(heading_now) + velocity[1] * math.sin(heading_now)
+                self._turn = safe.choose_turn(position, heading_now, p_dot, (Vx, Vy), ref[PSI],
+                                              psi_to)  # fmt: skip
+                self._turn_way = -1.0 if psi_to > ref[PSI] else 1.0  # the long way's sense
             tel.safety = safe.result.mode if safe.result is not None else "off"
         self.V = (Vx, Vy)
         tel.u1, tel.u2, tel.u3, tel.V, tel.slot = u1, u2, u3, self.V, slot
@@ -570,9 +583,15 @@ class RobotAgent:
                 self.psi_ref = heading_reference(vx, vy, ref[PSI], self.psi_ref, 1e-3)
             # The speeds that are safe along the heading and the headings it turns through.
             v_cmd = safe.clip_speed(v_along, psi, self.psi_ref)
+        target = self.psi_ref
+        if self._turn == "other" and (target - ref[PSI]) * self._turn_way < 0:
+            target += self._turn_way * 2 * math.pi  # the long way round
+        elif self._turn == "brake" and abs(X[P_DOT]) > BRAKE_SPEED:
+            target = ref[PSI]  # straight on until it has braked
+            v_cmd = safe.clip_speed(0.0, psi, psi)
         # First-order reference filter: psi_ref and its rate. The rate feeds the
         # K[1, 5] psi_dot_ref term, whose zero cancels the slow yaw pole (-0.31).
-        psi_f = self.psi_ref + (ref[PSI] - self.psi_ref) * self._heading_decay
+        psi_f = target + (ref[PSI] - target) * self._heading_decay
         ref[PSI_DOT] = (psi_f - ref[PSI]) / Ts
         ref[PSI] = psi_f
         # Filtered too: a balancing robot first rolls back to accelerate

@@ -50,6 +50,10 @@ from model.geometry import WALL
 SAFETY_MODES = ("cbf", "none")
 BRAKE_SPEED = 0.2  # m/s: above this a robot told to slow down brakes before it turns
 NAVIGATION_MODES = ("gap", "none")
+TURN_PLANS = ("rollout", "none")  # [protocol] turn_plan: see SafeMotion.choose_turn
+TURN_MIN = 0.5  # rad: smaller turns are left to the filter and the speed clip
+TURN_HORIZON, TURN_DT = 1.2, 0.05  # s: the rollout of choose_turn and its step
+TURN_TAU, YAW_TAU, TURN_LAG = 0.3, 0.1, 0.25  # s: heading filter, yaw loop, speed reaction
 INERT_ROBOT = 3  # bus.messages.Detected.INERT_ROBOT: upright, no brain, standing still
 TRACK_S = 0.5  # s: two scans of an obstacle this close in time give its velocity
 DEFAULT_SAFETY, DEFAULT_NAVIGATION = SafetyParams(), NavigationParams()
@@ -68,6 +72,7 @@ class SafeMotion:
         safety_params: SafetyParams = DEFAULT_SAFETY,
         navigation_params: NavigationParams = DEFAULT_NAVIGATION,
         safety_range: float = 6.0,
+        turn_plan: str = "rollout",
     ):
         if safety not in SAFETY_MODES:
             raise ValueError(f"safety must be one of {', '.join(SAFETY_MODES)}, got {safety!r}")
@@ -75,7 +80,10 @@ class SafeMotion:
             raise ValueError(
                 f"navigation must be one of {', '.join(NAVIGATION_MODES)}, got {navigation!r}"
             )
+        if turn_plan not in TURN_PLANS:
+            raise ValueError(f"turn_plan must be one of {', '.join(TURN_PLANS)}, got {turn_plan!r}")
         self.robot = robot
+        self.turn_plan = turn_plan
         self.r_self = float(r_self)
         self.safety, self.navigation = safety, navigation
         self.safety_params, self.navigation_params = safety_params, navigation_params
@@ -93,6 +101,7 @@ class SafeMotion:
             else None
         )
         self.rows: list[tuple[float, float, float]] = []  # barrier rows for the control ticks
+        self.objs: list[Obj] = []  # what the last plan saw (choose_turn rolls out against it)
         self.result: SafetyResult | None = None
         self.nav_result: NavigationResult | None = None
         self._tracks: dict[int, tuple[float, float, float, float, float]] = {}  # t, x, y, vx, vy
@@ -142,6 +151,7 @@ class SafeMotion:
             self.result = self.filter.filter(position, velocity, V, objs, heading)
             V = self.result.V
             self.rows = self.result.binding_rows(self.v_max)
+        self.objs = objs
         return V
 
     def objects(self, t, position, detections, robots, fresh: bool) -> list[Obj]:
@@ -203,6 +213,68 @@ class SafeMotion:
                     lo, hi = max(lo, lo2), min(hi, hi2)
         return hi if v > hi else lo if v < lo else v
 
+    def choose_turn(
+        self,
+        position: tuple[float, float],
+        heading: float,
+        p_dot: float,
+        V: tuple[float, float],
+        psi_ref: float,
+        psi_to: float,
+    ) -> str:
+        """How a robot that must turn from ``psi_ref`` to ``psi_to`` at speed ``p_dot`` near
+        barriers does it: "asked" (the short way), "other" (the long way round) or "brake"
+        (straight on to BRAKE_SPEED first, then the short way), by a rollout of each over
+        TURN_HORIZON s (the heading filter, the yaw loop's lag, the chain's reaction lag and
+        accel_max; V held) against the sensed objects: the one whose closest approach is the
+        largest, "asked" whenever its own stays above the filter's margin. A two-wheeled
+        robot moves along its heading: which way it turns, and whether it brakes first,
+        decides what its present speed sweeps across (docs/safety.md, round 5)."""
+        if (self.turn_plan == "none" or not self.rows or not self.objs
+                or abs(psi_to - psi_ref) < TURN_MIN):  # fmt: skip
+            return "asked"
+        other = psi_to - math.copysign(2 * math.pi, psi_to - psi_ref)
+        asked = self._rollout(position, heading, p_dot, V, psi_ref, psi_to, False)
+        margin = self.safety_params.margin
+        if asked >= margin:
+            return "asked"
+        best, choice = asked, "asked"
+        for name, target, brake in (("brake", psi_to, True), ("other", other, False)):
+            c = self._rollout(position, heading, p_dot, V, psi_ref, target, brake)
+            if c > best + 1e-3:
+                best, choice = c, name
+        return choice
+
+    def _rollout(self, position, heading, p_dot, V, psi_ref, target, brake) -> float:
+        """The smallest surface clearance to the sensed objects over TURN_HORIZON s of the
+        unicycle model of the reference chain (see :meth:`choose_turn`)."""
+        dt = TURN_DT
+        ref_decay, yaw_gain = math.exp(-dt / TURN_TAU), 1.0 - math.exp(-dt / YAW_TAU)
+        a_max = self.safety_params.decel * dt
+        Vx, Vy = V
+        v_cap = math.hypot(Vx, Vy)
+        x, y = position
+        psi, ref, v = heading, psi_ref, p_dot
+        objs, r_self = self.objs, self.r_self
+        worst = math.inf
+        for k in range(round(TURN_HORIZON / dt)):
+            t = (k + 1) * dt
+            held = brake and abs(v) > BRAKE_SPEED
+            if not held:
+                ref = target + (ref - target) * ref_decay
+            psi += (ref - psi) * yaw_gain
+            c, s = math.cos(psi), math.sin(psi)
+            cmd = 0.0 if held else min(max(Vx * c + Vy * s, -v_cap), v_cap)
+            if t > TURN_LAG:
+                v += min(max(cmd - v, -a_max), a_max)
+            x += v * c * dt
+            y += v * s * dt
+            for cx, cy, rk, vx, vy, _, _, _ in objs:
+                d = math.hypot(x - cx - vx * t, y - cy - vy * t) - r_self - rk
+                if d < worst:
+                    worst = d
+        return worst
+
     def hold_heading(self, p_dot: float, v_along: float, c: float, s: float) -> bool:
         """Brake before turning: a robot rolling faster than BRAKE_SPEED that is told to slow
         to less than half its speed (or to reverse) keeps its heading until it has braked,
@@ -239,4 +311,4 @@ def make(robot: int, r_self: float, protocol, period: float) -> SafeMotion:
     sp = replace(protocol.safety_params, v_max=protocol.v_max, period=period)
     nav = replace(protocol.navigation_params, v_max=protocol.v_max)
     return SafeMotion(robot, r_self, protocol.safety, protocol.navigation, sp, nav,
-                      protocol.safety_range)  # fmt: skip
+                      protocol.safety_range, protocol.turn_plan)  # fmt: skip

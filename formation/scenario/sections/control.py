@@ -12,7 +12,7 @@ from agents.formations import SHAPES, Formation
 from agents.graph import KINDS
 from agents.l1 import L1Params
 from agents.motion import CONTROLLERS, PIDGains
-from agents.safe_motion import NAVIGATION_MODES, SAFETY_MODES
+from agents.safe_motion import NAVIGATION_MODES, SAFETY_MODES, TURN_PLANS
 from formation.config import (
     Check,
     Table,
@@ -137,6 +137,8 @@ def read_protocol(t: Table, graph_radius: float, period: float) -> ProtocolParam
     cbf, gap = t.table("cbf"), t.table("gap")
     if safety == "none" and cbf.data:
         raise t.fail("cbf", 'the filter\'s parameters, but safety = "none"')
+    if safety == "none" and t.data.get("turn_plan", "none") != "none":
+        raise t.fail("turn_plan", 'plans turns against the filter\'s barriers, but safety = "none"')
     if navigation == "none" and gap.data:
         raise t.fail("gap", 'the navigator\'s parameters, but navigation = "none"')
     p = ProtocolParams(
@@ -157,6 +159,7 @@ def read_protocol(t: Table, graph_radius: float, period: float) -> ProtocolParam
         safety_params=read_cbf(cbf, period),
         navigation_params=read_gap(gap),
         safety_range=t.number("safety_range_m", d.safety_range, positive),
+        turn_plan=t.get("turn_plan", str, d.turn_plan, one_of(TURN_PLANS)),
     )
     t.done()
     return p
