@@ -255,7 +255,13 @@ class SafeMotion:
         v_cap = math.hypot(Vx, Vy)
         x, y = position
         psi, ref, v = heading, psi_ref, p_dot
-        objs, r_self = self.objs, self.r_self
+        r_self = self.r_self
+        # Only what it can reach: its speed stays within max(|p_dot|, |V|); 0.5 m more than
+        # that is farther than any clearance the choice compares (the margin, 0.1 m).
+        reach = max(abs(p_dot), v_cap) * TURN_HORIZON + 0.5
+        objs = [o for o in self.objs
+                if math.hypot(x - o[0], y - o[1]) - r_self - o[2]
+                < reach + math.hypot(o[3], o[4]) * TURN_HORIZON]  # fmt: skip
         worst = math.inf
         for k in range(round(TURN_HORIZON / dt)):
             t = (k + 1) * dt

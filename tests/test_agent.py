@@ -242,3 +242,57 @@ def test_the_formation_turns_with_a_path_of_waypoints():
     pts0 = a._formation_points(3, 0.0)
     pts90 = a._formation_points(3, math.pi / 2)
     assert pts90[0] == pytest.approx((-pts0[0][1], pts0[0][0]))  # turned a quarter
+
+
+# -- turning at speed near barriers (SafeMotion.choose_turn) -----------------------------------
+def pocket(turn_plan="rollout"):
+    """A robot at the origin facing +x at 0.6 m/s, a disc ahead (surface 0.85 m away) and
+    one at +60 deg (0.3 m), told to go to 150 deg: the short (left) turn sweeps its speed
+    across the disc at +60 deg, the long (right) one across nothing."""
+    from agents.safe_motion import SafeMotion
+
+    safe = SafeMotion(0, 0.5, navigation="none", turn_plan=turn_plan)
+    discs = [(Detected.OBSTACLE, 0, 1.85, 0.0, 0.5), (Detected.OBSTACLE, 1, 0.65, 1.126, 0.5)]
+    V = (0.6 * math.cos(2.618), 0.6 * math.sin(2.618))
+    V = safe.plan(0.0, (0.0, 0.0), (0.6, 0.0), V, (-5.0, 3.0), (0.0, 0.0), discs, (), [], [],
+                  True, 0.0)  # fmt: skip
+    psi_to = math.atan2(V[1], V[0])
+    return safe, V, psi_to
+
+
+def test_a_turn_that_sweeps_the_speed_across_a_disc_goes_the_other_way_or_brakes_first():
+    safe, V, psi_to = pocket()
+    assert safe.rows and psi_to > 1.5  # the filter leaves V pointing back left
+    choice = safe.choose_turn((0.0, 0.0), 0.0, 0.6, V, 0.0, psi_to)
+    assert choice in ("other", "brake")
+    asked = safe._rollout((0.0, 0.0), 0.0, 0.6, V, 0.0, psi_to, False)
+    other = safe._rollout((0.0, 0.0), 0.0, 0.6, V, 0.0, psi_to - 2 * math.pi, False)
+    brake = safe._rollout((0.0, 0.0), 0.0, 0.6, V, 0.0, psi_to, True)
+    margin = safe.safety_params.margin
+    assert asked < margin < max(other, brake)  # the short way would cut into the margin
+    assert safe._rollout((0.0, 0.0), 0.0, 0.6, V, 0.0, *{"other": (psi_to - 2 * math.pi, False),
+                         "brake": (psi_to, True)}[choice]) == max(other, brake)  # fmt: skip
+
+
+def test_turns_that_are_safe_small_or_far_from_barriers_are_left_alone():
+    safe, V, psi_to = pocket()
+    assert safe.choose_turn((0.0, 0.0), 0.0, 0.6, V, 0.0, 0.3) == "asked"  # < TURN_MIN
+    assert safe.choose_turn((0.0, 0.0), 0.0, 0.0, V, 0.0, psi_to) == "asked"  # at rest: clear
+    off, V, psi_to = pocket("none")
+    assert off.choose_turn((0.0, 0.0), 0.0, 0.6, V, 0.0, psi_to) == "asked"
+    open_field = agent()
+    open_field.step(0, 0.0, moving_reading(0, 0.0), frozenset({0}))
+    assert open_field._turn == "asked" and open_field.safe.rows == []
+
+
+def test_turn_plan_is_a_protocol_key_and_bad_values_are_refused():
+    from formation.scenario.sections import ScenarioError
+
+    assert agent().cfg.protocol.turn_plan == "rollout"
+    assert agent(**{"protocol.turn_plan": "none"}).safe.turn_plan == "none"
+    with pytest.raises(ScenarioError, match="turn_plan: must be one of rollout, none"):
+        agent(**{"protocol.turn_plan": "maybe"})
+    with pytest.raises(ScenarioError, match='safety = "none"'):
+        agent(**{"protocol.turn_plan": "rollout", "protocol.safety": "none"})
+    with pytest.raises(ValueError, match="turn_plan must be one of"):
+        pocket("sideways")
