@@ -178,7 +178,7 @@ class RobotAgent:
         self.X_ref = [0.0] * 6
         self.psi_ref = 0.0
         self._turn = "asked"  # SafeMotion.choose_turn's choice at the last protocol tick
-        self._turn_way = 1.0
+        self._turn_way, self._turn_to = 1.0, 0.0
         self.V = (0.0, 0.0)
         self.v = (0.0, 0.0)  # the last command [C_L + C_R, C_L - C_R]
         self.target = cfg.target.at(0.0) if cfg.informed else None
@@ -513,11 +513,15 @@ class RobotAgent:
             tel.navigation = safe.nav_result.mode if safe.nav_result is not None else "off"
             if safe.filter is not None and heading_now is not None:
                 ref = self.X_ref
-                psi_to = heading_reference(Vx, Vy, ref[PSI], self.psi_ref, 1e-3)
-                p_dot = velocity[0] * math.cos(heading_now) + velocity[1] * math.sin(heading_now)
+                c, s = math.cos(heading_now), math.sin(heading_now)
+                p_dot = velocity[0] * c + velocity[1] * s
+                # The end the control ticks will turn to: held while it brakes first.
+                psi_to = (self.psi_ref if safe.hold_heading(p_dot, Vx * c + Vy * s, c, s)
+                          else heading_reference(Vx, Vy, ref[PSI], self.psi_ref, 1e-3))  # fmt: skip
                 self._turn = safe.choose_turn(position, heading_now, p_dot, (Vx, Vy), ref[PSI],
                                               psi_to)  # fmt: skip
                 self._turn_way = -1.0 if psi_to > ref[PSI] else 1.0  # the long way's sense
+                self._turn_to = psi_to
             tel.safety = safe.result.mode if safe.result is not None else "off"
         self.V = (Vx, Vy)
         tel.u1, tel.u2, tel.u3, tel.V, tel.slot = u1, u2, u3, self.V, slot
@@ -584,9 +588,11 @@ class RobotAgent:
             # The speeds that are safe along the heading and the headings it turns through.
             v_cmd = safe.clip_speed(v_along, psi, self.psi_ref)
         target = self.psi_ref
-        if self._turn == "other" and (target - ref[PSI]) * self._turn_way < 0:
+        # The plan holds for the end it was made for (not for one hold_heading keeps).
+        planned = abs(math.remainder(target - self._turn_to, 2 * math.pi)) < 1e-9
+        if planned and self._turn == "other" and (target - ref[PSI]) * self._turn_way < 0:
             target += self._turn_way * 2 * math.pi  # the long way round
-        elif self._turn == "brake" and abs(X[P_DOT]) > BRAKE_SPEED:
+        elif planned and self._turn == "brake" and abs(X[P_DOT]) > BRAKE_SPEED:
             target = ref[PSI]  # straight on until it has braked
             v_cmd = safe.clip_speed(0.0, psi, psi)
         # First-order reference filter: psi_ref and its rate. The rate feeds the

@@ -52,6 +52,7 @@ BRAKE_SPEED = 0.2  # m/s: above this a robot told to slow down brakes before it 
 NAVIGATION_MODES = ("gap", "none")
 TURN_PLANS = ("rollout", "none")  # [protocol] turn_plan: see SafeMotion.choose_turn
 TURN_MIN = 0.5  # rad: smaller turns are left to the filter and the speed clip
+LONG_WAY_MIN = 0.5 * math.pi  # rad: the long way round is a candidate for turns beyond this
 TURN_HORIZON, TURN_DT = 1.2, 0.05  # s: the rollout of choose_turn and its step
 TURN_TAU, YAW_TAU, TURN_LAG = 0.3, 0.1, 0.25  # s: heading filter, yaw loop, speed reaction
 INERT_ROBOT = 3  # bus.messages.Detected.INERT_ROBOT: upright, no brain, standing still
@@ -238,8 +239,11 @@ class SafeMotion:
         margin = self.safety_params.margin
         if asked >= margin:
             return "asked"
+        ways = [("brake", psi_to, True)]
+        if abs(psi_to - psi_ref) > LONG_WAY_MIN:  # else the long way is a pirouette
+            ways.append(("other", other, False))
         best, choice = asked, "asked"
-        for name, target, brake in (("brake", psi_to, True), ("other", other, False)):
+        for name, target, brake in ways:
             c = self._rollout(position, heading, p_dot, V, psi_ref, target, brake)
             if c > best + 1e-3:
                 best, choice = c, name
