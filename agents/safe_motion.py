@@ -23,10 +23,12 @@ Per control tick the agent clips its speed reference along its heading into the
 barriers (:meth:`clip_speed`: a two-wheeled robot moves along its heading, not along V),
 along the heading it has and the ones it turns through (it brakes while it turns when its
 present speed would not be safe once turned), and, told to slow down or reverse at speed,
-brakes before it turns when braking straight on is safe (:meth:`hold_heading`). Plain
-floats, and nothing at all while nothing is in reach (no rows), so the paper's scenario
-between obstacles pays nothing: the filter solves its QP (DAQP) only when V_nom breaks a
-barrier, and the navigator's gap search runs only while a detour is possible.
+brakes before it turns when braking straight on is safe (:meth:`hold_heading`). A turn at
+speed near barriers goes the way (short, long, or after braking) whose rollout of the
+reference chain stays farthest from what it senses (:meth:`choose_turn`, per protocol
+tick). Plain floats, and nothing at all while nothing is in reach (no rows), so the
+paper's scenario between obstacles pays nothing: the filter solves its QP (DAQP) only when
+V_nom breaks a barrier, and the navigator's gap search runs only while a detour is possible.
 """
 
 from __future__ import annotations
@@ -224,13 +226,14 @@ class SafeMotion:
         psi_to: float,
     ) -> str:
         """How a robot that must turn from ``psi_ref`` to ``psi_to`` at speed ``p_dot`` near
-        barriers does it: "asked" (the short way), "other" (the long way round) or "brake"
-        (straight on to BRAKE_SPEED first, then the short way), by a rollout of each over
+        barriers does it: "asked" (the short way), "other" (the long way round, for turns
+        beyond LONG_WAY_MIN) or "brake" (straight on to BRAKE_SPEED first, then the short
+        way), by a rollout of each over
         TURN_HORIZON s (the heading filter, the yaw loop's lag, the chain's reaction lag and
         accel_max; V held) against the sensed objects: the one whose closest approach is the
         largest, "asked" whenever its own stays above the filter's margin. A two-wheeled
         robot moves along its heading: which way it turns, and whether it brakes first,
-        decides what its present speed sweeps across (docs/safety.md, round 5)."""
+        decides what its present speed sweeps across (docs/safety.md, "Turn plan")."""
         if (self.turn_plan == "none" or not self.rows or not self.objs
                 or abs(psi_to - psi_ref) < TURN_MIN):  # fmt: skip
             return "asked"

@@ -115,13 +115,13 @@ def test_the_team_follows_a_turning_path_of_waypoints_in_formation(tmp_path):
 
 
 # -- cases of experiments/probe_safety.py (fields the other tests do not contain) -----------------
-def run_probe(tmp_path, name: str):
+def run_probe(tmp_path, name: str, **overrides):
     from experiments.probe_safety import cases, toml
 
     case = {c.name: c for c in cases()}[name]
     p = tmp_path / f"{name}.toml"
     p.write_text(toml(case, "lqr", 0))
-    sc = load(p)
+    sc = load(p, overrides or None)
     result = run_inprocess(sc, 0)
     s = summary_mod.build(sc, result, "inprocess", 0)
     from experiments.scenes import row
@@ -171,3 +171,15 @@ def test_a_fast_head_on_approach_from_120_degrees_is_passed(tmp_path):
     s, r = run_probe(tmp_path, "head_r2_h120_v1.5")
     assert s["collisions"] == 0 and s["stalled_at_end"] == [] and s["fallen"] == 0
     assert s["min_clearance_m"] > 0.05 and r["worst_after_15s_m"] < 0.5
+
+
+@pytest.mark.long
+def test_a_robot_backing_along_an_offset_disc_turns_round_without_touching_it(tmp_path):
+    """offset_h120_v1.5: robot 0 backs up along a disc's edge and must turn round to face
+    V; turned the short way at its speed, its backing swings into the disc (a contact at
+    0.24 m/s without the turn plan, docs/safety.md); the turn plan picks the way round."""
+    s, r = run_probe(tmp_path, "offset_h120_v1.5")
+    assert s["collisions"] == 0 and s["stalled_at_end"] == [] and s["fallen"] == 0
+    assert s["min_clearance_m"] > 0.1 and r["worst_after_15s_m"] < 0.5
+    s_off, _ = run_probe(tmp_path, "offset_h120_v1.5", **{"protocol.turn_plan": "none"})
+    assert s_off["collisions"] >= 1  # the key is what makes the difference
