@@ -115,18 +115,45 @@ def test_the_team_follows_a_turning_path_of_waypoints_in_formation(tmp_path):
 
 
 # -- cases of experiments/probe_safety.py (fields the other tests do not contain) -----------------
-def run_probe(tmp_path, name: str):
+def run_probe(tmp_path, name: str, **overrides):
     from experiments.probe_safety import cases, toml
 
     case = {c.name: c for c in cases()}[name]
     p = tmp_path / f"{name}.toml"
     p.write_text(toml(case, "lqr", 0))
-    sc = load(p)
+    sc = load(p, overrides or None)
     result = run_inprocess(sc, 0)
     s = summary_mod.build(sc, result, "inprocess", 0)
     from experiments.scenes import row
 
     return s, row(name, sc, s, result.history.arrays(), 0.0)
+
+
+def test_the_probes_set_reaches_every_case_and_a_wrong_key_is_one_line(capsys):
+    from experiments.probe_safety import cases, main, scenario
+
+    case = cases()[0]
+    sc = scenario(case, "lqr", 0, {"protocol.cbf.lag_s": 0.8})
+    assert sc.agents[0].protocol.safety_params.lag == 0.8
+    assert scenario(case, "lqr", 0, {}).agents[0].protocol.safety_params.lag == 0.65
+    assert main(["--set", "protocol.bogus=1", case.name]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "protocol.bogus: unknown key" in err and "\n" not in err
+
+
+def test_the_probes_trace_prints_one_robots_chain_and_unwraps_the_agent(tmp_path):
+    import io
+
+    from agents.agent import RobotAgent
+    from experiments.probe_safety import traced
+
+    step, out = RobotAgent.step, io.StringIO()
+    with traced(1, 0.05, 0.15, out):
+        run(tmp_path, TARGET, 0.3)
+    lines = out.getvalue().splitlines()
+    assert [line.split()[0] for line in lines] == ["t=", "t=", "t="]  # 0.05, 0.10, 0.15 s
+    assert "p_dot=" in lines[0] and "along psi" in lines[0]
+    assert RobotAgent.step is step
 
 
 @pytest.mark.long
@@ -144,3 +171,15 @@ def test_a_fast_head_on_approach_from_120_degrees_is_passed(tmp_path):
     s, r = run_probe(tmp_path, "head_r2_h120_v1.5")
     assert s["collisions"] == 0 and s["stalled_at_end"] == [] and s["fallen"] == 0
     assert s["min_clearance_m"] > 0.05 and r["worst_after_15s_m"] < 0.5
+
+
+@pytest.mark.long
+def test_a_robot_backing_along_an_offset_disc_turns_round_without_touching_it(tmp_path):
+    """offset_h120_v1.5: robot 0 backs up along a disc's edge and must turn round to face
+    V; turned the short way at its speed, its backing swings into the disc (a contact at
+    0.24 m/s without the turn plan, docs/safety.md); the turn plan picks the way round."""
+    s, r = run_probe(tmp_path, "offset_h120_v1.5")
+    assert s["collisions"] == 0 and s["stalled_at_end"] == [] and s["fallen"] == 0
+    assert s["min_clearance_m"] > 0.1 and r["worst_after_15s_m"] < 0.5
+    s_off, _ = run_probe(tmp_path, "offset_h120_v1.5", **{"protocol.turn_plan": "none"})
+    assert s_off["collisions"] >= 1  # the key is what makes the difference
