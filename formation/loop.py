@@ -28,14 +28,16 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field, fields
 
-from agents.agent import AgentConfig, RobotAgent
+from agents.agent import RobotAgent
+from agents.config import AgentConfig
 from bus.delivery import Inbox
 from bus.faults import PLANT, FaultConfig, FaultInjector, LinkStats, link_name
 from bus.messages import NeighbourShare, SensorReading, WheelCommand
 from formation import telemetry as tm
 from formation.history import AgentSample, PlantSample
 from formation.reports import AgentReport, PlantReport
-from plant.world import Observation, World, WorldConfig
+from plant.interface import Observation, WorldConfig
+from plant.world import World
 
 Roster = tuple[tuple[int, int], ...]  # (agent, tick it joined), sorted by agent
 

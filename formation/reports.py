@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from formation.history import AgentSample, PlantSample
-from plant.world import Event, WorldStats
+from plant.interface import Event, WorldStats
 
 
 class ReportError(ValueError):

@@ -18,7 +18,7 @@ from formation import history
 from formation.history import AgentSample, RunHistory
 from formation.reports import AgentReport, PlantReport
 from formation.scenario import Scenario
-from plant.world import WorldStats
+from plant.interface import WorldStats
 
 
 @dataclass

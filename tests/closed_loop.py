@@ -15,8 +15,9 @@ import numpy as np
 
 from model.discrete import zoh
 from model.robot import linear_model, torques_from_v, v_from_torques
+from plant.interface import WorldConfig
 from plant.uncertainty import BandLimitedNoise, Uncertainty, theta_matrix
-from plant.world import World, WorldConfig
+from plant.world import World
 
 TS = 0.005
 

@@ -6,8 +6,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from plant.interface import WorldConfig
 from plant.uncertainty import BandLimitedNoise
-from plant.world import World, WorldConfig
+from plant.world import World
 
 
 def config(**kw):

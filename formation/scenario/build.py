@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 import formation.scenario.sections as sec
-from agents.agent import AgentConfig, ProtocolParams
+from agents.config import AgentConfig, ProtocolParams
 from agents.design import gain
 from agents.formations import smallest_area
 from agents.graph import adjacency
@@ -30,8 +30,8 @@ from formation.config import ConfigError, Table
 from formation.scenario.overrides import set_dotted
 from model.robot import linear_model
 from plant.firmware import FirmwareConfig
+from plant.interface import WorldConfig
 from plant.uncertainty import Uncertainty
-from plant.world import WorldConfig
 
 
 @dataclass

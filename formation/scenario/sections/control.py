@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from agents.agent import ProtocolParams
+from agents.config import ProtocolParams
 from agents.dob import DOBParams
 from agents.formations import SHAPES, Formation
 from agents.graph import KINDS
