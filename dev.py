@@ -54,10 +54,10 @@ def main(argv: list[str]) -> int:
         elif what == "test":
             ensure_venv("test")
             check()
-            # Test files run in parallel on up to 4 cores (pytest-xdist), a file on one
-            # worker so that its module fixtures are computed once.
+            # Test files run in parallel on up to 4 cores (pytest-xdist); the groups are
+            # in tests/conftest.py (a file per group, the distributed runs in one).
             sh(BIN / "python", "-m", "pytest", "-q", "-n", "auto", "--maxprocesses", "4",
-               "--dist", "loadfile", *rest)  # fmt: skip
+               "--dist", "loadgroup", *rest)  # fmt: skip
         elif what == "check":
             ensure_venv("test")
             check()

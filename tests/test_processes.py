@@ -67,11 +67,21 @@ def digest(result):
     return summary_mod.state_digest(result.final_states)
 
 
+def why_not_equal(result) -> str:
+    """What a distributed run that differs from the in-process run says about itself."""
+    lives = [{k: v for k, v in life.items() if k in ("agent", "incarnation", "joined_tick",
+             "share_waits", "share_misses", "stale_readings", "no_reading", "shares_discarded")}
+             for life in result.extra["agent_lives"]]  # fmt: skip
+    bus = result.extra["bus"]
+    return (f"membership {result.extra['membership']}; deadline misses "
+            f"{bus.get('deadline_misses')}; agent lives {lives}")  # fmt: skip
+
+
 def test_lockstep_processes_equal_inprocess_bit_for_bit():
     sc = paper(6.0)
     result = run(sc, seed=3)
     ref = run_inprocess(sc, 3)
-    assert digest(result) == digest(ref)
+    assert digest(result) == digest(ref), why_not_equal(result)
     assert result.extra["bus"]["deadline_misses"] == 0
     assert result.extra["bus"]["malformed"] == 0
     codes = result.extra["processes"]["exit_codes"]
@@ -90,7 +100,7 @@ def test_a_team_large_enough_for_scipys_assignment_keeps_every_agent():
     result = run(sc)
     assert result.extra["membership"] == []
     assert result.extra["bus"]["deadline_misses"] == 0
-    assert digest(result) == digest(run_inprocess(sc, 0))
+    assert digest(result) == digest(run_inprocess(sc, 0)), why_not_equal(result)
 
 
 def test_the_recorder_gets_the_scenario_the_run_got(tmp_path):
@@ -115,7 +125,9 @@ def test_faults_on_every_channel_bite_are_measured_and_keep_the_modes_equal():
     })  # fmt: skip
     result = run(sc)
     ref = run_inprocess(sc, 0)
-    assert digest(result) == digest(ref)  # the same seeded faults, applied by the same code
+    assert digest(result) == digest(ref), why_not_equal(
+        result
+    )  # the same seeded faults, applied by the same code
     ch = result.extra["bus"]["channels"]
     n = sc.ticks
     assert ch["sensor"]["sent"] == 3 * n and ch["command"]["sent"] == 3 * n
@@ -143,7 +155,7 @@ def test_a_crashed_agent_really_dies_comes_back_and_the_team_reforms():
     assert (team[down][:, [0, 2]] == 2).all()  # the survivors re-formed without it
     assert (team[down][:, 1] == 0).all()
     assert (team[t > 5.5] == 3).all()  # and with it once it was back
-    assert digest(result) == digest(run_inprocess(sc, 0))
+    assert digest(result) == digest(run_inprocess(sc, 0)), why_not_equal(result)
 
 
 def test_a_scheduled_pause_does_not_slow_the_run_and_is_accounted_for():
@@ -159,7 +171,7 @@ def test_a_scheduled_pause_does_not_slow_the_run_and_is_accounted_for():
     ]  # fmt: skip
     assert s["fallen"] == 0 and s["bus"]["deadline_misses"] == 0
     assert wall < 120  # it ran at its pace (a crawl would take many minutes)
-    assert digest(result) == digest(run_inprocess(sc, 0))
+    assert digest(result) == digest(run_inprocess(sc, 0)), why_not_equal(result)
 
 
 def test_an_agent_frozen_from_outside_does_not_hang_the_run():
@@ -204,7 +216,9 @@ def test_malformed_messages_on_every_key_are_counted_and_ignored():
     # control/plant: the launcher.
     assert bus["malformed"] == 1 + 1 + 3 + 5 + 1
     assert bus["malformed_at_launcher"] == 2
-    assert digest(result) == digest(run_inprocess(sc, 0))  # and nothing else changed
+    assert digest(result) == digest(run_inprocess(sc, 0)), why_not_equal(
+        result
+    )  # and nothing else changed
 
 
 def test_two_runs_at_once_do_not_see_each_other():
@@ -221,7 +235,7 @@ def test_two_runs_at_once_do_not_see_each_other():
         t.join(timeout=240)
     assert len(out) == 2
     for seed, result in out.items():
-        assert digest(result) == digest(run_inprocess(sc, seed))
+        assert digest(result) == digest(run_inprocess(sc, seed)), why_not_equal(result)
         assert result.extra["bus"]["malformed"] == 0
 
 
@@ -233,7 +247,7 @@ def test_client_mode_through_a_router():
         result = run(sc, router=endpoint)
     finally:
         router.stop()
-    assert digest(result) == digest(run_inprocess(sc, 0))
+    assert digest(result) == digest(run_inprocess(sc, 0)), why_not_equal(result)
 
 
 def test_ctrl_c_stops_every_child(tmp_path):
