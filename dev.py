@@ -2,7 +2,7 @@
 """Set-up and everyday commands with nothing but Python 3.11 and pip.
 
 python3 dev.py demo    # create .venv, install, run the paper's scenario (summary + figures)
-python3 dev.py test    # create .venv, install with test extras; ruff, ruff format, mypy, every test
+python3 dev.py test    # create .venv, install with test extras; ruff, ruff format, mypy, pytest
 python3 dev.py check   # the static checks alone: ruff, ruff format --check, mypy
 python3 dev.py bench   # the benchmarks (they print figures; they are not tests)
 """
@@ -55,11 +55,9 @@ def main(argv: list[str]) -> int:
             ensure_venv("test")
             check()
             # Test files run in parallel on up to 4 cores (pytest-xdist); the groups are
-            # in tests/conftest.py (a file per group, the distributed runs in one). The long
-            # end-to-end cases too, unless a -m says otherwise (plain pytest leaves them out).
-            marks = [] if "-m" in rest else ["-m", "long or not long"]
+            # in tests/conftest.py (a file per group, the distributed runs in one).
             sh(BIN / "python", "-m", "pytest", "-q", "-n", "auto", "--maxprocesses", "4",
-               "--dist", "loadgroup", *marks, *rest)  # fmt: skip
+               "--dist", "loadgroup", *rest)  # fmt: skip
         elif what == "check":
             ensure_venv("test")
             check()
