@@ -5,7 +5,9 @@ A recording is *complete* when, for every stream every source says it sent
 ``formation.telemetry.Telemetrist.sent`` counts), the recorder logged
 exactly as many batches and rows (duplicates not counted twice), nothing
 arrived that no source sent (a forged or mislabelled stream), no batch
-failed to log, and the file was finalised (it has its footer).
+failed to log, and the file was finalised (it has its footer). A source with a
+life that was killed before it could say what it sent (a scheduled crash:
+SIGKILL) is *unchecked*: its streams need at least what its other lives sent.
 :meth:`RecordingStatus.from_counts` decides it; :class:`RecorderReport` is
 what a recorder says when it stops (the recorder process prints it as one
 JSON line); :func:`recording_summary` turns either that report, or for a
@@ -16,6 +18,7 @@ repaired with ``rerun rrd merge``), into the summary's ``recording`` section.
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -77,14 +80,18 @@ class RecordingStatus:
     streams: dict[str, StreamStatus] = field(default_factory=dict)
     missing: tuple[str, ...] = ()  # sent streams not logged whole
     unexpected: tuple[str, ...] = ()  # logged streams no source sent
+    unchecked: tuple[str, ...] = ()  # sources with a life that never said what it sent
     errors: int = 0  # batches received that could not be logged
     finalised: bool = True  # the file has its footer
 
     @classmethod
     def from_counts(
-        cls, sent: Counts, received: Counts, *, errors: int = 0, finalised: bool = True
-    ) -> RecordingStatus:
-        """Compare what the sources ``sent`` with what the recorder ``received`` (logged)."""
+        cls, sent: Counts, received: Counts, *, errors: int = 0, finalised: bool = True,
+        unchecked: Iterable[str] = (),
+    ) -> RecordingStatus:  # fmt: skip
+        """Compare what the sources ``sent`` with what the recorder ``received`` (logged);
+        for an ``unchecked`` source, received must be at least what was sent."""
+        unchecked = tuple(sorted(set(unchecked)))
         sent, received = check_counts(sent, "sent"), check_counts(received, "received")
         streams: dict[str, StreamStatus] = {}
         for source in sorted(set(sent) | set(received)):
@@ -97,8 +104,18 @@ class RecordingStatus:
                 streams[f"{source}:{stream}"] = StreamStatus(
                     s["batches"], s["rows"], r["batches"], r["rows"]
                 )
-        missing = tuple(k for k, v in streams.items() if v.sent_batches and not v.complete)
-        unexpected = tuple(k for k, v in streams.items() if not v.sent_batches)
+
+        def short(key: str, v: StreamStatus) -> bool:
+            if key.split(":", 1)[0] in unchecked:
+                return v.received_batches < v.sent_batches or v.received_rows < v.sent_rows
+            return v.sent_batches > 0 and not v.complete
+
+        missing = tuple(k for k, v in streams.items() if short(k, v))
+        unexpected = tuple(
+            k
+            for k, v in streams.items()
+            if not v.sent_batches and k.split(":", 1)[0] not in unchecked
+        )
         return cls(
             complete=not missing and not unexpected and errors == 0 and finalised,
             rows_sent=sum(v.sent_rows for v in streams.values()),
@@ -108,6 +125,7 @@ class RecordingStatus:
             streams=streams,
             missing=missing,
             unexpected=unexpected,
+            unchecked=unchecked,
             errors=int(errors),
             finalised=bool(finalised),
         )
@@ -115,6 +133,7 @@ class RecordingStatus:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["missing"], d["unexpected"] = list(self.missing), list(self.unexpected)
+        d["unchecked"] = list(self.unchecked)
         return d
 
     @classmethod
@@ -132,6 +151,7 @@ class RecordingStatus:
                 streams=streams,
                 missing=tuple(d.get("missing", ())),
                 unexpected=tuple(d.get("unexpected", ())),
+                unchecked=tuple(d.get("unchecked", ())),
                 errors=int(d.get("errors", 0)),
                 finalised=bool(d.get("finalised", True)),
             )
@@ -249,6 +269,7 @@ def recording_summary(
     *,
     exit_code: int | None = None,
     repair: bool = True,
+    unchecked: Iterable[str] = (),
 ) -> dict[str, Any]:
     """The summary's ``recording`` section, from the recorder's report or, without one, its file.
 
@@ -260,7 +281,8 @@ def recording_summary(
     p = Path(path)
     out: dict[str, Any] = {"path": str(p), "exit_code": exit_code}
     if report is not None:
-        status = RecordingStatus.from_counts(sent, report.counts, errors=report.errors)
+        status = RecordingStatus.from_counts(sent, report.counts, errors=report.errors,
+                                             unchecked=unchecked)  # fmt: skip
         out.update(status.to_dict())
         out.update(file_bytes=p.stat().st_size if p.exists() else 0, recorder=report.to_dict())
         out["recorder"].pop("counts", None)  # in "streams" already
@@ -272,7 +294,8 @@ def recording_summary(
             repaired = str(repair_recording(p))
         except Exception as exc:  # noqa: BLE001 - the summary says so instead
             out["repair_error"] = f"{type(exc).__name__}: {exc}"
-    status = RecordingStatus.from_counts(sent, insp.received, finalised=insp.has_footer)
+    status = RecordingStatus.from_counts(sent, insp.received, finalised=insp.has_footer,
+                                         unchecked=unchecked)  # fmt: skip
     out.update(status.to_dict())
     code = f" (exit code {exit_code})" if exit_code is not None else ""
     note = f"recorder died{code}; the file holds {insp.rows} telemetry rows"

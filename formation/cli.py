@@ -273,6 +273,8 @@ def _finish(args: argparse.Namespace, scenario: Scenario, seed: int, result, clo
         rec = summary.get("recording")
         if rec:
             state = "complete" if rec.get("complete") else "INCOMPLETE"
+            if rec.get("unchecked"):  # a life killed before it could say what it sent
+                state += f"; not checked: {', '.join(rec['unchecked'])} (killed before it reported)"
             print(f"  recording: {rec['path']} ({state})")
     return 0
 

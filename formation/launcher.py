@@ -164,7 +164,7 @@ class Launcher:
         base = [o.python, "-m", "formation.cli"]
         common = [*o.scenario_args, "--run-id", self.run_id, "--seed", str(o.seed),
                   "--clock", o.clock, *self.bus_args]  # fmt: skip
-        if o.record:
+        if o.record or o.record_path:  # a recorder with nothing to record would be a trap
             common.append("--publish-telemetry")
         extra = o.child_extra.get(role, [])
         if role == keys.PLANT:
@@ -248,7 +248,8 @@ class Launcher:
         result = self._assemble(wall)
         if keys.RECORDER in self.children and opts.record_path:  # it is started with a path
             recorder = self.children[keys.RECORDER]
-            result.extra["recording"] = _recording(recorder, opts.record_path, result)
+            unreported = {role for role, _ in self.retired}  # killed by a scheduled crash
+            result.extra["recording"] = _recording(recorder, opts.record_path, result, unreported)
         result.extra["bus"]["malformed_at_launcher"] = malformed_here["rejected"]
         result.extra["bus"]["malformed"] += malformed_here["rejected"]
         result.extra["processes"] = {
@@ -505,9 +506,10 @@ def run_processes(
     return Launcher(scenario, opts, progress).run(on_session, on_started)
 
 
-def _recording(child: Child, path: str, result: RunResult) -> dict:
+def _recording(child: Child, path: str, result: RunResult, unreported: set[str]) -> dict:
     """The summary's ``recording`` section: one definition of complete for every mode
-    (dashboards.recording), from the recorder's report or, if it died, from its file."""
+    (dashboards.recording), from the recorder's report or, if it died, from its file.
+    ``unreported``: roles with a life killed before its report (what it sent is unknown)."""
     from dashboards.recording import RecorderReport, recording_summary
 
     return recording_summary(
@@ -515,4 +517,5 @@ def _recording(child: Child, path: str, result: RunResult) -> dict:
         result.extra.get("telemetry_sent", {}),
         RecorderReport.from_output(child.output),
         exit_code=child.proc.returncode,
+        unchecked=unreported,
     )

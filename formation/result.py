@@ -89,8 +89,7 @@ def assemble(scenario: Scenario, plant: PlantReport, agents: list[AgentReport],
         "motion": {**plant.motion,
                    "tilt_max_rad_all": max(plant.motion.get("tilt_max_rad", [0.0])),
                    "torque_rms_nm_mean": float(np.mean(plant.motion.get("torque_rms_nm", [0.0])))},
-        "telemetry_sent": {"plant": plant.telemetry_sent,
-                           **{r.role: r.telemetry_sent for r in agents if r.telemetry_sent}},
+        "telemetry_sent": {"plant": plant.telemetry_sent, **_sent_by_role(agents)},
     }  # fmt: skip
     return RunResult(
         history=hist,
@@ -128,3 +127,15 @@ def bus_summary(links: dict, fault_seed: int, delays: dict[str, list[float]], **
         }
     total = {**link_totals(links), **delay_summary([d for per in delays.values() for d in per])}
     return {"links": links, "channels": channels, "total": total, "fault_seed": fault_seed, **more}
+
+
+def _sent_by_role(agents: list[AgentReport]) -> dict[str, dict[str, dict[str, int]]]:
+    """What each agent sent the recorder, its lives (a crashed agent's restarts) added up."""
+    out: dict[str, dict[str, dict[str, int]]] = {}
+    for r in agents:
+        per = out.setdefault(r.role, {})
+        for stream, c in r.telemetry_sent.items():
+            have = per.setdefault(stream, {"batches": 0, "rows": 0})
+            have["batches"] += c["batches"]
+            have["rows"] += c["rows"]
+    return {role: per for role, per in out.items() if per}

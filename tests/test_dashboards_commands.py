@@ -188,3 +188,16 @@ def test_formation_view_with_a_display_spawns_the_viewer(recorded, monkeypatch) 
     assert view(str(path)) == 0
     (argv,) = started
     assert argv[0].endswith("rerun") and argv[1:] == [str(path)]  # it carries its blueprint
+
+
+def test_a_recorded_run_with_a_crash_counts_every_life_of_the_agent(tmp_path) -> None:
+    """In process every life reports what it sent: the crashed agent's lives add up, and
+    the recording is complete exactly (it once took only the last life's counts)."""
+    sc = load("paper", {"scenario.duration_s": 2.0,
+                        "faults.crashes": [{"agent": 1, "at_s": 0.5, "down_s": 0.5}]})  # fmt: skip
+    result, _ = record_run_inprocess(sc, 0, tmp_path / "crash.rrd")
+    rec = result.extra["recording"]
+    assert rec["complete"] and rec["unchecked"] == [], rec["missing"]
+    assert rec["rows_sent"] == rec["rows_received"] > 0
+    lives = [r for r in result.extra["agent_lives"] if r["agent"] == 1]
+    assert len(lives) == 2

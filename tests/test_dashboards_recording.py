@@ -44,6 +44,21 @@ def test_complete_means_every_sent_batch_and_row_and_nothing_else() -> None:
     assert not RecordingStatus.from_counts(SENT, received, finalised=False).complete
 
 
+def test_a_source_with_a_life_killed_before_it_reported_needs_at_least_what_was_sent() -> None:
+    """Agent 0 crashed (SIGKILL) and came back: its first life never said what it sent, so
+    the recorder holds more than the reports say; less would still be a loss."""
+    more = {"plant": {"robot/0": {"batches": 3, "rows": 150}},
+            "agent/0": {"protocol": {"batches": 5, "rows": 50}, "events": {"batches": 1, "rows": 1}}}  # fmt: skip
+    assert not RecordingStatus.from_counts(SENT, more).complete  # checked: too much is wrong
+    status = RecordingStatus.from_counts(SENT, more, unchecked=["agent/0"])
+    assert status.complete and status.unchecked == ("agent/0",) and status.unexpected == ()
+    less = {**more, "agent/0": {"protocol": {"batches": 1, "rows": 10}}}
+    status = RecordingStatus.from_counts(SENT, less, unchecked=["agent/0"])
+    assert not status.complete and status.missing == ("agent/0:protocol",)
+    again = RecordingStatus.from_dict(json.loads(json.dumps(status.to_dict())))
+    assert again.unchecked == ("agent/0",)
+
+
 def test_status_and_report_round_trip_and_refuse_garbage() -> None:
     status = RecordingStatus.from_counts(SENT, {"plant": {"robot/0": {"batches": 1, "rows": 50}}})
     assert RecordingStatus.from_json(status.to_json()) == status

@@ -55,7 +55,7 @@ def paper(seconds: float, **overrides):
 
 def run(sc, seed=0, **kw):
     opts = LaunchOptions(scenario_args(sc), seed, **{k: v for k, v in kw.items()
-                                                     if k in ("router", "child_extra", "record_path")})  # fmt: skip
+                                                     if k in ("router", "child_extra", "record", "record_path")})  # fmt: skip
     hooks = {k: v for k, v in kw.items() if k in ("on_started", "on_session")}
     result = run_processes(sc, opts, **hooks)
     codes = result.extra["processes"]["exit_codes"]
@@ -140,9 +140,13 @@ def test_faults_on_every_channel_bite_are_measured_and_keep_the_modes_equal():
     assert digest(ref) != digest(quiet)  # and the faults changed the run
 
 
-def test_a_crashed_agent_really_dies_comes_back_and_the_team_reforms():
+def test_a_crashed_agent_really_dies_comes_back_and_the_team_reforms(tmp_path):
     sc = paper(7.0, **{"faults.crashes": [{"agent": 1, "at_s": 2.5, "down_s": 2.0}]})
-    result = run(sc)
+    result = run(sc, record=True, record_path=str(tmp_path / "run.rrd"))
+    rec = result.extra["recording"]
+    # Both lives' telemetry is in the recording; the killed one never said what it sent.
+    assert rec["complete"] and rec["unchecked"] == ["agent/1"], rec["missing"]
+    assert rec["rows_received"] > rec["rows_sent"]
     pids = result.extra["processes"]["pids"]["agent/1"]
     assert len(pids) == 2 and pids[0] != pids[1]  # killed and started again
     s = summary_mod.build(sc, result, "processes", 0)
