@@ -56,7 +56,7 @@ TURN_PLANS = ("rollout", "none")  # [protocol] turn_plan: see SafeMotion.choose_
 TURN_MIN = 0.5  # rad: smaller turns are left to the filter and the speed clip
 LONG_WAY_MIN = 0.5 * math.pi  # rad: the long way round is a candidate for turns beyond this
 TURN_HORIZON, TURN_DT = 1.2, 0.05  # s: the rollout of choose_turn and its step
-TURN_TAU, YAW_TAU, TURN_LAG = 0.3, 0.1, 0.25  # s: heading filter, yaw loop, speed reaction
+YAW_TAU, TURN_LAG = 0.1, 0.25  # s: the yaw loop's lag, the speed reference's reaction
 INERT_ROBOT = 3  # bus.messages.Detected.INERT_ROBOT: upright, no brain, standing still
 TRACK_S = 0.5  # s: two scans of an obstacle this close in time give its velocity
 DEFAULT_SAFETY, DEFAULT_NAVIGATION = SafetyParams(), NavigationParams()
@@ -76,6 +76,7 @@ class SafeMotion:
         navigation_params: NavigationParams = DEFAULT_NAVIGATION,
         safety_range: float = 6.0,
         turn_plan: str = "rollout",
+        heading_tau: float = 0.3,
     ):
         if safety not in SAFETY_MODES:
             raise ValueError(f"safety must be one of {', '.join(SAFETY_MODES)}, got {safety!r}")
@@ -87,6 +88,7 @@ class SafeMotion:
             raise ValueError(f"turn_plan must be one of {', '.join(TURN_PLANS)}, got {turn_plan!r}")
         self.robot = robot
         self.turn_plan = turn_plan
+        self.heading_tau = heading_tau  # the reference chain's heading filter (choose_turn)
         self.r_self = float(r_self)
         self.safety, self.navigation = safety, navigation
         self.safety_params, self.navigation_params = safety_params, navigation_params
@@ -256,7 +258,7 @@ class SafeMotion:
         """The smallest surface clearance to the sensed objects over TURN_HORIZON s of the
         unicycle model of the reference chain (see :meth:`choose_turn`)."""
         dt = TURN_DT
-        ref_decay, yaw_gain = math.exp(-dt / TURN_TAU), 1.0 - math.exp(-dt / YAW_TAU)
+        ref_decay, yaw_gain = math.exp(-dt / self.heading_tau), 1.0 - math.exp(-dt / YAW_TAU)
         a_max = self.safety_params.decel * dt
         Vx, Vy = V
         v_cap = math.hypot(Vx, Vy)
@@ -324,4 +326,4 @@ def make(robot: int, r_self: float, protocol, period: float) -> SafeMotion:
     sp = replace(protocol.safety_params, v_max=protocol.v_max, period=period)
     nav = replace(protocol.navigation_params, v_max=protocol.v_max)
     return SafeMotion(robot, r_self, protocol.safety, protocol.navigation, sp, nav,
-                      protocol.safety_range, protocol.turn_plan)  # fmt: skip
+                      protocol.safety_range, protocol.turn_plan, protocol.heading_tau)  # fmt: skip

@@ -94,6 +94,7 @@ class RecordingStatus:
         unchecked = tuple(sorted(set(unchecked)))
         sent, received = check_counts(sent, "sent"), check_counts(received, "received")
         streams: dict[str, StreamStatus] = {}
+        loose: set[str] = set()  # the streams of unchecked sources
         for source in sorted(set(sent) | set(received)):
             names = set(sent.get(source, {})) | set(received.get(source, {}))
             for stream in sorted(names):
@@ -101,21 +102,18 @@ class RecordingStatus:
                 r = received.get(source, {}).get(stream, {"batches": 0, "rows": 0})
                 if s["batches"] == 0 and r["batches"] == 0:
                     continue  # declared, never used: nothing to record
-                streams[f"{source}:{stream}"] = StreamStatus(
-                    s["batches"], s["rows"], r["batches"], r["rows"]
-                )
+                key = f"{source}:{stream}"
+                streams[key] = StreamStatus(s["batches"], s["rows"], r["batches"], r["rows"])
+                if source in unchecked:
+                    loose.add(key)
 
         def short(key: str, v: StreamStatus) -> bool:
-            if key.split(":", 1)[0] in unchecked:
+            if key in loose:
                 return v.received_batches < v.sent_batches or v.received_rows < v.sent_rows
             return v.sent_batches > 0 and not v.complete
 
         missing = tuple(k for k, v in streams.items() if short(k, v))
-        unexpected = tuple(
-            k
-            for k, v in streams.items()
-            if not v.sent_batches and k.split(":", 1)[0] not in unchecked
-        )
+        unexpected = tuple(k for k, v in streams.items() if not v.sent_batches and k not in loose)
         return cls(
             complete=not missing and not unexpected and errors == 0 and finalised,
             rows_sent=sum(v.sent_rows for v in streams.values()),

@@ -42,38 +42,31 @@ def test_reports_round_trip_through_json(texts) -> None:
     assert AgentReport.from_json(agent.to_json(), 3).to_json() == agent.to_json()
 
 
-AGENT_DEFECTS = [
-    ({"switches": [["x", 1, 2]]}, "ValueError"),  # float("x") once escaped as a traceback
-    ({"samples": [[0, 0.0, [0, 0], 0, 3, False, 7]]}, "bad sample row"),
-    ({"agent": 5}, "agent 5 outside 0..2"),
-    ({"counters": {"ticks": "many"}}, "counters must be integers"),
-    ({"telemetry_sent": "junk"}, "telemetry_sent must be"),
-    ({"telemetry_sent": {"robot": {"batches": -1, "rows": 3}}}, "telemetry_sent must be"),
-    ({"receive": {"key": 3}}, "receive must be a table of tables"),
-    ({"links": {"0->1": {"sent": 1.5}}}, "counts must be integers"),
+DEFECTS = [
+    ("agent", {"switches": [["x", 1, 2]]}, "ValueError"),  # float("x") once escaped as a traceback
+    ("agent", {"samples": [[0, 0.0, [0, 0], 0, 3, False, 7]]}, "bad sample row"),
+    ("agent", {"agent": 5}, "agent 5 outside 0..2"),
+    ("agent", {"counters": {"ticks": "many"}}, "counters must be integers"),
+    ("agent", {"telemetry_sent": "junk"}, "telemetry_sent must be"),
+    ("agent", {"telemetry_sent": {"robot": {"batches": -1, "rows": 3}}}, "telemetry_sent must be"),
+    ("agent", {"receive": {"key": 3}}, "receive must be a table of tables"),
+    ("agent", {"links": {"0->1": {"sent": 1.5}}}, "counts must be integers"),
+    ("plant", {"deadline_misses": {"two": 1}}, "ValueError"),
+    (
+        "plant",
+        {"membership": [{"tick": 3, "t": 0.0, "kind": "pause", "agent": 9}]},
+        "bad membership",
+    ),
+    ("plant", {"membership": ["pause"]}, "bad membership"),
+    ("plant", {"samples": [[0, 0.0, [[0, 0]], [0], [0]]]}, "shape"),
+    ("plant", {"final_states": "none"}, "final_states must be"),
+    ("plant", {"telemetry_sent": {"plant": {"rows": 3}}}, "telemetry_sent must be"),
 ]
 
 
-@pytest.mark.parametrize(("change", "message"), AGENT_DEFECTS)
-def test_a_malformed_agent_report_is_refused_with_what_is_wrong(texts, change, message) -> None:
-    d = {**json.loads(texts["agent"]), **change}
-    with pytest.raises(ReportError, match=message):
-        parse_report(json.dumps(d), 3)
-
-
-PLANT_DEFECTS = [
-    ({"deadline_misses": {"two": 1}}, "ValueError"),
-    ({"membership": [{"tick": 3, "t": 0.0, "kind": "pause", "agent": 9}]}, "bad membership"),
-    ({"membership": ["pause"]}, "bad membership"),
-    ({"samples": [[0, 0.0, [[0, 0]], [0], [0]]]}, "shape"),
-    ({"final_states": "none"}, "final_states must be"),
-    ({"telemetry_sent": {"plant": {"rows": 3}}}, "telemetry_sent must be"),
-]
-
-
-@pytest.mark.parametrize(("change", "message"), PLANT_DEFECTS)
-def test_a_malformed_plant_report_is_refused_with_what_is_wrong(texts, change, message) -> None:
-    d = {**json.loads(texts["plant"]), **change}
+@pytest.mark.parametrize(("role", "change", "message"), DEFECTS)
+def test_a_malformed_report_is_refused_with_what_is_wrong(texts, role, change, message) -> None:
+    d = {**json.loads(texts[role]), **change}
     with pytest.raises(ReportError, match=message):
         parse_report(json.dumps(d), 3)
 
