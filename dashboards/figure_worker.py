@@ -10,8 +10,8 @@ The command's process never imports matplotlib.
 
 A worker that cannot start or that fails is not fatal to the run: the
 figures are then drawn in this process (:meth:`FigureWorker.draw` says why on
-the log). A short run (:data:`WORKER_FROM_ROBOT_TICKS`) would end before the
-child has imported matplotlib: :func:`figure_drawer` then draws in this process.
+the log). The overlap needs a second core: a process allowed only one
+(:func:`usable_cores`) draws in this process, one interpreter less.
 """
 
 from __future__ import annotations
@@ -29,16 +29,22 @@ from dashboards.runinfo import RunInfo
 
 ROOT = Path(__file__).resolve().parent.parent
 log = logging.getLogger(__name__)
-# A run shorter than this many robot-ticks (robots x ticks) ends before the child has
-# imported matplotlib (about 1 s of CPU, 0.5-1.2 s of simulation here): its figures are drawn
-# in this process instead, which then costs one interpreter less.
-WORKER_FROM_ROBOT_TICKS = 20_000
 
 
-def figure_drawer(robot_ticks: int) -> FigureWorker | InlineFigures:
-    """What draws the figures of a run of ``robot_ticks`` (robots x ticks): a
-    :class:`FigureWorker` started now if the run is long enough to hide its start."""
-    return FigureWorker() if robot_ticks >= WORKER_FROM_ROBOT_TICKS else InlineFigures()
+def usable_cores() -> int:
+    """The CPUs this process may run on (its affinity, not the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # no affinity on this platform
+        return os.cpu_count() or 1
+
+
+def figure_drawer(cores: int | None = None) -> FigureWorker | InlineFigures:
+    """What draws a run's figures: a :class:`FigureWorker` started now if there is a core for
+    it (``cores``, default :func:`usable_cores`), else this process. Started before the run's
+    set-up, the child has imported matplotlib (0.45 s here) by the time even a short run ends,
+    so the worker is never later than drawing here."""
+    return FigureWorker() if (usable_cores() if cores is None else cores) >= 2 else InlineFigures()
 
 
 class InlineFigures:

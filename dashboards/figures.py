@@ -15,11 +15,19 @@ from pathlib import Path
 from typing import Any
 
 import matplotlib
+import matplotlib.artist
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+# While its modules are imported, matplotlib writes the keyword documentation of every Artist
+# subclass's set() (about 0.17 s of a 0.55 s import here, issue 10). The figures are written,
+# never read with help(), so that text is skipped during the import and the function put back.
+_kwdoc, matplotlib.artist.kwdoc = matplotlib.artist.kwdoc, lambda artist: ""
+try:
+    import matplotlib.pyplot as plt  # noqa: E402
+    from matplotlib.patches import Circle, Polygon  # noqa: E402
+finally:
+    matplotlib.artist.kwdoc = _kwdoc
 import numpy as np  # noqa: E402
-from matplotlib.patches import Circle, Polygon  # noqa: E402
 
 from dashboards.palette import mpl, robot_colour  # noqa: E402
 from dashboards.runinfo import RunInfo  # noqa: E402

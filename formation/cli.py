@@ -211,10 +211,20 @@ def _writable_folder(path: Path, flag: str) -> Path:
 
 
 def _run(args: argparse.Namespace) -> int:
+    scenario = scenario_from_args(args)
+    from dashboards.figure_worker import figure_drawer
+
+    # First, so that a child imports matplotlib on the other core while the run is set up and
+    # goes on (issue 10's start-up).
+    with figure_drawer() as figure_worker:
+        return _run_drawing(args, scenario, figure_worker)
+
+
+def _run_drawing(args: argparse.Namespace, scenario: Scenario, figure_worker) -> int:
+    """``formation run`` with ``figure_worker`` started: the run, its summary and figures."""
     from formation import summary as summary_mod
     from formation.result import interruption_of
 
-    scenario = scenario_from_args(args)
     seed = scenario.seed if args.seed is None else args.seed
     if args.run_id is not None:
         from bus.keys import check_run
@@ -230,15 +240,10 @@ def _run(args: argparse.Namespace) -> int:
     summary_path = (args.summary or out / "summary.json").resolve()
     _writable_folder(summary_path.parent, "--summary")
     progress = _progress()
-    from dashboards.figure_worker import figure_drawer
-
-    # A long run: a child imports matplotlib on the other core while the run goes on.
-    figure_worker = figure_drawer(scenario.ticks * scenario.n_agents)
     try:
-        with figure_worker:
-            with progress:
-                result, clock = _run_with_progress(args, scenario, seed, record, out, progress)
-            return _finish(args, scenario, seed, result, clock, out, summary_path, figure_worker)
+        with progress:
+            result, clock = _run_with_progress(args, scenario, seed, record, out, progress)
+        return _finish(args, scenario, seed, result, clock, out, summary_path, figure_worker)
     except KeyboardInterrupt as exc:
         stop = interruption_of(exc)
         partial = None if stop is None else stop.partial

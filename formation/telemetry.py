@@ -109,11 +109,20 @@ class Telemetrist:
     def __init__(self, source: str, sink: Sink, batch: int = 50):
         self.source, self.sink, self.batch = source, sink, batch
         self.streams: dict[str, Stream] = {}
+        self._plant: list[Stream] = []
 
     def stream(self, name: str, columns: tuple[str, ...], batch: int | None = None) -> Stream:
         if name not in self.streams:
             self.streams[name] = Stream(self.source, name, columns, self.sink, batch or self.batch)
         return self.streams[name]
+
+    def plant_streams(self, n: int) -> list[Stream]:
+        """The plant's per-tick streams, ``robot/0`` .. ``robot/{n-1}`` then ``world``, looked
+        up once per team size (a tick would otherwise format n names)."""
+        if len(self._plant) != n + 1:
+            robots = [self.stream(f"robot/{i}", ROBOT_COLUMNS) for i in range(n)]
+            self._plant = [*robots, self.stream("world", WORLD_COLUMNS)]
+        return self._plant
 
     def flush(self) -> None:
         for s in self.streams.values():
@@ -130,14 +139,15 @@ def plant_tick(tel: Telemetrist, obs, torques: np.ndarray | Sequence[Sequence[fl
     """The plant's per-tick rows: every robot's state and torques, and the smallest
     clearances now (robot-object, robot-robot: :meth:`plant.world.World.last_minima`)."""
     n = len(obs.states)
-    rows = np.concatenate(
-        [obs.states, torques, obs.fallen[:, None], obs.firmware[:, None]], axis=1
-    ).tolist()
-    for i in range(n):
-        tel.stream(f"robot/{i}", ROBOT_COLUMNS).add(obs.tick, obs.t, rows[i])
-    tel.stream("world", WORLD_COLUMNS).add(
-        obs.tick, obs.t, [cmin_obs, cmin_rob, world_stats.min_clearance]
-    )
+    streams = tel.plant_streams(n)
+    states = obs.rows if obs.rows is not None else obs.states.tolist()
+    fallen, firmware = obs.fallen.tolist(), obs.firmware.tolist()
+    tick, t = int(obs.tick), float(obs.t)
+    for i in range(n):  # a row of floats, as the batch's array takes it
+        tq = torques[i]
+        streams[i].add(tick, t, [*states[i], float(tq[0]), float(tq[1]),
+                                 float(fallen[i]), float(firmware[i])])  # fmt: skip
+    streams[n].add(tick, t, [cmin_obs, cmin_rob, world_stats.min_clearance])
 
 
 def _events(tel: Telemetrist) -> Stream:
@@ -227,12 +237,24 @@ def link_stats(tel: Telemetrist, injector, tick: int, t: float) -> None:
     """Counters of every link into this process, and the delays observed since the last row."""
     s = tel.stream("bus", BUS_COLUMNS)
     for lk, st in sorted(injector.all_stats().items()):
-        d = delay_summary(st.delays[st.reported :])
-        st.reported = len(st.delays)
+        d = _new_delays(st)
         s.add(tick, t, [CHANNELS.index(channel_of(lk)), _endpoint_number(lk[0]),
                         _endpoint_number(lk[1]), st.sent, st.delivered, st.dropped, st.duplicated,
-                        st.partitioned, st.out_of_range,
-                        *(np.nan if d[k] is None else d[k] for k in ("median_s", "p99_s", "max_s"))])  # fmt: skip
+                        st.partitioned, st.out_of_range, *d])  # fmt: skip
+
+
+_NO_DELAYS = (np.nan, np.nan, np.nan)
+
+
+def _new_delays(st) -> tuple[float, float, float]:
+    """Median, 99th percentile and max of the delays a link observed since its last row (NaN
+    when none), as :func:`bus.faults.delay_summary` computes them."""
+    n = len(st.delays)
+    if n == st.reported:
+        return _NO_DELAYS
+    d = delay_summary(st.delays[st.reported :])
+    st.reported = n
+    return d["median_s"], d["p99_s"], d["max_s"]
 
 
 def fault_events(tel: Telemetrist, tick: int, t: float, faults) -> None:

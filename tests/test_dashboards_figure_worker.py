@@ -4,12 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dashboards.figure_worker import (
-    WORKER_FROM_ROBOT_TICKS,
-    FigureWorker,
-    InlineFigures,
-    figure_drawer,
-)
+from dashboards.figure_worker import FigureWorker, InlineFigures, figure_drawer, usable_cores
 from formation.scenario import load
 
 
@@ -47,9 +42,19 @@ def test_a_worker_closed_without_a_job_exits(tmp_path) -> None:
     assert not list(tmp_path.iterdir())
 
 
-def test_a_short_run_draws_its_figures_itself_and_a_long_one_starts_the_worker(tmp_path) -> None:
-    short = figure_drawer(WORKER_FROM_ROBOT_TICKS - 1)
-    assert isinstance(short, InlineFigures)
-    assert all(p.is_file() for p in short.draw(history(), SUMMARY, load("paper", {}), tmp_path))
-    with figure_drawer(WORKER_FROM_ROBOT_TICKS) as long:
-        assert isinstance(long, FigureWorker)
+def test_one_core_draws_the_figures_itself_and_two_start_the_worker(tmp_path) -> None:
+    one = figure_drawer(cores=1)
+    assert isinstance(one, InlineFigures)
+    assert all(p.is_file() for p in one.draw(history(), SUMMARY, load("paper", {}), tmp_path))
+    with figure_drawer(cores=2) as two:
+        assert isinstance(two, FigureWorker)
+    assert usable_cores() >= 1
+
+
+def test_the_figures_module_puts_matplotlibs_kwdoc_back() -> None:
+    import matplotlib.artist
+    from matplotlib.lines import Line2D
+
+    import dashboards.figures  # noqa: F401  (its import skips the set() documentation)
+
+    assert "linewidth" in matplotlib.artist.kwdoc(Line2D)
