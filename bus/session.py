@@ -96,6 +96,12 @@ class BusConfig:
     ping-pongs (see benchmarks/bench_bus.py), and priorities are what keep
     telemetry behind control traffic.
 
+    ``shared_memory`` turns on Zenoh's shared-memory transport: between processes
+    of one host, messages over 3 KB go through a 16 MiB pool that each process
+    maps at its first such message. Off by default: the run's messages are a
+    few KB, it gave no measurable gain in lock-step, and the pool is 17.7 MB of
+    every process's resident memory (issue 10; docs/speed.md).
+
     ``secure`` turns on secure mode: mutual TLS and the run's access
     control (:mod:`bus.security`). Endpoints must then be ``tls/...``. A
     scenario can ask for it (``[bus] secure = true``) but the credentials
@@ -113,6 +119,7 @@ class BusConfig:
     lease_ms: int = DEFAULT_LEASE_MS
     keep_alive: int = 4
     lowlatency: bool = False
+    shared_memory: bool = False
     retry_max_ms: int = 500
     secure: bool = False
     credentials: SecureConfig | None = None
@@ -200,6 +207,7 @@ class BusConfig:
             "CONNECT": ",".join(self.connect),
             "LEASE_MS": str(self.lease_ms),
             "LOWLATENCY": "1" if self.lowlatency else "0",
+            "SHARED_MEMORY": "1" if self.shared_memory else "0",
         }
         if self.listen is not None:
             env["LISTEN"] = ",".join(self.listen)
@@ -230,6 +238,7 @@ class BusConfig:
             # open() would otherwise wait 500 ms for scouting; readiness is
             # checked explicitly instead (wait_matched / wait_for_peers).
             "scouting/delay": 0,
+            "transport/shared_memory/enabled": self.shared_memory,
             "transport/link/tx/lease": self.lease_ms,
             "transport/link/tx/keep_alive": self.keep_alive,
             "connect/retry": {
@@ -260,6 +269,7 @@ def _env_section(env: Mapping[str, str]) -> dict[str, Any]:
         "LEASE_MS": "lease_ms",
         "LOWLATENCY": "lowlatency",
         "SECURE": "secure",
+        "SHARED_MEMORY": "shared_memory",
     }
     out: dict[str, Any] = {}
     for suffix, name in names.items():
@@ -270,7 +280,7 @@ def _env_section(env: Mapping[str, str]) -> dict[str, Any]:
             out[name] = [e.strip() for e in raw.split(",") if e.strip()]
         elif name == "lease_ms":
             out[name] = _int_text(raw, ENV_PREFIX + suffix)
-        elif name in ("lowlatency", "secure"):
+        elif name in ("lowlatency", "secure", "shared_memory"):
             out[name] = _bool_text(raw, ENV_PREFIX + suffix)
         else:
             out[name] = raw.strip()
@@ -324,7 +334,7 @@ def _coerce(name: str, value: Any, where: str) -> Any:
         if isinstance(value, bool) or not isinstance(value, int):
             raise BusConfigError(f"{where}: must be an integer, got {value!r}")
         return value
-    if name in ("lowlatency", "secure"):
+    if name in ("lowlatency", "secure", "shared_memory"):
         if not isinstance(value, bool):
             raise BusConfigError(f"{where}: must be true or false, got {value!r}")
         return value

@@ -91,6 +91,15 @@ def test_default_peer_listens_on_loopback_only_and_never_multicasts() -> None:
     assert zenoh_json(cfg, "scouting/gossip/enabled") is True
     assert zenoh_json(cfg, "transport/link/tx/lease") == 1000
     assert zenoh_json(cfg, "transport/unicast/lowlatency") is False
+    assert zenoh_json(cfg, "transport/shared_memory/enabled") is False  # 17.7 MB RSS each
+
+
+def test_shared_memory_is_asked_for_by_scenario_or_environment() -> None:
+    assert zenoh_json(BusConfig(shared_memory=True), "transport/shared_memory/enabled") is True
+    assert BusConfig.resolve({"shared_memory": True}).shared_memory
+    assert BusConfig.from_env({ENV_PREFIX + "SHARED_MEMORY": "1"}).shared_memory
+    with pytest.raises(BusConfigError, match="bus.shared_memory: must be true or false"):
+        BusConfig.resolve({"shared_memory": "yes"})
 
 
 def test_lowlatency_turns_qos_off() -> None:
@@ -182,7 +191,7 @@ def test_free_tcp_port_is_bindable_on_loopback() -> None:
 def test_every_process_of_a_run_takes_the_bases_tuning_whatever_its_flags() -> None:
     """The plant, the agents and the recorder resolve their configuration the same way
     (the recorder once dropped the scenario's lease and low-latency transport)."""
-    base = BusConfig(lease_ms=2500, lowlatency=True)
+    base = BusConfig(lease_ms=2500, lowlatency=True, shared_memory=True)
     hub = "tcp/127.0.0.1:7000"
     member = process_config(hub, None, None, base)
     client = process_config(None, hub, None, base)
@@ -191,7 +200,7 @@ def test_every_process_of_a_run_takes_the_bases_tuning_whatever_its_flags() -> N
     assert (client.mode, client.connect) == ("client", (hub,))
     assert owner.listen == (hub,)
     for cfg in (member, client, owner):
-        assert (cfg.lease_ms, cfg.lowlatency) == (2500, True)
+        assert (cfg.lease_ms, cfg.lowlatency, cfg.shared_memory) == (2500, True, True)
     assert process_config(hub, None, None, None).lease_ms == BusConfig().lease_ms
     with pytest.raises(BusConfigError, match="role"):
         process_config(hub, None, None, base, credentials="/nowhere")

@@ -14,7 +14,9 @@ def read_bus(t: Table) -> BusConfig | None:
     """[bus]: checked here (``formation check`` sees it), built into a BusConfig."""
     if not t.data:
         return None
-    t.used.update(("mode", "listen", "connect", "lease_ms", "lowlatency", "secure"))
+    t.used.update(
+        ("mode", "listen", "connect", "lease_ms", "lowlatency", "shared_memory", "secure")
+    )
     kw: dict[str, Any] = {}  # BusConfig's fields, for its constructor
     if t.has("mode"):
         kw["mode"] = t.get("mode", str, check=one_of(MODES))
@@ -29,6 +31,8 @@ def read_bus(t: Table) -> BusConfig | None:
         kw["lease_ms"] = t.get("lease_ms", int, check=in_range(100, 600_000))
     if t.has("lowlatency"):
         kw["lowlatency"] = t.get("lowlatency", bool)
+    if t.has("shared_memory"):
+        kw["shared_memory"] = t.get("shared_memory", bool)
     if t.has("secure"):
         kw["secure"] = t.get("secure", bool)
     if t.has("credentials"):
