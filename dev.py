@@ -5,6 +5,8 @@ python3 dev.py demo    # create .venv, install, run the paper's scenario (summar
 python3 dev.py test    # create .venv, install with test extras; ruff, ruff format, mypy, pytest
 python3 dev.py check   # the static checks alone: ruff, ruff format --check, mypy
 python3 dev.py bench   # the benchmarks (they print figures; they are not tests)
+python3 dev.py compile [--remove]   # opt-in: the hot modules compiled by mypyc (needs a C
+                                    # compiler; formation/compiled.py), or back to the sources
 """
 
 from __future__ import annotations
@@ -61,6 +63,9 @@ def main(argv: list[str]) -> int:
         elif what == "check":
             ensure_venv("test")
             check()
+        elif what == "compile":
+            ensure_venv("test")  # mypyc comes with mypy, a test extra
+            sh(BIN / "python", "-m", "formation.compiled", *rest)
         elif what == "bench":
             ensure_venv("test")
             for script in sorted((ROOT / "benchmarks").glob("bench_*.py")):

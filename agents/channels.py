@@ -5,7 +5,7 @@ the torque limit applies to the pair, and each channel then learns the command i
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Protocol
+from typing import Generic, Protocol, TypeVar
 
 from model.robot import limit_v
 
@@ -18,11 +18,17 @@ class Channel(Protocol):
     def commit(self, v: float) -> None: ...
 
 
-class ChannelPair:
-    """A controller made of ``_long`` (p, theta: X[0:4]) and ``_yaw`` (psi: X[4:6])."""
+LongChannel = TypeVar("LongChannel", bound=Channel)
+YawChannel = TypeVar("YawChannel", bound=Channel)
 
-    _long: Channel
-    _yaw: Channel
+
+class ChannelPair(Generic[LongChannel, YawChannel]):
+    """A controller made of ``_long`` (p, theta: X[0:4]) and ``_yaw`` (psi: X[4:6]); the type
+    parameters are the two channels' classes (an attribute's type is not narrowed in a
+    subclass: mypyc refuses that)."""
+
+    _long: LongChannel
+    _yaw: YawChannel
     wheel_torque_max: float
 
     def reset(self, X: Sequence[float]) -> None:

@@ -162,11 +162,9 @@ class _Yaw(_Longitudinal):
         )
 
 
-class DOBController(ChannelPair):
+class DOBController(ChannelPair[_Longitudinal, _Yaw]):
     """LQR tracking + disturbance observer, both channels."""
 
-    _long: _Longitudinal
-    _yaw: _Yaw
     name = "dob"
     columns = ("d_hat_0", "d_hat_1")
 

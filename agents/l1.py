@@ -386,11 +386,9 @@ class _Yaw(_ChannelBase):
         self.x_hat = (a00 * h0 + a01 * h1 + g0 * drive, a10 * h0 + a11 * h1 + g1 * drive)
 
 
-class L1Controller(ChannelPair):
+class L1Controller(ChannelPair[_Longitudinal, _Yaw]):
     """The L1 adaptive augmentation of the LQR tracking loop, both channels (eq. 10-11)."""
 
-    _long: _Longitudinal
-    _yaw: _Yaw
     name = "l1"
 
     def __init__(

@@ -11,6 +11,7 @@ import numpy as np
 from agents.agent import Switch
 from agents.margins import design_report
 from agents.navigation import NavigationParams, StallDetector
+from formation import compiled
 from formation.history import error_stats, team_error
 from formation.inprocess import RunResult
 from formation.scenario import Scenario
@@ -110,6 +111,7 @@ def build(
         "control_period_s": scenario.control_period,
         "formation_period_s": scenario.formation_period,
         "wall_time_s": result.wall_time,
+        "code": compiled.status(),  # the sources, or the mypyc build of them (same results)
         "real_time_factor": result.sim_time / result.wall_time if result.wall_time > 0 else None,
         "formation_error_m": error_stats(h["t"], e, scenario.steady_window),
         "min_clearance_m": _finite_or_none(stats.min_clearance),

@@ -254,7 +254,9 @@ def _new_delays(st) -> tuple[float, float, float]:
         return _NO_DELAYS
     d = delay_summary(st.delays[st.reported :])
     st.reported = n
-    return d["median_s"], d["p99_s"], d["max_s"]
+    med, p99, top = d["median_s"], d["p99_s"], d["max_s"]
+    assert med is not None and p99 is not None and top is not None  # there were new delays
+    return med, p99, top
 
 
 def fault_events(tel: Telemetrist, tick: int, t: float, faults) -> None:

@@ -49,6 +49,7 @@ def test_summary_contract(l1_run, paper):
         "ticks",
         "control_period_s",
         "wall_time_s",
+        "code",
         "real_time_factor",
         "formation_error_m",
         "min_clearance_m",

@@ -1,0 +1,276 @@
+"""The hot modules compiled by mypyc: an opt-in accelerator, never a different result.
+
+``python3 dev.py compile`` compiles :data:`HOT_MODULES` (the per-tick code: the motion
+controllers, the agent's step, the world's step, the inboxes, the loops) with mypyc into
+``build/compiled/`` and installs a ``.pth`` hook into the venv, so every Python of the venv
+(the command, the plant and agent processes, sweep workers) loads them instead of the
+sources. The same source runs, as C: measured bit for bit equal, about 1.9x faster in
+process (docs/speed.md). ``python3 dev.py compile --remove`` removes both.
+
+A build is used only while it is the build of the sources in the checkout: the manifest
+holds each module's SHA-256, and one changed source turns the whole build off (the
+compiled modules call each other directly, so a mix would run old code). The process then
+says so in one line on stderr, once per run (its children inherit the notice), and runs
+the sources. ``FORMATION_COMPILED=0`` turns a fresh build off. :func:`status` says what
+runs, and the run's summary records it (``code``).
+
+This module imports nothing of the project: the hook runs at interpreter start-up.
+"""
+
+from __future__ import annotations
+
+import importlib.machinery
+import importlib.util
+import json
+import os
+import sys
+from pathlib import Path
+
+TYPE_CHECKING = False  # not typing's: importing typing costs 3.5 ms at every start-up
+if TYPE_CHECKING:
+    from collections.abc import Mapping, Sequence
+    from types import ModuleType
+    from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+BUILD = ROOT / "build" / "compiled"
+MANIFEST = "manifest.json"
+ENV = "FORMATION_COMPILED"  # "0": run the sources even with a fresh build
+_NOTICE_ENV = "FORMATION_COMPILED_NOTICE"  # set once a process has said why it is off
+HOOK_NAME = "formation_compiled.pth"
+HOOK_MODULE = "formation_compiled_hook"  # this file, as the start-up hook loads it
+HOT_MODULES = (
+    "agents.agent", "agents.channels", "agents.dob", "agents.l1", "agents.motion",
+    "agents.navigation", "agents.protocol", "agents.safe_motion", "agents.safety",
+    "bus.delivery", "formation.loop", "model.robot", "plant.firmware", "plant.obstacles",
+    "plant.uncertainty", "plant.world",
+)  # fmt: skip
+# The sources a build type-checks (mypyc compiles with mypy's view of every import).
+SOURCE_PACKAGES = ("agents", "bus", "dashboards", "formation", "model", "plant")
+
+_state = {"status": "python (no compiled build)"}
+
+
+class CompiledBuildError(RuntimeError):
+    """A build that could not be made; the text says which step failed."""
+
+
+def source_of(module: str, root: Path = ROOT) -> Path:
+    """``agents.l1`` -> ``ROOT/agents/l1.py``."""
+    return root.joinpath(*module.split(".")).with_suffix(".py")
+
+
+def digest(path: Path) -> str:
+    import hashlib  # only when a source's size or time changed: the hook runs at start-up
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def stamp(path: Path) -> list[int]:
+    """Size and modification time (ns) of ``path``."""
+    st = path.stat()
+    return [st.st_size, st.st_mtime_ns]
+
+
+def stale_sources(manifest: Mapping[str, Any], root: Path = ROOT) -> list[str]:
+    """The modules of ``manifest`` whose source is not the one compiled (changed or gone):
+    the same size and time, or else the same SHA-256 (a checkout that touched the file)."""
+    out = []
+    for module, entry in manifest["modules"].items():
+        src = source_of(module, root)
+        if not src.is_file():
+            out.append(module)
+        elif stamp(src) != entry.get("stamp") and digest(src) != entry["sha256"]:
+            out.append(module)
+    return out
+
+
+class _CompiledFinder:
+    """A meta path finder for the modules of one build, ahead of the sources; each is found
+    only where this process would otherwise import the very source file it was built from
+    (a worktree or ``PYTHONPATH`` that puts other sources first gets those). Not derived
+    from ``importlib.abc.MetaPathFinder``: importing that costs 12 ms at every start-up."""
+
+    def __init__(self, files: Mapping[str, Path], sources: Mapping[str, Path],
+                 support: Mapping[str, Path]) -> None:  # fmt: skip
+        self.files, self.sources, self.support = dict(files), dict(sources), dict(support)
+
+    def find_spec(
+        self, fullname: str, path: Sequence[str] | None = None, target: ModuleType | None = None
+    ) -> importlib.machinery.ModuleSpec | None:
+        if fullname in self.support:  # the build's own runtime library
+            return importlib.util.spec_from_file_location(fullname, self.support[fullname])
+        file = self.files.get(fullname)
+        if file is None:
+            return None
+        source = importlib.machinery.PathFinder.find_spec(fullname, path)
+        if source is None or source.origin is None:
+            return None
+        if Path(source.origin).resolve() != self.sources[fullname]:
+            return None
+        return importlib.util.spec_from_file_location(fullname, file)
+
+
+def read_manifest(build: Path = BUILD) -> dict[str, Any] | None:
+    """The build's manifest, or None when there is no build."""
+    try:
+        return json.loads((build / MANIFEST).read_text())
+    except FileNotFoundError:
+        return None
+
+
+def activate(build: Path = BUILD, root: Path = ROOT, env: Mapping[str, str] | None = None) -> str:
+    """Load the build's modules from now on if it is fresh; returns (and keeps, for
+    :func:`status`) what runs. Called by the ``.pth`` hook at start-up."""
+    try:
+        return _activate(build, root, os.environ if env is None else env)
+    except Exception as exc:  # at start-up: never stop Python for an accelerator
+        return _notice(f"python (the compiled build could not be used: {exc})", os.environ)
+
+
+def _activate(build: Path, root: Path, env: Mapping[str, str]) -> str:
+    manifest = read_manifest(build)
+    if manifest is None:
+        return _set("python (no compiled build)")
+    if env.get(ENV, "").strip() == "0":
+        return _set(f"python ({ENV}=0)")
+    if manifest.get("python") != sys.implementation.cache_tag:
+        return _notice(f"python (the compiled build is for {manifest.get('python')})", env)
+    stale = stale_sources(manifest, root)
+    if stale:
+        names = ", ".join(str(source_of(m, Path("."))) for m in stale[:3])
+        more = f" and {len(stale) - 3} more" if len(stale) > 3 else ""
+        return _notice(f"python (the compiled build is stale: {names}{more} changed; "
+                       "rebuild with `python3 dev.py compile`)", env)  # fmt: skip
+    files = {m: build / e["file"] for m, e in manifest["modules"].items()}
+    support = {m: build / f for m, f in manifest.get("support", {}).items()}
+    if not all(f.is_file() for f in (*files.values(), *support.values())):
+        return _notice("python (the compiled build is incomplete; rebuild it)", env)
+    # (by name: the start-up hook's copy of this module has its own class)
+    if not any(type(f).__name__ == _CompiledFinder.__name__ for f in sys.meta_path):
+        sources = {m: source_of(m, root).resolve() for m in files}
+        sys.meta_path.insert(0, _CompiledFinder(files, sources, support))
+    return _set(f"compiled (mypyc, {len(manifest['modules'])} modules)")
+
+
+def status() -> str:
+    """What this process runs: ``compiled (mypyc, N modules)`` or ``python (why)`` (the
+    start-up hook's answer, when the hook ran)."""
+    hook = sys.modules.get(HOOK_MODULE)
+    return hook._state["status"] if hook is not None else _state["status"]
+
+
+def _set(text: str) -> str:
+    _state["status"] = text
+    return text
+
+
+def _notice(text: str, env: Mapping[str, str]) -> str:
+    """Off for a reason the user should hear: one line, once per run."""
+    if not env.get(_NOTICE_ENV) and env is os.environ:
+        sys.stderr.write(f"formation: running the sources: {text[len('python (') : -1]}\n")
+        os.environ[_NOTICE_ENV] = "1"  # the run's children inherit it
+    return _set(text)
+
+
+# -- building (dev.py compile) ----------------------------------------------------------------
+def build(python: str = sys.executable, out: Path = BUILD, root: Path = ROOT) -> dict[str, Any]:
+    """Compile :data:`HOT_MODULES` of ``root`` with mypyc into ``out``; returns the manifest.
+
+    The sources are copied to a temporary folder and compiled there (mypyc writes its
+    extensions next to the sources), so the checkout keeps no extension that would shadow
+    its own sources."""
+    import shutil  # the build's imports: not at start-up, where the hook imports this module
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="formation-mypyc-") as tmp:
+        work = Path(tmp)
+        for pkg in SOURCE_PACKAGES:
+            shutil.copytree(root / pkg, work / pkg, ignore=shutil.ignore_patterns("__pycache__"))
+        shutil.copy2(root / "pyproject.toml", work / "pyproject.toml")
+        files = [str(source_of(m, Path("."))) for m in HOT_MODULES]
+        proc = subprocess.run([python, "-m", "mypyc", *files], cwd=work, capture_output=True,
+                              text=True)  # fmt: skip
+        if proc.returncode != 0:
+            errors = [ln for ln in proc.stdout.splitlines() if ": error:" in ln]
+            why = "; ".join(errors[:3]) or (proc.stderr.strip().splitlines() or ["no output"])[-1]
+            raise CompiledBuildError(f"mypyc failed: {why}")
+        if out.exists():
+            shutil.rmtree(out)
+        out.mkdir(parents=True)
+        modules: dict[str, Any] = {}
+        suffix = importlib.machinery.EXTENSION_SUFFIXES[0]
+        for m in HOT_MODULES:
+            rel = Path(*m.split(".")).with_suffix("")
+            ext = work / f"{rel}{suffix}"
+            if not ext.is_file():
+                raise CompiledBuildError(f"mypyc wrote no extension for {m} ({ext.name})")
+            dest = out / f"{rel}{suffix}"
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ext, dest)
+            src = source_of(m, root)
+            modules[m] = {"file": str(dest.relative_to(out)), "sha256": digest(src),
+                          "stamp": stamp(src)}  # fmt: skip
+        support = {}  # the build's shared runtime: one top-level module the others import
+        for ext in work.glob(f"*__mypyc{suffix}"):
+            shutil.copy2(ext, out / ext.name)
+            support[ext.name[: -len(suffix)]] = ext.name
+    manifest = {"python": sys.implementation.cache_tag, "modules": modules, "support": support}
+    (out / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
+    return manifest
+
+
+def hook_line(module_file: Path | None = None) -> str:
+    """The ``.pth`` line that activates the build in every Python of the venv. It loads this
+    file by its path (as :data:`HOOK_MODULE`), not through ``sys.path``, which a worktree
+    or ``PYTHONPATH`` may point at other sources; a failure there must not stop Python."""
+    module_file = module_file or Path(__file__).resolve()
+    return (
+        "import importlib.util as u; s = u.spec_from_file_location("
+        f"{HOOK_MODULE!r}, {str(module_file)!r}); m = u.module_from_spec(s); "
+        "import sys; sys.modules[s.name] = m; s.loader.exec_module(m); m.activate()\n"
+    )
+
+
+def install_hook(site_packages: Path) -> Path:
+    """Write the ``.pth`` hook into ``site_packages``; returns its path."""
+    path = site_packages / HOOK_NAME
+    path.write_text(hook_line())
+    return path
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m formation.compiled [--remove]`` (what ``dev.py compile`` runs): build and
+    hook into this interpreter's site-packages, or remove both."""
+    import sysconfig
+    import time
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    site = Path(sysconfig.get_paths()["purelib"])
+    if args == ["--remove"]:
+        (site / HOOK_NAME).unlink(missing_ok=True)
+        if BUILD.exists():
+            import shutil
+
+            shutil.rmtree(BUILD)
+        print("formation: compiled build removed; the sources run")
+        return 0
+    if args:
+        print(f"usage: python -m formation.compiled [--remove] (got {' '.join(args)})",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    t0 = time.perf_counter()
+    try:
+        manifest = build()
+    except CompiledBuildError as exc:
+        print(f"formation: no compiled build: {exc}", file=sys.stderr)
+        return 1
+    hook = install_hook(site)
+    print(f"formation: {len(manifest['modules'])} modules compiled by mypyc into {BUILD} in "
+          f"{time.perf_counter() - t0:.0f} s; hook {hook}")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

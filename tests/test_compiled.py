@@ -1,0 +1,120 @@
+"""The opt-in mypyc build: used only while it is the build of the checkout's sources."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from formation import compiled
+
+FAKE = "fakehot_pkg.hot"  # a module name no other test imports
+
+
+@pytest.fixture
+def fake_build(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    """A checkout with one source, and a "build" of it (a .py standing in for the .so: the
+    finder loads whatever file the manifest names)."""
+    root, build = tmp_path / "src", tmp_path / "build"
+    for base, marker in ((root, "source"), (build, "build")):
+        (base / "fakehot_pkg").mkdir(parents=True)
+        (base / "fakehot_pkg" / "__init__.py").write_text("")
+        (base / "fakehot_pkg" / "hot.py").write_text(f"WHO = {marker!r}\n")
+    manifest = {
+        "python": sys.implementation.cache_tag,
+        "modules": {FAKE: {"file": "fakehot_pkg/hot.py",
+                           "sha256": compiled.digest(root / "fakehot_pkg" / "hot.py"),
+                           "stamp": compiled.stamp(root / "fakehot_pkg" / "hot.py")}},
+        "support": {},
+    }  # fmt: skip
+    (build / compiled.MANIFEST).write_text(json.dumps(manifest))
+    monkeypatch.syspath_prepend(str(root))
+    # this process's own build, if the venv has one, is set aside: the test has its own
+    others = [f for f in sys.meta_path if type(f).__name__ != "_CompiledFinder"]
+    monkeypatch.setattr(sys, "meta_path", others)
+    monkeypatch.delitem(sys.modules, compiled.HOOK_MODULE, raising=False)
+    yield root, build
+    for name in (FAKE, "fakehot_pkg"):
+        sys.modules.pop(name, None)
+
+
+def test_a_fresh_build_is_loaded_instead_of_the_source(fake_build) -> None:
+    root, build = fake_build
+    assert compiled.activate(build, root, env={}) == "compiled (mypyc, 1 modules)"
+    assert compiled.status() == "compiled (mypyc, 1 modules)"
+    assert importlib.import_module(FAKE).WHO == "build"
+
+
+def test_one_changed_source_turns_the_build_off_and_says_which(fake_build) -> None:
+    root, build = fake_build
+    (root / "fakehot_pkg" / "hot.py").write_text("WHO = 'edited source'\n")
+    text = compiled.activate(build, root, env={})
+    assert text.startswith("python (the compiled build is stale: fakehot_pkg/hot.py changed")
+    assert importlib.import_module(FAKE).WHO == "edited source"
+
+
+def test_a_source_touched_but_not_changed_keeps_the_build(fake_build) -> None:
+    root, build = fake_build
+    src = root / "fakehot_pkg" / "hot.py"
+    os.utime(src, ns=(1, 1))  # a checkout's new time, the same bytes: the SHA-256 decides
+    assert compiled.activate(build, root, env={}).startswith("compiled")
+
+
+def test_the_environment_turns_a_fresh_build_off(fake_build) -> None:
+    root, build = fake_build
+    assert (
+        compiled.activate(build, root, env={compiled.ENV: "0"}) == "python (FORMATION_COMPILED=0)"
+    )
+    assert importlib.import_module(FAKE).WHO == "source"
+
+
+def test_a_build_for_another_python_or_with_a_file_missing_is_not_used(fake_build) -> None:
+    root, build = fake_build
+    manifest = json.loads((build / compiled.MANIFEST).read_text())
+    (build / compiled.MANIFEST).write_text(json.dumps({**manifest, "python": "cpython-99"}))
+    assert "for cpython-99" in compiled.activate(build, root, env={})
+    (build / compiled.MANIFEST).write_text(json.dumps(manifest))
+    (build / "fakehot_pkg" / "hot.py").unlink()
+    assert "incomplete" in compiled.activate(build, root, env={})
+    assert importlib.import_module(FAKE).WHO == "source"
+
+
+def test_no_build_runs_the_sources(tmp_path) -> None:
+    assert compiled.activate(tmp_path / "none", tmp_path, env={}) == "python (no compiled build)"
+
+
+def test_every_hot_module_is_a_source_of_the_checkout() -> None:
+    for m in compiled.HOT_MODULES:
+        assert compiled.source_of(m).is_file(), m
+
+
+@pytest.mark.long
+@pytest.mark.skipif(shutil.which("cc") is None, reason="mypyc needs a C compiler")
+def test_the_compiled_build_gives_the_same_run_bit_for_bit(tmp_path) -> None:
+    """Build for real (about 90 s), then the same runs through the build and the sources."""
+    out = tmp_path / "compiled"
+    compiled.build(out=out)
+    script = (
+        "import sys; from formation import compiled; from pathlib import Path\n"
+        "print(compiled.activate(Path(sys.argv[1])), file=sys.stderr)\n"
+        "from formation.scenario import load; from formation.inprocess import run_inprocess\n"
+        "from formation.summary import state_digest\n"
+        "for m in ('l1', 'pid', 'lqr', 'dob'):\n"
+        "    sc = load('paper', {'scenario.duration_s': 8.0, 'controller.motion': m,\n"
+        "                        'faults.loss': 0.2})\n"
+        "    print(state_digest(run_inprocess(sc, 3).final_states))\n"
+    )
+    runs = {}
+    for which, switch in (("compiled", "1"), ("python", "0")):
+        p = subprocess.run([sys.executable, "-c", script, str(out)], capture_output=True,
+                           text=True, check=True, env={"PATH": "/usr/bin:/bin",
+                                                       compiled.ENV: switch})  # fmt: skip
+        assert p.stderr.strip().splitlines()[-1].startswith(which), p.stderr
+        runs[which] = p.stdout.split()
+    assert len(runs["python"]) == 4 and runs["compiled"] == runs["python"]
