@@ -28,8 +28,10 @@ import numpy as np
 
 from agents.channels import ChannelPair
 from agents.design import SampledChannel, sampled_channels
+from agents.native import python_class
 
 
+@python_class  # its constructor takes any pair of numbers, checked in __post_init__
 @dataclass(frozen=True)
 class DOBParams:
     """Observer bandwidth omega per channel (rad/s, double pole) and the estimate's bound.

@@ -49,6 +49,7 @@ import numpy as np
 
 from agents.channels import ChannelPair
 from agents.design import SampledChannel, sampled_channels
+from agents.native import python_class
 
 
 def projection(theta: np.ndarray, y: np.ndarray, theta_max: float, eps: float = 0.1) -> np.ndarray:
@@ -76,6 +77,7 @@ def _pair(value, name: str) -> tuple[float, float]:
     return pair
 
 
+@python_class  # its constructor takes a float for a pair
 @dataclass(frozen=True)
 class L1Params:
     """Parameters of the L1 augmentation; per-channel pairs are (longitudinal, yaw).

@@ -23,6 +23,7 @@ import numpy as np
 from agents.design import RATES, TRACKED
 from agents.dob import DOBController, DOBParams
 from agents.l1 import L1Controller, L1Params
+from agents.native import python_class
 from model.robot import RobotParams, limit_v
 
 CONTROLLERS = ("l1", "pid", "lqr", "dob")
@@ -41,6 +42,7 @@ class MotionController(Protocol):
     def telemetry_row(self) -> list[float]: ...
 
 
+@python_class  # its constructor refuses a bad gain with a clear error, compiled or not
 @dataclass(frozen=True)
 class PIDGains:
     """Per channel (position, heading): kp, ki, kd scale the LQR's own P and D gains.

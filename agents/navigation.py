@@ -272,16 +272,18 @@ class Navigator:
         """Not detouring: V_nom, caught up after a detour, with the pass rule."""
         if self.clear_since == math.inf:
             self.clear_since = t
-        V = self._catch_up(t, V_nom, to_goal, dist_goal, goal_velocity)
-        caught = V is not V_nom
+        V, caught = self._catch_up(t, V_nom, to_goal, dist_goal, goal_velocity)
         V = self._pass_rule(p, v_self, V, objs)
         mode = "reform" if caught else "direct"
         return NavigationResult(V, mode, 0, None, stalled)
 
     # -- pieces ----------------------------------------------------------------------------
-    def _catch_up(self, t, V_nom, to_goal, dist_goal, goal_velocity) -> tuple[float, float]:
+    def _catch_up(
+        self, t, V_nom, to_goal, dist_goal, goal_velocity
+    ) -> tuple[tuple[float, float], bool]:
         """For ``reform_s`` after a detour or a formation switch (:meth:`reform_from`), close in
-        on the slot at ``reform_speed`` m/s at least.
+        on the slot at ``reform_speed`` m/s at least; and whether it did (a flag, not the
+        identity of the pair: compiled by mypyc, a pair is a new object each time).
 
         The paper's law closes at k_u = 0.25 m/s per term at most, so a robot that a detour
         left metres behind, or the rear of a long line that must spread into a wedge, would
@@ -289,16 +291,18 @@ class Navigator:
         """
         pp = self.params
         if t - self._detour_end >= pp.reform_s or dist_goal <= pp.reform_error:
-            return V_nom
+            return V_nom, False
         ux, uy = to_goal[0] / dist_goal, to_goal[1] / dist_goal
         want = goal_velocity[0] * ux + goal_velocity[1] * uy
         want += pp.reform_speed * min(1.0, dist_goal - pp.reform_error)
         have = V_nom[0] * ux + V_nom[1] * uy
         if have >= want:
-            return V_nom
+            return V_nom, False
         Vx, Vy = V_nom[0] + (want - have) * ux, V_nom[1] + (want - have) * uy
         speed = math.hypot(Vx, Vy)
-        return (Vx, Vy) if speed <= pp.v_max else (Vx * pp.v_max / speed, Vy * pp.v_max / speed)
+        if speed > pp.v_max:
+            Vx, Vy = Vx * pp.v_max / speed, Vy * pp.v_max / speed
+        return (Vx, Vy), True
 
     def _capsules(self, objs: list[Obj]) -> list[tuple[float, float, float, float, float]]:
         """Everything the gap search would see, as capsules (ax, ay, bx, by, inflated radius):
@@ -362,8 +366,8 @@ class Navigator:
         stores: tuple[dict[Any, tuple], ...] = (self._discs, self._walls)  # keys differ: any
         for store in stores:
             if store:
-                for key in [k for k, v in store.items() if t - v[-1] > pp.memory_s]:
-                    del store[key]
+                for old in [k for k, v in store.items() if t - v[-1] > pp.memory_s]:
+                    del store[old]
 
     def _merge_wall(self, wid: int, x1, y1, x2, y2, th: float, t: float) -> None:
         """The union of the parts of wall ``wid`` seen so far (one line, an interval on it)."""

@@ -236,7 +236,7 @@ def clip_speed(rows: list[tuple[float, float, float]], heading: float, v: float)
 
 
 def _as_rows(A) -> Rows:
-    return A.tolist() if isinstance(A, np.ndarray) else A
+    return [(r[0], r[1]) for r in A.tolist()] if isinstance(A, np.ndarray) else A
 
 
 def _as_list(b) -> list[float]:

@@ -26,7 +26,8 @@ Measured in this one run on this machine (a benchmark, not a test):
   drawn as a PNG (``--plot``).
 
 Run: ``.venv/bin/python benchmarks/bench_runtime.py [--duration S] [--json PATH]``.
-``--json`` writes exactly the keys above (the contract of issue 10).
+``--json`` writes the keys above (the contract of issue 10) and ``code``: the sources or
+their mypyc build (``python3 dev.py compile``, :mod:`formation.compiled`).
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ from pathlib import Path
 import numpy as np
 from bench_bus import _pair, measure
 
+from formation import compiled
 from formation.inprocess import Team, run_inprocess
 from formation.launcher import LaunchOptions, run_processes, scenario_args
 from formation.scenario import Scenario, ScenarioError, load
@@ -348,7 +350,7 @@ def main() -> int:
 
     print(f"paper scenario: {sc.ticks} ticks of {sc.control_period * 1e3:g} ms, "
           f"{sc.n_agents} agents; 1-min load average {', '.join(f'{x:.1f}' for x in loads)} "
-          f"on {os.cpu_count()} cores")  # fmt: skip
+          f"on {os.cpu_count()} cores; code: {compiled.status()}")  # fmt: skip
     print(f"  zenoh round trip (2 processes)   : {rtt:8.0f} /s ({1e6 / rtt:.0f} us)")
     print(f"  plant step (median)              : {plant_us:8.1f} us")
     print(f"  slowest agent step (median)      : {agent_us:8.1f} us")
@@ -383,6 +385,7 @@ def main() -> int:
             "recorded_ratio": rec_ratio,
             "rss_mb": rss,
             "scaling": rows,
+            "code": compiled.status(),  # beyond the contract: which code was measured
         }
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(out, indent=2) + "\n")

@@ -279,7 +279,8 @@ class Inbox(Generic[T]):
                         break
             finally:
                 self._waiting -= 1
-                self._awaited = [e for e in self._awaited if e is not entry]
+                # by the set's identity: compiled by mypyc, a tuple is boxed anew each time
+                self._awaited = [e for e in self._awaited if e[0] is not left]
             return missing()
 
     def wake(self) -> None:

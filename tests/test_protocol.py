@@ -34,7 +34,7 @@ def test_assignment_is_optimal_and_translation_invariant():
     a = assign(P, points)
     from itertools import permutations
 
-    best = min(assignment_cost(P, points, np.array(p)) for p in permutations(range(4)))
+    best = min(assignment_cost(P, points, list(p)) for p in permutations(range(4)))
     assert assignment_cost(P, points, a) == pytest.approx(best)
     np.testing.assert_array_equal(assign(P + [100.0, -50.0], points), a)
 
