@@ -106,8 +106,8 @@ class L1Params:
     adapt_w: bool = False
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "gamma", _pair(self.gamma, "gamma"))
-        object.__setattr__(self, "k", _pair(self.k, "k"))
+        for name in ("gamma", "k"):  # read as given: a float or a pair
+            object.__setattr__(self, name, _pair(getattr(self, name), name))
         lo, hi = self.w_bounds
         if not 0.0 < lo < 1.0 < hi:
             raise ValueError(

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -49,7 +50,7 @@ class Journal:
             "switches": [[w.t, w.from_formation, w.to_formation] for w in loop.agent.switches],
             "links": loop.injector.links_dict(),
             "delays": new_delays,
-            "counters": {k: v for k, v in loop.counters.__dict__.items() if isinstance(v, int)},
+            "counters": _int_fields(loop.counters),
             "incarnation": loop.incarnation,
             "joined_tick": loop.joined_tick,
         }  # fmt: skip
@@ -81,3 +82,10 @@ def read_journal(path: Path, agent: int) -> AgentReport | None:
     return AgentReport(agent, last["incarnation"], last["joined_tick"], samples,
                        [tuple(w) for w in last["switches"]], last["links"], delays,
                        last["counters"])  # fmt: skip
+
+
+def _int_fields(obj: Any) -> dict[str, int]:
+    """A dataclass's int fields by name (its fields, not ``__dict__``: compiled by mypyc, a
+    class has none)."""
+    values = ((f.name, getattr(obj, f.name)) for f in fields(obj))
+    return {k: v for k, v in values if isinstance(v, int)}

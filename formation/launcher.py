@@ -22,7 +22,7 @@ import signal
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -259,10 +259,16 @@ class Launcher:
             "startup_s": t_start - start,
             "router": self.router,
             "bad_reports": self.bad_reports,
+            "tick_errors": self._tick_errors(),
         }
         if self._tmp is not None:
             self._tmp.cleanup()
         return result
+
+    def _tick_errors(self) -> dict[str, str]:
+        return tick_errors(
+            {r: c.output for r, c in self.children.items() if r.startswith("agent/")}
+        )
 
     def _start_everyone(self) -> float:
         """Spawn the processes (unless attached), wait for every READY, send START; its time."""
@@ -488,6 +494,19 @@ class Launcher:
 
 def _rejected(receive: dict[str, dict]) -> int:
     return sum(int(s.get("rejected", 0)) for s in receive.values())
+
+
+def tick_errors(outputs: Mapping[str, Sequence[str]]) -> dict[str, str]:
+    """Per process whose output logged a failed tick: the exception's line after it (an agent
+    that raises stops, and the plant's firmware holds its robot: the run must say why)."""
+    out = {}
+    for role, lines in outputs.items():
+        failed = [i for i, line in enumerate(lines) if " failed" in line]
+        if failed:
+            after = lines[failed[0] + 1 :]
+            cause = [ln for ln in after if ln.strip() and not ln.startswith((" ", "Traceback"))]
+            out[role] = (cause or [lines[failed[0]]])[0].strip()
+    return out
 
 
 def run_processes(

@@ -180,6 +180,12 @@ def text(summary: dict) -> str:
         f"  formation switches: {switches}",
         f"  final state digest {summary['final_state_digest'][:16]}",
     ]
+    causes = (summary.get("processes") or {}).get("tick_errors", {})
+    for life in summary.get("agent_lives", ()):  # a brain that raised stops: firmware holds it
+        if life.get("errors"):
+            why = causes.get(f"agent/{life['agent']}", "see its output")
+            lines.append(f"  ERROR agent {life['agent']} (life {life['incarnation']}): a tick "
+                         f"raised and the agent stopped: {why}")  # fmt: skip
     events = summary.get("membership") or ()
     if events:
         told = ", ".join(f"agent {e['agent']} {e['kind']}@{e['t']:.2f}s" for e in events)

@@ -75,3 +75,24 @@ def test_a_malformed_report_is_refused_with_what_is_wrong(texts, role, change, m
 def test_what_is_no_report_at_all_is_refused(text) -> None:
     with pytest.raises(ReportError):
         parse_report(text, 3)
+
+
+def test_an_agent_whose_tick_raised_is_named_with_the_exception_in_the_summary() -> None:
+    from formation import summary as summary_mod
+    from formation.launcher import tick_errors
+
+    output = ["READY agent 1", "formation.agent_node: agent 1: tick 0 failed",
+              "Traceback (most recent call last):", '  File "x.py", line 1, in tick',
+              "    boom()", "AttributeError: 'AgentCounters' object has no attribute 'x'"]  # fmt: skip
+    causes = tick_errors({"agent/1": output, "agent/0": ["READY agent 0"]})
+    assert causes == {"agent/1": "AttributeError: 'AgentCounters' object has no attribute 'x'"}
+    s = {"scenario": "paper", "agents": 2, "controller": "l1", "mode": "processes", "seed": 0,
+         "sim_time_s": 1.0, "ticks": 200, "wall_time_s": 1.0, "real_time_factor": 1.0,
+         "formation_error_m": {"final": 1.0, "rms": 1.0, "max": 1.0, "rms_steady": 1.0},
+         "collisions": 0, "fallen": 0, "min_clearance_m": 1.0, "formation_switches": [],
+         "final_state_digest": "0" * 64, "processes": {"tick_errors": causes},
+         "agent_lives": [{"agent": 0, "incarnation": 0, "errors": 0},
+                         {"agent": 1, "incarnation": 0, "errors": 1}]}  # fmt: skip
+    text = summary_mod.text(s)
+    assert "ERROR agent 1 (life 0): a tick raised and the agent stopped: AttributeError" in text
+    assert "ERROR agent 0" not in text
