@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import threading
 import time
 from collections.abc import Iterator
 
@@ -213,6 +214,10 @@ def test_foreign_keys_on_a_wildcard_are_rejected(hub, run) -> None:
         pub_bad.put(encode(share(1, 0)))
         pub_good.put(encode(share(1, 1)))
         assert drain(inbox, 1)[0].tick == 1
+        # two publishers: the foreign message may be counted after the good one arrived
+        deadline = time.monotonic() + WAIT
+        while not sub.stats.reasons and time.monotonic() < deadline:
+            threading.Event().wait(0.001)
     assert sub.stats.reasons == {"BusKeyError": 1}
 
 

@@ -11,6 +11,7 @@ import math
 import numpy as np
 import pytest
 
+from formation import compiled
 from formation import summary as summary_mod
 from formation.inprocess import run_inprocess
 from formation.scenario import load
@@ -141,6 +142,10 @@ def test_the_probes_set_reaches_every_case_and_a_wrong_key_is_one_line(capsys):
     assert "protocol.bogus: unknown key" in err and "\n" not in err
 
 
+@pytest.mark.skipif(
+    compiled.status().startswith("compiled"),
+    reason="the trace wraps RobotAgent.step: a compiled class cannot be wrapped",
+)
 def test_the_probes_trace_prints_one_robots_chain_and_unwraps_the_agent(tmp_path):
     import io
 
