@@ -169,7 +169,8 @@ def text(summary: dict) -> str:
     switches = ", ".join(f"{s['to']}@{s['t']:.2f}s" for s in sw) or "none"
     lines = [
         f"{summary['scenario']}: {summary['agents']} robots, {summary['controller']}, "
-        f"{summary['mode']}{'/' + summary['clock'] if summary.get('clock') else ''}, seed {summary['seed']}",
+        f"{summary['mode']}{'/' + summary['clock'] if summary.get('clock') else ''}, seed {summary['seed']}"
+        + (", compiled code" if str(summary.get("code", "")).startswith("compiled") else ""),
         f"  simulated {summary['sim_time_s']:.2f} s in {summary['ticks']} ticks, "
         f"wall {summary['wall_time_s']:.2f} s ({summary['real_time_factor']:.1f}x real time)",
         f"  formation error: final {fe['final']:.4f} m, rms {fe['rms']:.4f} m, "
