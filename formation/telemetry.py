@@ -270,6 +270,8 @@ def fault_events(tel: Telemetrist, tick: int, t: float, faults) -> None:
 
 def partition_events(tel: Telemetrist, partitions, t_prev: float, t: float, tick: int) -> None:
     """Partition windows that open or close in (t_prev, t]."""
+    if not partitions:  # the common case, every plant tick
+        return
     s = _events(tel)
     for k, p in enumerate(partitions):
         if p.links is None:
