@@ -226,10 +226,14 @@ def hook_line(module_file: Path | None = None) -> str:
     file by its path (as :data:`HOOK_MODULE`), not through ``sys.path``, which a worktree
     or ``PYTHONPATH`` may point at other sources; a failure there must not stop Python."""
     module_file = module_file or Path(__file__).resolve()
+    # One line (a .pth runs lines that start with "import"); a checkout moved or deleted
+    # leaves the hook doing nothing instead of an error at every start of Python.
     return (
-        "import importlib.util as u; s = u.spec_from_file_location("
-        f"{HOOK_MODULE!r}, {str(module_file)!r}); m = u.module_from_spec(s); "
-        "import sys; sys.modules[s.name] = m; s.loader.exec_module(m); m.activate()\n"
+        "import os, sys, importlib.util as u; "
+        f"f = {str(module_file)!r}; "
+        f"s = u.spec_from_file_location({HOOK_MODULE!r}, f) if os.path.isfile(f) else None; "
+        "m = s and u.module_from_spec(s); "
+        "s and (sys.modules.__setitem__(s.name, m), s.loader.exec_module(m), m.activate())\n"
     )
 
 

@@ -118,3 +118,17 @@ def test_the_compiled_build_gives_the_same_run_bit_for_bit(tmp_path) -> None:
         assert p.stderr.strip().splitlines()[-1].startswith(which), p.stderr
         runs[which] = p.stdout.split()
     assert len(runs["python"]) == 4 and runs["compiled"] == runs["python"]
+
+
+def test_the_hook_line_loads_this_file_and_does_nothing_for_a_checkout_that_is_gone(
+    tmp_path,
+) -> None:
+    for module_file, expect in ((None, "formation_compiled_hook"), (tmp_path / "gone.py", "-")):
+        line = compiled.hook_line(module_file).strip()
+        code = f"{line}\nimport sys; print(sys.modules.get('formation_compiled_hook', '-'))"
+        p = subprocess.run([sys.executable, "-S", "-c", code], capture_output=True, text=True,
+                           env={"PATH": "/usr/bin:/bin", compiled.ENV: "0"})  # fmt: skip
+        assert p.returncode == 0 and p.stderr == "", p.stderr
+        assert expect in p.stdout
+    hook = compiled.install_hook(tmp_path)
+    assert hook.name == compiled.HOOK_NAME and hook.read_text() == compiled.hook_line()
