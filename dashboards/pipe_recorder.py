@@ -238,4 +238,7 @@ def child_main(stream: BinaryIO) -> int:
 
 
 if __name__ == "__main__":
+    from dashboards.rrd import decline_pandas
+
+    decline_pandas()
     sys.exit(child_main(sys.stdin.buffer))

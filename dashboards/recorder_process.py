@@ -330,5 +330,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from dashboards.rrd import decline_pandas
+
+    decline_pandas()
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
     sys.exit(main())

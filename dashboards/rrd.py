@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import subprocess
+import sys
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -146,3 +147,26 @@ def inspect_recording(path: str | Path) -> RecordingInspection:
         except (TypeError, ValueError):
             received = {}
     return RecordingInspection(str(p), size, footer, True, chunks, rows, received)
+
+
+class _DeclinedImport:
+    """A meta path finder that refuses some top-level packages (see :func:`decline_pandas`)."""
+
+    def __init__(self, names: tuple[str, ...]) -> None:
+        self.names = names
+
+    def find_spec(self, name: str, path: object = None, target: object = None) -> None:
+        if name.partition(".")[0] in self.names:
+            raise ImportError(f"{name} is not imported by a recorder process")
+
+
+def decline_pandas() -> None:
+    """In a recorder process of its own, before Rerun is imported: pyarrow imports pandas,
+    when it is installed, to ask whether the arrays Rerun hands it are DataFrames (0.25 s of
+    the recorder's 0.85 s start-up here, and its memory). The recorder never logs one, and
+    pyarrow without pandas is one of its supported set-ups. Not for a process that might run
+    a sweep: only the recorders' entry points call it."""
+    if "pandas" not in sys.modules and not any(
+        isinstance(f, _DeclinedImport) for f in sys.meta_path
+    ):
+        sys.meta_path.insert(0, _DeclinedImport(("pandas",)))

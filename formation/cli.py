@@ -445,8 +445,18 @@ def build_parser(everything: bool = True) -> argparse.ArgumentParser:
     return parser
 
 
+def _as_own_process(argv: list[str] | None) -> None:
+    """What a command run as a process of its own (``argv`` None: the command line) may
+    skip: a recorder declines pandas (:func:`dashboards.rrd.decline_pandas`)."""
+    if argv is None and sys.argv[1:2] == ["record"]:
+        from dashboards.rrd import decline_pandas
+
+        decline_pandas()
+
+
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
+    _as_own_process(argv)
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["credentials"]:
         # bus.security parses its own arguments: argparse's REMAINDER would keep a leading -h

@@ -159,3 +159,20 @@ def test_a_path_a_recording_cannot_be_written_to_is_one_clear_line(tmp_path, cap
     assert cmd_record(args) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "cannot create its folder" in err
+
+
+def test_a_recorder_process_records_without_pandas() -> None:
+    """decline_pandas: pyarrow then works as it does where pandas is not installed."""
+    import subprocess
+    import sys
+
+    code = (
+        "from dashboards.rrd import decline_pandas; decline_pandas()\n"
+        "import sys, numpy as np, rerun as rr\n"
+        "rr.Points2D(np.zeros((3, 2)))  # pyarrow's conversion, which asks for pandas\n"
+        "try:\n    import pandas\nexcept ImportError as e:\n    print('declined:', e)\n"
+        "print('pandas' in sys.modules)\n"
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert p.stdout.splitlines() == ["declined: pandas is not imported by a recorder process",
+                                     "False"], p.stderr  # fmt: skip
