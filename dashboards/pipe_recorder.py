@@ -241,4 +241,9 @@ if __name__ == "__main__":
     from dashboards.rrd import decline_pandas
 
     decline_pandas()
-    sys.exit(child_main(sys.stdin.buffer))
+    code = child_main(sys.stdin.buffer)
+    # The file is finalised and the report printed: the interpreter's teardown (Rerun's
+    # exit hooks, its threads) would cost the waiting parent another 0.09 s for nothing.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
