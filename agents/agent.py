@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from agents.config import AgentConfig
 from agents.formations import world_points
 from agents.motion import make_controller
+from agents.passage import TrailFollower, predecessor
 from agents.protocol import (
     assign,
     assignment_cost,
@@ -121,6 +122,8 @@ class RobotAgent:
         self.safe = make_safe_motion(self.id, cfg.robot_radius, cfg.protocol,
                                      cfg.control_period * cfg.formation_every)  # fmt: skip
         self._last_walls: tuple = ()
+        self.passage = (TrailFollower(cfg.protocol.passage_params)
+                        if cfg.protocol.passage == "trail" else None)  # fmt: skip
         self._heading = cfg.target.heading  # the formation's heading (uninformed, turning path)
         self.started = False
         self.predicted_ticks = 0  # ticks run on a predicted state (no fresh reading)
@@ -307,6 +310,8 @@ class RobotAgent:
             and len(set(known)) == len(known)
             and all(k < len(points) for k in known)
         )
+        if keep and known != best and self._in_file():
+            best = known  # ordered passage: the file's order holds while it passes
         if keep and known != best:
             c_old = assignment_cost(P, points, known)
             c_new = assignment_cost(P, points, best)
@@ -416,21 +421,28 @@ class RobotAgent:
         d = [points[self.assignment[j]] for j in ids]
         dx, dy = d[0]
         slot = (target[0] + dx, target[1] + dy)
-        P_tilde = [(p[0] - q[0], p[1] - q[1]) for p, q in zip(P_team, d)]
-        # Divided by the degree so that the loop gain does not grow with the team.
-        degree = max(sum(a_row), 1.0)
-        u1x, u1y = consensus_term(0, P_tilde, a_row, pp.eps)
-        u1 = (u1x / degree, u1y / degree)
-        u2 = tracking_term(position, slot, pp.eps)
-        u3 = self._avoidance(position, detections)
-        k = pp.k_u
-        Vx = k * (u1[0] + u2[0] + pp.k_avoid * u3[0])
-        Vy = k * (u1[1] + u2[1] + pp.k_avoid * u3[1])
         # The slot's velocity: the target's, and the formation's turn about it (omega x d).
         slot_v = (target[2] - turn_rate * dy, target[3] + turn_rate * dx)
-        if pp.feedforward:
-            Vx += slot_v[0]
-            Vy += slot_v[1]
+        trail = self._trail(t, position, records, ids, P_team)
+        u3 = self._avoidance(position, detections)
+        k = pp.k_u
+        if trail is None:
+            P_tilde = [(p[0] - q[0], p[1] - q[1]) for p, q in zip(P_team, d)]
+            # Divided by the degree so that the loop gain does not grow with the team.
+            degree = max(sum(a_row), 1.0)
+            u1x, u1y = consensus_term(0, P_tilde, a_row, pp.eps)
+            u1 = (u1x / degree, u1y / degree)
+            u2 = tracking_term(position, slot, pp.eps)
+            Vx = k * (u1[0] + u2[0] + pp.k_avoid * u3[0])
+            Vy = k * (u1[1] + u2[1] + pp.k_avoid * u3[1])
+            if pp.feedforward:
+                Vx += slot_v[0]
+                Vy += slot_v[1]
+        else:  # ordered passage: u2 tracks the trail point, fed forward at the trail's speed
+            u1 = (0.0, 0.0)
+            u2 = tracking_term(position, trail.aim, pp.eps)
+            Vx = trail.speed * u2[0] + k * pp.k_avoid * u3[0]
+            Vy = trail.speed * u2[1] + k * pp.k_avoid * u3[1]
         speed = math.hypot(Vx, Vy)
         if speed > pp.v_max:
             Vx, Vy = Vx * (pp.v_max / speed), Vy * (pp.v_max / speed)
@@ -443,7 +455,7 @@ class RobotAgent:
             detections = self._last_detections  # this scan's, or the last one's (see _avoidance)
             Vx, Vy = safe.plan(t, position, velocity, (Vx, Vy), slot, slot_v, detections,
                                self._last_walls, robots, self._detours(t),
-                               detections_fresh, heading_now)  # fmt: skip
+                               detections_fresh, heading_now, trail is not None)  # fmt: skip
             tel.navigation = safe.nav_result.mode if safe.nav_result is not None else "off"
             if safe.filter is not None and heading_now is not None:
                 ref = self.X_ref
@@ -463,6 +475,32 @@ class RobotAgent:
         tel.offset = (dx, dy)
         tel.error = math.hypot(position[0] - slot[0], position[1] - slot[1])
         tel.team = len(ids)
+
+    def _in_file(self) -> bool:
+        """Ordered passage is on and the team is in its avoidance formation, a line."""
+        cfg = self.cfg
+        return (self.passage is not None and self.formation == cfg.avoid_formation
+                and self.formation != cfg.reference_formation
+                and cfg.formations[self.formation].shape == "line")  # fmt: skip
+
+    def _trail(self, t: float, position, records: dict, ids: list[int], P_team: list):
+        """The reference on the predecessor's trail (agents/passage.py), or None (track the
+        slot): only with ``passage = "trail"``, while the team is in its avoidance formation
+        (obstacles near: a detection within ``switch_hold``) and that is a line, for a robot
+        that is not at its head and hears its predecessor."""
+        follower = self.passage
+        if follower is None:
+            return None
+        follower.hear(t, records)
+        if not self._in_file():
+            follower.following = None
+            return None
+        j = predecessor(self.assignment, self.id)
+        if j is None or j not in ids:  # the head, or its predecessor is not heard: the slot
+            follower.following = None
+            return None
+        spacing = self.cfg.formations[self.formation].spacing
+        return follower.reference(position, j, P_team[ids.index(j)], records[j][2], spacing)
 
     def _heard(self, t: float, position, records: dict, members: frozenset[int]) -> list:
         """(id, x, y, vx, vy) of the robots this agent hears of (directly or relayed), fresh,

@@ -14,6 +14,7 @@ import numpy as np
 from agents.formations import Formation
 from agents.motion import MotionSpec
 from agents.navigation import NavigationParams
+from agents.passage import PassageParams
 from agents.safety import SafetyParams
 from agents.target import TargetPath
 
@@ -46,6 +47,10 @@ class ProtocolParams:
     # How a robot near barriers turns at speed (agents/safe_motion.py choose_turn):
     # "rollout" (the short way, the long way or brake first, by a 1.2 s rollout), "none".
     turn_plan: str = "rollout"
+    # Ordered passage (agents/passage.py): in the line formation near obstacles a robot
+    # follows the trail its predecessor in the file drove ("trail") or its slot ("none").
+    passage: str = "none"
+    passage_params: PassageParams = field(default_factory=PassageParams)
 
 
 @dataclass(frozen=True)

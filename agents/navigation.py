@@ -136,7 +136,8 @@ class NavigationResult:
     """What the navigator did at one protocol tick."""
 
     V: tuple[float, float]  # command for the safety filter
-    mode: str  # "direct" (V_nom, maybe with the pass rule), "detour" or "reform" (catching up)
+    mode: str  # "direct" (V_nom, maybe with the pass rule), "detour", "reform" (catching up),
+    # or "trail" (following the predecessor's trail: Navigator.follow)
     side: int  # +1 counter-clockwise (obstacle on the right), -1 clockwise, 0 none
     blocking: tuple[int, int] | None  # (kind, id) first blocking the route, if any
     stalled: bool
@@ -267,6 +268,23 @@ class Navigator:
         V = (speed * math.cos(aim[0]), speed * math.sin(aim[0]))
         V = self._pass_rule((px, py), v_self, V, objs)
         return NavigationResult(V, "detour", self.side, self.blocking, stalled)
+
+    def follow(self, t: float, p, v_self, V, goal, objects: Sensed | list[Obj], walls=None):
+        """A robot that follows its predecessor's trail (agents/passage.py): the trail is its
+        route, so no detour; the memory and the stall detector (against ``goal``, its slot)
+        are kept up to date, any detour ends, and the pass rule still applies."""
+        px, py = float(p[0]), float(p[1])
+        objs = objects.rows() if isinstance(objects, Sensed) else objects
+        wall_rows = None if walls is None else [tuple(map(float, w)) for w in walls]
+        stalled = self.stall.update(t, (px, py), math.hypot(goal[0] - px, goal[1] - py))
+        self._remember(t, objs, wall_rows)
+        if self.side != 0:
+            self.side, self.blocking, self._aim, self._turned = 0, None, None, 0.0
+            self._following = False
+            self._detour_end = t
+        self.clear_since = t
+        V = self._pass_rule((px, py), v_self, (float(V[0]), float(V[1])), objs)
+        return NavigationResult(V, "trail", 0, None, stalled)
 
     def _direct(self, t, p, v_self, V_nom, to_goal, dist_goal, goal_velocity, objs, stalled):
         """Not detouring: V_nom, caught up after a detour, with the pass rule."""

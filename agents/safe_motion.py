@@ -138,17 +138,22 @@ class SafeMotion:
         neighbour_detours: list[tuple[int, int, int]],
         fresh: bool,
         heading: float | None = None,
+        follow: bool = False,
     ) -> tuple[float, float]:
         """The command to follow this protocol tick.
 
         ``detections`` are the reading's rows (kind, id, x, y, r), ``walls`` its visible wall
         parts, ``robots`` (id, x, y, vx, vy) the robots heard of (extrapolated to ``t``),
         ``fresh`` whether the detections are this tick's scan (else the last one's),
-        ``heading`` the robot's (it moves along it).
+        ``heading`` the robot's (it moves along it), ``follow`` whether V_nom follows the
+        predecessor's trail (agents/passage.py: the navigator does not detour then).
         """
         objs = self.objects(t, position, detections, robots, fresh)
         V = V_nom
-        if self.navigator is not None:
+        if self.navigator is not None and follow:
+            self.nav_result = self.navigator.follow(t, position, velocity, V, slot, objs, walls)
+            V = self.nav_result.V
+        elif self.navigator is not None:
             self.nav_result = self.navigator.step(t, position, velocity, V, slot, slot_velocity,
                                                   objs, walls, neighbour_detours)  # fmt: skip
             V = self.nav_result.V

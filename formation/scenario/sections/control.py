@@ -12,10 +12,13 @@ from agents.formations import SHAPES, Formation
 from agents.graph import KINDS
 from agents.l1 import L1Params
 from agents.motion import CONTROLLERS, PIDGains
+from agents.passage import PASSAGES, PassageParams
 from agents.safe_motion import NAVIGATION_MODES, SAFETY_MODES, TURN_PLANS
 from formation.config import (
     Check,
     Table,
+    all_of,
+    at_most,
     in_range,
     non_negative,
     one_of,
@@ -134,7 +137,10 @@ def read_protocol(t: Table, graph_radius: float, period: float) -> ProtocolParam
     d = ProtocolParams()
     safety = t.get("safety", str, d.safety, one_of(SAFETY_MODES))
     navigation = t.get("navigation", str, d.navigation, one_of(NAVIGATION_MODES))
-    cbf, gap = t.table("cbf"), t.table("gap")
+    cbf, gap, trail = t.table("cbf"), t.table("gap"), t.table("trail")
+    passage = t.get("passage", str, d.passage, one_of(PASSAGES))
+    if passage == "none" and trail.data:
+        raise t.fail("trail", 'the trail follower\'s parameters, but passage = "none"')
     if safety == "none" and cbf.data:
         raise t.fail("cbf", 'the filter\'s parameters, but safety = "none"')
     if safety == "none" and t.data.get("turn_plan", "none") != "none":
@@ -160,6 +166,22 @@ def read_protocol(t: Table, graph_radius: float, period: float) -> ProtocolParam
         navigation_params=read_gap(gap),
         safety_range=t.number("safety_range_m", d.safety_range, positive),
         turn_plan=t.get("turn_plan", str, d.turn_plan, one_of(TURN_PLANS)),
+        passage=passage,
+        passage_params=read_trail(trail),
+    )
+    t.done()
+    return p
+
+
+def read_trail(t: Table) -> PassageParams:
+    """[protocol.trail]: the trail follower of ``passage = "trail"`` (agents/passage.py)."""
+    d = PassageParams()
+    p = PassageParams(
+        lookahead=t.number("lookahead_m", d.lookahead, all_of(positive, at_most(100.0))),
+        gap_gain=t.number("gap_gain", d.gap_gain, in_range(0.0, 100.0)),
+        catch_up=t.number("catch_up_m_s", d.catch_up, in_range(0.0, 10.0)),
+        max_offset=t.number("max_offset_m", d.max_offset, all_of(positive, at_most(1e3))),
+        keep_s=t.number("keep_s", d.keep_s, all_of(positive, at_most(1e4))),
     )
     t.done()
     return p
