@@ -43,11 +43,13 @@ class PassageParams:
     gap_gain: float = 0.5  # 1/s: speed added per metre the robot is behind its trail point
     catch_up: float = 0.75  # m/s: at most this faster than the predecessor
     min_step: float = 0.1  # m between two trail points
+    loop_cut: float = 1.0  # m: a trail that comes back this close to itself ...
+    loop_arc: float = 2.0  # m: ... after at least this much arc length is cut short there
     keep_s: float = 60.0  # s: trail points older than this are dropped
     max_offset: float = 15.0  # m: a robot farther than this from the trail tracks its slot
 
     def __post_init__(self):
-        for name in ("lookahead", "min_step", "keep_s", "max_offset"):
+        for name in ("lookahead", "min_step", "keep_s", "max_offset", "loop_cut", "loop_arc"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"passage.{name}: must be > 0, got {getattr(self, name)}")
         for name in ("gap_gain", "catch_up"):
@@ -159,13 +161,14 @@ class TrailFollower:
     def hear(self, t: float, records: dict) -> None:
         """Add the newest heard positions: ``records`` {id: (t_j, (x, y), velocity, fallen)},
         as RobotAgent.records gives them."""
-        keep = t - self.params.keep_s
+        pp = self.params
+        keep = t - pp.keep_s
         for j, (t_j, (x, y), _, fallen) in records.items():
             if fallen:
                 continue
             trail = self.trails.get(j)
             if trail is None:
-                trail = self.trails[j] = Trail(self.params.min_step)
+                trail = self.trails[j] = Trail(pp.min_step, pp.loop_cut, pp.loop_arc)
             trail.add(t_j, x, y)
             trail.prune(keep)
 
