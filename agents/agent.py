@@ -438,11 +438,13 @@ class RobotAgent:
             if pp.feedforward:
                 Vx += slot_v[0]
                 Vy += slot_v[1]
-        else:  # ordered passage: u2 tracks the trail point, fed forward at the trail's speed
+        else:  # ordered passage: u2 tracks the trail point at the trail's speed
+            # u1 and u3 are left out: the trail replaces the formation's offsets, and u3 is what
+            # held followers in front of the gap the trail goes through (docs/safety.md, round
+            # 5); the filter keeps the barriers.
             u1 = (0.0, 0.0)
             u2 = tracking_term(position, trail.aim, pp.eps)
-            Vx = trail.speed * u2[0] + k * pp.k_avoid * u3[0]
-            Vy = trail.speed * u2[1] + k * pp.k_avoid * u3[1]
+            Vx, Vy = trail.speed * u2[0], trail.speed * u2[1]
         speed = math.hypot(Vx, Vy)
         if speed > pp.v_max:
             Vx, Vy = Vx * (pp.v_max / speed), Vy * (pp.v_max / speed)

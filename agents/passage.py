@@ -8,19 +8,23 @@ so its slot order is an order of passage that every agent knows (the assignment 
 Theorem 3.1): the robot on point k follows the robot on point k - 1. A path that robot
 drove is free of obstacles, so the file takes the gaps one after the other.
 
-What changes (docs/safety.md, "Ordered passage"): for a robot that is not at the head of
-the file, the reference P^c_i that u2 (eq. 6) tracks is no longer its slot but a point of
-its predecessor's trail, and the feed-forward is the trail's speed instead of the
-target's:
+What changes (docs/safety.md, "Round 5: ordered passage"): for a robot that is not at the
+head of the file, the reference P^c_i that u2 (eq. 6) tracks is no longer its slot but a
+point of its predecessor's trail, and the speed is the trail's instead of eq. 9's
+v_target + k_u (...):
 
-    V = v_trail e + k_u (u2(P_aim) + k_avoid u3),   e = (P_aim - P_i) / |P_aim - P_i|
+    V = v_trail u2(P_aim),   u2(P_aim) = (P_aim - P_i) / max(|P_aim - P_i|, eps)
 
 with P_aim the point ``lookahead`` m (arc length) ahead of the robot's projection on the
-trail and v_trail = clip(|v_pred| + gap_gain g, 0, |v_pred| + catch_up), g the arc length
-from the robot to the point one ``spacing`` behind the predecessor (positive: behind it).
-u1 (eq. 5) is left out while it follows: the formation's offsets are what the trail
-replaces. The head of the file, and a robot whose predecessor is not heard or whose trail
-is too far, track their slot as before.
+trail, v_trail = clip(|v_pred| + gap_gain g, 0, |v_pred| + catch_up) and
+g = min(s_pred - spacing - s_i, |P_pred - P_i| - spacing): how far the robot is behind
+the point one ``spacing`` behind its predecessor along the trail (and never closer than a
+spacing in a straight line). u1 (eq. 5) and u3 (eq. 8) are left out while it follows:
+the trail replaces the formation's offsets, and u3 is what held followers in front of the
+gap the trail goes through (the CBF filter still keeps every barrier). Loops in a trail
+(a robot that went back and forth before finding its way) are cut. The head of the file,
+and a robot whose predecessor is not heard or whose trail is farther than ``max_offset``,
+track their slot as before. While the file passes, the assignment (its order) is kept.
 
 Distributed: the trail is made of the positions the predecessor shared (its own
 NeighbourShare or a neighbour's relay), which every agent receives each protocol tick

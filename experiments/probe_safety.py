@@ -5,6 +5,7 @@
     .venv/bin/python experiments/probe_safety.py --jobs 2 --controller l1
     .venv/bin/python experiments/probe_safety.py head_r3 dense_gap13   # some cases
     .venv/bin/python experiments/probe_safety.py --set protocol.cbf.lag_s=0.8   # a variant
+    .venv/bin/python experiments/probe_safety.py --set protocol.passage=trail   # ordered passage
     .venv/bin/python experiments/probe_safety.py --trace 1 45.4 46.3 dense_gap15_j  # robot 1
 
 The cases: a head-on obstacle of radius 1-4 m; a U of walls (a trap: the local minimum of
