@@ -561,6 +561,14 @@ class RobotAgent:
                 self.psi_ref = heading_reference(vx, vy, ref[PSI], self.psi_ref, 1e-3)
             # The speeds that are safe along the heading and the headings it turns through.
             v_cmd = safe.clip_speed(v_along, psi, self.psi_ref)
+        # In the open (p_window_reform below): back in the reference formation, nothing
+        # detected, and neither the filter nor the speed clip changed the command.
+        free = (
+            (safe.filter is None or v_cmd == v_along)
+            and (safe.result is None or safe.result.mode == "nominal")
+            and self.formation == self.cfg.reference_formation
+            and not any(row[DET_KIND] in OBSTACLE_KINDS for row in self._last_detections)
+        )
         target = self.psi_ref
         # The plan holds for the end it was made for (not for one hold_heading keeps).
         planned = abs(math.remainder(target - self._turn_to, 2 * math.pi)) < 1e-9
@@ -569,6 +577,7 @@ class RobotAgent:
         elif planned and self._turn == "brake" and abs(X[P_DOT]) > BRAKE_SPEED:
             target = ref[PSI]  # straight on until it has braked
             v_cmd = safe.clip_speed(0.0, psi, psi)
+            free = False
         # First-order reference filter: psi_ref and its rate. The rate feeds the
         # K[1, 5] psi_dot_ref term, whose zero cancels the slow yaw pole (-0.31).
         psi_f = target + (ref[PSI] - target) * self._heading_decay
@@ -580,5 +589,11 @@ class RobotAgent:
         a_max = pp.accel_max * Ts
         ref[P_DOT] += min(max(dv, -a_max), a_max)
         p = X[P]
-        ref[P] = min(max(ref[P] + ref[P_DOT] * Ts, p - pp.p_window), p + pp.p_window)
+        # Behind the robot, p_ref pulls it back at about (p_ref - p) / 1.9 s (K's p / p_dot
+        # gains): right while it brakes for a barrier, but after a catch-up at v_max, when the
+        # robot overran its decelerating reference, that pull drops it well below the slot's
+        # speed and it falls 0.5-0.7 m behind the slot it had reached (traced, u_walls; round
+        # 5). Re-forming in the open the reference may lag it by p_window_reform only.
+        back = min(pp.p_window, pp.p_window_reform) if free else pp.p_window
+        ref[P] = min(max(ref[P] + ref[P_DOT] * Ts, p - back), p + pp.p_window)
         ref[THETA] = ref[THETA_DOT] = 0.0

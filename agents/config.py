@@ -33,6 +33,9 @@ class ProtocolParams:
     assign_margin: float = 0.2  # re-map only if L^F drops by this fraction
     stale_after: float = 1.0  # s: a neighbour silent this long is left out
     p_window: float = 1.0  # m: |p_ref - p| is held within this (anti-windup)
+    # m: p - p_ref is held within this while re-forming in the open (agents/agent.py
+    # _advance_reference, docs/safety.md round 5); >= p_window: off
+    p_window_reform: float = 0.3
     heading_tau: float = 0.3  # s: time constant of the heading reference filter
     speed_tau: float = 0.2  # s: time constant of the speed reference filter
     accel_max: float = 1.0  # m/s^2: rate limit of the speed reference

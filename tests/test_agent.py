@@ -296,3 +296,23 @@ def test_turn_plan_is_a_protocol_key_and_bad_values_are_refused():
         agent(**{"protocol.turn_plan": "rollout", "protocol.safety": "none"})
     with pytest.raises(ValueError, match="turn_plan must be one of"):
         pocket("sideways")
+
+
+def test_reforming_in_the_open_the_position_reference_lags_the_robot_by_p_window_reform_only():
+    # A robot that overran its decelerating reference after a catch-up: p_ref 2 m behind it.
+    def lag_after(a):
+        a.X_ref[0] = 0.0
+        X = [2.0, 0.0, 1.0, 0.0, math.pi / 4, 0.0]
+        a._advance_reference(X)
+        return X[0] - a.X_ref[0]
+
+    a = agent()
+    step(a, 0)  # in the triangle, nothing detected: the open
+    assert a.formation == a.cfg.reference_formation
+    assert lag_after(a) == pytest.approx(a.cfg.protocol.p_window_reform) == pytest.approx(0.3)
+    b = agent()
+    step(b, 0, detections=[[Detected.OBSTACLE, 3, 3.0, 1.0, 1.0]])  # near an obstacle
+    assert lag_after(b) == pytest.approx(b.cfg.protocol.p_window)  # the full pull, to brake
+    c = agent(**{"protocol.p_window_reform_m": 1.0})  # as before round 5
+    step(c, 0)
+    assert lag_after(c) == pytest.approx(1.0)

@@ -158,6 +158,7 @@ def read_protocol(t: Table, graph_radius: float, period: float) -> ProtocolParam
         assign_margin=t.number("assign_margin", d.assign_margin, probability),
         stale_after=t.number("stale_after_s", d.stale_after, positive),
         p_window=t.number("p_window_m", d.p_window, positive),
+        p_window_reform=t.number("p_window_reform_m", d.p_window_reform, positive),
         target_gain=t.number("target_gain", d.target_gain, in_range(0.0, 1.0)),
         graph_radius=graph_radius,
         safety=safety,
