@@ -122,6 +122,7 @@ class RobotAgent:
         self.safe = make_safe_motion(self.id, cfg.robot_radius, cfg.protocol,
                                      cfg.control_period * cfg.formation_every)  # fmt: skip
         self._last_walls: tuple = ()
+        self._in_open = False  # see _plan and _advance_reference (p_window_reform)
         self.passage = (TrailFollower(cfg.protocol.passage_params)
                         if cfg.protocol.passage == "trail" else None)  # fmt: skip
         self._heading = cfg.target.heading  # the formation's heading (uninformed, turning path)
@@ -472,6 +473,13 @@ class RobotAgent:
                 self._turn_to = psi_to
             tel.safety = safe.result.mode if safe.result is not None else "off"
         self.V = (Vx, Vy)
+        # In the open until the next protocol tick (_advance_reference's p_window_reform):
+        # back in the reference formation, nothing detected, the filter's command nominal.
+        self._in_open = (
+            self.formation == self.cfg.reference_formation
+            and (safe.result is None or safe.result.mode == "nominal")
+            and not any(row[DET_KIND] in OBSTACLE_KINDS for row in self._last_detections)
+        )
         tel.u1, tel.u2, tel.u3, tel.V, tel.slot = u1, u2, u3, self.V, slot
         tel.point = self.assignment[self.id]
         tel.offset = (dx, dy)
@@ -561,14 +569,8 @@ class RobotAgent:
                 self.psi_ref = heading_reference(vx, vy, ref[PSI], self.psi_ref, 1e-3)
             # The speeds that are safe along the heading and the headings it turns through.
             v_cmd = safe.clip_speed(v_along, psi, self.psi_ref)
-        # In the open (p_window_reform below): back in the reference formation, nothing
-        # detected, and neither the filter nor the speed clip changed the command.
-        free = (
-            (safe.filter is None or v_cmd == v_along)
-            and (safe.result is None or safe.result.mode == "nominal")
-            and self.formation == self.cfg.reference_formation
-            and not any(row[DET_KIND] in OBSTACLE_KINDS for row in self._last_detections)
-        )
+        # In the open (p_window_reform below), and the speed clip did not change the command.
+        free = self._in_open and (safe.filter is None or v_cmd == v_along)
         target = self.psi_ref
         # The plan holds for the end it was made for (not for one hold_heading keeps).
         planned = abs(math.remainder(target - self._turn_to, 2 * math.pi)) < 1e-9
