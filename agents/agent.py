@@ -440,9 +440,8 @@ class RobotAgent:
                 Vx += slot_v[0]
                 Vy += slot_v[1]
         else:  # ordered passage: u2 tracks the trail point at the trail's speed
-            # u1 and u3 are left out: the trail replaces the formation's offsets, and u3 is what
-            # held followers in front of the gap the trail goes through (docs/safety.md, round
-            # 5); the filter keeps the barriers.
+            # No u1, u3: the trail replaces the offsets, and u3 held followers in front of the
+            # trail's gap (docs/safety.md, round 5); the filter keeps the barriers.
             u1 = (0.0, 0.0)
             u2 = tracking_term(position, trail.aim, pp.eps)
             Vx, Vy = trail.speed * u2[0], trail.speed * u2[1]
