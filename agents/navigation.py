@@ -209,12 +209,9 @@ class Navigator:
         Vn = (float(V_nom[0]), float(V_nom[1]))
         gx, gy = float(goal[0]), float(goal[1])
         gvx, gvy = float(goal_velocity[0]), float(goal_velocity[1])
-        objs = objects.rows() if isinstance(objects, Sensed) else objects
-        wall_rows = None if walls is None else [tuple(map(float, w)) for w in walls]
         tx, ty = gx - px, gy - py
         dist_goal = math.hypot(tx, ty)
-        stalled = self.stall.update(t, (px, py), dist_goal)
-        self._remember(t, objs, wall_rows)
+        objs, stalled = self._sense(t, px, py, dist_goal, objects, walls)
         goal_speed = math.hypot(gvx, gvy)
         closing = (Vn[0] * tx + Vn[1] * ty) / dist_goal if dist_goal > 1e-9 else 0.0
         slow = closing < pp.progress_fraction * goal_speed + pp.stall_progress or stalled
@@ -242,9 +239,7 @@ class Navigator:
             self.side = self._choose_side(intervals, theta_goal, neighbour_sides)
             detouring = self.side != 0
         elif detouring and not pressing and t - self.clear_since >= pp.release_s:
-            self.side, self.blocking, self._aim, self._turned = 0, None, None, 0.0
-            self._following = False
-            self._detour_end = t
+            self._end_detour(t)
             detouring = False
 
         if not detouring:
@@ -274,17 +269,27 @@ class Navigator:
         route, so no detour; the memory and the stall detector (against ``goal``, its slot)
         are kept up to date, any detour ends, and the pass rule still applies."""
         px, py = float(p[0]), float(p[1])
-        objs = objects.rows() if isinstance(objects, Sensed) else objects
-        wall_rows = None if walls is None else [tuple(map(float, w)) for w in walls]
-        stalled = self.stall.update(t, (px, py), math.hypot(goal[0] - px, goal[1] - py))
-        self._remember(t, objs, wall_rows)
+        dist_goal = math.hypot(goal[0] - px, goal[1] - py)
+        objs, stalled = self._sense(t, px, py, dist_goal, objects, walls)
         if self.side != 0:
-            self.side, self.blocking, self._aim, self._turned = 0, None, None, 0.0
-            self._following = False
-            self._detour_end = t
+            self._end_detour(t)
         self.clear_since = t
         V = self._pass_rule((px, py), v_self, (float(V[0]), float(V[1])), objs)
         return NavigationResult(V, "trail", 0, None, stalled)
+
+    def _sense(self, t: float, px: float, py: float, dist_goal: float,
+               objects: Sensed | list[Obj], walls) -> tuple[list[Obj], bool]:  # fmt: skip
+        """What a protocol tick senses, remembered, and whether the robot is stalled."""
+        objs = objects.rows() if isinstance(objects, Sensed) else objects
+        wall_rows = None if walls is None else [tuple(map(float, w)) for w in walls]
+        stalled = self.stall.update(t, (px, py), dist_goal)
+        self._remember(t, objs, wall_rows)
+        return objs, stalled
+
+    def _end_detour(self, t: float) -> None:
+        self.side, self.blocking, self._aim, self._turned = 0, None, None, 0.0
+        self._following = False
+        self._detour_end = t
 
     def _direct(self, t, p, v_self, V_nom, to_goal, dist_goal, goal_velocity, objs, stalled):
         """Not detouring: V_nom, caught up after a detour, with the pass rule."""

@@ -68,6 +68,7 @@ EPHEMERAL_LISTEN_TLS = "tls/127.0.0.1:0"
 # An agent frozen (SIGSTOP, debugger) is noticed after one lease; 10 s default
 # would stall a BLOCK publisher that long. 1 s measured: token gone in 1.00 s.
 DEFAULT_LEASE_MS = 1000
+_BOOL_FIELDS = ("lowlatency", "shared_memory", "secure")  # BusConfig's switches
 
 _UNSPECIFIED_HOSTS = ("0.0.0.0", "[::]", "::", "[0:0:0:0:0:0:0:0]", "")
 
@@ -280,7 +281,7 @@ def _env_section(env: Mapping[str, str]) -> dict[str, Any]:
             out[name] = [e.strip() for e in raw.split(",") if e.strip()]
         elif name == "lease_ms":
             out[name] = _int_text(raw, ENV_PREFIX + suffix)
-        elif name in ("lowlatency", "secure", "shared_memory"):
+        elif name in _BOOL_FIELDS:
             out[name] = _bool_text(raw, ENV_PREFIX + suffix)
         else:
             out[name] = raw.strip()
@@ -334,7 +335,7 @@ def _coerce(name: str, value: Any, where: str) -> Any:
         if isinstance(value, bool) or not isinstance(value, int):
             raise BusConfigError(f"{where}: must be an integer, got {value!r}")
         return value
-    if name in ("lowlatency", "secure", "shared_memory"):
+    if name in _BOOL_FIELDS:
         if not isinstance(value, bool):
             raise BusConfigError(f"{where}: must be true or false, got {value!r}")
         return value

@@ -209,9 +209,12 @@ def build(python: str = sys.executable, out: Path = BUILD, root: Path = ROOT) ->
             dest = out / f"{rel}{suffix}"
             dest.parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(ext, dest)
-            src = source_of(m, root)
-            modules[m] = {"file": str(dest.relative_to(out)), "sha256": digest(src),
-                          "stamp": stamp(src)}  # fmt: skip
+            # The bytes compiled (the copy's); the checkout's size and time only if it still
+            # holds them (a source edited during the build must read as stale).
+            compiled_sha, src = digest(source_of(m, work)), source_of(m, root)
+            modules[m] = {"file": str(dest.relative_to(out)), "sha256": compiled_sha}
+            if digest(src) == compiled_sha:
+                modules[m]["stamp"] = stamp(src)
         support = {}  # the build's shared runtime: one top-level module the others import
         for ext in work.glob(f"*__mypyc{suffix}"):
             shutil.copy2(ext, out / ext.name)
