@@ -41,7 +41,7 @@ PASSAGES = ("trail", "none")  # [protocol] passage
 
 @dataclass(frozen=True)
 class PassageParams:
-    """Parameters of the trail follower (``[protocol.passage]``)."""
+    """Parameters of the trail follower (``[protocol.trail]``, with ``passage = "trail"``)."""
 
     lookahead: float = 1.0  # m of arc length ahead of the robot's projection: where it aims
     gap_gain: float = 0.5  # 1/s: speed added per metre the robot is behind its trail point

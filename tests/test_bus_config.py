@@ -100,6 +100,10 @@ def test_shared_memory_is_asked_for_by_scenario_or_environment() -> None:
     assert BusConfig.from_env({ENV_PREFIX + "SHARED_MEMORY": "1"}).shared_memory
     with pytest.raises(BusConfigError, match="bus.shared_memory: must be true or false"):
         BusConfig.resolve({"shared_memory": "yes"})
+    from formation.scenario import load  # the [bus] table of a scenario file
+
+    bus = load("paper", {"bus.shared_memory": True}).bus
+    assert bus is not None and bus.shared_memory
 
 
 def test_lowlatency_turns_qos_off() -> None:

@@ -135,3 +135,18 @@ def test_passage_is_a_protocol_key_and_bad_values_are_refused():
         agent(**{"protocol.trail.lookahead_m": 2.0})  # parameters of a follower that is off
     with pytest.raises(ScenarioError, match="lookahead_m"):
         agent(**{"protocol.passage": "trail", "protocol.trail.lookahead_m": -1.0})
+
+
+def test_every_trail_key_reaches_the_follower_and_keep_s_forgets_old_trail_points():
+    keys = {"lookahead_m": ("lookahead", 2.5), "gap_gain": ("gap_gain", 0.9),
+            "catch_up_m_s": ("catch_up", 0.3), "max_offset_m": ("max_offset", 7.0),
+            "keep_s": ("keep_s", 4.0)}  # fmt: skip
+    over = {f"protocol.trail.{k}": v for k, (_, v) in keys.items()}
+    a = agent(**{"protocol.passage": "trail", **over})
+    assert a.passage is not None
+    for _, (field_name, value) in keys.items():
+        assert getattr(a.passage.params, field_name) == value
+    follower = TrailFollower(PassageParams(keep_s=4.0))
+    for k in range(10):  # one point a second, 1 m apart
+        follower.hear(float(k), {0: (float(k), (float(k), 0.0), (1.0, 0.0), False)})
+    assert [p[0] for p in follower.trails[0].points] == [5.0, 6.0, 7.0, 8.0, 9.0]
