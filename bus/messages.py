@@ -151,6 +151,46 @@ class Control(NamedTuple):
     text: str = ""
 
 
+# A text longer than one control message holds goes as parts (:func:`control_parts`): a
+# report carries the run's samples and delays, megabytes for a large team or a long run.
+PART_CHARS = MAX_TEXT // 4  # characters: at most 4 bytes each in UTF-8
+MAX_PARTS = 1024  # a receiver joins at most this many parts into one text (256 Mi characters)
+
+
+def control_parts(kind: ControlKind, sender: int, text: str) -> list[Control]:
+    """``text`` as control messages that each fit :data:`MAX_TEXT`, in order; each one's
+    ``tick`` is the number of parts still to come (0: the last, the only one for a short
+    text). :class:`ControlParts` joins them."""
+    chunks = [text[i : i + PART_CHARS] for i in range(0, len(text), PART_CHARS)] or [""]
+    return [Control(kind, sender, len(chunks) - 1 - k, c) for k, c in enumerate(chunks)]
+
+
+class ControlParts:
+    """Joins the parts :func:`control_parts` sent, per sender and kind (messages of one
+    publisher arrive in order)."""
+
+    def __init__(self, max_parts: int = MAX_PARTS) -> None:
+        self.max_parts = max_parts
+        self._open: dict[tuple[int, ControlKind], list[str]] = {}
+
+    def add(self, msg: Control) -> Control | None:
+        """The whole message once its last part is in, else None; :class:`MessageError`
+        for a text of more than ``max_parts`` parts (what was held of it is dropped)."""
+        key = (msg.sender, msg.kind)
+        held = self._open.get(key)
+        if msg.tick > 0:
+            held = self._open.setdefault(key, [])
+            held.append(msg.text)
+            if len(held) >= self.max_parts:
+                del self._open[key]
+                raise MessageError(f"a control text of more than {self.max_parts} parts")
+            return None
+        if held is None:
+            return msg
+        del self._open[key]
+        return msg._replace(text="".join(held) + msg.text)
+
+
 class Telemetry(NamedTuple):
     """A batch of samples (rows) of one named stream from one source, for dashboards.
 

@@ -30,7 +30,7 @@ from typing import Any
 from bus import keys
 from bus.endpoint import Fifo, Subscription
 from bus.liveliness import AliveWatcher, declare_alive
-from bus.messages import Control, ControlKind, RunBounds, encode
+from bus.messages import Control, ControlKind, ControlParts, MessageError, RunBounds, encode
 from bus.procs import Child
 from bus.session import open_session, publisher, wait_matched
 from bus.topology import client_config, free_tcp_port, hub_config, loopback_endpoint, tuning_of
@@ -141,6 +141,7 @@ class Launcher:
             self.bus_args += ["--credentials", self.credentials]
         self.reports: dict[tuple[str, int], PlantReport | AgentReport] = {}
         self.bad_reports: list[str] = []
+        self.report_parts = ControlParts()  # reports longer than one control message
         self.journals: dict[tuple[int, int], Path] = {}
         self.last_progress = (0, time.monotonic(), "")
 
@@ -399,12 +400,15 @@ class Launcher:
                 + (f"not alive: {', '.join(missing)}" if missing else "every process is alive")
             )
 
-    def _take_report(self, msg: Control) -> PlantReport | AgentReport | None:
+    def _take_report(self, part: Control) -> PlantReport | AgentReport | None:
         try:
+            msg = self.report_parts.add(part)
+            if msg is None:  # more parts to come
+                return None
             rep = parse_report(msg.text, self.scenario.n_agents)
-        except ReportError as exc:
-            self.bad_reports.append(f"from sender {msg.sender}: {exc}")
-            log.warning("launcher: refused a report from sender %s: %s", msg.sender, exc)
+        except (MessageError, ReportError) as exc:
+            self.bad_reports.append(f"from sender {part.sender}: {exc}")
+            log.warning("launcher: refused a report from sender %s: %s", part.sender, exc)
             return None
         expected = self._sender_id(keys.PLANT if isinstance(rep, PlantReport) else rep.role)
         if msg.sender != expected:

@@ -47,7 +47,7 @@ from pathlib import Path
 from bus import keys
 from bus.endpoint import Fifo, Subscription
 from bus.liveliness import AliveWatcher, Token, declare_alive
-from bus.messages import Control, ControlKind, RunBounds, Telemetry, encode
+from bus.messages import Control, ControlKind, RunBounds, Telemetry, control_parts, encode
 from bus.session import BusConfig, open_session, publisher, wait_matched
 from formation.scenario import Scenario
 
@@ -148,7 +148,8 @@ class Node:
 
     def done(self, report_json: str, timeout: float) -> None:
         """Report, then stay until the launcher says "exit" (a close does not flush)."""
-        self.control(ControlKind.DONE, 0, report_json)
+        for part in control_parts(ControlKind.DONE, 0, report_json):  # a large run's is long
+            self.control(ControlKind.DONE, part.tick, part.text)
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline and not self.launcher_lost():
             if self.control_in.wait_for(lambda c: c.kind == ControlKind.STOP and c.text == "exit",

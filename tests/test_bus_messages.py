@@ -9,14 +9,18 @@ import numpy as np
 import pytest
 
 from bus.messages import (
+    MAX_TEXT,
+    PART_CHARS,
     VERSION,
     Control,
     ControlKind,
+    ControlParts,
     MessageError,
     NeighbourShare,
     RunBounds,
     SensorReading,
     WheelCommand,
+    control_parts,
     decode,
     encode,
     validate,
@@ -218,3 +222,30 @@ def test_a_roster_valid_in_one_run_is_checked_again_in_another() -> None:
     validate(msg, RunBounds(5, 100))  # cached as valid for a team of 5
     with pytest.raises(MessageError, match="roster row"):
         validate(msg, RunBounds(3, 100))  # not for a team of 3
+
+
+def test_a_text_longer_than_a_control_message_goes_in_parts_and_is_joined() -> None:
+    text = "".join(chr(48 + k % 40) for k in range(int(2.5 * MAX_TEXT)))  # a large run's report
+    with pytest.raises(MessageError, match="too long"):
+        decode(encode(Control(ControlKind.DONE, 7, 0, text)))  # what used to be sent
+    parts = control_parts(ControlKind.DONE, 7, text)
+    n = -(-len(text) // PART_CHARS)
+    assert n > 1 and [p.tick for p in parts] == list(range(n - 1, -1, -1))
+    joiner, other = ControlParts(), control_parts(ControlKind.DONE, 3, "short")
+    assert [p.tick for p in other] == [0]
+    got = []
+    for part in [parts[0], *other, *parts[1:]]:  # another sender's message in between
+        whole = joiner.add(decode(encode(part)))  # every part fits one message
+        if whole is not None:
+            got.append(whole)
+    assert [(m.sender, m.text) for m in got] == [(3, "short"), (7, text)]
+    assert control_parts(ControlKind.DONE, 1, "") == [Control(ControlKind.DONE, 1, 0, "")]
+
+
+def test_a_sender_of_endless_parts_is_refused_at_the_bound() -> None:
+    joiner = ControlParts(max_parts=3)
+    assert joiner.add(Control(ControlKind.DONE, 1, 9, "a")) is None
+    assert joiner.add(Control(ControlKind.DONE, 1, 8, "b")) is None
+    with pytest.raises(MessageError, match="more than 3 parts"):
+        joiner.add(Control(ControlKind.DONE, 1, 7, "c"))
+    assert joiner.add(Control(ControlKind.DONE, 1, 0, "z")).text == "z"  # what it held is gone

@@ -45,3 +45,17 @@ def test_full_paper_with_a_crash_and_restart_as_processes():
     assert summary_mod.state_digest(result.final_states) == summary_mod.state_digest(
         run_inprocess(sc, 0).final_states
     )
+
+
+def test_a_team_of_eight_for_a_minute_reports_as_processes():
+    """Its reports (samples, delays) are megabytes, more than one control message holds: they
+    go in parts (bus.messages.control_parts). Before, the plant's was dropped and the run
+    ended by the watchdog."""
+    sc = load("paper", {"robots": [], "team.count": 8, "graph.kind": "distance",
+                        "scenario.duration_s": 60.0})  # fmt: skip
+    result = run_processes(sc, LaunchOptions(scenario_args(sc), 0))
+    assert result.ticks == sc.ticks and result.extra["processes"]["bad_reports"] == []
+    ref = run_inprocess(sc, 0)
+    assert summary_mod.state_digest(result.final_states) == summary_mod.state_digest(
+        ref.final_states
+    )
