@@ -27,20 +27,21 @@ the slot is blocked:
   slot, is not getting closer, and has barely moved over ``stall_window_s``: the
   summary counts these (time, robot). A stall also forces a side choice and a detour.
 
-Plain numpy; no scipy.
+Plain numpy; the grid route of a robot boxed in (agents/route.py) uses scipy's Dijkstra.
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from agents.directions import blocked_intervals, first_free, wall_chain
+from agents.route import RouteFollower, route_obstacles
 from agents.safety import FALLEN_ROBOT, OBSTACLE, ROBOT, Obj, Sensed
+from agents.stall import Stall, StallDetector
 from model.geometry import WALL, point_segment_distance, segment_distance
 
 TWO_PI = 2 * np.pi
@@ -50,6 +51,10 @@ HALF_PI = 0.5 * np.pi
 def _off(a: float, b: float) -> float:
     """|a - b| wrapped to [0, pi]."""
     return abs((a - b + np.pi) % TWO_PI - np.pi)
+
+
+# [protocol.gap] route: when a grid route is followed ("stalled" includes "boxed").
+ROUTES = ("boxed", "stalled", "none")
 
 
 @dataclass(frozen=True)
@@ -79,56 +84,21 @@ class NavigationParams:
     predict_s: float = 2.0  # s: a moving obstacle blocks the path it sweeps over this long
     progress_fraction: float = 0.5  # V_nom closing on the slot below this x its speed: held back
     flip_speed: float = 0.5  # m/s: slower than this, a detour is held up: look through the gap
+    route: str = "boxed"  # a grid route out of a pocket; "stalled": out of a stall too
+    route_hold_s: float = 3.0  # s: a route is followed to its end, or this long at most
+    route_window: float = 6.0  # m: half the side of the square grid round the robot
+    route_cell: float = 0.1  # m: the grid's cell
 
     def __post_init__(self):
         for name in ("reach", "release_s", "stall_window_s", "v_max"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"navigation.{name}: must be > 0, got {getattr(self, name)}")
+        if self.route not in ROUTES:
+            raise ValueError(
+                f"navigation.route: must be one of {', '.join(ROUTES)}, got {self.route!r}"
+            )
         if self.pass_side not in (-1, 1):
             raise ValueError(f"navigation.pass_side: must be -1 or 1, got {self.pass_side}")
-
-
-@dataclass(frozen=True)
-class Stall:
-    """A robot that stopped short of its slot: from ``t`` (s), at ``position``."""
-
-    t: float
-    robot: int
-    position: tuple[float, float]
-    error: float  # m from its slot when detected
-
-
-class StallDetector:
-    """Far from the slot, not closing in, and hardly moving, for a whole window."""
-
-    def __init__(self, robot: int, params: NavigationParams = NavigationParams()):
-        self.robot = robot
-        self.params = params
-        self.history: deque[tuple[float, float, float, float]] = deque()  # t, x, y, error
-        self.stalled = False
-        self.stalls: list[Stall] = []
-
-    def update(self, t: float, p, error: float) -> bool:
-        """Add a sample; True while stalled (a :class:`Stall` is recorded when it starts)."""
-        pp = self.params
-        x, y = float(p[0]), float(p[1])
-        hist = self.history
-        hist.append((t, x, y, float(error)))
-        while len(hist) > 2 and t - hist[1][0] >= pp.stall_window_s:
-            hist.popleft()
-        t0, x0, y0, e0 = hist[0]
-        span = t - t0
-        if span < pp.stall_window_s - 1e-9:
-            return self.stalled
-        stalled = (
-            error > pp.stall_error
-            and math.hypot(x - x0, y - y0) < pp.stall_speed * span
-            and e0 - error < pp.stall_progress * span
-        )
-        if stalled and not self.stalled:
-            self.stalls.append(Stall(t, self.robot, (x, y), float(error)))
-        self.stalled = stalled
-        return stalled
 
 
 @dataclass
@@ -136,8 +106,8 @@ class NavigationResult:
     """What the navigator did at one protocol tick."""
 
     V: tuple[float, float]  # command for the safety filter
-    mode: str  # "direct" (V_nom, maybe with the pass rule), "detour", "reform" (catching up),
-    # or "trail" (following the predecessor's trail: Navigator.follow)
+    mode: str  # "direct" (V_nom, maybe with the pass rule), "detour", "route" (agents/route.py),
+    # "reform" (catching up), or "trail" (following the predecessor's trail: Navigator.follow)
     side: int  # +1 counter-clockwise (obstacle on the right), -1 clockwise, 0 none
     blocking: tuple[int, int] | None  # (kind, id) first blocking the route, if any
     stalled: bool
@@ -163,6 +133,8 @@ class Navigator:
         self._following = False  # no short look gets through: follow the boundary (a trap)
         self._start_turn = 0.0
         self._detour_end = -np.inf
+        pp = self.params
+        self._router = RouteFollower(self.r_self, pp.route_hold_s, pp.route_window, pp.route_cell)
         self._discs: dict[tuple, tuple] = {}  # remembered static discs: key -> (x, y, r, t)
         self._walls: dict[int, tuple] = {}  # remembered walls: id -> (origin, u, s0, s1, th, t)
 
@@ -243,16 +215,30 @@ class Navigator:
             detouring = False
 
         if not detouring:
+            if pressing and pp.route != "none":  # no side has a free direction: boxed in
+                routed = self._route(t, (px, py), (gx, gy), goal_speed, objs, True)
+                if routed is not None:
+                    V = self._pass_rule((px, py), v_self, routed, objs)
+                    return NavigationResult(V, "route", 0, self.blocking, stalled)
             return self._direct(t, (px, py), v_self, Vn, (tx, ty), dist_goal, (gvx, gvy), objs,
                                 stalled)  # fmt: skip
         start = self._search_start(theta_goal, blocked)
         aim = first_free(intervals, start, self.side, pp.escape_angle)
-        held_up = stalled or math.hypot(float(v_self[0]), float(v_self[1])) < pp.flip_speed
+        speed_self = math.hypot(float(v_self[0]), float(v_self[1]))
+        held_up = stalled or speed_self < pp.flip_speed
         if held_up and (
             aim is None or (not self._following and _off(aim[0], theta_goal) > HALF_PI)
         ):
             aim, start = self._short_look(p_arr, goal_arr, (gvx, gvy), objs, start, theta_goal,
                                           aim)  # fmt: skip
+        # Boxed in (no direction free even for the short look), or (route = "stalled") a
+        # detour that stalled at a crawl: the rays see no way out, a route may.
+        stuck = aim is None or (pp.route == "stalled" and stalled and speed_self < pp.flip_speed)
+        if pp.route != "none" and (stuck or t < self._router.until):
+            routed = self._route(t, (px, py), (gx, gy), goal_speed, objs, stuck)
+            if routed is not None:
+                V = self._pass_rule((px, py), v_self, routed, objs)
+                return NavigationResult(V, "route", self.side, self.blocking, stalled)
         if aim is None:  # boxed in: leave it to the filter
             return NavigationResult(Vn, "detour", self.side, self.blocking, stalled)
         self._turned = self._start_turn + (self.side * (aim[0] - start)) % TWO_PI
@@ -301,6 +287,24 @@ class Navigator:
         return NavigationResult(V, mode, 0, None, stalled)
 
     # -- pieces ----------------------------------------------------------------------------
+    def _route(self, t: float, p, goal, goal_speed: float, objs: list[Obj],
+               trigger: bool) -> tuple[float, float] | None:  # fmt: skip
+        """The command along a grid route out of a stall or a pocket (agents/route.py
+        :class:`RouteFollower`; ``trigger``: stalled, or boxed in), at the detour's speed."""
+        pp = self.params
+        heading = self._router.step(t, p, goal, lambda: self._route_obstacles(objs), trigger)
+        if heading is None:
+            return None
+        speed = min(goal_speed + pp.catch_up, pp.v_max)
+        return (speed * math.cos(heading), speed * math.sin(heading))
+
+    def _route_obstacles(self, objs: list[Obj]) -> tuple[np.ndarray, np.ndarray]:
+        """What a route avoids (:func:`agents.route.route_obstacles`): what the gap search
+        knows, and the robots."""
+        centres, rho, _ = self._known()
+        pp = self.params
+        return route_obstacles(centres, rho, objs, self.r_self, pp.clearance, pp.predict_s)
+
     def _catch_up(
         self, t, V_nom, to_goal, dist_goal, goal_velocity
     ) -> tuple[tuple[float, float], bool]:

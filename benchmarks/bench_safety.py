@@ -334,6 +334,24 @@ def bench_navigation(repeat: int) -> None:
         w = np.array([[0, 0.0, 2.0, 5.0, 2.0, 0.2], [1, 0.0, -2.0, 5.0, -2.0, 0.2]])[:walls]
         a = _per_call(_navigation_step(Navigator(0, 0.5), objects, w), repeat)
         print(f"{k} discs, {walls} walls: {a[0]:.1f} us (p99 {a[1]:.0f})")
+    # A grid route (round 6), planned only while a robot is boxed in: the pocket of a
+    # staggered field (discs r 0.8 m, surfaces 1.6 m apart) with teammates in two gaps.
+    from agents.route import grid_route
+
+    pitch = 3.2
+    discs = [
+        (c * 2.77 - 4.0, (i - 1.5 + 0.5 * (c % 2)) * pitch) for c in range(4) for i in range(4)
+    ]
+    centres = np.array(discs + [(0.4, 0.0), (-1.4, 3.2)])
+    radii = np.array([0.8 + 0.55] * len(discs) + [0.5 + 0.55] * 2)
+    start = time.perf_counter()
+    grid_route((-1.25, 1.6), (-15.0, 1.0), centres, radii)  # the first: imports scipy.sparse
+    first = time.perf_counter() - start
+    a = _per_call(
+        partial(grid_route, (-1.25, 1.6), (-15.0, 1.0), centres, radii), max(repeat // 20, 20)
+    )
+    print(f"grid route (agents/route.py, 12 m square, 0.1 m cells, {len(centres)} discs): "
+          f"{a[0] / 1e3:.2f} ms a plan (p99 {a[1] / 1e3:.1f}; the first {first * 1e3:.0f} ms)")  # fmt: skip
 
 
 def bench_contacts(repeat: int) -> None:

@@ -41,7 +41,7 @@ HOOK_NAME = "formation_compiled.pth"
 HOOK_MODULE = "formation_compiled_hook"  # this file, as the start-up hook loads it
 HOT_MODULES = (
     "agents.agent", "agents.channels", "agents.dob", "agents.l1", "agents.motion",
-    "agents.navigation", "agents.protocol", "agents.safe_motion", "agents.safety",
+    "agents.navigation", "agents.protocol", "agents.safe_motion", "agents.safety", "agents.stall",
     "bus.delivery", "formation.loop", "model.robot", "plant.firmware", "plant.obstacles",
     "plant.uncertainty", "plant.world",
 )  # fmt: skip

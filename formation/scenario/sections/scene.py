@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from agents.navigation import NavigationParams
+from agents.navigation import ROUTES, NavigationParams
 from agents.safety import SafetyParams
 from formation.config import Table, all_of, at_most, in_range, non_negative, one_of, positive
 from model.trajectory import THEN, GeometryError, Motion
@@ -176,6 +176,10 @@ def read_gap(t: Table) -> NavigationParams:
         stall_error=t.number("stall_error_m", d.stall_error, in_range(0.0, 1e3)),
         flip_speed=t.number("flip_speed_m_s", d.flip_speed, in_range(0.0, 10.0)),
         pass_side=-1 if side == "right" else 1,
+        route=t.get("route", str, d.route, one_of(ROUTES)),
+        route_hold_s=t.number("route_hold_s", d.route_hold_s, all_of(positive, at_most(600.0))),
+        route_window=t.number("route_window_m", d.route_window, in_range(1.0, 50.0)),
+        route_cell=t.number("route_cell_m", d.route_cell, in_range(0.02, 1.0)),
     )
     t.done()
     return p
