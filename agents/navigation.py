@@ -90,9 +90,12 @@ class NavigationParams:
     route_cell: float = 0.1  # m: the grid's cell
 
     def __post_init__(self):
-        for name in ("reach", "release_s", "stall_window_s", "v_max"):
+        for name in ("reach", "release_s", "stall_window_s", "v_max", "route_hold_s",
+                     "route_window", "route_cell"):  # fmt: skip
             if not getattr(self, name) > 0:
                 raise ValueError(f"navigation.{name}: must be > 0, got {getattr(self, name)}")
+        if self.route_window / self.route_cell > 150:  # (301 cells)^2 a plan at most
+            raise ValueError("navigation.route_window / route_cell: must be <= 150")
         if self.route not in ROUTES:
             raise ValueError(
                 f"navigation.route: must be one of {', '.join(ROUTES)}, got {self.route!r}"
@@ -276,9 +279,11 @@ class Navigator:
         self.side, self.blocking, self._aim, self._turned = 0, None, None, 0.0
         self._following = False
         self._detour_end = t
+        self._router.stop()  # a route belongs to the detour it got out of
 
     def _direct(self, t, p, v_self, V_nom, to_goal, dist_goal, goal_velocity, objs, stalled):
         """Not detouring: V_nom, caught up after a detour, with the pass rule."""
+        self._router.stop()
         if self.clear_since == math.inf:
             self.clear_since = t
         V, caught = self._catch_up(t, V_nom, to_goal, dist_goal, goal_velocity)
@@ -292,18 +297,13 @@ class Navigator:
         """The command along a grid route out of a stall or a pocket (agents/route.py
         :class:`RouteFollower`; ``trigger``: stalled, or boxed in), at the detour's speed."""
         pp = self.params
-        heading = self._router.step(t, p, goal, lambda: self._route_obstacles(objs), trigger)
+        centres, rho, _ = self._known()
+        avoid = route_obstacles(centres, rho, objs, self.r_self, pp.clearance, pp.predict_s)
+        heading = self._router.step(t, p, goal, *avoid, trigger)
         if heading is None:
             return None
         speed = min(goal_speed + pp.catch_up, pp.v_max)
         return (speed * math.cos(heading), speed * math.sin(heading))
-
-    def _route_obstacles(self, objs: list[Obj]) -> tuple[np.ndarray, np.ndarray]:
-        """What a route avoids (:func:`agents.route.route_obstacles`): what the gap search
-        knows, and the robots."""
-        centres, rho, _ = self._known()
-        pp = self.params
-        return route_obstacles(centres, rho, objs, self.r_self, pp.clearance, pp.predict_s)
 
     def _catch_up(
         self, t, V_nom, to_goal, dist_goal, goal_velocity

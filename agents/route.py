@@ -13,7 +13,6 @@ obstacle). Dijkstra on the 8-connected grid of free cells (scipy.sparse.csgraph)
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 
 import numpy as np
 
@@ -82,6 +81,9 @@ def grid_route(
         a = np.s_[0 : n - di, max(0, -dj) : n - max(0, dj)]
         b = np.s_[di:n, max(0, dj) : n - max(0, -dj)]
         both = free[a] & free[b]
+        if di and dj:  # a diagonal step only past two free cells: no corner is cut
+            both &= free[di:n, max(0, -dj) : n - max(0, dj)]  # (i + di, j)
+            both &= free[0 : n - di, max(0, dj) : n - max(0, -dj)]  # (i, j + dj)
         rows.append(index[a][both])
         cols.append(index[b][both])
         lengths.append(np.full(int(both.sum()), length * cell))
@@ -133,14 +135,15 @@ def route_obstacles(
     return centres, rho
 
 
-def route_direction(path: np.ndarray, lookahead: float) -> float:
-    """The direction (rad) from the path's start to its point ``lookahead`` m along it (its
-    end if shorter)."""
+def route_direction(path: np.ndarray, lookahead: float, here=None) -> float:
+    """The direction (rad) from ``here`` (default: the path's start) to the path's point
+    ``lookahead`` m along it (its end if shorter): pure pursuit, so a robot beside its path
+    is steered back onto it."""
     seg = np.hypot(*np.diff(path, axis=0).T)
     along = np.cumsum(seg)
     k = int(np.searchsorted(along, lookahead))
     k = min(k + 1, len(path) - 1)
-    d = path[k] - path[0]
+    d = path[k] - (path[0] if here is None else here)
     return math.atan2(float(d[1]), float(d[0]))
 
 
@@ -148,11 +151,12 @@ class RouteFollower:
     """A route out of a stall or a pocket, kept between protocol ticks (one per robot).
 
     A route is started by a trigger (the navigator's: stalled, or boxed in), planned once
-    and followed (pure pursuit: the direction 2 r along it) to its end, for ``hold_s`` at
-    most. It is planned anew only when something now blocks the rest of it or the robot is
-    more than 0.4 m off it: re-planned every tick, a route round one obstacle flips between
-    its two nearly equal sides (measured: a robot in front of a head-on disc turned back and
-    forth, docs/safety.md "Round 6").
+    and followed (pure pursuit: towards its point 2 ``r_self`` along) to its end, for
+    ``hold_s`` at most. It is planned anew only when something now blocks the rest of it
+    (beyond one cell from the robot) or the robot is more than 2 cells + 0.2 m off it:
+    re-planned every tick, a route round one obstacle flips between its two nearly equal
+    sides (measured: a robot in front of a head-on disc turned back and forth,
+    docs/safety.md "Round 6").
     """
 
     def __init__(self, r_self: float, hold_s: float, half_width: float, cell: float):
@@ -165,24 +169,25 @@ class RouteFollower:
         t: float,
         p,
         goal,
-        obstacles: Callable[[], tuple[np.ndarray, np.ndarray]],
+        centres: np.ndarray,
+        rho: np.ndarray,
         trigger: bool,
     ) -> float | None:
         """The direction (rad) to follow at ``t`` from ``p``, or None (no route, or it
-        ended). ``obstacles()`` gives the inflated discs (centres, radii) when needed."""
+        ended); ``centres``, ``rho``: what to avoid (:func:`route_obstacles`)."""
         if trigger and t >= self.until:
             self.until, self.path = t + self.hold_s, None
         if t >= self.until:
             self.stop()
             return None
-        centres, rho = obstacles()
         here = np.array([float(p[0]), float(p[1])])
         path = self.path
         if path is not None:
             off = np.hypot(*(path - here).T)
             k = int(np.argmin(off))
             path = path[k:]
-            if off[k] > 2 * self.cell + 0.2 or _meets(path, centres, rho):
+            ahead = path[np.hypot(*(path - here).T) > self.cell]
+            if off[k] > 2 * self.cell + 0.2 or _meets(ahead, centres, rho):
                 path = None
         if path is None:
             path = grid_route((float(p[0]), float(p[1])), goal, centres, rho, self.half_width,
@@ -191,10 +196,10 @@ class RouteFollower:
                 self.stop()
                 return None
         self.path = path
-        if float(np.hypot(*(path[-1] - here))) < 2 * self.r_self:  # at its end
+        if len(path) < 2 or float(np.hypot(*(path[-1] - here))) < 2 * self.r_self:  # its end
             self.stop()
             return None
-        return route_direction(path, 2 * self.r_self)
+        return route_direction(path, 2 * self.r_self, here)
 
     def stop(self) -> None:
         self.until, self.path = -math.inf, None
@@ -202,7 +207,7 @@ class RouteFollower:
 
 def _meets(points: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> bool:
     """Whether any of ``points`` lies inside a disc."""
-    if not len(centres):
+    if not len(centres) or not len(points):
         return False
     d = np.hypot(points[:, None, 0] - centres[None, :, 0], points[:, None, 1] - centres[None, :, 1])
     return bool((d < radii[None, :]).any())

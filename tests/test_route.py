@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from agents.navigation import NavigationParams, Navigator
-from agents.route import free_cells, grid_route, route_direction
+from agents.route import RouteFollower, free_cells, grid_route, route_direction, route_obstacles
 from formation.scenario import load
 from formation.scenario.sections import ScenarioError
 
@@ -103,15 +103,20 @@ def test_a_stalled_robot_follows_a_route_only_with_route_stalled():
 def test_route_params_are_checked():
     with pytest.raises(ValueError, match="navigation.route"):
         NavigationParams(route="astar")
+    with pytest.raises(ValueError, match="route_cell: must be > 0"):
+        NavigationParams(route_cell=0.0)
+    with pytest.raises(ValueError, match="must be <= 150"):
+        NavigationParams(route_window=50.0, route_cell=0.02)  # 25 million cells a plan
 
 
 def test_scenario_keys_reach_the_navigator():
     gap = load("paper").agents[0].protocol.navigation_params
     assert gap.route == "boxed"  # docs/safety.md, round 6
     on = load("paper", {"protocol.gap.route": "stalled", "protocol.gap.route_hold_s": 5.0,
-                        "protocol.gap.route_window_m": 8.0}).agents[0].protocol  # fmt: skip
+                        "protocol.gap.route_window_m": 8.0, "protocol.gap.route_cell_m": 0.2}
+              ).agents[0].protocol  # fmt: skip
     p = on.navigation_params
-    assert (p.route, p.route_hold_s, p.route_window) == ("stalled", 5.0, 8.0)
+    assert (p.route, p.route_hold_s, p.route_window, p.route_cell) == ("stalled", 5.0, 8.0, 0.2)
 
 
 def test_a_bad_route_key_names_itself():
@@ -143,3 +148,67 @@ def test_a_robot_boxed_in_a_pocket_follows_a_route_by_default():
     assert _clear_of(path[1:], discs, [0.8 + GROW] * len(discs)) > 0.0
     off, _ = result("none")
     assert off.mode != "route" and off.V == pytest.approx((-0.3, 0.0))
+
+
+def test_no_diagonal_step_cuts_a_corner():
+    """Two discs touching at a corner of the grid (a ring whose discs barely overlap) let no
+    route through the joint: a diagonal step needs both of its straight neighbours free."""
+    angles = np.linspace(0, 2 * np.pi, 20, endpoint=False)
+    ring = np.column_stack([2.5 * np.cos(angles), 2.5 * np.sin(angles)])
+    half_gap = 2.5 * math.sin(math.pi / 20)  # half the distance between neighbouring centres
+    assert grid_route((0.0, 0.0), (10.0, 0.0), ring, np.full(20, half_gap * 1.002)) is None
+
+
+def test_route_obstacles_add_the_robots_and_where_moving_obstacles_go():
+    known = np.array([[5.0, 0.0]]), np.array([0.8 + 0.6])  # inflated by r + the clearance
+    objs = [
+        (0.0, 3.0, 0.5, 0.0, 0.0, 1, 7, 0.5),  # a robot
+        (0.0, -3.0, 0.4, 1.0, 0.0, 0, 2, 1.0),  # an obstacle moving at 1 m/s along x
+        (9.0, 9.0, 1.0, 0.0, 0.0, 0, 3, 1.0),
+    ]  # a still one: the known discs have it
+    centres, radii = route_obstacles(*known, objs, 0.5, 0.1, 2.0)
+    assert centres.tolist() == [[5.0, 0.0], [0.0, 3.0], [0.0, -3.0], [2.0, -3.0]]
+    assert radii == pytest.approx([1.35, 1.05, 0.95, 0.95])  # r + r_self + clearance / 2
+    empty = route_obstacles(np.zeros((0, 2)), np.zeros(0), objs[:1], 0.5, 0.1, 2.0)
+    assert empty[0].tolist() == [[0.0, 3.0]]
+
+
+def _follower() -> RouteFollower:
+    return RouteFollower(R_SELF, hold_s=3.0, half_width=6.0, cell=0.1)
+
+
+WALL = np.array([(2.0, y) for y in np.arange(-3.0, 3.01, 0.5)]), np.full(13, 0.3 + GROW)
+
+
+def test_a_route_is_planned_once_and_kept_while_it_is_clear():
+    f = _follower()
+    assert f.step(0.0, (0.0, 0.0), (5.0, 0.0), *WALL, trigger=False) is None  # not started
+    first = f.step(0.0, (0.0, 0.0), (5.0, 0.0), *WALL, trigger=True)
+    assert first is not None
+    path = f.path
+    # Moving along it, the same path is kept (its rest), not planned anew.
+    there = tuple(path[5])
+    f.step(0.05, there, (5.0, 0.0), *WALL, trigger=False)
+    assert f.path is not None and np.array_equal(f.path, path[5:])
+
+
+def test_a_route_is_planned_anew_when_blocked_or_left_and_ends_with_its_hold():
+    f = _follower()
+    f.step(0.0, (0.0, 0.0), (5.0, 0.0), *WALL, trigger=True)
+    path = f.path
+    # Something now stands on the rest of the path: a new one goes round it.
+    block = np.vstack([WALL[0], path[len(path) // 2]]), np.append(WALL[1], 0.3)
+    f.step(0.05, (0.0, 0.0), (5.0, 0.0), *block, trigger=False)
+    assert f.path is not None and not np.array_equal(f.path, path)
+    # The robot 1 m off its path: planned anew from where it is.
+    f.step(0.1, (0.0, 1.0), (5.0, 0.0), *WALL, trigger=False)
+    assert f.path is not None and f.path[0] == pytest.approx((0.0, 1.0))
+    # The hold runs out: no more route until the next trigger.
+    assert f.step(3.01, (0.0, 1.0), (5.0, 0.0), *WALL, trigger=False) is None
+    assert f.path is None
+
+
+def test_a_route_turns_a_robot_beside_it_back_onto_it():
+    path = np.column_stack([np.arange(0.0, 3.01, 0.1), np.zeros(31)])
+    assert route_direction(path, 1.0) == pytest.approx(0.0)
+    assert route_direction(path, 1.0, np.array([0.0, 0.3])) < -0.2  # back down to the path
