@@ -13,6 +13,7 @@ import rerun.blueprint as rrb
 
 from dashboards.paths import LINK_GROUPS, PROTOCOL_VECTORS, TIME, Paths
 from dashboards.runinfo import RunInfo
+from formation import telemetry as tm
 
 
 @dataclass(frozen=True)
@@ -22,6 +23,11 @@ class Layout:
 
     controller_groups: tuple[str, ...] | None = None
     command_links: bool = False
+
+
+def _legend(modes: tuple[str, ...]) -> str:
+    """``0 off, 1 direct, ...``: what the levels of a mode series mean."""
+    return ", ".join(f"{k} {m.replace('_', ' ')}" for k, m in enumerate(modes))
 
 
 def _series(name: str, paths: list[str], **kw) -> rrb.TimeSeriesView:
@@ -117,6 +123,11 @@ def build_blueprint(
         _series(
             "Formation index / detecting",
             [Paths.robot_plot(i, q) for i in robots for q in ("formation", "detecting")],
+        ),
+        _series(
+            f"Navigator mode ({_legend(tm.NAVIGATION_MODES)}) / filter mode "
+            f"({_legend(tm.SAFETY_MODES)})",
+            [Paths.robot_plot(i, q) for i in robots for q in ("navigation", "safety")],
         ),
         name="Protocol",
     )

@@ -49,8 +49,13 @@ WORLD_COLUMNS = ("min_clearance_obstacle", "min_clearance_robot", "min_clearance
 PROTOCOL_COLUMNS = (
     "u1_x", "u1_y", "u2_x", "u2_y", "u3_x", "u3_y", "V_x", "V_y", "slot_x", "slot_y",
     "point", "error", "formation", "detecting", "target_x", "target_y", "p_ref", "v_ref",
-    "psi_ref", "estimate_x", "estimate_y", "team",
+    "psi_ref", "estimate_x", "estimate_y", "team", "navigation", "safety",
 )  # fmt: skip
+# The "navigation" and "safety" columns: indexes into these (-1: a mode not listed here),
+# the modes agents/navigation.py's NavigationResult and agents/safety.py's SafetyResult
+# take ("off": that layer is off).
+NAVIGATION_MODES = ("off", "direct", "detour", "route", "reform", "trail")
+SAFETY_MODES = ("off", "nominal", "filtered", "robot_slack", "least_violation")
 EVENT_COLUMNS = ("robot", "other", "value")  # every "events" stream: kind + these
 EVENT_KINDS = ("collision", "fall", "detection", "switch", "fault", "crash", "restart", "pause",
                "resume", "gone", "back", "firmware_on", "firmware_off")  # fmt: skip
@@ -211,11 +216,16 @@ def agent_protocol(tel: Telemetrist, agent, tick: int, t: float) -> None:
         tick,
         t,
         [*tt.u1, *tt.u2, *tt.u3, *tt.V, *tt.slot, tt.point, tt.error, agent.formation,
-         float(tt.detecting), true[0], true[1], ref[0], ref[2], ref[4], est[0], est[1], tt.team],
+         float(tt.detecting), true[0], true[1], ref[0], ref[2], ref[4], est[0], est[1], tt.team,
+         _mode_index(NAVIGATION_MODES, tt.navigation), _mode_index(SAFETY_MODES, tt.safety)],
     )  # fmt: skip
     c = agent.controller
     if c.columns:
         tel.stream("controller", tuple(c.columns)).add(tick, t, c.telemetry_row())
+
+
+def _mode_index(modes: tuple[str, ...], mode: str) -> int:
+    return modes.index(mode) if mode in modes else -1
 
 
 def agent_switches(tel: Telemetrist, agent, already: int) -> int:

@@ -201,6 +201,10 @@ def test_protocol_controller_and_world_series(recorded: Recorded) -> None:
             assert ent.static["SeriesLines:names"] == [f"{c} {i}" for c in columns]
         for q, _ in ROBOT_SERIES:
             assert len(rec.entity(Paths.robot_plot(i, q))) == result.ticks
+        # The safety layer is off in this run: both modes read "off" at every protocol tick.
+        for q, modes in (("navigation", tm.NAVIGATION_MODES), ("safety", tm.SAFETY_MODES)):
+            levels = rec.entity(Paths.robot_plot(i, q)).scalars()
+            assert levels.shape[0] == n_proto and (levels == modes.index("off")).all()
     target = rec.entity(Paths.TARGET)
     assert len(target) == n_proto and len(set(target.ticks)) == n_proto  # one row per tick
     cfg = sc.agents[0]
@@ -219,7 +223,7 @@ def test_the_recorder_reads_the_columns_formation_telemetry_names() -> None:
     assert set(WORLD_SERIES) <= set(tm.WORLD_COLUMNS)
     proto = set(tm.PROTOCOL_COLUMNS)
     assert {f"{q}_{a}" for q in ("u1", "u2", "u3", "V", "slot", "target") for a in "xy"} <= proto
-    assert {"error", "formation", "detecting"} <= proto
+    assert {"error", "formation", "detecting", "navigation", "safety"} <= proto
     assert {"src", "sent", "delivered", "dropped", "duplicated"} <= set(tm.BUS_COLUMNS)
     assert tm.EVENT_COLUMNS[0] == "robot"
 
