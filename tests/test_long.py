@@ -59,3 +59,32 @@ def test_a_team_of_eight_for_a_minute_reports_as_processes():
     assert summary_mod.state_digest(result.final_states) == summary_mod.state_digest(
         ref.final_states
     )
+
+
+def test_a_robot_boxed_in_a_dense_field_follows_a_route_as_processes_too(tmp_path):
+    """experiments/probe_safety.py's five_dense_h200_v1.5 (5 robots, a staggered field of
+    narrow gaps at 1.5 m/s): a robot boxed in a pocket follows a grid route (agents/route.py,
+    scipy imported in the agent process when first needed), and lock-step processes give
+    the in-process run bit for bit."""
+    import sys
+    from pathlib import Path
+
+    from bus.messages import Telemetry
+    from formation import telemetry as tm
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    from experiments.probe_safety import cases, toml
+
+    case = next(c for c in cases() if c.name == "five_dense_h200_v1.5")
+    path = tmp_path / "five.toml"
+    path.write_text(toml(case, "lqr", 0))
+    sc = load(path, {"scenario.duration_s": 45.0})
+    rows: list[Telemetry] = []
+    ref = run_inprocess(sc, 0, telemetry=rows.append)
+    col = tm.PROTOCOL_COLUMNS.index("navigation")
+    modes = {int(v) for m in rows if m.stream == "protocol" for v in m.values[:, col]}
+    assert tm.NAVIGATION_MODES.index("route") in modes
+    result = run_processes(sc, LaunchOptions(scenario_args(sc), 0))
+    assert summary_mod.state_digest(result.final_states) == summary_mod.state_digest(
+        ref.final_states
+    )
