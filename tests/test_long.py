@@ -66,14 +66,9 @@ def test_a_robot_boxed_in_a_dense_field_follows_a_route_as_processes_too(tmp_pat
     narrow gaps at 1.5 m/s): a robot boxed in a pocket follows a grid route (agents/route.py,
     scipy imported in the agent process when first needed), and lock-step processes give
     the in-process run bit for bit."""
-    import sys
-    from pathlib import Path
-
     from bus.messages import Telemetry
-    from formation import telemetry as tm
-
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
     from experiments.probe_safety import cases, toml
+    from formation import telemetry as tm
 
     case = next(c for c in cases() if c.name == "five_dense_h200_v1.5")
     path = tmp_path / "five.toml"
