@@ -219,10 +219,9 @@ class Navigator:
 
         if not detouring:
             if pressing and pp.route != "none":  # no side has a free direction: boxed in
-                routed = self._route(t, (px, py), (gx, gy), goal_speed, objs, True)
+                routed = self._route(t, (px, py), v_self, (gx, gy), goal_speed, objs, True, stalled)
                 if routed is not None:
-                    V = self._pass_rule((px, py), v_self, routed, objs)
-                    return NavigationResult(V, "route", 0, self.blocking, stalled)
+                    return routed
             return self._direct(t, (px, py), v_self, Vn, (tx, ty), dist_goal, (gvx, gvy), objs,
                                 stalled)  # fmt: skip
         start = self._search_start(theta_goal, blocked)
@@ -238,10 +237,9 @@ class Navigator:
         # detour that stalled at a crawl: the rays see no way out, a route may.
         stuck = aim is None or (pp.route == "stalled" and stalled and speed_self < pp.flip_speed)
         if pp.route != "none" and (stuck or t < self._router.until):
-            routed = self._route(t, (px, py), (gx, gy), goal_speed, objs, stuck)
+            routed = self._route(t, (px, py), v_self, (gx, gy), goal_speed, objs, stuck, stalled)
             if routed is not None:
-                V = self._pass_rule((px, py), v_self, routed, objs)
-                return NavigationResult(V, "route", self.side, self.blocking, stalled)
+                return routed
         if aim is None:  # boxed in: leave it to the filter
             return NavigationResult(Vn, "detour", self.side, self.blocking, stalled)
         self._turned = self._start_turn + (self.side * (aim[0] - start)) % TWO_PI
@@ -292,10 +290,11 @@ class Navigator:
         return NavigationResult(V, mode, 0, None, stalled)
 
     # -- pieces ----------------------------------------------------------------------------
-    def _route(self, t: float, p, goal, goal_speed: float, objs: list[Obj],
-               trigger: bool) -> tuple[float, float] | None:  # fmt: skip
-        """The command along a grid route out of a stall or a pocket (agents/route.py
-        :class:`RouteFollower`; ``trigger``: stalled, or boxed in), at the detour's speed."""
+    def _route(self, t: float, p, v_self, goal, goal_speed: float, objs: list[Obj],
+               trigger: bool, stalled: bool) -> NavigationResult | None:  # fmt: skip
+        """Along a grid route out of a stall or a pocket (agents/route.py
+        :class:`RouteFollower`; ``trigger``: stalled, or boxed in), at the detour's speed,
+        with the pass rule; None when there is no route to follow."""
         pp = self.params
         centres, rho, _ = self._known()
         avoid = route_obstacles(centres, rho, objs, self.r_self, pp.clearance, pp.predict_s)
@@ -303,7 +302,8 @@ class Navigator:
         if heading is None:
             return None
         speed = min(goal_speed + pp.catch_up, pp.v_max)
-        return (speed * math.cos(heading), speed * math.sin(heading))
+        V = self._pass_rule(p, v_self, (speed * math.cos(heading), speed * math.sin(heading)), objs)
+        return NavigationResult(V, "route", self.side, self.blocking, stalled)
 
     def _catch_up(
         self, t, V_nom, to_goal, dist_goal, goal_velocity
