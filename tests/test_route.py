@@ -124,6 +124,9 @@ def test_a_bad_route_key_names_itself():
         ScenarioError, match="protocol.gap.route: must be one of boxed, stalled, none"
     ):
         load("paper", {"protocol.gap.route": "astar"})
+    with pytest.raises(ScenarioError, match=r"protocol.gap.route_cell_m: route_window_m / "
+                       r"route_cell_m must be <= 150, got 50 / 0.02"):  # fmt: skip
+        load("paper", {"protocol.gap.route_window_m": 50.0, "protocol.gap.route_cell_m": 0.02})
 
 
 def test_a_robot_boxed_in_a_pocket_follows_a_route_by_default():

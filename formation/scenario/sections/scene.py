@@ -160,6 +160,11 @@ def read_gap(t: Table) -> NavigationParams:
     d = NavigationParams()
     side = t.get("pass_side", str, "right" if d.pass_side == -1 else "left",
                  one_of(("right", "left")))  # fmt: skip
+    window = t.number("route_window_m", d.route_window, in_range(1.0, 50.0))
+    cell = t.number("route_cell_m", d.route_cell, in_range(0.02, 1.0))
+    if window / cell > 150:  # NavigationParams' bound, said with the keys
+        raise t.fail("route_cell_m", f"route_window_m / route_cell_m must be <= 150, got "
+                     f"{window:g} / {cell:g}")  # fmt: skip
     p = NavigationParams(
         clearance=t.number("clearance_m", d.clearance, in_range(0.0, 10.0)),
         reach=t.number("reach_m", d.reach, all_of(positive, at_most(100.0))),
@@ -178,8 +183,8 @@ def read_gap(t: Table) -> NavigationParams:
         pass_side=-1 if side == "right" else 1,
         route=t.get("route", str, d.route, one_of(ROUTES)),
         route_hold_s=t.number("route_hold_s", d.route_hold_s, all_of(positive, at_most(600.0))),
-        route_window=t.number("route_window_m", d.route_window, in_range(1.0, 50.0)),
-        route_cell=t.number("route_cell_m", d.route_cell, in_range(0.02, 1.0)),
+        route_window=window,
+        route_cell=cell,
     )
     t.done()
     return p
