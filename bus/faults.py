@@ -301,8 +301,14 @@ def delay_summary(delays: Sequence[float]) -> dict[str, float | None]:
     """Median, 99th percentile and max of ``delays`` (s); None when there are none."""
     if not len(delays):
         return {"median_s": None, "p99_s": None, "max_s": None}
+    med, p99, top = delay_quantiles(delays)
+    return {"median_s": med, "p99_s": p99, "max_s": top}
+
+
+def delay_quantiles(delays: Sequence[float]) -> tuple[float, float, float]:
+    """(median, 99th percentile, max) of at least one delay, as in :func:`delay_summary`."""
     d = sorted(delays)
-    return {"median_s": _quantile(d, 0.5), "p99_s": _quantile(d, 0.99), "max_s": d[-1]}
+    return _quantile(d, 0.5), _quantile(d, 0.99), d[-1]
 
 
 def link_totals(per_link: Mapping[str, Mapping[str, Any]]) -> dict[str, int]:

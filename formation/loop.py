@@ -231,7 +231,7 @@ class PlantLoop:
             if theta > tilt_max[i]:
                 tilt_max[i] = theta
             torque_sq[i] += a * a + b * b
-        if self.tel is not None:
+        if self.tel is not None and len(self.world.stats.events) > self._n_events:
             ev = self.world.stats.events
             tm.plant_events(self.tel, ev[self._n_events :])
             self._n_events = len(ev)

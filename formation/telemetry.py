@@ -36,10 +36,11 @@ from typing import Any
 
 import numpy as np
 
-from bus.faults import CHANNELS, PLANT, channel_of, delay_summary
+from bus.faults import CHANNELS, PLANT, channel_of, delay_quantiles
 from bus.messages import DET_KIND, DET_X, DET_Y, Detected, Telemetry
 
 BUS_CHANNELS = CHANNELS  # the bus stream's "channel" column indexes these
+OBSTACLE_KIND = int(Detected.OBSTACLE)  # an int: numpy compares with an IntEnum slowly
 
 ROBOT_COLUMNS = (
     "x", "y", "p", "theta", "p_dot", "theta_dot", "psi", "psi_dot", "C_L", "C_R", "fallen",
@@ -92,19 +93,21 @@ class Stream:
         if not rows:
             return
         ticks, times, values, texts = zip(*rows, strict=True)
-        msg = Telemetry(
-            self.source,
-            self.name,
-            self.seq,
-            self.columns,
+        self._rows = []
+        self.emit(
             np.array(ticks, dtype=np.int64),
             np.array(times),
             np.array(values, dtype=float).reshape(len(rows), len(self.columns)),
             "\n".join(texts) if any(texts) else "",
         )
+
+    def emit(
+        self, ticks: np.ndarray, times: np.ndarray, values: np.ndarray, text: str = ""
+    ) -> None:
+        """Send one batch of rows built elsewhere (:meth:`Telemetrist.plant_rows`)."""
+        msg = Telemetry(self.source, self.name, self.seq, self.columns, ticks, times, values, text)
         self.seq += 1
-        self.rows_sent += len(rows)
-        self._rows = []
+        self.rows_sent += len(ticks)
         self.sink(msg)
 
 
@@ -115,6 +118,10 @@ class Telemetrist:
         self.source, self.sink, self.batch = source, sink, batch
         self.streams: dict[str, Stream] = {}
         self._plant: list[Stream] = []
+        # The plant's per-tick rows as the tick had them (one append a tick instead of n + 1
+        # rows), made into each stream's batch on flush: :meth:`plant_rows`.
+        self._plant_rows: list[tuple[int, float, Any, Any, Any, Any, Any]] = []
+        self.link_ends: dict[tuple[str, str], tuple[int, int, int]] = {}  # for link_stats
 
     def stream(self, name: str, columns: tuple[str, ...], batch: int | None = None) -> Stream:
         if name not in self.streams:
@@ -125,12 +132,44 @@ class Telemetrist:
         """The plant's per-tick streams, ``robot/0`` .. ``robot/{n-1}`` then ``world``, looked
         up once per team size (a tick would otherwise format n names)."""
         if len(self._plant) != n + 1:
+            self._flush_plant()
             robots = [self.stream(f"robot/{i}", ROBOT_COLUMNS) for i in range(n)]
             self._plant = [*robots, self.stream("world", WORLD_COLUMNS)]
         return self._plant
 
+    def plant_rows(self, tick: int, t: float, states, torques, fallen, firmware,
+                   world: tuple[float, float, float]) -> None:  # fmt: skip
+        """One tick of the plant's streams: ``states`` (n x 8), ``torques`` (n x 2), ``fallen``
+        and ``firmware`` (n) make ``robot/<i>``'s ROBOT_COLUMNS, ``world`` the WORLD_COLUMNS.
+        They are kept as given (they must not change afterwards) and made into arrays once a
+        batch (the same batches as rows added one by one)."""
+        streams = self.plant_streams(len(states))
+        # one append: a signal leaves whole ticks
+        self._plant_rows.append((tick, t, states, torques, fallen, firmware, world))
+        if len(self._plant_rows) >= streams[0].batch:
+            self._flush_plant()
+
+    def _flush_plant(self) -> None:
+        rows = self._plant_rows
+        if not rows:
+            return
+        self._plant_rows = []
+        ticks, times, states, torques, fallen, firmware, world = zip(*rows, strict=True)
+        tick_array, time_array = np.array(ticks, dtype=np.int64), np.array(times)
+        robots = np.concatenate(  # (ticks, n, ROBOT_COLUMNS)
+            [np.array(states, dtype=float), np.array(torques, dtype=float),
+             np.array(fallen, dtype=float)[:, :, None], np.array(firmware, dtype=float)[:, :, None]],
+            axis=2,
+        )  # fmt: skip
+        *robot_streams, world_stream = self._plant
+        for i, s in enumerate(robot_streams):
+            s.emit(tick_array, time_array, np.ascontiguousarray(robots[:, i, :]))
+        world_stream.emit(tick_array, time_array, np.array(world, dtype=float))
+
     def flush(self) -> None:
         for s in self.streams.values():
+            if self._plant and s is self._plant[0]:
+                self._flush_plant()  # where the plant's streams' own batches went before
             s.flush()
 
     def sent(self) -> dict[str, dict[str, int]]:
@@ -143,16 +182,9 @@ def plant_tick(tel: Telemetrist, obs, torques: np.ndarray | Sequence[Sequence[fl
                world_stats, cmin_obs: float, cmin_rob: float) -> None:  # fmt: skip
     """The plant's per-tick rows: every robot's state and torques, and the smallest
     clearances now (robot-object, robot-robot: :meth:`plant.world.World.last_minima`)."""
-    n = len(obs.states)
-    streams = tel.plant_streams(n)
-    states = obs.rows if obs.rows is not None else obs.states.tolist()
-    fallen, firmware = obs.fallen.tolist(), obs.firmware.tolist()
-    tick, t = int(obs.tick), float(obs.t)
-    for i in range(n):  # a row of floats, as the batch's array takes it
-        tq = torques[i]
-        streams[i].add(tick, t, [*states[i], float(tq[0]), float(tq[1]),
-                                 float(fallen[i]), float(firmware[i])])  # fmt: skip
-    streams[n].add(tick, t, [cmin_obs, cmin_rob, world_stats.min_clearance])
+    tel.plant_rows(int(obs.tick), float(obs.t), obs.rows if obs.rows is not None else obs.states,
+                   list(torques), obs.fallen.tolist(), obs.firmware.tolist(),
+                   (cmin_obs, cmin_rob, world_stats.min_clearance))  # fmt: skip
 
 
 def _events(tel: Telemetrist) -> Stream:
@@ -179,21 +211,21 @@ class DetectionOnsets:
         self.scan_every = scan_every
 
     def update(self, obs) -> tuple[set, list[dict]]:
+        """The pairs that start being detected at this scan, and their distances
+        (``dist[robot][obstacle]``, for those pairs only)."""
         if obs.tick % self.scan_every:
             return set(), []  # no scan this tick: nothing new is known
-        now, dist = set(), []
-        for i, det in enumerate(obs.detections):
-            d = {}
-            for row in det:
-                if row[DET_KIND] == Detected.OBSTACLE:
-                    k = int(row[1])
-                    now.add((i, k))
-                    d[k] = float(
-                        np.hypot(row[DET_X] - obs.states[i, 0], row[DET_Y] - obs.states[i, 1])
-                    )
-            dist.append(d)
+        now = {(i, int(row[1])) for i, det in enumerate(obs.detections) for row in det
+               if row[DET_KIND] == OBSTACLE_KIND}  # fmt: skip
         new = now - self.active
         self.active = now
+        dist: list[dict] = [{} for _ in obs.detections] if new else []
+        for i, det in enumerate(obs.detections if new else ()):
+            for row in det:
+                if row[DET_KIND] == OBSTACLE_KIND and (i, int(row[1])) in new:
+                    dist[i][int(row[1])] = float(
+                        np.hypot(row[DET_X] - obs.states[i, 0], row[DET_Y] - obs.states[i, 1])
+                    )
         return new, dist
 
 
@@ -246,27 +278,23 @@ def _endpoint_number(who: str) -> int:
 def link_stats(tel: Telemetrist, injector, tick: int, t: float) -> None:
     """Counters of every link into this process, and the delays observed since the last row."""
     s = tel.stream("bus", BUS_COLUMNS)
+    ends = tel.link_ends
     for lk, st in sorted(injector.all_stats().items()):
-        d = _new_delays(st)
-        s.add(tick, t, [CHANNELS.index(channel_of(lk)), _endpoint_number(lk[0]),
-                        _endpoint_number(lk[1]), st.sent, st.delivered, st.dropped, st.duplicated,
-                        st.partitioned, st.out_of_range, *d])  # fmt: skip
+        head = ends.get(lk)
+        if head is None:  # BUS_COLUMNS' channel, src, dst: the same for every row of a link
+            head = ends[lk] = (CHANNELS.index(channel_of(lk)), _endpoint_number(lk[0]),
+                               _endpoint_number(lk[1]))  # fmt: skip
+        n = len(st.delays)
+        if n == st.reported:
+            d = _NO_DELAYS
+        else:  # the delays observed since the link's last row
+            d = delay_quantiles(st.delays[st.reported :])
+            st.reported = n
+        s.add(tick, t, [*head, st.sent, st.delivered, st.dropped, st.duplicated, st.partitioned,
+                        st.out_of_range, *d])  # fmt: skip
 
 
 _NO_DELAYS = (np.nan, np.nan, np.nan)
-
-
-def _new_delays(st) -> tuple[float, float, float]:
-    """Median, 99th percentile and max of the delays a link observed since its last row (NaN
-    when none), as :func:`bus.faults.delay_summary` computes them."""
-    n = len(st.delays)
-    if n == st.reported:
-        return _NO_DELAYS
-    d = delay_summary(st.delays[st.reported :])
-    st.reported = n
-    med, p99, top = d["median_s"], d["p99_s"], d["max_s"]
-    assert med is not None and p99 is not None and top is not None  # there were new delays
-    return med, p99, top
 
 
 def fault_events(tel: Telemetrist, tick: int, t: float, faults) -> None:
