@@ -16,6 +16,7 @@ import math
 
 import numpy as np
 
+from agents.directions import wall_chain
 from agents.safety import FALLEN_ROBOT, OBSTACLE, ROBOT, Obj
 
 # The four neighbour offsets that, with their opposites (an undirected graph), make the
@@ -116,19 +117,25 @@ def route_obstacles(
     predict_s: float,
 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """What a route avoids: the navigator's known discs (``centres``, ``rho``: inflated by
-    the robot's radius and the whole ``clearance``), moving obstacles where they are and
-    where they go in ``predict_s``, and the robots sensed or heard (rows of ``objs``), all
-    inflated by the robot's radius and half the clearance: the filter holds a robot at the
-    full one, so a robot it holds starts outside them."""
+    the robot's radius and the whole ``clearance``), the path a moving obstacle sweeps over
+    ``predict_s`` (a chain of discs, :func:`agents.directions.wall_chain`, as in the gap
+    search: its two ends alone leave a gap once it moves more than its diameter), and the
+    robots sensed or heard (rows of ``objs``), all inflated by the robot's radius and half
+    the clearance: the filter holds a robot at the full one, so a robot it holds starts
+    outside them."""
     grow = r_self + 0.5 * clearance
-    extra_c, extra_r = [], []
+    extra_c, extra_r, swept, swept_r = [], [], [], []
     for cx, cy, r, vx, vy, kind, _, _ in objs:
-        if kind == ROBOT or (kind in (OBSTACLE, FALLEN_ROBOT) and math.hypot(vx, vy) >= 1e-3):
+        if kind == ROBOT:
             extra_c.append((cx, cy))
             extra_r.append(r + grow)
-            if kind != ROBOT:  # where it goes next, as for the gap search
-                extra_c.append((cx + predict_s * vx, cy + predict_s * vy))
-                extra_r.append(r + grow)
+        elif kind in (OBSTACLE, FALLEN_ROBOT) and math.hypot(vx, vy) >= 1e-3:
+            swept.append((cx, cy, cx + predict_s * vx, cy + predict_s * vy))
+            swept_r.append(r + grow)
+    if swept:
+        c, r_chain, _ = wall_chain(np.array(swept), np.array(swept_r))
+        extra_c += c.tolist()
+        extra_r += r_chain.tolist()
     rho = rho - 0.5 * clearance
     if extra_c:
         return np.vstack([centres, np.array(extra_c)]), np.concatenate([rho, np.array(extra_r)])

@@ -170,10 +170,25 @@ def test_route_obstacles_add_the_robots_and_where_moving_obstacles_go():
         (9.0, 9.0, 1.0, 0.0, 0.0, 0, 3, 1.0),
     ]  # a still one: the known discs have it
     centres, radii = route_obstacles(*known, objs, 0.5, 0.1, 2.0)
-    assert centres.tolist() == [[5.0, 0.0], [0.0, 3.0], [0.0, -3.0], [2.0, -3.0]]
-    assert radii == pytest.approx([1.35, 1.05, 0.95, 0.95])  # r + r_self + clearance / 2
+    assert centres[:2].tolist() == [[5.0, 0.0], [0.0, 3.0]]
+    assert radii[:2] == pytest.approx([1.35, 1.05])  # r + r_self + clearance / 2
+    chain = centres[2:]  # the path the obstacle sweeps in 2 s, from (0, -3) to (2, -3)
+    assert chain[0].tolist() == [0.0, -3.0] and chain[-1].tolist() == [2.0, -3.0]
+    assert (chain[:, 1] == -3.0).all() and radii[2:] == pytest.approx(0.95)
+    assert np.diff(chain[:, 0]).max() <= 0.5 * 0.95 + 1e-9  # a capsule, no gap to cross
     empty = route_obstacles(np.zeros((0, 2)), np.zeros(0), objs[:1], 0.5, 0.1, 2.0)
     assert empty[0].tolist() == [[0.0, 3.0]]
+
+
+def test_a_route_does_not_cross_the_path_a_fast_obstacle_sweeps():
+    """An obstacle (r 0.4 m) crossing at 3 m/s between the robot and its slot: its ends now
+    and in 2 s are 6 m apart, and the straight line to the slot runs between them."""
+    objs = [(0.0, 3.0, 0.4, 0.0, -3.0, 0, 2, 1.0)]  # from (0, 3) down to (0, -3)
+    centres, radii = route_obstacles(np.zeros((0, 2)), np.zeros(0), objs, R_SELF, 0.1, 2.0)
+    path = grid_route((-3.0, 0.0), (3.0, 0.0), centres, radii, half_width=6.0)
+    assert path is not None
+    assert (np.abs(path[:, 1]) > 3.0).any()  # round one end of the swept path
+    assert _clear_of(path, [(0.0, y) for y in np.linspace(-3.0, 3.0, 61)], np.full(61, 0.9)) > 0
 
 
 def _follower() -> RouteFollower:
