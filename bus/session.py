@@ -58,6 +58,7 @@ from typing import Any
 import zenoh
 
 from bus.keys import BusKeyError, Channel, parse
+from bus.runtime import MAX_THREADS, claim_runtime
 from bus.security import CredentialsError, RunCredentials, SecureConfig
 
 MODES = ("peer", "client", "router")
@@ -103,6 +104,16 @@ class BusConfig:
     few KB, it gave no measurable gain in lock-step, and the pool is 17.7 MB of
     every process's resident memory (issue 10; docs/speed.md).
 
+    ``threads`` is how many threads Zenoh's async work runs on in this process, besides the
+    one that transmits: its receive, accept, application and network runtimes handed over
+    to one with that many workers (:func:`bus.runtime.zenoh_runtime`). 1 by default: a lock-step tick
+    passes a message through several of Zenoh's threads in each process, and on 2 cores
+    shared by 4-51 processes every hand-over is a wake-up on a busy core (the paper as
+    processes: 1641 -> 1465 us of CPU a tick, 923 -> 1087 ticks/s; docs/speed.md). 0 keeps Zenoh's own runtimes (or what the
+    ``ZENOH_RUNTIME`` environment variable sets). Zenoh reads it once per process, when
+    its first session opens: :func:`open_session` refuses a later session that asks for
+    another count, and a ``ZENOH_RUNTIME`` that disagrees.
+
     ``secure`` turns on secure mode: mutual TLS and the run's access
     control (:mod:`bus.security`). Endpoints must then be ``tls/...``. A
     scenario can ask for it (``[bus] secure = true``) but the credentials
@@ -121,6 +132,7 @@ class BusConfig:
     keep_alive: int = 4
     lowlatency: bool = False
     shared_memory: bool = False
+    threads: int = 1
     retry_max_ms: int = 500
     secure: bool = False
     credentials: SecureConfig | None = None
@@ -153,7 +165,8 @@ class BusConfig:
         """Apply ``FORMATION_ZENOH_*`` variables over ``base`` (defaults if None).
 
         MODE, LISTEN and CONNECT (comma-separated endpoints; LISTEN="" means no
-        listener), LEASE_MS, LOWLATENCY (0/1), SECURE (0/1), and CREDENTIALS
+        listener), LEASE_MS, LOWLATENCY (0/1), SHARED_MEMORY (0/1), THREADS, SECURE (0/1),
+        and CREDENTIALS
         (a credentials folder) with ROLE (this process's role in it), which
         imply SECURE=1.
         """
@@ -209,6 +222,7 @@ class BusConfig:
             "LEASE_MS": str(self.lease_ms),
             "LOWLATENCY": "1" if self.lowlatency else "0",
             "SHARED_MEMORY": "1" if self.shared_memory else "0",
+            "THREADS": str(self.threads),
         }
         if self.listen is not None:
             env["LISTEN"] = ",".join(self.listen)
@@ -271,6 +285,7 @@ def _env_section(env: Mapping[str, str]) -> dict[str, Any]:
         "LOWLATENCY": "lowlatency",
         "SECURE": "secure",
         "SHARED_MEMORY": "shared_memory",
+        "THREADS": "threads",
     }
     out: dict[str, Any] = {}
     for suffix, name in names.items():
@@ -279,7 +294,7 @@ def _env_section(env: Mapping[str, str]) -> dict[str, Any]:
             continue
         if name in ("listen", "connect"):
             out[name] = [e.strip() for e in raw.split(",") if e.strip()]
-        elif name == "lease_ms":
+        elif name in ("lease_ms", "threads"):
             out[name] = _int_text(raw, ENV_PREFIX + suffix)
         elif name in _BOOL_FIELDS:
             out[name] = _bool_text(raw, ENV_PREFIX + suffix)
@@ -331,7 +346,7 @@ def _coerce(name: str, value: Any, where: str) -> Any:
         if not isinstance(value, Sequence) or not all(isinstance(v, str) for v in value):
             raise BusConfigError(f"{where}: must be a list of endpoint strings, got {value!r}")
         return tuple(value)
-    if name in ("lease_ms", "keep_alive", "retry_max_ms"):
+    if name in ("lease_ms", "keep_alive", "retry_max_ms", "threads"):
         if isinstance(value, bool) or not isinstance(value, int):
             raise BusConfigError(f"{where}: must be an integer, got {value!r}")
         return value
@@ -358,6 +373,9 @@ def _validate(cfg: BusConfig) -> None:
         raise BusConfigError(f"keep_alive: must be >= 1, got {cfg.keep_alive}")
     if cfg.retry_max_ms < 10:
         raise BusConfigError(f"retry_max_ms: must be >= 10, got {cfg.retry_max_ms}")
+    if not 0 <= cfg.threads <= MAX_THREADS:
+        raise BusConfigError(f"threads: must be 0 (Zenoh's default) to {MAX_THREADS}, "
+                             f"got {cfg.threads}")  # fmt: skip
     for ep in cfg.connect:
         _check_endpoint(ep, "connect")
     for ep in cfg.listen or ():
@@ -408,7 +426,11 @@ def open_session(cfg: BusConfig | None = None) -> zenoh.Session:
     an unclosed session with callback subscribers keeps the process alive.
     """
     cfg = BusConfig.from_env() if cfg is None else cfg
-    return zenoh.open(cfg.to_zenoh())
+    conf = cfg.to_zenoh()
+    refused = claim_runtime(cfg.threads)
+    if refused:
+        raise BusConfigError(refused)
+    return zenoh.open(conf)
 
 
 def publisher(

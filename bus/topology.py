@@ -49,11 +49,11 @@ def client_config(router: str, **kw: Any) -> BusConfig:
 def tuning_of(base: BusConfig | None) -> dict[str, Any]:
     """What a process takes from a run's base configuration (a scenario's ``[bus]``)
     whatever its place in the topology (member, hub or router client): the link lease and
-    the low-latency and shared-memory transports."""
+    the low-latency and shared-memory transports, Zenoh's threads."""
     if base is None:
         return {}
     return {"lease_ms": base.lease_ms, "lowlatency": base.lowlatency,
-            "shared_memory": base.shared_memory}  # fmt: skip
+            "shared_memory": base.shared_memory, "threads": base.threads}  # fmt: skip
 
 
 def process_config(

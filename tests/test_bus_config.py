@@ -8,6 +8,7 @@ import socket
 import pytest
 
 from bus import keys
+from bus.runtime import zenoh_runtime
 from bus.session import ENV_PREFIX, BusConfig, BusConfigError, router_config
 from bus.topology import (
     client_config,
@@ -104,6 +105,32 @@ def test_shared_memory_is_asked_for_by_scenario_or_environment() -> None:
 
     bus = load("paper", {"bus.shared_memory": True}).bus
     assert bus is not None and bus.shared_memory
+
+
+def test_threads_set_zenohs_runtime_and_are_checked() -> None:
+    """BusConfig.threads: Zenoh's receive, accept, application and network work on that many
+    threads (the ZENOH_RUNTIME it sets), transmit on its own; 0 leaves Zenoh's runtimes."""
+    assert BusConfig().threads == 1
+    one = zenoh_runtime(1)
+    assert one is not None and one.startswith("(rx: (worker_threads: 1)")
+    assert all(f"{name}: (handover: rx)" in one for name in ("app", "acc", "net"))
+    assert "tx" not in one  # a receive blocked on a full transmit queue must not wait on itself
+    assert zenoh_runtime(0) is None and "worker_threads: 3" in str(zenoh_runtime(3))
+    assert BusConfig.resolve({"threads": 2}).threads == 2
+    assert BusConfig.from_env({ENV_PREFIX + "THREADS": "0"}).threads == 0
+    assert BusConfig.from_env(BusConfig(threads=4).to_env()).threads == 4
+    with pytest.raises(BusConfigError, match="bus.threads: must be an integer"):
+        BusConfig.resolve({"threads": "many"})
+    with pytest.raises(BusConfigError, match=ENV_PREFIX + "THREADS: must be an integer"):
+        BusConfig.from_env({ENV_PREFIX + "THREADS": "many"})
+    with pytest.raises(BusConfigError, match="threads: must be 0"):
+        BusConfig(threads=65)
+    from formation.scenario import ScenarioError, load
+
+    bus = load("paper", {"bus.threads": 3}).bus
+    assert bus is not None and bus.threads == 3
+    with pytest.raises(ScenarioError, match=r"paper.toml: bus.threads"):
+        load("paper", {"bus.threads": -1})
 
 
 def test_lowlatency_turns_qos_off() -> None:
@@ -205,6 +232,9 @@ def test_every_process_of_a_run_takes_the_bases_tuning_whatever_its_flags() -> N
     assert owner.listen == (hub,)
     for cfg in (member, client, owner):
         assert (cfg.lease_ms, cfg.lowlatency, cfg.shared_memory) == (2500, True, True)
+    threads = BusConfig(threads=3)
+    assert {process_config(*ends, threads).threads for ends in
+            ((hub, None, None), (None, hub, None), (None, None, hub))} == {3}  # fmt: skip
     assert process_config(hub, None, None, None).lease_ms == BusConfig().lease_ms
     with pytest.raises(BusConfigError, match="role"):
         process_config(hub, None, None, base, credentials="/nowhere")

@@ -7,6 +7,7 @@ with timeouts, never sleeps. Measured figures are printed (see with -s).
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
@@ -159,6 +160,59 @@ def test_pub_sub_between_two_processes(hub, run) -> None:
     assert [m.tick for m in got] == list(range(500))
     assert all(encode(m) == encode(share(7, m.tick)) for m in got)
     print(f"\nchild start + 500 shares across processes: {elapsed:.2f} s")
+
+
+CHILD_THREADS = r"""
+import json, os, sys
+os.environ.pop("ZENOH_RUNTIME", None)  # a fresh process's environment (this test's leaks in)
+if len(sys.argv) > 3:
+    os.environ["ZENOH_RUNTIME"] = sys.argv[3]
+from bus.session import BusConfig, BusConfigError, open_session
+threads = int(sys.argv[1])
+try:
+    s = open_session(BusConfig(threads=threads))
+except BusConfigError as exc:
+    print("RESULT", json.dumps({"refused": str(exc)}), flush=True)
+    sys.exit(0)
+import time
+def names():  # a thread names itself once started: wait for Zenoh's to have
+    tasks = os.listdir("/proc/self/task")
+    return {open(f"/proc/self/task/{t}/comm").read().strip().split("-")[0] for t in tasks}
+expected = set(sys.argv[2].split(","))
+deadline = time.monotonic() + 10
+while not expected <= names() and time.monotonic() < deadline:
+    time.sleep(0.01)
+found = sorted(names())
+try:
+    open_session(BusConfig(threads=threads + 1)).close()
+    second = "opened"
+except BusConfigError as exc:
+    second = str(exc)
+print("RESULT", json.dumps({"names": found, "second": second}), flush=True)
+s.close()
+"""
+
+
+def _threads_child(*args: str) -> dict:
+    with python_child(CHILD_THREADS, *args) as child:
+        line = child.wait_line("RESULT", WAIT)
+        assert child.proc.wait(WAIT) == 0, child.output
+    return json.loads(line.split(" ", 1)[1])
+
+
+def test_bus_threads_are_the_threads_zenoh_runs_on_and_a_later_ask_is_refused() -> None:
+    """threads = 1: a session's process runs Zenoh's receive, accept, application and network
+    work on one thread (named rx-0 by Zenoh) instead of three or more; 0 leaves Zenoh's own.
+    Zenoh reads it once per process: a second session asking for another count is refused,
+    and so is a ZENOH_RUNTIME in the environment that disagrees."""
+    one = _threads_child("1", "rx")  # the child waits for these thread names
+    assert set(one["names"]) - {"python"} == {"rx"}
+    assert one["second"].startswith("threads: 2 asked, but this process's Zenoh already runs")
+    default = _threads_child("0", "app,acc,net")
+    assert {"app", "acc", "net"} <= set(default["names"])
+    assert "already runs with its own runtimes" in default["second"]
+    refused = _threads_child("2", "rx", "(rx: (worker_threads: 3))")["refused"]
+    assert refused.startswith("threads: 2 and ZENOH_RUNTIME='(rx: (worker_threads: 3))'")
 
 
 def raw_cases(agent: int) -> list[tuple[str, bytes]]:

@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from bus.session import MODES, BusConfig, BusConfigError
+from bus.session import MAX_THREADS, MODES, BusConfig, BusConfigError
 from formation.config import Table, in_range, one_of
 
 
@@ -15,7 +15,16 @@ def read_bus(t: Table) -> BusConfig | None:
     if not t.data:
         return None
     t.used.update(
-        ("mode", "listen", "connect", "lease_ms", "lowlatency", "shared_memory", "secure")
+        (
+            "mode",
+            "listen",
+            "connect",
+            "lease_ms",
+            "lowlatency",
+            "shared_memory",
+            "threads",
+            "secure",
+        )  # fmt: skip
     )
     kw: dict[str, Any] = {}  # BusConfig's fields, for its constructor
     if t.has("mode"):
@@ -33,6 +42,8 @@ def read_bus(t: Table) -> BusConfig | None:
         kw["lowlatency"] = t.get("lowlatency", bool)
     if t.has("shared_memory"):
         kw["shared_memory"] = t.get("shared_memory", bool)
+    if t.has("threads"):
+        kw["threads"] = t.get("threads", int, check=in_range(0, MAX_THREADS))
     if t.has("secure"):
         kw["secure"] = t.get("secure", bool)
     if t.has("credentials"):
