@@ -297,7 +297,7 @@ class Navigator:
         with the pass rule; None when there is no route to follow."""
         pp = self.params
         centres, rho, _ = self._known()
-        avoid = route_obstacles(centres, rho, objs, self.r_self, pp.clearance, pp.predict_s)
+        avoid = route_obstacles(centres, rho, objs, self.r_self, pp.clearance, pp.predict_s, p)
         heading = self._router.step(t, p, goal, *avoid, trigger)
         if heading is None:
             return None

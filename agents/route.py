@@ -114,7 +114,7 @@ def grid_route(
 
 def route_obstacles(
     centres: np.ndarray, rho: np.ndarray, objs: list[Obj], r_self: float, clearance: float,
-    predict_s: float,
+    predict_s: float, here,
 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """What a route avoids: the navigator's known discs (``centres``, ``rho``: inflated by
     the robot's radius and the whole ``clearance``), the path a moving obstacle sweeps over
@@ -122,7 +122,8 @@ def route_obstacles(
     search: its two ends alone leave a gap once it moves more than its diameter), and the
     robots sensed or heard (rows of ``objs``), all inflated by the robot's radius and half
     the clearance: the filter holds a robot at the full one, so a robot it holds starts
-    outside them."""
+    outside them. A swept path's discs that hold the robot (``here``: an obstacle coming at
+    it) are left out: the route has to leave that path, not start sealed in it."""
     grow = r_self + 0.5 * clearance
     extra_c, extra_r, swept, swept_r = [], [], [], []
     for cx, cy, r, vx, vy, kind, _, _ in objs:
@@ -134,8 +135,9 @@ def route_obstacles(
             swept_r.append(r + grow)
     if swept:
         c, r_chain, _ = wall_chain(np.array(swept), np.array(swept_r))
-        extra_c += c.tolist()
-        extra_r += r_chain.tolist()
+        outside = np.hypot(c[:, 0] - here[0], c[:, 1] - here[1]) > r_chain
+        extra_c += c[outside].tolist()
+        extra_r += r_chain[outside].tolist()
     rho = rho - 0.5 * clearance
     if extra_c:
         return np.vstack([centres, np.array(extra_c)]), np.concatenate([rho, np.array(extra_r)])

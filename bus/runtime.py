@@ -4,13 +4,16 @@ Zenoh does its async work on runtimes of its own (receive, transmit, accept, app
 network), configured by the ``ZENOH_RUNTIME`` environment variable (RON) when the process's
 first session opens, and never again. :func:`claim_runtime` sets it from ``threads`` just
 before that first session (:func:`bus.session.open_session`), and refuses what could not
-take effect: a later session asking for another count, or a ``ZENOH_RUNTIME`` already in the
-environment that says otherwise. Why 1 by default: bus/README.md, "Zenoh's threads".
+take effect: a later session asking for another count, or a ``ZENOH_RUNTIME`` that the user
+set and that says otherwise. A value in :func:`zenoh_runtime`'s own form is one a parent
+process of the run set (children inherit ``os.environ``): it is replaced, so every process
+runs its own configuration's count. Why 1 by default: bus/README.md, "Zenoh's threads".
 """
 
 from __future__ import annotations
 
 import os
+import re
 
 RUNTIME_ENV = "ZENOH_RUNTIME"
 MAX_THREADS = 64
@@ -28,6 +31,8 @@ def zenoh_runtime(threads: int) -> str | None:
     return f"(rx: (worker_threads: {threads}), {others})"
 
 
+_OWN_FORM = re.compile(r"\(rx: \(worker_threads: \d+\), app: \(handover: rx\), "
+                       r"acc: \(handover: rx\), net: \(handover: rx\)\)")  # fmt: skip
 _in_force: list[str | None] = []  # what this process's first session ran with
 
 
@@ -36,6 +41,9 @@ def claim_runtime(threads: int) -> str | None:
     returns why it cannot take effect (a ``threads:`` message), or None."""
     wanted = zenoh_runtime(threads)
     current = os.environ.get(RUNTIME_ENV)
+    if not _in_force and current is not None and _OWN_FORM.fullmatch(current):
+        del os.environ[RUNTIME_ENV]  # a parent's (see the module docstring), not the user's
+        current = None
     if _in_force:
         runs = _in_force[0]
         if wanted is None or wanted == runs:
@@ -45,7 +53,8 @@ def claim_runtime(threads: int) -> str | None:
                 "(read once per process, at its first session)")  # fmt: skip
     if wanted is not None and current is not None and current != wanted:
         return (f"threads: {threads} and {RUNTIME_ENV}={current!r} in the environment "
-                f"disagree; unset {RUNTIME_ENV}, or set threads = 0 to keep it")  # fmt: skip
+                f"disagree; unset {RUNTIME_ENV}, or set threads = 0 ([bus] threads, "
+                "FORMATION_ZENOH_THREADS) to keep it")  # fmt: skip
     if wanted is not None:
         os.environ[RUNTIME_ENV] = wanted  # the children started from here inherit it too
     _in_force.append(wanted if wanted is not None else current)

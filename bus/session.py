@@ -419,18 +419,27 @@ def _host(addr: str) -> str:
     return host
 
 
-def open_session(cfg: BusConfig | None = None) -> zenoh.Session:
+def open_session(cfg: BusConfig | None = None, *, exact_threads: bool = True) -> zenoh.Session:
     """Open a Zenoh session for ``cfg`` (defaults + environment if None).
 
     Use it as a context manager so the session is closed on every path;
     an unclosed session with callback subscribers keeps the process alive.
+    ``exact_threads=False``: a process whose Zenoh already runs on another thread count
+    (``cfg.threads`` is read once per process, :mod:`bus.runtime`) opens the session all the
+    same; a launcher that starts several runs does, its children get the run's count.
     """
     cfg = BusConfig.from_env() if cfg is None else cfg
     conf = cfg.to_zenoh()
     refused = claim_runtime(cfg.threads)
-    if refused:
+    if refused and exact_threads:
         raise BusConfigError(refused)
     return zenoh.open(conf)
+
+
+def env_threads(default: int, env: Mapping[str, str] | None = None) -> int:
+    """``FORMATION_ZENOH_THREADS`` if set (checked), else ``default``."""
+    raw = (os.environ if env is None else env).get(ENV_PREFIX + "THREADS")
+    return default if raw is None else _int_text(raw, ENV_PREFIX + "THREADS")
 
 
 def publisher(
@@ -558,7 +567,8 @@ def run_router(
     run's access control on everything it forwards. Bad credentials or
     endpoints raise :class:`BusConfigError` before anything opens.
     """
-    cfg = router_config(listen_endpoint, lease_ms=lease_ms, secure=credentials is not None)
+    cfg = router_config(listen_endpoint, lease_ms=lease_ms, secure=credentials is not None,
+                        threads=env_threads(BusConfig.threads))  # fmt: skip
     if isinstance(credentials, SecureConfig):
         cfg = replace(cfg, credentials=credentials)
     elif credentials is not None:

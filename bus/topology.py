@@ -11,7 +11,7 @@ import os
 import socket
 from typing import Any
 
-from bus.session import BusConfig, BusConfigError
+from bus.session import BusConfig, BusConfigError, env_threads
 
 
 def free_tcp_port(host: str = "127.0.0.1") -> int:
@@ -49,11 +49,14 @@ def client_config(router: str, **kw: Any) -> BusConfig:
 def tuning_of(base: BusConfig | None) -> dict[str, Any]:
     """What a process takes from a run's base configuration (a scenario's ``[bus]``)
     whatever its place in the topology (member, hub or router client): the link lease and
-    the low-latency and shared-memory transports, Zenoh's threads."""
+    the low-latency and shared-memory transports; and Zenoh's threads, for which
+    ``FORMATION_ZENOH_THREADS`` wins over the base (as the environment does in
+    :meth:`BusConfig.resolve`)."""
+    threads = env_threads(base.threads if base is not None else BusConfig.threads)
     if base is None:
-        return {}
+        return {"threads": threads}
     return {"lease_ms": base.lease_ms, "lowlatency": base.lowlatency,
-            "shared_memory": base.shared_memory, "threads": base.threads}  # fmt: skip
+            "shared_memory": base.shared_memory, "threads": threads}  # fmt: skip
 
 
 def process_config(

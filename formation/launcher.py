@@ -205,7 +205,9 @@ class Launcher:
         wall = 0.0
         stopped: KeyboardInterrupt | None = None
         account = ""
-        with open_session(self.own_cfg) as session:
+        # exact_threads=False: a process that launches several runs keeps its first Zenoh
+        # runtime; the run's processes get the run's threads (bus/runtime.py).
+        with open_session(self.own_cfg, exact_threads=False) as session:
             self.control: Fifo[Control] = Fifo()
             sub = Subscription(session, keys.any_control(self.run_id), self.control.sink,
                                bounds=RunBounds(sc.n_agents, sc.ticks))  # fmt: skip

@@ -30,6 +30,7 @@ source                  stream                      rate, columns
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -93,13 +94,14 @@ class Stream:
         if not rows:
             return
         ticks, times, values, texts = zip(*rows, strict=True)
-        self._rows = []
-        self.emit(
+        batch = (
             np.array(ticks, dtype=np.int64),
             np.array(times),
             np.array(values, dtype=float).reshape(len(rows), len(self.columns)),
             "\n".join(texts) if any(texts) else "",
         )
+        self._rows = []  # once the batch is built: an interrupt before leaves the rows here
+        self.emit(*batch)
 
     def emit(
         self, ticks: np.ndarray, times: np.ndarray, values: np.ndarray, text: str = ""
@@ -121,6 +123,11 @@ class Telemetrist:
         # The plant's per-tick rows as the tick had them (one append a tick instead of n + 1
         # rows), made into each stream's batch on flush: :meth:`plant_rows`.
         self._plant_rows: list[tuple[int, float, Any, Any, Any, Any, Any]] = []
+        # Batches built from them and not sent yet (an interrupt while one is sent leaves the
+        # others here for flush()).
+        self._plant_unsent: deque[tuple[Stream, tuple[np.ndarray, np.ndarray, np.ndarray]]] = (
+            deque()
+        )
         self.link_ends: dict[tuple[str, str], tuple[int, int, int]] = {}  # for link_stats
 
     def stream(self, name: str, columns: tuple[str, ...], batch: int | None = None) -> Stream:
@@ -142,7 +149,8 @@ class Telemetrist:
         """One tick of the plant's streams: ``states`` (n x 8), ``torques`` (n x 2), ``fallen``
         and ``firmware`` (n) make ``robot/<i>``'s ROBOT_COLUMNS, ``world`` the WORLD_COLUMNS.
         They are kept as given (they must not change afterwards) and made into arrays once a
-        batch (the same batches as rows added one by one)."""
+        batch: for a team of one size, the batches of rows added stream by stream; a change of
+        size sends the batch in progress first."""
         streams = self.plant_streams(len(states))
         # one append: a signal leaves whole ticks
         self._plant_rows.append((tick, t, states, torques, fallen, firmware, world))
@@ -151,26 +159,33 @@ class Telemetrist:
 
     def _flush_plant(self) -> None:
         rows = self._plant_rows
-        if not rows:
-            return
-        self._plant_rows = []
-        ticks, times, states, torques, fallen, firmware, world = zip(*rows, strict=True)
-        tick_array, time_array = np.array(ticks, dtype=np.int64), np.array(times)
-        robots = np.concatenate(  # (ticks, n, ROBOT_COLUMNS)
-            [np.array(states, dtype=float), np.array(torques, dtype=float),
-             np.array(fallen, dtype=float)[:, :, None], np.array(firmware, dtype=float)[:, :, None]],
-            axis=2,
-        )  # fmt: skip
-        *robot_streams, world_stream = self._plant
-        for i, s in enumerate(robot_streams):
-            s.emit(tick_array, time_array, np.ascontiguousarray(robots[:, i, :]))
-        world_stream.emit(tick_array, time_array, np.array(world, dtype=float))
+        if rows:
+            ticks, times, states, torques, fallen, firmware, world = zip(*rows, strict=True)
+            tick_array, time_array = np.array(ticks, dtype=np.int64), np.array(times)
+            *robot_streams, world_stream = self._plant
+            batches = [(world_stream, (tick_array, time_array, np.array(world, dtype=float)))]
+            if robot_streams:
+                robots = np.concatenate(  # (ticks, n, ROBOT_COLUMNS)
+                    [np.array(states, dtype=float), np.array(torques, dtype=float),
+                     np.array(fallen, dtype=float)[:, :, None],
+                     np.array(firmware, dtype=float)[:, :, None]],
+                    axis=2,
+                )  # fmt: skip
+                batches[:0] = [(s, (tick_array, time_array, np.ascontiguousarray(robots[:, i])))
+                               for i, s in enumerate(robot_streams)]  # fmt: skip
+            self._plant_unsent.extend(batches)
+            self._plant_rows = []  # once they are built, as Stream.flush
+        unsent = self._plant_unsent
+        while unsent:
+            stream, batch = unsent.popleft()
+            stream.emit(*batch)
 
     def flush(self) -> None:
         for s in self.streams.values():
             if self._plant and s is self._plant[0]:
                 self._flush_plant()  # where the plant's streams' own batches went before
             s.flush()
+        self._flush_plant()  # an interrupted flush's batches, if the team changed since
 
     def sent(self) -> dict[str, dict[str, int]]:
         """Batches and rows sent per stream: what the recorder must have received."""

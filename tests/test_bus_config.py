@@ -133,6 +133,19 @@ def test_threads_set_zenohs_runtime_and_are_checked() -> None:
         load("paper", {"bus.threads": -1})
 
 
+def test_the_environments_threads_reach_every_process_of_a_run(monkeypatch) -> None:
+    """FORMATION_ZENOH_THREADS wins over a scenario's [bus] threads, and applies without one:
+    the launcher, the plant, the agents and the recorder all take it (tuning_of)."""
+    hub = "tcp/127.0.0.1:7000"
+    monkeypatch.setenv(ENV_PREFIX + "THREADS", "0")
+    for base in (None, BusConfig(threads=3)):
+        kinds = ((hub, None, None), (None, hub, None), (None, None, hub))
+        assert {process_config(*ends, base).threads for ends in kinds} == {0}
+    monkeypatch.setenv(ENV_PREFIX + "THREADS", "several")
+    with pytest.raises(BusConfigError, match=ENV_PREFIX + "THREADS: must be an integer"):
+        process_config(hub, None, None, None)
+
+
 def test_lowlatency_turns_qos_off() -> None:
     cfg = BusConfig(lowlatency=True)
     assert zenoh_json(cfg, "transport/unicast/lowlatency") is True

@@ -34,6 +34,7 @@ from bus.messages import (
     encode,
 )
 from bus.procs import python_child, start_router
+from bus.runtime import zenoh_runtime
 from bus.session import BusConfig, open_session, publisher, wait_for_peers, wait_matched
 from bus.topology import client_config, hub_config, loopback_endpoint, member_config
 
@@ -188,6 +189,7 @@ try:
     second = "opened"
 except BusConfigError as exc:
     second = str(exc)
+open_session(BusConfig(threads=threads + 1), exact_threads=False).close()  # a launcher's
 print("RESULT", json.dumps({"names": found, "second": second}), flush=True)
 s.close()
 """
@@ -213,6 +215,10 @@ def test_bus_threads_are_the_threads_zenoh_runs_on_and_a_later_ask_is_refused() 
     assert "already runs with its own runtimes" in default["second"]
     refused = _threads_child("2", "rx", "(rx: (worker_threads: 3))")["refused"]
     assert refused.startswith("threads: 2 and ZENOH_RUNTIME='(rx: (worker_threads: 3))'")
+    # What a parent process of the run set (children inherit os.environ) is not the user's:
+    # a child whose configuration says 0 runs Zenoh's own runtimes.
+    inherited = _threads_child("0", "app,acc,net", str(zenoh_runtime(1)))
+    assert {"app", "acc", "net"} <= set(inherited["names"])
 
 
 def raw_cases(agent: int) -> list[tuple[str, bytes]]:

@@ -169,14 +169,14 @@ def test_route_obstacles_add_the_robots_and_where_moving_obstacles_go():
         (0.0, -3.0, 0.4, 1.0, 0.0, 0, 2, 1.0),  # an obstacle moving at 1 m/s along x
         (9.0, 9.0, 1.0, 0.0, 0.0, 0, 3, 1.0),
     ]  # a still one: the known discs have it
-    centres, radii = route_obstacles(*known, objs, 0.5, 0.1, 2.0)
+    centres, radii = route_obstacles(*known, objs, 0.5, 0.1, 2.0, (0.0, 0.0))
     assert centres[:2].tolist() == [[5.0, 0.0], [0.0, 3.0]]
     assert radii[:2] == pytest.approx([1.35, 1.05])  # r + r_self + clearance / 2
     chain = centres[2:]  # the path the obstacle sweeps in 2 s, from (0, -3) to (2, -3)
     assert chain[0].tolist() == [0.0, -3.0] and chain[-1].tolist() == [2.0, -3.0]
     assert (chain[:, 1] == -3.0).all() and radii[2:] == pytest.approx(0.95)
     assert np.diff(chain[:, 0]).max() <= 0.5 * 0.95 + 1e-9  # a capsule, no gap to cross
-    empty = route_obstacles(np.zeros((0, 2)), np.zeros(0), objs[:1], 0.5, 0.1, 2.0)
+    empty = route_obstacles(np.zeros((0, 2)), np.zeros(0), objs[:1], 0.5, 0.1, 2.0, (0.0, 0.0))
     assert empty[0].tolist() == [[0.0, 3.0]]
 
 
@@ -184,8 +184,9 @@ def test_a_route_does_not_cross_the_path_a_fast_obstacle_sweeps():
     """An obstacle (r 0.4 m) crossing at 3 m/s between the robot and its slot: its ends now
     and in 2 s are 6 m apart, and the straight line to the slot runs between them."""
     objs = [(0.0, 3.0, 0.4, 0.0, -3.0, 0, 2, 1.0)]  # from (0, 3) down to (0, -3)
-    centres, radii = route_obstacles(np.zeros((0, 2)), np.zeros(0), objs, R_SELF, 0.1, 2.0)
-    path = grid_route((-3.0, 0.0), (3.0, 0.0), centres, radii, half_width=6.0)
+    here = (-3.0, 0.0)
+    centres, radii = route_obstacles(np.zeros((0, 2)), np.zeros(0), objs, R_SELF, 0.1, 2.0, here)
+    path = grid_route(here, (3.0, 0.0), centres, radii, half_width=6.0)
     assert path is not None
     assert (np.abs(path[:, 1]) > 3.0).any()  # round one end of the swept path
     assert _clear_of(path, [(0.0, y) for y in np.linspace(-3.0, 3.0, 61)], np.full(61, 0.9)) > 0
@@ -230,3 +231,16 @@ def test_a_route_turns_a_robot_beside_it_back_onto_it():
     path = np.column_stack([np.arange(0.0, 3.01, 0.1), np.zeros(31)])
     assert route_direction(path, 1.0) == pytest.approx(0.0)
     assert route_direction(path, 1.0, np.array([0.0, 0.3])) < -0.2  # back down to the path
+
+
+def test_a_robot_in_the_path_of_an_obstacle_coming_at_it_is_routed_out_of_it():
+    """An obstacle (r 0.4 m) 3 m ahead coming at the robot at 3 m/s: the path it sweeps holds
+    the robot, whose route leaves it sideways instead of starting sealed in."""
+    objs = [(3.0, 0.0, 0.4, -3.0, 0.0, 0, 2, 1.0)]  # from (3, 0) through the robot at (0, 0)
+    here = (0.0, 0.0)
+    centres, radii = route_obstacles(np.zeros((0, 2)), np.zeros(0), objs, R_SELF, 0.1, 2.0, here)
+    assert (np.hypot(centres[:, 0], centres[:, 1]) > radii).all()  # none holds the robot
+    assert centres[:, 0].max() == 3.0  # where the obstacle is now stays blocked
+    path = grid_route(here, (-3.0, 0.0), centres, radii, half_width=6.0)
+    assert path is not None and _clear_of(path, centres, radii) > 0
+    assert np.abs(path[:, 1]).max() >= 0.95  # out of the obstacle's way (r + r_self + 0.05)

@@ -89,3 +89,29 @@ def test_detection_onsets_report_new_pairs_with_their_distances() -> None:
     assert new == set() and onsets.active == set()
     new, _ = onsets.update(first)  # seen again after a gap: a new onset
     assert new == {(0, 2)}
+
+
+def test_an_interrupt_while_a_batch_is_sent_loses_that_batch_only() -> None:
+    """Ctrl-C in the sink (a pipe write) while the plant's batches go out: the other streams'
+    batches of that flush are sent by the next flush, as when each stream flushed itself."""
+    rng = np.random.default_rng(5)
+    got: list[Telemetry] = []
+    calls = []
+
+    def sink(msg: Telemetry) -> None:
+        calls.append(msg.stream)
+        if len(calls) == 1:
+            raise KeyboardInterrupt
+        got.append(msg)
+
+    tel = tm.Telemetrist("plant", sink, 2)
+    tm.plant_tick(tel, _observation(0, 2, rng), [(0.0, 0.0)] * 2, WorldStats(), 1.0, 2.0)
+    try:
+        tm.plant_tick(tel, _observation(1, 2, rng), [(0.0, 0.0)] * 2, WorldStats(), 1.0, 2.0)
+    except KeyboardInterrupt:
+        pass
+    else:
+        raise AssertionError("the sink's interrupt did not reach the caller")
+    tel.flush()
+    assert calls[0] == "robot/0" and [m.stream for m in got] == ["robot/1", "world"]
+    assert all(list(m.ticks) == [0, 1] for m in got)
