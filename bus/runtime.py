@@ -31,8 +31,12 @@ def zenoh_runtime(threads: int) -> str | None:
     return f"(rx: (worker_threads: {threads}), {others})"
 
 
-_OWN_FORM = re.compile(r"\(rx: \(worker_threads: \d+\), app: \(handover: rx\), "
-                       r"acc: \(handover: rx\), net: \(handover: rx\)\)")  # fmt: skip
+def _own_form(value: str) -> bool:
+    """Whether ``value`` is what :func:`zenoh_runtime` writes for some count."""
+    count = re.match(r"\(rx: \(worker_threads: (\d+)\)", value)
+    return count is not None and value == zenoh_runtime(int(count.group(1)))
+
+
 _in_force: list[str | None] = []  # what this process's first session ran with
 
 
@@ -41,7 +45,7 @@ def claim_runtime(threads: int) -> str | None:
     returns why it cannot take effect (a ``threads:`` message), or None."""
     wanted = zenoh_runtime(threads)
     current = os.environ.get(RUNTIME_ENV)
-    if not _in_force and current is not None and _OWN_FORM.fullmatch(current):
+    if not _in_force and current is not None and _own_form(current):
         del os.environ[RUNTIME_ENV]  # a parent's (see the module docstring), not the user's
         current = None
     if _in_force:

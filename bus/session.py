@@ -106,13 +106,14 @@ class BusConfig:
 
     ``threads`` is how many threads Zenoh's async work runs on in this process, besides the
     one that transmits: its receive, accept, application and network runtimes handed over
-    to one with that many workers (:func:`bus.runtime.zenoh_runtime`). 1 by default: a lock-step tick
-    passes a message through several of Zenoh's threads in each process, and on 2 cores
-    shared by 4-51 processes every hand-over is a wake-up on a busy core (the paper as
-    processes: 1641 -> 1465 us of CPU a tick, 923 -> 1087 ticks/s; docs/speed.md). 0 keeps Zenoh's own runtimes (or what the
-    ``ZENOH_RUNTIME`` environment variable sets). Zenoh reads it once per process, when
-    its first session opens: :func:`open_session` refuses a later session that asks for
-    another count, and a ``ZENOH_RUNTIME`` that disagrees.
+    to one with that many workers (:func:`bus.runtime.zenoh_runtime`). 1 by default: a
+    lock-step tick passes a message through several of Zenoh's threads in each process,
+    and on 2 cores shared by 4-51 processes every hand-over is a wake-up on a busy core
+    (the paper as processes: 1641 -> 1465 us of CPU a tick, 923 -> 1087 ticks/s;
+    docs/speed.md). 0 keeps Zenoh's own runtimes (or what the ``ZENOH_RUNTIME``
+    environment variable sets). Zenoh reads it once per process, when its first session
+    opens: :func:`open_session` refuses a later session that asks for another count, and a
+    ``ZENOH_RUNTIME`` the user set that disagrees.
 
     ``secure`` turns on secure mode: mutual TLS and the run's access
     control (:mod:`bus.security`). Endpoints must then be ``tls/...``. A

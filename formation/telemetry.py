@@ -185,7 +185,6 @@ class Telemetrist:
             if self._plant and s is self._plant[0]:
                 self._flush_plant()  # where the plant's streams' own batches went before
             s.flush()
-        self._flush_plant()  # an interrupted flush's batches, if the team changed since
 
     def sent(self) -> dict[str, dict[str, int]]:
         """Batches and rows sent per stream: what the recorder must have received."""
@@ -193,7 +192,7 @@ class Telemetrist:
 
 
 # -- producers ---------------------------------------------------------------------------
-def plant_tick(tel: Telemetrist, obs, torques: np.ndarray | Sequence[Sequence[float]],
+def plant_tick(tel: Telemetrist, obs, torques: Sequence[tuple[float, float]],
                world_stats, cmin_obs: float, cmin_rob: float) -> None:  # fmt: skip
     """The plant's per-tick rows: every robot's state and torques, and the smallest
     clearances now (robot-object, robot-robot: :meth:`plant.world.World.last_minima`)."""
@@ -230,17 +229,16 @@ class DetectionOnsets:
         (``dist[robot][obstacle]``, for those pairs only)."""
         if obs.tick % self.scan_every:
             return set(), []  # no scan this tick: nothing new is known
-        now = {(i, int(row[1])) for i, det in enumerate(obs.detections) for row in det
-               if row[DET_KIND] == OBSTACLE_KIND}  # fmt: skip
-        new = now - self.active
-        self.active = now
+        seen = {(i, int(row[1])): row for i, det in enumerate(obs.detections) for row in det
+                if row[DET_KIND] == OBSTACLE_KIND}  # fmt: skip
+        new = seen.keys() - self.active
+        self.active = set(seen)
         dist: list[dict] = [{} for _ in obs.detections] if new else []
-        for i, det in enumerate(obs.detections if new else ()):
-            for row in det:
-                if row[DET_KIND] == OBSTACLE_KIND and (i, int(row[1])) in new:
-                    dist[i][int(row[1])] = float(
-                        np.hypot(row[DET_X] - obs.states[i, 0], row[DET_Y] - obs.states[i, 1])
-                    )
+        for i, k in new:
+            row = seen[i, k]
+            dist[i][k] = float(
+                np.hypot(row[DET_X] - obs.states[i, 0], row[DET_Y] - obs.states[i, 1])
+            )
         return new, dist
 
 

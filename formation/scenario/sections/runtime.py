@@ -9,23 +9,15 @@ from typing import Any
 from bus.session import MAX_THREADS, MODES, BusConfig, BusConfigError
 from formation.config import Table, in_range, one_of
 
+BUS_KEYS = ("mode", "listen", "connect", "lease_ms", "lowlatency", "shared_memory", "threads",
+            "secure")  # fmt: skip
+
 
 def read_bus(t: Table) -> BusConfig | None:
     """[bus]: checked here (``formation check`` sees it), built into a BusConfig."""
     if not t.data:
         return None
-    t.used.update(
-        (
-            "mode",
-            "listen",
-            "connect",
-            "lease_ms",
-            "lowlatency",
-            "shared_memory",
-            "threads",
-            "secure",
-        )  # fmt: skip
-    )
+    t.used.update(BUS_KEYS)
     kw: dict[str, Any] = {}  # BusConfig's fields, for its constructor
     if t.has("mode"):
         kw["mode"] = t.get("mode", str, check=one_of(MODES))
