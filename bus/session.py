@@ -51,7 +51,7 @@ import os
 import signal
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
@@ -70,6 +70,9 @@ EPHEMERAL_LISTEN_TLS = "tls/127.0.0.1:0"
 # would stall a BLOCK publisher that long. 1 s measured: token gone in 1.00 s.
 DEFAULT_LEASE_MS = 1000
 _BOOL_FIELDS = ("lowlatency", "shared_memory", "secure")  # BusConfig's switches
+# How a process uses its links wherever it sits in a run (not its mode, endpoints, credentials):
+# what bus.topology.tuning_of takes from a run's base, the environment winning.
+TUNING = ("lease_ms", "lowlatency", "shared_memory", "threads")
 
 _UNSPECIFIED_HOSTS = ("0.0.0.0", "[::]", "::", "[0:0:0:0:0:0:0:0]", "")
 
@@ -165,11 +168,10 @@ class BusConfig:
     ) -> BusConfig:
         """Apply ``FORMATION_ZENOH_*`` variables over ``base`` (defaults if None).
 
-        MODE, LISTEN and CONNECT (comma-separated endpoints; LISTEN="" means no
-        listener), LEASE_MS, LOWLATENCY (0/1), SHARED_MEMORY (0/1), THREADS, SECURE (0/1),
-        and CREDENTIALS
-        (a credentials folder) with ROLE (this process's role in it), which
-        imply SECURE=1.
+        MODE, LISTEN and CONNECT (comma-separated endpoints; LISTEN="" means no listener),
+        LEASE_MS, LOWLATENCY (0/1), SHARED_MEMORY (0/1), THREADS, SECURE (0/1), and
+        CREDENTIALS (a credentials folder) with ROLE (this process's role in it), which imply
+        SECURE=1.
         """
         env = os.environ if env is None else env
         return (base or cls()).merged(_env_section(env), "env " + ENV_PREFIX)
@@ -180,6 +182,19 @@ class BusConfig:
     ) -> BusConfig:
         """Defaults, then ``section`` (the scenario's ``[bus]`` table), then the environment."""
         return cls.from_env(env, cls.from_dict(section))
+
+    def with_env_tuning(
+        self, env: Mapping[str, str] | None = None, names: Sequence[str] = TUNING
+    ) -> BusConfig:
+        """A copy with the fields among ``names`` (of :data:`TUNING`) whose ``FORMATION_ZENOH_*``
+        variable is set in ``env`` (``os.environ`` if None) taken from it, parsed as in
+        :meth:`from_env`: the environment wins, as in :meth:`resolve`; errors name the variable."""
+        if not set(names) <= set(TUNING):
+            raise ValueError(f"with_env_tuning: {sorted(set(names) - set(TUNING))} not tuning")
+        cfg = self
+        for name, value in _env_values(os.environ if env is None else env, names).items():
+            cfg = cfg.merged({name: value}, ENV_PREFIX + name.upper())
+        return cfg
 
     def with_credentials(
         self, folder: str | os.PathLike[str], role: str, run_id: str | None = None
@@ -278,31 +293,14 @@ class BusConfig:
 
 
 def _env_section(env: Mapping[str, str]) -> dict[str, Any]:
-    names = {
-        "MODE": "mode",
-        "LISTEN": "listen",
-        "CONNECT": "connect",
-        "LEASE_MS": "lease_ms",
-        "LOWLATENCY": "lowlatency",
-        "SECURE": "secure",
-        "SHARED_MEMORY": "shared_memory",
-        "THREADS": "threads",
-    }
-    out: dict[str, Any] = {}
-    for suffix, name in names.items():
-        raw = env.get(ENV_PREFIX + suffix)
-        if raw is None:
-            continue
-        if name in ("listen", "connect"):
-            out[name] = [e.strip() for e in raw.split(",") if e.strip()]
-        elif name in ("lease_ms", "threads"):
-            out[name] = _int_text(raw, ENV_PREFIX + suffix)
-        elif name in _BOOL_FIELDS:
-            out[name] = _bool_text(raw, ENV_PREFIX + suffix)
-        else:
-            out[name] = raw.strip()
-    out.update(_env_credentials(env))
-    return out
+    """Every ``FORMATION_ZENOH_*`` variable set in ``env``, as :meth:`BusConfig.merged` takes it."""
+    return {**_env_values(env, tuple(_ENV_PARSERS)), **_env_credentials(env)}
+
+
+def _env_values(env: Mapping[str, str], names: Sequence[str]) -> dict[str, Any]:
+    """The fields among ``names`` whose variable is set in ``env``: the one parser of each."""
+    where = {name: ENV_PREFIX + name.upper() for name in names}
+    return {name: _ENV_PARSERS[name](env[var], var) for name, var in where.items() if var in env}
 
 
 def _env_credentials(env: Mapping[str, str]) -> dict[str, Any]:
@@ -337,6 +335,23 @@ def _bool_text(raw: str, where: str) -> bool:
     if low in ("0", "false", "no", "off", ""):
         return False
     raise BusConfigError(f"{where}: must be 0/1 or true/false, got {raw!r}")
+
+
+def _endpoints_text(raw: str, where: str) -> list[str]:
+    return [e.strip() for e in raw.split(",") if e.strip()]
+
+
+# BusConfig field -> the parser of FORMATION_ZENOH_<FIELD> (CREDENTIALS + ROLE: _env_credentials)
+_ENV_PARSERS: dict[str, Callable[[str, str], Any]] = {
+    "mode": lambda raw, _where: raw.strip(),
+    "listen": _endpoints_text,
+    "connect": _endpoints_text,
+    "lease_ms": _int_text,
+    "lowlatency": _bool_text,
+    "secure": _bool_text,
+    "shared_memory": _bool_text,
+    "threads": _int_text,
+}
 
 
 def _coerce(name: str, value: Any, where: str) -> Any:
@@ -435,12 +450,6 @@ def open_session(cfg: BusConfig | None = None, *, exact_threads: bool = True) ->
     if refused and exact_threads:
         raise BusConfigError(refused)
     return zenoh.open(conf)
-
-
-def env_threads(default: int, env: Mapping[str, str] | None = None) -> int:
-    """``FORMATION_ZENOH_THREADS`` if set (checked), else ``default``."""
-    raw = (os.environ if env is None else env).get(ENV_PREFIX + "THREADS")
-    return default if raw is None else _int_text(raw, ENV_PREFIX + "THREADS")
 
 
 def publisher(
@@ -568,8 +577,8 @@ def run_router(
     run's access control on everything it forwards. Bad credentials or
     endpoints raise :class:`BusConfigError` before anything opens.
     """
-    cfg = router_config(listen_endpoint, lease_ms=lease_ms, secure=credentials is not None,
-                        threads=env_threads(BusConfig.threads))  # fmt: skip
+    cfg = router_config(listen_endpoint, lease_ms=lease_ms, secure=credentials is not None)
+    cfg = cfg.with_env_tuning(names=("threads",))  # as in every process; the lease: --lease-ms
     if isinstance(credentials, SecureConfig):
         cfg = replace(cfg, credentials=credentials)
     elif credentials is not None:

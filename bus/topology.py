@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import os
 import socket
+from collections.abc import Mapping
 from typing import Any
 
-from bus.session import BusConfig, BusConfigError, env_threads
+from bus.session import TUNING, BusConfig, BusConfigError
 
 
 def free_tcp_port(host: str = "127.0.0.1") -> int:
@@ -46,17 +47,15 @@ def client_config(router: str, **kw: Any) -> BusConfig:
     return BusConfig(mode="client", connect=(router,), **kw)
 
 
-def tuning_of(base: BusConfig | None) -> dict[str, Any]:
-    """What a process takes from a run's base configuration (a scenario's ``[bus]``)
-    whatever its place in the topology (member, hub or router client): the link lease and
-    the low-latency and shared-memory transports; and Zenoh's threads, for which
-    ``FORMATION_ZENOH_THREADS`` wins over the base (as the environment does in
-    :meth:`BusConfig.resolve`)."""
-    threads = env_threads(base.threads if base is not None else BusConfig.threads)
-    if base is None:
-        return {"threads": threads}
-    return {"lease_ms": base.lease_ms, "lowlatency": base.lowlatency,
-            "shared_memory": base.shared_memory, "threads": threads}  # fmt: skip
+def tuning_of(base: BusConfig | None, env: Mapping[str, str] | None = None) -> dict[str, Any]:
+    """What a process takes from a run's base configuration (a scenario's ``[bus]``, defaults
+    if None) whatever its place in the topology (member, hub or router client): its
+    :data:`~bus.session.TUNING` (the link lease, the low-latency and shared-memory
+    transports, Zenoh's threads), each ``FORMATION_ZENOH_*`` variable of these that is set
+    in ``env`` (``os.environ`` if None) winning over the base, as in :meth:`BusConfig.resolve`
+    (:meth:`BusConfig.with_env_tuning`)."""
+    tuned = (base if base is not None else BusConfig()).with_env_tuning(env)
+    return {name: getattr(tuned, name) for name in TUNING}
 
 
 def process_config(
@@ -69,8 +68,9 @@ def process_config(
     run_id: str | None = None,
 ) -> BusConfig:
     """The bus configuration of one process of a run (plant, agent, recorder): from its
-    flags (``--router``, ``--connect``, ``--listen``) with the base's tuning, else the base
-    (a scenario's ``[bus]``), else the ``FORMATION_ZENOH_*`` environment; with
+    flags (``--router``, ``--connect``, ``--listen``) with the base's tuning, the
+    environment's tuning variables winning (:func:`tuning_of`), else the base (a scenario's
+    ``[bus]``, defaults if None) with the whole ``FORMATION_ZENOH_*`` environment over it; with
     ``credentials`` (the run's folder) secure as ``role``, for ``run_id`` if given."""
     if credentials is not None and role is None:
         raise BusConfigError("secure mode needs the process's role for its credentials")

@@ -16,6 +16,7 @@ from bus.topology import (
     hub_config,
     member_config,
     process_config,
+    tuning_of,
 )
 
 
@@ -144,6 +145,59 @@ def test_the_environments_threads_reach_every_process_of_a_run(monkeypatch) -> N
     monkeypatch.setenv(ENV_PREFIX + "THREADS", "several")
     with pytest.raises(BusConfigError, match=ENV_PREFIX + "THREADS: must be an integer"):
         process_config(hub, None, None, None)
+
+
+FLAG_KINDS = (  # (connect, router, listen): a member, a router's client, the hub
+    ("tcp/127.0.0.1:7000", None, None),
+    (None, "tcp/127.0.0.1:7000", None),
+    (None, None, "tcp/127.0.0.1:7000"),
+)
+
+
+@pytest.mark.parametrize(
+    "base", [None, BusConfig(lease_ms=3000, lowlatency=False, shared_memory=True)]
+)
+def test_the_environments_tuning_reaches_every_process_of_a_run(monkeypatch, base) -> None:
+    """FORMATION_ZENOH_LEASE_MS and the switches (LOWLATENCY, SHARED_MEMORY) win over a
+    scenario's [bus] and apply without one, whatever a process's flags: the lease and the
+    transports were the base's (or the defaults) although BusConfig.resolve let them win."""
+    monkeypatch.delenv(ENV_PREFIX + "THREADS", raising=False)
+    monkeypatch.setenv(ENV_PREFIX + "LEASE_MS", "2500")
+    monkeypatch.setenv(ENV_PREFIX + "LOWLATENCY", "1")
+    monkeypatch.setenv(ENV_PREFIX + "SHARED_MEMORY", "0")
+    for ends in FLAG_KINDS:
+        cfg = process_config(*ends, base)
+        assert (cfg.lease_ms, cfg.lowlatency, cfg.shared_memory) == (2500, True, False), ends
+        assert zenoh_json(cfg, "transport/link/tx/lease") == 2500
+        assert zenoh_json(cfg, "transport/unicast/lowlatency") is True
+    assert tuning_of(base) == {"lease_ms": 2500, "lowlatency": True, "shared_memory": False,
+                               "threads": 1}  # fmt: skip
+    # what the environment leaves unset is still the base's (or the default)
+    monkeypatch.delenv(ENV_PREFIX + "SHARED_MEMORY")
+    want = base.shared_memory if base is not None else BusConfig.shared_memory
+    assert {process_config(*ends, base).shared_memory for ends in FLAG_KINDS} == {want}
+
+
+@pytest.mark.parametrize(
+    ("name", "value", "message"),
+    [
+        ("LEASE_MS", "soon", "LEASE_MS: must be an integer, got 'soon'"),
+        ("LEASE_MS", "50", "LEASE_MS: lease_ms: must be >= 100, got 50"),
+        ("LOWLATENCY", "maybe", "LOWLATENCY: must be 0/1 or true/false, got 'maybe'"),
+        ("SHARED_MEMORY", "2", "SHARED_MEMORY: must be 0/1 or true/false, got '2'"),
+        ("THREADS", "99", "THREADS: threads: must be 0 (Zenoh's default) to 64, got 99"),
+    ],
+)
+@pytest.mark.parametrize("base", [None, BusConfig(lease_ms=3000)])
+def test_a_bad_tuning_variable_is_refused_naming_it(monkeypatch, base, name, value,
+                                                    message) -> None:  # fmt: skip
+    """Once ignored without a [bus] table (and overridden by one), a bad value is now an
+    error for every process, the variable named, one line."""
+    monkeypatch.setenv(ENV_PREFIX + name, value)
+    for ends in FLAG_KINDS:
+        with pytest.raises(BusConfigError) as err:
+            process_config(*ends, base)
+        assert str(err.value) == ENV_PREFIX + message, ends
 
 
 def test_lowlatency_turns_qos_off() -> None:

@@ -20,6 +20,7 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import ExitStack
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -377,12 +378,11 @@ def bypassing_acl(cfg: BusConfig) -> BusConfig:
     return BusConfig(**{**cfg.__dict__, "extra": {"access_control/enabled": False}})
 
 
-def raw_config(cfg: BusConfig, **items) -> zenoh.Config:
-    """An outsider's hand-made Zenoh config (BusConfig would refuse it)."""
-    conf = zenoh.Config()
-    for key, value in {**cfg.zenoh_items(), **items}.items():
-        conf.insert_json5(key, json.dumps(value))
-    return conf
+def raw_config(cfg: BusConfig, **items) -> BusConfig:
+    """An outsider's hand-made Zenoh config, Zenoh entries that BusConfig's fields would
+    refuse set through ``extra`` (applied last, unchecked): opened with open_session, as
+    every session of the test process is (its Zenoh threads claimed, bus.runtime)."""
+    return replace(cfg, extra={**cfg.extra, **items})
 
 
 def wait_mesh(sessions: list[zenoh.Session]) -> None:
@@ -447,7 +447,7 @@ def test_outsiders_cannot_join_a_secure_peer_hub_nor_a_member(creds, foreign, st
         "plain tcp to a member's listener": open_session(
             member_config("tcp/127.0.0.1:" + member_ep.rsplit(":", 1)[1])
         ),
-        "TLS without a client certificate": zenoh.open(no_cert),
+        "TLS without a client certificate": open_session(no_cert),
         "another CA's certificate, same CN": open_session(bypassing_acl(impostor)),
     }
     for s in outsiders.values():
@@ -732,9 +732,9 @@ def test_router_mode_keeps_outsiders_and_forgers_out(creds, foreign, secure_rout
 
     port = secure_router.rsplit(":", 1)[1]
     with pytest.raises(zenoh.ZError):  # a client that cannot connect cannot open at all
-        zenoh.open(client_config(f"tcp/127.0.0.1:{port}").to_zenoh())
+        open_session(client_config(f"tcp/127.0.0.1:{port}"))
     with pytest.raises(zenoh.ZError):
-        zenoh.open(bypassing_acl(client("agent/2", foreign.folder)).to_zenoh())
+        open_session(bypassing_acl(client("agent/2", foreign.folder)))
     lurker = close_later(stack, open_session(member_config(f"tcp/127.0.0.1:{port}")))
     spy = Inbox(lurker, keys.everything(RUN))
 
