@@ -16,7 +16,7 @@ import signal
 import subprocess
 import sys
 import threading
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 from typing import Self
 
@@ -40,7 +40,8 @@ class ChildError(RuntimeError):
 class Child:
     """A subprocess with line-buffered stdout collected by a thread.
 
-    Use as a context manager: leaving it stops the process whatever happens.
+    Use as a context manager: leaving it stops the process whatever happens. It gets this
+    process's environment without the variables in ``unset``, then ``env`` over it.
     """
 
     def __init__(
@@ -50,8 +51,9 @@ class Child:
         env: Mapping[str, str] | None = None,
         cwd: str | os.PathLike[str] | None = None,
         die_with_parent: bool = True,
+        unset: Collection[str] = (),
     ) -> None:
-        full_env = dict(os.environ)
+        full_env = {k: v for k, v in os.environ.items() if k not in unset}  # then ``env``
         # Children import bus/ and friends from the project root.
         full_env["PYTHONPATH"] = os.pathsep.join(
             p for p in (str(ROOT), full_env.get("PYTHONPATH", "")) if p

@@ -2,17 +2,25 @@
 
 A run is a hub (the launcher, or a router in client mode) and members that connect to it;
 :func:`process_config` turns a process's flags and the scenario's ``[bus]`` into its
-:class:`~bus.session.BusConfig`, the same way for the plant, the agents and the recorder.
+:class:`~bus.session.BusConfig`, the same way for the plant, the agents and the recorder, and
+:func:`security_of` decides whether a process is secure, the same way for them and the
+launcher.
 """
 
 from __future__ import annotations
 
 import os
 import socket
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
-from bus.session import TUNING, BusConfig, BusConfigError
+from bus.session import ENV_PREFIX, TUNING, BusConfig, BusConfigError
+
+SECURE_VAR = ENV_PREFIX + "SECURE"
+CREDENTIALS_VAR = ENV_PREFIX + "CREDENTIALS"
+ROLE_VAR = ENV_PREFIX + "ROLE"
 
 
 def free_tcp_port(host: str = "127.0.0.1") -> int:
@@ -58,6 +66,72 @@ def tuning_of(base: BusConfig | None, env: Mapping[str, str] | None = None) -> d
     return {name: getattr(tuned, name) for name in TUNING}
 
 
+def security_of(
+    base: BusConfig | None,
+    role: str | None,
+    flags: Sequence[str] = (),
+    credentials: str | os.PathLike[str] | None = None,
+    env: Mapping[str, str] | None = None,
+) -> tuple[tuple[str, ...], str | None]:
+    """What asks a process of a run (as ``role``) for secure mode, and its credentials folder.
+
+    Asking: the flags in ``flags`` (e.g. ``--secure``), ``--credentials`` (``credentials``),
+    ``base``'s ``secure`` (a scenario's ``[bus]``), ``FORMATION_ZENOH_SECURE=1`` and
+    ``FORMATION_ZENOH_CREDENTIALS`` (in ``env``, ``os.environ`` if None). The folder is the
+    flag's or the environment's (CREDENTIALS, with ROLE ``role``). Refused, the variable
+    named: ``SECURE=0`` with any of the others (never a silent downgrade nor upgrade), a ROLE
+    that is not ``role``, and a flag and a variable naming two folders."""
+    env = os.environ if env is None else env
+    # SECURE, CREDENTIALS and ROLE alone (they do not depend on the endpoints): parsed, the
+    # credentials loaded and checked, errors naming the variable.
+    alone = BusConfig.from_env({k: env[k] for k in (SECURE_VAR, CREDENTIALS_VAR, ROLE_VAR)
+                                if k in env})  # fmt: skip
+    env_secure = (
+        BusConfig.from_env({SECURE_VAR: env[SECURE_VAR]}).secure if SECURE_VAR in env else None
+    )
+    asked = {
+        **dict.fromkeys(flags, True),
+        "--credentials": credentials is not None,
+        "[bus] secure = true": base is not None and base.secure,
+        f"{SECURE_VAR}=1": env_secure is True,
+        CREDENTIALS_VAR: alone.credentials is not None,
+    }
+    asks = tuple(name for name, yes in asked.items() if yes)
+    if env_secure is False and asks:
+        raise BusConfigError(f"{SECURE_VAR}=0 but {asks[0]} asks for secure mode: unset one")
+    folder = None
+    if alone.credentials is not None:
+        if role is not None and alone.credentials.role != role:
+            raise BusConfigError(f"{ROLE_VAR}={alone.credentials.role} but this process's "
+                                 f"role is {role}: set {ROLE_VAR}={role}, or unset "
+                                 f"{CREDENTIALS_VAR} and {ROLE_VAR}")  # fmt: skip
+        folder = str(alone.credentials.ca.parent.resolve())
+    if credentials is not None:
+        flag = str(Path(credentials).resolve())
+        if folder is not None and flag != folder:
+            raise BusConfigError(f"{CREDENTIALS_VAR}={folder} but --credentials {flag}: "
+                                 "give the run one folder")  # fmt: skip
+        folder = flag
+    return asks, folder
+
+
+def credentials_of(
+    base: BusConfig | None,
+    role: str | None,
+    credentials: str | os.PathLike[str] | None = None,
+    env: Mapping[str, str] | None = None,
+) -> str | None:
+    """The credentials folder of a process that has no ``--secure`` of its own (the plant, an
+    agent, the recorder, a router): :func:`security_of`'s, and secure mode asked for without
+    one refused, so that the process never joins unprotected while it is asked."""
+    asks, folder = security_of(base, role, credentials=credentials, env=env)
+    if asks and folder is None:
+        raise BusConfigError(f"{asks[0]} asks for secure mode but this process has no "
+                             f"credentials: --credentials DIR, or {CREDENTIALS_VAR} with "
+                             f"{ROLE_VAR}")  # fmt: skip
+    return folder
+
+
 def process_config(
     connect: str | None,
     router: str | None,
@@ -70,8 +144,10 @@ def process_config(
     """The bus configuration of one process of a run (plant, agent, recorder): from its
     flags (``--router``, ``--connect``, ``--listen``) with the base's tuning, the
     environment's tuning variables winning (:func:`tuning_of`), else the base (a scenario's
-    ``[bus]``, defaults if None) with the whole ``FORMATION_ZENOH_*`` environment over it; with
-    ``credentials`` (the run's folder) secure as ``role``, for ``run_id`` if given."""
+    ``[bus]``, defaults if None) with the whole ``FORMATION_ZENOH_*`` environment over it; secure
+    as ``role``, for ``run_id`` if given, with ``credentials`` (``--credentials``: the run's
+    folder) or ``FORMATION_ZENOH_CREDENTIALS`` (:func:`credentials_of`)."""
+    credentials = credentials_of(base, role, credentials)
     if credentials is not None and role is None:
         raise BusConfigError("secure mode needs the process's role for its credentials")
     secure = credentials is not None
@@ -83,7 +159,7 @@ def process_config(
     elif listen:
         cfg = hub_config(listen, secure=secure, **tuning)
     else:
-        cfg = BusConfig.from_env(base=base) if base else BusConfig.from_env()
+        cfg = BusConfig.from_env(base=replace(base or BusConfig(), secure=secure))
     if credentials is not None and role is not None:
         return cfg.with_credentials(credentials, role, run_id=run_id)
     return cfg

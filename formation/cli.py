@@ -188,9 +188,10 @@ def _add_run(sub) -> None:
     p.add_argument("--view", action="store_true", help="also show the recording live in a viewer")
     p.add_argument("--secure", action="store_true",
                    help="mutual TLS and access control with credentials made for the run "
-                        "(docs/security.md)")  # fmt: skip
+                        "(also FORMATION_ZENOH_SECURE=1; docs/security.md)")  # fmt: skip
     p.add_argument("--credentials", type=Path, default=None,
-                   help="secure mode with this credentials folder (python -m bus.security create)")  # fmt: skip
+                   help="secure mode with this credentials folder (formation credentials "
+                        "create; also FORMATION_ZENOH_CREDENTIALS with _ROLE=launcher)")  # fmt: skip
 
 
 def _writable_folder(path: Path, flag: str) -> Path:
@@ -471,10 +472,14 @@ def main(argv: list[str] | None = None) -> int:
     from formation.nodes import NodeError
 
     try:
-        if args.command in ("run", "plant", "agent", "record"):
+        if args.command in ("plant", "agent", "record") or (
+            args.command == "run" and args.mode == "inprocess"
+        ):
             from bus.session import BusConfig
 
             BusConfig.from_env()  # a bad FORMATION_ZENOH_* variable is an error, never ignored
+        # (formation run as processes: the launcher reads them with its flags and the scenario's
+        # [bus], which a tls/ LISTEN with --secure needs; formation.placement)
         if args.command == "run":
             return _run(args)
         if args.command == "plant":
@@ -487,8 +492,10 @@ def main(argv: list[str] | None = None) -> int:
             return credentials_main(args.rest)
         if args.command == "router":
             from bus.session import run_router
+            from bus.topology import credentials_of
 
-            run_router(args.listen, lease_ms=args.lease_ms, credentials=args.credentials,
+            creds = credentials_of(None, "router", args.credentials)  # or the environment's
+            run_router(args.listen, lease_ms=args.lease_ms, credentials=creds,
                        ready=lambda: print("READY", flush=True))  # fmt: skip
             return 0
         if args.command in args.dashboard_handlers:

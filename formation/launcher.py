@@ -35,6 +35,7 @@ from bus.procs import Child
 from bus.session import open_session, publisher, wait_matched
 from bus.topology import client_config, free_tcp_port, hub_config, loopback_endpoint, tuning_of
 from formation.journal import read_journal
+from formation.placement import PLACED_BY_FLAGS, run_place
 from formation.reports import AgentReport, PlantReport, ReportError, parse_report
 from formation.result import RunResult, assemble, interrupted
 from formation.scenario import Scenario
@@ -102,20 +103,13 @@ class Launcher:
         self.progress = progress
         self.rt = sc.runtime
         self.run_id = opts.run_id or keys.new_run_id()
-        secure = opts.secure or opts.credentials is not None or bool(sc.bus and sc.bus.secure)
-        self.secure = secure
+        # The flags, then the environment, then [bus] (formation.placement).
+        self.place = place = run_place(sc.bus, router=opts.router, secure=opts.secure,
+                                       credentials=opts.credentials)  # fmt: skip
+        self.secure = secure = place.secure
         tuning = tuning_of(sc.bus)
-        router, hub = opts.router, None
-        if sc.bus is not None and router is None:
-            # The scenario's [bus] picks the topology when no flag does.
-            if sc.bus.mode == "client":
-                router = sc.bus.connect[0]
-            elif sc.bus.mode == "router":
-                raise LaunchError("[bus] mode = \"router\" is for `formation router`; a run is "
-                                  "peer (the launcher is the hub) or client of a router")  # fmt: skip
-            elif sc.bus.listen:
-                hub = sc.bus.listen[0]
-        self.router = router
+        self.router = router = place.router
+        hub = place.hub
         if router:
             self.own_cfg = client_config(router, secure=secure, **tuning)
             self.bus_args = ["--router", router]
@@ -149,11 +143,12 @@ class Launcher:
         """The run's credentials folder: the one given, or a new one with a key per role."""
         from bus.security import RunCredentials, team_roles
 
-        if self.opts.credentials:
-            return str(Path(self.opts.credentials).resolve())
+        if self.place.credentials:
+            return self.place.credentials
         if self.opts.run_id is None and self.router:
-            raise LaunchError("a secure run through a router needs --credentials (the router "
-                              "holds them before the run starts)")  # fmt: skip
+            raise LaunchError("a secure run through a router needs --credentials or "
+                              "FORMATION_ZENOH_CREDENTIALS (the router holds them before the "
+                              "run starts)")  # fmt: skip
         base = Path(self.opts.credentials_dir) if self.opts.credentials_dir else self.work
         roles = team_roles(self.scenario.n_agents, recorder=bool(self.opts.record_path))
         return str(RunCredentials.create(base / "credentials", self.run_id, roles).folder)
@@ -180,7 +175,7 @@ class Launcher:
         return argv
 
     def _spawn(self, role: str, argv: list[str]) -> Child:
-        child = Child(argv)
+        child = Child(argv, unset=PLACED_BY_FLAGS)
         self.children[role] = child
         self.pids.setdefault(role, []).append(child.pid)
         return child
@@ -244,7 +239,7 @@ class Launcher:
                 partial = self._assemble(wall)
                 partial.extra["complete"] = False
                 partial.extra["processes"] = {"run_id": self.run_id, "exit_codes": codes,
-                                              "pids": self.pids}  # fmt: skip
+                                              "pids": self.pids, **self._security()}  # fmt: skip
             if self._tmp is not None:
                 self._tmp.cleanup()
             raise interrupted(stopped, partial, account) from None
@@ -263,10 +258,16 @@ class Launcher:
             "router": self.router,
             "bad_reports": self.bad_reports,
             "tick_errors": self._tick_errors(),
+            **self._security(),
         }
         if self._tmp is not None:
             self._tmp.cleanup()
         return result
+
+    def _security(self) -> dict[str, Any]:
+        """The summary's account of secure mode: on or off, the folder, what asked for it."""
+        return {"secure": self.secure, "credentials": self.credentials if self.secure else None,
+                "secure_by": list(self.place.asked_by)}  # fmt: skip
 
     def _tick_errors(self) -> dict[str, str]:
         return tick_errors(
@@ -317,7 +318,7 @@ class Launcher:
         argv = [o.python, "-m", "formation.cli", "record", *o.scenario_args,
                 "--run-id", self.run_id, "--out", str(Path(path).resolve()), *self.bus_args]  # fmt: skip
         argv += ["--view"] if o.view else []
-        child = Child(argv)
+        child = Child(argv, unset=PLACED_BY_FLAGS)
         try:
             child.wait_line("READY recorder", self.rt.startup_timeout_s)
         except Exception as exc:  # noqa: BLE001 - any failure to start is one line

@@ -169,7 +169,8 @@ def text(summary: dict) -> str:
     switches = ", ".join(f"{s['to']}@{s['t']:.2f}s" for s in sw) or "none"
     lines = [
         f"{summary['scenario']}: {summary['agents']} robots, {summary['controller']}, "
-        f"{summary['mode']}{'/' + summary['clock'] if summary.get('clock') else ''}, seed {summary['seed']}"
+        f"{summary['mode']}{'/' + summary['clock'] if summary.get('clock') else ''}"
+        f"{', secure' if (summary.get('processes') or {}).get('secure') else ''}, seed {summary['seed']}"
         + (", compiled code" if str(summary.get("code", "")).startswith("compiled") else ""),
         f"  simulated {summary['sim_time_s']:.2f} s in {summary['ticks']} ticks, "
         f"wall {summary['wall_time_s']:.2f} s ({summary['real_time_factor']:.1f}x real time)",
@@ -206,6 +207,10 @@ def text(summary: dict) -> str:
                 f"p99 {tot['p99_s'] * 1e3:.1f} ms, max {tot['max_s'] * 1e3:.1f} ms"
             )
     procs = summary.get("processes")
+    if procs and procs.get("secure"):
+        by = ", ".join(procs.get("secure_by") or ()) or "the launcher"
+        lines.append(f"  secure: mutual TLS + access control (asked by {by}); credentials "
+                     f"{procs.get('credentials')}")  # fmt: skip
     if procs:
         for role, t in sorted(procs.get("agents_gone", {}).items()):
             code = procs["exit_codes"].get(role)

@@ -23,6 +23,7 @@ DISTRIBUTED = {
     "test_hardening.py",
     "test_long.py",
     "test_security.py",
+    "test_run_environment.py",
     "test_dashboards_bus.py",
     "test_dashboards_commands.py",
     "test_bus_zenoh.py",

@@ -1,5 +1,6 @@
 """Bad input: one clear line on stderr and exit code 2, never a traceback (issue: hardening)."""
 
+import os
 import subprocess
 import sys
 
@@ -77,6 +78,71 @@ def test_a_bad_environment_variable_is_refused(files, capsys, monkeypatch):
     assert main(["run", "paper", "--out", str(files / "e"), "--no-record"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "mode: must be one of" in err[0]
+
+
+ENV_CASES = [
+    (
+        {"SECURE": "0"},
+        ["run", "paper", "--secure"],
+        "formation run: FORMATION_ZENOH_SECURE=0 but --secure asks for secure mode: unset one",
+    ),
+    (
+        {"CONNECT": "{ep}"},
+        ["run", "paper"],
+        "formation run: FORMATION_ZENOH_CONNECT is set but formation run places its processes "
+        "itself (in peer mode it is the hub they connect to): use --router, or "
+        "FORMATION_ZENOH_MODE=client",
+    ),
+    (
+        {"MODE": "router", "LISTEN": "{ep}"},
+        ["run", "paper"],
+        "formation run: FORMATION_ZENOH_MODE=router is for `formation router`",
+    ),
+    (
+        {"SECURE": "1"},
+        ["plant", "paper", "--run-id", "R1", "--connect", "{ep}"],
+        "formation plant: FORMATION_ZENOH_SECURE=1 asks for secure mode but this process has "
+        "no credentials: --credentials DIR, or FORMATION_ZENOH_CREDENTIALS with "
+        "FORMATION_ZENOH_ROLE",
+    ),
+]
+
+
+@pytest.mark.parametrize(("variables", "argv", "message"), ENV_CASES,
+                         ids=["secure-0", "connect", "mode-router", "plant-secure"])  # fmt: skip
+def test_an_environment_the_command_cannot_honour_is_one_line(files, capsys, monkeypatch,
+                                                              variables, argv, message):  # fmt: skip
+    """Once ignored (formation run placed its processes and chose secure mode by its flags
+    and [bus] only; a plant placed by --connect joined plain): refused, the variable named."""
+    from bus.topology import loopback_endpoint
+
+    ep = loopback_endpoint()
+    for name, value in variables.items():
+        monkeypatch.setenv("FORMATION_ZENOH_" + name, value.replace("{ep}", ep))
+    argv = [a.replace("{ep}", ep) for a in argv]
+    if argv[0] == "run":
+        argv += ["--out", str(files / "run"), "--no-record"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith(message), err[0]
+
+
+def test_a_router_asked_for_secure_mode_by_the_environment_does_not_listen_plain():
+    """``FORMATION_ZENOH_SECURE=1 formation router tcp/...`` once ran a plain router."""
+    from bus.topology import loopback_endpoint
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FORMATION_ZENOH_")}
+    env["FORMATION_ZENOH_SECURE"] = "1"
+    proc = subprocess.run(
+        [sys.executable, "-m", "formation.cli", "router", loopback_endpoint()],
+        capture_output=True, text=True, timeout=30, env=env,
+    )  # fmt: skip
+    assert proc.returncode == 2 and "READY" not in proc.stdout
+    err = proc.stderr.strip().splitlines()
+    assert err == ["formation router: FORMATION_ZENOH_SECURE=1 asks for secure mode but this "
+                   "process has no credentials: --credentials DIR, or FORMATION_ZENOH_CREDENTIALS "
+                   "with FORMATION_ZENOH_ROLE"], err  # fmt: skip
 
 
 def test_no_traceback_from_the_process_either(files):

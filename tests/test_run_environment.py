@@ -1,0 +1,235 @@
+"""``formation run`` and the ``FORMATION_ZENOH_*`` environment: secure mode, credentials, placement.
+
+``FORMATION_ZENOH_SECURE=1`` once ran the team unprotected (the launcher was secure only by
+``--secure``, ``--credentials`` or ``[bus] secure``), and ``_MODE``, ``_LISTEN``, ``_CONNECT``
+were ignored. Now each is honoured as its flag or ``[bus]`` key, or refused in one line naming
+it (formation.placement, bus.topology.security_of). Most tests check the launcher's decision
+without starting anything; one short run checks that the children really run secure (their
+links to the launcher carry their roles' certificates), on 127.0.0.1 with fresh ports.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from bus import keys
+from bus.security import RunCredentials, common_name, team_roles
+from bus.session import ENV_PREFIX, BusConfig, BusConfigError
+from bus.topology import loopback_endpoint, process_config
+from formation import summary as summary_mod
+from formation.launcher import Launcher, LaunchOptions, scenario_args
+from formation.scenario import load
+
+RUN = "env-run"
+SECURE_BUS = BusConfig(secure=True)
+
+
+@pytest.fixture(autouse=True)
+def clean_env(monkeypatch):
+    """Only what a test sets: none of the shell's FORMATION_ZENOH_* variables."""
+    for name in ("MODE", "LISTEN", "CONNECT", "SECURE", "CREDENTIALS", "ROLE", "THREADS"):
+        monkeypatch.delenv(ENV_PREFIX + name, raising=False)
+
+
+@pytest.fixture(scope="module")
+def creds(tmp_path_factory) -> RunCredentials:
+    return RunCredentials.create(
+        tmp_path_factory.mktemp("run") / "credentials", RUN, team_roles(3, recorder=True)
+    )
+
+
+def launcher(tmp_path: Path, duration: float = 0.5, overrides: dict | None = None,
+             **kw) -> Launcher:  # fmt: skip
+    """The launcher of a short paper run, as ``formation run`` makes it (nothing started)."""
+    sc = load("paper", {"scenario.duration_s": duration, **(overrides or {})})
+    opts = LaunchOptions(scenario_args(sc), 0, work_dir=str(tmp_path),
+                         credentials_dir=str(tmp_path), **kw)  # fmt: skip
+    return Launcher(sc, opts)
+
+
+def env_of(monkeypatch, **variables: str) -> None:
+    for name, value in variables.items():
+        monkeypatch.setenv(ENV_PREFIX + name, value)
+
+
+# --------------------------------------------------------------------------- secure mode
+
+
+@pytest.mark.parametrize("value", ["1", "true"])
+def test_the_environments_secure_makes_the_run_secure_as_the_flag_does(tmp_path, monkeypatch,
+                                                                       value):  # fmt: skip
+    by_flag = launcher(tmp_path / "flag", secure=True)
+    env_of(monkeypatch, SECURE=value)
+    by_env = launcher(tmp_path / "env")
+    for la in (by_flag, by_env):
+        assert la.secure and la.own_cfg.secure and la.own_cfg.credentials is not None
+        assert la.own_cfg.credentials.role == keys.LAUNCHER
+        assert la.bus_args[0] == "--connect" and la.bus_args[1].startswith("tls/")
+        assert la.bus_args[2:] == ["--credentials", la.credentials]  # every child secure
+        made = RunCredentials.load(la.credentials)  # made for the run, every role in it
+        assert made.run_id == la.run_id and set(made.roles) >= set(la.roles())
+    assert by_env.credentials.startswith(str(tmp_path / "env"))
+    assert by_env.place.asked_by == (f"{ENV_PREFIX}SECURE=1",)
+
+
+def test_the_environments_credentials_are_the_runs_as_the_flag_gives_them(tmp_path, monkeypatch,
+                                                                          creds):  # fmt: skip
+    env_of(monkeypatch, CREDENTIALS=str(creds.folder), ROLE="launcher")
+    la = launcher(tmp_path, run_id=RUN)
+    assert la.secure and la.credentials == str(creds.folder.resolve())
+    assert la.bus_args[2:] == ["--credentials", str(creds.folder.resolve())]
+    assert la.own_cfg.credentials is not None and la.own_cfg.credentials.role == "launcher"
+    assert not (tmp_path / "credentials").exists()  # none made: the given ones are used
+    # the same folder by flag and by variable: one run, no conflict
+    assert launcher(tmp_path, run_id=RUN, credentials=str(creds.folder)).secure
+
+
+@pytest.mark.parametrize(
+    ("variables", "kw", "message"),
+    [
+        (
+            {"SECURE": "0"},
+            {"secure": True},
+            "FORMATION_ZENOH_SECURE=0 but --secure asks for secure mode: unset one",
+        ),
+        ({"SECURE": "0"}, {"credentials": "CREDS"}, "FORMATION_ZENOH_SECURE=0 but --credentials"),
+        (
+            {"SECURE": "off"},
+            {"overrides": {"bus.secure": True}},
+            "FORMATION_ZENOH_SECURE=0 but [bus] secure = true asks for secure mode",
+        ),
+        (
+            {"CREDENTIALS": "CREDS", "ROLE": "agent/1"},
+            {},
+            "FORMATION_ZENOH_ROLE=agent/1 but this process's role is launcher",
+        ),
+        (
+            {"CREDENTIALS": "CREDS", "ROLE": "launcher"},
+            {"credentials": "OTHER"},
+            "but --credentials",
+        ),
+    ],
+    ids=["secure-0-flag", "secure-0-credentials", "secure-0-scenario", "role", "two-folders"],
+)
+def test_secure_mode_asked_and_refused_at_once_is_a_conflict(tmp_path, monkeypatch, creds,
+                                                             variables, kw, message):  # fmt: skip
+    other = RunCredentials.create(tmp_path / "other", RUN, team_roles(3))
+    where = {"CREDS": str(creds.folder), "OTHER": str(other.folder)}
+    env_of(monkeypatch, **{k: where.get(v, v) for k, v in variables.items()})
+    kw = {k: where.get(v, v) if isinstance(v, str) else v for k, v in kw.items()}
+    with pytest.raises(BusConfigError) as err:
+        launcher(tmp_path, run_id=RUN, **kw)
+    assert message in str(err.value) and "\n" not in str(err.value)
+
+
+def test_a_hand_started_process_asked_for_secure_mode_never_joins_unprotected(monkeypatch,
+                                                                              creds):  # fmt: skip
+    """The plant, an agent or the recorder placed by --connect/--router/--listen: secure mode
+    from FORMATION_ZENOH_SECURE or [bus] without credentials is refused (it joined plain), and
+    FORMATION_ZENOH_CREDENTIALS with its own role makes it secure (it was ignored)."""
+    hub = loopback_endpoint(secure=True)
+    plain = loopback_endpoint()
+    env_of(monkeypatch, SECURE="1")
+    with pytest.raises(BusConfigError, match="^FORMATION_ZENOH_SECURE=1 asks for secure mode but "
+                                             "this process has no credentials"):  # fmt: skip
+        process_config(plain, None, None, None, role="plant")
+    monkeypatch.delenv(ENV_PREFIX + "SECURE")
+    with pytest.raises(BusConfigError, match=r"^\[bus\] secure = true asks for secure mode"):
+        process_config(None, plain, None, SECURE_BUS, role="agent/1")
+    env_of(monkeypatch, CREDENTIALS=str(creds.folder), ROLE="agent/1")
+    cfg = process_config(hub, None, None, None, role="agent/1", run_id=RUN)
+    assert cfg.secure and cfg.credentials is not None and cfg.credentials.role == "agent/1"
+    with pytest.raises(BusConfigError, match="^FORMATION_ZENOH_ROLE=agent/1 but this process's "
+                                             "role is agent/2"):  # fmt: skip
+        process_config(hub, None, None, None, role="agent/2")
+
+
+# --------------------------------------------------------------------------- placement
+
+
+def test_the_environments_placement_is_honoured_and_a_flag_wins(tmp_path, monkeypatch):
+    router = loopback_endpoint()
+    env_of(monkeypatch, MODE="client", CONNECT=router)
+    la = launcher(tmp_path / "client")
+    assert (la.router, la.bus_args) == (router, ["--router", router])
+    assert la.own_cfg.mode == "client" and la.own_cfg.connect == (router,)
+    flag = loopback_endpoint()
+    assert launcher(tmp_path / "flag", router=flag).bus_args == ["--router", flag]
+    monkeypatch.delenv(ENV_PREFIX + "MODE")
+    monkeypatch.delenv(ENV_PREFIX + "CONNECT")
+    hub = loopback_endpoint()
+    env_of(monkeypatch, LISTEN=hub)
+    la = launcher(tmp_path / "hub")
+    assert (la.router, la.bus_args, la.own_cfg.listen) == (None, ["--connect", hub], (hub,))
+
+
+@pytest.mark.parametrize(
+    ("variables", "message"),
+    [
+        (
+            {"CONNECT": "HUB"},
+            "FORMATION_ZENOH_CONNECT is set but formation run places its "
+            "processes itself (in peer mode it is the hub they connect to): "
+            "use --router, or FORMATION_ZENOH_MODE=client",
+        ),
+        (
+            {"MODE": "router", "LISTEN": "HUB"},
+            "FORMATION_ZENOH_MODE=router is for `formation router`",
+        ),
+        (
+            {"LISTEN": ""},
+            "FORMATION_ZENOH_LISTEN: formation run's hub listens on one endpoint, got []",
+        ),
+        (
+            {"MODE": "client", "CONNECT": "HUB,HUB2"},
+            "FORMATION_ZENOH_CONNECT: formation run goes through one router",
+        ),
+    ],
+    ids=["connect-peer", "mode-router", "listen-none", "two-routers"],
+)
+def test_a_placement_formation_run_cannot_take_is_refused_naming_it(tmp_path, monkeypatch,
+                                                                    variables, message):  # fmt: skip
+    where = {"HUB": loopback_endpoint(), "HUB2": loopback_endpoint()}
+    env_of(monkeypatch, **{k: ",".join(where.get(p, p) for p in v.split(",")) if v else v
+                           for k, v in variables.items()})  # fmt: skip
+    with pytest.raises(BusConfigError) as err:
+        launcher(tmp_path)
+    assert str(err.value).startswith(message) and "\n" not in str(err.value)
+
+
+# --------------------------------------------------------------------------- a real run
+
+
+@pytest.mark.parametrize("by", ["SECURE", "CREDENTIALS"])
+def test_a_run_made_secure_by_the_environment_is_secure_in_every_child(tmp_path, monkeypatch,
+                                                                       creds, by):  # fmt: skip
+    """Every child's link to the launcher authenticates with its role's certificate of the
+    run's CA; the environment's tls/ LISTEN is the hub; the children, placed by flags, do not
+    inherit the variables (ROLE=launcher would be refused by each); the summary says the run
+    was secure and what asked for it."""
+    hub = loopback_endpoint(secure=True)
+    if by == "SECURE":
+        env_of(monkeypatch, SECURE="1", LISTEN=hub)
+        la, asked = launcher(tmp_path, duration=0.2), f"{ENV_PREFIX}SECURE=1"
+    else:
+        env_of(monkeypatch, CREDENTIALS=str(creds.folder), ROLE="launcher", LISTEN=hub)
+        la, asked = launcher(tmp_path, duration=0.2, run_id=RUN), f"{ENV_PREFIX}CREDENTIALS"
+    seen: dict[str, set[str]] = {}
+
+    def on_started(session, run_id):
+        seen["links"] = {link.auth_identifier for link in session.info.links()}
+
+    result = la.run(on_started=on_started)
+    assert la.bus_args[:2] == ["--connect", hub]
+    assert seen["links"] == {common_name(la.run_id, r) for r in la.roles()}
+    procs = result.extra["processes"]
+    assert all(code == 0 for code in procs["exit_codes"].values()), procs["exit_codes"]
+    assert procs["secure"] is True and procs["credentials"] == la.credentials
+    assert procs["secure_by"] == [asked]
+    text = summary_mod.text(summary_mod.build(la.scenario, result, "processes", 0, "lockstep"))
+    header, *rest = text.splitlines()
+    assert "processes/lockstep, secure, seed 0" in header
+    line = f"  secure: mutual TLS + access control (asked by {asked}); credentials {la.credentials}"
+    assert line in rest
