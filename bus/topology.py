@@ -163,3 +163,16 @@ def process_config(
     if credentials is not None and role is not None:
         return cfg.with_credentials(credentials, role, run_id=run_id)
     return cfg
+
+
+def run_of(run_id: str | None, cfg: BusConfig) -> str:
+    """The run of a process started by hand (plant, agent, recorder) with bus configuration
+    ``cfg`` (:func:`process_config`): ``run_id`` (its ``--run-id``), else the run its
+    credentials are for (their ``credentials.json``; a ``run_id`` they are not for was refused
+    by :func:`process_config`, both named). Neither: :class:`BusConfigError`."""
+    if run_id is not None:
+        return run_id
+    if cfg.credentials is not None:
+        return cfg.credentials.run_id
+    raise BusConfigError("--run-id is required (or the run's credentials, which name it: "
+                         f"--credentials DIR, or {CREDENTIALS_VAR} with {ROLE_VAR})")  # fmt: skip

@@ -39,7 +39,7 @@ from bus.endpoint import Fifo, MismatchError, Subscription
 from bus.liveliness import AliveEvent, AliveWatcher, declare_alive
 from bus.messages import Control, ControlKind, Telemetry, decode
 from bus.session import BusConfig, open_session
-from bus.topology import process_config
+from bus.topology import process_config, run_of
 from dashboards.recording import RecorderReport
 from dashboards.rrd import RecordingPathError, check_writable
 from dashboards.signals import install_signal_handlers, restore_signal_handlers
@@ -265,7 +265,8 @@ def add_record_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "scenario", nargs="?", default=None, help="scenario file or name (default: paper)"
     )
-    p.add_argument("--run-id", required=True, help="the run to record (bus key namespace)")
+    p.add_argument("--run-id", default=None,
+                   help="the run to record (bus key namespace; default: the credentials' run)")  # fmt: skip
     p.add_argument("--out", type=Path, required=True, help="the .rrd file to write")
     p.add_argument("--view", action="store_true", help="also stream to a Rerun viewer if possible")
     p.add_argument("--controller", default=None, help="override [controller].motion (blueprint)")
@@ -311,8 +312,9 @@ def cmd_record(args: argparse.Namespace) -> int:
     except (ScenarioError, RecordingPathError) as exc:
         print(f"formation record: {exc}", file=sys.stderr)
         return 2
+    bus_config = _bus_config(args, scenario)
     report = run_recorder_process(
-        scenario, args.run_id, args.out, view=args.view, bus_config=_bus_config(args, scenario),
+        scenario, run_of(args.run_id, bus_config), args.out, view=args.view, bus_config=bus_config,
         quiet_s=args.quiet_s, finish_timeout_s=args.finish_timeout_s,
         ready=_say,
     )  # fmt: skip

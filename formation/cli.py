@@ -177,7 +177,8 @@ def _add_run(sub) -> None:
                    help="client mode: every process connects to this Zenoh router endpoint")  # fmt: skip
     p.add_argument("--attach", action="store_true",
                    help="start no processes: coordinate a plant and agents started elsewhere")  # fmt: skip
-    p.add_argument("--run-id", default=None, help="the run id (default: a new one)")
+    p.add_argument("--run-id", default=None,
+                   help="the run id (default: the one --credentials are for, else a new one)")  # fmt: skip
     p.add_argument("--summary", type=Path, default=None, help="write the summary JSON here")
     p.add_argument("--plots", type=Path, default=None, help="write the figures into this folder")
     p.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<name>)")
@@ -320,7 +321,8 @@ def _run_with_progress(args, scenario: Scenario, seed: int, record: Path | None,
 def _add_node(sub, name: str, help_: str) -> argparse.ArgumentParser:
     p = sub.add_parser(name, help=help_)
     _add_scenario_args(p)
-    p.add_argument("--run-id", required=True, help="the run this process belongs to")
+    p.add_argument("--run-id", default=None,
+                   help="the run this process belongs to (default: the credentials' run)")  # fmt: skip
     p.add_argument("--connect", default=None, help="peer mode: join through this endpoint")
     p.add_argument("--listen", default=None, help="peer mode: be the hub on this endpoint")
     p.add_argument("--router", default=None, help="client mode: connect to this router")
@@ -332,16 +334,18 @@ def _add_node(sub, name: str, help_: str) -> argparse.ArgumentParser:
 
 def _node_options(args: argparse.Namespace, scenario: Scenario):
     from bus.keys import check_run
-    from bus.topology import process_config
+    from bus.topology import process_config, run_of
     from formation.nodes import NodeOptions
 
-    check_run(args.run_id)
+    if args.run_id is not None:
+        check_run(args.run_id)
     seed = scenario.seed if args.seed is None else args.seed
     role = "plant" if args.command == "plant" else f"agent/{args.id}"
     creds = str(args.credentials.resolve()) if args.credentials else None
     bus = process_config(args.connect, args.router, args.listen, scenario.bus, creds, role,
                          run_id=args.run_id)  # fmt: skip
-    return NodeOptions(args.run_id, bus, seed, scenario.runtime.clock, args.publish_telemetry)
+    run_id = run_of(args.run_id, bus)  # --run-id, else the one the credentials are for
+    return NodeOptions(run_id, bus, seed, scenario.runtime.clock, args.publish_telemetry)
 
 
 def _plant(args: argparse.Namespace) -> int:

@@ -3,7 +3,9 @@
 ``FORMATION_ZENOH_SECURE=1`` once ran the team unprotected (the launcher was secure only by
 ``--secure``, ``--credentials`` or ``[bus] secure``), and ``_MODE``, ``_LISTEN``, ``_CONNECT``
 were ignored. Now each is honoured as its flag or ``[bus]`` key, or refused in one line naming
-it (formation.placement, bus.topology.security_of). Most tests check the launcher's decision
+it (formation.placement, bus.topology.security_of). Credentials given without ``--run-id`` were
+refused ("credentials are for run X, not Y"): their run is the run now, for ``formation run``
+and a hand-started plant, agent or recorder. Most tests check the launcher's decision
 without starting anything; one short run checks that the children really run secure (their
 links to the launcher carry their roles' certificates), on 127.0.0.1 with fresh ports.
 """
@@ -18,7 +20,9 @@ from bus import keys
 from bus.security import RunCredentials, common_name, team_roles
 from bus.session import ENV_PREFIX, BusConfig, BusConfigError
 from bus.topology import loopback_endpoint, process_config
+from dashboards.recording import RecorderReport
 from formation import summary as summary_mod
+from formation.cli import main
 from formation.launcher import Launcher, LaunchOptions, scenario_args
 from formation.scenario import load
 
@@ -146,6 +150,89 @@ def test_a_hand_started_process_asked_for_secure_mode_never_joins_unprotected(mo
         process_config(hub, None, None, None, role="agent/2")
 
 
+# --------------------------------------------------------------------------- the run id
+
+
+@pytest.mark.parametrize("by", ["--credentials", "FORMATION_ZENOH_CREDENTIALS"])
+def test_given_credentials_name_the_run_when_no_run_id_is_given(tmp_path, monkeypatch, creds,
+                                                                by):  # fmt: skip
+    """``formation run --credentials DIR`` (or the variable) without ``--run-id`` once made a
+    new run id and then refused the credentials ("credentials are for run X, not Y"): the run
+    is the one they are for (their credentials.json), for the launcher and every child."""
+    if by == "--credentials":
+        la = launcher(tmp_path, credentials=str(creds.folder))
+    else:
+        env_of(monkeypatch, CREDENTIALS=str(creds.folder), ROLE="launcher")
+        la = launcher(tmp_path)
+    assert la.run_id == RUN and la.credentials == str(creds.folder.resolve())
+    assert la.own_cfg.credentials is not None and la.own_cfg.credentials.run_id == RUN
+    for role in la.roles():
+        argv = la._argv(role)
+        assert argv[argv.index("--run-id") + 1] == RUN, role
+    assert not (tmp_path / "credentials").exists()  # none made: the given ones are used
+
+
+@pytest.mark.parametrize("command", ["plant", "agent", "record"])
+def test_a_hand_started_process_without_run_id_is_in_its_credentials_run(tmp_path, monkeypatch,
+                                                                         capsys, creds,
+                                                                         command):  # fmt: skip
+    """``formation plant|agent|record --credentials DIR`` needed ``--run-id`` as well (argparse
+    refused it without): the run is the credentials' run, as for ``formation run``; without
+    credentials ``--run-id`` is still needed, in one line."""
+    from dashboards import recorder_process
+    from formation import agent_node, plant_node
+
+    seen: list[str] = []
+
+    def node(scenario, *args):
+        seen.append(args[-1].run_id)  # (scenario, opts) or (scenario, id, opts)
+        return 0
+
+    def recorder(scenario, run_id, out, **kw):
+        seen.append(run_id)
+        return RecorderReport(run_id, str(out), "stop", {})
+
+    monkeypatch.setattr(plant_node, "run_plant", node)
+    monkeypatch.setattr(agent_node, "run_agent", node)
+    monkeypatch.setattr(recorder_process, "run_recorder_process", recorder)
+    hub = loopback_endpoint(secure=True)
+    argv = {
+        "plant": ["plant", "paper", "--connect", hub],
+        "agent": ["agent", "paper", "--id", "1", "--connect", hub],
+        "record": ["record", "paper", "--connect", hub, "--out", str(tmp_path / "r.rrd")],
+    }[command]
+    assert main([*argv, "--credentials", str(creds.folder)]) == 0
+    role = {"plant": "plant", "agent": "agent/1", "record": "recorder"}[command]
+    env_of(monkeypatch, CREDENTIALS=str(creds.folder), ROLE=role)
+    assert main(argv) == 0
+    assert seen == [RUN, RUN]
+    capsys.readouterr()
+    monkeypatch.delenv(ENV_PREFIX + "CREDENTIALS")
+    monkeypatch.delenv(ENV_PREFIX + "ROLE")
+    plain = [loopback_endpoint() if a == hub else a for a in argv]
+    assert main(plain) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"formation {command}: --run-id is required (or the run's credentials, which "
+                   "name it: --credentials DIR, or FORMATION_ZENOH_CREDENTIALS with "
+                   "FORMATION_ZENOH_ROLE)"]  # fmt: skip
+
+
+@pytest.mark.parametrize("command", ["run", "plant", "agent", "record"])
+def test_a_run_id_the_credentials_are_not_for_is_one_line_naming_both(tmp_path, capsys, creds,
+                                                                     command):  # fmt: skip
+    """A ``--run-id`` that is not the credentials' run is refused before anything joins."""
+    hub = loopback_endpoint(secure=True)
+    argv = {
+        "run": ["run", "paper", "--out", str(tmp_path / "run"), "--no-record"],
+        "plant": ["plant", "paper", "--connect", hub],
+        "agent": ["agent", "paper", "--id", "1", "--connect", hub],
+        "record": ["record", "paper", "--connect", hub, "--out", str(tmp_path / "r.rrd")],
+    }[command]
+    assert main([*argv, "--credentials", str(creds.folder), "--run-id", "other"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"formation {command}: credentials are for run {RUN!r}, not 'other'"]
+
+
 # --------------------------------------------------------------------------- placement
 
 
@@ -202,20 +289,25 @@ def test_a_placement_formation_run_cannot_take_is_refused_naming_it(tmp_path, mo
 # --------------------------------------------------------------------------- a real run
 
 
-@pytest.mark.parametrize("by", ["SECURE", "CREDENTIALS"])
+@pytest.mark.parametrize("by", ["SECURE", "CREDENTIALS", "--credentials"])
 def test_a_run_made_secure_by_the_environment_is_secure_in_every_child(tmp_path, monkeypatch,
                                                                        creds, by):  # fmt: skip
     """Every child's link to the launcher authenticates with its role's certificate of the
     run's CA; the environment's tls/ LISTEN is the hub; the children, placed by flags, do not
     inherit the variables (ROLE=launcher would be refused by each); the summary says the run
-    was secure and what asked for it."""
+    was secure and what asked for it. ``--credentials`` without ``--run-id``: the run is the
+    one the credentials are for (it was refused before it started)."""
     hub = loopback_endpoint(secure=True)
     if by == "SECURE":
         env_of(monkeypatch, SECURE="1", LISTEN=hub)
         la, asked = launcher(tmp_path, duration=0.2), f"{ENV_PREFIX}SECURE=1"
-    else:
+    elif by == "CREDENTIALS":
         env_of(monkeypatch, CREDENTIALS=str(creds.folder), ROLE="launcher", LISTEN=hub)
         la, asked = launcher(tmp_path, duration=0.2, run_id=RUN), f"{ENV_PREFIX}CREDENTIALS"
+    else:
+        env_of(monkeypatch, LISTEN=hub)
+        la, asked = launcher(tmp_path, duration=0.3, credentials=str(creds.folder)), by
+        assert la.run_id == RUN
     seen: dict[str, set[str]] = {}
 
     def on_started(session, run_id):
@@ -226,6 +318,7 @@ def test_a_run_made_secure_by_the_environment_is_secure_in_every_child(tmp_path,
     assert seen["links"] == {common_name(la.run_id, r) for r in la.roles()}
     procs = result.extra["processes"]
     assert all(code == 0 for code in procs["exit_codes"].values()), procs["exit_codes"]
+    assert procs["run_id"] == la.run_id
     assert procs["secure"] is True and procs["credentials"] == la.credentials
     assert procs["secure_by"] == [asked]
     text = summary_mod.text(summary_mod.build(la.scenario, result, "processes", 0, "lockstep"))
