@@ -116,6 +116,33 @@ def world_points(points: np.ndarray, heading: float) -> np.ndarray:
     return points @ rotation(heading).T
 
 
+PAPER_TEAM = 3  # the team the paper switches to a line (section 4); "auto" follows it up to here
+AVOID_RULES = ("smallest", "auto")  # [switching] avoid besides a formation's name
+
+
+def avoid_formation(formations: list[Formation], reference: int, avoid: int | str, n: int) -> int:
+    """The formation a team of ``n`` holds while obstacles are detected (``[switching]
+    avoid``): a formation's index; ``"smallest"``, the least basic area, the paper's rule
+    ("the reference formation will switch to the minimum basic area formation when
+    encountering obstacles", section 3, before eq. 7); or ``"auto"`` (the default), that
+    rule for teams of up to :data:`PAPER_TEAM` robots and the reference formation for
+    larger ones.
+
+    Why "auto": the paper switches because "the reasonable contraction transformation
+    formation is beneficial to the obstacle avoidance of the whole MAS", for its three
+    robots. For five and eight it is not: a line reorders the team along its heading by up
+    to half its length (10.5 m for eight robots 3 m apart), which takes 10-18 s at the
+    speed left above the target's, so the team meets the obstacle mid-reshuffle and
+    re-forms late. Measured on 24 random scenes of 5 and 8 robots
+    (``experiments/probe_safety.py --random 30``, docs/safety.md "Round 7"): 9 pass with the
+    switch, 17 without, and the contacts drop from 8 to 1."""
+    if isinstance(avoid, int):
+        return avoid
+    if avoid == "auto" and n > PAPER_TEAM:
+        return reference
+    return smallest_area(formations, n)
+
+
 def smallest_area(formations: list[Formation], n: int) -> int:
     """Index of the formation with the least basic area (ties: the narrowest)."""
 

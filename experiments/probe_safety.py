@@ -7,6 +7,8 @@
     .venv/bin/python experiments/probe_safety.py --set protocol.cbf.lag_s=0.8   # a variant
     .venv/bin/python experiments/probe_safety.py --set protocol.passage=trail   # ordered passage
     .venv/bin/python experiments/probe_safety.py --trace 1 45.4 46.3 dense_gap15_j  # robot 1
+    .venv/bin/python experiments/probe_safety.py --jobs 2 --random 30 --random-seed 2 \
+        --json rows.json      # 30 scenes drawn at random instead (random_cases)
 
 The cases: a head-on obstacle of radius 1-4 m; a U of walls (a trap: the local minimum of
 the fields, open towards the team); head-on and offset obstacles approached at
@@ -73,7 +75,6 @@ shape = "line"
 spacing_m = 3.0
 [switching]
 reference = "triangle"
-avoid = "smallest"
 hold_s = 3.0
 """
 
@@ -167,6 +168,50 @@ def cases() -> list[Case]:
                     duration=75.0))  # fmt: skip
     out.append(Case("eight_dense_gap16", "8 robots, staggered r 0.8 m, gaps 1.6 m",
                     staggered(26.0, 3, 1.6, 0.8), n=8, duration=80.0))  # fmt: skip
+    return out
+
+
+FAMILIES = ("head", "offset", "dense")
+
+
+def random_cases(count: int, seed: int) -> list[Case]:
+    """``count`` cases drawn at random (``seed``), the families in turn: a head-on disc of
+    radius 1-4 m; three discs of radius 0.8-1.6 m offset up to 2.5 m from the path; a
+    staggered field of 2-5 columns whose gaps (1.3-2.0 m, less the jitter, never below
+    1.25 m) all pass a robot with the filter's margin. Teams of 3, 5 or 8 at 0.8-1.5 m/s
+    from any heading. Each lasts until the target is past the obstacles with the whole
+    team, plus 40 s (15 s of the issue's check and 25 s to re-form in)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(count):
+        family = FAMILIES[k % len(FAMILIES)]
+        n = int(rng.choice((3, 5, 8)))
+        speed = round(float(rng.uniform(0.8, 1.5)), 2)
+        heading = round(float(rng.uniform(0.0, 360.0)), 1)
+        if family == "head":
+            r = round(float(rng.uniform(1.0, 4.0)), 2)
+            obstacles = ((round(18.0 + r + float(rng.uniform(0, 6)), 2),
+                          round(float(rng.uniform(-0.5, 0.5)), 2), r),)  # fmt: skip
+            what = f"head-on r {r:g} m"
+        elif family == "offset":
+            obstacles = tuple(
+                (round(x + float(rng.uniform(-2, 2)), 2), round(float(rng.uniform(-2.5, 2.5)), 2),
+                 round(float(rng.uniform(0.8, 1.6)), 2))
+                for x in (22.0, 34.0, 46.0)
+            )  # fmt: skip
+            what = "three discs offset from the path"
+        else:
+            gap = float(rng.uniform(1.3, 2.0))
+            jitter = float(rng.uniform(0.0, min(0.2, gap - 1.25)))
+            r = float(rng.uniform(0.5, 0.9))
+            columns, rows = int(rng.integers(2, 6)), int(rng.integers(3, 6))
+            obstacles = staggered(24.0, columns, round(gap, 2), round(r, 2), rows=rows,
+                                  seed=int(rng.integers(1 << 30)), jitter=round(jitter, 2))  # fmt: skip
+            what = f"staggered {columns}x{rows}, r {r:.2f} m, gaps {gap:.2f} m +- {jitter:.2f}"
+        end = max(x + r for x, _, r in obstacles)
+        duration = round(end / speed + 1.5 * (n - 1) / speed + 40.0)
+        out.append(Case(f"r{seed}_{k:02d}_{family}_n{n}", what, obstacles, heading=heading,
+                        speed=speed, n=n, duration=float(duration)))  # fmt: skip
     return out
 
 
@@ -267,11 +312,16 @@ def main(argv: list[str] | None = None) -> int:
                     help="print every contact event (time, robot, what, approach speed)")  # fmt: skip
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a scenario key in every case, e.g. protocol.turn_guard=none")  # fmt: skip
+    ap.add_argument("--random", type=int, default=0, metavar="N",
+                    help="N cases drawn at random instead of the fixed ones (see --random-seed)")  # fmt: skip
+    ap.add_argument("--random-seed", type=int, default=1)
+    ap.add_argument("--json", type=Path, default=None, help="write the rows here")
     ap.add_argument("--trace", nargs=3, metavar=("ROBOT", "T0", "T1"), type=float,
                     help="print one robot's reference chain every protocol tick (runs in this "
                          "process)")  # fmt: skip
     args = ap.parse_args(argv)
-    every = {c.name: c for c in cases()}
+    drawn = random_cases(args.random, args.random_seed) if args.random else cases()
+    every = {c.name: c for c in drawn}
     try:
         overrides = dict(parse_set(item) for item in args.set)
         if overrides:  # a wrong key or value: one line now, not a traceback per worker
@@ -305,6 +355,14 @@ def main(argv: list[str] | None = None) -> int:
            or not r["worst_after_15s_m"] < 0.5]  # fmt: skip
     print(f"\n{len(rows) - len(bad)}/{len(rows)} pass" + (f"; failing: {', '.join(bad)}"
                                                           if bad else ""))  # fmt: skip
+    if args.random:
+        for family in FAMILIES:
+            mine = [r["scene"] for r in rows if f"_{family}_" in r["scene"]]
+            print(f"  {family}: {sum(m not in bad for m in mine)}/{len(mine)} pass")
+    if args.json:
+        import json
+
+        args.json.write_text(json.dumps(rows, indent=1, default=float))
     return 0
 
 

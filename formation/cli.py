@@ -381,8 +381,18 @@ def _check(args: argparse.Namespace) -> int:
     sc = load(args.scenario)
     for warning in check_warnings(sc):
         print(f"{sc.source}: warning: {warning}")
-    print(f"{sc.source}: ok ({sc.n_agents} robots, {sc.duration:g} s, {sc.controller})")
+    print(f"{sc.source}: ok ({sc.n_agents} robots, {sc.duration:g} s, {sc.controller}; "
+          f"{switching_text(sc)})")  # fmt: skip
     return 0
+
+
+def switching_text(sc: Scenario) -> str:
+    """What the team does when obstacles are detected, as [switching] resolved for its size."""
+    cfg = sc.agents[0]
+    ref, avoid = cfg.formations[cfg.reference_formation], cfg.formations[cfg.avoid_formation]
+    if avoid is ref:
+        return f"keeps its {ref.name} near obstacles"
+    return f"switches from {ref.name} to {avoid.name} near obstacles"
 
 
 def check_warnings(sc: Scenario) -> list[str]:

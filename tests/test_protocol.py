@@ -3,7 +3,16 @@
 import numpy as np
 import pytest
 
-from agents.formations import Formation, circle, grid, hull_area, line, smallest_area, wedge
+from agents.formations import (
+    Formation,
+    avoid_formation,
+    circle,
+    grid,
+    hull_area,
+    line,
+    smallest_area,
+    wedge,
+)
 from agents.graph import adjacency
 from agents.protocol import (
     assign,
@@ -103,6 +112,16 @@ def test_formations_and_their_areas():
         assert dist.min() >= 2.0 - 1e-9
     forms = [Formation("triangle", "wedge", 4.0), Formation("line", "line", 3.0)]
     assert smallest_area(forms, 3) == 1
+
+
+def test_auto_switches_the_papers_team_of_three_and_keeps_larger_teams_in_formation():
+    forms = [Formation("triangle", "wedge", 4.0), Formation("line", "line", 3.0)]
+    assert avoid_formation(forms, 0, "auto", 3) == 1  # the paper's rule (section 4)
+    assert avoid_formation(forms, 0, "auto", 2) == 1
+    assert avoid_formation(forms, 0, "auto", 4) == 0  # the reference: no switch
+    assert avoid_formation(forms, 0, "auto", 8) == 0
+    assert avoid_formation(forms, 0, "smallest", 8) == 1  # asked for explicitly
+    assert avoid_formation(forms, 1, 0, 8) == 0  # a formation named in [switching]
 
 
 def test_graphs():

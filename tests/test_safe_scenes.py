@@ -188,3 +188,46 @@ def test_a_robot_backing_along_an_offset_disc_turns_round_without_touching_it(tm
     assert s["min_clearance_m"] > 0.1 and r["worst_after_15s_m"] < 0.5
     s_off, _ = run_probe(tmp_path, "offset_h120_v1.5", **{"protocol.turn_plan": "none"})
     assert s_off["collisions"] >= 1  # the key is what makes the difference
+
+
+TEAM8 = """
+[scenario]
+duration_s = 40.0
+[timing]
+control_period_s = 0.005
+physics_dt_s = 0.005
+formation_period_s = 0.05
+[team]
+count = 8
+layout = "grid"
+spacing_m = 2.4
+center = [-4.0, 0.0]
+[controller]
+motion = "lqr"
+[formations.triangle]
+shape = "wedge"
+spacing_m = 3.0
+[formations.line]
+shape = "line"
+spacing_m = 3.0
+[target]
+speed_m_s = 1.0
+heading = 0.0
+[[obstacles]]
+center = [16.0, 0.3]
+radius_m = 2.0
+"""
+
+
+def test_a_team_of_eight_keeps_its_wedge_round_an_obstacle_and_re_forms(tmp_path):
+    """[switching] avoid = "auto" (the default) keeps a team larger than the paper's three in
+    its formation: no 21 m reshuffle into a line at the obstacle (docs/model.md)."""
+    p = tmp_path / "eight.toml"
+    p.write_text(TEAM8)
+    sc = load(p)
+    result = run_inprocess(sc, 0)
+    s, h = summary_mod.build(sc, result, "inprocess", 0), result.history.arrays()
+    assert (h["formations"] == 0).all() and s["formation_switches"] == []
+    assert s["collisions"] == 0 and s["stalled_at_end"] == [] and s["fallen"] == 0
+    assert (h["positions"][-1, :, 0] > 16.0 + 2.0).all()  # every robot is past it
+    assert worst_error_after(h, 35.0) < 0.5

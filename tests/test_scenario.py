@@ -395,6 +395,37 @@ def test_target_waypoints_errors_name_the_key(tmp_path):
     assert "target.waypoints: corner radius 9 m does not fit leg 0" in msg and "\n" not in msg
 
 
+def _team(tmp_path, count: int, switching: str = "") -> Path:
+    """The paper's scenario with a generated team of ``count`` and ``switching`` lines."""
+    text = PAPER.split("[[robots]]")[0] + f'\n[team]\ncount = {count}\nlayout = "grid"\n'
+    rest = PAPER.split("[target]", 1)[1].join(["[target]", ""])
+    if switching:
+        rest = rest.replace('avoid = "smallest"', switching)
+    else:
+        rest = "\n".join(line for line in rest.splitlines() if not line.startswith("avoid ="))
+    p = tmp_path / f"team{count}.toml"
+    p.write_text(text + "spacing_m = 3.0\n" + rest)
+    return p
+
+
+def test_switching_avoid_defaults_to_auto_the_papers_line_for_three_robots_only(tmp_path, capsys):
+    from formation.cli import main
+
+    names = ["triangle", "line"]
+    for count, want in ((3, "line"), (5, "triangle"), (8, "triangle")):
+        cfg = load(_team(tmp_path, count)).agents[0]
+        assert names[cfg.avoid_formation] == want, count
+    assert load(_team(tmp_path, 8, 'avoid = "smallest"')).agents[0].avoid_formation == 1
+    assert load(_team(tmp_path, 8, 'avoid = "line"')).agents[0].avoid_formation == 1
+    assert load(_team(tmp_path, 3, 'avoid = "triangle"')).agents[0].avoid_formation == 0
+    msg = bad(tmp_path, PAPER.replace('avoid = "smallest"', 'avoid = "never"'))
+    assert "switching.avoid" in msg and "auto" in msg and "smallest" in msg
+    assert main(["check", str(_team(tmp_path, 5))]) == 0
+    assert "keeps its triangle near obstacles" in capsys.readouterr().out
+    assert main(["check", "paper"]) == 0
+    assert "switches from triangle to line near obstacles" in capsys.readouterr().out
+
+
 def test_check_warns_about_starts_inside_walls_and_obstacles(tmp_path):
     from formation.cli import check_warnings
 

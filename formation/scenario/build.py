@@ -20,7 +20,7 @@ import numpy as np
 import formation.scenario.sections as sec
 from agents.config import AgentConfig, ProtocolParams
 from agents.design import gain
-from agents.formations import smallest_area
+from agents.formations import avoid_formation
 from agents.graph import adjacency
 from agents.motion import MotionSpec
 from agents.target import TargetPath
@@ -183,9 +183,7 @@ def build_system(
     A, B = linear_model(robot.params)
     K = gain(control.gains, A, B)
     A_graph = adjacency(graph.kind, n)
-    avoid = switching.avoid
-    if avoid is None:
-        avoid = smallest_area(list(switching.formations), n)
+    avoid = avoid_formation(list(switching.formations), switching.reference, switching.avoid, n)
     path = TargetPath(
         target.start,
         (target.speed_m_s * math.cos(target.heading_rad),

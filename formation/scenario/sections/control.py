@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 from agents.config import ProtocolParams
 from agents.dob import DOBParams
-from agents.formations import SHAPES, Formation
+from agents.formations import AVOID_RULES, SHAPES, Formation
 from agents.graph import KINDS
 from agents.l1 import L1Params
 from agents.motion import CONTROLLERS, PIDGains
@@ -35,7 +35,7 @@ __all__ = ["CONTROLLERS", "Control", "Graph", "Switching"]
 class Switching:
     formations: tuple[Formation, ...]
     reference: int
-    avoid: int | None  # None: the smallest-area formation for the team size
+    avoid: int | str  # a formation's index, or a rule for the team size (AVOID_RULES)
     hold_s: float
 
 
@@ -61,11 +61,11 @@ def read_formations(ft: Table, sw: Table) -> Switching:
         formations = [Formation("triangle", "wedge", 4.0, 120.0), Formation("line", "line", 3.0)]
     names = [f.name for f in formations]
     ref = sw.get("reference", str, names[0], one_of(names))
-    avoid = sw.get("avoid", str, "smallest", one_of((*names, "smallest")))
+    avoid = sw.get("avoid", str, "auto", one_of((*names, *AVOID_RULES)))
     hold = sw.number("hold_s", 3.0, non_negative)
     sw.done()
     return Switching(tuple(formations), names.index(ref),
-                     None if avoid == "smallest" else names.index(avoid), hold)  # fmt: skip
+                     avoid if avoid in AVOID_RULES else names.index(avoid), hold)  # fmt: skip
 
 
 @dataclass(frozen=True)
