@@ -73,7 +73,9 @@ def test_a_robot_boxed_in_a_dense_field_follows_a_route_as_processes_too(tmp_pat
     case = next(c for c in cases() if c.name == "five_dense_h200_v1.5")
     path = tmp_path / "five.toml"
     path.write_text(toml(case, "lqr", 0))
-    sc = load(path, {"scenario.duration_s": 45.0})
+    # The line the team of five files into (as before [switching] avoid = "auto") is what
+    # boxes a robot in this field.
+    sc = load(path, {"scenario.duration_s": 45.0, "switching.avoid": "smallest"})
     rows: list[Telemetry] = []
     ref = run_inprocess(sc, 0, telemetry=rows.append)
     col = tm.PROTOCOL_COLUMNS.index("navigation")
