@@ -322,7 +322,7 @@ class RobotAgent:
         self._assignment_formation = self.formation
 
     def _switch_formation(self, t: float, detections) -> None:
-        """To the least-area formation on any detection, back after ``switch_hold`` s."""
+        """To ``cfg.avoid_formation`` on any detection, back after ``switch_hold`` s."""
         cfg = self.cfg
         if detections is not None:
             detecting = any(row[DET_KIND] in OBSTACLE_KINDS for row in detections)

@@ -138,6 +138,9 @@ def avoid_formation(formations: list[Formation], reference: int, avoid: int | st
     switch, 17 without, and the contacts drop from 8 to 1."""
     if isinstance(avoid, int):
         return avoid
+    if avoid not in AVOID_RULES:
+        raise ValueError(f"switching.avoid: a formation's index or one of {AVOID_RULES}, "
+                         f"got {avoid!r}")  # fmt: skip
     if avoid == "auto" and n > PAPER_TEAM:
         return reference
     return smallest_area(formations, n)

@@ -5,7 +5,8 @@
     .venv/bin/python experiments/probe_safety.py --jobs 2 --controller l1
     .venv/bin/python experiments/probe_safety.py head_r3 dense_gap13   # some cases
     .venv/bin/python experiments/probe_safety.py --set protocol.cbf.lag_s=0.8   # a variant
-    .venv/bin/python experiments/probe_safety.py --set protocol.passage=trail   # ordered passage
+    .venv/bin/python experiments/probe_safety.py --set protocol.passage=trail \
+        --set switching.avoid=smallest     # ordered passage (it follows the line)
     .venv/bin/python experiments/probe_safety.py --trace 1 45.4 46.3 dense_gap15_j  # robot 1
     .venv/bin/python experiments/probe_safety.py --jobs 2 --random 30 --random-seed 2 \
         --json rows.json      # 30 scenes drawn at random instead (random_cases)

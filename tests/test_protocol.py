@@ -122,6 +122,8 @@ def test_auto_switches_the_papers_team_of_three_and_keeps_larger_teams_in_format
     assert avoid_formation(forms, 0, "auto", 8) == 0
     assert avoid_formation(forms, 0, "smallest", 8) == 1  # asked for explicitly
     assert avoid_formation(forms, 1, 0, 8) == 0  # a formation named in [switching]
+    with pytest.raises(ValueError, match="switching.avoid"):
+        avoid_formation(forms, 0, "triangle", 8)  # a name, not resolved to its index
 
 
 def test_graphs():

@@ -420,10 +420,31 @@ def test_switching_avoid_defaults_to_auto_the_papers_line_for_three_robots_only(
     assert load(_team(tmp_path, 3, 'avoid = "triangle"')).agents[0].avoid_formation == 0
     msg = bad(tmp_path, PAPER.replace('avoid = "smallest"', 'avoid = "never"'))
     assert "switching.avoid" in msg and "auto" in msg and "smallest" in msg
+    reserved = PAPER.replace("[formations.line]", "[formations.auto]").replace(
+        'avoid = "smallest"', 'avoid = "auto"'
+    )
+    assert "formations.auto: is a rule of [switching] avoid" in bad(tmp_path, reserved)
     assert main(["check", str(_team(tmp_path, 5))]) == 0
     assert "keeps its triangle near obstacles" in capsys.readouterr().out
     assert main(["check", "paper"]) == 0
     assert "switches from triangle to line near obstacles" in capsys.readouterr().out
+
+
+def test_trail_passage_is_refused_for_a_team_that_does_not_switch_to_a_line(tmp_path):
+    trail = '\n[protocol]\npassage = "trail"\n'
+    assert load(_team(tmp_path, 3)).agents[0].protocol.passage == "none"
+    p = _team(tmp_path, 3)
+    p.write_text(p.read_text() + trail)
+    assert load(p).agents[0].protocol.passage == "trail"  # the paper's team files into a line
+    p = _team(tmp_path, 5)
+    p.write_text(p.read_text() + trail)
+    with pytest.raises(ScenarioError) as exc:
+        load(p)
+    msg = str(exc.value)
+    assert "protocol.passage" in msg and "team of 5 keeps its triangle" in msg and str(p) in msg
+    p = _team(tmp_path, 5, 'avoid = "smallest"')
+    p.write_text(p.read_text() + trail)
+    assert load(p).agents[0].protocol.passage == "trail"
 
 
 def test_check_warns_about_starts_inside_walls_and_obstacles(tmp_path):

@@ -138,6 +138,12 @@ def read_sections(data: dict[str, Any], source: str) -> Sections:
     if target.informed is not None and max(target.informed) >= n:
         raise top.fail("target", f"informed: robot {max(target.informed)} is not in a team of {n}")
     graph = sec.read_graph(top.table("graph"))
+    switching = sec.read_formations(top.table("formations"), top.table("switching"))
+    # The formation held near obstacles, for this team's size: resolved once, here.
+    switching = dataclasses.replace(switching, avoid=avoid_formation(
+        list(switching.formations), switching.reference, switching.avoid, n))  # fmt: skip
+    protocol = sec.read_protocol(top.table("protocol"), graph.radius_m, timing.formation_period_s)
+    _check_passage(top, protocol, switching, n)
     sections = Sections(
         meta=meta,
         timing=timing,
@@ -146,14 +152,12 @@ def read_sections(data: dict[str, Any], source: str) -> Sections:
         starts=starts,
         obstacles=sec.read_obstacles(top.tables("obstacles")),
         walls=np.array(sec.read_walls(top.tables("walls")), dtype=float).reshape(-1, 5),
-        switching=sec.read_formations(top.table("formations"), top.table("switching")),
+        switching=switching,
         graph=graph,
         control=sec.read_control(
             top.table("controller"), top.table("l1"), top.table("pid"), top.table("dob")
         ),
-        protocol=sec.read_protocol(
-            top.table("protocol"), graph.radius_m, timing.formation_period_s
-        ),  # fmt: skip
+        protocol=protocol,
         uncertainty=sec.read_uncertainty(top.table("uncertainty")),
         faults=sec.read_faults(top.table("faults"), n, meta.duration_s),
         firmware=sec.read_firmware(top.table("firmware"), timing.control_period_s),
@@ -162,6 +166,21 @@ def read_sections(data: dict[str, Any], source: str) -> Sections:
     )
     top.done()
     return sections
+
+
+def _check_passage(top: Table, protocol: ProtocolParams, switching: sec.Switching, n: int) -> None:
+    """``passage = "trail"`` follows the line the team switches to near obstacles: refused
+    when this team keeps another formation there (it would do nothing)."""
+    avoid = switching.formations[int(switching.avoid)]
+    if protocol.passage == "trail" and (int(switching.avoid) == switching.reference
+                                        or avoid.shape != "line"):  # fmt: skip
+        held = "keeps its " + switching.formations[switching.reference].name
+        if int(switching.avoid) != switching.reference:
+            held = f"switches to {avoid.name}, a {avoid.shape}"
+        raise top.table("protocol").fail(
+            "passage", f'"trail" follows the line the team switches to near obstacles, but '
+            f'this team of {n} {held} ([switching] avoid): name a line there, or "smallest"'
+        )  # fmt: skip
 
 
 def build(data: dict[str, Any], source: str, overrides: dict[str, Any]) -> Scenario:
@@ -183,7 +202,7 @@ def build_system(
     A, B = linear_model(robot.params)
     K = gain(control.gains, A, B)
     A_graph = adjacency(graph.kind, n)
-    avoid = avoid_formation(list(switching.formations), switching.reference, switching.avoid, n)
+    avoid = int(switching.avoid)  # resolved for the team's size in read_sections
     path = TargetPath(
         target.start,
         (target.speed_m_s * math.cos(target.heading_rad),

@@ -42,6 +42,9 @@ class Switching:
 def read_formations(ft: Table, sw: Table) -> Switching:
     formations = []
     for name in ft.data:
+        if name in AVOID_RULES:  # [switching] avoid = "auto" must not mean two things
+            raise ft.fail(name, f"is a rule of [switching] avoid ({', '.join(AVOID_RULES)}); "
+                                "give the formation another name")  # fmt: skip
         f = ft.table(name)
         formations.append(
             Formation(
