@@ -13,7 +13,7 @@ agent's shares (measured: nothing arrived in 3 s).
 ``open_session`` returns before the mesh is complete: a sender waits with
 :func:`wait_matched` (or :func:`wait_for_peers`) before its first message.
 
-Client mode needs a router (:func:`run_router`), which does forward; every
+Client mode needs a router (:func:`bus.router.run_router`), which does forward; every
 process connects to it and nothing else listens.
 
 Secure mode (``secure=True`` with the run's ``credentials``, see
@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -60,6 +59,7 @@ import zenoh
 from bus.keys import BusKeyError, Channel, parse
 from bus.runtime import MAX_THREADS, claim_runtime
 from bus.security import CredentialsError, RunCredentials, SecureConfig
+from bus.sources import name_sources
 
 MODES = ("peer", "client", "router")
 ENV_PREFIX = "FORMATION_ZENOH_"
@@ -174,7 +174,7 @@ class BusConfig:
         SECURE=1.
         """
         env = os.environ if env is None else env
-        return (base or cls()).merged(_env_section(env), "env " + ENV_PREFIX)
+        return (base or cls())._replaced(_env_section(env), env_labels(env))
 
     @classmethod
     def resolve(
@@ -191,10 +191,16 @@ class BusConfig:
         :meth:`from_env`: the environment wins, as in :meth:`resolve`; errors name the variable."""
         if not set(names) <= set(TUNING):
             raise ValueError(f"with_env_tuning: {sorted(set(names) - set(TUNING))} not tuning")
-        cfg = self
-        for name, value in _env_values(os.environ if env is None else env, names).items():
-            cfg = cfg.merged({name: value}, ENV_PREFIX + name.upper())
-        return cfg
+        env = os.environ if env is None else env
+        return self._replaced(env_values(env, names), env_labels(env))
+
+    def _replaced(self, changes: Mapping[str, Any], labels: Mapping[str, str]) -> BusConfig:
+        """A copy with ``changes`` (values already parsed); a failed check names where the
+        values came from (``labels``, :func:`name_sources`)."""
+        try:
+            return replace(self, **changes)
+        except BusConfigError as exc:
+            raise BusConfigError(name_sources(str(exc), labels)) from None
 
     def with_credentials(
         self, folder: str | os.PathLike[str], role: str, run_id: str | None = None
@@ -294,19 +300,31 @@ class BusConfig:
 
 def _env_section(env: Mapping[str, str]) -> dict[str, Any]:
     """Every ``FORMATION_ZENOH_*`` variable set in ``env``, as :meth:`BusConfig.merged` takes it."""
-    return {**_env_values(env, tuple(_ENV_PARSERS)), **_env_credentials(env)}
+    return {**env_values(env, tuple(_ENV_PARSERS)), **_env_credentials(env)}
 
 
-def _env_values(env: Mapping[str, str], names: Sequence[str]) -> dict[str, Any]:
-    """The fields among ``names`` whose variable is set in ``env``: the one parser of each."""
+def env_values(env: Mapping[str, str], names: Sequence[str]) -> dict[str, Any]:
+    """The fields among ``names`` whose ``FORMATION_ZENOH_*`` variable is set in ``env``,
+    parsed by the one parser of each (errors name the variable)."""
     where = {name: ENV_PREFIX + name.upper() for name in names}
     return {name: _ENV_PARSERS[name](env[var], var) for name, var in where.items() if var in env}
 
 
+def env_labels(env: Mapping[str, str]) -> dict[str, str]:
+    """Field -> the ``FORMATION_ZENOH_*`` variable set in ``env`` it comes from (secure: what
+    asks for it, SECURE=1 or CREDENTIALS), for :func:`bus.sources.name_sources`."""
+    labels = {name: ENV_PREFIX + name.upper() for name in _ENV_PARSERS
+              if ENV_PREFIX + name.upper() in env and name != "secure"}  # fmt: skip
+    if env.get(ENV_PREFIX + "SECURE", "").strip().lower() in ("1", "true", "yes", "on"):
+        labels["secure"] = ENV_PREFIX + "SECURE=1"
+    elif ENV_PREFIX + "CREDENTIALS" in env:
+        labels["secure"] = ENV_PREFIX + "CREDENTIALS"
+    return labels
+
+
 def _env_credentials(env: Mapping[str, str]) -> dict[str, Any]:
     """CREDENTIALS + ROLE: load that role's credentials (and so imply SECURE)."""
-    folder = env.get(ENV_PREFIX + "CREDENTIALS", "").strip()
-    role = env.get(ENV_PREFIX + "ROLE", "").strip()
+    folder, role = (_not_empty(env, ENV_PREFIX + name) for name in ("CREDENTIALS", "ROLE"))
     if not folder and not role:
         return {}
     if not folder or not role:
@@ -321,6 +339,14 @@ def _env_credentials(env: Mapping[str, str]) -> dict[str, Any]:
     return {"secure": True, "credentials": creds}
 
 
+def _not_empty(env: Mapping[str, str], var: str) -> str:
+    """``env[var]`` stripped ("" if unset); set but empty is refused: unset it instead."""
+    value = env.get(var, "").strip()
+    if var in env and not value:
+        raise BusConfigError(f"{var} is set but empty: give it a value, or unset it")
+    return value
+
+
 def _int_text(raw: str, where: str) -> int:
     try:
         return int(raw)
@@ -332,9 +358,10 @@ def _bool_text(raw: str, where: str) -> bool:
     low = raw.strip().lower()
     if low in ("1", "true", "yes", "on"):
         return True
-    if low in ("0", "false", "no", "off", ""):
+    if low in ("0", "false", "no", "off"):
         return False
-    raise BusConfigError(f"{where}: must be 0/1 or true/false, got {raw!r}")
+    empty = " (empty: unset it instead)" if not low else ""
+    raise BusConfigError(f"{where}: must be 0/1 or true/false, got {raw!r}{empty}")
 
 
 def _endpoints_text(raw: str, where: str) -> list[str]:
@@ -523,11 +550,6 @@ def wait_matched(pub: zenoh.Publisher, timeout: float) -> bool:
         listener.undeclare()
 
 
-def router_config(listen_endpoint: str, **kw: Any) -> BusConfig:
-    """Router config listening on ``listen_endpoint``."""
-    return BusConfig(mode="router", listen=(listen_endpoint,), **kw)
-
-
 def wait_for_peers(session: zenoh.Session, count: int, timeout: float) -> bool:
     """Wait until ``session`` has at least ``count`` transports; False on timeout.
 
@@ -558,41 +580,3 @@ def wait_for_peers(session: zenoh.Session, count: int, timeout: float) -> bool:
         return True
     finally:
         listener.undeclare()
-
-
-def run_router(
-    listen_endpoint: str,
-    *,
-    lease_ms: int = DEFAULT_LEASE_MS,
-    stop: threading.Event | None = None,
-    ready: Any = None,
-    credentials: SecureConfig | str | os.PathLike | None = None,
-) -> None:
-    """Run a Zenoh router on ``listen_endpoint`` until ``stop`` is set.
-
-    Without ``stop``, runs until SIGTERM or SIGINT (main thread only).
-    ``ready`` (if given) is called once the router listens. With
-    ``credentials`` (role ``router``'s :class:`SecureConfig`, or the run's
-    credentials folder) it is a secure router: TLS only, and it enforces the
-    run's access control on everything it forwards. Bad credentials or
-    endpoints raise :class:`BusConfigError` before anything opens.
-    """
-    cfg = router_config(listen_endpoint, lease_ms=lease_ms, secure=credentials is not None)
-    cfg = cfg.with_env_tuning(names=("threads",))  # as in every process; the lease: --lease-ms
-    if isinstance(credentials, SecureConfig):
-        cfg = replace(cfg, credentials=credentials)
-    elif credentials is not None:
-        cfg = cfg.with_credentials(credentials, "router")
-    cfg.to_zenoh()  # refuse a bad configuration before installing signal handlers
-    stop = stop or _signal_event()
-    with open_session(cfg):
-        if ready is not None:
-            ready()
-        stop.wait()
-
-
-def _signal_event() -> threading.Event:
-    ev = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: ev.set())
-    return ev

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from bus.session import ENV_PREFIX, TUNING, BusConfig, BusConfigError
+from bus.sources import name_sources
 
 SECURE_VAR = ENV_PREFIX + "SECURE"
 CREDENTIALS_VAR = ENV_PREFIX + "CREDENTIALS"
@@ -147,19 +148,31 @@ def process_config(
     ``[bus]``, defaults if None) with the whole ``FORMATION_ZENOH_*`` environment over it; secure
     as ``role``, for ``run_id`` if given, with ``credentials`` (``--credentials``: the run's
     folder) or ``FORMATION_ZENOH_CREDENTIALS`` (:func:`credentials_of`)."""
+    secure_by = "--credentials" if credentials is not None else CREDENTIALS_VAR
     credentials = credentials_of(base, role, credentials)
     if credentials is not None and role is None:
         raise BusConfigError("secure mode needs the process's role for its credentials")
     secure = credentials is not None
     tuning = tuning_of(base)
-    if router:
-        cfg = client_config(router, secure=secure, **tuning)
-    elif connect:
-        cfg = member_config(connect, secure=secure, **tuning)
-    elif listen:
-        cfg = hub_config(listen, secure=secure, **tuning)
+    labels = {"connect": "--router" if router else "--connect", "listen": "--listen",
+              **({"secure": secure_by} if secure else {})}  # fmt: skip
+    if not (router or connect or listen):  # from_env's errors name their variables
+        try:
+            start = replace(base or BusConfig(), secure=secure)
+        except BusConfigError as exc:  # [bus]'s endpoints and secure mode
+            where = {**labels, "connect": "[bus] connect", "listen": "[bus] listen"}
+            raise BusConfigError(name_sources(str(exc), where)) from None
+        cfg = BusConfig.from_env(base=start)
     else:
-        cfg = BusConfig.from_env(base=replace(base or BusConfig(), secure=secure))
+        try:
+            if router:
+                cfg = client_config(router, secure=secure, **tuning)
+            elif connect:
+                cfg = member_config(connect, secure=secure, **tuning)
+            else:
+                cfg = hub_config(str(listen), secure=secure, **tuning)
+        except BusConfigError as exc:  # a flag's endpoint
+            raise BusConfigError(name_sources(str(exc), labels)) from None
     if credentials is not None and role is not None:
         return cfg.with_credentials(credentials, role, run_id=run_id)
     return cfg

@@ -38,7 +38,8 @@ from bus import keys
 from bus.endpoint import Fifo, MismatchError, Subscription
 from bus.liveliness import AliveEvent, AliveWatcher, declare_alive
 from bus.messages import Control, ControlKind, Telemetry, decode
-from bus.session import BusConfig, open_session
+from bus.security import CredentialsError
+from bus.session import BusConfig, BusConfigError, open_session
 from bus.topology import process_config, run_of
 from dashboards.recording import RecorderReport
 from dashboards.rrd import RecordingPathError, check_writable
@@ -309,12 +310,17 @@ def cmd_record(args: argparse.Namespace) -> int:
         if args.controller:
             scenario = scenario.with_controller(args.controller)
         check_writable(args.out)
-    except (ScenarioError, RecordingPathError) as exc:
+        if args.run_id is not None:
+            keys.check_run(args.run_id)
+        BusConfig.from_env()  # every FORMATION_ZENOH_* variable checked, as formation record
+        bus_config = _bus_config(args, scenario)
+        run_id = run_of(args.run_id, bus_config)  # --run-id, else the credentials'
+    except (ScenarioError, RecordingPathError, BusConfigError, CredentialsError,
+            keys.BusKeyError) as exc:  # fmt: skip
         print(f"formation record: {exc}", file=sys.stderr)
         return 2
-    bus_config = _bus_config(args, scenario)
     report = run_recorder_process(
-        scenario, run_of(args.run_id, bus_config), args.out, view=args.view, bus_config=bus_config,
+        scenario, run_id, args.out, view=args.view, bus_config=bus_config,
         quiet_s=args.quiet_s, finish_timeout_s=args.finish_timeout_s,
         ready=_say,
     )  # fmt: skip

@@ -4,7 +4,10 @@
     from formation.scenario import load
     summary = run(load("paper", {"faults.loss": 0.2}), seed=3)
 
-The summary is the ``formation.summary/1`` dict that ``formation run`` writes.
+The summary is the ``formation.summary/1`` dict that ``formation run`` writes. As processes,
+the run reads the ``FORMATION_ZENOH_*`` environment as ``formation run`` does
+(:mod:`formation.placement`); a sweep, which makes several such runs at once, refuses what they
+cannot share (:func:`formation.placement.refuse_for_sweeps`).
 """
 
 from __future__ import annotations

@@ -214,24 +214,52 @@ def _writable_folder(path: Path, flag: str) -> Path:
 
 def _run(args: argparse.Namespace) -> int:
     scenario = scenario_from_args(args)
+    place = _run_place(args, scenario)  # before any folder or child: a refusal leaves nothing
     from dashboards.figure_worker import figure_drawer
 
     # First, so that a child imports matplotlib on the other core while the run is set up and
     # goes on (issue 10's start-up).
     with figure_drawer() as figure_worker:
-        return _run_drawing(args, scenario, figure_worker)
+        return _run_drawing(args, scenario, figure_worker, place)
 
 
-def _run_drawing(args: argparse.Namespace, scenario: Scenario, figure_worker) -> int:
+# The flags that place or secure a run's bus: an in-process run has none.
+_BUS_FLAGS = (("--secure", "secure"), ("--credentials", "credentials"), ("--router", "router"),
+              ("--attach", "attach"))  # fmt: skip
+
+
+def _run_place(args: argparse.Namespace, scenario: Scenario):
+    """As processes: where they go and whether the run is secure (formation.placement), from
+    the flags, the environment and [bus]. In process: the bus flags refused (there is no bus),
+    the FORMATION_ZENOH_* variables (checked by main) said once not to be used."""
+    from formation.placement import bus_variables, run_place
+
+    if args.run_id is not None:
+        from bus.keys import check_run
+
+        check_run(args.run_id)
+    if args.mode == "processes":
+        creds = str(args.credentials) if args.credentials else None
+        return run_place(scenario.bus, router=args.router, secure=args.secure,
+                         credentials=creds, run_id=args.run_id)  # fmt: skip
+    given = [flag for flag, name in _BUS_FLAGS if getattr(args, name) not in (None, False)]
+    if given:
+        what = "to secure" if given[0] in ("--secure", "--credentials") else "to place"
+        raise UsageError(f"{given[0]}: an in-process run has no bus {what}; "
+                         "use --mode processes")  # fmt: skip
+    unused = bus_variables()
+    if unused:
+        print(f"formation run: {', '.join(unused)}: not used, an in-process run has no bus "
+              "(--mode processes uses them)", file=sys.stderr)  # fmt: skip
+    return None
+
+
+def _run_drawing(args: argparse.Namespace, scenario: Scenario, figure_worker, place) -> int:
     """``formation run`` with ``figure_worker`` started: the run, its summary and figures."""
     from formation import summary as summary_mod
     from formation.result import interruption_of
 
     seed = scenario.seed if args.seed is None else args.seed
-    if args.run_id is not None:
-        from bus.keys import check_run
-
-        check_run(args.run_id)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     out = args.out or Path("runs") / f"{stamp}-{scenario.name}-{scenario.controller}-s{seed}"
     out = _writable_folder(out, "--out")
@@ -244,7 +272,8 @@ def _run_drawing(args: argparse.Namespace, scenario: Scenario, figure_worker) ->
     progress = _progress()
     try:
         with progress:
-            result, clock = _run_with_progress(args, scenario, seed, record, out, progress)
+            result, clock = _run_with_progress(args, scenario, seed, record, out, progress,
+                                               place)  # fmt: skip
         return _finish(args, scenario, seed, result, clock, out, summary_path, figure_worker)
     except KeyboardInterrupt as exc:
         stop = interruption_of(exc)
@@ -287,7 +316,7 @@ def _finish(args: argparse.Namespace, scenario: Scenario, seed: int, result, clo
 
 
 def _run_with_progress(args, scenario: Scenario, seed: int, record: Path | None, out: Path,
-                       progress):  # fmt: skip
+                       progress, place=None):  # fmt: skip
     """The run itself, in process or as processes, reporting to ``progress``."""
     task = progress.add_task(scenario.name, total=scenario.ticks, sim=0.0, tps=0.0, rtf=0.0)
     t0 = time.perf_counter()
@@ -313,6 +342,7 @@ def _run_with_progress(args, scenario: Scenario, seed: int, record: Path | None,
         spawn=not args.attach, run_id=args.run_id, record=record is not None,
         record_path=str(record) if record else None, view=args.view, secure=args.secure,
         credentials=str(args.credentials) if args.credentials else None, credentials_dir=str(out),
+        place=place,
     )  # fmt: skip
     return run_processes(scenario, opts, progress=update), scenario.runtime.clock
 
@@ -444,7 +474,8 @@ def build_parser(everything: bool = True) -> argparse.ArgumentParser:
     check.add_argument("scenario", nargs="?", default=None)
     router = sub.add_parser("router", help="run a Zenoh router (for client-mode deployments)")
     router.add_argument("listen", help="endpoint to listen on, e.g. tcp/127.0.0.1:7447")
-    router.add_argument("--lease-ms", type=int, default=1000)
+    router.add_argument("--lease-ms", type=int, default=None,
+                        help="its link lease (default: FORMATION_ZENOH_LEASE_MS, else 1000)")  # fmt: skip
     cred = sub.add_parser("credentials", add_help=False,
                           help="make or check the credentials of a secure run (docs/security.md)")  # fmt: skip
     cred.add_argument("rest", nargs=argparse.REMAINDER)
@@ -492,8 +523,8 @@ def main(argv: list[str] | None = None) -> int:
             from bus.session import BusConfig
 
             BusConfig.from_env()  # a bad FORMATION_ZENOH_* variable is an error, never ignored
-        # (formation run as processes: the launcher reads them with its flags and the scenario's
-        # [bus], which a tls/ LISTEN with --secure needs; formation.placement)
+        # (formation run as processes: formation.placement reads them with its flags and the
+        # scenario's [bus], which a tls/ LISTEN with --secure needs; formation router: bus.router)
         if args.command == "run":
             return _run(args)
         if args.command == "plant":
@@ -505,7 +536,7 @@ def main(argv: list[str] | None = None) -> int:
 
             return credentials_main(args.rest)
         if args.command == "router":
-            from bus.session import run_router
+            from bus.router import run_router
             from bus.topology import credentials_of
 
             creds = credentials_of(None, "router", args.credentials)  # or the environment's

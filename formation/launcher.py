@@ -35,7 +35,7 @@ from bus.procs import Child
 from bus.session import open_session, publisher, wait_matched
 from bus.topology import client_config, free_tcp_port, hub_config, loopback_endpoint, tuning_of
 from formation.journal import read_journal
-from formation.placement import PLACED_BY_FLAGS, run_place
+from formation.placement import PLACED_BY_FLAGS, RunPlace, run_place
 from formation.reports import AgentReport, PlantReport, ReportError, parse_report
 from formation.result import RunResult, assemble, interrupted
 from formation.scenario import Scenario
@@ -66,6 +66,7 @@ class LaunchOptions:
     secure: bool = False  # mutual TLS + access control with per-run credentials (docs/security.md)
     credentials: str | None = None  # an existing credentials folder (else made for the run)
     credentials_dir: str | None = None  # where this run's credentials are made
+    place: RunPlace | None = None  # decided already (run_place of these flags); None: here
 
 
 def scenario_args(scenario: Scenario) -> list[str]:
@@ -103,8 +104,9 @@ class Launcher:
         self.progress = progress
         self.rt = sc.runtime
         # The flags, then the environment, then [bus] (formation.placement).
-        self.place = place = run_place(sc.bus, router=opts.router, secure=opts.secure,
-                                       credentials=opts.credentials)  # fmt: skip
+        self.place = place = opts.place or run_place(
+            sc.bus, router=opts.router, secure=opts.secure, credentials=opts.credentials,
+            run_id=opts.run_id)  # fmt: skip
         # Credentials given are for one run (their credentials.json says which): without
         # --run-id that is the run; a --run-id naming another is refused below, both named.
         self.run_id = opts.run_id or self._credentials_run() or keys.new_run_id()
@@ -154,10 +156,6 @@ class Launcher:
 
         if self.place.credentials:
             return self.place.credentials
-        if self.opts.run_id is None and self.router:
-            raise LaunchError("a secure run through a router needs --credentials or "
-                              "FORMATION_ZENOH_CREDENTIALS (the router holds them before the "
-                              "run starts)")  # fmt: skip
         base = Path(self.opts.credentials_dir) if self.opts.credentials_dir else self.work
         roles = team_roles(self.scenario.n_agents, recorder=bool(self.opts.record_path))
         return str(RunCredentials.create(base / "credentials", self.run_id, roles).folder)

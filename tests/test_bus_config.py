@@ -8,8 +8,9 @@ import socket
 import pytest
 
 from bus import keys
+from bus.router import router_config
 from bus.runtime import zenoh_runtime
-from bus.session import ENV_PREFIX, BusConfig, BusConfigError, router_config
+from bus.session import ENV_PREFIX, BusConfig, BusConfigError
 from bus.topology import (
     client_config,
     free_tcp_port,
@@ -182,10 +183,10 @@ def test_the_environments_tuning_reaches_every_process_of_a_run(monkeypatch, bas
     ("name", "value", "message"),
     [
         ("LEASE_MS", "soon", "LEASE_MS: must be an integer, got 'soon'"),
-        ("LEASE_MS", "50", "LEASE_MS: lease_ms: must be >= 100, got 50"),
+        ("LEASE_MS", "50", "LEASE_MS: must be >= 100, got 50"),
         ("LOWLATENCY", "maybe", "LOWLATENCY: must be 0/1 or true/false, got 'maybe'"),
         ("SHARED_MEMORY", "2", "SHARED_MEMORY: must be 0/1 or true/false, got '2'"),
-        ("THREADS", "99", "THREADS: threads: must be 0 (Zenoh's default) to 64, got 99"),
+        ("THREADS", "99", "THREADS: must be 0 (Zenoh's default) to 64, got 99"),
     ],
 )
 @pytest.mark.parametrize("base", [None, BusConfig(lease_ms=3000)])
@@ -305,3 +306,35 @@ def test_every_process_of_a_run_takes_the_bases_tuning_whatever_its_flags() -> N
     assert process_config(hub, None, None, None).lease_ms == BusConfig().lease_ms
     with pytest.raises(BusConfigError, match="role"):
         process_config(hub, None, None, base, credentials="/nowhere")
+
+
+@pytest.mark.parametrize(
+    ("variables", "message"),
+    [
+        ({"MODE": "client"}, "MODE: client mode needs a router endpoint to connect to"),
+        (
+            {"MODE": "client", "CONNECT": "tcp/127.0.0.1:7000", "LISTEN": "tcp/127.0.0.1:7001"},
+            "LISTEN: a client cannot listen; use peer or router mode (with "
+            "FORMATION_ZENOH_MODE)",
+        ),
+        ({"LISTEN": "tls/127.0.0.1:7001"}, "LISTEN: 'tls/127.0.0.1:7001' is a TLS endpoint"),
+        ({"CONNECT": "7000"}, "CONNECT: endpoint must look like tcp/127.0.0.1:7447"),
+        ({"MODE": "mesh"}, "MODE: must be one of ('peer', 'client', 'router'), got 'mesh'"),
+        ({"SECURE": ""}, "SECURE: must be 0/1 or true/false, got '' (empty: unset it instead)"),
+        ({"LOWLATENCY": " "}, "LOWLATENCY: must be 0/1 or true/false, got ' ' (empty: unset it"),
+        ({"CREDENTIALS": ""}, "CREDENTIALS is set but empty: give it a value, or unset it"),
+        ({"ROLE": ""}, "ROLE is set but empty: give it a value, or unset it"),
+    ],
+    ids=["client-no-router", "client-listens", "tls-plain", "connect", "mode", "secure-empty",
+         "lowlatency-empty", "credentials-empty", "role-empty"],
+)  # fmt: skip
+def test_the_environments_refusals_name_the_variables(variables, message) -> None:
+    """They said "env FORMATION_ZENOH_: connect: ..." (which variable?), and an empty SECURE,
+    LOWLATENCY or SHARED_MEMORY was read as 0, an empty CREDENTIALS and ROLE as unset."""
+    env = {ENV_PREFIX + k: v for k, v in variables.items()}
+    with pytest.raises(BusConfigError) as err:
+        BusConfig.from_env(env)
+    assert str(err.value).startswith(ENV_PREFIX + message), str(err.value)
+    with pytest.raises(BusConfigError) as again:  # a plant or agent started without flags
+        BusConfig.from_env(env, BusConfig(lease_ms=3000))
+    assert str(again.value) == str(err.value)

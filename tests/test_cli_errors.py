@@ -77,7 +77,8 @@ def test_a_bad_environment_variable_is_refused(files, capsys, monkeypatch):
     monkeypatch.setenv("FORMATION_ZENOH_MODE", "hyper")
     assert main(["run", "paper", "--out", str(files / "e"), "--no-record"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "mode: must be one of" in err[0]
+    assert err == ["formation run: FORMATION_ZENOH_MODE: must be one of ('peer', 'client', "
+                   "'router'), got 'hyper'"]  # fmt: skip
 
 
 ENV_CASES = [
@@ -161,3 +162,186 @@ def test_every_command_has_its_help(capsys) -> None:
             main([command, "-h"])
         assert exit_.value.code == 0, command
         assert capsys.readouterr().out.startswith(f"usage: formation {command}"), command
+
+
+def _router(variables: dict[str, str], *flags: str) -> subprocess.CompletedProcess:
+    """``formation router`` on a fresh loopback port with only ``variables`` of the
+    FORMATION_ZENOH_* family; a router that starts is ended (rc None, READY on stdout)."""
+    from bus.topology import loopback_endpoint
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FORMATION_ZENOH_")}
+    env.update({"FORMATION_ZENOH_" + k: v for k, v in variables.items()})
+    argv = [sys.executable, "-m", "formation.cli", "router", loopback_endpoint(), *flags]
+    proc = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)  # fmt: skip
+    try:
+        out, err = proc.communicate(timeout=20)
+    except subprocess.TimeoutExpired:  # it runs: READY printed, the variable taken
+        proc.terminate()
+        out, err = proc.communicate()
+        return subprocess.CompletedProcess(argv, None, out, err)  # type: ignore[arg-type]
+    return subprocess.CompletedProcess(argv, proc.returncode, out, err)
+
+
+ROUTER_CASES = [
+    ({"LEASE_MS": "soon"}, "FORMATION_ZENOH_LEASE_MS: must be an integer, got 'soon'"),
+    ({"LOWLATENCY": "maybe"}, "FORMATION_ZENOH_LOWLATENCY: must be 0/1 or true/false, got 'maybe'"),
+    (
+        {"MODE": "bogus"},
+        "FORMATION_ZENOH_MODE: must be one of ('peer', 'client', 'router'), got 'bogus'",
+    ),
+    (
+        {"MODE": "client"},
+        "FORMATION_ZENOH_MODE=client: formation router is a router; unset it for this command",
+    ),
+    (
+        {"LISTEN": "tcp/127.0.0.1:7"},
+        "FORMATION_ZENOH_LISTEN: formation router listens on its argument (e.g. "
+        "tcp/127.0.0.1:7447); unset it for this command",
+    ),
+    (
+        {"CONNECT": "tcp/127.0.0.1:7"},
+        "FORMATION_ZENOH_CONNECT: formation router connects to no one (its clients connect to "
+        "it); unset it for this command",
+    ),
+]
+
+
+@pytest.mark.parametrize(("variables", "message"), ROUTER_CASES,
+                         ids=["lease", "lowlatency", "mode-bogus", "mode-client", "listen",
+                              "connect"])  # fmt: skip
+def test_a_router_refuses_a_variable_it_cannot_take_in_one_line(variables, message):
+    """``formation router`` read only _THREADS and secure mode's variables: a bad _LEASE_MS,
+    _LOWLATENCY or _MODE, or a _LISTEN/_CONNECT it does not use, printed READY all the same."""
+    proc = _router(variables)
+    assert proc.returncode == 2 and "READY" not in proc.stdout, (proc.returncode, proc.stderr)
+    assert proc.stderr.strip().splitlines() == [f"formation router: {message}"]
+
+
+def test_a_router_takes_the_environments_tuning_and_its_flag_wins():
+    """_LEASE_MS (unless --lease-ms), _LOWLATENCY and _SHARED_MEMORY reach the router's
+    configuration as every process's (its lease was --lease-ms's default, 1000 ms)."""
+    from bus.router import router_bus
+    from bus.topology import loopback_endpoint
+
+    ep = loopback_endpoint()
+    env = {"FORMATION_ZENOH_LEASE_MS": "2500", "FORMATION_ZENOH_LOWLATENCY": "1",
+           "FORMATION_ZENOH_SHARED_MEMORY": "1", "FORMATION_ZENOH_MODE": "router"}  # fmt: skip
+    cfg = router_bus(ep, env=env)
+    assert (cfg.mode, cfg.listen, cfg.lease_ms, cfg.lowlatency, cfg.shared_memory) == (
+        "router", (ep,), 2500, True, True)  # fmt: skip
+    assert router_bus(ep, lease_ms=1500, env=env).lease_ms == 1500  # the flag wins
+    assert router_bus(ep, env={}).lease_ms == 1000
+    assert _router({"LEASE_MS": "2500"}).stdout.strip() == "READY"  # and it runs
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        ([], "formation record: --run-id is required (or the run's credentials, which name it: "
+             "--credentials DIR, or FORMATION_ZENOH_CREDENTIALS with FORMATION_ZENOH_ROLE)"),
+        (["--run-id", "a/b*"], "formation record: run id must match"),
+        (["--credentials", "{tmp}/folder"], "formation record: "),
+    ],
+    ids=["no-run-id", "bad-run-id", "not-credentials"],
+)  # fmt: skip
+def test_the_recorder_as_a_module_refuses_in_one_line(files, capsys, monkeypatch, extra,
+                                                      message):  # fmt: skip
+    """``python -m dashboards.recorder_process`` without --run-id nor credentials raised
+    BusConfigError out of main (a traceback): it is one line and exit code 2, as
+    ``formation record``."""
+    from bus.topology import loopback_endpoint
+    from dashboards import recorder_process
+
+    for name in ("SECURE", "CREDENTIALS", "ROLE"):
+        monkeypatch.delenv("FORMATION_ZENOH_" + name, raising=False)
+    hub = loopback_endpoint()
+    argv = ["paper", "--connect", hub, "--out", str(files / "r.rrd"),
+            *(a.replace("{tmp}", str(files)) for a in extra)]  # fmt: skip
+    assert recorder_process.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(message), err
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--secure"], "--secure: an in-process run has no bus to secure; use --mode processes"),
+        (["--credentials", "{tmp}"], "--credentials: an in-process run has no bus to secure"),
+        (["--router", "tcp/127.0.0.1:7447"], "--router: an in-process run has no bus to place"),
+        (["--attach"], "--attach: an in-process run has no bus to place"),
+    ],
+    ids=["secure", "credentials", "router", "attach"],
+)
+def test_bus_flags_of_an_in_process_run_are_refused(files, capsys, monkeypatch, flags, message):
+    """``--mode inprocess --secure`` (or --credentials, --router, --attach) ran unprotected
+    and said nothing; even FORMATION_ZENOH_SECURE=0 with --secure ran, which processes mode
+    refuses. Refused before the run folder is made."""
+    from formation import cli
+
+    monkeypatch.setenv("FORMATION_ZENOH_SECURE", "0")
+    monkeypatch.setattr(cli, "_run_drawing", lambda *a: 0)  # the decision only
+    out = files / "never"
+    flags = [f.replace("{tmp}", str(files)) for f in flags]
+    assert main(["run", "paper", "--mode", "inprocess", "--out", str(out), *flags]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"formation run: {message}"), err
+    assert not out.exists()
+
+
+def test_an_in_process_run_says_the_bus_variables_are_not_used(files, capsys, monkeypatch):
+    """A shell-wide FORMATION_ZENOH_SECURE=1 (or any of the family) is not refused for an
+    in-process run, which has no bus: it says once that they are not used (it said nothing).
+    A bad value is still refused (main checks every variable)."""
+    from formation import cli
+
+    monkeypatch.setattr(cli, "_run_drawing", lambda *a: 0)
+    for name in [k for k in os.environ if k.startswith("FORMATION_ZENOH_")]:
+        monkeypatch.delenv(name)
+    monkeypatch.setenv("FORMATION_ZENOH_SECURE", "1")
+    monkeypatch.setenv("FORMATION_ZENOH_LEASE_MS", "2500")
+    assert main(["run", "paper", "--mode", "inprocess", "--out", str(files / "i")]) == 0
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "formation run: FORMATION_ZENOH_LEASE_MS, FORMATION_ZENOH_SECURE: not used, an "
+        "in-process run has no bus (--mode processes uses them)"
+    ]
+    monkeypatch.setenv("FORMATION_ZENOH_SECURE", "")
+    assert main(["run", "paper", "--mode", "inprocess", "--out", str(files / "i")]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "formation run: FORMATION_ZENOH_SECURE: must be 0/1 or true/false, got '' (empty: unset "
+        "it instead)"
+    ]
+
+
+@pytest.mark.parametrize(
+    ("variables", "flags", "message"),
+    [
+        ({"CONNECT": "tcp/127.0.0.1:7447"}, [], "FORMATION_ZENOH_CONNECT is set but"),
+        ({"LEASE_MS": "soon"}, [], "FORMATION_ZENOH_LEASE_MS: must be an integer"),
+        ({}, ["--credentials", "{tmp}/folder"], ""),
+        ({"SECURE": "1", "MODE": "client", "CONNECT": "tls/127.0.0.1:7447"}, [],
+         "a secure run through a router needs --credentials"),
+    ],
+    ids=["placement", "tuning", "not-credentials", "secure-router"],
+)  # fmt: skip
+def test_a_run_refused_for_its_bus_leaves_no_run_folder(files, capsys, monkeypatch, variables,
+                                                        flags, message):  # fmt: skip
+    """The environment's placement and security were decided by the launcher, after the run
+    folder was made and the figure worker started: a refusal left an empty folder."""
+    from dashboards import figure_worker
+
+    for name in [k for k in os.environ if k.startswith("FORMATION_ZENOH_")]:
+        monkeypatch.delenv(name)
+    for name, value in variables.items():
+        monkeypatch.setenv("FORMATION_ZENOH_" + name, value)
+
+    def no_figures():
+        raise AssertionError("the figure worker started before the bus was decided")
+
+    monkeypatch.setattr(figure_worker, "figure_drawer", no_figures)
+    out = files / "run"
+    flags = [f.replace("{tmp}", str(files)) for f in flags]
+    assert main(["run", "paper", "--out", str(out), "--no-record", *flags]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"formation run: {message}"), err
+    assert not out.exists()

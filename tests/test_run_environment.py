@@ -286,6 +286,117 @@ def test_a_placement_formation_run_cannot_take_is_refused_naming_it(tmp_path, mo
     assert str(err.value).startswith(message) and "\n" not in str(err.value)
 
 
+BUS_CASES = [
+    (
+        {"bus.connect": ["HUB"]},
+        "[bus] connect is set but formation run places its processes itself (in peer mode it is "
+        'the hub they connect to): use --router, or [bus] mode = "client"',
+    ),
+    (
+        {"bus.listen": ["HUB", "HUB2"]},
+        "[bus] listen: formation run's hub listens on one endpoint, got ['HUB', 'HUB2']",
+    ),
+    ({"bus.listen": []}, "[bus] listen: formation run's hub listens on one endpoint, got []"),
+    (
+        {"bus.mode": "client", "bus.connect": ["HUB", "HUB2"]},
+        "[bus] connect: formation run goes through one router, got ['HUB', 'HUB2']",
+    ),
+]
+
+
+@pytest.mark.parametrize(("overrides", "message"), BUS_CASES,
+                         ids=["connect-peer", "two-listens", "no-listen", "two-routers"])  # fmt: skip
+def test_a_bus_table_formation_run_cannot_take_is_refused_naming_its_key(tmp_path, overrides,
+                                                                         message):  # fmt: skip
+    """The same placements the environment is refused for were silently taken from a
+    scenario's [bus]: connect ignored in peer mode, the first of several listen endpoints or
+    routers used. A process started by hand without flags still takes [bus] as it is."""
+    where = {"HUB": loopback_endpoint(), "HUB2": loopback_endpoint()}
+    overrides = {k: [where[e] for e in v] if isinstance(v, list) else v
+                 for k, v in overrides.items()}  # fmt: skip
+    for name, ep in where.items():
+        message = message.replace(f"'{name}'", repr(ep))
+    with pytest.raises(BusConfigError) as err:
+        launcher(tmp_path, overrides=overrides)
+    assert str(err.value) == message
+    by_hand = process_config(None, None, None, load("paper", overrides).bus)
+    listen = overrides.get("bus.listen")
+    assert (by_hand.listen, by_hand.connect) == (
+        None if listen is None else tuple(listen), tuple(overrides.get("bus.connect", ())))  # fmt: skip
+
+
+def test_a_bus_table_refused_by_formation_run_is_one_line_naming_the_key(tmp_path, capsys):
+    scenario = tmp_path / "s.toml"
+    paper = (Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml").read_text()
+    scenario.write_text(paper + f'\n[bus]\nconnect = ["{loopback_endpoint()}"]\n')
+    assert main(["run", str(scenario), "--out", str(tmp_path / "run"), "--no-record"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("formation run: [bus] connect is set but"), err
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize(
+    ("overrides", "variables", "kw", "message"),
+    [
+        (
+            {"bus.listen": ["TCP"]}, {}, {"secure": True},
+            "[bus] listen: secure mode accepts only tls/ endpoints, got 'TCP' (--secure asks "
+            "for secure mode)",
+        ),
+        (
+            {"bus.listen": ["TCP"]}, {"SECURE": "1"}, {},
+            "[bus] listen: secure mode accepts only tls/ endpoints, got 'TCP' "
+            "(FORMATION_ZENOH_SECURE=1 asks for secure mode)",
+        ),
+        (
+            {}, {"LISTEN": "TCP"}, {"secure": True},
+            "FORMATION_ZENOH_LISTEN: secure mode accepts only tls/ endpoints, got 'TCP' "
+            "(--secure asks for secure mode)",
+        ),
+        (
+            {"bus.secure": True}, {"LISTEN": "TCP"}, {},
+            "FORMATION_ZENOH_LISTEN: secure mode accepts only tls/ endpoints, got 'TCP' "
+            "([bus] secure = true asks for secure mode)",
+        ),
+        (
+            {}, {"MODE": "client"}, {},
+            "FORMATION_ZENOH_MODE: client mode needs a router endpoint to connect to",
+        ),
+        (
+            {"bus.listen": ["TCP"]}, {"MODE": "client", "CONNECT": "TCP2"}, {},
+            "[bus] listen: a client cannot listen; use peer or router mode (with "
+            "FORMATION_ZENOH_MODE)",
+        ),
+        (
+            {}, {}, {"secure": True, "router": "TCP"},
+            "--router: secure mode accepts only tls/ endpoints, got 'TCP' (--secure asks for "
+            "secure mode)",
+        ),
+        (
+            {}, {"SECURE": "", "LISTEN": "TCP"}, {"secure": True},
+            "FORMATION_ZENOH_SECURE: must be 0/1 or true/false, got '' (empty: unset it instead)",
+        ),
+    ],
+    ids=["bus-listen-flag", "bus-listen-env", "env-listen-flag", "env-listen-bus",
+         "client-no-router", "client-bus-listen", "router-flag", "secure-empty"],
+)  # fmt: skip
+def test_a_bus_value_refused_is_named_with_what_asked_for_it(tmp_path, monkeypatch, overrides,
+                                                             variables, kw, message):  # fmt: skip
+    """Such refusals once named the field only ("listen: secure mode accepts only tls/
+    endpoints"; "env FORMATION_ZENOH_: connect: ..."), and an empty SECURE was read as 0 and
+    reported as "FORMATION_ZENOH_SECURE=0 but --secure asks for secure mode"."""
+    where = {"TCP": loopback_endpoint(), "TCP2": loopback_endpoint()}
+
+    def put(v):
+        return [where.get(e, e) for e in v] if isinstance(v, list) else where.get(v, v)
+
+    env_of(monkeypatch, **{k: put(v) for k, v in variables.items()})
+    kw = {k: put(v) for k, v in kw.items()}
+    with pytest.raises(BusConfigError) as err:
+        launcher(tmp_path, overrides={k: put(v) for k, v in overrides.items()}, **kw)
+    assert str(err.value) == message.replace("'TCP'", repr(where["TCP"]))
+
+
 # --------------------------------------------------------------------------- a real run
 
 
@@ -326,3 +437,15 @@ def test_a_run_made_secure_by_the_environment_is_secure_in_every_child(tmp_path,
     assert "processes/lockstep, secure, seed 0" in header
     line = f"  secure: mutual TLS + access control (asked by {asked}); credentials {la.credentials}"
     assert line in rest
+
+
+@pytest.mark.parametrize("flag", ["--connect", "--router", "--listen"])
+def test_a_hand_started_processs_plain_endpoint_in_secure_mode_names_its_flag(creds, flag):
+    """The refusal was "connect: secure mode accepts only tls/ endpoints", naming neither the
+    flag nor what asked for secure mode."""
+    plain = loopback_endpoint()
+    ends = [plain if f == flag else None for f in ("--connect", "--router", "--listen")]
+    with pytest.raises(BusConfigError) as err:
+        process_config(*ends, None, str(creds.folder), role="plant", run_id=RUN)
+    assert str(err.value) == (f"{flag}: secure mode accepts only tls/ endpoints, got "
+                              f"{plain!r} (--credentials asks for secure mode)")  # fmt: skip

@@ -253,3 +253,55 @@ def test_a_random_sample_is_binned_along_a_dense_axis(tmp_path):
                           "error": "", "faults.loss": loss, "err": loss * 2})  # fmt: skip
     [figure] = all_figures(frame, ["faults.loss"], ["err"], tmp_path)
     assert figure.path.name == "err--faults-loss.png" and figure.path.stat().st_size > 10_000
+
+
+def processes_experiment(tmp_path: Path, mode: str = "processes"):
+    return experiment(tmp_path, f'[experiment]\nmode = "{mode}"\nseeds = 2\n'
+                                "[axes]\nfaults.loss = [0.0, 0.2]\n")  # fmt: skip
+
+
+@pytest.mark.parametrize("name", ["LISTEN", "CREDENTIALS", "ROLE"])
+def test_a_sweep_of_processes_refuses_what_its_runs_cannot_share(tmp_path, monkeypatch, capsys,
+                                                                 name):  # fmt: skip
+    """Every run of a processes sweep (several at once, formation.api.run -> the launcher)
+    took the shell's FORMATION_ZENOH_LISTEN (one hub port for parallel runs) and _CREDENTIALS
+    (one run id for all). Refused before anything starts, in one line; on a worker with its
+    own environment, each run is a failed row naming the variable (its runner never called)."""
+    from formation.sweep.campaign import run_sweep
+    from formation.sweep.cli import main as sweep_main
+    from formation.sweep.engine import RunTask, execute
+
+    monkeypatch.setenv("FORMATION_ZENOH_" + name, "tcp/127.0.0.1:7447")
+    ex = processes_experiment(tmp_path)
+    out = tmp_path / "out"
+    with pytest.raises(ExperimentError, match=f'^mode = "processes": FORMATION_ZENOH_{name}: '):
+        run_sweep(ex, out, workers=1, report=False)
+    assert not out.exists()
+    assert sweep_main([str(ex.path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"formation sweep: mode = \"processes\": "
+                                               f"FORMATION_ZENOH_{name}: "), err  # fmt: skip
+    spec = plan(ex)[0]
+    task = RunTask(spec, str(ex.scenario), ex.scenario_text, "processes", ex.metrics,
+                   runner=f"{__name__}:never_run")  # fmt: skip
+    row = execute(task)
+    assert row["status"] == "failed" and f"FORMATION_ZENOH_{name}: " in row["error"], row["error"]
+
+
+def never_run(*args, **kwargs):
+    raise AssertionError("the run started")
+
+
+def test_a_sweep_says_which_variables_its_runs_do_not_use(tmp_path, monkeypatch):
+    """In-process runs have no bus: a shell's FORMATION_ZENOH_* variables are said not to be
+    used (a warning, as formation run --mode inprocess says); a processes sweep's runs use
+    SECURE=1, MODE=client with CONNECT and the tuning as formation run does."""
+    from formation.sweep.campaign import _bus_environment
+
+    for name in [k for k in os.environ if k.startswith("FORMATION_ZENOH_")]:
+        monkeypatch.delenv(name)
+    monkeypatch.setenv("FORMATION_ZENOH_SECURE", "1")
+    monkeypatch.setenv("FORMATION_ZENOH_LEASE_MS", "2500")
+    assert _bus_environment(processes_experiment(tmp_path, "inprocess")) == [
+        "FORMATION_ZENOH_LEASE_MS", "FORMATION_ZENOH_SECURE"]  # fmt: skip
+    assert _bus_environment(processes_experiment(tmp_path)) == []

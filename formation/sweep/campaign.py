@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from formation.sweep.aggregate import METHOD
-from formation.sweep.experiment import Experiment
+from formation.sweep.experiment import Experiment, ExperimentError
 from formation.sweep.plan import RunSpec, plan, validate
 from formation.sweep.store import Store
 
@@ -95,6 +95,7 @@ def run_sweep(
     from formation.sweep.engine import RunTask, cluster_size, code_fingerprint, connect, run_tasks
 
     t0 = time.perf_counter()
+    unused = _bus_environment(ex)
     specs = validate(ex, plan(ex))
     code = code_fingerprint()
     meta = table_meta(ex, specs, code)
@@ -105,6 +106,8 @@ def run_sweep(
     before = store.compact(ids, meta)  # a table of what is there, even before anything runs
     todo = [s for s in specs if s.run_id not in done]
     result = SweepResult(store.folder, len(specs), len(done))
+    if unused:
+        result.warnings.append(f"{', '.join(unused)}: not used, in-process runs have no bus")
     other = before[before["code"].notna() & (before["code"] != code[:12])]
     if len(other):
         result.warnings.append(
@@ -148,3 +151,19 @@ def run_sweep(
 
         result.report = build_report(store.folder)
     return result
+
+
+def _bus_environment(ex: Experiment) -> list[str]:
+    """The ``FORMATION_ZENOH_*`` variables set here that the sweep's runs do not use (in
+    process: all); as processes, what its runs cannot share refused (an :class:`ExperimentError`
+    before anything starts; a worker of another machine checks its own, formation.sweep.engine)."""
+    from bus.session import BusConfigError
+    from formation.placement import bus_variables, refuse_for_sweeps
+
+    if ex.mode == "inprocess":
+        return bus_variables()
+    try:
+        refuse_for_sweeps()
+    except BusConfigError as exc:
+        raise ExperimentError(f'mode = "processes": {exc}') from None
+    return []

@@ -59,6 +59,10 @@ def execute(task: RunTask) -> dict[str, Any]:
     """Run one task on a worker; always a row, ok or failed (see :func:`ok_row`)."""
     t0 = time.perf_counter()
     try:
+        if task.mode == "processes":  # this worker's environment, as run_sweep checked its own
+            from formation.placement import refuse_for_sweeps
+
+            refuse_for_sweeps()
         scenario = scenario_of(task.scenario_source, task.scenario_text, task.spec.overrides)
         summary = _runner(task.runner)(scenario, task.spec.seed, mode=task.mode)
         row = ok_row(task, summary)
