@@ -30,7 +30,7 @@ from formation import summary as summary_mod  # noqa: E402
 from formation.inprocess import run_inprocess  # noqa: E402
 from formation.scenario import load  # noqa: E402
 
-SCENES = ("head_on", "dense_field", "corridor", "crossing", "waypoints")
+SCENES = ("head_on", "dense_field", "corridor", "crossing", "waypoints", "eight")
 SETTLED_M = 0.5  # m from the slot: re-formed
 AFTER_S = 15.0  # s after the last obstacle: every robot within SETTLED_M (issue 9)
 
