@@ -481,3 +481,17 @@ def test_the_five_robot_scenario_runs_as_five_robots_and_forms():
     assert sc.n_agents == 5 and s["agents"] == 5
     assert s["fallen"] == 0 and s["collisions"] == 0
     assert s["formation_error_m"]["final"] < s["formation_error_m"]["max"] / 2
+
+
+def test_a_scenario_name_that_is_also_a_folder_here_is_the_scenario(tmp_path, monkeypatch):
+    """`formation run paper --out paper` twice: the second run's "paper" is the scenario, not
+    the first run's folder; a folder given as a path is still refused."""
+    from formation.scenario import resolve
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "paper").mkdir()
+    (tmp_path / "mine").mkdir()
+    assert resolve("paper") == load.__globals__["SCENARIO_DIR"] / "paper.toml"
+    for folder in ("mine", str(tmp_path / "paper")):
+        with pytest.raises(ScenarioError, match="is a folder, not a scenario file"):
+            resolve(folder)

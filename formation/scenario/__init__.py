@@ -43,12 +43,17 @@ def resolve(path: str | Path | None) -> Path:
     if path is None:
         return SCENARIO_DIR / "paper.toml"
     p = Path(path)
+    bare = not p.suffix and p.parent == Path(".")  # a name: scenarios/<name>.toml
+    named = SCENARIO_DIR / f"{path}.toml"
     if p.is_dir():
+        # A folder is never a scenario: a bare name that is also a folder here (a run's
+        # --out folder named after its scenario, say) means the scenario.
+        if bare and named.exists():
+            return named
         raise ScenarioError(f"{path}: is a folder, not a scenario file")
     if p.exists():
         return p
-    if not p.suffix and p.parent == Path("."):
-        named = SCENARIO_DIR / f"{path}.toml"
+    if bare:
         if named.exists():
             return named
         raise ScenarioError(f"{path}: no such scenario file (nor scenarios/{path}.toml)")
