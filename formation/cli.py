@@ -178,7 +178,8 @@ def _add_run(sub) -> None:
     p.add_argument("--attach", action="store_true",
                    help="start no processes: coordinate a plant and agents started elsewhere")  # fmt: skip
     p.add_argument("--run-id", default=None,
-                   help="the run id (default: the one --credentials are for, else a new one)")  # fmt: skip
+                   help="the run id of the bus and the recording (default: the one --credentials "
+                        "are for, else a new one)")  # fmt: skip
     p.add_argument("--summary", type=Path, default=None, help="write the summary JSON here")
     p.add_argument("--plots", type=Path, default=None, help="write the figures into this folder")
     p.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<name>)")
@@ -243,6 +244,9 @@ def _run_place(args: argparse.Namespace, scenario: Scenario):
         return run_place(scenario.bus, router=args.router, secure=args.secure,
                          credentials=creds, run_id=args.run_id)  # fmt: skip
     given = [flag for flag, name in _BUS_FLAGS if getattr(args, name) not in (None, False)]
+    if args.run_id is not None and args.no_record:
+        raise UsageError("--run-id: an in-process run without a recording has no run to name "
+                         "(it names the recording's run, and a processes run's bus)")  # fmt: skip
     if given:
         what = "to secure" if given[0] in ("--secure", "--credentials") else "to place"
         raise UsageError(f"{given[0]}: an in-process run has no bus {what}; "
@@ -333,7 +337,8 @@ def _run_with_progress(args, scenario: Scenario, seed: int, record: Path | None,
             return run_inprocess(scenario, seed, progress=update), None
         from dashboards.commands import record_run_inprocess
 
-        result, _ = record_run_inprocess(scenario, seed, record, args.view, progress=update)
+        result, _ = record_run_inprocess(scenario, seed, record, args.view, progress=update,
+                                         run_id=args.run_id)  # fmt: skip
         return result, None
     from formation.launcher import LaunchOptions, run_processes, scenario_args
 

@@ -270,8 +270,9 @@ def test_the_recorder_as_a_module_refuses_in_one_line(files, capsys, monkeypatch
         (["--credentials", "{tmp}"], "--credentials: an in-process run has no bus to secure"),
         (["--router", "tcp/127.0.0.1:7447"], "--router: an in-process run has no bus to place"),
         (["--attach"], "--attach: an in-process run has no bus to place"),
+        (["--run-id", "r1", "--no-record"], "--run-id: an in-process run without a recording"),
     ],
-    ids=["secure", "credentials", "router", "attach"],
+    ids=["secure", "credentials", "router", "attach", "run-id"],
 )
 def test_bus_flags_of_an_in_process_run_are_refused(files, capsys, monkeypatch, flags, message):
     """``--mode inprocess --secure`` (or --credentials, --router, --attach) ran unprotected
@@ -345,3 +346,16 @@ def test_a_run_refused_for_its_bus_leaves_no_run_folder(files, capsys, monkeypat
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"formation run: {message}"), err
     assert not out.exists()
+
+
+def test_an_in_process_recording_is_of_the_run_id_given(files, capsys):
+    """``--mode inprocess --run-id R`` recorded under a new run id (the flag did nothing)."""
+    import json
+
+    out = files / "rec"
+    args = ["run", "paper", "--mode", "inprocess", "--duration", "0.2", "--run-id", "given-1",
+            "--out", str(out), "--quiet"]  # fmt: skip
+    assert main(args) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["recording"]["run_id"] == "given-1"
+    assert summary["recording"]["complete"] is True
