@@ -15,6 +15,7 @@ from bus.session import publisher, wait_matched
 from formation.journal import Journal
 from formation.loop import (
     AgentLoop,
+    awaited,
     schedule,
     silent_windows,
 )
@@ -92,6 +93,7 @@ class AgentProcess:
         self.neighbour_roles = {keys.agent_role(j): str(j) for j in self.loop.hears}
         self._alive_seen: frozenset[str] | None = None
         self._alive_neighbours: set[str] = set()
+        self._seen_life: dict[str, int] = {}  # formation.loop.awaited
 
     def alive_neighbours(self) -> set[str]:
         """Neighbours whose liveliness the bus reports (kept until someone joins or leaves)."""
@@ -100,6 +102,10 @@ class AgentProcess:
             self._alive_neighbours = {j for r, j in self.neighbour_roles.items() if r in alive}
             self._alive_seen = alive
         return self._alive_neighbours
+
+    def awaited_for(self, reading: SensorReading) -> Callable[[], set[str]]:
+        """Who a wait for this tick's shares holds on to (formation.loop.awaited)."""
+        return lambda: awaited(self.alive_neighbours(), reading.roster, self._seen_life)
 
     def on_reading(self, _sender, reading: SensorReading) -> None:
         """Lock-step, on Zenoh's network thread: run the tick right here when it need not
@@ -125,7 +131,7 @@ class AgentProcess:
                 loop = self.loop
                 sources = loop.wait_sources(reading)
                 if not sources or not loop.shares.wait_raw(sources, k - loop.every, 0.0,
-                                                           self.alive_neighbours):  # fmt: skip
+                                                           self.awaited_for(reading)):  # fmt: skip
                     self.share_waits += bool(sources)
                     self._tick(reading)
                     return
@@ -138,7 +144,7 @@ class AgentProcess:
         sources = loop.wait_sources(reading)
         if sources:
             missing = loop.shares.wait_raw(sources, reading.tick - loop.every,
-                                           self.rt.deadline_s, self.alive_neighbours)  # fmt: skip
+                                           self.rt.deadline_s, self.awaited_for(reading))  # fmt: skip
             if missing:
                 log.warning("agent %d: tick %d: no share from %s in time", self.id,
                             reading.tick, sorted(missing))  # fmt: skip

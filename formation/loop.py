@@ -151,6 +151,23 @@ def members_at(roster: Roster, tick: int) -> set[int]:
     return {a for a, joined in roster if joined <= tick}
 
 
+def awaited(alive: set[str], roster: Roster, seen: dict[str, int]) -> set[str]:
+    """Who a lock-step wait for shares holds on to: the senders the bus reports alive, and
+    the members of ``roster`` not yet seen alive in their present life (joined tick).
+
+    A restarted agent is a member again as soon as the plant sees it, but its liveliness may
+    reach another agent later (on a loaded machine: traced, a survivor ticked without the
+    restarted agent's first share, which the in-process run always has, and the runs
+    differed). Only a sender seen alive in its present life and gone since is not waited for
+    (a death the roster does not know yet). ``seen`` maps a sender to the joined tick of the
+    life it was last seen alive in, and is updated here."""
+    joined = {str(a): t for a, t in roster}
+    for j in alive:
+        if j in joined:
+            seen[j] = joined[j]
+    return alive | {j for j, t in joined.items() if seen.get(j) != t}
+
+
 # -- the plant ----------------------------------------------------------------------------
 class PlantLoop:
     """The plant's side of every tick: commands in, the world's step, readings out."""

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from bus.messages import NeighbourShare, SensorReading
-from formation.loop import NEVER, AgentLoop, ProcessEvent, schedule, silent_windows
+from formation.loop import NEVER, AgentLoop, ProcessEvent, awaited, schedule, silent_windows
 from formation.scenario import load
 
 
@@ -64,3 +64,17 @@ def test_a_hearer_does_not_wait_for_a_share_the_sender_may_not_have_sent() -> No
 
     assert loop.wait_sources(raw(q + every)) == {"2"}
     assert loop.wait_sources(raw(q)) == {"1", "2"}
+
+
+def test_a_wait_holds_on_to_a_restarted_member_until_it_is_seen_alive_in_its_new_life() -> None:
+    """formation.loop.awaited: agent 1 restarted at tick 900 is a member again before its
+    liveliness reaches this agent; the wait holds on to it (not to skip its share). Seen
+    alive and gone again, it is not waited for (a death)."""
+    seen: dict[str, int] = {}
+    assert awaited({"0", "1", "2"}, ((0, 0), (1, 0), (2, 0)), seen) == {"0", "1", "2"}
+    assert awaited({"0", "2"}, ((0, 0), (2, 0)), seen) == {"0", "2"}  # crashed: not a member
+    restarted = ((0, 0), (1, 900), (2, 0))
+    assert awaited({"0", "2"}, restarted, seen) == {"0", "1", "2"}  # not seen yet: waited for
+    assert awaited({"0", "1", "2"}, restarted, seen) == {"0", "1", "2"}
+    assert seen["1"] == 900
+    assert awaited({"0", "2"}, restarted, seen) == {"0", "2"}  # seen in this life, now gone
