@@ -315,7 +315,7 @@ def env_labels(env: Mapping[str, str]) -> dict[str, str]:
     asks for it, SECURE=1 or CREDENTIALS), for :func:`bus.sources.name_sources`."""
     labels = {name: ENV_PREFIX + name.upper() for name in _ENV_PARSERS
               if ENV_PREFIX + name.upper() in env and name != "secure"}  # fmt: skip
-    if env.get(ENV_PREFIX + "SECURE", "").strip().lower() in ("1", "true", "yes", "on"):
+    if env.get(ENV_PREFIX + "SECURE", "").strip().lower() in _TRUE:
         labels["secure"] = ENV_PREFIX + "SECURE=1"
     elif ENV_PREFIX + "CREDENTIALS" in env:
         labels["secure"] = ENV_PREFIX + "CREDENTIALS"
@@ -354,11 +354,14 @@ def _int_text(raw: str, where: str) -> int:
         raise BusConfigError(f"{where}: must be an integer, got {raw!r}") from None
 
 
+_TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")  # a switch's spellings
+
+
 def _bool_text(raw: str, where: str) -> bool:
     low = raw.strip().lower()
-    if low in ("1", "true", "yes", "on"):
+    if low in _TRUE:
         return True
-    if low in ("0", "false", "no", "off"):
+    if low in _FALSE:
         return False
     empty = " (empty: unset it instead)" if not low else ""
     raise BusConfigError(f"{where}: must be 0/1 or true/false, got {raw!r}{empty}")

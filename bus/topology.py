@@ -16,7 +16,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from bus.session import ENV_PREFIX, TUNING, BusConfig, BusConfigError
+from bus.session import ENV_PREFIX, TUNING, BusConfig, BusConfigError, env_values
 from bus.sources import name_sources
 
 SECURE_VAR = ENV_PREFIX + "SECURE"
@@ -87,9 +87,7 @@ def security_of(
     # credentials loaded and checked, errors naming the variable.
     alone = BusConfig.from_env({k: env[k] for k in (SECURE_VAR, CREDENTIALS_VAR, ROLE_VAR)
                                 if k in env})  # fmt: skip
-    env_secure = (
-        BusConfig.from_env({SECURE_VAR: env[SECURE_VAR]}).secure if SECURE_VAR in env else None
-    )
+    env_secure = env_values(env, ("secure",)).get("secure")  # None: unset
     asked = {
         **dict.fromkeys(flags, True),
         "--credentials": credentials is not None,

@@ -109,7 +109,7 @@ class Launcher:
             run_id=opts.run_id)  # fmt: skip
         # Credentials given are for one run (their credentials.json says which): without
         # --run-id that is the run; a --run-id naming another is refused below, both named.
-        self.run_id = opts.run_id or self._credentials_run() or keys.new_run_id()
+        self.run_id = opts.run_id or place.credentials_run or keys.new_run_id()
         self.secure = secure = place.secure
         tuning = tuning_of(sc.bus)
         self.router = router = place.router
@@ -142,13 +142,6 @@ class Launcher:
         self.report_parts = ControlParts()  # reports longer than one control message
         self.journals: dict[tuple[int, int], Path] = {}
         self.last_progress = (0, time.monotonic(), "")
-
-    def _credentials_run(self) -> str | None:
-        """The run the given credentials are for (None: none given)."""
-        from bus.security import RunCredentials
-
-        folder = self.place.credentials
-        return RunCredentials.load(folder).run_id if folder else None
 
     def _credentials(self) -> str:
         """The run's credentials folder: the one given, or a new one with a key per role."""

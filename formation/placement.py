@@ -57,6 +57,7 @@ class RunPlace:
     secure: bool
     credentials: str | None  # an existing credentials folder (None: made for the run if secure)
     asked_by: tuple[str, ...] = ()  # what asked for secure mode, e.g. "FORMATION_ZENOH_SECURE=1"
+    credentials_run: str | None = None  # the run the given credentials are for
 
 
 def run_place(base: BusConfig | None, *, router: str | None = None, secure: bool = False,
@@ -70,10 +71,12 @@ def run_place(base: BusConfig | None, *, router: str | None = None, secure: bool
     env = os.environ if env is None else env
     flags = ("--secure",) if secure else ()
     asked_by, folder = security_of(base, keys.LAUNCHER, flags, credentials, env)
+    credentials_run = None
     if folder is not None:  # loaded and checked now (their files; the run they are for)
         mine = RunCredentials.load(folder).for_role(keys.LAUNCHER)
         if run_id is not None:
             mine.require_run(run_id)
+        credentials_run = mine.run_id
     # the tuning variables too, for every process of the run (tuning_of): checked here, first
     base = (base if base is not None else BusConfig()).with_env_tuning(env)
     from_env = env_values(env, PLACEMENT)  # parsed, errors naming the variable
@@ -98,7 +101,7 @@ def run_place(base: BusConfig | None, *, router: str | None = None, secure: bool
         raise BusConfigError("a secure run through a router needs --credentials or "
                              f"{CREDENTIALS_VAR} (the router holds them before the run "
                              "starts)")  # fmt: skip
-    return RunPlace(run_router, hub, bool(asked_by), folder, asked_by)
+    return RunPlace(run_router, hub, bool(asked_by), folder, asked_by, credentials_run)
 
 
 def _placement(merged: BusConfig, labels: Mapping[str, str]) -> tuple[str | None, str | None]:
