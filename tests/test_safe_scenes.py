@@ -231,3 +231,25 @@ def test_a_team_of_eight_keeps_its_wedge_round_an_obstacle_and_re_forms(tmp_path
     assert s["collisions"] == 0 and s["stalled_at_end"] == [] and s["fallen"] == 0
     assert (h["positions"][-1, :, 0] > 16.0 + 2.0).all()  # every robot is past it
     assert worst_error_after(h, 35.0) < 0.5
+
+
+def test_the_probes_random_scenes_are_drawn_by_family_and_all_passable(capsys, tmp_path):
+    """experiments/probe_safety.py --random: the families in turn, the same scenes for a seed,
+    other scenes for another, every field's gaps at least 1.25 m (a robot with the filter's
+    margin needs 1.2 m), and each scene a scenario that loads."""
+    from experiments import probe_safety as ps
+
+    drawn = ps.random_cases(9, 3)
+    assert [c.name.split("_")[2] for c in drawn] == list(ps.FAMILIES) * 3
+    assert drawn == ps.random_cases(9, 3) and drawn != ps.random_cases(9, 4)
+    for case in drawn:
+        discs = np.array(case.obstacles)
+        d = np.hypot(*(discs[:, None, :2] - discs[None, :, :2]).transpose(2, 0, 1))
+        gaps = d - discs[:, None, 2] - discs[None, :, 2] + np.eye(len(discs)) * 99
+        if "_dense_" in case.name:
+            assert gaps.min() >= 1.25 - 1e-6, case.name
+        assert case.n in (3, 5, 8) and 0.8 <= case.speed <= 1.5
+    assert ps.main(["--random", "9", "--random-seed", "3", "--print-toml", drawn[2].name]) == 0
+    p = tmp_path / "drawn.toml"
+    p.write_text(capsys.readouterr().out)
+    assert load(p).n_agents == drawn[2].n
