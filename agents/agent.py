@@ -29,6 +29,7 @@ from agents.protocol import (
     avoidance_term,
     consensus_term,
     heading_reference,
+    position_window,
     tracking_term,
 )
 from agents.safe_motion import BRAKE_SPEED
@@ -396,7 +397,7 @@ class RobotAgent:
                       for k, (t_k, p_k, v_k, f) in sorted(records.items()))  # fmt: skip
         return NeighbourShare(
             tick, t, self.id, position, velocity, self.telemetry.detecting, self.formation,
-            fallen, target, cfg.informed, known, False, self.safe.share(),
+            fallen, target, cfg.informed, known, False, self.safe.share(), self.safe.boxed,
         )  # fmt: skip
 
     def _plan(
@@ -512,14 +513,18 @@ class RobotAgent:
         return follower.reference(position, j, P_team[ids.index(j)], records[j][2], spacing)
 
     def _heard(self, t: float, position, records: dict, members: frozenset[int]) -> list:
-        """(id, x, y, vx, vy) of the robots this agent hears of (directly or relayed), fresh,
-        upright and members, extrapolated to ``t``: the robots of the safety filter."""
+        """(id, x, y, vx, vy, boxed) of the robots this agent hears of (directly or relayed),
+        fresh, upright and members, extrapolated to ``t``: the robots of the safety filter.
+        ``boxed``: its own share of that time said so (NeighbourShare.boxed)."""
         stale = self.cfg.protocol.stale_after
+        latest = self.latest
         out = []
         for j, (t_j, (x, y), (vx, vy), fallen) in records.items():
             age = t - t_j
             if age <= stale and not fallen and j in members:
-                out.append((j, x + vx * age, y + vy * age, vx, vy))
+                own = latest.get(j)
+                boxed = own is not None and own.boxed and own.t == t_j
+                out.append((j, x + vx * age, y + vy * age, vx, vy, boxed))
         return out
 
     def _detours(self, t: float) -> list[tuple[int, int, int]]:
@@ -590,11 +595,6 @@ class RobotAgent:
         a_max = pp.accel_max * Ts
         ref[P_DOT] += min(max(dv, -a_max), a_max)
         p = X[P]
-        # Behind the robot, p_ref pulls it back at about (p_ref - p) / 1.9 s (K's p / p_dot
-        # gains): right while it brakes for a barrier, but after a catch-up at v_max, when the
-        # robot overran its decelerating reference, that pull drops it well below the slot's
-        # speed and it falls 0.5-0.7 m behind the slot it had reached (traced, u_walls; round
-        # 5). Re-forming in the open the reference may lag it by p_window_reform only.
-        back = min(pp.p_window, pp.p_window_reform) if free else pp.p_window
-        ref[P] = min(max(ref[P] + ref[P_DOT] * Ts, p - back), p + pp.p_window)
+        back, ahead = position_window(pp, free, target - psi)
+        ref[P] = min(max(ref[P] + ref[P_DOT] * Ts, p - back), p + ahead)
         ref[THETA] = ref[THETA_DOT] = 0.0

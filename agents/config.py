@@ -36,6 +36,10 @@ class ProtocolParams:
     # m: p - p_ref is held within this while re-forming in the open (agents/agent.py
     # _advance_reference, docs/safety.md round 5); >= p_window: off
     p_window_reform: float = 0.3
+    # m: |p_ref - p| is held within this while the heading reference has more than a
+    # quarter turn to go (agents/agent.py _advance_reference): a robot turning round does
+    # not chase a position error along its old heading (docs/safety.md round 8); >= p_window: off
+    p_window_turn: float = 0.1
     heading_tau: float = 0.3  # s: time constant of the heading reference filter
     speed_tau: float = 0.2  # s: time constant of the speed reference filter
     accel_max: float = 1.0  # m/s^2: rate limit of the speed reference

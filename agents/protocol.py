@@ -13,8 +13,12 @@ import itertools
 import math
 from collections.abc import Sequence
 from functools import cache
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from agents.config import ProtocolParams
 
 Point = tuple[float, float]
 Points = Sequence[Sequence[float]]
@@ -202,3 +206,27 @@ def heading_reference(
     prev_forward = math.cos(psi_ref_prev - ahead) > 0
     keep, other = (ahead, back) if prev_forward else (back, ahead)
     return other if abs(other - psi) + hysteresis < abs(keep - psi) else keep
+
+
+TURN_WINDOW_MIN = math.pi / 2  # rad of turn still to go above which p_window_turn holds
+
+
+def position_window(protocol: ProtocolParams, free: bool, turn_to_go: float) -> tuple[float, float]:
+    """How far the position reference may lag behind the robot and run ahead of it:
+    ``p - back <= p_ref <= p + ahead`` (the reference chain, agents/agent.py).
+
+    ``p_window`` both ways (anti-windup). Behind the robot p_ref pulls it back at about
+    (p_ref - p) / 1.9 s (K's p / p_dot gains): right while it brakes for a barrier, but after
+    a catch-up at v_max, when the robot overran its decelerating reference, that pull drops
+    it well below the slot's speed and it falls 0.5-0.7 m behind the slot it had reached
+    (traced, u_walls; docs/safety.md round 5): re-forming in the open (``free``) the
+    reference lags by ``p_window_reform`` only. And p_ref - p is a distance along the
+    heading: with more than a quarter turn still to go (``turn_to_go``, rad) the LQR would
+    chase it in the new direction (a robot that braked for a disc rolled back into it while
+    turning away from it; round 8), so it is held within ``p_window_turn`` both ways.
+    """
+    back = min(protocol.p_window, protocol.p_window_reform) if free else protocol.p_window
+    ahead = protocol.p_window
+    if abs(turn_to_go) > TURN_WINDOW_MIN:
+        return min(back, protocol.p_window_turn), min(ahead, protocol.p_window_turn)
+    return back, ahead

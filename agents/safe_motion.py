@@ -33,6 +33,7 @@ V_nom breaks a barrier, and the navigator's gap search runs only while a detour 
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import replace
 
@@ -108,6 +109,7 @@ class SafeMotion:
         self.rows: list[tuple[float, float, float]] = []  # barrier rows for the control ticks
         self.objs: list[Obj] = []  # what the last plan saw (choose_turn rolls out against it)
         self.result: SafetyResult | None = None
+        self.boxed = False  # pressed between robots at the last plan (NeighbourShare.boxed)
         self.nav_result: NavigationResult | None = None
         self._tracks: dict[int, tuple[float, float, float, float, float]] = {}  # t, x, y, vx, vy
 
@@ -143,7 +145,8 @@ class SafeMotion:
         """The command to follow this protocol tick.
 
         ``detections`` are the reading's rows (kind, id, x, y, r), ``walls`` its visible wall
-        parts, ``robots`` (id, x, y, vx, vy) the robots heard of (extrapolated to ``t``),
+        parts, ``robots`` (id, x, y, vx, vy, boxed) the robots heard of (extrapolated to ``t``;
+        boxed: NeighbourShare.boxed),
         ``fresh`` whether the detections are this tick's scan (else the last one's),
         ``heading`` the robot's (it moves along it), ``follow`` whether V_nom follows the
         predecessor's trail (agents/passage.py: the navigator does not detour then).
@@ -161,14 +164,21 @@ class SafeMotion:
             self.result = self.filter.filter(position, velocity, V, objs, heading)
             V = self.result.V
             self.rows = self.result.binding_rows(self.v_max)
+            self.boxed = squeezed(self.result, objs, position, self.r_self, self.safety_params)
         self.objs = objs
         return V
 
     def objects(self, t, position, detections, robots, fresh: bool) -> list[Obj]:
         """What the filter and the navigator see, as :data:`agents.safety.Obj` rows."""
         out: list[Obj] = []
-        heard = {j: (x, y, vx, vy) for j, x, y, vx, vy in robots}
-        share = self.safety_params.robot_share
+        # A robot boxed in (its share said so) may not move away as its velocity says: with
+        # boxed = "obstacle" it is taken as one, standing, and the whole barrier is this
+        # robot's (a robot pressed between two others was pushed into the one in front by
+        # the one behind, which counted on it fleeing: traced, docs/safety.md round 8).
+        still = self.safety_params.boxed == "obstacle"
+        heard = {j: (x, y, 0.0, 0.0, 1.0) if boxed and still
+                 else (x, y, vx, vy, self.safety_params.robot_share)
+                 for j, x, y, vx, vy, boxed in robots}  # fmt: skip
         seen = set()
         for kind, oid, x, y, r in detections or ():
             k, i = int(kind), int(oid)
@@ -180,7 +190,8 @@ class SafeMotion:
             elif k == ROBOT:
                 seen.add(i)
                 if i in heard:  # where it is, as sensed; how it moves, as it said
-                    out.append((x, y, r, heard[i][2], heard[i][3], ROBOT, i, share))
+                    _, _, vx, vy, s = heard[i]
+                    out.append((x, y, r, vx, vy, ROBOT, i, s))
                 else:
                     out.append((x, y, r, 0.0, 0.0, ROBOT, i, 1.0))
             elif k in (FALLEN_ROBOT, INERT_ROBOT):
@@ -188,9 +199,9 @@ class SafeMotion:
                 out.append((x, y, r, 0.0, 0.0, FALLEN_ROBOT, i, 1.0))
         px, py = position
         reach = self.safety_range
-        for j, (x, y, vx, vy) in heard.items():
+        for j, (x, y, vx, vy, s) in heard.items():
             if j not in seen and math.hypot(x - px, y - py) <= reach:
-                out.append((x, y, self.r_self, vx, vy, ROBOT, j, share))
+                out.append((x, y, self.r_self, vx, vy, ROBOT, j, s))
         return out
 
     def _track(self, t: float, oid: int, x: float, y: float) -> tuple[float, float]:
@@ -306,6 +317,28 @@ class SafeMotion:
             return False
         lo, hi = _interval(self.rows, c, s)
         return lo <= p_dot <= hi
+
+
+def squeezed(
+    result: SafetyResult, objs: list[Obj], position: tuple[float, float], r_self: float,
+    params: SafetyParams,
+) -> bool:  # fmt: skip
+    """Boxed in by robots (NeighbourShare.boxed): the filter had to relax the robot barriers
+    ("robot_slack"), and of the robots whose barriers it violates one is within twice the
+    robot margin (surface to surface) and another pushes it towards that one (opposite
+    sides): pressed against the first, it cannot get out of the way of the second.
+    (Barriers violated by stopping distances alone, robots metres apart on every side, are
+    an approach, not a jam.)"""
+    if result.mode != "robot_slack":
+        return False
+    Vx, Vy = result.V
+    px, py = position
+    near = 2.0 * params.robot_margin + r_self
+    pushed = [(ax, ay, math.hypot(px - o[0], py - o[1]) - o[2] < near)
+              for (ax, ay), bk, o in zip(result.A, result.b, objs)
+              if o[5] == ROBOT and ax * Vx + ay * Vy > bk + 1e-6]  # fmt: skip
+    return any((a[2] or b[2]) and a[0] * b[0] + a[1] * b[1] < 0.0
+               for a, b in itertools.combinations(pushed, 2))  # fmt: skip
 
 
 def _interval(rows: list[tuple[float, float, float]], c: float, s: float) -> tuple[float, float]:

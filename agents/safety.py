@@ -50,6 +50,7 @@ from model.geometry import WALL, wall_as_discs
 # Detection kinds (bus.messages.Detected): 3 (a robot without a brain) is an obstacle here.
 OBSTACLE, ROBOT, FALLEN_ROBOT = 0, 1, 2
 _INF = 1e30  # DAQP's "no lower bound"
+BOXED_RULES = ("obstacle", "share")  # SafetyParams.boxed
 
 
 @dataclass(frozen=True)
@@ -68,6 +69,9 @@ class SafetyParams:
     period: float = 0.05  # s between filter calls (the protocol period), for dv/dt
     v_max: float = 2.0  # m/s: |V| <= v_max (an inscribed polygon)
     robot_share: float = 0.5  # responsibility for a robot-robot barrier with a robot heard of
+    # A robot that says it is boxed in (NeighbourShare.boxed): "obstacle" (standing, the
+    # whole barrier) or "share" (as any robot heard of).
+    boxed: str = "obstacle"
     speed_sides: int = 16  # sides of the polygon inscribed in |V| = v_max
     robot_slack_weight: float = 1e3  # cost of violating robot barriers when infeasible
     obstacle_slack_weight: float = 1e6  # cost of violating obstacle barriers, last resort
@@ -79,6 +83,9 @@ class SafetyParams:
         for name in ("margin", "lag"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"safety.{name}: must be >= 0, got {getattr(self, name)}")
+        if self.boxed not in BOXED_RULES:
+            raise ValueError(f"safety.boxed: must be one of {', '.join(BOXED_RULES)}, got "
+                             f"{self.boxed!r}")  # fmt: skip
         if not 0 < self.robot_share <= 1:
             raise ValueError(f"safety.robot_share: must be in (0, 1], got {self.robot_share}")
         if self.speed_sides < 4:

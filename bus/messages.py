@@ -25,7 +25,7 @@ import numpy as np
 import numpy.typing as npt
 
 MAGIC = b"FM"
-VERSION = 3  # 3: SensorReading.walls, NeighbourShare.detour (issue 9)
+VERSION = 4  # 3: SensorReading.walls, NeighbourShare.detour; 4: NeighbourShare.boxed (issue 9)
 _HEADER = struct.Struct("<2sBB")
 
 # Column names of the arrays carried by messages (one place, used by every reader).
@@ -131,6 +131,9 @@ class NeighbourShare(NamedTuple):
     # (kind, id, side) of the obstacle it is detouring round (side +1: counter-clockwise,
     # -1: clockwise), NO_DETOUR if none: neighbours pass it on the same side.
     detour: tuple[int, int, int] = NO_DETOUR
+    # Its safety filter found no command that keeps every barrier (a jam: agents/safety.py
+    # "robot_slack" or "least_violation"): neighbours do not count on it moving away.
+    boxed: bool = False
 
 
 class ControlKind(IntEnum):
@@ -213,7 +216,7 @@ class Telemetry(NamedTuple):
 _SENSOR = struct.Struct("<qdiB8dIII")
 _ROSTER = struct.Struct("<Iq")
 _COMMAND = struct.Struct("<qdi2dB")
-_SHARE = struct.Struct("<qdi4dBbB4dBBIiib")
+_SHARE = struct.Struct("<qdi4dBbB4dBBIiibB")
 _CONTROL = struct.Struct("<Biq")
 _TELEMETRY = struct.Struct("<IHHHII")
 
@@ -298,6 +301,7 @@ def encode(msg: Message) -> bytes:
         body = _SHARE.pack(
             msg.tick, msg.t, msg.agent_id, *msg.position, *msg.velocity, msg.detecting,
             msg.formation, msg.fallen, *msg.target, msg.informed, msg.blind, n_known, *msg.detour,
+            msg.boxed,
         )  # fmt: skip
         return _H_SHARE + body + known
     if isinstance(msg, Control):
@@ -418,7 +422,7 @@ def _decode_command(payload: bytes) -> WheelCommand:
 def _decode_share(payload: bytes) -> NeighbourShare:
     f = _unpack(_SHARE, payload, "neighbour share")
     (tick, t, agent_id, x, y, vx, vy, det, form, fallen, tx, ty, tvx, tvy, informed, blind, n,
-     d_kind, d_id, d_side) = f  # fmt: skip
+     d_kind, d_id, d_side, boxed) = f  # fmt: skip
     if n > MAX_ROWS:
         raise MessageError(f"neighbour share with {n} relay rows")
     if len(payload) != _SHARE_AT + 56 * n:
@@ -428,6 +432,7 @@ def _decode_share(payload: bytes) -> NeighbourShare:
     return NeighbourShare(
         tick, t, agent_id, (x, y), (vx, vy), det != 0, form, fallen != 0,
         (tx, ty, tvx, tvy), informed != 0, known, blind != 0, (d_kind, d_id, d_side),
+        boxed != 0,
     )  # fmt: skip
 
 

@@ -224,6 +224,47 @@ def test_robots_heard_of_enter_the_filter_with_half_the_barrier():
     assert seen_not_heard[0][7] == 1.0  # a robot only seen takes the whole barrier
 
 
+def test_a_robot_that_says_it_is_boxed_in_enters_the_filter_as_a_standing_obstacle():
+    # Robot 1 flees at 0.8 m/s from robot 0, 0.3 m apart (surfaces); robot 0 follows at 0.8.
+    def command(boxed, rule="obstacle"):
+        a = agent(**{"protocol.cbf.boxed": rule})
+        share = NeighbourShare(0, 0.0, 1, (1.3, 0.0), (0.8, 0.0), False, 0, False, boxed=boxed)
+        a.receive(share)
+        heard = a._heard(0.0, (0.0, 0.0), a.records(), ALL)
+        objs = a.safe.objects(0.0, (0.0, 0.0), [], heard, True)
+        return objs, a.safe.filter.filter((0.0, 0.0), (0.8, 0.0), (0.8, 0.0), objs, 0.0)
+
+    objs, free = command(False)
+    assert objs[0][3:] == (0.8, 0.0, Detected.ROBOT, 1, 0.5)  # counted on to move away
+    assert free.mode == "nominal" and free.V == (0.8, 0.0)
+    objs, held = command(True)
+    assert objs[0][3:] == (0.0, 0.0, Detected.ROBOT, 1, 1.0)  # standing, the whole barrier
+    assert held.V[0] < 0.0  # it must not close on a robot that cannot get out of the way
+    assert command(True, "share")[1].V == (0.8, 0.0)  # the rule off: as any robot
+    from formation.scenario.sections import ScenarioError
+
+    with pytest.raises(ScenarioError, match="boxed: must be one of obstacle, share"):
+        agent(**{"protocol.cbf.boxed": "maybe"})
+
+
+def test_a_robot_pressed_between_two_others_says_it_is_boxed_in():
+    def pressed(gap, speed):  # two robots closing from both sides, `gap` m from it
+        a = agent()
+        step(a, 0)
+        assert a.safe.boxed is False
+        for j, side in ((1, 1.0), (2, -1.0)):
+            a.receive(NeighbourShare(1, 0.005, j, (side * (1.0 + gap + 0.005 * speed), 0.0),
+                                     (-side * speed, 0.0), False, 0, False))  # fmt: skip
+        _, share = a.step(10, 0.05, reading(10, 0.05), ALL)
+        assert share.boxed == a.safe.boxed
+        return a.safe.result.mode, a.safe.boxed
+
+    assert pressed(0.25, 1.0) == ("robot_slack", True)  # no command keeps both barriers
+    # Metres apart, closing fast: the barriers (stopping distances) cannot both hold either,
+    # but that is an approach, not a jam.
+    assert pressed(1.5, 1.5) == ("robot_slack", False)
+
+
 def test_the_formation_turns_with_a_path_of_waypoints():
     from dataclasses import replace
 
@@ -296,6 +337,30 @@ def test_turn_plan_is_a_protocol_key_and_bad_values_are_refused():
         agent(**{"protocol.turn_plan": "rollout", "protocol.safety": "none"})
     with pytest.raises(ValueError, match="turn_plan must be one of"):
         pocket("sideways")
+
+
+def test_turning_round_the_position_reference_stays_within_p_window_turn():
+    # A robot that braked for a disc ahead: at rest, p_ref 0.65 m behind it (the brake's
+    # pull). Told to go back the way it came it turns round; the pull along its old heading
+    # would roll it backwards into the disc while it turns (traced: round 8).
+    def lag_after(a, V):
+        a.X_ref[0], a.X_ref[4], a.psi_ref = 1.35, 0.0, 0.0
+        a.V = V
+        X = [2.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        a._advance_reference(X)
+        return X[0] - a.X_ref[0]
+
+    near = [[Detected.OBSTACLE, 3, 3.0, 1.0, 1.0]]
+    a = agent()
+    step(a, 0, detections=near)
+    assert lag_after(a, (-1.0, 0.0)) == pytest.approx(a.cfg.protocol.p_window_turn) == 0.1
+    assert abs(a.psi_ref) > math.pi / 2  # it does turn round
+    b = agent()
+    step(b, 0, detections=near)
+    assert lag_after(b, (0.1, 0.0)) == pytest.approx(0.65, abs=1e-3)  # no turn: the pull brakes it
+    c = agent(**{"protocol.p_window_turn_m": 1.0})  # off: as before round 8
+    step(c, 0, detections=near)
+    assert lag_after(c, (-1.0, 0.0)) == pytest.approx(0.65, abs=1e-3)
 
 
 def test_reforming_in_the_open_the_position_reference_lags_the_robot_by_p_window_reform_only():

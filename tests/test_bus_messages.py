@@ -192,6 +192,8 @@ def test_wall_parts_and_detours_round_trip_bit_for_bit():
     s = share()._replace(detour=(0, 17, -1))
     assert decode(encode(s)).detour == (0, 17, -1)
     assert share().detour == NO_DETOUR == decode(encode(share())).detour
+    assert decode(encode(share()._replace(boxed=True))).boxed is True
+    assert share().boxed is False is decode(encode(share())).boxed
     with pytest.raises(MessageError, match="detour side"):
         validate(
             share()._replace(agent_id=0, tick=0, known=(), formation=0, detour=(0, 1, 2)),

@@ -162,6 +162,7 @@ def read_protocol(t: Table, graph_radius: float, period: float) -> ProtocolParam
         stale_after=t.number("stale_after_s", d.stale_after, positive),
         p_window=t.number("p_window_m", d.p_window, positive),
         p_window_reform=t.number("p_window_reform_m", d.p_window_reform, positive),
+        p_window_turn=t.number("p_window_turn_m", d.p_window_turn, positive),
         target_gain=t.number("target_gain", d.target_gain, in_range(0.0, 1.0)),
         graph_radius=graph_radius,
         safety=safety,

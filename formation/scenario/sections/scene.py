@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass
 
 from agents.navigation import ROUTES, NavigationParams
-from agents.safety import SafetyParams
+from agents.safety import BOXED_RULES, SafetyParams
 from formation.config import Table, all_of, at_most, in_range, non_negative, one_of, positive
 from model.trajectory import THEN, GeometryError, Motion
 
@@ -149,6 +149,7 @@ def read_cbf(t: Table, period: float) -> SafetyParams:
         robot_share=t.number(
             "robot_share", d.robot_share, lambda v: None if 0 < v <= 1 else "must be in (0, 1]"
         ),  # fmt: skip
+        boxed=t.get("boxed", str, d.boxed, one_of(BOXED_RULES)),
         period=period,
     )
     t.done()
