@@ -305,7 +305,11 @@ def _env_section(env: Mapping[str, str]) -> dict[str, Any]:
 
 def env_values(env: Mapping[str, str], names: Sequence[str]) -> dict[str, Any]:
     """The fields among ``names`` whose ``FORMATION_ZENOH_*`` variable is set in ``env``,
-    parsed by the one parser of each (errors name the variable)."""
+    parsed by the one parser of each (errors name the variable). A ``FORMATION_ZENOH_*``
+    variable that is none of :data:`ENV_NAMES` is refused: a misspelt one would do nothing."""
+    unknown = sorted(k for k in env if k.startswith(ENV_PREFIX) and k not in ENV_NAMES)
+    if unknown:
+        raise BusConfigError(f"{unknown[0]}: unknown variable (known: {', '.join(ENV_NAMES)})")
     where = {name: ENV_PREFIX + name.upper() for name in names}
     return {name: _ENV_PARSERS[name](env[var], var) for name, var in where.items() if var in env}
 
@@ -382,6 +386,9 @@ _ENV_PARSERS: dict[str, Callable[[str, str], Any]] = {
     "shared_memory": _bool_text,
     "threads": _int_text,
 }
+# Every FORMATION_ZENOH_* variable a process reads: the fields', and the credentials' two.
+ENV_NAMES = tuple(sorted([ENV_PREFIX + name.upper() for name in _ENV_PARSERS]
+                         + [ENV_PREFIX + "CREDENTIALS", ENV_PREFIX + "ROLE"]))  # fmt: skip
 
 
 def _coerce(name: str, value: Any, where: str) -> Any:

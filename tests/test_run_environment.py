@@ -325,6 +325,20 @@ def test_a_bus_table_formation_run_cannot_take_is_refused_naming_its_key(tmp_pat
         None if listen is None else tuple(listen), tuple(overrides.get("bus.connect", ())))  # fmt: skip
 
 
+@pytest.mark.parametrize("mode", ["processes", "inprocess"])
+def test_a_misspelt_variable_is_refused_in_one_line_not_ignored(tmp_path, monkeypatch, capsys,
+                                                                mode):  # fmt: skip
+    env_of(monkeypatch, THREAD="1")  # FORMATION_ZENOH_THREADS was meant: it would do nothing
+    with pytest.raises(BusConfigError, match="^FORMATION_ZENOH_THREAD: unknown variable "
+                                             r"\(known: FORMATION_ZENOH_CONNECT, "):  # fmt: skip
+        BusConfig.from_env()
+    args = ["run", "paper", "--mode", mode, "--out", str(tmp_path / "run"), "--no-record"]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "FORMATION_ZENOH_THREAD: unknown variable" in err[0], err
+    assert "FORMATION_ZENOH_THREADS" in err[0] and not (tmp_path / "run").exists()
+
+
 def test_a_bus_table_refused_by_formation_run_is_one_line_naming_the_key(tmp_path, capsys):
     scenario = tmp_path / "s.toml"
     paper = (Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml").read_text()
