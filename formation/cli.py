@@ -232,7 +232,8 @@ _BUS_FLAGS = (("--secure", "secure"), ("--credentials", "credentials"), ("--rout
 def _run_place(args: argparse.Namespace, scenario: Scenario):
     """As processes: where they go and whether the run is secure (formation.placement), from
     the flags, the environment and [bus]. In process: the bus flags refused (there is no bus),
-    the FORMATION_ZENOH_* variables (checked by main) said once not to be used."""
+    the FORMATION_ZENOH_* variables (checked by main) and a [bus] table said once not to be
+    used."""
     from formation.placement import bus_variables, run_place
 
     if args.run_id is not None:
@@ -251,7 +252,7 @@ def _run_place(args: argparse.Namespace, scenario: Scenario):
         what = "to secure" if given[0] in ("--secure", "--credentials") else "to place"
         raise UsageError(f"{given[0]}: an in-process run has no bus {what}; "
                          "use --mode processes")  # fmt: skip
-    unused = bus_variables()
+    unused = bus_variables() + (["the scenario's [bus] table"] if scenario.bus is not None else [])
     if unused:
         print(f"formation run: {', '.join(unused)}: not used, an in-process run has no bus "
               "(--mode processes uses them)", file=sys.stderr)  # fmt: skip

@@ -3,6 +3,7 @@
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -304,6 +305,15 @@ def test_an_in_process_run_says_the_bus_variables_are_not_used(files, capsys, mo
     assert main(["run", "paper", "--mode", "inprocess", "--out", str(files / "i")]) == 0
     assert capsys.readouterr().err.strip().splitlines() == [
         "formation run: FORMATION_ZENOH_LEASE_MS, FORMATION_ZENOH_SECURE: not used, an "
+        "in-process run has no bus (--mode processes uses them)"
+    ]
+    bus = files / "bus.toml"  # a [bus] table does nothing either (it said nothing)
+    paper = (Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml").read_text()
+    bus.write_text(paper + "\n[bus]\nthreads = 2\n")
+    monkeypatch.delenv("FORMATION_ZENOH_SECURE")
+    assert main(["run", str(bus), "--mode", "inprocess", "--out", str(files / "b")]) == 0
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "formation run: FORMATION_ZENOH_LEASE_MS, the scenario's [bus] table: not used, an "
         "in-process run has no bus (--mode processes uses them)"
     ]
     monkeypatch.setenv("FORMATION_ZENOH_SECURE", "")
