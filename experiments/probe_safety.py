@@ -10,6 +10,7 @@
     .venv/bin/python experiments/probe_safety.py --trace 1 45.4 46.3 dense_gap15_j  # robot 1
     .venv/bin/python experiments/probe_safety.py --jobs 2 --random 30 --random-seed 2 \
         --json rows.json      # 30 scenes drawn at random instead (random_cases)
+    .venv/bin/python experiments/probe_safety.py --jobs 2 --random 30 --team 4   # 4 robots each
 
 The cases: a head-on obstacle of radius 1-4 m; a U of walls (a trap: the local minimum of
 the fields, open towards the team); head-on and offset obstacles approached at
@@ -175,18 +176,20 @@ def cases() -> list[Case]:
 FAMILIES = ("head", "offset", "dense")
 
 
-def random_cases(count: int, seed: int) -> list[Case]:
+def random_cases(count: int, seed: int, team: int | None = None) -> list[Case]:
     """``count`` cases drawn at random (``seed``), the families in turn: a head-on disc of
     radius 1-4 m; three discs of radius 0.8-1.6 m offset up to 2.5 m from the path; a
     staggered field of 2-5 columns whose gaps (1.3-2.0 m, less the jitter, never below
     1.25 m) all pass a robot with the filter's margin. Teams of 3, 5 or 8 at 0.8-1.5 m/s
     from any heading. Each lasts until the target is past the obstacles with the whole
-    team, plus 40 s (15 s of the issue's check and 25 s to re-form in)."""
+    team, plus 40 s (15 s of the issue's check and 25 s to re-form in). ``team``: every
+    scene with that many robots instead (the rest drawn as without it)."""
     rng = np.random.default_rng(seed)
     out = []
     for k in range(count):
         family = FAMILIES[k % len(FAMILIES)]
         n = int(rng.choice((3, 5, 8)))
+        n = n if team is None else team
         speed = round(float(rng.uniform(0.8, 1.5)), 2)
         heading = round(float(rng.uniform(0.0, 360.0)), 1)
         if family == "head":
@@ -316,12 +319,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--random", type=int, default=0, metavar="N",
                     help="N cases drawn at random instead of the fixed ones (see --random-seed)")  # fmt: skip
     ap.add_argument("--random-seed", type=int, default=1)
+    ap.add_argument("--team", type=int, default=None, metavar="N",
+                    help="with --random: every scene with N robots (2-20)")  # fmt: skip
     ap.add_argument("--json", type=Path, default=None, help="write the rows here")
     ap.add_argument("--trace", nargs=3, metavar=("ROBOT", "T0", "T1"), type=float,
                     help="print one robot's reference chain every protocol tick (runs in this "
                          "process)")  # fmt: skip
     args = ap.parse_args(argv)
-    drawn = random_cases(args.random, args.random_seed) if args.random else cases()
+    if args.team is not None and not (args.random and 2 <= args.team <= 20):
+        print("--team: needs --random, and 2-20 robots", file=sys.stderr)
+        return 2
+    drawn = random_cases(args.random, args.random_seed, args.team) if args.random else cases()
     every = {c.name: c for c in drawn}
     try:
         overrides = dict(parse_set(item) for item in args.set)

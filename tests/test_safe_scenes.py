@@ -253,3 +253,9 @@ def test_the_probes_random_scenes_are_drawn_by_family_and_all_passable(capsys, t
     p = tmp_path / "drawn.toml"
     p.write_text(capsys.readouterr().out)
     assert load(p).n_agents == drawn[2].n
+    # --team N: the same scenes with N robots each; refused without --random
+    four = ps.random_cases(9, 3, team=4)
+    assert [c.n for c in four] == [4] * 9
+    assert [c.obstacles for c in four] == [c.obstacles for c in drawn]
+    assert ps.main(["--team", "4", "--print-toml", drawn[2].name]) == 2
+    assert "--team: needs --random" in capsys.readouterr().err
