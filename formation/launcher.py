@@ -265,8 +265,13 @@ class Launcher:
         return result
 
     def _security(self) -> dict[str, Any]:
-        """The summary's account of secure mode: on or off, the folder, what asked for it."""
-        return {"secure": self.secure, "credentials": self.credentials if self.secure else None,
+        """The summary's account of secure mode: on or off, the folder, what asked for it. No
+        folder for credentials made in the run's temporary folder (no ``work_dir``, e.g. a
+        sweep's run): they are removed with it, and a path to nothing would mislead."""
+        folder = self.credentials if self.secure else None
+        if folder is not None and self._tmp is not None and Path(folder).is_relative_to(self.work):
+            folder = None
+        return {"secure": self.secure, "credentials": folder,
                 "secure_by": list(self.place.asked_by)}  # fmt: skip
 
     def _tick_errors(self) -> dict[str, str]:

@@ -209,8 +209,9 @@ def text(summary: dict) -> str:
     procs = summary.get("processes")
     if procs and procs.get("secure"):
         by = ", ".join(procs.get("secure_by") or ()) or "the launcher"
+        folder = procs.get("credentials") or "made for the run, removed with it"
         lines.append(f"  secure: mutual TLS + access control (asked by {by}); credentials "
-                     f"{procs.get('credentials')}")  # fmt: skip
+                     f"{folder}")  # fmt: skip
     if procs:
         for role, t in sorted(procs.get("agents_gone", {}).items()):
             code = procs["exit_codes"].get(role)

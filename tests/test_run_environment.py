@@ -453,6 +453,20 @@ def test_a_run_made_secure_by_the_environment_is_secure_in_every_child(tmp_path,
     assert line in rest
 
 
+def test_credentials_made_in_a_temporary_folder_are_not_named_once_removed(monkeypatch):
+    """A secure run without a work folder (formation.api.run, a sweep's runs) makes its
+    credentials in a temporary folder removed at the end: the summary named that folder."""
+    env_of(monkeypatch, SECURE="1", LISTEN=loopback_endpoint(secure=True))
+    sc = load("paper", {"scenario.duration_s": 0.2})
+    la = Launcher(sc, LaunchOptions(scenario_args(sc), 0))
+    result = la.run()
+    procs = result.extra["processes"]
+    assert procs["secure"] is True and procs["credentials"] is None
+    assert not Path(la.credentials).exists()  # removed with the run's temporary folder
+    text = summary_mod.text(summary_mod.build(sc, result, "processes", 0, "lockstep"))
+    assert "; credentials made for the run, removed with it" in text
+
+
 @pytest.mark.parametrize("flag", ["--connect", "--router", "--listen"])
 def test_a_hand_started_processs_plain_endpoint_in_secure_mode_names_its_flag(creds, flag):
     """The refusal was "connect: secure mode accepts only tls/ endpoints", naming neither the
