@@ -19,7 +19,7 @@ from dataclasses import replace
 from typing import Any
 
 from bus.security import SecureConfig
-from bus.session import ENV_PREFIX, MODES, BusConfig, BusConfigError, open_session
+from bus.session import ENV_PREFIX, BusConfig, BusConfigError, env_values, open_session
 
 
 def router_config(listen_endpoint: str, **kw: Any) -> BusConfig:
@@ -31,11 +31,9 @@ def refuse_placement(env: Mapping[str, str] | None = None) -> None:
     """:class:`BusConfigError` for a ``FORMATION_ZENOH_MODE``, ``_LISTEN`` or ``_CONNECT`` in
     ``env`` (``os.environ`` if None) that a router cannot take: they would do nothing."""
     env = os.environ if env is None else env
-    mode = env.get(ENV_PREFIX + "MODE")
-    if mode is not None and mode.strip() not in MODES:
-        raise BusConfigError(f"{ENV_PREFIX}MODE: must be one of {MODES}, got {mode!r}")
-    if mode is not None and mode.strip() != "router":
-        raise BusConfigError(f"{ENV_PREFIX}MODE={mode.strip()}: formation router is a router; "
+    mode = env_values(env, ("mode",)).get("mode")  # its one parser: a bad value named
+    if mode is not None and mode != "router":
+        raise BusConfigError(f"{ENV_PREFIX}MODE={mode}: formation router is a router; "
                              "unset it for this command")  # fmt: skip
     if ENV_PREFIX + "LISTEN" in env:
         raise BusConfigError(f"{ENV_PREFIX}LISTEN: formation router listens on its argument "

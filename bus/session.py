@@ -376,8 +376,15 @@ def _endpoints_text(raw: str, where: str) -> list[str]:
 
 
 # BusConfig field -> the parser of FORMATION_ZENOH_<FIELD> (CREDENTIALS + ROLE: _env_credentials)
+def _mode_text(raw: str, where: str) -> str:
+    mode = raw.strip()
+    if mode not in MODES:
+        raise BusConfigError(f"{where}: must be one of {MODES}, got {mode!r}")
+    return mode
+
+
 _ENV_PARSERS: dict[str, Callable[[str, str], Any]] = {
-    "mode": lambda raw, _where: raw.strip(),
+    "mode": _mode_text,
     "listen": _endpoints_text,
     "connect": _endpoints_text,
     "lease_ms": _int_text,
