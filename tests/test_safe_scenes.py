@@ -259,3 +259,19 @@ def test_the_probes_random_scenes_are_drawn_by_family_and_all_passable(capsys, t
     assert [c.obstacles for c in four] == [c.obstacles for c in drawn]
     assert ps.main(["--team", "4", "--print-toml", drawn[2].name]) == 2
     assert "--team: needs --random" in capsys.readouterr().err
+
+
+def test_the_probe_writes_its_rows_as_json(capsys, tmp_path):
+    """--json PATH: the rows of the table, one per case (every figure of docs/safety.md's
+    probe tables came through it)."""
+    import json
+
+    from experiments import probe_safety as ps
+
+    out = tmp_path / "rows.json"
+    args = ["head_r1", "u_walls", "--set", "scenario.duration_s=1.5", "--json", str(out)]
+    assert ps.main(args) == 0
+    rows = json.loads(out.read_text())
+    assert [r["scene"] for r in rows] == ["head_r1", "u_walls"]
+    assert all(r["collisions"] == 0 and r["robots"] == 3 for r in rows)
+    assert "| head_r1 | 3 | 0 |" in capsys.readouterr().out  # the table says the same
