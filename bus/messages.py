@@ -131,8 +131,9 @@ class NeighbourShare(NamedTuple):
     # (kind, id, side) of the obstacle it is detouring round (side +1: counter-clockwise,
     # -1: clockwise), NO_DETOUR if none: neighbours pass it on the same side.
     detour: tuple[int, int, int] = NO_DETOUR
-    # Its safety filter found no command that keeps every barrier (a jam: agents/safety.py
-    # "robot_slack" or "least_violation"): neighbours do not count on it moving away.
+    # It is pressed between two robots (agents/safe_motion.py squeezed: its filter had to
+    # relax the robot barriers, robots push it from opposite sides, one within twice the
+    # robot margin): neighbours do not count on it moving away.
     boxed: bool = False
 
 

@@ -375,16 +375,15 @@ def _endpoints_text(raw: str, where: str) -> list[str]:
     return [e.strip() for e in raw.split(",") if e.strip()]
 
 
-# BusConfig field -> the parser of FORMATION_ZENOH_<FIELD> (CREDENTIALS + ROLE: _env_credentials)
-def _mode_text(raw: str, where: str) -> str:
-    mode = raw.strip()
+def _checked_mode(mode: object, where: str) -> str:
     if mode not in MODES:
         raise BusConfigError(f"{where}: must be one of {MODES}, got {mode!r}")
-    return mode
+    return str(mode)
 
 
+# BusConfig field -> the parser of FORMATION_ZENOH_<FIELD> (CREDENTIALS + ROLE: _env_credentials)
 _ENV_PARSERS: dict[str, Callable[[str, str], Any]] = {
-    "mode": _mode_text,
+    "mode": lambda raw, where: _checked_mode(raw.strip(), where),
     "listen": _endpoints_text,
     "connect": _endpoints_text,
     "lease_ms": _int_text,
@@ -420,13 +419,12 @@ def _coerce(name: str, value: Any, where: str) -> Any:
             "not set in a scenario"
         )
     if name == "mode" and not isinstance(value, str):
-        raise BusConfigError(f"{where}: must be one of {MODES}, got {value!r}")
+        _checked_mode(value, where)  # never one of MODES: refused, named here
     return value
 
 
 def _validate(cfg: BusConfig) -> None:
-    if cfg.mode not in MODES:
-        raise BusConfigError(f"mode: must be one of {MODES}, got {cfg.mode!r}")
+    _checked_mode(cfg.mode, "mode")
     if cfg.lease_ms < 100:
         raise BusConfigError(f"lease_ms: must be >= 100, got {cfg.lease_ms}")
     if cfg.keep_alive < 1:
