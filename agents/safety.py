@@ -51,6 +51,9 @@ from model.geometry import WALL, wall_as_discs
 OBSTACLE, ROBOT, FALLEN_ROBOT = 0, 1, 2
 _INF = 1e30  # DAQP's "no lower bound"
 BOXED_RULES = ("obstacle", "share")  # SafetyParams.boxed
+# The modes in which the filter relaxed barriers, the milder first (formation.history's
+# AgentSample.relaxed is 1 + the index: robot barriers, then obstacle barriers too).
+RELAXED_MODES = ("robot_slack", "least_violation")
 
 
 @dataclass(frozen=True)

@@ -65,6 +65,9 @@ def row(name: str, sc, s: dict, h: dict, wall: float) -> dict:
         "collisions": s["collisions"],
         "stalls": len(s["stalls"]),
         "stalled_at_end": s["stalled_at_end"],
+        "relaxed": len(s["safety_filter"]["relaxed"]),  # episodes (formation.summary)
+        "relaxed_obstacles": sum(e["obstacles"] for e in s["safety_filter"]["relaxed"]),
+        "boxed": len(s["safety_filter"]["boxed"]),
         "falls": s["fallen"],
         "final_error_m": s["formation_error_m"]["final"],
         "min_clearance_m": s["min_clearance_m"],

@@ -36,6 +36,10 @@ class AgentSample(NamedTuple):
     formation: int
     team: int  # robots in the formation it computes (itself and the members it knows)
     fallen: bool
+    # Its safety filter at that tick (agents.safety): 0 every barrier kept, 1 robot barriers
+    # relaxed, 2 obstacle barriers too (the least-violating command: a contact may follow).
+    relaxed: int = 0
+    boxed: bool = False  # it said it is boxed in between robots (NeighbourShare.boxed)
 
 
 @dataclass
@@ -52,9 +56,11 @@ class RunHistory:
     target: list[np.ndarray] = field(default_factory=list)  # (2,)
     tilt: list[np.ndarray] = field(default_factory=list)  # (n,)
     team: list[np.ndarray] = field(default_factory=list)  # (n,) team size each agent sees, 0: down
+    relaxed: list[np.ndarray] = field(default_factory=list)  # (n,) AgentSample.relaxed
+    boxed: list[np.ndarray] = field(default_factory=list)  # (n,) AgentSample.boxed
 
     def add(self, t, positions, headings, slots, errors, formations, target, tilt,
-            team=None) -> None:  # fmt: skip
+            team=None, relaxed=None, boxed=None) -> None:  # fmt: skip
         self.t.append(float(t))
         self.positions.append(np.array(positions, dtype=float))
         self.headings.append(np.array(headings, dtype=float))
@@ -63,9 +69,12 @@ class RunHistory:
         self.formations.append(np.array(formations, dtype=int))
         self.target.append(np.array(target, dtype=float))
         self.tilt.append(np.array(tilt, dtype=float))
-        self.team.append(
-            np.zeros(self.n_agents, dtype=int) if team is None else np.array(team, dtype=int)
+        n = self.n_agents
+        self.team.append(np.zeros(n, dtype=int) if team is None else np.array(team, dtype=int))
+        self.relaxed.append(
+            np.zeros(n, dtype=int) if relaxed is None else np.array(relaxed, dtype=int)
         )
+        self.boxed.append(np.zeros(n, dtype=bool) if boxed is None else np.array(boxed, dtype=bool))
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {
@@ -78,6 +87,8 @@ class RunHistory:
             "target": np.array(self.target).reshape(-1, 2),
             "tilt": np.array(self.tilt).reshape(-1, self.n_agents),
             "team_size": np.array(self.team, dtype=int).reshape(-1, self.n_agents),
+            "relaxed": np.array(self.relaxed, dtype=int).reshape(-1, self.n_agents),
+            "boxed": np.array(self.boxed, dtype=bool).reshape(-1, self.n_agents),
         }
 
     def save(self, path: str | os.PathLike[str]) -> None:
@@ -119,6 +130,8 @@ def build(
             c[:2],
             ps.tilt,
             [s.team if s else 0 for s in got],
+            [s.relaxed if s else 0 for s in got],
+            [s.boxed if s else False for s in got],
         )
     return h
 

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 from bus.faults import link_name
 from formation.history import AgentSample
-from formation.reports import AgentReport
+from formation.reports import AgentReport, sample_row
 
 if TYPE_CHECKING:
     from formation.loop import AgentLoop
@@ -45,8 +45,7 @@ class Journal:
                 self._marks[name] = len(st.delays)
         line = {
             "tick": tick,
-            "sample": [s.tick, s.t, [None if v != v else v for v in s.offset], s.formation,
-                       s.team, s.fallen],
+            "sample": sample_row(s),
             "switches": [[w.t, w.from_formation, w.to_formation] for w in loop.agent.switches],
             "links": loop.injector.links_dict(),
             "delays": new_delays,

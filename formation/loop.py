@@ -30,6 +30,7 @@ from dataclasses import dataclass, field, fields
 
 from agents.agent import RobotAgent
 from agents.config import AgentConfig
+from agents.safety import RELAXED_MODES
 from bus.delivery import Inbox
 from bus.faults import PLANT, FaultConfig, FaultInjector, LinkStats, link_name
 from bus.messages import NeighbourShare, SensorReading, WheelCommand
@@ -414,7 +415,11 @@ class AgentLoop:
         if k % self.every == 0:
             tt = self.agent.telemetry
             fallen = self.reading is not None and self.reading.fallen
-            self.samples.append(AgentSample(k, t, tt.offset, self.agent.formation, tt.team, fallen))
+            mode = tt.safety
+            relaxed = 0 if fallen or mode not in RELAXED_MODES else RELAXED_MODES.index(mode) + 1
+            boxed = not fallen and self.agent.safe.boxed
+            self.samples.append(AgentSample(k, t, tt.offset, self.agent.formation, tt.team, fallen,
+                                            relaxed, boxed))  # fmt: skip
             if self.tel is not None:
                 self._telemetry(k, t)
         return cmd, share

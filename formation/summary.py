@@ -65,6 +65,38 @@ def stalls(h: dict, params: NavigationParams | None = None) -> tuple[list[dict],
     return sorted(out, key=lambda s: (s["t"], s["robot"])), at_end
 
 
+def episodes(t: np.ndarray, flags: np.ndarray) -> list[dict]:
+    """Per robot, the runs of samples with a non-zero flag (``flags`` (samples, n)): start
+    time, robot, how long (to the first sample without it, or the last sample) and the
+    largest flag in the run, in time order."""
+    out = []
+    for i in range(flags.shape[1] if flags.ndim == 2 else 0):
+        k, f = 0, flags[:, i]
+        while k < len(t):
+            if not f[k]:
+                k += 1
+                continue
+            end = k
+            while end < len(t) and f[end]:
+                end += 1
+            stop = t[end] if end < len(t) else t[-1]
+            out.append({"t": round(float(t[k]), 9), "robot": i,
+                        "duration_s": round(float(stop - t[k]), 9), "worst": int(f[k:end].max())})  # fmt: skip
+            k = end
+    return sorted(out, key=lambda e: (e["t"], e["robot"]))
+
+
+def filter_events(h: dict) -> dict:
+    """When the safety filters could not keep every barrier (AgentSample.relaxed): episodes
+    of relaxed robot barriers, and of obstacle barriers too (``obstacles``: a contact may
+    follow); and when robots said they were boxed in between others (NeighbourShare.boxed)."""
+    t = h["t"]
+    relaxed = [{"t": e["t"], "robot": e["robot"], "duration_s": e["duration_s"],
+                "obstacles": e["worst"] >= 2} for e in episodes(t, h["relaxed"])]  # fmt: skip
+    boxed = [{k: e[k] for k in ("t", "robot", "duration_s")} for e in episodes(t, h["boxed"])]
+    return {"relaxed": relaxed, "boxed": boxed}
+
+
 def contacts(events) -> list[dict]:
     """The world's contact events (kind "collision"): time, pair, approach speed."""
     return [
@@ -122,6 +154,7 @@ def build(
         "stalls": stall_list,
         "stalled_at_end": stalled_at_end,
         "safety": cfg0.protocol.safety,
+        "safety_filter": filter_events(h),
         "navigation": cfg0.protocol.navigation,
         "fallen": stats.falls,
         "formation_switches": team_switches(result.switches, names, cfg0.reference_formation),
@@ -162,6 +195,21 @@ def write(summary: dict, path: str | Path) -> None:
     Path(path).write_text(json.dumps(summary, indent=2) + "\n")
 
 
+def _filter_line(events: dict | None) -> list[str]:
+    """One line on the safety filters' relaxed barriers and boxed-in robots, if any."""
+    if not events or not (events["relaxed"] or events["boxed"]):
+        return []
+
+    def told(es: list[dict]) -> str:
+        who = ", ".join(str(r) for r in sorted({e["robot"] for e in es}))
+        return f"{len(es)} time(s)" + (f", robots {who}" if es else "")
+
+    relaxed = events["relaxed"]
+    on_obstacles = sum(e["obstacles"] for e in relaxed)
+    return [f"  safety filter: barriers relaxed {told(relaxed)} ({on_obstacles} of them on "
+            f"obstacles); boxed in {told(events['boxed'])}"]  # fmt: skip
+
+
 def text(summary: dict) -> str:
     """A short readable account of a run."""
     fe = summary["formation_error_m"]
@@ -179,6 +227,7 @@ def text(summary: dict) -> str:
         f"  collisions {summary['collisions']}, stalls {len(summary.get('stalls', ()))}"
         f" (at the end: {summary.get('stalled_at_end') or 'none'}), fallen {summary['fallen']}, "
         f"min clearance {_m(summary['min_clearance_m'])}",
+        *_filter_line(summary.get("safety_filter")),
         f"  formation switches: {switches}",
         f"  final state digest {summary['final_state_digest'][:16]}",
     ]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 from bus.messages import NeighbourShare, SensorReading
 from formation.loop import NEVER, AgentLoop, ProcessEvent, awaited, schedule, silent_windows
 from formation.scenario import load
@@ -78,3 +80,32 @@ def test_a_wait_holds_on_to_a_restarted_member_until_it_is_seen_alive_in_its_new
     assert awaited({"0", "1", "2"}, restarted, seen) == {"0", "1", "2"}
     assert seen["1"] == 900
     assert awaited({"0", "2"}, restarted, seen) == {"0", "2"}  # seen in this life, now gone
+
+
+def test_an_agents_samples_say_when_its_filter_relaxed_barriers_and_it_was_boxed_in() -> None:
+    # Robots 1 and 2 close on robot 0 from both sides, 0.25 m from it (surface to surface):
+    # no command keeps both barriers (tests/test_agent.py, the same press).
+    sc = load("paper")
+    loop = AgentLoop(sc.agents[0], sc.fault_config, 0)
+    Ts, every = sc.control_period, sc.formation_every
+
+    def reading(tick: int) -> SensorReading:
+        state = (0.0, 0.0, 0.0, 0.0, 1.0, 0.0, math.pi / 4, 0.0)
+        return SensorReading(tick, tick * Ts, 0, False, state, (), ((0, 0), (1, 0), (2, 0)))
+
+    def tick(k: int) -> None:
+        loop.offer_reading(reading(k))
+        loop.tick(reading(k))
+
+    tick(0)
+    calm = loop.samples[-1]
+    assert (calm.relaxed, calm.boxed) == (0, False)
+    for j, side in ((1, 1.0), (2, -1.0)):
+        loop.agent.receive(NeighbourShare(every - 1, (every - 1) * Ts, j,
+                                          (side * (1.0 + 0.25 + Ts), 0.0), (-side, 0.0), False,
+                                          0, False))  # fmt: skip
+    for k in range(1, every + 1):
+        tick(k)
+    pressed = loop.samples[-1]
+    assert pressed.tick == every and loop.agent.telemetry.safety == "robot_slack"
+    assert (pressed.relaxed, pressed.boxed) == (1, True)

@@ -42,9 +42,17 @@ def test_reports_round_trip_through_json(texts) -> None:
     assert AgentReport.from_json(agent.to_json(), 3).to_json() == agent.to_json()
 
 
+def test_an_agent_sample_keeps_its_safety_filter_state_through_json(texts) -> None:
+    d = json.loads(texts["agent"])
+    d["samples"][0][6:8] = [2, True]  # obstacle barriers relaxed, boxed in
+    sample = parse_report(json.dumps(d), 3).samples[0]
+    assert (sample.relaxed, sample.boxed) == (2, True)
+
+
 DEFECTS = [
     ("agent", {"switches": [["x", 1, 2]]}, "ValueError"),  # float("x") once escaped as a traceback
     ("agent", {"samples": [[0, 0.0, [0, 0], 0, 3, False, 7]]}, "bad sample row"),
+    ("agent", {"samples": [[0, 0.0, [0, 0], 0, 3, False, 5, False]]}, "bad sample row"),
     ("agent", {"agent": 5}, "agent 5 outside 0..2"),
     ("agent", {"counters": {"ticks": "many"}}, "counters must be integers"),
     ("agent", {"telemetry_sent": "junk"}, "telemetry_sent must be"),
