@@ -58,6 +58,9 @@ TURN_MIN = 0.5  # rad: smaller turns are left to the filter and the speed clip
 LONG_WAY_MIN = 0.5 * math.pi  # rad: the long way round is a candidate for turns beyond this
 TURN_HORIZON, TURN_DT = 1.2, 0.05  # s: the rollout of choose_turn and its step
 YAW_TAU, TURN_LAG = 0.1, 0.25  # s: the yaw loop's lag, the speed reference's reaction
+# rad: a turn beyond this at speed reverses the robot's velocity; its rollout takes the
+# filter's whole reaction lag (SafetyParams.lag), not TURN_LAG
+REVERSAL_MIN = 0.75 * math.pi
 INERT_ROBOT = 3  # bus.messages.Detected.INERT_ROBOT: upright, no brain, standing still
 TRACK_S = 0.5  # s: two scans of an obstacle this close in time give its velocity
 DEFAULT_SAFETY, DEFAULT_NAVIGATION = SafetyParams(), NavigationParams()
@@ -256,7 +259,9 @@ class SafeMotion:
                 or abs(psi_to - psi_ref) < TURN_MIN):  # fmt: skip
             return "asked"
         other = psi_to - math.copysign(2 * math.pi, psi_to - psi_ref)
-        asked = self._rollout(position, heading, p_dot, V, psi_ref, psi_to, False)
+        lag = (self.safety_params.lag if abs(psi_to - psi_ref) > REVERSAL_MIN
+               and abs(p_dot) > BRAKE_SPEED else TURN_LAG)  # fmt: skip
+        asked = self._rollout(position, heading, p_dot, V, psi_ref, psi_to, False, lag)
         margin = self.safety_params.margin
         if asked >= margin:
             return "asked"
@@ -265,12 +270,13 @@ class SafeMotion:
             ways.append(("other", other, False))
         best, choice = asked, "asked"
         for name, target, brake in ways:
-            c = self._rollout(position, heading, p_dot, V, psi_ref, target, brake)
+            c = self._rollout(position, heading, p_dot, V, psi_ref, target, brake, lag)
             if c > best + 1e-3:
                 best, choice = c, name
         return choice
 
-    def _rollout(self, position, heading, p_dot, V, psi_ref, target, brake) -> float:
+    def _rollout(self, position, heading, p_dot, V, psi_ref, target, brake,
+                 lag: float = TURN_LAG) -> float:  # fmt: skip
         """The smallest surface clearance to the sensed objects over TURN_HORIZON s of the
         unicycle model of the reference chain (see :meth:`choose_turn`)."""
         dt = TURN_DT
@@ -296,7 +302,7 @@ class SafeMotion:
             psi += (ref - psi) * yaw_gain
             c, s = math.cos(psi), math.sin(psi)
             cmd = 0.0 if held else min(max(Vx * c + Vy * s, -v_cap), v_cap)
-            if t > TURN_LAG:
+            if t > lag:
                 v += min(max(cmd - v, -a_max), a_max)
             x += v * c * dt
             y += v * s * dt

@@ -315,6 +315,29 @@ def test_a_turn_that_sweeps_the_speed_across_a_disc_goes_the_other_way_or_brakes
                          "brake": (psi_to, True)}[choice]) == max(other, brake)  # fmt: skip
 
 
+def test_turning_round_while_backing_fast_is_planned_with_the_filters_whole_lag():
+    # Backing at 0.6 m/s along V, a disc 0.3 m off its left side, told to face V: the short
+    # way (clockwise) swings the backing velocity towards the disc while the robot brakes
+    # late (traced: eight_dense_gap16, robot 4 at 35.55 s, the probe's last LQR contact).
+    from agents.safe_motion import TURN_LAG, SafeMotion
+
+    safe = SafeMotion(0, 0.5, navigation="none")
+    discs = [(Detected.OBSTACLE, 0, -0.3, 1.3, 0.5)]
+    V = safe.plan(0.0, (0.0, 0.0), (-0.6, 0.0), (-0.6, 0.0), (-5.0, 0.0), (0.0, 0.0), discs, (),
+                  [], [], True, 0.0)  # fmt: skip
+    psi_to = -math.pi  # faces V the short way
+    assert safe.rows and V == pytest.approx((-0.6, 0.0))
+    margin, lag = safe.safety_params.margin, safe.safety_params.lag
+
+    def asked(reaction: float) -> float:
+        return safe._rollout((0.0, 0.0), 0.0, -0.6, V, 0.0, psi_to, False, reaction)
+
+    assert asked(lag) < margin <= asked(TURN_LAG)  # the short lag found the turn safe
+    assert safe.choose_turn((0.0, 0.0), 0.0, -0.6, V, 0.0, psi_to) != "asked"
+    # A smaller turn, or one from a crawl, keeps the short lag: the same clearance as before.
+    assert safe.choose_turn((0.0, 0.0), 0.0, -0.15, V, 0.0, psi_to) == "asked"
+
+
 def test_turns_that_are_safe_small_or_far_from_barriers_are_left_alone():
     safe, V, psi_to = pocket()
     assert safe.choose_turn((0.0, 0.0), 0.0, 0.6, V, 0.0, 0.3) == "asked"  # < TURN_MIN
