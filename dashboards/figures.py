@@ -6,7 +6,9 @@ recording. The trajectories keep an equal aspect (a formation's shape is
 what the figure shows) and the figure takes the shape of the data's
 bounding box, its width/height ratio held within ``ASPECT_LIMITS``; a path
 longer and thinner than that gets an inset, at equal aspect, of where the
-team meets the obstacles (or of its end, without obstacles).
+team meets the obstacles (or of its end, without obstacles). Missing data
+(a partial recording: NaN where a robot has no row; an empty run) are left
+out without numpy warnings and the axes say what is missing.
 """
 
 from __future__ import annotations
@@ -123,20 +125,58 @@ def _draw_map(ax, h: dict, obstacles, detection_radius: float, robot_radius: flo
     for i in range(n):
         ax.plot(pos[:, i, 0], pos[:, i, 1], color=colour(i), lw=1.2,
                 label=f"robot {i}" if labels else None)  # fmt: skip
-    if not len(pos):
+    frames = snapshot_frames(pos, snapshots)
+    if not len(frames):
         return
-    frames = np.linspace(0, len(pos) - 1, snapshots).astype(int)
     if tracks:
         _draw_moving(ax, h, obstacles, tracks, frames)
     for k in frames:
         p = pos[k]
+        seen = np.all(np.isfinite(p), axis=1)  # robots with a position at this sample
         loop = np.vstack([p, p[:1]])  # the team's outline, robots in index order
         ax.plot(loop[:, 0], loop[:, 1], color="0.2", lw=0.6, alpha=0.7)
-        for i in range(n):
-            ax.add_patch(Circle(p[i], robot_radius, fill=False, color=colour(i), lw=0.8))
+        for j in np.flatnonzero(seen).tolist():
+            ax.add_patch(Circle(p[j], robot_radius, fill=False, color=colour(j), lw=0.8))
         if labels:
-            ax.annotate(f"{h['t'][k]:.0f}s", np.nanmean(p, axis=0), fontsize=7, color="0.3",
+            ax.annotate(f"{h['t'][k]:.0f}s", p[seen].mean(axis=0), fontsize=7, color="0.3",
                         xytext=(6, -10), textcoords="offset points")  # fmt: skip
+
+
+def snapshot_frames(pos: np.ndarray, snapshots: int) -> np.ndarray:
+    """Up to ``snapshots`` samples, evenly spread over those where at least one robot has a
+    position (``pos`` (T, n, 2); NaN where a recording has no row)."""
+    if not pos.size:
+        return np.zeros(0, dtype=int)
+    have = np.flatnonzero(np.any(np.all(np.isfinite(pos), axis=2), axis=1))
+    if not len(have):
+        return np.zeros(0, dtype=int)
+    return np.unique(have[np.linspace(0, len(have) - 1, snapshots).astype(int)])
+
+
+def has_positions(h: dict) -> bool:
+    pos = np.asarray(h["positions"])
+    return bool(pos.size and np.isfinite(pos).all(axis=-1).any())
+
+
+def has_error(h: dict) -> bool:
+    e = np.asarray(h["errors"])
+    return bool(e.size and np.isfinite(e).any())
+
+
+def footnote(fig, notes: list[str]) -> float:
+    """``notes`` written under the figure; returns the fraction of its height they take (the
+    bottom of ``tight_layout``'s rect)."""
+    if not notes:
+        return 0.0
+    fig.text(0.01, 0.005, "\n".join(f"Note: {n}" for n in notes), ha="left", va="bottom",
+             fontsize=8, color="tab:red")  # fmt: skip
+    return min(0.3, (0.17 * len(notes) + 0.08) / fig.get_size_inches()[1])
+
+
+def no_data(ax, text: str) -> None:
+    """Say in the axes' middle what is missing."""
+    ax.text(0.5, 0.5, text, transform=ax.transAxes, ha="center", va="center", fontsize=10,
+            color="tab:red", bbox={"facecolor": "white", "edgecolor": "tab:red", "alpha": 0.9})  # fmt: skip
 
 
 def _inset_slot(aspect: float, min_free: float = 0.3) -> list[float] | None:
@@ -159,9 +199,13 @@ def _inset_box(h: dict, obstacles, detection_radius: float, b: Bounds) -> Bounds
     if len(obs):
         r = obs[:, 2:3] + detection_radius
         lo, hi = (obs[:, :2] - r).min(axis=0), (obs[:, :2] + r).max(axis=0)
-    else:
-        last = h["positions"][-1]
-        lo, hi = np.nanmin(last, axis=0) - 2.0, np.nanmax(last, axis=0) + 2.0
+    else:  # the last sample with every robot seen, else the map's middle
+        frames = snapshot_frames(h["positions"], len(h["positions"]))
+        last = h["positions"][frames[-1]] if len(frames) else np.zeros((1, 2))
+        last = last[np.all(np.isfinite(last), axis=1)]
+        if not len(last):
+            last = np.array([[(b[0] + b[1]) / 2, (b[2] + b[3]) / 2]])
+        lo, hi = last.min(axis=0) - 2.0, last.max(axis=0) + 2.0
     centre, half = (lo + hi) / 2, max(hi[0] - lo[0], hi[1] - lo[1]) / 2 + 1.0
     return centre[0] - half, centre[0] + half, centre[1] - half, centre[1] + half
 
@@ -203,6 +247,8 @@ def plot_trajectories(
         inset.tick_params(labelsize=6)
         inset.set_facecolor("white")
         ax.indicate_inset_zoom(inset, edgecolor="0.4")
+    if not has_positions(h):
+        no_data(ax, "no positions in this run (empty)")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title(title or "Trajectories")
@@ -226,7 +272,8 @@ def plot_error(
     switch away from it red.
     """
     t = h["t"]
-    ax.plot(t, team_error(h["errors"]), color=colour, lw=1.2, label=label or "team")
+    few = "o" if len(t) < 3 else None  # a sample or two: a line would not show
+    ax.plot(t, team_error(h["errors"]), color=colour, lw=1.2, marker=few, label=label or "team")
     if reference is None and switches:
         reference = switches[0].get("from")
     for s in switches:
@@ -234,6 +281,8 @@ def plot_error(
         ax.axvline(s["t"], color=REFERENCE_COLOUR if back else AVOIDING_COLOUR, ls="--", lw=0.8)
         ax.annotate(f"-> {s['to']}", (s["t"], 0), xytext=(3, 3), textcoords="offset points",
                     fontsize=7, rotation=90, va="bottom")  # fmt: skip
+    if not has_error(h):
+        no_data(ax, "no formation error in this run (empty)")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("formation error (m)")
     ax.set_title(title or "Formation error")

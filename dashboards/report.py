@@ -11,8 +11,11 @@ recordings or run folders (``summary.json`` + ``history.npz`` +
   PID): trajectories with obstacles, detection rings and formation
   snapshots; the formation error with the switches marked;
 * ``formation_error_compare.png`` (two runs or more): the team errors overlaid;
-* ``faults_<label>.png`` for a run with injected bus faults: the formation
-  error against the partitions, and per link the cut windows and losses.
+* ``faults_<label>.png`` for a run with injected faults: the formation error
+  against them, and per channel, link and process what was injected
+  (:mod:`dashboards.fault_panel`) next to what the receivers measured;
+* ``figures.md``: the runs in a table and notes (said on the figures too): a
+  run empty or partial, runs compared that differ in duration, team or scenario.
 """
 
 from __future__ import annotations
@@ -26,9 +29,12 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from dashboards.fault_panel import FaultRow, Series, draw_faults, fault_rows
 from dashboards.figures import (
     MAP_WIDTH_IN,
     colour,
+    footnote,
+    has_error,
     map_aspect,
     plot_error,
     plot_trajectories,
@@ -202,6 +208,21 @@ class Run:
     recording: Recording | None = None
     faults: dict = field(default_factory=dict)
     reference: str | None = None  # the formation held when nothing is in the way
+    scenario: str = ""
+    n_robots: int = 0
+    duration_s: float = 0.0  # simulated: the summary's sim_time_s, else what the data span
+    planned_s: float | None = None  # the recording's scenario duration (a recording alone)
+    complete: bool = True  # the summary's word (a run stopped early is not)
+    period_s: float = 0.05  # between two samples of the history (the formation period)
+
+    def data_end(self) -> dict[str, float | None]:
+        """The last time any robot has a position, and a formation error (None: never)."""
+        t, out = self.history["t"], {}
+        for what, key in (("positions", "positions"), ("formation error", "errors")):
+            a = np.asarray(self.history[key], dtype=float)
+            seen = np.flatnonzero(np.isfinite(a.reshape(len(t), -1)).any(axis=1) if a.size else [])
+            out[what] = float(t[seen[-1]]) if len(seen) else None
+        return out
 
 
 def _at(ent: Entity, ticks: np.ndarray, values: np.ndarray) -> np.ndarray:
@@ -339,9 +360,18 @@ def load_run(path: str | Path) -> Run:
     else:
         switches = (summary or {}).get("formation_switches", [])
     label = f"{controller.upper()} (seed {seed})"
+    t = history["t"]
+    step = info.formation_period_s or (summary or {}).get("formation_period_s") or 0.0
+    span = float(t[-1]) + step if len(t) else 0.0  # the last sample is one period before the end
+    s = summary or {}
     return Run(
         p, label, controller, history, switches, obstacles, info.detection_radius,
         info.robot_radius(0), summary, rec, faults, info.reference_name,
+        scenario=s.get("scenario") or info.scenario,
+        n_robots=int(s.get("agents") or info.n_robots or np.asarray(history["positions"]).shape[1]),
+        duration_s=float(s["sim_time_s"]) if s.get("sim_time_s") is not None else span,
+        planned_s=info.duration_s if summary is None and info.duration_s else None,
+        complete=bool(s.get("complete", True)), period_s=float(step or 0.05),
     )  # fmt: skip
 
 
@@ -363,7 +393,46 @@ def find_runs(paths: list[str | Path]) -> list[Run]:
         else:
             runs.append(load_run(p))
     runs.sort(key=lambda r: CONTROLLER_ORDER.get(r.controller, 9))
+    labels = [r.label for r in runs]
+    for r in runs:  # two runs of one controller and seed: their folders tell them apart
+        if labels.count(r.label) > 1:
+            where = r.source.parent.name if r.source.suffix == ".rrd" else r.source.name
+            r.label = f"{r.label[:-1]}, {where})" if r.label.endswith(")") else r.label
     return runs
+
+
+# -- notes: what a reader must know before comparing -------------------------------------------
+def _secs(t: float) -> str:
+    return f"{t:.3g} s"
+
+
+def run_notes(run: Run) -> list[str]:
+    """Whether ``run`` is empty or partial (its data end before the run did)."""
+    ends = run.data_end()
+    if all(v is None for v in ends.values()):
+        return [f"{run.label}: empty, no positions and no formation error recorded"]
+    of = run.planned_s if run.planned_s is not None else run.duration_s
+    short = [f"no {what}" if end is None else f"{what} up to t = {end:.2f} s"
+             for what, end in ends.items() if end is None or end < of - 2.5 * run.period_s]  # fmt: skip
+    if not run.complete:
+        return [", ".join([f"{run.label}: partial, the run stopped at {_secs(run.duration_s)}",
+                           *short])]  # fmt: skip
+    return [f"{run.label}: partial, {' and '.join(short)} of a {_secs(of)} run"] if short else []
+
+
+def compare_notes(runs: list[Run]) -> list[str]:
+    """One note per way the compared runs differ: duration, team size, scenario."""
+    ways = (
+        ("duration", lambda r: round(r.duration_s, 6), lambda r: _secs(r.duration_s)),
+        ("team size", lambda r: r.n_robots, lambda r: f"{r.n_robots} robot" + "s" * (r.n_robots != 1)),
+        ("scenario", lambda r: r.scenario, lambda r: r.scenario or "?"),
+    )  # fmt: skip
+    return [f"the runs differ in {what}: " + ", ".join(f"{r.label} {shown(r)}" for r in runs)
+            for what, value, shown in ways if len({value(r) for r in runs}) > 1]  # fmt: skip
+
+
+def notes_of(runs: list[Run]) -> list[str]:
+    return compare_notes(runs) + [n for r in runs for n in run_notes(r)]
 
 
 # -- figures ---------------------------------------------------------------------------------
@@ -404,7 +473,7 @@ def fig_pair(runs: list[Run], out: Path) -> Path:
             colour=colour(col),
             reference=run.reference,
         )
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, footnote(fig, notes_of(runs)), 1, 1))
     path = out / "fig2_fig3.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -416,14 +485,16 @@ def fig_compare(runs: list[Run], out: Path) -> Path:
     fig, ax = plt.subplots(figsize=(9, 4))
     for k, run in enumerate(runs):
         t, e = team_error_of(run)
-        ax.plot(t, e, lw=1.2, color=colour(k), label=run.label)
-    ax.set_yscale("log")
+        empty = "" if has_error(run.history) else " (empty)"
+        ax.plot(t, e, lw=1.2, color=colour(k), label=run.label + empty)
+    if any(has_error(r.history) for r in runs):
+        ax.set_yscale("log")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("formation error (m)")
     ax.set_title("Formation error: " + " vs ".join(r.label for r in runs))
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, footnote(fig, notes_of(runs)), 1, 1))
     path = out / "formation_error_compare.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -435,103 +506,79 @@ def _partitions(faults: dict) -> list[dict]:
 
 
 def has_faults(run: Run) -> bool:
-    """A run whose summary has a bus section and that had faults injected."""
+    """A run that had faults injected (bus faults, partitions, crashes, pauses), or whose
+    receivers dropped messages."""
     bus = (run.summary or {}).get("bus")
     if not bus and not run.faults:
         return False
     dropped = (bus or {}).get("total", {}).get("dropped", 0) or 0
     injected = bool(run.faults) and not run.faults.get("noop", True)
-    return bool(_partitions(run.faults)) or dropped > 0 or injected
+    process = bool(run.faults.get("crashes") or run.faults.get("pauses"))
+    return bool(_partitions(run.faults)) or dropped > 0 or injected or process
 
 
-def _bus_series(run: Run) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Per link, (t, cumulative dropped/sent fraction) from the recording's bus stream."""
-    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    if run.recording is None:
-        return out
-    for ent_path in run.recording.under(Paths.BUS):
-        if not ent_path.endswith("/counts"):
-            continue
-        ent = run.recording.entity(ent_path)
-        v = ent.scalars()
-        if v.shape[1] >= 3 and len(v):
-            with np.errstate(invalid="ignore", divide="ignore"):
-                frac = v[:, 2] / np.maximum(v[:, 0], 1)
-            out[ent_path.split("/")[2].replace("_to_", "->")] = (ent.times, frac)
-    return out
+def _bus_series(run: Run) -> Series:
+    """Per link ("src->dst"), the cumulative sent and dropped counts of the recording's bus
+    stream (``plots/bus/[<channel>/]<src>_to_<dst>/counts``)."""
+    rec = run.recording
+    counts = (
+        {p: rec.entity(p) for p in rec.under(Paths.BUS) if p.endswith("/counts")} if rec else {}
+    )
+    return {p.split("/")[-2].replace("_to_", "->"): (e.times, v[:, 0], v[:, 2])
+            for p, e in counts.items() if (v := e.scalars()).shape[1] >= 3 and len(v)}  # fmt: skip
+
+
+def fault_figure_rows(run: Run) -> tuple[list[FaultRow], list[str]]:
+    """The faults figure's rows (:func:`dashboards.fault_panel.fault_rows`) over the links the
+    run's receivers measured or its faults name; and notes on faults after the run's end."""
+    links = dict(((run.summary or {}).get("bus") or {}).get("links") or {})
+    named = {f"{s}->{d}" for p in _partitions(run.faults) if isinstance(p.get("links"), list)
+             for s, d in p["links"]}  # fmt: skip
+    names = set(links) | set(run.faults.get("links") or {}) | named | set(_bus_series(run))
+    return fault_rows(run.faults, names, run.duration_s, links)
 
 
 def fig_faults(run: Run, out: Path) -> Path:
-    """Formation error against the injected faults: partitions shaded; per link, cuts and loss."""
-    bus = (run.summary or {}).get("bus") or {}
-    links = dict(bus.get("links") or {})
-    parts = _partitions(run.faults)
-    names = sorted(
-        set(links)
-        | set(run.faults.get("links") or {})
-        | {f"{s}->{d}" for p in parts if p.get("links") != "all" for s, d in p.get("links") or []}
-    )
-    series = _bus_series(run)
-    names = sorted(set(names) | set(series))
-    rows = 3 if series else 2
-    fig, axes = plt.subplots(
-        rows, 1, figsize=(10, 3 + 0.35 * max(4, len(names)) + 2.5 * (rows - 2)), sharex=True,
-        gridspec_kw={"height_ratios": [2, max(1.2, 0.3 * len(names))] + [1.5] * (rows - 2)},
-    )  # fmt: skip
+    """Formation error against the injected faults: partitions shaded; per channel and link
+    what was injected and what was measured; the dropped fraction over time if recorded."""
+    rows, late = fault_figure_rows(run)
     t, e = team_error_of(run)
-    ax = axes[0]
-    ax.plot(t, e, color="tab:blue", lw=1.2, label="team error")
-    for k, p in enumerate(parts):
-        ax.axvspan(p["start_s"], p["end_s"], color="tab:red", alpha=0.15,
-                   label="partition" if k == 0 else None)  # fmt: skip
-    for s in run.switches:
-        ax.axvline(s["t"], color="0.4", ls="--", lw=0.7)
-    ax.set_ylabel("formation error (m)")
-    ax.set_title(f"Formation error against injected faults, {run.label}")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="upper right")
-    ax = axes[1]
-    t_end = float(t[-1]) if len(t) else 1.0
-    default_loss = (run.faults.get("default") or {}).get("loss", 0.0) or 0.0
-    for y, name in enumerate(names):
-        cut = [
-            (p["start_s"], p["end_s"] - p["start_s"])
-            for p in parts
-            if p.get("links") == "all" or name in {f"{s}->{d}" for s, d in p.get("links") or []}
-        ]
-        if cut:
-            ax.broken_barh(cut, (y - 0.35, 0.7), color="tab:red", alpha=0.6)
-        loss = (run.faults.get("links") or {}).get(name, {}).get("loss", default_loss)
-        st = links.get(name, {})
-        text = f"loss {loss:.0%}" if loss else ""
-        if st.get("sent"):
-            text += f"  dropped {st.get('dropped', 0)}/{st['sent']}"
-        if loss:
-            ax.broken_barh([(0, t_end)], (y - 0.12, 0.24), color="tab:orange", alpha=0.5)
-        ax.annotate(text, (1.0, y), xycoords=("axes fraction", "data"), xytext=(4, 0),
-                    textcoords="offset points", va="center", fontsize=7)  # fmt: skip
-    ax.set_yticks(range(len(names)), names, fontsize=7)
-    ax.set_ylim(-0.7, max(len(names), 1) - 0.3)
-    ax.set_ylabel("link")
-    ax.set_title("partitions (red) and loss (orange) per link", fontsize=9)
-    ax.grid(alpha=0.3, axis="x")
-    if series:
-        ax = axes[2]
-        for k, (name, (ts, frac)) in enumerate(sorted(series.items())):
-            ax.plot(ts, frac, lw=1, color=colour(k), label=name)
-        ax.set_ylabel("dropped / sent")
-        ax.legend(fontsize=6, ncol=3)
-        ax.grid(alpha=0.3)
-    axes[-1].set_xlabel("t (s)")
-    fig.tight_layout()
-    path = out / f"faults_{_slug(run.label)}.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return draw_faults(out / f"faults_{_slug(run.label)}.png", run.label, t, e, run.switches,
+                       run.faults, rows, run.duration_s, _bus_series(run),
+                       late + run_notes(run))  # fmt: skip
+
+
+def _error_cell(run: Run, key: str) -> str:
+    """The summary's final or rms formation error, else the history's."""
+    v = ((run.summary or {}).get("formation_error_m") or {}).get(key)
+    if v is None and has_error(run.history):
+        e = team_error_of(run)[1]
+        e = e[np.isfinite(e)]
+        v = float(e[-1]) if key == "final" else float(np.sqrt(np.mean(e**2)))
+    return "" if v is None or not np.isfinite(v) else f"{v:.4f}"
+
+
+def write_markdown(runs: list[Run], figures: list[Path], out: Path) -> Path:
+    """``figures.md``: the notes first, then the runs in a table and the figures."""
+    lines = ["# formation report", ""]
+    lines += [f"**Note:** {n}" for n in notes_of(runs)] + ([""] if notes_of(runs) else [])
+    lines += ["| run | source | scenario | robots | simulated | complete | final error (m) "
+              "| rms (m) |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    for r in runs:
+        empty = all(v is None for v in r.data_end().values())
+        state = "empty" if empty else ("partial" if run_notes(r) else "yes")
+        lines.append(f"| {r.label} | {r.source} | {r.scenario or '?'} | {r.n_robots} | "
+                     f"{_secs(r.duration_s)} | {state} | {_error_cell(r, 'final')} | "
+                     f"{_error_cell(r, 'rms')} |")  # fmt: skip
+    lines += ["", *(f"![{f.stem}]({f.name})" for f in figures), ""]
+    path = out / "figures.md"
+    path.write_text("\n".join(lines))
     return path
 
 
 def make_report(paths: list[str | Path], out: str | Path | None = None) -> list[Path]:
-    """Write the figures of the runs at ``paths`` into ``out``; returns the PNG paths."""
+    """Write the figures of the runs at ``paths`` and ``figures.md`` into ``out``; returns
+    their paths (figures.md last)."""
     runs = find_runs(paths)
     if not runs:
         raise ReportError("no runs found")
@@ -544,4 +591,4 @@ def make_report(paths: list[str | Path], out: str | Path | None = None) -> list[
     for run in runs:
         if has_faults(run):
             figures.append(fig_faults(run, out_dir))
-    return figures
+    return [*figures, write_markdown(runs, figures, out_dir)]

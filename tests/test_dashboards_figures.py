@@ -118,3 +118,43 @@ def test_run_figures_draw_a_scene_with_walls_and_moving_obstacles(tmp_path) -> N
     s = summary_mod.build(sc, result, "inprocess", 0)
     paths = figures.run_figures(result.history.arrays(), s, sc, tmp_path)
     assert all(p.stat().st_size > 10000 for p in paths)
+
+
+def texts(ax) -> list[str]:
+    return [t.get_text() for t in ax.texts]
+
+
+def test_a_partial_history_is_drawn_without_numpy_warnings(recwarn) -> None:
+    """A cut recording leaves NaN where a robot has no row (dashboards/figures.py's
+    snapshot labels took np.nanmean of all-NaN rows: RuntimeWarning, and the Circles at NaN
+    broke tight_layout)."""
+    path = np.stack([np.linspace(0, 40, 50), np.linspace(0, 40, 50)], axis=1)
+    h = history(path)
+    h["positions"][25:] = np.nan  # nothing after the cut
+    h["positions"][10, 1] = np.nan  # one robot missing at one sample
+    h["errors"][25:] = np.nan
+    fig, (a, b) = plt.subplots(2)
+    plot_trajectories(a, h, np.zeros((0, 3)), 0.0, 0.5)
+    plot_error(b, h, [])
+    fig.tight_layout()
+    fig.canvas.draw()
+    plt.close(fig)
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+    frames = figures.snapshot_frames(h["positions"], 7)
+    assert frames[0] == 0 and frames[-1] == 24  # spread over the samples with data
+    assert "no positions in this run (empty)" not in texts(a)
+
+
+def test_an_empty_history_says_so_in_its_axes(recwarn) -> None:
+    h = {"t": np.zeros(0), "positions": np.zeros((0, 3, 2)), "target": np.zeros((0, 2)),
+         "errors": np.zeros((0, 3))}  # fmt: skip
+    fig, (a, b) = plt.subplots(2)
+    plot_trajectories(a, h, np.array([[5.0, 5.0, 1.0]]), 3.5, 0.5)
+    plot_error(b, h, [])
+    fig.tight_layout()
+    fig.canvas.draw()
+    plt.close(fig)
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+    assert "no positions in this run (empty)" in texts(a)
+    assert "no formation error in this run (empty)" in texts(b)
+    assert len(figures.snapshot_frames(h["positions"], 7)) == 0

@@ -4,15 +4,28 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+import re
+import shutil
+import warnings
 
 import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
-from bus.faults import FaultConfig, LinkFaults, Partition
+from bus.faults import Crash, FaultConfig, LinkFaults, Partition, Pause, describe
+from dashboards import report as report_mod
 from dashboards.commands import add_report_parser, cmd_report
+from dashboards.fault_panel import fault_rows, link_marks
 from dashboards.recorder import Recorder
-from dashboards.report import find_runs, history_from_recording, read_recording
+from dashboards.report import (
+    compare_notes,
+    fault_figure_rows,
+    find_runs,
+    history_from_recording,
+    load_run,
+    read_recording,
+)
 from formation import summary as summary_mod
 from formation.inprocess import run_inprocess
 from formation.scenario import load
@@ -78,7 +91,7 @@ def test_report_of_l1_and_pid_run_folders(runs, tmp_path, capsys) -> None:
     assert report(str(runs / "l1"), str(runs / "pid"), "--out", str(tmp_path)) == 0
     printed = capsys.readouterr().out.split()
     names = sorted(p.rsplit("/", 1)[-1] for p in printed)
-    assert names == ["fig2_fig3.png", "formation_error_compare.png"]
+    assert names == ["fig2_fig3.png", "figures.md", "formation_error_compare.png"]
     check_png(tmp_path / "fig2_fig3.png")
     check_png(tmp_path / "formation_error_compare.png", 300)
     h, w = mpimg.imread(tmp_path / "fig2_fig3.png").shape[:2]
@@ -121,6 +134,17 @@ def test_faults_figure_for_a_run_with_injected_faults(runs, tmp_path, capsys) ->
         (2.0, 3.5),
         (4.5, 6.0),
     ]
+    rows, notes = fault_figure_rows(run)
+    assert [(r.label, r.loss, r.cuts) for r in rows] == [
+        ("sensor: all 3 links", 0.0, ()),  # the partition of every link cuts shares only
+        ("command: all 3 links", 0.0, ()),
+        ("share: 5 links", 0.1, ((2.0, 3.5),)),  # the channel's loss is drawn
+        ("0->1", 0.1, ((2.0, 3.5), (4.5, 6.0))),  # and the partition of its own
+    ]
+    assert notes == []
+    assert rows[0].partitioned == 0 and rows[2].partitioned > 0 and rows[3].partitioned > 0
+    series = report_mod._bus_series(run)  # the recorded counts, per link (not per channel)
+    assert {"plant->0", "0->plant", "0->1", "2->1"} <= set(series)
     # the faultless runs get no faults figure
     assert report(str(runs / "l1"), "--out", str(tmp_path / "plain")) == 0
     assert not list((tmp_path / "plain").glob("faults_*.png"))
@@ -130,3 +154,158 @@ def test_report_of_a_path_without_a_run(tmp_path, capsys) -> None:
     assert report(str(tmp_path)) == 2
     assert "no run folders or recordings" in capsys.readouterr().err
     assert report(str(tmp_path / "missing.rrd")) == 2
+
+
+SEVEN = 7
+
+
+def seven_robots_summary(faults: FaultConfig) -> dict:
+    """A 3 s run's summary of 7 robots on a complete graph: its faults as the summary
+    serialises them (bus.faults.describe), what its receivers measured per link."""
+    links = {}
+    for i in range(SEVEN):
+        links[f"plant->{i}"] = {"sent": 600, "dropped": 30, "partitioned": 0}
+        links[f"{i}->plant"] = {"sent": 600, "dropped": 0, "partitioned": 0}
+        for j in range(SEVEN):
+            if i != j:
+                links[f"{i}->{j}"] = {"sent": 60, "dropped": 28, "partitioned": 20}
+    return {"scenario": "seven", "controller": "l1", "seed": 0, "agents": SEVEN,
+            "sim_time_s": 3.0, "formation_period_s": 0.05, "formation_switches": [],
+            "faults": describe(faults, 5), "bus": {"links": links, "total": {"dropped": 1}}}  # fmt: skip
+
+
+def write_run(folder, summary: dict, samples: int = 60) -> None:
+    t = np.arange(samples) * 0.05
+    n = summary["agents"]
+    pos = np.stack([t[:, None] + np.arange(n), np.ones((samples, n))], axis=2)
+    folder.mkdir(parents=True)
+    (folder / "summary.json").write_text(json.dumps(summary))
+    np.savez(folder / "history.npz", t=t, positions=pos, slots=pos, target=pos[:, 0],
+             errors=np.full((samples, n), 0.2), headings=np.zeros((samples, n)))  # fmt: skip
+
+
+def test_the_faults_figure_marks_a_share_only_partition_and_channel_loss(tmp_path) -> None:
+    """A partition of "all" links of the share channel cuts no sensor or command link, and
+    loss set for a whole channel (--loss, faults.loss, faults.<channel>.loss) is drawn."""
+    faults = FaultConfig(
+        channels={"sensor": LinkFaults(loss=0.05), "share": LinkFaults(loss=0.2, delay_s=0.02)},
+        partitions=(Partition(1.0, 2.0, None, frozenset({"share"})),),
+    )
+    write_run(tmp_path / "o7", seven_robots_summary(faults))
+    run = load_run(tmp_path / "o7")
+    marks = {lk: link_marks(run.faults, lk, 3.0) for lk in ("plant->3", "3->plant", "3->5")}
+    assert (marks["plant->3"].loss, marks["plant->3"].cuts) == (0.05, ())
+    assert marks["3->plant"].configured() == "no faults"
+    assert (marks["3->5"].loss, marks["3->5"].delay_s, marks["3->5"].cuts) == (0.2, 0.02,
+                                                                               ((1.0, 2.0),))  # fmt: skip
+    rows, notes = fault_figure_rows(run)
+    assert [(r.label, r.loss, r.delay_s, r.cuts, len(r.links)) for r in rows] == [
+        ("sensor: all 7 links", 0.05, 0.0, (), 7),
+        ("command: all 7 links", 0.0, 0.0, (), 7),
+        ("share: all 42 links", 0.2, 0.02, ((1.0, 2.0),), 42),
+    ]
+    assert notes == []
+    assert rows[0].configured() == "loss 5%" and rows[0].measured() == "dropped 210/4200"
+    assert rows[2].configured() == "loss 20%, delay 20 ms, cut 1-2 s"
+    assert rows[2].measured() == "dropped 1176/2520 (840 in partitions)"
+    path = report_mod.fig_faults(run, tmp_path)
+    check_png(path, 300)
+
+
+def test_the_faults_figure_gives_links_of_their_own_and_processes_their_rows() -> None:
+    faults = FaultConfig(
+        channels={"share": LinkFaults(loss=0.1)},
+        links={("0", "1"): LinkFaults(delay_s=0.05, jitter_s=0.01, jitter="normal")},
+        partitions=(Partition(2.0, 2.5, frozenset({("2", "3")})),
+                    Partition(2.5, 9.0, None, frozenset({"sensor"})),
+                    Partition(5.0, 6.0, None, frozenset({"sensor", "command"}))),
+        crashes=(Crash(1, 1.0, 0.5), Crash(4, 4.0)),
+        pauses=(Pause(2, 2.8, 1.0),),
+    )  # fmt: skip
+    s = seven_robots_summary(faults)
+    rows, notes = fault_rows(s["faults"], s["bus"]["links"], 3.0, s["bus"]["links"])
+    assert [(r.label, r.configured()) for r in rows] == [
+        ("sensor: all 7 links", "cut 2.5-3 s"),  # clipped to the run
+        ("command: all 7 links", "no faults"),
+        ("share: 40 links", "loss 10%"),
+        ("0->1", "delay 50 ms, jitter sd 10 ms"),  # its override replaces the channel's loss
+        ("2->3", "loss 10%, cut 2-2.5 s"),
+        ("agent 1", "crashed 1-1.5 s"),
+        ("agent 2", "paused 2.8-3 s"),
+    ]
+    assert notes == [
+        "partition 5-6 s of every command/sensor link: after the run's end (3 s)",
+        "crash of agent 4 at 4 s: after the run's end (3 s)",
+    ]
+    # Links nobody measured: a channel with faults still gets its row.
+    rows, _ = fault_rows(s["faults"], [], 3.0)
+    assert [(r.label, r.configured()) for r in rows][:2] == [
+        ("sensor: every link", "cut 2.5-3 s"),
+        ("share: every link", "loss 10%"),
+    ]
+
+
+def record_cut(sc, folder, cut_s: float) -> None:
+    """A recording of ``sc`` in which the plant's telemetry stops at ``cut_s`` (what a
+    recorder that lost the plant leaves): robots without rows from then on."""
+    folder.mkdir(parents=True)
+    with Recorder.for_scenario(folder / "cut.rrd", sc, "report-cut") as recorder:
+
+        def sink(msg) -> None:
+            if not (msg.source == "plant" and len(msg.times) and msg.times[0] > cut_s):
+                recorder.on_telemetry(msg)
+
+        run_inprocess(sc, 0, telemetry=sink)
+
+
+def test_a_partial_recording_and_an_empty_run_are_reported_without_warnings(runs, tmp_path):
+    """`formation report` on a partial recording printed "RuntimeWarning: Mean of empty
+    slice" (and drew robots at NaN); an empty run drew empty axes without a word."""
+    sc = load("paper", {"scenario.duration_s": 3.0, "obstacles": NEAR})
+    record_cut(sc, tmp_path / "cut", 1.5)
+    empty = tmp_path / "empty"
+    shutil.copytree(runs / "pid", empty)
+    (empty / "recording.rrd").unlink()
+    with np.load(empty / "history.npz") as z:
+        np.savez(empty / "history.npz", **{k: z[k][:0] for k in z.files})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        warnings.simplefilter("error", UserWarning)
+        assert report(str(tmp_path / "cut" / "cut.rrd"), "--out", str(tmp_path / "a")) == 0
+        assert report(str(empty), "--out", str(tmp_path / "b")) == 0
+    partial = (tmp_path / "a" / "figures.md").read_text()
+    # the plant's batches that start by 1.5 s are in (50 ticks, 0.25 s each)
+    assert re.search(r"\*\*Note:\*\* L1 \(seed 0\): partial, positions up to t = 1\.(5|6|7)\d s of "
+                     r"a 3 s run\n", partial), partial  # fmt: skip
+    assert "| partial |" in partial
+    check_png(tmp_path / "a" / "fig2_fig3.png")
+    told = (tmp_path / "b" / "figures.md").read_text()
+    assert "**Note:** PID (seed 0): empty, no positions and no formation error recorded" in told
+    assert "| empty |" in told
+    check_png(tmp_path / "b" / "fig2_fig3.png")
+
+
+def test_compared_runs_that_differ_get_one_note(runs, tmp_path, monkeypatch) -> None:
+    """An 8 s run and a 7 s run were compared without a word."""
+    notes_drawn = []
+
+    def footnote(fig, notes):
+        notes_drawn.append(list(notes))
+        return original(fig, notes)
+
+    original = report_mod.footnote
+    monkeypatch.setattr(report_mod, "footnote", footnote)
+    assert report(str(runs / "l1"), str(runs / "faulty" / "l1-faults"), "--out",
+                  str(tmp_path)) == 0  # fmt: skip
+    note = "the runs differ in duration: L1 (seed 0, l1) 8 s, L1 (seed 0, l1-faults) 7 s"
+    md = (tmp_path / "figures.md").read_text()
+    assert md.count("differ") == 1 and f"**Note:** {note}" in md
+    assert notes_drawn[:2] == [[note], [note]]  # the pair and the comparison say it too
+    assert (tmp_path / "faults_l1_seed_0_l1_faults.png").exists()  # the labels tell them apart
+    same = find_runs([runs / "l1", runs / "pid"])
+    assert compare_notes(same) == []  # same duration, team and scenario: nothing to say
+    other = [same[0], dataclasses.replace(same[1], n_robots=1, scenario="solo")]
+    assert compare_notes(other) == [
+        "the runs differ in team size: L1 (seed 0) 3 robots, PID (seed 0) 1 robot",
+        "the runs differ in scenario: L1 (seed 0) paper, PID (seed 0) solo",
+    ]
