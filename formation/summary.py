@@ -210,20 +210,67 @@ def _filter_line(events: dict | None) -> list[str]:
             f"obstacles); boxed in {told(events['boxed'])}"]  # fmt: skip
 
 
-def text(summary: dict) -> str:
-    """A short readable account of a run."""
+STEADY_WINDOW_S = 10.0  # the scenario's default steady_window_s (docs/scenario.md)
+
+
+def _finite(v: object) -> bool:
+    return isinstance(v, int | float) and bool(np.isfinite(v))
+
+
+def _secs(t: float | None) -> str:
+    """Seconds with enough digits: two decimals from 1 s on, three significant below
+    (a 5 ms run is 0.005 s, not 0.01)."""
+    if t is None or not _finite(t):
+        return "?"
+    return f"{t:.2f}" if abs(t) >= 1 or t == 0 else f"{t:.3g}"
+
+
+def _count(n: int, word: str) -> str:
+    return f"{n} {word}" + ("" if n == 1 else "s")
+
+
+def _steady_words(summary: dict, window: float) -> str:
+    """The window rms_steady is taken over: the steady window, or the whole run if shorter
+    (:func:`formation.history.error_stats` takes every sample then)."""
+    run = summary.get("sim_time_s")
+    if run is not None and window >= run:
+        return f"rms over the whole run ({_secs(run)} s)"
+    return f"rms over last {window:g} s"
+
+
+def _error_line(summary: dict, window: float) -> str:
     fe = summary["formation_error_m"]
+    if not all(_finite(fe.get(k)) for k in ("final", "rms", "max", "rms_steady")):
+        return "  formation error: none (no standing robot was sampled)"
+    return (f"  formation error: final {fe['final']:.4f} m, rms {fe['rms']:.4f} m, "
+            f"max {fe['max']:.3f} m, {_steady_words(summary, window)} {fe['rms_steady']:.4f} m")  # fmt: skip
+
+
+def _time_line(summary: dict) -> str:
+    rtf = summary.get("real_time_factor")
+    pace = f"{rtf:.1f}x real time" if rtf is not None else "real time factor unknown"
+    return (f"  simulated {_secs(summary['sim_time_s'])} s in {_count(summary['ticks'], 'tick')}, "
+            f"wall {_secs(summary['wall_time_s'])} s ({pace})")  # fmt: skip
+
+
+def text(summary: dict, steady_window_s: float | None = None) -> str:
+    """A short readable account of a run.
+
+    ``steady_window_s``: the scenario's steady window (``formation_error_m.rms_steady`` is
+    taken over it); default the summary's ``steady_window_s`` if it has one, else the
+    scenario default (10 s). A run shorter than it is said to be measured whole.
+    """
+    window = steady_window_s if steady_window_s is not None else summary.get("steady_window_s")
+    window = float(window) if window is not None else STEADY_WINDOW_S
     sw = summary["formation_switches"]
     switches = ", ".join(f"{s['to']}@{s['t']:.2f}s" for s in sw) or "none"
     lines = [
-        f"{summary['scenario']}: {summary['agents']} robots, {summary['controller']}, "
+        f"{summary['scenario']}: {_count(summary['agents'], 'robot')}, {summary['controller']}, "
         f"{summary['mode']}{'/' + summary['clock'] if summary.get('clock') else ''}"
         f"{', secure' if (summary.get('processes') or {}).get('secure') else ''}, seed {summary['seed']}"
         + (", compiled code" if str(summary.get("code", "")).startswith("compiled") else ""),
-        f"  simulated {summary['sim_time_s']:.2f} s in {summary['ticks']} ticks, "
-        f"wall {summary['wall_time_s']:.2f} s ({summary['real_time_factor']:.1f}x real time)",
-        f"  formation error: final {fe['final']:.4f} m, rms {fe['rms']:.4f} m, "
-        f"max {fe['max']:.3f} m, rms over last 10 s {fe['rms_steady']:.4f} m",
+        _time_line(summary),
+        _error_line(summary, window),
         f"  collisions {summary['collisions']}, stalls {len(summary.get('stalls', ()))}"
         f" (at the end: {summary.get('stalled_at_end') or 'none'}), fallen {summary['fallen']}, "
         f"min clearance {_m(summary['min_clearance_m'])}",

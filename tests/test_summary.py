@@ -36,3 +36,43 @@ def test_the_summary_tells_relaxed_barriers_and_boxed_in_robots_in_one_line() ->
     ]
     quiet = {"relaxed": [], "boxed": []}
     assert summary_mod._filter_line(quiet) == [] and summary_mod._filter_line(None) == []
+
+
+def account(**changes) -> dict:
+    """A hand-built summary of a 90 s run of three robots, with ``changes``."""
+    s = {"scenario": "paper", "agents": 3, "controller": "l1", "mode": "inprocess", "seed": 0,
+         "sim_time_s": 90.0, "ticks": 18000, "wall_time_s": 12.5, "real_time_factor": 7.2,
+         "formation_error_m": {"final": 0.01, "rms": 0.5, "max": 2.3, "rms_steady": 0.02},
+         "collisions": 0, "fallen": 0, "min_clearance_m": 1.0, "formation_switches": [],
+         "final_state_digest": "0" * 64}  # fmt: skip
+    return {**s, **changes}
+
+
+def test_the_text_names_the_window_the_steady_rms_was_taken_over() -> None:
+    assert "rms over last 10 s 0.0200 m" in summary_mod.text(account())
+    short = summary_mod.text(account(sim_time_s=3.0, ticks=600))
+    assert "rms over the whole run (3.00 s) 0.0200 m" in short  # not "last 10 s"
+    assert "last 10 s" not in short
+    assert "rms over last 2.5 s" in summary_mod.text(account(sim_time_s=3.0), steady_window_s=2.5)
+    assert "rms over last 5 s" in summary_mod.text(account(steady_window_s=5.0))  # if it says
+
+
+def test_the_text_counts_in_the_singular_and_gives_short_runs_their_digits() -> None:
+    one = summary_mod.text(account(agents=1, sim_time_s=0.005, ticks=1, wall_time_s=0.0018,
+                                   real_time_factor=2.8))  # fmt: skip
+    head, times, error, *_ = one.splitlines()
+    assert head.startswith("paper: 1 robot, l1, inprocess")
+    assert times == "  simulated 0.005 s in 1 tick, wall 0.0018 s (2.8x real time)"
+    assert "rms over the whole run (0.005 s)" in error
+    many = summary_mod.text(account()).splitlines()
+    assert many[0].startswith("paper: 3 robots,")
+    assert many[1] == "  simulated 90.00 s in 18000 ticks, wall 12.50 s (7.2x real time)"
+
+
+def test_the_text_of_a_run_without_samples_or_wall_time_says_so() -> None:
+    nan = float("nan")
+    empty = account(sim_time_s=0.0, ticks=0, wall_time_s=0.0, real_time_factor=None,
+                    formation_error_m={"final": nan, "rms": nan, "max": nan, "rms_steady": nan})  # fmt: skip
+    lines = summary_mod.text(empty).splitlines()
+    assert lines[1] == "  simulated 0.00 s in 0 ticks, wall 0.00 s (real time factor unknown)"
+    assert lines[2] == "  formation error: none (no standing robot was sampled)"
