@@ -136,7 +136,9 @@ def read_sections(data: dict[str, Any], source: str) -> Sections:
         starts = sec.read_robots(robot_tables, robot, meta.to_rad)
     n = len(starts)
     if target.informed is not None and max(target.informed) >= n:
-        raise top.fail("target", f"informed: robot {max(target.informed)} is not in a team of {n}")
+        raise top.table("target").fail(
+            "informed", f"robot {max(target.informed)} is not in a team of {n}"
+        )
     graph = sec.read_graph(top.table("graph"))
     switching = sec.read_formations(top.table("formations"), top.table("switching"))
     # The formation held near obstacles, for this team's size: resolved once, here.

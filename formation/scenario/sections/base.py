@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from formation.config import ConfigError
+from collections.abc import Iterable
+
+from formation.config import ConfigError, Table
 
 
 class ScenarioError(ConfigError):
@@ -11,3 +13,12 @@ class ScenarioError(ConfigError):
 
 MAX_DURATION_S = 1e6  # about 11 days of simulated time: anything longer is a typo
 MAX_SEED = 2**32 - 1
+
+
+def known_keys(t: Table, keys: Iterable[str]) -> Table:
+    """Refuse any key of ``t`` outside ``keys`` before a value is read: a misspelt required
+    key (``centre`` for ``center``) is then reported as the unknown key it is, not as the
+    key it was meant to be, missing. The reader's own ``done()`` still runs at its end."""
+    t.used.update(keys)
+    t.done()
+    return t

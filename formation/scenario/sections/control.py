@@ -25,6 +25,7 @@ from formation.config import (
     positive,
     probability,
 )
+from formation.scenario.sections.base import known_keys
 from formation.scenario.sections.scene import read_cbf, read_gap
 
 __all__ = ["CONTROLLERS", "Control", "Graph", "Switching"]
@@ -45,7 +46,7 @@ def read_formations(ft: Table, sw: Table) -> Switching:
         if name in AVOID_RULES:  # [switching] avoid = "auto" must not mean two things
             raise ft.fail(name, f"is a rule of [switching] avoid ({', '.join(AVOID_RULES)}); "
                                 "give the formation another name")  # fmt: skip
-        f = ft.table(name)
+        f = known_keys(ft.table(name), ("shape", "spacing_m", "apex_angle_deg"))
         formations.append(
             Formation(
                 name,

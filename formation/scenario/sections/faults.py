@@ -23,12 +23,15 @@ from bus.faults import (
     link_name,
 )
 from formation.config import Table, in_range, non_negative, one_of, positive, probability
-from formation.scenario.sections.base import MAX_SEED
+from formation.scenario.sections.base import MAX_SEED, known_keys
 
 # -- [faults] --------------------------------------------------------------------------------
 _LINK_KEYS = ("loss", "delay_ms", "jitter_ms", "jitter", "duplicate", "reorder", "reorder_ms",
               "burst")  # fmt: skip
 MAX_DELAY_MS = 60_000.0  # a minute: a longer delay is a lost message
+_BURST_KEYS = ("p_good_to_bad", "p_bad_to_good", "loss_in_good", "loss_in_bad")
+_FAULTS_KEYS = ("seed", "channels", *CHANNELS, "links", "partitions", "crashes", "pauses",
+                *_LINK_KEYS)  # fmt: skip
 
 
 def _read_link_faults(t: Table, base: LinkFaults) -> LinkFaults:
@@ -44,7 +47,7 @@ def _read_link_faults(t: Table, base: LinkFaults) -> LinkFaults:
     if t.has("jitter"):
         changes["jitter"] = t.get("jitter", str, check=one_of(JITTER_KINDS))
     if t.has("burst"):
-        b = t.table("burst")
+        b = known_keys(t.table("burst"), _BURST_KEYS)
         changes["burst"] = Burst(
             p_good_to_bad=b.number("p_good_to_bad", required=True, check=probability),
             p_bad_to_good=b.number("p_bad_to_good", required=True, check=probability),
@@ -82,6 +85,7 @@ def read_faults(t: Table, n_agents: int, duration_s: float) -> FaultConfig:
     starts perfect); ``[[faults.links]]`` override one link over its channel's
     default.
     """
+    known_keys(t, _FAULTS_KEYS)
     seed = t.get("seed", int, None, in_range(0, MAX_SEED))
     channels = t.get("channels", list, ["share"])
     if not all(c in CHANNELS for c in channels) or len(set(channels)) != len(channels):
@@ -93,7 +97,7 @@ def read_faults(t: Table, n_agents: int, duration_s: float) -> FaultConfig:
     for c in CHANNELS:
         base = top if c in channels else PERFECT
         if t.has(c):
-            ct = t.table(c)
+            ct = known_keys(t.table(c), _LINK_KEYS)
             per_channel[c] = _read_link_faults(ct, base)
             ct.done()
         else:
@@ -114,6 +118,7 @@ def _read_links(
     """[[faults.links]]: one link's faults over its channel's default."""
     links: dict[Link, LinkFaults] = {}
     for lt in tables:
+        known_keys(lt, ("src", "dst", *_LINK_KEYS))
         lk = link(_endpoint(lt, "src", n_agents), _endpoint(lt, "dst", n_agents))
         _check_link(lt, lk)
         if lk in links:
@@ -134,6 +139,7 @@ def _partition_end(pt: Table, value: Any, n_agents: int) -> int | str:
 
 def _read_partition(pt: Table, n_agents: int) -> Partition:
     """[[faults.partitions]]: ``links`` = "all" (every link of ``channels``) or [src, dst] pairs."""
+    known_keys(pt, ("links", "channels", "start_s", "end_s"))
     start = pt.number("start_s", required=True, check=non_negative)
     end = pt.number("end_s", required=True)
     if not end > start:
@@ -161,6 +167,7 @@ def _read_partition(pt: Table, n_agents: int) -> Partition:
 
 def _read_crash(ct: Table, n_agents: int, duration_s: float) -> Crash:
     """[[faults.crashes]]: an agent's process killed at ``at_s``, restarted after ``down_s``."""
+    known_keys(ct, ("agent", "at_s", "down_s"))
     agent = ct.get("agent", int, required=True, check=in_range(0, n_agents - 1))
     at = ct.number("at_s", required=True, check=in_range(0.0, duration_s))
     down = ct.number("down_s", None, positive)
@@ -170,6 +177,7 @@ def _read_crash(ct: Table, n_agents: int, duration_s: float) -> Crash:
 
 def _read_pause(pt: Table, n_agents: int, duration_s: float) -> Pause:
     """[[faults.pauses]]: an agent's process stopped (SIGSTOP) for ``pause_s``."""
+    known_keys(pt, ("agent", "at_s", "pause_s"))
     agent = pt.get("agent", int, required=True, check=in_range(0, n_agents - 1))
     at = pt.number("at_s", required=True, check=in_range(0.0, duration_s))
     pause = Pause(agent, at, pt.number("pause_s", required=True, check=positive))

@@ -13,10 +13,16 @@ from dataclasses import dataclass
 from agents.navigation import ROUTES, NavigationParams
 from agents.safety import BOXED_RULES, SafetyParams
 from formation.config import Table, all_of, at_most, in_range, non_negative, one_of, positive
+from formation.scenario.sections.base import known_keys
 from model.trajectory import THEN, GeometryError, Motion
 
-
 # -- [target], [[obstacles]], [[walls]] ---------------------------------------------------------
+ROUTE_KEYS = ("waypoints", "speeds_m_s", "then", "corner_radius_m")  # a path along waypoints
+TARGET_KEYS = ("start", "speed_m_s", "heading", "informed", *ROUTE_KEYS)
+OBSTACLE_KEYS = ("center", "radius_m", "velocity", *ROUTE_KEYS)
+WALL_KEYS = ("start", "end", "thickness_m")
+
+
 def _points(t: Table, key: str, required: bool = False) -> tuple[tuple[float, float], ...] | None:
     """A list of [x, y] points (finite numbers), or None if absent."""
     value = t.get(key, list, None, required=required)
@@ -71,6 +77,7 @@ class TargetSection:
 
 def read_target(t: Table, to_rad: float) -> TargetSection:
     """[target]: a straight path (start, speed, heading) or waypoints; who is informed."""
+    known_keys(t, TARGET_KEYS)
     # The paper's numerical example: the target leaves the origin at 45 degrees.
     default_heading = 45.0 if to_rad != 1.0 else math.pi / 4
     informed = t.get("informed", list, None)
@@ -109,6 +116,7 @@ class Obstacles:
 def read_obstacles(tables: list[Table]) -> Obstacles:
     discs, motions = [], []
     for o in tables:
+        known_keys(o, OBSTACLE_KEYS)
         x, y = o.pair("center", required=True)
         discs.append((x, y, o.number("radius_m", required=True, check=positive)))
         velocity = o.pair("velocity")
@@ -126,6 +134,7 @@ def read_walls(tables: list[Table]) -> tuple[tuple[float, float, float, float, f
     """[[walls]]: segments ``start`` - ``end`` with ``thickness_m`` (default 0.2)."""
     out = []
     for w in tables:
+        known_keys(w, WALL_KEYS)
         x1, y1 = w.pair("start", required=True)
         x2, y2 = w.pair("end", required=True)
         out.append((x1, y1, x2, y2, w.number("thickness_m", 0.2, all_of(non_negative,

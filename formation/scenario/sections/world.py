@@ -15,7 +15,7 @@ from formation.config import (
     one_of,
     positive,
 )
-from formation.scenario.sections.base import MAX_DURATION_S, MAX_SEED
+from formation.scenario.sections.base import MAX_DURATION_S, MAX_SEED, known_keys
 from model.robot import STATE_NAMES, RobotParams
 from plant.uncertainty import ThetaTerm, Uncertainty
 
@@ -58,6 +58,7 @@ class Timing:
 
 
 def read_timing(t: Table, duration_s: float) -> Timing:
+    known_keys(t, ("control_period_s", "physics_dt_s", "formation_period_s"))
     tm = Timing(
         control_period_s=t.number("control_period_s", 0.005, all_of(positive, at_most(1.0))),
         physics_dt_s=t.number("physics_dt_s", 0.001, positive),
@@ -122,6 +123,7 @@ def read_robots(tables: list[Table], robot: RobotDefaults, to_rad: float) -> tup
     """[[robots]]: one start per entry (angles in the scenario's unit)."""
     out = []
     for r in tables:
+        known_keys(r, ("initial_state", "position", "radius_m", "detection_radius_m"))
         s = list(r.numbers("initial_state", 6, required=True))
         for k in (1, 3, 4, 5):  # the angles and their rates
             s[k] *= to_rad
@@ -145,6 +147,7 @@ TEAM_LAYOUTS = ("grid", "line", "circle")
 
 def read_team(t: Table, robot: RobotDefaults, heading: float) -> tuple[RobotStart, ...]:
     """Robots generated from a count and a layout, facing the target's heading."""
+    known_keys(t, ("count", "layout", "spacing_m", "center"))
     n = t.get("count", int, required=True, check=in_range(1, 1000))
     layout = t.get("layout", str, "grid", one_of(TEAM_LAYOUTS))
     spacing = t.number("spacing_m", 3.0, positive)
@@ -179,6 +182,7 @@ def read_team(t: Table, robot: RobotDefaults, heading: float) -> tuple[RobotStar
 def read_uncertainty(t: Table) -> Uncertainty:
     terms = []
     for th in t.tables("theta"):
+        known_keys(th, ("state", "channel", "amplitude", "omega_rad_s", "phase_rad"))
         state = th.get("state", str, required=True, check=one_of(STATE_NAMES))
         terms.append(
             ThetaTerm(

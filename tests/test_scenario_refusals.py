@@ -1,0 +1,78 @@
+"""Keys that would do nothing are refused, and each refusal names the key that is wrong.
+
+A user-testing pass found keys accepted without effect (loss on no channel, a graph range on
+a fixed graph, a wedge's angle on a line, ...) and messages that blamed the wrong key (the
+control period for a short duration, ``center: missing`` for a misspelt ``centre``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from formation.scenario import ScenarioError, load
+
+# A small team, 2 s: the defaults everywhere else.
+BASE = "[scenario]\nduration_s = 2.0\n[team]\ncount = 3\n"
+
+
+def bad(tmp_path: Path, text: str, overrides: dict | None = None) -> str:
+    """The one-line error of ``BASE + text``, checked to name the file."""
+    p = tmp_path / "bad.toml"
+    p.write_text(BASE + text)
+    with pytest.raises(ScenarioError) as exc:
+        load(p, overrides)
+    msg = str(exc.value)
+    assert msg.startswith(f"{p}: ") and "\n" not in msg
+    return msg.removeprefix(f"{p}: ")
+
+
+def good(tmp_path: Path, text: str, overrides: dict | None = None):
+    p = tmp_path / "good.toml"
+    p.write_text(BASE + text)
+    return load(p, overrides)
+
+
+# -- 3. a misspelt key is unknown, not the key it meant, missing -----------------------------
+@pytest.mark.parametrize(
+    ("text", "key"),
+    [
+        ("[[obstacles]]\ncentre = [10.0, 0.0]\nradius_m = 1.0", "obstacles[0].centre"),
+        ("[[walls]]\nbegin = [0.0, 5.0]\nend = [5.0, 5.0]", "walls[0].begin"),
+        ("[[faults.crashes]]\nagent = 1\nat = 1.0", "faults.crashes[0].at"),
+        ("[[faults.pauses]]\nagent = 1\nat_s = 1.0\npause = 1", "faults.pauses[0].pause"),
+        (
+            '[[faults.partitions]]\nlinks = "all"\nstart = 0\nend_s = 1',
+            "faults.partitions[0].start",
+        ),
+        ("[[faults.links]]\nsource = 0\ndst = 1\nloss = 0.1", "faults.links[0].source"),
+        ("[faults.burst]\np_good_bad = 0.1\np_bad_to_good = 0.5", "faults.burst.p_good_bad"),
+        (
+            "[[uncertainty.theta]]\nstate = 'p'\nchannel = 0\namp = 1\nomega_rad_s = 1",
+            "uncertainty.theta[0].amp",
+        ),
+        ("[formations.f]\nshap = 'line'\nspacing_m = 2", "formations.f.shap"),
+        ("[target]\nwaypoints = [[10.0, 0.0]]\nspeed_ms = 1", "target.speed_ms"),
+    ],
+)
+def test_a_misspelt_key_is_reported_as_unknown_before_a_missing_one(tmp_path, text, key):
+    msg = bad(tmp_path, text + "\n")
+    assert msg.startswith(f"{key}: unknown key (known: "), msg
+
+
+def test_misspelt_keys_of_robots_and_team_are_unknown(tmp_path):
+    p = tmp_path / "robots.toml"
+    p.write_text("[[robots]]\ninitial_states = [0, 0, 0, 0, 0, 0]\n")
+    with pytest.raises(ScenarioError, match=r"robots\[0\].initial_states: unknown key \(known: "
+                       r"detection_radius_m, initial_state, position, radius_m\)"):  # fmt: skip
+        load(p)
+    p.write_text("[team]\ncont = 3\n")
+    with pytest.raises(ScenarioError, match=r"team.cont: unknown key \(known: center, count"):
+        load(p)
+
+
+def test_an_informed_robot_outside_the_team_names_target_informed(tmp_path):
+    assert bad(tmp_path, "[target]\ninformed = [5]\n") == (
+        "target.informed: robot 5 is not in a team of 3"
+    )
