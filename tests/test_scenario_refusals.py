@@ -34,6 +34,29 @@ def good(tmp_path: Path, text: str, overrides: dict | None = None):
     return load(p, overrides)
 
 
+# -- 2. the duration -------------------------------------------------------------------------
+def test_a_duration_shorter_than_a_control_period_names_the_duration(tmp_path):
+    expected = (
+        "scenario.duration_s: 0.004 s is shorter than one control period "
+        "(timing.control_period_s = 0.005 s)"
+    )
+    assert bad(tmp_path, "", {"scenario.duration_s": 0.004}) == expected  # --duration 0.004
+    text = BASE.replace("2.0", "0.004") + "[timing]\ncontrol_period_s = 0.005\n"
+    p = tmp_path / "short.toml"
+    p.write_text(text)
+    with pytest.raises(ScenarioError, match=r"short.toml: scenario.duration_s: 0.004 s is short"):
+        load(p)
+
+
+def test_a_duration_that_is_not_a_whole_number_of_ticks_is_refused(tmp_path):
+    assert bad(tmp_path, "", {"scenario.duration_s": 2.0012}) == (
+        "scenario.duration_s: 2.0012 s is not a whole number of control periods "
+        "(timing.control_period_s = 0.005 s): give 2 or 2.005"
+    )
+    sc = good(tmp_path, "", {"scenario.duration_s": 0.3})  # 0.3 / 0.005 = 59.99999999999999
+    assert sc.ticks == 60
+
+
 # -- 3. a misspelt key is unknown, not the key it meant, missing -----------------------------
 @pytest.mark.parametrize(
     ("text", "key"),

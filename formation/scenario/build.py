@@ -121,7 +121,9 @@ def read_sections(data: dict[str, Any], source: str) -> Sections:
     """Read and check every table of ``data`` (unknown keys and tables refused)."""
     top = Table(data, "", source, sec.ScenarioError)
     meta = sec.read_meta(top.table("scenario"), Path(source).stem)
-    timing = sec.read_timing(top.table("timing"), meta.duration_s)
+    timing = sec.read_timing(top.table("timing"))
+    sec.check_duration(top.table("scenario"), top.table("timing"), meta.duration_s,
+                       timing.control_period_s)  # fmt: skip
     robot = sec.read_robot(top.table("robot"))
     target = sec.read_target(top.table("target"), meta.to_rad)
     robot_tables = top.tables("robots")

@@ -57,7 +57,7 @@ class Timing:
         return int(round(self.formation_period_s / self.control_period_s))
 
 
-def read_timing(t: Table, duration_s: float) -> Timing:
+def read_timing(t: Table) -> Timing:
     known_keys(t, ("control_period_s", "physics_dt_s", "formation_period_s"))
     tm = Timing(
         control_period_s=t.number("control_period_s", 0.005, all_of(positive, at_most(1.0))),
@@ -72,12 +72,30 @@ def read_timing(t: Table, duration_s: float) -> Timing:
     if abs(every - round(every)) > 1e-9 or round(every) < 1:
         raise t.fail("formation_period_s", f"must be a multiple of control_period_s "
                      f"({tm.control_period_s}), got {tm.formation_period_s}")  # fmt: skip
-    if duration_s < tm.control_period_s:
-        raise t.fail("control_period_s", f"longer than the scenario ({duration_s} s)")
-    if duration_s / tm.control_period_s > 2**31:
-        raise t.fail("control_period_s", f"{duration_s / tm.control_period_s:.3g} ticks: too many")
     t.done()
     return tm
+
+
+def check_duration(st: Table, tt: Table, duration_s: float, period: float) -> None:
+    """``scenario.duration_s`` (table ``st``) must be a whole number of control periods,
+    at least one, and not too many of them (``timing.control_period_s``, table ``tt``).
+
+    Refused rather than rounded: a run of 400 ticks for ``duration_s = 2.0012`` would not be
+    the run the file asks for, and the summary would say 2.0012 s.
+    """
+    ticks = duration_s / period
+    where = f"({tt.key('control_period_s')} = {period:g} s)"
+    if ticks > 2**31:
+        raise tt.fail("control_period_s", f"{ticks:.3g} ticks in {duration_s:g} s: too many "
+                      "(at most 2^31)")  # fmt: skip
+    if ticks < 1 - 1e-9:
+        raise st.fail("duration_s", f"{duration_s:g} s is shorter than one control period "
+                      f"{where}")  # fmt: skip
+    whole = round(ticks)
+    if abs(ticks - whole) > max(1e-9, 1e-12 * ticks):
+        lo, hi = math.floor(ticks) * period, math.ceil(ticks) * period
+        raise st.fail("duration_s", f"{duration_s:g} s is not a whole number of control periods "
+                      f"{where}: give {lo:.10g} or {hi:.10g}")  # fmt: skip
 
 
 # -- [robot], [[robots]], [team] -------------------------------------------------------------
