@@ -180,7 +180,7 @@ def test_the_faults_section_per_channel_per_link_and_processes(tmp_path):
         ("[[faults.links]]\nsrc = 0\ndst = 7", "faults.links[0].dst: agent id must be in 0..2"),
         ("[[faults.links]]\nsrc = 1\ndst = 1", "faults.links[0].dst: a link from 1 to itself"),
         (
-            "[[faults.links]]\nsrc = 0\ndst = 1\n[[faults.links]]\nsrc = 0\ndst = 1",
+            "[[faults.links]]\nsrc = 0\ndst = 1\nloss = 0.1\n[[faults.links]]\nsrc = 0\ndst = 1",
             "faults.links[1].src: link 0->1 given twice",
         ),
         (

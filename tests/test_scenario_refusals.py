@@ -34,6 +34,65 @@ def good(tmp_path: Path, text: str, overrides: dict | None = None):
     return load(p, overrides)
 
 
+# -- 1. faults that act on nothing -----------------------------------------------------------
+@pytest.mark.parametrize("key", ["loss = 0.5", "delay_ms = 20", "jitter_ms = 5", "duplicate = 0.1"])
+def test_a_fault_on_an_empty_channel_list_is_refused_naming_faults_channels(tmp_path, key):
+    msg = bad(tmp_path, f"[faults]\nchannels = []\n{key}\n")
+    name = key.split(" ")[0]
+    assert msg.startswith(f"faults.channels: empty, so faults.{name} would act on no channel")
+
+
+def test_the_channels_and_loss_flags_with_no_channel_are_refused(tmp_path, capsys):
+    from formation.cli import main
+
+    p = tmp_path / "two.toml"
+    p.write_text(BASE)
+    argv = ["run", str(p), "--channels", "", "--loss", "0.5", "--out", str(tmp_path / "r")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "faults.channels: empty, so faults.loss would act on no" in err[0]
+
+
+def test_channels_without_a_fault_of_their_own_are_refused(tmp_path):
+    # [faults.share] and [faults.sensor] are per-channel: channels would carry nothing.
+    text = '[faults]\nchannels = ["sensor"]\n[faults.share]\nloss = 0.5\n'
+    assert bad(tmp_path, text).startswith(
+        "faults.channels: lists the channels [faults]'s own link keys act on, but [faults] "
+        "sets none"
+    )
+    assert good(tmp_path, '[faults]\nchannels = ["sensor"]\nloss = 0.0\n')  # a zero is a value
+
+
+def test_a_default_overridden_on_every_channel_it_acts_on_is_refused(tmp_path):
+    text = '[faults]\nchannels = ["share", "sensor"]\nloss = 0.1\n'
+    over = "[faults.share]\nloss = 0.2\n[faults.sensor]\nloss = 0.3\n"
+    assert bad(tmp_path, text + over).startswith(
+        "faults.loss: overridden on every channel it acts on (faults.share.loss, "
+        "faults.sensor.loss)"
+    )
+    sc = good(tmp_path, text + "[faults.share]\nloss = 0.2\n")  # still the sensor's
+    assert sc.fault_config.channels["sensor"].loss == 0.1
+
+
+def test_an_empty_channel_table_is_refused(tmp_path):
+    assert bad(tmp_path, "[faults.share]\n") == (
+        "faults.share: an empty table sets nothing (the share channel keeps [faults]'s faults)"
+    )
+
+
+def test_a_link_entry_that_sets_no_fault_is_refused(tmp_path):
+    msg = bad(tmp_path, "[[faults.links]]\nsrc = 0\ndst = 1\n")
+    assert msg.startswith("faults.links[0]: link 0->1 sets no link key (loss, delay_ms")
+    assert msg.endswith("it keeps the share channel's faults")
+
+
+def test_a_partition_of_every_link_of_no_channel_is_refused(tmp_path):
+    text = '[[faults.partitions]]\nlinks = "all"\nchannels = []\nstart_s = 0\nend_s = 1\n'
+    assert bad(tmp_path, text).startswith(
+        'faults.partitions[0].channels: empty, so links = "all" would cut no link'
+    )
+
+
 # -- 2. the duration -------------------------------------------------------------------------
 def test_a_duration_shorter_than_a_control_period_names_the_duration(tmp_path):
     expected = (

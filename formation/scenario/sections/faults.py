@@ -83,7 +83,7 @@ def read_faults(t: Table, n_agents: int, duration_s: float) -> FaultConfig:
     ``channels`` (default ["share"]); ``[faults.sensor]``, ``[faults.command]``
     and ``[faults.share]`` override them per channel (a channel not listed
     starts perfect); ``[[faults.links]]`` override one link over its channel's
-    default.
+    default. A fault that would act on nothing is refused (docs/scenario.md).
     """
     known_keys(t, _FAULTS_KEYS)
     seed = t.get("seed", int, None, in_range(0, MAX_SEED))
@@ -98,11 +98,15 @@ def read_faults(t: Table, n_agents: int, duration_s: float) -> FaultConfig:
         base = top if c in channels else PERFECT
         if t.has(c):
             ct = known_keys(t.table(c), _LINK_KEYS)
+            if not ct.data:
+                keeps = "[faults]'s faults" if c in channels else "no faults"
+                raise ct.fail_here(f"an empty table sets nothing (the {c} channel keeps {keeps})")
             per_channel[c] = _read_link_faults(ct, base)
             ct.done()
         else:
             t.used.add(c)
             per_channel[c] = base
+    _defaults_act_on_a_channel(t, channels)
     links = _read_links(t.tables("links"), per_channel, n_agents)
     partitions = [_read_partition(pt, n_agents) for pt in t.tables("partitions")]
     crashes = [_read_crash(ct, n_agents, duration_s) for ct in t.tables("crashes")]
@@ -110,6 +114,25 @@ def read_faults(t: Table, n_agents: int, duration_s: float) -> FaultConfig:
     _no_overlap(t, crashes, pauses)
     t.done()
     return FaultConfig(seed, per_channel, links, tuple(partitions), tuple(crashes), tuple(pauses))
+
+
+def _defaults_act_on_a_channel(t: Table, channels: list[str]) -> None:
+    """[faults]'s own link keys are the defaults of ``channels``: refused when they would
+    act on no channel (an empty list, or every listed channel sets the key itself), and an
+    explicit ``channels`` is refused when [faults] sets no link key for it to carry."""
+    given = [k for k in _LINK_KEYS if t.has(k)]
+    if given and not channels:
+        keys = ", ".join(f"faults.{k}" for k in given)
+        raise t.fail("channels", f"empty, so {keys} would act on no channel: list the channels "
+                     f"({', '.join(CHANNELS)}), or set faults.<channel>.{given[0]}")  # fmt: skip
+    if t.has("channels") and not given:
+        raise t.fail("channels", "lists the channels [faults]'s own link keys act on, but "
+                     f"[faults] sets none ({', '.join(_LINK_KEYS)})")  # fmt: skip
+    for k in given:
+        own = [c for c in channels if isinstance(t.data.get(c), dict) and k in t.data[c]]
+        if own == channels:
+            where = ", ".join(f"faults.{c}.{k}" for c in own)
+            raise t.fail(k, f"overridden on every channel it acts on ({where}): it does nothing")
 
 
 def _read_links(
@@ -123,6 +146,9 @@ def _read_links(
         _check_link(lt, lk)
         if lk in links:
             raise lt.fail("src", f"link {link_name(lk)} given twice")
+        if not any(lt.has(k) for k in _LINK_KEYS):
+            raise lt.fail_here(f"link {link_name(lk)} sets no link key ({', '.join(_LINK_KEYS)}):"
+                               f" it keeps the {channel_of(lk)} channel's faults")  # fmt: skip
         links[lk] = _read_link_faults(lt, per_channel[channel_of(lk)])
         lt.done()
     return links
@@ -148,6 +174,9 @@ def _read_partition(pt: Table, n_agents: int) -> Partition:
     channels = pt.get("channels", list, ["share"])
     if not all(c in CHANNELS for c in channels):
         raise pt.fail("channels", f"must be names from {', '.join(CHANNELS)}, got {channels!r}")
+    if cut == "all" and not channels:
+        raise pt.fail("channels", 'empty, so links = "all" would cut no link: list the channels '
+                      f"({', '.join(CHANNELS)})")  # fmt: skip
     if cut == "all":
         pt.done()
         return Partition(start, end, None, frozenset(channels))
