@@ -200,7 +200,10 @@ def test_the_faults_section_per_channel_per_link_and_processes(tmp_path):
             'faults.partitions[0].links: 9 is not "plant" or an agent id in 0..2',
         ),
         ("[[faults.crashes]]\nagent = 5\nat_s = 1", "faults.crashes[0].agent: must be in [0, 2]"),
-        ("[[faults.crashes]]\nagent = 1\nat_s = 200", "faults.crashes[0].at_s: must be in [0, 90]"),
+        (
+            "[[faults.crashes]]\nagent = 1\nat_s = 200",
+            "faults.crashes[0].at_s: 200 s is after the run's last tick at 89.995 s",
+        ),
         ("[[faults.pauses]]\nagent = 1\nat_s = 2", "faults.pauses[0].pause_s: missing"),
         (
             "[[faults.crashes]]\nagent = 1\nat_s = 2\ndown_s = 5\n[[faults.pauses]]\nagent = 1\n"

@@ -93,6 +93,43 @@ def test_a_partition_of_every_link_of_no_channel_is_refused(tmp_path):
     )
 
 
+# -- 1b. a fault scheduled after the run's end ----------------------------------------------
+@pytest.mark.parametrize(
+    ("entry", "key", "what"),
+    [
+        ("[[faults.pauses]]\nagent = 1\nat_s = 3\npause_s = 1", "pauses[0].at_s", "pause"),
+        ("[[faults.pauses]]\nagent = 1\nat_s = 1.999\npause_s = 1", "pauses[0].at_s", "pause"),
+        ("[[faults.crashes]]\nagent = 1\nat_s = 2", "crashes[0].at_s", "crash"),
+        (
+            '[[faults.partitions]]\nlinks = "all"\nstart_s = 2\nend_s = 3',
+            "partitions[0].start_s",
+            "partition",
+        ),
+    ],
+)
+def test_a_process_fault_or_partition_that_starts_after_the_last_tick_is_refused(
+    tmp_path, entry, key, what
+):
+    msg = bad(tmp_path, entry + "\n")
+    assert msg.startswith(f"faults.{key}: ") and "after the run's last tick at 1.995 s" in msg
+    assert msg.endswith(f"(scenario.duration_s = 2 s): the {what} would never happen")
+
+
+def test_a_pause_that_starts_in_the_run_may_last_past_its_end(tmp_path):
+    sc = good(tmp_path, "[[faults.pauses]]\nagent = 1\nat_s = 1\npause_s = 100\n")
+    assert sc.fault_config.pauses[0].pause_s == 100.0  # frozen to the end, not resumed
+
+
+def test_the_pause_flag_after_the_end_is_refused(tmp_path, capsys):
+    from formation.cli import main
+
+    p = tmp_path / "two.toml"
+    p.write_text(BASE)
+    assert main(["run", str(p), "--pause", "1@5+1", "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "faults.pauses[0].at_s: 5 s is after the run's last tick at 1.995 s" in err
+
+
 # -- 2. the duration -------------------------------------------------------------------------
 def test_a_duration_shorter_than_a_control_period_names_the_duration(tmp_path):
     expected = (

@@ -163,7 +163,7 @@ def read_sections(data: dict[str, Any], source: str) -> Sections:
         ),
         protocol=protocol,
         uncertainty=sec.read_uncertainty(top.table("uncertainty")),
-        faults=sec.read_faults(top.table("faults"), n, meta.duration_s),
+        faults=sec.read_faults(top.table("faults"), n, meta.duration_s, timing.control_period_s),
         firmware=sec.read_firmware(top.table("firmware"), timing.control_period_s),
         bus=sec.read_bus(top.table("bus")),
         runtime=sec.read_runtime(top.table("runtime")),

@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 from bus.faults import (
@@ -23,7 +23,7 @@ from bus.faults import (
     link_name,
 )
 from formation.config import Table, in_range, non_negative, one_of, positive, probability
-from formation.scenario.sections.base import MAX_SEED, known_keys
+from formation.scenario.sections.base import MAX_SEED, first_tick, known_keys
 
 # -- [faults] --------------------------------------------------------------------------------
 _LINK_KEYS = ("loss", "delay_ms", "jitter_ms", "jitter", "duplicate", "reorder", "reorder_ms",
@@ -76,7 +76,7 @@ def _check_link(t: Table, lk: tuple[str, str]) -> None:
         raise t.fail("dst", "no link from the plant to itself")
 
 
-def read_faults(t: Table, n_agents: int, duration_s: float) -> FaultConfig:
+def read_faults(t: Table, n_agents: int, duration_s: float, period: float) -> FaultConfig:
     """[faults]: per-channel defaults, per-link overrides, partitions, crashes and pauses.
 
     ``[faults]``'s own link keys are the defaults of the channels it lists in
@@ -108,9 +108,10 @@ def read_faults(t: Table, n_agents: int, duration_s: float) -> FaultConfig:
             per_channel[c] = base
     _defaults_act_on_a_channel(t, channels)
     links = _read_links(t.tables("links"), per_channel, n_agents)
-    partitions = [_read_partition(pt, n_agents) for pt in t.tables("partitions")]
-    crashes = [_read_crash(ct, n_agents, duration_s) for ct in t.tables("crashes")]
-    pauses = [_read_pause(pt, n_agents, duration_s) for pt in t.tables("pauses")]
+    end = _End(duration_s, period)
+    partitions = [_read_partition(pt, n_agents, end) for pt in t.tables("partitions")]
+    crashes = [_read_crash(ct, n_agents, end) for ct in t.tables("crashes")]
+    pauses = [_read_pause(pt, n_agents, end) for pt in t.tables("pauses")]
     _no_overlap(t, crashes, pauses)
     t.done()
     return FaultConfig(seed, per_channel, links, tuple(partitions), tuple(crashes), tuple(pauses))
@@ -133,6 +134,29 @@ def _defaults_act_on_a_channel(t: Table, channels: list[str]) -> None:
         if own == channels:
             where = ", ".join(f"faults.{c}.{k}" for c in own)
             raise t.fail(k, f"overridden on every channel it acts on ({where}): it does nothing")
+
+
+@dataclass(frozen=True)
+class _End:
+    """The run's end, for scheduled faults: the last tick is the last chance to start one."""
+
+    duration_s: float
+    period: float
+
+    @property
+    def ticks(self) -> int:
+        return round(self.duration_s / self.period)
+
+    def check_start(self, t: Table, key: str, what: str) -> float:
+        """``t[key]``, a time >= 0 at which ``what`` starts, refused unless it starts on one
+        of the run's ticks (a later one is never carried out: formation.loop.schedule)."""
+        at = t.number(key, required=True, check=non_negative)
+        if first_tick(at, self.period) >= self.ticks:
+            last = (self.ticks - 1) * self.period
+            raise t.fail(key, f"{at:g} s is after the run's last tick at {last:g} s "
+                         f"(scenario.duration_s = {self.duration_s:g} s): the {what} would "
+                         "never happen")  # fmt: skip
+        return at
 
 
 def _read_links(
@@ -163,10 +187,11 @@ def _partition_end(pt: Table, value: Any, n_agents: int) -> int | str:
     return value
 
 
-def _read_partition(pt: Table, n_agents: int) -> Partition:
-    """[[faults.partitions]]: ``links`` = "all" (every link of ``channels``) or [src, dst] pairs."""
+def _read_partition(pt: Table, n_agents: int, run: _End) -> Partition:
+    """[[faults.partitions]]: ``links`` = "all" (every link of ``channels``) or [src, dst] pairs.
+    One that starts after the run is refused; one that ends after it cuts to the end."""
     known_keys(pt, ("links", "channels", "start_s", "end_s"))
-    start = pt.number("start_s", required=True, check=non_negative)
+    start = run.check_start(pt, "start_s", "partition")
     end = pt.number("end_s", required=True)
     if not end > start:
         raise pt.fail("end_s", f"must be > start_s ({start}), got {end}")
@@ -194,21 +219,23 @@ def _read_partition(pt: Table, n_agents: int) -> Partition:
     return Partition(start, end, frozenset(pairs))
 
 
-def _read_crash(ct: Table, n_agents: int, duration_s: float) -> Crash:
-    """[[faults.crashes]]: an agent's process killed at ``at_s``, restarted after ``down_s``."""
+def _read_crash(ct: Table, n_agents: int, run: _End) -> Crash:
+    """[[faults.crashes]]: an agent's process killed at ``at_s``, restarted after ``down_s``
+    (a restart after the run's end never happens: the agent stays down to the end)."""
     known_keys(ct, ("agent", "at_s", "down_s"))
     agent = ct.get("agent", int, required=True, check=in_range(0, n_agents - 1))
-    at = ct.number("at_s", required=True, check=in_range(0.0, duration_s))
+    at = run.check_start(ct, "at_s", "crash")
     down = ct.number("down_s", None, positive)
     ct.done()
     return Crash(agent, at, down)
 
 
-def _read_pause(pt: Table, n_agents: int, duration_s: float) -> Pause:
-    """[[faults.pauses]]: an agent's process stopped (SIGSTOP) for ``pause_s``."""
+def _read_pause(pt: Table, n_agents: int, run: _End) -> Pause:
+    """[[faults.pauses]]: an agent's process stopped (SIGSTOP) for ``pause_s``; one that
+    ends after the run's end freezes the agent to the end (it is not resumed)."""
     known_keys(pt, ("agent", "at_s", "pause_s"))
     agent = pt.get("agent", int, required=True, check=in_range(0, n_agents - 1))
-    at = pt.number("at_s", required=True, check=in_range(0.0, duration_s))
+    at = run.check_start(pt, "at_s", "pause")
     pause = Pause(agent, at, pt.number("pause_s", required=True, check=positive))
     pt.done()
     return pause
