@@ -195,3 +195,38 @@ def test_an_informed_robot_outside_the_team_names_target_informed(tmp_path):
     assert bad(tmp_path, "[target]\ninformed = [5]\n") == (
         "target.informed: robot 5 is not in a team of 3"
     )
+
+
+# -- 4. keys that would do nothing -----------------------------------------------------------
+@pytest.mark.parametrize("kind", ["complete", "ring", "line"])
+def test_a_range_on_a_fixed_graph_is_refused(tmp_path, kind):
+    assert bad(tmp_path, f'[graph]\nkind = "{kind}"\nradius_m = 3\n') == (
+        f'graph.radius_m: the communication range of a "distance" graph, but kind = "{kind}": '
+        "a fixed graph's links do not depend on range"
+    )
+    sc = good(tmp_path, '[graph]\nkind = "distance"\nradius_m = 3\n')
+    assert sc.agents[0].protocol.graph_radius == 3.0
+
+
+@pytest.mark.parametrize("shape", ["line", "abreast", "circle", "grid"])
+def test_a_wedges_apex_angle_on_another_shape_is_refused(tmp_path, shape):
+    text = f'[formations.f]\nshape = "{shape}"\nspacing_m = 2\napex_angle_deg = 90\n'
+    assert bad(tmp_path, text) == (
+        f'formations.f.apex_angle_deg: only for a "wedge"; this formation is a "{shape}"'
+    )
+    sc = good(tmp_path, text.replace(shape, "wedge"))
+    assert sc.agents[0].formations[0].apex_angle_deg == 90.0
+
+
+@pytest.mark.parametrize("key", ["route_hold_s = 9", "route_window_m = 8", "route_cell_m = 0.2"])
+def test_the_grid_routes_parameters_without_a_route_are_refused(tmp_path, key):
+    msg = bad(tmp_path, f'[protocol.gap]\nroute = "none"\n{key}\n')
+    assert msg.startswith(f'protocol.gap.{key.split(" ")[0]}: a parameter of the grid route, '
+                          'but route = "none"')  # fmt: skip
+    assert good(tmp_path, f'[protocol.gap]\nroute = "stalled"\n{key}\n')
+
+
+def test_a_wall_of_zero_length_is_refused(tmp_path):
+    assert bad(tmp_path, "[[walls]]\nstart = [5.0, 5.0]\nend = [5.0, 5.0]\n").startswith(
+        "walls[0].end: the same point as start (5, 5): a wall of zero length"
+    )

@@ -40,17 +40,31 @@ class Switching:
     hold_s: float
 
 
+# The parameters a shape has besides spacing_m (agents/formations.py): the others' are refused.
+SHAPE_KEYS: dict[str, tuple[str, ...]] = {"wedge": ("apex_angle_deg",)}
+
+
+def _only_for_its_shape(f: Table, shape: str) -> None:
+    """A shape's own parameter on another shape would do nothing: refused."""
+    for owner, keys in SHAPE_KEYS.items():
+        for key in keys:
+            if f.has(key) and shape != owner:
+                raise f.fail(key, f'only for a "{owner}"; this formation is a "{shape}"')
+
+
 def read_formations(ft: Table, sw: Table) -> Switching:
     formations = []
     for name in ft.data:
         if name in AVOID_RULES:  # [switching] avoid = "auto" must not mean two things
             raise ft.fail(name, f"is a rule of [switching] avoid ({', '.join(AVOID_RULES)}); "
                                 "give the formation another name")  # fmt: skip
-        f = known_keys(ft.table(name), ("shape", "spacing_m", "apex_angle_deg"))
+        f = known_keys(ft.table(name), ("shape", "spacing_m", *SHAPE_KEYS["wedge"]))
+        shape = f.get("shape", str, required=True, check=one_of(tuple(SHAPES)))
+        _only_for_its_shape(f, shape)
         formations.append(
             Formation(
                 name,
-                f.get("shape", str, required=True, check=one_of(tuple(SHAPES))),
+                shape,
                 f.number("spacing_m", required=True, check=positive),
                 f.number(
                     "apex_angle_deg",
@@ -81,6 +95,9 @@ class Graph:
 def read_graph(t: Table) -> Graph:
     g = Graph(t.get("kind", str, "complete", one_of(KINDS)), t.number("radius_m", 10.0, positive))
     t.done()
+    if t.has("radius_m") and g.kind != "distance":  # a fixed graph: the range is never used
+        raise t.fail("radius_m", f'the communication range of a "distance" graph, but kind = '
+                     f'"{g.kind}": a fixed graph\'s links do not depend on range')  # fmt: skip
     return g
 
 

@@ -137,6 +137,9 @@ def read_walls(tables: list[Table]) -> tuple[tuple[float, float, float, float, f
         known_keys(w, WALL_KEYS)
         x1, y1 = w.pair("start", required=True)
         x2, y2 = w.pair("end", required=True)
+        if (x1, y1) == (x2, y2):  # a dot of diameter thickness_m: a typo, not a wall
+            raise w.fail("end", f"the same point as start ({x1:g}, {y1:g}): a wall of zero "
+                         "length (a round obstacle is an [[obstacles]] entry)")  # fmt: skip
         out.append((x1, y1, x2, y2, w.number("thickness_m", 0.2, all_of(non_negative,
                                                                           at_most(100.0)))))  # fmt: skip
         w.done()
@@ -170,6 +173,8 @@ def read_gap(t: Table) -> NavigationParams:
     d = NavigationParams()
     side = t.get("pass_side", str, "right" if d.pass_side == -1 else "left",
                  one_of(("right", "left")))  # fmt: skip
+    route = t.get("route", str, d.route, one_of(ROUTES))
+    _route_keys_need_a_route(t, route)
     window = t.number("route_window_m", d.route_window, in_range(1.0, 50.0))
     cell = t.number("route_cell_m", d.route_cell, in_range(0.02, 1.0))
     if window / cell > 150:  # NavigationParams' bound, said with the keys
@@ -191,10 +196,21 @@ def read_gap(t: Table) -> NavigationParams:
         stall_error=t.number("stall_error_m", d.stall_error, in_range(0.0, 1e3)),
         flip_speed=t.number("flip_speed_m_s", d.flip_speed, in_range(0.0, 10.0)),
         pass_side=-1 if side == "right" else 1,
-        route=t.get("route", str, d.route, one_of(ROUTES)),
+        route=route,
         route_hold_s=t.number("route_hold_s", d.route_hold_s, all_of(positive, at_most(600.0))),
         route_window=window,
         route_cell=cell,
     )
     t.done()
     return p
+
+
+ROUTE_PARAMS = ("route_hold_s", "route_window_m", "route_cell_m")  # the grid route's
+
+
+def _route_keys_need_a_route(t: Table, route: str) -> None:
+    """The grid route's parameters with ``route = "none"`` (no route is ever planned)."""
+    given = [k for k in ROUTE_PARAMS if t.has(k)]
+    if route == "none" and given:
+        raise t.fail(given[0], 'a parameter of the grid route, but route = "none" (no route '
+                     "is planned): remove it, or choose a route")  # fmt: skip
