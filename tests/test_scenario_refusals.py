@@ -230,3 +230,27 @@ def test_a_wall_of_zero_length_is_refused(tmp_path):
     assert bad(tmp_path, "[[walls]]\nstart = [5.0, 5.0]\nend = [5.0, 5.0]\n").startswith(
         "walls[0].end: the same point as start (5, 5): a wall of zero length"
     )
+
+
+# -- 5. the name is part of a folder's name --------------------------------------------------
+@pytest.mark.parametrize(
+    ("name", "problem"),
+    [
+        ("a/b", "'/' cannot be part of a run folder's name"),
+        ("a\\b", "'\\\\' cannot be part of a run folder's name"),
+        ("x:y?", "':', '?' cannot be part of a run folder's name"),
+        ("two words", "' ' cannot be part of a run folder's name"),
+        ("", "must not be empty"),
+        ("n" * 101, "at most 100 characters"),
+    ],
+)
+def test_a_name_that_cannot_be_a_folder_name_is_refused(tmp_path, name, problem):
+    msg = bad(tmp_path, "", {"scenario.name": name})
+    assert msg.startswith(f"scenario.name: {problem}"), msg
+
+
+def test_safe_names_are_accepted_and_a_files_stem_is_made_safe(tmp_path):
+    assert good(tmp_path, "", {"scenario.name": "loss-0.2_run+2"}).name == "loss-0.2_run+2"
+    p = tmp_path / "my scenario: v2.toml"  # no [scenario] name: the stem, made safe
+    p.write_text(BASE)
+    assert load(p).name == "my_scenario__v2"

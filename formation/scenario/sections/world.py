@@ -34,9 +34,36 @@ class Meta:
         return math.pi / 180 if self.angle_unit == "deg" else 1.0
 
 
-def read_meta(t: Table, default_name: str) -> Meta:
+MAX_NAME = 100  # the name is part of a run folder's name (at most 255 bytes with the rest)
+NAME_CHARS = "_-.+"  # besides letters and digits: safe in a folder name on every system
+
+
+def _name_char(c: str) -> bool:
+    return c.isalnum() or c in NAME_CHARS
+
+
+def _name_problem(name: str) -> str | None:
+    """Why ``name`` cannot be part of a run folder's name (runs/<stamp>-<name>-...), or None."""
+    if not name:
+        return "must not be empty"
+    if len(name) > MAX_NAME:
+        return f"at most {MAX_NAME} characters"
+    bad = sorted({c for c in name if not _name_char(c)})
+    if bad:
+        return (f"{', '.join(map(repr, bad))} cannot be part of a run folder's name "
+                f"(use letters, digits and {' '.join(NAME_CHARS)})")  # fmt: skip
+    return None
+
+
+def default_name(stem: str) -> str:
+    """The name of a file without ``[scenario] name``: its stem, each character a name cannot
+    have replaced by "_" (a file is not refused for its own name)."""
+    return "".join(c if _name_char(c) else "_" for c in stem)[:MAX_NAME] or "scenario"
+
+
+def read_meta(t: Table, stem: str) -> Meta:
     meta = Meta(
-        name=t.get("name", str, default_name),
+        name=t.get("name", str, default_name(stem), _name_problem),
         duration_s=t.number("duration_s", 90.0, all_of(positive, at_most(MAX_DURATION_S))),
         seed=t.get("seed", int, 0, in_range(0, MAX_SEED)),
         steady_window_s=t.number("steady_window_s", 10.0, positive),
