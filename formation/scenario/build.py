@@ -121,7 +121,9 @@ def read_sections(data: dict[str, Any], source: str) -> Sections:
     """Read and check every table of ``data`` (unknown keys and tables refused)."""
     top = Table(data, "", source, sec.ScenarioError)
     meta = sec.read_meta(top.table("scenario"), Path(source).stem)
-    timing = sec.read_timing(top.table("timing"), meta.duration_s)
+    timing = sec.read_timing(top.table("timing"))
+    sec.check_duration(top.table("scenario"), top.table("timing"), meta.duration_s,
+                       timing.control_period_s)  # fmt: skip
     robot = sec.read_robot(top.table("robot"))
     target = sec.read_target(top.table("target"), meta.to_rad)
     robot_tables = top.tables("robots")
@@ -136,7 +138,9 @@ def read_sections(data: dict[str, Any], source: str) -> Sections:
         starts = sec.read_robots(robot_tables, robot, meta.to_rad)
     n = len(starts)
     if target.informed is not None and max(target.informed) >= n:
-        raise top.fail("target", f"informed: robot {max(target.informed)} is not in a team of {n}")
+        raise top.table("target").fail(
+            "informed", f"robot {max(target.informed)} is not in a team of {n}"
+        )
     graph = sec.read_graph(top.table("graph"))
     switching = sec.read_formations(top.table("formations"), top.table("switching"))
     # The formation held near obstacles, for this team's size: resolved once, here.
@@ -159,7 +163,7 @@ def read_sections(data: dict[str, Any], source: str) -> Sections:
         ),
         protocol=protocol,
         uncertainty=sec.read_uncertainty(top.table("uncertainty")),
-        faults=sec.read_faults(top.table("faults"), n, meta.duration_s),
+        faults=sec.read_faults(top.table("faults"), n, meta.duration_s, timing.control_period_s),
         firmware=sec.read_firmware(top.table("firmware"), timing.control_period_s),
         bus=sec.read_bus(top.table("bus")),
         runtime=sec.read_runtime(top.table("runtime")),

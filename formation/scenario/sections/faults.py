@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 from bus.faults import (
@@ -23,12 +23,15 @@ from bus.faults import (
     link_name,
 )
 from formation.config import Table, in_range, non_negative, one_of, positive, probability
-from formation.scenario.sections.base import MAX_SEED
+from formation.scenario.sections.base import MAX_SEED, first_tick, known_keys
 
 # -- [faults] --------------------------------------------------------------------------------
 _LINK_KEYS = ("loss", "delay_ms", "jitter_ms", "jitter", "duplicate", "reorder", "reorder_ms",
               "burst")  # fmt: skip
 MAX_DELAY_MS = 60_000.0  # a minute: a longer delay is a lost message
+_BURST_KEYS = ("p_good_to_bad", "p_bad_to_good", "loss_in_good", "loss_in_bad")
+_FAULTS_KEYS = ("seed", "channels", *CHANNELS, "links", "partitions", "crashes", "pauses",
+                *_LINK_KEYS)  # fmt: skip
 
 
 def _read_link_faults(t: Table, base: LinkFaults) -> LinkFaults:
@@ -44,7 +47,7 @@ def _read_link_faults(t: Table, base: LinkFaults) -> LinkFaults:
     if t.has("jitter"):
         changes["jitter"] = t.get("jitter", str, check=one_of(JITTER_KINDS))
     if t.has("burst"):
-        b = t.table("burst")
+        b = known_keys(t.table("burst"), _BURST_KEYS)
         changes["burst"] = Burst(
             p_good_to_bad=b.number("p_good_to_bad", required=True, check=probability),
             p_bad_to_good=b.number("p_bad_to_good", required=True, check=probability),
@@ -73,15 +76,16 @@ def _check_link(t: Table, lk: tuple[str, str]) -> None:
         raise t.fail("dst", "no link from the plant to itself")
 
 
-def read_faults(t: Table, n_agents: int, duration_s: float) -> FaultConfig:
+def read_faults(t: Table, n_agents: int, duration_s: float, period: float) -> FaultConfig:
     """[faults]: per-channel defaults, per-link overrides, partitions, crashes and pauses.
 
     ``[faults]``'s own link keys are the defaults of the channels it lists in
     ``channels`` (default ["share"]); ``[faults.sensor]``, ``[faults.command]``
     and ``[faults.share]`` override them per channel (a channel not listed
     starts perfect); ``[[faults.links]]`` override one link over its channel's
-    default.
+    default. A fault that would act on nothing is refused (docs/scenario.md).
     """
+    known_keys(t, _FAULTS_KEYS)
     seed = t.get("seed", int, None, in_range(0, MAX_SEED))
     channels = t.get("channels", list, ["share"])
     if not all(c in CHANNELS for c in channels) or len(set(channels)) != len(channels):
@@ -93,19 +97,66 @@ def read_faults(t: Table, n_agents: int, duration_s: float) -> FaultConfig:
     for c in CHANNELS:
         base = top if c in channels else PERFECT
         if t.has(c):
-            ct = t.table(c)
+            ct = known_keys(t.table(c), _LINK_KEYS)
+            if not ct.data:
+                keeps = "[faults]'s faults" if c in channels else "no faults"
+                raise ct.fail_here(f"an empty table sets nothing (the {c} channel keeps {keeps})")
             per_channel[c] = _read_link_faults(ct, base)
             ct.done()
         else:
             t.used.add(c)
             per_channel[c] = base
+    _defaults_act_on_a_channel(t, channels)
     links = _read_links(t.tables("links"), per_channel, n_agents)
-    partitions = [_read_partition(pt, n_agents) for pt in t.tables("partitions")]
-    crashes = [_read_crash(ct, n_agents, duration_s) for ct in t.tables("crashes")]
-    pauses = [_read_pause(pt, n_agents, duration_s) for pt in t.tables("pauses")]
+    end = _End(duration_s, period)
+    partitions = [_read_partition(pt, n_agents, end) for pt in t.tables("partitions")]
+    crashes = [_read_crash(ct, n_agents, end) for ct in t.tables("crashes")]
+    pauses = [_read_pause(pt, n_agents, end) for pt in t.tables("pauses")]
     _no_overlap(t, crashes, pauses)
     t.done()
     return FaultConfig(seed, per_channel, links, tuple(partitions), tuple(crashes), tuple(pauses))
+
+
+def _defaults_act_on_a_channel(t: Table, channels: list[str]) -> None:
+    """[faults]'s own link keys are the defaults of ``channels``: refused when they would
+    act on no channel (an empty list, or every listed channel sets the key itself), and an
+    explicit ``channels`` is refused when [faults] sets no link key for it to carry."""
+    given = [k for k in _LINK_KEYS if t.has(k)]
+    if given and not channels:
+        keys = ", ".join(f"faults.{k}" for k in given)
+        raise t.fail("channels", f"empty, so {keys} would act on no channel: list the channels "
+                     f"({', '.join(CHANNELS)}), or set faults.<channel>.{given[0]}")  # fmt: skip
+    if t.has("channels") and not given:
+        raise t.fail("channels", "lists the channels [faults]'s own link keys act on, but "
+                     f"[faults] sets none ({', '.join(_LINK_KEYS)})")  # fmt: skip
+    for k in given:
+        own = [c for c in channels if isinstance(t.data.get(c), dict) and k in t.data[c]]
+        if own == channels:
+            where = ", ".join(f"faults.{c}.{k}" for c in own)
+            raise t.fail(k, f"overridden on every channel it acts on ({where}): it does nothing")
+
+
+@dataclass(frozen=True)
+class _End:
+    """The run's end, for scheduled faults: the last tick is the last chance to start one."""
+
+    duration_s: float
+    period: float
+
+    @property
+    def ticks(self) -> int:
+        return round(self.duration_s / self.period)
+
+    def check_start(self, t: Table, key: str, what: str) -> float:
+        """``t[key]``, a time >= 0 at which ``what`` starts, refused unless it starts on one
+        of the run's ticks (a later one is never carried out: formation.loop.schedule)."""
+        at = t.number(key, required=True, check=non_negative)
+        if first_tick(at, self.period) >= self.ticks:
+            last = (self.ticks - 1) * self.period
+            raise t.fail(key, f"{at:g} s is after the run's last tick at {last:g} s "
+                         f"(scenario.duration_s = {self.duration_s:g} s): the {what} would "
+                         "never happen")  # fmt: skip
+        return at
 
 
 def _read_links(
@@ -114,10 +165,14 @@ def _read_links(
     """[[faults.links]]: one link's faults over its channel's default."""
     links: dict[Link, LinkFaults] = {}
     for lt in tables:
+        known_keys(lt, ("src", "dst", *_LINK_KEYS))
         lk = link(_endpoint(lt, "src", n_agents), _endpoint(lt, "dst", n_agents))
         _check_link(lt, lk)
         if lk in links:
             raise lt.fail("src", f"link {link_name(lk)} given twice")
+        if not any(lt.has(k) for k in _LINK_KEYS):
+            raise lt.fail_here(f"link {link_name(lk)} sets no link key ({', '.join(_LINK_KEYS)}):"
+                               f" it keeps the {channel_of(lk)} channel's faults")  # fmt: skip
         links[lk] = _read_link_faults(lt, per_channel[channel_of(lk)])
         lt.done()
     return links
@@ -132,9 +187,11 @@ def _partition_end(pt: Table, value: Any, n_agents: int) -> int | str:
     return value
 
 
-def _read_partition(pt: Table, n_agents: int) -> Partition:
-    """[[faults.partitions]]: ``links`` = "all" (every link of ``channels``) or [src, dst] pairs."""
-    start = pt.number("start_s", required=True, check=non_negative)
+def _read_partition(pt: Table, n_agents: int, run: _End) -> Partition:
+    """[[faults.partitions]]: ``links`` = "all" (every link of ``channels``) or [src, dst] pairs.
+    One that starts after the run is refused; one that ends after it cuts to the end."""
+    known_keys(pt, ("links", "channels", "start_s", "end_s"))
+    start = run.check_start(pt, "start_s", "partition")
     end = pt.number("end_s", required=True)
     if not end > start:
         raise pt.fail("end_s", f"must be > start_s ({start}), got {end}")
@@ -142,6 +199,9 @@ def _read_partition(pt: Table, n_agents: int) -> Partition:
     channels = pt.get("channels", list, ["share"])
     if not all(c in CHANNELS for c in channels):
         raise pt.fail("channels", f"must be names from {', '.join(CHANNELS)}, got {channels!r}")
+    if cut == "all" and not channels:
+        raise pt.fail("channels", 'empty, so links = "all" would cut no link: list the channels '
+                      f"({', '.join(CHANNELS)})")  # fmt: skip
     if cut == "all":
         pt.done()
         return Partition(start, end, None, frozenset(channels))
@@ -159,19 +219,23 @@ def _read_partition(pt: Table, n_agents: int) -> Partition:
     return Partition(start, end, frozenset(pairs))
 
 
-def _read_crash(ct: Table, n_agents: int, duration_s: float) -> Crash:
-    """[[faults.crashes]]: an agent's process killed at ``at_s``, restarted after ``down_s``."""
+def _read_crash(ct: Table, n_agents: int, run: _End) -> Crash:
+    """[[faults.crashes]]: an agent's process killed at ``at_s``, restarted after ``down_s``
+    (a restart after the run's end never happens: the agent stays down to the end)."""
+    known_keys(ct, ("agent", "at_s", "down_s"))
     agent = ct.get("agent", int, required=True, check=in_range(0, n_agents - 1))
-    at = ct.number("at_s", required=True, check=in_range(0.0, duration_s))
+    at = run.check_start(ct, "at_s", "crash")
     down = ct.number("down_s", None, positive)
     ct.done()
     return Crash(agent, at, down)
 
 
-def _read_pause(pt: Table, n_agents: int, duration_s: float) -> Pause:
-    """[[faults.pauses]]: an agent's process stopped (SIGSTOP) for ``pause_s``."""
+def _read_pause(pt: Table, n_agents: int, run: _End) -> Pause:
+    """[[faults.pauses]]: an agent's process stopped (SIGSTOP) for ``pause_s``; one that
+    ends after the run's end freezes the agent to the end (it is not resumed)."""
+    known_keys(pt, ("agent", "at_s", "pause_s"))
     agent = pt.get("agent", int, required=True, check=in_range(0, n_agents - 1))
-    at = pt.number("at_s", required=True, check=in_range(0.0, duration_s))
+    at = run.check_start(pt, "at_s", "pause")
     pause = Pause(agent, at, pt.number("pause_s", required=True, check=positive))
     pt.done()
     return pause

@@ -15,7 +15,7 @@ from formation.config import (
     one_of,
     positive,
 )
-from formation.scenario.sections.base import MAX_DURATION_S, MAX_SEED
+from formation.scenario.sections.base import MAX_DURATION_S, MAX_SEED, known_keys
 from model.robot import STATE_NAMES, RobotParams
 from plant.uncertainty import ThetaTerm, Uncertainty
 
@@ -34,9 +34,36 @@ class Meta:
         return math.pi / 180 if self.angle_unit == "deg" else 1.0
 
 
-def read_meta(t: Table, default_name: str) -> Meta:
+MAX_NAME = 100  # the name is part of a run folder's name (at most 255 bytes with the rest)
+NAME_CHARS = "_-.+"  # besides letters and digits: safe in a folder name on every system
+
+
+def _name_char(c: str) -> bool:
+    return c.isalnum() or c in NAME_CHARS
+
+
+def _name_problem(name: str) -> str | None:
+    """Why ``name`` cannot be part of a run folder's name (runs/<stamp>-<name>-...), or None."""
+    if not name:
+        return "must not be empty"
+    if len(name) > MAX_NAME:
+        return f"at most {MAX_NAME} characters"
+    bad = sorted({c for c in name if not _name_char(c)})
+    if bad:
+        return (f"{', '.join(map(repr, bad))} cannot be part of a run folder's name "
+                f"(use letters, digits and {' '.join(NAME_CHARS)})")  # fmt: skip
+    return None
+
+
+def default_name(stem: str) -> str:
+    """The name of a file without ``[scenario] name``: its stem, each character a name cannot
+    have replaced by "_" (a file is not refused for its own name)."""
+    return "".join(c if _name_char(c) else "_" for c in stem)[:MAX_NAME] or "scenario"
+
+
+def read_meta(t: Table, stem: str) -> Meta:
     meta = Meta(
-        name=t.get("name", str, default_name),
+        name=t.get("name", str, default_name(stem), _name_problem),
         duration_s=t.number("duration_s", 90.0, all_of(positive, at_most(MAX_DURATION_S))),
         seed=t.get("seed", int, 0, in_range(0, MAX_SEED)),
         steady_window_s=t.number("steady_window_s", 10.0, positive),
@@ -57,7 +84,8 @@ class Timing:
         return int(round(self.formation_period_s / self.control_period_s))
 
 
-def read_timing(t: Table, duration_s: float) -> Timing:
+def read_timing(t: Table) -> Timing:
+    known_keys(t, ("control_period_s", "physics_dt_s", "formation_period_s"))
     tm = Timing(
         control_period_s=t.number("control_period_s", 0.005, all_of(positive, at_most(1.0))),
         physics_dt_s=t.number("physics_dt_s", 0.001, positive),
@@ -71,12 +99,30 @@ def read_timing(t: Table, duration_s: float) -> Timing:
     if abs(every - round(every)) > 1e-9 or round(every) < 1:
         raise t.fail("formation_period_s", f"must be a multiple of control_period_s "
                      f"({tm.control_period_s}), got {tm.formation_period_s}")  # fmt: skip
-    if duration_s < tm.control_period_s:
-        raise t.fail("control_period_s", f"longer than the scenario ({duration_s} s)")
-    if duration_s / tm.control_period_s > 2**31:
-        raise t.fail("control_period_s", f"{duration_s / tm.control_period_s:.3g} ticks: too many")
     t.done()
     return tm
+
+
+def check_duration(st: Table, tt: Table, duration_s: float, period: float) -> None:
+    """``scenario.duration_s`` (table ``st``) must be a whole number of control periods,
+    at least one, and not too many of them (``timing.control_period_s``, table ``tt``).
+
+    Refused rather than rounded: a run of 400 ticks for ``duration_s = 2.0012`` would not be
+    the run the file asks for, and the summary would say 2.0012 s.
+    """
+    ticks = duration_s / period
+    where = f"({tt.key('control_period_s')} = {period:g} s)"
+    if ticks > 2**31:
+        raise tt.fail("control_period_s", f"{ticks:.3g} ticks in {duration_s:g} s: too many "
+                      "(at most 2^31)")  # fmt: skip
+    if ticks < 1 - 1e-9:
+        raise st.fail("duration_s", f"{duration_s:g} s is shorter than one control period "
+                      f"{where}")  # fmt: skip
+    whole = round(ticks)
+    if abs(ticks - whole) > max(1e-9, 1e-12 * ticks):
+        lo, hi = math.floor(ticks) * period, math.ceil(ticks) * period
+        raise st.fail("duration_s", f"{duration_s:g} s is not a whole number of control periods "
+                      f"{where}: give {lo:.10g} or {hi:.10g}")  # fmt: skip
 
 
 # -- [robot], [[robots]], [team] -------------------------------------------------------------
@@ -122,6 +168,7 @@ def read_robots(tables: list[Table], robot: RobotDefaults, to_rad: float) -> tup
     """[[robots]]: one start per entry (angles in the scenario's unit)."""
     out = []
     for r in tables:
+        known_keys(r, ("initial_state", "position", "radius_m", "detection_radius_m"))
         s = list(r.numbers("initial_state", 6, required=True))
         for k in (1, 3, 4, 5):  # the angles and their rates
             s[k] *= to_rad
@@ -145,6 +192,7 @@ TEAM_LAYOUTS = ("grid", "line", "circle")
 
 def read_team(t: Table, robot: RobotDefaults, heading: float) -> tuple[RobotStart, ...]:
     """Robots generated from a count and a layout, facing the target's heading."""
+    known_keys(t, ("count", "layout", "spacing_m", "center"))
     n = t.get("count", int, required=True, check=in_range(1, 1000))
     layout = t.get("layout", str, "grid", one_of(TEAM_LAYOUTS))
     spacing = t.number("spacing_m", 3.0, positive)
@@ -179,6 +227,7 @@ def read_team(t: Table, robot: RobotDefaults, heading: float) -> tuple[RobotStar
 def read_uncertainty(t: Table) -> Uncertainty:
     terms = []
     for th in t.tables("theta"):
+        known_keys(th, ("state", "channel", "amplitude", "omega_rad_s", "phase_rad"))
         state = th.get("state", str, required=True, check=one_of(STATE_NAMES))
         terms.append(
             ThetaTerm(
