@@ -128,6 +128,16 @@ def test_agents_hear_each_other_through_the_gossip_mesh(hub, run) -> None:
     try:
         inboxes = [subscribe_fifo(a, keys.any_share(run))[1] for a in agents]
         pubs = [publisher(a, keys.share(run, i)) for i, a in enumerate(agents)]
+        # What the agents do before their first share: a token declared after the
+        # subscribers, and every other agent's token seen. Declarations travel in order on
+        # a link, so an agent that sees another's token knows its subscriber too: a
+        # publication can no longer race the subscriber's declaration (matching alone
+        # can: each publisher matches its own session's subscriber at once; traced, 599
+        # of 600 arrived in a loaded full suite).
+        watchers = [AliveWatcher(a, run) for a in agents]
+        tokens = [declare_alive(a, run, keys.agent_role(i)) for i, a in enumerate(agents)]
+        roles = {keys.agent_role(i) for i in range(3)}
+        assert all(w.wait_alive(roles, WAIT) for w in watchers)
         for p in pubs:
             assert wait_matched(p, WAIT)
         # A peer does not forward between two peers, so the others' matching
@@ -144,6 +154,9 @@ def test_agents_hear_each_other_through_the_gossip_mesh(hub, run) -> None:
                 assert ticks == list(range(200)), (i, sender)  # complete and in order
         assert all(len(a.info.links()) == 3 for a in agents)  # one link per pair
         print(f"\n3 agents + hub meshed and delivering in {meshed * 1000:.0f} ms")
+        for token, w in zip(tokens, watchers):
+            token.undeclare()
+            w.close()
     finally:
         for a in agents:
             a.close()
