@@ -21,7 +21,7 @@ from typing import Any
 
 from formation.config import ConfigError
 from formation.scenario import CONTROLLERS, Scenario, load
-from formation.scenario.overrides import parse_set
+from formation.scenario.overrides import flatten, parse_set
 
 
 class UsageError(ValueError):
@@ -57,7 +57,12 @@ def _add_scenario_args(p: argparse.ArgumentParser) -> None:
                    help="freeze agent AGENT's process at AT s for PAUSE s (repeatable)")  # fmt: skip
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="sets",
                    help="set any scenario key, e.g. --set faults.sensor.jitter_ms=2 "
-                        "(VALUE is TOML; a bare word is a string)")  # fmt: skip
+                        "(VALUE is TOML; a bare word is a string). An inline table merges "
+                        "into the table: --set 'faults.share={delay_ms=60}' sets "
+                        "faults.share.delay_ms and keeps the table's other keys (the file's, "
+                        "the flags', earlier --set's); an array replaces. A key set twice: the "
+                        "last --set wins; a key a flag sets too (e.g. --share-loss and "
+                        "faults.share.loss) is refused")  # fmt: skip
     p.add_argument("--clock", choices=("lockstep", "realtime"), default=None,
                    help="override [runtime].clock")  # fmt: skip
 
@@ -89,35 +94,70 @@ def _process_faults(specs: list[str], flag: str, pause: bool) -> list[dict]:
     return out
 
 
-def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
-    """The dotted-key overrides the flags ask for (without process faults)."""
-    o: dict[str, Any] = {}
+def _flag_overrides(args: argparse.Namespace) -> dict[str, tuple[str, Any]]:
+    """The dotted keys the scenario flags set: {key: (flag, value)}. ``scenario.seed`` is
+    --seed's (the run seed, passed on by itself; here only so that a --set of it is refused)."""
+    o: dict[str, tuple[str, Any]] = {}
     if args.controller:
-        o["controller.motion"] = args.controller
+        o["controller.motion"] = ("--controller", args.controller)
     if args.duration is not None:
-        o["scenario.duration_s"] = _number(args.duration, "--duration", 1e-6, 1e6)
+        o["scenario.duration_s"] = ("--duration", _number(args.duration, "--duration", 1e-6, 1e6))
     if args.seed is not None:
         if not 0 <= args.seed < 2**32:
             raise UsageError(f"--seed: must be in [0, 2^32), got {args.seed}")
+        o["scenario.seed"] = ("--seed", args.seed)
     if args.loss is not None:
-        o["faults.loss"] = _number(args.loss, "--loss", 0.0, 1.0)
+        o["faults.loss"] = ("--loss", _number(args.loss, "--loss", 0.0, 1.0))
     if args.delay_ms is not None:
-        o["faults.delay_ms"] = _number(args.delay_ms, "--delay-ms", 0.0, 60000.0)
+        o["faults.delay_ms"] = ("--delay-ms", _number(args.delay_ms, "--delay-ms", 0.0, 60000.0))
     if args.jitter_ms is not None:
-        o["faults.jitter_ms"] = _number(args.jitter_ms, "--jitter-ms", 0.0, 60000.0)
+        o["faults.jitter_ms"] = ("--jitter-ms",
+                                 _number(args.jitter_ms, "--jitter-ms", 0.0, 60000.0))  # fmt: skip
     if args.channels is not None:
-        o["faults.channels"] = [c.strip() for c in args.channels.split(",") if c.strip()]
+        o["faults.channels"] = ("--channels",
+                                [c.strip() for c in args.channels.split(",") if c.strip()])  # fmt: skip
     for c in CHANNEL_FLAGS:
-        loss = getattr(args, f"{c}_loss")
-        delay = getattr(args, f"{c}_delay_ms")
-        if loss is not None:
-            o[f"faults.{c}.loss"] = _number(loss, f"--{c}-loss", 0.0, 1.0)
-        if delay is not None:
-            o[f"faults.{c}.delay_ms"] = _number(delay, f"--{c}-delay-ms", 0.0, 60000.0)
+        for name, attr, hi in (("loss", "loss", 1.0), ("delay-ms", "delay_ms", 60000.0)):
+            value = getattr(args, f"{c}_{attr}")
+            if value is not None:
+                flag = f"--{c}-{name}"
+                o[f"faults.{c}.{attr}"] = (flag, _number(value, flag, 0.0, hi))
     if args.clock:
-        o["runtime.clock"] = args.clock
-    o.update(parse_set(item) for item in args.sets)
+        o["runtime.clock"] = ("--clock", args.clock)
     return o
+
+
+def _set_overrides(items: list[str]) -> dict[str, Any]:
+    """The --set items as the dotted keys they set, in order: an inline table is its keys
+    (formation.scenario.overrides.flatten: it merges, never replaces), and a key given twice
+    takes the last value."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, value = parse_set(item)
+        for k, v in flatten(key, value):
+            out.pop(k, None)  # moved to the end: applied after every key set before it
+            out[k] = v
+    return out
+
+
+def _overlap(a: str, b: str) -> bool:
+    """Whether setting dotted key ``a`` and ``b`` touch the same value (equal, or one inside
+    the other's table)."""
+    return a == b or a.startswith(b + ".") or b.startswith(a + ".")
+
+
+def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    """The dotted-key overrides the flags ask for (without process faults): the flags' keys,
+    then every --set's. A --set of a key a flag sets is refused: flags are applied first, so
+    one of the two would be lost whatever their order on the command line."""
+    flags = _flag_overrides(args)
+    sets = _set_overrides(args.sets)
+    for key, (flag, _) in flags.items():
+        for k in sets:
+            if _overlap(key, k):
+                raise UsageError(f"{flag} and --set {k}: both set {key}; give one of them")
+    o = {key: value for key, (_, value) in flags.items() if key != "scenario.seed"}
+    return {**o, **sets}
 
 
 def scenario_from_args(args: argparse.Namespace) -> Scenario:

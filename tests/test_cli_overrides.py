@@ -1,0 +1,98 @@
+"""``--set`` and the scenario flags together (formation/cli.py overrides_from_args,
+formation/scenario/overrides.py): an inline table merges, a flag is never lost, and the
+processes of a run rebuild the scenario their launcher built."""
+
+from __future__ import annotations
+
+import pytest
+
+from formation.cli import build_parser, main, scenario_from_args
+from formation.scenario import load
+
+
+def _scenario(*flags: str):
+    """The scenario ``formation run paper FLAGS`` would run."""
+    return scenario_from_args(build_parser(everything=False).parse_args(["run", "paper", *flags]))
+
+
+def _share(sc):
+    return sc.fault_config.channels["share"]
+
+
+@pytest.mark.parametrize(
+    ("flags", "loss", "delay_s"),
+    [
+        # each once lost the first value: a --set of a table replaced it whatever the order
+        (["--share-loss", "0.5", "--set", "faults.share={delay_ms=60}"], 0.5, 0.06),
+        (["--set", "faults.share={delay_ms=60}", "--share-loss", "0.5"], 0.5, 0.06),
+        (["--loss", "0.5", "--set", 'faults={channels=["share"]}'], 0.5, 0.0),
+        (["--set", "faults.share.loss=0.2", "--set", "faults.share={delay_ms=60}"], 0.2, 0.06),
+        (["--set", "faults.share={delay_ms=60}", "--set", "faults.share.loss=0.2"], 0.2, 0.06),
+    ],
+    ids=["flag-then-table", "table-then-flag", "default-then-faults", "key-then-table",
+         "table-then-key"],
+)  # fmt: skip
+def test_an_inline_table_merges_into_what_is_set(flags, loss, delay_s):
+    share = _share(_scenario(*flags))
+    assert (share.loss, share.delay_s) == (pytest.approx(loss), pytest.approx(delay_s))
+
+
+def test_the_last_set_of_a_key_wins_even_through_a_table():
+    """``a={b=1}``, ``a.b=2``, ``a={b=3}``: 3 (a dict keyed by what was typed kept 2)."""
+    sc = _scenario("--set", "faults.share={loss=0.1}", "--set", "faults.share.loss=0.2",
+                   "--set", "faults.share={loss=0.3}")  # fmt: skip
+    assert _share(sc).loss == pytest.approx(0.3)
+
+
+def test_a_file_table_is_merged_into_too():
+    """Python's overrides (sweeps, formation.api, the launcher's children) merge the same way:
+    the file's keys stay; an override never shares its dict with the scenario's tables."""
+    value = {"delay_ms": 60}
+    sc = load("paper", {"faults.share.loss": 0.4, "faults.share": value})
+    assert (_share(sc).loss, _share(sc).delay_s) == (pytest.approx(0.4), pytest.approx(0.06))
+    assert value == {"delay_ms": 60}
+    again = sc.with_overrides({"faults.share": {"jitter_ms": 2}})
+    assert (_share(again).loss, _share(again).jitter_s) == (
+        pytest.approx(0.4),
+        pytest.approx(0.002),
+    )
+
+
+def test_the_processes_rebuild_the_launchers_scenario():
+    """The launcher passes every override on as ``--set`` (formation.launcher.scenario_args):
+    a plant or agent parsing them builds the faults its launcher built."""
+    from formation.launcher import scenario_args
+
+    sc = _scenario("--share-loss", "0.5", "--set", "faults.share={delay_ms=60}", "--crash",
+                   "1@0.5+0.5", "--duration", "2")  # fmt: skip
+    child = _scenario(*scenario_args(sc)[1:])
+    assert child.fault_config == sc.fault_config and child.duration == sc.duration
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--share-loss", "0.5", "--set", "faults.share.loss=0.1"],
+         "--share-loss and --set faults.share.loss: both set faults.share.loss; give one"),
+        (["--set", "faults={loss=0.2}", "--loss", "0.5"],
+         "--loss and --set faults.loss: both set faults.loss"),
+        (["--channels", "sensor", "--set", 'faults.channels=["share"]'],
+         "--channels and --set faults.channels"),
+        (["--seed", "3", "--set", "scenario.seed=5"], "--seed and --set scenario.seed"),
+        (["--clock", "lockstep", "--set", "runtime={clock='realtime'}"],
+         "--clock and --set runtime.clock"),
+        (["--set", "faults={}"], "--set faults: faults is an empty table, which sets nothing"),
+        (["--set", "faults={share={}}"], "faults.share is an empty table"),
+    ],
+    ids=["channel-flag", "default-flag", "channels", "seed", "clock", "empty", "empty-inside"],
+)  # fmt: skip
+def test_a_set_that_would_lose_a_flag_or_set_nothing_is_refused(tmp_path, capsys, flags,
+                                                                message):  # fmt: skip
+    """A flag and a --set of the same key: flags are applied first, so the --set won whatever
+    the order on the command line (the flag was lost without a word)."""
+    argv = ["run", "paper", "--mode", "inprocess", "--duration", "0.2", "--no-record",
+            "--out", str(tmp_path / "r"), *flags]  # fmt: skip
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("formation run: ") and message in err[0], err
+    assert not (tmp_path / "r").exists()
