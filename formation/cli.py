@@ -454,7 +454,7 @@ def _agent(args: argparse.Namespace) -> int:
 
 
 def _check(args: argparse.Namespace) -> int:
-    sc = load(args.scenario)
+    sc = scenario_from_args(args)  # with run's flags and --set: what run would run
     for warning in check_warnings(sc):
         print(f"{sc.source}: warning: {warning}")
     print(f"{sc.source}: ok ({sc.n_agents} robots, {sc.duration:g} s, {sc.controller}; "
@@ -501,13 +501,25 @@ def check_warnings(sc: Scenario) -> list[str]:
     return out
 
 
+class CommandParser(argparse.ArgumentParser):
+    """A subcommand's parser: an unknown argument is its error ("formation check: error:
+    unrecognized arguments: ..."), with its usage; argparse left it to the top parser
+    ("formation: error:")."""
+
+    def parse_known_args(self, args=None, namespace=None):
+        namespace, extra = super().parse_known_args(args, namespace)
+        if extra:  # all of a subcommand's arguments are its own: none is for another parser
+            self.error(f"unrecognized arguments: {' '.join(extra)}")
+        return namespace, extra
+
+
 def build_parser(everything: bool = True) -> argparse.ArgumentParser:
     """The ``formation`` command line; without ``everything``, not the dashboard and sweep
     commands (a plant or agent process need not import them: 0.1 s of its start-up)."""
     parser = argparse.ArgumentParser(
         prog="formation", description="Distributed cooperative formation control of robot teams."
     )
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=CommandParser)
     _add_run(sub)
     _add_node(sub, "plant", "run the world plant process of a distributed run")
     agent = _add_node(sub, "agent", "run one robot agent process of a distributed run")
@@ -516,8 +528,9 @@ def build_parser(everything: bool = True) -> argparse.ArgumentParser:
     agent.add_argument("--joined-tick", type=int, default=0, help=argparse.SUPPRESS)
     agent.add_argument("--journal", type=Path, default=None, help=argparse.SUPPRESS)
     agent.add_argument("--peers", default=None, help=argparse.SUPPRESS)
-    check = sub.add_parser("check", help="validate a scenario file and exit")
-    check.add_argument("scenario", nargs="?", default=None)
+    check = sub.add_parser("check", help="validate a scenario file (with run's scenario flags "
+                           "and --set, as run would run it) and exit")  # fmt: skip
+    _add_scenario_args(check)
     router = sub.add_parser("router", help="run a Zenoh router (for client-mode deployments)")
     router.add_argument("listen", help="endpoint to listen on, e.g. tcp/127.0.0.1:7447")
     router.add_argument("--lease-ms", type=int, default=None,

@@ -1,6 +1,6 @@
 """``--set`` and the scenario flags together (formation/cli.py overrides_from_args,
 formation/scenario/overrides.py): an inline table merges, a flag is never lost, and the
-processes of a run rebuild the scenario their launcher built."""
+processes of a run rebuild the scenario their launcher built; ``formation check`` takes them."""
 
 from __future__ import annotations
 
@@ -96,3 +96,35 @@ def test_a_set_that_would_lose_a_flag_or_set_nothing_is_refused(tmp_path, capsys
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("formation run: ") and message in err[0], err
     assert not (tmp_path / "r").exists()
+
+
+def test_check_takes_the_flags_and_sets_of_run(capsys):
+    """``formation check paper --set ...`` was refused by argparse: it could not validate the
+    scenario a run with overrides would run, nor warn about it."""
+    assert main(["check", "paper", "--set", "faults.sensor.loss=2"]) == 2
+    assert "faults.sensor.loss: must be in [0, 1]" in capsys.readouterr().err
+    assert main(["check", "paper", "--share-loss", "0.2", "--set", "robot.radius_m=0.6",
+                 "--crash", "1@20+5", "--duration", "30"]) == 0  # fmt: skip
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].endswith("paper.toml: warning: robots 0 and 1 start overlapping (0.17 m)")
+    assert "ok (3 robots, 30 s, l1;" in out[1]
+    assert main(["check", "paper", "--share-loss", "0.5", "--set", "faults.share.loss=0.1"]) == 2
+    assert "--share-loss and --set faults.share.loss" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [["check", "--bogus"], ["run", "--bogus"], ["sweep", "--bogus"], ["report", "x", "--bogus"],
+     ["view", "x", "--bogus"], ["router", "tcp/127.0.0.1:7447", "--bogus"],
+     ["plant", "--bogus"], ["agent", "--id", "0", "--bogus"]],
+    ids=lambda a: a[0],
+)  # fmt: skip
+def test_an_unknown_argument_names_its_subcommand(capsys, argv):
+    """argparse left unknown arguments to the top parser: "formation: error: unrecognized
+    arguments" with the top usage, for every subcommand."""
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert f"formation {argv[0]}: error: unrecognized arguments: --bogus" in err
+    assert err.startswith(f"usage: formation {argv[0]}")
