@@ -14,8 +14,10 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -253,15 +255,66 @@ def _writable_folder(path: Path, flag: str) -> Path:
     return path
 
 
+# What dashboards.figures.write_figures writes into its folder (--plots, else the run folder).
+FIGURES = ("trajectories.png", "formation_error.png")
+
+
+@dataclass(frozen=True)
+class RunOutputs:
+    """Where a run writes; every path absolute, checked and its folder made before the run."""
+
+    out: Path  # the run folder: history.npz, and the others' default place
+    summary: Path
+    plots: Path  # the figures' folder
+    record: Path | None  # None: --no-record
+
+    def files(self) -> list[tuple[str, Path]]:
+        """Every file the run writes, with the flag that places it."""
+        files = [("--summary", self.summary), ("--out", self.out / "history.npz")]
+        files += [("--plots", self.plots / name) for name in FIGURES]
+        return files + ([("--record", self.record)] if self.record is not None else [])
+
+
+def run_outputs(args: argparse.Namespace, scenario: Scenario, seed: int) -> RunOutputs:
+    """The run's output paths from the flags. Each is checked now, and refused in one line
+    naming its flag and path (a file that is a folder, a folder that is a file, two outputs
+    on one file, a folder that cannot be made): after the run, the error lost its results."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    out = args.out or Path("runs") / f"{stamp}-{scenario.name}-{scenario.controller}-s{seed}"
+    out = out.resolve()
+    record = None if args.no_record else (args.record or out / "recording.rrd").resolve()
+    o = RunOutputs(out, (args.summary or out / "summary.json").resolve(),
+                   (args.plots or out).resolve(), record)  # fmt: skip
+    for flag, folder in (("--out", o.out), ("--plots", o.plots)):
+        if folder.exists() and not folder.is_dir():
+            raise UsageError(f"{flag} {folder}: is a file, not a folder")
+    seen: dict[Path, str] = {}
+    for flag, path in o.files():
+        if path.is_dir():
+            raise UsageError(f"{flag} {path}: is a folder, not a file")
+        if path.exists() and not os.access(path, os.W_OK):
+            raise UsageError(f"{flag} {path}: not writable")
+        if path in seen:
+            raise UsageError(f"{seen[path]} and {flag}: both would write {path}")
+        seen[path] = flag
+    # only now made: a path refused above leaves no folder behind
+    folders = [("--out", o.out), ("--plots", o.plots), ("--summary", o.summary.parent)]
+    for flag, folder in folders + ([("--record", record.parent)] if record else []):
+        _writable_folder(folder, flag)
+    return o
+
+
 def _run(args: argparse.Namespace) -> int:
     scenario = scenario_from_args(args)
     place = _run_place(args, scenario)  # before any folder or child: a refusal leaves nothing
+    seed = scenario.seed if args.seed is None else args.seed
+    outputs = run_outputs(args, scenario, seed)
     from dashboards.figure_worker import figure_drawer
 
     # First, so that a child imports matplotlib on the other core while the run is set up and
     # goes on (issue 10's start-up).
     with figure_drawer() as figure_worker:
-        return _run_drawing(args, scenario, figure_worker, place)
+        return _run_drawing(args, scenario, seed, figure_worker, place, outputs)
 
 
 # The flags that place or secure a run's bus: an in-process run has none.
@@ -299,27 +352,18 @@ def _run_place(args: argparse.Namespace, scenario: Scenario):
     return None
 
 
-def _run_drawing(args: argparse.Namespace, scenario: Scenario, figure_worker, place) -> int:
+def _run_drawing(args: argparse.Namespace, scenario: Scenario, seed: int, figure_worker, place,
+                 outputs: RunOutputs) -> int:  # fmt: skip
     """``formation run`` with ``figure_worker`` started: the run, its summary and figures."""
     from formation import summary as summary_mod
     from formation.result import interruption_of
 
-    seed = scenario.seed if args.seed is None else args.seed
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    out = args.out or Path("runs") / f"{stamp}-{scenario.name}-{scenario.controller}-s{seed}"
-    out = _writable_folder(out, "--out")
-    record = None
-    if not args.no_record:
-        record = (args.record or out / "recording.rrd").resolve()
-        _writable_folder(record.parent, "--record")
-    summary_path = (args.summary or out / "summary.json").resolve()
-    _writable_folder(summary_path.parent, "--summary")
     progress = _progress()
     try:
         with progress:
-            result, clock = _run_with_progress(args, scenario, seed, record, out, progress,
-                                               place)  # fmt: skip
-        return _finish(args, scenario, seed, result, clock, out, summary_path, figure_worker)
+            result, clock = _run_with_progress(args, scenario, seed, outputs.record, outputs.out,
+                                               progress, place)  # fmt: skip
+        return _finish(args, scenario, seed, result, clock, outputs, figure_worker)
     except KeyboardInterrupt as exc:
         stop = interruption_of(exc)
         partial = None if stop is None else stop.partial
@@ -328,28 +372,29 @@ def _run_drawing(args: argparse.Namespace, scenario: Scenario, figure_worker, pl
         summary = summary_mod.build(scenario, partial, args.mode, seed,
                                     clock=scenario.runtime.clock if args.mode != "inprocess" else None)  # fmt: skip
         summary["interrupted"] = stop.account
-        if record is not None:
-            summary.setdefault("recording", {"path": str(record)})
-        summary_mod.write(summary, summary_path)
-        partial.history.save(out / "history.npz")
-        print(f"formation run: {stop.account}; partial summary: {summary_path}", file=sys.stderr)
+        if outputs.record is not None:
+            summary.setdefault("recording", {"path": str(outputs.record)})
+        summary_mod.write(summary, outputs.summary)
+        partial.history.save(outputs.out / "history.npz")
+        print(f"formation run: {stop.account}; partial summary: {outputs.summary}",
+              file=sys.stderr)  # fmt: skip
         return 130
 
 
-def _finish(args: argparse.Namespace, scenario: Scenario, seed: int, result, clock, out: Path,
-            summary_path: Path, figure_worker) -> int:  # fmt: skip
+def _finish(args: argparse.Namespace, scenario: Scenario, seed: int, result, clock,
+            outputs: RunOutputs, figure_worker) -> int:  # fmt: skip
     """Summary, history and figures of a finished run; the summary printed."""
     from formation import summary as summary_mod
 
     summary = summary_mod.build(scenario, result, args.mode, seed, clock=clock)
-    summary_mod.write(summary, summary_path)
-    result.history.save(out / "history.npz")
-    figures = figure_worker.draw(result.history.arrays(), summary, scenario, args.plots or out)
+    summary_mod.write(summary, outputs.summary)
+    result.history.save(outputs.out / "history.npz")
+    figures = figure_worker.draw(result.history.arrays(), summary, scenario, outputs.plots)
     if args.quiet:
-        print(summary_path)
+        print(outputs.summary)
     else:
         print(summary_mod.text(summary))
-        print(f"  summary: {summary_path}")
+        print(f"  summary: {outputs.summary}")
         print(f"  figures: {', '.join(str(f) for f in figures)}")
         rec = summary.get("recording")
         if rec:

@@ -18,6 +18,7 @@ def files(tmp_path):
     return tmp_path
 
 
+SHORT = ["run", "paper", "--mode", "inprocess", "--duration", "0.2"]  # fast if not refused
 CASES = [
     (["run", "{tmp}/folder"], "is a folder, not a scenario file"),
     (["run", "{tmp}/bin.toml"], "not a text file"),
@@ -50,6 +51,19 @@ CASES = [
         ["run", "paper", "--attach", "--crash", "1@1+1", "--duration", "2"],
         "scheduled crashes and pauses need the launcher",
     ),
+    # once refused only after the run, its summary and history lost (IsADirectoryError,
+    # FileExistsError), or with the folder's OS error
+    ([*SHORT, "--summary", "{tmp}/folder"], "--summary {tmp}/folder: is a folder, not a file"),
+    ([*SHORT, "--plots", "{tmp}/bad.toml"], "--plots {tmp}/bad.toml: is a file, not a folder"),
+    ([*SHORT, "--out", "{tmp}/bad.toml"], "--out {tmp}/bad.toml: is a file, not a folder"),
+    (
+        [*SHORT, "--plots", "{tmp}", "--out", "{tmp}/r", "--summary", "{tmp}/trajectories.png"],
+        "--summary and --plots: both would write {tmp}/trajectories.png",
+    ),
+    (
+        [*SHORT, "--out", "{tmp}/r", "--record", "{tmp}/r/history.npz"],
+        "--out and --record: both would write {tmp}/r/history.npz",
+    ),
 ]
 
 
@@ -58,6 +72,7 @@ CASES = [
 )
 def test_bad_input_is_one_line(files, capsys, argv, message):
     argv = [a.replace("{tmp}", str(files)) for a in argv]
+    message = message.replace("{tmp}", str(files.resolve()))
     if argv[0] == "run":
         argv += [] if "--out" in argv else ["--out", str(files / "run")]
         argv += [] if "--record" in argv else ["--no-record"]
