@@ -2,11 +2,13 @@
 
 ``run`` runs a scenario (as processes over Zenoh, or in one process) and
 summarises it; ``plant`` and ``agent`` are the processes of a distributed
-run, for starting by hand; ``check`` validates a scenario file; ``router``
-runs a Zenoh router. Every flag that changes the scenario is a dotted-key
-override of the file (``--set KEY=VALUE`` in general), validated like the
-file and passed on to every child process. Bad input is one line on stderr
-and exit code 2, never a traceback.
+run, for starting by hand; ``check`` validates a scenario file (with the same
+scenario flags, as run would run it); ``router`` runs a Zenoh router. Every
+flag that changes the scenario is a dotted-key override of the file
+(``--set KEY=VALUE`` in general; an inline table merges, a flag's key set
+again by --set is refused), validated like the file and passed on to every
+child process. Bad input is one line on stderr and exit code 2, never a
+traceback; every output path is checked before a run starts.
 """
 
 from __future__ import annotations
@@ -304,11 +306,24 @@ def run_outputs(args: argparse.Namespace, scenario: Scenario, seed: int) -> RunO
     return o
 
 
+def _refuse_contradictions(args: argparse.Namespace) -> None:
+    """--no-record with a flag about the recording: one of the two would do nothing."""
+    if args.no_record and args.record is not None:
+        raise UsageError("--no-record and --record: --record names the recording --no-record "
+                         "skips; give one of them")  # fmt: skip
+    if args.no_record and args.view:
+        raise UsageError("--no-record and --view: there is no recording to view; give one of them")
+
+
 def _run(args: argparse.Namespace) -> int:
+    _refuse_contradictions(args)
     scenario = scenario_from_args(args)
     place = _run_place(args, scenario)  # before any folder or child: a refusal leaves nothing
     seed = scenario.seed if args.seed is None else args.seed
     outputs = run_outputs(args, scenario, seed)
+    notices = _in_process_notices(scenario) if args.mode == "inprocess" else []
+    for line in notices + [f"warning: {w}" for w in check_warnings(scenario)]:
+        print(f"formation run: {line}", file=sys.stderr)  # after every refusal: not before one
     from dashboards.figure_worker import figure_drawer
 
     # First, so that a child imports matplotlib on the other core while the run is set up and
@@ -324,10 +339,10 @@ _BUS_FLAGS = (("--secure", "secure"), ("--credentials", "credentials"), ("--rout
 
 def _run_place(args: argparse.Namespace, scenario: Scenario):
     """As processes: where they go and whether the run is secure (formation.placement), from
-    the flags, the environment and [bus]. In process: the bus flags refused (there is no bus),
-    the FORMATION_ZENOH_* variables (checked by main) and a [bus] table said once not to be
-    used."""
-    from formation.placement import bus_variables, run_place
+    the flags, the environment and [bus]; --attach refused without a run id the processes
+    started elsewhere can have. In process: the bus flags and a realtime clock refused (there
+    is no bus, nor a clock)."""
+    from formation.placement import run_place
 
     if args.run_id is not None:
         from bus.keys import check_run
@@ -335,8 +350,13 @@ def _run_place(args: argparse.Namespace, scenario: Scenario):
         check_run(args.run_id)
     if args.mode == "processes":
         creds = str(args.credentials) if args.credentials else None
-        return run_place(scenario.bus, router=args.router, secure=args.secure,
-                         credentials=creds, run_id=args.run_id)  # fmt: skip
+        place = run_place(scenario.bus, router=args.router, secure=args.secure,
+                          credentials=creds, run_id=args.run_id)  # fmt: skip
+        if args.attach and args.run_id is None and place.credentials_run is None:
+            # the launcher would make a new run id, which no process started elsewhere has
+            raise UsageError("--attach: give the --run-id the plant and agents were started "
+                             "with (or the run's --credentials, which name it)")  # fmt: skip
+        return place
     given = [flag for flag, name in _BUS_FLAGS if getattr(args, name) not in (None, False)]
     if args.run_id is not None and args.no_record:
         raise UsageError("--run-id: an in-process run without a recording has no run to name "
@@ -345,11 +365,32 @@ def _run_place(args: argparse.Namespace, scenario: Scenario):
         what = "to secure" if given[0] in ("--secure", "--credentials") else "to place"
         raise UsageError(f"{given[0]}: an in-process run has no bus {what}; "
                          "use --mode processes")  # fmt: skip
+    if "runtime.clock" in scenario.overrides and scenario.runtime.clock == "realtime":
+        # Refused, not honoured: pacing one process by the wall clock would only slow it down;
+        # nothing in it can arrive late, which is what a realtime clock tests.
+        flag = "--clock realtime" if args.clock else "--set runtime.clock=realtime"
+        raise UsageError(f"{flag}: an in-process run is lock-step by construction (no clock "
+                         "paces it, no message can be late); use --mode processes")  # fmt: skip
+    return None
+
+
+def _in_process_notices(scenario: Scenario) -> list[str]:
+    """What an in-process run does not use, said once: the FORMATION_ZENOH_* variables
+    (checked by main), a [bus] table, and [runtime] keys (the clock, deadlines, pacing and
+    watchdog of processes; clock = "lockstep" is what it does)."""
+    from formation.placement import bus_variables
+
+    out = []
     unused = bus_variables() + (["the scenario's [bus] table"] if scenario.bus is not None else [])
     if unused:
-        print(f"formation run: {', '.join(unused)}: not used, an in-process run has no bus "
-              "(--mode processes uses them)", file=sys.stderr)  # fmt: skip
-    return None
+        out.append(f"{', '.join(unused)}: not used, an in-process run has no bus "
+                   "(--mode processes uses them)")  # fmt: skip
+    runtime = [key for key, value in scenario.data.get("runtime", {}).items()
+               if (key, value) != ("clock", "lockstep")]  # fmt: skip
+    if runtime:
+        out.append(f"[runtime] {', '.join(runtime)}: not used, an in-process run is lock-step, "
+                   "with no clock, deadline or watchdog (--mode processes uses them)")  # fmt: skip
+    return out
 
 
 def _run_drawing(args: argparse.Namespace, scenario: Scenario, seed: int, figure_worker, place,

@@ -48,9 +48,18 @@ CASES = [
     (["run", "paper", "--channels", "radio"], "faults.channels: must be distinct names"),
     (["agent", "paper", "--id", "7", "--run-id", "R1"], "--id: "),
     (
-        ["run", "paper", "--attach", "--crash", "1@1+1", "--duration", "2"],
+        ["run", "paper", "--attach", "--run-id", "R1", "--crash", "1@1+1", "--duration", "2"],
         "scheduled crashes and pauses need the launcher",
     ),
+    # once accepted and ignored (a 0.35 s "realtime" run, "clock": null in its summary)
+    ([*SHORT, "--clock", "realtime"], "--clock realtime: an in-process run is lock-step by "),
+    ([*SHORT, "--set", "runtime.clock=realtime"], "--set runtime.clock=realtime: an in-process"),
+    # once ignored --record / --view without a word
+    (
+        [*SHORT, "--no-record", "--record", "{tmp}/x.rrd"],
+        "--no-record and --record: --record names the recording --no-record skips",
+    ),
+    ([*SHORT, "--view"], "--no-record and --view: there is no recording to view"),
     # once refused only after the run, its summary and history lost (IsADirectoryError,
     # FileExistsError), or with the folder's OS error
     ([*SHORT, "--summary", "{tmp}/folder"], "--summary {tmp}/folder: is a folder, not a file"),
@@ -384,3 +393,23 @@ def test_an_in_process_recording_is_of_the_run_id_given(files, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["recording"]["run_id"] == "given-1"
     assert summary["recording"]["complete"] is True
+
+
+def test_attach_without_a_run_id_is_refused_before_it_waits(files, capsys, monkeypatch):
+    """``--attach`` without --run-id made a new run id that no process started by hand can
+    have, then waited out the start-up timeout: "not ready: ... (agent/0: ; agent/1: ; ...)"."""
+    from formation import launcher
+
+    def no_launch(*args, **kwargs):
+        raise AssertionError("the launcher was called")
+
+    monkeypatch.setattr(launcher, "run_processes", no_launch)
+    for name in ("SECURE", "CREDENTIALS", "ROLE"):
+        monkeypatch.delenv("FORMATION_ZENOH_" + name, raising=False)
+    out = files / "attach"
+    assert main(["run", "paper", "--attach", "--duration", "2", "--no-record", "--out",
+                 str(out)]) == 2  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["formation run: --attach: give the --run-id the plant and agents were "
+                   "started with (or the run's --credentials, which name it)"], err  # fmt: skip
+    assert not out.exists()

@@ -4,8 +4,67 @@ checked first, printed absolute) and --attach's run id."""
 
 from __future__ import annotations
 
+import os
+
+import pytest
+
 from formation import cli
 from formation.cli import main
+
+
+@pytest.fixture
+def no_run(monkeypatch):
+    """The decisions before a run only: the run itself (with its figure worker) not made."""
+    monkeypatch.setattr(cli, "_run_drawing", lambda *a: 0)
+    for name in [k for k in os.environ if k.startswith("FORMATION_ZENOH_")]:
+        monkeypatch.delenv(name)
+
+
+@pytest.mark.parametrize("mode", ["inprocess", "processes"])
+def test_a_run_prints_the_warnings_of_check_before_it_starts(tmp_path, capsys, no_run, mode):
+    """``formation check`` warned about robots starting overlapping; ``formation run`` said
+    nothing and reported the collisions afterwards."""
+    argv = ["run", "paper", "--mode", mode, "--set", "robot.radius_m=0.6", "--no-record",
+            "--out", str(tmp_path / "r")]  # fmt: skip
+    assert main(argv) == 0
+    captured = capsys.readouterr()
+    assert captured.err.strip().splitlines() == [
+        "formation run: warning: robots 0 and 1 start overlapping (0.17 m)"
+    ]
+    assert captured.out == ""
+    assert main(["run", "paper", "--mode", mode, "--no-record", "--out", str(tmp_path / "p")]) == 0
+    assert capsys.readouterr().err == ""  # the paper's starts are clear
+
+
+def test_an_in_process_run_says_which_runtime_keys_it_does_not_use(tmp_path, capsys, no_run):
+    """[runtime] keys other than the clock (the processes' pacing, deadlines, watchdog) were
+    ignored in process without a word; clock = "lockstep" is what it does, so it says nothing."""
+    argv = ["run", "paper", "--mode", "inprocess", "--no-record", "--out", str(tmp_path / "r"),
+            "--set", "runtime.realtime_speed=0.5", "--set", "runtime={watchdog_s=40}"]  # fmt: skip
+    assert main(argv) == 0
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "formation run: [runtime] realtime_speed, watchdog_s: not used, an in-process run is "
+        "lock-step, with no clock, deadline or watchdog (--mode processes uses them)"
+    ]
+    assert main([*argv[:7], "--clock", "lockstep"]) == 0
+    assert capsys.readouterr().err == ""
+    assert main([*argv[:7], "--mode", "processes", "--set", "runtime.realtime_speed=0.5"]) == 0
+    assert capsys.readouterr().err == ""  # processes use it
+
+
+def test_a_file_asking_for_realtime_is_told_it_is_not_used_in_process(tmp_path, capsys, no_run):
+    """Not refused (the same file runs as processes), said: only --clock realtime, asked on
+    the command line, is refused."""
+    from formation.scenario import SCENARIO_DIR
+
+    p = tmp_path / "rt.toml"
+    p.write_text((SCENARIO_DIR / "paper.toml").read_text() + '\n[runtime]\nclock = "realtime"\n')
+    assert main(["run", str(p), "--mode", "inprocess", "--no-record", "--out",
+                 str(tmp_path / "r")]) == 0  # fmt: skip
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "formation run: [runtime] clock: not used, an in-process run is lock-step, with no "
+        "clock, deadline or watchdog (--mode processes uses them)"
+    ]
 
 
 def test_output_paths_are_checked_before_the_run(tmp_path, capsys, monkeypatch):
@@ -41,3 +100,29 @@ def test_figures_are_printed_absolute(tmp_path, capsys, monkeypatch):
     assert tuple(names) == cli.FIGURES  # what run checks up front is what is drawn
     summary = next(line for line in lines if line.startswith("  summary: "))
     assert summary == f"  summary: {tmp_path.resolve() / 'run' / 'summary.json'}"
+
+
+def test_attach_takes_the_run_id_of_its_credentials(tmp_path, monkeypatch):
+    """The refusal of --attach without --run-id is only for a run id nobody can know: the
+    run's credentials name it, and the launcher is called with them."""
+    from bus import keys
+    from bus.security import RunCredentials
+    from formation import launcher
+
+    for name in [k for k in os.environ if k.startswith("FORMATION_ZENOH_")]:
+        monkeypatch.delenv(name)
+    creds = RunCredentials.create(tmp_path / "creds", "byhand7", [keys.LAUNCHER])
+    called = []
+
+    class LaunchedError(Exception):
+        pass
+
+    def launched(scenario, opts, progress=None):
+        called.append(opts.place.credentials_run)
+        raise LaunchedError
+
+    monkeypatch.setattr(launcher, "run_processes", launched)
+    with pytest.raises(LaunchedError):
+        main(["run", "paper", "--attach", "--credentials", str(creds.folder), "--no-record",
+              "--duration", "2", "--out", str(tmp_path / "r")])  # fmt: skip
+    assert called == ["byhand7"]
