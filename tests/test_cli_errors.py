@@ -413,3 +413,24 @@ def test_attach_without_a_run_id_is_refused_before_it_waits(files, capsys, monke
     assert err == ["formation run: --attach: give the --run-id the plant and agents were "
                    "started with (or the run's --credentials, which name it)"], err  # fmt: skip
     assert not out.exists()
+
+
+SWEEP_RUN_FLAGS = [["--no-report"], ["--out", "{tmp}/else"], ["--seeds", "0"],
+                   ["--duration", "2"], ["--workers", "2"], ["--scheduler", "tcp://h:8786"],
+                   ["--retry-failed"]]  # fmt: skip
+
+
+@pytest.mark.parametrize("flags", SWEEP_RUN_FLAGS, ids=lambda f: f[0])
+def test_sweep_report_refuses_the_flags_of_a_sweep_run(files, capsys, flags):
+    """``formation sweep --report DIR`` took every run flag and ignored it (with --no-report
+    it still wrote report.md)."""
+    flags = [f.replace("{tmp}", str(files)) for f in flags]
+    assert main(["sweep", "--report", str(files / "folder"), *flags]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        f"formation sweep: --report DIR only rebuilds DIR's report from its table: "
+        f"{flags[0]} is for running a sweep; give no experiment flags with it"
+    ], err
+    assert not (files / "folder" / "report.md").exists()
+    assert main(["sweep", "--report", str(files / "folder"), "--no-report", "--seeds", "2"]) == 2
+    assert "--seeds, --no-report are for running a sweep" in capsys.readouterr().err

@@ -94,6 +94,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         if args.report is not None:
             if args.experiment is not None:
                 raise ExperimentError("--report DIR rebuilds a report: give no experiment file")
+            _refuse_run_flags(args)
             from formation.sweep.report import build_report
 
             print(build_report(args.report))
@@ -109,6 +110,24 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print("formation sweep: interrupted", file=sys.stderr)
         return 130
+
+
+# The flags of a sweep's runs: --report DIR makes none, so with it they would do nothing.
+RUN_FLAGS = (("--out", "out"), ("--seeds", "seeds"), ("--duration", "duration"),
+             ("--scheduler", "scheduler"), ("--workers", "workers"), ("--no-report", "no_report"),
+             ("--retry-failed", "retry_failed"))  # fmt: skip
+
+
+def _refuse_run_flags(args: argparse.Namespace) -> None:
+    from formation.sweep.experiment import ExperimentError
+
+    # "is not": --seeds 0 or --workers 0 is given too (0 == False)
+    given = [flag for flag, name in RUN_FLAGS
+             if getattr(args, name) is not None and getattr(args, name) is not False]  # fmt: skip
+    if given:
+        raise ExperimentError(f"--report DIR only rebuilds DIR's report from its table: "
+                              f"{', '.join(given)} {'is' if len(given) == 1 else 'are'} for "
+                              "running a sweep; give no experiment flags with it")  # fmt: skip
 
 
 def _sweep(args: argparse.Namespace) -> int:
@@ -212,8 +231,10 @@ class _Progress:
 def main(argv: list[str] | None = None) -> int:
     """``python -m formation.sweep.cli ...``: the sweep command alone."""
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
+    from formation.cli import CommandParser
+
     parser = argparse.ArgumentParser(prog="formation")
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=CommandParser)
     handlers = add_all(sub)
     args = parser.parse_args(["sweep", *(sys.argv[1:] if argv is None else argv)])
     return handlers[args.command](args)
