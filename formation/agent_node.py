@@ -18,6 +18,7 @@ from formation.loop import (
     awaited,
     schedule,
     silent_windows,
+    unseen,
 )
 from formation.nodes import (
     Node,
@@ -93,7 +94,9 @@ class AgentProcess:
         self.neighbour_roles = {keys.agent_role(j): str(j) for j in self.loop.hears}
         self._alive_seen: frozenset[str] | None = None
         self._alive_neighbours: set[str] = set()
-        self._seen_life: dict[str, int] = {}  # formation.loop.awaited
+        self._seen_life: dict[str, int] = {}  # formation.loop.awaited and unseen
+        self._hearers = set(self.neighbour_roles.values())  # who this agent's shares go to
+        self._roster_seen: tuple = ()  # the last roster whose hearers were all seen alive
 
     def alive_neighbours(self) -> set[str]:
         """Neighbours whose liveliness the bus reports (kept until someone joins or leaves)."""
@@ -102,6 +105,18 @@ class AgentProcess:
             self._alive_neighbours = {j for r, j in self.neighbour_roles.items() if r in alive}
             self._alive_seen = alive
         return self._alive_neighbours
+
+    def unseen_hearers(self, reading: SensorReading) -> set[str]:
+        """Neighbours in this tick's roster not yet seen alive in their present life, at a
+        tick whose share goes out (formation.loop.unseen): a share published before a
+        restarted neighbour's token arrived here can miss it. Checked once per roster."""
+        if reading.tick % self.loop.every or reading.roster == self._roster_seen:
+            return set()
+        left = unseen(self.alive_neighbours(), reading.roster, self._seen_life,
+                      self._hearers)  # fmt: skip
+        if not left:
+            self._roster_seen = reading.roster
+        return left
 
     def awaited_for(self, reading: SensorReading) -> Callable[[], set[str]]:
         """Who a wait for this tick's shares holds on to (formation.loop.awaited)."""
@@ -127,7 +142,7 @@ class AgentProcess:
                 return
             if k <= self.handed_tick:
                 return  # the main thread has it (this is the plant sending it again)
-            if self.started.is_set():
+            if self.started.is_set() and not self.unseen_hearers(reading):
                 loop = self.loop
                 sources = loop.wait_sources(reading)
                 if not sources or not loop.shares.wait_raw(sources, k - loop.every, 0.0,
@@ -139,8 +154,14 @@ class AgentProcess:
         self.handover.put(reading)
 
     def _handed(self, reading: SensorReading) -> None:
-        """Lock-step, on the main thread: wait for the shares this tick needs, then run it."""
+        """Lock-step, on the main thread: wait until the neighbours this tick's share goes to
+        are seen alive and for the shares this tick needs, then run it."""
         loop = self.loop
+        left = self.unseen_hearers(reading)
+        if left and not self.node.watcher.wait_alive({keys.agent_role(int(j)) for j in left},
+                                                     self.rt.deadline_s):  # fmt: skip
+            log.warning("agent %d: tick %d: %s not seen alive in time; its share may miss "
+                        "them", self.id, reading.tick, sorted(left))  # fmt: skip
         sources = loop.wait_sources(reading)
         if sources:
             missing = loop.shares.wait_raw(sources, reading.tick - loop.every,

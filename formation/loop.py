@@ -162,11 +162,30 @@ def awaited(alive: set[str], roster: Roster, seen: dict[str, int]) -> set[str]:
     differed). Only a sender seen alive in its present life and gone since is not waited for
     (a death the roster does not know yet). ``seen`` maps a sender to the joined tick of the
     life it was last seen alive in, and is updated here."""
+    joined = _note_seen(alive, roster, seen)
+    return alive | {j for j, t in joined.items() if seen.get(j) != t}
+
+
+def unseen(alive: set[str], roster: Roster, seen: dict[str, int], among: set[str]) -> set[str]:
+    """The members of ``roster`` in ``among`` not yet seen alive in their present life: who
+    a share sent now could miss. A process declares its subscribers before its liveliness
+    token, and a link carries declarations in order, so once a member's token has reached
+    this process, this process's publications reach that member. A restarted (or resumed)
+    agent is a member from its joined tick, but until its token arrives here a share can be
+    routed past it, which the in-process run never does. Updates ``seen`` as
+    :func:`awaited` does."""
+    joined = _note_seen(alive, roster, seen)
+    return {j for j in among if j in joined and seen.get(j) != joined[j]}
+
+
+def _note_seen(alive: set[str], roster: Roster, seen: dict[str, int]) -> dict[str, int]:
+    """``roster`` as {sender: joined tick}, after noting in ``seen`` the life of every
+    member reported alive."""
     joined = {str(a): t for a, t in roster}
     for j in alive:
         if j in joined:
             seen[j] = joined[j]
-    return alive | {j for j, t in joined.items() if seen.get(j) != t}
+    return joined
 
 
 # -- the plant ----------------------------------------------------------------------------

@@ -5,7 +5,15 @@ from __future__ import annotations
 import math
 
 from bus.messages import NeighbourShare, SensorReading
-from formation.loop import NEVER, AgentLoop, ProcessEvent, awaited, schedule, silent_windows
+from formation.loop import (
+    NEVER,
+    AgentLoop,
+    ProcessEvent,
+    awaited,
+    schedule,
+    silent_windows,
+    unseen,
+)
 from formation.scenario import load
 
 
@@ -80,6 +88,21 @@ def test_a_wait_holds_on_to_a_restarted_member_until_it_is_seen_alive_in_its_new
     assert awaited({"0", "1", "2"}, restarted, seen) == {"0", "1", "2"}
     assert seen["1"] == 900
     assert awaited({"0", "2"}, restarted, seen) == {"0", "2"}  # seen in this life, now gone
+
+
+def test_a_share_waits_for_a_restarted_hearer_to_be_seen_alive_in_its_new_life() -> None:
+    """formation.loop.unseen: agent 1, restarted at tick 900, is a member before its token
+    reaches agent 0; until it does, agent 0's share could be routed past its new subscriber
+    (the crash test's rare digest mismatch). Seen once, or gone again, it holds nothing."""
+    seen: dict[str, int] = {}
+    hearers = {"1", "2"}
+    assert unseen({"1", "2"}, ((0, 0), (1, 0), (2, 0)), seen, hearers) == set()
+    assert unseen({"2"}, ((0, 0), (2, 0)), seen, hearers) == set()  # crashed: no member
+    restarted = ((0, 0), (1, 900), (2, 0))
+    assert unseen({"2"}, restarted, seen, hearers) == {"1"}  # its old life does not count
+    assert unseen({"1", "2"}, restarted, seen, hearers) == set() and seen["1"] == 900
+    assert unseen({"2"}, restarted, seen, hearers) == set()  # seen in this life, gone since
+    assert unseen({"2"}, ((0, 0), (1, 900), (2, 0), (3, 950)), seen, hearers) == set()
 
 
 def test_an_agents_samples_say_when_its_filter_relaxed_barriers_and_it_was_boxed_in() -> None:
