@@ -231,7 +231,7 @@ class _Progress:
 def main(argv: list[str] | None = None) -> int:
     """``python -m formation.sweep.cli ...``: the sweep command alone."""
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
-    from formation.cli import CommandParser
+    from formation.flags import CommandParser
 
     parser = argparse.ArgumentParser(prog="formation")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=CommandParser)
