@@ -1,4 +1,4 @@
-"""``--set`` and the scenario flags together (formation/cli.py overrides_from_args,
+"""``--set`` and the scenario flags together (formation/flags.py overrides_from_args,
 formation/scenario/overrides.py): an inline table merges, a flag is never lost, and the
 processes of a run rebuild the scenario their launcher built; ``formation check`` takes them."""
 
