@@ -141,13 +141,15 @@ def _overlap(a: str, b: str) -> bool:
 
 def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """The dotted-key overrides the flags ask for (without process faults): the flags' keys,
-    then every --set's. A --set of a key a flag sets is refused: flags are applied first, so
-    one of the two would be lost whatever their order on the command line."""
+    then every --set's. A --set of a key a flag sets to another value is refused: flags are
+    applied first, so one of the two would be lost whatever their order on the command line.
+    The same value twice is only said twice (a launcher passes its children ``--clock`` and
+    ``--seed`` next to the scenario's own ``--set``)."""
     flags = _flag_overrides(args)
     sets = _set_overrides(args.sets)
-    for key, (flag, _) in flags.items():
+    for key, (flag, value) in flags.items():
         for k in sets:
-            if _overlap(key, k):
+            if _overlap(key, k) and not (k == key and sets[k] == value):
                 raise UsageError(f"{flag} and --set {k}: both set {key}; give one of them")
     o = {key: value for key, (_, value) in flags.items() if key != "scenario.seed"}
     return {**o, **sets}

@@ -53,7 +53,7 @@ class LaunchOptions:
 
     scenario_args: list[str]  # passed to every child: scenario path and --set overrides
     seed: int
-    clock: str = "lockstep"
+    clock: str | None = None  # None: the scenario's own (runtime.clock)
     router: str | None = None  # client mode through this router endpoint
     record: bool = False
     child_extra: dict[str, list[str]] = field(default_factory=dict)  # role -> extra args
@@ -158,8 +158,11 @@ class Launcher:
               peers: list[int] | None = None) -> list[str]:  # fmt: skip
         o = self.opts
         base = [o.python, "-m", "formation.cli"]
+        # The clock asked for, or the scenario's: a child refuses a --clock that its --set
+        # runtime.clock contradicts (that one would win and the summary say the other).
+        clock = o.clock or self.scenario.runtime.clock
         common = [*o.scenario_args, "--run-id", self.run_id, "--seed", str(o.seed),
-                  "--clock", o.clock, *self.bus_args]  # fmt: skip
+                  "--clock", clock, *self.bus_args]  # fmt: skip
         if o.record or o.record_path:  # a recorder with nothing to record would be a trap
             common.append("--publish-telemetry")
         extra = o.child_extra.get(role, [])

@@ -128,3 +128,11 @@ def test_an_unknown_argument_names_its_subcommand(capsys, argv):
     err = capsys.readouterr().err
     assert f"formation {argv[0]}: error: unrecognized arguments: --bogus" in err
     assert err.startswith(f"usage: formation {argv[0]}")
+
+
+def test_a_flag_and_a_set_of_the_same_value_agree():
+    """What a launcher passes its children: ``--clock`` and ``--seed`` next to the
+    scenario's own ``--set`` of the same keys (test_processes' real-time run was refused)."""
+    sc = _scenario("--clock", "realtime", "--set", "runtime.clock=realtime", "--seed", "3",
+                   "--set", "scenario.seed=3")  # fmt: skip
+    assert sc.runtime.clock == "realtime"
