@@ -15,7 +15,10 @@ which finalises the file (footer written) and prints a
   ``control_ignored``;
 * SIGTERM or SIGINT;
 * the launcher gone: once its liveliness token (role ``launcher``) has been
-  seen, its disappearance (exit, crash, SIGKILL) ends the recording.
+  seen, its disappearance (exit, crash, SIGKILL) for ``LAUNCHER_GRACE_S`` ends the
+  recording. Not at once: a recorder whose Zenoh threads starve past the link lease (four
+  processes starting on two cores, TLS handshakes) loses its links, sees every token vanish
+  and relinks; it once ended there, before the run, with an empty recording.
 
 SIGKILL cannot be caught: the file then lacks its footer, and
 :func:`dashboards.recording.recording_summary` reports what it holds.
@@ -44,6 +47,7 @@ from bus.topology import process_config, run_of
 from dashboards.recording import RecorderReport
 from dashboards.rrd import RecordingPathError, check_writable
 from dashboards.signals import install_signal_handlers, restore_signal_handlers
+from formation.nodes import LAUNCHER_GRACE_S
 from formation.scenario import ScenarioError, load
 from formation.scenario.overrides import parse_set
 
@@ -124,14 +128,21 @@ class StopWatch:
     """
 
     def __init__(
-        self, finish_timeout_s: float, on_launcher_seen: Callable[[], None] | None = None
+        self,
+        finish_timeout_s: float,
+        on_launcher_seen: Callable[[], None] | None = None,
+        grace_s: float = LAUNCHER_GRACE_S,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.finish_timeout_s = finish_timeout_s
         self._on_launcher_seen = on_launcher_seen
+        self.grace_s = grace_s  # the launcher is gone once missing this long
+        self._clock = clock
         self.reason: str | None = None
         self.ignored = 0  # Control messages that may not stop the recorder
         self._finishing_since: float | None = None
         self._launcher_seen = False
+        self._launcher_missing_since: float | None = None
         self._cond = threading.Condition()
 
     def _stop(self, reason: str) -> None:
@@ -147,7 +158,7 @@ class StopWatch:
         if msg.text == "finish":  # the plant is done; the agents still flush: wait for "exit"
             with self._cond:
                 if self._finishing_since is None:
-                    self._finishing_since = time.monotonic()
+                    self._finishing_since = self._clock()
                 self._cond.notify_all()
             return
         self._stop(f"STOP from launcher at tick {msg.tick}: {msg.text}".strip(": "))
@@ -160,32 +171,44 @@ class StopWatch:
     def on_alive(self, event: AliveEvent) -> None:
         if event.role != keys.LAUNCHER:
             return
-        if event.joined:
-            with self._cond:
+        with self._cond:
+            if event.joined:
                 first, self._launcher_seen = not self._launcher_seen, True
-            if first and self._on_launcher_seen is not None:
-                self._on_launcher_seen()
-        elif self._launcher_seen:
-            self._stop("launcher gone")
+                self._launcher_missing_since = None
+            elif self._launcher_seen and self._launcher_missing_since is None:
+                first, self._launcher_missing_since = False, self._clock()
+            else:
+                return
+            self._cond.notify_all()
+        if first and self._on_launcher_seen is not None:
+            self._on_launcher_seen()
+
+    def check(self) -> str | None:
+        """The reason to stop now, if any: a STOP, a signal, the launcher missing for
+        ``grace_s``, or no "exit" within ``finish_timeout_s`` of "finish"."""
+        with self._cond:
+            now = self._clock()
+            since = self._launcher_missing_since
+            if self.reason is None and since is not None and now - since >= self.grace_s:
+                self.reason = "launcher gone"
+            finishing = self._finishing_since
+            if self.reason is None and finishing is not None:
+                if now - finishing >= self.finish_timeout_s:
+                    self.reason = f'no STOP "exit" within {self.finish_timeout_s:g} s of "finish"'
+            return self.reason
 
     def on_signal(self, signum: int) -> None:
         self._stop(f"signal {signal.Signals(signum).name}")
 
     def wait(self) -> str:
         """Block until a reason to stop; returns it."""
-        with self._cond:
-            while self.reason is None:
-                timeout = 1.0  # bounded, so a signal is acted on even if a wake-up is missed
-                if self._finishing_since is not None:
-                    left = self._finishing_since + self.finish_timeout_s - time.monotonic()
-                    if left <= 0:
-                        self.reason = (
-                            f'no STOP "exit" within {self.finish_timeout_s:g} s of "finish"'
-                        )
-                        break
-                    timeout = min(timeout, left)
-                self._cond.wait(timeout)
-            return self.reason
+        while True:
+            reason = self.check()
+            if reason is not None:
+                return reason
+            with self._cond:  # bounded: a signal, a grace or a timeout is acted on in time
+                counting = (self._launcher_missing_since, self._finishing_since) != (None, None)
+                self._cond.wait(0.1 if counting else 1.0)
 
 
 def run_recorder_process(

@@ -10,7 +10,7 @@ from collections.abc import Callable
 from agents.protocol import prepare as prepare_protocol
 from bus import keys
 from bus.endpoint import Fifo
-from bus.messages import ControlKind, SensorReading, encode
+from bus.messages import SensorReading, encode
 from bus.session import publisher, wait_matched
 from formation.journal import Journal
 from formation.loop import (
@@ -43,10 +43,12 @@ log = logging.getLogger("formation.agent_node")
 def run_agent(scenario: Scenario, agent_id: int, opts: NodeOptions) -> int:
     """One robot agent process: its brain, ticked by its readings."""
     node = Node(scenario, opts, keys.agent_role(agent_id), agent_id)
+    restore = node.catch_sigint()
     try:
         return AgentProcess(node, agent_id).run()
     finally:
         node.close()
+        restore()
 
 
 class AgentProcess:
@@ -195,18 +197,13 @@ class AgentProcess:
         why = self._start()
         if why is not None:
             print(f"agent {self.id}: {why}", file=sys.stderr)
-            return 3
+            return 130 if node.interrupted else 3
         if self.trace is not None:
             self.trace.cpu(0)
         self.started.set()
-        stop_seen = threading.Event()
 
         def stopped() -> bool:
-            if node.launcher_lost():
-                return True
-            if node.control_in.wait_for(lambda c: c.kind == ControlKind.STOP, 0) is not None:
-                stop_seen.set()
-            return stop_seen.is_set()
+            return node.stopping.is_set() or node.launcher_lost()
 
         if self.lockstep:
             self._run_lockstep(stopped)
@@ -219,11 +216,22 @@ class AgentProcess:
         if node.launcher_lost():
             print(f"agent {self.id}: the launcher is gone; stopping", file=sys.stderr)
             return 4
+        if self.lockstep and not node.stopping.is_set():
+            node.wait_stop(rt.startup_timeout_s * 3)  # the last tick is in: the plant's "finish"
+        if node.launcher_lost():
+            print(f"agent {self.id}: the launcher is gone; stopping", file=sys.stderr)
+            return 4
+        refused = node.refusal()
+        if refused is not None:
+            print(f"agent {self.id}: the launcher stopped the run: {refused}", file=sys.stderr)
+            return 3
         if self.loop.tel is not None:
             self.loop.tel.flush()
-        if self.lockstep and not stop_seen.is_set():
-            node.wait_control(ControlKind.STOP, rt.startup_timeout_s * 3)
         node.done(self._report().to_json(), rt.startup_timeout_s)
+        if node.interrupting:
+            print(f"agent {self.id}: interrupted after tick {self.last_tick}; reported",
+                  file=sys.stderr)  # fmt: skip
+            return 130 if node.interrupted else 0
         return 0
 
     def _start(self) -> str | None:
@@ -235,8 +243,9 @@ class AgentProcess:
         if self.loop.hears:
             wait_matched(self.share_pub, rt.startup_timeout_s)
         if opts.joined_tick == 0:
-            if node.wait_control(ControlKind.START, rt.startup_timeout_s * 3) is None:
-                return "the launcher is gone" if node.launcher_lost() else "no START"
+            why = node.wait_start(rt.startup_timeout_s * 3)
+            if why is not None:
+                return why
         # Neighbours not yet seen alive would not be waited for at the first barrier (and a
         # neighbour this session has no link to yet would not get its shares).
         peers = (list(self.neighbour_roles) if opts.peers is None
@@ -250,7 +259,8 @@ class AgentProcess:
             reading = self.handover.get(timeout=0.2)
             if reading is not None:
                 self._handed(reading)
-        self.finished.wait(self.rt.deadline_s)  # a STOP may overtake the last tick's bookkeeping
+        if not self.node.interrupting:  # "finish" may overtake the last tick's bookkeeping
+            self.finished.wait(self.rt.deadline_s)
 
     def _run_realtime(self, stopped: Callable[[], bool]) -> None:
         while True:

@@ -11,18 +11,23 @@ plant asks for (SIGKILL and restart, SIGSTOP and SIGCONT), watches progress
 (a run that stops moving for ``watchdog_s`` is ended with an account of who
 it was waiting for), collects the typed reports, and stops every child on
 success, on failure and on Ctrl-C.
+
+A run whose processes resolved another scenario than its own (their READY says,
+:mod:`formation.same_scenario`) is refused before START; the recording's path and the
+credentials' roles are checked before anything starts; a refused or failed run tells its
+processes (STOP "failed: ...": those started by hand stop too). On Ctrl-C the plant reports
+the ticks it ran: the run ends with a partial result (``formation.result.interrupted``).
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import math
 import signal
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,10 +39,14 @@ from bus.messages import Control, ControlKind, ControlParts, MessageError, RunBo
 from bus.procs import Child
 from bus.session import open_session, publisher, wait_matched
 from bus.topology import client_config, free_tcp_port, hub_config, loopback_endpoint, tuning_of
+from formation import nodes
 from formation.journal import read_journal
 from formation.placement import PLACED_BY_FLAGS, RunPlace, run_place
-from formation.reports import AgentReport, PlantReport, ReportError, parse_report
+from formation.reports import AgentReport, PlantReport, ReportError, parse_report, rejected
+from formation.reports import tick_errors as tick_errors  # where it was
 from formation.result import RunResult, assemble, interrupted
+from formation.same_scenario import fingerprint, mismatch, mismatch_line, resolved_form
+from formation.same_scenario import scenario_args as scenario_args  # where it was
 from formation.scenario import Scenario
 
 log = logging.getLogger("formation.launcher")
@@ -69,31 +78,6 @@ class LaunchOptions:
     place: RunPlace | None = None  # decided already (run_place of these flags); None: here
 
 
-def scenario_args(scenario: Scenario) -> list[str]:
-    """The scenario file and its overrides as flags for a child process."""
-    out = [str(Path(scenario.source).resolve())]
-    for key, value in scenario.overrides.items():
-        out += ["--set", f"{key}={toml_value(value)}"]
-    return out
-
-
-def toml_value(v: Any) -> str:
-    """A TOML value for ``v`` (what ``--set key=value`` reads back)."""
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int | float):
-        if isinstance(v, float) and not math.isfinite(v):
-            raise ValueError(f"not a finite number: {v!r}")
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, list | tuple):
-        return "[" + ", ".join(toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{k} = {toml_value(x)}" for k, x in v.items()) + "}"
-    raise ValueError(f"cannot pass {type(v).__name__} {v!r} to a child process")
-
-
 class Launcher:
     """One distributed run: the children, the bus hub, the control traffic."""
 
@@ -103,6 +87,17 @@ class Launcher:
         self.opts = opts
         self.progress = progress
         self.rt = sc.runtime
+        if opts.record_path:  # before anything starts: one line naming the flag
+            from dashboards.rrd import RecordingPathError, check_writable
+
+            try:
+                check_writable(opts.record_path)
+            except RecordingPathError as exc:
+                raise LaunchError(f"--record {exc}") from None
+        self.form = resolved_form(sc, opts.seed)  # what every process must run (READY says)
+        self.fingerprint = fingerprint(self.form)
+        self.mismatched: dict[str, str] = {}  # role -> how its scenario differs
+        self.started = False  # START sent
         # The flags, then the environment, then [bus] (formation.placement).
         self.place = place = opts.place or run_place(
             sc.bus, router=opts.router, secure=opts.secure, credentials=opts.credentials,
@@ -148,10 +143,22 @@ class Launcher:
         from bus.security import RunCredentials, team_roles
 
         if self.place.credentials:
+            self._check_roles(self.place.credentials)
             return self.place.credentials
         base = Path(self.opts.credentials_dir) if self.opts.credentials_dir else self.work
         roles = team_roles(self.scenario.n_agents, recorder=bool(self.opts.record_path))
         return str(RunCredentials.create(base / "credentials", self.run_id, roles).folder)
+
+    def _check_roles(self, folder: str) -> None:
+        """Given credentials hold a role for every process this launcher starts."""
+        from bus.security import RunCredentials
+
+        need = [*self.roles(), *([keys.RECORDER] if self.opts.record_path else [])]
+        missing = [r for r in need if r not in RunCredentials.load(folder).roles]
+        if missing and self.opts.spawn:
+            hint = " (the run records: --no-record, or credentials made with --recorder)"
+            raise LaunchError(f"--credentials {folder}: no {', '.join(missing)} role"
+                              + (hint if keys.RECORDER in missing else ""))  # fmt: skip
 
     # -- children ------------------------------------------------------------------
     def _argv(self, role: str, incarnation: int = 0, joined: int = 0,
@@ -216,15 +223,22 @@ class Launcher:
                 if on_started is not None:
                     on_started(session, self.run_id)
                 self._until_plant_done()
-                self._send(ControlKind.STOP, sc.ticks, "finish")
+                self._send(ControlKind.STOP, sc.ticks, nodes.STOP_FINISH)
                 self._collect_agents(timeout=10.0)
-                self._send(ControlKind.STOP, sc.ticks, "exit")
+                self._send(ControlKind.STOP, sc.ticks, nodes.STOP_EXIT)
                 wall = time.perf_counter() - t_start
                 self._let_exit(timeout=10.0)
             except KeyboardInterrupt as exc:
                 stopped = exc
-                account = self._interrupted()
+                account = ("the plant was " if exc.args == ("plant",) else "") + self._interrupted()
                 wall = time.perf_counter() - t_start
+            except Exception as exc:
+                # Processes started by hand hear why and stop, as the launcher's own do.
+                why = exc if isinstance(exc, LaunchError) else f"{type(exc).__name__}: {exc}"
+                self._send(ControlKind.STOP, self.last_progress[0], f"{nodes.STOP_FAILED}: {why}")
+                if not opts.spawn:  # they exit on it: the time it needs to get there (a close
+                    self.watcher.wait_gone(self.roles(), 2.0)  # does not flush)
+                raise
             finally:
                 malformed_here = sub.snapshot()
                 if attached is not None:
@@ -240,14 +254,12 @@ class Launcher:
                 partial.extra["complete"] = False
                 partial.extra["processes"] = {"run_id": self.run_id, "exit_codes": codes,
                                               "pids": self.pids, **self._security()}  # fmt: skip
+                self._add_recording(partial)
             if self._tmp is not None:
                 self._tmp.cleanup()
             raise interrupted(stopped, partial, account) from None
         result = self._assemble(wall)
-        if keys.RECORDER in self.children and opts.record_path:  # it is started with a path
-            recorder = self.children[keys.RECORDER]
-            unreported = {role for role, _ in self.retired}  # killed by a scheduled crash
-            result.extra["recording"] = _recording(recorder, opts.record_path, result, unreported)
+        self._add_recording(result)
         result.extra["bus"]["malformed_at_launcher"] = malformed_here["rejected"]
         result.extra["bus"]["malformed"] += malformed_here["rejected"]
         result.extra["processes"] = {
@@ -263,6 +275,20 @@ class Launcher:
         if self._tmp is not None:
             self._tmp.cleanup()
         return result
+
+    def _add_recording(self, result: RunResult) -> None:
+        """The summary's ``recording`` section, if this launcher started the recorder: one
+        definition of complete for every mode (dashboards.recording), from the recorder's
+        report or, if it died, from its file; a life killed before its report (a scheduled
+        crash) is not checked (what it sent is unknown)."""
+        from dashboards.recording import RecorderReport, recording_summary
+
+        child = self.children.get(keys.RECORDER)
+        if child is not None and self.opts.record_path:  # started with a path
+            result.extra["recording"] = recording_summary(
+                self.opts.record_path, result.extra.get("telemetry_sent", {}),
+                RecorderReport.from_output(child.output), exit_code=child.proc.returncode,
+                unchecked={role for role, _ in self.retired})  # fmt: skip
 
     def _security(self) -> dict[str, Any]:
         """The summary's account of secure mode: on or off, the folder, what asked for it. No
@@ -290,28 +316,59 @@ class Launcher:
         self._wait_ready(set(self.roles()), rt.startup_timeout_s)
         if not wait_matched(self.pub, rt.startup_timeout_s):
             raise LaunchError("no process listens to the launcher")
+        # A recorder starved past its link lease (a loaded machine, TLS handshakes) relinks:
+        # the run starts once the bus sees it again, or it would miss the first batches.
+        if keys.RECORDER in self.children and not self.watcher.wait_alive(
+            [keys.RECORDER], rt.startup_timeout_s
+        ):
+            raise LaunchError(f"the recorder is not on the bus: {self._last_words(keys.RECORDER)}")
         t_start = time.perf_counter()
+        self.started = True
         self._send(ControlKind.START)
         self.last_progress = (0, time.monotonic(), "")  # the watchdog counts from START
         return t_start
 
-    def _interrupted(self) -> str:
-        """Ctrl-C: tell every process, take the reports that still come (a few seconds)."""
+    def _interrupted(self, timeout: float = 20.0) -> str:
+        """Ctrl-C: tell every process, take the plant's report of the ticks it ran and the
+        agents' that come; the account names the tick it stopped at. A second Ctrl-C: now."""
         tick = self.last_progress[0]
-        account = f"interrupted at tick {tick} (t = {tick * self.scenario.control_period:.2f} s)"
+        restore = nodes.patient_sigint()  # timeout -s INT signals us twice: one Ctrl-C
         try:
-            self._send(ControlKind.STOP, tick, "interrupted")
-            deadline = time.monotonic() + 3.0
-            while time.monotonic() < deadline and (keys.PLANT, 0) not in self.reports:
+            self._send(ControlKind.STOP, tick, nodes.STOP_INTERRUPTED)
+            deadline = time.monotonic() + timeout
+            while self.started and (keys.PLANT, 0) not in self.reports:
                 msg = self.control.wait_for(lambda c: c.kind == ControlKind.DONE, 0.2)
                 if msg is not None:
                     self._take_report(msg)
-                elif all(c.proc.poll() is not None for r, c in self.children.items()
-                         if r != keys.RECORDER):  # fmt: skip
+                elif time.monotonic() > deadline or self._plant_gone():
                     break
+            if (keys.PLANT, 0) in self.reports:
+                self._collect_agents(timeout=3.0)
+                self._send(ControlKind.STOP, tick, nodes.STOP_EXIT)
+                self._let_exit(timeout=3.0)
         except KeyboardInterrupt:
             pass  # a second Ctrl-C: stop now
-        return account
+        finally:
+            restore()
+        plant = self.reports.get((keys.PLANT, 0))
+        if isinstance(plant, PlantReport):
+            tick = plant.ticks
+        return f"interrupted at tick {tick} (t = {tick * self.scenario.control_period:.2f} s)"
+
+    def _plant_gone(self) -> bool:
+        """The plant's process exited (ours) or its token is gone (attached)."""
+        plant = self.children.get(keys.PLANT)
+        if plant is not None:
+            return plant.proc.poll() is not None
+        return self._gone_for(keys.PLANT) > nodes.LAUNCHER_GRACE_S
+
+    def _gone_for(self, role: str) -> float:
+        """How long ``role`` has been missing from the bus (0 if it is alive or never left).
+        A process starved past its link lease drops out and comes back: not gone at once."""
+        if role in self.watcher.alive():
+            return 0.0
+        left = self.watcher.last_event(role, joined=False)
+        return 0.0 if left is None else time.monotonic() - left.t
 
     def _send(self, kind: ControlKind, tick: int = 0, text: str = "") -> None:
         self.pub.put(encode(Control(kind, keys.control_sender_id(keys.LAUNCHER), tick, text)))
@@ -326,9 +383,12 @@ class Launcher:
         child = Child(argv, unset=PLACED_BY_FLAGS)
         try:
             child.wait_line("READY recorder", self.rt.startup_timeout_s)
-        except Exception as exc:  # noqa: BLE001 - any failure to start is one line
+        except Exception:  # noqa: BLE001 - any failure to start is one line: its own words
             child.stop()
-            raise LaunchError(f"the recorder did not start: {exc}") from None
+            said = [line.strip() for line in child.output if line.strip()]
+            why = said[-1] if said else "it said nothing"
+            state = f"exited {child.proc.returncode}" if child.proc.returncode else "not ready"
+            raise LaunchError(f"the recorder did not start ({state}): {why[:300]}") from None
         return child
 
     def _wait_ready(self, roles: set[str], timeout: float) -> None:
@@ -342,10 +402,17 @@ class Launcher:
             )
             if msg is not None:
                 if msg.sender in want:
+                    why = mismatch(msg.text, self.form, self.fingerprint, self.opts.spawn)
+                    if why:
+                        self.mismatched[want[msg.sender]] = why
                     ready.add(want[msg.sender])
+                if not set(want.values()) - ready and self.mismatched:
+                    raise LaunchError(mismatch_line(self.mismatched, self.roles()))
                 continue
             self._check_children_alive("during start-up")
             if left <= 0:
+                if self.mismatched:
+                    raise LaunchError(mismatch_line(self.mismatched, self.roles()))
                 missing = sorted(set(want.values()) - ready)
                 words = "; ".join(f"{r}: {self._last_words(r)}" for r in missing)
                 raise LaunchError(f"start-up timeout after {timeout:g} s: not ready: "
@@ -380,7 +447,7 @@ class Launcher:
                 if plant is not None and plant.proc.poll() is not None:
                     raise LaunchError(f"plant exited (code {plant.proc.returncode}) before it "
                                       f"finished: {plant.tail(3)}")  # fmt: skip
-                if plant is None and keys.PLANT not in self.watcher.alive():
+                if plant is None and self._gone_for(keys.PLANT) > nodes.LAUNCHER_GRACE_S:
                     raise LaunchError("the plant is gone (its liveliness token disappeared)")
                 self._watchdog()
                 continue
@@ -393,6 +460,8 @@ class Launcher:
                 self.last_progress = (msg.tick, time.monotonic(), "")
             elif msg.kind == ControlKind.DONE:
                 rep = self._take_report(msg)
+                if isinstance(rep, PlantReport) and rep.ticks < self.scenario.ticks:
+                    raise KeyboardInterrupt("plant")  # its own Ctrl-C: the run ends as ours
                 if isinstance(rep, PlantReport):
                     return
             self._watchdog()
@@ -428,10 +497,18 @@ class Launcher:
 
     def _process_fault(self, msg: Control) -> None:
         """Kill, restart, stop or continue an agent's process, then confirm to the plant."""
-        req = json.loads(msg.text)
-        i, action = int(req["agent"]), req["action"]
+        try:
+            req = json.loads(msg.text)
+            i, action = int(req["agent"]), req["action"]
+        except (ValueError, TypeError, KeyError):
+            raise LaunchError(f"the plant asked for a process fault it did not spell out: "
+                              f"{msg.text[:80]!r}") from None  # fmt: skip
         role = keys.agent_role(i)
-        child = self.children[role]
+        child = self.children.get(role)
+        if child is None:  # attached (refused at READY), or an agent the run has not
+            raise LaunchError(f"the plant asked to {action} {role}, a process this launcher "
+                              "did not start (scheduled crashes and pauses need the launcher "
+                              "to start the processes)")  # fmt: skip
         if action == "kill":
             child.kill()
             self.retired.append((role, child))
@@ -499,26 +576,9 @@ class Launcher:
             deadline_misses=sum(plant.deadline_misses.values()),
             command_deadline_misses={str(k): v for k, v in plant.deadline_misses.items()},
             share_deadline_misses={r.role: r.counters.get("share_misses", 0) for r in agents},
-            malformed=_rejected(plant.receive) + sum(_rejected(r.receive) for r in agents),
+            malformed=rejected(plant.receive) + sum(rejected(r.receive) for r in agents),
         )
         return result
-
-
-def _rejected(receive: dict[str, dict]) -> int:
-    return sum(int(s.get("rejected", 0)) for s in receive.values())
-
-
-def tick_errors(outputs: Mapping[str, Sequence[str]]) -> dict[str, str]:
-    """Per process whose output logged a failed tick: the exception's line after it (an agent
-    that raises stops, and the plant's firmware holds its robot: the run must say why)."""
-    out = {}
-    for role, lines in outputs.items():
-        failed = [i for i, line in enumerate(lines) if " failed" in line]
-        if failed:
-            after = lines[failed[0] + 1 :]
-            cause = [ln for ln in after if ln.strip() and not ln.startswith((" ", "Traceback"))]
-            out[role] = (cause or [lines[failed[0]]])[0].strip()
-    return out
 
 
 def run_processes(
@@ -535,18 +595,3 @@ def run_processes(
     ``on_started(session, run_id)`` runs right after START (tests inject there).
     """
     return Launcher(scenario, opts, progress).run(on_session, on_started)
-
-
-def _recording(child: Child, path: str, result: RunResult, unreported: set[str]) -> dict:
-    """The summary's ``recording`` section: one definition of complete for every mode
-    (dashboards.recording), from the recorder's report or, if it died, from its file.
-    ``unreported``: roles with a life killed before its report (what it sent is unknown)."""
-    from dashboards.recording import RecorderReport, recording_summary
-
-    return recording_summary(
-        path,
-        result.extra.get("telemetry_sent", {}),
-        RecorderReport.from_output(child.output),
-        exit_code=child.proc.returncode,
-        unchecked=unreported,
-    )

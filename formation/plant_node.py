@@ -17,6 +17,7 @@ from formation.loop import (
     schedule,
 )
 from formation.nodes import (
+    SLICE_S,
     Node,
     NodeError,
     NodeOptions,
@@ -43,10 +44,12 @@ PROGRESS_EVERY_S = 0.5  # the plant says where it is at least this often (the wa
 def run_plant(scenario: Scenario, opts: NodeOptions) -> int:
     """The world plant process: ticks the world, hands out readings, applies commands."""
     node = Node(scenario, opts, keys.PLANT, keys.PLANT)
+    restore = node.catch_sigint()
     try:
         return PlantProcess(node).run()
     finally:
         node.close()
+        restore()
 
 
 class PlantProcess:
@@ -94,33 +97,62 @@ class PlantProcess:
 
     def run(self) -> int:
         """READY, START, every tick (membership, readings out, commands in, the world's
-        step), then DONE with the plant's report; the process's exit status."""
+        step), then DONE with the plant's report; the process's exit status. The launcher's
+        STOP "interrupted" or a SIGINT ends the ticks where they are, and the report is of
+        the ticks run (the launcher's partial summary)."""
         node, rt = self.node, self.rt
         node.ready(rt.startup_timeout_s)
         for pub in self.sensor_pubs:
             wait_matched(pub, rt.startup_timeout_s)
-        if node.wait_control(ControlKind.START, rt.startup_timeout_s * 3) is None:
-            print("plant: no START from the launcher", file=sys.stderr)
-            return 3
+        why = node.wait_start(rt.startup_timeout_s * 3)
+        if why is not None:
+            print(f"plant: {why}", file=sys.stderr)
+            return 130 if node.interrupted else 3
         # The launcher saw every READY, but this session's view of who is alive may lag:
         # an agent not yet seen would count as gone from tick 0.
         node.watcher.wait_alive([keys.agent_role(i) for i in range(self.n)], rt.startup_timeout_s)
         start = time.perf_counter()
-        last_progress = 0.0
         trace = self.trace
         if trace is not None:
             trace.cpu(0)
+        self._ticks(start)
+        wall = time.perf_counter() - start
+        if trace is not None:
+            trace.cpu(1)
+            trace.dump()
+        if node.launcher_lost():
+            print("plant: the launcher is gone; stopping", file=sys.stderr)
+            return 4
+        why = node.refusal()
+        if why is not None:
+            print(f"plant: the launcher stopped the run: {why}", file=sys.stderr)
+            return 3
+        if self.loop.tel is not None:
+            self.loop.tel.flush()
+        ticks = self.loop.obs.tick
+        # Interrupted, the report is of the ticks run: the launcher's partial summary (a
+        # second Ctrl-C ends this process at once).
+        node.done(self._report(wall).to_json(), rt.startup_timeout_s)
+        if ticks < self.sc.ticks:
+            print(f"plant: interrupted at tick {ticks} (t = {ticks * self.sc.control_period:.2f} s);"
+                  " reported the ticks run", file=sys.stderr)  # fmt: skip
+            return 130 if node.interrupted else 0
+        return 0
+
+    def _ticks(self, start: float) -> None:
+        """Every tick, until the last or until the run stops (a STOP, a SIGINT, the launcher
+        gone): a tick stopped while it waited for its commands is not stepped."""
+        node, trace = self.node, self.trace
+        last_progress = 0.0
         for k in range(self.sc.ticks):
             if trace is not None:
                 trace.mark(k, P_START)
-            if node.launcher_lost():
-                print("plant: the launcher is gone; stopping", file=sys.stderr)
-                return 4
-            self._membership(k)
+            if node.launcher_lost() or node.stopping.is_set() or not self._membership(k):
+                return
             if node.opts.clock == "realtime":
                 self._tick_realtime(k, start)
-            else:
-                self._tick_lockstep(k)
+            elif not self._tick_lockstep(k):
+                return
             self.loop.step()
             if trace is not None:
                 trace.mark(k, P_STEPPED)
@@ -128,32 +160,29 @@ class PlantProcess:
             if k % 200 == 0 or now - last_progress > PROGRESS_EVERY_S:
                 node.control(ControlKind.PROGRESS, k)
                 last_progress = now
-        wall = time.perf_counter() - start
-        if trace is not None:
-            trace.cpu(1)
-            trace.dump()
-        if self.loop.tel is not None:
-            self.loop.tel.flush()
-        node.done(self._report(wall).to_json(), rt.startup_timeout_s)
-        return 0
 
     # -- membership -------------------------------------------------------------
-    def _membership(self, k: int) -> None:
+    def _membership(self, k: int) -> bool:
+        """The roster of tick ``k``; False if the run stopped during a scheduled fault."""
         for ev in self.membership.due(k):
-            self._scheduled(ev)
+            if not self._scheduled(ev):
+                return False
         alive = self.alive_agents()
         members = self.membership.members()
         for i in sorted(members - self.scheduled_out - alive):
             self._change(ProcessEvent(k, "gone", i, scheduled=False))
             self.unscheduled_out.add(i)
+        return True
 
     def _change(self, ev: ProcessEvent) -> None:
         self.membership.apply(ev)
         self.loop.membership_event(ev, ev.tick * self.sc.control_period)
         log.warning("plant: tick %d: agent %d %s", ev.tick, ev.agent, ev.kind)
 
-    def _scheduled(self, ev: ProcessEvent) -> None:
-        """Carry out a scheduled process fault through the launcher, then apply it."""
+    def _scheduled(self, ev: ProcessEvent) -> bool:
+        """Carry out a scheduled process fault through the launcher, then apply it; False if
+        the run stopped meanwhile. A launcher gone while it is asked (it crashed, say) ends
+        this process, as anywhere else."""
         i = ev.agent
         action = {"crash": "kill", "restart": "restart", "pause": "stop", "resume": "cont"}[ev.kind]
         incarnation = self.membership.incarnation[i] + (ev.kind == "restart")
@@ -162,22 +191,33 @@ class PlantProcess:
                               "tick": ev.tick, "peers": peers})  # fmt: skip
         self.node.control(ControlKind.FAULT, ev.tick, request)
         timeout = self.rt.startup_timeout_s * 2
-        ack = self.node.control_in.wait_for(
+        node = self.node
+        ack = node.wait_launcher(
             lambda c: c.kind == ControlKind.FAULT and c.tick == ev.tick and c.text == request,
             timeout,
         )
         if ack is None:
+            if node.launcher_lost():
+                raise NodeError(f"plant: the launcher is gone (asked to {action} agent {i}); "
+                                "stopping")  # fmt: skip
+            if node.stopping.is_set():
+                return False
             raise NodeError(f"plant: the launcher did not {action} agent {i} within {timeout:g} s")
         if ev.kind in ("crash", "pause"):
             self.scheduled_out.add(i)
         else:
             # A process stopped longer than the link lease lost its links: it is a member
             # again once the bus sees it again.
-            if not self.node.watcher.wait_alive([keys.agent_role(i)], timeout):
-                raise NodeError(f"plant: agent {i} did not come back within {timeout:g} s")
+            deadline = time.monotonic() + timeout
+            while not node.watcher.wait_alive([keys.agent_role(i)], SLICE_S):
+                if node.stopping.is_set() or node.launcher_lost():
+                    return False
+                if time.monotonic() > deadline:
+                    raise NodeError(f"plant: agent {i} did not come back within {timeout:g} s")
             self.scheduled_out.discard(i)
             self.unscheduled_out.discard(i)
         self._change(ev)
+        return True
 
     # -- a tick ------------------------------------------------------------------
     def _publish(self, readings: list[SensorReading]) -> None:
@@ -187,7 +227,8 @@ class PlantProcess:
                 trace.mark_first("sensor_put", r.tick, r.agent_id)
             self.sensor_pubs[r.agent_id].put(encode(r))
 
-    def _tick_lockstep(self, k: int) -> None:
+    def _tick_lockstep(self, k: int) -> bool:
+        """Tick ``k``'s readings out and its commands in; False if the run stopped first."""
         loop, rt = self.loop, self.rt
         roster = self.membership.roster
         members = [a for a, _ in roster]
@@ -210,6 +251,8 @@ class PlantProcess:
             missing = loop.commands.wait_raw(want, k, max(0.0, min(left, RESEND_S)), alive)
             if not missing or left <= 0:
                 break
+            if self.node.stopping.is_set():
+                return False
             self._publish([readings[int(m)] for m in missing])
         if self.trace is not None:
             self.trace.mark(k, P_WOKE)
@@ -223,6 +266,7 @@ class PlantProcess:
             if loop.commands.raw_tick(str(i)) >= k:  # it answered this tick: a member again
                 self.unscheduled_out.discard(i)
                 self._change(ProcessEvent(k + 1, "back", i, scheduled=False))
+        return True
 
     def _tick_realtime(self, k: int, start: float) -> None:
         roster = self.membership.roster

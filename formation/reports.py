@@ -12,7 +12,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -323,4 +323,22 @@ def _delays(d: dict, where: str) -> dict[str, list[float]]:
         if not isinstance(values, list) or not all(isinstance(v, int | float) for v in values):
             raise ReportError(f"{where}: delays of {name!r} must be numbers")
         out[name] = [float(v) for v in values]
+    return out
+
+
+def rejected(receive: dict[str, dict]) -> int:
+    """The messages refused by the subscriptions of one process (its report's ``receive``)."""
+    return sum(int(s.get("rejected", 0)) for s in receive.values())
+
+
+def tick_errors(outputs: Mapping[str, Sequence[str]]) -> dict[str, str]:
+    """Per process whose output logged a failed tick: the exception's line after it (an agent
+    that raises stops, and the plant's firmware holds its robot: the run must say why)."""
+    out = {}
+    for role, lines in outputs.items():
+        failed = [i for i, line in enumerate(lines) if " failed" in line]
+        if failed:
+            after = lines[failed[0] + 1 :]
+            cause = [ln for ln in after if ln.strip() and not ln.startswith((" ", "Traceback"))]
+            out[role] = (cause or [lines[failed[0]]])[0].strip()
     return out

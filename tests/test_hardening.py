@@ -12,19 +12,24 @@ import time
 import pytest
 
 from bus import keys
+from bus.endpoint import Fifo, Subscription
+from bus.liveliness import declare_alive
 from bus.messages import (
     Control,
     ControlKind,
     NeighbourShare,
+    RunBounds,
     SensorReading,
     WheelCommand,
     encode,
 )
-from bus.session import open_session, publisher
-from bus.topology import member_config
+from bus.procs import Child
+from bus.session import open_session, publisher, wait_matched
+from bus.topology import free_tcp_port, hub_config, loopback_endpoint, member_config
 from formation import summary as summary_mod
 from formation.inprocess import run_inprocess
 from formation.launcher import Launcher, LaunchOptions, scenario_args
+from formation.nodes import LAUNCHER_GRACE_S
 from formation.scenario import load
 
 
@@ -205,3 +210,71 @@ def test_ctrl_c_of_an_in_process_run_writes_a_partial_summary(tmp_path):
     assert s["complete"] is False and 0 < s["ticks"] < 120000
     assert s["sim_time_s"] == pytest.approx(s["ticks"] * 0.005)
     assert math.isfinite(s["formation_error_m"]["rms"])
+
+
+def test_a_plant_whose_launcher_vanishes_while_it_asks_for_a_fault_stops_on_its_own():
+    """The plant asks its launcher to carry out a scheduled crash and waits for the answer; a
+    launcher that dies then (it once did, with a traceback) left the plant waiting two
+    minutes, after the agents had long stopped. Here the test is the launcher (and holds
+    the agents' tokens), so that only the plant runs."""
+    hub = loopback_endpoint(free_tcp_port())
+    run_id = f"gone-{os.getpid()}"
+    with open_session(hub_config(hub)) as session:
+        control: Fifo[Control] = Fifo()
+        sub = Subscription(session, keys.any_control(run_id), control.sink,
+                           bounds=RunBounds(3, 400))  # fmt: skip
+        tokens = [declare_alive(session, run_id, keys.agent_role(i)) for i in range(3)]
+        readings = [session.declare_subscriber(keys.sensor(run_id, i), lambda _s: None)
+                    for i in range(3)]  # fmt: skip
+        launcher = declare_alive(session, run_id, keys.LAUNCHER)
+        pub = publisher(session, keys.control(run_id, keys.LAUNCHER))
+        plant = Child([sys.executable, "-m", "formation.cli", "plant", "paper", "--duration", "2",
+                       "--crash", "1@0", "--run-id", run_id, "--connect", hub])  # fmt: skip
+        try:
+            assert control.wait_for(lambda c: c.kind == ControlKind.READY, 60) is not None
+            assert wait_matched(pub, 30)
+            pub.put(encode(Control(ControlKind.START, keys.control_sender_id(keys.LAUNCHER), 0)))
+            ask = control.wait_for(lambda c: c.kind == ControlKind.FAULT, 60)
+            assert ask is not None and json.loads(ask.text)["action"] == "kill"
+            launcher.undeclare()  # the launcher is gone; nobody will answer
+            t0 = time.monotonic()
+            code = plant.proc.wait(timeout=LAUNCHER_GRACE_S + 15)
+            took = time.monotonic() - t0
+        finally:
+            plant.stop()
+            sub.close()
+            for token in tokens:
+                token.undeclare()
+            for reading in readings:
+                reading.undeclare()
+    assert code != 0 and took < LAUNCHER_GRACE_S + 15
+    assert "the launcher is gone (asked to kill agent 1); stopping" in plant.tail(2)
+
+
+class _StarvedRecorder(Launcher):
+    """A launcher whose recorder is frozen, just after it said READY, until the launcher sees
+    it gone (its link lease expired): what a recorder starved on a loaded machine lives
+    through. It then sees the launcher's token go, and come back when it relinks."""
+
+    def _start_recorder(self, path):
+        child = super()._start_recorder(path)
+        child.signal(signal.SIGSTOP)
+        try:
+            assert self.watcher.wait_gone([keys.RECORDER], 30), "the lease did not expire"
+        finally:
+            child.signal(signal.SIGCONT)
+        return child
+
+
+def test_a_secure_recording_survives_a_recorder_starved_past_its_lease(tmp_path):
+    """1 secure run in 5 had an empty recording (rows_received 0, stopped_by "launcher
+    gone"): the recorder, starved past its link lease at start-up, took the launcher's token
+    vanishing with its links for the launcher gone, and stopped before the run."""
+    sc = load("paper", {"scenario.duration_s": 1.0})
+    path = tmp_path / "run.rrd"
+    opts = LaunchOptions(scenario_args(sc), 0, record=True, record_path=str(path), secure=True,
+                         credentials_dir=str(tmp_path))  # fmt: skip
+    result = _StarvedRecorder(sc, opts).run()
+    rec = result.extra["recording"]
+    assert rec["recorder"]["stopped_by"] == "STOP from launcher at tick 200: exit", rec["recorder"]
+    assert rec["complete"] and rec["rows_received"] == rec["rows_sent"] > 0

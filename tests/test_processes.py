@@ -17,11 +17,12 @@ import pytest
 
 from agents.protocol import ENUMERATE_UP_TO
 from bus import keys
-from bus.procs import start_router
+from bus.procs import Child, start_router
 from bus.topology import free_tcp_port, loopback_endpoint
 from formation import summary as summary_mod
 from formation.inprocess import run_inprocess
-from formation.launcher import LaunchOptions, run_processes, scenario_args
+from formation.launcher import Launcher, LaunchError, LaunchOptions, run_processes, scenario_args
+from formation.result import interruption_of
 from formation.scenario import load
 
 
@@ -254,32 +255,171 @@ def test_client_mode_through_a_router():
     assert digest(result) == digest(run_inprocess(sc, 0)), why_not_equal(result)
 
 
-def test_ctrl_c_stops_every_child(tmp_path):
+def _cpu_seconds(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def test_ctrl_c_stops_every_child_and_writes_the_partial_summary(tmp_path):
+    """As `timeout -s INT` does it: SIGINT to the launcher, then to its whole process group
+    (a terminal's Ctrl-C is the second alone). The plant stops where it is and reports the
+    ticks run; it once went on ticking, and the run printed only "interrupted"."""
+    out = tmp_path / "run"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "formation.cli", "run", "paper", "--duration", "60",
-         "--out", str(tmp_path / "run"), "--no-record"],
+        [sys.executable, "-m", "formation.cli", "run", "paper", "--duration", "300",
+         "--out", str(out), "--no-record"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
     )  # fmt: skip
     try:
-        deadline = time.monotonic() + 90
-        kids: list[int] = []
-        while len(kids) < 4 and time.monotonic() < deadline:  # plant + 3 agents started
-            kids = [p for p, _ in _children_of(proc.pid)]
-            if proc.poll() is not None:
+        deadline = time.monotonic() + 120
+        kids: list[tuple[int, str]] = []
+        plant = None
+        while time.monotonic() < deadline and proc.poll() is None:
+            kids = _children_of(proc.pid)
+            plant = next((p for p, cmd in kids if " plant " in cmd), None)
+            # Start-up (imports, the bus) costs the plant about a second of CPU: 3 s is ticks.
+            if len(kids) >= 4 and plant is not None and _cpu_seconds(plant) > 3.0:
                 break
             time.sleep(0.1)  # polling /proc for children that appear; no event to wait on
-        assert len(kids) >= 4, proc.communicate()
+        assert plant is not None and len(kids) >= 4, proc.communicate()
+        os.kill(proc.pid, signal.SIGINT)
         os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does
-        _, err = proc.communicate(timeout=60)
+        _, err = proc.communicate(timeout=90)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 130, err
-    assert "interrupted" in err.strip().splitlines()[-1]
-    for pid in kids:
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("formation run: interrupted at tick ") and "partial summary" in last
+    s = json.loads((out / "summary.json").read_text())
+    assert s["complete"] is False and 0 < s["ticks"] < 60000
+    assert f"interrupted at tick {s['ticks']} " in last and s["interrupted"] in last
+    assert (out / "history.npz").exists()
+    for pid, _ in kids:
         assert (
             not os.path.exists(f"/proc/{pid}") or open(f"/proc/{pid}/stat").read().split()[2] == "Z"
         )
+
+
+def _interrupt_when(tick: int, act):
+    """A progress callback that calls ``act`` once the plant reported ``tick``."""
+    done = []
+
+    def progress(k: int, _ticks: int) -> None:
+        if k >= tick and not done:
+            done.append(k)
+            act()
+
+    return progress
+
+
+def _raise_interrupt() -> None:
+    raise KeyboardInterrupt
+
+
+def test_ctrl_c_of_the_launcher_alone_stops_the_plant_where_it_is():
+    """SIGINT to the launcher only (`kill -INT`): its STOP "interrupted" reaches the plant,
+    which reports the ticks it ran; the launcher once waited 3 s for a plant that never
+    looked at it, and had no partial result."""
+    sc = paper(60.0)
+    opts = LaunchOptions(scenario_args(sc), 0)
+    with pytest.raises(KeyboardInterrupt) as exc:
+        run_processes(sc, opts, progress=_interrupt_when(400, _raise_interrupt))
+    stop = interruption_of(exc.value)
+    assert stop is not None and stop.partial is not None, stop
+    ticks = stop.partial.ticks
+    assert 400 <= ticks < sc.ticks and stop.partial.extra["complete"] is False
+    assert stop.account == f"interrupted at tick {ticks} (t = {ticks * 0.005:.2f} s)"
+    codes = stop.partial.extra["processes"]["exit_codes"]
+    assert codes["plant"] == 0 and all(c is not None for c in codes.values()), codes
+    s = summary_mod.build(sc, stop.partial, "processes", 0)
+    assert s["complete"] is False and s["ticks"] == ticks
+
+
+def test_ctrl_c_of_the_plant_alone_ends_the_run_with_a_partial_result():
+    """A plant interrupted on its own (its terminal's Ctrl-C) reports the ticks it ran; the
+    launcher ends the run with that partial result instead of calling it complete."""
+    sc = paper(60.0)
+    launcher = Launcher(sc, LaunchOptions(scenario_args(sc), 0))
+
+    def sigint_the_plant() -> None:
+        launcher.children[keys.PLANT].signal(signal.SIGINT)
+
+    launcher.progress = _interrupt_when(400, sigint_the_plant)
+    with pytest.raises(KeyboardInterrupt) as exc:
+        launcher.run()
+    stop = interruption_of(exc.value)
+    assert stop is not None and stop.partial is not None, stop
+    ticks = stop.partial.ticks
+    assert 400 <= ticks < sc.ticks
+    assert stop.account == f"the plant was interrupted at tick {ticks} (t = {ticks * 0.005:.2f} s)"
+    assert stop.partial.extra["processes"]["exit_codes"]["plant"] == 130
+    assert "plant: interrupted at tick" in launcher.children[keys.PLANT].tail()
+
+
+def _by_hand(endpoint: str, run_id: str, plant: list[str], agent: list[str]) -> list[Child]:
+    """A plant and three agents started as by hand (each with its own flags)."""
+    common = ["paper", "--duration", "2", "--run-id", run_id, "--router", endpoint]
+    cli = [sys.executable, "-m", "formation.cli"]
+    out = [Child([*cli, "plant", *common, *plant])]
+    out += [Child([*cli, "agent", *common, "--id", str(i), *agent]) for i in range(3)]
+    return out
+
+
+def _attach(endpoint: str, run_id: str) -> LaunchError:
+    sc = paper(2.0)
+    opts = LaunchOptions(scenario_args(sc), 0, router=endpoint, spawn=False, run_id=run_id)
+    with pytest.raises(LaunchError) as err:
+        run_processes(sc, opts)
+    return err.value
+
+
+def test_attach_refuses_hand_started_processes_that_run_another_scenario():
+    """The processes' READY says what they resolved: a plant given --share-loss alone (share
+    faults act at the receiving agents: it did nothing, while the summary said it did) and
+    agents given --controller pid (the summary said l1, the digest was PID's) are refused,
+    named, before START; they hear why and stop."""
+    endpoint = loopback_endpoint(free_tcp_port())
+    router = start_router(endpoint)
+    procs: list[Child] = []
+    try:
+        procs = _by_hand(endpoint, "byhand2", ["--share-loss", "0.5"], ["--controller", "pid"])
+        err = _attach(endpoint, "byhand2")
+        codes = [c.proc.wait(timeout=30) for c in procs]
+    finally:
+        for c in procs:
+            c.stop()
+        router.stop()
+    assert str(err) == (
+        "plant runs a different scenario than the launcher: faults.channels.share.loss 0.5 vs "
+        "the launcher's 0.0; agent/0, agent/1, agent/2 run a different scenario than the "
+        "launcher: controller pid vs the launcher's l1, agents.*.motion.controller pid vs the "
+        "launcher's l1 (every process of a run needs the same scenario and flags)"
+    )
+    assert codes == [3, 3, 3, 3]
+    assert all("the launcher stopped the run before START: failed: plant runs" in c.tail(1)
+               for c in procs)  # fmt: skip
+
+
+def test_attach_refuses_a_plant_with_scheduled_crashes_and_the_plant_stops():
+    """A plant started by hand with --crash under --attach: the launcher once failed with a
+    KeyError traceback when the plant asked it to kill an agent it had not started, and the
+    plant then waited two minutes for the answer; now refused before START, in one line."""
+    endpoint = loopback_endpoint(free_tcp_port())
+    router = start_router(endpoint)
+    procs: list[Child] = []
+    try:
+        procs = _by_hand(endpoint, "byhand3", ["--crash", "1@1"], [])
+        err = _attach(endpoint, "byhand3")
+        codes = [c.proc.wait(timeout=30) for c in procs]
+    finally:
+        for c in procs:
+            c.stop()
+        router.stop()
+    assert str(err) == ("plant has scheduled crashes or pauses, which need the launcher to start "
+                        "the processes (not --attach)")  # fmt: skip
+    assert codes == [3, 3, 3, 3]
 
 
 def test_the_real_time_clock_paces_the_run_by_the_wall_clock():
