@@ -143,7 +143,8 @@ def run_outputs(args: argparse.Namespace, scenario: Scenario, seed: int) -> RunO
     seen: dict[Path, str] = {}
     for flag, path in o.files():
         if path.is_dir():
-            raise UsageError(f"{flag} {path}: is a folder, not a file")
+            what = "a .rrd file" if flag == "--record" else "a file"  # the launcher's words
+            raise UsageError(f"{flag} {path}: is a folder, not {what}")
         if path.exists() and not os.access(path, os.W_OK):
             raise UsageError(f"{flag} {path}: not writable")
         if path in seen:
