@@ -375,22 +375,29 @@ def _attach(endpoint: str, run_id: str) -> LaunchError:
     return err.value
 
 
-def test_attach_refuses_hand_started_processes_that_run_another_scenario():
-    """The processes' READY says what they resolved: a plant given --share-loss alone (share
-    faults act at the receiving agents: it did nothing, while the summary said it did) and
-    agents given --controller pid (the summary said l1, the digest was PID's) are refused,
-    named, before START; they hear why and stop."""
+def _refused_attach(run_id: str, plant: list[str], agent: list[str]):
+    """Processes started by hand with these flags, through a router, and a launcher that
+    attaches to them and refuses: (its error, the processes' exit codes, the processes)."""
     endpoint = loopback_endpoint(free_tcp_port())
     router = start_router(endpoint)
     procs: list[Child] = []
     try:
-        procs = _by_hand(endpoint, "byhand2", ["--share-loss", "0.5"], ["--controller", "pid"])
-        err = _attach(endpoint, "byhand2")
+        procs = _by_hand(endpoint, run_id, plant, agent)
+        err = _attach(endpoint, run_id)
         codes = [c.proc.wait(timeout=30) for c in procs]
     finally:
         for c in procs:
             c.stop()
         router.stop()
+    return err, codes, procs
+
+
+def test_attach_refuses_hand_started_processes_that_run_another_scenario():
+    """The processes' READY says what they resolved: a plant given --share-loss alone (share
+    faults act at the receiving agents: it did nothing, while the summary said it did) and
+    agents given --controller pid (the summary said l1, the digest was PID's) are refused,
+    named, before START; they hear why and stop."""
+    err, codes, procs = _refused_attach("byhand2", ["--share-loss", "0.5"], ["--controller", "pid"])
     assert str(err) == (
         "plant runs a different scenario than the launcher: faults.channels.share.loss 0.5 vs "
         "the launcher's 0.0; agent/0, agent/1, agent/2 run a different scenario than the "
@@ -406,17 +413,7 @@ def test_attach_refuses_a_plant_with_scheduled_crashes_and_the_plant_stops():
     """A plant started by hand with --crash under --attach: the launcher once failed with a
     KeyError traceback when the plant asked it to kill an agent it had not started, and the
     plant then waited two minutes for the answer; now refused before START, in one line."""
-    endpoint = loopback_endpoint(free_tcp_port())
-    router = start_router(endpoint)
-    procs: list[Child] = []
-    try:
-        procs = _by_hand(endpoint, "byhand3", ["--crash", "1@1"], [])
-        err = _attach(endpoint, "byhand3")
-        codes = [c.proc.wait(timeout=30) for c in procs]
-    finally:
-        for c in procs:
-            c.stop()
-        router.stop()
+    err, codes, _ = _refused_attach("byhand3", ["--crash", "1@1"], [])
     assert str(err) == ("plant has scheduled crashes or pauses, which need the launcher to start "
                         "the processes (not --attach)")  # fmt: skip
     assert codes == [3, 3, 3, 3]
