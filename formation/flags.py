@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 from typing import Any
 
-from formation.scenario import CONTROLLERS, Scenario, load
+from formation.scenario import CONTROLLERS, Scenario, ScenarioError, load
 from formation.scenario.overrides import flatten, parse_set
 
 
@@ -156,8 +157,13 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def scenario_from_args(args: argparse.Namespace) -> Scenario:
-    """The scenario file with every flag applied as an override."""
-    sc = load(args.scenario, overrides_from_args(args))
+    """The scenario file with every flag applied as an override. An error about a key a
+    flag set says which flag (the file's key alone sent users looking in the file)."""
+    given = {key: flag for key, (flag, _) in _flag_overrides(args).items()}
+    try:
+        sc = load(args.scenario, overrides_from_args(args))
+    except ScenarioError as e:
+        raise _with_flag(e, given) from None
     crashes = _process_faults(args.crash, "--crash", pause=False)
     pauses = _process_faults(args.pause, "--pause", pause=True)
     more = {}
@@ -165,7 +171,19 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
         more["faults.crashes"] = list(sc.data.get("faults", {}).get("crashes", [])) + crashes
     if pauses:
         more["faults.pauses"] = list(sc.data.get("faults", {}).get("pauses", [])) + pauses
-    return sc.with_overrides(more) if more else sc
+    try:
+        return sc.with_overrides(more) if more else sc
+    except ScenarioError as e:
+        raise _with_flag(e, {"faults.crashes": "--crash", "faults.pauses": "--pause"}) from None
+
+
+def _with_flag(error: ScenarioError, given: dict[str, str]) -> ScenarioError:
+    """``error`` with the flag that set the key it names ("... (from --duration)"), if any."""
+    text = str(error)
+    for key, flag in given.items():
+        if re.search(rf": {re.escape(key)}[:\[]", text):  # "file: key: ..." or "key[0]..."
+            return ScenarioError(f"{text} (from {flag})")
+    return error
 
 
 class CommandParser(argparse.ArgumentParser):

@@ -136,3 +136,21 @@ def test_a_flag_and_a_set_of_the_same_value_agree():
     sc = _scenario("--clock", "realtime", "--set", "runtime.clock=realtime", "--seed", "3",
                    "--set", "scenario.seed=3")  # fmt: skip
     assert sc.runtime.clock == "realtime"
+
+
+@pytest.mark.parametrize(
+    ("flags", "said"),
+    [
+        (["--duration", "0.004"], "scenario.duration_s: 0.004 s is shorter than one control "
+                                  "period (timing.control_period_s = 0.005 s) (from --duration)"),
+        (["--crash", "1@200"], "(from --crash)"),
+        (["--set", "scenario.duration_s=0.004"], "(timing.control_period_s = 0.005 s)"),
+    ],
+    ids=["duration", "crash", "set"],
+)  # fmt: skip
+def test_an_error_about_a_key_a_flag_set_names_the_flag(capsys, flags, said):
+    """The file's key alone sent users looking in the file for a value they gave as a flag."""
+    assert main(["check", "paper", *flags]) == 2
+    (err,) = capsys.readouterr().err.strip().splitlines()
+    assert err.endswith(said), err
+    assert ("(from --" in err) == (flags[0] != "--set")
