@@ -285,7 +285,7 @@ def _finish(args: argparse.Namespace, scenario: Scenario, seed: int, result, clo
     if args.quiet:
         print(outputs.summary)
     else:
-        print(summary_mod.text(summary, steady_window_s=scenario.steady_window))
+        print(summary_mod.text(summary))
         print(f"  summary: {outputs.summary}")
         print(f"  figures: {', '.join(str(f) for f in figures)}")
         rec = summary.get("recording")

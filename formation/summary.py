@@ -146,6 +146,7 @@ def build(
         "code": compiled.status(),  # the sources, or the mypyc build of them (same results)
         "real_time_factor": result.sim_time / result.wall_time if result.wall_time > 0 else None,
         "formation_error_m": error_stats(h["t"], e, scenario.steady_window),
+        "steady_window_s": scenario.steady_window,  # rms_steady's window
         "min_clearance_m": _finite_or_none(stats.min_clearance),
         "min_clearance_obstacle_m": _finite_or_none(stats.min_clearance_obstacle),
         "min_clearance_robot_m": _finite_or_none(stats.min_clearance_robot),
@@ -210,9 +211,6 @@ def _filter_line(events: dict | None) -> list[str]:
             f"obstacles); boxed in {told(events['boxed'])}"]  # fmt: skip
 
 
-STEADY_WINDOW_S = 10.0  # the scenario's default steady_window_s (docs/scenario.md)
-
-
 def _finite(v: object) -> bool:
     return isinstance(v, int | float) and bool(np.isfinite(v))
 
@@ -253,15 +251,10 @@ def _time_line(summary: dict) -> str:
             f"wall {_secs(summary['wall_time_s'])} s ({pace})")  # fmt: skip
 
 
-def text(summary: dict, steady_window_s: float | None = None) -> str:
-    """A short readable account of a run.
-
-    ``steady_window_s``: the scenario's steady window (``formation_error_m.rms_steady`` is
-    taken over it); default the summary's ``steady_window_s`` if it has one, else the
-    scenario default (10 s). A run shorter than it is said to be measured whole.
-    """
-    window = steady_window_s if steady_window_s is not None else summary.get("steady_window_s")
-    window = float(window) if window is not None else STEADY_WINDOW_S
+def text(summary: dict) -> str:
+    """A short readable account of a run. ``formation_error_m.rms_steady`` is said over
+    the summary's ``steady_window_s``; a run shorter than it, as measured whole."""
+    window = float(summary["steady_window_s"])
     sw = summary["formation_switches"]
     switches = ", ".join(f"{s['to']}@{s['t']:.2f}s" for s in sw) or "none"
     lines = [

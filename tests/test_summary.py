@@ -44,7 +44,7 @@ def account(**changes) -> dict:
          "sim_time_s": 90.0, "ticks": 18000, "wall_time_s": 12.5, "real_time_factor": 7.2,
          "formation_error_m": {"final": 0.01, "rms": 0.5, "max": 2.3, "rms_steady": 0.02},
          "collisions": 0, "fallen": 0, "min_clearance_m": 1.0, "formation_switches": [],
-         "final_state_digest": "0" * 64}  # fmt: skip
+         "final_state_digest": "0" * 64, "steady_window_s": 10.0}  # fmt: skip
     return {**s, **changes}
 
 
@@ -53,8 +53,8 @@ def test_the_text_names_the_window_the_steady_rms_was_taken_over() -> None:
     short = summary_mod.text(account(sim_time_s=3.0, ticks=600))
     assert "rms over the whole run (3.00 s) 0.0200 m" in short  # not "last 10 s"
     assert "last 10 s" not in short
-    assert "rms over last 2.5 s" in summary_mod.text(account(sim_time_s=3.0), steady_window_s=2.5)
-    assert "rms over last 5 s" in summary_mod.text(account(steady_window_s=5.0))  # if it says
+    assert "rms over last 2.5 s" in summary_mod.text(account(sim_time_s=3.0, steady_window_s=2.5))
+    assert "rms over last 5 s" in summary_mod.text(account(steady_window_s=5.0))
 
 
 def test_the_text_counts_in_the_singular_and_gives_short_runs_their_digits() -> None:
