@@ -98,10 +98,16 @@ def resolved_form(scenario: Scenario, seed: int) -> dict[str, Any]:
     return form
 
 
+def stable_digest(data: Any) -> str:
+    """sha256 of canonical JSON: the same on every machine and Python (no salted hash). The
+    scenario's fingerprint and a sweep's run ids and seeds (formation.sweep) are made by it."""
+    text = json.dumps(data, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
 def fingerprint(form: dict[str, Any]) -> str:
     """A short hash of a :func:`resolved_form`."""
-    text = json.dumps(form, sort_keys=True, separators=(",", ":"), allow_nan=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    return stable_digest(form)[:16]
 
 
 def ready_text(scenario: Scenario, seed: int) -> str:

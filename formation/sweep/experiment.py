@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 from formation.config import ConfigError
+from formation.same_scenario import stable_digest
 from formation.scenario import read_toml
 from formation.sweep.metrics import DEFAULT_PLOTS, KNOWN_METRICS
 
@@ -155,12 +156,6 @@ class Experiment:
 
     def fingerprint(self) -> str:
         return stable_digest(self.fingerprint_parts())
-
-
-def stable_digest(data: Any) -> str:
-    """sha256 of canonical JSON: the same on every machine and Python (no salted hash)."""
-    text = json.dumps(data, sort_keys=True, separators=(",", ":"), default=str)
-    return hashlib.sha256(text.encode()).hexdigest()
 
 
 # -- reading ------------------------------------------------------------------------------
