@@ -57,6 +57,7 @@ class AliveWatcher:
         self._clock = clock
         self._on_event = on_event
         self._alive: set[str] = set()
+        self._left: dict[str, float] = {}  # role -> when it left, while it stays away
         self._snapshot: frozenset[str] = frozenset()
         self._events: list[AliveEvent] = []
         self._cond = threading.Condition()
@@ -74,8 +75,10 @@ class AliveWatcher:
         with self._cond:
             if joined:
                 self._alive.add(role)
+                self._left.pop(role, None)
             else:
                 self._alive.discard(role)
+                self._left[role] = event.t
             self._snapshot = frozenset(self._alive)
             self._events.append(event)
             self._cond.notify_all()
@@ -91,6 +94,14 @@ class AliveWatcher:
         """Roles alive now, without a copy: the same object until someone joins or leaves,
         so a caller asking every tick can keep what it derived from it (``is`` check)."""
         return self._snapshot
+
+    def gone_for(self, role: str) -> float:
+        """How long ``role`` has been missing from the bus: 0 if it is alive or was never
+        seen leave. A process starved past its link lease drops out and comes back, so a
+        caller counts it gone only after a grace (formation.nodes.LAUNCHER_GRACE_S). One
+        dict look-up: cheap enough to ask every tick."""
+        left = self._left.get(role)
+        return 0.0 if left is None else self._clock() - left
 
     def events(self) -> list[AliveEvent]:
         """Every join and leave seen so far, in arrival order."""

@@ -363,15 +363,7 @@ class Launcher:
         plant = self.children.get(keys.PLANT)
         if plant is not None:
             return plant.proc.poll() is not None
-        return self._gone_for(keys.PLANT) > nodes.LAUNCHER_GRACE_S
-
-    def _gone_for(self, role: str) -> float:
-        """How long ``role`` has been missing from the bus (0 if it is alive or never left).
-        A process starved past its link lease drops out and comes back: not gone at once."""
-        if role in self.watcher.alive():
-            return 0.0
-        left = self.watcher.last_event(role, joined=False)
-        return 0.0 if left is None else time.monotonic() - left.t
+        return self.watcher.gone_for(keys.PLANT) > nodes.LAUNCHER_GRACE_S
 
     def _send(self, kind: ControlKind, tick: int = 0, text: str = "") -> None:
         self.pub.put(encode(Control(kind, keys.control_sender_id(keys.LAUNCHER), tick, text)))
@@ -450,7 +442,7 @@ class Launcher:
                 if plant is not None and plant.proc.poll() is not None:
                     raise LaunchError(f"plant exited (code {plant.proc.returncode}) before it "
                                       f"finished: {plant.tail(3)}")  # fmt: skip
-                if plant is None and self._gone_for(keys.PLANT) > nodes.LAUNCHER_GRACE_S:
+                if plant is None and self.watcher.gone_for(keys.PLANT) > nodes.LAUNCHER_GRACE_S:
                     raise LaunchError("the plant is gone (its liveliness token disappeared)")
                 self._watchdog()
                 continue

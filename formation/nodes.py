@@ -153,8 +153,6 @@ class Node:
                 self.session, keys.telemetry(self.run, sender), reliable=opts.clock == "lockstep"
             )
         self.on_alive: list = []  # called (on Zenoh's thread) when someone joins or leaves
-        self._launcher_seen = False
-        self._launcher_missing_since: float | None = None
         self.watcher = AliveWatcher(self.session, self.run, on_event=self._alive_event)
         self.token: Token | None = None  # declared by ready()
 
@@ -221,23 +219,12 @@ class Node:
         return True
 
     def _alive_event(self, event) -> None:
-        if event.role == keys.LAUNCHER:
-            if event.joined:
-                self._launcher_seen = True
-                self._launcher_missing_since = None
-            else:
-                self._launcher_missing_since = time.monotonic()
         for f in self.on_alive:
             f(event)
 
     def launcher_lost(self) -> bool:
         """The launcher was seen and has been gone for ``LAUNCHER_GRACE_S``."""
-        since = self._launcher_missing_since
-        return (
-            self._launcher_seen
-            and since is not None
-            and time.monotonic() - since > LAUNCHER_GRACE_S
-        )
+        return self.watcher.gone_for(keys.LAUNCHER) > LAUNCHER_GRACE_S
 
     def subscribe(self, key: str, sink, **kw) -> Subscription:
         sub = Subscription(self.session, key, sink, bounds=self.bounds, **kw)

@@ -341,9 +341,11 @@ def test_liveliness_of_a_frozen_process_ends_after_the_lease(hub, run) -> None:
         os.kill(child.pid, signal.SIGSTOP)
         assert watcher.wait_gone(["recorder"], WAIT)
         gone = watcher.last_event("recorder", joined=False).t - t_stop
+        assert watcher.gone_for("recorder") > 0.0 and watcher.gone_for("agent/9") == 0.0
         t_cont = time.monotonic()
         os.kill(child.pid, signal.SIGCONT)
         assert watcher.wait_alive(["recorder"], WAIT)  # it reconnects by itself
+        assert watcher.gone_for("recorder") == 0.0  # back: no longer counted as missing
         back = watcher.last_event("recorder", joined=True).t - t_cont
     lease = cfg.lease_ms / 1000
     assert 0.5 * lease < gone < 2.5 * lease
