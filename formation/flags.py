@@ -140,13 +140,16 @@ def _overlap(a: str, b: str) -> bool:
     return a == b or a.startswith(b + ".") or b.startswith(a + ".")
 
 
-def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
-    """The dotted-key overrides the flags ask for (without process faults): the flags' keys,
-    then every --set's. A --set of a key a flag sets to another value is refused: flags are
-    applied first, so one of the two would be lost whatever their order on the command line.
-    The same value twice is only said twice (a launcher passes its children ``--clock`` and
+def overrides_from_args(
+    args: argparse.Namespace, flags: dict[str, tuple[str, Any]] | None = None
+) -> dict[str, Any]:
+    """The dotted-key overrides the flags ask for (without process faults): the flags' keys
+    (``flags``: :func:`_flag_overrides` of ``args``, if the caller has it already), then every
+    --set's. A --set of a key a flag sets to another value is refused: flags are applied
+    first, so one of the two would be lost whatever their order on the command line. The
+    same value twice is only said twice (a launcher passes its children ``--clock`` and
     ``--seed`` next to the scenario's own ``--set``)."""
-    flags = _flag_overrides(args)
+    flags = _flag_overrides(args) if flags is None else flags
     sets = _set_overrides(args.sets)
     for key, (flag, value) in flags.items():
         for k in sets:
@@ -159,11 +162,11 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
 def scenario_from_args(args: argparse.Namespace) -> Scenario:
     """The scenario file with every flag applied as an override. An error about a key a
     flag set says which flag (the file's key alone sent users looking in the file)."""
-    given = {key: flag for key, (flag, _) in _flag_overrides(args).items()}
+    flags = _flag_overrides(args)
     try:
-        sc = load(args.scenario, overrides_from_args(args))
+        sc = load(args.scenario, overrides_from_args(args, flags))
     except ScenarioError as e:
-        raise _with_flag(e, given) from None
+        raise _with_flag(e, {key: flag for key, (flag, _) in flags.items()}) from None
     crashes = _process_faults(args.crash, "--crash", pause=False)
     pauses = _process_faults(args.pause, "--pause", pause=True)
     more = {}
