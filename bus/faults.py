@@ -152,6 +152,13 @@ class Partition:
         return lk in self.links if self.links is not None else channel_of(lk) in self.channels
 
 
+def first_tick(t: float, period: float) -> int:
+    """The first control tick at or after time ``t``: when a scheduled crash or pause takes
+    effect (formation.loop.schedule), the first a partition can cut; the scenario reader
+    refuses any of them that would start after the run's last tick."""
+    return math.ceil(t / period - 1e-9)
+
+
 @dataclass(frozen=True)
 class Crash:
     """Agent ``agent``'s process dies at ``at_s``; restarted after ``down_s`` (None: never)."""

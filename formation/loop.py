@@ -32,7 +32,7 @@ from agents.agent import RobotAgent
 from agents.config import AgentConfig
 from agents.safety import RELAXED_MODES
 from bus.delivery import Inbox
-from bus.faults import PLANT, FaultConfig, FaultInjector, LinkStats, link_name
+from bus.faults import PLANT, FaultConfig, FaultInjector, LinkStats, first_tick, link_name
 from bus.messages import NeighbourShare, SensorReading, WheelCommand
 from formation import telemetry as tm
 from formation.history import AgentSample, PlantSample
@@ -54,25 +54,20 @@ class ProcessEvent:
     scheduled: bool = True
 
 
-def tick_of(t: float, period: float) -> int:
-    """The first tick at or after time ``t``."""
-    return math.ceil(t / period - 1e-9)
-
-
 def schedule(faults: FaultConfig, period: float, ticks: int) -> list[ProcessEvent]:
     """The scheduled process faults as membership events, in tick order."""
     events = []
     for c in faults.crashes:
-        k = tick_of(c.at_s, period)
+        k = first_tick(c.at_s, period)
         events.append(ProcessEvent(k, "crash", c.agent))
         if c.down_s is not None:
-            events.append(ProcessEvent(max(k + 1, tick_of(c.at_s + c.down_s, period)), "restart",
+            events.append(ProcessEvent(max(k + 1, first_tick(c.at_s + c.down_s, period)), "restart",
                                        c.agent))  # fmt: skip
     for p in faults.pauses:
-        k = tick_of(p.at_s, period)
+        k = first_tick(p.at_s, period)
         events.append(ProcessEvent(k, "pause", p.agent))
         events.append(
-            ProcessEvent(max(k + 1, tick_of(p.at_s + p.pause_s, period)), "resume", p.agent)
+            ProcessEvent(max(k + 1, first_tick(p.at_s + p.pause_s, period)), "resume", p.agent)
         )
     return sorted((e for e in events if e.tick < ticks), key=lambda e: (e.tick, e.agent, e.kind))
 

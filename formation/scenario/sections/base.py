@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable
 
 from formation.config import ConfigError, Table
@@ -23,9 +22,3 @@ def known_keys(t: Table, keys: Iterable[str]) -> Table:
     t.used.update(keys)
     t.done()
     return t
-
-
-def first_tick(t: float, period: float) -> int:
-    """The first control tick at or after time ``t``: when a scheduled crash, pause or
-    partition takes effect (as :func:`formation.loop.tick_of`)."""
-    return math.ceil(t / period - 1e-9)

@@ -19,11 +19,12 @@ from bus.faults import (
     Partition,
     Pause,
     channel_of,
+    first_tick,
     link,
     link_name,
 )
 from formation.config import Table, in_range, non_negative, one_of, positive, probability
-from formation.scenario.sections.base import MAX_SEED, first_tick, known_keys
+from formation.scenario.sections.base import MAX_SEED, known_keys
 
 # -- [faults] --------------------------------------------------------------------------------
 _LINK_KEYS = ("loss", "delay_ms", "jitter_ms", "jitter", "duplicate", "reorder", "reorder_ms",
