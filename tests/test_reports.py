@@ -98,7 +98,8 @@ def test_an_agent_whose_tick_raised_is_named_with_the_exception_in_the_summary()
          "sim_time_s": 1.0, "ticks": 200, "wall_time_s": 1.0, "real_time_factor": 1.0,
          "formation_error_m": {"final": 1.0, "rms": 1.0, "max": 1.0, "rms_steady": 1.0},
          "collisions": 0, "fallen": 0, "min_clearance_m": 1.0, "formation_switches": [],
-         "final_state_digest": "0" * 64, "processes": {"tick_errors": causes},
+         "final_state_digest": "0" * 64, "steady_window_s": 10.0,
+         "processes": {"tick_errors": causes},
          "agent_lives": [{"agent": 0, "incarnation": 0, "errors": 0},
                          {"agent": 1, "incarnation": 0, "errors": 1}]}  # fmt: skip
     text = summary_mod.text(s)
