@@ -16,6 +16,7 @@ from agents.motion import MotionSpec
 from agents.navigation import NavigationParams
 from agents.passage import PassageParams
 from agents.safety import SafetyParams
+from agents.standoff import StandoffParams
 from agents.target import TargetPath
 
 
@@ -58,6 +59,10 @@ class ProtocolParams:
     # follows the trail its predecessor in the file drove ("trail") or its slot ("none").
     passage: str = "none"
     passage_params: PassageParams = field(default_factory=PassageParams)
+    # Two robots stopped face to face, each pushing into the other: one gives way
+    # (agents/standoff.py): "give_way" | "none".
+    standoff: str = "give_way"
+    standoff_params: StandoffParams = field(default_factory=StandoffParams)
 
 
 @dataclass(frozen=True)

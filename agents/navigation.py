@@ -109,8 +109,8 @@ class NavigationResult:
     """What the navigator did at one protocol tick."""
 
     V: tuple[float, float]  # command for the safety filter
-    mode: str  # "direct" (V_nom, maybe with the pass rule), "detour", "route" (agents/route.py),
-    # "reform" (catching up), or "trail" (following the predecessor's trail: Navigator.follow)
+    mode: str  # "direct" (V_nom, maybe the pass rule), "detour", "route" (agents/route.py),
+    # "reform" (catching up), "trail" (Navigator.follow); "give_way": SafeMotion's standoff rule
     side: int  # +1 counter-clockwise (obstacle on the right), -1 clockwise, 0 none
     blocking: tuple[int, int] | None  # (kind, id) first blocking the route, if any
     stalled: bool

@@ -48,6 +48,7 @@ from agents.safety import (
     SafetyResult,
     speed_interval,
 )
+from agents.standoff import Standoff, StandoffParams
 from model.geometry import WALL
 
 SAFETY_MODES = ("cbf", "none")
@@ -81,6 +82,7 @@ class SafeMotion:
         safety_range: float = 6.0,
         turn_plan: str = "rollout",
         heading_tau: float = 0.3,
+        standoff: StandoffParams | None = None,
     ):
         if safety not in SAFETY_MODES:
             raise ValueError(f"safety must be one of {', '.join(SAFETY_MODES)}, got {safety!r}")
@@ -98,6 +100,7 @@ class SafeMotion:
         self.safety_params, self.navigation_params = safety_params, navigation_params
         self.safety_range = float(safety_range)
         self.v_max = safety_params.v_max
+        self.standoff_params = standoff  # None: no give-way rule (agents/standoff.py)
         self.reset()
 
     def reset(self) -> None:
@@ -114,6 +117,8 @@ class SafeMotion:
         self.result: SafetyResult | None = None
         self.boxed = False  # pressed between robots at the last plan (NeighbourShare.boxed)
         self.nav_result: NavigationResult | None = None
+        sp = self.standoff_params
+        self.standoff = Standoff(self.robot, self.r_self, sp) if sp is not None else None
         self._tracks: dict[int, tuple[float, float, float, float, float]] = {}  # t, x, y, vx, vy
 
     @property
@@ -163,6 +168,10 @@ class SafeMotion:
             self.nav_result = self.navigator.step(t, position, velocity, V, slot, slot_velocity,
                                                   objs, walls, neighbour_detours)  # fmt: skip
             V = self.nav_result.V
+        if self.standoff is not None:
+            V = self.standoff.step(t, position, velocity, V, slot, objs)
+            if self.standoff.acting and self.nav_result is not None:
+                self.nav_result = replace(self.nav_result, V=V, mode="give_way")
         if self.filter is not None:
             self.result = self.filter.filter(position, velocity, V, objs, heading)
             V = self.result.V
@@ -370,4 +379,5 @@ def make(robot: int, r_self: float, protocol, period: float) -> SafeMotion:
     sp = replace(protocol.safety_params, v_max=protocol.v_max, period=period)
     nav = replace(protocol.navigation_params, v_max=protocol.v_max)
     return SafeMotion(robot, r_self, protocol.safety, protocol.navigation, sp, nav,
-                      protocol.safety_range, protocol.turn_plan, protocol.heading_tau)  # fmt: skip
+                      protocol.safety_range, protocol.turn_plan, protocol.heading_tau,
+                      protocol.standoff_params if protocol.standoff == "give_way" else None)  # fmt: skip

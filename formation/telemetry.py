@@ -56,7 +56,7 @@ PROTOCOL_COLUMNS = (
 # The "navigation" and "safety" columns: indexes into these (-1: a mode not listed here),
 # the modes agents/navigation.py's NavigationResult and agents/safety.py's SafetyResult
 # take ("off": that layer is off).
-NAVIGATION_MODES = ("off", "direct", "detour", "route", "reform", "trail")
+NAVIGATION_MODES = ("off", "direct", "detour", "route", "reform", "trail", "give_way")
 SAFETY_MODES = ("off", "nominal", "filtered", "robot_slack", "least_violation")
 EVENT_COLUMNS = ("robot", "other", "value")  # every "events" stream: kind + these
 EVENT_KINDS = ("collision", "fall", "detection", "switch", "fault", "crash", "restart", "pause",

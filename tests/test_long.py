@@ -85,3 +85,29 @@ def test_a_robot_boxed_in_a_dense_field_follows_a_route_as_processes_too(tmp_pat
     assert summary_mod.state_digest(result.final_states) == summary_mod.state_digest(
         ref.final_states
     )
+
+
+def test_two_robots_stopped_face_to_face_in_a_gap_one_gives_way(tmp_path):
+    """experiments/probe_safety.py's r2_23_dense_n8 (8 robots, a 5x5 staggered field of
+    1.9 m gaps at 1.47 m/s): robots 0 and 1 meet in one gap at t = 19-20 s, each pushing
+    into the other. Without the give-way rule (``standoff = "none"``) both stand there to
+    the end; with it one gives way and both are through and catching up at 35-40 s."""
+    import numpy as np
+
+    from experiments.probe_safety import random_cases, toml
+
+    case = random_cases(30, 2)[23]
+    assert case.name == "r2_23_dense_n8"
+    path = tmp_path / "gap.toml"
+    path.write_text(toml(case, "lqr", 0))
+    speeds = {}
+    for standoff in ("none", "give_way"):
+        sc = load(path, {"scenario.duration_s": 40.0, "protocol.standoff": standoff})
+        result = run_inprocess(sc, 0)
+        h = result.history.arrays()
+        late = (h["t"] >= 35.0) & (h["t"] <= 40.0)
+        travelled = np.linalg.norm(h["positions"][late][-1] - h["positions"][late][0], axis=-1)
+        speeds[standoff] = travelled[:2] / 5.0
+        assert summary_mod.build(sc, result, "inprocess", 0)["collisions"] == 0
+    assert (speeds["none"] < 0.05).all(), speeds
+    assert (speeds["give_way"] > 1.0).all(), speeds

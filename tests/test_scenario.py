@@ -334,6 +334,12 @@ def test_the_safety_layer_is_on_by_default_and_its_keys_are_read(tmp_path):
     # flip_speed 0 turns the short look off (tests/test_navigation.py shows what it changes)
     assert p.navigation_params.flip_speed == 0.0 and sc_default.navigation_params.flip_speed == 0.5
     assert sc_default.safety_params.margin == 0.1
+    assert sc_default.standoff == "give_way" and sc_default.standoff_params.hold_s == 1.0
+    given = load(
+        "paper", {"protocol.give_way.hold_s": 2.5, "protocol.give_way.give_way_speed_m_s": 0.3}
+    )
+    sp = given.agents[0].protocol.standoff_params
+    assert (sp.hold_s, sp.give_way_speed, sp.give_way_s) == (2.5, 0.3, 2.0)
     off = load("paper", {"protocol.safety": "none", "protocol.navigation": "none"})
     assert off.agents[0].protocol.safety == "none"
 
@@ -375,6 +381,13 @@ def test_the_safety_layer_is_on_by_default_and_its_keys_are_read(tmp_path):
             'protocol.cbf: the filter\'s parameters, but safety = "none"',
         ),
         ("[protocol.cbf]\nmargins = 0.2\n", "protocol.cbf.margins: unknown key"),
+        ('[protocol]\nstandoff = "wait"\n', "protocol.standoff: must be one of give_way, none"),
+        (
+            '[protocol]\nstandoff = "none"\n[protocol.give_way]\nhold_s = 2.0\n',
+            'protocol.give_way: the give-way rule\'s parameters, but standoff = "none"',
+        ),
+        ("[protocol.give_way]\nhold_s = 0\n", "protocol.give_way.hold_s: must be > 0"),
+        ("[protocol.give_way]\nrange = 0.5\n", "protocol.give_way.range: unknown key"),
         (
             '[protocol.gap]\npass_side = "middle"\n',
             "protocol.gap.pass_side: must be one of right, left",

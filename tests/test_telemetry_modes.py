@@ -23,6 +23,9 @@ def test_every_mode_the_code_returns_is_listed():
     nav = _literals("agents/navigation.py", r'NavigationResult\([^,]+, "(\w+)"')
     assert {"detour", "route", "trail"} <= nav  # the pattern finds them
     nav |= {"direct", "reform"}  # _direct's: mode = "reform" if caught else "direct"
+    give_way = _literals("agents/safe_motion.py", r'mode="(\w+)"')
+    assert give_way == {"give_way"}  # SafeMotion.plan's, while agents/standoff.py acts
+    nav |= give_way
     assert nav | {"off"} == set(tm.NAVIGATION_MODES)
     # SafetyResult.mode's documented values, and each one returned somewhere
     text = (ROOT / "agents/safety.py").read_text()

@@ -14,6 +14,7 @@ from agents.l1 import L1Params
 from agents.motion import CONTROLLERS, PIDGains
 from agents.passage import PASSAGES, PassageParams
 from agents.safe_motion import NAVIGATION_MODES, SAFETY_MODES, TURN_PLANS
+from agents.standoff import STANDOFF_MODES, StandoffParams
 from formation.config import (
     Check,
     Table,
@@ -168,6 +169,12 @@ def read_protocol(t: Table, graph_radius: float, period: float) -> ProtocolParam
         raise t.fail("turn_plan", 'plans turns against the filter\'s barriers, but safety = "none"')
     if navigation == "none" and gap.data:
         raise t.fail("gap", 'the navigator\'s parameters, but navigation = "none"')
+    standoff, standoff_table = (
+        t.get("standoff", str, d.standoff, one_of(STANDOFF_MODES)),
+        t.table("give_way"),
+    )
+    if standoff == "none" and standoff_table.data:
+        raise t.fail("give_way", 'the give-way rule\'s parameters, but standoff = "none"')
     p = ProtocolParams(
         k_u=t.number("k_u", d.k_u, positive),
         eps=t.number("eps_m", d.eps, positive),
@@ -191,6 +198,8 @@ def read_protocol(t: Table, graph_radius: float, period: float) -> ProtocolParam
         turn_plan=t.get("turn_plan", str, d.turn_plan, one_of(TURN_PLANS)),
         passage=passage,
         passage_params=read_trail(trail),
+        standoff=standoff,
+        standoff_params=read_standoff(standoff_table),
     )
     t.done()
     return p
@@ -205,6 +214,23 @@ def read_trail(t: Table) -> PassageParams:
         catch_up=t.number("catch_up_m_s", d.catch_up, in_range(0.0, 10.0)),
         max_offset=t.number("max_offset_m", d.max_offset, all_of(positive, at_most(1e3))),
         keep_s=t.number("keep_s", d.keep_s, all_of(positive, at_most(1e4))),
+    )
+    t.done()
+    return p
+
+
+def read_standoff(t: Table) -> StandoffParams:
+    """[protocol.give_way]: the give-way rule of two robots stopped face to face
+    (agents/standoff.py)."""
+    d = StandoffParams()
+    p = StandoffParams(
+        range_m=t.number("range_m", d.range_m, all_of(positive, at_most(10.0))),
+        speed=t.number("speed_m_s", d.speed, all_of(positive, at_most(10.0))),
+        hold_s=t.number("hold_s", d.hold_s, all_of(positive, at_most(600.0))),
+        give_way_s=t.number("give_way_s", d.give_way_s, all_of(positive, at_most(600.0))),
+        give_way_speed=t.number(
+            "give_way_speed_m_s", d.give_way_speed, all_of(positive, at_most(10.0))
+        ),  # fmt: skip
     )
     t.done()
     return p
