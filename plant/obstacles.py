@@ -37,13 +37,13 @@ class Surroundings:
         motions = tuple(motions) or (None,) * self.q
         if len(motions) != self.q:
             raise ValueError(f"{len(motions)} obstacle motions for {self.q} obstacles")
-        self._moving = [(k, m) for k, m in enumerate(motions) if m is not None and m.moving]
-        self.moving = bool(self._moving)
+        self.moving_obstacles = [(k, m) for k, m in enumerate(motions) if m is not None and m.moving]
+        self.moving = bool(self.moving_obstacles)
         self.radii = obs[:, 2].copy()
         self.walls, self.thickness = as_walls(walls, np.asarray(thickness, dtype=float))
         self.m = len(self.walls)
         # (ax, ay, abx, aby, 1/|ab|^2, half thickness) per wall, for the float paths.
-        self._segs = [
+        self.segs = [
             (ax, ay, bx - ax, by - ay, 1.0 / ((bx - ax) ** 2 + (by - ay) ** 2)
              if (bx, by) != (ax, ay) else 0.0, 0.5 * th)
             for (ax, ay, bx, by), th in zip(self.walls.tolist(), self.thickness.tolist())
@@ -60,7 +60,7 @@ class Surroundings:
             return
         discs = self._base.copy()
         vel = np.zeros((self.q, 2))
-        for k, m in self._moving:
+        for k, m in self.moving_obstacles:
             x, y, vx, vy = m.at(t)
             discs[k, :2] = x, y
             vel[k] = vx, vy
@@ -75,7 +75,7 @@ class Surroundings:
         out = []
         for (x, y), r in zip(pos, radii):
             row = [hypot(x - ox, y - oy) - r - orad for ox, oy, orad in self.disc_list]
-            for ax, ay, abx, aby, inv, half in self._segs:
+            for ax, ay, abx, aby, inv, half in self.segs:
                 t = ((x - ax) * abx + (y - ay) * aby) * inv
                 t = 0.0 if t < 0.0 else 1.0 if t > 1.0 else t
                 row.append(hypot(x - ax - t * abx, y - ay - t * aby) - r - half)
@@ -108,7 +108,7 @@ class Surroundings:
             if row[k] + r <= R:
                 ox, oy, orad = self.disc_list[k]
                 out.append((Detected.OBSTACLE, k, ox, oy, orad))
-        for j, (ax, ay, abx, aby, inv, half) in enumerate(self._segs):
+        for j, (ax, ay, abx, aby, inv, half) in enumerate(self.segs):
             if row[self.q + j] + r <= R:
                 t = ((x - ax) * abx + (y - ay) * aby) * inv
                 t = 0.0 if t < 0.0 else 1.0 if t > 1.0 else t

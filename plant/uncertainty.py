@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+_BATCH = 64  # noise samples drawn at once
+
 
 @dataclass(frozen=True)
 class ThetaTerm:
@@ -83,15 +85,24 @@ class BandLimitedNoise:
         self._value = np.zeros((self.n_robots, 2))
         self._next_sample_t = -np.inf  # no sample drawn yet
         self._std = np.sqrt(self.noise_power / self.sample_time)
+        # Samples are drawn _BATCH at a time: the generator's stream is the same whether it is
+        # drawn in one call or in many (a Generator keeps no spare normal), and so is each
+        # product by the standard deviation; a batch's rows are converted to floats once.
+        self._batch = np.zeros((0, self.n_robots, 2))
+        self._batch_rows: list[list[list[float]]] | None = None
+        self._index = 0  # of the next sample in the batch
         self._rows: list[list[float]] = []
         self._rows_of: np.ndarray | None = None  # the sample ``_rows`` was taken from
 
     def rows(self, t: float) -> list[list[float]]:
         """:meth:`__call__` as Python floats (the world's float step), converted once per
-        sample: a sample is held for several steps. Do not modify the lists."""
-        value = self(t)
-        if value is not self._rows_of:
-            self._rows, self._rows_of = value.tolist(), value
+        batch of samples. Do not modify the lists."""
+        if t >= self._next_sample_t - 1e-12:
+            self(t)
+        if self._rows_of is not self._value:  # a new sample (a view of its batch)
+            if self._batch_rows is None:
+                self._batch_rows = self._batch.tolist()
+            self._rows, self._rows_of = self._batch_rows[self._index - 1], self._value
         return self._rows
 
     def __call__(self, t: float) -> np.ndarray:
@@ -100,6 +111,11 @@ class BandLimitedNoise:
         while t >= self._next_sample_t - 1e-12:
             if self._next_sample_t == -np.inf:
                 self._next_sample_t = 0.0
-            self._value = self.rng.standard_normal((self.n_robots, 2)) * self._std
+            if self._index == len(self._batch):
+                shape = (_BATCH, self.n_robots, 2)
+                self._batch = self.rng.standard_normal(shape) * self._std
+                self._batch_rows, self._index = None, 0
+            self._value = self._batch[self._index]
+            self._index += 1
             self._next_sample_t += self.sample_time
         return self._value

@@ -47,6 +47,7 @@ import numpy as np
 from bus.messages import Detected
 from model.discrete import zoh
 from model.robot import linear_model
+from plant.clearances import FloatClearances
 from plant.contacts import ContactResolver
 from plant.firmware import Firmware
 from plant.interface import Event, Observation, WorldConfig, WorldStats
@@ -105,6 +106,11 @@ class World:
         self._c_obs: list[list[float]] | np.ndarray = []
         self._c_rob: list[list[float]] | np.ndarray = []
         self._c_arrays: tuple[np.ndarray, np.ndarray] | None = None
+        self._c_stale = False  # the scalar step kept only the minima of the current state
+        # The states as floats (rows of 8) and the array they are (the scalar step reads them
+        # instead of converting the array again; an array changed in place drops them).
+        self._rows: list[list[float]] = []
+        self._rows_of: np.ndarray | None = None
         self.reset(0)
 
     # -- the Gymnasium-like API -------------------------------------------------
@@ -137,6 +143,7 @@ class World:
         self._scalar_constants()
         self.surroundings = Surroundings(cfg.obstacles, cfg.obstacle_motions, *self._walls)
         self.contacts = ContactResolver(self._r, *self._walls)
+        self._float = FloatClearances(self.surroundings, self._r_list)
         self.firmware = Firmware(cfg.firmware, n)
         self._all_fresh = np.ones(n, dtype=bool)
         self._update_contacts(None)
@@ -229,18 +236,28 @@ class World:
         S = self._step_scalar(v, cfg.physics_dt)
         self.tick += 1
         self.t = self.tick * cfg.control_period
-        self.surroundings.move_to(self.t)
+        if self.surroundings.moving:
+            self.surroundings.move_to(self.t)
         fall = cfg.fall_angle
-        if any(s[3] > fall or s[3] < -fall for s in S):
-            self._check_falls()
-            S = self.S.tolist()
-        if self._update_contacts(before[:, :2], [(s[0], s[1]) for s in S]):
-            S = self.S.tolist()  # moved out of a contact
-        return self.observe(S)
+        for s in S:
+            if s[3] > fall or s[3] < -fall:
+                self._check_falls()
+                S = self._rows = self.S.tolist()
+                self._rows_of = self.S
+                break
+        if self._update_contacts(before, S):
+            S = self._rows = self.S.tolist()  # moved out of a contact
+            self._rows_of = self.S
+        # The observation's states are this step's new array (no step changes an array it
+        # handed out: each makes a new one).
+        return self.observe(S, self.S)
 
-    def observe(self, rows: list[list[float]] | None = None) -> Observation:
+    def observe(
+        self, rows: list[list[float]] | None = None, states: np.ndarray | None = None
+    ) -> Observation:
         """What every robot senses now; ``rows``: the states as floats, if the caller has
-        them (they become the observation's ``rows``: do not modify them afterwards)."""
+        them (they become the observation's ``rows``: do not modify them afterwards);
+        ``states``: the array to hand out as they are (default: a copy of the states)."""
         n = len(self.S)
         walls = [_NO_WALLS] * n
         if self.tick % self.config.detect_every == 0:
@@ -252,7 +269,8 @@ class World:
                 walls = [self._visible_walls(i) for i in range(n)]
         else:
             detections = [_NO_DETECTIONS] * n
-        return Observation(self.tick, self.t, self.S.copy(), self.fallen.copy(), detections,
+        S = self.S.copy() if states is None else states
+        return Observation(self.tick, self.t, S, self.fallen.copy(), detections,
                            self.firmware.active.copy(), walls, rows)  # fmt: skip
 
     # -- physics ----------------------------------------------------------------
@@ -291,8 +309,8 @@ class World:
         vectorised path (eq. 10's uncertainty, eq. 2's ZOH, the trapezoidal planar rule),
         without the terms eq. 2's structure makes zero."""
         cfg = self.config
-        S = self.S.tolist()
-        fallen = self.fallen.tolist()
+        S = self._rows if self._rows_of is self.S else self.S.tolist()
+        fallen = self.fallen.tolist() if self.stats.falls else None
         (p00, p01, p02, p03, p11, p12, p13, p21, p22, p23, p31, p32, p33, p44, p45, p55,
          g0, g1, g2, g3, g4, g5) = self._zoh  # fmt: skip
         w0, w1, b0, b1 = self._wb
@@ -306,8 +324,10 @@ class World:
             theta0 = [(col, amp * sin(omega * t + phase)) for col, amp, omega, phase in th0]
             theta1 = [(col, amp * sin(omega * t + phase)) for col, amp, omega, phase in th1]
             noise = self._noise.rows(t) if noise_on else None
+            new = []  # new rows: a row handed out (Observation.rows) is never changed
             for i, s in enumerate(S):
-                if fallen[i]:
+                if fallen is not None and fallen[i]:
+                    new.append(s)
                     continue
                 vi = v[i]
                 a0 = vi[0] * w0
@@ -322,18 +342,22 @@ class World:
                     a1 += ni[1]
                 a0 += b0
                 a1 += b1
-                _, _, x0, x1, x2, x3, x4, x5 = s
+                x, y, x0, x1, x2, x3, x4, x5 = s
                 n2 = p21 * x1 + p22 * x2 + p23 * x3 + g2 * a0
                 n4 = p44 * x4 + p45 * x5 + g4 * a1
-                s[0] += half * (x2 * cos(x4) + n2 * cos(n4))
-                s[1] += half * (x2 * sin(x4) + n2 * sin(n4))
-                s[2] = p00 * x0 + p01 * x1 + p02 * x2 + p03 * x3 + g0 * a0
-                s[3] = p11 * x1 + p12 * x2 + p13 * x3 + g1 * a0
-                s[4] = n2
-                s[5] = p31 * x1 + p32 * x2 + p33 * x3 + g3 * a0
-                s[6] = n4
-                s[7] = p55 * x5 + g5 * a1
+                new.append([
+                    x + half * (x2 * cos(x4) + n2 * cos(n4)),
+                    y + half * (x2 * sin(x4) + n2 * sin(n4)),
+                    p00 * x0 + p01 * x1 + p02 * x2 + p03 * x3 + g0 * a0,
+                    p11 * x1 + p12 * x2 + p13 * x3 + g1 * a0,
+                    n2,
+                    p31 * x1 + p32 * x2 + p33 * x3 + g3 * a0,
+                    n4,
+                    p55 * x5 + g5 * a1,
+                ])  # fmt: skip
+            S = new
         self.S = np.array(S)
+        self._rows, self._rows_of = S, self.S
         return S
 
     def _rk4(self, applied: np.ndarray, dt: float) -> np.ndarray:
@@ -366,6 +390,7 @@ class World:
         if np.abs(theta).max() <= self.config.fall_angle:
             return  # the common case, in one reduction
         tilted = (np.abs(theta) > self.config.fall_angle) & ~self.fallen
+        self._rows_of = None  # the array may change in place
         for i in np.flatnonzero(tilted):
             self.fallen[i] = True
             self.S[i, 4:6] = 0.0
@@ -388,40 +413,35 @@ class World:
         np.fill_diagonal(c_rob, np.inf)
         return c_obs, c_rob
 
-    def _clearances_scalar(
-        self, pos: list | None = None
-    ) -> tuple[list[list[float]], list[list[float]]]:
-        """:meth:`clearances` on Python floats, at ``pos`` (default: the positions now)."""
-        if pos is None:
-            pos = self.S[:, :2].tolist()
-        r = self._r_list
-        n = len(pos)
-        c_obs = self.surroundings.clearances_scalar(pos, r)
-        c_rob = [[math.inf] * n for _ in range(n)]
-        hypot = math.hypot
-        for i in range(n):
-            xi, yi = pos[i]
-            ri, row = r[i], c_rob[i]
-            for j in range(i + 1, n):
-                xj, yj = pos[j]
-                row[j] = c_rob[j][i] = hypot(xi - xj, yi - yj) - ri - r[j]
-        return c_obs, c_rob
-
     def last_clearances(self) -> tuple[np.ndarray, np.ndarray]:
         """The clearances computed for the current state (no recomputation): robot-object
         (n, q + m: obstacles, then walls) and robot-robot (n, n)."""
         if self._c_arrays is None:
+            self._whole()
             n, k = len(self.S), self.surroundings.q + self.surroundings.m
             self._c_arrays = (np.array(self._c_obs, dtype=float).reshape(n, k),
                               np.array(self._c_rob, dtype=float).reshape(n, n))  # fmt: skip
         return self._c_arrays
 
-    def _measure(self, pos: list | None = None) -> tuple[float, float]:
-        """Compute and cache the clearances; their minima (objects, robots). ``pos``: the
-        positions now as Python floats, when the caller has them (the scalar step)."""
+    def _whole(self) -> None:
+        """The scalar step's whole tables of the current state, where it kept only their
+        minima (the same floats as computed at that step)."""
+        if self._c_stale:
+            self._c_obs, self._c_rob = self._float.full(self.S[:, :2].tolist())
+            self._c_stale = False
+
+    def _measure(self, rows: list[list[float]] | None = None) -> tuple[float, float]:
+        """Compute and cache the clearances; their minima (objects, robots). ``rows``: the
+        states now as Python floats, when the caller has them (the scalar step): then,
+        between range-sensor scans, only the minima are computed (:mod:`plant.clearances`)
+        and the tables when asked for."""
         if self.scalar:
-            c_obs, c_rob = self._clearances_scalar(pos)
-            self._c_obs, self._c_rob, self._c_arrays = c_obs, c_rob, None
+            if rows is not None and self.tick % self.config.detect_every:
+                self._c_stale, self._c_arrays = True, None
+                return self._float.minima(rows)
+            pos = self.S[:, :2].tolist() if rows is None else [(s[0], s[1]) for s in rows]
+            c_obs, c_rob = self._float.full(pos)
+            self._c_obs, self._c_rob, self._c_arrays, self._c_stale = c_obs, c_rob, None, False
             # Every row has the q + m objects; the minimum of the row minima is exact.
             lo_obs = min(map(min, c_obs)) if c_obs and c_obs[0] else math.inf
             lo_rob = min(map(min, c_rob)) if len(c_rob) > 1 else math.inf
@@ -433,19 +453,21 @@ class World:
             lo_rob = float(a_rob.min()) if len(a_rob) > 1 else math.inf
         return lo_obs, lo_rob
 
-    def _update_contacts(self, before: np.ndarray | None, pos: list | None = None) -> bool:
-        """Resolve the contacts of the step that started at ``before`` (positions), count the
-        new ones, and keep the clearances. The broad phase is the clearances themselves:
-        nothing overlapping and nothing touching, the resolver is not called. ``pos``: the
-        positions now as Python floats, when the caller has them. True: the resolver ran
-        (the state changed)."""
+    def _update_contacts(
+        self, before: np.ndarray | None, rows: list[list[float]] | None = None
+    ) -> bool:
+        """Resolve the contacts of the step that started at ``before`` (positions first: its
+        states or positions), count the new ones, and keep the clearances. The broad phase
+        is the clearances themselves: nothing overlapping and nothing touching, the resolver
+        is not called. ``rows``: the states now as Python floats, when the caller has them.
+        True: the resolver ran (the state changed)."""
         st = self.stats
-        lo_obs, lo_rob = self._measure(pos)
+        lo_obs, lo_rob = self._measure(rows)
         resolved = False
         if before is None:
             self._initial_overlaps(lo_obs, lo_rob)
         elif lo_obs < 0 or lo_rob < 0 or self.contacts.touching:
-            self._resolve(before)
+            self._resolve(before[:, :2])
             lo_obs, lo_rob = self._measure()
             resolved = True
         self.last_minima = (lo_obs, lo_rob)  # of last_clearances(): robot-object, robot-robot
@@ -460,6 +482,7 @@ class World:
         """plant.contacts on this step: positions out of every overlap, wheel speeds without
         the closing part, wheel travel with the displacement removed; new contacts counted."""
         S, sur = self.S, self.surroundings
+        self._rows_of = None  # changed in place
         res = self.contacts.resolve(before, S[:, :2], S[:, 6], S[:, 4], sur.discs,
                                     sur.velocities, self.fallen)  # fmt: skip
         S[:, :2] = res.positions
@@ -495,14 +518,18 @@ class World:
         """Objects inside robot i's detection range (R + r_ob from their centre, eq. 7; a
         wall: its surface within R, reported at its closest point) and the other robots."""
         R = float(self.config.detection_radii[i])
-        c_obs, c_rob = self.last_clearances()
+        if self.scalar:
+            self._whole()
+            row, robots = self._c_obs[i], self._c_rob[i]
+        else:
+            c_obs, c_rob = self.last_clearances()
+            row, robots = c_obs[i].tolist(), c_rob[i].tolist()
         r = self._r_list
         x, y = self.S[i, 0], self.S[i, 1]
         # Clearances cached by _update_contacts: centre distance = clearance + r_i + r_ob.
-        row = self._c_obs[i] if self.scalar else c_obs[i].tolist()
         rows = self.surroundings.detect(x, y, R, r[i], row)
         fallen, inert = self.fallen, self.firmware.active
-        for j, c in enumerate(c_rob[i].tolist()):
+        for j, c in enumerate(robots):
             if j != i and c + r[i] <= R:
                 kind = FALLEN_ROBOT if fallen[j] else INERT_ROBOT if inert[j] else ROBOT
                 rows.append((kind, j, self.S[j, 0], self.S[j, 1], r[j]))
