@@ -127,18 +127,26 @@ class Inbox(Generic[T]):
         hands a reading over and ticks at once). An empty inbox and a perfect link without
         latency (the common case) take a short path with the same counts and result;
         anything else is the two calls."""
-        s = self._sources.get(src)
+        if self.deliver_now(src, tick, t_send, now):
+            return [(src, item)]
+        self.offer(src, tick, t_send, item)
+        return self.release(now)
+
+    def deliver_now(self, src: str, tick: int, t_send: float, now: float) -> bool:
+        """Count a message of ``tick`` as delivered at once, as :meth:`offer` then
+        :meth:`release` at ``now`` would: on a perfect link without latency into an empty
+        inbox that nobody waits on, for a tick due by ``now`` (the caller hands it on). False:
+        nothing was done (offer it). For the receiver's own thread (in process)."""
+        s = self._sources.get(src) or self._source(src)
         if (
-            s is None
-            or not s.perfect
+            not s.perfect
             or self._latency_ticks
             or self._heap
             or self._now
             or self._waiting
             or tick > math.ceil(now / self.period - _EPS)
         ):
-            self.offer(src, tick, t_send, item)
-            return self.release(now)
+            return False
         with self._lock:
             st = s.stats
             st.sent += 1
@@ -147,7 +155,7 @@ class Inbox(Generic[T]):
                 s.raw_tick = tick
             st.delivered += 1
             st.delays.append(tick * self.period - t_send)
-        return [(src, item)]
+        return True
 
     def _arrived(self, src: str, tick: int) -> None:
         """Wake the waiters if ``src`` at ``tick`` was the last source one of them missed."""

@@ -65,7 +65,7 @@ class Team:
         for reading in plant.readings(self.membership.roster):
             i = reading.agent_id
             cmd, share = loops[i].offer_and_tick(reading)
-            plant.offer_command(cmd)
+            plant.take_command(cmd)
             if share is not None:
                 for j, other in loops.items():
                     if j != i:

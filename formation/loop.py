@@ -209,6 +209,8 @@ class PlantLoop:
         self._detections = tm.DetectionOnsets(config.detect_every) if tel is not None else None
         self._n_events = 0
         self._roster_ids: tuple[Roster | None, list[int]] = (None, [])
+        # Which robots' commands arrived for the next step (take_command fills it at once).
+        self._fresh = [False] * self.n
 
     def readings(self, roster: Roster, to: Iterable[int] | None = None) -> list[SensorReading]:
         """The readings of the current state for robots ``to`` (default: the roster)."""
@@ -224,21 +226,41 @@ class PlantLoop:
         fallen = obs.fallen.tolist()
         det, walls = obs.detections, obs.walls
         out = []
+        tick, t, new = obs.tick, obs.t, tuple.__new__  # new: a NamedTuple without its __new__
         for i in agents:
             rows = tuple(map(tuple, det[i].tolist())) if len(det[i]) else ()
             seen = tuple(map(tuple, walls[i].tolist())) if walls and len(walls[i]) else ()
-            out.append(SensorReading(obs.tick, obs.t, i, fallen[i], tuple(states[i]), rows, roster,
-                                     seen))  # fmt: skip
+            out.append(new(SensorReading, (tick, t, i, fallen[i], tuple(states[i]), rows, roster,
+                                           seen)))  # fmt: skip
         return out
 
     def offer_command(self, cmd: WheelCommand) -> None:
         """A command as it arrives (any thread)."""
         self.commands.offer(str(cmd.agent_id), cmd.tick, cmd.t, cmd)
 
+    def take_command(self, cmd: WheelCommand) -> None:
+        """:meth:`offer_command` in the thread that steps (the in-process runner): a command
+        the inbox would release at this step (a perfect link, nothing else waiting) is applied
+        at once, as :meth:`step` applies it (a robot's commands are applied in their order
+        whatever other robots' do)."""
+        if self.commands.deliver_now(str(cmd.agent_id), cmd.tick, cmd.t, self.obs.t):
+            self._apply(cmd)
+        else:
+            self.offer_command(cmd)
+
+    def _apply(self, cmd: WheelCommand) -> None:
+        i = cmd.agent_id
+        if cmd.tick > self.newest[i]:
+            self.newest[i] = cmd.tick
+            if not cmd.hold:
+                a, b = cmd.torques
+                self.torques[i] = (float(a), float(b))  # what the (n, 2) array stored
+                self._fresh[i] = True
+
     def step(self) -> Observation:
         """Apply the commands delivered by now, and step the world one control period."""
         obs = self.obs
-        fresh = [False] * self.n
+        fresh = self._fresh
         newest, torques = self.newest, self.torques
         for _, cmd in self.commands.release(obs.t):
             i = cmd.agent_id
@@ -255,6 +277,7 @@ class PlantLoop:
         if self.tel is not None:
             self._telemetry(obs)
         self.obs = self.world.step(torques, fresh)
+        self._fresh = [False] * self.n
         # Per robot on Python floats: numpy calls on 3-row arrays cost more than they do.
         tilt_max, torque_sq = self.tilt_max, self.torque_sq
         rows = self.obs.rows if self.obs.rows is not None else self.obs.states.tolist()

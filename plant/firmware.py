@@ -43,6 +43,9 @@ class Firmware:
     def update(self, fresh: np.ndarray | list[bool], t: float) -> list[int]:
         """Note the robots whose command arrived for the step at ``t`` (``fresh``, per
         robot); return the robots the firmware takes over or hands back at this step."""
+        if not self.any_active and isinstance(fresh, list) and all(fresh):
+            self.last_command_t = [t] * len(fresh)  # the loop below when every command came
+            return []
         switched = []
         limit = t - self.config.timeout_s - 1e-9
         last, active = self.last_command_t, self.active
