@@ -15,6 +15,7 @@ values as ``min`` over the table gives. Robot-robot pairs are all computed (a fe
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 from plant.obstacles import Surroundings
 
@@ -31,14 +32,15 @@ class FloatClearances:
         self.sur = sur
         self.r = r
         n = len(r)
-        moving = {k for k, _ in sur.moving_obstacles}
         self.cols = sur.q + sur.m
-        self._moving = sorted(moving)
-        self._still = [k for k in range(self.cols) if k not in moving]
-        # Per robot: where its row of still objects was computed, and that row as
-        # (clearance, column) in ascending order (the broad phase reads the nearest first).
-        self._at: list[tuple[float, float]] = [(math.inf, math.inf)] * n
-        self._near: list[list[tuple[float, int]]] = [[] for _ in range(n)]
+        self._moving = sorted(k for k, _ in sur.moving_obstacles)
+        # Robot pairs (i, j > i) in row-major order: the order of first occurrences in c_rob.
+        self._pairs = [(i, j, r[i], r[j]) for i in range(n) for j in range(i + 1, n)]
+        # Per robot: where its row was computed, that row (a moving obstacle's entry inf: it
+        # is computed every time) and its minimum.
+        self._at: list[Sequence[float]] = [(math.inf, math.inf)] * n
+        self._ref: list[list[float]] = [[] for _ in range(n)]
+        self._low = [math.inf] * n
 
     def full(self, pos: list) -> tuple[list[list[float]], list[list[float]]]:
         """Every clearance: robot-object (n, q + m) and robot-robot (n, n), inf on the
@@ -54,87 +56,70 @@ class FloatClearances:
             for j in range(i + 1, n):
                 xj, yj = pos[j]
                 row[j] = c_rob[j][i] = hypot(xi - xj, yi - yj) - ri - r[j]
-        still = self._still
         for i in range(n):
-            row = c_obs[i]
-            self._at[i] = pos[i]
-            self._near[i] = sorted([(row[k], k) for k in still])
+            self._keep(i, pos[i], c_obs[i])
         return c_obs, c_rob
+
+    def _keep(self, i: int, at: Sequence[float], row: list[float]) -> None:
+        if self._moving:
+            row = row[:]
+            for k in self._moving:
+                row[k] = math.inf
+        self._at[i], self._ref[i] = at, row
+        self._low[i] = min(row) if row else math.inf
 
     def minima(self, rows: list[list[float]]) -> tuple[float, float]:
         """min(map(min, c_obs)) and min(map(min, c_rob)) of :meth:`full` at the positions of
         ``rows`` (the states, x and y first), from the pairs that can reach the minimum."""
-        return self._min_objects(rows), self._min_robots(rows)
-
-    def _min_robots(self, rows: list[list[float]]) -> float:
-        # The upper triangle in row-major order: the order of first occurrences in c_rob.
-        r, hypot = self.r, math.hypot
-        n = len(rows)
         lo = math.inf
-        for i in range(n - 1):
-            si = rows[i]
-            xi, yi = si[0], si[1]
-            ri = r[i]
-            for j in range(i + 1, n):
-                sj = rows[j]
-                c = hypot(xi - sj[0], yi - sj[1]) - ri - r[j]
-                if c < lo:
-                    lo = c
-        return lo
+        hypot = math.hypot
+        for i, j, ri, rj in self._pairs:
+            a, b = rows[i], rows[j]
+            c = hypot(a[0] - b[0], a[1] - b[1]) - ri - rj
+            if c < lo:
+                lo = c
+        return (self._min_objects(rows) if self.cols else math.inf), lo
 
     def _min_objects(self, rows: list[list[float]]) -> float:
-        if not self.cols:
-            return math.inf
-        hypot, r, near = math.hypot, self.r, self._near
-        moving = self._moving
-        at = self._at
-        moved = []
+        hypot, at, low, moving = math.hypot, self._at, self._low, self._moving
         # An upper bound of the minimum: a still object's clearance now is within the robot's
-        # displacement of its clearance then; a moving one's is computed.
+        # displacement of its clearance then; a moving one's is computed now.
+        moved = []
         upper = math.inf
-        now: dict[tuple[int, int], float] = {}
         for i, s in enumerate(rows):
-            x, y = s[0], s[1]
-            ax, ay = at[i]
-            d = hypot(x - ax, y - ay)
+            a = at[i]
+            d = hypot(s[0] - a[0], s[1] - a[1])
             if not d <= _REFRESH:  # far, or never computed (inf, nan)
-                self._refresh(i, x, y)
+                self._keep(i, (s[0], s[1]), self.sur.clearances_scalar([s[:2]], [self.r[i]])[0])
                 d = 0.0
             moved.append(d)
-            row = near[i]
-            if row:
-                bound = row[0][0] + d + _SLACK
-                if bound < upper:
-                    upper = bound
-            for k in moving:
-                c = now[i, k] = self._exact(i, k, x, y)
-                if c < upper:
-                    upper = c
+            if low[i] + d < upper:
+                upper = low[i] + d
+        now: dict[tuple[int, int], float] = {}
+        if moving:
+            for i, s in enumerate(rows):
+                for k in moving:
+                    c = now[i, k] = self._exact(i, k, s[0], s[1])
+                    if c < upper:
+                        upper = c
         # Every pair that can be at or below the upper bound, in row-major order.
+        upper += _SLACK
         lo = math.inf
         for i, s in enumerate(rows):
             reach = upper + moved[i] + _SLACK
-            cols = []
-            for c, k in near[i]:
-                if c > reach:
-                    break
-                cols.append(k)
-            if moving:
-                cols = sorted(cols + moving)
-            elif len(cols) > 1:
-                cols.sort()
+            if low[i] > reach:
+                if not moving:
+                    continue
+                cols = moving
+            else:
+                cols = [k for k, c in enumerate(self._ref[i]) if c <= reach]
+                if moving:
+                    cols = sorted(cols + moving)
             for k in cols:
-                c = now.get((i, k))
-                if c is None:
-                    c = self._exact(i, k, s[0], s[1])
+                c = now[i, k] if (i, k) in now else self._exact(i, k, s[0], s[1])
                 if c < lo:
                     lo = c
         return lo
-
-    def _refresh(self, i: int, x: float, y: float) -> None:
-        row = self.sur.clearances_scalar([(x, y)], [self.r[i]])[0]
-        self._at[i] = (x, y)
-        self._near[i] = sorted([(row[k], k) for k in self._still])
 
     def _exact(self, i: int, k: int, x: float, y: float) -> float:
         """c_obs[i][k] at (x, y): the expression of Surroundings.clearances_scalar."""
