@@ -100,27 +100,36 @@ class Inbox(Generic[T]):
     def offer(self, src: str, tick: int, t_send: float, item: T) -> None:
         """A message as it arrives: faults decide if and when it is delivered."""
         with self._lock:
-            s = self._sources.get(src) or self._source(src)
-            if s.perfect:
-                s.stats.sent += 1
-                due_tick = tick + self._latency_ticks
-                self._now.append((due_tick, t_send, src, 2 * s.seq, item))
-                if due_tick > self._now_max:
-                    self._now_max = due_tick
-                if due_tick < self._now_min:
-                    self._now_min = due_tick
-            else:
-                times = self.injector.on_send(src, self.dst, t_send)
-                for copy, due in enumerate(times):
-                    due_tick = self._due_tick(max(due, t_send + self.min_latency))
-                    heapq.heappush(self._heap, (due_tick, t_send, src, 2 * s.seq + copy, item))
-                if len(times) != 1:
-                    self._record_fault(src, t_send, bool(times))
-            s.seq += 1
-            if tick > s.raw_tick:
-                s.raw_tick = tick
-            if self._waiting:
-                self._arrived(src, tick)
+            self._take(src, tick, t_send, item)
+
+    def offer_local(self, src: str, tick: int, t_send: float, item: T) -> None:
+        """:meth:`offer` where no other thread offers or releases (the in-process runner):
+        the same, without taking the lock."""
+        self._take(src, tick, t_send, item)
+
+    def _take(self, src: str, tick: int, t_send: float, item: T) -> None:
+        """The body of :meth:`offer` (the lock held, or not needed)."""
+        s = self._sources.get(src) or self._source(src)
+        if s.perfect:
+            s.stats.sent += 1
+            due_tick = tick + self._latency_ticks
+            self._now.append((due_tick, t_send, src, 2 * s.seq, item))
+            if due_tick > self._now_max:
+                self._now_max = due_tick
+            if due_tick < self._now_min:
+                self._now_min = due_tick
+        else:
+            times = self.injector.on_send(src, self.dst, t_send)
+            for copy, due in enumerate(times):
+                due_tick = self._due_tick(max(due, t_send + self.min_latency))
+                heapq.heappush(self._heap, (due_tick, t_send, src, 2 * s.seq + copy, item))
+            if len(times) != 1:
+                self._record_fault(src, t_send, bool(times))
+        s.seq += 1
+        if tick > s.raw_tick:
+            s.raw_tick = tick
+        if self._waiting:
+            self._arrived(src, tick)
 
     def offer_release(self, src: str, tick: int, t_send: float, item: T, now: float) -> list:
         """:meth:`offer` then :meth:`release` at ``now``, in one call (the in-process runner
@@ -136,25 +145,21 @@ class Inbox(Generic[T]):
         """Count a message of ``tick`` as delivered at once, as :meth:`offer` then
         :meth:`release` at ``now`` would: on a perfect link without latency into an empty
         inbox that nobody waits on, for a tick due by ``now`` (the caller hands it on). False:
-        nothing was done (offer it). For the receiver's own thread (in process)."""
+        nothing was done (offer it). Only where no other thread offers or releases (the
+        in-process runner): it takes no lock."""
         s = self._sources.get(src) or self._source(src)
-        if (
-            not s.perfect
-            or self._latency_ticks
-            or self._heap
-            or self._now
-            or self._waiting
-            or tick > math.ceil(now / self.period - _EPS)
-        ):
+        if not s.perfect or self._heap or self._now or self._waiting or self._latency_ticks:
             return False
-        with self._lock:
-            st = s.stats
-            st.sent += 1
-            s.seq += 1
-            if tick > s.raw_tick:
-                s.raw_tick = tick
-            st.delivered += 1
-            st.delays.append(tick * self.period - t_send)
+        period = self.period
+        if tick > math.ceil(now / period - _EPS):
+            return False
+        st = s.stats
+        st.sent += 1
+        st.delivered += 1
+        s.seq += 1
+        if tick > s.raw_tick:
+            s.raw_tick = tick
+        st.delays.append(tick * period - t_send)
         return True
 
     def _arrived(self, src: str, tick: int) -> None:

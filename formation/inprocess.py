@@ -40,7 +40,7 @@ class Team:
         tel = Telemetrist(f"agent/{i}", self.sink) if self.sink is not None else None
         sc = self.scenario
         return AgentLoop(sc.agents[i], sc.fault_config, self.fault_seed, incarnation, joined, tel,
-                         silent_windows(self.events, sc.formation_every))  # fmt: skip
+                         silent_windows(self.events, sc.formation_every), local=True)  # fmt: skip
 
     def process_event(self, ev: ProcessEvent) -> None:
         """A scheduled crash, restart, pause or resume at the start of its tick (a paused

@@ -243,18 +243,14 @@ class PlantLoop:
         the inbox would release at this step (a perfect link, nothing else waiting) is applied
         at once, as :meth:`step` applies it (a robot's commands are applied in their order
         whatever other robots' do)."""
-        if self.commands.deliver_now(str(cmd.agent_id), cmd.tick, cmd.t, self.obs.t):
-            self._apply(cmd)
-        else:
-            self.offer_command(cmd)
-
-    def _apply(self, cmd: WheelCommand) -> None:
-        i = cmd.agent_id
-        if cmd.tick > self.newest[i]:
-            self.newest[i] = cmd.tick
+        i, k = cmd.agent_id, cmd.tick
+        if not self.commands.deliver_now(str(i), k, cmd.t, self.obs.t):
+            self.commands.offer_local(str(i), k, cmd.t, cmd)
+        elif k > self.newest[i]:  # step's loop, for this command
+            self.newest[i] = k
             if not cmd.hold:
                 a, b = cmd.torques
-                self.torques[i] = (float(a), float(b))  # what the (n, 2) array stored
+                self.torques[i] = (float(a), float(b))
                 self._fresh[i] = True
 
     def step(self) -> Observation:
@@ -363,7 +359,8 @@ class AgentLoop:
     def __init__(self, cfg: AgentConfig, faults: FaultConfig, fault_seed: int,
                  incarnation: int = 0, joined_tick: int = 0,
                  tel: tm.Telemetrist | None = None,
-                 silent: dict[int, list[tuple[int, int]]] | None = None) -> None:  # fmt: skip
+                 silent: dict[int, list[tuple[int, int]]] | None = None,
+                 local: bool = False) -> None:  # fmt: skip
         self.cfg = cfg
         self.id = cfg.agent_id
         self.period = cfg.control_period
@@ -390,6 +387,8 @@ class AgentLoop:
         self._roster: Roster | None = None
         self._members: frozenset[int] = frozenset()
         self._range_stats: dict[int, LinkStats] = {}  # per sender: shares beyond the range
+        # ``local``: nothing but the caller's thread offers to its inboxes (in process).
+        self._offer_share = self.shares.offer_local if local else self.shares.offer
 
     def offer_reading(self, reading: SensorReading) -> None:
         """A reading as it arrives (any thread)."""
@@ -413,7 +412,7 @@ class AgentLoop:
         ):
             self.counters.shares_discarded += 1
             return
-        self.shares.offer(str(share.agent_id), k, share.t, share)
+        self._offer_share(str(share.agent_id), k, share.t, share)
 
     def tick(self, raw: SensorReading) -> tuple[WheelCommand, NeighbourShare | None]:
         """The command (and share) for the tick of ``raw``, the plant's reading of it.
