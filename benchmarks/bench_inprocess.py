@@ -6,8 +6,9 @@ machine's load drifts over all of them alike, in a fresh interpreter each:
 * ``parts``: the CPU (thread time) of one tick of a scenario (``--parts``, default the
   paper's with LQR) split into its stages (plant readings, offering them, the agents'
   ``RobotAgent.step``, their ``RobotAgent.receive`` of shares, the rest of
-  ``AgentLoop.tick``, commands and shares offered, ``PlantLoop.step`` around the world,
-  ``World.step``), in us per tick;
+  ``AgentLoop.tick``, commands and shares offered (a command as the in-process runner hands it
+  over: ``PlantLoop.take_command`` where the checkout has it), ``PlantLoop.step`` around the
+  world, ``World.step``), in us per tick;
 * ``rates``: the real-time factor of ``run_inprocess`` per case ``NAME:CONTROLLER:S``
   (``NAME`` a scenario, or ``teamN``: scenarios/swarm50.toml with ``team.count = N``),
   by CPU time (what the code costs) and by wall time (what the loaded machine gave),
@@ -69,6 +70,7 @@ clock = time.thread_time_ns
 acc = dict.fromkeys(("readings", "offer reading", "agent step", "agent receive", "agent loop rest",
                      "offer command", "offer shares", "plant loop rest", "world step"), 0)
 plant, loops = team.plant, team.loops
+take = getattr(plant, "take_command", plant.offer_command)  # the runner's hand-over, where there is one
 def timed(fn, key):
     def run(*a, **k):
         t0 = clock(); out = fn(*a, **k); acc[key] += clock() - t0
@@ -87,7 +89,7 @@ for k in range(sc.ticks):
         loop = loops[reading.agent_id]
         t0 = clock(); loop.offer_reading(reading); t1 = clock()
         cmd, share = loop.tick(reading); t2 = clock()
-        plant.offer_command(cmd); t3 = clock()
+        take(cmd); t3 = clock()
         if share is not None:
             for j, other in loops.items():
                 if j != reading.agent_id:

@@ -37,7 +37,9 @@ class Surroundings:
         motions = tuple(motions) or (None,) * self.q
         if len(motions) != self.q:
             raise ValueError(f"{len(motions)} obstacle motions for {self.q} obstacles")
-        self.moving_obstacles = [(k, m) for k, m in enumerate(motions) if m is not None and m.moving]
+        self.moving_obstacles = [
+            (k, m) for k, m in enumerate(motions) if m is not None and m.moving
+        ]
         self.moving = bool(self.moving_obstacles)
         self.radii = obs[:, 2].copy()
         self.walls, self.thickness = as_walls(walls, np.asarray(thickness, dtype=float))

@@ -272,3 +272,43 @@ def test_a_large_teams_detections_equal_the_per_robot_ones():
     assert sum(len(d) for d in mine) > n  # robots and objects were seen
     for a, b in zip(mine, theirs, strict=True):
         assert a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+def test_the_broad_phase_minima_are_the_whole_tables_minima():
+    """Between range-sensor scans the scalar step computes only the pairs that can hold the
+    minimum (plant.clearances): the same floats as the minima over the whole tables, with
+    still and moving obstacles and walls, robots moving far between scans."""
+    from model.trajectory import Motion
+    from plant.clearances import FloatClearances
+    from plant.obstacles import Surroundings
+
+    rng = np.random.default_rng(11)
+    for moving in (False, True):
+        motions = (None, Motion.along([[1.0, -2.0], [1.0, 2.0]], 0.5, "reverse")) if moving else ()
+        sur = Surroundings(np.array([[0.0, 3.0, 1.0], [1.0, -2.0, 0.3]]), motions,
+                           np.array([[-3.0, -1.2, 3.0, -1.2]]), np.array([0.2]))  # fmt: skip
+        r = [0.5, 0.4, 0.3]
+        fc, whole = FloatClearances(sur, r), FloatClearances(sur, r)
+        pos = rng.uniform(-4, 4, (3, 2))
+        fc.full(pos.tolist())
+        for k in range(2000):
+            pos += rng.normal(scale=0.05 if k % 300 else 2.0, size=(3, 2))  # now and then a jump
+            sur.move_to(0.01 * k)
+            rows = [[x, y, 0.0] for x, y in pos.tolist()]
+            c_obs, c_rob = whole.full(pos.tolist())
+            lo_obs, lo_rob = fc.minima(rows)
+            assert lo_obs == min(map(min, c_obs)) and lo_rob == min(map(min, c_rob))
+            if k % 10 == 0:
+                fc.full(pos.tolist())  # a scan: the rows are taken anew
+
+
+def test_noise_drawn_in_batches_is_the_stream_drawn_sample_by_sample():
+    std = np.sqrt(np.array([1e-4, 4e-4]) / 0.01)
+    noise = BandLimitedNoise(np.array([1e-4, 4e-4]), 0.01, np.random.default_rng(3), 3)
+    rng = np.random.default_rng(3)
+    for k in range(300):  # past several batches; floats and arrays alike
+        t = k * 0.005
+        rows = noise.rows(t)
+        if k % 2 == 0:
+            expected = rng.standard_normal((3, 2)) * std
+        assert noise(t).tobytes() == expected.tobytes() and rows == expected.tolist()
