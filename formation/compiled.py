@@ -42,8 +42,8 @@ HOOK_MODULE = "formation_compiled_hook"  # this file, as the start-up hook loads
 HOT_MODULES = (
     "agents.agent", "agents.channels", "agents.dob", "agents.l1", "agents.motion",
     "agents.navigation", "agents.protocol", "agents.safe_motion", "agents.safety", "agents.stall",
-    "bus.delivery", "formation.loop", "model.robot", "plant.firmware", "plant.obstacles",
-    "plant.uncertainty", "plant.world",
+    "bus.delivery", "formation.loop", "model.robot", "plant.clearances", "plant.firmware",
+    "plant.obstacles", "plant.uncertainty", "plant.world",
 )  # fmt: skip
 # The sources a build type-checks (mypyc compiles with mypy's view of every import).
 SOURCE_PACKAGES = ("agents", "bus", "dashboards", "formation", "model", "plant")
