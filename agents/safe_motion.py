@@ -126,6 +126,11 @@ class SafeMotion:
         return self.filter is not None or self.navigator is not None
 
     @property
+    def giving_way(self) -> bool:
+        """The last plan gave way to a robot met face to face (agents/standoff.py)."""
+        return self.standoff is not None and self.standoff.acting
+
+    @property
     def stalls(self) -> list:
         return self.navigator.stalls if self.navigator is not None else []
 

@@ -68,6 +68,7 @@ def row(name: str, sc, s: dict, h: dict, wall: float) -> dict:
         "relaxed": len(s["safety_filter"]["relaxed"]),  # episodes (formation.summary)
         "relaxed_obstacles": sum(e["obstacles"] for e in s["safety_filter"]["relaxed"]),
         "boxed": len(s["safety_filter"]["boxed"]),
+        "gave_way": len(s["safety_filter"]["gave_way"]),
         "falls": s["fallen"],
         "final_error_m": s["formation_error_m"]["final"],
         "min_clearance_m": s["min_clearance_m"],

@@ -40,6 +40,9 @@ class AgentSample(NamedTuple):
     # relaxed, 2 obstacle barriers too (the least-violating command: a contact may follow).
     relaxed: int = 0
     boxed: bool = False  # it said it is boxed in between robots (NeighbourShare.boxed)
+    giving_way: bool = (
+        False  # it was giving way to a robot it met face to face (agents/standoff.py)
+    )
 
 
 @dataclass
@@ -58,9 +61,10 @@ class RunHistory:
     team: list[np.ndarray] = field(default_factory=list)  # (n,) team size each agent sees, 0: down
     relaxed: list[np.ndarray] = field(default_factory=list)  # (n,) AgentSample.relaxed
     boxed: list[np.ndarray] = field(default_factory=list)  # (n,) AgentSample.boxed
+    giving_way: list[np.ndarray] = field(default_factory=list)  # (n,) AgentSample.giving_way
 
     def add(self, t, positions, headings, slots, errors, formations, target, tilt,
-            team=None, relaxed=None, boxed=None) -> None:  # fmt: skip
+            team=None, relaxed=None, boxed=None, giving_way=None) -> None:  # fmt: skip
         self.t.append(float(t))
         self.positions.append(np.array(positions, dtype=float))
         self.headings.append(np.array(headings, dtype=float))
@@ -75,6 +79,9 @@ class RunHistory:
             np.zeros(n, dtype=int) if relaxed is None else np.array(relaxed, dtype=int)
         )
         self.boxed.append(np.zeros(n, dtype=bool) if boxed is None else np.array(boxed, dtype=bool))
+        self.giving_way.append(
+            np.zeros(n, dtype=bool) if giving_way is None else np.array(giving_way, dtype=bool)
+        )
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {
@@ -89,6 +96,7 @@ class RunHistory:
             "team_size": np.array(self.team, dtype=int).reshape(-1, self.n_agents),
             "relaxed": np.array(self.relaxed, dtype=int).reshape(-1, self.n_agents),
             "boxed": np.array(self.boxed, dtype=bool).reshape(-1, self.n_agents),
+            "giving_way": np.array(self.giving_way, dtype=bool).reshape(-1, self.n_agents),
         }
 
     def save(self, path: str | os.PathLike[str]) -> None:
@@ -132,6 +140,7 @@ def build(
             [s.team if s else 0 for s in got],
             [s.relaxed if s else 0 for s in got],
             [s.boxed if s else False for s in got],
+            [s.giving_way if s else False for s in got],
         )
     return h
 

@@ -453,9 +453,10 @@ class AgentLoop:
             fallen = self.reading is not None and self.reading.fallen
             mode = tt.safety
             relaxed = 0 if fallen or mode not in RELAXED_MODES else RELAXED_MODES.index(mode) + 1
-            boxed = not fallen and self.agent.safe.boxed
+            safe = self.agent.safe
+            boxed, giving_way = not fallen and safe.boxed, not fallen and safe.giving_way
             self.samples.append(AgentSample(k, t, tt.offset, self.agent.formation, tt.team, fallen,
-                                            relaxed, boxed))  # fmt: skip
+                                            relaxed, boxed, giving_way))  # fmt: skip
             if self.tel is not None:
                 self._telemetry(k, t)
         return cmd, share

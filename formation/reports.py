@@ -214,20 +214,20 @@ class AgentReport:
 
 def sample_row(s: AgentSample) -> list:
     """An :class:`AgentSample` as its JSON row [tick, t, offset, formation, team, fallen,
-    relaxed, boxed] (a NaN offset as null)."""
+    relaxed, boxed, giving_way] (a NaN offset as null)."""
     return [s.tick, s.t, [_num(v) for v in s.offset], s.formation, s.team, s.fallen, s.relaxed,
-            s.boxed]  # fmt: skip
+            s.boxed, s.giving_way]  # fmt: skip
 
 
 def sample_from_row(row: Any, where: str) -> AgentSample:
     """An :class:`AgentSample` from its JSON row (:func:`sample_row`)."""
-    if not (isinstance(row, list) and len(row) == 8 and isinstance(row[2], list)
+    if not (isinstance(row, list) and len(row) == 9 and isinstance(row[2], list)
             and len(row[2]) == 2 and row[6] in (0, 1, 2)):  # fmt: skip
         raise ReportError(f"{where}: bad sample row")
     try:
         ox, oy = (math.nan if v is None else float(v) for v in row[2])
         return AgentSample(int(row[0]), float(row[1]), (ox, oy), int(row[3]), int(row[4]),
-                           bool(row[5]), int(row[6]), bool(row[7]))  # fmt: skip
+                           bool(row[5]), int(row[6]), bool(row[7]), bool(row[8]))  # fmt: skip
     except (TypeError, ValueError):
         raise ReportError(f"{where}: bad sample row") from None
 

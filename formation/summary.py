@@ -89,12 +89,15 @@ def episodes(t: np.ndarray, flags: np.ndarray) -> list[dict]:
 def filter_events(h: dict) -> dict:
     """When the safety filters could not keep every barrier (AgentSample.relaxed): episodes
     of relaxed robot barriers, and of obstacle barriers too (``obstacles``: a contact may
-    follow); and when robots said they were boxed in between others (NeighbourShare.boxed)."""
+    follow); when robots said they were boxed in between others (NeighbourShare.boxed); and
+    when robots gave way to one they met face to face (agents/standoff.py)."""
     t = h["t"]
     relaxed = [{"t": e["t"], "robot": e["robot"], "duration_s": e["duration_s"],
                 "obstacles": e["worst"] >= 2} for e in episodes(t, h["relaxed"])]  # fmt: skip
-    boxed = [{k: e[k] for k in ("t", "robot", "duration_s")} for e in episodes(t, h["boxed"])]
-    return {"relaxed": relaxed, "boxed": boxed}
+    keys = ("t", "robot", "duration_s")
+    boxed = [{k: e[k] for k in keys} for e in episodes(t, h["boxed"])]
+    gave_way = [{k: e[k] for k in keys} for e in episodes(t, h["giving_way"])]
+    return {"relaxed": relaxed, "boxed": boxed, "gave_way": gave_way}
 
 
 def contacts(events) -> list[dict]:
@@ -197,8 +200,9 @@ def write(summary: dict, path: str | Path) -> None:
 
 
 def _filter_line(events: dict | None) -> list[str]:
-    """One line on the safety filters' relaxed barriers and boxed-in robots, if any."""
-    if not events or not (events["relaxed"] or events["boxed"]):
+    """One line on the safety filters' relaxed barriers, boxed-in robots and robots that
+    gave way, if any."""
+    if not events or not (events["relaxed"] or events["boxed"] or events.get("gave_way")):
         return []
 
     def told(es: list[dict]) -> str:
@@ -208,7 +212,8 @@ def _filter_line(events: dict | None) -> list[str]:
     relaxed = events["relaxed"]
     on_obstacles = sum(e["obstacles"] for e in relaxed)
     return [f"  safety filter: barriers relaxed {told(relaxed)} ({on_obstacles} of them on "
-            f"obstacles); boxed in {told(events['boxed'])}"]  # fmt: skip
+            f"obstacles); boxed in {told(events['boxed'])}; gave way "
+            f"{told(events.get('gave_way', []))}"]  # fmt: skip
 
 
 def _finite(v: object) -> bool:
