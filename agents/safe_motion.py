@@ -5,6 +5,8 @@ unchanged) and hands on
 
     V_nom -> Navigator.step (agents/navigation.py: a way round when the route to the slot
              is blocked or the fields hold the robot back; no deadlock)
+          -> Standoff.step (agents/standoff.py: of two robots stopped face to face, each
+             pushing into the other, one gives way)
           -> SafetyFilter.filter (agents/safety.py: the closest command that keeps every
              barrier; no collision)
 

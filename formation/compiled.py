@@ -41,7 +41,8 @@ HOOK_NAME = "formation_compiled.pth"
 HOOK_MODULE = "formation_compiled_hook"  # this file, as the start-up hook loads it
 HOT_MODULES = (
     "agents.agent", "agents.channels", "agents.dob", "agents.l1", "agents.motion",
-    "agents.navigation", "agents.protocol", "agents.safe_motion", "agents.safety", "agents.stall",
+    "agents.navigation", "agents.protocol", "agents.safe_motion", "agents.safety",
+    "agents.stall", "agents.standoff",
     "bus.delivery", "formation.loop", "model.robot", "plant.clearances", "plant.firmware",
     "plant.obstacles", "plant.uncertainty", "plant.world",
 )  # fmt: skip
