@@ -63,6 +63,35 @@ def test_channels_without_a_fault_of_their_own_are_refused(tmp_path):
     assert good(tmp_path, '[faults]\nchannels = ["sensor"]\nloss = 0.0\n')  # a zero is a value
 
 
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ('[faults]\njitter = "normal"\n', "faults.jitter: does nothing without jitter_ms on the "
+         "channels it acts on (share)"),
+        ('[faults]\nloss = 0.1\nreorder_ms = 80\n', "faults.reorder_ms: does nothing without "
+         "reorder on the channels it acts on (share)"),
+        ('[faults.sensor]\ndelay_ms = 5\njitter = "normal"\n', "faults.sensor.jitter: does "
+         "nothing without jitter_ms on the sensor channel"),
+        ('[[faults.links]]\nsrc = "plant"\ndst = 0\nreorder_ms = 80\n',
+         "faults.links[0].reorder_ms: does nothing without reorder on link plant->0"),
+    ],
+)  # fmt: skip
+def test_a_key_that_only_shapes_another_is_refused_where_that_one_is_zero(tmp_path, text,
+                                                                          message):  # fmt: skip
+    assert bad(tmp_path, text).startswith(message)
+
+
+def test_a_shaping_key_that_acts_somewhere_is_accepted(tmp_path):
+    # [faults]'s jitter kind shapes the sensor channel's jitter_ms (it inherits the kind)
+    sc = good(tmp_path, '[faults]\nchannels = ["sensor"]\njitter = "normal"\n'
+                        "[faults.sensor]\njitter_ms = 10\n")  # fmt: skip
+    assert sc.fault_config.channels["sensor"].jitter == "normal"
+    # and a channel's reorder_ms acts through a link of it that reorders
+    sc = good(tmp_path, "[faults.share]\nreorder_ms = 80\n[[faults.links]]\nsrc = 0\n"
+                        "dst = 1\nreorder = 0.5\n")  # fmt: skip
+    assert sc.fault_config.links[("0", "1")].reorder_delay_s == 0.08
+
+
 def test_a_default_overridden_on_every_channel_it_acts_on_is_refused(tmp_path):
     text = '[faults]\nchannels = ["share", "sensor"]\nloss = 0.1\n'
     over = "[faults.share]\nloss = 0.2\n[faults.sensor]\nloss = 0.3\n"

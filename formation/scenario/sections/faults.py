@@ -109,6 +109,7 @@ def read_faults(t: Table, n_agents: int, duration_s: float, period: float) -> Fa
             per_channel[c] = base
     _defaults_act_on_a_channel(t, channels)
     links = _read_links(t.tables("links"), per_channel, n_agents)
+    _modifiers_act(t, channels, per_channel, links)
     end = _End(duration_s, period)
     partitions = [_read_partition(pt, n_agents, end) for pt in t.tables("partitions")]
     crashes = [_read_crash(ct, n_agents, end) for ct in t.tables("crashes")]
@@ -135,6 +136,40 @@ def _defaults_act_on_a_channel(t: Table, channels: list[str]) -> None:
         if own == channels:
             where = ", ".join(f"faults.{c}.{k}" for c in own)
             raise t.fail(k, f"overridden on every channel it acts on ({where}): it does nothing")
+
+
+# A key that only shapes another one: it does nothing while that one is 0 everywhere it acts.
+_MODIFIES = (("jitter", "jitter_ms", lambda f: f.jitter_s > 0),
+             ("reorder_ms", "reorder", lambda f: f.reorder > 0))  # fmt: skip
+
+
+def _modifiers_act(t: Table, channels: list[str], per_channel: dict[str, LinkFaults],
+                   links: dict[Link, LinkFaults]) -> None:  # fmt: skip
+    """``jitter`` (the kind) without a jitter, ``reorder_ms`` without a reorder probability,
+    where the key acts: refused, naming the table. A channel's table acts on the channel and
+    its links; [faults]'s own on the listed channels that do not set the key themselves; a
+    link's on the link."""
+
+    def acts(channel: str, active) -> bool:
+        return active(per_channel[channel]) or any(
+            active(f) for lk, f in links.items() if channel_of(lk) == channel
+        )
+
+    for key, needs, active in _MODIFIES:
+        for lt in t.tables("links"):
+            lk = link(str(lt.data["src"]), str(lt.data["dst"]))
+            if key in lt.data and not active(links[lk]):
+                raise lt.fail(key, f"does nothing without {needs} on link {link_name(lk)}")
+        for c in CHANNELS:
+            ct = t.data.get(c)
+            if isinstance(ct, dict) and key in ct and not acts(c, active):
+                raise t.table(c).fail(key, f"does nothing without {needs} on the {c} channel")
+        inherit = [
+            c for c in channels if not (isinstance(t.data.get(c), dict) and key in t.data[c])
+        ]
+        if key in t.data and inherit and not any(acts(c, active) for c in inherit):
+            raise t.fail(key, f"does nothing without {needs} on the channels it acts on "
+                         f"({', '.join(inherit)})")  # fmt: skip
 
 
 @dataclass(frozen=True)
