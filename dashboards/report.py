@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import re
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -166,21 +167,26 @@ def read_recording(path: str | Path) -> Recording:
     p = Path(path)
     if not p.exists():
         raise ReportError(f"{p}: no such recording")
-    reader = rrc.RrdReader(p)
     temporal: dict[str, list[pa.Table]] = {}
     static: dict[str, dict[str, Any]] = {}
     chunks = 0
-    for chunk in reader.stream():
-        chunks += 1
-        ent = chunk.entity_path.strip("/")
-        cols = _plain(chunk.to_record_batch())
-        if chunk.is_static:
-            st = static.setdefault(ent, {})
-            for name, col in cols.items():
-                if len(col):
-                    st[name] = col[len(col) - 1].as_py()
-        elif TICK in cols:
-            temporal.setdefault(ent, []).append(pa.table(cols))
+    try:  # a file cut in the middle of a frame, or not a recording, fails here in one line
+        with warnings.catch_warnings():  # no footer (a killed writer): streamed all the same
+            warnings.filterwarnings("ignore", message="RRD file has no footer")
+            reader = rrc.RrdReader(p)
+        for chunk in reader.stream():
+            chunks += 1
+            ent = chunk.entity_path.strip("/")
+            cols = _plain(chunk.to_record_batch())
+            if chunk.is_static:
+                st = static.setdefault(ent, {})
+                for name, col in cols.items():
+                    if len(col):
+                        st[name] = col[len(col) - 1].as_py()
+            elif TICK in cols:
+                temporal.setdefault(ent, []).append(pa.table(cols))
+    except (RuntimeError, ValueError, OSError) as exc:
+        raise ReportError(f"{p}: not a readable recording: {exc}") from None
     entities: dict[str, Entity] = {}
     for ent in sorted(set(temporal) | set(static)):
         table = None

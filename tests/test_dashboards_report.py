@@ -309,3 +309,17 @@ def test_compared_runs_that_differ_get_one_note(runs, tmp_path, monkeypatch) -> 
         "the runs differ in team size: L1 (seed 0) 3 robots, PID (seed 0) 1 robot",
         "the runs differ in scenario: L1 (seed 0) paper, PID (seed 0) solo",
     ]
+
+
+def test_a_recording_cut_in_the_middle_of_a_frame_is_refused_in_one_line(runs, tmp_path, capsys):
+    """Half of a recording's bytes (a copy interrupted, a full disk): Rerun cannot decode its
+    last frame, so nothing of it is read; the report says so in one line, no traceback."""
+    whole = (runs / "l1" / "recording.rrd").read_bytes()
+    cut = tmp_path / "half.rrd"
+    cut.write_bytes(whole[: len(whole) // 2])
+    assert report(str(cut), "--out", str(tmp_path / "figs")) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"formation report: {cut}: not a readable recording")
+    (tmp_path / "junk.rrd").write_text("not a recording\n")
+    assert report(str(tmp_path / "junk.rrd"), "--out", str(tmp_path / "figs")) == 2
+    assert "junk.rrd: not a readable recording" in capsys.readouterr().err
