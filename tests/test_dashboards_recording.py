@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import signal
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -112,7 +113,8 @@ def test_a_killed_recorders_file_is_inspected_and_repaired(killed) -> None:
     insp = inspect_recording(killed)
     assert insp.readable and not insp.has_footer
     assert insp.received == {"plant": {"robot/0": {"batches": 4, "rows": 200}}} and insp.rows == 200
-    with pytest.warns(Warning):  # rerun warns about the missing footer, then scans
+    with warnings.catch_warnings():  # streamed without Rerun's warning about the footer
+        warnings.simplefilter("error")
         ticks = read_recording(killed).entity(Paths.robot(0)).ticks
     assert np.array_equal(ticks, np.arange(200))
     fixed = repair_recording(killed, killed.with_name("fixed.rrd"))
