@@ -24,6 +24,7 @@ from agents.formations import world_points
 from agents.motion import make_controller
 from agents.passage import TrailFollower, predecessor
 from agents.protocol import (
+    TURN_WINDOW_MIN,
     assign,
     assignment_cost,
     avoidance_term,
@@ -32,12 +33,11 @@ from agents.protocol import (
     position_window,
     tracking_term,
 )
-from agents.safe_motion import BRAKE_SPEED
+from agents.safe_motion import BRAKE_SPEED, _interval, clip_along
 from agents.safe_motion import make as make_safe_motion
 from bus.messages import (
     DET_KIND,
     REL_FALLEN,
-    REL_ID,
     REL_T,
     REL_VX,
     REL_VY,
@@ -50,6 +50,8 @@ from bus.messages import (
 )
 from model.discrete import zoh
 from model.robot import P_DOT, PSI, PSI_DOT, THETA, THETA_DOT, P
+
+_new_tuple = tuple.__new__
 
 # Detections that are obstacles for switching and avoidance (eq. 7-8 with the detection radius).
 OBSTACLE_KINDS = (Detected.OBSTACLE, Detected.FALLEN_ROBOT, Detected.INERT_ROBOT, Detected.WALL)
@@ -122,6 +124,12 @@ class RobotAgent:
         self.telemetry = AgentTelemetry()
         self.safe = make_safe_motion(self.id, cfg.robot_radius, cfg.protocol,
                                      cfg.control_period * cfg.formation_every)  # fmt: skip
+        # The control tick's constants (_advance_reference): position_window's four answers
+        # (free or not, a turn beyond TURN_WINDOW_MIN to go or not), the rate limit.
+        pp = cfg.protocol
+        self._windows = tuple(position_window(pp, free, turn)
+                              for turn in (0.0, 4.0) for free in (False, True))  # fmt: skip
+        self._a_max = pp.accel_max * cfg.control_period
         self._last_walls: tuple = ()
         self._in_open = False  # see _plan and _advance_reference (p_window_reform)
         self.passage = (TrailFollower(cfg.protocol.passage_params)
@@ -143,11 +151,17 @@ class RobotAgent:
         if old is None or share.tick > old.tick:
             self.latest[j] = share
         relayed, me = self.relayed, self.id
-        for row in share.known:  # O(team) per share: the hot loop of a large team
-            k = int(row[REL_ID])
+        get = relayed.get
+        # O(team) per share: the hot loop of a large team. The row's id is a float: it finds
+        # the int key (equal numbers hash alike), and storing under it keeps the int key and
+        # its place; only a robot not yet known is stored under int(id), as before.
+        for row in share.known:
+            k = row[0]  # REL_ID
             if k != me:
-                old_row = relayed.get(k)
-                if old_row is None or row[REL_T] > old_row[REL_T]:
+                old_row = get(k)
+                if old_row is None:
+                    relayed[int(k)] = row
+                elif row[1] > old_row[1]:  # REL_T
                     relayed[k] = row
 
     def forget(self, j: int) -> None:
@@ -178,16 +192,23 @@ class RobotAgent:
         a prediction from it with its nominal model and the commands it sent.
         ``members`` are the robots with a live brain at this tick (the roster).
         """
-        state = self._state_estimate(tick, reading)
+        if reading is not None and reading.tick == tick:  # fresh: _state_estimate's first case
+            state = self._estimate = list(reading.state)
+            self._estimate_tick = tick
+            fresh = True
+        else:
+            state = self._state_estimate(tick, reading)
+            fresh = False
+        cfg = self.cfg
+        protocol_tick = tick % cfg.formation_every == 0
         if state is None:  # nothing sensed yet: nothing to command, nothing to tell
             share = None
-            if tick % self.cfg.formation_every == 0:
+            if protocol_tick:
                 share = NeighbourShare(tick, t, self.id, (0.0, 0.0), (0.0, 0.0), False,
-                                       self.formation, False, informed=self.cfg.informed,
+                                       self.formation, False, informed=cfg.informed,
                                        blind=True)  # fmt: skip
             return WheelCommand(tick, t, self.id, (0.0, 0.0), hold=True), share
         assert reading is not None  # a state estimate exists only from a reading
-        fresh = reading is not None and reading.tick == tick
         fallen = bool(reading.fallen)
         X = state[2:]
         if not self.started:
@@ -196,7 +217,7 @@ class RobotAgent:
             self.X_ref = [X[P], 0.0, 0.0, 0.0, X[PSI], 0.0]
             self.started = True
         share = None
-        if tick % self.cfg.formation_every == 0:
+        if protocol_tick:
             detections = reading.detections if fresh else None
             if fresh:
                 self._last_walls = reading.walls
@@ -207,8 +228,11 @@ class RobotAgent:
             self._advance_reference(X)
             v = self.controller.step(X, self.X_ref)
         self.v = v
-        torques = (0.5 * (v[0] + v[1]), 0.5 * (v[0] - v[1]))
-        return WheelCommand(tick, t, self.id, torques), share
+        v0, v1 = v
+        # WheelCommand(tick, t, id, torques) without its own __new__ (0.3 us: the defaults)
+        command = _new_tuple(WheelCommand, (tick, t, self.id, (0.5 * (v0 + v1), 0.5 * (v0 - v1)),
+                                            False))  # fmt: skip
+        return command, share
 
     def _state_estimate(self, tick: int, reading: SensorReading | None) -> list[float] | None:
         """The state the robot runs on at ``tick``: the reading, or a prediction from it."""
@@ -556,45 +580,72 @@ class RobotAgent:
         (negative: backing away while facing the wrong way), p_ref integrates v_ref and stays
         within ``p_window`` of p so a blocked robot does not wind up.
         """
-        pp = self.cfg.protocol
         Ts = self.cfg.control_period
         psi = X[PSI]
         ref = self.X_ref
         vx, vy = self.V
         safe = self.safe
-        if safe.filter is None:
-            self.psi_ref = heading_reference(vx, vy, ref[PSI], self.psi_ref, 1e-3)
-            c, s = math.cos(psi), math.sin(psi)
-            v_cmd = vx * c + vy * s  # signed, along the heading
+        c, s = math.cos(psi), math.sin(psi)
+        v_along = vx * c + vy * s  # signed, along the heading
+        rows = safe.rows  # none without a filter
+        if not rows:
+            # Nothing in reach (or no filter): hold_heading says no, clip_speed keeps v.
+            self.psi_ref = psi_ref = heading_reference(vx, vy, ref[PSI], self.psi_ref, 1e-3)
+            v_cmd = v_along
+            # (clip_speed kept v_along: "the clip did not change it" unless it is NaN)
+            free = self._in_open and (safe.filter is None or v_along == v_along)
+            lo = hi = 0.0  # unused without rows
         else:
-            c, s = math.cos(psi), math.sin(psi)
-            v_along = vx * c + vy * s
-            if not safe.hold_heading(X[P_DOT], v_along, c, s):  # brake first, if that is safe
+            # SafeMotion.hold_heading and clip_speed written out: both take the interval
+            # along (cos psi, sin psi) first, the same one; computed once here.
+            lo, hi = _interval(rows, c, s)
+            p_dot = X[P_DOT]
+            if (abs(p_dot) <= BRAKE_SPEED or v_along * p_dot >= 0.5 * p_dot * p_dot
+                    or not lo <= p_dot <= hi):  # fmt: skip
+                # not held (brake first, if that is safe)
                 self.psi_ref = heading_reference(vx, vy, ref[PSI], self.psi_ref, 1e-3)
+            psi_ref = self.psi_ref
             # The speeds that are safe along the heading and the headings it turns through.
-            v_cmd = safe.clip_speed(v_along, psi, self.psi_ref)
-        # In the open (p_window_reform below), and the speed clip did not change the command.
-        free = self._in_open and (safe.filter is None or v_cmd == v_along)
-        target = self.psi_ref
-        # The plan holds for the end it was made for (not for one hold_heading keeps).
-        planned = abs(math.remainder(target - self._turn_to, 2 * math.pi)) < 1e-9
-        if planned and self._turn == "other" and (target - ref[PSI]) * self._turn_way < 0:
-            target += self._turn_way * 2 * math.pi  # the long way round
-        elif planned and self._turn == "brake" and abs(X[P_DOT]) > BRAKE_SPEED:
-            target = ref[PSI]  # straight on until it has braked
-            v_cmd = safe.clip_speed(0.0, psi, psi)
-            free = False
+            v_cmd = clip_along(rows, v_along, psi, psi_ref, lo, hi)
+            # In the open (p_window_reform below), and the speed clip did not change it.
+            free = self._in_open and v_cmd == v_along
+        target = psi_ref
+        turn = self._turn
+        if turn != "asked":
+            # The plan holds for the end it was made for (not for one hold_heading keeps).
+            planned = abs(math.remainder(target - self._turn_to, 2 * math.pi)) < 1e-9
+            if planned and turn == "other" and (target - ref[PSI]) * self._turn_way < 0:
+                target += self._turn_way * 2 * math.pi  # the long way round
+            elif planned and turn == "brake" and abs(X[P_DOT]) > BRAKE_SPEED:
+                target = ref[PSI]  # straight on until it has braked
+                v_cmd = clip_along(rows, 0.0, psi, psi, lo, hi) if rows else 0.0
+                free = False
         # First-order reference filter: psi_ref and its rate. The rate feeds the
         # K[1, 5] psi_dot_ref term, whose zero cancels the slow yaw pole (-0.31).
-        psi_f = target + (ref[PSI] - target) * self._heading_decay
-        ref[PSI_DOT] = (psi_f - ref[PSI]) / Ts
+        ref_psi = ref[PSI]
+        psi_f = target + (ref_psi - target) * self._heading_decay
+        ref[PSI_DOT] = (psi_f - ref_psi) / Ts
         ref[PSI] = psi_f
         # Filtered too: a balancing robot first rolls back to accelerate
         # (non-minimum phase), by more the harder it is asked to.
-        dv = (v_cmd - ref[P_DOT]) * self._speed_gain
-        a_max = pp.accel_max * Ts
-        ref[P_DOT] += min(max(dv, -a_max), a_max)
+        v_ref = ref[P_DOT]
+        dv = (v_cmd - v_ref) * self._speed_gain
+        a_max = self._a_max
+        # min(max(dv, -a_max), a_max) written out (the same choice on ties and NaN)
+        if -a_max > dv:
+            dv = -a_max
+        if a_max < dv:
+            dv = a_max
+        ref[P_DOT] = v_ref = v_ref + dv
         p = X[P]
-        back, ahead = position_window(pp, free, target - psi)
-        ref[P] = min(max(ref[P] + ref[P_DOT] * Ts, p - back), p + ahead)
+        # position_window(pp, free, target - psi), its answers computed once (reset)
+        back, ahead = self._windows[(2 if abs(target - psi) > TURN_WINDOW_MIN else 0) + free]
+        p_ref = ref[P] + v_ref * Ts
+        lo_p = p - back
+        if lo_p > p_ref:
+            p_ref = lo_p
+        hi_p = p + ahead
+        if hi_p < p_ref:
+            p_ref = hi_p
+        ref[P] = p_ref
         ref[THETA] = ref[THETA_DOT] = 0.0

@@ -227,15 +227,7 @@ class SafeMotion:
         if not rows:
             return v
         lo, hi = _interval(rows, math.cos(psi), math.sin(psi))
-        if lo > hi:  # no safe speed along this heading: the least violating one
-            lo, hi = speed_interval([r[:2] for r in rows], [r[2] for r in rows], psi)
-            return min(max(v, lo), hi)
-        if abs(psi_to - psi) > 1e-3:
-            for h in (0.5 * (psi + psi_to), psi_to):
-                lo2, hi2 = _interval(rows, math.cos(h), math.sin(h))
-                if max(lo, lo2) <= min(hi, hi2):
-                    lo, hi = max(lo, lo2), min(hi, hi2)
-        return hi if v > hi else lo if v < lo else v
+        return clip_along(rows, v, psi, psi_to, lo, hi)
 
     def choose_turn(
         self,
@@ -363,6 +355,32 @@ def _interval(rows: list[tuple[float, float, float]], c: float, s: float) -> tup
         elif b < 0:
             return math.inf, -math.inf
     return lo, hi
+
+
+def clip_along(
+    rows: list[tuple[float, float, float]], v: float, psi: float, psi_to: float, lo: float,
+    hi: float,
+) -> float:  # fmt: skip
+    """:meth:`SafeMotion.clip_speed` given ``(lo, hi) = _interval(rows, cos psi, sin psi)``
+    (the agent's control tick has that interval already: :meth:`SafeMotion.hold_heading`'s,
+    from the cos and sin of the heading it computed). ``rows`` is not empty."""
+    if lo > hi:  # no safe speed along this heading: the least violating one
+        lo, hi = speed_interval([r[:2] for r in rows], [r[2] for r in rows], psi)
+        return min(max(v, lo), hi)
+    if abs(psi_to - psi) > 1e-3:
+        # half-way, then psi_to; max/min written out (the same choice on ties and NaN)
+        h = 0.5 * (psi + psi_to)
+        lo2, hi2 = _interval(rows, math.cos(h), math.sin(h))
+        lo2 = lo2 if lo2 > lo else lo
+        hi2 = hi2 if hi2 < hi else hi
+        if lo2 <= hi2:
+            lo, hi = lo2, hi2
+        lo2, hi2 = _interval(rows, math.cos(psi_to), math.sin(psi_to))
+        lo2 = lo2 if lo2 > lo else lo
+        hi2 = hi2 if hi2 < hi else hi
+        if lo2 <= hi2:
+            lo, hi = lo2, hi2
+    return hi if v > hi else lo if v < lo else v
 
 
 def make(robot: int, r_self: float, protocol, period: float) -> SafeMotion:
