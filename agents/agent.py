@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 from agents.config import AgentConfig
 from agents.formations import world_points
@@ -150,7 +151,9 @@ class RobotAgent:
         old = self.latest.get(j)
         if old is None or share.tick > old.tick:
             self.latest[j] = share
-        relayed, me = self.relayed, self.id
+        # (keyed by int: the rows' float ids look up and update it; typed Any for that)
+        relayed: dict[Any, tuple[float, ...]] = self.relayed
+        me = self.id
         get = relayed.get
         # O(team) per share: the hot loop of a large team. The row's id is a float: it finds
         # the int key (equal numbers hash alike), and storing under it keeps the int key and
@@ -192,6 +195,7 @@ class RobotAgent:
         a prediction from it with its nominal model and the commands it sent.
         ``members`` are the robots with a live brain at this tick (the roster).
         """
+        state: list[float] | None
         if reading is not None and reading.tick == tick:  # fresh: _state_estimate's first case
             state = self._estimate = list(reading.state)
             self._estimate_tick = tick
