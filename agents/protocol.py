@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+import operator
+from collections.abc import Callable, Sequence
 from functools import cache
 from typing import TYPE_CHECKING
 
@@ -48,6 +49,25 @@ def _maps(m: int, n: int) -> tuple[tuple[int, ...], ...]:
 
 
 @cache
+def _pickers(m: int, n: int) -> tuple[tuple[tuple[int, ...], Callable[[list[float]], tuple]], ...]:
+    """Each map of :func:`_maps` with a function that picks its m costs, in robot order,
+    out of the m x n cost matrix kept row by row in one list."""
+    out = []
+    for mp in _maps(m, n):
+        flat = [i * n + j for i, j in enumerate(mp)]
+        getter = operator.itemgetter(*flat) if m > 1 else _one(flat[0] if flat else 0, m)
+        out.append((mp, getter))
+    return tuple(out)
+
+
+def _one(index: int, m: int) -> Callable[[list[float]], tuple]:
+    """A picker of one cost (``m == 1``) or of none (``m == 0``), as a tuple."""
+    if m == 0:
+        return lambda cost: ()
+    return lambda cost: (cost[index],)
+
+
+@cache
 def _maps_array(m: int, n: int) -> np.ndarray:
     return np.array(_maps(m, n), dtype=np.intp).reshape(-1, m)
 
@@ -76,10 +96,12 @@ def assign(positions: Points, points: Points) -> list[int]:
     d = _centred(points)
     m, n = len(P), len(d)
     if n <= ENUMERATE_IN_PYTHON_UP_TO:
-        cost = [[(px - dx) ** 2 + (py - dy) ** 2 for dx, dy in d] for px, py in P]
+        # The cost matrix row by row in one list; each map's cost the same terms summed in
+        # the same order (robot 0 first) by sum(), picked from it by an itemgetter.
+        cost = [(px - dx) ** 2 + (py - dy) ** 2 for px, py in P for dx, dy in d]
         best, best_cost = None, math.inf
-        for mp in _maps(m, n):
-            c = sum(cost[i][j] for i, j in enumerate(mp))
+        for mp, pick in _pickers(m, n):
+            c = sum(pick(cost))
             if c < best_cost:
                 best, best_cost = mp, c
         return [] if best is None else list(best)  # _maps always yields: never None
