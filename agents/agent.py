@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
 
 from agents.config import AgentConfig
 from agents.formations import world_points
@@ -39,6 +38,7 @@ from agents.safe_motion import make as make_safe_motion
 from bus.messages import (
     DET_KIND,
     REL_FALLEN,
+    REL_ID,
     REL_T,
     REL_VX,
     REL_VY,
@@ -151,20 +151,12 @@ class RobotAgent:
         old = self.latest.get(j)
         if old is None or share.tick > old.tick:
             self.latest[j] = share
-        # (keyed by int: the rows' float ids look up and update it; typed Any for that)
-        relayed: dict[Any, tuple[float, ...]] = self.relayed
-        me = self.id
-        get = relayed.get
-        # O(team) per share: the hot loop of a large team. The row's id is a float: it finds
-        # the int key (equal numbers hash alike), and storing under it keeps the int key and
-        # its place; only a robot not yet known is stored under int(id), as before.
-        for row in share.known:
-            k = row[0]  # REL_ID
+        relayed, me = self.relayed, self.id
+        for row in share.known:  # O(team) per share: the hot loop of a large team
+            k = int(row[REL_ID])
             if k != me:
-                old_row = get(k)
-                if old_row is None:
-                    relayed[int(k)] = row
-                elif row[1] > old_row[1]:  # REL_T
+                old_row = relayed.get(k)
+                if old_row is None or row[REL_T] > old_row[REL_T]:
                     relayed[k] = row
 
     def forget(self, j: int) -> None:
