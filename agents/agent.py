@@ -413,8 +413,8 @@ class RobotAgent:
         self.telemetry.target = target
         records = self.records()
         self._plan(t, position, detections, members, target, records, velocity, heading)
-        known = tuple((float(k), t_k, p_k[0], p_k[1], v_k[0], v_k[1], float(f))
-                      for k, (t_k, p_k, v_k, f) in sorted(records.items()))  # fmt: skip
+        known = tuple([(float(k), t_k, p_k[0], p_k[1], v_k[0], v_k[1], float(f))
+                       for k, (t_k, p_k, v_k, f) in sorted(records.items())])  # fmt: skip
         return NeighbourShare(
             tick, t, self.id, position, velocity, self.telemetry.detecting, self.formation,
             fallen, target, cfg.informed, known, False, self.safe.share(), self.safe.boxed,
@@ -435,8 +435,11 @@ class RobotAgent:
         made safe (agents/safe_motion.py)."""
         pp = self.cfg.protocol
         ids, P_team, a_row = self._team_view(t, position, records, members)
-        n_fallen = sum(1 for j, rec in records.items() if rec[3] and j in members)
-        n_members = len(members | {self.id})
+        n_fallen = 0
+        for j, rec in records.items():
+            if rec[3] and j in members:
+                n_fallen += 1
+        n_members = len(members) + (self.id not in members)  # len(members | {self.id})
         heading, turn_rate = self._frame(t, target)
         points = self._formation_points(max(n_members - n_fallen, len(ids)), heading)
         self._update_assignment(ids, P_team, points)
@@ -472,7 +475,7 @@ class RobotAgent:
         tel = self.telemetry
         tel.V_nom = (Vx, Vy)
         safe = self.safe
-        if safe.on:
+        if safe.filter is not None or safe.navigator is not None:  # safe.on
             robots = self._heard(t, position, records, members)
             detections_fresh = detections is not None
             detections = self._last_detections  # this scan's, or the last one's (see _avoidance)

@@ -92,23 +92,34 @@ def assign(positions: Points, points: Points) -> list[int]:
     Returns ``a`` with robot i -> point a[i]. Ties go to the first map in
     lexicographic order, the same in every process.
     """
+    m, n = len(positions), len(points)
+    if n > ENUMERATE_IN_PYTHON_UP_TO:
+        return _assign_arrays(positions, points, m, n)
     P = _centred(positions)
     d = _centred(points)
-    m, n = len(P), len(d)
-    if n <= ENUMERATE_IN_PYTHON_UP_TO:
-        # The cost matrix row by row in one list; each map's cost the same terms summed in
-        # the same order (robot 0 first) by sum(), picked from it by an itemgetter.
-        cost = [(px - dx) ** 2 + (py - dy) ** 2 for px, py in P for dx, dy in d]
-        best, best_cost = None, math.inf
-        for mp, pick in _pickers(m, n):
-            c = sum(pick(cost))
-            if c < best_cost:
-                best, best_cost = mp, c
-        return [] if best is None else list(best)  # _maps always yields: never None
+    # The cost matrix row by row in one list; each map's cost the same terms summed in the
+    # same order (robot 0 first) by sum(), picked from it by an itemgetter.
+    cost = [(px - dx) ** 2 + (py - dy) ** 2 for px, py in P for dx, dy in d]
+    best, best_cost = None, math.inf
+    for mp, pick in _pickers(m, n):
+        c = sum(pick(cost))
+        if c < best_cost:
+            best, best_cost = mp, c
+    return [] if best is None else list(best)  # _maps always yields: never None
+
+
+def _assign_arrays(positions: Points, points: Points, m: int, n: int) -> list[int]:
+    """:func:`assign` for more than ENUMERATE_IN_PYTHON_UP_TO points, on arrays."""
     # The same cost matrix, element by element the same float operations, as arrays: m x n
-    # Python expressions cost more than the assignment itself for a large team.
-    Pa, da = np.array(P), np.array(d)
-    C = (Pa[:, None, 0] - da[None, :, 0]) ** 2 + (Pa[:, None, 1] - da[None, :, 1]) ** 2
+    # Python expressions cost more than the assignment itself for a large team. Centred as
+    # _centred does (its sums in Python, in order; then each coordinate minus the centroid,
+    # here in numpy: the same subtraction), from lists of floats (an array from a list of
+    # pairs costs 20 us for 50 robots).
+    px, py = [p[0] for p in positions], [p[1] for p in positions]
+    dx, dy = [q[0] for q in points], [q[1] for q in points]
+    Px, Py = np.array(px, dtype=float) - sum(px) / m, np.array(py, dtype=float) - sum(py) / m
+    Dx, Dy = np.array(dx, dtype=float) - sum(dx) / n, np.array(dy, dtype=float) - sum(dy) / n
+    C = (Px[:, None] - Dx[None, :]) ** 2 + (Py[:, None] - Dy[None, :]) ** 2
     if n <= ENUMERATE_UP_TO:
         maps = _maps_array(m, n)
         return maps[int(np.argmin(C[np.arange(m), maps].sum(axis=1)))].tolist()
