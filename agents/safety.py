@@ -295,18 +295,30 @@ def barrier_floats(
     vsx, vsy = v_self
     vax, vay = v_ahead if v_ahead is not None else v_self  # the stopping distance's velocity
     gamma, lag = params.gamma, params.lag
-    escape, obstacle_escape = params.escape, params.obstacle_escape
-    A, b, h = [], [], []
+    # per object below: the shared barrier's or the whole one's (the same products)
+    decel_shared, decel_whole = params.decel * 2.0, params.decel * 1.0
+    escape_shared, escape_whole = -params.escape, -params.obstacle_escape
+    robot_margin, margin_other = params.robot_margin, params.margin
+    A: Rows = []
+    b: list[float] = []
+    h: list[float] = []
     for cx, cy, rk, vx, vy, kind, _, s in objects:
         dx, dy = px - cx, py - cy
         d = math.hypot(dx, dy)
-        nx, ny = (dx / d, dy / d) if d > 1e-12 else (1.0, 0.0)  # on its centre: any way out
+        if d > 1e-12:
+            nx, ny = dx / d, dy / d
+        else:  # on its centre: any way out
+            nx, ny = 1.0, 0.0
         closing = -((vax - vx) * nx + (vay - vy) * ny)
-        margin = params.robot_margin if kind == ROBOT else params.margin
-        decel = params.decel * (2.0 if s < 1.0 else 1.0)
-        c = max(closing, 0.0)
+        margin = robot_margin if kind == ROBOT else margin_other
+        shared = s < 1.0
+        decel = decel_shared if shared else decel_whole
+        c = 0.0 if 0.0 > closing else closing  # max(closing, 0.0), the same choice on NaN
         hk = d - (r_self + rk + margin) - (lag * c + c * c / (2 * decel))
-        alpha = max(gamma * hk, -escape if s < 1.0 else -obstacle_escape)
+        alpha = gamma * hk
+        floor = escape_shared if shared else escape_whole
+        if floor > alpha:  # max(gamma * hk, floor)
+            alpha = floor
         A.append((-nx, -ny))
         b.append(s * alpha - (1 - s) * (nx * vsx + ny * vsy) - s * (nx * vx + ny * vy))
         h.append(hk)
@@ -399,9 +411,13 @@ class SafetyFilter:
         v_ahead = self.committed_velocity(v_self, heading)
         A, b, h = barrier_floats(_pair(p), v_self, self.r_self, objs, pp, v_ahead)
         min_h = min(h, default=math.inf)
-        if math.hypot(Vx, Vy) <= pp.v_max and all(
-            ax * Vx + ay * Vy <= bk + 1e-9 for (ax, ay), bk in zip(A, b)
-        ):
+        nominal = math.hypot(Vx, Vy) <= pp.v_max
+        if nominal:
+            for (ax, ay), bk in zip(A, b):
+                if not ax * Vx + ay * Vy <= bk + 1e-9:
+                    nominal = False
+                    break
+        if nominal:
             return SafetyResult((Vx, Vy), False, "nominal", [], min_h, A, b)
         A_np, b_np = np.array(A, dtype=float).reshape(-1, 2), np.array(b, dtype=float)
         is_robot = np.array([o[7] < 1.0 for o in objs], dtype=bool)
