@@ -287,16 +287,18 @@ class RobotAgent:
         row = self.cfg.adjacency_row
         ids, pos, a_row = [self.id], [position], [0.0]
         rng2 = pp.graph_radius**2 if self.cfg.graph == "distance" else math.inf
+        stale = pp.stale_after
+        x0, y0 = position
+        add_id, add_pos, add_a = ids.append, pos.append, a_row.append
         for j in sorted(records):
             t_j, (x, y), (vx, vy), fallen = records[j]
             age = t - t_j
-            if age > pp.stale_after or fallen or j not in members:
+            if age > stale or fallen or j not in members:
                 continue
-            p = (x + vx * age, y + vy * age)
-            ids.append(j)
-            pos.append(p)
-            near = (p[0] - position[0]) ** 2 + (p[1] - position[1]) ** 2 <= rng2
-            a_row.append(row[j] if near else 0.0)
+            px, py = x + vx * age, y + vy * age
+            add_id(j)
+            add_pos((px, py))
+            add_a(row[j] if (px - x0) ** 2 + (py - y0) ** 2 <= rng2 else 0.0)  # near
         return ids, pos, a_row
 
     def _formation_points(self, n_active: int, heading: float) -> list[tuple[float, float]]:
@@ -326,11 +328,12 @@ class RobotAgent:
         """Theorem 3.1's map, kept unless a new one lowers L^F by ``assign_margin``."""
         best = assign(P, points)
         known = [self.assignment.get(j, -1) for j in ids]
+        # (ints: all(k >= 0) is min >= 0, all(k < len(points)) is max < len(points))
         keep = (
             self._assignment_formation == self.formation
-            and all(k >= 0 for k in known)
+            and (not known or min(known) >= 0)
             and len(set(known)) == len(known)
-            and all(k < len(points) for k in known)
+            and (not known or max(known) < len(points))
         )
         if keep and known != best and self._in_file():
             best = known  # ordered passage: the file's order holds while it passes
