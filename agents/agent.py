@@ -31,9 +31,10 @@ from agents.protocol import (
     consensus_term,
     heading_reference,
     position_window,
+    target_consensus,
     tracking_term,
 )
-from agents.safe_motion import BRAKE_SPEED, _interval, clip_along
+from agents.safe_motion import BRAKE_SPEED, _interval, clip_along, heard_robots
 from agents.safe_motion import make as make_safe_motion
 from bus.messages import (
     DET_KIND,
@@ -51,8 +52,6 @@ from bus.messages import (
 )
 from model.discrete import zoh
 from model.robot import P_DOT, PSI, PSI_DOT, THETA, THETA_DOT, P
-
-_new_tuple = tuple.__new__
 
 # Detections that are obstacles for switching and avoidance (eq. 7-8 with the detection radius).
 OBSTACLE_KINDS = (Detected.OBSTACLE, Detected.FALLEN_ROBOT, Detected.INERT_ROBOT, Detected.WALL)
@@ -125,9 +124,7 @@ class RobotAgent:
         self.telemetry = AgentTelemetry()
         self.safe = make_safe_motion(self.id, cfg.robot_radius, cfg.protocol,
                                      cfg.control_period * cfg.formation_every)  # fmt: skip
-        # The control tick's constants (_advance_reference): position_window's four answers
-        # (free or not, a turn beyond TURN_WINDOW_MIN to go or not), the rate limit.
-        pp = cfg.protocol
+        pp = cfg.protocol  # _advance_reference's position_window answers, its rate limit
         self._windows = tuple(position_window(pp, free, turn)
                               for turn in (0.0, 4.0) for free in (False, True))  # fmt: skip
         self._a_max = pp.accel_max * cfg.control_period
@@ -189,12 +186,10 @@ class RobotAgent:
         """
         state: list[float] | None
         if reading is not None and reading.tick == tick:  # fresh: _state_estimate's first case
-            state = self._estimate = list(reading.state)
-            self._estimate_tick = tick
-            fresh = True
+            state, fresh = list(reading.state), True
+            self._estimate, self._estimate_tick = state, tick
         else:
-            state = self._state_estimate(tick, reading)
-            fresh = False
+            state, fresh = self._state_estimate(tick, reading), False
         cfg = self.cfg
         protocol_tick = tick % cfg.formation_every == 0
         if state is None:  # nothing sensed yet: nothing to command, nothing to tell
@@ -224,11 +219,8 @@ class RobotAgent:
             self._advance_reference(X)
             v = self.controller.step(X, self.X_ref)
         self.v = v
-        v0, v1 = v
-        # WheelCommand(tick, t, id, torques) without its own __new__ (0.3 us: the defaults)
-        command = _new_tuple(WheelCommand, (tick, t, self.id, (0.5 * (v0 + v1), 0.5 * (v0 - v1)),
-                                            False))  # fmt: skip
-        return command, share
+        torques = (0.5 * (v[0] + v[1]), 0.5 * (v[0] - v[1]))  # WheelCommand without its __new__:
+        return tuple.__new__(WheelCommand, (tick, t, self.id, torques, False)), share
 
     def _state_estimate(self, tick: int, reading: SensorReading | None) -> list[float] | None:
         """The state the robot runs on at ``tick``: the reading, or a prediction from it."""
@@ -287,8 +279,7 @@ class RobotAgent:
         row = self.cfg.adjacency_row
         ids, pos, a_row = [self.id], [position], [0.0]
         rng2 = pp.graph_radius**2 if self.cfg.graph == "distance" else math.inf
-        stale = pp.stale_after
-        x0, y0 = position
+        stale, (x0, y0) = pp.stale_after, position
         add_id, add_pos, add_a = ids.append, pos.append, a_row.append
         for j in sorted(records):
             t_j, (x, y), (vx, vy), fallen = records[j]
@@ -328,10 +319,9 @@ class RobotAgent:
         """Theorem 3.1's map, kept unless a new one lowers L^F by ``assign_margin``."""
         best = assign(P, points)
         known = [self.assignment.get(j, -1) for j in ids]
-        # (ints: all(k >= 0) is min >= 0, all(k < len(points)) is max < len(points))
         keep = (
             self._assignment_formation == self.formation
-            and (not known or min(known) >= 0)
+            and (not known or min(known) >= 0)  # ints: all(k >= 0), all(k < len) by min, max
             and len(set(known)) == len(known)
             and (not known or max(known) < len(points))
         )
@@ -367,10 +357,8 @@ class RobotAgent:
     def _estimate_target(self, t: float) -> tuple[float, float, float, float]:
         """The virtual navigator: known (informed robots) or a consensus estimate.
 
-        An uninformed robot predicts its estimate with its velocity estimate and
-        moves it towards what its fresh neighbours estimate (each extrapolated to
-        now): first-order consensus tracking of the leader, gain ``target_gain``
-        per protocol tick. Before it has heard anyone it holds where it is.
+        An uninformed robot tracks the leader by consensus with its fresh neighbours
+        (protocol.target_consensus). Before it has heard anyone it holds where it is.
         """
         cfg = self.cfg
         if cfg.informed:
@@ -382,19 +370,8 @@ class RobotAgent:
             assert self._estimate is not None  # the protocol runs on a state estimate
             self.target = (float(self._estimate[0]), float(self._estimate[1]), 0.0, 0.0)
             self.target_t = t
-        x, y, vx, vy = self.target
-        dt = t - self.target_t
-        x, y = x + vx * dt, y + vy * dt
-        if fresh:
-            # Informed neighbours count as much as the rest: they anchor the estimate.
-            ests = [(s.target[0] + s.target[2] * (t - s.t), s.target[1] + s.target[3] * (t - s.t),
-                     s.target[2], s.target[3]) for s in fresh]  # fmt: skip
-            g = pp.target_gain / len(ests)
-            x += g * sum(e[0] - x for e in ests)
-            y += g * sum(e[1] - y for e in ests)
-            vx += g * sum(e[2] - vx for e in ests)
-            vy += g * sum(e[3] - vy for e in ests)
-        self.target, self.target_t = (x, y, vx, vy), t
+        self.target = target_consensus(t, self.target, self.target_t, fresh, pp.target_gain)
+        self.target_t = t
         return self.target
 
     def _protocol(
@@ -438,10 +415,7 @@ class RobotAgent:
         made safe (agents/safe_motion.py)."""
         pp = self.cfg.protocol
         ids, P_team, a_row = self._team_view(t, position, records, members)
-        n_fallen = 0
-        for j, rec in records.items():
-            if rec[3] and j in members:
-                n_fallen += 1
+        n_fallen = sum([1 for j, rec in records.items() if rec[3] and j in members])
         n_members = len(members) + (self.id not in members)  # len(members | {self.id})
         heading, turn_rate = self._frame(t, target)
         points = self._formation_points(max(n_members - n_fallen, len(ids)), heading)
@@ -539,19 +513,8 @@ class RobotAgent:
         return follower.reference(position, j, P_team[ids.index(j)], records[j][2], spacing)
 
     def _heard(self, t: float, position, records: dict, members: frozenset[int]) -> list:
-        """(id, x, y, vx, vy, boxed) of the robots this agent hears of (directly or relayed),
-        fresh, upright and members, extrapolated to ``t``: the robots of the safety filter.
-        ``boxed``: its own share of that time said so (NeighbourShare.boxed)."""
-        stale = self.cfg.protocol.stale_after
-        latest = self.latest
-        out = []
-        for j, (t_j, (x, y), (vx, vy), fallen) in records.items():
-            age = t - t_j
-            if age <= stale and not fallen and j in members:
-                own = latest.get(j)
-                boxed = own is not None and own.boxed and own.t == t_j
-                out.append((j, x + vx * age, y + vy * age, vx, vy, boxed))
-        return out
+        """The robots of the safety filter (safe_motion.heard_robots)."""
+        return heard_robots(t, records, self.latest, members, self.cfg.protocol.stale_after)
 
     def _detours(self, t: float) -> list[tuple[int, int, int]]:
         """The fresh neighbours' detours (NeighbourShare.detour)."""
@@ -582,37 +545,29 @@ class RobotAgent:
         (negative: backing away while facing the wrong way), p_ref integrates v_ref and stays
         within ``p_window`` of p so a blocked robot does not wind up.
         """
-        Ts = self.cfg.control_period
-        psi = X[PSI]
-        ref = self.X_ref
+        Ts, psi, ref, safe = self.cfg.control_period, X[PSI], self.X_ref, self.safe
         vx, vy = self.V
-        safe = self.safe
         c, s = math.cos(psi), math.sin(psi)
         v_along = vx * c + vy * s  # signed, along the heading
         rows = safe.rows  # none without a filter
         if not rows:
             # Nothing in reach (or no filter): hold_heading says no, clip_speed keeps v.
             self.psi_ref = psi_ref = heading_reference(vx, vy, ref[PSI], self.psi_ref, 1e-3)
-            v_cmd = v_along
-            # (clip_speed kept v_along: "the clip did not change it" unless it is NaN)
+            v_cmd, lo, hi = v_along, 0.0, 0.0  # (lo, hi: unused); free: v_cmd == v_along
             free = self._in_open and (safe.filter is None or v_along == v_along)
-            lo = hi = 0.0  # unused without rows
         else:
-            # SafeMotion.hold_heading and clip_speed written out: both take the interval
-            # along (cos psi, sin psi) first, the same one; computed once here.
+            # hold_heading's and clip_speed's first interval (the same one), computed once
             lo, hi = _interval(rows, c, s)
             p_dot = X[P_DOT]
             if (abs(p_dot) <= BRAKE_SPEED or v_along * p_dot >= 0.5 * p_dot * p_dot
                     or not lo <= p_dot <= hi):  # fmt: skip
                 # not held (brake first, if that is safe)
                 self.psi_ref = heading_reference(vx, vy, ref[PSI], self.psi_ref, 1e-3)
-            psi_ref = self.psi_ref
-            # The speeds that are safe along the heading and the headings it turns through.
+            psi_ref = self.psi_ref  # the speeds safe along psi and the headings it turns through:
             v_cmd = clip_along(rows, v_along, psi, psi_ref, lo, hi)
             # In the open (p_window_reform below), and the speed clip did not change it.
             free = self._in_open and v_cmd == v_along
-        target = psi_ref
-        turn = self._turn
+        target, turn = psi_ref, self._turn
         if turn != "asked":
             # The plan holds for the end it was made for (not for one hold_heading keeps).
             planned = abs(math.remainder(target - self._turn_to, 2 * math.pi)) < 1e-9
@@ -624,30 +579,21 @@ class RobotAgent:
                 free = False
         # First-order reference filter: psi_ref and its rate. The rate feeds the
         # K[1, 5] psi_dot_ref term, whose zero cancels the slow yaw pole (-0.31).
-        ref_psi = ref[PSI]
-        psi_f = target + (ref_psi - target) * self._heading_decay
-        ref[PSI_DOT] = (psi_f - ref_psi) / Ts
+        psi_f = target + (ref[PSI] - target) * self._heading_decay
+        ref[PSI_DOT] = (psi_f - ref[PSI]) / Ts
         ref[PSI] = psi_f
         # Filtered too: a balancing robot first rolls back to accelerate
         # (non-minimum phase), by more the harder it is asked to.
         v_ref = ref[P_DOT]
         dv = (v_cmd - v_ref) * self._speed_gain
         a_max = self._a_max
-        # min(max(dv, -a_max), a_max) written out (the same choice on ties and NaN)
-        if -a_max > dv:
-            dv = -a_max
-        if a_max < dv:
-            dv = a_max
+        dv = -a_max if -a_max > dv else dv  # min(max(dv, -a_max), a_max): the same choices
+        dv = a_max if a_max < dv else dv  # (ties and NaN) as comparisons
         ref[P_DOT] = v_ref = v_ref + dv
         p = X[P]
         # position_window(pp, free, target - psi), its answers computed once (reset)
         back, ahead = self._windows[(2 if abs(target - psi) > TURN_WINDOW_MIN else 0) + free]
-        p_ref = ref[P] + v_ref * Ts
-        lo_p = p - back
-        if lo_p > p_ref:
-            p_ref = lo_p
-        hi_p = p + ahead
-        if hi_p < p_ref:
-            p_ref = hi_p
-        ref[P] = p_ref
+        p_ref, lo_p, hi_p = ref[P] + v_ref * Ts, p - back, p + ahead
+        p_ref = lo_p if lo_p > p_ref else p_ref  # min(max(p_ref, lo_p), hi_p) as comparisons
+        ref[P] = hi_p if hi_p < p_ref else p_ref
         ref[THETA] = ref[THETA_DOT] = 0.0

@@ -20,6 +20,7 @@ import numpy as np
 
 if TYPE_CHECKING:
     from agents.config import ProtocolParams
+    from bus.messages import NeighbourShare
 
 Point = tuple[float, float]
 Points = Sequence[Sequence[float]]
@@ -208,6 +209,32 @@ def avoidance_term(
         ux += mag * ex
         uy += mag * ey
     return (ux, uy)
+
+
+def target_consensus(
+    t: float,
+    target: tuple[float, float, float, float],
+    target_t: float,
+    fresh: Sequence[NeighbourShare],
+    gain: float,
+) -> tuple[float, float, float, float]:
+    """An uninformed robot's estimate of the virtual navigator at ``t``: its estimate
+    ``target`` of ``target_t`` predicted with its velocity estimate, moved towards what its
+    ``fresh`` neighbours' shares estimate (each extrapolated to ``t``): first-order consensus
+    tracking of the leader, ``gain`` per protocol tick (agents/agent.py _estimate_target)."""
+    x, y, vx, vy = target
+    dt = t - target_t
+    x, y = x + vx * dt, y + vy * dt
+    if fresh:
+        # Informed neighbours count as much as the rest: they anchor the estimate.
+        ests = [(s.target[0] + s.target[2] * (t - s.t), s.target[1] + s.target[3] * (t - s.t),
+                 s.target[2], s.target[3]) for s in fresh]  # fmt: skip
+        g = gain / len(ests)
+        x += g * sum(e[0] - x for e in ests)
+        y += g * sum(e[1] - y for e in ests)
+        vx += g * sum(e[2] - vx for e in ests)
+        vy += g * sum(e[3] - vy for e in ests)
+    return (x, y, vx, vy)
 
 
 def heading_reference(

@@ -357,6 +357,23 @@ def _interval(rows: list[tuple[float, float, float]], c: float, s: float) -> tup
     return lo, hi
 
 
+def heard_robots(
+    t: float, records: dict, latest: dict, members: frozenset[int], stale: float
+) -> list:
+    """(id, x, y, vx, vy, boxed) of the robots an agent hears of (directly or relayed,
+    ``records``: RobotAgent.records), fresh (``stale`` s at most), upright and members,
+    extrapolated to ``t``: the robots of :meth:`SafeMotion.plan`. ``boxed``: its own share of
+    that time (in ``latest``) said so (NeighbourShare.boxed)."""
+    out = []
+    for j, (t_j, (x, y), (vx, vy), fallen) in records.items():
+        age = t - t_j
+        if age <= stale and not fallen and j in members:
+            own = latest.get(j)
+            boxed = own is not None and own.boxed and own.t == t_j
+            out.append((j, x + vx * age, y + vy * age, vx, vy, boxed))
+    return out
+
+
 def clip_along(
     rows: list[tuple[float, float, float]], v: float, psi: float, psi_to: float, lo: float,
     hi: float,
