@@ -24,15 +24,17 @@ from agents.formations import world_points
 from agents.motion import make_controller
 from agents.passage import TrailFollower, predecessor
 from agents.protocol import (
+    TURN_WINDOW_MIN,
     assign,
     assignment_cost,
     avoidance_term,
     consensus_term,
     heading_reference,
     position_window,
+    target_consensus,
     tracking_term,
 )
-from agents.safe_motion import BRAKE_SPEED
+from agents.safe_motion import BRAKE_SPEED, _interval, clip_along, heard_robots
 from agents.safe_motion import make as make_safe_motion
 from bus.messages import (
     DET_KIND,
@@ -122,6 +124,10 @@ class RobotAgent:
         self.telemetry = AgentTelemetry()
         self.safe = make_safe_motion(self.id, cfg.robot_radius, cfg.protocol,
                                      cfg.control_period * cfg.formation_every)  # fmt: skip
+        pp = cfg.protocol  # _advance_reference's position_window answers, its rate limit
+        self._windows = tuple(position_window(pp, free, turn)
+                              for turn in (0.0, 4.0) for free in (False, True))  # fmt: skip
+        self._a_max = pp.accel_max * cfg.control_period
         self._last_walls: tuple = ()
         self._in_open = False  # see _plan and _advance_reference (p_window_reform)
         self.passage = (TrailFollower(cfg.protocol.passage_params)
@@ -178,16 +184,22 @@ class RobotAgent:
         a prediction from it with its nominal model and the commands it sent.
         ``members`` are the robots with a live brain at this tick (the roster).
         """
-        state = self._state_estimate(tick, reading)
+        state: list[float] | None
+        if reading is not None and reading.tick == tick:  # fresh: _state_estimate's first case
+            state, fresh = list(reading.state), True
+            self._estimate, self._estimate_tick = state, tick
+        else:
+            state, fresh = self._state_estimate(tick, reading), False
+        cfg = self.cfg
+        protocol_tick = tick % cfg.formation_every == 0
         if state is None:  # nothing sensed yet: nothing to command, nothing to tell
             share = None
-            if tick % self.cfg.formation_every == 0:
+            if protocol_tick:
                 share = NeighbourShare(tick, t, self.id, (0.0, 0.0), (0.0, 0.0), False,
-                                       self.formation, False, informed=self.cfg.informed,
+                                       self.formation, False, informed=cfg.informed,
                                        blind=True)  # fmt: skip
             return WheelCommand(tick, t, self.id, (0.0, 0.0), hold=True), share
         assert reading is not None  # a state estimate exists only from a reading
-        fresh = reading is not None and reading.tick == tick
         fallen = bool(reading.fallen)
         X = state[2:]
         if not self.started:
@@ -196,7 +208,7 @@ class RobotAgent:
             self.X_ref = [X[P], 0.0, 0.0, 0.0, X[PSI], 0.0]
             self.started = True
         share = None
-        if tick % self.cfg.formation_every == 0:
+        if protocol_tick:
             detections = reading.detections if fresh else None
             if fresh:
                 self._last_walls = reading.walls
@@ -207,8 +219,8 @@ class RobotAgent:
             self._advance_reference(X)
             v = self.controller.step(X, self.X_ref)
         self.v = v
-        torques = (0.5 * (v[0] + v[1]), 0.5 * (v[0] - v[1]))
-        return WheelCommand(tick, t, self.id, torques), share
+        torques = (0.5 * (v[0] + v[1]), 0.5 * (v[0] - v[1]))  # WheelCommand without its __new__:
+        return tuple.__new__(WheelCommand, (tick, t, self.id, torques, False)), share
 
     def _state_estimate(self, tick: int, reading: SensorReading | None) -> list[float] | None:
         """The state the robot runs on at ``tick``: the reading, or a prediction from it."""
@@ -267,16 +279,17 @@ class RobotAgent:
         row = self.cfg.adjacency_row
         ids, pos, a_row = [self.id], [position], [0.0]
         rng2 = pp.graph_radius**2 if self.cfg.graph == "distance" else math.inf
+        stale, (x0, y0) = pp.stale_after, position
+        add_id, add_pos, add_a = ids.append, pos.append, a_row.append
         for j in sorted(records):
             t_j, (x, y), (vx, vy), fallen = records[j]
             age = t - t_j
-            if age > pp.stale_after or fallen or j not in members:
+            if age > stale or fallen or j not in members:
                 continue
-            p = (x + vx * age, y + vy * age)
-            ids.append(j)
-            pos.append(p)
-            near = (p[0] - position[0]) ** 2 + (p[1] - position[1]) ** 2 <= rng2
-            a_row.append(row[j] if near else 0.0)
+            px, py = x + vx * age, y + vy * age
+            add_id(j)
+            add_pos((px, py))
+            add_a(row[j] if (px - x0) ** 2 + (py - y0) ** 2 <= rng2 else 0.0)  # near
         return ids, pos, a_row
 
     def _formation_points(self, n_active: int, heading: float) -> list[tuple[float, float]]:
@@ -308,9 +321,9 @@ class RobotAgent:
         known = [self.assignment.get(j, -1) for j in ids]
         keep = (
             self._assignment_formation == self.formation
-            and all(k >= 0 for k in known)
+            and (not known or min(known) >= 0)  # ints: all(k >= 0), all(k < len) by min, max
             and len(set(known)) == len(known)
-            and all(k < len(points) for k in known)
+            and (not known or max(known) < len(points))
         )
         if keep and known != best and self._in_file():
             best = known  # ordered passage: the file's order holds while it passes
@@ -344,10 +357,8 @@ class RobotAgent:
     def _estimate_target(self, t: float) -> tuple[float, float, float, float]:
         """The virtual navigator: known (informed robots) or a consensus estimate.
 
-        An uninformed robot predicts its estimate with its velocity estimate and
-        moves it towards what its fresh neighbours estimate (each extrapolated to
-        now): first-order consensus tracking of the leader, gain ``target_gain``
-        per protocol tick. Before it has heard anyone it holds where it is.
+        An uninformed robot tracks the leader by consensus with its fresh neighbours
+        (protocol.target_consensus). Before it has heard anyone it holds where it is.
         """
         cfg = self.cfg
         if cfg.informed:
@@ -359,19 +370,8 @@ class RobotAgent:
             assert self._estimate is not None  # the protocol runs on a state estimate
             self.target = (float(self._estimate[0]), float(self._estimate[1]), 0.0, 0.0)
             self.target_t = t
-        x, y, vx, vy = self.target
-        dt = t - self.target_t
-        x, y = x + vx * dt, y + vy * dt
-        if fresh:
-            # Informed neighbours count as much as the rest: they anchor the estimate.
-            ests = [(s.target[0] + s.target[2] * (t - s.t), s.target[1] + s.target[3] * (t - s.t),
-                     s.target[2], s.target[3]) for s in fresh]  # fmt: skip
-            g = pp.target_gain / len(ests)
-            x += g * sum(e[0] - x for e in ests)
-            y += g * sum(e[1] - y for e in ests)
-            vx += g * sum(e[2] - vx for e in ests)
-            vy += g * sum(e[3] - vy for e in ests)
-        self.target, self.target_t = (x, y, vx, vy), t
+        self.target = target_consensus(t, self.target, self.target_t, fresh, pp.target_gain)
+        self.target_t = t
         return self.target
 
     def _protocol(
@@ -393,8 +393,8 @@ class RobotAgent:
         self.telemetry.target = target
         records = self.records()
         self._plan(t, position, detections, members, target, records, velocity, heading)
-        known = tuple((float(k), t_k, p_k[0], p_k[1], v_k[0], v_k[1], float(f))
-                      for k, (t_k, p_k, v_k, f) in sorted(records.items()))  # fmt: skip
+        known = tuple([(float(k), t_k, p_k[0], p_k[1], v_k[0], v_k[1], float(f))
+                       for k, (t_k, p_k, v_k, f) in sorted(records.items())])  # fmt: skip
         return NeighbourShare(
             tick, t, self.id, position, velocity, self.telemetry.detecting, self.formation,
             fallen, target, cfg.informed, known, False, self.safe.share(), self.safe.boxed,
@@ -415,8 +415,8 @@ class RobotAgent:
         made safe (agents/safe_motion.py)."""
         pp = self.cfg.protocol
         ids, P_team, a_row = self._team_view(t, position, records, members)
-        n_fallen = sum(1 for j, rec in records.items() if rec[3] and j in members)
-        n_members = len(members | {self.id})
+        n_fallen = sum([1 for j, rec in records.items() if rec[3] and j in members])
+        n_members = len(members) + (self.id not in members)  # len(members | {self.id})
         heading, turn_rate = self._frame(t, target)
         points = self._formation_points(max(n_members - n_fallen, len(ids)), heading)
         self._update_assignment(ids, P_team, points)
@@ -452,7 +452,7 @@ class RobotAgent:
         tel = self.telemetry
         tel.V_nom = (Vx, Vy)
         safe = self.safe
-        if safe.on:
+        if safe.filter is not None or safe.navigator is not None:  # safe.on
             robots = self._heard(t, position, records, members)
             detections_fresh = detections is not None
             detections = self._last_detections  # this scan's, or the last one's (see _avoidance)
@@ -513,19 +513,8 @@ class RobotAgent:
         return follower.reference(position, j, P_team[ids.index(j)], records[j][2], spacing)
 
     def _heard(self, t: float, position, records: dict, members: frozenset[int]) -> list:
-        """(id, x, y, vx, vy, boxed) of the robots this agent hears of (directly or relayed),
-        fresh, upright and members, extrapolated to ``t``: the robots of the safety filter.
-        ``boxed``: its own share of that time said so (NeighbourShare.boxed)."""
-        stale = self.cfg.protocol.stale_after
-        latest = self.latest
-        out = []
-        for j, (t_j, (x, y), (vx, vy), fallen) in records.items():
-            age = t - t_j
-            if age <= stale and not fallen and j in members:
-                own = latest.get(j)
-                boxed = own is not None and own.boxed and own.t == t_j
-                out.append((j, x + vx * age, y + vy * age, vx, vy, boxed))
-        return out
+        """The robots of the safety filter (safe_motion.heard_robots)."""
+        return heard_robots(t, records, self.latest, members, self.cfg.protocol.stale_after)
 
     def _detours(self, t: float) -> list[tuple[int, int, int]]:
         """The fresh neighbours' detours (NeighbourShare.detour)."""
@@ -556,34 +545,38 @@ class RobotAgent:
         (negative: backing away while facing the wrong way), p_ref integrates v_ref and stays
         within ``p_window`` of p so a blocked robot does not wind up.
         """
-        pp = self.cfg.protocol
-        Ts = self.cfg.control_period
-        psi = X[PSI]
-        ref = self.X_ref
+        Ts, psi, ref, safe = self.cfg.control_period, X[PSI], self.X_ref, self.safe
         vx, vy = self.V
-        safe = self.safe
-        if safe.filter is None:
-            self.psi_ref = heading_reference(vx, vy, ref[PSI], self.psi_ref, 1e-3)
-            c, s = math.cos(psi), math.sin(psi)
-            v_cmd = vx * c + vy * s  # signed, along the heading
+        c, s = math.cos(psi), math.sin(psi)
+        v_along = vx * c + vy * s  # signed, along the heading
+        rows = safe.rows  # none without a filter
+        if not rows:
+            # Nothing in reach (or no filter): hold_heading says no, clip_speed keeps v.
+            self.psi_ref = psi_ref = heading_reference(vx, vy, ref[PSI], self.psi_ref, 1e-3)
+            v_cmd, lo, hi = v_along, 0.0, 0.0  # (lo, hi: unused); free: v_cmd == v_along
+            free = self._in_open and (safe.filter is None or v_along == v_along)
         else:
-            c, s = math.cos(psi), math.sin(psi)
-            v_along = vx * c + vy * s
-            if not safe.hold_heading(X[P_DOT], v_along, c, s):  # brake first, if that is safe
+            # hold_heading's and clip_speed's first interval (the same one), computed once
+            lo, hi = _interval(rows, c, s)
+            p_dot = X[P_DOT]
+            if (abs(p_dot) <= BRAKE_SPEED or v_along * p_dot >= 0.5 * p_dot * p_dot
+                    or not lo <= p_dot <= hi):  # fmt: skip
+                # not held (brake first, if that is safe)
                 self.psi_ref = heading_reference(vx, vy, ref[PSI], self.psi_ref, 1e-3)
-            # The speeds that are safe along the heading and the headings it turns through.
-            v_cmd = safe.clip_speed(v_along, psi, self.psi_ref)
-        # In the open (p_window_reform below), and the speed clip did not change the command.
-        free = self._in_open and (safe.filter is None or v_cmd == v_along)
-        target = self.psi_ref
-        # The plan holds for the end it was made for (not for one hold_heading keeps).
-        planned = abs(math.remainder(target - self._turn_to, 2 * math.pi)) < 1e-9
-        if planned and self._turn == "other" and (target - ref[PSI]) * self._turn_way < 0:
-            target += self._turn_way * 2 * math.pi  # the long way round
-        elif planned and self._turn == "brake" and abs(X[P_DOT]) > BRAKE_SPEED:
-            target = ref[PSI]  # straight on until it has braked
-            v_cmd = safe.clip_speed(0.0, psi, psi)
-            free = False
+            psi_ref = self.psi_ref  # the speeds safe along psi and the headings it turns through:
+            v_cmd = clip_along(rows, v_along, psi, psi_ref, lo, hi)
+            # In the open (p_window_reform below), and the speed clip did not change it.
+            free = self._in_open and v_cmd == v_along
+        target, turn = psi_ref, self._turn
+        if turn != "asked":
+            # The plan holds for the end it was made for (not for one hold_heading keeps).
+            planned = abs(math.remainder(target - self._turn_to, 2 * math.pi)) < 1e-9
+            if planned and turn == "other" and (target - ref[PSI]) * self._turn_way < 0:
+                target += self._turn_way * 2 * math.pi  # the long way round
+            elif planned and turn == "brake" and abs(X[P_DOT]) > BRAKE_SPEED:
+                target = ref[PSI]  # straight on until it has braked
+                v_cmd = clip_along(rows, 0.0, psi, psi, lo, hi) if rows else 0.0
+                free = False
         # First-order reference filter: psi_ref and its rate. The rate feeds the
         # K[1, 5] psi_dot_ref term, whose zero cancels the slow yaw pole (-0.31).
         psi_f = target + (ref[PSI] - target) * self._heading_decay
@@ -591,10 +584,16 @@ class RobotAgent:
         ref[PSI] = psi_f
         # Filtered too: a balancing robot first rolls back to accelerate
         # (non-minimum phase), by more the harder it is asked to.
-        dv = (v_cmd - ref[P_DOT]) * self._speed_gain
-        a_max = pp.accel_max * Ts
-        ref[P_DOT] += min(max(dv, -a_max), a_max)
+        v_ref = ref[P_DOT]
+        dv = (v_cmd - v_ref) * self._speed_gain
+        a_max = self._a_max
+        dv = -a_max if -a_max > dv else dv  # min(max(dv, -a_max), a_max): the same choices
+        dv = a_max if a_max < dv else dv  # (ties and NaN) as comparisons
+        ref[P_DOT] = v_ref = v_ref + dv
         p = X[P]
-        back, ahead = position_window(pp, free, target - psi)
-        ref[P] = min(max(ref[P] + ref[P_DOT] * Ts, p - back), p + ahead)
+        # position_window(pp, free, target - psi), its answers computed once (reset)
+        back, ahead = self._windows[(2 if abs(target - psi) > TURN_WINDOW_MIN else 0) + free]
+        p_ref, lo_p, hi_p = ref[P] + v_ref * Ts, p - back, p + ahead
+        p_ref = lo_p if lo_p > p_ref else p_ref  # min(max(p_ref, lo_p), hi_p) as comparisons
+        ref[P] = hi_p if hi_p < p_ref else p_ref
         ref[THETA] = ref[THETA_DOT] = 0.0

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+import operator
+from collections.abc import Callable, Sequence
 from functools import cache
 from typing import TYPE_CHECKING
 
@@ -19,6 +20,7 @@ import numpy as np
 
 if TYPE_CHECKING:
     from agents.config import ProtocolParams
+    from bus.messages import NeighbourShare
 
 Point = tuple[float, float]
 Points = Sequence[Sequence[float]]
@@ -48,6 +50,25 @@ def _maps(m: int, n: int) -> tuple[tuple[int, ...], ...]:
 
 
 @cache
+def _pickers(m: int, n: int) -> tuple[tuple[tuple[int, ...], Callable[[list[float]], tuple]], ...]:
+    """Each map of :func:`_maps` with a function that picks its m costs, in robot order,
+    out of the m x n cost matrix kept row by row in one list."""
+    out = []
+    for mp in _maps(m, n):
+        flat = [i * n + j for i, j in enumerate(mp)]
+        getter = operator.itemgetter(*flat) if m > 1 else _one(flat[0] if flat else 0, m)
+        out.append((mp, getter))
+    return tuple(out)
+
+
+def _one(index: int, m: int) -> Callable[[list[float]], tuple]:
+    """A picker of one cost (``m == 1``) or of none (``m == 0``), as a tuple."""
+    if m == 0:
+        return lambda cost: ()
+    return lambda cost: (cost[index],)
+
+
+@cache
 def _maps_array(m: int, n: int) -> np.ndarray:
     return np.array(_maps(m, n), dtype=np.intp).reshape(-1, m)
 
@@ -72,21 +93,34 @@ def assign(positions: Points, points: Points) -> list[int]:
     Returns ``a`` with robot i -> point a[i]. Ties go to the first map in
     lexicographic order, the same in every process.
     """
+    m, n = len(positions), len(points)
+    if n > ENUMERATE_IN_PYTHON_UP_TO:
+        return _assign_arrays(positions, points, m, n)
     P = _centred(positions)
     d = _centred(points)
-    m, n = len(P), len(d)
-    if n <= ENUMERATE_IN_PYTHON_UP_TO:
-        cost = [[(px - dx) ** 2 + (py - dy) ** 2 for dx, dy in d] for px, py in P]
-        best, best_cost = None, math.inf
-        for mp in _maps(m, n):
-            c = sum(cost[i][j] for i, j in enumerate(mp))
-            if c < best_cost:
-                best, best_cost = mp, c
-        return [] if best is None else list(best)  # _maps always yields: never None
+    # The cost matrix row by row in one list; each map's cost the same terms summed in the
+    # same order (robot 0 first) by sum(), picked from it by an itemgetter.
+    cost = [(px - dx) ** 2 + (py - dy) ** 2 for px, py in P for dx, dy in d]
+    best, best_cost = None, math.inf
+    for mp, pick in _pickers(m, n):
+        c = sum(pick(cost))
+        if c < best_cost:
+            best, best_cost = mp, c
+    return [] if best is None else list(best)  # _maps always yields: never None
+
+
+def _assign_arrays(positions: Points, points: Points, m: int, n: int) -> list[int]:
+    """:func:`assign` for more than ENUMERATE_IN_PYTHON_UP_TO points, on arrays."""
     # The same cost matrix, element by element the same float operations, as arrays: m x n
-    # Python expressions cost more than the assignment itself for a large team.
-    Pa, da = np.array(P), np.array(d)
-    C = (Pa[:, None, 0] - da[None, :, 0]) ** 2 + (Pa[:, None, 1] - da[None, :, 1]) ** 2
+    # Python expressions cost more than the assignment itself for a large team. Centred as
+    # _centred does (its sums in Python, in order; then each coordinate minus the centroid,
+    # here in numpy: the same subtraction), from lists of floats (an array from a list of
+    # pairs costs 20 us for 50 robots).
+    px, py = [p[0] for p in positions], [p[1] for p in positions]
+    dx, dy = [q[0] for q in points], [q[1] for q in points]
+    Px, Py = np.array(px, dtype=float) - sum(px) / m, np.array(py, dtype=float) - sum(py) / m
+    Dx, Dy = np.array(dx, dtype=float) - sum(dx) / n, np.array(dy, dtype=float) - sum(dy) / n
+    C = (Px[:, None] - Dx[None, :]) ** 2 + (Py[:, None] - Dy[None, :]) ** 2
     if n <= ENUMERATE_UP_TO:
         maps = _maps_array(m, n)
         return maps[int(np.argmin(C[np.arange(m), maps].sum(axis=1)))].tolist()
@@ -175,6 +209,32 @@ def avoidance_term(
         ux += mag * ex
         uy += mag * ey
     return (ux, uy)
+
+
+def target_consensus(
+    t: float,
+    target: tuple[float, float, float, float],
+    target_t: float,
+    fresh: Sequence[NeighbourShare],
+    gain: float,
+) -> tuple[float, float, float, float]:
+    """An uninformed robot's estimate of the virtual navigator at ``t``: its estimate
+    ``target`` of ``target_t`` predicted with its velocity estimate, moved towards what its
+    ``fresh`` neighbours' shares estimate (each extrapolated to ``t``): first-order consensus
+    tracking of the leader, ``gain`` per protocol tick (agents/agent.py _estimate_target)."""
+    x, y, vx, vy = target
+    dt = t - target_t
+    x, y = x + vx * dt, y + vy * dt
+    if fresh:
+        # Informed neighbours count as much as the rest: they anchor the estimate.
+        ests = [(s.target[0] + s.target[2] * (t - s.t), s.target[1] + s.target[3] * (t - s.t),
+                 s.target[2], s.target[3]) for s in fresh]  # fmt: skip
+        g = gain / len(ests)
+        x += g * sum(e[0] - x for e in ests)
+        y += g * sum(e[1] - y for e in ests)
+        vx += g * sum(e[2] - vx for e in ests)
+        vy += g * sum(e[3] - vy for e in ests)
+    return (x, y, vx, vy)
 
 
 def heading_reference(
