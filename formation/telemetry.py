@@ -30,9 +30,12 @@ source                  stream                      rate, columns
 
 from __future__ import annotations
 
+import struct
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
+from itertools import chain
 from typing import Any
 
 import numpy as np
@@ -89,6 +92,17 @@ class Stream:
         if len(self._rows) >= self.batch:
             self.flush()
 
+    def add_rows(self, tick: int, t: float, rows: Sequence[Any]) -> None:
+        """Rows of one tick without text (each row's values as :meth:`add` takes them): the
+        same batches as one :meth:`add` per row."""
+        tick, t = int(tick), float(t)
+        out, batch = self._rows, self.batch
+        for values in rows:
+            out.append((tick, t, values, ""))
+            if len(out) >= batch:
+                self.flush()
+                out = self._rows
+
     def flush(self) -> None:
         rows = self._rows
         if not rows:
@@ -97,7 +111,7 @@ class Stream:
         batch = (
             np.array(ticks, dtype=np.int64),
             np.array(times),
-            np.array(values, dtype=float).reshape(len(rows), len(self.columns)),
+            float_rows(values, len(self.columns)),
             "\n".join(texts) if any(texts) else "",
         )
         self._rows = []  # once the batch is built: an interrupt before leaves the rows here
@@ -111,6 +125,28 @@ class Stream:
         self.seq += 1
         self.rows_sent += len(ticks)
         self.sink(msg)
+
+
+def float_rows(rows: Sequence[Any], width: int) -> np.ndarray:
+    """``np.array(rows, dtype=float).reshape(len(rows), width)``, the same values: rows of
+    ``width`` numbers are packed by :mod:`struct` (a float as is, an int as ``float()``
+    converts it), 2-3x faster than numpy's conversion of nested lists; anything else
+    (arrays, None, rows of other lengths) is numpy's."""
+    n = len(rows)
+    if n and set(map(len, rows)) == {width}:
+        out = np.empty((n, width))
+        try:
+            _doubles(n * width).pack_into(out, 0, *chain.from_iterable(rows))
+        except (struct.error, TypeError, OverflowError):
+            pass
+        else:
+            return out
+    return np.array(rows, dtype=float).reshape(n, width)
+
+
+@lru_cache(maxsize=64)
+def _doubles(n: int) -> struct.Struct:
+    return struct.Struct(f"{n}d")  # native: the bytes of each double, as numpy's float64
 
 
 class Telemetrist:
@@ -129,6 +165,7 @@ class Telemetrist:
             deque()
         )
         self.link_ends: dict[tuple[str, str], tuple[int, int, int]] = {}  # for link_stats
+        self.links: tuple[Any, list[tuple[Any, tuple[int, int, int]]]] | None = None  # ditto
 
     def stream(self, name: str, columns: tuple[str, ...], batch: int | None = None) -> Stream:
         if name not in self.streams:
@@ -148,13 +185,15 @@ class Telemetrist:
                    world: tuple[float, float, float]) -> None:  # fmt: skip
         """One tick of the plant's streams: ``states`` (n x 8), ``torques`` (n x 2), ``fallen``
         and ``firmware`` (n) make ``robot/<i>``'s ROBOT_COLUMNS, ``world`` the WORLD_COLUMNS.
-        They are kept as given (they must not change afterwards) and made into arrays once a
-        batch: for a team of one size, the batches of rows added stream by stream; a change of
-        size sends the batch in progress first."""
-        streams = self.plant_streams(len(states))
-        # one append: a signal leaves whole ticks
-        self._plant_rows.append((tick, t, states, torques, fallen, firmware, world))
-        if len(self._plant_rows) >= streams[0].batch:
+        They are kept as given (they must not change afterwards: the plant's observation
+        arrays are new each tick) and made into arrays once a batch: for a team of one size,
+        the batches of rows added stream by stream; a change of size sends the batch in
+        progress first."""
+        if len(self._plant) != len(states) + 1:
+            self.plant_streams(len(states))
+        rows = self._plant_rows
+        rows.append((tick, t, states, torques, fallen, firmware, world))  # a signal: whole ticks
+        if len(rows) >= self._plant[0].batch:
             self._flush_plant()
 
     def _flush_plant(self) -> None:
@@ -163,15 +202,17 @@ class Telemetrist:
             ticks, times, states, torques, fallen, firmware, world = zip(*rows, strict=True)
             tick_array, time_array = np.array(ticks, dtype=np.int64), np.array(times)
             *robot_streams, world_stream = self._plant
-            batches = [(world_stream, (tick_array, time_array, np.array(world, dtype=float)))]
+            batches = [(world_stream, (tick_array, time_array, float_rows(world, 3)))]
             if robot_streams:
-                robots = np.concatenate(  # (ticks, n, ROBOT_COLUMNS)
-                    [np.array(states, dtype=float), np.array(torques, dtype=float),
-                     np.array(fallen, dtype=float)[:, :, None],
-                     np.array(firmware, dtype=float)[:, :, None]],
-                    axis=2,
-                )  # fmt: skip
-                batches[:0] = [(s, (tick_array, time_array, np.ascontiguousarray(robots[:, i])))
+                k, n = len(rows), len(robot_streams)
+                robots = np.empty((n, k, len(ROBOT_COLUMNS)))  # robot i's batch: robots[i]
+                # (ticks x robots) rows, each tick's robots in order; copied in as floats
+                robots[:, :, :8] = np.concatenate(states).reshape(k, n, 8).transpose(1, 0, 2)
+                pairs = float_rows(list(chain.from_iterable(torques)), 2)
+                robots[:, :, 8:10] = pairs.reshape(k, n, 2).transpose(1, 0, 2)
+                robots[:, :, 10] = np.concatenate(fallen).reshape(k, n).T
+                robots[:, :, 11] = np.concatenate(firmware).reshape(k, n).T
+                batches[:0] = [(s, (tick_array, time_array, robots[i]))
                                for i, s in enumerate(robot_streams)]  # fmt: skip
             self._plant_unsent.extend(batches)
             self._plant_rows = []  # once they are built, as Stream.flush
@@ -196,9 +237,8 @@ def plant_tick(tel: Telemetrist, obs, torques: Sequence[tuple[float, float]],
                world_stats, cmin_obs: float, cmin_rob: float) -> None:  # fmt: skip
     """The plant's per-tick rows: every robot's state and torques, and the smallest
     clearances now (robot-object, robot-robot: :meth:`plant.world.World.last_minima`)."""
-    tel.plant_rows(int(obs.tick), float(obs.t), obs.rows if obs.rows is not None else obs.states,
-                   list(torques), obs.fallen.tolist(), obs.firmware.tolist(),
-                   (cmin_obs, cmin_rob, world_stats.min_clearance))  # fmt: skip
+    tel.plant_rows(int(obs.tick), float(obs.t), obs.states, tuple(torques), obs.fallen,
+                   obs.firmware, (cmin_obs, cmin_rob, world_stats.min_clearance))  # fmt: skip
 
 
 def _events(tel: Telemetrist) -> Stream:
@@ -229,8 +269,9 @@ class DetectionOnsets:
         (``dist[robot][obstacle]``, for those pairs only)."""
         if obs.tick % self.scan_every:
             return set(), []  # no scan this tick: nothing new is known
-        seen = {(i, int(row[1])): row for i, det in enumerate(obs.detections) for row in det
-                if row[DET_KIND] == OBSTACLE_KIND}  # fmt: skip
+        # rows as floats: indexing an array row by row costs more than converting it
+        seen = {(i, int(row[1])): row for i, det in enumerate(obs.detections) if len(det)
+                for row in det.tolist() if row[DET_KIND] == OBSTACLE_KIND}  # fmt: skip
         new = seen.keys() - self.active
         self.active = set(seen)
         dist: list[dict] = [{} for _ in obs.detections] if new else []
@@ -262,15 +303,16 @@ def agent_protocol(tel: Telemetrist, agent, tick: int, t: float) -> None:
         t,
         [*tt.u1, *tt.u2, *tt.u3, *tt.V, *tt.slot, tt.point, tt.error, agent.formation,
          float(tt.detecting), true[0], true[1], ref[0], ref[2], ref[4], est[0], est[1], tt.team,
-         _mode_index(NAVIGATION_MODES, tt.navigation), _mode_index(SAFETY_MODES, tt.safety)],
+         _NAVIGATION_INDEX.get(tt.navigation, -1), _SAFETY_INDEX.get(tt.safety, -1)],
     )  # fmt: skip
     c = agent.controller
     if c.columns:
         tel.stream("controller", tuple(c.columns)).add(tick, t, c.telemetry_row())
 
 
-def _mode_index(modes: tuple[str, ...], mode: str) -> int:
-    return modes.index(mode) if mode in modes else -1
+# a mode's index in NAVIGATION_MODES, SAFETY_MODES (-1: a mode not listed)
+_NAVIGATION_INDEX = {m: i for i, m in enumerate(NAVIGATION_MODES)}
+_SAFETY_INDEX = {m: i for i, m in enumerate(SAFETY_MODES)}
 
 
 def agent_switches(tel: Telemetrist, agent, already: int) -> int:
@@ -290,21 +332,36 @@ def _endpoint_number(who: str) -> int:
 
 def link_stats(tel: Telemetrist, injector, tick: int, t: float) -> None:
     """Counters of every link into this process, and the delays observed since the last row."""
-    s = tel.stream("bus", BUS_COLUMNS)
-    ends = tel.link_ends
-    for lk, st in sorted(injector.all_stats().items()):
-        head = ends.get(lk)
-        if head is None:  # BUS_COLUMNS' channel, src, dst: the same for every row of a link
-            head = ends[lk] = (CHANNELS.index(channel_of(lk)), _endpoint_number(lk[0]),
-                               _endpoint_number(lk[1]))  # fmt: skip
-        n = len(st.delays)
-        if n == st.reported:
+    stats = injector.all_stats()
+    links = tel.links
+    if links is None or links[0] is not injector or len(links[1]) != len(stats):
+        links = tel.links = (injector, _link_heads(tel, stats))  # links are only ever added
+    rows = []
+    for lk, head in links[1]:
+        st = stats[lk]
+        n, seen = len(st.delays), st.reported
+        if n == seen:
             d = _NO_DELAYS
+        elif n == seen + 1:  # delay_quantiles of one delay, the same arithmetic
+            x = st.delays[seen]
+            q = x + (x - x) * 0.0
+            d = (q, q, x)
         else:  # the delays observed since the link's last row
-            d = delay_quantiles(st.delays[st.reported :])
-            st.reported = n
-        s.add(tick, t, [*head, st.sent, st.delivered, st.dropped, st.duplicated, st.partitioned,
-                        st.out_of_range, *d])  # fmt: skip
+            d = delay_quantiles(st.delays[seen:])
+        st.reported = n
+        rows.append((*head, st.sent, st.delivered, st.dropped, st.duplicated, st.partitioned,
+                     st.out_of_range, *d))  # fmt: skip
+    tel.stream("bus", BUS_COLUMNS).add_rows(tick, t, rows)
+
+
+def _link_heads(tel: Telemetrist, stats) -> list[tuple[Any, tuple[int, int, int]]]:
+    """Each link in order, with BUS_COLUMNS' channel, src, dst (the same for every row)."""
+    ends = tel.link_ends
+    for lk in stats:
+        if lk not in ends:
+            ends[lk] = (CHANNELS.index(channel_of(lk)), _endpoint_number(lk[0]),
+                        _endpoint_number(lk[1]))  # fmt: skip
+    return [(lk, ends[lk]) for lk in sorted(stats)]
 
 
 _NO_DELAYS = (np.nan, np.nan, np.nan)
