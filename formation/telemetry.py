@@ -136,7 +136,7 @@ def float_rows(rows: Sequence[Any], width: int) -> np.ndarray:
     if n and set(map(len, rows)) == {width}:
         out = np.empty((n, width))
         try:
-            _doubles(n * width).pack_into(out, 0, *chain.from_iterable(rows))
+            _doubles(n * width).pack_into(out.data, 0, *chain.from_iterable(rows))
         except (struct.error, TypeError, OverflowError):
             pass
         else:
@@ -340,14 +340,7 @@ def link_stats(tel: Telemetrist, injector, tick: int, t: float) -> None:
     for lk, head in links[1]:
         st = stats[lk]
         n, seen = len(st.delays), st.reported
-        if n == seen:
-            d = _NO_DELAYS
-        elif n == seen + 1:  # delay_quantiles of one delay, the same arithmetic
-            x = st.delays[seen]
-            q = x + (x - x) * 0.0
-            d = (q, q, x)
-        else:  # the delays observed since the link's last row
-            d = delay_quantiles(st.delays[seen:])
+        d = _NO_DELAYS if n == seen else _quantiles(st.delays, seen)  # those since its last row
         st.reported = n
         rows.append((*head, st.sent, st.delivered, st.dropped, st.duplicated, st.partitioned,
                      st.out_of_range, *d))  # fmt: skip
@@ -365,6 +358,20 @@ def _link_heads(tel: Telemetrist, stats) -> list[tuple[Any, tuple[int, int, int]
 
 
 _NO_DELAYS = (np.nan, np.nan, np.nan)
+
+
+def _quantiles(delays, seen: int) -> tuple[float, float, float]:
+    """:func:`bus.faults.delay_quantiles` of ``delays[seen:]`` bit for bit, without its sort
+    when they are all one value (one delay; a perfect link's zeros): its interpolation
+    ``x + (x - x) * f`` is then ``x + 0.0`` (``+0.0`` for either zero, NaN for an infinity),
+    the max the last. ``delays``: an ``array("d")`` or a list (``count`` compares as ``==``)."""
+    x = delays[-1]
+    if len(delays) > seen + 1:
+        new = delays[seen:]
+        if new.count(x) != len(new):
+            return delay_quantiles(new)
+    q = x + (x - x) * 0.0
+    return q, q, x
 
 
 def fault_events(tel: Telemetrist, tick: int, t: float, faults) -> None:

@@ -1,10 +1,13 @@
 """The plant's telemetry batches (formation/telemetry.py): one append a tick, the same batches as
-rows added stream by stream; detection onsets and their distances."""
+rows added stream by stream; detection onsets and their distances; the link rows' delay quantiles."""
 
 from __future__ import annotations
 
+from array import array
+
 import numpy as np
 
+from bus.faults import delay_quantiles
 from bus.messages import Detected, Telemetry
 from formation import telemetry as tm
 from plant.interface import Observation, WorldStats
@@ -115,3 +118,18 @@ def test_an_interrupt_while_a_batch_is_sent_loses_that_batch_only() -> None:
     tel.flush()
     assert calls[0] == "robot/0" and [m.stream for m in got] == ["robot/1", "world"]
     assert all(list(m.ticks) == [0, 1] for m in got)
+
+
+def test_link_rows_take_the_quantiles_of_bus_faults_bit_for_bit() -> None:
+    """The one-value shortcut (one new delay, a perfect link's zeros) gives what
+    bus.faults.delay_quantiles gives, signed zeros and infinities included."""
+    rng = np.random.default_rng(6)
+    cases = [[0.0] * 10, [-0.0] * 3, [0.0, -0.0], [-0.0, 0.0, 0.0], [0.005] * 7, [np.inf] * 2,
+             [-np.inf], [np.nan], [0.1, 0.2, 0.1]]  # fmt: skip
+    values = [0.0, -0.0, 0.005, 0.004999999999999893, 0.02]
+    cases += [list(rng.choice(values, size=rng.integers(1, 12))) for _ in range(500)]
+    for case in cases:
+        delays = array("d", case)
+        want = np.array(delay_quantiles(delays)).tobytes()
+        assert np.array(tm._quantiles(array("d", [7.0, *case]), 1)).tobytes() == want, case
+        assert np.array(tm._quantiles(delays, 0)).tobytes() == want, case
