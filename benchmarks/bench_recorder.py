@@ -14,24 +14,34 @@ each kind counts):
 * recorded in the same process: a :class:`dashboards.recorder.Recorder` as
   the sink directly (the way before the pipe), for comparison;
 * the CPU seconds of the simulation's process (less noisy than wall time on
-  a shared machine) for each, and of the recorder child;
+  a shared machine) for each, and of the recorder child (as its report says);
+* closing the recording: from the end of the pipe to the child's report (its
+  last batches logged, the file's footer written);
 * the .rrd size and whether the recording is complete;
 * the recorder's throughput on the captured telemetry fed as fast as
   possible, with coalescing (the default) and with one call per batch.
 
 Run: ``.venv/bin/python benchmarks/bench_recorder.py [--duration 90] [--repeat 3]``.
+
+``--digest`` prints instead a sha256 of every telemetry message of five runs (paper 40 s;
+paper with loss, delay, jitter and duplicates on every channel; paper with a crash, a
+pause and a partition; ``dense_field``; ``crossing``), in order: run it with each
+checkout's ``PYTHONPATH`` to show that a change keeps the recording's content.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
-import resource
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
+from dashboards import commands, pipe_recorder
 from dashboards.commands import record_run_inprocess
 from dashboards.recorder import Recorder
 from formation.inprocess import run_inprocess
@@ -39,22 +49,65 @@ from formation.scenario import load
 
 
 def timed(fn):
-    """(wall s, result); the CPU seconds of this process and of its waited-for children
-    are appended to ``CPU`` (a shared machine makes wall time noisy, CPU time less so)."""
-    c0, k0 = time.process_time(), _children_cpu()
+    """(wall s, result); the CPU seconds of this process are appended to ``CPU`` (a shared
+    machine makes wall time noisy, CPU time less so)."""
+    c0 = time.process_time()
     t0 = time.perf_counter()
     out = fn()
     wall = time.perf_counter() - t0
-    CPU.append((time.process_time() - c0, _children_cpu() - k0))
+    CPU.append(time.process_time() - c0)
     return wall, out
 
 
-CPU: list[tuple[float, float]] = []
+CPU: list[float] = []
+CLOSES: list[float] = []  # wall s of each PipeRecorder.close: ending the pipe to the report
 
 
-def _children_cpu() -> float:
-    r = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return r.ru_utime + r.ru_stime
+class TimedPipeRecorder(pipe_recorder.PipeRecorder):
+    def close(self, timeout: float = 120.0):
+        t0 = time.perf_counter()
+        try:
+            return super().close(timeout)
+        finally:
+            CLOSES.append(time.perf_counter() - t0)
+
+
+commands.PipeRecorder = TimedPipeRecorder  # type: ignore[misc]  # what record_run_inprocess uses
+
+# -- --digest: the recording's content --------------------------------------------------------
+DIGEST_RUNS = {
+    "paper 40 s": ("paper", {"scenario.duration_s": 40.0}),
+    "paper, link faults": ("paper", {
+        "scenario.duration_s": 30.0, "faults.channels": ["share", "sensor", "command"],
+        "faults.loss": 0.1, "faults.delay_ms": 20.0, "faults.jitter_ms": 10.0,
+        "faults.duplicate": 0.05}),
+    "paper, process faults": ("paper", {
+        "scenario.duration_s": 30.0, "faults.crashes": [{"agent": 1, "at_s": 8.0, "down_s": 3.0}],
+        "faults.pauses": [{"agent": 2, "at_s": 15.0, "pause_s": 2.0}],
+        "faults.partitions": [{"links": "all", "start_s": 20.0, "end_s": 22.0}]}),
+    "dense_field 30 s": ("dense_field", {"scenario.duration_s": 30.0}),
+    "crossing 30 s": ("crossing", {"scenario.duration_s": 30.0}),
+}  # fmt: skip
+
+
+def digest(msgs) -> str:
+    """sha256 of the messages in order: source, stream, seq, columns, text, the arrays' bytes."""
+    h = hashlib.sha256()
+    for m in msgs:
+        h.update(json.dumps([m.source, m.stream, m.seq, list(m.columns), m.text]).encode())
+        for a in (m.ticks, m.times, m.values):
+            a = np.asarray(a)
+            h.update(f"{a.dtype.str}{a.shape}".encode())
+            h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def print_digests() -> None:
+    for name, (scenario, overrides) in DIGEST_RUNS.items():
+        msgs: list = []
+        run_inprocess(load(scenario, overrides), 0, telemetry=msgs.append)
+        rows = sum(len(m.ticks) for m in msgs)
+        print(f"{name:22s} {len(msgs):5d} batches {rows:7d} rows  sha256 {digest(msgs)}")
 
 
 def same_process(sc, path: Path) -> None:
@@ -98,7 +151,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--repeat", type=int, default=1, help="runs of each kind, interleaved; the minimum counts"
     )
+    ap.add_argument("--digest", action="store_true",
+                    help="print the digests of five runs' telemetry instead (see above)")  # fmt: skip
     args = ap.parse_args(argv)
+    if args.digest:
+        print_digests()
+        return 0
     sc = load("paper", {"scenario.duration_s": args.duration, "controller.motion": args.controller})
     tmp = Path(tempfile.mkdtemp(prefix="bench_recorder_"))
     rrd = tmp / "recorded.rrd"
@@ -107,8 +165,10 @@ def main(argv: list[str] | None = None) -> int:
     run_inprocess(warm, 0)  # imports, caches: not part of any figure
     record_run_inprocess(warm, 0, tmp / "warm.rrd")
     same_process(warm, tmp / "warm_same.rrd")
+    CLOSES.clear()
     plain, tel, rec, same = [], [], [], []
-    cpu: dict[str, list[tuple[float, float]]] = {"plain": [], "tel": [], "rec": [], "same": []}
+    cpu: dict[str, list[float]] = {"plain": [], "tel": [], "rec": [], "same": []}
+    children: list[float] = []
     for _ in range(max(1, args.repeat)):
         plain.append(timed(lambda: run_inprocess(sc, 0))[0])
         cpu["plain"].append(CPU[-1])
@@ -119,11 +179,13 @@ def main(argv: list[str] | None = None) -> int:
         t, (result, counts) = timed(lambda: record_run_inprocess(sc, 0, rrd))
         rec.append(t)
         cpu["rec"].append(CPU[-1])
+        children.append(result.extra["recording"]["recorder"]["cpu_s"])
         same.append(timed(lambda: same_process(sc, tmp / "same.rrd"))[0])
         cpu["same"].append(CPU[-1])
     t_plain, t_tel, t_rec, t_same = min(plain), min(tel), min(rec), min(same)
-    own = {k: min(c for c, _ in v) for k, v in cpu.items()}  # this process's CPU s
-    child = min(k for _, k in cpu["rec"])  # the recorder child's CPU s
+    own = {k: min(v) for k, v in cpu.items()}  # this process's CPU s
+    child = min(children)  # the recorder child's CPU s, as it reported
+    close = min(CLOSES)
     info = result.extra["recording"]
 
     runs = f", min of {args.repeat} interleaved runs each" if args.repeat > 1 else ""
@@ -142,6 +204,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{own['same'] / own['plain']:.2f}x")  # fmt: skip
     print(f"  of which the pipe recorder's sink and feeder thread: {info['sink_cpu_s']:.3f} s "
           f"({info['sink_cpu_s'] / own['plain']:.1%} of the unrecorded run's CPU)")  # fmt: skip
+    print(f"  closing (end of pipe to the child's report, the file finalised): {close * 1e3:.0f} ms "
+          f"({close / t_plain:.1%} of the unrecorded run)")  # fmt: skip
 
     fast = feed(captured, tmp / "feed_coalesced.rrd", sc)
     each = feed(captured, tmp / "feed_each.rrd", sc, coalesce_s=0)
@@ -163,6 +227,7 @@ def main(argv: list[str] | None = None) -> int:
                 "cpu_ratio_offcore": round(own["rec"] / own["plain"], 3),
                 "cpu_ratio_same_process": round(own["same"] / own["plain"], 3),
                 "recorder_child_cpu_s": round(child, 3),
+                "close_s": round(close, 4),
                 "pipe_sink_cpu_s": info["sink_cpu_s"],
                 "file_mb": round(info["file_bytes"] / 1e6, 2),
                 "complete": info["complete"],

@@ -4,16 +4,19 @@ Rerun's batching and encoding cost CPU; inside the simulation's process
 they share its core and its GIL (a recorded run cost 1.4x an unrecorded
 one). :class:`PipeRecorder` is a telemetry sink (``sink(msg) -> None``, what
 ``formation.inprocess.run_inprocess(..., telemetry=sink)`` calls) that only
-queues the batch; a feeder thread encodes it (:func:`bus.messages.encode`,
-a few array copies) and writes it to the stdin of ``python -m
-dashboards.pipe_recorder``, which runs the :class:`dashboards.recorder.Recorder`.
-The simulation's process never imports Rerun.
+queues the batch; a feeder thread, woken every WAKE_BATCHES batches or WAKE_S
+seconds, encodes them (:func:`bus.messages.encode`, a few array copies) and
+writes them to the stdin of ``python -m dashboards.pipe_recorder``, which runs
+the :class:`dashboards.recorder.Recorder`. The simulation's process never
+imports Rerun.
 
 Frames on the pipe: a 4-byte little-endian length, then the payload; the
 first frame is a JSON header (path, run id, :class:`dashboards.runinfo.RunInfo`,
-scenario text, viewer wish), the others encoded telemetry. End of the pipe
-means "finish": the child logs what it has, writes the file's footer,
-prints a :class:`dashboards.recording.RecorderReport` line and exits. So
+scenario text, viewer wish, the run's last tick), the others encoded
+telemetry. End of the pipe means "finish": the child logs what it has, writes
+the file's footer, prints a :class:`dashboards.recording.RecorderReport` line,
+closes its stdout and exits (the parent reads the report to the end of that
+pipe; a thread reaps the child, whose teardown takes 5-10 ms more). So
 every way the parent ends (return, exception, SIGINT, SIGTERM, even
 SIGKILL) leaves a finalised file. The child ignores SIGINT (a terminal's
 Ctrl-C reaches the whole process group; the parent owns it and closes the
@@ -26,6 +29,7 @@ import contextlib
 import fcntl
 import json
 import os
+import selectors
 import signal
 import struct
 import subprocess
@@ -34,7 +38,7 @@ import threading
 import time
 from collections import deque
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import IO, Any, BinaryIO
 
 from bus.messages import MessageError, Telemetry, decode, encode
 from dashboards.recording import RecorderReport
@@ -43,6 +47,11 @@ from dashboards.runinfo import RunInfo, scenario_text
 from dashboards.signals import install_signal_handlers
 
 _LENGTH = struct.Struct("<I")
+# The feeder wakes once this many batches wait, or WAKE_S after it last woke: one write of
+# many frames, and the simulation's thread gives up the GIL to it 20x less often than once
+# a batch (a viewer still sees a batch within WAKE_S of its making).
+WAKE_BATCHES = 32
+WAKE_S = 0.05
 ROOT = Path(__file__).resolve().parent.parent  # the project, importable by the child
 
 
@@ -71,11 +80,13 @@ class PipeRecorder:
         self.dropped = 0  # batches the child could not take (it died)
         self.cpu_s = 0.0  # CPU this process spent on recording (queueing, encoding, writing)
         self.report: RecorderReport | None = None
+        self._end_tick = scenario.ticks - 1
         header = {
             "path": str(self.path.absolute()),  # the caller's directory, not the child's
             "run_id": run_id,
             "view": view,
             "coalesce_s": coalesce_s,
+            "end_tick": self._end_tick,  # the plant's world row of this tick ends the run
             "info": RunInfo.from_scenario(scenario, run_id).to_dict(),
             "scenario_text": scenario_text(scenario),
         }
@@ -100,14 +111,22 @@ class PipeRecorder:
         self._feeder.start()
 
     def __call__(self, msg: Telemetry) -> None:
-        """Queue one batch (never blocks, never raises)."""
+        """Queue one batch (never blocks, never raises); every WAKE_BATCHES, wake the feeder."""
         t0 = time.thread_time()
-        with self._cond:
-            self._queue.append(msg)
-            self._cond.notify()
+        queue = self._queue
+        queue.append(msg)  # a deque: appended here, taken by the feeder, without a lock
+        if len(queue) >= WAKE_BATCHES or self._ends_run(msg):
+            with self._cond:
+                self._cond.notify()
         self.cpu_s += time.thread_time() - t0
 
     on_telemetry = __call__
+
+    def _ends_run(self, msg: Telemetry) -> bool:
+        """The plant's world row of the last tick: sent at once, the child logs what it holds
+        while the run assembles its result (see :class:`dashboards.recorder.Recorder`)."""
+        return (msg.stream == "world" and msg.source == "plant" and len(msg.ticks) > 0
+                and msg.ticks[-1] >= self._end_tick)  # fmt: skip
 
     @property
     def pid(self) -> int:
@@ -122,12 +141,12 @@ class PipeRecorder:
 
     def _feed_until_closed(self) -> None:
         alive = True
+        queue = self._queue
         while True:
             with self._cond:
-                self._cond.wait_for(lambda: self._queue or self._closing)
-                items = list(self._queue)
-                self._queue.clear()
+                self._cond.wait_for(lambda: len(queue) >= WAKE_BATCHES or self._closing, WAKE_S)
                 done = self._closing
+            items = [queue.popleft() for _ in range(len(queue))]
             if alive and items:
                 frames = []
                 for item in items:
@@ -151,14 +170,28 @@ class PipeRecorder:
             self._feeder.join()
         finally:
             os.close(self._w)  # end of pipe: the child finalises (also if we are interrupted)
-        try:
-            out, _ = self._proc.communicate(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            self._proc.kill()
-            out, _ = self._proc.communicate()
-        self.exit_code = self._proc.returncode
+        proc = self._proc
+        out = _read_to_end(proc.stdout, timeout) if proc.stdout is not None else b""
+        if out is None:  # no end within the timeout
+            proc.kill()
+            out, _ = proc.communicate()
+        elif proc.stdout is not None:
+            proc.stdout.close()
         self.report = RecorderReport.from_output(out.decode(errors="replace").splitlines())
+        code = proc.poll()
+        if code is None and self.report is not None:
+            # The report is its last word: it closed its stdout and exits with 0 (child_main
+            # returned 0 to print it); its teardown (Rerun's memory unmapped) takes 5-10 ms
+            # more, which nothing here waits for: a thread reaps it.
+            code = 0
+            threading.Thread(target=self._reap, name="pipe-recorder-reap", daemon=True).start()
+        elif code is None:  # it died, or is dying, without a report: its status says how
+            code = proc.wait()
+        self.exit_code = code
         return self.report
+
+    def _reap(self) -> None:
+        self.exit_code = self._proc.wait()
 
 
 def _widen(fd: int, size: int = 1 << 20) -> None:
@@ -167,6 +200,22 @@ def _widen(fd: int, size: int = 1 << 20) -> None:
     death."""
     with contextlib.suppress(AttributeError, OSError):
         fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, size)
+
+
+def _read_to_end(stream: IO[bytes], timeout: float) -> bytes | None:
+    """Everything until the end of ``stream`` (a pipe), or None after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    fd, chunks = stream.fileno(), list[bytes]()
+    with selectors.DefaultSelector() as sel:
+        sel.register(fd, selectors.EVENT_READ)
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0 or not sel.select(left):
+                return None
+            data = os.read(fd, 1 << 16)
+            if not data:
+                return b"".join(chunks)
+            chunks.append(data)
 
 
 def _write_all(fd: int, data: bytes) -> bool:
@@ -207,6 +256,7 @@ def child_main(stream: BinaryIO) -> int:
             view=bool(header.get("view")),
             scenario_text=header.get("scenario_text", ""),
             coalesce_s=float(header.get("coalesce_s", 0.2)),
+            end_tick=header.get("end_tick"),
         )
     except Exception as exc:  # noqa: BLE001 - one line; the run's summary reports the death
         print(f"formation: cannot record to {header['path']}: {exc}", file=sys.stderr)
@@ -246,4 +296,5 @@ if __name__ == "__main__":
     # exit hooks, its threads) would cost the waiting parent another 0.09 s for nothing.
     sys.stdout.flush()
     sys.stderr.flush()
+    os.close(1)  # the parent reads the report to the end of this pipe: now, not after the exit
     os._exit(code)

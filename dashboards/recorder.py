@@ -81,6 +81,12 @@ class Recorder:
     larger chunks, while in a real-time run each batch still reaches the
     viewer within ``coalesce_s`` of its arrival (a flusher thread sends what
     waits that long). ``coalesce_s=0``: one call per batch and entity.
+
+    ``end_tick``: the run's last tick, when known (a run in process). The plant's
+    ``world`` batch of that tick ends the simulation: what is held is logged then, and
+    what still comes (the last partial batches) as it comes, so that closing is left with
+    the file's footer, not with a batch of every stream (logged while the run assembles
+    its result).
     """
 
     def __init__(
@@ -94,6 +100,7 @@ class Recorder:
         scenario_text: str = "",
         coalesce_s: float = 0.2,
         max_rows: int = 1000,
+        end_tick: int | None = None,
     ) -> None:
         self.path = Path(path) if path is not None else None
         self.run_id = run_id or (info.run_id if info is not None else "")
@@ -104,6 +111,7 @@ class Recorder:
         self._closed = False
         self._coalesce_s = float(coalesce_s)
         self._max_rows = int(max_rows)
+        self._end_tick = end_tick
         self._held: dict[tuple[str, str], tuple[float, int, list[Telemetry]]] = {}
         self._books: dict[tuple[str, str], StreamBooks] = {}
         self._late = 0
@@ -200,6 +208,10 @@ class Recorder:
                 self._log(key, [msg])
                 return
             self._hold(key, msg)
+            if key == ("plant", "world") and self._end_tick is not None:
+                if int(msg.ticks[-1]) >= self._end_tick:  # the simulation's last tick
+                    self._release_all()
+                    self._coalesce_s = 0.0  # from now on, each batch as it comes
 
     __call__ = on_telemetry
 

@@ -18,6 +18,7 @@ repaired with ``rerun rrd merge``), into the summary's ``recording`` section.
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -183,6 +184,7 @@ class RecorderReport:
     missing_seq: dict[str, list[int]] = field(default_factory=dict)  # per stream, seq gaps
     file_bytes: int = 0
     wall_s: float = 0.0
+    cpu_s: float = 0.0  # the recorder process's CPU (all its threads) when it reported
 
     @classmethod
     def of(cls, recorder: Any, run_id: str, path: str | Path, stopped_by: str,
@@ -191,6 +193,7 @@ class RecorderReport:
         wrote ``path``; ``more``: what only its process knows (malformed payloads, ...)."""
         st = recorder.stats()
         p = Path(path)
+        more.setdefault("cpu_s", round(time.process_time(), 3))
         return cls(
             run_id=run_id,
             path=str(p),
@@ -235,6 +238,7 @@ class RecorderReport:
                 },
                 file_bytes=int(d.get("file_bytes", 0)),
                 wall_s=float(d.get("wall_s", 0.0)),
+                cpu_s=float(d.get("cpu_s", 0.0)),
             )
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise ReportFormatError(f"recorder report: {exc}") from None

@@ -389,6 +389,27 @@ def test_coalesced_batches_keep_every_row(tmp_path) -> None:
     assert ticks.tolist() == list(range(60))
 
 
+def test_the_last_ticks_world_row_logs_what_is_held(tmp_path) -> None:
+    """With the run's last tick known, the plant's world batch of it logs every held batch
+    (as closing would), and what comes after goes out batch by batch: every row kept."""
+    cols = ("x", "y", "psi", "theta", "fallen")
+    rec = Recorder(tmp_path / "e.rrd", None, "e", coalesce_s=60, end_tick=29)
+    for seq in range(3):
+        ticks = np.arange(seq * 10, seq * 10 + 10)
+        rec.on_telemetry(synthetic("plant", "robot/1", seq, cols, ticks, np.ones((10, 5))))
+        world = synthetic("plant", "world", seq, tm.WORLD_COLUMNS, ticks, np.ones((10, 3)))
+        assert rec.sends == 0
+        rec.on_telemetry(world)
+    assert rec.sends > 0 and not rec._held  # tick 29: both streams logged
+    sends = rec.sends
+    rec.on_telemetry(synthetic("plant", "robot/1", 3, cols, np.arange(30, 32), np.ones((2, 5))))
+    assert rec.sends > sends and not rec._held  # after the end, not held
+    rec.close()
+    r = read_recording(tmp_path / "e.rrd")
+    assert r.entity(Paths.robot(1)).ticks.tolist() == list(range(32))
+    assert len(r.entity(Paths.MIN_CLEARANCE).ticks) == 30
+
+
 def test_on_telemetry_from_several_threads(recorded: Recorded, tmp_path) -> None:
     result = recorded.result
     rec = Recorder.for_scenario(tmp_path / "t.rrd", recorded.scenario, "threads")
