@@ -4,11 +4,11 @@ Rerun's batching and encoding cost CPU; inside the simulation's process
 they share its core and its GIL (a recorded run cost 1.4x an unrecorded
 one). :class:`PipeRecorder` is a telemetry sink (``sink(msg) -> None``, what
 ``formation.inprocess.run_inprocess(..., telemetry=sink)`` calls) that only
-queues the batch; a feeder thread, woken every WAKE_BATCHES batches or WAKE_S
-seconds, encodes them (:func:`bus.messages.encode`, a few array copies) and
+encodes the batch (:func:`bus.messages.encode`, a few array copies) and queues
+it; a feeder thread, woken every WAKE_BATCHES batches or WAKE_S seconds,
 writes them to the stdin of ``python -m dashboards.pipe_recorder``, which runs
-the :class:`dashboards.recorder.Recorder`. The simulation's process never
-imports Rerun.
+the :class:`dashboards.recorder.Recorder`, on one core while the run goes on.
+The simulation's process never imports Rerun.
 
 Frames on the pipe: a 4-byte little-endian length, then the payload; the
 first frame is a JSON header (path, run id, :class:`dashboards.runinfo.RunInfo`,
@@ -48,8 +48,8 @@ from dashboards.signals import install_signal_handlers
 
 _LENGTH = struct.Struct("<I")
 # The feeder wakes once this many batches wait, or WAKE_S after it last woke: one write of
-# many frames, and the simulation's thread gives up the GIL to it 20x less often than once
-# a batch (a viewer still sees a batch within WAKE_S of its making).
+# many frames, 20x fewer wake-ups than one a batch (a viewer still sees a batch within
+# WAKE_S of its making).
 WAKE_BATCHES = 32
 WAKE_S = 0.05
 ROOT = Path(__file__).resolve().parent.parent  # the project, importable by the child
@@ -103,22 +103,43 @@ class PipeRecorder:
             )
         finally:
             os.close(read_end)
-        self._queue: deque[Telemetry | bytes] = deque([json.dumps(header).encode()])
+        self._pinned = not view  # a viewer the child spawns would inherit the one core
+        if self._pinned:
+            _one_core(self._proc.pid)
+        payload = json.dumps(header).encode()
+        self._header = _LENGTH.pack(len(payload)) + payload
+        self._queue: deque[bytes] = deque([self._header])  # frames: length, then payload
         self._cond = threading.Condition()
         self._closing = False
         self._closed = False
+        self._wake = False  # the sink's call to write now (WAKE_BATCHES waiting, the run's end)
         self._feeder = threading.Thread(target=self._feed, name="pipe-recorder", daemon=True)
         self._feeder.start()
 
     def __call__(self, msg: Telemetry) -> None:
-        """Queue one batch (never blocks, never raises); every WAKE_BATCHES, wake the feeder."""
+        """Queue one batch, encoded (never blocks, never raises); wake the feeder once
+        WAKE_BATCHES wait, or at the run's end."""
         t0 = time.thread_time()
-        queue = self._queue
-        queue.append(msg)  # a deque: appended here, taken by the feeder, without a lock
-        if len(queue) >= WAKE_BATCHES or self._ends_run(msg):
-            with self._cond:
-                self._cond.notify()
+        try:
+            payload = encode(msg)
+        except Exception:  # noqa: BLE001 - a batch that cannot be sent is counted, not raised
+            self.dropped += 1
+        else:
+            # A deque: appended here, taken by the feeder, without a lock. Encoded here, in the
+            # thread that has the GIL anyway: the feeder only writes (os.write releases it), so
+            # it never waits for the GIL behind the simulation (5 ms a hand-over).
+            self._queue.append(_LENGTH.pack(len(payload)) + payload)
+            if self._ends_run(msg):
+                self._wake_feeder()
+                time.sleep(0)  # the GIL to the feeder now: the child gets the end at once
+            elif len(self._queue) >= WAKE_BATCHES:
+                self._wake_feeder()
         self.cpu_s += time.thread_time() - t0
+
+    def _wake_feeder(self) -> None:
+        with self._cond:
+            self._wake = True
+            self._cond.notify()
 
     on_telemetry = __call__
 
@@ -144,17 +165,14 @@ class PipeRecorder:
         queue = self._queue
         while True:
             with self._cond:
-                self._cond.wait_for(lambda: len(queue) >= WAKE_BATCHES or self._closing, WAKE_S)
+                self._cond.wait_for(lambda: self._wake or self._closing, WAKE_S)
+                self._wake = False
                 done = self._closing
-            items = [queue.popleft() for _ in range(len(queue))]
-            if alive and items:
-                frames = []
-                for item in items:
-                    payload = item if isinstance(item, bytes) else encode(item)
-                    frames += [_LENGTH.pack(len(payload)), payload]
+            frames = [queue.popleft() for _ in range(len(queue))]
+            if alive and frames:
                 alive = _write_all(self._w, b"".join(frames))
-            if not alive:
-                self.dropped += sum(isinstance(item, Telemetry) for item in items)
+            if not alive:  # the header's frame is not a batch
+                self.dropped += len(frames) - (1 if frames and frames[0] is self._header else 0)
             if done:
                 return
 
@@ -171,6 +189,8 @@ class PipeRecorder:
         finally:
             os.close(self._w)  # end of pipe: the child finalises (also if we are interrupted)
         proc = self._proc
+        if self._pinned:
+            _all_cores(proc.pid)
         out = _read_to_end(proc.stdout, timeout) if proc.stdout is not None else b""
         if out is None:  # no end within the timeout
             proc.kill()
@@ -192,6 +212,27 @@ class PipeRecorder:
 
     def _reap(self) -> None:
         self.exit_code = self._proc.wait()
+
+
+def _one_core(pid: int) -> None:
+    """Keep the recorder child on one core, the last this process may use, while the run
+    goes on (Linux; nothing with a single core): its threads (Python's, Rerun's batcher and
+    file writer, started after this and inheriting it) at times took both cores of a 2-core
+    machine, and the simulation waited for one (26-57 ms of a 1 s run; 7-10 ms so)."""
+    with contextlib.suppress(AttributeError, OSError):
+        cpus = sorted(os.sched_getaffinity(0))
+        if len(cpus) > 1:
+            os.sched_setaffinity(pid, {cpus[-1]})
+
+
+def _all_cores(pid: int) -> None:
+    """Every thread of the child back on the cores this process may use: the run is over,
+    its last batches and the file's footer may take them all."""
+    with contextlib.suppress(AttributeError, OSError):
+        cpus = os.sched_getaffinity(0)
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(int(tid), cpus)
 
 
 def _widen(fd: int, size: int = 1 << 20) -> None:

@@ -317,8 +317,10 @@ _SAFETY_INDEX = {m: i for i, m in enumerate(SAFETY_MODES)}
 
 def agent_switches(tel: Telemetrist, agent, already: int) -> int:
     """Formation switches since the ``already`` first ones; returns the new count."""
+    s = _events(tel)  # made here first (batch 1) in an agent, switches or not
+    if len(agent.switches) == already:
+        return already
     names = [f.name for f in agent.cfg.formations]
-    s = _events(tel)
     for sw in agent.switches[already:]:
         tick = int(round(sw.t / agent.cfg.control_period))
         s.add(tick, sw.t, [EVENT_KINDS.index("switch"), agent.id, sw.from_formation, sw.to_formation],
