@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import signal
 import sys
 from pathlib import Path
@@ -19,6 +20,7 @@ import pytest
 
 import dashboards.viewer as viewer
 from bus.procs import Child
+from dashboards import pipe_recorder
 from dashboards.commands import add_view_parser, cmd_view, record_run_inprocess
 from dashboards.paths import Paths
 from dashboards.report import read_recording
@@ -63,6 +65,19 @@ def test_record_run_inprocess_records_everything_off_the_simulations_process(rec
     ok, out = verify_recording(path)
     assert ok, out
     assert np.array_equal(read_recording(path).entity(Paths.robot(2)).ticks, np.arange(sc.ticks))
+
+
+def test_the_recorder_child_runs_on_one_core_and_exits_with_0(tmp_path) -> None:
+    """While the run goes on the child keeps to one core (the last the run may use); close
+    returns with its report before the child's teardown is over, and its exit status is 0."""
+    sc = load("paper", {"scenario.duration_s": 0.5})
+    rec = pipe_recorder.PipeRecorder(tmp_path / "one.rrd", sc, "one-core")
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) > 1:
+        assert os.sched_getaffinity(rec.pid) == {cpus[-1]}
+    report = rec.close()
+    assert report is not None and report.errors == 0 and rec.exit_code == 0
+    assert rec._proc.wait(WAIT) == 0 and report.cpu_s > 0
 
 
 def test_the_simulation_process_does_not_import_rerun(tmp_path) -> None:
