@@ -52,6 +52,7 @@ _LENGTH = struct.Struct("<I")
 # WAKE_S of its making).
 WAKE_BATCHES = 32
 WAKE_S = 0.05
+SETTLE_S = 0.1  # the child's blueprint, once the layout has not changed for this long
 ROOT = Path(__file__).resolve().parent.parent  # the project, importable by the child
 
 
@@ -298,6 +299,7 @@ def child_main(stream: BinaryIO) -> int:
             scenario_text=header.get("scenario_text", ""),
             coalesce_s=float(header.get("coalesce_s", 0.2)),
             end_tick=header.get("end_tick"),
+            settle_s=SETTLE_S,  # a file only: one blueprint, not one a layout change
         )
     except Exception as exc:  # noqa: BLE001 - one line; the run's summary reports the death
         print(f"formation: cannot record to {header['path']}: {exc}", file=sys.stderr)

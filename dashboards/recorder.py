@@ -82,6 +82,11 @@ class Recorder:
     viewer within ``coalesce_s`` of its arrival (a flusher thread sends what
     waits that long). ``coalesce_s=0``: one call per batch and entity.
 
+    ``settle_s``: with a file only (no viewer to show the layout as it is learned), the
+    blueprint is sent once the layout the data tell (the controller's groups, the plant's
+    command links) has not changed for ``settle_s``, or at close: one blueprint instead of
+    one at the start and one per change (12 ms of the recorder's CPU each). 0: at once.
+
     ``end_tick``: the run's last tick, when known (a run in process). The plant's
     ``world`` batch of that tick ends the simulation: what is held is logged then, and
     what still comes (the last partial batches) as it comes, so that closing is left with
@@ -101,6 +106,7 @@ class Recorder:
         coalesce_s: float = 0.2,
         max_rows: int = 1000,
         end_tick: int | None = None,
+        settle_s: float = 0.0,
     ) -> None:
         self.path = Path(path) if path is not None else None
         self.run_id = run_id or (info.run_id if info is not None else "")
@@ -118,8 +124,10 @@ class Recorder:
         self._checkpointed: str = ""
         self._rec = self._open_stream(application_id, view)
         self.router = Router(info, self._send, self._static, self._resend_blueprint)
+        self._settle_s = float(settle_s) if not self.viewing else 0.0
+        self._blueprint: tuple[float, Layout] | None = None  # (due, layout) while it settles
         if self.enabled:
-            self._rec.send_blueprint(blueprint_for(info), make_active=True, make_default=True)
+            self._resend_blueprint(Layout())
             name = f"{info.scenario} {info.controller} {self.run_id}" if info else self.run_id
             self._rec.send_recording_name(name)
             scene.log_world(self._static, info, scenario_text)
@@ -170,10 +178,24 @@ class Recorder:
             self._rec.send_columns(path, indexes=ix, columns=columns)
 
     def _resend_blueprint(self, layout: Layout) -> None:
-        """The data told more about the layout (e.g. the controller's groups): show it."""
-        if self.enabled:
+        """The data told more about the layout (e.g. the controller's groups): show it (once
+        it settled, with ``settle_s``)."""
+        if not self.enabled:
+            return
+        if self._settle_s > 0:
+            self._blueprint = (time.monotonic() + self._settle_s, layout)
+            return
+        self._rec.send_blueprint(
+            blueprint_for(self.info, layout), make_active=True, make_default=True
+        )
+
+    def _settled_blueprint(self, now: float | None = None) -> None:
+        """Send the waiting blueprint if it is due (``now`` None: whenever)."""
+        waiting = self._blueprint
+        if waiting is not None and (now is None or now >= waiting[0]):
+            self._blueprint = None
             self._rec.send_blueprint(
-                blueprint_for(self.info, layout), make_active=True, make_default=True
+                blueprint_for(self.info, waiting[1]), make_active=True, make_default=True
             )
 
     # -- telemetry -----------------------------------------------------------------------------
@@ -202,6 +224,7 @@ class Recorder:
                 return
             books.seen.add(sig)
             books.seqs.add(msg.seq)
+            self.router.notice(msg)
             books.batches += 1
             books.rows += n
             if self._coalesce_s <= 0 or n == 0:
@@ -265,6 +288,7 @@ class Recorder:
                     return
                 if self._coalesce_s > 0:
                     self._release_all(older_than=self._coalesce_s)
+                self._settled_blueprint(time.monotonic())
                 if time.monotonic() - last_checkpoint >= CHECKPOINT_S:
                     self._checkpoint()
                     last_checkpoint = time.monotonic()
@@ -353,6 +377,7 @@ class Recorder:
                 self._release_all()
                 self.router.finish()
                 self._checkpoint()
+                self._settled_blueprint()
             except Exception:
                 log.exception("recorder: final rows failed")
             if self.enabled:

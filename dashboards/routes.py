@@ -197,6 +197,16 @@ class Router:
                 return self._controller(i, msg, ix)
         self._misc(msg, ix)
 
+    def notice(self, msg: Telemetry) -> None:
+        """What a batch tells of the layout, as it arrives (a recorder that holds batches to
+        log them together routes them later): the controller's groups, the plant's links."""
+        if msg.stream == "controller" and self.layout.controller_groups is None:
+            if agent_index(msg.source) is not None:
+                groups = tuple(column_groups(msg.columns))
+                self._learn(dataclasses.replace(self.layout, controller_groups=groups))
+        elif msg.stream == "bus" and msg.source == "plant" and not self.layout.command_links:
+            self._learn(dataclasses.replace(self.layout, command_links=True))
+
     def finish(self) -> None:
         """Send what still waits (markers, team error), whatever is missing."""
         self._emit_markers(final=True)

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import rerun.chunk as rrc
 
 import dashboards.viewer as viewer
 from bus.procs import Child
@@ -65,6 +66,16 @@ def test_record_run_inprocess_records_everything_off_the_simulations_process(rec
     ok, out = verify_recording(path)
     assert ok, out
     assert np.array_equal(read_recording(path).entity(Paths.robot(2)).ticks, np.arange(sc.ticks))
+
+
+def test_the_file_holds_one_blueprint_with_the_layout_the_data_told(recorded) -> None:
+    """Without a viewer the child sends the blueprint once the layout settled (the
+    controller's groups, the plant's command links), not once at the start and per change."""
+    reader = rrc.RrdReader(recorded.path)
+    (blueprint,) = reader.blueprints()
+    names = {str(v) for chunk in reader.stream(store=blueprint)
+             for col in chunk.to_record_batch().columns for v in col.to_pylist()}  # fmt: skip
+    assert "['Bus -> plant: counts']" in names and "['L1 x_tilde']" in names
 
 
 def test_the_recorder_child_runs_on_one_core_and_exits_with_0(tmp_path) -> None:
