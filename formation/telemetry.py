@@ -131,16 +131,15 @@ def float_rows(rows: Sequence[Any], width: int) -> np.ndarray:
     """``np.array(rows, dtype=float).reshape(len(rows), width)``, the same values: rows of
     ``width`` numbers are packed by :mod:`struct` (a float as is, an int as ``float()``
     converts it), 2-3x faster than numpy's conversion of nested lists; anything else
-    (arrays, None, rows of other lengths) is numpy's."""
+    (None, a scalar for a row, rows of other lengths) is numpy's."""
     n = len(rows)
-    if n and set(map(len, rows)) == {width}:
-        out = np.empty((n, width))
-        try:
+    try:
+        if n and set(map(len, rows)) == {width}:
+            out = np.empty((n, width))
             _doubles(n * width).pack_into(out.data, 0, *chain.from_iterable(rows))
-        except (struct.error, TypeError, OverflowError):
-            pass
-        else:
             return out
+    except (struct.error, TypeError, OverflowError):  # a row without len(), a non-number
+        pass
     return np.array(rows, dtype=float).reshape(n, width)
 
 

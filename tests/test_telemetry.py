@@ -6,6 +6,7 @@ from __future__ import annotations
 from array import array
 
 import numpy as np
+import pytest
 
 from bus.faults import delay_quantiles
 from bus.messages import Detected, Telemetry
@@ -133,3 +134,23 @@ def test_link_rows_take_the_quantiles_of_bus_faults_bit_for_bit() -> None:
         want = np.array(delay_quantiles(delays)).tobytes()
         assert np.array(tm._quantiles(array("d", [7.0, *case]), 1)).tobytes() == want, case
         assert np.array(tm._quantiles(delays, 0)).tobytes() == want, case
+
+
+def test_float_rows_are_numpys_conversion_bit_for_bit() -> None:
+    """struct's packing of a batch's rows gives np.array(rows, dtype=float)'s bytes, and what
+    it cannot pack goes to numpy (a row as a scalar, None, arrays); numpy's errors stay."""
+    cases = [
+        [[1, 2.5, True, np.float64(3), np.int64(7), np.True_, np.nan, -0.0, np.inf, 10**20]] * 3,
+        [(0, -1, 2, 40, 39, 1, 0, 0, 0, 0.005, 0.005, 0.005)] * 50,
+        [[1.0, None], [2.0, 3.0]],
+        [1.0, 2.0],  # width 1, a scalar a row
+        [np.arange(4.0), np.ones(4)],
+    ]
+    for rows in cases:
+        width = len(rows[0]) if hasattr(rows[0], "__len__") else 1
+        want = np.array(rows, dtype=float).reshape(len(rows), width)
+        got = tm.float_rows(rows, width)
+        assert got.dtype == want.dtype and got.tobytes() == want.tobytes()
+        assert got.flags.writeable and got.flags.c_contiguous
+    with pytest.raises(ValueError):
+        tm.float_rows([[1.0, 2.0], [3.0]], 2)
