@@ -27,6 +27,11 @@ Run: ``.venv/bin/python benchmarks/bench_recorder.py [--duration 90] [--repeat 3
 paper with loss, delay, jitter and duplicates on every channel; paper with a crash, a
 pause and a partition; ``dense_field``; ``crossing``), in order: run it with each
 checkout's ``PYTHONPATH`` to show that a change keeps the recording's content.
+``--compare A.rrd B.rrd`` says which entities of two recordings differ (their rows as
+sets, NaN equal to NaN; their static components), leaving out the recording's start time
+and, in ``scenario/info``, the run id and the scenario file's path: two recordings of the
+same run made by two checkouts should show none (their chunks differ: coalescing follows
+the wall clock).
 """
 
 from __future__ import annotations
@@ -144,6 +149,35 @@ def feed(msgs, path: Path, scenario, **kw) -> dict:
     }
 
 
+def compare_recordings(a: Path, b: Path) -> list[str]:
+    """The entities of two recordings that differ (see the module docstring)."""
+    from dashboards.report import read_recording
+
+    ra, rb = read_recording(a), read_recording(b)
+    out = [f"{e} (in one only)" for e in sorted(set(ra.entities) ^ set(rb.entities))]
+    for name in sorted(set(ra.entities) & set(rb.entities) - {"__properties"}):
+        ea, eb = ra.entities[name], rb.entities[name]
+        if _rows(ea) != _rows(eb) or _static(name, ea.static) != _static(name, eb.static):
+            out.append(name)
+    return out
+
+
+def _rows(entity) -> tuple[list[str], list[str]]:
+    table = entity.table
+    if table is None:
+        return [], []
+    columns = [table[c].to_pylist() for c in table.column_names]
+    return table.column_names, sorted(repr(row) for row in zip(*columns, strict=True))
+
+
+def _static(name: str, static: dict) -> str:
+    if name == "scenario/info":  # the run's own: its id, where its scenario file was
+        info = json.loads(static["TextDocument:text"][0])
+        static = {**static, "TextDocument:text": {k: v for k, v in info.items()
+                                                  if k not in ("run_id", "scenario_file")}}  # fmt: skip
+    return repr(sorted(static.items()))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=90.0, help="simulated seconds")
@@ -153,10 +187,18 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--digest", action="store_true",
                     help="print the digests of five runs' telemetry instead (see above)")  # fmt: skip
+    ap.add_argument("--compare", nargs=2, type=Path, metavar="RRD",
+                    help="say which entities of two recordings differ instead (see above)")  # fmt: skip
     args = ap.parse_args(argv)
     if args.digest:
         print_digests()
         return 0
+    if args.compare:
+        differ = compare_recordings(*args.compare)
+        print(
+            "the same rows and static components" if not differ else "differ: " + ", ".join(differ)
+        )
+        return 1 if differ else 0
     sc = load("paper", {"scenario.duration_s": args.duration, "controller.motion": args.controller})
     tmp = Path(tempfile.mkdtemp(prefix="bench_recorder_"))
     rrd = tmp / "recorded.rrd"
