@@ -4,16 +4,19 @@ Rerun's batching and encoding cost CPU; inside the simulation's process
 they share its core and its GIL (a recorded run cost 1.4x an unrecorded
 one). :class:`PipeRecorder` is a telemetry sink (``sink(msg) -> None``, what
 ``formation.inprocess.run_inprocess(..., telemetry=sink)`` calls) that only
-queues the batch; a feeder thread encodes it (:func:`bus.messages.encode`,
-a few array copies) and writes it to the stdin of ``python -m
-dashboards.pipe_recorder``, which runs the :class:`dashboards.recorder.Recorder`.
+encodes the batch (:func:`bus.messages.encode`, a few array copies) and queues
+it; a feeder thread, woken every WAKE_BATCHES batches or WAKE_S seconds,
+writes them to the stdin of ``python -m dashboards.pipe_recorder``, which runs
+the :class:`dashboards.recorder.Recorder`, on one core while the run goes on.
 The simulation's process never imports Rerun.
 
 Frames on the pipe: a 4-byte little-endian length, then the payload; the
 first frame is a JSON header (path, run id, :class:`dashboards.runinfo.RunInfo`,
-scenario text, viewer wish), the others encoded telemetry. End of the pipe
-means "finish": the child logs what it has, writes the file's footer,
-prints a :class:`dashboards.recording.RecorderReport` line and exits. So
+scenario text, viewer wish, the run's last tick), the others encoded
+telemetry. End of the pipe means "finish": the child logs what it has, writes
+the file's footer, prints a :class:`dashboards.recording.RecorderReport` line,
+closes its stdout and exits (the parent reads the report to the end of that
+pipe; a thread reaps the child, whose teardown takes 5-10 ms more). So
 every way the parent ends (return, exception, SIGINT, SIGTERM, even
 SIGKILL) leaves a finalised file. The child ignores SIGINT (a terminal's
 Ctrl-C reaches the whole process group; the parent owns it and closes the
@@ -26,6 +29,7 @@ import contextlib
 import fcntl
 import json
 import os
+import selectors
 import signal
 import struct
 import subprocess
@@ -34,7 +38,7 @@ import threading
 import time
 from collections import deque
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import IO, Any, BinaryIO
 
 from bus.messages import MessageError, Telemetry, decode, encode
 from dashboards.recording import RecorderReport
@@ -43,6 +47,12 @@ from dashboards.runinfo import RunInfo, scenario_text
 from dashboards.signals import install_signal_handlers
 
 _LENGTH = struct.Struct("<I")
+# The feeder wakes once this many batches wait, or WAKE_S after it last woke: one write of
+# many frames, 20x fewer wake-ups than one a batch (a viewer still sees a batch within
+# WAKE_S of its making).
+WAKE_BATCHES = 32
+WAKE_S = 0.05
+SETTLE_S = 0.1  # the child's blueprint, once the layout has not changed for this long
 ROOT = Path(__file__).resolve().parent.parent  # the project, importable by the child
 
 
@@ -71,11 +81,13 @@ class PipeRecorder:
         self.dropped = 0  # batches the child could not take (it died)
         self.cpu_s = 0.0  # CPU this process spent on recording (queueing, encoding, writing)
         self.report: RecorderReport | None = None
+        self._end_tick = scenario.ticks - 1
         header = {
             "path": str(self.path.absolute()),  # the caller's directory, not the child's
             "run_id": run_id,
             "view": view,
             "coalesce_s": coalesce_s,
+            "end_tick": self._end_tick,  # the plant's world row of this tick ends the run
             "info": RunInfo.from_scenario(scenario, run_id).to_dict(),
             "scenario_text": scenario_text(scenario),
         }
@@ -92,22 +104,51 @@ class PipeRecorder:
             )
         finally:
             os.close(read_end)
-        self._queue: deque[Telemetry | bytes] = deque([json.dumps(header).encode()])
+        self._pinned = not view  # a viewer the child spawns would inherit the one core
+        if self._pinned:
+            _one_core(self._proc.pid)
+        payload = json.dumps(header).encode()
+        self._header = _LENGTH.pack(len(payload)) + payload
+        self._queue: deque[bytes] = deque([self._header])  # frames: length, then payload
         self._cond = threading.Condition()
         self._closing = False
         self._closed = False
+        self._wake = False  # the sink's call to write now (WAKE_BATCHES waiting, the run's end)
         self._feeder = threading.Thread(target=self._feed, name="pipe-recorder", daemon=True)
         self._feeder.start()
 
     def __call__(self, msg: Telemetry) -> None:
-        """Queue one batch (never blocks, never raises)."""
+        """Queue one batch, encoded (never blocks, never raises); wake the feeder once
+        WAKE_BATCHES wait, or at the run's end."""
         t0 = time.thread_time()
-        with self._cond:
-            self._queue.append(msg)
-            self._cond.notify()
+        try:
+            payload = encode(msg)
+        except Exception:  # noqa: BLE001 - a batch that cannot be sent is counted, not raised
+            self.dropped += 1
+        else:
+            # A deque: appended here, taken by the feeder, without a lock. Encoded here, in the
+            # thread that has the GIL anyway: the feeder only writes (os.write releases it), so
+            # it never waits for the GIL behind the simulation (5 ms a hand-over).
+            self._queue.append(_LENGTH.pack(len(payload)) + payload)
+            if self._ends_run(msg):
+                self._wake_feeder()
+                time.sleep(0)  # the GIL to the feeder now: the child gets the end at once
+            elif len(self._queue) >= WAKE_BATCHES:
+                self._wake_feeder()
         self.cpu_s += time.thread_time() - t0
 
+    def _wake_feeder(self) -> None:
+        with self._cond:
+            self._wake = True
+            self._cond.notify()
+
     on_telemetry = __call__
+
+    def _ends_run(self, msg: Telemetry) -> bool:
+        """The plant's world row of the last tick: sent at once, the child logs what it holds
+        while the run assembles its result (see :class:`dashboards.recorder.Recorder`)."""
+        return (msg.stream == "world" and msg.source == "plant" and len(msg.ticks) > 0
+                and msg.ticks[-1] >= self._end_tick)  # fmt: skip
 
     @property
     def pid(self) -> int:
@@ -122,20 +163,17 @@ class PipeRecorder:
 
     def _feed_until_closed(self) -> None:
         alive = True
+        queue = self._queue
         while True:
             with self._cond:
-                self._cond.wait_for(lambda: self._queue or self._closing)
-                items = list(self._queue)
-                self._queue.clear()
+                self._cond.wait_for(lambda: self._wake or self._closing, WAKE_S)
+                self._wake = False
                 done = self._closing
-            if alive and items:
-                frames = []
-                for item in items:
-                    payload = item if isinstance(item, bytes) else encode(item)
-                    frames += [_LENGTH.pack(len(payload)), payload]
+            frames = [queue.popleft() for _ in range(len(queue))]
+            if alive and frames:
                 alive = _write_all(self._w, b"".join(frames))
-            if not alive:
-                self.dropped += sum(isinstance(item, Telemetry) for item in items)
+            if not alive:  # the header's frame is not a batch
+                self.dropped += len(frames) - (1 if frames and frames[0] is self._header else 0)
             if done:
                 return
 
@@ -151,14 +189,51 @@ class PipeRecorder:
             self._feeder.join()
         finally:
             os.close(self._w)  # end of pipe: the child finalises (also if we are interrupted)
-        try:
-            out, _ = self._proc.communicate(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            self._proc.kill()
-            out, _ = self._proc.communicate()
-        self.exit_code = self._proc.returncode
+        proc = self._proc
+        if self._pinned:
+            _all_cores(proc.pid)
+        out = _read_to_end(proc.stdout, timeout) if proc.stdout is not None else b""
+        if out is None:  # no end within the timeout
+            proc.kill()
+            out, _ = proc.communicate()
+        elif proc.stdout is not None:
+            proc.stdout.close()
         self.report = RecorderReport.from_output(out.decode(errors="replace").splitlines())
+        code = proc.poll()
+        if code is None and self.report is not None:
+            # The report is its last word: it closed its stdout and exits with 0 (child_main
+            # returned 0 to print it); its teardown (Rerun's memory unmapped) takes 5-10 ms
+            # more, which nothing here waits for: a thread reaps it.
+            code = 0
+            threading.Thread(target=self._reap, name="pipe-recorder-reap", daemon=True).start()
+        elif code is None:  # it died, or is dying, without a report: its status says how
+            code = proc.wait()
+        self.exit_code = code
         return self.report
+
+    def _reap(self) -> None:
+        self.exit_code = self._proc.wait()
+
+
+def _one_core(pid: int) -> None:
+    """Keep the recorder child on one core, the last this process may use, while the run
+    goes on (Linux; nothing with a single core): its threads (Python's, Rerun's batcher and
+    file writer, started after this and inheriting it) at times took both cores of a 2-core
+    machine, and the simulation waited for one (26-57 ms of a 1 s run; 7-10 ms so)."""
+    with contextlib.suppress(AttributeError, OSError):
+        cpus = sorted(os.sched_getaffinity(0))
+        if len(cpus) > 1:
+            os.sched_setaffinity(pid, {cpus[-1]})
+
+
+def _all_cores(pid: int) -> None:
+    """Every thread of the child back on the cores this process may use: the run is over,
+    its last batches and the file's footer may take them all."""
+    with contextlib.suppress(AttributeError, OSError):
+        cpus = os.sched_getaffinity(0)
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(int(tid), cpus)
 
 
 def _widen(fd: int, size: int = 1 << 20) -> None:
@@ -167,6 +242,22 @@ def _widen(fd: int, size: int = 1 << 20) -> None:
     death."""
     with contextlib.suppress(AttributeError, OSError):
         fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, size)
+
+
+def _read_to_end(stream: IO[bytes], timeout: float) -> bytes | None:
+    """Everything until the end of ``stream`` (a pipe), or None after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    fd, chunks = stream.fileno(), list[bytes]()
+    with selectors.DefaultSelector() as sel:
+        sel.register(fd, selectors.EVENT_READ)
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0 or not sel.select(left):
+                return None
+            data = os.read(fd, 1 << 16)
+            if not data:
+                return b"".join(chunks)
+            chunks.append(data)
 
 
 def _write_all(fd: int, data: bytes) -> bool:
@@ -207,6 +298,8 @@ def child_main(stream: BinaryIO) -> int:
             view=bool(header.get("view")),
             scenario_text=header.get("scenario_text", ""),
             coalesce_s=float(header.get("coalesce_s", 0.2)),
+            end_tick=header.get("end_tick"),
+            settle_s=SETTLE_S,  # a file only: one blueprint, not one a layout change
         )
     except Exception as exc:  # noqa: BLE001 - one line; the run's summary reports the death
         print(f"formation: cannot record to {header['path']}: {exc}", file=sys.stderr)
@@ -246,4 +339,5 @@ if __name__ == "__main__":
     # exit hooks, its threads) would cost the waiting parent another 0.09 s for nothing.
     sys.stdout.flush()
     sys.stderr.flush()
+    os.close(1)  # the parent reads the report to the end of this pipe: now, not after the exit
     os._exit(code)
