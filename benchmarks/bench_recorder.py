@@ -37,18 +37,16 @@ the wall clock).
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 from dashboards import commands, pipe_recorder
 from dashboards.commands import record_run_inprocess
 from dashboards.recorder import Recorder
+from formation import telemetry as tm
 from formation.inprocess import run_inprocess
 from formation.scenario import load
 
@@ -95,24 +93,12 @@ DIGEST_RUNS = {
 }  # fmt: skip
 
 
-def digest(msgs) -> str:
-    """sha256 of the messages in order: source, stream, seq, columns, text, the arrays' bytes."""
-    h = hashlib.sha256()
-    for m in msgs:
-        h.update(json.dumps([m.source, m.stream, m.seq, list(m.columns), m.text]).encode())
-        for a in (m.ticks, m.times, m.values):
-            a = np.asarray(a)
-            h.update(f"{a.dtype.str}{a.shape}".encode())
-            h.update(np.ascontiguousarray(a).tobytes())
-    return h.hexdigest()
-
-
 def print_digests() -> None:
     for name, (scenario, overrides) in DIGEST_RUNS.items():
         msgs: list = []
         run_inprocess(load(scenario, overrides), 0, telemetry=msgs.append)
         rows = sum(len(m.ticks) for m in msgs)
-        print(f"{name:22s} {len(msgs):5d} batches {rows:7d} rows  sha256 {digest(msgs)}")
+        print(f"{name:22s} {len(msgs):5d} batches {rows:7d} rows  sha256 {tm.digest(msgs)}")
 
 
 def same_process(sc, path: Path) -> None:

@@ -30,9 +30,11 @@ source                  stream                      rate, columns
 
 from __future__ import annotations
 
+import hashlib
+import json
 import struct
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
 from itertools import chain
@@ -406,3 +408,16 @@ def process_event(tel: Telemetrist, tick: int, t: float, kind: str, agent: int,
     why = "scheduled" if scheduled else "seen by the plant"
     _events(tel).add(tick, t, [EVENT_KINDS.index(kind), agent, -1, float(scheduled)],
                      f"{kind}: agent {agent} ({why})")  # fmt: skip
+
+
+def digest(msgs: Iterable[Telemetry]) -> str:
+    """sha256 of telemetry messages in order: source, stream, seq, columns, text and the
+    arrays' dtypes, shapes and bytes (two runs' telemetry compared; benchmarks, tests)."""
+    h = hashlib.sha256()
+    for m in msgs:
+        h.update(json.dumps([m.source, m.stream, m.seq, list(m.columns), m.text]).encode())
+        for a in (m.ticks, m.times, m.values):
+            a = np.asarray(a)
+            h.update(f"{a.dtype.str}{a.shape}".encode())
+            h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()

@@ -9,9 +9,6 @@ messages are hashed in order (source, stream, seq, columns, text, and the arrays
 from __future__ import annotations
 
 import collections
-import hashlib
-import json
-from collections.abc import Iterable
 
 import numpy as np
 import pytest
@@ -49,17 +46,6 @@ EVENTS = {
     "dense field, near": {"detection", "switch"},
     "crossing, near": {"detection", "switch"},
 }
-
-
-def digest(msgs: Iterable[Telemetry]) -> str:
-    h = hashlib.sha256()
-    for m in msgs:
-        h.update(json.dumps([m.source, m.stream, m.seq, list(m.columns), m.text]).encode())
-        for a in (m.ticks, m.times, m.values):
-            a = np.asarray(a)
-            h.update(f"{a.dtype.str}{a.shape}".encode())
-            h.update(np.ascontiguousarray(a).tobytes())
-    return h.hexdigest()
 
 
 # -- the reference definitions ---------------------------------------------------------------
@@ -126,4 +112,4 @@ def test_a_run_streams_the_messages_of_the_reference_producers(name, monkeypatch
     delays = np.concatenate([msg.values[:, -3] for msg in fast if msg.stream == "bus"])
     assert np.isfinite(delays).any() and np.isnan(delays).any()  # new delays, and none
     assert len(fast) == len(reference)
-    assert digest(fast) == digest(reference)
+    assert tm.digest(fast) == tm.digest(reference)
