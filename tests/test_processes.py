@@ -244,6 +244,23 @@ def test_two_runs_at_once_do_not_see_each_other():
         assert result.extra["bus"]["malformed"] == 0
 
 
+def test_a_hub_port_taken_before_the_launcher_listens_is_picked_anew(monkeypatch):
+    # What made two runs at once fail now and then: the port the launcher picked was free
+    # when picked and taken (here by a listening socket) when its session opened.
+    import socket
+
+    import formation.launcher as launcher_mod
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        ports = iter([taken.getsockname()[1]])
+        monkeypatch.setattr(launcher_mod, "free_tcp_port", lambda: next(ports, free_tcp_port()))
+        sc = paper(1.0)
+        result = run(sc)
+    assert digest(result) == digest(run_inprocess(sc, 0)), why_not_equal(result)
+
+
 def test_client_mode_through_a_router():
     sc = paper(3.0)
     endpoint = loopback_endpoint(free_tcp_port())
