@@ -212,9 +212,9 @@ class Launcher:
                     raise
                 if attempt == attempts - 1:
                     raise LaunchError(f"no free port for the launcher's hub in {attempts} "
-                                      f"tries (last {self.own_cfg.listen[0]})") from exc  # fmt: skip
+                                      f"tries ({exc})") from exc  # fmt: skip
                 hub = loopback_endpoint(free_tcp_port(), secure=self.secure)
-                log.info("hub port %s was taken; listening on %s", self.own_cfg.listen[0], hub)
+                log.info("%s; the hub listens on %s instead", exc, hub)
                 self.own_cfg = replace(self.own_cfg, listen=(hub,))
                 self.bus_args[self.bus_args.index("--connect") + 1] = hub
         raise AssertionError("unreachable")
