@@ -18,7 +18,7 @@ import sys
 import threading
 from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
-from typing import Self
+from typing import Any, Self
 
 ROOT = Path(__file__).resolve().parent.parent
 _PR_SET_PDEATHSIG = 1
@@ -158,3 +158,21 @@ def start_router(listen_endpoint: str, timeout: float = 10.0, lease_ms: int = 10
         child.stop()
         raise
     return child
+
+
+def start_router_on_a_free_port(attempts: int = 5, **kw: Any) -> tuple[Child, str]:
+    """A router (:func:`start_router`) on a loopback port picked here, and its endpoint.
+
+    A port that was free when picked can be taken before the router listens (any
+    outgoing connection's source port comes from the same range): another is picked.
+    """
+    from bus.topology import loopback_endpoint  # topology imports the session, not procs
+
+    for attempt in range(attempts):
+        endpoint = loopback_endpoint()
+        try:
+            return start_router(endpoint, **kw), endpoint
+        except ChildError as exc:
+            if "taken by another process" not in str(exc) or attempt == attempts - 1:
+                raise
+    raise AssertionError("unreachable")

@@ -33,7 +33,7 @@ from bus.messages import (
     decode,
     encode,
 )
-from bus.procs import python_child, start_router
+from bus.procs import python_child, start_router_on_a_free_port
 from bus.runtime import zenoh_runtime
 from bus.session import BusConfig, open_session, publisher, wait_for_peers, wait_matched
 from bus.topology import client_config, hub_config, loopback_endpoint, member_config
@@ -356,9 +356,9 @@ def test_liveliness_of_a_frozen_process_ends_after_the_lease(hub, run) -> None:
 
 
 def test_client_mode_through_a_router_process(run) -> None:
-    router = loopback_endpoint()
     t0 = time.monotonic()
-    with start_router(router):
+    child, router = start_router_on_a_free_port()
+    with child:
         started = time.monotonic() - t0
         with (
             open_session(client_config(router)) as plant,
@@ -377,6 +377,25 @@ def test_client_mode_through_a_router_process(run) -> None:
             token.undeclare()
             assert watcher.wait_gone(["agent/0"], WAIT)
     print(f"\nrouter process ready in {started:.2f} s")
+
+
+def test_a_router_whose_port_is_taken_before_it_listens_gets_another(monkeypatch) -> None:
+    import socket
+
+    import bus.topology
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        first = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
+        picks = iter([first])
+        real = bus.topology.loopback_endpoint
+        monkeypatch.setattr(bus.topology, "loopback_endpoint", lambda: next(picks, None) or real())
+        child, endpoint = start_router_on_a_free_port()
+        with child:
+            assert endpoint != first
+            with open_session(client_config(endpoint)) as s:
+                assert s.info.routers_zid()
 
 
 def test_faults_at_the_receiver_match_the_pure_injector(hub, run) -> None:

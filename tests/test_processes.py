@@ -17,8 +17,8 @@ import pytest
 
 from agents.protocol import ENUMERATE_UP_TO
 from bus import keys
-from bus.procs import Child, start_router
-from bus.topology import free_tcp_port, loopback_endpoint
+from bus.procs import Child, start_router_on_a_free_port
+from bus.topology import free_tcp_port
 from formation import summary as summary_mod
 from formation.inprocess import run_inprocess
 from formation.launcher import Launcher, LaunchError, LaunchOptions, run_processes, scenario_args
@@ -263,8 +263,7 @@ def test_a_hub_port_taken_before_the_launcher_listens_is_picked_anew(monkeypatch
 
 def test_client_mode_through_a_router():
     sc = paper(3.0)
-    endpoint = loopback_endpoint(free_tcp_port())
-    router = start_router(endpoint)
+    router, endpoint = start_router_on_a_free_port()
     try:
         result = run(sc, router=endpoint)
     finally:
@@ -395,8 +394,7 @@ def _attach(endpoint: str, run_id: str) -> LaunchError:
 def _refused_attach(run_id: str, plant: list[str], agent: list[str]):
     """Processes started by hand with these flags, through a router, and a launcher that
     attaches to them and refuses: (its error, the processes' exit codes, the processes)."""
-    endpoint = loopback_endpoint(free_tcp_port())
-    router = start_router(endpoint)
+    router, endpoint = start_router_on_a_free_port()
     procs: list[Child] = []
     try:
         procs = _by_hand(endpoint, run_id, plant, agent)
@@ -451,8 +449,7 @@ def test_hand_started_processes_through_a_router_are_coordinated_by_attach(tmp_p
     """The README's by-hand deployment: a router, the plant and each agent started on their
     own, then `formation run --attach` with the same run id; lock-step, so the result is the
     in-process run's bit for bit."""
-    endpoint = loopback_endpoint(free_tcp_port())
-    router = start_router(endpoint)
+    router, endpoint = start_router_on_a_free_port()
     common = ["paper", "--duration", "2", "--run-id", "byhand1", "--router", endpoint]
     cli = [sys.executable, "-m", "formation.cli"]
     children = []
