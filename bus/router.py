@@ -19,7 +19,8 @@ from dataclasses import replace
 from typing import Any
 
 from bus.security import SecureConfig
-from bus.session import ENV_PREFIX, BusConfig, BusConfigError, env_values, open_session
+from bus.session import ENV_PREFIX, BusConfig, BusConfigError, env_values
+from bus.topology import open_listening
 
 
 def router_config(listen_endpoint: str, **kw: Any) -> BusConfig:
@@ -85,7 +86,7 @@ def run_router(
     """
     cfg = router_bus(listen_endpoint, lease_ms=lease_ms, credentials=credentials)
     stop = stop or _signal_event()
-    with open_session(cfg):
+    with open_listening(cfg):
         if ready is not None:
             ready()
         stop.wait()

@@ -477,10 +477,6 @@ def _host(addr: str) -> str:
     return host
 
 
-class EndpointInUseError(BusConfigError):
-    """A listen endpoint's port is taken by another process."""
-
-
 def open_session(cfg: BusConfig | None = None, *, exact_threads: bool = True) -> zenoh.Session:
     """Open a Zenoh session for ``cfg`` (defaults + environment if None).
 
@@ -495,13 +491,7 @@ def open_session(cfg: BusConfig | None = None, *, exact_threads: bool = True) ->
     refused = claim_runtime(cfg.threads)
     if refused and exact_threads:
         raise BusConfigError(refused)
-    try:
-        return zenoh.open(conf)
-    except zenoh.ZError as exc:
-        if "already in use" in str(exc):
-            raise EndpointInUseError(f"cannot listen on {', '.join(cfg.listen or ())}: the port "
-                                "is taken by another process") from exc  # fmt: skip
-        raise
+    return zenoh.open(conf)
 
 
 def publisher(

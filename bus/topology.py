@@ -16,7 +16,9 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from bus.session import ENV_PREFIX, TUNING, BusConfig, BusConfigError, env_values
+import zenoh
+
+from bus.session import ENV_PREFIX, TUNING, BusConfig, BusConfigError, env_values, open_session
 from bus.sources import name_sources
 
 SECURE_VAR = ENV_PREFIX + "SECURE"
@@ -39,6 +41,40 @@ def loopback_endpoint(port: int | None = None, *, secure: bool = False) -> str:
     """``tcp/127.0.0.1:<port>`` (``tls/`` if ``secure``), on a fresh free port if none given."""
     proto = "tls" if secure else "tcp"
     return f"{proto}/127.0.0.1:{free_tcp_port() if port is None else port}"
+
+
+class EndpointInUseError(BusConfigError):
+    """A listen endpoint's port is taken by another process."""
+
+
+def open_listening(cfg: BusConfig, *, exact_threads: bool = True) -> zenoh.Session:
+    """:func:`bus.session.open_session`; a listen port another process holds is said in one
+    line (:class:`EndpointInUseError`), not as Zenoh's error."""
+    try:
+        return open_session(cfg, exact_threads=exact_threads)
+    except zenoh.ZError as exc:
+        if "already in use" not in str(exc):
+            raise
+        raise EndpointInUseError(f"cannot listen on {', '.join(cfg.listen or ())}: the port "
+                                 "is taken by another process") from exc  # fmt: skip
+
+
+def open_hub(
+    cfg: BusConfig, picked: bool, attempts: int = 5, **kw: Any
+) -> tuple[zenoh.Session, BusConfig]:
+    """The hub's session and the config it listens with. A port ``picked`` a moment ago
+    (:func:`loopback_endpoint`) can be taken by another process before the hub listens
+    (any outgoing connection's source port comes from the same range): another is picked,
+    up to ``attempts`` times. A port the user named is theirs and is not changed."""
+    for attempt in range(attempts):
+        try:
+            return open_listening(cfg, **kw), cfg
+        except EndpointInUseError:
+            if not picked or attempt == attempts - 1:
+                raise
+            secure = cfg.listen is not None and cfg.listen[0].startswith("tls/")
+            cfg = replace(cfg, listen=(loopback_endpoint(secure=secure),))
+    raise AssertionError("unreachable")
 
 
 def hub_config(endpoint: str, **kw: Any) -> BusConfig:

@@ -28,7 +28,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -37,8 +37,8 @@ from bus.endpoint import Fifo, Subscription
 from bus.liveliness import AliveWatcher, declare_alive
 from bus.messages import Control, ControlKind, ControlParts, MessageError, RunBounds, encode
 from bus.procs import Child
-from bus.session import EndpointInUseError, open_session, publisher, wait_matched
-from bus.topology import client_config, free_tcp_port, hub_config, loopback_endpoint, tuning_of
+from bus.session import publisher, wait_matched
+from bus.topology import client_config, hub_config, loopback_endpoint, open_hub, tuning_of
 from formation import nodes
 from formation.journal import read_journal
 from formation.placement import PLACED_BY_FLAGS, RunPlace, run_place
@@ -109,16 +109,12 @@ class Launcher:
         tuning = tuning_of(sc.bus)
         self.router = router = place.router
         hub = place.hub
-        self.hub_picked = False
+        self.hub_picked = not router and not hub  # another port if it is taken (open_hub)
         if router:
             self.own_cfg = client_config(router, secure=secure, **tuning)
             self.bus_args = ["--router", router]
         else:
-            # A port picked here was free a moment ago; another process may take it (any
-            # outgoing connection's source port comes from the same range): _open_session
-            # then picks another. A port the user named is theirs and is not changed.
-            self.hub_picked = not hub
-            hub = hub or loopback_endpoint(free_tcp_port(), secure=secure)
+            hub = hub or loopback_endpoint(secure=secure)
             self.own_cfg = hub_config(hub, secure=secure, **tuning)
             self.bus_args = ["--connect", hub]
         self.children: dict[str, Child] = {}
@@ -199,26 +195,6 @@ class Launcher:
         return [keys.PLANT, *(keys.agent_role(i) for i in range(self.scenario.n_agents))]
 
     # -- the run ----------------------------------------------------------------------
-    def _open_session(self, attempts: int = 5) -> Any:
-        """The launcher's session. exact_threads=False: a process that launches several
-        runs keeps its first Zenoh runtime; the run's processes get the run's threads
-        (bus/runtime.py). A hub port this launcher picked and lost to another process before
-        it listened is picked anew (before any child is given it)."""
-        for attempt in range(attempts):
-            try:
-                return open_session(self.own_cfg, exact_threads=False)
-            except EndpointInUseError as exc:
-                if not self.hub_picked:
-                    raise
-                if attempt == attempts - 1:
-                    raise LaunchError(f"no free port for the launcher's hub in {attempts} "
-                                      f"tries ({exc})") from exc  # fmt: skip
-                hub = loopback_endpoint(free_tcp_port(), secure=self.secure)
-                log.info("%s; the hub listens on %s instead", exc, hub)
-                self.own_cfg = replace(self.own_cfg, listen=(hub,))
-                self.bus_args[self.bus_args.index("--connect") + 1] = hub
-        raise AssertionError("unreachable")
-
     def run(
         self, on_session: Callable | None = None, on_started: Callable | None = None
     ) -> RunResult:
@@ -235,7 +211,12 @@ class Launcher:
         wall = 0.0
         stopped: KeyboardInterrupt | None = None
         account = ""
-        with self._open_session() as session:
+        # exact_threads=False: a process that launches several runs keeps its first Zenoh
+        # runtime; the run's processes get the run's threads (bus/runtime.py).
+        session, self.own_cfg = open_hub(self.own_cfg, self.hub_picked, exact_threads=False)
+        if self.own_cfg.listen and self.hub_picked:  # the children connect where it listens
+            self.bus_args[self.bus_args.index("--connect") + 1] = self.own_cfg.listen[0]
+        with session:
             self.control: Fifo[Control] = Fifo()
             sub = Subscription(session, keys.any_control(self.run_id), self.control.sink,
                                bounds=RunBounds(sc.n_agents, sc.ticks))  # fmt: skip

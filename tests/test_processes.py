@@ -18,7 +18,6 @@ import pytest
 from agents.protocol import ENUMERATE_UP_TO
 from bus import keys
 from bus.procs import Child, start_router_on_a_free_port
-from bus.topology import free_tcp_port
 from formation import summary as summary_mod
 from formation.inprocess import run_inprocess
 from formation.launcher import Launcher, LaunchError, LaunchOptions, run_processes, scenario_args
@@ -254,8 +253,8 @@ def test_a_hub_port_taken_before_the_launcher_listens_is_picked_anew(monkeypatch
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
         taken.listen()
-        ports = iter([taken.getsockname()[1]])
-        monkeypatch.setattr(launcher_mod, "free_tcp_port", lambda: next(ports, free_tcp_port()))
+        first = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
+        monkeypatch.setattr(launcher_mod, "loopback_endpoint", lambda secure: first)
         sc = paper(1.0)
         result = run(sc)
     assert digest(result) == digest(run_inprocess(sc, 0)), why_not_equal(result)
