@@ -216,6 +216,53 @@ def _filter_line(events: dict | None) -> list[str]:
             f"{told(events.get('gave_way', []))}"]  # fmt: skip
 
 
+_LINK_WORDS = (("loss", "loss", 1.0), ("delay_s", "delay", 1e3), ("jitter_s", "jitter", 1e3),
+               ("duplicate", "duplicate", 1.0), ("reorder", "reorder", 1.0))  # fmt: skip
+
+
+def _link_faults(f: dict) -> str:
+    """A link's faults in a few words (delays and jitter in ms), '' if it is perfect."""
+    words = [f"{word} {f[k] * scale:g}" + (" ms" if scale != 1.0 else "")
+             for k, word, scale in _LINK_WORDS if f.get(k)]  # fmt: skip
+    if f.get("burst"):
+        words.append("burst loss")
+    return ", ".join(words)
+
+
+def _faults_lines(faults: dict | None) -> list[str]:
+    """What was injected, in one line (the JSON has the whole configuration); none when
+    nothing was."""
+    if not faults or faults.get("noop", True):
+        return []
+    told = [f"{c} {w}" for c, f in faults.get("channels", {}).items() if (w := _link_faults(f))]
+    told += [f"link {k} {w}" for k, f in faults.get("links", {}).items() if (w := _link_faults(f))]
+    for part in faults.get("partitions", ()):
+        links = part["links"]
+        # a listed link is on its own channel; "all" is cut on the channels named
+        which = (f"all links ({'/'.join(part['channels'])})" if links == "all"
+                 else ", ".join("->".join(map(str, k)) for k in links))  # fmt: skip
+        told.append(f"partition {which} {_secs(part['start_s'])}-{_secs(part['end_s'])} s")
+    told += [f"crash agent {c['agent']}@{_secs(c['at_s'])}s" for c in faults.get("crashes", ())]
+    told += [f"pause agent {q['agent']}@{_secs(q['at_s'])}s" for q in faults.get("pauses", ())]
+    return [f"  faults (seed {faults.get('seed')}): " + "; ".join(told)] if told else []
+
+
+def _bus_line(bus: dict) -> str:
+    """The bus's counts; what was delivered and then discarded, dropped by partitions or
+    duplicated is said when there was any."""
+    tot = bus.get("total", {})
+    delivered = f"{tot.get('delivered', 0)} delivered"
+    if tot.get("out_of_range"):
+        delivered += f" ({tot['out_of_range']} from beyond the range, discarded)"
+    dropped = f"{tot.get('dropped', 0)} dropped"
+    if tot.get("partitioned"):
+        dropped += f" ({tot['partitioned']} by partitions)"
+    dup = f", {tot['duplicated']} duplicated" if tot.get("duplicated") else ""
+    return (f"  bus: {tot.get('sent', 0)} sent, {delivered}, {dropped}{dup}, "
+            f"{bus.get('deadline_misses', 0)} deadline misses, {bus.get('malformed', 0)} "
+            "malformed")  # fmt: skip
+
+
 def _finite(v: object) -> bool:
     return isinstance(v, int | float) and bool(np.isfinite(v))
 
@@ -282,19 +329,18 @@ def text(summary: dict) -> str:
             why = causes.get(f"agent/{life['agent']}", "see its output")
             lines.append(f"  ERROR agent {life['agent']} (life {life['incarnation']}): a tick "
                          f"raised and the agent stopped: {why}")  # fmt: skip
+    lines += _faults_lines(summary.get("faults"))
     events = summary.get("membership") or ()
+    takeovers = summary.get("firmware_takeovers", 0)
     if events:
         told = ", ".join(f"agent {e['agent']} {e['kind']}@{e['t']:.2f}s" for e in events)
-        takeovers = summary.get("firmware_takeovers", 0)
         lines.append(f"  membership: {told}; firmware took over {takeovers} time(s)")
+    elif takeovers:  # a robot's link cut long enough for its firmware to hold it
+        lines.append(f"  firmware took over {takeovers} time(s) (no fresh command)")
     bus = summary.get("bus")
     if bus:
         tot = bus.get("total", {})
-        lines.append(
-            f"  bus: {tot.get('sent', 0)} sent, {tot.get('delivered', 0)} delivered, "
-            f"{tot.get('dropped', 0)} dropped, {bus.get('deadline_misses', 0)} deadline misses, "
-            f"{bus.get('malformed', 0)} malformed"
-        )
+        lines.append(_bus_line(bus))
         if tot.get("median_s") is not None:
             lines.append(
                 f"  bus delays: median {tot['median_s'] * 1e3:.1f} ms, "

@@ -78,3 +78,35 @@ def test_the_text_of_a_run_without_samples_or_wall_time_says_so() -> None:
     lines = summary_mod.text(empty).splitlines()
     assert lines[1] == "  simulated 0.00 s in 0 ticks, wall 0.00 s (real time factor unknown)"
     assert lines[2] == "  formation error: none (no standing robot was sampled)"
+
+
+def _run_text(**overrides) -> str:
+    from formation.inprocess import run_inprocess
+    from formation.scenario import load
+
+    sc = load("paper", {"scenario.duration_s": 2.0, **overrides})
+    return summary_mod.text(summary_mod.build(sc, run_inprocess(sc, 0), "inprocess", 0))
+
+
+def test_the_text_says_what_was_injected_and_what_the_bus_did_with_it() -> None:
+    text = _run_text(**{
+        "faults.seed": 4,
+        "faults.share": {"loss": 0.2, "duplicate": 0.1},
+        "faults.command": {"delay_ms": 5.0},
+        "faults.partitions": [{"links": [["plant", 0], [0, "plant"]], "start_s": 0.5,
+                               "end_s": 1.5}],
+    })  # fmt: skip
+    assert ("  faults (seed 4): command delay 5 ms; share loss 0.2, duplicate 0.1; "
+            "partition 0->plant, plant->0 0.5-1.50 s") in text.splitlines()  # fmt: skip
+    bus = next(line for line in text.splitlines() if line.startswith("  bus: "))
+    assert " by partitions)" in bus and " duplicated, " in bus
+    # robot 0 heard nothing for 1 s: its firmware held it, said without a membership event
+    assert "  firmware took over 1 time(s) (no fresh command)" in text.splitlines()
+
+
+def test_the_text_of_a_run_without_faults_says_none_and_counts_shares_out_of_range() -> None:
+    quiet = _run_text()
+    assert "faults" not in quiet and "firmware" not in quiet and "partitions" not in quiet
+    far = _run_text(**{"graph.kind": "distance", "graph.radius_m": 1.5})
+    bus = next(line for line in far.splitlines() if line.startswith("  bus: "))
+    assert "from beyond the range, discarded)" in bus
