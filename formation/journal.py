@@ -2,6 +2,12 @@
 
 The launcher reads the journal of an agent incarnation that never sent its report (a crash
 scheduled by the run kills it with SIGKILL).
+
+It is written at protocol ticks, so a killed life's counters (ticks run, messages per
+link, shares discarded) are those of its last protocol tick: up to ``formation_every`` - 1
+ticks short of the same life's in the in-process run (found by a tester: 391 ticks against
+400). Its samples, the history and the final states are exact, which is what the modes'
+equality is about; writing the journal every control tick would cost a write per tick.
 """
 
 from __future__ import annotations
