@@ -501,7 +501,7 @@ def main(argv: list[str] | None = None) -> int:
     from formation.nodes import NodeError
 
     try:
-        if args.command in ("plant", "agent", "record") or (
+        if args.command in ("plant", "agent", "record", "check") or (
             args.command == "run" and args.mode == "inprocess"
         ):
             from bus.session import BusConfig

@@ -106,6 +106,14 @@ def test_a_bad_environment_variable_is_refused(files, capsys, monkeypatch):
                    "'router'), got 'hyper'"]  # fmt: skip
 
 
+def test_formation_check_refuses_the_bad_environment_formation_run_would(capsys, monkeypatch):
+    monkeypatch.setenv("FORMATION_ZENOH_MODE", "client")  # nothing to connect to
+    assert main(["check", "paper"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["formation check: FORMATION_ZENOH_MODE: client mode needs a router endpoint "
+                   "to connect to"]  # fmt: skip
+
+
 ENV_CASES = [
     (
         {"SECURE": "0"},
