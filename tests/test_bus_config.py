@@ -338,3 +338,11 @@ def test_the_environments_refusals_name_the_variables(variables, message) -> Non
     with pytest.raises(BusConfigError) as again:  # a plant or agent started without flags
         BusConfig.from_env(env, BusConfig(lease_ms=3000))
     assert str(again.value) == str(err.value)
+
+
+def test_a_scenario_bus_table_that_cannot_be_a_config_names_the_key() -> None:
+    from formation.scenario import load
+    from formation.scenario.sections import ScenarioError
+
+    with pytest.raises(ScenarioError, match=r"bus\.connect: client mode needs a router"):
+        load("paper", {"bus.mode": "client"})

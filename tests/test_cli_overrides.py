@@ -154,3 +154,17 @@ def test_an_error_about_a_key_a_flag_set_names_the_flag(capsys, flags, said):
     (err,) = capsys.readouterr().err.strip().splitlines()
     assert err.endswith(said), err
     assert ("(from --" in err) == (flags[0] != "--set")
+
+
+def test_a_quoted_toml_key_is_the_key_it_quotes():
+    assert _scenario("--set", 'scenario."duration_s"=5').duration == 5.0
+    assert _scenario("--set", "faults.'share'.loss=0.2").fault_config.channels["share"].loss == 0.2
+
+
+@pytest.mark.parametrize(
+    ("key", "said"), [('"a.b"', "a key part with a dot"), ('x."', "not a TOML key")]
+)
+def test_a_quoted_key_that_names_no_key_is_refused(capsys, key, said):
+    assert main(["check", "paper", "--set", f"{key}=5"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and said in err[0] and f"--set {key}" in err[0]

@@ -24,6 +24,8 @@ def parse_set(item: str) -> tuple[str, Any]:
     if not eq or not key:
         raise ScenarioError(f"--set {item!r}: expected KEY=VALUE")
     flag = f"--set {key}"
+    if '"' in key or "'" in key:
+        key = _unquoted(key, flag)
     try:
         v = tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
@@ -33,6 +35,22 @@ def parse_set(item: str) -> tuple[str, Any]:
     if isinstance(v, float) and not math.isfinite(v):
         raise ScenarioError(f"{flag}: must be finite, got {text}")
     return key, v
+
+
+def _unquoted(key: str, flag: str) -> str:
+    """A TOML dotted key with quoted parts (``scenario."duration_s"``) as the plain dotted
+    key; a part with a dot in it cannot be one."""
+    try:
+        table = tomllib.loads(f"{key} = 0")
+    except tomllib.TOMLDecodeError:
+        raise ScenarioError(f"{flag}: not a TOML key") from None
+    parts = []
+    while isinstance(table, dict) and len(table) == 1:
+        ((part, table),) = table.items()
+        parts.append(part)
+    if any("." in part or not part for part in parts):
+        raise ScenarioError(f"{flag}: a key part with a dot in it, or empty, names no key")
+    return ".".join(parts)
 
 
 def flatten(key: str, value: Any) -> list[tuple[str, Any]]:

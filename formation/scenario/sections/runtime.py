@@ -44,8 +44,9 @@ def read_bus(t: Table) -> BusConfig | None:
     t.done()
     try:
         return BusConfig(**kw)  # secure: the credentials are added by the launcher and children
-    except BusConfigError as exc:
-        raise t.fail_here(str(exc)) from None
+    except BusConfigError as exc:  # "connect: ..." names one of the table's keys
+        key, sep, why = str(exc).partition(": ")
+        raise (t.fail(key, why) if sep and key in BUS_KEYS else t.fail_here(str(exc))) from None
 
 
 @dataclass(frozen=True)
