@@ -180,6 +180,14 @@ def test_the_faults_section_per_channel_per_link_and_processes(tmp_path):
         ("[[faults.links]]\nsrc = 0\ndst = 7", "faults.links[0].dst: agent id must be in 0..2"),
         ("[[faults.links]]\nsrc = 1\ndst = 1", "faults.links[0].dst: a link from 1 to itself"),
         (
+            "[[faults.partitions]]\nlinks = [[0, 1], [0, 0]]\nstart_s = 1\nend_s = 2",
+            "faults.partitions[0].links: a link from 0 to itself",
+        ),
+        (
+            '[[faults.partitions]]\nlinks = [["plant", "plant"]]\nstart_s = 1\nend_s = 2',
+            "faults.partitions[0].links: a link from plant to itself",
+        ),
+        (
             "[[faults.links]]\nsrc = 0\ndst = 1\nloss = 0.1\n[[faults.links]]\nsrc = 0\ndst = 1",
             "faults.links[1].src: link 0->1 given twice",
         ),
@@ -396,6 +404,12 @@ def test_the_safety_layer_is_on_by_default_and_its_keys_are_read(tmp_path):
 )
 def test_scene_and_safety_errors_name_the_key(tmp_path, extra, message):
     assert message in bad(tmp_path, PAPER + "\n" + extra)
+
+
+def test_an_informed_robot_listed_twice_is_refused_naming_it(tmp_path):
+    text = PAPER.replace("heading = 45.0", "heading = 45.0\ninformed = [0, 2, 0]", 1)
+    assert "target.informed: robot 0 is listed twice" in bad(tmp_path, text)
+    assert load("paper", {"target.informed": [2, 0]}).agents[1].informed is False
 
 
 def test_target_waypoints_errors_name_the_key(tmp_path):

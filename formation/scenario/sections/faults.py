@@ -70,11 +70,10 @@ def _endpoint(t: Table, key: str, n_agents: int) -> str:
     return str(value)
 
 
-def _check_link(t: Table, lk: tuple[str, str]) -> None:
+def _check_link(t: Table, lk: tuple[str, str], key: str = "dst") -> None:
+    """A link from an endpoint to itself carries nothing: refused, naming ``key``."""
     if lk[0] == lk[1]:
-        raise t.fail("dst", f"a link from {lk[0]} to itself")
-    if lk[0] == "plant" == lk[1]:
-        raise t.fail("dst", "no link from the plant to itself")
+        raise t.fail(key, f"a link from {lk[0]} to itself")
 
 
 def read_faults(t: Table, n_agents: int, duration_s: float, period: float) -> FaultConfig:
@@ -250,7 +249,9 @@ def _read_partition(pt: Table, n_agents: int, run: _End) -> Partition:
         if not (isinstance(pair, list) and len(pair) == 2):
             raise pt.fail("links", f'must be "all" or a list of [src, dst] pairs, got {pair!r}')
         src, dst = (_partition_end(pt, e, n_agents) for e in pair)
-        pairs.add(link(src, dst))
+        lk = link(src, dst)
+        _check_link(pt, lk, "links")  # cutting it would cut nothing: no message goes on it
+        pairs.add(lk)
     pt.done()
     return Partition(start, end, frozenset(pairs))
 

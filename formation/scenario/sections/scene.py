@@ -75,6 +75,16 @@ class TargetSection:
     motion: Motion | None = None  # along waypoints; None: start + velocity t
 
 
+def _no_repeat(t: Table, key: str, ids: list[int]) -> None:
+    """A robot id listed twice is refused: the list is a set, so a repeat is a slip (an id
+    meant to be another one, which would then not be informed)."""
+    seen: set[int] = set()
+    for i in ids:
+        if i in seen:
+            raise t.fail(key, f"robot {i} is listed twice")
+        seen.add(i)
+
+
 def read_target(t: Table, to_rad: float) -> TargetSection:
     """[target]: a straight path (start, speed, heading) or waypoints; who is informed."""
     known_keys(t, TARGET_KEYS)
@@ -85,7 +95,8 @@ def read_target(t: Table, to_rad: float) -> TargetSection:
         if not informed or not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0
                                    for i in informed):  # fmt: skip
             raise t.fail("informed", f"must be a non-empty list of robot ids, got {informed!r}")
-        informed = tuple(sorted(set(informed)))
+        _no_repeat(t, "informed", informed)
+        informed = tuple(sorted(informed))
     start = t.pair("start", (0.0, 0.0))
     motion = _route(t, start, THEN)
     if motion is not None:
