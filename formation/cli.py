@@ -411,9 +411,11 @@ def switching_text(sc: Scenario) -> str:
 def check_warnings(sc: Scenario) -> list[str]:
     """What is legal but probably not meant: robots that start overlapping each other, an
     obstacle (where a moving one is at t = 0) or a wall; a moving obstacle's path that
-    crosses a robot's start is not warned about (it moves)."""
+    crosses a robot's start is not warned about (it moves); then formation.scenario.warnings'
+    (formations too tight to hold, starts past the fall angle, share delays that do nothing)."""
     import numpy as np
 
+    from formation.scenario.warnings import scenario_warnings
     from model.geometry import point_segment_distance
 
     w = sc.world
@@ -435,7 +437,7 @@ def check_warnings(sc: Scenario) -> list[str]:
             gap = d - float(r[i]) - th / 2
             if gap < 0:
                 out.append(f"robot {i} starts inside wall {k} ({-gap:.2f} m)")
-    return out
+    return out + scenario_warnings(sc)
 
 
 def build_parser(everything: bool = True) -> argparse.ArgumentParser:

@@ -27,7 +27,7 @@ class Meta:
     duration_s: float
     seed: int
     steady_window_s: float
-    angle_unit: str  # "deg" or "rad": psi in initial states and target.heading
+    angle_unit: str  # "deg" or "rad": [[robots]] initial_state's angles and rates, target.heading
 
     @property
     def to_rad(self) -> float:
@@ -190,6 +190,22 @@ def read_robots(tables: list[Table], robot: RobotDefaults, to_rad: float) -> tup
 TEAM_LAYOUTS = ("grid", "line", "circle")
 
 
+def _circle_layout(t: Table, n: int, spacing: float, radius_m: float) -> list[tuple[float, float]]:
+    """``n`` starts on a circle, neighbours ``spacing`` apart along it (its circumference is
+    ``n * spacing``); refused when the straight distance between neighbours, the chord,
+    is less than a robot's diameter: the arc is longer, and two robots 1.2 m apart along a
+    circle of two stand 0.76 m apart, overlapping."""
+    if n == 1:
+        return [(0.0, 0.0)]
+    radius = spacing * n / (2 * math.pi)
+    chord = 2 * radius * math.sin(math.pi / n)
+    if chord < 2 * radius_m:
+        raise t.fail("spacing_m", f"robots of radius {radius_m} m would overlap: {n} robots "
+                     f"{spacing:g} m apart along a circle stand {chord:.2f} m apart")  # fmt: skip
+    return [(radius * math.cos(2 * math.pi * k / n), radius * math.sin(2 * math.pi * k / n))
+            for k in range(n)]  # fmt: skip
+
+
 def read_team(t: Table, robot: RobotDefaults, heading: float) -> tuple[RobotStart, ...]:
     """Robots generated from a count and a layout, facing the target's heading."""
     known_keys(t, ("count", "layout", "spacing_m", "center"))
@@ -203,9 +219,7 @@ def read_team(t: Table, robot: RobotDefaults, heading: float) -> tuple[RobotStar
     if layout == "line":
         local = [(0.0, -spacing * (k - (n - 1) / 2)) for k in range(n)]
     elif layout == "circle":
-        radius = spacing * n / (2 * math.pi) if n > 1 else 0.0
-        local = [(radius * math.cos(2 * math.pi * k / n), radius * math.sin(2 * math.pi * k / n))
-                 for k in range(n)]  # fmt: skip
+        local = _circle_layout(t, n, spacing, robot.radius_m)
     else:
         cols = math.ceil(math.sqrt(n))
         rows = math.ceil(n / cols)

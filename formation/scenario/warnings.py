@@ -1,0 +1,133 @@
+"""What ``formation check`` (and ``formation run``) warns about in a scenario that loads: legal,
+but probably not what its author meant. Each warning is one line; none refuses the file.
+
+* a formation whose slots are closer than two robots plus the safety filter's margin: the
+  robots cannot hold it, and the run ends with a steady formation error;
+* a robot that starts tilted at or past the fall angle: it falls at the first step;
+* a share delay (and jitter) below one formation period, with no other share fault: shares
+  are read once a period, on protocol ticks, so it changes nothing.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from bus.faults import LinkFaults, Partition, channel_of
+
+if TYPE_CHECKING:
+    from agents.formations import Formation
+    from formation.scenario.build import Scenario
+
+
+def scenario_warnings(sc: Scenario) -> list[str]:
+    """Every warning below, in a fixed order (formations, starts, faults)."""
+    return formation_warnings(sc) + tilt_warnings(sc) + share_delay_warnings(sc)
+
+
+# -- formations ------------------------------------------------------------------------------
+def team_sizes(sc: Scenario) -> list[int]:
+    """The team sizes a formation is laid out for: the team, and each size it shrinks to
+    while robots that crash or pause are out of it (agents lay a formation out for the
+    robots they hear, agents/agent.py ``_formation_points``)."""
+    n = sc.n_agents
+    faults = sc.fault_config
+    down = len({c.agent for c in faults.crashes} | {p.agent for p in faults.pauses})
+    return list(range(n, max(n - down, 2) - 1, -1))
+
+
+def closest_slots(f: Formation, n: int) -> tuple[float, int, int]:
+    """The distance between the two closest slots of ``f`` for ``n`` robots, and which."""
+    pts = f.points(n)
+    d = np.hypot(*(pts[:, None, :] - pts[None, :, :]).transpose(2, 0, 1))
+    d[np.diag_indices(n)] = math.inf
+    i, j = np.unravel_index(int(np.argmin(d)), d.shape)
+    return float(d[i, j]), int(min(i, j)), int(max(i, j))
+
+
+def _needed_gap(sc: Scenario) -> tuple[float, str]:
+    """The least distance two slots need for two robots to stand on them: the two largest
+    radii (any robot may be assigned any slot) plus the filter's robot margin, which the CBF
+    filter keeps between robots (agents/safety.py); and how it is made up, to say so."""
+    radii = sorted((float(r) for r in sc.world.robot_radii), reverse=True)
+    width = radii[0] + radii[1]
+    protocol = sc.agents[0].protocol
+    if protocol.safety == "none":
+        return width, f"two robots side by side ({width:g} m)"
+    margin = protocol.safety_params.robot_margin
+    return width + margin, (f"two robots side by side ({width:g} m) plus the filter's robot "
+                            f"margin (protocol.cbf.robot_margin_m = {margin:g} m)")  # fmt: skip
+
+
+def formation_warnings(sc: Scenario) -> list[str]:
+    """Formations the team cannot hold: two slots closer than :func:`_needed_gap`. The
+    safety filter keeps the robots that far apart, so they settle off their slots (a grid
+    0.5 m apart for robots of radius 0.5 m: a steady error of 1.56 m)."""
+    if sc.n_agents < 2:
+        return []
+    need, why = _needed_gap(sc)
+    out = []
+    for f in sc.agents[0].formations:
+        for n in team_sizes(sc):
+            d, i, j = closest_slots(f, n)
+            if d < need - 1e-9:
+                out.append(f"formations.{f.name} ({f.shape}, spacing_m = {f.spacing:g}): slots "
+                           f"{i} and {j} are {d:.2f} m apart for a team of {n}, less than {why}:"
+                           f" {need:.2f} m; the robots cannot hold it (a steady formation error)")  # fmt: skip
+                break
+    return out
+
+
+# -- starts ----------------------------------------------------------------------------------
+def tilt_warnings(sc: Scenario) -> list[str]:
+    """Robots that start tilted at or past the plant's fall angle (``robot.fall_angle_deg``):
+    the plant marks a robot fallen once |theta| passes it (plant/world.py ``_check_falls``),
+    so it falls at the first step and takes no part in the run."""
+    fall = sc.world.fall_angle
+    out = []
+    for i, state in enumerate(sc.world.initial_states):
+        theta = float(state[1])
+        if abs(theta) >= fall - 1e-12:
+            out.append(f"robot {i} starts tilted {math.degrees(theta):.3g} deg (initial_state "
+                       f"theta), at or past the fall angle {math.degrees(fall):.3g} deg "
+                       "(robot.fall_angle_deg): it falls at once")  # fmt: skip
+    return out
+
+
+# -- faults ----------------------------------------------------------------------------------
+def _other_share_fault(f: LinkFaults) -> bool:
+    """A share fault besides delay and jitter: it acts, so a short delay may matter with it."""
+    return f.loss > 0 or f.burst is not None or f.duplicate > 0 or f.reorder > 0
+
+
+def _longest_delay(f: LinkFaults) -> float:
+    """The longest delay ``f`` can give a message: a normal jitter has no bound."""
+    if f.jitter_s > 0 and f.jitter == "normal":
+        return math.inf
+    return f.delay_s + f.jitter_s
+
+
+def _cuts_shares(p: Partition) -> bool:
+    """Whether partition ``p`` cuts share links (all of them, or listed ones)."""
+    if p.links is None:
+        return "share" in p.channels
+    return any(channel_of(lk) == "share" for lk in p.links)
+
+
+def share_delay_warnings(sc: Scenario) -> list[str]:
+    """A share delay (+ jitter) > 0 but below one formation period, with no other share
+    fault: a robot reads its neighbours' shares only on protocol ticks, once a period
+    (bus/delivery.py), and a share sent on one is due before the next however it is
+    delayed, so the run is the fault-free one. Said once, for the whole channel."""
+    fc = sc.fault_config
+    share = [fc.channels.get("share", LinkFaults())]
+    share += [f for lk, f in fc.links.items() if channel_of(lk) == "share"]
+    cut = any(map(_cuts_shares, fc.partitions))
+    longest = max(_longest_delay(f) for f in share)
+    if cut or any(map(_other_share_fault, share)) or not 0 < longest < sc.formation_period:
+        return []
+    return [f"share delay {longest * 1000:g} ms (delay_ms + jitter_ms, at most) is below one "
+            f"formation period (timing.formation_period_s = {sc.formation_period * 1000:g} ms): "
+            "shares are read once a period, so it changes nothing (docs/scenario.md)"]  # fmt: skip

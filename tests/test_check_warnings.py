@@ -1,0 +1,100 @@
+"""`formation check`'s warnings (formation/scenario/warnings.py): formations too tight to hold,
+starts past the fall angle, share delays below one formation period; and the circle layout's
+overlap rule, on the real distance between starts."""
+
+import pytest
+
+from formation.cli import check_warnings, main
+from formation.scenario import ScenarioError, load
+
+PAPER = (load.__globals__["SCENARIO_DIR"] / "paper.toml").read_text()
+
+
+def _with_team(tmp_path, count: int, spacing: float):
+    """The paper's scenario with a circle ``[team]`` of ``count`` robots ``spacing`` apart."""
+    head, rest = PAPER.split("[[robots]]", 1)
+    team = f'[team]\ncount = {count}\nlayout = "circle"\nspacing_m = {spacing}\n\n'
+    p = tmp_path / "circle.toml"
+    p.write_text(head + team + "[target]" + rest.split("[target]", 1)[1])
+    return p
+
+
+def test_a_circle_team_is_refused_when_neighbours_overlap_in_a_straight_line(tmp_path):
+    with pytest.raises(ScenarioError) as exc:
+        load(_with_team(tmp_path, 2, 1.2))  # 1.2 m along the circle, 0.76 m straight
+    msg = str(exc.value)
+    assert "team.spacing_m: robots of radius 0.5 m would overlap" in msg and "0.76 m" in msg
+    assert str(tmp_path) in msg and "\n" not in msg
+    sc = load(_with_team(tmp_path, 12, 1.2))  # spacing along the circle: circumference 14.4 m
+    pos = sc.world.initial_positions
+    assert sum((pos[0] - pos[1]) ** 2) ** 0.5 == pytest.approx(1.186, abs=1e-3)
+    assert check_warnings(sc) == []
+
+
+def test_check_warns_about_a_formation_whose_slots_are_closer_than_two_robots_and_a_margin():
+    grid = {"formations": {"g": {"shape": "grid", "spacing_m": 0.5}}}
+    (w,) = check_warnings(load("paper", grid))
+    assert w.startswith("formations.g (grid, spacing_m = 0.5): slots 0 and 1 are 0.50 m apart")
+    assert "protocol.cbf.robot_margin_m = 0.2 m): 1.20 m" in w
+    assert check_warnings(load("paper", {"formations.line.spacing_m": 1.2})) == []
+    (w,) = check_warnings(load("paper", {"formations.line.spacing_m": 1.15}))
+    assert w.startswith("formations.line (line, spacing_m = 1.15)")
+    # without the filter only the robots' width counts
+    off = {"formations.line.spacing_m": 1.15, "protocol.safety": "none",
+           "protocol.navigation": "none"}  # fmt: skip
+    assert not any("formations." in w for w in check_warnings(load("paper", off)))
+    # a wedge's two legs close in for a narrow apex: robots 1 and 2, not neighbours on a leg
+    (w,) = check_warnings(load("paper", {"formations.triangle.apex_angle_deg": 15.0}))
+    assert "formations.triangle (wedge" in w and "slots 1 and 2 are 1.04 m apart" in w
+
+
+def test_check_warns_about_a_robot_that_starts_past_the_fall_angle(capsys):
+    tilted = {"robots": [{"initial_state": [0, 50, 0, 0, 0, 0]},
+                         {"initial_state": [0, -35, 0, 0, 0, 0], "position": [3, 3]},
+                         {"initial_state": [0, 34, 0, 0, 0, 0], "position": [-3, 3]}]}  # fmt: skip
+    warnings = check_warnings(load("paper", tilted))
+    assert [w.split(" starts")[0] for w in warnings] == ["robot 0", "robot 1"]
+    assert (
+        "starts tilted 50 deg (initial_state theta), at or past the fall angle 35 deg"
+        in (warnings[0])
+    )
+    assert main(["check", "paper", "--set", "robot.fall_angle_deg=60", "--set",
+                 "robots=[{initial_state=[0, 50, 0, 0, 0, 0]}]"]) == 0  # fmt: skip
+    assert "warning" not in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("delay", [5.0, 20.0, 45.0])
+def test_check_warns_that_a_share_delay_below_one_formation_period_changes_nothing(delay, capsys):
+    assert main(["check", "paper", "--share-delay-ms", str(delay)]) == 0
+    out = capsys.readouterr().out
+    assert f"warning: share delay {delay:g} ms" in out
+    assert "below one formation period (timing.formation_period_s = 50 ms)" in out
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {"faults.share.delay_ms": 60.0},  # longer than a period: it acts
+        {"faults.share.delay_ms": 20.0, "faults.share.jitter_ms": 40.0},  # up to 60 ms
+        {"faults.share.delay_ms": 20.0, "faults.share.loss": 0.1},  # another fault acts
+        {
+            "faults.share.delay_ms": 20.0,
+            "faults.share.jitter_ms": 5.0,
+            "faults.share.jitter": "normal",
+        },  # unbounded  # fmt: skip
+        {"faults.share.delay_ms": 20.0, "timing.formation_period_s": 0.01},
+        {"faults.share.delay_ms": 0.0, "faults.sensor.delay_ms": 20.0},  # not a share
+    ],
+)
+def test_no_share_delay_warning_where_the_delay_can_act(overrides):
+    assert len(check_warnings(load("paper", {"faults.share.delay_ms": 20.0}))) == 1
+    assert check_warnings(load("paper", {"faults.share.delay_ms": 20.0, **overrides})) == []
+
+
+def test_a_share_delay_and_jitter_below_a_period_on_a_link_or_the_defaults_is_warned_about():
+    (w,) = check_warnings(load("paper", {"faults.delay_ms": 20.0, "faults.jitter_ms": 10.0}))
+    assert w.startswith("share delay 30 ms (delay_ms + jitter_ms, at most)")
+    link = {"faults.links": [{"src": 0, "dst": 1, "delay_ms": 10.0}]}
+    assert len(check_warnings(load("paper", link))) == 1
+    cut = {**link, "faults.partitions": [{"links": "all", "start_s": 1.0, "end_s": 2.0}]}
+    assert check_warnings(load("paper", cut)) == []
