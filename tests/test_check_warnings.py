@@ -31,16 +31,22 @@ def test_a_circle_team_is_refused_when_neighbours_overlap_in_a_straight_line(tmp
     assert check_warnings(sc) == []
 
 
-def test_check_warns_about_a_formation_whose_slots_are_closer_than_two_robots_and_a_margin():
+def test_check_warns_about_a_formation_whose_slots_are_closer_than_robots_can_hold():
     grid = {"formations": {"g": {"shape": "grid", "spacing_m": 0.5}}}
     (w,) = check_warnings(load("paper", grid))
     assert w.startswith("formations.g (grid, spacing_m = 0.5): slots 0 and 1 are 0.50 m apart")
+    # u3 between robots (eq. 7-8) reaches R + r = 2 m: closer slots are pushed apart
+    assert "protocol.agent_avoid_radius_m 1.5 m plus a robot's radius 0.5 m): 2.00 m" in w
+    assert check_warnings(load("paper", {"formations.line.spacing_m": 2.0})) == []
+    (w,) = check_warnings(load("paper", {"formations.line.spacing_m": 1.9}))
+    assert w.startswith("formations.line (line, spacing_m = 1.9)")
+    # with a shorter u3 the filter's margin decides: two radii plus 0.2 m
+    short = {"protocol.agent_avoid_radius_m": 0.6}
+    assert check_warnings(load("paper", {**short, "formations.line.spacing_m": 1.2})) == []
+    (w,) = check_warnings(load("paper", {**short, "formations.line.spacing_m": 1.15}))
     assert "protocol.cbf.robot_margin_m = 0.2 m): 1.20 m" in w
-    assert check_warnings(load("paper", {"formations.line.spacing_m": 1.2})) == []
-    (w,) = check_warnings(load("paper", {"formations.line.spacing_m": 1.15}))
-    assert w.startswith("formations.line (line, spacing_m = 1.15)")
-    # without the filter only the robots' width counts
-    off = {"formations.line.spacing_m": 1.15, "protocol.safety": "none",
+    # without the filter only the robots' width and u3's reach (1.1 m) count
+    off = {**short, "formations.line.spacing_m": 1.15, "protocol.safety": "none",
            "protocol.navigation": "none"}  # fmt: skip
     assert not any("formations." in w for w in check_warnings(load("paper", off)))
     # a wedge's two legs close in for a narrow apex: robots 1 and 2, not neighbours on a leg

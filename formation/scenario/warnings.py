@@ -48,17 +48,25 @@ def closest_slots(f: Formation, n: int) -> tuple[float, int, int]:
 
 
 def _needed_gap(sc: Scenario) -> tuple[float, str]:
-    """The least distance two slots need for two robots to stand on them: the two largest
-    radii (any robot may be assigned any slot) plus the filter's robot margin, which the CBF
-    filter keeps between robots (agents/safety.py); and how it is made up, to say so."""
+    """The least distance two slots need for two robots to hold them, and how it is made up
+    (to say so): the two largest radii (any robot may be assigned any slot) plus the
+    filter's robot margin, which the CBF filter keeps between robots (agents/safety.py);
+    and the reach of u3 between robots (eq. 7-8: R of protocol.agent_avoid_radius_m plus
+    the other's radius), which pushes robots apart inside it. Measured (a grid, 25 s): a
+    steady error of 0.70 m with slots 1.9 m apart, 0.09 m at 2.0 m (u3's reach)."""
     radii = sorted((float(r) for r in sc.world.robot_radii), reverse=True)
     width = radii[0] + radii[1]
     protocol = sc.agents[0].protocol
+    reach = protocol.agent_avoid_radius + radii[0]
+    said_reach = (f"the reach of u3 between robots (eq. 7-8: protocol.agent_avoid_radius_m "
+                  f"{protocol.agent_avoid_radius:g} m plus a robot's radius {radii[0]:g} m)")  # fmt: skip
     if protocol.safety == "none":
-        return width, f"two robots side by side ({width:g} m)"
-    margin = protocol.safety_params.robot_margin
-    return width + margin, (f"two robots side by side ({width:g} m) plus the filter's robot "
-                            f"margin (protocol.cbf.robot_margin_m = {margin:g} m)")  # fmt: skip
+        side = width, f"two robots side by side ({width:g} m)"
+    else:
+        margin = protocol.safety_params.robot_margin
+        side = width + margin, (f"two robots side by side ({width:g} m) plus the filter's "
+                                f"robot margin (protocol.cbf.robot_margin_m = {margin:g} m)")  # fmt: skip
+    return max(side, (reach, said_reach))
 
 
 def formation_warnings(sc: Scenario) -> list[str]:
