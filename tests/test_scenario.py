@@ -412,6 +412,15 @@ def test_an_informed_robot_listed_twice_is_refused_naming_it(tmp_path):
     assert load("paper", {"target.informed": [2, 0]}).agents[1].informed is False
 
 
+def test_a_target_gain_is_refused_when_every_robot_is_informed():
+    with pytest.raises(ScenarioError, match="protocol.target_gain: .* every robot is informed"):
+        load("paper", {"protocol.target_gain": 0.3})
+    with pytest.raises(ScenarioError, match="every robot is informed"):
+        load("paper", {"protocol.target_gain": 0.3, "target.informed": [2, 0, 1]})
+    sc = load("paper", {"protocol.target_gain": 0.3, "target.informed": [0]})
+    assert sc.agents[1].protocol.target_gain == 0.3 and not sc.agents[1].informed
+
+
 def test_target_waypoints_errors_name_the_key(tmp_path):
     both = PAPER.replace(
         "heading = 45.0", "heading = 45.0\nwaypoints = [[1.0, 1.0]]\nspeeds_m_s = 1"

@@ -148,6 +148,7 @@ def read_sections(data: dict[str, Any], source: str) -> Sections:
         list(switching.formations), switching.reference, switching.avoid, n))  # fmt: skip
     protocol = sec.read_protocol(top.table("protocol"), graph.radius_m, timing.formation_period_s)
     _check_passage(top, protocol, switching, n)
+    _check_target_gain(top, target.informed, n)
     sections = Sections(
         meta=meta,
         timing=timing,
@@ -170,6 +171,17 @@ def read_sections(data: dict[str, Any], source: str) -> Sections:
     )
     top.done()
     return sections
+
+
+def _check_target_gain(top: Table, informed: tuple[int, ...] | None, n: int) -> None:
+    """``target_gain`` is the gain of an uninformed robot's estimate of the target
+    (agents/protocol.py target_consensus): refused when every robot is informed (it would
+    do nothing)."""
+    if top.table("protocol").has("target_gain") and (informed is None or len(informed) == n):
+        raise top.table("protocol").fail(
+            "target_gain", "the gain of an uninformed robot's estimate of the target, but "
+            "every robot is informed (target.informed): it would do nothing"
+        )  # fmt: skip
 
 
 def _check_passage(top: Table, protocol: ProtocolParams, switching: sec.Switching, n: int) -> None:
