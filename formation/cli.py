@@ -150,11 +150,32 @@ def run_outputs(args: argparse.Namespace, scenario: Scenario, seed: int) -> RunO
         if path in seen:
             raise UsageError(f"{seen[path]} and {flag}: both would write {path}")
         seen[path] = flag
+    if args.summary is not None and not o.summary.parent.is_dir():
+        # a file's folder is the user's to make: a typo must not become a tree of folders
+        raise UsageError(f"--summary {o.summary}: no folder {o.summary.parent}; make it first")
+    _refuse_earlier_run(o)
     # only now made: a path refused above leaves no folder behind
     folders = [("--out", o.out), ("--plots", o.plots), ("--summary", o.summary.parent)]
     for flag, folder in folders + ([("--record", record.parent)] if record else []):
         _writable_folder(folder, flag)
     return o
+
+
+# What marks a folder as an earlier run's (history.npz is always written into the run folder,
+# summary.json by default) or a sweep's.
+_EARLIER = (("summary.json", "an earlier run"), ("history.npz", "an earlier run"),
+            ("experiment.json", "a sweep"))  # fmt: skip
+
+
+def _refuse_earlier_run(o: RunOutputs) -> None:
+    """Refuse a run folder that holds another run's outputs: this run would replace some of
+    them and leave the rest (a recording with --no-record, figures with --plots elsewhere),
+    and a report of the folder would pair this run's summary with that run's recording.
+    Refused rather than cleared: the earlier run's results are not this command's to delete."""
+    for name, what in _EARLIER:
+        if (o.out / name).exists():
+            raise UsageError(f"--out {o.out}: holds {what} ({name}); give another --out, "
+                             "or remove that run's files first")  # fmt: skip
 
 
 def _refuse_contradictions(args: argparse.Namespace) -> None:

@@ -126,3 +126,40 @@ def test_attach_takes_the_run_id_of_its_credentials(tmp_path, monkeypatch):
         main(["run", "paper", "--attach", "--credentials", str(creds.folder), "--no-record",
               "--duration", "2", "--out", str(tmp_path / "r")])  # fmt: skip
     assert called == ["byhand7"]
+
+
+def test_a_summary_in_a_missing_folder_is_refused_before_the_run(tmp_path, capsys, no_run):
+    """``--summary /nonexistent/dir/s.json`` ran and made /nonexistent/dir/ (a typo became a
+    tree of folders); refused in one line naming the flag and path, nothing made."""
+    out, summary = tmp_path / "r", tmp_path / "no" / "such" / "s.json"
+    argv = ["run", "paper", "--mode", "inprocess", "--no-record", "--out", str(out)]
+    assert main([*argv, "--summary", str(summary)]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"formation run: --summary {summary}: no folder {summary.parent}; make it first"
+    ]
+    assert not (tmp_path / "no").exists() and not out.exists()
+    (tmp_path / "no").mkdir()  # its folder there: the summary goes in it
+    assert main([*argv, "--summary", str(tmp_path / "no" / "s.json")]) == 0
+
+
+def test_a_folder_of_an_earlier_run_is_refused(tmp_path, capsys):
+    """A second run into the first's --out with --no-record left the first run's
+    recording.rrd beside the new summary.json, and ``formation report`` drew the old run with
+    the new one's table; the folder is refused before the run, the earlier run kept whole."""
+    out = tmp_path / "r1"
+    argv = ["run", "paper", "--mode", "inprocess", "--duration", "0.2", "--quiet", "--out"]
+    assert main([*argv, str(out)]) == 0
+    before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
+    assert {"summary.json", "history.npz", "recording.rrd"} <= set(before)
+    capsys.readouterr()
+    assert main([*argv, str(out), "--no-record", "--duration", "0.1"]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"formation run: --out {out}: holds an earlier run (summary.json); give another --out, "
+        "or remove that run's files first"
+    ]
+    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before
+    sweep = tmp_path / "sweep"
+    sweep.mkdir()
+    (sweep / "experiment.json").write_text("{}")
+    assert main([*argv, str(sweep), "--no-record"]) == 2
+    assert "holds a sweep (experiment.json)" in capsys.readouterr().err
