@@ -43,15 +43,11 @@ from dashboards.figures import (
     trajectory_bounds,
 )
 from dashboards.paths import TICK, TIME, Paths
+from dashboards.report_checks import ReportError, map_extras, paired_summary, summary_scenario
 from dashboards.runinfo import RunInfo
 from formation.history import team_error
-from formation.scenario import ScenarioError, load
 
 CONTROLLER_ORDER = {"l1": 0, "pid": 1, "lqr": 2}
-
-
-class ReportError(ValueError):
-    """A path that holds no run."""
 
 
 # -- reading a recording -------------------------------------------------------------------
@@ -220,6 +216,8 @@ class Run:
     planned_s: float | None = None  # the recording's scenario duration (a recording alone)
     complete: bool = True  # the summary's word (a run stopped early is not)
     period_s: float = 0.05  # between two samples of the history (the formation period)
+    walls: np.ndarray = field(default_factory=lambda: np.zeros((0, 5)))  # x1, y1, x2, y2, th
+    tracks: dict[int, np.ndarray] = field(default_factory=dict)  # moving obstacles, at "t"
 
     def data_end(self) -> dict[str, float | None]:
         """The last time any robot has a position, and a formation error (None: never)."""
@@ -319,28 +317,18 @@ def _load_history(path: Path) -> dict[str, np.ndarray]:
         return {k: z[k] for k in z.files}
 
 
-def _scenario_of(summary: dict | None) -> Any:
-    """The scenario a summary names, if it still loads (None otherwise)."""
-    if not summary or not summary.get("scenario_file"):
-        return None
-    try:
-        sc = load(summary["scenario_file"])
-        return sc.with_controller(summary["controller"]) if summary.get("controller") else sc
-    except (ScenarioError, OSError, ValueError):
-        return None
-
-
 def load_run(path: str | Path) -> Run:
-    """A run from a run folder or a .rrd (a folder's recording.rrd is used if present)."""
+    """A run from a run folder or a .rrd (a folder's recording.rrd is used if present, and
+    only with a summary.json of the same run: :func:`dashboards.report_checks.paired_summary`)."""
     p = Path(path)
     folder = p if p.is_dir() else p.parent
     rrd = p if p.suffix == ".rrd" else folder / "recording.rrd"
     summary_path = folder / "summary.json"
     hist_path = folder / "history.npz"
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else None
-    if p.suffix == ".rrd" and summary is not None and rrd.name != "recording.rrd":
-        summary = None  # a recording among others: its folder's summary may be another run's
     rec = read_recording(rrd) if rrd.exists() else None
+    rec_id = None if rec is None else str(rec.info().get("run_id") or "")
+    summary = paired_summary(summary, summary_path, rec_id, rrd, rrd_given=p.suffix == ".rrd")
     if summary is None and rec is None:
         raise ReportError(f"{p}: neither a recording nor a run folder (summary.json)")
     if p.suffix != ".rrd" and hist_path.exists():
@@ -353,7 +341,7 @@ def load_run(path: str | Path) -> Run:
     if recorded:
         info = RunInfo.from_dict(recorded)
     else:
-        sc = _scenario_of(summary)
+        sc = summary_scenario(summary)
         info = RunInfo.from_scenario(sc) if sc is not None else RunInfo()
     faults = dict(info.faults)
     if summary is not None and isinstance(summary.get("faults"), dict):
@@ -370,6 +358,7 @@ def load_run(path: str | Path) -> Run:
     step = info.formation_period_s or (summary or {}).get("formation_period_s") or 0.0
     span = float(t[-1]) + step if len(t) else 0.0  # the last sample is one period before the end
     s = summary or {}
+    walls, tracks = map_extras(info, t)
     return Run(
         p, label, controller, history, switches, obstacles, info.detection_radius,
         info.robot_radius(0), summary, rec, faults, info.reference_name,
@@ -378,6 +367,7 @@ def load_run(path: str | Path) -> Run:
         duration_s=float(s["sim_time_s"]) if s.get("sim_time_s") is not None else span,
         planned_s=info.duration_s if summary is None and info.duration_s else None,
         complete=bool(s.get("complete", True)), period_s=float(step or 0.05),
+        walls=walls, tracks=tracks,
     )  # fmt: skip
 
 
@@ -453,10 +443,9 @@ def team_error_of(run: Run) -> tuple[np.ndarray, np.ndarray]:
 def fig_pair(runs: list[Run], out: Path) -> Path:
     """The paper's Fig. 2/3: per run a column, trajectories above, formation error below."""
     k = len(runs)
-    aspect = min(
-        map_aspect(trajectory_bounds(r.history, r.obstacles, r.detection_radius, r.robot_radius))
-        for r in runs
-    )  # the tallest map sets the row's height
+    bounds = [trajectory_bounds(r.history, r.obstacles, r.detection_radius, r.robot_radius,
+                                r.walls, r.tracks) for r in runs]  # fmt: skip
+    aspect = min(map(map_aspect, bounds))  # the tallest map sets the row's height
     map_h = MAP_WIDTH_IN / aspect
     fig, axes = plt.subplots(
         2, k, figsize=(MAP_WIDTH_IN * k, map_h + 4.2), squeeze=False,
@@ -470,6 +459,8 @@ def fig_pair(runs: list[Run], out: Path) -> Path:
             run.detection_radius,
             run.robot_radius,
             title=f"Trajectories, {run.label}",
+            walls=run.walls,
+            tracks=run.tracks,
         )
         plot_error(
             axes[1, col],

@@ -38,19 +38,23 @@ PNG = b"\x89PNG\r\n\x1a\n"
 NEAR = [{"center": [7.0, 8.5], "radius_m": 1.0}, {"center": [9.5, 6.5], "radius_m": 1.0}]
 
 
-def make_run(folder, controller: str, duration: float, faults: FaultConfig | None = None):
-    """A short run of the paper's team meeting two obstacles at ~5 s."""
+def make_run(folder, controller: str, duration: float, faults: FaultConfig | None = None,
+             overrides: dict | None = None):  # fmt: skip
+    """A short run of the paper's team meeting two obstacles at ~5 s (or ``overrides``')."""
     overrides = {
         "scenario.duration_s": duration,
         "controller.motion": controller,
         "obstacles": NEAR,
+        **(overrides or {}),
     }
     sc = load("paper", overrides)
     if faults is not None:
         sc = dataclasses.replace(sc, fault_config=faults)
     folder.mkdir(parents=True)
-    with Recorder.for_scenario(folder / "recording.rrd", sc, f"report-{controller}") as recorder:
+    rrd, run_id = folder / "recording.rrd", f"report-{controller}"
+    with Recorder.for_scenario(rrd, sc, run_id) as recorder:
         result = run_inprocess(sc, 0, telemetry=recorder)  # in this process: no child to start
+    result.extra["recording"] = {"run_id": run_id, "path": str(rrd)}  # as formation run's
     summary = summary_mod.build(sc, result, "inprocess", 0)
     summary_mod.write(summary, folder / "summary.json")
     result.history.save(folder / "history.npz")
@@ -323,3 +327,63 @@ def test_a_recording_cut_in_the_middle_of_a_frame_is_refused_in_one_line(runs, t
     (tmp_path / "junk.rrd").write_text("not a recording\n")
     assert report(str(tmp_path / "junk.rrd"), "--out", str(tmp_path / "figs")) == 2
     assert "junk.rrd: not a readable recording" in capsys.readouterr().err
+
+
+def test_a_summary_and_a_recording_of_two_runs_are_refused(runs, tmp_path, capsys) -> None:
+    """A run with --no-record into an earlier run's folder left its recording.rrd beside the
+    new summary.json: the report's table was the new run's, its figure the old one's. A
+    folder whose summary and recording are not of one run is refused in one line naming
+    both; the .rrd given alone is the recording alone."""
+    summary = json.loads((runs / "l1" / "summary.json").read_text())
+    other = {**summary, "recording": {**summary["recording"], "run_id": "r-other"}}
+    cases = {"unrecorded": ({k: v for k, v in summary.items() if k != "recording"},
+                            "says its run was not recorded"),
+             "other": (other, "is of run r-other, the recording of run report-l1")}  # fmt: skip
+    for name, (mixed, why) in cases.items():
+        folder = tmp_path / name
+        shutil.copytree(runs / "l1", folder)
+        (folder / "summary.json").write_text(json.dumps(mixed))
+        assert report(str(folder), "--out", str(tmp_path / f"figs-{name}")) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1, err
+        assert err[0].startswith(f"formation report: {folder / 'summary.json'} and "
+                                 f"{folder / 'recording.rrd'}: not of one run "
+                                 f"(the summary {why})"), err  # fmt: skip
+        alone = load_run(folder / "recording.rrd")
+        assert alone.summary is None and alone.recording is not None
+    assert load_run(runs / "l1").summary == summary  # one run's files: paired as before
+
+
+WALL = {"start": [6.0, 1.0], "end": [6.0, 5.0], "thickness_m": 0.3}
+MOVING = [
+    {"center": [3.0, 9.0], "radius_m": 0.8, "velocity": [0.5, -0.5]},
+    {"center": [10.0, 2.0], "radius_m": 0.6, "waypoints": [[10.0, 6.0]], "speeds_m_s": 1.0},
+    {"center": [-4.0, 6.0], "radius_m": 0.7},
+]
+
+
+def test_the_report_draws_walls_and_moving_obstacles_tracks(tmp_path, monkeypatch) -> None:
+    """The report's figure drew no wall and each moving obstacle as a disc at its start,
+    where the run's own trajectories.png drew them: the map is given the recording's walls
+    and the tracks of the moving obstacles (velocity, waypoints), from a folder or a .rrd."""
+    make_run(tmp_path / "run", "l1", 3.0, overrides={"walls": [WALL], "obstacles": MOVING})
+    given = []
+
+    def plot_trajectories(ax, *args, **kwargs):
+        given.append(kwargs)
+        return original(ax, *args, **kwargs)
+
+    original = report_mod.plot_trajectories
+    monkeypatch.setattr(report_mod, "plot_trajectories", plot_trajectories)
+    for path in (tmp_path / "run", tmp_path / "run" / "recording.rrd"):
+        given.clear()
+        assert report(str(path), "--out", str(tmp_path / "figs")) == 0
+        (kwargs,) = given
+        assert np.asarray(kwargs["walls"]).tolist() == [[6.0, 1.0, 6.0, 5.0, 0.3]]
+        tracks = kwargs["tracks"]
+        assert sorted(tracks) == [0, 1]  # the two moving ones; the third stands still
+        t = load_run(path).history["t"]
+        assert len(tracks[0]) == len(t) and np.allclose(tracks[0][0], [3.0, 9.0])
+        assert np.allclose(tracks[0][-1], [3.0 + 0.5 * t[-1], 9.0 - 0.5 * t[-1]])
+        assert np.allclose(tracks[1][0], [10.0, 2.0]) and tracks[1][-1][1] > 4.0
+    check_png(tmp_path / "figs" / "fig2_fig3.png")
