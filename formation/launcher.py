@@ -292,10 +292,12 @@ class Launcher:
 
         child = self.children.get(keys.RECORDER)
         if child is not None and self.opts.record_path:  # started with a path
-            result.extra["recording"] = recording_summary(
+            section = recording_summary(
                 self.opts.record_path, result.extra.get("telemetry_sent", {}),
                 RecorderReport.from_output(child.output), exit_code=child.proc.returncode,
                 unchecked={role for role, _ in self.retired})  # fmt: skip
+            # its run id, as in process: formation report pairs the summary with its recording
+            result.extra["recording"] = {"run_id": self.run_id, **section}
 
     def _security(self) -> dict[str, Any]:
         """The summary's account of secure mode: on or off, the folder, what asked for it. No
