@@ -208,22 +208,21 @@ def test_a_real_scheduler_and_two_workers_give_identical_digests(small, by_hand,
 
 
 def test_an_unreachable_scheduler_is_one_line(small, tmp_path, capsys):
+    """... and leaves no folder it made (it left DIR/ with an empty table); a folder that was
+    there before is kept."""
     from bus.topology import free_tcp_port
 
-    code = sweep_main(
-        [
-            str(small),
-            "--out",
-            str(tmp_path / "o"),
-            "--scheduler",
-            f"tcp://127.0.0.1:{free_tcp_port()}",
-        ]
-    )
+    scheduler = f"tcp://127.0.0.1:{free_tcp_port()}"
+    code = sweep_main([str(small), "--out", str(tmp_path / "new" / "o"), "--scheduler", scheduler])
     err = capsys.readouterr().err.strip()
     assert code == 2 and err.count("\n") == 0
     assert (
         err.startswith("formation sweep: --scheduler tcp://127.0.0.1:") and "cannot connect" in err
     )
+    assert not (tmp_path / "new").exists()
+    (tmp_path / "mine").mkdir()
+    assert sweep_main([str(small), "--out", str(tmp_path / "mine"), "--scheduler", scheduler]) == 2
+    assert (tmp_path / "mine").is_dir()
 
 
 # -- Ctrl-C and resume ------------------------------------------------------------------------

@@ -9,6 +9,7 @@ The same call runs on the embedded cluster (``scheduler=None``) or on a real one
 
 from __future__ import annotations
 
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -100,6 +101,7 @@ def run_sweep(
     code = code_fingerprint()
     meta = table_meta(ex, specs, code)
     store = Store(out)
+    made = _first_missing(Path(out))
     session = store.open(ex, meta)
     ids = {s.run_id for s in specs}
     done = store.done_ids(failed_too=not retry_failed) & ids
@@ -144,6 +146,10 @@ def run_sweep(
             on_start(len(specs), len(done), 0)
     except KeyboardInterrupt:  # during cluster start or shutdown
         result.interrupted = True
+    except Exception:
+        if made is not None and not result.ran:  # no cluster, say: nothing to keep
+            shutil.rmtree(made, ignore_errors=True)
+        raise
     result.elapsed_s = time.perf_counter() - t0
     store.compact(ids, meta)
     if report and not result.interrupted:
@@ -151,6 +157,17 @@ def run_sweep(
 
         result.report = build_report(store.folder)
     return result
+
+
+def _first_missing(folder: Path) -> Path | None:
+    """The outermost folder of ``folder`` (itself or a parent) not there yet: what a sweep
+    that fails before any run removes again (a folder that was there before is kept)."""
+    missing = None
+    for p in (folder.resolve(), *folder.resolve().parents):
+        if p.exists():
+            return missing
+        missing = p
+    return missing
 
 
 def _bus_environment(ex: Experiment) -> list[str]:
