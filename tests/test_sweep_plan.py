@@ -245,6 +245,20 @@ def test_a_folder_of_another_experiment_is_refused(tmp_path):
         Store(tmp_path / "out").open(b, {})
 
 
+def test_a_run_folder_is_refused_as_a_sweep_folder(tmp_path):
+    """``formation sweep --out`` into a ``formation run`` folder mixed the sweep's rows and
+    report in with the run's files (as formation run refuses a sweep's folder); refused
+    before anything is written into it."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "summary.json").write_text("{}")
+    ex = experiment(tmp_path, "[axes]\nfaults.loss = [0.0, 0.1]\n")
+    with pytest.raises(ExperimentError, match=r"run: holds a run \(summary.json\), not a sweep's "
+                       "results; use another --out"):  # fmt: skip
+        Store(run).open(ex, {})
+    assert [p.name for p in run.iterdir()] == ["summary.json"]
+
+
 def test_a_random_sample_is_binned_along_a_dense_axis(tmp_path):
     rng = np.random.default_rng(2)
     loss = rng.uniform(0, 0.5, 40)

@@ -46,7 +46,12 @@ class Store:
 
         A folder holding another experiment (other scenario, axes, [set], duration, mode or
         seeding) is refused: its rows would not be comparable. More or fewer seeds is fine.
+        So is a ``formation run`` folder (its files and the sweep's would mix).
         """
+        for name in ("summary.json", "history.npz"):  # what formation run always writes
+            if (self.folder / name).exists():
+                raise ExperimentError(f"{self.folder}: holds a run ({name}), not a sweep's "
+                                      "results; use another --out")  # fmt: skip
         self.rows_dir.mkdir(parents=True, exist_ok=True)
         for tmp in self.rows_dir.glob(".*.tmp"):  # a write cut short by a kill
             tmp.unlink(missing_ok=True)
