@@ -131,9 +131,7 @@ def run_outputs(args: argparse.Namespace, scenario: Scenario, seed: int) -> RunO
     """The run's output paths from the flags. Each is checked now, and refused in one line
     naming its flag and path (a file that is a folder, a folder that is a file, two outputs
     on one file, a folder that cannot be made): after the run, the error lost its results."""
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    out = args.out or Path("runs") / f"{stamp}-{scenario.name}-{scenario.controller}-s{seed}"
-    out = out.resolve()
+    out = (args.out or _new_run_folder(scenario, seed)).resolve()
     record = None if args.no_record else (args.record or out / "recording.rrd").resolve()
     o = RunOutputs(out, (args.summary or out / "summary.json").resolve(),
                    (args.plots or out).resolve(), record)  # fmt: skip
@@ -159,6 +157,17 @@ def run_outputs(args: argparse.Namespace, scenario: Scenario, seed: int) -> RunO
     for flag, folder in folders + ([("--record", record.parent)] if record else []):
         _writable_folder(folder, flag)
     return o
+
+
+def _new_run_folder(scenario: Scenario, seed: int) -> Path:
+    """runs/<time>-<scenario>-<controller>-s<seed>, with -2, -3... if a run of the same
+    second has it (two runs started at once: an --out of an earlier run is refused)."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    base = Path("runs") / f"{stamp}-{scenario.name}-{scenario.controller}-s{seed}"
+    out, n = base, 2
+    while out.exists():
+        out, n = base.with_name(f"{base.name}-{n}"), n + 1
+    return out
 
 
 # What marks a folder as an earlier run's (history.npz is always written into the run folder,

@@ -163,3 +163,17 @@ def test_a_folder_of_an_earlier_run_is_refused(tmp_path, capsys):
     (sweep / "experiment.json").write_text("{}")
     assert main([*argv, str(sweep), "--no-record"]) == 2
     assert "holds a sweep (experiment.json)" in capsys.readouterr().err
+
+
+def test_two_runs_of_one_second_get_folders_of_their_own(tmp_path, monkeypatch):
+    """The default folder is stamped to the second: the second run gets ``-2`` rather than
+    the first run's folder (which it would now be refused)."""
+    import formation.cli as cli_mod
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(cli_mod.time, "strftime", lambda fmt: "20261214-101010")
+    argv = ["run", "paper", "--mode", "inprocess", "--duration", "0.05", "--quiet", "--no-record"]
+    assert main(argv) == 0 and main(argv) == 0
+    made = sorted(p.name for p in (tmp_path / "runs").iterdir())
+    assert made == ["20261214-101010-paper-l1-s0", "20261214-101010-paper-l1-s0-2"]
+    assert all((tmp_path / "runs" / m / "summary.json").exists() for m in made)
