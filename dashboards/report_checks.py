@@ -62,14 +62,14 @@ def map_extras(info: RunInfo, t: np.ndarray) -> tuple[np.ndarray, dict[int, np.n
 
 
 def summary_scenario(summary: dict | None) -> Any:
-    """The scenario a summary names, if it still loads (None otherwise): a run's facts when
-    no recording has them."""
+    """The scenario a summary names, with the run's overrides (flags and --set), if it
+    still loads (None otherwise): a run's facts when no recording has them."""
     from formation.scenario import ScenarioError, load
 
     if not summary or not summary.get("scenario_file"):
         return None
     try:
-        sc = load(summary["scenario_file"])
+        sc = load(summary["scenario_file"], summary.get("scenario_overrides") or {})
         return sc.with_controller(summary["controller"]) if summary.get("controller") else sc
     except (ScenarioError, OSError, ValueError):
         return None

@@ -136,6 +136,8 @@ def build(
         "complete": result.extra.get("complete", True),
         "scenario": scenario.name,
         "scenario_file": scenario.source,
+        # what the flags and --set changed in it: file + overrides is the scenario run
+        "scenario_overrides": dict(scenario.overrides),
         "controller": scenario.controller,
         "mode": mode,
         "clock": clock,

@@ -387,3 +387,27 @@ def test_the_report_draws_walls_and_moving_obstacles_tracks(tmp_path, monkeypatc
         assert np.allclose(tracks[0][-1], [3.0 + 0.5 * t[-1], 9.0 - 0.5 * t[-1]])
         assert np.allclose(tracks[1][0], [10.0, 2.0]) and tracks[1][-1][1] > 4.0
     check_png(tmp_path / "figs" / "fig2_fig3.png")
+
+
+def test_a_folder_without_a_recording_is_drawn_with_the_runs_overrides(tmp_path, monkeypatch):
+    """Without a recording the map comes from the scenario file the summary names; it once
+    left out what the run's flags and --set changed (here a wall), which the summary now
+    keeps (``scenario_overrides``)."""
+    sc = load("paper", {"scenario.duration_s": 1.0, "walls": [WALL]})
+    result = run_inprocess(sc, 0)
+    folder = tmp_path / "plain"
+    folder.mkdir()
+    summary = summary_mod.build(sc, result, "inprocess", 0)
+    assert summary["scenario_overrides"] == {"scenario.duration_s": 1.0, "walls": [WALL]}
+    summary_mod.write(summary, folder / "summary.json")
+    result.history.save(folder / "history.npz")
+    given = []
+    original = report_mod.plot_trajectories
+
+    def plot_trajectories(ax, *args, **kwargs):
+        given.append(kwargs)
+        return original(ax, *args, **kwargs)
+
+    monkeypatch.setattr(report_mod, "plot_trajectories", plot_trajectories)
+    assert report(str(folder), "--out", str(tmp_path / "figs")) == 0
+    assert np.asarray(given[0]["walls"]).tolist() == [[6.0, 1.0, 6.0, 5.0, 0.3]]
