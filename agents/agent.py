@@ -20,6 +20,7 @@ import math
 from dataclasses import dataclass
 
 from agents.config import AgentConfig
+from agents.estimate import StatePredictor
 from agents.formations import world_points
 from agents.motion import make_controller
 from agents.passage import TrailFollower, predecessor
@@ -50,7 +51,6 @@ from bus.messages import (
     SensorReading,
     WheelCommand,
 )
-from model.discrete import zoh
 from model.robot import P_DOT, PSI, PSI_DOT, THETA, THETA_DOT, P
 
 # Detections that are obstacles for switching and avoidance (eq. 7-8 with the detection radius).
@@ -96,9 +96,7 @@ class RobotAgent:
         pp, Ts = config.protocol, config.control_period
         self._heading_decay = math.exp(-Ts / pp.heading_tau)
         self._speed_gain = 1.0 - math.exp(-Ts / pp.speed_tau)
-        Phi, Gamma = zoh(config.motion.A, config.motion.B, Ts)
-        self._Phi = [[float(v) for v in row] for row in Phi]
-        self._Gamma = [[float(v) for v in row] for row in Gamma]
+        self.predictor = StatePredictor(config.motion.A, config.motion.B, Ts)
         self.reset()
 
     def reset(self) -> None:
@@ -134,9 +132,7 @@ class RobotAgent:
                         if cfg.protocol.passage == "trail" else None)  # fmt: skip
         self._heading = cfg.target.heading  # the formation's heading (uninformed, turning path)
         self.started = False
-        self.predicted_ticks = 0  # ticks run on a predicted state (no fresh reading)
-        self._estimate: list[float] | None = None  # the state it runs on, 8 floats
-        self._estimate_tick = -1
+        self.predictor.reset()
         self._last_detections: tuple = ()
 
     # -- messages -----------------------------------------------------------------
@@ -173,6 +169,11 @@ class RobotAgent:
                 out[j] = (s.t, s.position, s.velocity, s.fallen)
         return out
 
+    @property
+    def predicted_ticks(self) -> int:
+        """Ticks run on a predicted state (no fresh reading)."""
+        return self.predictor.predicted_ticks
+
     # -- one control tick -----------------------------------------------------------
     def step(
         self, tick: int, t: float, reading: SensorReading | None, members: frozenset[int]
@@ -187,9 +188,9 @@ class RobotAgent:
         state: list[float] | None
         if reading is not None and reading.tick == tick:  # fresh: _state_estimate's first case
             state, fresh = list(reading.state), True
-            self._estimate, self._estimate_tick = state, tick
+            self.predictor.fresh(tick, state)
         else:
-            state, fresh = self._state_estimate(tick, reading), False
+            state, fresh = self.predictor.at(tick, reading, self.v), False
         cfg = self.cfg
         protocol_tick = tick % cfg.formation_every == 0
         if state is None:  # nothing sensed yet: nothing to command, nothing to tell
@@ -219,47 +220,9 @@ class RobotAgent:
             self._advance_reference(X)
             v = self.controller.step(X, self.X_ref)
         self.v = v
+        self.predictor.command(tick, v)
         torques = (0.5 * (v[0] + v[1]), 0.5 * (v[0] - v[1]))  # WheelCommand without its __new__:
         return tuple.__new__(WheelCommand, (tick, t, self.id, torques, False)), share
-
-    def _state_estimate(self, tick: int, reading: SensorReading | None) -> list[float] | None:
-        """The state the robot runs on at ``tick``: the reading, or a prediction from it."""
-        if reading is None:
-            return None
-        if reading.tick == tick:
-            self._estimate = list(reading.state)
-            self._estimate_tick = tick
-            return self._estimate
-        if reading.fallen:
-            # Lying where it fell: the balancing model (eq. 2) says nothing of it, and
-            # predicting with it diverges (to inf within seconds of a fall).
-            self._estimate, self._estimate_tick = list(reading.state), tick
-            return self._estimate
-        if self._estimate is None or self._estimate_tick < reading.tick:
-            self._estimate = list(reading.state)
-            self._estimate_tick = reading.tick
-        while self._estimate_tick < tick:
-            self._predict_one()
-        self.predicted_ticks += 1
-        if not all(map(math.isfinite, self._estimate)):  # never run on an overflowed guess
-            self._estimate, self._estimate_tick = list(reading.state), tick
-        return self._estimate
-
-    def _predict_one(self) -> None:
-        """One control period ahead with the nominal model (eq. 2) and the last command."""
-        s = self._estimate
-        assert s is not None  # _state_estimate set it before predicting
-        X = s[2:]
-        Phi, Gamma, v0, v1 = self._Phi, self._Gamma, self.v[0], self.v[1]
-        new = [sum(Phi[r][c] * X[c] for c in range(6)) + Gamma[r][0] * v0 + Gamma[r][1] * v1
-               for r in range(6)]  # fmt: skip
-        Ts = self.cfg.control_period
-        speed = 0.5 * (X[P_DOT] + new[P_DOT])
-        heading = 0.5 * (X[PSI] + new[PSI])
-        s[0] += Ts * speed * math.cos(heading)
-        s[1] += Ts * speed * math.sin(heading)
-        s[2:] = new
-        self._estimate_tick += 1
 
     # -- the formation protocol (eq. 4-9) --------------------------------------------
     def _team_view(
@@ -367,8 +330,9 @@ class RobotAgent:
         fresh = [s for s in self.latest.values() if t - s.t <= pp.stale_after]
         if self.target is None:
             # Before it has heard anyone its best guess is where it stands, at rest.
-            assert self._estimate is not None  # the protocol runs on a state estimate
-            self.target = (float(self._estimate[0]), float(self._estimate[1]), 0.0, 0.0)
+            here = self.predictor.state
+            assert here is not None  # the protocol runs on a state estimate
+            self.target = (float(here[0]), float(here[1]), 0.0, 0.0)
             self.target_t = t
         self.target = target_consensus(t, self.target, self.target_t, fresh, pp.target_gain)
         self.target_t = t

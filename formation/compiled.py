@@ -40,7 +40,8 @@ _NOTICE_ENV = "FORMATION_COMPILED_NOTICE"  # set once a process has said why it 
 HOOK_NAME = "formation_compiled.pth"
 HOOK_MODULE = "formation_compiled_hook"  # this file, as the start-up hook loads it
 HOT_MODULES = (
-    "agents.agent", "agents.channels", "agents.dob", "agents.l1", "agents.motion",
+    "agents.agent", "agents.channels", "agents.dob", "agents.estimate", "agents.l1",
+    "agents.motion",
     "agents.navigation", "agents.protocol", "agents.safe_motion", "agents.safety",
     "agents.stall", "agents.standoff",
     "bus.delivery", "formation.loop", "model.robot", "plant.clearances", "plant.firmware",

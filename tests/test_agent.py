@@ -112,10 +112,38 @@ def test_a_lost_reading_is_predicted_with_the_nominal_model():
     a.step(0, 0.0, r0, ALL)
     cmd, _ = a.step(1, Ts, r0, ALL)  # tick 1 without a reading of tick 1
     assert a.predicted_ticks == 1
-    est = a._estimate
+    est = a.predictor.state
     # p_dot = 1 m/s along psi = 45 deg: the prediction moved the robot about Ts * 1 m/s.
     assert math.hypot(est[0], est[1]) == pytest.approx(Ts, rel=0.2)
     assert all(math.isfinite(v) for v in cmd.torques)
+
+
+def test_readings_always_one_tick_late_are_each_taken_in():
+    """A constant sensor delay of one control period: each tick's newest reading is the
+    previous tick's. The prediction was compared with the tick it had reached, not the
+    reading it started from, so no reading after the first was ever used: the agent ran
+    open loop and every robot fell within a second."""
+    a = agent()
+    Ts = a.cfg.control_period
+    for k in range(1, 40):
+        late = reading(k - 1, (k - 1) * Ts, pos=(0.1 * k, 0.0))  # the robot moves 0.1 m a tick
+        a.step(k, k * Ts, late, ALL)
+        assert a.predictor.start == k - 1  # predicted from this reading, one period ahead
+        assert a.predictor.state[0] == pytest.approx(0.1 * k, abs=0.01)
+
+
+def test_a_prediction_over_late_readings_applies_the_command_of_each_tick_it_steps():
+    a = agent()
+    a.step(0, 0.0, reading(0, 0.0), ALL)
+    a.predictor.command(0, (2.0, 0.0))  # as if tick 0 had sent these, tick 1 others
+    a.predictor.command(1, (-2.0, 0.0))
+    a.predictor.at(2, reading(0, 0.0), last=(9.0, 9.0))
+    other = agent()
+    other.step(0, 0.0, reading(0, 0.0), ALL)
+    other.predictor.command(0, (2.0, 0.0))
+    other.predictor.command(1, (2.0, 0.0))
+    other.predictor.at(2, reading(0, 0.0), last=(9.0, 9.0))
+    assert a.predictor.state != other.predictor.state  # tick 1's own command, not tick 0's
 
 
 def test_a_fallen_robots_late_readings_are_not_predicted_into_overflow():
@@ -128,7 +156,7 @@ def test_a_fallen_robots_late_readings_are_not_predicted_into_overflow():
     for k in range(0, 4000, 1):  # 20 s on the one reading of tick 0
         cmd, _ = a.step(k, k * Ts, late, ALL)
         assert all(math.isfinite(v) for v in cmd.torques)
-    assert a._estimate == list(lying)  # where it lies
+    assert a.predictor.state == list(lying)  # where it lies
 
 
 def test_an_uninformed_robot_learns_the_target_from_its_neighbours():
