@@ -134,6 +134,8 @@ class RobotAgent:
         self.started = False
         self.predictor.reset()
         self._last_detections: tuple = ()
+        self._scan: SensorReading | None = None  # the newest scan not used yet
+        self._scan_tick = -1  # the tick of the newest scan
 
     # -- messages -----------------------------------------------------------------
     def receive(self, share: NeighbourShare) -> None:
@@ -186,11 +188,11 @@ class RobotAgent:
         ``members`` are the robots with a live brain at this tick (the roster).
         """
         state: list[float] | None
-        if reading is not None and reading.tick == tick:  # fresh: _state_estimate's first case
-            state, fresh = list(reading.state), True
+        if reading is not None and reading.tick == tick:  # fresh: StatePredictor.at's first case
+            state = list(reading.state)
             self.predictor.fresh(tick, state)
         else:
-            state, fresh = self.predictor.at(tick, reading, self.v), False
+            state = self.predictor.at(tick, reading, self.v)
         cfg = self.cfg
         protocol_tick = tick % cfg.formation_every == 0
         if state is None:  # nothing sensed yet: nothing to command, nothing to tell
@@ -209,10 +211,16 @@ class RobotAgent:
             self.X_ref = [X[P], 0.0, 0.0, 0.0, X[PSI], 0.0]
             self.started = True
         share = None
+        if reading.tick > self._scan_tick and reading.tick % cfg.formation_every == 0:
+            # A range-sensor scan (the plant scans on protocol ticks), this tick's or a late
+            # one: kept for the next protocol tick. Taking only this tick's left a robot
+            # whose readings are all late (a sensor delay) blind to every obstacle.
+            self._scan, self._scan_tick = reading, reading.tick
         if protocol_tick:
-            detections = reading.detections if fresh else None
-            if fresh:
-                self._last_walls = reading.walls
+            scan = self._scan
+            detections = None
+            if scan is not None:  # not used yet: its detections, else the last ones (None)
+                detections, self._last_walls, self._scan = scan.detections, scan.walls, None
             share = self._protocol(tick, t, state, detections, fallen, members)
         if fallen:
             v = (0.0, 0.0)

@@ -132,6 +132,22 @@ def test_readings_always_one_tick_late_are_each_taken_in():
         assert a.predictor.state[0] == pytest.approx(0.1 * k, abs=0.01)
 
 
+def test_a_scan_that_arrives_late_is_used_at_the_next_protocol_tick():
+    """The plant scans on protocol ticks; with every reading one tick late the scan of tick
+    0 arrives at tick 1, between protocol ticks. Only a protocol tick's own scan was used, so
+    such a robot never saw an obstacle (no switch to the line, contacts in the paper's
+    scenario with a 5 ms sensor delay)."""
+    a = agent()
+    Ts, every = a.cfg.control_period, a.cfg.formation_every
+    obstacle = [[Detected.OBSTACLE, 3, 3.0, 1.0, 1.0]]
+    a.step(0, 0.0, None, ALL)  # nothing has arrived yet
+    for k in range(1, every + 1):  # the scan of tick 0 (with the obstacle) arrives at tick 1
+        scan = obstacle if k - 1 == 0 else None
+        a.step(k, k * Ts, reading(k - 1, (k - 1) * Ts, detections=scan), ALL)
+    assert a.formation == a.cfg.avoid_formation  # seen at the protocol tick of tick 10
+    assert a.switches[-1].t == pytest.approx(every * Ts)
+
+
 def test_a_prediction_over_late_readings_applies_the_command_of_each_tick_it_steps():
     a = agent()
     a.step(0, 0.0, reading(0, 0.0), ALL)
