@@ -27,7 +27,12 @@ def _mismatch(summary: dict, rec_run_id: str, rrd: Path) -> str | None:
     """Why ``summary`` is not of the run recorded in ``rrd`` (None: it is, or cannot be told)."""
     section = summary.get("recording")
     if not isinstance(section, dict):
-        return "says its run was not recorded"
+        # A run the launcher attached to was recorded (if at all) by a recorder started
+        # with it by hand (docker-compose.yml): the same run id is the same run.
+        attached = (summary.get("processes") or {}).get("run_id")
+        if attached and attached == rec_run_id:
+            return None
+        return "says its run was not recorded" + (f" (run {attached})" if attached else "")
     ours = section.get("run_id")
     if ours and rec_run_id and ours != rec_run_id:
         return f"is of run {ours}, the recording of run {rec_run_id}"

@@ -76,7 +76,9 @@ def _add_run(sub) -> None:
                         "are for, else a new one)")  # fmt: skip
     p.add_argument("--summary", type=Path, default=None, help="write the summary JSON here")
     p.add_argument("--plots", type=Path, default=None, help="write the figures into this folder")
-    p.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<name>)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="run folder, refused if it holds an earlier run (default: "
+                        "runs/<time>-<scenario>-<controller>-s<seed>)")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="print only the summary path")
     p.add_argument("--record", type=Path, default=None,
                    help="write the Rerun recording here (default: <run folder>/recording.rrd)")  # fmt: skip
@@ -132,7 +134,9 @@ def run_outputs(args: argparse.Namespace, scenario: Scenario, seed: int) -> RunO
     naming its flag and path (a file that is a folder, a folder that is a file, two outputs
     on one file, a folder that cannot be made): after the run, the error lost its results."""
     out = (args.out or _new_run_folder(scenario, seed)).resolve()
-    record = None if args.no_record else (args.record or out / "recording.rrd").resolve()
+    # attached: a recorder started with the processes records (the launcher starts none)
+    record = None if args.no_record or args.attach else (args.record or out / "recording.rrd")
+    record = record.resolve() if record is not None else None
     o = RunOutputs(out, (args.summary or out / "summary.json").resolve(),
                    (args.plots or out).resolve(), record)  # fmt: skip
     for flag, folder in (("--out", o.out), ("--plots", o.plots)):
@@ -194,6 +198,11 @@ def _refuse_contradictions(args: argparse.Namespace) -> None:
                          "skips; give one of them")  # fmt: skip
     if args.no_record and args.view:
         raise UsageError("--no-record and --view: there is no recording to view; give one of them")
+    if args.attach and (args.record is not None or args.view):
+        flag = "--record" if args.record is not None else "--view"
+        raise UsageError(f"{flag} and --attach: an attached run's processes were started "
+                         "elsewhere, and so is its recorder (formation record --run-id ID "
+                         "--out PATH, as docker-compose.yml starts it)")  # fmt: skip
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -1,16 +1,14 @@
 """``formation run --mode processes``: one process for the plant, one per agent.
 
-The launcher is the hub of the peer-to-peer bus (it listens on one loopback
-port; every child connects to it and gossip meshes the rest), or, with
-``--router``/``[bus] mode = "client"``, every process is a client of a Zenoh
-router. It declares its own liveliness (children stop when it disappears; on
-Linux they also get SIGTERM from the kernel when it dies), waits until every
-child is alive and READY (a start-up timeout names who is missing and its
-last words), starts the run, carries out the scheduled process faults the
-plant asks for (SIGKILL and restart, SIGSTOP and SIGCONT), watches progress
-(a run that stops moving for ``watchdog_s`` is ended with an account of who
-it was waiting for), collects the typed reports, and stops every child on
-success, on failure and on Ctrl-C.
+The launcher is the hub of the peer-to-peer bus (it listens on one loopback port; every
+child connects to it and gossip meshes the rest), or, with ``--router``/``[bus] mode =
+"client"``, every process is a client of a Zenoh router. It declares its own liveliness
+(children stop when it disappears; on Linux they also get SIGTERM from the kernel when it
+dies), waits until every child is alive and READY (a start-up timeout names who is missing
+and its last words), starts the run, carries out the scheduled process faults the plant asks
+for (SIGKILL and restart, SIGSTOP and SIGCONT), watches progress (a run that stops moving
+for ``watchdog_s`` is ended with an account of who it was waiting for), collects the typed
+reports, and stops every child on success, on failure and on Ctrl-C.
 
 A run whose processes resolved another scenario than its own (their READY says,
 :mod:`formation.same_scenario`) is refused before START; the recording's path and the
@@ -119,6 +117,7 @@ class Launcher:
             self.bus_args = ["--connect", hub]
         self.children: dict[str, Child] = {}
         self.retired: list[tuple[str, Child]] = []  # killed or replaced incarnations
+        self.frozen: set[str] = set()  # paused (SIGSTOP) and not resumed: they cannot report
         self.pids: dict[str, list[int]] = {}
         self.incarnation = [0] * sc.n_agents
         self._tmp = None
@@ -270,15 +269,10 @@ class Launcher:
         result.extra["bus"]["malformed_at_launcher"] = malformed_here["rejected"]
         result.extra["bus"]["malformed"] += malformed_here["rejected"]
         result.extra["processes"] = {
-            "run_id": self.run_id,
-            "exit_codes": codes,
-            "pids": self.pids,
-            "startup_s": t_start - start,
-            "router": self.router,
-            "bad_reports": self.bad_reports,
-            "tick_errors": self._tick_errors(),
-            **self._security(),
-        }
+            "run_id": self.run_id, "exit_codes": codes, "pids": self.pids,
+            "startup_s": t_start - start, "router": self.router, "bad_reports": self.bad_reports,
+            "tick_errors": self._tick_errors(), **self._security(),
+        }  # fmt: skip
         if self._tmp is not None:
             self._tmp.cleanup()
         return result
@@ -286,8 +280,8 @@ class Launcher:
     def _add_recording(self, result: RunResult) -> None:
         """The summary's ``recording`` section, if this launcher started the recorder: one
         definition of complete for every mode (dashboards.recording), from the recorder's
-        report or, if it died, from its file; a life killed before its report (a scheduled
-        crash) is not checked (what it sent is unknown)."""
+        report or, if it died, from its file; a life killed or frozen before its report (a
+        scheduled crash, a pause to the end) is not checked (what it sent is unknown)."""
         from dashboards.recording import RecorderReport, recording_summary
 
         child = self.children.get(keys.RECORDER)
@@ -295,7 +289,7 @@ class Launcher:
             section = recording_summary(
                 self.opts.record_path, result.extra.get("telemetry_sent", {}),
                 RecorderReport.from_output(child.output), exit_code=child.proc.returncode,
-                unchecked={role for role, _ in self.retired})  # fmt: skip
+                unchecked={role for role, _ in self.retired} | self.frozen)  # fmt: skip
             # its run id, as in process: formation report pairs the summary with its recording
             result.extra["recording"] = {"run_id": self.run_id, **section}
 
@@ -510,6 +504,7 @@ class Launcher:
             raise LaunchError(f"the plant asked to {action} {role}, a process this launcher "
                               "did not start (scheduled crashes and pauses need the launcher "
                               "to start the processes)")  # fmt: skip
+        self.frozen.discard(role)
         if action == "kill":
             child.kill()
             self.retired.append((role, child))
@@ -520,6 +515,7 @@ class Launcher:
             self._wait_ready({role}, self.rt.startup_timeout_s)
         elif action == "stop":
             child.signal(signal.SIGSTOP)
+            self.frozen.add(role)
         elif action == "cont":
             child.signal(signal.SIGCONT)
         else:
@@ -527,8 +523,10 @@ class Launcher:
         self._send(ControlKind.FAULT, msg.tick, msg.text)
 
     def _collect_agents(self, timeout: float) -> None:
-        """The reports of every agent incarnation still running."""
-        want = {(keys.agent_role(i), self.incarnation[i]) for i in range(self.scenario.n_agents)}
+        """The reports of every agent incarnation still running (a frozen one's journal
+        stands for it, as a killed one's does)."""
+        want = {(keys.agent_role(i), self.incarnation[i]) for i in range(self.scenario.n_agents)
+                if keys.agent_role(i) not in self.frozen}  # fmt: skip
         deadline = time.monotonic() + timeout
         while want - set(self.reports):
             left = deadline - time.monotonic()
@@ -545,7 +543,9 @@ class Launcher:
     def _let_exit(self, timeout: float) -> None:
         """Give the children the chance to exit by themselves after "exit"."""
         deadline = time.monotonic() + timeout
-        for child in self.children.values():
+        for role, child in self.children.items():
+            if role in self.frozen:  # cannot: _stop_all resumes and ends it
+                continue
             try:
                 child.proc.wait(max(0.0, deadline - time.monotonic()))
             except Exception:  # noqa: BLE001 - still running: _stop_all will end it

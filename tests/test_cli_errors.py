@@ -403,6 +403,18 @@ def test_an_in_process_recording_is_of_the_run_id_given(files, capsys):
     assert summary["recording"]["complete"] is True
 
 
+@pytest.mark.parametrize("flag", [["--record", "x.rrd"], ["--view"]])
+def test_attach_refuses_a_recording_it_would_not_make(files, capsys, flag):
+    """An attached run starts no process, the recorder neither: --record was accepted and
+    no recording was written, without a word."""
+    out = files / "attached"
+    argv = ["run", "paper", "--attach", "--run-id", "R9", "--duration", "1", "--out", str(out)]
+    assert main([*argv, *flag]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"formation run: {flag[0]} and --attach: ")
+    assert "formation record --run-id ID" in err[0] and not out.exists()
+
+
 def test_attach_without_a_run_id_is_refused_before_it_waits(files, capsys, monkeypatch):
     """``--attach`` without --run-id made a new run id that no process started by hand can
     have, then waited out the start-up timeout: "not ready: ... (agent/0: ; agent/1: ; ...)"."""

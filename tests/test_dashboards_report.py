@@ -19,6 +19,7 @@ from dashboards.commands import add_report_parser, cmd_report
 from dashboards.fault_panel import fault_rows, link_marks
 from dashboards.recorder import Recorder
 from dashboards.report import (
+    ReportError,
     compare_notes,
     fault_figure_rows,
     find_runs,
@@ -352,6 +353,25 @@ def test_a_summary_and_a_recording_of_two_runs_are_refused(runs, tmp_path, capsy
         alone = load_run(folder / "recording.rrd")
         assert alone.summary is None and alone.recording is not None
     assert load_run(runs / "l1").summary == summary  # one run's files: paired as before
+
+
+def test_an_attached_runs_summary_pairs_with_its_hand_started_recorders_recording(runs, tmp_path):
+    """docker-compose.yml: the processes and a recorder started by hand, the launcher
+    attached (its summary has no recording section, it started no recorder). The report
+    refused the folder ("the summary says its run was not recorded"); the run id the
+    summary's processes section names is the recording's: one run."""
+    summary = json.loads((runs / "l1" / "summary.json").read_text())
+    attached = {k: v for k, v in summary.items() if k != "recording"}
+    folder = tmp_path / "compose"
+    shutil.copytree(runs / "l1", folder)
+    for run_id, paired in (("report-l1", True), ("another", False)):
+        (folder / "summary.json").write_text(json.dumps({**attached,
+                                                         "processes": {"run_id": run_id}}))  # fmt: skip
+        if paired:
+            assert load_run(folder).summary["processes"]["run_id"] == "report-l1"
+        else:
+            with pytest.raises(ReportError, match=r"says its run was not recorded \(run another\)"):
+                load_run(folder)
 
 
 WALL = {"start": [6.0, 1.0], "end": [6.0, 5.0], "thickness_m": 0.3}

@@ -178,6 +178,21 @@ def test_a_scheduled_pause_does_not_slow_the_run_and_is_accounted_for():
     assert digest(result) == digest(run_inprocess(sc, 0)), why_not_equal(result)
 
 
+def test_a_pause_to_the_end_of_the_run_is_accounted_for_as_a_frozen_life(tmp_path):
+    """A pause that lasts past the end is allowed (the agent stays frozen to the end). The
+    launcher waited 10 s for the frozen agent's report and 10 s for it to exit, took the
+    wall time after the first wait, and the recording called the frozen agent's streams
+    unexpected (INCOMPLETE)."""
+    sc = paper(3.0, **{"faults.pauses": [{"agent": 2, "at_s": 2.0, "pause_s": 5.0}]})
+    path = tmp_path / "run.rrd"
+    result = run(sc, record_path=str(path))
+    rec = result.extra["recording"]
+    assert rec["complete"], rec  # the frozen life is not checked, as a killed one is not
+    lives = [life for life in result.extra["agent_lives"] if life["agent"] == 2]
+    assert lives and lives[-1]["ticks"] > 0  # its journal stands for its report
+    assert digest(result) == digest(run_inprocess(sc, 0)), why_not_equal(result)
+
+
 def test_an_agent_frozen_from_outside_does_not_hang_the_run():
     sc = paper(12.0)
     frozen = {}
