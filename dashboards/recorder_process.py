@@ -47,9 +47,9 @@ from bus.topology import process_config, run_of
 from dashboards.recording import RecorderReport
 from dashboards.rrd import RecordingPathError, check_writable
 from dashboards.signals import install_signal_handlers, restore_signal_handlers
+from formation.flags import UsageError, add_scenario_args, scenario_from_args
 from formation.nodes import LAUNCHER_GRACE_S
-from formation.scenario import ScenarioError, load
-from formation.scenario.overrides import parse_set
+from formation.scenario import ScenarioError
 
 if TYPE_CHECKING:
     from dashboards.recorder import Recorder
@@ -275,7 +275,8 @@ def run_recorder_process(
 
 # -- the command line ------------------------------------------------------------------------
 def add_record_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """``formation record SCENARIO --run-id ID --out PATH.rrd [--view]``."""
+    """``formation record SCENARIO [scenario flags] --run-id ID --out PATH.rrd [--view]``: the
+    scenario flags of ``formation plant`` and ``agent`` (:func:`formation.flags.add_scenario_args`)."""
     p = subparsers.add_parser(
         "record",
         help="record a distributed run's telemetry to a .rrd file until STOP or SIGTERM",
@@ -286,16 +287,11 @@ def add_record_parser(subparsers: Any) -> argparse.ArgumentParser:
             "line. Prints 'READY recorder <run>' once subscribed."
         ),
     )
-    p.add_argument(
-        "scenario", nargs="?", default=None, help="scenario file or name (default: paper)"
-    )
+    add_scenario_args(p)  # the plant's and the agents' own: a run's every process takes them
     p.add_argument("--run-id", default=None,
                    help="the run to record (bus key namespace; default: the credentials' run)")  # fmt: skip
     p.add_argument("--out", type=Path, required=True, help="the .rrd file to write")
     p.add_argument("--view", action="store_true", help="also stream to a Rerun viewer if possible")
-    p.add_argument("--controller", default=None, help="override [controller].motion (blueprint)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="sets",
-                   help="a scenario key, as the run's processes get it (the team, the map)")  # fmt: skip
     p.add_argument("--connect", default=None, help="peer mode: the hub endpoint to connect to")
     p.add_argument("--router", default=None, help="client mode through this Zenoh router")
     p.add_argument("--listen", default=None, help="peer mode: be the hub, listening here")
@@ -329,16 +325,14 @@ def _say(line: str) -> None:
 def cmd_record(args: argparse.Namespace) -> int:
     """Run the recorder process; prints READY, then the report line. Exit 0 if all logged."""
     try:
-        scenario = load(args.scenario, dict(parse_set(item) for item in args.sets) or None)
-        if args.controller:
-            scenario = scenario.with_controller(args.controller)
+        scenario = scenario_from_args(args)  # as the plant and the agents build it
         check_writable(args.out)
         if args.run_id is not None:
             keys.check_run(args.run_id)
         BusConfig.from_env()  # every FORMATION_ZENOH_* variable checked, as formation record
         bus_config = _bus_config(args, scenario)
         run_id = run_of(args.run_id, bus_config)  # --run-id, else the credentials'
-    except (ScenarioError, RecordingPathError, BusConfigError, CredentialsError,
+    except (ScenarioError, UsageError, RecordingPathError, BusConfigError, CredentialsError,
             keys.BusKeyError) as exc:  # fmt: skip
         print(f"formation record: {exc}", file=sys.stderr)
         return 2

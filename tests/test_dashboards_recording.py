@@ -163,6 +163,38 @@ def test_a_path_a_recording_cannot_be_written_to_is_one_clear_line(tmp_path, cap
     assert len(err.splitlines()) == 1 and "cannot create its folder" in err
 
 
+def _options(parser) -> set[str]:
+    return {flag for action in parser._actions for flag in action.option_strings}
+
+
+def test_a_recorder_takes_the_scenario_flags_of_the_plant(tmp_path, monkeypatch) -> None:
+    """``formation record paper --duration 3`` was refused (the recorder had only --controller
+    and --set): a recorder started next to a hand-started run's ``--duration 3`` processes
+    recorded a 90 s run's info, and formation report called the finished run partial."""
+    from dashboards import recorder_process
+    from formation.cli import build_parser, main
+    from formation.flags import scenario_from_args
+    from formation.same_scenario import resolved_form
+
+    sub = build_parser()._subparsers._group_actions[0].choices  # type: ignore[union-attr]
+    plant, record = _options(sub["plant"]), _options(sub["record"])
+    assert plant - record == {"--publish-telemetry"}  # a flag added to one is in the other
+    assert record - plant == {"--out", "--view", "--quiet-s", "--finish-timeout-s"}
+    seen = []
+
+    def recorder(scenario, run_id, out, **kw):
+        seen.append(scenario)
+        return RecorderReport(run_id, str(out), "stop", {})
+
+    monkeypatch.setattr(recorder_process, "run_recorder_process", recorder)
+    flags = ["paper", "--duration", "3", "--crash", "1@1+1", "--set", "faults.share.loss=0.1"]
+    assert main(["record", *flags, "--run-id", "r", "--out", str(tmp_path / "r.rrd")]) == 0
+    mine = scenario_from_args(sub["plant"].parse_args(flags))
+    assert seen[0].duration == mine.duration == 3.0
+    assert seen[0].fault_config == mine.fault_config and mine.fault_config.crashes
+    assert resolved_form(seen[0], 1) == resolved_form(mine, 1)
+
+
 def test_a_recorder_process_records_without_pandas() -> None:
     """decline_pandas: pyarrow then works as it does where pandas is not installed."""
     import subprocess
