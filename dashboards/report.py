@@ -44,6 +44,8 @@ from dashboards.figures import (
 )
 from dashboards.paths import TICK, TIME, Paths
 from dashboards.report_checks import ReportError, map_extras, paired_summary, summary_scenario
+from dashboards.report_notes import _secs, notes_of, run_notes
+from dashboards.report_notes import compare_notes as compare_notes  # where it was
 from dashboards.runinfo import RunInfo
 from formation.history import team_error
 
@@ -397,40 +399,6 @@ def find_runs(paths: list[str | Path]) -> list[Run]:
     return runs
 
 
-# -- notes: what a reader must know before comparing -------------------------------------------
-def _secs(t: float) -> str:
-    return f"{t:.3g} s"
-
-
-def run_notes(run: Run) -> list[str]:
-    """Whether ``run`` is empty or partial (its data end before the run did)."""
-    ends = run.data_end()
-    if all(v is None for v in ends.values()):
-        return [f"{run.label}: empty, no positions and no formation error recorded"]
-    of = run.planned_s if run.planned_s is not None else run.duration_s
-    short = [f"no {what}" if end is None else f"{what} up to t = {end:.2f} s"
-             for what, end in ends.items() if end is None or end < of - 2.5 * run.period_s]  # fmt: skip
-    if not run.complete:
-        return [", ".join([f"{run.label}: partial, the run stopped at {_secs(run.duration_s)}",
-                           *short])]  # fmt: skip
-    return [f"{run.label}: partial, {' and '.join(short)} of a {_secs(of)} run"] if short else []
-
-
-def compare_notes(runs: list[Run]) -> list[str]:
-    """One note per way the compared runs differ: duration, team size, scenario."""
-    ways = (
-        ("duration", lambda r: round(r.duration_s, 6), lambda r: _secs(r.duration_s)),
-        ("team size", lambda r: r.n_robots, lambda r: f"{r.n_robots} robot" + "s" * (r.n_robots != 1)),
-        ("scenario", lambda r: r.scenario, lambda r: r.scenario or "?"),
-    )  # fmt: skip
-    return [f"the runs differ in {what}: " + ", ".join(f"{r.label} {shown(r)}" for r in runs)
-            for what, value, shown in ways if len({value(r) for r in runs}) > 1]  # fmt: skip
-
-
-def notes_of(runs: list[Run]) -> list[str]:
-    return compare_notes(runs) + [n for r in runs for n in run_notes(r)]
-
-
 # -- figures ---------------------------------------------------------------------------------
 def _slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9]+", "_", text).strip("_").lower()
@@ -542,7 +510,7 @@ def fig_faults(run: Run, out: Path) -> Path:
     t, e = team_error_of(run)
     return draw_faults(out / f"faults_{_slug(run.label)}.png", run.label, t, e, run.switches,
                        run.faults, rows, run.duration_s, _bus_series(run),
-                       late + run_notes(run))  # fmt: skip
+                       late + notes_of([run]))  # fmt: skip
 
 
 def _error_cell(run: Run, key: str) -> str:

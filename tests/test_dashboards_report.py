@@ -411,3 +411,19 @@ def test_a_folder_without_a_recording_is_drawn_with_the_runs_overrides(tmp_path,
     monkeypatch.setattr(report_mod, "plot_trajectories", plot_trajectories)
     assert report(str(folder), "--out", str(tmp_path / "figs")) == 0
     assert np.asarray(given[0]["walls"]).tolist() == [[6.0, 1.0, 6.0, 5.0, 0.3]]
+
+
+def test_a_finished_run_whose_robots_all_fell_is_not_partial(tmp_path) -> None:
+    """A complete run whose robots all fell early was "partial, formation error up to t =
+    0.00 s of a 2 s run" (its last finite error taken for the end of its data): the falls
+    are said apart, and the run is complete, from its folder and from its recording alone."""
+    tilted = [
+        {"initial_state": [p, 30, 0, 400, psi, 0]} for p, psi in ((2, 20), (1, 10), (-3, -20))
+    ]
+    summary, _ = make_run(tmp_path / "fell", "l1", 2.0, overrides={"robots": tilted})
+    assert summary["complete"] and summary["fallen"] == 3
+    for given, out in ((tmp_path / "fell", "a"), (tmp_path / "fell" / "recording.rrd", "b")):
+        assert report(str(given), "--out", str(tmp_path / out)) == 0
+        told = (tmp_path / out / "figures.md").read_text()
+        assert "partial" not in told and "| yes |" in told, told
+        assert re.search(r"\*\*Note:\*\* L1 \(seed 0\): all robots fallen from t = 0\.0\d s", told)
