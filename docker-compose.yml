@@ -54,4 +54,4 @@ services:
       agent2: {condition: service_started}
       recorder: {condition: service_started}
     command: ["run", "paper", "--attach", "--run-id", "compose", "--router", "tls/router:7447",
-              "--credentials", "runs/compose/credentials", "--out", "runs/compose"]
+              "--credentials", "runs/compose/credentials", "--out", "runs/compose", "--replace"]

@@ -15,15 +15,15 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from formation.config import ConfigError
 from formation.flags import CommandParser, UsageError, add_scenario_args, scenario_from_args
+from formation.run_outputs import FIGURES as FIGURES  # where it was
+from formation.run_outputs import RunOutputs, run_outputs
 from formation.scenario import Scenario
 
 
@@ -80,6 +80,10 @@ def _add_run(sub) -> None:
                    help="run folder, refused if it holds an earlier run (default: "
                         "runs/<time>-<scenario>-<controller>-s<seed>)")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="print only the summary path")
+    p.add_argument("--replace", action="store_true",
+                   help="an --out that holds an earlier run: remove that run's summary, history, "
+                        "figures and recording (not an attached run's: its recorder writes it) "
+                        "and run there")  # fmt: skip
     p.add_argument("--record", type=Path, default=None,
                    help="write the Rerun recording here (default: <run folder>/recording.rrd)")  # fmt: skip
     p.add_argument("--no-record", action="store_true", help="do not record to Rerun")
@@ -90,105 +94,6 @@ def _add_run(sub) -> None:
     p.add_argument("--credentials", type=Path, default=None,
                    help="secure mode with this credentials folder (formation credentials "
                         "create; also FORMATION_ZENOH_CREDENTIALS with _ROLE=launcher)")  # fmt: skip
-
-
-def _writable_folder(path: Path, flag: str) -> Path:
-    path = path.resolve()
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UsageError(f"{flag} {path}: cannot create the folder: {exc.strerror}") from None
-    if not path.is_dir():
-        raise UsageError(f"{flag} {path}: not a folder")
-    probe = path / ".formation-write-test"
-    try:
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as exc:
-        raise UsageError(f"{flag} {path}: not writable: {exc.strerror}") from None
-    return path
-
-
-# What dashboards.figures.write_figures writes into its folder (--plots, else the run folder).
-FIGURES = ("trajectories.png", "formation_error.png")
-
-
-@dataclass(frozen=True)
-class RunOutputs:
-    """Where a run writes; every path absolute, checked and its folder made before the run."""
-
-    out: Path  # the run folder: history.npz, and the others' default place
-    summary: Path
-    plots: Path  # the figures' folder
-    record: Path | None  # None: --no-record
-
-    def files(self) -> list[tuple[str, Path]]:
-        """Every file the run writes, with the flag that places it."""
-        files = [("--summary", self.summary), ("--out", self.out / "history.npz")]
-        files += [("--plots", self.plots / name) for name in FIGURES]
-        return files + ([("--record", self.record)] if self.record is not None else [])
-
-
-def run_outputs(args: argparse.Namespace, scenario: Scenario, seed: int) -> RunOutputs:
-    """The run's output paths from the flags. Each is checked now, and refused in one line
-    naming its flag and path (a file that is a folder, a folder that is a file, two outputs
-    on one file, a folder that cannot be made): after the run, the error lost its results."""
-    out = (args.out or _new_run_folder(scenario, seed)).resolve()
-    # attached: a recorder started with the processes records (the launcher starts none)
-    record = None if args.no_record or args.attach else (args.record or out / "recording.rrd")
-    record = record.resolve() if record is not None else None
-    o = RunOutputs(out, (args.summary or out / "summary.json").resolve(),
-                   (args.plots or out).resolve(), record)  # fmt: skip
-    for flag, folder in (("--out", o.out), ("--plots", o.plots)):
-        if folder.exists() and not folder.is_dir():
-            raise UsageError(f"{flag} {folder}: is a file, not a folder")
-    seen: dict[Path, str] = {}
-    for flag, path in o.files():
-        if path.is_dir():
-            what = "a .rrd file" if flag == "--record" else "a file"  # the launcher's words
-            raise UsageError(f"{flag} {path}: is a folder, not {what}")
-        if path.exists() and not os.access(path, os.W_OK):
-            raise UsageError(f"{flag} {path}: not writable")
-        if path in seen:
-            raise UsageError(f"{seen[path]} and {flag}: both would write {path}")
-        seen[path] = flag
-    if args.summary is not None and not o.summary.parent.is_dir():
-        # a file's folder is the user's to make: a typo must not become a tree of folders
-        raise UsageError(f"--summary {o.summary}: no folder {o.summary.parent}; make it first")
-    _refuse_earlier_run(o)
-    # only now made: a path refused above leaves no folder behind
-    folders = [("--out", o.out), ("--plots", o.plots), ("--summary", o.summary.parent)]
-    for flag, folder in folders + ([("--record", record.parent)] if record else []):
-        _writable_folder(folder, flag)
-    return o
-
-
-def _new_run_folder(scenario: Scenario, seed: int) -> Path:
-    """runs/<time>-<scenario>-<controller>-s<seed>, with -2, -3... if a run of the same
-    second has it (two runs started at once: an --out of an earlier run is refused)."""
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    base = Path("runs") / f"{stamp}-{scenario.name}-{scenario.controller}-s{seed}"
-    out, n = base, 2
-    while out.exists():
-        out, n = base.with_name(f"{base.name}-{n}"), n + 1
-    return out
-
-
-# What marks a folder as an earlier run's (history.npz is always written into the run folder,
-# summary.json by default) or a sweep's.
-_EARLIER = (("summary.json", "an earlier run"), ("history.npz", "an earlier run"),
-            ("experiment.json", "a sweep"))  # fmt: skip
-
-
-def _refuse_earlier_run(o: RunOutputs) -> None:
-    """Refuse a run folder that holds another run's outputs: this run would replace some of
-    them and leave the rest (a recording with --no-record, figures with --plots elsewhere),
-    and a report of the folder would pair this run's summary with that run's recording.
-    Refused rather than cleared: the earlier run's results are not this command's to delete."""
-    for name, what in _EARLIER:
-        if (o.out / name).exists():
-            raise UsageError(f"--out {o.out}: holds {what} ({name}); give another --out, "
-                             "or remove that run's files first")  # fmt: skip
 
 
 def _refuse_contradictions(args: argparse.Namespace) -> None:

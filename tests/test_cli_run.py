@@ -177,3 +177,29 @@ def test_two_runs_of_one_second_get_folders_of_their_own(tmp_path, monkeypatch):
     made = sorted(p.name for p in (tmp_path / "runs").iterdir())
     assert made == ["20261214-101010-paper-l1-s0", "20261214-101010-paper-l1-s0-2"]
     assert all((tmp_path / "runs" / m / "summary.json").exists() for m in made)
+
+
+def test_replace_clears_an_earlier_runs_files_but_an_attached_runs_recording(tmp_path, capsys):
+    """docker-compose.yml's coordinator, started again, writes the same folder: --replace
+    removes the earlier run's files first (the recording too, but not for --attach, where
+    the recorder started with the processes is writing the new one there)."""
+    from formation import run_outputs as outputs_mod
+
+    out = tmp_path / "r1"
+    argv = ["run", "paper", "--mode", "inprocess", "--duration", "0.2", "--quiet", "--out"]
+    assert main([*argv, str(out)]) == 0
+    first = (out / "summary.json").read_text()
+    assert main([*argv, str(out), "--no-record", "--duration", "0.1", "--replace"]) == 0
+    assert (out / "summary.json").read_text() != first and not (out / "recording.rrd").exists()
+    # attached: the recording is the recorder's
+    (out / "recording.rrd").write_bytes(b"the recorder's")
+    o = outputs_mod.RunOutputs(out, out / "summary.json", out, None)
+    outputs_mod._remove_earlier_run(o, keep_recording=True)
+    assert (out / "recording.rrd").read_bytes() == b"the recorder's"
+    assert not (out / "summary.json").exists() and not (out / "history.npz").exists()
+    sweep = tmp_path / "sweep"
+    sweep.mkdir()
+    (sweep / "experiment.json").write_text("{}")
+    capsys.readouterr()
+    assert main([*argv, str(sweep), "--no-record", "--replace"]) == 2  # a sweep is not a run
+    assert "holds a sweep (experiment.json)" in capsys.readouterr().err
