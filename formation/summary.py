@@ -141,6 +141,8 @@ def build(
         "controller": scenario.controller,
         "mode": mode,
         "clock": clock,
+        # a realtime run is paced at this many simulated seconds per wall second
+        "realtime_speed": scenario.runtime.realtime_speed if clock == "realtime" else None,
         "seed": seed,
         "agents": scenario.n_agents,
         "sim_time_s": result.sim_time,
@@ -301,6 +303,9 @@ def _error_line(summary: dict, window: float) -> str:
 def _time_line(summary: dict) -> str:
     rtf = summary.get("real_time_factor")
     pace = f"{rtf:.1f}x real time" if rtf is not None else "real time factor unknown"
+    asked = summary.get("realtime_speed")
+    if asked and rtf is not None and rtf < 0.95 * asked:  # the processes could not keep up
+        pace += f", BEHIND the {asked:g}x its realtime clock asked"
     return (f"  simulated {_secs(summary['sim_time_s'])} s in {_count(summary['ticks'], 'tick')}, "
             f"wall {_secs(summary['wall_time_s'])} s ({pace})")  # fmt: skip
 

@@ -110,3 +110,12 @@ def test_the_text_of_a_run_without_faults_says_none_and_counts_shares_out_of_ran
     far = _run_text(**{"graph.kind": "distance", "graph.radius_m": 1.5})
     bus = next(line for line in far.splitlines() if line.startswith("  bus: "))
     assert "from beyond the range, discarded)" in bus
+
+
+def test_the_text_says_when_a_realtime_run_fell_behind_its_pace() -> None:
+    """A realtime run asked for 20x that reached 8.1x said nothing of it."""
+    behind = summary_mod.text(account(clock="realtime", realtime_speed=20.0, real_time_factor=8.1))
+    assert "(8.1x real time, BEHIND the 20x its realtime clock asked)" in behind
+    kept = summary_mod.text(account(clock="realtime", realtime_speed=1.0, real_time_factor=0.99))
+    assert "BEHIND" not in kept
+    assert "BEHIND" not in summary_mod.text(account())  # lock-step: no pace asked
