@@ -246,8 +246,7 @@ class AgentProcess:
         if refused is not None:
             print(f"agent {self.id}: the launcher stopped the run: {refused}", file=sys.stderr)
             return 3
-        if self.loop.tel is not None:
-            self.loop.tel.flush()
+        self.loop.close_telemetry()
         node.done(self._report().to_json(), rt.startup_timeout_s)
         if node.interrupting:
             print(f"agent {self.id}: interrupted after tick {self.last_tick}; reported",

@@ -74,10 +74,10 @@ class Team:
 
     def finish(self) -> list[AgentReport]:
         for loop in self.loops.values():
+            loop.close_telemetry()  # the end of the run (a crashed life is closed as it was)
             self._close(loop)
         self.loops = {}
-        if self.plant.tel is not None:
-            self.plant.tel.flush()
+        self.plant.close_telemetry()
         return self.reports
 
 

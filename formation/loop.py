@@ -300,6 +300,14 @@ class PlantLoop:
             tm.link_stats(tel, self.injector, obs.tick, obs.t)
             tm.fault_events(tel, obs.tick, obs.t, self.commands.take_faults())
 
+    def close_telemetry(self) -> None:
+        """At the end of the run: the command faults since the last protocol tick, then
+        everything out (as :meth:`AgentLoop.close_telemetry`)."""
+        if self.tel is None:
+            return
+        tm.fault_events(self.tel, self.obs.tick, self.obs.t, self.commands.take_faults())
+        self.tel.flush()
+
     def membership_event(self, ev: ProcessEvent, t: float) -> None:
         if self.tel is not None:
             tm.process_event(self.tel, ev.tick, t, ev.kind, ev.agent, ev.scheduled)
@@ -379,6 +387,7 @@ class AgentLoop:
         self.silent = silent or {}
         self.own_silent = self.silent.get(self.id, [])
         self.reading: SensorReading | None = None  # the newest delivered
+        self.last_kt = (joined_tick, joined_tick * cfg.control_period)  # the last tick ticked
         self.samples: list[AgentSample] = []
         self.counters = AgentCounters()
         self.range = cfg.protocol.graph_radius if cfg.graph == "distance" else math.inf
@@ -431,6 +440,7 @@ class AgentLoop:
         self, raw: SensorReading, readings: list[tuple[str, SensorReading]]
     ) -> tuple[WheelCommand, NeighbourShare | None]:
         k, t = raw.tick, raw.t
+        self.last_kt = (k, t)
         c = self.counters
         for _, r in readings:
             if self.reading is None or r.tick > self.reading.tick:
@@ -492,6 +502,15 @@ class AgentLoop:
         self._switches = tm.agent_switches(tel, a, self._switches)
         tm.link_stats(tel, self.injector, k, t)
         tm.fault_events(tel, k, t, self.sensor.take_faults() + self.shares.take_faults())
+
+    def close_telemetry(self) -> None:
+        """At the end of the run: the faults injected since the last protocol tick (logged
+        there; a share lost on the last ticks was counted, not logged), then everything out."""
+        if self.tel is None:
+            return
+        k, t = self.last_kt
+        tm.fault_events(self.tel, k, t, self.sensor.take_faults() + self.shares.take_faults())
+        self.tel.flush()
 
     def report(self, **more_counters: int) -> AgentReport:
         """This incarnation's typed report of the run so far."""

@@ -127,8 +127,7 @@ class PlantProcess:
         if why is not None:
             print(f"plant: the launcher stopped the run: {why}", file=sys.stderr)
             return 3
-        if self.loop.tel is not None:
-            self.loop.tel.flush()
+        self.loop.close_telemetry()
         ticks = self.loop.obs.tick
         # Interrupted, the report is of the ticks run: the launcher's partial summary (a
         # second Ctrl-C ends this process at once).

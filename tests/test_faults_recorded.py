@@ -41,3 +41,15 @@ def test_bus_counters_per_link_are_recorded(faulty):
     links = {k: v for k, v in result.extra["bus"]["links"].items() if "plant" not in k}
     assert len(links) == 6  # the share links; the sensor and command links are perfect here
     assert len({p.split("/")[3] for p in rec.under(f"{Paths.BUS}/share")}) == 6
+
+
+def test_faults_after_the_last_protocol_tick_are_events_too():
+    """Faults are logged at protocol ticks; the shares lost on the ticks after the last one
+    were counted in the summary, not logged (3 of 109 here): the run's end logs them."""
+    from formation.inprocess import run_inprocess
+
+    out = []
+    sc = load("paper", {"scenario.duration_s": 3.0, "faults.share.loss": 0.3, "faults.seed": 5})
+    result = run_inprocess(sc, 1, telemetry=out.append)
+    events = sum(m.text.count("fault: ") for m in out if m.stream == "events")
+    assert events == result.extra["bus"]["total"]["dropped"] > 0
