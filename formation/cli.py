@@ -23,7 +23,7 @@ from typing import Any
 from formation.config import ConfigError
 from formation.flags import CommandParser, UsageError, add_scenario_args, scenario_from_args
 from formation.run_outputs import FIGURES as FIGURES  # where it was
-from formation.run_outputs import RunOutputs, run_outputs
+from formation.run_outputs import RunOutputs, remove_empty_made, run_outputs
 from formation.scenario import Scenario
 
 
@@ -123,8 +123,12 @@ def _run(args: argparse.Namespace) -> int:
 
     # First, so that a child imports matplotlib on the other core while the run is set up and
     # goes on (issue 10's start-up).
-    with figure_drawer() as figure_worker:
-        return _run_drawing(args, scenario, seed, figure_worker, place, outputs)
+    try:
+        with figure_drawer() as figure_worker:
+            return _run_drawing(args, scenario, seed, figure_worker, place, outputs)
+    except Exception:
+        remove_empty_made(outputs)
+        raise
 
 
 # The flags that place or secure a run's bus: an in-process run has none.

@@ -409,7 +409,7 @@ class Launcher:
                 if self.mismatched:
                     raise LaunchError(mismatch_line(self.mismatched, self.roles()))
                 missing = sorted(set(want.values()) - ready)
-                words = "; ".join(f"{r}: {self._last_words(r)}" for r in missing)
+                words = "; ".join(f"{r}: {w}" for r in missing if (w := self._last_words(r)))
                 raise LaunchError(f"start-up timeout after {timeout:g} s: not ready: "
                                   f"{', '.join(missing)}" + (f" ({words})" if words else ""))  # fmt: skip
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from formation.flags import UsageError
@@ -45,6 +45,7 @@ class RunOutputs:
     summary: Path
     plots: Path  # the figures' folder
     record: Path | None  # None: --no-record
+    made: tuple[Path, ...] = ()  # the folders made for this run (removed again if it fails)
 
     def files(self) -> list[tuple[str, Path]]:
         """Every file the run writes, with the flag that places it."""
@@ -84,9 +85,21 @@ def run_outputs(args: argparse.Namespace, scenario: Scenario, seed: int) -> RunO
     _refuse_earlier_run(o)
     # only now made: a path refused above leaves no folder behind
     folders = [("--out", o.out), ("--plots", o.plots), ("--summary", o.summary.parent)]
+    made: list[Path] = []
     for flag, folder in folders + ([("--record", record.parent)] if record else []):
+        made += [f for f in (folder, *folder.parents) if not f.exists() and f not in made]
         _writable_folder(folder, flag)
-    return o
+    return replace(o, made=tuple(made))
+
+
+def remove_empty_made(o: RunOutputs) -> None:
+    """A run that failed before writing anything leaves no empty folder it made (a refused
+    --attach, a lost router); a folder with a file in it (a partial summary) is kept."""
+    for folder in sorted(o.made, key=lambda f: len(f.parts), reverse=True):
+        try:
+            folder.rmdir()  # only if empty
+        except OSError:
+            pass
 
 
 def _new_run_folder(scenario: Scenario, seed: int) -> Path:

@@ -96,6 +96,7 @@ def test_an_unreachable_router_is_one_line(files, capsys):
                  "--no-record"]) == 2  # fmt: skip
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "the bus refused" in err[0] and " at /" not in err[0]
+    assert not (files / "r").exists()  # a run that failed before writing leaves no folder
 
 
 def test_a_bad_environment_variable_is_refused(files, capsys, monkeypatch):
