@@ -187,12 +187,7 @@ class RobotAgent:
         a prediction from it with its nominal model and the commands it sent.
         ``members`` are the robots with a live brain at this tick (the roster).
         """
-        state: list[float] | None
-        if reading is not None and reading.tick == tick:  # fresh: StatePredictor.at's first case
-            state = list(reading.state)
-            self.predictor.fresh(tick, state)
-        else:
-            state = self.predictor.at(tick, reading, self.v)
+        state = self.predictor.at(tick, reading, self.v)  # the reading, or predicted from it
         cfg = self.cfg
         protocol_tick = tick % cfg.formation_every == 0
         if state is None:  # nothing sensed yet: nothing to command, nothing to tell

@@ -387,7 +387,6 @@ class AgentLoop:
         self.silent = silent or {}
         self.own_silent = self.silent.get(self.id, [])
         self.reading: SensorReading | None = None  # the newest delivered
-        self.last_kt = (joined_tick, joined_tick * cfg.control_period)  # the last tick ticked
         self.samples: list[AgentSample] = []
         self.counters = AgentCounters()
         self.range = cfg.protocol.graph_radius if cfg.graph == "distance" else math.inf
@@ -440,7 +439,6 @@ class AgentLoop:
         self, raw: SensorReading, readings: list[tuple[str, SensorReading]]
     ) -> tuple[WheelCommand, NeighbourShare | None]:
         k, t = raw.tick, raw.t
-        self.last_kt = (k, t)
         c = self.counters
         for _, r in readings:
             if self.reading is None or r.tick > self.reading.tick:
@@ -508,8 +506,10 @@ class AgentLoop:
         there; a share lost on the last ticks was counted, not logged), then everything out."""
         if self.tel is None:
             return
-        k, t = self.last_kt
-        tm.fault_events(self.tel, k, t, self.sensor.take_faults() + self.shares.take_faults())
+        faults = self.sensor.take_faults() + self.shares.take_faults()
+        if faults:  # logged at the tick the last of them was sent
+            t = max(t_send for *_, t_send in faults)
+            tm.fault_events(self.tel, round(t / self.period), t, faults)
         self.tel.flush()
 
     def report(self, **more_counters: int) -> AgentReport:
