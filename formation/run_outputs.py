@@ -87,9 +87,20 @@ def run_outputs(args: argparse.Namespace, scenario: Scenario, seed: int) -> RunO
     folders = [("--out", o.out), ("--plots", o.plots), ("--summary", o.summary.parent)]
     made: list[Path] = []
     for flag, folder in folders + ([("--record", record.parent)] if record else []):
-        made += [f for f in (folder, *folder.parents) if not f.exists() and f not in made]
+        made += [f for f in missing_folders(folder) if f not in made]
         _writable_folder(folder, flag)
     return replace(o, made=tuple(made))
+
+
+def missing_folders(folder: Path) -> list[Path]:
+    """``folder`` and its parents that are not there yet, innermost first: what making it
+    makes (and a command that fails removes again; formation/sweep/campaign.py too)."""
+    out = []
+    for p in (folder.resolve(), *folder.resolve().parents):
+        if p.exists():
+            break
+        out.append(p)
+    return out
 
 
 def remove_empty_made(o: RunOutputs) -> None:
@@ -113,19 +124,17 @@ def _new_run_folder(scenario: Scenario, seed: int) -> Path:
     return out
 
 
-# What marks a folder as an earlier run's (history.npz is always written into the run folder,
-# summary.json by default) or a sweep's.
-_EARLIER = (("summary.json", "an earlier run"), ("history.npz", "an earlier run"),
-            ("experiment.json", "a sweep"))  # fmt: skip
+# What marks a folder as a run's: history.npz is always written into the run folder,
+# summary.json by default (a sweep's --out refuses them too: formation/sweep/store.py).
+RUN_FILES = ("summary.json", "history.npz")
+_EARLIER = (*((name, "an earlier run") for name in RUN_FILES), ("experiment.json", "a sweep"))
 
 
 def _remove_earlier_run(o: RunOutputs, keep_recording: bool) -> None:
     """--replace: the files an earlier run wrote into this run's folder (docker-compose.yml's
     coordinator, started again, writes the same folder; its recorder, started with it, has
     begun the new recording there)."""
-    names = ["summary.json", "history.npz", *FIGURES] + (
-        [] if keep_recording else ["recording.rrd"]
-    )
+    names = [*RUN_FILES, *FIGURES] + ([] if keep_recording else ["recording.rrd"])
     for name in names:
         (o.out / name).unlink(missing_ok=True)
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from formation.run_outputs import missing_folders
 from formation.sweep.aggregate import METHOD
 from formation.sweep.experiment import Experiment, ExperimentError
 from formation.sweep.plan import RunSpec, plan, validate
@@ -101,7 +102,8 @@ def run_sweep(
     code = code_fingerprint()
     meta = table_meta(ex, specs, code)
     store = Store(out)
-    made = _first_missing(Path(out))
+    missing = missing_folders(Path(out))
+    made = missing[-1] if missing else None  # the outermost folder made for the sweep
     session = store.open(ex, meta)
     ids = {s.run_id for s in specs}
     done = store.done_ids(failed_too=not retry_failed) & ids
@@ -157,17 +159,6 @@ def run_sweep(
 
         result.report = build_report(store.folder)
     return result
-
-
-def _first_missing(folder: Path) -> Path | None:
-    """The outermost folder of ``folder`` (itself or a parent) not there yet: what a sweep
-    that fails before any run removes again (a folder that was there before is kept)."""
-    missing = None
-    for p in (folder.resolve(), *folder.resolve().parents):
-        if p.exists():
-            return missing
-        missing = p
-    return missing
 
 
 def _bus_environment(ex: Experiment) -> list[str]:

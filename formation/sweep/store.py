@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from formation.run_outputs import RUN_FILES
 from formation.sweep.experiment import Experiment, ExperimentError
 
 TABLE_META_KEY = b"formation.sweep"  # parquet key-value metadata: the experiment, as JSON
@@ -48,7 +49,7 @@ class Store:
         seeding) is refused: its rows would not be comparable. More or fewer seeds is fine.
         So is a ``formation run`` folder (its files and the sweep's would mix).
         """
-        for name in ("summary.json", "history.npz"):  # what formation run always writes
+        for name in RUN_FILES:  # what formation run always writes
             if (self.folder / name).exists():
                 raise ExperimentError(f"{self.folder}: holds a run ({name}), not a sweep's "
                                       "results; use another --out")  # fmt: skip
