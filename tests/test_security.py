@@ -466,6 +466,9 @@ def test_outsiders_cannot_join_a_secure_peer_hub_nor_a_member(creds, foreign, st
     wait_matched_put(team.s["plant"], keys.sensor(RUN, 0), readings)
     assert commands.items == [(keys.command(RUN, 0), b"legit")]
     for name, spy in spies.items():  # an outsider hears only itself
+        # Its own puts reach it through its own routing, not always by the time put returns
+        # on a busy machine (CI saw an empty inbox once): wait for them, then check.
+        assert spy.wait_key(keys.control(RUN, "launcher")), f"{name}: its own put never came"
         assert {payload for _, payload in spy.items} == {b"forged"}, name
     assert len(team.s["launcher"].info.peers_zid()) == 2  # plant and agent/0 only
     auth = sorted(link.auth_identifier for link in team.s["launcher"].info.links())
