@@ -117,6 +117,10 @@ class RobotAgent:
         self._turn_way, self._turn_to = 1.0, 0.0
         self.V = (0.0, 0.0)
         self.v = (0.0, 0.0)  # the last command [C_L + C_R, C_L - C_R]
+        # The wheel torques sent at the last tick the controller ran, and that tick: what the
+        # plant's report of the torques it applied is compared with (_learn_applied).
+        self._sent: tuple[tuple[float, float], int] = ((0.0, 0.0), -1)
+        self.overridden = 0  # commands the plant reported it applied otherwise
         self.target = cfg.target.at(0.0) if cfg.informed else None
         self.target_t = 0.0
         self.telemetry = AgentTelemetry()
@@ -220,12 +224,30 @@ class RobotAgent:
         if fallen:
             v = (0.0, 0.0)
         else:
+            self._learn_applied(tick, reading)
             self._advance_reference(X)
             v = self.controller.step(X, self.X_ref)
         self.v = v
         self.predictor.command(tick, v)
-        torques = (0.5 * (v[0] + v[1]), 0.5 * (v[0] - v[1]))  # WheelCommand without its __new__:
+        torques = (0.5 * (v[0] + v[1]), 0.5 * (v[0] - v[1]))
+        if not fallen:
+            self._sent = (torques, tick)
+        # WheelCommand without its __new__:
         return tuple.__new__(WheelCommand, (tick, t, self.id, torques, False)), share
+
+    def _learn_applied(self, tick: int, reading: SensorReading) -> None:
+        """A fresh reading reports the torques the robot applied over the last period; when
+        they are not the command the controller sent then (lost or late, so the plant held
+        an older one, or overridden by the firmware's hold), the controller learns the
+        torques that drove the robot (MotionController.correct): its model-based estimates
+        (L1's predictor, eq. 11; the disturbance observer) would otherwise take the
+        difference for an uncertainty, and PID's integral would wind up."""
+        torques, sent_tick = self._sent
+        if reading.tick != tick or sent_tick != tick - 1 or reading.applied == torques:
+            return
+        a, b = reading.applied
+        self.controller.correct((a + b, a - b))
+        self.overridden += 1
 
     # -- the formation protocol (eq. 4-9) --------------------------------------------
     def _team_view(

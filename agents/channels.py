@@ -17,6 +17,8 @@ class Channel(Protocol):
 
     def commit(self, v: float) -> None: ...
 
+    def recommit(self, v: float) -> None: ...
+
 
 LongChannel = TypeVar("LongChannel", bound=Channel)
 YawChannel = TypeVar("YawChannel", bound=Channel)
@@ -42,3 +44,10 @@ class ChannelPair(Generic[LongChannel, YawChannel]):
         lo.commit(v0)
         ya.commit(v1)
         return v0, v1
+
+    def correct(self, v: tuple[float, float]) -> None:
+        """The last step's command did not drive the robot; ``v`` (C_L + C_R, C_L - C_R) did
+        (the plant's report: a lost or late command held, the firmware's): each channel
+        commits that instead."""
+        self._long.recommit(v[0])
+        self._yaw.recommit(v[1])

@@ -88,7 +88,7 @@ def dob_channels(
 class _Longitudinal:
     """The observer of [p, theta, p_dot, theta_dot] (plain floats, unrolled)."""
 
-    __slots__ = ("Phi", "Gd", "K", "Gp", "a_x", "ell", "d_max", "x_hat", "d", "x")
+    __slots__ = ("Phi", "Gd", "K", "Gp", "a_x", "ell", "d_max", "x_hat", "d", "x", "x_hat_before")
 
     def __init__(self, d: DOBChannel):
         ch = d.ch
@@ -102,7 +102,15 @@ class _Longitudinal:
     def reset(self, x: Sequence[float]) -> None:
         self.x_hat = tuple(float(v) for v in x)
         self.x = self.x_hat
+        self.x_hat_before = self.x_hat
         self.d = 0.0
+
+    def recommit(self, v: float) -> None:
+        """The last commit again with ``v``, the command that drove the plant instead (a lost
+        or late command, the firmware's): the observer predicts with the input the plant
+        got, so d_hat keeps estimating the disturbance."""
+        self.x_hat = self.x_hat_before
+        self.commit(v)
 
     def _estimate(self, err: float) -> float:
         """d_hat[k] = d_hat[k-1] - l Gd^+ r[k], limited to |d_hat| <= d_max."""
@@ -123,7 +131,7 @@ class _Longitudinal:
     def commit(self, v: float) -> None:
         """x_hat[k+1] = Phi x + a_x (x_hat - x) + Gd (v + d_hat), v the command sent."""
         x0, x1, x2, x3 = self.x
-        h0, h1, h2, h3 = self.x_hat
+        h0, h1, h2, h3 = self.x_hat_before = self.x_hat
         a = self.a_x
         r0, r1, r2, r3 = a * (h0 - x0), a * (h1 - x1), a * (h2 - x2), a * (h3 - x3)
         p00, p01, p02, p03, p10, p11, p12, p13, p20, p21, p22, p23, p30, p31, p32, p33 = self.Phi
@@ -153,7 +161,7 @@ class _Yaw(_Longitudinal):
 
     def commit(self, v: float) -> None:
         x0, x1 = self.x
-        h0, h1 = self.x_hat
+        h0, h1 = self.x_hat_before = self.x_hat
         a = self.a_x
         p00, p01, p10, p11 = self.Phi
         g0, g1 = self.Gd

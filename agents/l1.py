@@ -77,6 +77,9 @@ def _pair(value, name: str) -> tuple[float, float]:
     return pair
 
 
+APPLIED = ("filter", "predictor", "none")  # L1Params.applied
+
+
 @python_class  # its constructor takes a float for a pair
 @dataclass(frozen=True)
 class L1Params:
@@ -94,7 +97,12 @@ class L1Params:
     is known (the scenario's w = [1 1]); under actuation delay w_hat's gradient is biased
     low and it drifts (docs/model.md). ``theta_max``, ``w_bounds``, ``sigma_max``:
     projection sets; ``sigma_max = None`` is the most the wheels can apply
-    (2 wheel_torque_max). ``eps``: the projection's boundary layer.
+    (2 wheel_torque_max). ``eps``: the projection's boundary layer. ``applied``: what the
+    controller does when the plant reports that other torques drove the robot than it sent
+    (a lost or late command, the firmware's; :meth:`L1Controller.correct`): ``"filter"``
+    re-runs the predictor with them and sets the filter's state to what went out (the most
+    robust to a command delay), ``"predictor"`` re-runs the predictor only (better below two
+    periods of delay, falls at five), ``"none"`` ignores the report (docs/model.md).
     """
 
     gamma: tuple[float, float] = (3912.0, 1317.0)
@@ -104,6 +112,7 @@ class L1Params:
     sigma_max: float | None = None  # N m
     eps: float = 0.1
     adapt_w: bool = False
+    applied: str = "filter"
 
     def __post_init__(self) -> None:
         for name in ("gamma", "k"):  # read as given: a float or a pair
@@ -115,6 +124,8 @@ class L1Params:
             )
         if min(self.gamma) < 0 or min(self.k) <= 0 or self.theta_max <= 0 or self.eps <= 0:
             raise ValueError(f"L1Params: gamma >= 0, k > 0, theta_max > 0, eps > 0 ({self})")
+        if self.applied not in APPLIED:
+            raise ValueError(f"L1Params.applied: one of {', '.join(APPLIED)}, got {self.applied!r}")
         if self.sigma_max is not None and self.sigma_max <= 0:
             raise ValueError(f"L1Params.sigma_max: must be > 0 N m (or None), got {self.sigma_max}")
 
@@ -199,7 +210,7 @@ class _ChannelBase:
         "K", "Gd", "Pb", "Ad", "beta", "g", "g_w", "k_Ts", "decay", "v_scale", "sigma_max",
         "theta_max", "w_mid", "w_half", "eps", "w", "theta", "sigma", "u", "x_hat", "x_tilde",
         "phi_v", "phi_e", "ready", "e", "v_lqr", "u_des", "ref_ff", "theta_e", "eps1",
-        "sigma2", "eps_sigma2", "theta2", "eps_theta2",
+        "sigma2", "eps_sigma2", "theta2", "eps_theta2", "x_hat_before",
     )  # fmt: skip
 
     def __init__(self, d: L1Channel):
@@ -241,6 +252,29 @@ class _ChannelBase:
         self.e = (0.0,) * n
         self.v_lqr = self.u_des = self.ref_ff = 0.0
         self.theta_e = 0.0  # theta_hat^T e of the last command
+        self.x_hat_before = self.x_hat  # the prediction before the last commit
+
+    def commit(self, v: float) -> None:
+        self._predict(self._applied(v))
+
+    def recommit(self, v: float) -> None:
+        """The last commit again with ``v``, the command that drove the plant instead (a
+        lost or late command held, the firmware's): the predictor (eq. 11) steps with the
+        input the plant got, so x_tilde keeps measuring the uncertainty, not the lost
+        command; and the filter's state is what went out, as for the torque limit."""
+        self.x_hat = self.x_hat_before
+        self.commit(v)
+
+    def repredict(self, v: float) -> None:
+        """The last commit's prediction again with ``v``; the filter's state stays its own
+        output (``applied = "predictor"``)."""
+        self.phi_v = v * self.v_scale
+        self.x_hat = self.x_hat_before
+        u = v - self.v_lqr
+        self._predict(self.ref_ff + u + (self.w - 1.0) * v + self.theta_e + self.sigma)
+
+    def _predict(self, drive: float) -> None:
+        raise NotImplementedError
 
     def _adapt_scalars(self, err: float, e2: float) -> float:
         """The normalised step s = err / (1 + beta phi^T Gamma phi) (the implicit gradient
@@ -330,8 +364,8 @@ class _Longitudinal(_ChannelBase):
         v_lqr = -(k0 * e0 + k1 * e1 + k2 * e2 + k3 * e3)
         return self._filter(v_lqr, q0 * e0 + q1 * e1 + q2 * e2 + q3 * e3)
 
-    def commit(self, v: float) -> None:
-        drive = self._applied(v)
+    def _predict(self, drive: float) -> None:
+        self.x_hat_before = self.x_hat
         h0, h1, h2, h3 = self.x_hat
         a00, a01, a02, a03, a10, a11, a12, a13, a20, a21, a22, a23, a30, a31, a32, a33 = self.Ad
         g0, g1, g2, g3 = self.Gd
@@ -380,8 +414,8 @@ class _Yaw(_ChannelBase):
         self.ref_ff = k0 * r0 + k1 * r1
         return self._filter(-(k0 * e0 + k1 * e1), q0 * e0 + q1 * e1)
 
-    def commit(self, v: float) -> None:
-        drive = self._applied(v)
+    def _predict(self, drive: float) -> None:
+        self.x_hat_before = self.x_hat
         h0, h1 = self.x_hat
         a00, a01, a10, a11 = self.Ad
         g0, g1 = self.Gd
@@ -406,6 +440,7 @@ class L1Controller(ChannelPair[_Longitudinal, _Yaw]):
         self.design = l1_channels(A, B, K, Ts, params, wheel_torque_max)
         self.wheel_torque_max = float(wheel_torque_max)
         self._long, self._yaw = _Longitudinal(self.design[0]), _Yaw(self.design[1])
+        self._told = params.applied
         self.columns = (
             *(f"x_tilde_{i}" for i in range(6)),
             "w_hat_0", "w_hat_1",
@@ -413,6 +448,15 @@ class L1Controller(ChannelPair[_Longitudinal, _Yaw]):
             *(f"theta_hat_1_{i}" for i in range(4, 6)),
             "sigma_hat_0", "sigma_hat_1", "u_ad_0", "u_ad_1",
         )  # fmt: skip
+
+    def correct(self, v: tuple[float, float]) -> None:
+        """What drove the robot instead of the last command, per ``params.applied``."""
+        if self._told == "filter":
+            self._long.recommit(v[0])
+            self._yaw.recommit(v[1])
+        elif self._told == "predictor":
+            self._long.repredict(v[0])
+            self._yaw.repredict(v[1])
 
     def telemetry_row(self) -> list[float]:
         lo, ya = self._long, self._yaw

@@ -39,6 +39,11 @@ class MotionController(Protocol):
 
     def step(self, X: Sequence[float], X_ref: Sequence[float]) -> tuple[float, float]: ...
 
+    def correct(self, v: tuple[float, float]) -> None:
+        """The last step's command did not drive the robot, ``v`` did (C_L + C_R, C_L - C_R,
+        as the plant reports it: a lost or late command held, or the firmware's)."""
+        ...
+
     def telemetry_row(self) -> list[float]: ...
 
 
@@ -120,6 +125,9 @@ class LQRController:
         v0, v1 = _lqr_feedback(self._k0, self._k1, X, X_ref)
         return limit_v(v0, v1, self.wheel_torque_max)
 
+    def correct(self, v: tuple[float, float]) -> None:
+        pass  # no state: nothing learnt from the command that went out
+
     def telemetry_row(self) -> list[float]:
         return []
 
@@ -184,6 +192,12 @@ class PIDController:
             self.integral[1] = i1
         self.terms = t
         return out0, out1
+
+    def correct(self, v: tuple[float, float]) -> None:
+        """Nothing to learn: the integral is of the measured error, true whatever drove the
+        robot. (Undoing the step's integration, the conditional integration of the torque
+        limit, was measured: under a constant command delay every command is applied late,
+        so the integral never moved, and the loss and delay runs were no better.)"""
 
     def telemetry_row(self) -> list[float]:
         return list(self.terms)

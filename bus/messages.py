@@ -25,7 +25,8 @@ import numpy as np
 import numpy.typing as npt
 
 MAGIC = b"FM"
-VERSION = 4  # 3: SensorReading.walls, NeighbourShare.detour; 4: NeighbourShare.boxed (issue 9)
+VERSION = 5  # 3: SensorReading.walls, NeighbourShare.detour; 4: NeighbourShare.boxed (issue 9);
+# 5: SensorReading.applied
 _HEADER = struct.Struct("<2sBB")
 
 # Column names of the arrays carried by messages (one place, used by every reader).
@@ -91,6 +92,11 @@ class SensorReading(NamedTuple):
     # The parts of the walls the robot senses (rows WALL_COLUMNS: each wall's centre line
     # clipped to the detection range), on the scans that detect them: for the gap search.
     walls: tuple[Row, ...] = ()
+    # The wheel torques [C_L, C_R] the robot's motor driver applied over the step that ended
+    # at ``tick``, as the drive reports them: the command it held (the last one that arrived,
+    # within the torque limit) or the firmware's. A brain whose command was lost, late or
+    # overridden learns what drove the robot (agents/agent.py RobotAgent.step).
+    applied: tuple[float, float] = (0.0, 0.0)
 
 
 class WheelCommand(NamedTuple):
@@ -214,7 +220,7 @@ class Telemetry(NamedTuple):
     text: str = ""
 
 
-_SENSOR = struct.Struct("<qdiB8dIII")
+_SENSOR = struct.Struct("<qdiB8d2dIII")
 _ROSTER = struct.Struct("<Iq")
 _COMMAND = struct.Struct("<qdi2dB")
 _SHARE = struct.Struct("<qdi4dBbB4dBBIiibB")
@@ -292,8 +298,8 @@ def encode(msg: Message) -> bytes:
         n_det, det = _pack_rows(msg.detections, 5)
         n_walls, walls = _pack_rows(msg.walls, 6)
         roster = msg.roster
-        body = _SENSOR.pack(msg.tick, msg.t, msg.agent_id, msg.fallen, *msg.state, n_det,
-                            len(roster), n_walls)  # fmt: skip
+        body = _SENSOR.pack(msg.tick, msg.t, msg.agent_id, msg.fallen, *msg.state, *msg.applied,
+                            n_det, len(roster), n_walls)  # fmt: skip
         return _H_SENSOR + body + _encode_roster(roster) + det + walls
     if isinstance(msg, WheelCommand):
         return _H_COMMAND + _COMMAND.pack(msg.tick, msg.t, msg.agent_id, *msg.torques, msg.hold)
@@ -391,7 +397,7 @@ def decode(payload: bytes) -> Message:
 def _decode_sensor(payload: bytes) -> SensorReading:
     f = _unpack(_SENSOR, payload, "sensor reading")
     tick, t, agent_id, fallen = f[0], f[1], f[2], f[3]
-    state, n_det, n_roster, n_walls = f[4:12], f[12], f[13], f[14]
+    state, applied, n_det, n_roster, n_walls = f[4:12], f[12:14], f[14], f[15], f[16]
     if n_det > MAX_ROWS or n_roster > MAX_ROWS or n_walls > MAX_ROWS:
         raise MessageError(
             f"sensor reading with {n_det} detections, {n_roster} members, {n_walls} walls"
@@ -403,12 +409,12 @@ def _decode_sensor(payload: bytes) -> SensorReading:
             f"sensor reading holds {len(payload) - _SENSOR_AT} bytes for {n_det} detections, "
             f"{n_roster} members and {n_walls} walls"
         )
-    if not (_isfinite(t) and all(map(_isfinite, state))):
+    if not (_isfinite(t) and all(map(_isfinite, state)) and all(map(_isfinite, applied))):
         raise MessageError("non-finite value in sensor reading")
     roster = _decode_roster(payload[_SENSOR_AT:det_at]) if n_roster else ()
     det = _float_rows(payload, det_at, n_det, _ROW5, "sensor detections") if n_det else ()
     walls = _float_rows(payload, walls_at, n_walls, _ROW6, "sensor walls") if n_walls else ()
-    return SensorReading(tick, t, agent_id, fallen != 0, state, det, roster, walls)
+    return SensorReading(tick, t, agent_id, fallen != 0, state, det, roster, walls, applied)
 
 
 def _decode_command(payload: bytes) -> WheelCommand:

@@ -224,14 +224,14 @@ class PlantLoop:
             self._roster_ids = (roster, agents)
         states = obs.rows if obs.rows is not None else obs.states.tolist()
         fallen = obs.fallen.tolist()
-        det, walls = obs.detections, obs.walls
+        det, walls, applied = obs.detections, obs.walls, self.world.applied
         out = []
         tick, t, new = obs.tick, obs.t, tuple.__new__  # new: a NamedTuple without its __new__
         for i in agents:
             rows = tuple(map(tuple, det[i].tolist())) if len(det[i]) else ()
             seen = tuple(map(tuple, walls[i].tolist())) if walls and len(walls[i]) else ()
             out.append(new(SensorReading, (tick, t, i, fallen[i], tuple(states[i]), rows, roster,
-                                           seen)))  # fmt: skip
+                                           seen, applied[i])))  # fmt: skip
         return out
 
     def offer_command(self, cmd: WheelCommand) -> None:
@@ -516,7 +516,11 @@ class AgentLoop:
         """This incarnation's typed report of the run so far."""
         values = ((f.name, getattr(self.counters, f.name)) for f in fields(self.counters))
         counters = {k: v for k, v in values if isinstance(v, int)}
-        counters.update(predicted_ticks=self.agent.predicted_ticks, **more_counters)
+        counters.update(
+            predicted_ticks=self.agent.predicted_ticks,
+            overridden_commands=self.agent.overridden,
+            **more_counters,
+        )
         return AgentReport(
             agent=self.id,
             incarnation=self.incarnation,

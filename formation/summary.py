@@ -114,7 +114,8 @@ def design_section(spec) -> dict:
     margins of every controller, and the gains of this run's controller."""
     d = design_report(spec)
     d["pid"] = {"kp": list(spec.pid.kp), "ki": list(spec.pid.ki), "kd": list(spec.pid.kd)}
-    d["l1"] = {"gamma": list(spec.l1.gamma), "k": list(spec.l1.k), "adapt_w": spec.l1.adapt_w}
+    d["l1"] = {"gamma": list(spec.l1.gamma), "k": list(spec.l1.k), "adapt_w": spec.l1.adapt_w,
+               "applied": spec.l1.applied}  # fmt: skip
     d["dob"] = {"bandwidth_rad_s": list(spec.dob.bandwidth)}
     d["wheel_torque_max_nm"] = spec.wheel_torque_max
     return d
@@ -344,6 +345,10 @@ def text(summary: dict) -> str:
         lines.append(f"  membership: {told}; firmware took over {takeovers} time(s)")
     elif takeovers:  # a robot's link cut long enough for its firmware to hold it
         lines.append(f"  firmware took over {takeovers} time(s) (no fresh command)")
+    overridden = sum(life.get("overridden_commands", 0) for life in summary.get("agent_lives", ()))
+    if overridden:  # lost or late commands held, the firmware's: the controllers learnt them
+        why = "lost or late: the plant held an older one, or the firmware drove"
+        lines.append(f"  {overridden} command(s) not applied as sent ({why}); told to the brains")
     bus = summary.get("bus")
     if bus:
         tot = bus.get("total", {})

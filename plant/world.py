@@ -145,6 +145,10 @@ class World:
         self.contacts = ContactResolver(self._r, *self._walls)
         self._float = FloatClearances(self.surroundings, self._r_list)
         self.firmware = Firmware(cfg.firmware, n)
+        # Per robot the wheel torques [C_L, C_R] its motor driver applied over the last step:
+        # the brain's command within the torque limit, or the firmware's (the driver's
+        # setpoints, which the drive reports; eq. 10's w, theta and delta act after them).
+        self.applied: list[tuple[float, float]] = [(0.0, 0.0)] * n
         self._all_fresh = np.ones(n, dtype=bool)
         self._update_contacts(None)
         return self.observe()
@@ -182,14 +186,19 @@ class World:
         v = wheels @ _WHEELS_TO_V
         if fw.any_active:
             fw.apply(v, self.S[:, 2:])
+            held = v @ _V_TO_WHEELS
             if limit < np.inf:
-                v = np.clip(v @ _V_TO_WHEELS, -limit, limit) @ _WHEELS_TO_V
+                held = np.clip(held, -limit, limit)
+                v = held @ _WHEELS_TO_V
+            wheels = np.where(fw.active[:, None], held, wheels)  # the brain's where it drives
         for i in switched:
             kind = "firmware_on" if fw.active[i] else "firmware_off"
             self.stats.events.append(Event(self.t, self.tick, kind, int(i), -1, "", 0.0))
         any_fallen = self.stats.falls > 0
         if any_fallen:
             v[self.fallen] = 0.0
+            wheels = np.where(self.fallen[:, None], 0.0, wheels)
+        self.applied = [(a, b) for a, b in wheels.tolist()]
         before = self.S[:, :2].copy()
         dt = cfg.physics_dt
         if self.scalar:
@@ -225,13 +234,15 @@ class World:
         # v = [C_L + C_R, C_L - C_R]: exact, the products by +-1 of _WHEELS_TO_V.
         if limit < math.inf:
             lo = -limit
-            v = []
+            applied = []
             for a, b in rows:
                 a = lo if a < lo else limit if a > limit else a  # min(max(a, lo), limit)
                 b = lo if b < lo else limit if b > limit else b
-                v.append((a + b, a - b))
+                applied.append((a, b))
         else:
-            v = [(a + b, a - b) for a, b in rows]
+            applied = [(a, b) for a, b in rows]
+        self.applied = applied
+        v = [(a + b, a - b) for a, b in applied]
         before = self.S  # _step_scalar makes a new array: this one keeps the positions
         S = self._step_scalar(v, cfg.physics_dt)
         self.tick += 1

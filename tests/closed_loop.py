@@ -83,19 +83,26 @@ class LinearPlant:
         return _Observation(self.X)
 
 
-def simulate(ctrl, world, seconds: float, reference, delay: int = 0, seed: int = 0):
-    """Run ``seconds``; returns t, X (n, 6), X_ref (n, 6), v (n, 2), applied torques (n, 2)."""
+def simulate(ctrl, world, seconds: float, reference, delay: int = 0, seed: int = 0,
+             report: bool = False):  # fmt: skip
+    """Run ``seconds``; returns t, X (n, 6), X_ref (n, 6), v (n, 2), applied torques (n, 2).
+    ``report``: the controller learns the torques applied over each period when they are
+    not the ones it sent (``correct``, as the agent does from SensorReading.applied)."""
     Ts = world.config.control_period
     obs = world.reset(seed)
     X = obs.states[0, 2:].tolist()
     ctrl.reset(X)
     line = deque(np.zeros(2) for _ in range(delay))
     out = {"t": [], "X": [], "X_ref": [], "v": [], "torques": [], "telemetry": []}
+    sent = applied = None
     for k in range(int(round(seconds / Ts))):
         t = k * Ts
         R = reference(t)
+        if report and sent is not None and not np.array_equal(sent, applied):
+            ctrl.correct(tuple(v_from_torques(applied).tolist()))
         v = ctrl.step(X, R)
-        line.append(torques_from_v(np.array(v)))
+        sent = torques_from_v(np.array(v))
+        line.append(sent)
         applied = line.popleft()
         for key, val in zip(("t", "X", "X_ref", "v", "torques"), (t, X, list(R), list(v), applied)):
             out[key].append(val)

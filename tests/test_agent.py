@@ -118,6 +118,39 @@ def test_a_lost_reading_is_predicted_with_the_nominal_model():
     assert all(math.isfinite(v) for v in cmd.torques)
 
 
+class Told:
+    """A motion controller that notes what it is told (``correct``) and otherwise is the
+    one it wraps (a wrapper: a compiled controller's methods cannot be replaced)."""
+
+    def __init__(self, inner, learnt):
+        self.inner, self.learnt = inner, learnt
+
+    def step(self, X, X_ref):
+        return self.inner.step(X, X_ref)
+
+    def correct(self, v):
+        self.learnt.append(v)
+
+
+def test_a_command_the_plant_applied_otherwise_is_learnt_by_the_controller():
+    """The reading reports the torques applied over the last period (SensorReading.applied);
+    only when they differ from the command sent then does the controller learn them."""
+    a = agent()
+    Ts = a.cfg.control_period
+    learnt = []
+    first, _ = a.step(0, 0.0, reading(0, 0.0), ALL)
+    assert first.torques != (0.0, 0.0)
+    a.controller = Told(a.controller, learnt)
+    sent, _ = a.step(1, Ts, reading(1, Ts)._replace(applied=(0.0, 0.0)), ALL)
+    assert learnt == [(0.0, 0.0)] and a.overridden == 1  # tick 0's command was not applied
+    a.step(2, 2 * Ts, reading(2, 2 * Ts)._replace(applied=sent.torques), ALL)
+    assert len(learnt) == 1  # applied as sent: nothing to learn
+    a.step(4, 4 * Ts, reading(3, 3 * Ts)._replace(applied=(1.0, 1.0)), ALL)
+    assert len(learnt) == 1  # a late reading reports an older period: not the last command
+    a.step(5, 5 * Ts, reading(5, 5 * Ts)._replace(applied=(1.0, -1.0)), ALL)
+    assert learnt[-1] == (0.0, 2.0) and a.overridden == 2  # as v = (C_L + C_R, C_L - C_R)
+
+
 def test_readings_always_one_tick_late_are_each_taken_in():
     """A constant sensor delay of one control period: each tick's newest reading is the
     previous tick's. The prediction was compared with the tick it had reached, not the

@@ -50,6 +50,7 @@ def sensor(n_det: int = 3) -> SensorReading:
         state=tuple(finite_floats(8).tolist()),
         detections=tuple(map(tuple, finite_floats(5 * n_det).reshape(n_det, 5).tolist())),
         roster=((0, 0), (5, 2**40)),
+        applied=tuple(finite_floats(2).tolist()),
     )
 
 
@@ -72,6 +73,7 @@ def test_sensor_round_trip_is_bit_exact(n_det: int) -> None:
     assert (out.tick, out.agent_id, out.fallen) == (msg.tick, msg.agent_id, msg.fallen)
     assert struct.pack("<d", out.t) == struct.pack("<d", msg.t)
     assert same_bits(out.state, msg.state)
+    assert same_bits(out.applied, msg.applied)
     assert len(out.detections) == n_det and all(len(r) == 5 for r in out.detections)
     assert same_bits(
         np.array(out.detections).reshape(-1, 5), np.array(msg.detections).reshape(-1, 5)
@@ -156,6 +158,7 @@ def test_non_finite_values_are_rejected(bad: float) -> None:
     cases = [
         SensorReading(s.tick, bad, 1, False, s.state),
         SensorReading(s.tick, 0.0, 1, False, np.r_[s.state[:7], bad]),
+        SensorReading(s.tick, 0.0, 1, False, s.state, applied=(0.0, bad)),
         SensorReading(s.tick, 0.0, 1, False, s.state, np.array([[0, 1, 2, bad, 4.0]])),
         WheelCommand(1, 0.0, 1, np.array([bad, 0.0])),
         NeighbourShare(1, 0.0, 1, np.array([0.0, bad]), np.zeros(2), False, 0, False),

@@ -66,6 +66,20 @@ def test_a_delayed_command_is_applied_at_the_tick_its_delay_says():
     assert r.world_stats.falls == 0
 
 
+def test_the_brains_are_told_of_commands_applied_otherwise(quiet):
+    """A lost command (the plant holds the older one) or a late one: the reading's applied
+    torques differ from what was sent, and each agent counts and learns them; a perfect
+    link reports every command as sent."""
+    lives = quiet.extra["agent_lives"]
+    assert [life["overridden_commands"] for life in lives] == [0, 0, 0]
+    for faults in ({"faults.command.loss": 0.3}, {"faults.command.delay_ms": 10.0}):
+        r = run_inprocess(paper(4.0, **faults), 0)
+        told = [life["overridden_commands"] for life in r.extra["agent_lives"]]
+        assert min(told) > 0, faults
+        text = summary_mod.text(summary_mod.build(paper(4.0, **faults), r, "inprocess", 0))
+        assert f"{sum(told)} command(s) not applied as sent" in text
+
+
 def test_the_firmware_holds_a_robot_whose_brain_crashed_and_none_lets_it_fall():
     crash = {"faults.crashes": [{"agent": 2, "at_s": 1.0}]}  # never restarted
     held = run_inprocess(paper(6.0, **crash), 0)

@@ -7,7 +7,7 @@ import pytest
 from closed_loop import LinearPlant, cruise, one_robot, simulate, steady_rms
 
 from agents.design import sampled_channels
-from agents.l1 import L1Controller, L1Params, projection
+from agents.l1 import APPLIED, L1Controller, L1Params, projection
 from model.robot import PAPER_K, linear_model
 from plant.uncertainty import PAPER_THETA, ThetaTerm, Uncertainty
 
@@ -240,6 +240,61 @@ def test_one_and_two_periods_of_actuation_delay():
     run = simulate(drifting, LinearPlant(unc), 30.0, cruise, delay=2)
     w = run["telemetry"][:, drifting.columns.index("w_hat_0")]
     assert w.min() < 0.8
+
+
+def test_learning_the_applied_command_keeps_the_robot_upright_under_longer_delays():
+    """Three to five periods of actuation delay (15-25 ms): an L1 told nothing of it tilts
+    to 15-22 deg and tracks 0.6-0.7 m off; told the torques applied over each period
+    (the plant's report), its predictor and filter run on what drove the robot."""
+    unc = Uncertainty(theta=PAPER_THETA, noise_power=(1e-4, 1e-4))
+    for delay in (3, 5):
+        runs = {}
+        for report in (False, True):
+            ctrl = L1Controller(A, B, PAPER_K, TS, L1Params(), TORQUE)
+            runs[report] = simulate(ctrl, LinearPlant(unc), 30.0, cruise, delay=delay,
+                                    report=report)  # fmt: skip
+        rms = {k: steady_rms(r, 10.0) for k, r in runs.items()}
+        tilt = {k: np.degrees(np.abs(r["X"][:, 1]).max()) for k, r in runs.items()}
+        assert rms[False] > 0.3 and tilt[False] > 12.0, delay
+        assert rms[True] < 0.05 and tilt[True] < 6.0, delay
+
+
+def test_recommit_is_the_commit_of_the_applied_command():
+    """correct(v): each channel's last commit made again with v, as if v had been sent."""
+    X, R = [0.1, 0.02, 0.3, -0.1, 0.2, 0.05], [0.0, 0.0, 0.5, 0.0, 0.3, 0.0]
+    told, direct = (L1Controller(A, B, PAPER_K, TS, L1Params(), TORQUE) for _ in range(2))
+    for c in (told, direct):
+        c.reset(X)
+        c.step(X, R)
+    told.step(X, R)
+    told.correct((1.5, -0.5))
+    for lo_ya in ("_long", "_yaw"):
+        ch = getattr(direct, lo_ya)
+        ch.command(X, R)
+        ch.commit(1.5 if lo_ya == "_long" else -0.5)
+    for a, b in ((told._long, direct._long), (told._yaw, direct._yaw)):
+        for name in ("x_hat", "u", "phi_v", "theta", "sigma"):
+            assert getattr(a, name) == getattr(b, name), name
+
+
+def test_applied_chooses_what_the_report_changes():
+    """l1.applied: "filter" re-commits (predictor and filter state), "predictor" re-runs the
+    prediction only, "none" ignores the report; anything else is refused."""
+    X, R = [0.1, 0.02, 0.3, -0.1, 0.2, 0.05], [0.0, 0.0, 0.5, 0.0, 0.3, 0.0]
+    after = {}
+    for told in APPLIED:
+        c = L1Controller(A, B, PAPER_K, TS, L1Params(applied=told), TORQUE)
+        c.reset(X)
+        c.step(X, R)
+        before = (c._long.x_hat, c._long.u)
+        c.correct((1.5, -0.5))
+        after[told] = (c._long.x_hat, c._long.u)
+        if told == "none":
+            assert after[told] == before
+    assert after["filter"][0] == after["predictor"][0] != after["none"][0]  # the same prediction
+    assert after["predictor"][1] == after["none"][1] != after["filter"][1]  # the filter's state
+    with pytest.raises(ValueError, match="applied"):
+        L1Params(applied="always")
 
 
 @pytest.mark.parametrize("Ts", [0.001, 0.005, 0.01])

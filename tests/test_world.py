@@ -153,6 +153,24 @@ def one_robot(pos=(0.0, 0.0), psi=0.0, **kw):
     return WorldConfig(**base)
 
 
+def test_the_reading_reports_the_torques_the_motor_drivers_applied():
+    """World.applied: the command within the torque limit, and the firmware's hold once a
+    robot's commands stop for its timeout (SensorReading.applied carries it to the brain)."""
+    from plant.firmware import FirmwareConfig
+
+    w = World(config(wheel_torque_max=2.0, firmware=FirmwareConfig(timeout_s=0.01)))
+    w.reset(0)
+    assert w.applied == [(0.0, 0.0), (0.0, 0.0)]
+    w.step([(1.0, -3.0), (0.5, 0.25)])
+    assert w.applied == [(1.0, -2.0), (0.5, 0.25)]  # clipped at 2 N m
+    for _ in range(3):  # robot 1 silent for more than 0.01 s: its firmware holds it
+        w.step([(0.1, 0.1), (0.5, 0.25)], fresh=[True, False])
+    assert w.firmware.active.tolist() == [False, True]
+    assert w.applied[0] == (0.1, 0.1)
+    held = w.applied[1]
+    assert held != (0.5, 0.25) and all(abs(x) <= 2.0 for x in held)
+
+
 def test_a_robot_driven_straight_at_an_obstacle_stops_at_its_surface():
     w = World(one_robot(obstacles=np.array([[5.0, 0.0, 1.0]])))
     w.reset(0)

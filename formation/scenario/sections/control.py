@@ -10,7 +10,7 @@ from agents.config import ProtocolParams
 from agents.dob import DOBParams
 from agents.formations import AVOID_RULES, SHAPES, Formation
 from agents.graph import KINDS
-from agents.l1 import L1Params
+from agents.l1 import APPLIED, L1Params
 from agents.motion import CONTROLLERS, PIDGains
 from agents.passage import PASSAGES, PassageParams
 from agents.safe_motion import NAVIGATION_MODES, SAFETY_MODES, TURN_PLANS
@@ -136,6 +136,7 @@ def read_control(ct: Table, lt: Table, pt: Table, dt: Table) -> Control:
         sigma_max=sigma_max,
         eps=lt.number("eps", ld.eps, positive),
         adapt_w=lt.get("adapt_w", bool, ld.adapt_w),
+        applied=lt.get("applied", str, ld.applied, one_of(APPLIED)),
     )
     if not l1.w_bounds[0] < 1.0 < l1.w_bounds[1]:
         raise lt.fail("w_bounds", f"must bracket 1, got {list(l1.w_bounds)}")
