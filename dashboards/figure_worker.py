@@ -114,16 +114,47 @@ class FigureWorker:
 
 
 def main() -> int:
-    """The child: import matplotlib first, then draw the one job read from stdin."""
-    from dashboards.figures import write_figures  # the slow part, while the run goes on
+    """The child: import matplotlib and draw a first figure while the run goes on, then draw
+    the one job read from stdin."""
+    from dashboards.figures import warm_up  # the slow part, while the run goes on
 
+    warm_up()
     data = sys.stdin.buffer.read()
     if not data:  # the parent closed without a job (an interrupted run)
         return 0
     h, summary, info, out_dir = pickle.loads(data)
-    paths = write_figures(h, summary, info, out_dir)
+    paths = draw_both(h, summary, info, out_dir)
     sys.stdout.write(json.dumps([str(p) for p in paths]) + "\n")
     return 0
+
+
+def draw_both(h: dict, summary: dict, info: RunInfo, out_dir: str | Path) -> list[Path]:
+    """The two figures side by side on two cores: a forked copy of this process (matplotlib
+    imported and warm) draws the formation error while this one draws the trajectories; the
+    run waits for both, and its own process is idle by then. Drawn one after the other where
+    there is no fork or no second core, or when the copy fails."""
+    from dashboards.figures import write_error, write_trajectories
+
+    if not hasattr(os, "fork") or usable_cores() < 2:
+        return [
+            write_trajectories(h, summary, info, out_dir),
+            write_error(h, summary, info, out_dir),
+        ]
+    err = Path(out_dir) / "formation_error.png"
+    pid = os.fork()
+    if pid == 0:  # the copy: its one figure, then out without running the parent's exit code
+        code = 1
+        try:
+            write_error(h, summary, info, out_dir)
+            code = 0
+        finally:
+            os._exit(code)
+    traj = write_trajectories(h, summary, info, out_dir)
+    _, status = os.waitpid(pid, 0)
+    if status != 0 or not err.exists():
+        log.warning("the forked figure drawer failed (status %s); drawing it here", status)
+        err = write_error(h, summary, info, out_dir)
+    return [traj, err]
 
 
 if __name__ == "__main__":

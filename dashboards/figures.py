@@ -302,9 +302,18 @@ def run_figures(h: dict, summary: dict, scenario: Any, out_dir: str | Path) -> l
 def write_figures(h: dict, summary: dict, info: RunInfo, out_dir: str | Path) -> list[Path]:
     """trajectories.png and formation_error.png of the run ``info`` describes (what
     :mod:`dashboards.figure_worker` draws; no scenario object needed)."""
+    return [write_trajectories(h, summary, info, out_dir), write_error(h, summary, info, out_dir)]
+
+
+def _label(summary: dict) -> str:
+    return f"{summary['controller'].upper()} (seed {summary['seed']})"
+
+
+def write_trajectories(h: dict, summary: dict, info: RunInfo, out_dir: str | Path) -> Path:
+    """trajectories.png (Fig. 2) in ``out_dir``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    label = f"{summary['controller'].upper()} (seed {summary['seed']})"
+    label = _label(summary)
     obstacles = np.asarray(info.obstacles, dtype=float).reshape(-1, 3)
     radius = info.robot_radius(0)
     walls, tracks = np.asarray(info.walls, dtype=float).reshape(-1, 5), info.obstacle_tracks(h["t"])
@@ -315,10 +324,32 @@ def write_figures(h: dict, summary: dict, info: RunInfo, out_dir: str | Path) ->
     traj = out / "trajectories.png"
     fig.savefig(traj, dpi=120, bbox_inches="tight")
     plt.close(fig)
+    return traj
+
+
+def write_error(h: dict, summary: dict, info: RunInfo, out_dir: str | Path) -> Path:
+    """formation_error.png (Fig. 3) in ``out_dir``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(8, 3.5))
-    plot_error(ax, h, summary["formation_switches"], title=f"Formation error, {label}",
+    plot_error(ax, h, summary["formation_switches"], title=f"Formation error, {_label(summary)}",
                reference=info.reference_name)  # fmt: skip
     err = out / "formation_error.png"
     fig.savefig(err, dpi=120, bbox_inches="tight")
     plt.close(fig)
-    return [traj, err]
+    return err
+
+
+def warm_up() -> None:
+    """Draw a small figure to nowhere: the first figure of a process pays for loading the
+    fonts and filling the text-layout caches (0.1-0.2 s here), which a worker waiting for
+    its job can do while the run goes on."""
+    import io
+
+    fig, ax = plt.subplots(figsize=(2.0, 2.0))
+    ax.plot([0.0, 1.0], [0.0, 1.0], label="robot 0")
+    ax.set_title("Formation error")
+    ax.set_xlabel("t (s)")
+    ax.legend()
+    fig.savefig(io.BytesIO(), format="png", dpi=40, bbox_inches="tight")
+    plt.close(fig)

@@ -58,3 +58,33 @@ def test_the_figures_module_puts_matplotlibs_kwdoc_back() -> None:
     import dashboards.figures  # noqa: F401  (its import skips the set() documentation)
 
     assert "linewidth" in matplotlib.artist.kwdoc(Line2D)
+
+
+def test_the_two_figures_drawn_on_two_cores_are_the_ones_drawn_one_after_the_other(
+    tmp_path, monkeypatch
+) -> None:
+    """draw_both forks a copy for the error figure: the same PNG bytes as drawn here, and a
+    copy that fails leaves its figure to this process."""
+    import os
+
+    import dashboards.figure_worker as fw
+    import dashboards.figures as figures
+    from dashboards.runinfo import RunInfo
+
+    info = RunInfo.from_scenario(load("paper", {}))
+    drawn = InlineFigures().draw(history(), SUMMARY, load("paper", {}), tmp_path / "here")
+    expected = [p.read_bytes() for p in drawn]
+    monkeypatch.setattr(fw, "usable_cores", lambda: 2)
+    paths = fw.draw_both(history(), SUMMARY, info, tmp_path / "forked")
+    assert [p.read_bytes() for p in paths] == expected
+
+    parent, real = os.getpid(), figures.write_error
+
+    def fails_in_the_copy(*args):
+        if os.getpid() != parent:
+            raise RuntimeError("the copy fails")
+        return real(*args)
+
+    monkeypatch.setattr(figures, "write_error", fails_in_the_copy)
+    paths = fw.draw_both(history(), SUMMARY, info, tmp_path / "retried")
+    assert [p.read_bytes() for p in paths] == expected
