@@ -20,7 +20,7 @@ import math
 from dataclasses import dataclass
 
 from agents.config import AgentConfig
-from agents.estimate import StatePredictor
+from agents.estimate import SENT_KEPT, StatePredictor
 from agents.formations import world_points
 from agents.motion import make_controller
 from agents.passage import TrailFollower, predecessor
@@ -243,10 +243,19 @@ class RobotAgent:
         (L1's predictor, eq. 11; the disturbance observer) would otherwise take the
         difference for an uncertainty, and PID's integral would wind up."""
         torques, sent_tick = self._sent
-        if reading.tick != tick or sent_tick != tick - 1 or reading.applied == torques:
+        applied = reading.applied
+        if reading.tick != tick or sent_tick != tick - 1 or applied == torques:
             return
-        a, b = reading.applied
-        self.controller.correct((a + b, a - b))
+        # Which of its own commands the plant held (the last that reached it), if any: how
+        # late the torques that drove the robot were sent.
+        lag_s, sent = math.inf, self.predictor.sent
+        for k in range(tick - 2, tick - 1 - SENT_KEPT, -1):
+            v = sent.get(k)
+            if v is not None and (0.5 * (v[0] + v[1]), 0.5 * (v[0] - v[1])) == applied:
+                lag_s = (tick - 1 - k) * self.cfg.control_period
+                break
+        a, b = applied
+        self.controller.correct((a + b, a - b), lag_s)
         self.overridden += 1
 
     # -- the formation protocol (eq. 4-9) --------------------------------------------

@@ -39,10 +39,13 @@ class DOBParams:
     The defaults are the tuned ones (``python -m agents.pid_tuning``): the largest
     bandwidth whose loop keeps Ms <= 2 and a delay margin of at least 11 ms.
     ``d_max = None`` is the most the wheels can apply (2 wheel_torque_max).
+    ``lag_margin_s``: a command applied later than this (or the firmware's) is learnt by the
+    observer (:meth:`DOBController.correct`), as L1's ``applied = "auto"``.
     """
 
     bandwidth: tuple[float, float] = (33.6, 77.2)
     d_max: float | None = None  # N m
+    lag_margin_s: float = 0.011
 
     def __post_init__(self) -> None:
         bw = tuple(float(b) for b in self.bandwidth)
@@ -191,6 +194,15 @@ class DOBController(ChannelPair[_Longitudinal, _Yaw]):
         self.design = dob_channels(A, B, K, Ts, params, wheel_torque_max)
         self.wheel_torque_max = float(wheel_torque_max)
         self._long, self._yaw = _Longitudinal(self.design[0]), _Yaw(self.design[1])
+        self._lag_margin = params.lag_margin_s
+
+    def correct(self, v: tuple[float, float], lag_s: float) -> None:
+        """Beyond ``lag_margin_s`` the observer steps again with the torques that drove the
+        robot; within it the late or held command is left to the estimate, as a
+        disturbance (docs/model.md, "What drove the robot")."""
+        if lag_s > self._lag_margin:
+            self._long.recommit(v[0])
+            self._yaw.recommit(v[1])
 
     def telemetry_row(self) -> list[float]:
         return [self._long.d, self._yaw.d]

@@ -77,7 +77,7 @@ def _pair(value, name: str) -> tuple[float, float]:
     return pair
 
 
-APPLIED = ("filter", "predictor", "none")  # L1Params.applied
+APPLIED = ("auto", "filter", "predictor", "none")  # L1Params.applied
 
 
 @python_class  # its constructor takes a float for a pair
@@ -101,8 +101,11 @@ class L1Params:
     controller does when the plant reports that other torques drove the robot than it sent
     (a lost or late command, the firmware's; :meth:`L1Controller.correct`): ``"filter"``
     re-runs the predictor with them and sets the filter's state to what went out (the most
-    robust to a command delay), ``"predictor"`` re-runs the predictor only (better below two
-    periods of delay, falls at five), ``"none"`` ignores the report (docs/model.md).
+    robust to a command delay), ``"predictor"`` re-runs the predictor only, ``"none"``
+    ignores the report; ``"auto"`` is "filter" for torques older than ``lag_margin_s`` (the
+    delay the loop is designed to tolerate: the tuning's 11 ms, agents/pid_tuning.py) and
+    "none" within it, where the adaptation itself cancels a late or held command best
+    (docs/model.md, "What drove the robot").
     """
 
     gamma: tuple[float, float] = (3912.0, 1317.0)
@@ -112,7 +115,8 @@ class L1Params:
     sigma_max: float | None = None  # N m
     eps: float = 0.1
     adapt_w: bool = False
-    applied: str = "filter"
+    applied: str = "auto"
+    lag_margin_s: float = 0.011
 
     def __post_init__(self) -> None:
         for name in ("gamma", "k"):  # read as given: a float or a pair
@@ -124,6 +128,8 @@ class L1Params:
             )
         if min(self.gamma) < 0 or min(self.k) <= 0 or self.theta_max <= 0 or self.eps <= 0:
             raise ValueError(f"L1Params: gamma >= 0, k > 0, theta_max > 0, eps > 0 ({self})")
+        if not self.lag_margin_s >= 0:
+            raise ValueError(f"L1Params.lag_margin_s: must be >= 0 s, got {self.lag_margin_s}")
         if self.applied not in APPLIED:
             raise ValueError(f"L1Params.applied: one of {', '.join(APPLIED)}, got {self.applied!r}")
         if self.sigma_max is not None and self.sigma_max <= 0:
@@ -441,6 +447,7 @@ class L1Controller(ChannelPair[_Longitudinal, _Yaw]):
         self.wheel_torque_max = float(wheel_torque_max)
         self._long, self._yaw = _Longitudinal(self.design[0]), _Yaw(self.design[1])
         self._told = params.applied
+        self._lag_margin = params.lag_margin_s
         self.columns = (
             *(f"x_tilde_{i}" for i in range(6)),
             "w_hat_0", "w_hat_1",
@@ -449,12 +456,16 @@ class L1Controller(ChannelPair[_Longitudinal, _Yaw]):
             "sigma_hat_0", "sigma_hat_1", "u_ad_0", "u_ad_1",
         )  # fmt: skip
 
-    def correct(self, v: tuple[float, float]) -> None:
-        """What drove the robot instead of the last command, per ``params.applied``."""
-        if self._told == "filter":
+    def correct(self, v: tuple[float, float], lag_s: float) -> None:
+        """What drove the robot instead of the last command, sent ``lag_s`` earlier (inf: not
+        a command of this brain), per ``params.applied``."""
+        told = self._told
+        if told == "auto":
+            told = "filter" if lag_s > self._lag_margin else "none"
+        if told == "filter":
             self._long.recommit(v[0])
             self._yaw.recommit(v[1])
-        elif self._told == "predictor":
+        elif told == "predictor":
             self._long.repredict(v[0])
             self._yaw.repredict(v[1])
 

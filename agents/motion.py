@@ -39,9 +39,10 @@ class MotionController(Protocol):
 
     def step(self, X: Sequence[float], X_ref: Sequence[float]) -> tuple[float, float]: ...
 
-    def correct(self, v: tuple[float, float]) -> None:
+    def correct(self, v: tuple[float, float], lag_s: float) -> None:
         """The last step's command did not drive the robot, ``v`` did (C_L + C_R, C_L - C_R,
-        as the plant reports it: a lost or late command held, or the firmware's)."""
+        as the plant reports it): a command this brain sent ``lag_s`` before that step
+        (lost or late, so the plant held it), or inf: none of its own (the firmware's)."""
         ...
 
     def telemetry_row(self) -> list[float]: ...
@@ -125,7 +126,7 @@ class LQRController:
         v0, v1 = _lqr_feedback(self._k0, self._k1, X, X_ref)
         return limit_v(v0, v1, self.wheel_torque_max)
 
-    def correct(self, v: tuple[float, float]) -> None:
+    def correct(self, v: tuple[float, float], lag_s: float) -> None:
         pass  # no state: nothing learnt from the command that went out
 
     def telemetry_row(self) -> list[float]:
@@ -193,7 +194,7 @@ class PIDController:
         self.terms = t
         return out0, out1
 
-    def correct(self, v: tuple[float, float]) -> None:
+    def correct(self, v: tuple[float, float], lag_s: float) -> None:
         """Nothing to learn: the integral is of the measured error, true whatever drove the
         robot. (Undoing the step's integration, the conditional integration of the torque
         limit, was measured: under a constant command delay every command is applied late,

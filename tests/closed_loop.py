@@ -99,7 +99,7 @@ def simulate(ctrl, world, seconds: float, reference, delay: int = 0, seed: int =
         t = k * Ts
         R = reference(t)
         if report and sent is not None and not np.array_equal(sent, applied):
-            ctrl.correct(tuple(v_from_torques(applied).tolist()))
+            ctrl.correct(tuple(v_from_torques(applied).tolist()), delay * Ts)
         v = ctrl.step(X, R)
         sent = torques_from_v(np.array(v))
         line.append(sent)

@@ -128,8 +128,8 @@ class Told:
     def step(self, X, X_ref):
         return self.inner.step(X, X_ref)
 
-    def correct(self, v):
-        self.learnt.append(v)
+    def correct(self, v, lag_s):
+        self.learnt.append((v, lag_s))
 
 
 def test_a_command_the_plant_applied_otherwise_is_learnt_by_the_controller():
@@ -142,13 +142,16 @@ def test_a_command_the_plant_applied_otherwise_is_learnt_by_the_controller():
     assert first.torques != (0.0, 0.0)
     a.controller = Told(a.controller, learnt)
     sent, _ = a.step(1, Ts, reading(1, Ts)._replace(applied=(0.0, 0.0)), ALL)
-    assert learnt == [(0.0, 0.0)] and a.overridden == 1  # tick 0's command was not applied
+    assert learnt == [((0.0, 0.0), math.inf)] and a.overridden == 1  # none of its commands
     a.step(2, 2 * Ts, reading(2, 2 * Ts)._replace(applied=sent.torques), ALL)
     assert len(learnt) == 1  # applied as sent: nothing to learn
     a.step(4, 4 * Ts, reading(3, 3 * Ts)._replace(applied=(1.0, 1.0)), ALL)
     assert len(learnt) == 1  # a late reading reports an older period: not the last command
     a.step(5, 5 * Ts, reading(5, 5 * Ts)._replace(applied=(1.0, -1.0)), ALL)
-    assert learnt[-1] == (0.0, 2.0) and a.overridden == 2  # as v = (C_L + C_R, C_L - C_R)
+    assert learnt[-1] == ((0.0, 2.0), math.inf) and a.overridden == 2  # v = (C_L + C_R, C_L - C_R)
+    a.step(6, 6 * Ts, reading(6, 6 * Ts)._replace(applied=sent.torques), ALL)
+    a_1, b_1 = sent.torques
+    assert learnt[-1] == ((a_1 + b_1, a_1 - b_1), 4 * Ts)  # tick 1's command, held at tick 5
 
 
 def test_readings_always_one_tick_late_are_each_taken_in():

@@ -245,8 +245,12 @@ def test_one_and_two_periods_of_actuation_delay():
 def test_learning_the_applied_command_keeps_the_robot_upright_under_longer_delays():
     """Three to five periods of actuation delay (15-25 ms): an L1 told nothing of it tilts
     to 15-22 deg and tracks 0.6-0.7 m off; told the torques applied over each period
-    (the plant's report), its predictor and filter run on what drove the robot."""
+    (the plant's report), its predictor and filter run on what drove the robot. Within the
+    11 ms it is designed for ("auto") the report changes nothing."""
     unc = Uncertainty(theta=PAPER_THETA, noise_power=(1e-4, 1e-4))
+    runs = {report: simulate(L1Controller(A, B, PAPER_K, TS, L1Params(), TORQUE), LinearPlant(unc),
+                             10.0, cruise, delay=2, report=report) for report in (False, True)}  # fmt: skip
+    assert np.array_equal(runs[False]["X"], runs[True]["X"])
     for delay in (3, 5):
         runs = {}
         for report in (False, True):
@@ -267,7 +271,7 @@ def test_recommit_is_the_commit_of_the_applied_command():
         c.reset(X)
         c.step(X, R)
     told.step(X, R)
-    told.correct((1.5, -0.5))
+    told.correct((1.5, -0.5), math.inf)
     for lo_ya in ("_long", "_yaw"):
         ch = getattr(direct, lo_ya)
         ch.command(X, R)
@@ -282,19 +286,26 @@ def test_applied_chooses_what_the_report_changes():
     prediction only, "none" ignores the report; anything else is refused."""
     X, R = [0.1, 0.02, 0.3, -0.1, 0.2, 0.05], [0.0, 0.0, 0.5, 0.0, 0.3, 0.0]
     after = {}
-    for told in APPLIED:
+    for told in ("filter", "predictor", "none"):
         c = L1Controller(A, B, PAPER_K, TS, L1Params(applied=told), TORQUE)
         c.reset(X)
         c.step(X, R)
         before = (c._long.x_hat, c._long.u)
-        c.correct((1.5, -0.5))
+        c.correct((1.5, -0.5), math.inf)
         after[told] = (c._long.x_hat, c._long.u)
         if told == "none":
             assert after[told] == before
     assert after["filter"][0] == after["predictor"][0] != after["none"][0]  # the same prediction
     assert after["predictor"][1] == after["none"][1] != after["filter"][1]  # the filter's state
+    for lag_s, like in ((0.010, "none"), (0.015, "filter"), (math.inf, "filter")):
+        c = L1Controller(A, B, PAPER_K, TS, L1Params(applied="auto"), TORQUE)
+        c.reset(X)
+        c.step(X, R)
+        c.correct((1.5, -0.5), lag_s)
+        assert (c._long.x_hat, c._long.u) == after[like], lag_s  # beyond 11 ms: the filter's
     with pytest.raises(ValueError, match="applied"):
         L1Params(applied="always")
+    assert set(APPLIED) == {"auto", "filter", "predictor", "none"}
 
 
 @pytest.mark.parametrize("Ts", [0.001, 0.005, 0.01])

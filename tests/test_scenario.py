@@ -35,7 +35,7 @@ def test_paper_scenario_is_the_papers_example():
     assert sc.agents[0].avoid_formation == 1 and sc.agents[0].switch_hold == 3.0
     assert sc.agents[0].motion.l1.gamma == (3912.0, 1317.0)  # tuned for delay (paper.toml)
     assert sc.agents[0].motion.l1.k == (90.0, 100.0)
-    assert sc.agents[0].motion.l1.applied == "filter"
+    assert sc.agents[0].motion.l1.applied == "auto"
 
 
 def test_unknown_key(tmp_path):

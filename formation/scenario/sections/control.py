@@ -137,6 +137,7 @@ def read_control(ct: Table, lt: Table, pt: Table, dt: Table) -> Control:
         eps=lt.number("eps", ld.eps, positive),
         adapt_w=lt.get("adapt_w", bool, ld.adapt_w),
         applied=lt.get("applied", str, ld.applied, one_of(APPLIED)),
+        lag_margin_s=lt.number("lag_margin_s", ld.lag_margin_s, non_negative),
     )
     if not l1.w_bounds[0] < 1.0 < l1.w_bounds[1]:
         raise lt.fail("w_bounds", f"must bracket 1, got {list(l1.w_bounds)}")
@@ -151,7 +152,8 @@ def read_control(ct: Table, lt: Table, pt: Table, dt: Table) -> Control:
     pt.done()
     dd = DOBParams()
     dob = DOBParams(bandwidth=dt.pair("bandwidth_rad_s", dd.bandwidth, positive),
-                    d_max=dt.number("d_max", None, positive))  # fmt: skip
+                    d_max=dt.number("d_max", None, positive),
+                    lag_margin_s=dt.number("lag_margin_s", dd.lag_margin_s, non_negative))  # fmt: skip
     dt.done()
     return Control(motion, gains, l1, pid, dob)
 
