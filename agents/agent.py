@@ -239,9 +239,9 @@ class RobotAgent:
         """A fresh reading reports the torques the robot applied over the last period; when
         they are not the command the controller sent then (lost or late, so the plant held
         an older one, or overridden by the firmware's hold), the controller learns the
-        torques that drove the robot (MotionController.correct): its model-based estimates
-        (L1's predictor, eq. 11; the disturbance observer) would otherwise take the
-        difference for an uncertainty, and PID's integral would wind up."""
+        torques that drove the robot and how long ago it sent them (MotionController.correct):
+        L1 and the disturbance observer decide by that lag whether their model-based
+        estimates (L1's predictor, eq. 11; the observer) run again on them."""
         torques, sent_tick = self._sent
         applied = reading.applied
         if reading.tick != tick or sent_tick != tick - 1 or applied == torques:

@@ -44,10 +44,3 @@ class ChannelPair(Generic[LongChannel, YawChannel]):
         lo.commit(v0)
         ya.commit(v1)
         return v0, v1
-
-    def correct(self, v: tuple[float, float], lag_s: float) -> None:
-        """The last step's command did not drive the robot; ``v`` (C_L + C_R, C_L - C_R) did
-        (the plant's report: a command sent ``lag_s`` earlier held, or inf: the
-        firmware's): each channel commits that instead."""
-        self._long.recommit(v[0])
-        self._yaw.recommit(v[1])

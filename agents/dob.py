@@ -51,6 +51,8 @@ class DOBParams:
         bw = tuple(float(b) for b in self.bandwidth)
         if len(bw) != 2 or min(bw) <= 0:
             raise ValueError(f"DOBParams.bandwidth: two positive rad/s, got {self.bandwidth}")
+        if not self.lag_margin_s >= 0:
+            raise ValueError(f"DOBParams.lag_margin_s: must be >= 0 s, got {self.lag_margin_s}")
         object.__setattr__(self, "bandwidth", bw)
 
 

@@ -115,8 +115,8 @@ def design_section(spec) -> dict:
     d = design_report(spec)
     d["pid"] = {"kp": list(spec.pid.kp), "ki": list(spec.pid.ki), "kd": list(spec.pid.kd)}
     d["l1"] = {"gamma": list(spec.l1.gamma), "k": list(spec.l1.k), "adapt_w": spec.l1.adapt_w,
-               "applied": spec.l1.applied}  # fmt: skip
-    d["dob"] = {"bandwidth_rad_s": list(spec.dob.bandwidth)}
+               "applied": spec.l1.applied, "lag_margin_s": spec.l1.lag_margin_s}  # fmt: skip
+    d["dob"] = {"bandwidth_rad_s": list(spec.dob.bandwidth), "lag_margin_s": spec.dob.lag_margin_s}
     d["wheel_torque_max_nm"] = spec.wheel_torque_max
     return d
 

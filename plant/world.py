@@ -241,6 +241,9 @@ class World:
                 applied.append((a, b))
         else:
             applied = [(a, b) for a, b in rows]
+        if self.stats.falls:  # a fallen robot's drivers apply nothing, as in the general path
+            applied = [(0.0, 0.0) if down else pair
+                       for pair, down in zip(applied, self.fallen.tolist())]  # fmt: skip
         self.applied = applied
         v = [(a + b, a - b) for a, b in applied]
         before = self.S  # _step_scalar makes a new array: this one keeps the positions

@@ -171,6 +171,22 @@ def test_the_reading_reports_the_torques_the_motor_drivers_applied():
     assert held != (0.5, 0.25) and all(abs(x) <= 2.0 for x in held)
 
 
+def test_a_fallen_robots_drivers_apply_nothing_on_either_step_path():
+    for firmware_on in (False, True):  # the float step of a small team, the numpy one
+        from plant.firmware import FirmwareConfig
+
+        w = World(config(firmware=FirmwareConfig(timeout_s=0.01), fall_angle=0.3))
+        w.reset(0)
+        w.S[0, 3] = 0.5  # robot 0 tipped past the fall angle
+        w.step([(1.0, 1.0), (0.5, 0.5)])
+        fresh = [True, not firmware_on]
+        for _ in range(4):
+            w.step([(1.0, 1.0), (0.5, 0.5)], fresh=fresh)
+        assert w.fallen.tolist() == [True, False]
+        assert w.firmware.active.tolist() == [False, firmware_on]
+        assert w.applied[0] == (0.0, 0.0), firmware_on
+
+
 def test_a_robot_driven_straight_at_an_obstacle_stops_at_its_surface():
     w = World(one_robot(obstacles=np.array([[5.0, 0.0, 1.0]])))
     w.reset(0)
