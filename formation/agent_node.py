@@ -209,7 +209,7 @@ class AgentProcess:
             if trace is not None:
                 trace.mark(reading.tick, A_SHARE_SENT)
         if self.journal is not None and reading.tick % loop.every == 0:
-            self.journal.write(loop, reading.tick)  # after the sends: off the critical path
+            self.journal.write(loop, reading.tick, loop.counter_values(**self._more_counters()))
 
     def run(self) -> int:
         """READY, START, ticks until the run ends (lock-step or real time), then DONE with
@@ -294,8 +294,12 @@ class AgentProcess:
             if newest.tick > self.last_tick:
                 self.tick_once(newest)
 
+    def _more_counters(self) -> dict[str, int]:
+        """The process's own counters, besides the loop's (in its report and its journal)."""
+        return {"share_waits": self.share_waits, "share_misses": self.share_misses,
+                "errors": self.errors}  # fmt: skip
+
     def _report(self) -> AgentReport:
-        rep = self.loop.report(share_waits=self.share_waits, share_misses=self.share_misses,
-                               errors=self.errors)  # fmt: skip
+        rep = self.loop.report(**self._more_counters())
         rep.receive = self.node.receive_stats()
         return rep

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -40,7 +39,9 @@ class Journal:
         self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
         self._marks: dict[str, int] = {}
 
-    def write(self, loop: AgentLoop, tick: int) -> None:
+    def write(self, loop: AgentLoop, tick: int, counters: dict[str, int]) -> None:
+        """One protocol tick's line; ``counters``: the life's counters as its report would
+        give them (AgentLoop.counter_values), so that a killed life's match a finished one's."""
         s = loop.samples[-1]
         new_delays = {}
         for lk, st in loop.injector.all_stats().items():
@@ -55,7 +56,7 @@ class Journal:
             "switches": [[w.t, w.from_formation, w.to_formation] for w in loop.agent.switches],
             "links": loop.injector.links_dict(),
             "delays": new_delays,
-            "counters": _int_fields(loop.counters),
+            "counters": counters,
             "incarnation": loop.incarnation,
             "joined_tick": loop.joined_tick,
         }  # fmt: skip
@@ -87,10 +88,3 @@ def read_journal(path: Path, agent: int) -> AgentReport | None:
     return AgentReport(agent, last["incarnation"], last["joined_tick"], samples,
                        [tuple(w) for w in last["switches"]], last["links"], delays,
                        last["counters"])  # fmt: skip
-
-
-def _int_fields(obj: Any) -> dict[str, int]:
-    """A dataclass's int fields by name (its fields, not ``__dict__``: compiled by mypyc, a
-    class has none)."""
-    values = ((f.name, getattr(obj, f.name)) for f in fields(obj))
-    return {k: v for k, v in values if isinstance(v, int)}

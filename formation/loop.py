@@ -512,8 +512,9 @@ class AgentLoop:
             tm.fault_events(self.tel, round(t / self.period), t, faults)
         self.tel.flush()
 
-    def report(self, **more_counters: int) -> AgentReport:
-        """This incarnation's typed report of the run so far."""
+    def counter_values(self, **more_counters: int) -> dict[str, int]:
+        """This incarnation's counters (the loop's, the agent's, and ``more_counters`` of the
+        process around it): what its report and its journal hold."""
         values = ((f.name, getattr(self.counters, f.name)) for f in fields(self.counters))
         counters = {k: v for k, v in values if isinstance(v, int)}
         counters.update(
@@ -521,6 +522,11 @@ class AgentLoop:
             overridden_commands=self.agent.overridden,
             **more_counters,
         )
+        return counters
+
+    def report(self, **more_counters: int) -> AgentReport:
+        """This incarnation's typed report of the run so far."""
+        counters = self.counter_values(**more_counters)
         return AgentReport(
             agent=self.id,
             incarnation=self.incarnation,

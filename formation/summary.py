@@ -348,7 +348,7 @@ def text(summary: dict) -> str:
     overridden = sum(life.get("overridden_commands", 0) for life in summary.get("agent_lives", ()))
     if overridden:  # lost or late commands held, the firmware's: the controllers learnt them
         why = "lost or late: the plant held an older one, or the firmware drove"
-        lines.append(f"  {overridden} command(s) not applied as sent ({why}); told to the brains")
+        lines.append(f"  {overridden} command(s) not applied as sent ({why})")
     bus = summary.get("bus")
     if bus:
         tot = bus.get("total", {})

@@ -160,6 +160,10 @@ def test_a_crashed_agent_really_dies_comes_back_and_the_team_reforms(tmp_path):
     assert (team[down][:, 1] == 0).all()
     assert (team[t > 5.5] == 3).all()  # and with it once it was back
     assert digest(result) == digest(run_inprocess(sc, 0)), why_not_equal(result)
+    # The killed life's counters come from its journal: the same names as a finished life's.
+    first, *rest = s["agent_lives"]
+    assert all(set(life) == set(first) for life in rest)
+    assert "overridden_commands" in first and "predicted_ticks" in first
 
 
 def test_a_scheduled_pause_does_not_slow_the_run_and_is_accounted_for():

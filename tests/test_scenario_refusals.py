@@ -283,3 +283,10 @@ def test_safe_names_are_accepted_and_a_files_stem_is_made_safe(tmp_path):
     p = tmp_path / "my scenario: v2.toml"  # no [scenario] name: the stem, made safe
     p.write_text(BASE)
     assert load(p).name == "my_scenario__v2"
+
+
+def test_a_lag_margin_without_auto_is_refused_naming_it(tmp_path):
+    """l1.lag_margin_s is read by applied = "auto" only."""
+    msg = bad(tmp_path, '[l1]\napplied = "filter"\nlag_margin_s = 0.02\n')
+    assert msg.startswith("l1.lag_margin_s: ") and '"filter"' in msg
+    assert good(tmp_path, "[l1]\nlag_margin_s = 0.02\n").agents[0].motion.l1.lag_margin_s == 0.02

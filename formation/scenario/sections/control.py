@@ -139,6 +139,8 @@ def read_control(ct: Table, lt: Table, pt: Table, dt: Table) -> Control:
         applied=lt.get("applied", str, ld.applied, one_of(APPLIED)),
         lag_margin_s=lt.number("lag_margin_s", ld.lag_margin_s, non_negative),
     )
+    if l1.applied != "auto" and lt.has("lag_margin_s"):
+        raise lt.fail("lag_margin_s", f'only "auto" reads it, but applied = "{l1.applied}"')
     if not l1.w_bounds[0] < 1.0 < l1.w_bounds[1]:
         raise lt.fail("w_bounds", f"must bracket 1, got {list(l1.w_bounds)}")
     lt.done()
