@@ -71,6 +71,10 @@ class FigureWorker:
     def __init__(self, python: str = sys.executable) -> None:
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
+        # One thread in numpy's BLAS: the child forks to draw (draw_both), and a process
+        # forked with a BLAS thread pool running risks a deadlock in the copy.
+        env.setdefault("OPENBLAS_NUM_THREADS", "1")
+        env.setdefault("OMP_NUM_THREADS", "1")
         self._proc: subprocess.Popen[bytes] | None
         try:
             self._proc = subprocess.Popen(
