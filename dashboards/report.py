@@ -386,6 +386,11 @@ def find_runs(paths: list[str | Path]) -> list[Run]:
                 + [f for f in p.glob("*.rrd")]
             )
             if not found:
+                if (p / "experiment.json").exists():
+                    raise ReportError(f"{p}: a sweep's results: its report is "
+                                      f"formation sweep --report {p}")  # fmt: skip
+                if (p / "history.npz").exists():
+                    raise ReportError(f"{p}: a history.npz without its summary.json")
                 raise ReportError(f"{p}: no run folders or recordings in it")
             runs += [load_run(f) for f in found]
         else:
@@ -544,6 +549,8 @@ def write_markdown(runs: list[Run], figures: list[Path], out: Path) -> Path:
 def make_report(paths: list[str | Path], out: str | Path | None = None) -> list[Path]:
     """Write the figures of the runs at ``paths`` and ``figures.md`` into ``out``; returns
     their paths (figures.md last)."""
+    if out is not None and Path(out).exists() and not Path(out).is_dir():
+        raise ReportError(f"--out {out}: is a file, not a folder")
     runs = find_runs(paths)
     if not runs:
         raise ReportError("no runs found")

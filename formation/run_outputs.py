@@ -146,5 +146,6 @@ def _refuse_earlier_run(o: RunOutputs) -> None:
     Refused rather than cleared: the earlier run's results are not this command's to delete."""
     for name, what in _EARLIER:
         if (o.out / name).exists():
-            raise UsageError(f"--out {o.out}: holds {what} ({name}); give another --out, "
-                             "or remove that run's files first")  # fmt: skip
+            fix = "give another --out" + ("" if what == "a sweep" else
+                                          ", or --replace to remove that run's files")  # fmt: skip
+            raise UsageError(f"--out {o.out}: holds {what} ({name}); {fix}")

@@ -188,6 +188,10 @@ def build(
         "final_state_digest": state_digest(result.final_states),
     }
     summary.update(result.extra)
+    # Commands not applied as sent, all lives together (a sweep's metric; per life in
+    # agent_lives[].overridden_commands).
+    lives = summary.get("agent_lives", ())
+    summary["commands_not_applied"] = sum(life.get("overridden_commands", 0) for life in lives)
     return summary
 
 
@@ -345,7 +349,7 @@ def text(summary: dict) -> str:
         lines.append(f"  membership: {told}; firmware took over {takeovers} time(s)")
     elif takeovers:  # a robot's link cut long enough for its firmware to hold it
         lines.append(f"  firmware took over {takeovers} time(s) (no fresh command)")
-    overridden = sum(life.get("overridden_commands", 0) for life in summary.get("agent_lives", ()))
+    overridden = summary.get("commands_not_applied", 0)
     if overridden:  # lost or late commands held, the firmware's: the controllers learnt them
         why = "lost or late: the plant held an older one, or the firmware drove"
         lines.append(f"  {overridden} command(s) not applied as sent ({why})")

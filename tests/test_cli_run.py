@@ -155,14 +155,14 @@ def test_a_folder_of_an_earlier_run_is_refused(tmp_path, capsys):
     assert main([*argv, str(out), "--no-record", "--duration", "0.1"]) == 2
     assert capsys.readouterr().err.strip().splitlines() == [
         f"formation run: --out {out}: holds an earlier run (summary.json); give another --out, "
-        "or remove that run's files first"
+        "or --replace to remove that run's files"
     ]
     assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before
     sweep = tmp_path / "sweep"
     sweep.mkdir()
     (sweep / "experiment.json").write_text("{}")
     assert main([*argv, str(sweep), "--no-record"]) == 2
-    assert "holds a sweep (experiment.json)" in capsys.readouterr().err
+    assert "holds a sweep (experiment.json); give another --out" in capsys.readouterr().err
 
 
 def test_two_runs_of_one_second_get_folders_of_their_own(tmp_path, monkeypatch):
@@ -202,4 +202,4 @@ def test_replace_clears_an_earlier_runs_files_but_an_attached_runs_recording(tmp
     (sweep / "experiment.json").write_text("{}")
     capsys.readouterr()
     assert main([*argv, str(sweep), "--no-record", "--replace"]) == 2  # a sweep is not a run
-    assert "holds a sweep (experiment.json)" in capsys.readouterr().err
+    assert "holds a sweep (experiment.json); give another --out" in capsys.readouterr().err

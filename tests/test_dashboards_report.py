@@ -159,6 +159,21 @@ def test_report_of_a_path_without_a_run(tmp_path, capsys) -> None:
     assert report(str(tmp_path)) == 2
     assert "no run folders or recordings" in capsys.readouterr().err
     assert report(str(tmp_path / "missing.rrd")) == 2
+    (tmp_path / "experiment.json").write_text("{}")  # a sweep's folder: say where its report is
+    assert report(str(tmp_path)) == 2
+    assert f"formation sweep --report {tmp_path}" in capsys.readouterr().err
+    hist = tmp_path / "hist"
+    hist.mkdir()
+    (hist / "history.npz").write_bytes(b"")
+    assert report(str(hist)) == 2
+    assert "a history.npz without its summary.json" in capsys.readouterr().err
+
+
+def test_report_out_that_is_a_file_is_refused_in_one_line(runs, tmp_path, capsys) -> None:
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("x")
+    assert report(str(runs / "l1"), "--out", str(a_file)) == 2
+    assert capsys.readouterr().err.strip().endswith(f"--out {a_file}: is a file, not a folder")
 
 
 SEVEN = 7

@@ -314,3 +314,11 @@ def test_flags_override_seeds_and_duration_or_refuse(small, tmp_path, capsys):
         Store(out).open(ex, table_meta(ex, specs, "x"))
         other = load_experiment(small, duration=2.5)
         Store(out).open(other, table_meta(other, plan(other), "x"))
+    # The flags are kept, for the report's command that resumes the sweep.
+    assert table_meta(ex, specs, "x")["flags"] == ["--seeds", "3", "--duration", "1.5"]
+    with pytest.raises(ExperimentError, match=r"differs in: \[set\] or --duration"):
+        Store(out).open(other, table_meta(other, plan(other), "x"))
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("x")
+    with pytest.raises(ExperimentError, match="is a file, not a folder"):
+        Store(a_file).open(ex, table_meta(ex, specs, "x"))

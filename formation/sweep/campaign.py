@@ -56,6 +56,7 @@ def table_meta(ex: Experiment, specs: list[RunSpec], code: str) -> dict[str, Any
         "name": ex.name,
         "description": ex.description,
         "experiment_file": str(ex.path),
+        "flags": list(ex.flags),
         "scenario": str(ex.scenario),
         "mode": ex.mode,
         "seeds": ex.seeds,

@@ -133,6 +133,7 @@ class Experiment:
     metrics: tuple[str, ...] = ("*",)
     plots: tuple[str, ...] = DEFAULT_PLOTS
     baseline: dict[str, Value] = field(default_factory=dict)
+    flags: tuple[str, ...] = ()  # the command-line flags that changed it (--seeds, --duration)
 
     @property
     def source(self) -> str:
@@ -236,6 +237,10 @@ def parse_experiment(
         metrics=metrics,
         plots=plots,
         baseline=dict(baseline),
+        flags=(
+            *(("--seeds", str(seeds)) if seeds is not None else ()),
+            *(("--duration", f"{float(duration):g}") if duration is not None else ()),
+        ),  # fmt: skip
     )
 
 

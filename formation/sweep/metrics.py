@@ -45,6 +45,7 @@ KNOWN_METRICS: tuple[str, ...] = (
     "motion.tilt_max_rad_all",
     "motion.torque_rms_nm_mean",
     "firmware_takeovers",
+    "commands_not_applied",
     *(
         f"bus.channels.{c}.{k}"
         for c in ("sensor", "command", "share")

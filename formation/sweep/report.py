@@ -184,7 +184,8 @@ def report_text(frame, meta, agg, diffs, axes, plots, figures, folder: Path) -> 
 
     lines += ["## Reproduce", "", "```"]
     lines += [
-        f"formation sweep {meta.get('experiment_file', 'FILE')} --out {folder}   # resumes: runs only what is missing",
+        f"formation sweep {' '.join([meta.get('experiment_file', 'FILE'), *meta.get('flags', [])])}"
+        f" --out {folder}   # resumes: runs only what is missing",
         f"formation sweep --report {folder}   # this report again, from results.parquet",
         "```",
         "",

@@ -49,6 +49,8 @@ class Store:
         seeding) is refused: its rows would not be comparable. More or fewer seeds is fine.
         So is a ``formation run`` folder (its files and the sweep's would mix).
         """
+        if self.folder.exists() and not self.folder.is_dir():
+            raise ExperimentError(f"{self.folder}: is a file, not a folder; use another --out")
         for name in RUN_FILES:  # what formation run always writes
             if (self.folder / name).exists():
                 raise ExperimentError(f"{self.folder}: holds a run ({name}), not a sweep's "
@@ -65,7 +67,8 @@ class Store:
             except (OSError, json.JSONDecodeError) as exc:
                 raise ExperimentError(f"{path}: unreadable ({exc}); use another --out") from None
             if old.get("fingerprint") != ex.fingerprint():
-                changed = [k for k in parts if old.get("parts", {}).get(k) != parts[k]]
+                changed = [k if k != "[set]" else "[set] or --duration"
+                           for k in parts if old.get("parts", {}).get(k) != parts[k]]  # fmt: skip
                 raise ExperimentError(
                     f"{self.folder}: holds the results of another experiment "
                     f"(differs in: {', '.join(changed) or 'fingerprint'}); use another --out"
