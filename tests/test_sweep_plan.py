@@ -205,6 +205,12 @@ def test_aggregate_per_point_and_paired_differences():
     assert unpaired["ci_high"] - unpaired["ci_low"] > d["ci_high"].iloc[0] - d["ci_low"].iloc[0]
 
 
+def test_an_axis_of_one_level_gets_no_figure_of_its_own(tmp_path):
+    frame = _frame().assign(channel="command")  # a label axis with one value
+    paths = all_figures(frame, ["controller.motion", "channel", "faults.loss"], ["err"], tmp_path)
+    assert [f.axis for f in paths] == ["faults.loss"]
+
+
 def test_figures_have_a_line_per_controller(tmp_path):
     import matplotlib.image
 

@@ -162,9 +162,12 @@ def all_figures(frame, axes: list[str], plots: list[str], outdir: Path) -> list[
     x_axes = [a for a in axes if not _same_as_controller(frame, a)]
     if not x_axes:
         x_axes = [lines]
+    # An axis of one level is no x axis (one point, the lines pushed to its edges); it is
+    # still a panel of the others.
+    varied = [a for a in x_axes if a == lines or len(_levels(frame, a)) > 1] or x_axes[:1]
     out = []
     for metric in plots:
-        for x_axis in x_axes:
+        for x_axis in varied:
             others = [a for a in x_axes if a != x_axis]
             path = outdir / f"{slug(metric)}--{slug(x_axis)}.png"
             made = metric_figure(frame, metric, x_axis, others, lines, path)

@@ -67,6 +67,8 @@ DEFAULT_PLOTS: tuple[str, ...] = (
 # Not metrics: identity of the run (in the row's own columns) or not one number per run.
 _SKIP = {
     "schema",
+    "scenario_overrides",  # the run's inputs (the overrides column has them), not results
+    "steady_window_s",
     "scenario",
     "scenario_file",
     "controller",
