@@ -211,6 +211,20 @@ def test_an_axis_of_one_level_gets_no_figure_of_its_own(tmp_path):
     assert [f.axis for f in paths] == ["faults.loss"]
 
 
+def test_a_figure_of_one_seed_says_it_has_no_interval(tmp_path, monkeypatch):
+    import matplotlib.figure
+
+    titles = []
+    real = matplotlib.figure.Figure.suptitle
+    monkeypatch.setattr(matplotlib.figure.Figure, "suptitle",
+                        lambda fig, t, **kw: titles.append(t) or real(fig, t, **kw))  # fmt: skip
+    frame = _frame()
+    all_figures(frame, ["controller.motion", "faults.loss"], ["err"], tmp_path)
+    all_figures(frame[frame["replicate"] == 0], ["controller.motion", "faults.loss"], ["err"],
+                tmp_path / "one")  # fmt: skip
+    assert "95 % t interval" in titles[0] and "one seed: no interval" in titles[1]
+
+
 def test_figures_have_a_line_per_controller(tmp_path):
     import matplotlib.image
 

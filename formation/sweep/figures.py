@@ -109,9 +109,9 @@ def metric_figure(
                 ax.set_ylabel(_label(metric))
     axs[0][0].legend(title=lines, fontsize=8)
     note = f"; pooled over {', '.join(pooled)}" if pooled else ""
-    fig.suptitle(
-        f"{metric} against {x_axis}\n(mean and 95 % t interval over seeds{note})", fontsize=10
-    )
+    one_seed = "replicate" in ok and ok["replicate"].nunique() < 2  # one run a point: no interval
+    what = "one seed: no interval" if one_seed else "mean and 95 % t interval over seeds"
+    fig.suptitle(f"{metric} against {x_axis}\n({what}{note})", fontsize=10)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     return path
