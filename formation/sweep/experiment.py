@@ -239,7 +239,7 @@ def parse_experiment(
         baseline=dict(baseline),
         flags=(
             *(("--seeds", str(seeds)) if seeds is not None else ()),
-            *(("--duration", f"{float(duration):g}") if duration is not None else ()),
+            *(("--duration", repr(float(duration))) if duration is not None else ()),
         ),  # fmt: skip
     )
 

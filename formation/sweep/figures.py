@@ -109,7 +109,9 @@ def metric_figure(
                 ax.set_ylabel(_label(metric))
     axs[0][0].legend(title=lines, fontsize=8)
     note = f"; pooled over {', '.join(pooled)}" if pooled else ""
-    one_seed = "replicate" in ok and ok["replicate"].nunique() < 2  # one run a point: no interval
+    # One run behind every drawn point (one seed, nothing pooled or binned): no interval.
+    one_seed = (not pooled and "point" in ok and ok.groupby("point").size().max() < 2
+                and ok["__x"].nunique() == ok[x_axis].nunique())  # fmt: skip
     what = "one seed: no interval" if one_seed else "mean and 95 % t interval over seeds"
     fig.suptitle(f"{metric} against {x_axis}\n({what}{note})", fontsize=10)
     path.parent.mkdir(parents=True, exist_ok=True)
