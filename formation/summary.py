@@ -349,7 +349,9 @@ def text(summary: dict) -> str:
         lines.append(f"  membership: {told}; firmware took over {takeovers} time(s)")
     elif takeovers:  # a robot's link cut long enough for its firmware to hold it
         lines.append(f"  firmware took over {takeovers} time(s) (no fresh command)")
-    overridden = summary.get("commands_not_applied", 0)
+    lives = summary.get("agent_lives", ())  # a summary from before commands_not_applied: sum
+    overridden = summary.get("commands_not_applied",
+                             sum(life.get("overridden_commands", 0) for life in lives))  # fmt: skip
     if overridden:  # lost or late commands held, the firmware's: the controllers learnt them
         why = "lost or late: the plant held an older one, or the firmware drove"
         lines.append(f"  {overridden} command(s) not applied as sent ({why})")
