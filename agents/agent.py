@@ -84,6 +84,12 @@ class AgentTelemetry:
     safety: str = "off"  # the filter's mode: nominal, filtered, robot_slack, least_violation
 
 
+def wheel_torques(v: tuple[float, float]) -> tuple[float, float]:
+    """[C_L, C_R] of v = (C_L + C_R, C_L - C_R): the command as sent, and what a reading's
+    applied torques are compared with."""
+    return (0.5 * (v[0] + v[1]), 0.5 * (v[0] - v[1]))
+
+
 class RobotAgent:
     """A robot's brain; :meth:`step` once per control tick."""
 
@@ -117,9 +123,6 @@ class RobotAgent:
         self._turn_way, self._turn_to = 1.0, 0.0
         self.V = (0.0, 0.0)
         self.v = (0.0, 0.0)  # the last command [C_L + C_R, C_L - C_R]
-        # The wheel torques sent at the last tick the controller ran, and that tick: what the
-        # plant's report of the torques it applied is compared with (_learn_applied).
-        self._sent: tuple[tuple[float, float], int] = ((0.0, 0.0), -1)
         self.overridden = 0  # commands the plant reported it applied otherwise
         self.target = cfg.target.at(0.0) if cfg.informed else None
         self.target_t = 0.0
@@ -229,11 +232,8 @@ class RobotAgent:
             v = self.controller.step(X, self.X_ref)
         self.v = v
         self.predictor.command(tick, v)
-        torques = (0.5 * (v[0] + v[1]), 0.5 * (v[0] - v[1]))
-        if not fallen:
-            self._sent = (torques, tick)
         # WheelCommand without its __new__:
-        return tuple.__new__(WheelCommand, (tick, t, self.id, torques, False)), share
+        return tuple.__new__(WheelCommand, (tick, t, self.id, wheel_torques(v), False)), share
 
     def _learn_applied(self, tick: int, reading: SensorReading) -> None:
         """A fresh reading reports the torques the robot applied over the last period; when
@@ -242,18 +242,19 @@ class RobotAgent:
         torques that drove the robot and how long ago it sent them (MotionController.correct):
         L1 and the disturbance observer decide by that lag whether their model-based
         estimates (L1's predictor, eq. 11; the observer) run again on them."""
-        torques, sent_tick = self._sent
-        applied = reading.applied
-        if reading.tick != tick or sent_tick != tick - 1 or applied == torques:
+        sent = self.predictor.sent  # its commands by tick: none for a tick it did not run
+        if reading.tick != tick or tick - 1 not in sent:
             return
         # Which of its own commands the plant held (the last that reached it), if any: how
-        # late the torques that drove the robot were sent.
-        lag_s, sent = math.inf, self.predictor.sent
-        for k in range(tick - 2, tick - 1 - SENT_KEPT, -1):
+        # late the torques that drove the robot were sent (0: as sent, nothing to learn).
+        applied, lag_s = reading.applied, math.inf
+        for k in range(tick - 1, tick - 1 - SENT_KEPT, -1):
             v = sent.get(k)
-            if v is not None and (0.5 * (v[0] + v[1]), 0.5 * (v[0] - v[1])) == applied:
+            if v is not None and wheel_torques(v) == applied:
                 lag_s = (tick - 1 - k) * self.cfg.control_period
                 break
+        if lag_s == 0.0:
+            return
         a, b = applied
         self.controller.correct((a + b, a - b), lag_s)
         self.overridden += 1

@@ -274,10 +274,10 @@ class _ChannelBase:
     def repredict(self, v: float) -> None:
         """The last commit's prediction again with ``v``; the filter's state stays its own
         output (``applied = "predictor"``)."""
-        self.phi_v = v * self.v_scale
+        u = self.u
         self.x_hat = self.x_hat_before
-        u = v - self.v_lqr
-        self._predict(self.ref_ff + u + (self.w - 1.0) * v + self.theta_e + self.sigma)
+        self.commit(v)
+        self.u = u
 
     def _predict(self, drive: float) -> None:
         raise NotImplementedError

@@ -137,13 +137,10 @@ def draw_both(h: dict, summary: dict, info: RunInfo, out_dir: str | Path) -> lis
     imported and warm) draws the formation error while this one draws the trajectories; the
     run waits for both, and its own process is idle by then. Drawn one after the other where
     there is no fork or no second core, or when the copy fails."""
-    from dashboards.figures import write_error, write_trajectories
+    from dashboards.figures import write_error, write_figures, write_trajectories
 
     if not hasattr(os, "fork") or usable_cores() < 2:
-        return [
-            write_trajectories(h, summary, info, out_dir),
-            write_error(h, summary, info, out_dir),
-        ]
+        return write_figures(h, summary, info, out_dir)
     err = Path(out_dir) / "formation_error.png"
     pid = os.fork()
     if pid == 0:  # the copy: its one figure, then out without running the parent's exit code

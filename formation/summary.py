@@ -188,11 +188,16 @@ def build(
         "final_state_digest": state_digest(result.final_states),
     }
     summary.update(result.extra)
-    # Commands not applied as sent, all lives together (a sweep's metric; per life in
-    # agent_lives[].overridden_commands).
-    lives = summary.get("agent_lives", ())
-    summary["commands_not_applied"] = sum(life.get("overridden_commands", 0) for life in lives)
+    summary["commands_not_applied"] = commands_not_applied(summary)  # a sweep's metric
     return summary
+
+
+def commands_not_applied(summary: dict) -> int:
+    """Commands the plant did not apply as sent, all agent lives together (per life:
+    ``agent_lives[].overridden_commands``); the summary's own total when it has one."""
+    if "commands_not_applied" in summary:
+        return summary["commands_not_applied"]
+    return sum(life.get("overridden_commands", 0) for life in summary.get("agent_lives", ()))
 
 
 def _m(v: float | None) -> str:
@@ -349,10 +354,8 @@ def text(summary: dict) -> str:
         lines.append(f"  membership: {told}; firmware took over {takeovers} time(s)")
     elif takeovers:  # a robot's link cut long enough for its firmware to hold it
         lines.append(f"  firmware took over {takeovers} time(s) (no fresh command)")
-    lives = summary.get("agent_lives", ())  # a summary from before commands_not_applied: sum
-    overridden = summary.get("commands_not_applied",
-                             sum(life.get("overridden_commands", 0) for life in lives))  # fmt: skip
-    if overridden:  # lost or late commands held, the firmware's: the controllers learnt them
+    overridden = commands_not_applied(summary)
+    if overridden:  # lost or late commands held, or the firmware's
         why = "lost or late: the plant held an older one, or the firmware drove"
         lines.append(f"  {overridden} command(s) not applied as sent ({why})")
     bus = summary.get("bus")
