@@ -50,3 +50,23 @@ def test_dob_tolerates_two_periods_of_actuation_delay():
         assert np.degrees(np.abs(run["X"][:, 1]).max()) < 35.0
         rms[delay] = steady_rms(run, 8.0)
     assert rms[2] < 1.5 * rms[0]
+
+
+def test_the_observer_learns_torques_sent_later_than_its_lag_margin_only():
+    """correct(v, lag): beyond lag_margin_s (default 11 ms) the observer's last step runs
+    again with v; within it nothing changes; the margin is the parameter's."""
+    X, R = [0.1, 0.02, 0.3, -0.1, 0.2, 0.05], [0.0, 0.0, 0.5, 0.0, 0.3, 0.0]
+
+    def told(lag_s: float, **params) -> tuple:
+        c = DOBController(A, B, PAPER_K, TS, DOBParams(**params), 15.0)
+        c.reset(X)
+        c.step(X, R)
+        c.correct((1.5, -0.5), lag_s)
+        return c._long.x_hat, c._yaw.x_hat
+
+    kept = told(0.0)
+    assert told(0.010) == kept  # within 11 ms
+    assert told(0.015) != kept and told(float("inf")) == told(0.015)
+    assert told(0.015, lag_margin_s=0.02) == kept  # a wider margin: not learnt
+    with pytest.raises(ValueError, match="lag_margin_s"):
+        DOBParams(lag_margin_s=-1.0)

@@ -297,12 +297,13 @@ def test_applied_chooses_what_the_report_changes():
             assert after[told] == before
     assert after["filter"][0] == after["predictor"][0] != after["none"][0]  # the same prediction
     assert after["predictor"][1] == after["none"][1] != after["filter"][1]  # the filter's state
-    for lag_s, like in ((0.010, "none"), (0.015, "filter"), (math.inf, "filter")):
-        c = L1Controller(A, B, PAPER_K, TS, L1Params(applied="auto"), TORQUE)
+    for lag_s, margin, like in ((0.010, 0.011, "none"), (0.015, 0.011, "filter"),
+                                (math.inf, 0.011, "filter"), (0.015, 0.02, "none")):  # fmt: skip
+        c = L1Controller(A, B, PAPER_K, TS, L1Params(applied="auto", lag_margin_s=margin), TORQUE)
         c.reset(X)
         c.step(X, R)
         c.correct((1.5, -0.5), lag_s)
-        assert (c._long.x_hat, c._long.u) == after[like], lag_s  # beyond 11 ms: the filter's
+        assert (c._long.x_hat, c._long.u) == after[like], lag_s  # beyond the margin: the filter's
     with pytest.raises(ValueError, match="applied"):
         L1Params(applied="always")
     assert set(APPLIED) == {"auto", "filter", "predictor", "none"}
