@@ -1,12 +1,13 @@
 #!/usr/bin/env python3
 """Set-up and everyday commands with nothing but Python 3.11 and pip.
 
-python3 dev.py demo    # create .venv, install, run the paper's scenario (summary + figures)
-python3 dev.py test    # create .venv, install with test extras; ruff, ruff format, mypy, pytest
-python3 dev.py check   # the static checks alone: ruff, ruff format --check, mypy
-python3 dev.py bench   # the benchmarks (they print figures; they are not tests)
-python3 dev.py compile [--remove]   # opt-in: the hot modules compiled by mypyc (needs a C
-                                    # compiler; formation/compiled.py), or back to the sources
+python3 dev.py demo     # install (as below), run the paper's scenario (summary + figures)
+python3 dev.py install  # create .venv, install, compile the hot modules with mypyc when due
+                        # and a C compiler is there (FORMATION_COMPILED=0: the sources only)
+python3 dev.py test     # create .venv, install with test extras; ruff, ruff format, mypy, pytest
+python3 dev.py check    # the static checks alone: ruff, ruff format --check, mypy
+python3 dev.py bench    # the benchmarks (they print figures; they are not tests)
+python3 dev.py compile [--remove]   # the mypyc build now (formation/compiled.py), or removed
 """
 
 from __future__ import annotations
@@ -23,9 +24,9 @@ BIN = VENV / ("Scripts" if os.name == "nt" else "bin")
 PACKAGES = ("formation", "agents", "plant", "bus", "dashboards", "model")
 
 
-def sh(*cmd: str | Path) -> None:
+def sh(*cmd: str | Path, env: dict[str, str] | None = None) -> None:
     print("+", " ".join(map(str, cmd)), flush=True)
-    subprocess.run([str(c) for c in cmd], cwd=ROOT, check=True)
+    subprocess.run([str(c) for c in cmd], cwd=ROOT, check=True, env=env)
 
 
 def ensure_venv(extras: str = "") -> None:
@@ -39,6 +40,27 @@ def ensure_venv(extras: str = "") -> None:
     sh(BIN / "python", "-m", "compileall", "-q", *PACKAGES)
 
 
+def ensure_compiled() -> None:
+    """The mypyc build of the hot modules, made when due (formation/compiled.py); without a
+    C compiler, or with ``FORMATION_COMPILED=0``, the sources run and a line says so."""
+    if os.environ.get("FORMATION_COMPILED", "").strip() == "0":
+        print("formation: FORMATION_COMPILED=0: no compiled build; the sources run")
+        return
+    sh(BIN / "python", "-m", "formation.compiled", "--if-needed")
+
+
+def stale_build_env() -> dict[str, str]:
+    """The tests' environment: the sources when a compiled build is there but not theirs
+    (a hot source edited since), so no run prints the stale build's notice."""
+    probe = "from formation import compiled; print(compiled.why_rebuild() or '')"
+    why = subprocess.run([str(BIN / "python"), "-c", probe], cwd=ROOT, capture_output=True,
+                         text=True, check=True).stdout.strip()  # fmt: skip
+    if why and why != "no compiled build yet":
+        print(f"formation: {why}: the tests run the sources (python3 dev.py install rebuilds)")
+        return {**os.environ, "FORMATION_COMPILED": "0"}
+    return dict(os.environ)
+
+
 def check() -> None:
     """The static checks CI runs before the tests (configured in pyproject.toml)."""
     sh(BIN / "ruff", "check", ".")
@@ -50,21 +72,23 @@ def main(argv: list[str]) -> int:
     what = argv[0] if argv else "help"
     rest = argv[1:]
     try:
-        if what == "demo":
-            ensure_venv()
-            sh(BIN / "formation", "run", "paper", *rest)
+        if what in ("demo", "install"):
+            ensure_venv("compiled")
+            ensure_compiled()
+            if what == "demo":
+                sh(BIN / "formation", "run", "paper", *rest)
         elif what == "test":
             ensure_venv("test")
             check()
             # Test files run in parallel on up to 4 cores (pytest-xdist); the groups are
             # in tests/conftest.py (a file per group, the distributed runs in one).
             sh(BIN / "python", "-m", "pytest", "-q", "-n", "auto", "--maxprocesses", "4",
-               "--dist", "loadgroup", *rest)  # fmt: skip
+               "--dist", "loadgroup", *rest, env=stale_build_env())  # fmt: skip
         elif what == "check":
             ensure_venv("test")
             check()
         elif what == "compile":
-            ensure_venv("test")  # mypyc comes with mypy, a test extra
+            ensure_venv("compiled")  # mypyc comes with mypy
             sh(BIN / "python", "-m", "formation.compiled", *rest)
         elif what == "bench":
             ensure_venv("test")

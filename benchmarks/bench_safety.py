@@ -431,6 +431,11 @@ def bench_run(repeats: int, duration: float) -> None:
           f"{m['on'] / m['off']:.3f}; runs: off {[round(x, 2) for x in times['off']]}, "
           f"on {[round(x, 2) for x in times['on']]}")  # fmt: skip
     # Where the time goes with it on: the layer's own calls, timed inside one run.
+    from formation import compiled
+
+    if compiled.status().startswith("compiled"):  # a compiled class cannot be wrapped
+        print(f"  (the layer's own calls are timed on the sources: {compiled.ENV}=0)")
+        return
     spent = {"plan": [0.0, 0], "clip_speed": [0.0, 0]}
     originals = {k: getattr(safe_motion.SafeMotion, k) for k in spent}
 

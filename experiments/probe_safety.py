@@ -41,6 +41,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from experiments.scenes import row, table  # noqa: E402
+from formation import compiled  # noqa: E402
 from formation import summary as summary_mod  # noqa: E402
 from formation.inprocess import run_inprocess  # noqa: E402
 from formation.scenario import load  # noqa: E402
@@ -349,6 +350,7 @@ def main(argv: list[str] | None = None) -> int:
     chosen = [every[n] for n in args.cases] if args.cases else list(every.values())
     jobs = [(c, args.controller, args.seed, args.contacts, overrides) for c in chosen]
     if args.trace:
+        compiled.run_sources_instead("--trace wraps RobotAgent.step")
         robot, t0, t1 = args.trace
         with traced(int(robot), t0, t1):
             rows = [run_case(j) for j in jobs]

@@ -1,11 +1,14 @@
-"""The hot modules compiled by mypyc: an opt-in accelerator, never a different result.
+"""The hot modules compiled by mypyc: an accelerator, never a different result.
 
-``python3 dev.py compile`` compiles :data:`HOT_MODULES` (the per-tick code: the motion
-controllers, the agent's step, the world's step, the inboxes, the loops) with mypyc into
-``build/compiled/`` and installs a ``.pth`` hook into the venv, so every Python of the venv
-(the command, the plant and agent processes, sweep workers) loads them instead of the
-sources. The same source runs, as C: measured bit for bit equal, about 1.9x faster in
-process (docs/speed.md). ``python3 dev.py compile --remove`` removes both.
+``python3 dev.py demo`` and ``python3 dev.py install`` build it when it is due (no build,
+or a hot source changed) and the machine can (a C compiler and Python's headers), and say
+in one line when it cannot; ``python3 dev.py compile`` builds it on demand. It compiles
+:data:`HOT_MODULES` (the per-tick code: the motion controllers, the agent's step, the
+world's step, the inboxes, the loops) with mypyc into ``build/compiled/`` and installs a
+``.pth`` hook into the venv, so every Python of the venv (the command, the plant and agent
+processes, sweep workers) loads them instead of the sources. The same source runs, as C:
+measured bit for bit equal, about 3x faster in process (docs/speed.md). ``python3 dev.py
+compile --remove`` removes both.
 
 A build is used only while it is the build of the sources in the checkout: the manifest
 holds each module's SHA-256, and one changed source turns the whole build off (the
@@ -130,24 +133,34 @@ def activate(build: Path = BUILD, root: Path = ROOT, env: Mapping[str, str] | No
         return _notice(f"python (the compiled build could not be used: {exc})", os.environ)
 
 
+def _unusable(manifest: Mapping[str, Any], build: Path, root: Path) -> str | None:
+    """Why the build of ``manifest`` cannot run this checkout's sources, or None."""
+    if manifest.get("python") != sys.implementation.cache_tag:
+        return f"the compiled build is for {manifest.get('python')}"
+    stale = stale_sources(manifest, root)
+    if stale:
+        names = ", ".join(str(source_of(m, Path("."))) for m in stale[:3])
+        more = f" and {len(stale) - 3} more" if len(stale) > 3 else ""
+        return (f"the compiled build is stale: {names}{more} changed; "
+                "rebuild with `python3 dev.py compile`")  # fmt: skip
+    files = [build / e["file"] for e in manifest["modules"].values()]
+    files += [build / f for f in manifest.get("support", {}).values()]
+    if not all(f.is_file() for f in files):
+        return "the compiled build is incomplete; rebuild it"
+    return None
+
+
 def _activate(build: Path, root: Path, env: Mapping[str, str]) -> str:
     manifest = read_manifest(build)
     if manifest is None:
         return _set("python (no compiled build)")
     if env.get(ENV, "").strip() == "0":
         return _set(f"python ({ENV}=0)")
-    if manifest.get("python") != sys.implementation.cache_tag:
-        return _notice(f"python (the compiled build is for {manifest.get('python')})", env)
-    stale = stale_sources(manifest, root)
-    if stale:
-        names = ", ".join(str(source_of(m, Path("."))) for m in stale[:3])
-        more = f" and {len(stale) - 3} more" if len(stale) > 3 else ""
-        return _notice(f"python (the compiled build is stale: {names}{more} changed; "
-                       "rebuild with `python3 dev.py compile`)", env)  # fmt: skip
+    problem = _unusable(manifest, build, root)
+    if problem is not None:
+        return _notice(f"python ({problem})", env)
     files = {m: build / e["file"] for m, e in manifest["modules"].items()}
     support = {m: build / f for m, f in manifest.get("support", {}).items()}
-    if not all(f.is_file() for f in (*files.values(), *support.values())):
-        return _notice("python (the compiled build is incomplete; rebuild it)", env)
     # (by name: the start-up hook's copy of this module has its own class)
     if not any(type(f).__name__ == _CompiledFinder.__name__ for f in sys.meta_path):
         sources = {m: source_of(m, root).resolve() for m in files}
@@ -160,6 +173,17 @@ def status() -> str:
     start-up hook's answer, when the hook ran)."""
     hook = sys.modules.get(HOOK_MODULE)
     return hook._state["status"] if hook is not None else _state["status"]
+
+
+def run_sources_instead(why: str) -> None:
+    """For a tool that wraps a hot class's methods (a compiled class cannot be patched):
+    when this process runs the build, start this same command again on the sources, saying
+    so in one line; returns at once where the sources run."""
+    if not status().startswith("compiled") or os.environ.get(ENV, "").strip() == "0":
+        return
+    sys.stderr.write(f"formation: {why}: running the sources ({ENV}=0)\n")
+    sys.stderr.flush()
+    os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], {**os.environ, ENV: "0"})
 
 
 def _set(text: str) -> str:
@@ -175,7 +199,43 @@ def _notice(text: str, env: Mapping[str, str]) -> str:
     return _set(text)
 
 
-# -- building (dev.py compile) ----------------------------------------------------------------
+# -- building (dev.py compile, and dev.py demo / install when needed) ------------------------
+def why_rebuild(build: Path = BUILD, root: Path = ROOT, site: Path | None = None) -> str | None:
+    """Why ``dev.py`` must build again (no build, another Python, a hot source or the list
+    :data:`HOT_MODULES` changed, a file or the ``.pth`` hook in ``site`` missing), or None while the build is the one of
+    the checkout's sources and hooked."""
+    manifest = read_manifest(build)
+    if manifest is None:
+        return "no compiled build yet"
+    problem = _unusable(manifest, build, root)
+    if problem is not None:
+        return problem.split(";")[0]
+    if sorted(manifest["modules"]) != sorted(HOT_MODULES):
+        return "the list of hot modules changed"
+    hook = None if site is None else site / HOOK_NAME
+    if hook is not None and (not hook.is_file() or hook.read_text() != hook_line()):
+        return f"the start-up hook {hook} is missing"
+    return None
+
+
+def compiler_problem(env: Mapping[str, str] | None = None) -> str | None:
+    """Why mypyc cannot build on this machine (no C compiler, no Python headers, no mypyc),
+    or None. The compiler is the one setuptools would call: ``$CC``, else Python's own."""
+    import shutil
+    import sysconfig
+
+    env = os.environ if env is None else env
+    cc = (env.get("CC") or sysconfig.get_config_var("CC") or "cc").split()[0]
+    if shutil.which(cc) is None:
+        return f"no C compiler ({cc} not found)"
+    header = Path(sysconfig.get_paths()["include"]) / "Python.h"
+    if not header.is_file():
+        return f"no Python headers ({header} is missing: the python3.11-dev package)"
+    if importlib.util.find_spec("mypyc") is None:
+        return "mypyc is not installed (pip install -e '.[compiled]')"
+    return None
+
+
 def build(python: str = sys.executable, out: Path = BUILD, root: Path = ROOT) -> dict[str, Any]:
     """Compile :data:`HOT_MODULES` of ``root`` with mypyc into ``out``; returns the manifest.
 
@@ -250,8 +310,11 @@ def install_hook(site_packages: Path) -> Path:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m formation.compiled [--remove]`` (what ``dev.py compile`` runs): build and
-    hook into this interpreter's site-packages, or remove both."""
+    """``python -m formation.compiled [--remove | --if-needed]`` (what ``dev.py compile``
+    runs): build and hook into this interpreter's site-packages, or remove both; with
+    ``--if-needed`` (``dev.py demo`` and ``install``) build only when :func:`why_rebuild`
+    says so and :func:`compiler_problem` does not forbid it, and never fail: the sources
+    run instead, as the line printed says."""
     import sysconfig
     import time
 
@@ -265,16 +328,30 @@ def main(argv: Sequence[str] | None = None) -> int:
             shutil.rmtree(BUILD)
         print("formation: compiled build removed; the sources run")
         return 0
-    if args:
-        print(f"usage: python -m formation.compiled [--remove] (got {' '.join(args)})",
-              file=sys.stderr)  # fmt: skip
+    if args not in ([], ["--if-needed"]):
+        print(f"usage: python -m formation.compiled [--remove | --if-needed] (got "
+              f"{' '.join(args)})", file=sys.stderr)  # fmt: skip
         return 2
+    if_needed = bool(args)
+    if if_needed:  # dev.py demo / install: a build when one is due and possible, else say so
+        why = why_rebuild(site=site)
+        if why is None:
+            print(f"formation: the compiled build is up to date ({BUILD})")
+            return 0
+        problem = compiler_problem()
+        if problem is not None:
+            print(f"formation: {problem}: the sources run, about 3x slower in process "
+                  "(docs/speed.md)", file=sys.stderr)  # fmt: skip
+            return 0
+        print(f"formation: compiling {len(HOT_MODULES)} hot modules with mypyc ({why}; "
+              "1-2 minutes; FORMATION_COMPILED=0 skips it)", flush=True)  # fmt: skip
     t0 = time.perf_counter()
     try:
         manifest = build()
     except CompiledBuildError as exc:
-        print(f"formation: no compiled build: {exc}", file=sys.stderr)
-        return 1
+        print(f"formation: no compiled build: {exc}" + ("; the sources run" if if_needed else ""),
+              file=sys.stderr)  # fmt: skip
+        return 0 if if_needed else 1
     hook = install_hook(site)
     print(f"formation: {len(manifest['modules'])} modules compiled by mypyc into {BUILD} in "
           f"{time.perf_counter() - t0:.0f} s; hook {hook}")  # fmt: skip

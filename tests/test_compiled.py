@@ -132,3 +132,63 @@ def test_the_hook_line_loads_this_file_and_does_nothing_for_a_checkout_that_is_g
         assert expect in p.stdout
     hook = compiled.install_hook(tmp_path)
     assert hook.name == compiled.HOOK_NAME and hook.read_text() == compiled.hook_line()
+
+
+def test_a_build_is_due_without_one_after_an_edit_and_without_its_hook(
+    fake_build, tmp_path, monkeypatch
+) -> None:
+    root, build = fake_build
+    site = tmp_path / "site"
+    site.mkdir()
+    monkeypatch.setattr(compiled, "HOT_MODULES", (FAKE,))
+    assert compiled.why_rebuild(tmp_path / "none", root) == "no compiled build yet"
+    assert compiled.why_rebuild(build, root, site) == (
+        f"the start-up hook {site / compiled.HOOK_NAME} is missing"
+    )
+    compiled.install_hook(site)
+    monkeypatch.setattr(compiled, "HOT_MODULES", (FAKE, "fakehot_pkg.other"))
+    assert compiled.why_rebuild(build, root, site) == "the list of hot modules changed"
+    monkeypatch.setattr(compiled, "HOT_MODULES", (FAKE,))
+    assert compiled.why_rebuild(build, root, site) is None
+    (root / "fakehot_pkg" / "hot.py").write_text("WHO = 'edited source'\n")
+    assert compiled.why_rebuild(build, root, site) == (
+        "the compiled build is stale: fakehot_pkg/hot.py changed"
+    )
+
+
+def test_a_machine_without_a_c_compiler_is_told_so_not_failed(tmp_path) -> None:
+    assert compiled.compiler_problem({"CC": str(tmp_path / "no-such-cc")}) == (
+        f"no C compiler ({tmp_path / 'no-such-cc'} not found)"
+    )
+    if shutil.which("cc") is not None:
+        assert compiled.compiler_problem({"CC": "cc"}) is None
+
+
+def test_if_needed_runs_the_sources_when_the_machine_cannot_build(tmp_path) -> None:
+    """``dev.py demo``'s build step on a machine without a compiler: one line, exit 0."""
+    code = ("import sys; from formation import compiled; "
+            "compiled.why_rebuild = lambda **kw: 'no compiled build yet'; "
+            "sys.exit(compiled.main(['--if-needed']))")  # fmt: skip
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       cwd=compiled.ROOT, env={"PATH": "/usr/bin:/bin",
+                                               "CC": str(tmp_path / "no-cc")})  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    assert p.stderr.splitlines() == [
+        f"formation: no C compiler ({tmp_path / 'no-cc'} not found): the sources run, "
+        "about 3x slower in process (docs/speed.md)"
+    ]
+
+
+def test_a_tool_that_patches_a_hot_class_starts_again_on_the_sources() -> None:
+    """``run_sources_instead`` re-runs the same command with the build off, in one line."""
+    code = ("import os, sys; from formation import compiled\n"
+            "if os.environ.get(compiled.ENV) != '0': compiled._state['status'] = 'compiled (x)'\n"
+            "compiled.run_sources_instead('wraps a method')\n"
+            "print(compiled.status(), sys.argv[1:])\n")  # fmt: skip
+    p = subprocess.run([sys.executable, "-c", code, "--flag"], capture_output=True, text=True,
+                       cwd=compiled.ROOT, env={"PATH": "/usr/bin:/bin"})  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    assert p.stderr.splitlines() == [
+        "formation: wraps a method: running the sources (FORMATION_COMPILED=0)"
+    ]
+    assert p.stdout.strip() == "python (FORMATION_COMPILED=0) ['--flag']"
