@@ -18,7 +18,7 @@ from scipy import stats
 from formation.sweep.aggregate import aggregate, interval, paired_differences
 from formation.sweep.experiment import ExperimentError, load_experiment
 from formation.sweep.figures import all_figures
-from formation.sweep.metrics import flatten, switch_metrics
+from formation.sweep.metrics import flatten, floor_of, switch_metrics
 from formation.sweep.plan import grid_levels, plan, points, validate
 from formation.sweep.store import Store, write_atomic
 
@@ -165,6 +165,22 @@ def test_interval_is_students_t():
     assert math.isclose(s["std"], np.std(x[:4], ddof=1))
     one = interval([3.0])
     assert one["mean"] == 3.0 and math.isnan(one["ci_low"])
+
+
+def test_the_interval_of_a_metric_that_cannot_be_negative_stops_at_zero():
+    """One fall among small errors: Student's t reaches below 0, an rms cannot."""
+    errors = [0.02, 0.02, 0.03, 0.02, 3.1]
+    low = stats.t.interval(0.95, 4, loc=np.mean(errors), scale=stats.sem(errors))[0]
+    assert low < 0
+    assert interval(errors, floor_of("formation_error_m.rms_steady"))["ci_low"] == 0.0
+    assert interval(errors, floor_of("formation_error_m.rms_steady"))["ci_high"] > 1.0
+    assert math.isclose(interval(errors, floor_of("min_clearance_m"))["ci_low"], low)
+    # aggregate cuts per metric; a paired difference (which may be negative) is not cut
+    frame = pd.DataFrame({"point": 0, "status": "ok", "replicate": range(5),
+                          "formation_error_m.rms_steady": errors,
+                          "min_clearance_m": [-x for x in errors]})  # fmt: skip
+    agg = aggregate(frame, [], ["formation_error_m.rms_steady", "min_clearance_m"])
+    assert agg["ci_low"].tolist()[0] == 0.0 and agg["ci_low"].tolist()[1] < -1.0
 
 
 def _frame():

@@ -3,7 +3,10 @@
 The interval is Student's t for the mean over the point's seeds,
 ``mean +/- t_{0.975, n-1} s / sqrt(n)`` (s the sample standard deviation, ddof = 1): exact
 for normal run-to-run scatter, close for n >= 10 otherwise; with one seed there is no
-interval (NaN). Only finished runs (``status == "ok"``) with a finite value count: a
+interval (NaN). For a metric that cannot be negative (an error, a count, a time:
+:data:`formation.sweep.metrics.NON_NEGATIVE`) it is cut at 0: the mean cannot lie below,
+so the cut interval covers it as often, and a skewed scatter (one fall among small errors)
+no longer reads as a negative rms. Only finished runs (``status == "ok"``) with a finite value count: a
 metric a run does not have (no switch, say) is left out and ``n`` says how many had it.
 
 With ``baseline`` (e.g. ``{"controller.motion": "l1"}``), :func:`paired_differences` gives
@@ -18,8 +21,10 @@ from typing import Any
 
 import numpy as np
 
+from formation.sweep.metrics import floor_of
+
 LEVEL = 0.95
-METHOD = "Student's t interval of the mean over seeds (95 %)"
+METHOD = "Student's t interval of the mean over seeds (95 %), cut at 0 for metrics that cannot be negative"
 _NON_METRICS = {
     "run_id",
     "point",
@@ -37,8 +42,9 @@ _NON_METRICS = {
 }
 
 
-def interval(values) -> dict[str, float]:
-    """n, mean, std and the Student's t 95 % interval of finite ``values``."""
+def interval(values, floor: float = -math.inf) -> dict[str, float]:
+    """n, mean, std and the Student's t 95 % interval of finite ``values``, its low end
+    no lower than ``floor`` (the smallest value the metric can take: :func:`floor_of`)."""
     from scipy import stats
 
     x = np.asarray(values, dtype=float)
@@ -52,7 +58,8 @@ def interval(values) -> dict[str, float]:
         return {"n": 1, "mean": mean, "std": nan, "ci_low": nan, "ci_high": nan}
     std = float(x.std(ddof=1))
     half = float(stats.t.ppf(0.5 + LEVEL / 2, n - 1)) * std / math.sqrt(n)
-    return {"n": n, "mean": mean, "std": std, "ci_low": mean - half, "ci_high": mean + half}
+    return {"n": n, "mean": mean, "std": std, "ci_low": max(mean - half, floor),
+            "ci_high": mean + half}  # fmt: skip
 
 
 def metric_columns(frame, axes: list[str]) -> list[str]:
@@ -82,7 +89,7 @@ def aggregate(frame, axes: list[str], metrics: list[str] | None = None):
         ok = group[group["status"] == "ok"]
         failed = int((group["status"] != "ok").sum())
         for m in metrics:
-            stats = interval(ok[m]) if m in ok else interval([])
+            stats = interval(ok[m], floor_of(m)) if m in ok else interval([])
             rows.append({"point": point, **params, "metric": m, "failed": failed, **stats})
     out = pd.DataFrame(rows)
     return out[["point", *axes, "metric", "n", "failed", "mean", "std", "ci_low", "ci_high"]]

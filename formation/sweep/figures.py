@@ -17,6 +17,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from formation.sweep.aggregate import interval
+from formation.sweep.metrics import floor_of
 
 COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink")
 MAX_LEVELS = 12  # a numeric axis with more distinct values is binned
@@ -113,6 +114,7 @@ def metric_figure(
     one_seed = (not pooled and "point" in ok and ok.groupby("point").size().max() < 2
                 and ok["__x"].nunique() == ok[x_axis].nunique())  # fmt: skip
     what = "one seed: no interval" if one_seed else "mean and 95 % t interval over seeds"
+    what += "" if one_seed or floor_of(metric) == -np.inf else ", cut at 0"
     fig.suptitle(f"{metric} against {x_axis}\n({what}{note})", fontsize=10)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -125,7 +127,7 @@ def _draw_line(ax, runs, metric: str, k: int, n_lines: int, label: str, categori
         return
     points: list[tuple[float, float, float, float]] = []  # x, mean, band low, band high
     for x, group in runs.groupby("__x", sort=True):
-        s = interval(group[metric])
+        s = interval(group[metric], floor_of(metric))
         if s["n"] == 0:
             continue
         points.append((float(x), s["mean"], s["ci_low"], s["ci_high"]))

@@ -53,6 +53,16 @@ KNOWN_METRICS: tuple[str, ...] = (
     ),
 )
 
+# Metrics that cannot be negative: every known one but the clearances (below 0 when bodies
+# overlap). Their intervals are cut at 0 (formation.sweep.aggregate.interval).
+NON_NEGATIVE: frozenset[str] = frozenset(m for m in KNOWN_METRICS if "clearance" not in m)
+
+
+def floor_of(metric: str) -> float:
+    """The smallest value ``metric`` can take: 0 for :data:`NON_NEGATIVE`, else -inf."""
+    return 0.0 if metric in NON_NEGATIVE else -math.inf
+
+
 # Plotted unless an experiment names its own `plots`.
 DEFAULT_PLOTS: tuple[str, ...] = (
     "formation_error_m.rms_steady",
