@@ -24,9 +24,14 @@ BIN = VENV / ("Scripts" if os.name == "nt" else "bin")
 PACKAGES = ("formation", "agents", "plant", "bus", "dashboards", "model")
 
 
+# dev.py says itself what runs (the build step's line): the venv's Pythons (pip, compileall,
+# mypyc) need not each print a stale build's notice (formation/compiled.py).
+QUIET = {**os.environ, "FORMATION_COMPILED_NOTICE": "1"}
+
+
 def sh(*cmd: str | Path, env: dict[str, str] | None = None) -> None:
     print("+", " ".join(map(str, cmd)), flush=True)
-    subprocess.run([str(c) for c in cmd], cwd=ROOT, check=True, env=env)
+    subprocess.run([str(c) for c in cmd], cwd=ROOT, check=True, env=QUIET if env is None else env)
 
 
 def ensure_venv(extras: str = "") -> None:
@@ -44,7 +49,7 @@ def ensure_compiled() -> None:
     """The mypyc build of the hot modules, made when due (formation/compiled.py); without a
     C compiler, or with ``FORMATION_COMPILED=0``, the sources run and a line says so."""
     if os.environ.get("FORMATION_COMPILED", "").strip() == "0":
-        print("formation: FORMATION_COMPILED=0: no compiled build; the sources run")
+        print("formation: FORMATION_COMPILED=0: no build made (runs with it set run the sources)")
         return
     sh(BIN / "python", "-m", "formation.compiled", "--if-needed")
 
@@ -54,11 +59,11 @@ def stale_build_env() -> dict[str, str]:
     (a hot source edited since), so no run prints the stale build's notice."""
     probe = "from formation import compiled; print(compiled.why_rebuild() or '')"
     why = subprocess.run([str(BIN / "python"), "-c", probe], cwd=ROOT, capture_output=True,
-                         text=True, check=True).stdout.strip()  # fmt: skip
+                         text=True, check=True, env=QUIET).stdout.strip()  # fmt: skip
     if why and why != "no compiled build yet":
         print(f"formation: {why}: the tests run the sources (python3 dev.py install rebuilds)")
         return {**os.environ, "FORMATION_COMPILED": "0"}
-    return dict(os.environ)
+    return dict(os.environ)  # a fresh build: the tests run it (CI has none: the sources)
 
 
 def check() -> None:
@@ -72,6 +77,9 @@ def main(argv: list[str]) -> int:
     what = argv[0] if argv else "help"
     rest = argv[1:]
     try:
+        if what == "install" and rest:
+            print(f"dev.py install takes no arguments (got {' '.join(rest)})", file=sys.stderr)
+            return 2
         if what in ("demo", "install"):
             ensure_venv("compiled")
             ensure_compiled()
@@ -88,7 +96,8 @@ def main(argv: list[str]) -> int:
             ensure_venv("test")
             check()
         elif what == "compile":
-            ensure_venv("compiled")  # mypyc comes with mypy
+            if rest != ["--remove"] or not (BIN / "python").exists():
+                ensure_venv("compiled")  # mypyc comes with mypy
             sh(BIN / "python", "-m", "formation.compiled", *rest)
         elif what == "bench":
             ensure_venv("test")

@@ -142,7 +142,7 @@ def _unusable(manifest: Mapping[str, Any], build: Path, root: Path) -> str | Non
         names = ", ".join(str(source_of(m, Path("."))) for m in stale[:3])
         more = f" and {len(stale) - 3} more" if len(stale) > 3 else ""
         return (f"the compiled build is stale: {names}{more} changed; "
-                "rebuild with `python3 dev.py compile`")  # fmt: skip
+                "rebuild with `python3 dev.py install`")  # fmt: skip
     files = [build / e["file"] for e in manifest["modules"].values()]
     files += [build / f for f in manifest.get("support", {}).values()]
     if not all(f.is_file() for f in files):
@@ -216,6 +216,24 @@ def why_rebuild(build: Path = BUILD, root: Path = ROOT, site: Path | None = None
     if hook is not None and (not hook.is_file() or hook.read_text() != hook_line()):
         return f"the start-up hook {hook} is missing"
     return None
+
+
+def refresh_stamps(build: Path = BUILD, root: Path = ROOT) -> int:
+    """Record the size and time of each source that still holds the bytes compiled but was
+    touched since (a checkout, ``touch``), so that start-up compares stamps again instead
+    of hashing it in every Python; returns how many were refreshed."""
+    manifest = read_manifest(build)
+    if manifest is None:
+        return 0
+    refreshed = 0
+    for module, entry in manifest["modules"].items():
+        src = source_of(module, root)
+        if src.is_file() and stamp(src) != entry.get("stamp") and digest(src) == entry["sha256"]:
+            entry["stamp"] = stamp(src)
+            refreshed += 1
+    if refreshed:
+        (build / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
+    return refreshed
 
 
 def compiler_problem(env: Mapping[str, str] | None = None) -> str | None:
@@ -336,15 +354,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     if if_needed:  # dev.py demo / install: a build when one is due and possible, else say so
         why = why_rebuild(site=site)
         if why is None:
+            refresh_stamps()
             print(f"formation: the compiled build is up to date ({BUILD})")
             return 0
         problem = compiler_problem()
         if problem is not None:
-            print(f"formation: {problem}: the sources run, about 3x slower in process "
+            print(f"formation: {problem}: the sources run, 2-3x slower in process "
                   "(docs/speed.md)", file=sys.stderr)  # fmt: skip
             return 0
         print(f"formation: compiling {len(HOT_MODULES)} hot modules with mypyc ({why}; "
-              "1-2 minutes; FORMATION_COMPILED=0 skips it)", flush=True)  # fmt: skip
+              "1.5-2.5 minutes; FORMATION_COMPILED=0 skips it)", flush=True)  # fmt: skip
     t0 = time.perf_counter()
     try:
         manifest = build()

@@ -15,6 +15,8 @@ import pytest
 from formation import compiled
 
 FAKE = "fakehot_pkg.hot"  # a module name no other test imports
+# A child Python of this venv, its build's notice silenced (a stale build would add a line)
+QUIET = {"PATH": "/usr/bin:/bin", "FORMATION_COMPILED_NOTICE": "1"}
 
 
 @pytest.fixture
@@ -170,25 +172,37 @@ def test_if_needed_runs_the_sources_when_the_machine_cannot_build(tmp_path) -> N
             "compiled.why_rebuild = lambda **kw: 'no compiled build yet'; "
             "sys.exit(compiled.main(['--if-needed']))")  # fmt: skip
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                       cwd=compiled.ROOT, env={"PATH": "/usr/bin:/bin",
-                                               "CC": str(tmp_path / "no-cc")})  # fmt: skip
+                       cwd=compiled.ROOT, env={**QUIET, "CC": str(tmp_path / "no-cc")})  # fmt: skip
     assert p.returncode == 0, p.stderr
     assert p.stderr.splitlines() == [
         f"formation: no C compiler ({tmp_path / 'no-cc'} not found): the sources run, "
-        "about 3x slower in process (docs/speed.md)"
+        "2-3x slower in process (docs/speed.md)"
     ]
 
 
 def test_a_tool_that_patches_a_hot_class_starts_again_on_the_sources() -> None:
     """``run_sources_instead`` re-runs the same command with the build off, in one line."""
     code = ("import os, sys; from formation import compiled\n"
-            "if os.environ.get(compiled.ENV) != '0': compiled._state['status'] = 'compiled (x)'\n"
+            "if os.environ.get(compiled.ENV) != '0': compiled.status = lambda: 'compiled (x)'\n"
             "compiled.run_sources_instead('wraps a method')\n"
-            "print(compiled.status(), sys.argv[1:])\n")  # fmt: skip
+            "print(os.environ[compiled.ENV], sys.argv[1:])\n")  # fmt: skip
     p = subprocess.run([sys.executable, "-c", code, "--flag"], capture_output=True, text=True,
-                       cwd=compiled.ROOT, env={"PATH": "/usr/bin:/bin"})  # fmt: skip
+                       cwd=compiled.ROOT, env=QUIET)  # fmt: skip
     assert p.returncode == 0, p.stderr
     assert p.stderr.splitlines() == [
         "formation: wraps a method: running the sources (FORMATION_COMPILED=0)"
     ]
-    assert p.stdout.strip() == "python (FORMATION_COMPILED=0) ['--flag']"
+    assert p.stdout.strip() == "0 ['--flag']"
+
+
+def test_a_touched_source_with_the_compiled_bytes_gets_its_stamp_back(fake_build) -> None:
+    root, build = fake_build
+    src = root / "fakehot_pkg" / "hot.py"
+    os.utime(src, ns=(7, 7))  # a checkout: the same bytes, a new time (hashed at start-up)
+    assert compiled.refresh_stamps(build, root) == 1
+    entry = compiled.read_manifest(build)["modules"][FAKE]
+    assert entry["stamp"] == compiled.stamp(src)
+    assert compiled.refresh_stamps(build, root) == 0
+    src.write_text("WHO = 'edited'\n")  # other bytes: stale, and no stamp is taken for it
+    assert compiled.refresh_stamps(build, root) == 0
+    assert compiled.stale_sources(compiled.read_manifest(build), root) == [FAKE]

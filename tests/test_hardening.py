@@ -180,7 +180,9 @@ def test_killing_the_launcher_leaves_no_process_of_the_run(tmp_path):
         _wait(lambda: len(_processes_of(f"--run-id {marker}")) >= 5, 120, "the run's processes")
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(10)
-        _wait(lambda: not _processes_of(f"--run-id {marker}"), 20, "the children to exit")
+        # a bound (polled): four processes closing their Zenoh sessions on 2 loaded cores took
+        # more than 20 s once in a full parallel test run
+        _wait(lambda: not _processes_of(f"--run-id {marker}"), 60, "the children to exit")
     finally:
         for pid in _processes_of(f"--run-id {marker}"):
             os.kill(pid, signal.SIGKILL)
