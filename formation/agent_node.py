@@ -12,6 +12,7 @@ from bus import keys
 from bus.endpoint import Fifo
 from bus.messages import SensorReading, encode
 from bus.session import publisher, wait_matched
+from formation import compiled
 from formation.journal import Journal
 from formation.loop import (
     AgentLoop,
@@ -302,4 +303,5 @@ class AgentProcess:
     def _report(self) -> AgentReport:
         rep = self.loop.report(**self._more_counters())
         rep.receive = self.node.receive_stats()
+        rep.code = compiled.status()
         return rep

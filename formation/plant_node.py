@@ -10,6 +10,7 @@ import time
 from bus import keys
 from bus.messages import ControlKind, SensorReading, encode
 from bus.session import publisher, wait_matched
+from formation import compiled
 from formation.loop import (
     Membership,
     PlantLoop,
@@ -278,4 +279,5 @@ class PlantProcess:
     def _report(self, wall: float) -> PlantReport:
         rep = self.loop.report(self.membership.log, wall, self.misses)
         rep.receive = self.node.receive_stats()
+        rep.code = compiled.status()
         return rep

@@ -75,6 +75,7 @@ class PlantReport:
     motion: dict[str, list[float]] = field(default_factory=dict)  # per robot: tilt, torque
     receive: dict[str, dict] = field(default_factory=dict)  # per subscription: counters
     telemetry_sent: dict = field(default_factory=dict)
+    code: str = ""  # what the process ran (formation.compiled.status); "" in process
     role: str = "plant"
 
     def to_json(self) -> str:
@@ -93,7 +94,7 @@ class PlantReport:
             "deadline_misses": {str(k): v for k, v in self.deadline_misses.items()},
             "membership": self.membership, "firmware_takeovers": self.firmware_takeovers,
             "fault_seed": self.fault_seed, "motion": self.motion, "receive": self.receive,
-            "telemetry_sent": self.telemetry_sent,
+            "telemetry_sent": self.telemetry_sent, "code": self.code,
         })  # fmt: skip
 
     @classmethod
@@ -143,6 +144,7 @@ class PlantReport:
             motion=_motion(d.get("motion", {}), n_agents, w),
             receive=_receive(d.get("receive", {}), w),
             telemetry_sent=_stream_counts(d.get("telemetry_sent", {}), w),
+            code=_code(d, w),
         )
 
 
@@ -160,6 +162,7 @@ class AgentReport:
     counters: dict[str, int]
     receive: dict[str, dict] = field(default_factory=dict)
     telemetry_sent: dict = field(default_factory=dict)
+    code: str = ""  # what the process ran (formation.compiled.status); "" in process
 
     @property
     def role(self) -> str:
@@ -172,7 +175,7 @@ class AgentReport:
             "samples": [sample_row(s) for s in self.samples],
             "switches": [list(s) for s in self.switches], "links": self.links,
             "delays": self.delays, "counters": self.counters, "receive": self.receive,
-            "telemetry_sent": self.telemetry_sent,
+            "telemetry_sent": self.telemetry_sent, "code": self.code,
         })  # fmt: skip
 
     @classmethod
@@ -209,7 +212,16 @@ class AgentReport:
             counters=counters,
             receive=_receive(d.get("receive", {}), w),
             telemetry_sent=_stream_counts(d.get("telemetry_sent", {}), w),
+            code=_code(d, w),
         )
+
+
+def _code(d: dict, where: str) -> str:
+    """What the process ran (``formation.compiled.status``); "" from a report without it."""
+    code = d.get("code", "")
+    if not isinstance(code, str):
+        raise ReportError(f"{where}: code must be a string")
+    return code
 
 
 def sample_row(s: AgentSample) -> list:

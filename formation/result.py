@@ -61,6 +61,13 @@ def interruption_of(exc: BaseException) -> Interruption | None:
     return found if isinstance(found, Interruption) else None
 
 
+def _codes(plant: PlantReport, agents: list[AgentReport]) -> dict[str, str]:
+    """What each process ran, by role, where its report said (not in process)."""
+    codes = {"plant": plant.code} if plant.code else {}
+    codes.update({r.role: r.code for r in agents if r.code})
+    return codes
+
+
 def assemble(scenario: Scenario, plant: PlantReport, agents: list[AgentReport],
              wall: float) -> RunResult:  # fmt: skip
     """The run's result from the plant's report and every agent incarnation's."""
@@ -90,6 +97,8 @@ def assemble(scenario: Scenario, plant: PlantReport, agents: list[AgentReport],
                    "tilt_max_rad_all": max(plant.motion.get("tilt_max_rad", [0.0])),
                    "torque_rms_nm_mean": float(np.mean(plant.motion.get("torque_rms_nm", [0.0])))},
         "telemetry_sent": {"plant": plant.telemetry_sent, **_sent_by_role(agents)},
+        # what each process ran, where it said (a report of another process than this one)
+        "codes": _codes(plant, agents),
     }  # fmt: skip
     return RunResult(
         history=hist,

@@ -151,7 +151,7 @@ def build(
         "control_period_s": scenario.control_period,
         "formation_period_s": scenario.formation_period,
         "wall_time_s": result.wall_time,
-        "code": compiled.status(),  # the sources, or the mypyc build of them (same results)
+        "code": run_code(result.extra.get("codes", {})),  # the sources or their mypyc build
         "real_time_factor": result.sim_time / result.wall_time if result.wall_time > 0 else None,
         "formation_error_m": error_stats(h["t"], e, scenario.steady_window),
         "steady_window_s": scenario.steady_window,  # rms_steady's window
@@ -190,6 +190,16 @@ def build(
     summary.update(result.extra)
     summary["commands_not_applied"] = commands_not_applied(summary)  # a sweep's metric
     return summary
+
+
+def run_code(codes: dict[str, str]) -> str:
+    """What ran: this process's :func:`formation.compiled.status`, or, when a process of the
+    run reported other code (``codes``: role -> status), ``mixed: ...`` naming them."""
+    here = compiled.status()
+    others = {role: c for role, c in codes.items() if c != here}
+    if not others:
+        return here
+    return f"mixed: {here} here; " + "; ".join(f"{r}: {c}" for r, c in sorted(others.items()))
 
 
 def commands_not_applied(summary: dict) -> int:

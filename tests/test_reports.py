@@ -69,6 +69,8 @@ DEFECTS = [
     ("plant", {"samples": [[0, 0.0, [[0, 0]], [0], [0]]]}, "shape"),
     ("plant", {"final_states": "none"}, "final_states must be"),
     ("plant", {"telemetry_sent": {"plant": {"rows": 3}}}, "telemetry_sent must be"),
+    ("plant", {"code": 1}, "code must be a string"),
+    ("agent", {"code": ["compiled"]}, "code must be a string"),
 ]
 
 
@@ -105,3 +107,22 @@ def test_an_agent_whose_tick_raised_is_named_with_the_exception_in_the_summary()
     text = summary_mod.text(s)
     assert "ERROR agent 1 (life 0): a tick raised and the agent stopped: AttributeError" in text
     assert "ERROR agent 0" not in text
+
+
+def test_the_summary_names_processes_that_ran_other_code_than_the_launcher(texts) -> None:
+    """A run whose processes did not all run what the launcher runs (another venv, a
+    container, a stale build) says so instead of claiming the launcher's code for all."""
+    from formation import compiled
+    from formation.summary import run_code
+
+    here = compiled.status()
+    plant = parse_report(texts["plant"], 3)
+    assert plant.code == ""  # in process: no code of its own
+    plant.code = "python (FORMATION_COMPILED=0)"
+    assert PlantReport.from_json(plant.to_json(), 3).code == plant.code
+    assert run_code({}) == here and run_code({"plant": here, "agent/0": here}) == here
+    other = "other (x)"
+    assert run_code({"plant": here, "agent/1": other}) == f"mixed: {here} here; agent/1: {other}"
+    d = json.loads(texts["agent"])
+    del d["code"]  # a report of a process from before the field: nothing claimed
+    assert parse_report(json.dumps(d), 3).code == ""
