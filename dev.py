@@ -58,8 +58,10 @@ def stale_build_env() -> dict[str, str]:
     """The tests' environment: the sources when a compiled build is there but not theirs
     (a hot source edited since), so no run prints the stale build's notice."""
     probe = "from formation import compiled; print(compiled.why_rebuild() or '')"
-    why = subprocess.run([str(BIN / "python"), "-c", probe], cwd=ROOT, capture_output=True,
-                         text=True, check=True, env=QUIET).stdout.strip()  # fmt: skip
+    out = subprocess.run([str(BIN / "python"), "-c", probe], cwd=ROOT, capture_output=True,
+                         text=True, env=QUIET)  # fmt: skip
+    last = (out.stderr.strip().splitlines() or ["no output"])[-1]
+    why = out.stdout.strip() if out.returncode == 0 else f"the build could not be checked: {last}"
     if why and why != "no compiled build yet":
         print(f"formation: {why}: the tests run the sources (python3 dev.py install rebuilds)")
         return {**os.environ, "FORMATION_COMPILED": "0"}

@@ -1,4 +1,4 @@
-"""Classes kept as Python classes in the opt-in compiled build (:mod:`formation.compiled`).
+"""Classes kept as Python classes in the compiled build (:mod:`formation.compiled`).
 
 mypyc makes a class "native": its attributes hold exactly their declared types, checked on
 every assignment. A parameter set whose constructor takes more than its fields' types (a

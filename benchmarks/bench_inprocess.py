@@ -105,9 +105,12 @@ print(json.dumps({k: v / sc.ticks / 1e3 for k, v in acc.items()}))
 """
 
 
-def _run(code: str, root: str, *args: str) -> dict:
-    """``code`` in a fresh interpreter importing the checkout at ``root`` (its argv[1])."""
+def _run(code: str, root: str, *args: str, sources: bool = False) -> dict:
+    """``code`` in a fresh interpreter importing the checkout at ``root`` (its argv[1]);
+    ``sources``: with the compiled build off (a compiled class cannot be wrapped)."""
     env = {**os.environ, "PYTHONPATH": str(Path(root).resolve())}
+    if sources:
+        env["FORMATION_COMPILED"] = "0"
     # In ``root``: ``python -c`` puts the working directory first on sys.path, ahead of
     # PYTHONPATH, so run from elsewhere every root would import the caller's checkout.
     out = subprocess.run([sys.executable, "-c", code, root, *args], capture_output=True,
@@ -134,14 +137,17 @@ def main() -> int:
     rates: dict[tuple, list[dict]] = {}
     for _ in range(max(1, args.repeat)):
         for r in roots if args.parts_s > 0 else ():
-            parts[r].append(_run(PARTS, r, f"{args.parts_s:g}", *args.parts.split(":"), str(SWARM)))
+            parts[r].append(_run(PARTS, r, f"{args.parts_s:g}", *args.parts.split(":"),
+                                 str(SWARM), sources=True))  # fmt: skip
         for case in cases:
             for r in roots:
                 rates.setdefault((case, r), []).append(_run(RATE, r, *case, str(SWARM)))
     print(f"1-min load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (at the end)")
     if args.parts_s > 0:
         ctrl, name = args.parts.split(":")
-        print(f"CPU us per tick, {name}, controller {ctrl}, {args.parts_s:g} s (medians):")
+        print(f"CPU us per tick, {name}, controller {ctrl}, {args.parts_s:g} s (medians; the "
+              "sources: the stages are timed by wrapping methods, which a compiled class "
+              "refuses):")  # fmt: skip
         print(f"  {'stage':16s}" + "".join(f"{Path(r).name[-14:]:>16s}" for r in roots))
         for k in parts[roots[0]][0]:
             row = (statistics.median(p[k] for p in parts[r]) for r in roots)

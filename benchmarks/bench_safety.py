@@ -434,7 +434,8 @@ def bench_run(repeats: int, duration: float) -> None:
     from formation import compiled
 
     if compiled.status().startswith("compiled"):  # a compiled class cannot be wrapped
-        print(f"  (the layer's own calls are timed on the sources: {compiled.ENV}=0)")
+        print(f"  the layer's own calls: not timed (a compiled class cannot be wrapped; run with "
+              f"{compiled.ENV}=0)")  # fmt: skip
         return
     spent = {"plan": [0.0, 0], "clip_speed": [0.0, 0]}
     originals = {k: getattr(safe_motion.SafeMotion, k) for k in spent}

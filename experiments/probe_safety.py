@@ -350,7 +350,11 @@ def main(argv: list[str] | None = None) -> int:
     chosen = [every[n] for n in args.cases] if args.cases else list(every.values())
     jobs = [(c, args.controller, args.seed, args.contacts, overrides) for c in chosen]
     if args.trace:
-        compiled.run_sources_instead("--trace wraps RobotAgent.step")
+        if argv is not None and compiled.status().startswith("compiled"):  # called from code
+            print(f"--trace wraps RobotAgent.step, which the compiled build does not allow: "
+                  f"run with {compiled.ENV}=0", file=sys.stderr)  # fmt: skip
+            return 2
+        compiled.run_sources_instead("--trace wraps RobotAgent.step")  # this command, again
         robot, t0, t1 = args.trace
         with traced(int(robot), t0, t1):
             rows = [run_case(j) for j in jobs]

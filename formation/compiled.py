@@ -116,12 +116,32 @@ class _CompiledFinder:
         return importlib.util.spec_from_file_location(fullname, file)
 
 
+class UnreadableManifestError(ValueError):
+    """A manifest that is not the one a build writes (cut short, edited by hand)."""
+
+
 def read_manifest(build: Path = BUILD) -> dict[str, Any] | None:
-    """The build's manifest, or None when there is no build."""
+    """The build's manifest, or None when there is no build; :class:`UnreadableManifestError`
+    when it is not one a build wrote."""
     try:
-        return json.loads((build / MANIFEST).read_text())
+        manifest = json.loads((build / MANIFEST).read_text())
     except FileNotFoundError:
         return None
+    except (OSError, ValueError) as exc:
+        raise UnreadableManifestError(f"its manifest is unreadable ({exc})") from None
+    modules = manifest.get("modules") if isinstance(manifest, dict) else None
+    if not (isinstance(modules, dict)
+            and all(isinstance(e, dict) and isinstance(e.get("sha256"), str)
+                    and isinstance(e.get("file"), str) for e in modules.values())):  # fmt: skip
+        raise UnreadableManifestError("its manifest is not a build's")
+    return manifest
+
+
+def _write_manifest(build: Path, manifest: Mapping[str, Any]) -> None:
+    """Written whole or not at all: a cut write would leave every Python a broken build."""
+    tmp = build / f".{MANIFEST}.tmp"
+    tmp.write_text(json.dumps(manifest, indent=1) + "\n")
+    os.replace(tmp, build / MANIFEST)
 
 
 def activate(build: Path = BUILD, root: Path = ROOT, env: Mapping[str, str] | None = None) -> str:
@@ -143,6 +163,9 @@ def _unusable(manifest: Mapping[str, Any], build: Path, root: Path) -> str | Non
         more = f" and {len(stale) - 3} more" if len(stale) > 3 else ""
         return (f"the compiled build is stale: {names}{more} changed; "
                 "rebuild with `python3 dev.py install`")  # fmt: skip
+    if sorted(manifest["modules"]) != sorted(HOT_MODULES):
+        return ("the compiled build is of another list of hot modules; rebuild with "
+                "`python3 dev.py install`")  # fmt: skip
     files = [build / e["file"] for e in manifest["modules"].values()]
     files += [build / f for f in manifest.get("support", {}).values()]
     if not all(f.is_file() for f in files):
@@ -151,7 +174,10 @@ def _unusable(manifest: Mapping[str, Any], build: Path, root: Path) -> str | Non
 
 
 def _activate(build: Path, root: Path, env: Mapping[str, str]) -> str:
-    manifest = read_manifest(build)
+    try:
+        manifest = read_manifest(build)
+    except UnreadableManifestError as exc:
+        return _notice(f"python (the compiled build is not usable: {exc})", env)
     if manifest is None:
         return _set("python (no compiled build)")
     if env.get(ENV, "").strip() == "0":
@@ -175,15 +201,19 @@ def status() -> str:
     return hook._state["status"] if hook is not None else _state["status"]
 
 
-def run_sources_instead(why: str) -> None:
+def run_sources_instead(why: str, argv: Sequence[str] | None = None) -> None:
     """For a tool that wraps a hot class's methods (a compiled class cannot be patched):
-    when this process runs the build, start this same command again on the sources, saying
-    so in one line; returns at once where the sources run."""
+    when this process runs the build, start the command again on the sources, saying so in
+    one line; returns at once where the sources run. ``argv``: the command (default: this
+    process's own); a tool's ``main(argv)`` called from other code must not pass None, or
+    the caller's whole process would be replaced."""
     if not status().startswith("compiled") or os.environ.get(ENV, "").strip() == "0":
         return
+    command = [sys.executable, *sys.orig_argv[1:]] if argv is None else list(argv)
+    sys.stdout.flush()
     sys.stderr.write(f"formation: {why}: running the sources ({ENV}=0)\n")
     sys.stderr.flush()
-    os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], {**os.environ, ENV: "0"})
+    os.execve(sys.executable, command, {**os.environ, ENV: "0"})
 
 
 def _set(text: str) -> str:
@@ -200,29 +230,31 @@ def _notice(text: str, env: Mapping[str, str]) -> str:
 
 
 # -- building (dev.py compile, and dev.py demo / install when needed) ------------------------
-def why_rebuild(build: Path = BUILD, root: Path = ROOT, site: Path | None = None) -> str | None:
-    """Why ``dev.py`` must build again (no build, another Python, a hot source or the list
-    :data:`HOT_MODULES` changed, a file or the ``.pth`` hook in ``site`` missing), or None while the build is the one of
-    the checkout's sources and hooked."""
-    manifest = read_manifest(build)
+def why_rebuild(build: Path = BUILD, root: Path = ROOT) -> str | None:
+    """Why ``dev.py`` must build again (no build, an unreadable one, another Python, a hot
+    source or the list :data:`HOT_MODULES` changed, a file missing), or None while the
+    build is the one of the checkout's sources."""
+    try:
+        manifest = read_manifest(build)
+    except UnreadableManifestError as exc:
+        return f"the compiled build is not usable: {exc}"
     if manifest is None:
         return "no compiled build yet"
     problem = _unusable(manifest, build, root)
-    if problem is not None:
-        return problem.split(";")[0]
-    if sorted(manifest["modules"]) != sorted(HOT_MODULES):
-        return "the list of hot modules changed"
-    hook = None if site is None else site / HOOK_NAME
-    if hook is not None and (not hook.is_file() or hook.read_text() != hook_line()):
-        return f"the start-up hook {hook} is missing"
-    return None
+    return None if problem is None else problem.split(";")[0]
+
+
+def hook_is_current(site: Path) -> bool:
+    """Whether ``site`` holds this checkout's ``.pth`` hook, as :func:`hook_line` writes it."""
+    hook = site / HOOK_NAME
+    return hook.is_file() and hook.read_text() == hook_line()
 
 
 def refresh_stamps(build: Path = BUILD, root: Path = ROOT) -> int:
     """Record the size and time of each source that still holds the bytes compiled but was
     touched since (a checkout, ``touch``), so that start-up compares stamps again instead
     of hashing it in every Python; returns how many were refreshed."""
-    manifest = read_manifest(build)
+    manifest = read_manifest(build)  # (called once why_rebuild found it readable)
     if manifest is None:
         return 0
     refreshed = 0
@@ -232,18 +264,20 @@ def refresh_stamps(build: Path = BUILD, root: Path = ROOT) -> int:
             entry["stamp"] = stamp(src)
             refreshed += 1
     if refreshed:
-        (build / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
+        _write_manifest(build, manifest)
     return refreshed
 
 
 def compiler_problem(env: Mapping[str, str] | None = None) -> str | None:
     """Why mypyc cannot build on this machine (no C compiler, no Python headers, no mypyc),
     or None. The compiler is the one setuptools would call: ``$CC``, else Python's own."""
+    import shlex
     import shutil
     import sysconfig
 
     env = os.environ if env is None else env
-    cc = (env.get("CC") or sysconfig.get_config_var("CC") or "cc").split()[0]
+    words = shlex.split(env.get("CC", "")) or shlex.split(sysconfig.get_config_var("CC") or "cc")
+    cc = words[0]
     if shutil.which(cc) is None:
         return f"no C compiler ({cc} not found)"
     header = Path(sysconfig.get_paths()["include"]) / "Python.h"
@@ -259,7 +293,8 @@ def build(python: str = sys.executable, out: Path = BUILD, root: Path = ROOT) ->
 
     The sources are copied to a temporary folder and compiled there (mypyc writes its
     extensions next to the sources), so the checkout keeps no extension that would shadow
-    its own sources."""
+    its own sources. The new build is put together next to ``out`` and swapped in whole:
+    a run that started on the old one finds its files until the swap."""
     import shutil  # the build's imports: not at start-up, where the hook imports this module
     import subprocess
     import tempfile
@@ -276,9 +311,10 @@ def build(python: str = sys.executable, out: Path = BUILD, root: Path = ROOT) ->
             errors = [ln for ln in proc.stdout.splitlines() if ": error:" in ln]
             why = "; ".join(errors[:3]) or (proc.stderr.strip().splitlines() or ["no output"])[-1]
             raise CompiledBuildError(f"mypyc failed: {why}")
-        if out.exists():
-            shutil.rmtree(out)
-        out.mkdir(parents=True)
+        staging = out.with_name(out.name + ".new")
+        if staging.exists():
+            shutil.rmtree(staging)
+        staging.mkdir(parents=True)
         modules: dict[str, Any] = {}
         suffix = importlib.machinery.EXTENSION_SUFFIXES[0]
         for m in HOT_MODULES:
@@ -286,21 +322,28 @@ def build(python: str = sys.executable, out: Path = BUILD, root: Path = ROOT) ->
             ext = work / f"{rel}{suffix}"
             if not ext.is_file():
                 raise CompiledBuildError(f"mypyc wrote no extension for {m} ({ext.name})")
-            dest = out / f"{rel}{suffix}"
+            dest = staging / f"{rel}{suffix}"
             dest.parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(ext, dest)
             # The bytes compiled (the copy's); the checkout's size and time only if it still
             # holds them (a source edited during the build must read as stale).
             compiled_sha, src = digest(source_of(m, work)), source_of(m, root)
-            modules[m] = {"file": str(dest.relative_to(out)), "sha256": compiled_sha}
+            modules[m] = {"file": str(dest.relative_to(staging)), "sha256": compiled_sha}
             if digest(src) == compiled_sha:
                 modules[m]["stamp"] = stamp(src)
         support = {}  # the build's shared runtime: one top-level module the others import
         for ext in work.glob(f"*__mypyc{suffix}"):
-            shutil.copy2(ext, out / ext.name)
+            shutil.copy2(ext, staging / ext.name)
             support[ext.name[: -len(suffix)]] = ext.name
     manifest = {"python": sys.implementation.cache_tag, "modules": modules, "support": support}
-    (out / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
+    _write_manifest(staging, manifest)
+    old = out.with_name(out.name + ".old")
+    if old.exists():
+        shutil.rmtree(old)
+    if out.exists():
+        os.replace(out, old)
+    os.replace(staging, out)
+    shutil.rmtree(old, ignore_errors=True)
     return manifest
 
 
@@ -327,6 +370,36 @@ def install_hook(site_packages: Path) -> Path:
     return path
 
 
+def _build_if_needed(site: Path) -> int:
+    """``--if-needed``: build when :func:`why_rebuild` says so and :func:`compiler_problem`
+    allows, hook a fresh build that is not hooked, say in one line what runs."""
+    import time
+
+    why = why_rebuild()
+    if why is None:
+        refresh_stamps()
+        hooked = "" if hook_is_current(site) else f"; hooked into {install_hook(site)}"
+        print(f"formation: the compiled build is up to date ({BUILD}){hooked}")
+        return 0
+    problem = compiler_problem()
+    if problem is not None:
+        print(f"formation: {problem}: the sources run, 2-3x slower in process (docs/speed.md)",
+              file=sys.stderr)  # fmt: skip
+        return 0
+    print(f"formation: compiling {len(HOT_MODULES)} hot modules with mypyc ({why}; "
+          "1.5-2.5 minutes; FORMATION_COMPILED=0 skips it)", flush=True)  # fmt: skip
+    t0 = time.perf_counter()
+    try:
+        manifest = build()
+    except CompiledBuildError as exc:
+        print(f"formation: no compiled build: {exc}; the sources run", file=sys.stderr)
+        return 0
+    hook = install_hook(site)
+    print(f"formation: {len(manifest['modules'])} modules compiled by mypyc into {BUILD} in "
+          f"{time.perf_counter() - t0:.0f} s; hook {hook}")  # fmt: skip
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m formation.compiled [--remove | --if-needed]`` (what ``dev.py compile``
     runs): build and hook into this interpreter's site-packages, or remove both; with
@@ -350,27 +423,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"usage: python -m formation.compiled [--remove | --if-needed] (got "
               f"{' '.join(args)})", file=sys.stderr)  # fmt: skip
         return 2
-    if_needed = bool(args)
-    if if_needed:  # dev.py demo / install: a build when one is due and possible, else say so
-        why = why_rebuild(site=site)
-        if why is None:
-            refresh_stamps()
-            print(f"formation: the compiled build is up to date ({BUILD})")
+    if args:  # dev.py demo / install: never fails them, the sources run instead
+        try:
+            return _build_if_needed(site)
+        except Exception as exc:  # a disk, permission or build error: one line
+            print(f"formation: no compiled build ({type(exc).__name__}: {exc}); the sources run",
+                  file=sys.stderr)  # fmt: skip
             return 0
-        problem = compiler_problem()
-        if problem is not None:
-            print(f"formation: {problem}: the sources run, 2-3x slower in process "
-                  "(docs/speed.md)", file=sys.stderr)  # fmt: skip
-            return 0
-        print(f"formation: compiling {len(HOT_MODULES)} hot modules with mypyc ({why}; "
-              "1.5-2.5 minutes; FORMATION_COMPILED=0 skips it)", flush=True)  # fmt: skip
     t0 = time.perf_counter()
     try:
         manifest = build()
     except CompiledBuildError as exc:
-        print(f"formation: no compiled build: {exc}" + ("; the sources run" if if_needed else ""),
-              file=sys.stderr)  # fmt: skip
-        return 0 if if_needed else 1
+        print(f"formation: no compiled build: {exc}", file=sys.stderr)
+        return 1
     hook = install_hook(site)
     print(f"formation: {len(manifest['modules'])} modules compiled by mypyc into {BUILD} in "
           f"{time.perf_counter() - t0:.0f} s; hook {hook}")  # fmt: skip

@@ -64,7 +64,9 @@ def interruption_of(exc: BaseException) -> Interruption | None:
 def _codes(plant: PlantReport, agents: list[AgentReport]) -> dict[str, str]:
     """What each process ran, by role, where its report said (not in process)."""
     codes = {"plant": plant.code} if plant.code else {}
-    codes.update({r.role: r.code for r in agents if r.code})
+    # a restarted agent's lives each (a new process each: it may run other code)
+    codes.update({r.role if r.incarnation == 0 else f"{r.role}#{r.incarnation}": r.code
+                  for r in agents if r.code})  # fmt: skip
     return codes
 
 

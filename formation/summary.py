@@ -196,10 +196,17 @@ def run_code(codes: dict[str, str]) -> str:
     """What ran: this process's :func:`formation.compiled.status`, or, when a process of the
     run reported other code (``codes``: role -> status), ``mixed: ...`` naming them."""
     here = compiled.status()
-    others = {role: c for role, c in codes.items() if c != here}
+    kind = here.split(" ", 1)[0]  # "compiled" or "python": the reason in brackets may differ
+    others = {role: c for role, c in codes.items() if c.split(" ", 1)[0] != kind}
     if not others:
         return here
     return f"mixed: {here} here; " + "; ".join(f"{r}: {c}" for r, c in sorted(others.items()))
+
+
+def _code_words(code: str) -> str:
+    if code.startswith("mixed"):
+        return ", mixed code (the sources and the compiled build: see codes)"
+    return ", compiled code" if code.startswith("compiled") else ""
 
 
 def commands_not_applied(summary: dict) -> int:
@@ -340,7 +347,7 @@ def text(summary: dict) -> str:
         f"{summary['scenario']}: {_count(summary['agents'], 'robot')}, {summary['controller']}, "
         f"{summary['mode']}{'/' + summary['clock'] if summary.get('clock') else ''}"
         f"{', secure' if (summary.get('processes') or {}).get('secure') else ''}, seed {summary['seed']}"
-        + (", compiled code" if str(summary.get("code", "")).startswith("compiled") else ""),
+        + _code_words(str(summary.get("code", ""))),
         _time_line(summary),
         _error_line(summary, window),
         f"  collisions {summary['collisions']}, stalls {len(summary.get('stalls', ()))}"

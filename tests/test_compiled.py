@@ -1,4 +1,4 @@
-"""The opt-in mypyc build: used only while it is the build of the checkout's sources."""
+"""The mypyc build of the hot modules: used only while it is the build of the checkout's sources."""
 
 from __future__ import annotations
 
@@ -37,6 +37,7 @@ def fake_build(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     }  # fmt: skip
     (build / compiled.MANIFEST).write_text(json.dumps(manifest))
     monkeypatch.syspath_prepend(str(root))
+    monkeypatch.setattr(compiled, "HOT_MODULES", (FAKE,))  # the list the build was made of
     # this process's own build, if the venv has one, is set aside: the test has its own
     others = [f for f in sys.meta_path if type(f).__name__ != "_CompiledFinder"]
     monkeypatch.setattr(sys, "meta_path", others)
@@ -136,40 +137,58 @@ def test_the_hook_line_loads_this_file_and_does_nothing_for_a_checkout_that_is_g
     assert hook.name == compiled.HOOK_NAME and hook.read_text() == compiled.hook_line()
 
 
-def test_a_build_is_due_without_one_after_an_edit_and_without_its_hook(
+def test_a_build_is_due_without_one_after_an_edit_or_another_list_of_modules(
     fake_build, tmp_path, monkeypatch
 ) -> None:
     root, build = fake_build
-    site = tmp_path / "site"
-    site.mkdir()
-    monkeypatch.setattr(compiled, "HOT_MODULES", (FAKE,))
     assert compiled.why_rebuild(tmp_path / "none", root) == "no compiled build yet"
-    assert compiled.why_rebuild(build, root, site) == (
-        f"the start-up hook {site / compiled.HOOK_NAME} is missing"
-    )
-    compiled.install_hook(site)
+    assert compiled.why_rebuild(build, root) is None
     monkeypatch.setattr(compiled, "HOT_MODULES", (FAKE, "fakehot_pkg.other"))
-    assert compiled.why_rebuild(build, root, site) == "the list of hot modules changed"
+    assert (
+        compiled.why_rebuild(build, root) == "the compiled build is of another list of hot modules"
+    )
+    # ... and the start-up hook does not load it either
+    assert "another list of hot modules" in compiled.activate(build, root, env={})
     monkeypatch.setattr(compiled, "HOT_MODULES", (FAKE,))
-    assert compiled.why_rebuild(build, root, site) is None
     (root / "fakehot_pkg" / "hot.py").write_text("WHO = 'edited source'\n")
-    assert compiled.why_rebuild(build, root, site) == (
+    assert compiled.why_rebuild(build, root) == (
         "the compiled build is stale: fakehot_pkg/hot.py changed"
     )
+
+
+def test_the_hook_is_current_only_as_this_checkout_writes_it(tmp_path) -> None:
+    assert not compiled.hook_is_current(tmp_path)
+    compiled.install_hook(tmp_path)
+    assert compiled.hook_is_current(tmp_path)
+    (tmp_path / compiled.HOOK_NAME).write_text("import os\n")  # another checkout's, or edited
+    assert not compiled.hook_is_current(tmp_path)
+
+
+@pytest.mark.parametrize("text", ['{"modules": {"x": {"file": "x.so"', "[1, 2]", "{}",
+                                  '{"modules": {"x": {"file": "x.so"}}}'])  # fmt: skip
+def test_a_build_with_an_unreadable_manifest_is_rebuilt_and_not_used(fake_build, text: str) -> None:
+    root, build = fake_build
+    (build / compiled.MANIFEST).write_text(text)  # cut short, or not a build's
+    assert compiled.why_rebuild(build, root).startswith("the compiled build is not usable: ")
+    assert compiled.activate(build, root, env={}).startswith(
+        "python (the compiled build is not usable: "
+    )
+    assert importlib.import_module(FAKE).WHO == "source"
 
 
 def test_a_machine_without_a_c_compiler_is_told_so_not_failed(tmp_path) -> None:
     assert compiled.compiler_problem({"CC": str(tmp_path / "no-such-cc")}) == (
         f"no C compiler ({tmp_path / 'no-such-cc'} not found)"
     )
-    if shutil.which("cc") is not None:
-        assert compiled.compiler_problem({"CC": "cc"}) is None
+    assert compiled.compiler_problem({"CC": "  "}) != "no C compiler (  not found)"  # Python's
+    if shutil.which("cc") is not None:  # (the headers or mypyc may still be missing)
+        assert not (compiled.compiler_problem({"CC": "cc -O2"}) or "").startswith("no C compiler")
 
 
 def test_if_needed_runs_the_sources_when_the_machine_cannot_build(tmp_path) -> None:
     """``dev.py demo``'s build step on a machine without a compiler: one line, exit 0."""
     code = ("import sys; from formation import compiled; "
-            "compiled.why_rebuild = lambda **kw: 'no compiled build yet'; "
+            "compiled.why_rebuild = lambda: 'no compiled build yet'; "
             "sys.exit(compiled.main(['--if-needed']))")  # fmt: skip
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                        cwd=compiled.ROOT, env={**QUIET, "CC": str(tmp_path / "no-cc")})  # fmt: skip
@@ -178,6 +197,25 @@ def test_if_needed_runs_the_sources_when_the_machine_cannot_build(tmp_path) -> N
         f"formation: no C compiler ({tmp_path / 'no-cc'} not found): the sources run, "
         "2-3x slower in process (docs/speed.md)"
     ]
+
+
+@pytest.mark.parametrize(("error", "line"), [
+    ("compiled.CompiledBuildError('mypyc failed: x.py:1: error: no')",
+     "formation: no compiled build: mypyc failed: x.py:1: error: no; the sources run"),
+    ("PermissionError('build/compiled')",
+     "formation: no compiled build (PermissionError: build/compiled); the sources run"),
+])  # fmt: skip
+def test_if_needed_never_fails_the_install_a_failed_build_is_one_line(error, line) -> None:
+    code = ("import sys; from formation import compiled\n"
+            "compiled.why_rebuild = lambda: 'no compiled build yet'\n"
+            "compiled.compiler_problem = lambda: None\n"
+            f"def fail(): raise {error}\n"
+            "compiled.build = fail\n"
+            "sys.exit(compiled.main(['--if-needed']))\n")  # fmt: skip
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       cwd=compiled.ROOT, env=QUIET)  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    assert p.stderr.splitlines() == [line]
 
 
 def test_a_tool_that_patches_a_hot_class_starts_again_on_the_sources() -> None:

@@ -89,6 +89,9 @@ def test_lockstep_processes_equal_inprocess_bit_for_bit():
     s = summary_mod.build(sc, result, "processes", 3)
     r = summary_mod.build(sc, ref, "inprocess", 3)
     assert s["formation_error_m"] == r["formation_error_m"]
+    # every process said what it ran, the same as this one: one code for the run
+    assert set(s["codes"]) == {"plant", "agent/0", "agent/1", "agent/2"} and r["codes"] == {}
+    assert s["code"] == r["code"] and not s["code"].startswith("mixed")
 
 
 def test_a_team_large_enough_for_scipys_assignment_keeps_every_agent():
@@ -164,6 +167,9 @@ def test_a_crashed_agent_really_dies_comes_back_and_the_team_reforms(tmp_path):
     first, *rest = s["agent_lives"]
     assert all(set(life) == set(first) for life in rest)
     assert "overridden_commands" in first and "predicted_ticks" in first
+    # each life is a process of its own: the restarted one reported its code; the killed one
+    # never reported (its counters are its journal's), so it claims nothing
+    assert set(s["codes"]) == {"plant", "agent/0", "agent/1#1", "agent/2"}
 
 
 def test_a_scheduled_pause_does_not_slow_the_run_and_is_accounted_for():

@@ -121,8 +121,10 @@ def test_the_summary_names_processes_that_ran_other_code_than_the_launcher(texts
     plant.code = "python (FORMATION_COMPILED=0)"
     assert PlantReport.from_json(plant.to_json(), 3).code == plant.code
     assert run_code({}) == here and run_code({"plant": here, "agent/0": here}) == here
-    other = "other (x)"
+    other = "python (x)" if here.startswith("compiled") else "compiled (x)"
     assert run_code({"plant": here, "agent/1": other}) == f"mixed: {here} here; agent/1: {other}"
+    same_kind = here.split(" ")[0] + " (for another reason)"  # the sources both, say
+    assert run_code({"plant": same_kind}) == here
     d = json.loads(texts["agent"])
     del d["code"]  # a report of a process from before the field: nothing claimed
     assert parse_report(json.dumps(d), 3).code == ""

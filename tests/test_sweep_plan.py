@@ -239,6 +239,11 @@ def test_a_figure_of_one_seed_says_it_has_no_interval(tmp_path, monkeypatch):
     all_figures(frame[frame["replicate"] == 0], ["controller.motion", "faults.loss"], ["err"],
                 tmp_path / "one")  # fmt: skip
     assert "95 % t interval" in titles[0] and "one seed: no interval" in titles[1]
+    assert "cut at 0" not in titles[0]  # "err" is no metric known to be non-negative
+    frame["formation_error_m.rms_steady"] = frame["err"].abs()
+    all_figures(frame, ["controller.motion", "faults.loss"], ["formation_error_m.rms_steady"],
+                tmp_path / "rms")  # fmt: skip
+    assert titles[2].endswith("(mean and 95 % t interval over seeds, cut at 0)")
 
 
 def test_figures_have_a_line_per_controller(tmp_path):
