@@ -373,8 +373,6 @@ def install_hook(site_packages: Path) -> Path:
 def _build_if_needed(site: Path) -> int:
     """``--if-needed``: build when :func:`why_rebuild` says so and :func:`compiler_problem`
     allows, hook a fresh build that is not hooked, say in one line what runs."""
-    import time
-
     why = why_rebuild()
     if why is None:
         refresh_stamps()
@@ -388,16 +386,24 @@ def _build_if_needed(site: Path) -> int:
         return 0
     print(f"formation: compiling {len(HOT_MODULES)} hot modules with mypyc ({why}; "
           "1.5-2.5 minutes; FORMATION_COMPILED=0 skips it)", flush=True)  # fmt: skip
+    _build_and_hook(site, "; the sources run")
+    return 0
+
+
+def _build_and_hook(site: Path, after_failure: str = "") -> bool:
+    """Build, hook into ``site`` and say so in one line; False, said why, when mypyc failed."""
+    import time
+
     t0 = time.perf_counter()
     try:
         manifest = build()
     except CompiledBuildError as exc:
-        print(f"formation: no compiled build: {exc}; the sources run", file=sys.stderr)
-        return 0
+        print(f"formation: no compiled build: {exc}{after_failure}", file=sys.stderr)
+        return False
     hook = install_hook(site)
     print(f"formation: {len(manifest['modules'])} modules compiled by mypyc into {BUILD} in "
           f"{time.perf_counter() - t0:.0f} s; hook {hook}")  # fmt: skip
-    return 0
+    return True
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -407,7 +413,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     says so and :func:`compiler_problem` does not forbid it, and never fail: the sources
     run instead, as the line printed says."""
     import sysconfig
-    import time
 
     args = list(sys.argv[1:] if argv is None else argv)
     site = Path(sysconfig.get_paths()["purelib"])
@@ -430,16 +435,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"formation: no compiled build ({type(exc).__name__}: {exc}); the sources run",
                   file=sys.stderr)  # fmt: skip
             return 0
-    t0 = time.perf_counter()
-    try:
-        manifest = build()
-    except CompiledBuildError as exc:
-        print(f"formation: no compiled build: {exc}", file=sys.stderr)
-        return 1
-    hook = install_hook(site)
-    print(f"formation: {len(manifest['modules'])} modules compiled by mypyc into {BUILD} in "
-          f"{time.perf_counter() - t0:.0f} s; hook {hook}")  # fmt: skip
-    return 0
+    return 0 if _build_and_hook(site) else 1
 
 
 if __name__ == "__main__":
