@@ -296,8 +296,9 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=None,
                     help="simulated s of the paper runs (default: the scenario's 90 s)")  # fmt: skip
     ap.add_argument("--json", type=Path, default=None, help="write the figures here")
-    ap.add_argument("--plot", type=Path, default=ROOT / "docs" / "speed-scaling.png",
-                    help="the cost-per-tick plot (PNG)")  # fmt: skip
+    ap.add_argument("--plot", type=Path, default=None,
+                    help="write the cost-per-tick plot here (PNG; docs/speed-scaling.png is "
+                         "one; default: none, so that a run changes no tracked file)")  # fmt: skip
     ap.add_argument("--repeat", type=int, default=2,
                     help="processes runs of the paper scenario (the median is reported)")  # fmt: skip
     ap.add_argument("--scaling-n", default=",".join(map(str, SCALING_N)),
@@ -312,6 +313,8 @@ def main() -> int:
                     help="only draw --plot again from a --json file's scaling rows")  # fmt: skip
     args = ap.parse_args()
     if args.replot:
+        if args.plot is None:
+            ap.error("--replot draws --plot PNG: give it")
         plot(json.loads(args.replot.read_text())["scaling"], args.plot, f"{os.cpu_count()} cores")
         return 0
     sc = _load("paper")
@@ -346,7 +349,8 @@ def main() -> int:
     ns = tuple(int(x) for x in args.scaling_n.split(",") if x)
     rows = scaling(ns, args.scaling_s, args.scaling_processes_s, args.scaling_processes_max)
     loads.append(os.getloadavg()[0])
-    plot(rows, args.plot, f"{os.cpu_count()} cores, load {min(loads):.0f}-{max(loads):.0f}")
+    if args.plot is not None:
+        plot(rows, args.plot, f"{os.cpu_count()} cores, load {min(loads):.0f}-{max(loads):.0f}")
 
     print(f"paper scenario: {sc.ticks} ticks of {sc.control_period * 1e3:g} ms, "
           f"{sc.n_agents} agents; 1-min load average {', '.join(f'{x:.1f}' for x in loads)} "
@@ -370,7 +374,8 @@ def main() -> int:
     for r in rows:
         print(f"  {r['n']:>4} {r['mode']:>10} {r['ticks_per_s']:>9.1f} "
               f"{1e3 / r['ticks_per_s']:>8.2f} {r['rtf']:>6.2f}")  # fmt: skip
-    print(f"  plot: {args.plot}")
+    if args.plot is not None:
+        print(f"  plot: {args.plot}")
     if args.json:
         out = {
             "rtt_per_s": rtt,
