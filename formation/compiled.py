@@ -130,9 +130,12 @@ def read_manifest(build: Path = BUILD) -> dict[str, Any] | None:
     except (OSError, ValueError) as exc:
         raise UnreadableManifestError(f"its manifest is unreadable ({exc})") from None
     modules = manifest.get("modules") if isinstance(manifest, dict) else None
+    support = manifest.get("support", {}) if isinstance(manifest, dict) else None
     if not (isinstance(modules, dict)
             and all(isinstance(e, dict) and isinstance(e.get("sha256"), str)
-                    and isinstance(e.get("file"), str) for e in modules.values())):  # fmt: skip
+                    and isinstance(e.get("file"), str) for e in modules.values())
+            and isinstance(support, dict)
+            and all(isinstance(f, str) for f in support.values())):  # fmt: skip
         raise UnreadableManifestError("its manifest is not a build's")
     return manifest
 
@@ -195,10 +198,29 @@ def _activate(build: Path, root: Path, env: Mapping[str, str]) -> str:
 
 
 def status() -> str:
-    """What this process runs: ``compiled (mypyc, N modules)`` or ``python (why)`` (the
-    start-up hook's answer, when the hook ran)."""
+    """What this process runs: ``compiled (mypyc, N modules)`` or ``python (why)``: the
+    start-up hook's answer, unless the hot modules this process imported are not the build's
+    (other sources first on ``sys.path``: a worktree, ``PYTHONPATH``), or a build is there
+    that no hook activates."""
     hook = sys.modules.get(HOOK_MODULE)
-    return hook._state["status"] if hook is not None else _state["status"]
+    text = hook._state["status"] if hook is not None else _state["status"]
+    if text.startswith("compiled"):
+        loaded = [sys.modules[m] for m in HOT_MODULES if m in sys.modules]
+        if loaded and not any(_is_extension(m) for m in loaded):
+            where = Path(getattr(loaded[0], "__file__", None) or "?").parent.parent
+            return f"python (the sources of {where} come first on sys.path, not the build's)"
+    elif hook is None and text == "python (no compiled build)":
+        try:
+            if read_manifest() is not None:
+                return "python (the compiled build is not hooked into this Python: `python3 dev.py install`)"
+        except UnreadableManifestError:
+            pass
+    return text
+
+
+def _is_extension(module: ModuleType) -> bool:
+    file = getattr(module, "__file__", None) or ""
+    return file.endswith(tuple(importlib.machinery.EXTENSION_SUFFIXES))
 
 
 def run_sources_instead(why: str, argv: Sequence[str] | None = None) -> None:
@@ -222,11 +244,29 @@ def _set(text: str) -> str:
 
 
 def _notice(text: str, env: Mapping[str, str]) -> str:
-    """Off for a reason the user should hear: one line, once per run."""
+    """Off for a reason the user should hear: one line, once per run, said when the process
+    first imports a hot module (pip, ruff or a script of the venv that runs none of them
+    says nothing)."""
     if not env.get(_NOTICE_ENV) and env is os.environ:
-        sys.stderr.write(f"formation: running the sources: {text[len('python (') : -1]}\n")
-        os.environ[_NOTICE_ENV] = "1"  # the run's children inherit it
+        sys.meta_path.insert(0, _NoticeOnImport(f"formation: running the sources: "
+                                                f"{text[len('python (') : -1]}\n"))  # fmt: skip
     return _set(text)
+
+
+class _NoticeOnImport:
+    """A meta path finder that finds nothing: it writes its line when the first hot module
+    is imported, then leaves :data:`sys.meta_path`."""
+
+    def __init__(self, line: str) -> None:
+        self.line = line
+
+    def find_spec(self, fullname: str, path: object = None, target: object = None) -> None:
+        if fullname in HOT_MODULES and not os.environ.get(_NOTICE_ENV):
+            sys.stderr.write(self.line)
+            os.environ[_NOTICE_ENV] = "1"  # the run's children inherit it
+        if fullname in HOT_MODULES and self in sys.meta_path:
+            sys.meta_path.remove(self)
+        return None
 
 
 # -- building (dev.py compile, and dev.py demo / install when needed) ------------------------

@@ -205,7 +205,7 @@ def run_code(codes: dict[str, str]) -> str:
 
 def _code_words(code: str) -> str:
     if code.startswith("mixed"):
-        return ", mixed code (the sources and the compiled build: see codes)"
+        return ", mixed code (the sources and the compiled build: codes in summary.json)"
     return ", compiled code" if code.startswith("compiled") else ""
 
 

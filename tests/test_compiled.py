@@ -165,7 +165,7 @@ def test_the_hook_is_current_only_as_this_checkout_writes_it(tmp_path) -> None:
 
 
 @pytest.mark.parametrize("text", ['{"modules": {"x": {"file": "x.so"', "[1, 2]", "{}",
-                                  '{"modules": {"x": {"file": "x.so"}}}'])  # fmt: skip
+                                  '{"modules": {"x": {"file": "x.so"}}}', '{"modules": {}, "support": []}'])  # fmt: skip
 def test_a_build_with_an_unreadable_manifest_is_rebuilt_and_not_used(fake_build, text: str) -> None:
     root, build = fake_build
     (build / compiled.MANIFEST).write_text(text)  # cut short, or not a build's
@@ -244,3 +244,44 @@ def test_a_touched_source_with_the_compiled_bytes_gets_its_stamp_back(fake_build
     src.write_text("WHO = 'edited'\n")  # other bytes: stale, and no stamp is taken for it
     assert compiled.refresh_stamps(build, root) == 0
     assert compiled.stale_sources(compiled.read_manifest(build), root) == [FAKE]
+
+
+def test_the_status_says_sources_when_the_hot_modules_came_from_other_sources(monkeypatch):
+    """A worktree or PYTHONPATH ahead of the build: the finder steps aside, and the status
+    must not claim the build (it did: a summary said "compiled" for a run of the sources)."""
+    import types
+
+    hook = types.SimpleNamespace(_state={"status": "compiled (mypyc, 1 modules)"})
+    source = types.ModuleType("fakehot_pkg.hot")
+    source.__file__ = "/elsewhere/fakehot_pkg/hot.py"
+    monkeypatch.setattr(compiled, "HOT_MODULES", (FAKE,))
+    monkeypatch.setitem(sys.modules, compiled.HOOK_MODULE, hook)
+    monkeypatch.setitem(sys.modules, FAKE, source)
+    assert compiled.status() == (
+        "python (the sources of /elsewhere come first on sys.path, not the build's)"
+    )
+    source.__file__ = "/build/fakehot_pkg/hot" + importlib.machinery.EXTENSION_SUFFIXES[0]
+    assert compiled.status() == "compiled (mypyc, 1 modules)"
+
+
+def test_a_build_no_hook_activates_is_named_not_denied(monkeypatch) -> None:
+    monkeypatch.delitem(sys.modules, compiled.HOOK_MODULE, raising=False)
+    monkeypatch.setitem(compiled._state, "status", "python (no compiled build)")
+    monkeypatch.setattr(compiled, "read_manifest", lambda: {"modules": {}})
+    assert compiled.status().startswith("python (the compiled build is not hooked")
+    monkeypatch.setattr(compiled, "read_manifest", lambda: None)
+    assert compiled.status() == "python (no compiled build)"
+
+
+@pytest.mark.parametrize("hot", [False, True])
+def test_a_stale_builds_notice_waits_for_a_hot_module(hot: bool) -> None:
+    """pip, ruff or a script of the venv that imports no hot module says nothing."""
+    code = ("import os; from formation import compiled\n"
+            "compiled._notice('python (the compiled build is stale: x)', os.environ)\n"
+            "import json\n" + ("import agents.estimate\nimport agents.l1\n" if hot else ""))  # fmt: skip
+    env = {"PATH": "/usr/bin:/bin", "FORMATION_COMPILED": "0"}  # the venv's own build quiet
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       cwd=compiled.ROOT, env=env)  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    expect = ["formation: running the sources: the compiled build is stale: x"] if hot else []
+    assert p.stderr.splitlines() == expect

@@ -246,6 +246,29 @@ def test_a_figure_of_one_seed_says_it_has_no_interval(tmp_path, monkeypatch):
     assert titles[2].endswith("(mean and 95 % t interval over seeds, cut at 0)")
 
 
+def test_the_legend_names_every_controller_drawn_in_any_panel(tmp_path, monkeypatch):
+    """The first panel may lack a controller's points, or have none: the legend is not
+    taken from it alone (it was: an empty legend box and matplotlib's warning)."""
+    import warnings
+
+    import matplotlib.axes
+
+    legends = []
+    real = matplotlib.axes.Axes.legend
+    monkeypatch.setattr(matplotlib.axes.Axes, "legend",
+                        lambda ax, *a, **kw: legends.append(a[1]) or real(ax, *a, **kw))  # fmt: skip
+    frame = pd.concat([_frame().assign(**{"faults.delay_ms": d}) for d in (0.0, 10.0)])
+    frame["point"] = frame["point"] + 4 * (frame["faults.delay_ms"] > 0)
+    first = frame["faults.delay_ms"] == 0.0
+    frame.loc[first, "err"] = np.nan  # nothing in the first panel (delay 0)
+    frame.loc[~first & (frame["controller"] == "l1") & (frame["faults.loss"] == 0.3), "err"] = 1.0
+    axes = ["controller.motion", "faults.loss", "faults.delay_ms"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # "No artists with labels found" would raise
+        all_figures(frame, axes, ["err"], tmp_path)
+    assert legends and all(sorted(labels) == ["l1", "pid"] for labels in legends)
+
+
 def test_figures_have_a_line_per_controller(tmp_path):
     import matplotlib.image
 

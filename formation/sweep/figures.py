@@ -108,7 +108,13 @@ def metric_figure(
                 ax.set_xlabel(x_axis)
             if c == 0:
                 ax.set_ylabel(_label(metric))
-    axs[0][0].legend(title=lines, fontsize=8)
+    # every line drawn in any panel, once (the first panel may lack some, or have none)
+    named: dict[str, object] = {}
+    for ax in axs.flat:
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            named.setdefault(label, handle)
+    if named:
+        axs[0][0].legend(list(named.values()), list(named), title=lines, fontsize=8)
     note = f"; pooled over {', '.join(pooled)}" if pooled else ""
     # One run behind every drawn point (one seed, nothing pooled or binned): no interval.
     one_seed = (not pooled and "point" in ok and ok.groupby("point").size().max() < 2

@@ -54,13 +54,17 @@ KNOWN_METRICS: tuple[str, ...] = (
 )
 
 # Metrics that cannot be negative: every known one but the clearances (below 0 when bodies
-# overlap). Their intervals are cut at 0 (formation.sweep.aggregate.interval).
-NON_NEGATIVE: frozenset[str] = frozenset(m for m in KNOWN_METRICS if "clearance" not in m)
+# overlap), the runs' own times, and every bus number (counts, delays). Their intervals are
+# cut at 0 (formation.sweep.aggregate.interval).
+NON_NEGATIVE: frozenset[str] = frozenset(
+    [*(m for m in KNOWN_METRICS if "clearance" not in m), "wall_time_s", "run_time_s"]
+)
 
 
 def floor_of(metric: str) -> float:
-    """The smallest value ``metric`` can take: 0 for :data:`NON_NEGATIVE`, else -inf."""
-    return 0.0 if metric in NON_NEGATIVE else -math.inf
+    """The smallest value ``metric`` can take: 0 for :data:`NON_NEGATIVE` and ``bus.*``
+    (the bus numbers a summary gains under "*" too), else -inf."""
+    return 0.0 if metric in NON_NEGATIVE or metric.startswith("bus.") else -math.inf
 
 
 # Plotted unless an experiment names its own `plots`.
