@@ -336,8 +336,16 @@ def test_a_recording_cut_in_the_middle_of_a_frame_is_refused_in_one_line(runs, t
     last frame, so nothing of it is read; the report says so in one line, no traceback."""
     whole = (runs / "l1" / "recording.rrd").read_bytes()
     cut = tmp_path / "half.rrd"
-    cut.write_bytes(whole[: len(whole) // 2])
-    assert report(str(cut), "--out", str(tmp_path / "figs")) == 2
+    # Half of the bytes, or one more: a frame boundary can fall on one of two neighbouring
+    # bytes, never on both (a frame has a header). It fell on the half once, with the
+    # compiled build's other batching, and the rest of the file was read.
+    for at in (len(whole) // 2, len(whole) // 2 + 1):
+        cut.write_bytes(whole[:at])
+        capsys.readouterr()
+        if report(str(cut), "--out", str(tmp_path / "figs")) == 2:
+            break
+    else:
+        pytest.fail("neither cut was refused")
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"formation report: {cut}: not a readable recording")
     (tmp_path / "junk.rrd").write_text("not a recording\n")
