@@ -275,8 +275,7 @@ class _ChannelBase:
         """The last commit's prediction again with ``v``; the filter's state stays its own
         output (``applied = "predictor"``)."""
         u = self.u
-        self.x_hat = self.x_hat_before
-        self.commit(v)
+        self.recommit(v)
         self.u = u
 
     def _predict(self, drive: float) -> None:

@@ -433,7 +433,7 @@ def bench_run(repeats: int, duration: float) -> None:
     # Where the time goes with it on: the layer's own calls, timed inside one run.
     from formation import compiled
 
-    if compiled.status().startswith("compiled"):  # a compiled class cannot be wrapped
+    if compiled.running_compiled():  # a compiled class cannot be wrapped
         print(f"  the layer's own calls: not timed (a compiled class cannot be wrapped; run with "
               f"{compiled.ENV}=0)")  # fmt: skip
         return

@@ -350,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
     chosen = [every[n] for n in args.cases] if args.cases else list(every.values())
     jobs = [(c, args.controller, args.seed, args.contacts, overrides) for c in chosen]
     if args.trace:
-        if argv is not None and compiled.status().startswith("compiled"):  # called from code
+        if argv is not None and compiled.running_compiled():  # called from code
             print(f"--trace wraps RobotAgent.step, which the compiled build does not allow: "
                   f"run with {compiled.ENV}=0", file=sys.stderr)  # fmt: skip
             return 2

@@ -53,7 +53,8 @@ HOT_MODULES = (
 # The sources a build type-checks (mypyc compiles with mypy's view of every import).
 SOURCE_PACKAGES = ("agents", "bus", "dashboards", "formation", "model", "plant")
 
-_state = {"status": "python (no compiled build)"}
+NO_BUILD = "python (no compiled build)"  # what status() says where there is none
+_state = {"status": NO_BUILD}
 
 
 class CompiledBuildError(RuntimeError):
@@ -182,7 +183,7 @@ def _activate(build: Path, root: Path, env: Mapping[str, str]) -> str:
     except UnreadableManifestError as exc:
         return _notice(f"python (the compiled build is not usable: {exc})", env)
     if manifest is None:
-        return _set("python (no compiled build)")
+        return _set(NO_BUILD)
     if env.get(ENV, "").strip() == "0":
         return _set(f"python ({ENV}=0)")
     problem = _unusable(manifest, build, root)
@@ -209,13 +210,19 @@ def status() -> str:
         if loaded and not any(_is_extension(m) for m in loaded):
             where = Path(getattr(loaded[0], "__file__", None) or "?").parent.parent
             return f"python (the sources of {where} come first on sys.path, not the build's)"
-    elif hook is None and text == "python (no compiled build)":
+    elif hook is None and text == NO_BUILD:
         try:
             if read_manifest() is not None:
                 return "python (the compiled build is not hooked into this Python: `python3 dev.py install`)"
         except UnreadableManifestError:
             pass
     return text
+
+
+def running_compiled() -> bool:
+    """Whether this process runs the build (:func:`status`): a hot class is then compiled,
+    and a tool that wraps its methods must run on the sources instead."""
+    return status().startswith("compiled")
 
 
 def _is_extension(module: ModuleType) -> bool:
@@ -229,7 +236,7 @@ def run_sources_instead(why: str, argv: Sequence[str] | None = None) -> None:
     one line; returns at once where the sources run. ``argv``: the command (default: this
     process's own); a tool's ``main(argv)`` called from other code must not pass None, or
     the caller's whole process would be replaced."""
-    if not status().startswith("compiled") or os.environ.get(ENV, "").strip() == "0":
+    if not running_compiled() or os.environ.get(ENV, "").strip() == "0":
         return
     command = [sys.executable, *sys.orig_argv[1:]] if argv is None else list(argv)
     sys.stdout.flush()
@@ -261,10 +268,12 @@ class _NoticeOnImport:
         self.line = line
 
     def find_spec(self, fullname: str, path: object = None, target: object = None) -> None:
-        if fullname in HOT_MODULES and not os.environ.get(_NOTICE_ENV):
+        if fullname not in HOT_MODULES:
+            return None
+        if not os.environ.get(_NOTICE_ENV):
             sys.stderr.write(self.line)
             os.environ[_NOTICE_ENV] = "1"  # the run's children inherit it
-        if fullname in HOT_MODULES and self in sys.meta_path:
+        if self in sys.meta_path:
             sys.meta_path.remove(self)
         return None
 

@@ -143,7 +143,7 @@ def test_the_probes_set_reaches_every_case_and_a_wrong_key_is_one_line(capsys):
 
 
 @pytest.mark.skipif(
-    compiled.status().startswith("compiled"),
+    compiled.running_compiled(),
     reason="the trace wraps RobotAgent.step: a compiled class cannot be wrapped",
 )
 def test_the_probes_trace_prints_one_robots_chain_and_unwraps_the_agent(tmp_path):
