@@ -285,3 +285,16 @@ def test_a_stale_builds_notice_waits_for_a_hot_module(hot: bool) -> None:
     assert p.returncode == 0, p.stderr
     expect = ["formation: running the sources: the compiled build is stale: x"] if hot else []
     assert p.stderr.splitlines() == expect
+
+
+def test_a_tool_can_name_the_command_it_starts_again() -> None:
+    """``argv``: a tool's own command, not this process's (a main(argv) called from code)."""
+    again = "import os, sys; print(os.environ['FORMATION_COMPILED'], sys.argv[1:])"
+    code = ("import sys; from formation import compiled\n"
+            "compiled.status = lambda: 'compiled (x)'\n"
+            f"compiled.run_sources_instead('wraps', [sys.executable, '-c', {again!r}, '--given'])\n"
+            "print('not replaced')\n")  # fmt: skip
+    p = subprocess.run([sys.executable, "-c", code, "--mine"], capture_output=True, text=True,
+                       cwd=compiled.ROOT, env=QUIET)  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == "0 ['--given']"
