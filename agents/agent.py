@@ -32,6 +32,7 @@ from agents.protocol import (
     consensus_term,
     heading_reference,
     position_window,
+    prepare,
     target_consensus,
     tracking_term,
 )
@@ -103,6 +104,7 @@ class RobotAgent:
         self._heading_decay = math.exp(-Ts / pp.heading_tau)
         self._speed_gain = 1.0 - math.exp(-Ts / pp.speed_tau)
         self.predictor = StatePredictor(config.motion.A, config.motion.B, Ts)
+        prepare(config.n_agents)  # a formation's points: one per robot
         self.reset()
 
     def reset(self) -> None:

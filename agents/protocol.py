@@ -35,9 +35,10 @@ ENUMERATE_UP_TO = 7
 def prepare(n_points: int) -> None:
     """Import now what :func:`assign` needs for up to ``n_points`` (scipy for large teams).
 
-    A robot process calls it before it reports READY: imported at the first protocol tick,
-    scipy.optimize costs seconds of CPU inside the tick when every process of a large team
-    imports it at once, and the plant's deadline for that tick runs out.
+    A robot calls it when it is built (:class:`agents.agent.RobotAgent`), so in process or
+    before its process reports READY: imported at the first protocol tick, scipy.optimize
+    cost seconds of CPU inside the tick when every process of a large team imported it at
+    once (the plant's deadline for that tick ran out), and 0.3-0.45 s of an in-process run.
     """
     if n_points > ENUMERATE_UP_TO:
         import scipy.optimize  # noqa: F401

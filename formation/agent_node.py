@@ -7,7 +7,6 @@ import sys
 import threading
 from collections.abc import Callable
 
-from agents.protocol import prepare as prepare_protocol
 from bus import keys
 from bus.endpoint import Fifo
 from bus.messages import SensorReading, encode
@@ -258,7 +257,6 @@ class AgentProcess:
     def _start(self) -> str | None:
         """READY, the links, START and the neighbours seen alive; why not, if it cannot start."""
         node, rt, opts = self.node, self.rt, self.node.opts
-        prepare_protocol(self.sc.n_agents)  # before READY: not in the first tick
         node.ready(rt.startup_timeout_s)
         wait_matched(self.cmd_pub, rt.startup_timeout_s)
         if self.loop.hears:

@@ -2,6 +2,9 @@
 the target estimate of an uninformed robot."""
 
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -484,3 +487,22 @@ def test_reforming_in_the_open_the_position_reference_lags_the_robot_by_p_window
     c = agent(**{"protocol.p_window_reform_m": 1.0})  # as before round 5
     step(c, 0)
     assert lag_after(c) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize(("count", "imported"), [(3, False), (10, True)])
+def test_a_large_teams_assignment_solver_is_imported_when_the_robot_is_built(count, imported):
+    """scipy.optimize (linear_sum_assignment, teams above ENUMERATE_UP_TO) is imported when
+    the robot is built, in process as in an agent process, not on its first protocol tick.
+    A team of three never imports it."""
+    code = (
+        "import sys\n"
+        "from agents.agent import RobotAgent\n"
+        "from formation.scenario import load\n"
+        f"sc = load('paper', {{'robots': [], 'team.count': {count}, 'team.layout': 'grid'}})\n"
+        "RobotAgent(sc.agents[0])\n"
+        "print('scipy.optimize' in sys.modules)\n"
+    )
+    root = Path(__file__).resolve().parent.parent
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True,
+                         check=True)  # fmt: skip
+    assert out.stdout.strip() == str(imported)
