@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from bus.security import MANIFEST
 from formation.flags import UsageError
 from formation.scenario import Scenario
 
@@ -81,7 +83,8 @@ def run_outputs(args: argparse.Namespace, scenario: Scenario, seed: int) -> RunO
         # a file's folder is the user's to make: a typo must not become a tree of folders
         raise UsageError(f"--summary {o.summary}: no folder {o.summary.parent}; make it first")
     if args.replace:
-        _remove_earlier_run(o, keep_recording=args.attach)
+        given = getattr(args, "credentials", None)
+        _remove_earlier_run(o, args.attach, Path(given) if given else None)
     _refuse_earlier_run(o)
     # only now made: a path refused above leaves no folder behind
     folders = [("--out", o.out), ("--plots", o.plots), ("--summary", o.summary.parent)]
@@ -127,16 +130,28 @@ def _new_run_folder(scenario: Scenario, seed: int) -> Path:
 # What marks a folder as a run's: history.npz is always written into the run folder,
 # summary.json by default (a sweep's --out refuses them too: formation/sweep/store.py).
 RUN_FILES = ("summary.json", "history.npz")
-_EARLIER = (*((name, "an earlier run") for name in RUN_FILES), ("experiment.json", "a sweep"))
+REPAIRED = "recording.repaired.rrd"  # dashboards.rrd.repair's copy of a cut recording
+# What `formation report` writes into a folder it is given (dashboards/report.py).
+REPORT_FILES = ("fig2_fig3.png", "formation_error_compare.png", "figures.md")
+_EARLIER = (*((name, "an earlier run") for name in (*RUN_FILES, REPAIRED)),
+            ("experiment.json", "a sweep"))  # fmt: skip
 
 
-def _remove_earlier_run(o: RunOutputs, keep_recording: bool) -> None:
+def _remove_earlier_run(
+    o: RunOutputs, keep_recording: bool, credentials: Path | None = None
+) -> None:
     """--replace: the files an earlier run wrote into this run's folder (docker-compose.yml's
     coordinator, started again, writes the same folder; its recorder, started with it, has
-    begun the new recording there)."""
-    names = [*RUN_FILES, *FIGURES] + ([] if keep_recording else ["recording.rrd"])
-    for name in names:
+    begun the new recording there): its summary, history and figures, its recording and
+    the repaired copy of it, a report drawn there, and the credentials a --secure run made
+    there (not the ones this run is given: compose's are in that folder)."""
+    names = [*RUN_FILES, *FIGURES, REPAIRED, *REPORT_FILES]
+    for name in names + ([] if keep_recording else ["recording.rrd"]):
         (o.out / name).unlink(missing_ok=True)
+    made = o.out / "credentials"
+    given = credentials is not None and made.resolve() == credentials.resolve()
+    if (made / MANIFEST).is_file() and not given:
+        shutil.rmtree(made)
 
 
 def _refuse_earlier_run(o: RunOutputs) -> None:

@@ -165,6 +165,7 @@ def build(
         "safety": cfg0.protocol.safety,
         "safety_filter": filter_events(h),
         "navigation": cfg0.protocol.navigation,
+        "firmware": scenario.world.firmware.mode,  # what firmware_takeovers counts: see text()
         "fallen": stats.falls,
         "formation_switches": team_switches(result.switches, names, cfg0.reference_formation),
         "switches_by_agent": [
@@ -366,11 +367,15 @@ def text(summary: dict) -> str:
     lines += _faults_lines(summary.get("faults"))
     events = summary.get("membership") or ()
     takeovers = summary.get("firmware_takeovers", 0)
+    # The watchdog's count: with firmware "none" (no onboard loop) it cut the torques to
+    # zero, it held nothing.
+    took = (f"the watchdog cut the torques {takeovers} time(s) (firmware none)"
+            if summary.get("firmware") == "none" else f"firmware took over {takeovers} time(s)")  # fmt: skip
     if events:
         told = ", ".join(f"agent {e['agent']} {e['kind']}@{e['t']:.2f}s" for e in events)
-        lines.append(f"  membership: {told}; firmware took over {takeovers} time(s)")
+        lines.append(f"  membership: {told}; {took}")
     elif takeovers:  # a robot's link cut long enough for its firmware to hold it
-        lines.append(f"  firmware took over {takeovers} time(s) (no fresh command)")
+        lines.append(f"  {took} (no fresh command)")
     overridden = commands_not_applied(summary)
     if overridden:  # lost or late commands held, or the firmware's
         why = "lost or late: the plant held an older one, or the firmware drove"

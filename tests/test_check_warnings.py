@@ -104,3 +104,18 @@ def test_a_share_delay_and_jitter_below_a_period_on_a_link_or_the_defaults_is_wa
     assert len(check_warnings(load("paper", link))) == 1
     cut = {**link, "faults.partitions": [{"links": "all", "start_s": 1.0, "end_s": 2.0}]}
     assert check_warnings(load("paper", cut)) == []
+
+
+def test_a_sensor_or_command_delay_between_two_control_ticks_is_said_to_act_as_the_next():
+    """A 1-5 ms command delay gave five copies of one run (delivered at the first control
+    tick at or after the delay) with the requested value in the summary and no word."""
+    (w,) = check_warnings(load("paper", {"faults.command.delay_ms": 1.0}))
+    assert w.startswith("command delay 1 ms is delivered at the first control tick at or after")
+    assert "acts as 5 ms" in w and "every delay in (0, 5] ms gives the same run" in w
+    (w,) = check_warnings(load("paper", {"faults.sensor.delay_ms": 7.5}))
+    assert w.startswith("sensor delay 7.5 ms") and "acts as 10 ms" in w and "(5, 10]" in w
+    link = {"faults.links": [{"src": "plant", "dst": 1, "delay_ms": 2.0}]}
+    assert [w.split(" delay")[0] for w in check_warnings(load("paper", link))] == ["plant->1"]
+    for whole in ({"faults.command.delay_ms": 10.0},  # whole periods: as asked
+                  {"faults.sensor.delay_ms": 2.0, "faults.sensor.jitter_ms": 4.0}):  # fmt: skip
+        assert check_warnings(load("paper", whole)) == []

@@ -40,16 +40,20 @@ def test_an_in_process_run_says_which_runtime_keys_it_does_not_use(tmp_path, cap
     """[runtime] keys other than the clock (the processes' pacing, deadlines, watchdog) were
     ignored in process without a word; clock = "lockstep" is what it does, so it says nothing."""
     argv = ["run", "paper", "--mode", "inprocess", "--no-record", "--out", str(tmp_path / "r"),
-            "--set", "runtime.realtime_speed=0.5", "--set", "runtime={watchdog_s=40}"]  # fmt: skip
+            "--set", "runtime.deadline_s=5", "--set", "runtime={watchdog_s=40}"]  # fmt: skip
     assert main(argv) == 0
     assert capsys.readouterr().err.strip().splitlines() == [
-        "formation run: [runtime] realtime_speed, watchdog_s: not used, an in-process run is "
+        "formation run: [runtime] deadline_s, watchdog_s: not used, an in-process run is "
         "lock-step, with no clock, deadline or watchdog (--mode processes uses them)"
     ]
     assert main([*argv[:7], "--clock", "lockstep"]) == 0
     assert capsys.readouterr().err == ""
-    assert main([*argv[:7], "--mode", "processes", "--set", "runtime.realtime_speed=0.5"]) == 0
+    assert main([*argv[:7], "--mode", "processes", "--set", "runtime.deadline_s=5"]) == 0
     assert capsys.readouterr().err == ""  # processes use it
+    # the pacing of a realtime clock, asked of a lock-step one, did nothing as processes too
+    assert main([*argv[:7], "--mode", "processes", "--set", "runtime.realtime_speed=0.5"]) == 2
+    assert ('runtime.realtime_speed: only clock = "realtime" is paced, but clock = "lockstep"'
+            in capsys.readouterr().err)  # fmt: skip
 
 
 def test_a_file_asking_for_realtime_is_told_it_is_not_used_in_process(tmp_path, capsys, no_run):
@@ -197,6 +201,28 @@ def test_replace_clears_an_earlier_runs_files_but_an_attached_runs_recording(tmp
     outputs_mod._remove_earlier_run(o, keep_recording=True)
     assert (out / "recording.rrd").read_bytes() == b"the recorder's"
     assert not (out / "summary.json").exists() and not (out / "history.npz").exists()
+    # what else an earlier run left there: a repaired recording, a report, the credentials
+    # a --secure run made there (all of it stayed beside the new run's summary)
+    leftovers = ["recording.repaired.rrd", "fig2_fig3.png", "formation_error_compare.png",
+                 "figures.md"]  # fmt: skip
+    for name in leftovers:
+        (out / name).write_bytes(b"the earlier run's")
+    (out / "credentials").mkdir()
+    (out / "credentials" / "credentials.json").write_text("{}")
+    assert main([*argv, str(out), "--no-record", "--duration", "0.1", "--replace"]) == 0
+    assert not any((out / name).exists() for name in [*leftovers, "credentials"])
+    # ... but not the credentials this run is given (docker-compose.yml's are in the folder)
+    (out / "credentials").mkdir()
+    (out / "credentials" / "credentials.json").write_text("{}")
+    outputs_mod._remove_earlier_run(o, True, out / "credentials")
+    assert (out / "credentials" / "credentials.json").exists()
+    # a repaired recording alone is an earlier run's: refused without --replace
+    (out / "recording.repaired.rrd").write_bytes(b"cut")
+    for name in ("summary.json", "history.npz"):
+        (out / name).unlink(missing_ok=True)
+    capsys.readouterr()
+    assert main([*argv, str(out), "--no-record", "--duration", "0.1"]) == 2
+    assert "holds an earlier run (recording.repaired.rrd)" in capsys.readouterr().err
     sweep = tmp_path / "sweep"
     sweep.mkdir()
     (sweep / "experiment.json").write_text("{}")

@@ -149,3 +149,18 @@ def test_the_recorder_waits_out_a_launcher_that_drops_out_and_comes_back():
     now[0] = 103.0
     assert watch.check() == "launcher gone"
     assert watch.wait() == "launcher gone"
+
+
+def test_a_killed_childs_exit_is_one_line_with_the_signals_name_and_its_last_words():
+    """A SIGKILLed plant said "plant exited (code -9) before it finished: " and nothing."""
+    from types import SimpleNamespace
+
+    from formation.launcher import exit_account
+
+    def child(code, output):
+        return SimpleNamespace(proc=SimpleNamespace(returncode=code), output=output)
+
+    assert exit_account(child(-9, [])) == "(code -9, SIGKILL) and said nothing"
+    said = exit_account(child(1, ["Traceback", "", "  ValueError: bad\n", "exiting\n"]))
+    assert said == "(code 1): ValueError: bad | exiting" and "\n" not in said
+    assert exit_account(child(-15, ["bye"])) == "(code -15, SIGTERM): bye"

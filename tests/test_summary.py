@@ -104,6 +104,15 @@ def test_the_text_says_what_was_injected_and_what_the_bus_did_with_it() -> None:
     assert "  firmware took over 1 time(s) (no fresh command)" in text.splitlines()
 
 
+def test_without_firmware_the_text_says_the_watchdog_cut_the_torques_not_that_it_held() -> None:
+    cut = {"faults.partitions": [{"links": [[0, "plant"]], "start_s": 0.5, "end_s": 0.8}]}
+    held = _run_text(**cut).splitlines()
+    assert "  firmware took over 1 time(s) (no fresh command)" in held
+    none = _run_text(**cut, **{"firmware.mode": "none"}).splitlines()
+    assert "  the watchdog cut the torques 1 time(s) (firmware none) (no fresh command)" in none
+    assert not any("firmware took over" in line for line in none)
+
+
 def test_the_text_of_a_run_without_faults_says_none_and_counts_shares_out_of_range() -> None:
     quiet = _run_text()
     assert "faults" not in quiet and "firmware" not in quiet and "partitions" not in quiet

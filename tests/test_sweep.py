@@ -282,6 +282,28 @@ BAD = [
     ("[set]\nfaults.loss = 0.1\n[axes]\nfaults.loss = [0.2]\n", "faults.loss is also in [set]"),
     ("[experiment]\nmetrics = ['formation_eror*']\n", "matches no metric"),
     ("[axes\n", "not valid TOML"),
+    # The sweep passes each run its own seed over the file's: scenario.seed would do nothing.
+    ("[axes]\nscenario.seed = [1, 2]\n", "axes.scenario.seed: scenario.seed is each run's seed"),
+    ("[set]\nscenario = { seed = 3 }\n", "set.scenario.seed: scenario.seed is each run's seed"),
+    (
+        "[experiment]\nsample = 'random'\npoints = 3\n"
+        "[axes]\nscenario.seed = { low = 0, high = 9 }\n",
+        "axes.scenario.seed: scenario.seed is each run's seed, which the sweep derives: use "
+        "experiment.seeds (runs per point) and experiment.seed (their salt) instead",
+    ),
+    # In process (the default mode) there is no bus, nor a clock: those keys would do nothing.
+    (
+        "[set]\nruntime.clock = 'realtime'\n",
+        "set.runtime.clock: runtime.clock is not used in process (an in-process run is "
+        'lock-step, with no clock, deadline or watchdog); use experiment.mode = "processes"',
+    ),
+    ("[axes]\nbus.threads = [1, 2]\n", "axes.bus.threads: bus.threads is not used in process"),
+    ("[axes]\nruntime.clock = ['lockstep', 'realtime']\n", "axes.runtime.clock: runtime.clock "),
+    (
+        "[axes.table]\nvalues = ['faults', 'bus']\n"
+        "[axes.n]\nvalues = [1, 2]\nkeys = ['{table}.threads']\n",
+        "axes.n.keys: bus.threads is not used in process",
+    ),
 ]
 
 

@@ -383,3 +383,16 @@ def test_a_sweep_says_which_variables_its_runs_do_not_use(tmp_path, monkeypatch)
     assert _bus_environment(processes_experiment(tmp_path, "inprocess")) == [
         "FORMATION_ZENOH_LEASE_MS", "FORMATION_ZENOH_SECURE"]  # fmt: skip
     assert _bus_environment(processes_experiment(tmp_path)) == []
+
+
+def test_a_processes_sweep_sets_the_bus_and_the_clock_an_in_process_one_refuses(tmp_path):
+    """In process, [bus] and [runtime] do nothing (formation run --mode inprocess says so and
+    refuses --clock realtime): refused when the experiment is read, naming the key; as
+    processes the same keys are swept, and runtime.clock = "lockstep" is what in process does."""
+    text = '[set]\nruntime.clock = "realtime"\n[axes]\nbus.threads = [1, 2]\n'
+    with pytest.raises(ExperimentError, match=r"e\.toml: set\.runtime\.clock: runtime\.clock is "):
+        experiment(tmp_path, '[experiment]\nmode = "inprocess"\n' + text)
+    ex = experiment(tmp_path, '[experiment]\nmode = "processes"\n' + text)
+    assert [s.overrides["bus.threads"] for s in validate(ex, plan(ex))] == [1, 2]
+    ex = experiment(tmp_path, '[set]\nruntime.clock = "lockstep"\n')
+    assert plan(ex)[0].overrides["runtime.clock"] == "lockstep"

@@ -24,7 +24,8 @@ if TYPE_CHECKING:
 
 def scenario_warnings(sc: Scenario) -> list[str]:
     """Every warning below, in a fixed order (formations, starts, faults)."""
-    return formation_warnings(sc) + tilt_warnings(sc) + share_delay_warnings(sc)
+    return (formation_warnings(sc) + tilt_warnings(sc) + share_delay_warnings(sc)
+            + tick_delay_warnings(sc))  # fmt: skip
 
 
 # -- formations ------------------------------------------------------------------------------
@@ -139,3 +140,25 @@ def share_delay_warnings(sc: Scenario) -> list[str]:
     return [f"share delay {longest * 1000:g} ms (delay_ms + jitter_ms, at most) is below one "
             f"formation period (timing.formation_period_s = {sc.formation_period * 1000:g} ms): "
             "shares are read once a period, so it changes nothing (docs/scenario.md)"]  # fmt: skip
+
+
+def tick_delay_warnings(sc: Scenario) -> list[str]:
+    """A fixed sensor or command delay (no jitter) that is not a whole number of control
+    periods: the message is delivered at the first control tick at or after its delay
+    (bus/delivery.py), so it acts as the next multiple of the period, and every delay
+    between two multiples gives the same run (a sweep of 1-5 ms delays: five copies of one
+    run). Said once per channel, or per link where a link has its own."""
+    fc, period = sc.fault_config, sc.control_period
+    faults = [(name, fc.channels.get(name, LinkFaults())) for name in ("sensor", "command")]
+    faults += [(f"{lk[0]}->{lk[1]}", f) for lk, f in sorted(fc.links.items(), key=str)
+               if channel_of(lk) in ("sensor", "command")]  # fmt: skip
+    out = []
+    for where, f in faults:
+        ticks = f.delay_s / period
+        if f.delay_s > 0 and f.jitter_s == 0 and abs(ticks - round(ticks)) > 1e-9:
+            acts = math.ceil(ticks - 1e-9) * period
+            out.append(f"{where} delay {f.delay_s * 1000:g} ms is delivered at the first control "
+                       f"tick at or after it: it acts as {acts * 1000:g} ms (control periods of "
+                       f"timing.control_period_s = {period * 1000:g} ms: every delay in "
+                       f"({(acts - period) * 1000:g}, {acts * 1000:g}] ms gives the same run)")  # fmt: skip
+    return out

@@ -9,7 +9,7 @@ every key. A minimal file::
     scenario = "paper"        # a path (relative to this file) or a name in scenarios/
     seeds = 5
 
-    [set]                     # fixed overrides of every run (any scenario key)
+    [set]                     # fixed overrides of every run (a scenario key, not scenario.seed)
     scenario.duration_s = 30.0
 
     [axes]                    # one axis per scenario key; the runs are their product
@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import fnmatch
 import hashlib
+import itertools
 import json
 import string
 from dataclasses import dataclass, field
@@ -217,6 +218,7 @@ def parse_experiment(
     fixed = _fixed(data, duration, fail)
     axes = _axes(_table(data, "axes", fail), fail)
     _check_keys(axes, fixed, path, duration is not None)
+    _check_run_keys(axes, fixed, mode, fail)
     _check_sample(sample, points, axes, fail)
     baseline = get("baseline", dict, {})
     _check_baseline(baseline, axes, fail)
@@ -439,3 +441,65 @@ def _check_keys(axes: list[Axis], fixed: dict, path: Path, duration_flag: bool) 
                     f"{path}: axes.{a.name}: {key} is also set by axes.{owner[key]}"
                 )
             owner[key] = a.name
+
+
+# The tables a run in process does not use, as ``formation run --mode inprocess`` says
+# (formation.cli._in_process_notices, _run_place): it has no bus, and it is lock-step, with no
+# clock, deadline, pacing or watchdog (runtime.clock = "lockstep" is what it does: allowed).
+_NOT_IN_PROCESS = {
+    "bus": "an in-process run has no bus",
+    "runtime": "an in-process run is lock-step, with no clock, deadline or watchdog",
+}
+
+
+def _check_run_keys(axes: list[Axis], fixed: dict, mode: str, fail) -> None:
+    """Refuse a key [set] or an axis sets that the runs would not honour: its points would be
+    the same run under other names (the same digest, a flat curve that says nothing)."""
+    for where, key, values in _keys_set(axes, fixed):
+        problem = _not_honoured(key, values, mode)
+        if problem:
+            raise fail(where, f"{key} {problem}")
+
+
+def _keys_set(axes: list[Axis], fixed: dict) -> list[tuple[str, str, list]]:
+    """``(where, scenario key, its values)`` for each key of [set] and of each axis."""
+    out: list[tuple[str, str, list]] = [(f"set.{k}", k, [v]) for k, v in fixed.items()]
+    names = {a.name: a for a in axes}
+    for a in axes:
+        levels = list(a.values) if a.values is not None else list(a.bounds)
+        where = f"axes.{a.name}" if a.keys == (a.name,) else f"axes.{a.name}.keys"
+        out += [(where, key, levels) for t in a.keys for key in _filled(t, names)]
+    return out
+
+
+def _not_honoured(key: str, values: list, mode: str) -> str | None:
+    """Why the runs would ignore ``key`` set to ``values``, or None. ``scenario.seed``: each
+    run's seed is the sweep's, which formation.api.run takes over the file's."""
+    if _within(key, "scenario.seed"):
+        return ("is each run's seed, which the sweep derives: use experiment.seeds (runs per "
+                "point) and experiment.seed (their salt) instead")  # fmt: skip
+    table = key.split(".")[0]
+    if mode != "inprocess" or table not in _NOT_IN_PROCESS:
+        return None
+    if key == "runtime.clock" and all(v == "lockstep" for v in values):
+        return None
+    return f'is not used in process ({_NOT_IN_PROCESS[table]}); use experiment.mode = "processes"'
+
+
+def _filled(template: str, axes: dict[str, Axis]) -> list[str]:
+    """Every key ``template`` can become, its ``{axis}`` placeholders filled with each value
+    of those axes (a range's low end stands for all of it: a number names no table)."""
+    refs = [f for _, f, _, _ in string.Formatter().parse(template) if f]
+    levels = [axes[r].values or (axes[r].low,) for r in refs]
+    out = []
+    for combo in itertools.product(*levels):
+        try:
+            out.append(template.format(**dict(zip(refs, combo))))
+        except (KeyError, IndexError, ValueError, AttributeError):
+            pass  # a template no value fills: the plan says so (formation.sweep.plan.overrides_of)
+    return out
+
+
+def _within(key: str, other: str) -> bool:
+    """Whether setting ``key`` sets ``other`` or a value inside it."""
+    return key == other or key.startswith(other + ".")
