@@ -177,18 +177,18 @@ def _in_process_notices(scenario: Scenario) -> list[str]:
     """What an in-process run does not use, said once: the FORMATION_ZENOH_* variables
     (checked by main), a [bus] table, and [runtime] keys (the clock, deadlines, pacing and
     watchdog of processes; clock = "lockstep" is what it does)."""
-    from formation.placement import bus_variables
+    from formation.placement import IN_PROCESS_UNUSED, bus_variables
 
     out = []
     unused = bus_variables() + (["the scenario's [bus] table"] if scenario.bus is not None else [])
     if unused:
-        out.append(f"{', '.join(unused)}: not used, an in-process run has no bus "
+        out.append(f"{', '.join(unused)}: not used, {IN_PROCESS_UNUSED['bus']} "
                    "(--mode processes uses them)")  # fmt: skip
     runtime = [key for key, value in scenario.data.get("runtime", {}).items()
                if (key, value) != ("clock", "lockstep")]  # fmt: skip
     if runtime:
-        out.append(f"[runtime] {', '.join(runtime)}: not used, an in-process run is lock-step, "
-                   "with no clock, deadline or watchdog (--mode processes uses them)")  # fmt: skip
+        out.append(f"[runtime] {', '.join(runtime)}: not used, {IN_PROCESS_UNUSED['runtime']} "
+                   "(--mode processes uses them)")  # fmt: skip
     return out
 
 

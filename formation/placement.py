@@ -126,6 +126,15 @@ def _placement(merged: BusConfig, labels: Mapping[str, str]) -> tuple[str | None
     return None, merged.listen[0] if merged.listen else None
 
 
+# The scenario tables an in-process run does not use, and why: what `formation run --mode
+# inprocess` says of them, and what an in-process sweep refuses to vary
+# (formation.sweep.experiment). runtime.clock = "lockstep" is what such a run does.
+IN_PROCESS_UNUSED = {
+    "bus": "an in-process run has no bus",
+    "runtime": "an in-process run is lock-step, with no clock, deadline or watchdog",
+}
+
+
 def bus_variables(env: Mapping[str, str] | None = None) -> list[str]:
     """The ``FORMATION_ZENOH_*`` variables set in ``env`` (``os.environ`` if None): what an
     in-process run, which has no bus, says it does not use."""

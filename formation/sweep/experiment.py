@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from formation.config import ConfigError
+from formation.placement import IN_PROCESS_UNUSED
 from formation.same_scenario import stable_digest
 from formation.scenario import read_toml
 from formation.sweep.metrics import DEFAULT_PLOTS, KNOWN_METRICS
@@ -443,15 +444,6 @@ def _check_keys(axes: list[Axis], fixed: dict, path: Path, duration_flag: bool) 
             owner[key] = a.name
 
 
-# The tables a run in process does not use, as ``formation run --mode inprocess`` says
-# (formation.cli._in_process_notices, _run_place): it has no bus, and it is lock-step, with no
-# clock, deadline, pacing or watchdog (runtime.clock = "lockstep" is what it does: allowed).
-_NOT_IN_PROCESS = {
-    "bus": "an in-process run has no bus",
-    "runtime": "an in-process run is lock-step, with no clock, deadline or watchdog",
-}
-
-
 def _check_run_keys(axes: list[Axis], fixed: dict, mode: str, fail) -> None:
     """Refuse a key [set] or an axis sets that the runs would not honour: its points would be
     the same run under other names (the same digest, a flat curve that says nothing)."""
@@ -479,11 +471,11 @@ def _not_honoured(key: str, values: list, mode: str) -> str | None:
         return ("is each run's seed, which the sweep derives: use experiment.seeds (runs per "
                 "point) and experiment.seed (their salt) instead")  # fmt: skip
     table = key.split(".")[0]
-    if mode != "inprocess" or table not in _NOT_IN_PROCESS:
+    if mode != "inprocess" or table not in IN_PROCESS_UNUSED:
         return None
     if key == "runtime.clock" and all(v == "lockstep" for v in values):
         return None
-    return f'is not used in process ({_NOT_IN_PROCESS[table]}); use experiment.mode = "processes"'
+    return f'is not used in process ({IN_PROCESS_UNUSED[table]}); use experiment.mode = "processes"'
 
 
 def _filled(template: str, axes: dict[str, Axis]) -> list[str]:
