@@ -9,6 +9,7 @@ parent waits for that line with a timeout instead of sleeping.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import queue
@@ -106,6 +107,20 @@ class Child:
     def tail(self, n: int = 20) -> str:
         """The last ``n`` lines printed, for error messages."""
         return "\n".join(self.output[-n:])
+
+    def last_lines(self, n: int = 3) -> str:
+        """The last ``n`` non-empty lines printed, on one line."""
+        return " | ".join(line.strip() for line in self.output[-n:] if line.strip())
+
+    def exit_account(self) -> str:
+        """How it ended, for a one-line error: ``(code -9, SIGKILL): its last words``."""
+        code = self.proc.returncode
+        how = f"code {code}"
+        if code is not None and code < 0:
+            with contextlib.suppress(ValueError):
+                how += f", {signal.Signals(-code).name}"
+        tail = self.last_lines()
+        return f"({how}): {tail}" if tail else f"({how}) and said nothing"
 
     def signal(self, sig: int) -> None:
         """Send ``sig`` to the child if it still runs."""

@@ -19,7 +19,6 @@ the ticks it ran: the run ends with a partial result (``formation.result.interru
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import signal
@@ -53,22 +52,6 @@ log = logging.getLogger("formation.launcher")
 
 class LaunchError(RuntimeError):
     """A distributed run that could not complete; the message says why in one line."""
-
-
-def last_lines(child: Child, n: int = 3) -> str:
-    """A child's last ``n`` non-empty lines of output, on one line."""
-    return " | ".join(line.strip() for line in child.output[-n:] if line.strip())
-
-
-def exit_account(child: Child) -> str:
-    """How an exited child ended, for a one-line error: ``(code -9, SIGKILL): last words``."""
-    code = child.proc.returncode
-    how = f"code {code}"
-    if code is not None and code < 0:
-        with contextlib.suppress(ValueError):
-            how += f", {signal.Signals(-code).name}"
-    tail = last_lines(child)
-    return f"({how}): {tail}" if tail else f"({how}) and said nothing"
 
 
 @dataclass
@@ -439,7 +422,7 @@ class Launcher:
         if child is None:
             return ""
         alive = "running" if child.proc.poll() is None else f"exited {child.proc.returncode}"
-        tail = last_lines(child)
+        tail = child.last_lines()
         return f"{alive}{', said: ' + tail if tail else ', said nothing'}"
 
     def _check_children_alive(self, when: str) -> None:
@@ -447,7 +430,7 @@ class Launcher:
             if role == keys.RECORDER:
                 continue
             if child.proc.poll() is not None:
-                raise LaunchError(f"{role} exited {when} {exit_account(child)}")
+                raise LaunchError(f"{role} exited {when} {child.exit_account()}")
 
     def _until_plant_done(self) -> None:
         """Serve the plant (progress, process faults) and take reports until it is done."""
@@ -456,7 +439,7 @@ class Launcher:
             msg = self.control.get(timeout=0.25)
             if msg is None:
                 if plant is not None and plant.proc.poll() is not None:
-                    raise LaunchError(f"plant exited before it finished {exit_account(plant)}")
+                    raise LaunchError(f"plant exited before it finished {plant.exit_account()}")
                 if plant is None and self.watcher.gone_for(keys.PLANT) > nodes.LAUNCHER_GRACE_S:
                     raise LaunchError("the plant is gone (its liveliness token disappeared)")
                 self._watchdog()

@@ -155,12 +155,14 @@ def test_a_killed_childs_exit_is_one_line_with_the_signals_name_and_its_last_wor
     """A SIGKILLed plant said "plant exited (code -9) before it finished: " and nothing."""
     from types import SimpleNamespace
 
-    from formation.launcher import exit_account
+    from bus.procs import Child
 
-    def child(code, output):
-        return SimpleNamespace(proc=SimpleNamespace(returncode=code), output=output)
+    def account(code, output):
+        child = SimpleNamespace(proc=SimpleNamespace(returncode=code), output=output)
+        child.last_lines = lambda n=3: Child.last_lines(child, n)
+        return Child.exit_account(child)
 
-    assert exit_account(child(-9, [])) == "(code -9, SIGKILL) and said nothing"
-    said = exit_account(child(1, ["Traceback", "", "  ValueError: bad\n", "exiting\n"]))
+    assert account(-9, []) == "(code -9, SIGKILL) and said nothing"
+    said = account(1, ["Traceback", "", "  ValueError: bad\n", "exiting\n"])
     assert said == "(code 1): ValueError: bad | exiting" and "\n" not in said
-    assert exit_account(child(-15, ["bye"])) == "(code -15, SIGTERM): bye"
+    assert account(-15, ["bye"]) == "(code -15, SIGTERM): bye"
