@@ -5,19 +5,29 @@ the torque limit applies to the pair, and each channel then learns the command i
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Generic, Protocol, TypeVar
+from typing import Generic, TypeVar
 
 from model.robot import limit_v
 
 
-class Channel(Protocol):
-    def reset(self, x: Sequence[float]) -> None: ...
+class Channel:
+    """One channel's controller. A base class, not a Protocol: the compiled build calls a
+    base class's methods through its vtable, a Protocol's by Python's method call (four of
+    them per robot per control tick: 2 % of a compiled run's instructions, by callgrind)."""
 
-    def command(self, X: Sequence[float], R: Sequence[float]) -> float: ...
+    __slots__ = ()
 
-    def commit(self, v: float) -> None: ...
+    def reset(self, x: Sequence[float]) -> None:
+        raise NotImplementedError
 
-    def recommit(self, v: float) -> None: ...
+    def command(self, X: Sequence[float], R: Sequence[float]) -> float:
+        raise NotImplementedError
+
+    def commit(self, v: float) -> None:
+        raise NotImplementedError
+
+    def recommit(self, v: float) -> None:
+        raise NotImplementedError
 
 
 LongChannel = TypeVar("LongChannel", bound=Channel)

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.channels import ChannelPair
+from agents.channels import Channel, ChannelPair
 from agents.design import SampledChannel, sampled_channels
 from agents.native import python_class
 
@@ -90,7 +90,7 @@ def dob_channels(
     return lon, yaw
 
 
-class _Longitudinal:
+class _Longitudinal(Channel):
     """The observer of [p, theta, p_dot, theta_dot] (plain floats, unrolled)."""
 
     __slots__ = ("Phi", "Gd", "K", "Gp", "a_x", "ell", "d_max", "x_hat", "d", "x", "x_hat_before")

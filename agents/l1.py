@@ -47,7 +47,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.channels import ChannelPair
+from agents.channels import Channel, ChannelPair
 from agents.design import SampledChannel, sampled_channels
 from agents.native import python_class
 
@@ -204,7 +204,7 @@ def _project_scalar(value: float, step: float, centre: float, bound: float, eps:
     return centre + c
 
 
-class _ChannelBase:
+class _ChannelBase(Channel):
     """Constants and estimates common to both channels (plain floats).
 
     The channels' ``command`` and ``commit`` write the law out in full, without calls to

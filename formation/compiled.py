@@ -47,7 +47,8 @@ HOT_MODULES = (
     "agents.motion",
     "agents.navigation", "agents.protocol", "agents.safe_motion", "agents.safety",
     "agents.stall", "agents.standoff",
-    "bus.delivery", "formation.loop", "model.robot", "plant.clearances", "plant.firmware",
+    "bus.delivery", "formation.loop", "model.robot", "model.segments", "plant.clearances",
+    "plant.firmware",
     "plant.obstacles", "plant.uncertainty", "plant.world",
 )  # fmt: skip
 # The sources a build type-checks (mypyc compiles with mypy's view of every import).

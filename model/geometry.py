@@ -19,15 +19,18 @@ Plain numpy: no scipy, so a robot process can import this cheaply.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
 
+from model.segments import point_segment_distance, segment_distance
 from model.trajectory import GeometryError, Motion
 
-__all__ = ["GeometryError", "Motion", "Obstacles", "WALL"]
+# point_segment_distance, segment_distance: model.segments (typed, compiled), re-exported
+__all__ = [
+    "GeometryError", "Motion", "Obstacles", "WALL", "point_segment_distance", "segment_distance",
+]  # fmt: skip
 
 # Detection kinds (bus.messages.SensorReading rows: kind, id, x, y, radius; bus.messages.Detected
 # has the same numbers, tests/test_geometry.py checks it): 0 obstacle, 1 robot, 2 fallen robot,
@@ -247,33 +250,6 @@ class Obstacles:
     def moving(self) -> np.ndarray:
         """(k,) bool: which obstacles ever move."""
         return np.array([m.moving for m in self.motions], dtype=bool)
-
-
-# -- small helpers used by contacts and navigation (floats: the navigator's quick look) ------
-def point_segment_distance(px, py, ax, ay, bx, by) -> float:
-    """Distance from (px, py) to the segment a-b (a point if a == b)."""
-    abx, aby = bx - ax, by - ay
-    len2 = abx * abx + aby * aby
-    t = 0.0 if len2 <= 0 else min(max(((px - ax) * abx + (py - ay) * aby) / len2, 0.0), 1.0)
-    return math.hypot(px - ax - t * abx, py - ay - t * aby)
-
-
-def segment_distance(ax, ay, bx, by, cx, cy, dx, dy) -> float:
-    """Distance between the segments a-b and c-d (0 if they cross)."""
-
-    def orient(px, py, qx, qy, rx, ry):
-        return (qx - px) * (ry - py) - (qy - py) * (rx - px)
-
-    o1, o2 = orient(ax, ay, bx, by, cx, cy), orient(ax, ay, bx, by, dx, dy)
-    o3, o4 = orient(cx, cy, dx, dy, ax, ay), orient(cx, cy, dx, dy, bx, by)
-    if o1 * o2 < 0 and o3 * o4 < 0:
-        return 0.0
-    return min(
-        point_segment_distance(ax, ay, cx, cy, dx, dy),
-        point_segment_distance(bx, by, cx, cy, dx, dy),
-        point_segment_distance(cx, cy, ax, ay, bx, by),
-        point_segment_distance(dx, dy, ax, ay, bx, by),
-    )
 
 
 def capsule_outline(

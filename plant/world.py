@@ -323,7 +323,9 @@ class World:
         vectorised path (eq. 10's uncertainty, eq. 2's ZOH, the trapezoidal planar rule),
         without the terms eq. 2's structure makes zero."""
         cfg = self.config
-        S = self._rows if self._rows_of is self.S else self.S.tolist()
+        # Typed, so that the compiled build does float arithmetic in C (an array's tolist()
+        # is Any, and Any made every product below a Python object's): the same doubles.
+        S: list[list[float]] = self._rows if self._rows_of is self.S else self.S.tolist()
         fallen = self.fallen.tolist() if self.stats.falls else None
         (p00, p01, p02, p03, p11, p12, p13, p21, p22, p23, p31, p32, p33, p44, p45, p55,
          g0, g1, g2, g3, g4, g5) = self._zoh  # fmt: skip
@@ -331,12 +333,11 @@ class World:
         th0, th1 = self._theta_by_channel
         half = 0.5 * dt
         t0 = self.tick * cfg.control_period
-        cos, sin = math.cos, math.sin
         noise_on = self._noise_on
         for sub in range(cfg.substeps):
             t = t0 + sub * dt
-            theta0 = [(col, amp * sin(omega * t + phase)) for col, amp, omega, phase in th0]
-            theta1 = [(col, amp * sin(omega * t + phase)) for col, amp, omega, phase in th1]
+            theta0 = [(col, amp * math.sin(omega * t + phase)) for col, amp, omega, phase in th0]
+            theta1 = [(col, amp * math.sin(omega * t + phase)) for col, amp, omega, phase in th1]
             noise = self._noise.rows(t) if noise_on else None
             new = []  # new rows: a row handed out (Observation.rows) is never changed
             for i, s in enumerate(S):
@@ -360,8 +361,8 @@ class World:
                 n2 = p21 * x1 + p22 * x2 + p23 * x3 + g2 * a0
                 n4 = p44 * x4 + p45 * x5 + g4 * a1
                 new.append([
-                    x + half * (x2 * cos(x4) + n2 * cos(n4)),
-                    y + half * (x2 * sin(x4) + n2 * sin(n4)),
+                    x + half * (x2 * math.cos(x4) + n2 * math.cos(n4)),
+                    y + half * (x2 * math.sin(x4) + n2 * math.sin(n4)),
                     p00 * x0 + p01 * x1 + p02 * x2 + p03 * x3 + g0 * a0,
                     p11 * x1 + p12 * x2 + p13 * x3 + g1 * a0,
                     n2,
