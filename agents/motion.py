@@ -24,7 +24,8 @@ from agents.design import RATES, TRACKED
 from agents.dob import DOBController, DOBParams
 from agents.l1 import L1Controller, L1Params
 from agents.native import python_class
-from model.robot import RobotParams, limit_v
+from model.discrete import zoh
+from model.robot import RobotParams, limit_v, linear_model
 
 CONTROLLERS = ("l1", "pid", "lqr", "dob")
 
@@ -134,7 +135,17 @@ class LQRController:
 
 
 class PIDController:
-    """The PID baseline of section 4 on top of the balancing feedback, with anti-windup."""
+    """The PID baseline of section 4 on top of the balancing feedback, with anti-windup.
+
+    Longitudinally two degrees of freedom: the PID terms act on the deviation of the robot
+    from the nominal LQR loop's response to X_ref (a reference model: the sampled nominal
+    plant under -K (x_m - X_ref), started at the measured state), not on X_ref - X. The
+    feedback from X, hence Ms, delay margin and disturbance rejection (the tuning), is
+    unchanged; the reference response is the LQR's: the stiff loop no longer amplifies the
+    balancing robot's non-minimum-phase roll the wrong way when X_ref starts to move (4.9 cm
+    instead of 0.7 cm after a 0.3 m/s step: robots started 3 cm apart touched). Yaw keeps
+    e = X_ref - X: a double integrator, turning on the spot moves no robot.
+    """
 
     name = "pid"
     columns = ("p_0", "p_1", "i_0", "i_1", "d_0", "d_1")
@@ -145,10 +156,19 @@ class PIDController:
         Ts: float,
         gains: PIDGains = PIDGains(),
         wheel_torque_max: float = RobotParams().wheel_torque_max,
+        A: np.ndarray | None = None,
+        B: np.ndarray | None = None,
     ):
         self.K = K
         self.Ts = float(Ts)
         self.gains = gains
+        if A is None or B is None:
+            A, B = linear_model()
+        Phi, G = zoh(A, B, self.Ts)  # x_m' = (Phi - G K) x_m + G K X_ref
+        # Longitudinal channel only (its rows and columns 0-3: the channels decouple), each
+        # 4 x 4 row-major, as floats.
+        self._Fm: tuple[float, ...] = tuple(float(v) for v in (Phi - G @ K)[:4, :4].ravel())
+        self._Gm: tuple[float, ...] = tuple(float(v) for v in (G @ K)[:4, :4].ravel())
         self.wheel_torque_max = float(wheel_torque_max)
         self._k0, self._k1 = _channel_rows(K)
         # Per channel: X index of the tracked output and of its rate, their LQR gains.
@@ -163,11 +183,14 @@ class PIDController:
     def reset(self, X: Sequence[float]) -> None:
         self.integral = [0.0, 0.0]
         self.terms = [0.0] * 6  # p_0, p_1, i_0, i_1, d_0, d_1
+        # The reference model starts where the robot is (a bumpless start).
+        self.x_m: list[float] = [float(x) for x in X[:4]]
 
     def step(self, X: Sequence[float], X_ref: Sequence[float]) -> tuple[float, float]:
         v0, v1 = _lqr_feedback(self._k0, self._k1, X, X_ref)
         (p0, p1), (r0, r1) = self._pos, self._rate
-        e0, e1 = X_ref[p0] - X[p0], X_ref[p1] - X[p1]
+        xm = self.x_m
+        e0, e1 = xm[p0] - X[p0], X_ref[p1] - X[p1]
         i0 = self.integral[0] + self.Ts * e0
         i1 = self.integral[1] + self.Ts * e1
         lim = self.gains.integral_limit
@@ -179,8 +202,17 @@ class PIDController:
             kp[1] * e1,
             ki[0] * i0,
             ki[1] * i1,
-            kd[0] * (X_ref[r0] - X[r0]),
+            kd[0] * (xm[r0] - X[r0]),
             kd[1] * (X_ref[r1] - X[r1]),
+        ]
+        # The reference model's next state: its two sums, each in the order of the states.
+        F, G = self._Fm, self._Gm
+        x0, x1, x2, x3 = xm[0], xm[1], xm[2], xm[3]
+        q0, q1, q2, q3 = X_ref[0], X_ref[1], X_ref[2], X_ref[3]
+        self.x_m = [
+            (F[k] * x0 + F[k + 1] * x1 + F[k + 2] * x2 + F[k + 3] * x3)
+            + (G[k] * q0 + G[k + 1] * q1 + G[k + 2] * q2 + G[k + 3] * q3)
+            for k in (0, 4, 8, 12)
         ]
         want0 = v0 + t[0] + t[2] + t[4]
         want1 = v1 + t[1] + t[3] + t[5]
@@ -212,7 +244,7 @@ def make_controller(spec: MotionSpec) -> MotionController:
     if name == "lqr":
         return LQRController(spec.K, torque)
     if name == "pid":
-        return PIDController(spec.K, spec.control_period, spec.pid, torque)
+        return PIDController(spec.K, spec.control_period, spec.pid, torque, spec.A, spec.B)
     if name == "l1":
         return L1Controller(spec.A, spec.B, spec.K, spec.control_period, spec.l1, torque)
     if name == "dob":

@@ -30,7 +30,9 @@ def test_linearised_channels_reproduce_the_running_controller(name):
     rng = np.random.default_rng(3)
     amplitude = 1e-5
     xs = amplitude * rng.standard_normal((400, 6))
-    ctrl.reset(xs[0].tolist())
+    # The PID's reference model starts where the robot is; started at rest with X_ref = 0 it
+    # stays 0, which is the loop's linearisation (the model does not depend on X).
+    ctrl.reset(xs[0].tolist() if name != "pid" else [0.0] * 6)
     got = np.array([ctrl.step(x.tolist(), [0.0] * 6) for x in xs])
     for c, (ch, lin) in enumerate(per_channel):
         s = np.zeros(len(lin.F))

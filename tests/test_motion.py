@@ -8,6 +8,7 @@ from agents.dob import DOBParams
 from agents.l1 import L1Params
 from agents.motion import (
     CONTROLLERS,
+    LQRController,
     MotionSpec,
     PIDController,
     PIDGains,
@@ -105,13 +106,38 @@ def test_steps_are_deterministic(name):
 def test_pid_integral_stops_while_the_command_is_saturated():
     """Conditional integration: no wind-up while the limit holds the command."""
     ctrl = PIDController(PAPER_K, TS, PIDGains(kp=(0.0, 0.0), ki=(1.0, 1.0), kd=(0.0, 0.0)), 1.0)
-    ctrl.reset([0.0] * 6)
-    # Far behind the reference: the command saturates and the integral must not grow.
+    # Far behind the reference and its model (started there, at rest: it stays there): the
+    # command saturates and the integral must not grow.
+    ctrl.reset([20.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     for _ in range(200):
         ctrl.step([0.0] * 6, [20.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     assert ctrl.integral[0] == 0.0
     free = PIDController(PAPER_K, TS, PIDGains(kp=(0.0, 0.0), ki=(1.0, 1.0), kd=(0.0, 0.0)), 1e3)
-    free.reset([0.0] * 6)
+    free.reset([0.01, 0.0, 0.0, 0.0, 0.0, 0.0])
     for _ in range(200):
         free.step([0.0] * 6, [0.01, 0.0, 0.0, 0.0, 0.0, 0.0])
     assert free.integral[0] == pytest.approx(200 * TS * 0.01)
+
+
+def test_on_the_nominal_model_the_pid_follows_a_moving_reference_as_the_lqr_does():
+    """The PID's longitudinal terms act on the robot's deviation from its reference model,
+    the nominal LQR loop's response to X_ref: on the nominal plant that deviation stays 0,
+    so from rest the PID commands what the LQR does while the reference runs away (the
+    tuned gains, 12x the LQR's, made the robot roll the wrong way 7x as far: the paper's
+    robots, 30 mm apart at the start, touched)."""
+    from model.discrete import zoh
+
+    Phi, G = zoh(A, B, TS)
+    pid = PIDController(PAPER_K, TS, PIDGains(), 15.0, A, B)
+    lqr = LQRController(PAPER_K, 15.0)
+    x_pid, x_lqr = np.zeros(6), np.zeros(6)
+    pid.reset(x_pid.tolist())
+    lqr.reset(x_lqr.tolist())
+    for k in range(400):
+        ref = [0.5 * k * TS, 0.0, 0.5, 0.0, 0.0, 0.0]  # 0.5 m/s from rest
+        v_pid = pid.step(x_pid.tolist(), ref)
+        v_lqr = lqr.step(x_lqr.tolist(), ref)
+        assert v_pid[0] == pytest.approx(v_lqr[0], abs=1e-9), k
+        x_pid = Phi @ x_pid + G @ np.array(v_pid)
+        x_lqr = Phi @ x_lqr + G @ np.array(v_lqr)
+    np.testing.assert_allclose(x_pid[:4], x_lqr[:4], atol=1e-9)

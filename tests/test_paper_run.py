@@ -84,6 +84,9 @@ def test_l1_beats_pid_in_steady_state(paper, l1_run):
     pid = paper.with_controller("pid")
     s_pid = summary_mod.build(pid, run_inprocess(pid, 0), "inprocess", 0)
     assert s_l1["formation_error_m"]["rms_steady"] < s_pid["formation_error_m"]["rms_steady"]
+    # The baseline is a fair one: it touched robot 0 with robot 1 at 0.13 s (the paper's
+    # starts are 30 mm apart) before its reference model (agents/motion.py, PIDController).
+    assert s_pid["collisions"] == 0 and s_pid["fallen"] == 0
 
 
 def test_cli_run_writes_summary_and_figures(tmp_path):
