@@ -385,6 +385,27 @@ def test_a_sweep_says_which_variables_its_runs_do_not_use(tmp_path, monkeypatch)
     assert _bus_environment(processes_experiment(tmp_path)) == []
 
 
+def test_an_in_process_sweep_says_what_its_scenario_file_sets_that_its_runs_do_not_use(tmp_path):
+    """A [bus] table or [runtime] keys of the scenario file itself were passed over without a
+    word in process (formation run --mode inprocess says so)."""
+    from formation.scenario import SCENARIO_DIR
+    from formation.sweep.campaign import _unused_tables
+
+    sc = tmp_path / "sc.toml"
+    sc.write_text((SCENARIO_DIR / "paper.toml").read_text()
+                  + '\n[bus]\nthreads = 2\n[runtime]\nclock = "lockstep"\ndeadline_s = 5.0\n')  # fmt: skip
+    text = (
+        f'[experiment]\nscenario = "{sc}"\nmode = "inprocess"\n[axes]\nfaults.loss = [0.0, 0.2]\n'
+    )
+    assert _unused_tables(experiment(tmp_path, text)) == [
+        f"{sc}: [bus] table: not used, an in-process run has no bus",
+        f"{sc}: [runtime] deadline_s: not used, an in-process run is lock-step, with no clock, "
+        "deadline or watchdog",
+    ]
+    assert _unused_tables(experiment(tmp_path, text.replace("inprocess", "processes"))) == []
+    assert _unused_tables(processes_experiment(tmp_path, "inprocess")) == []  # the paper's
+
+
 def test_a_processes_sweep_sets_the_bus_and_the_clock_an_in_process_one_refuses(tmp_path):
     """In process, [bus] and [runtime] do nothing (formation run --mode inprocess says so and
     refuses --clock realtime): refused when the experiment is read, naming the key; as

@@ -113,6 +113,7 @@ def run_sweep(
     result = SweepResult(store.folder, len(specs), len(done))
     if unused:
         result.warnings.append(f"{', '.join(unused)}: not used, in-process runs have no bus")
+    result.warnings += _unused_tables(ex)
     other = before[before["code"].notna() & (before["code"] != code[:12])]
     if len(other):
         result.warnings.append(
@@ -160,6 +161,27 @@ def run_sweep(
 
         result.report = build_report(store.folder)
     return result
+
+
+def _unused_tables(ex: Experiment) -> list[str]:
+    """What the scenario file itself sets that in-process runs do not use, said as formation
+    run --mode inprocess says it: its [bus] table, its [runtime] keys (clock = "lockstep" is
+    what they do). The experiment's own keys for them are refused (formation.sweep.experiment)."""
+    import tomllib
+
+    from formation.placement import IN_PROCESS_UNUSED
+
+    if ex.mode != "inprocess":
+        return []
+    data = tomllib.loads(ex.scenario_text)
+    out = []
+    if "bus" in data:
+        out.append(f"{ex.scenario}: [bus] table: not used, {IN_PROCESS_UNUSED['bus']}")
+    runtime = [k for k, v in data.get("runtime", {}).items() if (k, v) != ("clock", "lockstep")]
+    if runtime:
+        out.append(f"{ex.scenario}: [runtime] {', '.join(runtime)}: not used, "
+                   f"{IN_PROCESS_UNUSED['runtime']}")  # fmt: skip
+    return out
 
 
 def _bus_environment(ex: Experiment) -> list[str]:
