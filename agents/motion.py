@@ -134,6 +134,13 @@ class LQRController:
         return []
 
 
+def reference_model_stable(A: np.ndarray, B: np.ndarray, K: np.ndarray, Ts: float) -> bool:
+    """Whether the PID's reference model, the nominal LQR loop sampled at ``Ts`` (its
+    longitudinal block), is stable: all eigenvalues of Phi - G K inside the unit circle."""
+    Phi, G = zoh(A, B, Ts)
+    return bool(np.max(np.abs(np.linalg.eigvals((Phi - G @ K)[:4, :4]))) < 1.0)
+
+
 class PIDController:
     """The PID baseline of section 4 on top of the balancing feedback, with anti-windup.
 
@@ -144,7 +151,10 @@ class PIDController:
     unchanged; the reference response is the LQR's: the stiff loop no longer amplifies the
     balancing robot's non-minimum-phase roll the wrong way when X_ref starts to move (4.9 cm
     instead of 0.7 cm after a 0.3 m/s step: robots started 3 cm apart touched). Yaw keeps
-    e = X_ref - X: a double integrator, turning on the spot moves no robot.
+    e = X_ref - X: a double integrator, turning on the spot moves no robot. The model uses
+    the unlimited LQR command: while the torque limit holds the robot back, the PID acts on
+    the gap. Where the sampled LQR loop is unstable (long control periods), the law is the
+    one-degree-of-freedom one (``two_dof`` False).
     """
 
     name = "pid"
@@ -169,6 +179,10 @@ class PIDController:
         # 4 x 4 row-major, as floats.
         self._Fm: tuple[float, ...] = tuple(float(v) for v in (Phi - G @ K)[:4, :4].ravel())
         self._Gm: tuple[float, ...] = tuple(float(v) for v in (G @ K)[:4, :4].ravel())
+        # Where the sampled LQR loop is itself unstable (control periods from about 19 ms with
+        # the paper's K), the model would diverge: the one-degree-of-freedom law instead
+        # (e = X_ref - X), which formation.scenario.warnings says.
+        self.two_dof = reference_model_stable(A, B, K, self.Ts)
         self.wheel_torque_max = float(wheel_torque_max)
         self._k0, self._k1 = _channel_rows(K)
         # Per channel: X index of the tracked output and of its rate, their LQR gains.
@@ -189,7 +203,7 @@ class PIDController:
     def step(self, X: Sequence[float], X_ref: Sequence[float]) -> tuple[float, float]:
         v0, v1 = _lqr_feedback(self._k0, self._k1, X, X_ref)
         (p0, p1), (r0, r1) = self._pos, self._rate
-        xm = self.x_m
+        xm = self.x_m if self.two_dof else X_ref
         e0, e1 = xm[p0] - X[p0], X_ref[p1] - X[p1]
         i0 = self.integral[0] + self.Ts * e0
         i1 = self.integral[1] + self.Ts * e1
@@ -205,15 +219,15 @@ class PIDController:
             kd[0] * (xm[r0] - X[r0]),
             kd[1] * (X_ref[r1] - X[r1]),
         ]
-        # The reference model's next state: its two sums, each in the order of the states.
-        F, G = self._Fm, self._Gm
-        x0, x1, x2, x3 = xm[0], xm[1], xm[2], xm[3]
-        q0, q1, q2, q3 = X_ref[0], X_ref[1], X_ref[2], X_ref[3]
-        self.x_m = [
-            (F[k] * x0 + F[k + 1] * x1 + F[k + 2] * x2 + F[k + 3] * x3)
-            + (G[k] * q0 + G[k + 1] * q1 + G[k + 2] * q2 + G[k + 3] * q3)
-            for k in (0, 4, 8, 12)
-        ]
+        if self.two_dof:  # the reference model's next state: two sums, in the states' order
+            F, G = self._Fm, self._Gm
+            x0, x1, x2, x3 = xm[0], xm[1], xm[2], xm[3]
+            q0, q1, q2, q3 = X_ref[0], X_ref[1], X_ref[2], X_ref[3]
+            self.x_m = [
+                (F[k] * x0 + F[k + 1] * x1 + F[k + 2] * x2 + F[k + 3] * x3)
+                + (G[k] * q0 + G[k + 1] * q1 + G[k + 2] * q2 + G[k + 3] * q3)
+                for k in (0, 4, 8, 12)
+            ]
         want0 = v0 + t[0] + t[2] + t[4]
         want1 = v1 + t[1] + t[3] + t[5]
         out0, out1 = limit_v(want0, want1, self.wheel_torque_max)

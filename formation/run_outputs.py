@@ -83,7 +83,8 @@ def run_outputs(args: argparse.Namespace, scenario: Scenario, seed: int) -> RunO
         # a file's folder is the user's to make: a typo must not become a tree of folders
         raise UsageError(f"--summary {o.summary}: no folder {o.summary.parent}; make it first")
     if args.replace:
-        given = getattr(args, "credentials", None)
+        # The run's credentials, by --credentials or FORMATION_ZENOH_CREDENTIALS, stay.
+        given = getattr(args, "credentials", None) or os.environ.get("FORMATION_ZENOH_CREDENTIALS")
         _remove_earlier_run(o, args.attach, Path(given) if given else None)
     _refuse_earlier_run(o)
     # only now made: a path refused above leaves no folder behind
@@ -150,7 +151,7 @@ def _remove_earlier_run(
         (o.out / name).unlink(missing_ok=True)
     made = o.out / "credentials"
     given = credentials is not None and made.resolve() == credentials.resolve()
-    if (made / MANIFEST).is_file() and not given:
+    if (made / MANIFEST).is_file() and not given and not made.is_symlink():
         shutil.rmtree(made)
 
 

@@ -119,3 +119,30 @@ def test_a_sensor_or_command_delay_between_two_control_ticks_is_said_to_act_as_t
     for whole in ({"faults.command.delay_ms": 10.0},  # whole periods: as asked
                   {"faults.sensor.delay_ms": 2.0, "faults.sensor.jitter_ms": 4.0}):  # fmt: skip
         assert check_warnings(load("paper", whole)) == []
+
+
+def test_a_key_the_set_up_does_not_read_is_said_not_to_be_used():
+    """Not refused: the same file is right under the other clock (--clock), or in a sweep
+    over l1.adapt_w; said, so that nobody reads a run as paced or bounded that was not."""
+    said = check_warnings(load("paper", {"runtime.realtime_speed": 2.0}))
+    assert said == ['runtime.realtime_speed: not used, only clock = "realtime" is paced '
+                    '(the clock is "lockstep")']  # fmt: skip
+    said = check_warnings(load("paper", {"runtime.clock": "realtime", "runtime.deadline_s": 0.5}))
+    assert said[0].startswith('runtime.deadline_s: not used, only clock = "lockstep" waits')
+    assert check_warnings(load("paper", {"runtime.clock": "realtime",
+                                         "runtime.realtime_speed": 2.0})) == []  # fmt: skip
+    said = check_warnings(load("paper", {"l1.w_bounds": [0.3, 2.0]}))
+    assert said == ["l1.w_bounds: not used, w is adapted only with l1.adapt_w = true "
+                    "(w_hat stays 1)"]  # fmt: skip
+    assert check_warnings(load("paper", {"l1.w_bounds": [0.3, 2.0], "l1.adapt_w": True})) == []
+
+
+def test_a_pid_whose_reference_model_cannot_run_is_said_to_run_one_degree_of_freedom():
+    """The sampled LQR loop is unstable from about 19 ms with the paper's K: the PID's
+    reference model would diverge (3 robots fell in 5 s at 20 ms)."""
+    slow = {"controller.motion": "pid", "timing.control_period_s": 0.02,
+            "timing.formation_period_s": 0.1}  # fmt: skip
+    (w,) = check_warnings(load("paper", slow))
+    assert w.startswith("the PID's reference model (the LQR loop sampled at "
+                        "timing.control_period_s = 20 ms) is unstable")  # fmt: skip
+    assert check_warnings(load("paper", {"controller.motion": "pid"})) == []

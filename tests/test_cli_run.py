@@ -50,9 +50,9 @@ def test_an_in_process_run_says_which_runtime_keys_it_does_not_use(tmp_path, cap
     assert capsys.readouterr().err == ""
     assert main([*argv[:7], "--mode", "processes", "--set", "runtime.deadline_s=5"]) == 0
     assert capsys.readouterr().err == ""  # processes use it
-    # the pacing of a realtime clock, asked of a lock-step one, did nothing as processes too
-    assert main([*argv[:7], "--mode", "processes", "--set", "runtime.realtime_speed=0.5"]) == 2
-    assert ('runtime.realtime_speed: only clock = "realtime" is paced, but clock = "lockstep"'
+    # the pacing of a realtime clock, asked of a lock-step one, does nothing as processes too
+    assert main([*argv[:7], "--mode", "processes", "--set", "runtime.realtime_speed=0.5"]) == 0
+    assert ('warning: runtime.realtime_speed: not used, only clock = "realtime" is paced'
             in capsys.readouterr().err)  # fmt: skip
 
 
@@ -229,3 +229,23 @@ def test_replace_clears_an_earlier_runs_files_but_an_attached_runs_recording(tmp
     capsys.readouterr()
     assert main([*argv, str(sweep), "--no-record", "--replace"]) == 2  # a sweep is not a run
     assert "holds a sweep (experiment.json); give another --out" in capsys.readouterr().err
+
+
+def test_replace_keeps_the_credentials_the_environment_gives(tmp_path, monkeypatch):
+    """FORMATION_ZENOH_CREDENTIALS naming <out>/credentials: --replace removed them, and the
+    run then failed for want of them (the --credentials flag was the only one looked at)."""
+    import argparse
+
+    from formation import run_outputs as outputs_mod
+    from formation.scenario import load
+
+    out = tmp_path / "r1"
+    (out / "credentials").mkdir(parents=True)
+    (out / "credentials" / "credentials.json").write_text("{}")
+    (out / "summary.json").write_text("{}")
+    monkeypatch.setenv("FORMATION_ZENOH_CREDENTIALS", str(out / "credentials"))
+    args = argparse.Namespace(out=out, no_record=True, attach=False, record=None, summary=None,
+                              plots=None, replace=True, credentials=None)  # fmt: skip
+    outputs_mod.run_outputs(args, load("paper"), 0)
+    assert (out / "credentials" / "credentials.json").exists()
+    assert not (out / "summary.json").exists()

@@ -141,3 +141,23 @@ def test_on_the_nominal_model_the_pid_follows_a_moving_reference_as_the_lqr_does
         x_pid = Phi @ x_pid + G @ np.array(v_pid)
         x_lqr = Phi @ x_lqr + G @ np.array(v_lqr)
     np.testing.assert_allclose(x_pid[:4], x_lqr[:4], atol=1e-9)
+
+
+def test_where_the_sampled_lqr_loop_is_unstable_the_pid_has_no_reference_model():
+    """At 20 ms the sampled LQR loop (the model) diverges; the PID then runs its
+    one-degree-of-freedom law and stays up on the nominal plant, following the reference."""
+    from agents.motion import reference_model_stable
+    from model.discrete import zoh
+
+    assert reference_model_stable(A, B, PAPER_K, 0.005)
+    assert not reference_model_stable(A, B, PAPER_K, 0.02)
+    Ts = 0.02
+    pid = PIDController(PAPER_K, Ts, PIDGains(), 15.0, A, B)
+    assert not pid.two_dof
+    Phi, G = zoh(A, B, Ts)
+    x = np.zeros(6)
+    pid.reset(x.tolist())
+    for k in range(500):  # 10 s of 0.3 m/s
+        v = pid.step(x.tolist(), [0.3 * k * Ts, 0.0, 0.3, 0.0, 0.0, 0.0])
+        x = Phi @ x + G @ np.array(v)
+    assert abs(x[0] - 0.3 * 500 * Ts) < 0.05 and abs(x[1]) < 0.1

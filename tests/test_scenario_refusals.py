@@ -290,26 +290,3 @@ def test_a_lag_margin_without_auto_is_refused_naming_it(tmp_path):
     msg = bad(tmp_path, '[l1]\napplied = "filter"\nlag_margin_s = 0.02\n')
     assert msg.startswith("l1.lag_margin_s: ") and '"filter"' in msg
     assert good(tmp_path, "[l1]\nlag_margin_s = 0.02\n").agents[0].motion.l1.lag_margin_s == 0.02
-
-
-def test_w_bounds_without_adapting_w_is_refused(tmp_path):
-    """l1.w_bounds bounds w_hat, which stays 1 unless adapt_w (the same digest either way)."""
-    msg = bad(tmp_path, "[l1]\nw_bounds = [0.3, 2.0]\n")
-    assert msg.startswith("l1.w_bounds: ") and "adapt_w = false" in msg
-    sc = good(tmp_path, "[l1]\nadapt_w = true\nw_bounds = [0.3, 2.0]\n")
-    assert sc.agents[0].motion.l1.w_bounds == (0.3, 2.0)
-
-
-def test_a_key_of_the_other_clock_is_refused(tmp_path):
-    """realtime_speed paces only a realtime clock, deadline_s bounds only lock-step waits."""
-    msg = bad(tmp_path, "[runtime]\nrealtime_speed = 2.0\n")
-    assert msg.startswith("runtime.realtime_speed: ") and '"lockstep"' in msg
-    msg = bad(tmp_path, '[runtime]\nclock = "realtime"\ndeadline_s = 0.5\n')
-    assert msg.startswith("runtime.deadline_s: ") and '"realtime"' in msg
-    assert (
-        good(
-            tmp_path, '[runtime]\nclock = "realtime"\nrealtime_speed = 2.0\n'
-        ).runtime.realtime_speed
-        == 2.0
-    )
-    assert good(tmp_path, "[runtime]\ndeadline_s = 0.5\n").runtime.deadline_s == 0.5

@@ -25,7 +25,7 @@ if TYPE_CHECKING:
 def scenario_warnings(sc: Scenario) -> list[str]:
     """Every warning below, in a fixed order (formations, starts, faults)."""
     return (formation_warnings(sc) + tilt_warnings(sc) + share_delay_warnings(sc)
-            + tick_delay_warnings(sc))  # fmt: skip
+            + tick_delay_warnings(sc) + unused_key_warnings(sc))  # fmt: skip
 
 
 # -- formations ------------------------------------------------------------------------------
@@ -161,4 +161,33 @@ def tick_delay_warnings(sc: Scenario) -> list[str]:
                        f"tick at or after it: it acts as {acts * 1000:g} ms (control periods of "
                        f"timing.control_period_s = {period * 1000:g} ms: every delay in "
                        f"({(acts - period) * 1000:g}, {acts * 1000:g}] ms gives the same run)")  # fmt: skip
+    return out
+
+
+def unused_key_warnings(sc: Scenario) -> list[str]:
+    """Keys the run as set up does not read, where the same file is right for another set-up
+    (said, not refused: ``--clock`` chooses the clock of a file written for the other one,
+    and a sweep may vary ``l1.adapt_w`` under a fixed ``l1.w_bounds``): the other clock's
+    key, w_hat's bounds while it is not adapted, and a PID whose reference model cannot run
+    (the sampled LQR loop unstable at this control period: agents.motion.PIDController)."""
+    from agents.motion import reference_model_stable
+
+    out = []
+    runtime = sc.data.get("runtime", {})
+    if sc.runtime.clock == "lockstep" and "realtime_speed" in runtime:
+        out.append('runtime.realtime_speed: not used, only clock = "realtime" is paced '
+                   '(the clock is "lockstep")')  # fmt: skip
+    if sc.runtime.clock == "realtime" and "deadline_s" in runtime:
+        out.append('runtime.deadline_s: not used, only clock = "lockstep" waits for commands '
+                   'and shares (the clock is "realtime")')  # fmt: skip
+    motion = sc.agents[0].motion
+    if "w_bounds" in sc.data.get("l1", {}) and not motion.l1.adapt_w:
+        out.append(
+            "l1.w_bounds: not used, w is adapted only with l1.adapt_w = true (w_hat stays 1)"
+        )
+    if motion.controller == "pid" and not reference_model_stable(motion.A, motion.B, motion.K,
+                                                           motion.control_period):  # fmt: skip
+        out.append(f"the PID's reference model (the LQR loop sampled at timing.control_period_s "
+                   f"= {motion.control_period * 1000:g} ms) is unstable: it runs as a "
+                   "one-degree-of-freedom PID, e = X_ref - X (docs/model.md, PID)")  # fmt: skip
     return out

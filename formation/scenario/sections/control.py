@@ -141,8 +141,6 @@ def read_control(ct: Table, lt: Table, pt: Table, dt: Table) -> Control:
     )
     if l1.applied != "auto" and lt.has("lag_margin_s"):
         raise lt.fail("lag_margin_s", f'only "auto" reads it, but applied = "{l1.applied}"')
-    if not l1.adapt_w and lt.has("w_bounds"):  # w_hat stays 1: its bounds bound nothing
-        raise lt.fail("w_bounds", "only adapt_w = true adapts w, but adapt_w = false")
     if not l1.w_bounds[0] < 1.0 < l1.w_bounds[1]:
         raise lt.fail("w_bounds", f"must bracket 1, got {list(l1.w_bounds)}")
     lt.done()

@@ -71,11 +71,5 @@ def read_runtime(t: Table) -> Runtime:
     )
     if rt.watchdog_s <= rt.deadline_s:
         raise t.fail("watchdog_s", f"must be longer than deadline_s ({rt.deadline_s})")
-    # A key only the other clock reads would do nothing (docs/scenario.md): refused.
-    if rt.clock == "lockstep" and t.has("realtime_speed"):
-        raise t.fail("realtime_speed", 'only clock = "realtime" is paced, but clock = "lockstep"')
-    if rt.clock == "realtime" and t.has("deadline_s"):
-        raise t.fail("deadline_s", 'only clock = "lockstep" waits for commands and shares, '
-                     'but clock = "realtime"')  # fmt: skip
     t.done()
     return rt
