@@ -134,11 +134,23 @@ class LQRController:
         return []
 
 
-def reference_model_stable(A: np.ndarray, B: np.ndarray, K: np.ndarray, Ts: float) -> bool:
-    """Whether the PID's reference model, the nominal LQR loop sampled at ``Ts`` (its
-    longitudinal block), is stable: all eigenvalues of Phi - G K inside the unit circle."""
+def _reference_model(
+    A: np.ndarray, B: np.ndarray, K: np.ndarray, Ts: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The PID's reference model x_m' = F x_m + G_r X_ref, the nominal LQR loop sampled at
+    ``Ts`` (F = Phi - G K, G_r = G K): its longitudinal 4 x 4 blocks (the channels decouple)."""
     Phi, G = zoh(A, B, Ts)
-    return bool(np.max(np.abs(np.linalg.eigvals((Phi - G @ K)[:4, :4]))) < 1.0)
+    return (Phi - G @ K)[:4, :4], (G @ K)[:4, :4]
+
+
+def reference_model_stable(A: np.ndarray, B: np.ndarray, K: np.ndarray, Ts: float) -> bool:
+    """Whether the PID's reference model is stable: every eigenvalue of F inside the unit
+    circle."""
+    return _stable(_reference_model(A, B, K, Ts)[0])
+
+
+def _stable(F: np.ndarray) -> bool:
+    return bool(np.max(np.abs(np.linalg.eigvals(F))) < 1.0)
 
 
 class PIDController:
@@ -174,15 +186,14 @@ class PIDController:
         self.gains = gains
         if A is None or B is None:
             A, B = linear_model()
-        Phi, G = zoh(A, B, self.Ts)  # x_m' = (Phi - G K) x_m + G K X_ref
-        # Longitudinal channel only (its rows and columns 0-3: the channels decouple), each
-        # 4 x 4 row-major, as floats.
-        self._Fm: tuple[float, ...] = tuple(float(v) for v in (Phi - G @ K)[:4, :4].ravel())
-        self._Gm: tuple[float, ...] = tuple(float(v) for v in (G @ K)[:4, :4].ravel())
+        F, G_r = _reference_model(A, B, K, self.Ts)
+        # Each 4 x 4 row-major, as floats.
+        self._Fm: tuple[float, ...] = tuple(float(v) for v in F.ravel())
+        self._Gm: tuple[float, ...] = tuple(float(v) for v in G_r.ravel())
         # Where the sampled LQR loop is itself unstable (control periods from about 19 ms with
         # the paper's K), the model would diverge: the one-degree-of-freedom law instead
         # (e = X_ref - X), which formation.scenario.warnings says.
-        self.two_dof = reference_model_stable(A, B, K, self.Ts)
+        self.two_dof = _stable(F)
         self.wheel_torque_max = float(wheel_torque_max)
         self._k0, self._k1 = _channel_rows(K)
         # Per channel: X index of the tracked output and of its rate, their LQR gains.

@@ -115,7 +115,7 @@ def _run(args: argparse.Namespace) -> int:
     scenario = scenario_from_args(args)
     place = _run_place(args, scenario)  # before any folder or child: a refusal leaves nothing
     seed = scenario.seed if args.seed is None else args.seed
-    outputs = run_outputs(args, scenario, seed)
+    outputs = run_outputs(args, scenario, seed, place.credentials if place else None)
     notices = _in_process_notices(scenario) if args.mode == "inprocess" else []
     for line in notices + [f"warning: {w}" for w in check_warnings(scenario)]:
         print(f"formation run: {line}", file=sys.stderr)  # after every refusal: not before one
@@ -177,15 +177,14 @@ def _in_process_notices(scenario: Scenario) -> list[str]:
     """What an in-process run does not use, said once: the FORMATION_ZENOH_* variables
     (checked by main), a [bus] table, and [runtime] keys (the clock, deadlines, pacing and
     watchdog of processes; clock = "lockstep" is what it does)."""
-    from formation.placement import IN_PROCESS_UNUSED, bus_variables
+    from formation.placement import IN_PROCESS_UNUSED, bus_variables, unused_in_process
 
     out = []
-    unused = bus_variables() + (["the scenario's [bus] table"] if scenario.bus is not None else [])
+    bus_table, runtime = unused_in_process(scenario.data)
+    unused = bus_variables() + (["the scenario's [bus] table"] if bus_table else [])
     if unused:
         out.append(f"{', '.join(unused)}: not used, {IN_PROCESS_UNUSED['bus']} "
                    "(--mode processes uses them)")  # fmt: skip
-    runtime = [key for key, value in scenario.data.get("runtime", {}).items()
-               if (key, value) != ("clock", "lockstep")]  # fmt: skip
     if runtime:
         out.append(f"[runtime] {', '.join(runtime)}: not used, {IN_PROCESS_UNUSED['runtime']} "
                    "(--mode processes uses them)")  # fmt: skip

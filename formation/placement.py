@@ -29,6 +29,7 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
+from typing import Any
 
 from bus import keys
 from bus.security import RunCredentials
@@ -133,6 +134,13 @@ IN_PROCESS_UNUSED = {
     "bus": "an in-process run has no bus",
     "runtime": "an in-process run is lock-step, with no clock, deadline or watchdog",
 }
+
+
+def unused_in_process(data: Mapping[str, Any]) -> tuple[bool, list[str]]:
+    """Of a scenario's raw tables ``data``: whether it has a [bus] table, and its [runtime]
+    keys, that an in-process run does not use (``clock = "lockstep"`` is what it does)."""
+    runtime = [k for k, v in data.get("runtime", {}).items() if (k, v) != ("clock", "lockstep")]
+    return "bus" in data, runtime
 
 
 def bus_variables(env: Mapping[str, str] | None = None) -> list[str]:

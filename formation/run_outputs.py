@@ -56,7 +56,9 @@ class RunOutputs:
         return files + ([("--record", self.record)] if self.record is not None else [])
 
 
-def run_outputs(args: argparse.Namespace, scenario: Scenario, seed: int) -> RunOutputs:
+def run_outputs(
+    args: argparse.Namespace, scenario: Scenario, seed: int, credentials: str | None = None
+) -> RunOutputs:
     """The run's output paths from the flags. Each is checked now, and refused in one line
     naming its flag and path (a file that is a folder, a folder that is a file, two outputs
     on one file, a folder that cannot be made): after the run, the error lost its results."""
@@ -83,9 +85,9 @@ def run_outputs(args: argparse.Namespace, scenario: Scenario, seed: int) -> RunO
         # a file's folder is the user's to make: a typo must not become a tree of folders
         raise UsageError(f"--summary {o.summary}: no folder {o.summary.parent}; make it first")
     if args.replace:
-        # The run's credentials, by --credentials or FORMATION_ZENOH_CREDENTIALS, stay.
-        given = getattr(args, "credentials", None) or os.environ.get("FORMATION_ZENOH_CREDENTIALS")
-        _remove_earlier_run(o, args.attach, Path(given) if given else None)
+        # The run's own credentials (formation.placement.run_place: --credentials,
+        # FORMATION_ZENOH_CREDENTIALS or [bus]) stay.
+        _remove_earlier_run(o, args.attach, Path(credentials) if credentials else None)
     _refuse_earlier_run(o)
     # only now made: a path refused above leaves no folder behind
     folders = [("--out", o.out), ("--plots", o.plots), ("--summary", o.summary.parent)]

@@ -233,19 +233,22 @@ def test_replace_clears_an_earlier_runs_files_but_an_attached_runs_recording(tmp
 
 def test_replace_keeps_the_credentials_the_environment_gives(tmp_path, monkeypatch):
     """FORMATION_ZENOH_CREDENTIALS naming <out>/credentials: --replace removed them, and the
-    run then failed for want of them (the --credentials flag was the only one looked at)."""
-    import argparse
-
-    from formation import run_outputs as outputs_mod
-    from formation.scenario import load
+    run then failed for want of them (the --credentials flag was the only one looked at);
+    the run's place (formation.placement.run_place) names them now, however given."""
+    from bus.security import RunCredentials, team_roles
+    from formation import cli as cli_mod
+    from formation.run_outputs import run_outputs
 
     out = tmp_path / "r1"
-    (out / "credentials").mkdir(parents=True)
-    (out / "credentials" / "credentials.json").write_text("{}")
+    RunCredentials.create(out / "credentials", "rr1", team_roles(3, recorder=False))
     (out / "summary.json").write_text("{}")
     monkeypatch.setenv("FORMATION_ZENOH_CREDENTIALS", str(out / "credentials"))
-    args = argparse.Namespace(out=out, no_record=True, attach=False, record=None, summary=None,
-                              plots=None, replace=True, credentials=None)  # fmt: skip
-    outputs_mod.run_outputs(args, load("paper"), 0)
+    monkeypatch.setenv("FORMATION_ZENOH_ROLE", "launcher")
+    args = cli_mod.build_parser().parse_args(
+        ["run", "paper", "--mode", "processes", "--no-record", "--replace", "--out", str(out)]
+    )
+    sc = cli_mod.scenario_from_args(args)
+    place = cli_mod._run_place(args, sc)
+    run_outputs(args, sc, 0, place.credentials)
     assert (out / "credentials" / "credentials.json").exists()
     assert not (out / "summary.json").exists()

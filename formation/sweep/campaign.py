@@ -169,15 +169,14 @@ def _unused_tables(ex: Experiment) -> list[str]:
     what they do). The experiment's own keys for them are refused (formation.sweep.experiment)."""
     import tomllib
 
-    from formation.placement import IN_PROCESS_UNUSED
+    from formation.placement import IN_PROCESS_UNUSED, unused_in_process
 
     if ex.mode != "inprocess":
         return []
-    data = tomllib.loads(ex.scenario_text)
+    bus_table, runtime = unused_in_process(tomllib.loads(ex.scenario_text))
     out = []
-    if "bus" in data:
+    if bus_table:
         out.append(f"{ex.scenario}: [bus] table: not used, {IN_PROCESS_UNUSED['bus']}")
-    runtime = [k for k, v in data.get("runtime", {}).items() if (k, v) != ("clock", "lockstep")]
     if runtime:
         out.append(f"{ex.scenario}: [runtime] {', '.join(runtime)}: not used, "
                    f"{IN_PROCESS_UNUSED['runtime']}")  # fmt: skip
