@@ -103,7 +103,7 @@ class RobotAgent:
         pp, Ts = config.protocol, config.control_period
         self._heading_decay = math.exp(-Ts / pp.heading_tau)
         self._speed_gain = 1.0 - math.exp(-Ts / pp.speed_tau)
-        self.predictor = StatePredictor(config.motion.A, config.motion.B, Ts)
+        self.predictor = StatePredictor(config.motion.A, config.motion.B, Ts, config.blind_hold)
         prepare(config.n_agents)  # a formation's points: one per robot
         self.reset()
 
@@ -192,15 +192,15 @@ class RobotAgent:
         """The command for ``tick`` (and the share, on protocol ticks).
 
         ``reading`` is the newest reading that has reached the robot; when it is
-        older than ``tick`` (lost or late on the sensor channel) the robot runs on
-        a prediction from it with its nominal model and the commands it sent.
+        older than ``tick`` (lost or late on the sensor channel) the robot runs on a prediction
+        from it with its nominal model and the commands it sent, or holds (``blind_hold``).
         ``members`` are the robots with a live brain at this tick (the roster).
         """
         state = self.predictor.at(tick, reading, self.v)  # the reading, or predicted from it
         cfg = self.cfg
         protocol_tick = tick % cfg.formation_every == 0
-        if state is None:  # nothing sensed yet: nothing to command, nothing to tell
-            share = None
+        if state is None:  # nothing sensed (yet, or lately): the firmware holds it, nothing to tell
+            share, self.started, self.v = None, False, (0.0, 0.0)  # start again from a reading
             if protocol_tick:
                 share = NeighbourShare(tick, t, self.id, (0.0, 0.0), (0.0, 0.0), False,
                                        self.formation, False, informed=cfg.informed,

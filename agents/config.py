@@ -83,6 +83,9 @@ class AgentConfig:
     control_period: float
     formation_every: int  # control ticks per protocol update
     protocol: ProtocolParams = ProtocolParams()
+    # Control ticks a brain runs on a reading this old before it sends hold commands, so the
+    # robot's firmware balances it on its own sensors (agents/estimate.py); None: never.
+    blind_hold: int | None = None
 
     @property
     def neighbours(self) -> tuple[int, ...]:

@@ -8,6 +8,13 @@ sent at the tick it steps from, up to the tick the agent is at; a newer reading 
 prediction. (It once compared the reading with the tick predicted to, so a reading always one
 tick late, a constant sensor delay of one period, was never taken in and every robot fell
 within a second: found by a tester.)
+
+A balancing robot is open-loop unstable: balanced on a prediction, with the paper's
+uncertainties, it fell after 0.4 s without readings (a sensor outage of the paper's robot 0;
+0.3 s it survived). So once the newest reading is more than ``blind_after`` ticks old
+(``[controller] blind_hold_s``, 0.2 s) the predictor gives no state: the agent sends hold
+commands, the robot's firmware (plant/firmware.py) balances it on its own sensors where it
+is, and the brain starts again from the first recent reading, as at the start.
 """
 
 from __future__ import annotations
@@ -27,8 +34,11 @@ SENT_KEPT = 64  # commands kept for predicting over a late reading: 0.32 s at 20
 class StatePredictor:
     """One robot's state at the tick it is at, from its newest reading."""
 
-    def __init__(self, A: np.ndarray, B: np.ndarray, Ts: float) -> None:
+    def __init__(
+        self, A: np.ndarray, B: np.ndarray, Ts: float, blind_after: int | None = None
+    ) -> None:
         Phi, Gamma = zoh(A, B, Ts)
+        self.blind_after = blind_after  # ticks: a newest reading older than this is not run on
         self._Phi = [[float(v) for v in row] for row in Phi]
         self._Gamma = [[float(v) for v in row] for row in Gamma]
         self.Ts = Ts
@@ -40,6 +50,7 @@ class StatePredictor:
         self.start = -1  # the tick of the reading it was predicted from
         self.sent: dict[int, tuple[float, float]] = {}  # recent commands, by tick
         self.predicted_ticks = 0  # ticks run on a predicted state (no fresh reading)
+        self.blind_ticks = 0  # ticks with a reading older than blind_after (none returned)
 
     def fresh(self, tick: int, state: list[float]) -> None:
         """A reading of this very tick: the state as read."""
@@ -54,12 +65,17 @@ class StatePredictor:
         self, tick: int, reading: SensorReading | None, last: Sequence[float]
     ) -> list[float] | None:
         """The state at ``tick``: the reading, or a prediction from it (``last``: the last
-        command, for a tick whose own is not kept)."""
+        command, for a tick whose own is not kept); None when there is no reading, or the
+        newest is more than ``blind_after`` ticks old (see the module docstring)."""
         if reading is None:
             return None
         if reading.tick == tick:
             self.fresh(tick, list(reading.state))
             return self.state
+        blind_after = self.blind_after
+        if blind_after is not None and tick - reading.tick > blind_after and not reading.fallen:
+            self.blind_ticks += 1
+            return None
         if reading.fallen:
             # Lying where it fell: the balancing model (eq. 2) says nothing of it, and
             # predicting with it diverges (to inf within seconds of a fall).

@@ -519,6 +519,7 @@ class AgentLoop:
         counters = {k: v for k, v in values if isinstance(v, int)}
         counters.update(
             predicted_ticks=self.agent.predicted_ticks,
+            blind_ticks=self.agent.predictor.blind_ticks,  # held: its newest reading too old
             overridden_commands=self.agent.overridden,
             **more_counters,
         )

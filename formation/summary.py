@@ -376,6 +376,14 @@ def text(summary: dict) -> str:
         lines.append(f"  membership: {told}; {took}")
     elif takeovers:  # a robot's link cut long enough for its firmware to hold it
         lines.append(f"  {took} (no fresh command)")
+    blind: dict[int, int] = {}
+    for life in summary.get("agent_lives", ()):  # every life of a robot's brain
+        if life.get("blind_ticks"):
+            blind[life["agent"]] = blind.get(life["agent"], 0) + life["blind_ticks"]
+    if blind:  # hold commands from brains whose newest reading was too old to run on
+        held = ", ".join(f"robot {i} {n}" for i, n in sorted(blind.items()))
+        lines.append(f"  brains without a recent reading held their robots (ticks: {held}; "
+                     "controller.blind_hold_s)")  # fmt: skip
     overridden = commands_not_applied(summary)
     if overridden:  # lost or late commands held, or the firmware's
         why = "lost or late: the plant held an older one, or the firmware drove"

@@ -121,6 +121,31 @@ def test_a_lost_reading_is_predicted_with_the_nominal_model():
     assert all(math.isfinite(v) for v in cmd.torques)
 
 
+def test_a_reading_older_than_blind_hold_s_hands_the_robot_to_its_firmware():
+    """Balancing on a prediction for long fells the robot: past ``blind_hold_s`` the agent
+    holds (the firmware balances it) and shares that it is blind; the first recent reading
+    starts the controller again from what it reads."""
+    a = agent()
+    Ts, limit, every = a.cfg.control_period, a.cfg.blind_hold, a.cfg.formation_every
+    assert limit == round(0.2 / Ts)  # the default, 0.2 s
+    for k in range(40):
+        step(a, k)
+    last = reading(39, 39 * Ts)
+    assert a.X_ref[2] > 0.01  # its speed reference has ramped up
+    cmd, _ = a.step(39 + limit, (39 + limit) * Ts, last, ALL)  # as old as allowed: predicted
+    assert not cmd.hold and a.predictor.blind_ticks == 0
+    late = ((39 + limit) // every + 1) * every  # a protocol tick past the limit
+    cmd, out = a.step(late, late * Ts, last, ALL)
+    assert cmd.hold and out is not None and out.blind and a.predictor.blind_ticks == 1
+    cmd, _ = step(a, late + 1)
+    # Started again from the reading: the speed reference from 0, one rate-limited step.
+    assert not cmd.hold and 0.0 < a.X_ref[2] <= a.cfg.protocol.accel_max * Ts + 1e-12
+    never = agent(**{"controller.blind_hold_s": "none"})
+    never.step(0, 0.0, reading(0, 0.0), ALL)
+    cmd, _ = never.step(late, late * Ts, reading(0, 0.0), ALL)
+    assert not cmd.hold and never.predictor.blind_ticks == 0
+
+
 class Told:
     """A motion controller that notes what it is told (``correct``) and otherwise is the
     one it wraps (a wrapper: a compiled controller's methods cannot be replaced)."""

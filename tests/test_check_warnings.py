@@ -121,6 +121,21 @@ def test_a_sensor_or_command_delay_between_two_control_ticks_is_said_to_act_as_t
         assert check_warnings(load("paper", whole)) == []
 
 
+def test_a_sensor_delay_beyond_the_brains_sensor_timeout_is_said_to_hold_the_robots():
+    (w,) = check_warnings(load("paper", {"faults.sensor.delay_ms": 250.0}))
+    assert w.startswith("sensor delay 250 ms: every reading arrives older than "
+                        "controller.blind_hold_s = 200 ms") and "for the whole run" in w  # fmt: skip
+    (w,) = check_warnings(load("paper", {"faults.sensor.delay_ms": 150.0,
+                                         "faults.sensor.jitter_ms": 100.0}))  # fmt: skip
+    assert w.startswith("sensor delay 150 ms with jitter 100 ms (uniform): a reading older")
+    link = {"faults.links": [{"src": "plant", "dst": 2, "delay_ms": 300.0}]}
+    assert [w.split(" delay")[0] for w in check_warnings(load("paper", link))] == ["plant->2"]
+    for fine in ({"faults.sensor.delay_ms": 200.0},  # as old as allowed: run on
+                 {"faults.sensor.delay_ms": 250.0, "controller.blind_hold_s": "none"},
+                 {"faults.sensor.delay_ms": 250.0, "controller.blind_hold_s": 0.3}):  # fmt: skip
+        assert check_warnings(load("paper", fine)) == []
+
+
 def test_a_key_the_set_up_does_not_read_is_said_not_to_be_used():
     """Not refused: the same file is right under the other clock (--clock), or in a sweep
     over l1.adapt_w; said, so that nobody reads a run as paced or bounded that was not."""

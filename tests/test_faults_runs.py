@@ -158,3 +158,23 @@ def test_a_robot_that_never_hears_of_a_detection_keeps_its_formation():
              for i, sw in enumerate(r.switches)}  # fmt: skip
     assert first[0] is not None and first[1] is not None
     assert first[2] is None or first[2] > min(first[0], first[1]) + 0.5
+
+
+def test_a_blind_brain_hands_its_robot_to_the_firmware_instead_of_felling_it():
+    """A 1 s sensor outage on every robot of a team of 4 at 1.5 m/s, heading 120 deg: run on
+    predictions every robot fell; with the default blind_hold_s (0.2 s) the firmware holds
+    each one from 0.2 s into the outage, and the team re-forms after it."""
+    sc = load("paper", {
+        "scenario.duration_s": 30.0, "robots": [], "team.count": 4, "obstacles": [],
+        "target.heading": 120.0, "target.speed_m_s": 1.5,
+        "faults.partitions": [{"links": "all", "channels": ["sensor"], "start_s": 5.0,
+                               "end_s": 6.0}],
+    })  # fmt: skip
+    held = summary_mod.build(sc, run_inprocess(sc, 0), "inprocess", 0)
+    assert held["fallen"] == 0 and held["firmware_takeovers"] == 4
+    Ts = sc.agents[0].control_period
+    assert [life["blind_ticks"] for life in held["agent_lives"]] == [round(0.8 / Ts)] * 4
+    assert held["formation_error_m"]["final"] < 0.5
+    never = sc.with_overrides({"controller.blind_hold_s": "none"})
+    fell = summary_mod.build(never, run_inprocess(never, 0), "inprocess", 0)
+    assert fell["fallen"] == 4 and fell["firmware_takeovers"] == 0

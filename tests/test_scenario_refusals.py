@@ -290,3 +290,27 @@ def test_a_lag_margin_without_auto_is_refused_naming_it(tmp_path):
     msg = bad(tmp_path, '[l1]\napplied = "filter"\nlag_margin_s = 0.02\n')
     assert msg.startswith("l1.lag_margin_s: ") and '"filter"' in msg
     assert good(tmp_path, "[l1]\nlag_margin_s = 0.02\n").agents[0].motion.l1.lag_margin_s == 0.02
+
+
+# -- the brain's sensor timeout ([controller] blind_hold_s) ------------------------------------
+@pytest.mark.parametrize(
+    "text, problem",
+    [
+        ("[controller]\nblind_hold_s = 0.001\n", "below one control period (0.005 s)"),
+        ("[controller]\nblind_hold_s = -1\n", "must be > 0"),
+        ('[controller]\nblind_hold_s = "never"\n', 'a number of seconds or "none"'),
+        ('[controller]\nblind_hold_s = 0.3\n[firmware]\nmode = "none"\n', 'mode = "none"'),
+    ],
+)
+def test_a_blind_hold_that_cannot_act_is_refused_naming_controller_blind_hold_s(
+    tmp_path, text, problem
+):
+    msg = bad(tmp_path, text)
+    assert msg.startswith("controller.blind_hold_s: ") and problem in msg
+
+
+def test_blind_hold_s_is_ticks_of_the_control_period_and_none_without_an_onboard_loop(tmp_path):
+    assert good(tmp_path, "[controller]\nblind_hold_s = 0.3\n").agents[0].blind_hold == 60
+    assert good(tmp_path, '[controller]\nblind_hold_s = "none"\n').agents[0].blind_hold is None
+    # The default with a robot that has no onboard loop: never hold (it would fall).
+    assert good(tmp_path, '[firmware]\nmode = "none"\n').agents[0].blind_hold is None

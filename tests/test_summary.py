@@ -102,6 +102,9 @@ def test_the_text_says_what_was_injected_and_what_the_bus_did_with_it() -> None:
     assert " by partitions)" in bus and " duplicated, " in bus
     # robot 0 heard nothing for 1 s: its firmware held it, said without a membership event
     assert "  firmware took over 1 time(s) (no fresh command)" in text.splitlines()
+    # and its brain, without readings for more than blind_hold_s (0.2 s), held it 0.8 s
+    assert ("  brains without a recent reading held their robots (ticks: robot 0 160; "
+            "controller.blind_hold_s)") in text.splitlines()  # fmt: skip
 
 
 def test_without_firmware_the_text_says_the_watchdog_cut_the_torques_not_that_it_held() -> None:

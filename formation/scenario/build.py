@@ -170,7 +170,32 @@ def read_sections(data: dict[str, Any], source: str) -> Sections:
         runtime=sec.read_runtime(top.table("runtime")),
     )
     top.done()
+    _check_blind_hold(top, sections)
     return sections
+
+
+def _check_blind_hold(top: Table, x: Sections) -> None:
+    """``[controller] blind_hold_s`` hands a robot whose brain has no recent reading to its
+    firmware: refused below one control period (a reading one tick late would hold the
+    robot) and, set in the file, with ``[firmware] mode = "none"`` (the hold would drop it;
+    the default is then "none")."""
+    s, ct = x.control.blind_hold_s, top.table("controller")
+    if s is None or not ct.has("blind_hold_s"):
+        return
+    if s < x.timing.control_period_s:
+        raise ct.fail("blind_hold_s", f"below one control period ({x.timing.control_period_s:g}"
+                      " s): a reading one tick late would hand the robot to its firmware")  # fmt: skip
+    if x.firmware.mode == "none":
+        raise ct.fail("blind_hold_s", 'hands a blind robot to its firmware, but [firmware] mode '
+                      '= "none" (no onboard loop: it would fall); set "none" here')  # fmt: skip
+
+
+def blind_hold_ticks(x: Sections) -> int | None:
+    """Control ticks a brain runs on a reading this old before it holds (None: never)."""
+    s = x.control.blind_hold_s
+    if s is None or x.firmware.mode == "none":
+        return None
+    return max(1, round(s / x.timing.control_period_s))
 
 
 def _check_target_gain(top: Table, informed: tuple[int, ...] | None, n: int) -> None:
@@ -264,6 +289,7 @@ def build_system(
             control_period=timing.control_period_s,
             formation_every=timing.formation_every,
             protocol=protocol,
+            blind_hold=blind_hold_ticks(x),
         )
         for i in range(n)
     ]

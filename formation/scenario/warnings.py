@@ -5,7 +5,9 @@ but probably not what its author meant. Each warning is one line; none refuses t
   robots cannot hold it, and the run ends with a steady formation error;
 * a robot that starts tilted at or past the fall angle: it falls at the first step;
 * a share delay (and jitter) below one formation period, with no other share fault: shares
-  are read once a period, on protocol ticks, so it changes nothing.
+  are read once a period, on protocol ticks, so it changes nothing;
+* a sensor delay beyond the brain's sensor timeout (``controller.blind_hold_s``): the brains
+  hold their robots (the firmware balances them) instead of driving them.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ if TYPE_CHECKING:
 def scenario_warnings(sc: Scenario) -> list[str]:
     """Every warning below, in a fixed order (formations, starts, faults)."""
     return (formation_warnings(sc) + tilt_warnings(sc) + share_delay_warnings(sc)
-            + tick_delay_warnings(sc) + unused_key_warnings(sc))  # fmt: skip
+            + tick_delay_warnings(sc) + blind_delay_warnings(sc) + unused_key_warnings(sc))  # fmt: skip
 
 
 # -- formations ------------------------------------------------------------------------------
@@ -161,6 +163,31 @@ def tick_delay_warnings(sc: Scenario) -> list[str]:
                        f"tick at or after it: it acts as {acts * 1000:g} ms (control periods of "
                        f"timing.control_period_s = {period * 1000:g} ms: every delay in "
                        f"({(acts - period) * 1000:g}, {acts * 1000:g}] ms gives the same run)")  # fmt: skip
+    return out
+
+
+def blind_delay_warnings(sc: Scenario) -> list[str]:
+    """A sensor delay that makes readings older than ``controller.blind_hold_s`` when they
+    arrive (at the first control tick at or after the delay): the brain holds its robot on
+    such a reading (agents/estimate.py), for the whole run when the fixed delay does it."""
+    blind, period = sc.agents[0].blind_hold, sc.control_period
+    if blind is None:
+        return []
+    fc = sc.fault_config
+    faults = [("sensor", fc.channels.get("sensor", LinkFaults()))]
+    faults += [(f"{lk[0]}->{lk[1]}", f) for lk, f in sorted(fc.links.items(), key=str)
+               if channel_of(lk) == "sensor"]  # fmt: skip
+    limit = f"controller.blind_hold_s = {blind * period * 1000:g} ms"
+    out = []
+    for where, f in faults:
+        if math.ceil(f.delay_s / period - 1e-9) > blind:
+            out.append(f"{where} delay {f.delay_s * 1000:g} ms: every reading arrives older than "
+                       f"{limit}, so the brains hold their robots (the firmware balances "
+                       "them) for the whole run instead of driving them")  # fmt: skip
+        elif math.ceil(_longest_delay(f) / period - 1e-9) > blind:
+            out.append(f"{where} delay {f.delay_s * 1000:g} ms with jitter "
+                       f"{f.jitter_s * 1000:g} ms ({f.jitter}): a reading older than {limit} "
+                       "makes its brain hold its robot until a more recent one arrives")  # fmt: skip
     return out
 
 

@@ -103,6 +103,9 @@ def read_graph(t: Table) -> Graph:
 
 
 # -- [controller], [l1], [pid], [protocol] -------------------------------------------------
+BLIND_HOLD_S = 0.2  # s: [controller] blind_hold_s, the brain's sensor timeout (docs/model.md)
+
+
 @dataclass(frozen=True)
 class Control:
     motion: str
@@ -110,6 +113,13 @@ class Control:
     l1: L1Params
     pid: PIDGains
     dob: DOBParams
+    blind_hold_s: float | None = BLIND_HOLD_S  # None: never hand a blind robot to its firmware
+
+
+def _seconds_or_none(v: float | str) -> str | None:
+    if isinstance(v, str):
+        return None if v == "none" else 'must be a number of seconds or "none"'
+    return positive(v)
 
 
 def _pair(
@@ -125,6 +135,7 @@ def _pair(
 def read_control(ct: Table, lt: Table, pt: Table, dt: Table) -> Control:
     motion = ct.get("motion", str, "l1", one_of(CONTROLLERS))
     gains = ct.get("gains", str, "paper", one_of(("paper", "lqr")))
+    blind = ct.get("blind_hold_s", (float, str), BLIND_HOLD_S, _seconds_or_none)
     ct.done()
     ld = L1Params()
     sigma_max = lt.number("sigma_max", None, positive)
@@ -157,7 +168,7 @@ def read_control(ct: Table, lt: Table, pt: Table, dt: Table) -> Control:
                     d_max=dt.number("d_max", None, positive),
                     lag_margin_s=dt.number("lag_margin_s", dd.lag_margin_s, non_negative))  # fmt: skip
     dt.done()
-    return Control(motion, gains, l1, pid, dob)
+    return Control(motion, gains, l1, pid, dob, None if blind == "none" else blind)
 
 
 def read_protocol(t: Table, graph_radius: float, period: float) -> ProtocolParams:
