@@ -57,3 +57,17 @@ def test_the_credentials_service_makes_what_the_others_use(tmp_path, monkeypatch
                                 "agent/2"}  # fmt: skip
     for role in creds.roles:
         creds.for_role(role)
+
+
+def test_the_image_carries_the_compiled_build():
+    """The image installs the checkout editable (the build lives in /app/build) with the
+    extra that brings mypyc, and builds the hot modules: without it every container ran the
+    sources, about 3x slower."""
+    import tomllib
+
+    docker = (ROOT / "Dockerfile").read_text()
+    assert 'pip install --no-cache-dir -e ".[compiled]"' in docker
+    assert "python -m formation.compiled --if-needed" in docker
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    extras = project["optional-dependencies"]
+    assert any(dep.startswith("mypy") for dep in extras["compiled"])
