@@ -36,17 +36,11 @@ from agents.protocol import (
     target_consensus,
     tracking_term,
 )
-from agents.safe_motion import BRAKE_SPEED, _interval, clip_along, heard_robots
+from agents.relay import RelayTable, TeamRecords
+from agents.safe_motion import BRAKE_SPEED, _interval, clip_along
 from agents.safe_motion import make as make_safe_motion
 from bus.messages import (
     DET_KIND,
-    REL_FALLEN,
-    REL_ID,
-    REL_T,
-    REL_VX,
-    REL_VY,
-    REL_X,
-    REL_Y,
     Detected,
     NeighbourShare,
     SensorReading,
@@ -113,7 +107,7 @@ class RobotAgent:
         self.latest: dict[int, NeighbourShare] = {}
         # Rows RELAY_COLUMNS relayed by neighbours: what a robot knows of robots it does
         # not hear itself (graphs that are not complete).
-        self.relayed: dict[int, tuple[float, ...]] = {}
+        self.relayed = RelayTable(self.id, cfg.n_agents)
         self.formation = cfg.reference_formation
         self.last_detection_t = -math.inf
         self.switches: list[Switch] = []
@@ -155,30 +149,21 @@ class RobotAgent:
         old = self.latest.get(j)
         if old is None or share.tick > old.tick:
             self.latest[j] = share
-        relayed, me = self.relayed, self.id
-        for row in share.known:  # O(team) per share: the hot loop of a large team
-            k = int(row[REL_ID])
-            if k != me:
-                old_row = relayed.get(k)
-                if old_row is None or row[REL_T] > old_row[REL_T]:
-                    relayed[k] = row
+        self.relayed.merge(share.known)
 
     def forget(self, j: int) -> None:
         """Drop what is known of robot ``j`` (it left the team)."""
         self.latest.pop(j, None)
-        self.relayed.pop(j, None)
+        self.relayed.forget(j)
+
+    def known(self) -> TeamRecords:
+        """The freshest record known of every other robot: its own share if that is
+        newest, else what a neighbour relayed (agents/relay.py)."""
+        return self.relayed.view(self.latest)
 
     def records(self) -> dict[int, tuple[float, tuple[float, float], tuple[float, float], bool]]:
-        """The freshest (t, position, velocity, fallen) known of every other robot:
-        its own share if that is newest, else what a neighbour relayed."""
-        out = {
-            k: (r[REL_T], (r[REL_X], r[REL_Y]), (r[REL_VX], r[REL_VY]), bool(r[REL_FALLEN]))
-            for k, r in self.relayed.items()
-        }
-        for j, s in self.latest.items():
-            if j not in out or s.t >= out[j][0]:
-                out[j] = (s.t, s.position, s.velocity, s.fallen)
-        return out
+        """{id: (t, position, velocity, fallen)} of :meth:`known`."""
+        return self.known().records()
 
     @property
     def predicted_ticks(self) -> int:
@@ -263,7 +248,7 @@ class RobotAgent:
 
     # -- the formation protocol (eq. 4-9) --------------------------------------------
     def _team_view(
-        self, t: float, position: tuple[float, float], records: dict, members: frozenset[int]
+        self, t: float, position: tuple[float, float], known: TeamRecords, members: frozenset[int]
     ) -> tuple[list[int], list[tuple[float, float]], list[float]]:
         """Ids and positions of the robots this agent knows of, itself first.
 
@@ -276,21 +261,9 @@ class RobotAgent:
         its range (the time-varying graph of section 3.1).
         """
         pp = self.cfg.protocol
-        row = self.cfg.adjacency_row
-        ids, pos, a_row = [self.id], [position], [0.0]
         rng2 = pp.graph_radius**2 if self.cfg.graph == "distance" else math.inf
-        stale, (x0, y0) = pp.stale_after, position
-        add_id, add_pos, add_a = ids.append, pos.append, a_row.append
-        for j in sorted(records):
-            t_j, (x, y), (vx, vy), fallen = records[j]
-            age = t - t_j
-            if age > stale or fallen or j not in members:
-                continue
-            px, py = x + vx * age, y + vy * age
-            add_id(j)
-            add_pos((px, py))
-            add_a(row[j] if (px - x0) ** 2 + (py - y0) ** 2 <= rng2 else 0.0)  # near
-        return ids, pos, a_row
+        return known.team(self.id, t, position, members, pp.stale_after, rng2,
+                          self.cfg.adjacency_row)  # fmt: skip
 
     def _formation_points(self, n_active: int, heading: float) -> list[tuple[float, float]]:
         """The formation's points for ``n_active`` robots, turned to ``heading`` (cached for
@@ -392,13 +365,12 @@ class RobotAgent:
         speed = state[2 + P_DOT]
         velocity = (speed * math.cos(heading), speed * math.sin(heading))
         self.telemetry.target = target
-        records = self.records()
-        self._plan(t, position, detections, members, target, records, velocity, heading)
-        known = tuple([(float(k), t_k, p_k[0], p_k[1], v_k[0], v_k[1], float(f))
-                       for k, (t_k, p_k, v_k, f) in sorted(records.items())])  # fmt: skip
+        known = self.known()
+        self._plan(t, position, detections, members, target, known, velocity, heading)
         return NeighbourShare(
             tick, t, self.id, position, velocity, self.telemetry.detecting, self.formation,
-            fallen, target, cfg.informed, known, False, self.safe.share(), self.safe.boxed,
+            fallen, target, cfg.informed, known.known(), False, self.safe.share(),
+            self.safe.boxed,
         )  # fmt: skip
 
     def _plan(
@@ -408,15 +380,15 @@ class RobotAgent:
         detections,
         members: frozenset[int],
         target: tuple[float, float, float, float],
-        records: dict,
+        known: TeamRecords,
         velocity: tuple[float, float] = (0.0, 0.0),
         heading_now: float | None = None,
     ) -> None:
         """The planar command V of eq. 9 from the team view, the map and the target, then
         made safe (agents/safe_motion.py)."""
         pp = self.cfg.protocol
-        ids, P_team, a_row = self._team_view(t, position, records, members)
-        n_fallen = sum([1 for j, rec in records.items() if rec[3] and j in members])
+        ids, P_team, a_row = self._team_view(t, position, known, members)
+        n_fallen = known.n_fallen(members)
         n_members = len(members) + (self.id not in members)  # len(members | {self.id})
         heading, turn_rate = self._frame(t, target)
         points = self._formation_points(max(n_members - n_fallen, len(ids)), heading)
@@ -426,7 +398,7 @@ class RobotAgent:
         slot = (target[0] + dx, target[1] + dy)
         # The slot's velocity: the target's, and the formation's turn about it (omega x d).
         slot_v = (target[2] - turn_rate * dy, target[3] + turn_rate * dx)
-        trail = self._trail(t, position, records, ids, P_team)
+        trail = self._trail(t, position, known, ids, P_team)
         u3 = self._avoidance(position, detections)
         k = pp.k_u
         if trail is None:
@@ -454,7 +426,7 @@ class RobotAgent:
         tel.V_nom = (Vx, Vy)
         safe = self.safe
         if safe.filter is not None or safe.navigator is not None:  # safe.on
-            robots = self._heard(t, position, records, members)
+            robots = self._heard(t, known, members)
             detections_fresh = detections is not None
             detections = self._last_detections  # this scan's, or the last one's (see _avoidance)
             Vx, Vy = safe.plan(t, position, velocity, (Vx, Vy), slot, slot_v, detections,
@@ -494,7 +466,7 @@ class RobotAgent:
                 and self.formation != cfg.reference_formation
                 and cfg.formations[self.formation].shape == "line")  # fmt: skip
 
-    def _trail(self, t: float, position, records: dict, ids: list[int], P_team: list):
+    def _trail(self, t: float, position, known: TeamRecords, ids: list[int], P_team: list):
         """The reference on the predecessor's trail (agents/passage.py), or None (track the
         slot): only with ``passage = "trail"``, while the team is in its avoidance formation
         (obstacles near: a detection within ``switch_hold``) and that is a line, for a robot
@@ -502,6 +474,7 @@ class RobotAgent:
         follower = self.passage
         if follower is None:
             return None
+        records = known.records()
         follower.hear(t, records)
         if not self._in_file():
             follower.following = None
@@ -513,9 +486,9 @@ class RobotAgent:
         spacing = self.cfg.formations[self.formation].spacing
         return follower.reference(position, j, P_team[ids.index(j)], records[j][2], spacing)
 
-    def _heard(self, t: float, position, records: dict, members: frozenset[int]) -> list:
-        """The robots of the safety filter (safe_motion.heard_robots)."""
-        return heard_robots(t, records, self.latest, members, self.cfg.protocol.stale_after)
+    def _heard(self, t: float, known: TeamRecords, members: frozenset[int]) -> list:
+        """The robots of the safety filter (TeamRecords.heard)."""
+        return known.heard(t, members, self.cfg.protocol.stale_after)
 
     def _detours(self, t: float) -> list[tuple[int, int, int]]:
         """The fresh neighbours' detours (NeighbourShare.detour)."""

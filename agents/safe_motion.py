@@ -151,7 +151,7 @@ class SafeMotion:
         slot_velocity: tuple[float, float],
         detections,
         walls,
-        robots: list[tuple[int, float, float, float, float]],
+        robots: list[tuple[int, float, float, float, float, bool]],
         neighbour_detours: list[tuple[int, int, int]],
         fresh: bool,
         heading: float | None = None,
@@ -187,7 +187,14 @@ class SafeMotion:
         self.objs = objs
         return V
 
-    def objects(self, t, position, detections, robots, fresh: bool) -> list[Obj]:
+    def objects(
+        self,
+        t: float,
+        position: tuple[float, float],
+        detections,
+        robots: list[tuple[int, float, float, float, float, bool]],
+        fresh: bool,
+    ) -> list[Obj]:
         """What the filter and the navigator see, as :data:`agents.safety.Obj` rows."""
         out: list[Obj] = []
         # A robot boxed in (its share said so) may not move away as its velocity says: with
@@ -195,9 +202,10 @@ class SafeMotion:
         # robot's (a robot pressed between two others was pushed into the one in front by
         # the one behind, which counted on it fleeing: traced, docs/safety.md round 8).
         still = self.safety_params.boxed == "obstacle"
-        heard = {j: (x, y, 0.0, 0.0, 1.0) if boxed and still
-                 else (x, y, vx, vy, self.safety_params.robot_share)
-                 for j, x, y, vx, vy, boxed in robots}  # fmt: skip
+        share = self.safety_params.robot_share
+        # The robots heard of by id, looked up only for the robots sensed (the rows stay
+        # typed: a dict of new tuples of them cost more than the rest of this method).
+        heard = {row[0]: row for row in robots} if detections else {}
         seen = set()
         for kind, oid, x, y, r in detections or ():
             k, i = int(kind), int(oid)
@@ -208,19 +216,24 @@ class SafeMotion:
                 out.append((x, y, r, 0.0, 0.0, WALL, i, 1.0))
             elif k == ROBOT:
                 seen.add(i)
-                if i in heard:  # where it is, as sensed; how it moves, as it said
-                    _, _, vx, vy, s = heard[i]
-                    out.append((x, y, r, vx, vy, ROBOT, i, s))
-                else:
+                h = heard.get(i)
+                if h is None:
                     out.append((x, y, r, 0.0, 0.0, ROBOT, i, 1.0))
+                elif h[5] and still:  # where it is, as sensed; how it moves, as it said
+                    out.append((x, y, r, 0.0, 0.0, ROBOT, i, 1.0))
+                else:
+                    out.append((x, y, r, h[3], h[4], ROBOT, i, share))
             elif k in (FALLEN_ROBOT, INERT_ROBOT):
                 seen.add(i)
                 out.append((x, y, r, 0.0, 0.0, FALLEN_ROBOT, i, 1.0))
         px, py = position
-        reach = self.safety_range
-        for j, (x, y, vx, vy, s) in heard.items():
+        reach, r_self = self.safety_range, self.r_self
+        for j, x, y, vx, vy, boxed in robots:  # (ids are unique: the dict's order)
             if j not in seen and math.hypot(x - px, y - py) <= reach:
-                out.append((x, y, self.r_self, vx, vy, ROBOT, j, s))
+                if boxed and still:
+                    out.append((x, y, r_self, 0.0, 0.0, ROBOT, j, 1.0))
+                else:
+                    out.append((x, y, r_self, vx, vy, ROBOT, j, share))
         return out
 
     def _track(self, t: float, oid: int, x: float, y: float) -> tuple[float, float]:
@@ -371,23 +384,6 @@ def _interval(rows: list[tuple[float, float, float]], c: float, s: float) -> tup
         elif b < 0:
             return math.inf, -math.inf
     return lo, hi
-
-
-def heard_robots(
-    t: float, records: dict, latest: dict, members: frozenset[int], stale: float
-) -> list:
-    """(id, x, y, vx, vy, boxed) of the robots an agent hears of (directly or relayed,
-    ``records``: RobotAgent.records), fresh (``stale`` s at most), upright and members,
-    extrapolated to ``t``: the robots of :meth:`SafeMotion.plan`. ``boxed``: its own share of
-    that time (in ``latest``) said so (NeighbourShare.boxed)."""
-    out = []
-    for j, (t_j, (x, y), (vx, vy), fallen) in records.items():
-        age = t - t_j
-        if age <= stale and not fallen and j in members:
-            own = latest.get(j)
-            boxed = own is not None and own.boxed and own.t == t_j
-            out.append((j, x + vx * age, y + vy * age, vx, vy, boxed))
-    return out
 
 
 def clip_along(

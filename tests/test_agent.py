@@ -299,8 +299,7 @@ def test_a_moving_obstacles_velocity_comes_from_two_scans():
 def test_robots_heard_of_enter_the_filter_with_half_the_barrier():
     a = agent()
     a.receive(NeighbourShare(0, 0.0, 1, (3.0, 0.0), (-0.5, 0.0), False, 0, False))
-    records = a.records()
-    heard = a._heard(0.0, (0.0, 0.0), records, ALL)
+    heard = a._heard(0.0, a.known(), ALL)
     objs = a.safe.objects(0.0, (0.0, 0.0), [], heard, True)
     assert objs == [(3.0, 0.0, a.cfg.robot_radius, -0.5, 0.0, Detected.ROBOT, 1, 0.5)]
     seen_not_heard = a.safe.objects(0.0, (0.0, 0.0), [(Detected.ROBOT, 2, 0, 3.0, 0.5)], [], True)
@@ -313,7 +312,7 @@ def test_a_robot_that_says_it_is_boxed_in_enters_the_filter_as_a_standing_obstac
         a = agent(**{"protocol.cbf.boxed": rule})
         share = NeighbourShare(0, 0.0, 1, (1.3, 0.0), (0.8, 0.0), False, 0, False, boxed=boxed)
         a.receive(share)
-        heard = a._heard(0.0, (0.0, 0.0), a.records(), ALL)
+        heard = a._heard(0.0, a.known(), ALL)
         objs = a.safe.objects(0.0, (0.0, 0.0), [], heard, True)
         return objs, a.safe.filter.filter((0.0, 0.0), (0.8, 0.0), (0.8, 0.0), objs, 0.0)
 
