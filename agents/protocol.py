@@ -115,23 +115,36 @@ def _assign_arrays(positions: Points, points: Points, m: int, n: int) -> list[in
     # The same cost matrix, element by element the same float operations, as arrays: m x n
     # Python expressions cost more than the assignment itself for a large team. Centred as
     # _centred does (its sums in Python, in order; then each coordinate minus the centroid,
-    # here in numpy: the same subtraction), from lists of floats (an array from a list of
-    # pairs costs 20 us for 50 robots).
-    px, py = [p[0] for p in positions], [p[1] for p in positions]
-    dx, dy = [q[0] for q in points], [q[1] for q in points]
+    # here in numpy: the same subtraction), from tuples of floats (an array from a list of
+    # pairs costs 20 us for 50 robots; zip transposes them in C).
+    px, py = zip(*positions)
+    dx, dy = zip(*points)
     Px, Py = np.array(px, dtype=float) - sum(px) / m, np.array(py, dtype=float) - sum(py) / m
     Dx, Dy = np.array(dx, dtype=float) - sum(dx) / n, np.array(dy, dtype=float) - sum(dy) / n
-    C = (Px[:, None] - Dx[None, :]) ** 2 + (Py[:, None] - Dy[None, :]) ** 2
+    # (Px[:, None] - Dx[None, :]) ** 2 + ...: the same differences, in fewer numpy calls
+    C = np.subtract.outer(Px, Dx) ** 2 + np.subtract.outer(Py, Dy) ** 2
     if n <= ENUMERATE_UP_TO:
         maps = _maps_array(m, n)
         return maps[int(np.argmin(C[np.arange(m), maps].sum(axis=1)))].tolist()
-    from scipy.optimize import linear_sum_assignment  # large teams only (see ENUMERATE_UP_TO)
-
-    rows, cols = linear_sum_assignment(C)
+    rows, cols = _linear_sum_assignment()(C)
     out = [0] * m
     for r, c in zip(rows.tolist(), cols.tolist()):
         out[r] = c
     return out
+
+
+_lsa: list[Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]] = []
+
+
+def _linear_sum_assignment() -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """scipy's linear_sum_assignment, imported at its first use (large teams only: see
+    ENUMERATE_UP_TO), then kept (an import statement in the function cost 4 k instructions
+    at every call)."""
+    if not _lsa:
+        from scipy.optimize import linear_sum_assignment
+
+        _lsa.append(linear_sum_assignment)
+    return _lsa[0]
 
 
 def assignment_cost(positions: Points, points: Points, a: Sequence[int]) -> float:

@@ -16,6 +16,7 @@ relayed of it, else the newest row relayed (of two rows of one time the first ke
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING, Final
 
 from bus.messages import REL_FALLEN, REL_ID, REL_T, REL_VX, REL_VY, REL_X, REL_Y
@@ -36,6 +37,35 @@ _VX: Final = 4
 _VY: Final = 5
 _FALLEN: Final = 6
 assert (REL_ID, REL_T, REL_X, REL_Y, REL_VX, REL_VY, REL_FALLEN) == (0, 1, 2, 3, 4, 5, 6)
+
+
+# Beyond this relative margin of reach**2, the sum of squares decides math.hypot(dx, dy)
+# against reach: it is within a few units in the last place (1e-15) of hypot's square.
+_MARGIN: Final = 1e-9
+_NORMAL: Final = 1e-290  # a reach**2 below this (subnormal: no such precision): hypot decides
+
+
+def within(dx: float, dy: float, reach: float) -> bool:
+    """``math.hypot(dx, dy) <= reach``, the same answer; hypot (a Python call from compiled
+    code) only where the sum of squares is within the margin (or not a number)."""
+    d2, r2 = dx * dx + dy * dy, reach * reach
+    if r2 >= _NORMAL and reach > 0.0:
+        if d2 > r2 * (1.0 + _MARGIN):
+            return False
+        if d2 < r2 * (1.0 - _MARGIN):
+            return True
+    return math.hypot(dx, dy) <= reach
+
+
+def beyond(dx: float, dy: float, reach: float) -> bool:
+    """``math.hypot(dx, dy) > reach``, the same answer (NaN too), as :func:`within`."""
+    d2, r2 = dx * dx + dy * dy, reach * reach
+    if r2 >= _NORMAL and reach > 0.0:
+        if d2 > r2 * (1.0 + _MARGIN):
+            return True
+        if d2 < r2 * (1.0 - _MARGIN):
+            return False
+    return math.hypot(dx, dy) > reach
 
 
 def share_row(j: int, s: NeighbourShare) -> Row:
@@ -155,14 +185,14 @@ class TeamRecords:
             px, py = r[_X] + r[_VX] * age, r[_Y] + r[_VY] * age
             ids.append(j)
             pos.append((px, py))
-            a_row.append(adjacency[j] if (px - x0) ** 2 + (py - y0) ** 2 <= rng2 else 0.0)
+            # ** 2.0, not ** 2: the same pow (Python's float ** int raises to float(2)),
+            # in C (compiled, ** 2 went through the generic power of two objects)
+            a_row.append(adjacency[j] if (px - x0) ** 2.0 + (py - y0) ** 2.0 <= rng2 else 0.0)
         return ids, pos, a_row
 
-    def heard(
-        self, t: float, members: frozenset[int], stale: float
-    ) -> list[tuple[int, float, float, float, float, bool]]:
-        """The robots of SafeMotion.plan: (id, x, y, vx, vy, boxed) of the member robots
-        heard of within ``stale`` s and upright, extrapolated to ``t``, in :attr:`order`."""
+    def heard(self, t: float, members: frozenset[int], stale: float) -> list[Heard]:
+        """The robots of SafeMotion.plan: the member robots heard of within ``stale`` s
+        and upright, extrapolated to ``t``, in :attr:`order`."""
         rows, boxed = self.rows, self.boxed
         out = []
         for j in self.order:
@@ -171,5 +201,26 @@ class TeamRecords:
             age = t - r[_T]
             if age <= stale and r[_FALLEN] == 0.0 and j in members:
                 vx, vy = r[_VX], r[_VY]
-                out.append((j, r[_X] + vx * age, r[_Y] + vy * age, vx, vy, j in boxed))
+                out.append(Heard(j, r[_X] + vx * age, r[_Y] + vy * age, vx, vy, j in boxed))
         return out
+
+
+class Heard:
+    """A robot heard of, for the safety filter (SafeMotion.objects): where it is (its
+    record extrapolated to now), how it moves, and whether its own share said it is boxed
+    in (NeighbourShare.boxed). A class, not a tuple: compiled, its fields are read as they
+    are stored, where a typed tuple is unboxed whole and boxed again."""
+
+    __slots__ = ("id", "x", "y", "vx", "vy", "boxed")
+
+    def __init__(self, id: int, x: float, y: float, vx: float, vy: float, boxed: bool) -> None:
+        self.id = id
+        self.x = x
+        self.y = y
+        self.vx = vx
+        self.vy = vy
+        self.boxed = boxed
+
+    def __repr__(self) -> str:
+        return (f"Heard({self.id}, {self.x!r}, {self.y!r}, {self.vx!r}, {self.vy!r}, "
+                f"{self.boxed})")  # fmt: skip

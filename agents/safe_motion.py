@@ -40,6 +40,7 @@ import math
 from dataclasses import replace
 
 from agents.navigation import NavigationParams, NavigationResult, Navigator
+from agents.relay import Heard, within
 from agents.safety import (
     FALLEN_ROBOT,
     OBSTACLE,
@@ -151,7 +152,7 @@ class SafeMotion:
         slot_velocity: tuple[float, float],
         detections,
         walls,
-        robots: list[tuple[int, float, float, float, float, bool]],
+        robots: list[Heard],
         neighbour_detours: list[tuple[int, int, int]],
         fresh: bool,
         heading: float | None = None,
@@ -160,7 +161,7 @@ class SafeMotion:
         """The command to follow this protocol tick.
 
         ``detections`` are the reading's rows (kind, id, x, y, r), ``walls`` its visible wall
-        parts, ``robots`` (id, x, y, vx, vy, boxed) the robots heard of (extrapolated to ``t``;
+        parts, ``robots`` the robots heard of (agents/relay.py Heard: extrapolated to ``t``,
         boxed: NeighbourShare.boxed),
         ``fresh`` whether the detections are this tick's scan (else the last one's),
         ``heading`` the robot's (it moves along it), ``follow`` whether V_nom follows the
@@ -192,7 +193,7 @@ class SafeMotion:
         t: float,
         position: tuple[float, float],
         detections,
-        robots: list[tuple[int, float, float, float, float, bool]],
+        robots: list[Heard],
         fresh: bool,
     ) -> list[Obj]:
         """What the filter and the navigator see, as :data:`agents.safety.Obj` rows."""
@@ -203,9 +204,7 @@ class SafeMotion:
         # the one behind, which counted on it fleeing: traced, docs/safety.md round 8).
         still = self.safety_params.boxed == "obstacle"
         share = self.safety_params.robot_share
-        # The robots heard of by id, looked up only for the robots sensed (the rows stay
-        # typed: a dict of new tuples of them cost more than the rest of this method).
-        heard = {row[0]: row for row in robots} if detections else {}
+        heard = {h.id: h for h in robots} if detections else {}  # to look the sensed up
         seen = set()
         for kind, oid, x, y, r in detections or ():
             k, i = int(kind), int(oid)
@@ -219,21 +218,21 @@ class SafeMotion:
                 h = heard.get(i)
                 if h is None:
                     out.append((x, y, r, 0.0, 0.0, ROBOT, i, 1.0))
-                elif h[5] and still:  # where it is, as sensed; how it moves, as it said
+                elif h.boxed and still:  # where it is, as sensed; how it moves, as it said
                     out.append((x, y, r, 0.0, 0.0, ROBOT, i, 1.0))
                 else:
-                    out.append((x, y, r, h[3], h[4], ROBOT, i, share))
+                    out.append((x, y, r, h.vx, h.vy, ROBOT, i, share))
             elif k in (FALLEN_ROBOT, INERT_ROBOT):
                 seen.add(i)
                 out.append((x, y, r, 0.0, 0.0, FALLEN_ROBOT, i, 1.0))
         px, py = position
         reach, r_self = self.safety_range, self.r_self
-        for j, x, y, vx, vy, boxed in robots:  # (ids are unique: the dict's order)
-            if j not in seen and math.hypot(x - px, y - py) <= reach:
-                if boxed and still:
-                    out.append((x, y, r_self, 0.0, 0.0, ROBOT, j, 1.0))
+        for h in robots:  # (ids are unique: the order the dict had)
+            if h.id not in seen and within(h.x - px, h.y - py, reach):
+                if h.boxed and still:
+                    out.append((h.x, h.y, r_self, 0.0, 0.0, ROBOT, h.id, 1.0))
                 else:
-                    out.append((x, y, r_self, vx, vy, ROBOT, j, share))
+                    out.append((h.x, h.y, r_self, h.vx, h.vy, ROBOT, h.id, share))
         return out
 
     def _track(self, t: float, oid: int, x: float, y: float) -> tuple[float, float]:

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import heapq
 import math
+import operator
 import sys
 import threading
 import time
@@ -224,7 +225,7 @@ class Inbox(Generic[T]):
             st.delivered += 1
             st.delays.append(due_tick * self.period - t_send)
             return [(src, item)]
-        now.sort()
+        _sort(now)
         sources = self._sources
         out = []
         for due_tick, t_send, src, _, item in now:
@@ -300,3 +301,26 @@ class Inbox(Generic[T]):
         """Make a waiter re-check (e.g. when a sender is reported gone)."""
         with self._cond:
             self._cond.notify_all()
+
+
+_BY_SENDER = operator.itemgetter(2)  # an entry's sender (C: no Python call per key)
+
+
+def _sort(entries: list[tuple[int, float, str, int, T]]) -> None:
+    """Sort ``_now``'s entries (due tick, send time, sender, order, message) as tuples.
+
+    Where every entry is of one due tick and one send time, from a sender each (the
+    shares of one tick: the common case), by sender only: the same order, as the keys are
+    unique, without comparing the equal first items of every pair (100 k instructions
+    per release for the 49 shares of a team of 50)."""
+    due, t_send = entries[0][0], entries[0][1]
+    senders = set()
+    for e in entries:
+        if e[0] != due or e[1] != t_send:
+            entries.sort()
+            return
+        senders.add(e[2])
+    if len(senders) == len(entries):
+        entries.sort(key=_BY_SENDER)
+    else:
+        entries.sort()

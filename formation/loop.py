@@ -30,6 +30,7 @@ from dataclasses import dataclass, field, fields
 
 from agents.agent import RobotAgent
 from agents.config import AgentConfig
+from agents.relay import beyond
 from agents.safety import RELAXED_MODES
 from bus.delivery import Inbox
 from bus.faults import PLANT, FaultConfig, FaultInjector, LinkStats, first_tick, link_name
@@ -396,7 +397,9 @@ class AgentLoop:
         self._members: frozenset[int] = frozenset()
         self._range_stats: dict[int, LinkStats] = {}  # per sender: shares beyond the range
         # ``local``: nothing but the caller's thread offers to its inboxes (in process).
-        self._offer_share = self.shares.offer_local if local else self.shares.offer
+        self.local = local
+        # The senders' names on the links, made once (a share is offered n - 1 times a tick).
+        self._names = [str(j) for j in range(cfg.n_agents)]
 
     def offer_reading(self, reading: SensorReading) -> None:
         """A reading as it arrives (any thread)."""
@@ -420,7 +423,14 @@ class AgentLoop:
         ):
             self.counters.shares_discarded += 1
             return
-        self._offer_share(str(share.agent_id), k, share.t, share)
+        j = share.agent_id
+        src = self._names[j] if 0 <= j < len(self._names) else str(j)
+        # Called directly, not as a bound method kept in an attribute: compiled, a direct
+        # call of a compiled method costs no argument parsing (2.5 k shares a tick at n = 50).
+        if self.local:
+            self.shares.offer_local(src, k, share.t, share)
+        else:
+            self.shares.offer(src, k, share.t, share)
 
     def tick(self, raw: SensorReading) -> tuple[WheelCommand, NeighbourShare | None]:
         """The command (and share) for the tick of ``raw``, the plant's reading of it.
@@ -478,12 +488,12 @@ class AgentLoop:
         x = y = 0.0
         if reading is not None:
             x, y = reading.state[0], reading.state[1]
-        hypot, receive = math.hypot, self.agent.receive
+        agent = self.agent
         for _, share in released:
             if share.agent_id not in members:
                 c.shares_discarded += 1
                 continue
-            if ranged and hypot(share.position[0] - x, share.position[1] - y) > rng:
+            if ranged and beyond(share.position[0] - x, share.position[1] - y, rng):
                 c.out_of_range += 1
                 j = share.agent_id
                 st = self._range_stats.get(j)
@@ -491,7 +501,7 @@ class AgentLoop:
                     st = self._range_stats[j] = self.injector.stats(j, self.id)
                 st.out_of_range += 1
                 continue
-            receive(share)
+            agent.receive(share)
 
     def _telemetry(self, k: int, t: float) -> None:
         tel, a = self.tel, self.agent
