@@ -305,7 +305,10 @@ class RobotAgent:
             c_new = assignment_cost(P, points, best)
             if c_new >= (1.0 - self.cfg.protocol.assign_margin) * c_old:
                 best = known
-        self.assignment = dict(zip(ids, best))
+        assignment: dict[int, int] = {}  # dict(zip(ids, best)), typed (compiled: in C)
+        for j, k in zip(ids, best):
+            assignment[j] = k
+        self.assignment = assignment
         self._assignment_formation = self.formation
 
     def _switch_formation(self, t: float, detections) -> None:

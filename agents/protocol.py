@@ -115,14 +115,13 @@ def _assign_arrays(positions: Points, points: Points, m: int, n: int) -> list[in
     # The same cost matrix, element by element the same float operations, as arrays: m x n
     # Python expressions cost more than the assignment itself for a large team. Centred as
     # _centred does (its sums in Python, in order; then each coordinate minus the centroid,
-    # here in numpy: the same subtraction), from tuples of floats (an array from a list of
-    # pairs costs 20 us for 50 robots; zip transposes them in C).
-    px, py = zip(*positions)
-    dx, dy = zip(*points)
+    # here in numpy: the same subtraction), from lists of floats (an array from a list of
+    # pairs costs 20 us for 50 robots; zip(*pairs) and np.subtract.outer cost more too).
+    px, py = [p[0] for p in positions], [p[1] for p in positions]
+    dx, dy = [q[0] for q in points], [q[1] for q in points]
     Px, Py = np.array(px, dtype=float) - sum(px) / m, np.array(py, dtype=float) - sum(py) / m
     Dx, Dy = np.array(dx, dtype=float) - sum(dx) / n, np.array(dy, dtype=float) - sum(dy) / n
-    # (Px[:, None] - Dx[None, :]) ** 2 + ...: the same differences, in fewer numpy calls
-    C = np.subtract.outer(Px, Dx) ** 2 + np.subtract.outer(Py, Dy) ** 2
+    C = (Px[:, None] - Dx[None, :]) ** 2 + (Py[:, None] - Dy[None, :]) ** 2
     if n <= ENUMERATE_UP_TO:
         maps = _maps_array(m, n)
         return maps[int(np.argmin(C[np.arange(m), maps].sum(axis=1)))].tolist()

@@ -185,9 +185,10 @@ class TeamRecords:
             px, py = r[_X] + r[_VX] * age, r[_Y] + r[_VY] * age
             ids.append(j)
             pos.append((px, py))
-            # ** 2.0, not ** 2: the same pow (Python's float ** int raises to float(2)),
-            # in C (compiled, ** 2 went through the generic power of two objects)
-            a_row.append(adjacency[j] if (px - x0) ** 2.0 + (py - y0) ** 2.0 <= rng2 else 0.0)
+            # d ** 2 is pow(d, 2.0) (float_pow), and so is math.pow(d, 2.0): compiled, the
+            # latter runs in C, where ** went through the generic power of two objects.
+            near = math.pow(px - x0, 2.0) + math.pow(py - y0, 2.0) <= rng2
+            a_row.append(adjacency[j] if near else 0.0)
         return ids, pos, a_row
 
     def heard(self, t: float, members: frozenset[int], stale: float) -> list[Heard]:
