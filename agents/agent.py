@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from agents.config import AgentConfig
 from agents.estimate import SENT_KEPT, StatePredictor
@@ -25,10 +26,12 @@ from agents.formations import world_points
 from agents.motion import make_controller
 from agents.passage import TrailFollower, predecessor
 from agents.protocol import (
+    ENUMERATE_IN_PYTHON_UP_TO,
     TURN_WINDOW_MIN,
     assign,
     assignment_cost,
     avoidance_term,
+    centred_points,
     consensus_term,
     heading_reference,
     position_window,
@@ -47,6 +50,9 @@ from bus.messages import (
     WheelCommand,
 )
 from model.robot import P_DOT, PSI, PSI_DOT, THETA, THETA_DOT, P
+
+if TYPE_CHECKING:
+    import numpy as np
 
 # Detections that are obstacles for switching and avoidance (eq. 7-8 with the detection radius).
 OBSTACLE_KINDS = (Detected.OBSTACLE, Detected.FALLEN_ROBOT, Detected.INERT_ROBOT, Detected.WALL)
@@ -113,6 +119,9 @@ class RobotAgent:
         self.switches: list[Switch] = []
         self.assignment: dict[int, int] = {}
         self._assignment_formation = -1
+        # The formation points of the last map (a list _formation_points made and keeps,
+        # never changed) and protocol.centred_points of them.
+        self._centred: tuple[list, tuple[np.ndarray, np.ndarray]] | None = None
         self.X_ref = [0.0] * 6
         self.psi_ref = 0.0
         self._turn = "asked"  # SafeMotion.choose_turn's choice at the last protocol tick
@@ -290,7 +299,12 @@ class RobotAgent:
 
     def _update_assignment(self, ids: list[int], P: list, points: list) -> None:
         """Theorem 3.1's map, kept unless a new one lowers L^F by ``assign_margin``."""
-        best = assign(P, points)
+        if len(points) > ENUMERATE_IN_PYTHON_UP_TO:  # its centred columns, kept with them
+            if self._centred is None or self._centred[0] is not points:
+                self._centred = (points, centred_points(points))
+            best = assign(P, points, self._centred[1])
+        else:
+            best = assign(P, points)
         known = [self.assignment.get(j, -1) for j in ids]
         keep = (
             self._assignment_formation == self.formation

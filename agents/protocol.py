@@ -81,7 +81,9 @@ def _centred(P: Points) -> list[Point]:
     return [(p[0] - cx, p[1] - cy) for p in P]
 
 
-def assign(positions: Points, points: Points) -> list[int]:
+def assign(
+    positions: Points, points: Points, centred: tuple[np.ndarray, np.ndarray] | None = None
+) -> list[int]:
     """The adaptive mapping of robots to formation points, Theorem 3.1 (eq. 4).
 
     Minimises L^F = sum_ij a_ij |dP_ij|^2, dP_ij = (P_j - P_i) - (d_j - d_i),
@@ -92,11 +94,13 @@ def assign(positions: Points, points: Points) -> list[int]:
     (m <= n) the robots take the m points that fit them best.
 
     Returns ``a`` with robot i -> point a[i]. Ties go to the first map in
-    lexicographic order, the same in every process.
+    lexicographic order, the same in every process. ``centred``: :func:`centred_points` of
+    ``points``, where the caller keeps it (more than ENUMERATE_IN_PYTHON_UP_TO points).
     """
     m, n = len(positions), len(points)
     if n > ENUMERATE_IN_PYTHON_UP_TO:
-        return _assign_arrays(positions, points, m, n)
+        Dx, Dy = centred_points(points) if centred is None else centred
+        return _assign_arrays(positions, Dx, Dy, m, n)
     P = _centred(positions)
     d = _centred(points)
     # The cost matrix row by row in one list; each map's cost the same terms summed in the
@@ -110,17 +114,24 @@ def assign(positions: Points, points: Points) -> list[int]:
     return [] if best is None else list(best)  # _maps always yields: never None
 
 
-def _assign_arrays(positions: Points, points: Points, m: int, n: int) -> list[int]:
-    """:func:`assign` for more than ENUMERATE_IN_PYTHON_UP_TO points, on arrays."""
+def centred_points(points: Points) -> tuple[np.ndarray, np.ndarray]:
+    """The formation points' x and y minus their centroid, as :func:`_assign_arrays` takes
+    them (a robot keeps them while its points stay: agents/agent.py)."""
+    dx, dy = [q[0] for q in points], [q[1] for q in points]
+    n = len(points)
+    return np.array(dx, dtype=float) - sum(dx) / n, np.array(dy, dtype=float) - sum(dy) / n
+
+
+def _assign_arrays(positions: Points, Dx: np.ndarray, Dy: np.ndarray, m: int, n: int) -> list[int]:
+    """:func:`assign` for more than ENUMERATE_IN_PYTHON_UP_TO points, on arrays (``Dx``,
+    ``Dy``: :func:`centred_points`)."""
     # The same cost matrix, element by element the same float operations, as arrays: m x n
     # Python expressions cost more than the assignment itself for a large team. Centred as
     # _centred does (its sums in Python, in order; then each coordinate minus the centroid,
     # here in numpy: the same subtraction), from lists of floats (an array from a list of
     # pairs costs 20 us for 50 robots; zip(*pairs) and np.subtract.outer cost more too).
     px, py = [p[0] for p in positions], [p[1] for p in positions]
-    dx, dy = [q[0] for q in points], [q[1] for q in points]
     Px, Py = np.array(px, dtype=float) - sum(px) / m, np.array(py, dtype=float) - sum(py) / m
-    Dx, Dy = np.array(dx, dtype=float) - sum(dx) / n, np.array(dy, dtype=float) - sum(dy) / n
     C = (Px[:, None] - Dx[None, :]) ** 2 + (Py[:, None] - Dy[None, :]) ** 2
     if n <= ENUMERATE_UP_TO:
         maps = _maps_array(m, n)
