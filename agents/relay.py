@@ -26,6 +26,10 @@ if TYPE_CHECKING:
 
 Row = tuple[float, ...]  # RELAY_COLUMNS: id, t, x, y, vx, vy, fallen
 Record = tuple[float, tuple[float, float], tuple[float, float], bool]  # t, position, v, fallen
+# A robot heard of, for the safety filter (SafeMotion.objects): id, x, y (its record
+# extrapolated to now), vx, vy, boxed (its own share said it is boxed in). A tuple: a small
+# class cost more (1.1 k instructions to make one, its allocation counted by the GC).
+Heard = tuple[int, float, float, float, float, bool]
 
 # bus.messages' REL_* as literals: in a compiled module a name imported from an interpreted
 # one is a dictionary look-up at each use (three per merged row).
@@ -202,26 +206,5 @@ class TeamRecords:
             age = t - r[_T]
             if age <= stale and r[_FALLEN] == 0.0 and j in members:
                 vx, vy = r[_VX], r[_VY]
-                out.append(Heard(j, r[_X] + vx * age, r[_Y] + vy * age, vx, vy, j in boxed))
+                out.append((j, r[_X] + vx * age, r[_Y] + vy * age, vx, vy, j in boxed))
         return out
-
-
-class Heard:
-    """A robot heard of, for the safety filter (SafeMotion.objects): where it is (its
-    record extrapolated to now), how it moves, and whether its own share said it is boxed
-    in (NeighbourShare.boxed). A class, not a tuple: compiled, its fields are read as they
-    are stored, where a typed tuple is unboxed whole and boxed again."""
-
-    __slots__ = ("id", "x", "y", "vx", "vy", "boxed")
-
-    def __init__(self, id: int, x: float, y: float, vx: float, vy: float, boxed: bool) -> None:
-        self.id = id
-        self.x = x
-        self.y = y
-        self.vx = vx
-        self.vy = vy
-        self.boxed = boxed
-
-    def __repr__(self) -> str:
-        return (f"Heard({self.id}, {self.x!r}, {self.y!r}, {self.vx!r}, {self.vy!r}, "
-                f"{self.boxed})")  # fmt: skip

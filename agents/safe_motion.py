@@ -161,8 +161,8 @@ class SafeMotion:
         """The command to follow this protocol tick.
 
         ``detections`` are the reading's rows (kind, id, x, y, r), ``walls`` its visible wall
-        parts, ``robots`` the robots heard of (agents/relay.py Heard: extrapolated to ``t``,
-        boxed: NeighbourShare.boxed),
+        parts, ``robots`` the robots heard of (agents/relay.py Heard: (id, x, y, vx, vy, boxed),
+        extrapolated to ``t``; boxed: NeighbourShare.boxed),
         ``fresh`` whether the detections are this tick's scan (else the last one's),
         ``heading`` the robot's (it moves along it), ``follow`` whether V_nom follows the
         predecessor's trail (agents/passage.py: the navigator does not detour then).
@@ -204,7 +204,9 @@ class SafeMotion:
         # the one behind, which counted on it fleeing: traced, docs/safety.md round 8).
         still = self.safety_params.boxed == "obstacle"
         share = self.safety_params.robot_share
-        heard = {h.id: h for h in robots} if detections else {}  # to look the sensed up
+        # The robots heard of by id, to look the sensed ones up: their index (a dict of the
+        # typed rows would hold new tuples of them, unboxed and boxed again).
+        heard = {robots[n][0]: n for n in range(len(robots))} if detections else {}
         seen = set()
         for kind, oid, x, y, r in detections or ():
             k, i = int(kind), int(oid)
@@ -215,24 +217,26 @@ class SafeMotion:
                 out.append((x, y, r, 0.0, 0.0, WALL, i, 1.0))
             elif k == ROBOT:
                 seen.add(i)
-                h = heard.get(i)
-                if h is None:
+                n = heard.get(i, -1)
+                if n < 0:
                     out.append((x, y, r, 0.0, 0.0, ROBOT, i, 1.0))
-                elif h.boxed and still:  # where it is, as sensed; how it moves, as it said
+                    continue
+                _, _, _, vx, vy, boxed = robots[n]
+                if boxed and still:  # where it is, as sensed; how it moves, as it said
                     out.append((x, y, r, 0.0, 0.0, ROBOT, i, 1.0))
                 else:
-                    out.append((x, y, r, h.vx, h.vy, ROBOT, i, share))
+                    out.append((x, y, r, vx, vy, ROBOT, i, share))
             elif k in (FALLEN_ROBOT, INERT_ROBOT):
                 seen.add(i)
                 out.append((x, y, r, 0.0, 0.0, FALLEN_ROBOT, i, 1.0))
         px, py = position
         reach, r_self = self.safety_range, self.r_self
-        for h in robots:  # (ids are unique: the order the dict had)
-            if h.id not in seen and within(h.x - px, h.y - py, reach):
-                if h.boxed and still:
-                    out.append((h.x, h.y, r_self, 0.0, 0.0, ROBOT, h.id, 1.0))
+        for j, x, y, vx, vy, boxed in robots:  # (ids are unique: the order the dict had)
+            if j not in seen and within(x - px, y - py, reach):
+                if boxed and still:
+                    out.append((x, y, r_self, 0.0, 0.0, ROBOT, j, 1.0))
                 else:
-                    out.append((h.x, h.y, r_self, h.vx, h.vy, ROBOT, h.id, share))
+                    out.append((x, y, r_self, vx, vy, ROBOT, j, share))
         return out
 
     def _track(self, t: float, oid: int, x: float, y: float) -> tuple[float, float]:
