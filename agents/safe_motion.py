@@ -40,6 +40,7 @@ import math
 from dataclasses import replace
 
 from agents.navigation import NavigationParams, NavigationResult, Navigator
+from agents.relay import Heard, within
 from agents.safety import (
     FALLEN_ROBOT,
     OBSTACLE,
@@ -151,7 +152,7 @@ class SafeMotion:
         slot_velocity: tuple[float, float],
         detections,
         walls,
-        robots: list[tuple[int, float, float, float, float]],
+        robots: list[Heard],
         neighbour_detours: list[tuple[int, int, int]],
         fresh: bool,
         heading: float | None = None,
@@ -160,8 +161,8 @@ class SafeMotion:
         """The command to follow this protocol tick.
 
         ``detections`` are the reading's rows (kind, id, x, y, r), ``walls`` its visible wall
-        parts, ``robots`` (id, x, y, vx, vy, boxed) the robots heard of (extrapolated to ``t``;
-        boxed: NeighbourShare.boxed),
+        parts, ``robots`` the robots heard of (agents/relay.py Heard: (id, x, y, vx, vy, boxed),
+        extrapolated to ``t``; boxed: NeighbourShare.boxed),
         ``fresh`` whether the detections are this tick's scan (else the last one's),
         ``heading`` the robot's (it moves along it), ``follow`` whether V_nom follows the
         predecessor's trail (agents/passage.py: the navigator does not detour then).
@@ -187,7 +188,14 @@ class SafeMotion:
         self.objs = objs
         return V
 
-    def objects(self, t, position, detections, robots, fresh: bool) -> list[Obj]:
+    def objects(
+        self,
+        t: float,
+        position: tuple[float, float],
+        detections,
+        robots: list[Heard],
+        fresh: bool,
+    ) -> list[Obj]:
         """What the filter and the navigator see, as :data:`agents.safety.Obj` rows."""
         out: list[Obj] = []
         # A robot boxed in (its share said so) may not move away as its velocity says: with
@@ -195,9 +203,10 @@ class SafeMotion:
         # robot's (a robot pressed between two others was pushed into the one in front by
         # the one behind, which counted on it fleeing: traced, docs/safety.md round 8).
         still = self.safety_params.boxed == "obstacle"
-        heard = {j: (x, y, 0.0, 0.0, 1.0) if boxed and still
-                 else (x, y, vx, vy, self.safety_params.robot_share)
-                 for j, x, y, vx, vy, boxed in robots}  # fmt: skip
+        share = self.safety_params.robot_share
+        # The robots heard of by id, to look the sensed ones up: their index (a dict of the
+        # typed rows would hold new tuples of them, unboxed and boxed again).
+        heard = {robots[n][0]: n for n in range(len(robots))} if detections else {}
         seen = set()
         for kind, oid, x, y, r in detections or ():
             k, i = int(kind), int(oid)
@@ -208,19 +217,26 @@ class SafeMotion:
                 out.append((x, y, r, 0.0, 0.0, WALL, i, 1.0))
             elif k == ROBOT:
                 seen.add(i)
-                if i in heard:  # where it is, as sensed; how it moves, as it said
-                    _, _, vx, vy, s = heard[i]
-                    out.append((x, y, r, vx, vy, ROBOT, i, s))
-                else:
+                n = heard.get(i, -1)
+                if n < 0:
                     out.append((x, y, r, 0.0, 0.0, ROBOT, i, 1.0))
+                    continue
+                _, _, _, vx, vy, boxed = robots[n]
+                if boxed and still:  # where it is, as sensed; how it moves, as it said
+                    out.append((x, y, r, 0.0, 0.0, ROBOT, i, 1.0))
+                else:
+                    out.append((x, y, r, vx, vy, ROBOT, i, share))
             elif k in (FALLEN_ROBOT, INERT_ROBOT):
                 seen.add(i)
                 out.append((x, y, r, 0.0, 0.0, FALLEN_ROBOT, i, 1.0))
         px, py = position
-        reach = self.safety_range
-        for j, (x, y, vx, vy, s) in heard.items():
-            if j not in seen and math.hypot(x - px, y - py) <= reach:
-                out.append((x, y, self.r_self, vx, vy, ROBOT, j, s))
+        reach, r_self = self.safety_range, self.r_self
+        for j, x, y, vx, vy, boxed in robots:  # (ids are unique: the order the dict had)
+            if j not in seen and within(x - px, y - py, reach):
+                if boxed and still:
+                    out.append((x, y, r_self, 0.0, 0.0, ROBOT, j, 1.0))
+                else:
+                    out.append((x, y, r_self, vx, vy, ROBOT, j, share))
         return out
 
     def _track(self, t: float, oid: int, x: float, y: float) -> tuple[float, float]:
@@ -371,23 +387,6 @@ def _interval(rows: list[tuple[float, float, float]], c: float, s: float) -> tup
         elif b < 0:
             return math.inf, -math.inf
     return lo, hi
-
-
-def heard_robots(
-    t: float, records: dict, latest: dict, members: frozenset[int], stale: float
-) -> list:
-    """(id, x, y, vx, vy, boxed) of the robots an agent hears of (directly or relayed,
-    ``records``: RobotAgent.records), fresh (``stale`` s at most), upright and members,
-    extrapolated to ``t``: the robots of :meth:`SafeMotion.plan`. ``boxed``: its own share of
-    that time (in ``latest``) said so (NeighbourShare.boxed)."""
-    out = []
-    for j, (t_j, (x, y), (vx, vy), fallen) in records.items():
-        age = t - t_j
-        if age <= stale and not fallen and j in members:
-            own = latest.get(j)
-            boxed = own is not None and own.boxed and own.t == t_j
-            out.append((j, x + vx * age, y + vy * age, vx, vy, boxed))
-    return out
 
 
 def clip_along(
