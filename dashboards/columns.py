@@ -89,12 +89,11 @@ def vec2(descriptor: rr.ComponentDescriptor, xy: np.ndarray) -> rr.ComponentColu
     return rr.ComponentColumn(descriptor, ArrowBatch(vec2_array(xy)), offsets=offsets(len(xy)))
 
 
-def strip(points: np.ndarray) -> rr.ComponentColumn:
-    """One row holding one line strip through ``points``."""
-    strips = pa.ListArray.from_arrays(
-        pa.array(np.array([0, len(points)], dtype=np.int32)), vec2_array(points), type=STRIPS
-    )
-    return rr.ComponentColumn(D_STRIPS, ArrowBatch(strips), offsets=offsets(1))
+def strip(*rows: np.ndarray) -> rr.ComponentColumn:
+    """One line strip per row, row k through the points ``rows[k]`` (each (m, 2))."""
+    ends = np.cumsum([0] + [len(p) for p in rows], dtype=np.int32)
+    strips = pa.ListArray.from_arrays(pa.array(ends), vec2_array(np.concatenate(rows)), type=STRIPS)
+    return rr.ComponentColumn(D_STRIPS, ArrowBatch(strips), offsets=offsets(len(rows)))
 
 
 def circle(x: float, y: float, r: float, n: int = 72) -> np.ndarray:

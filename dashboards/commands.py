@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from bus.keys import new_run_id
-from dashboards.pipe_recorder import PipeRecorder
+from dashboards.pipe_recorder import PipeRecorder, RecorderChild
 from dashboards.recorder_process import add_record_parser, cmd_record
 from dashboards.recording import recording_summary
 from dashboards.signals import install_signal_handlers, restore_signal_handlers
@@ -37,6 +37,7 @@ def record_run_inprocess(
     *,
     progress=None,
     run_id: str | None = None,
+    child: RecorderChild | None = None,
 ) -> tuple[RunResult, dict]:
     """``run_inprocess`` recorded by a child process: ``(RunResult, counts)``.
 
@@ -45,10 +46,11 @@ def record_run_inprocess(
     :func:`dashboards.recording.recording_summary`: the path, whether the
     recording is complete, rows sent and received per stream, the file size.
     SIGTERM/SIGINT during the run still leave a finalised file, and so does
-    SIGKILL (the child finalises at the end of its pipe).
+    SIGKILL (the child finalises at the end of its pipe). ``child``: a recorder child
+    started earlier (:class:`dashboards.pipe_recorder.RecorderChild`), else one is now.
     """
     rid = run_id or new_run_id()
-    recorder = PipeRecorder(rrd_path, scenario, rid, view=view)
+    recorder = PipeRecorder(rrd_path, scenario, rid, view=view, child=child)
     previous = install_signal_handlers(recorder.close)
     try:
         result = run_inprocess(scenario, seed, progress=progress, telemetry=recorder)

@@ -18,9 +18,23 @@ the file's footer, prints a :class:`dashboards.recording.RecorderReport` line,
 closes its stdout and exits (the parent reads the report to the end of that
 pipe; a thread reaps the child, whose teardown takes 5-10 ms more). So
 every way the parent ends (return, exception, SIGINT, SIGTERM, even
-SIGKILL) leaves a finalised file. The child ignores SIGINT (a terminal's
-Ctrl-C reaches the whole process group; the parent owns it and closes the
-pipe); SIGTERM sent to the child itself finalises what it received.
+SIGKILL) leaves a finalised file. The child runs in a process group of its own and
+ignores SIGINT (the parent owns a terminal's Ctrl-C and closes the pipe); SIGTERM sent
+to the child itself finalises what it received.
+
+Started early: importing Rerun takes the child 0.6-0.8 s of CPU, longer than a short
+run. :class:`RecorderChild` starts it before the caller knows the recording (``formation
+run`` does so first thing, while it imports and loads the scenario), and a
+:class:`PipeRecorder` given it (``child=``) hands it the header. A child no recorder
+took is killed and reaped by ``RecorderChild.close()`` (it has written nothing); one whose
+pipe ends before a header (its parent died) exits quietly with 0.
+
+Without a viewer the child coalesces by rows only (``coalesce_s=None``: up to
+``max_rows`` a stream, or the run's end): a file has nobody to show a batch to at once,
+and each ``send_columns`` costs the child about 0.3-0.5 ms of CPU whatever its rows (the
+90 s paper run fed over 7 s: 711 calls and 0.70 s of CPU after the import, against 2137
+calls and 1.05 s with 0.2 s of wall time). Coalescing never changes what is recorded
+(:class:`dashboards.recorder.Recorder`).
 """
 
 from __future__ import annotations
@@ -28,6 +42,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import json
+import math
 import os
 import selectors
 import signal
@@ -56,9 +71,65 @@ SETTLE_S = 0.1  # the child's blueprint, once the layout has not changed for thi
 ROOT = Path(__file__).resolve().parent.parent  # the project, importable by the child
 
 
+class RecorderChild:
+    """``python -m dashboards.pipe_recorder`` started now, its header to come (see the module
+    docstring): it imports Rerun while the caller goes on, on one core (the last this process
+    may use). :class:`PipeRecorder` takes it (``child=``); ``close()`` kills and reaps a child
+    no recorder took (idempotent; nothing once taken: the recorder closes it).
+    """
+
+    def __init__(self, python: str = sys.executable) -> None:
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
+        # No BLAS thread pool: the child does no linear algebra, and starting one costs it
+        # 50 ms of CPU (numpy's import: 0.16 s against 0.10 s).
+        env.setdefault("OPENBLAS_NUM_THREADS", "1")
+        read_end, self.fd = os.pipe()
+        _widen(self.fd)
+        try:
+            self.proc = subprocess.Popen(
+                [python, "-m", "dashboards.pipe_recorder"],
+                stdin=read_end,
+                stdout=subprocess.PIPE,  # the report line; stderr is the caller's
+                env=env,
+                process_group=0,  # a terminal's Ctrl-C is the parent's: it closes the pipe
+            )
+        except BaseException:
+            os.close(self.fd)
+            raise
+        finally:
+            os.close(read_end)
+        self.pinned = _one_core(self.proc.pid)
+        self.taken = False
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def close(self) -> None:
+        """Stop a child that no recorder took: killed (it has opened no file) and reaped."""
+        if self.taken:
+            return
+        self.taken = True
+        os.close(self.fd)
+        self.proc.kill()
+        self.proc.wait()
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+
+    def __enter__(self) -> RecorderChild:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 class PipeRecorder:
     """A telemetry sink whose recording runs in a child process (see the module docstring).
 
+    ``child``: a :class:`RecorderChild` started earlier (default: one started now).
+    ``coalesce_s``: None (default) coalesces by rows only without a viewer, 0.2 s with
+    one (see :class:`dashboards.recorder.Recorder`).
     ``close()`` (idempotent) ends the pipe, waits up to ``timeout`` s for the
     child to finalise the file, and returns its report (None if it died or
     never started: :func:`dashboards.recording.recording_summary` then
@@ -72,10 +143,13 @@ class PipeRecorder:
         run_id: str,
         *,
         view: bool = False,
-        coalesce_s: float = 0.2,
+        coalesce_s: float | None = None,
         python: str = sys.executable,
+        child: RecorderChild | None = None,
     ) -> None:
         self.path = check_writable(path)  # before the run: a bad path is one line, not a death
+        if coalesce_s is None and view:
+            coalesce_s = 0.2  # a viewer shows each batch within 0.2 s of its making
         self.run_id = run_id
         self.exit_code: int | None = None
         self.dropped = 0  # batches the child could not take (it died)
@@ -86,27 +160,18 @@ class PipeRecorder:
             "path": str(self.path.absolute()),  # the caller's directory, not the child's
             "run_id": run_id,
             "view": view,
-            "coalesce_s": coalesce_s,
+            "coalesce_s": coalesce_s,  # None: by rows only
             "end_tick": self._end_tick,  # the plant's world row of this tick ends the run
             "info": RunInfo.from_scenario(scenario, run_id).to_dict(),
             "scenario_text": scenario_text(scenario),
         }
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
-        read_end, self._w = os.pipe()
-        _widen(self._w)
-        try:
-            self._proc = subprocess.Popen(
-                [python, "-m", "dashboards.pipe_recorder"],
-                stdin=read_end,
-                stdout=subprocess.PIPE,  # the report line; stderr is the caller's
-                env=env,
-            )
-        finally:
-            os.close(read_end)
-        self._pinned = not view  # a viewer the child spawns would inherit the one core
-        if self._pinned:
-            _one_core(self._proc.pid)
+        if child is None or child.taken:
+            child = RecorderChild(python)
+        child.taken = True  # this recorder's from now on: close() ends its pipe
+        self._proc, self._w = child.proc, child.fd
+        self._pinned = child.pinned and not view
+        if child.pinned and view:  # a viewer the child spawns would inherit the one core
+            _all_cores(self._proc.pid)
         payload = json.dumps(header).encode()
         self._header = _LENGTH.pack(len(payload)) + payload
         self._queue: deque[bytes] = deque([self._header])  # frames: length, then payload
@@ -215,15 +280,18 @@ class PipeRecorder:
         self.exit_code = self._proc.wait()
 
 
-def _one_core(pid: int) -> None:
+def _one_core(pid: int) -> bool:
     """Keep the recorder child on one core, the last this process may use, while the run
     goes on (Linux; nothing with a single core): its threads (Python's, Rerun's batcher and
     file writer, started after this and inheriting it) at times took both cores of a 2-core
-    machine, and the simulation waited for one (26-57 ms of a 1 s run; 7-10 ms so)."""
+    machine, and the simulation waited for one (26-57 ms of a 1 s run; 7-10 ms so). True if
+    it was pinned."""
     with contextlib.suppress(AttributeError, OSError):
         cpus = sorted(os.sched_getaffinity(0))
         if len(cpus) > 1:
             os.sched_setaffinity(pid, {cpus[-1]})
+            return True
+    return False
 
 
 def _all_cores(pid: int) -> None:
@@ -286,10 +354,10 @@ def child_main(stream: BinaryIO) -> int:
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent owns Ctrl-C, and closes the pipe
     first = _read_frame(stream)
-    if first is None:
-        print("dashboards.pipe_recorder: no header on stdin", file=sys.stderr)
-        return 2
+    if first is None:  # started early, and the parent ended (or recorded nothing) before
+        return 0
     header = json.loads(first)
+    coalesce = header.get("coalesce_s", 0.2)
     try:
         recorder = Recorder(
             header["path"],
@@ -297,7 +365,7 @@ def child_main(stream: BinaryIO) -> int:
             header["run_id"],
             view=bool(header.get("view")),
             scenario_text=header.get("scenario_text", ""),
-            coalesce_s=float(header.get("coalesce_s", 0.2)),
+            coalesce_s=math.inf if coalesce is None else float(coalesce),
             end_tick=header.get("end_tick"),
             settle_s=SETTLE_S,  # a file only: one blueprint, not one a layout change
         )

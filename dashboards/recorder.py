@@ -80,7 +80,10 @@ class Recorder:
     most ``max_rows`` rows): a run faster than real time then makes ~10x fewer,
     larger chunks, while in a real-time run each batch still reaches the
     viewer within ``coalesce_s`` of its arrival (a flusher thread sends what
-    waits that long). ``coalesce_s=0``: one call per batch and entity.
+    waits that long). ``coalesce_s=math.inf``: by rows only (a file nobody watches:
+    the chunks then do not follow the wall clock). ``coalesce_s=0``: one call per batch
+    and entity. What is recorded is the same either way: the trail, sent whole once per
+    batch, gets its row at the end of each batch a coalesced call holds.
 
     ``settle_s``: with a file only (no viewer to show the layout as it is learned), the
     blueprint is sent once the layout the data tell (the controller's groups, the plant's
@@ -256,9 +259,10 @@ class Recorder:
     def _log(self, key: tuple[str, str], msgs: list[Telemetry]) -> None:
         books = self._books[key]
         merged = merge(msgs)
+        ends = np.cumsum([len(m.ticks) for m in msgs]).tolist() if len(msgs) > 1 else None
         try:
             if len(merged.ticks):
-                self.router.route(merged)
+                self.router.route(merged, ends)
         except Exception:  # a malformed batch must never stop the run
             books.errors += len(msgs)
             if books.errors <= 3:

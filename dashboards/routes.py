@@ -175,14 +175,18 @@ class Router:
         self._markers: dict[str, list[dict[str, Any]]] = {p: [] for p in set(MARKERS.values())}
 
     # -- dispatch -----------------------------------------------------------------------------
-    def route(self, msg: Telemetry) -> None:
-        """Log one batch where it belongs (raises on a malformed batch: the caller counts)."""
+    def route(self, msg: Telemetry, ends: Sequence[int] | None = None) -> None:
+        """Log one batch where it belongs (raises on a malformed batch: the caller counts).
+
+        ``ends``: where the batches a coalesced ``msg`` holds end (row counts, rising; None:
+        one batch), so that what is sent once per batch (the trail) is as without coalescing.
+        """
         cols = {name: k for k, name in enumerate(msg.columns)}
         ix = indexes(msg.ticks, msg.times)
         if msg.source == "plant":
             i = robot_index(msg.stream)
             if i is not None:
-                return self._robot(i, msg, cols, ix)
+                return self._robot(i, msg, cols, ix, ends)
             if msg.stream == "world":
                 return self._world(msg, cols, ix)
         if msg.stream == "events":
@@ -230,7 +234,9 @@ class Router:
             self._static(path, scene.series_style(names, robot))
 
     # -- plant ----------------------------------------------------------------------------------
-    def _robot(self, i: int, msg: Telemetry, cols: dict[str, int], ix: list) -> None:
+    def _robot(
+        self, i: int, msg: Telemetry, cols: dict[str, int], ix: list, ends: Sequence[int] | None
+    ) -> None:
         v = msg.values
         self._ensure_robot(i)
         xy = v[:, [cols["x"], cols["y"]]]
@@ -242,7 +248,7 @@ class Router:
         for name, col in ROBOT_SERIES:
             if col in cols:
                 self._send(Paths.robot_plot(i, name), ix, [scalars(v[:, cols[col]])])
-        self._trail_update(i, msg, xy)
+        self._trail_update(i, msg, xy, ends)
         recent = self._recent_pos.setdefault(i, deque(maxlen=8))
         recent.append((msg.ticks.copy(), xy.copy()))
         self._plant_tick[i] = max(self._plant_tick.get(i, -1), int(msg.ticks[-1]))
@@ -253,22 +259,29 @@ class Router:
         self._emit_markers()
         self._emit_team_error()
 
-    def _trail_update(self, i: int, msg: Telemetry, xy: np.ndarray) -> None:
-        """The path so far (a point every TRAIL_DT s), re-sent whole at the batch's end."""
+    def _trail_update(
+        self, i: int, msg: Telemetry, xy: np.ndarray, ends: Sequence[int] | None = None
+    ) -> None:
+        """The path so far (a point every TRAIL_DT s), re-sent whole at each batch's end
+        (``ends``: see :meth:`route`), ending at the robot: one row per batch, one call."""
         buf, used = self._trail.get(i, (np.empty((256, 2), np.float32), 0))
         nxt = self._trail_next.get(i, -np.inf)
-        for k, t in enumerate(msg.times):
-            if t >= nxt:
-                if used + 1 >= len(buf):  # room for this point and the current position
-                    buf = np.concatenate([buf, np.empty_like(buf)])
-                buf[used] = xy[k]
-                used += 1
-                nxt = t + TRAIL_DT
+        times = msg.times
+        strips, start = [], 0
+        for end in [len(times)] if ends is None else ends:
+            for k in range(start, end):
+                if times[k] >= nxt:
+                    if used >= len(buf):
+                        buf = np.concatenate([buf, np.empty_like(buf)])
+                    buf[used] = xy[k]
+                    used += 1
+                    nxt = times[k] + TRAIL_DT
+            # the robot's position at the batch's end closes the strip (not kept)
+            strips.append(np.concatenate([buf[:used], xy[end - 1 : end].astype(np.float32)]))
+            start = end
         self._trail[i], self._trail_next[i] = (buf, used), nxt
-        buf[used] = xy[-1]  # ends at the robot (not kept: overwritten next batch)
-        self._send(
-            Paths.trail(i), indexes(msg.ticks[-1:], msg.times[-1:]), [strip(buf[: used + 1])]
-        )
+        last = [len(times) - 1] if ends is None else [e - 1 for e in ends]
+        self._send(Paths.trail(i), indexes(msg.ticks[last], msg.times[last]), [strip(*strips)])
 
     def _world(self, msg: Telemetry, cols: dict[str, int], ix: list) -> None:
         have = [cols[c] for c in WORLD_SERIES if c in cols]

@@ -263,7 +263,8 @@ def _run_with_progress(args, scenario: Scenario, seed: int, record: Path | None,
         from dashboards.commands import record_run_inprocess
 
         result, _ = record_run_inprocess(scenario, seed, record, args.view, progress=update,
-                                         run_id=args.run_id)  # fmt: skip
+                                         run_id=args.run_id,
+                                         child=getattr(args, "recorder_child", None))  # fmt: skip
         return result, None
     from formation.launcher import LaunchOptions, run_processes, scenario_args
 
@@ -433,15 +434,55 @@ def _as_own_process(argv: list[str] | None) -> None:
         decline_pandas()
 
 
+def _records_in_process(argv: list[str]) -> bool:
+    """Whether the command line looks like ``formation run --mode inprocess`` recording (the
+    default): its recorder child is then started before anything else (see
+    :func:`_early_recorder`). A guess from the words alone: one that errs only starts the
+    child later (as it would be anyway) or stops one nothing took."""
+    words = argv[1:]
+    inprocess = "--mode=inprocess" in words or any(
+        a == "--mode" and b == "inprocess" for a, b in zip(words, words[1:])
+    )
+    skip = any(w.startswith("--no-r") or w in ("-h", "--help", "--attach") for w in words)
+    return argv[:1] == ["run"] and inprocess and not skip
+
+
+def _early_recorder(argv: list[str]):
+    """The recorder child of ``formation run --mode inprocess``, started first: it imports
+    Rerun (0.6-0.8 s) while this process imports, loads the scenario and sets up the run,
+    instead of after (:class:`dashboards.pipe_recorder.RecorderChild`; None if not such a
+    command, or if it cannot start: the recorder then starts its own)."""
+    if not _records_in_process(argv):
+        return None
+    from dashboards.pipe_recorder import RecorderChild
+
+    try:
+        return RecorderChild()
+    except OSError:
+        return None
+
+
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
     _as_own_process(argv)
     argv = sys.argv[1:] if argv is None else argv
+    child = _early_recorder(argv)
+    try:
+        return _main(argv, child)
+    finally:
+        if child is not None:
+            child.close()  # one no recording took (a refusal, Ctrl-C, no recording): stopped
+
+
+def _main(argv: list[str], child) -> int:
+    """``main`` with the early recorder child (or None), given to the run as
+    ``args.recorder_child``."""
     if argv[:1] == ["credentials"]:
         # bus.security parses its own arguments: argparse's REMAINDER would keep a leading -h
         args = argparse.Namespace(command="credentials", rest=argv[1:], dashboard_handlers={})
     else:
         args = build_parser(everything=argv[:1] not in (["plant"], ["agent"])).parse_args(argv)
+        args.recorder_child = child
     from bus.keys import BusKeyError
     from bus.security import CredentialsError
     from bus.session import BusConfigError

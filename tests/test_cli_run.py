@@ -4,6 +4,7 @@ checked first, printed absolute) and --attach's run id."""
 
 from __future__ import annotations
 
+import json
 import os
 
 import pytest
@@ -252,3 +253,69 @@ def test_replace_keeps_the_credentials_the_environment_gives(tmp_path, monkeypat
     run_outputs(args, sc, 0, place.credentials)
     assert (out / "credentials" / "credentials.json").exists()
     assert not (out / "summary.json").exists()
+
+
+class _Spy:
+    """Every recorder child ``formation run`` starts early (dashboards.pipe_recorder)."""
+
+    def __init__(self, monkeypatch) -> None:
+        from dashboards import pipe_recorder
+
+        self.children: list = []
+        spy = self
+
+        class Child(pipe_recorder.RecorderChild):
+            def __init__(self, *a, **kw) -> None:
+                super().__init__(*a, **kw)
+                spy.children.append(self)
+
+        monkeypatch.setattr(pipe_recorder, "RecorderChild", Child)
+
+
+def test_an_in_process_recording_starts_its_recorder_child_first(tmp_path, monkeypatch):
+    """The child that imports Rerun is started before the scenario is even read, and records
+    the run; nothing is started for a run without a recording."""
+    spy = _Spy(monkeypatch)
+    argv = ["run", "paper", "--mode", "inprocess", "--duration", "0.2", "--quiet"]
+    assert main([*argv, "--no-record", "--out", str(tmp_path / "n")]) == 0
+    assert spy.children == []
+    assert main([*argv, "--out", str(tmp_path / "r")]) == 0
+    (child,) = spy.children
+    assert child.taken and child.proc.wait(60) == 0  # the recorder took it, and closed it
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert summary["recording"]["complete"] and summary["recording"]["exit_code"] == 0
+
+
+@pytest.mark.parametrize("stop", ["refusal", "ctrl-c"])
+def test_a_run_that_does_not_record_stops_its_early_recorder_child(
+    tmp_path, monkeypatch, capfd, stop
+):
+    """A refused scenario, or Ctrl-C before the run: the early child is killed and reaped,
+    and says nothing (nor does it leave a file)."""
+    spy = _Spy(monkeypatch)
+    argv = ["run", "paper", "--mode", "inprocess", "--out", str(tmp_path / "r")]
+    if stop == "refusal":
+        assert main([*argv, "--set", "scenario.duration_s=-1"]) == 2
+        want = "formation run: "
+    else:
+
+        def interrupted(args):
+            raise KeyboardInterrupt
+
+        monkeypatch.setattr(cli, "scenario_from_args", interrupted)
+        assert main(argv) == 130
+        want = "formation run: interrupted"
+    (child,) = spy.children
+    assert child.proc.returncode is not None  # reaped: killed before it took a header
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(want)
+    assert not (tmp_path / "r" / "recording.rrd").exists()
+
+
+def test_which_command_lines_start_the_recorder_child_first():
+    ok = ["run", "paper", "--mode", "inprocess"]
+    assert cli._records_in_process(ok) and cli._records_in_process(["run", "--mode=inprocess"])
+    assert cli._records_in_process([*ok, "--record", "x.rrd", "--view"])
+    for argv in ([*ok, "--no-record"], [*ok, "--no-rec"], [*ok, "-h"], ["run", "paper"],
+                 ["check", "paper", "--mode", "inprocess"]):  # fmt: skip
+        assert not cli._records_in_process(argv)

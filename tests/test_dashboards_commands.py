@@ -227,3 +227,35 @@ def test_a_recorded_run_with_a_crash_counts_every_life_of_the_agent(tmp_path) ->
     assert rec["rows_sent"] == rec["rows_received"] > 0
     lives = [r for r in result.extra["agent_lives"] if r["agent"] == 1]
     assert len(lives) == 2
+
+
+def test_a_recorder_child_started_early_records_the_run(tmp_path) -> None:
+    """Started before its recording is known (it imports Rerun meanwhile), handed the
+    header by the recorder that takes it: the recording is the same as with one started then."""
+    sc = load("paper", {"scenario.duration_s": 1.0})
+    child = pipe_recorder.RecorderChild()
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) > 1:
+        assert os.sched_getaffinity(child.pid) == {cpus[-1]}
+    result, counts = record_run_inprocess(sc, 0, tmp_path / "early.rrd", child=child)
+    assert child.taken and child.proc.wait(WAIT) == 0
+    child.close()  # taken: nothing more to do
+    rec = result.extra["recording"]
+    assert rec["complete"] and rec["rows_received"] == rec["rows_sent"] > 0
+    assert counts == nonzero(result.extra["telemetry_sent"])
+    assert verify_recording(tmp_path / "early.rrd")[0]
+
+
+def test_a_recorder_child_nothing_took_is_stopped_and_says_nothing(capfd) -> None:
+    """Killed and reaped by close(); one whose pipe ends before a header (its parent died
+    first) exits by itself, with 0 and no word."""
+    killed = pipe_recorder.RecorderChild()
+    killed.close()
+    assert killed.proc.returncode == -signal.SIGKILL
+    orphan = pipe_recorder.RecorderChild()
+    os.close(orphan.fd)  # as the death of its parent would
+    orphan.taken = True
+    assert orphan.proc.wait(WAIT) == 0
+    assert orphan.proc.stdout is not None and orphan.proc.stdout.read() == b""
+    orphan.proc.stdout.close()
+    assert capfd.readouterr().err == ""

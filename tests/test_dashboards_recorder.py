@@ -453,3 +453,29 @@ def test_event_levels_and_markers_name_kinds_the_runtime_emits() -> None:
 
     assert set(EVENT_LEVELS) <= set(EVENT_KINDS)
     assert set(MARKERS) <= set(EVENT_KINDS)
+
+
+def test_coalescing_does_not_change_what_is_recorded(recorded: Recorded, tmp_path) -> None:
+    """One call per batch, or batches coalesced by rows only (a file's child): every entity
+    holds the same rows, the trail too (a row at the end of each batch either way)."""
+    paths = []
+    for name, coalesce in (("each", 0.0), ("rows", float("inf"))):
+        rec = Recorder.for_scenario(tmp_path / f"{name}.rrd", recorded.scenario, "same",
+                                    coalesce_s=coalesce)  # fmt: skip
+        for msg in recorded.tee:
+            rec.on_telemetry(msg)
+        rec.close()
+        paths.append(tmp_path / f"{name}.rrd")
+    a, b = (read_recording(p) for p in paths)
+    assert set(a.entities) == set(b.entities)
+    for name, entity in a.entities.items():
+        if entity.table is not None:  # rows as text: NaN (a gap) equal to NaN
+            other = b.entities[name].table
+            assert other is not None and rows(entity.table) == rows(other), name
+    trail = a.entity(Paths.trail(0))
+    plant = sum(1 for m in recorded.tee if m.source == "plant" and m.stream == "robot/0")
+    assert len(trail) == plant  # one row per batch of the plant's robot/0 stream
+
+
+def rows(table) -> list[str]:
+    return sorted(repr(row) for row in table.to_pylist())
