@@ -27,6 +27,10 @@ Run: ``.venv/bin/python benchmarks/bench_recorder.py [--duration 90] [--repeat 3
 paper with loss, delay, jitter and duplicates on every channel; paper with a crash, a
 pause and a partition; ``dense_field``; ``crossing``), in order: run it with each
 checkout's ``PYTHONPATH`` to show that a change keeps the recording's content.
+``--child SPAN`` measures instead the recorder child alone: its CPU (as it reports it) for
+the run's telemetry fed through a :class:`dashboards.pipe_recorder.PipeRecorder` evenly over
+SPAN wall seconds (a run's pace; 0: at once), coalescing by rows (the default without a
+viewer) and over 0.2 s (a viewer's), and a child that only starts (imports Rerun) and exits.
 ``--compare A.rrd B.rrd`` says which entities of two recordings differ (their rows as
 sets, NaN equal to NaN; their static components), leaving out the recording's start time
 and, in ``scenario/info``, the run id and the scenario file's path: two recordings of the
@@ -38,6 +42,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import resource
 import sys
 import tempfile
 import time
@@ -135,6 +141,55 @@ def feed(msgs, path: Path, scenario, **kw) -> dict:
     }
 
 
+def child_cpu(msgs: list, sc, path: Path, span: float, coalesce_s: float | None) -> tuple:
+    """(the recorder child's CPU s as it reports it, closing wall s), ``msgs``
+    fed through a PipeRecorder evenly over ``span`` wall seconds."""
+    rec = pipe_recorder.PipeRecorder(path, sc, "bench-child", coalesce_s=coalesce_s)
+    t0 = time.perf_counter()
+    for k, m in enumerate(msgs):
+        wait = t0 + span * k / len(msgs) - time.perf_counter()
+        if wait > 0:
+            time.sleep(wait)
+        rec(m)
+    t1 = time.perf_counter()
+    report = rec.close()
+    closing = time.perf_counter() - t1
+    assert report is not None, "the recorder child died"
+    rec._proc.wait()  # reaped here, not by close's thread: start_only_cpu counts the reaped
+    return report.cpu_s, closing
+
+
+def start_only_cpu() -> float:
+    """CPU s of a recorder child that starts (imports Rerun) and finds no header."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    child = pipe_recorder.RecorderChild()
+    os.close(child.fd)
+    child.taken = True
+    child.proc.communicate()
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
+
+
+def print_child(sc, span: float, repeat: int) -> None:
+    msgs: list = []
+    run_inprocess(sc, 0, telemetry=msgs.append)
+    rows = sum(len(m.ticks) for m in msgs)
+    print(f"recorder child, {len(msgs)} batches, {rows} rows fed over {span:g} s "
+          f"(min of {repeat}, interleaved):")  # fmt: skip
+    with tempfile.TemporaryDirectory(prefix="bench_child_") as tmp:
+        got: dict[str, list] = {"by rows": [], "0.2 s": [], "start only": []}
+        for _ in range(max(1, repeat)):
+            got["by rows"].append(child_cpu(msgs, sc, Path(tmp) / "r.rrd", span, None))
+            got["0.2 s"].append(child_cpu(msgs, sc, Path(tmp) / "c.rrd", span, 0.2))
+            got["start only"].append((start_only_cpu(), 0.0))
+    for name, runs in got.items():
+        cpu, close = min(c for c, _ in runs), min(w for _, w in runs)
+        print(
+            f"  {name:10s} child CPU {cpu:.3f} s"
+            + (f", closing {close * 1e3:.0f} ms" if close else "")
+        )
+
+
 def compare_recordings(a: Path, b: Path) -> list[str]:
     """The entities of two recordings that differ (see the module docstring)."""
     from dashboards.report import read_recording
@@ -175,7 +230,13 @@ def main(argv: list[str] | None = None) -> int:
                     help="print the digests of five runs' telemetry instead (see above)")  # fmt: skip
     ap.add_argument("--compare", nargs=2, type=Path, metavar="RRD",
                     help="say which entities of two recordings differ instead (see above)")  # fmt: skip
+    ap.add_argument("--child", type=float, default=None, metavar="SPAN",
+                    help="measure the recorder child alone instead (see above)")  # fmt: skip
     args = ap.parse_args(argv)
+    if args.child is not None:
+        sc = load("paper", {"scenario.duration_s": args.duration})
+        print_child(sc, args.child, args.repeat)
+        return 0
     if args.digest:
         print_digests()
         return 0
