@@ -49,27 +49,30 @@ _MARGIN: Final = 1e-9
 _NORMAL: Final = 1e-290  # a reach**2 below this (subnormal: no such precision): hypot decides
 
 
+def _side(dx: float, dy: float, reach: float) -> int:
+    """1 if ``math.hypot(dx, dy) > reach`` for sure from the sum of squares, -1 if ``<``
+    for sure, 0 where hypot must decide (within the margin, or not a number)."""
+    d2, r2 = dx * dx + dy * dy, reach * reach
+    if r2 >= _NORMAL and reach > 0.0:
+        if d2 > r2 * (1.0 + _MARGIN):
+            return 1
+        if d2 < r2 * (1.0 - _MARGIN):
+            return -1
+    return 0
+
+
 def within(dx: float, dy: float, reach: float) -> bool:
     """``math.hypot(dx, dy) <= reach``, the same answer; hypot (a Python call from compiled
     code) only where the sum of squares is within the margin (or not a number)."""
-    d2, r2 = dx * dx + dy * dy, reach * reach
-    if r2 >= _NORMAL and reach > 0.0:
-        if d2 > r2 * (1.0 + _MARGIN):
-            return False
-        if d2 < r2 * (1.0 - _MARGIN):
-            return True
-    return math.hypot(dx, dy) <= reach
+    side = _side(dx, dy, reach)
+    return side < 0 if side != 0 else math.hypot(dx, dy) <= reach
 
 
 def beyond(dx: float, dy: float, reach: float) -> bool:
-    """``math.hypot(dx, dy) > reach``, the same answer (NaN too), as :func:`within`."""
-    d2, r2 = dx * dx + dy * dy, reach * reach
-    if r2 >= _NORMAL and reach > 0.0:
-        if d2 > r2 * (1.0 + _MARGIN):
-            return True
-        if d2 < r2 * (1.0 - _MARGIN):
-            return False
-    return math.hypot(dx, dy) > reach
+    """``math.hypot(dx, dy) > reach``, the same answer (NaN too: both are False), as
+    :func:`within`."""
+    side = _side(dx, dy, reach)
+    return side > 0 if side != 0 else math.hypot(dx, dy) > reach
 
 
 def share_row(j: int, s: NeighbourShare) -> Row:

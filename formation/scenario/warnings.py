@@ -144,18 +144,25 @@ def share_delay_warnings(sc: Scenario) -> list[str]:
             "shares are read once a period, so it changes nothing (docs/scenario.md)"]  # fmt: skip
 
 
+def _channel_faults(sc: Scenario, channels: tuple[str, ...]) -> list[tuple[str, LinkFaults]]:
+    """(where, faults) of each of ``channels``' defaults, then of each link of them that has
+    its own ("src->dst"), in a fixed order."""
+    fc = sc.fault_config
+    out = [(name, fc.channels.get(name, LinkFaults())) for name in channels]
+    out += [(f"{lk[0]}->{lk[1]}", f) for lk, f in sorted(fc.links.items(), key=str)
+            if channel_of(lk) in channels]  # fmt: skip
+    return out
+
+
 def tick_delay_warnings(sc: Scenario) -> list[str]:
     """A fixed sensor or command delay (no jitter) that is not a whole number of control
     periods: the message is delivered at the first control tick at or after its delay
     (bus/delivery.py), so it acts as the next multiple of the period, and every delay
     between two multiples gives the same run (a sweep of 1-5 ms delays: five copies of one
     run). Said once per channel, or per link where a link has its own."""
-    fc, period = sc.fault_config, sc.control_period
-    faults = [(name, fc.channels.get(name, LinkFaults())) for name in ("sensor", "command")]
-    faults += [(f"{lk[0]}->{lk[1]}", f) for lk, f in sorted(fc.links.items(), key=str)
-               if channel_of(lk) in ("sensor", "command")]  # fmt: skip
+    period = sc.control_period
     out = []
-    for where, f in faults:
+    for where, f in _channel_faults(sc, ("sensor", "command")):
         ticks = f.delay_s / period
         if f.delay_s > 0 and f.jitter_s == 0 and abs(ticks - round(ticks)) > 1e-9:
             acts = math.ceil(ticks - 1e-9) * period
@@ -173,13 +180,9 @@ def blind_delay_warnings(sc: Scenario) -> list[str]:
     blind, period = sc.agents[0].blind_hold, sc.control_period
     if blind is None:
         return []
-    fc = sc.fault_config
-    faults = [("sensor", fc.channels.get("sensor", LinkFaults()))]
-    faults += [(f"{lk[0]}->{lk[1]}", f) for lk, f in sorted(fc.links.items(), key=str)
-               if channel_of(lk) == "sensor"]  # fmt: skip
     limit = f"controller.blind_hold_s = {blind * period * 1000:g} ms"
     out = []
-    for where, f in faults:
+    for where, f in _channel_faults(sc, ("sensor",)):
         if math.ceil(f.delay_s / period - 1e-9) > blind:
             out.append(f"{where} delay {f.delay_s * 1000:g} ms: every reading arrives older than "
                        f"{limit}, so the brains hold their robots (the firmware balances "
