@@ -24,6 +24,7 @@ from agents.config import AgentConfig
 from agents.estimate import SENT_KEPT, StatePredictor
 from agents.formations import world_points
 from agents.motion import make_controller
+from agents.pace import Schedule, along_path_lag
 from agents.passage import TrailFollower, predecessor
 from agents.protocol import (
     ENUMERATE_IN_PYTHON_UP_TO,
@@ -131,6 +132,8 @@ class RobotAgent:
         self.overridden = 0  # commands the plant reported it applied otherwise
         self.target = cfg.target.at(0.0) if cfg.informed else None
         self.target_t = 0.0
+        # D, the team's delay on the path's schedule, and the target's pace (agents/pace.py)
+        self.schedule = Schedule(cfg.pace, cfg.control_period * cfg.formation_every)
         self.telemetry = AgentTelemetry()
         self.safe = make_safe_motion(self.id, cfg.robot_radius, cfg.protocol,
                                      cfg.control_period * cfg.formation_every)  # fmt: skip
@@ -143,6 +146,7 @@ class RobotAgent:
         self.passage = (TrailFollower(cfg.protocol.passage_params)
                         if cfg.protocol.passage == "trail" else None)  # fmt: skip
         self._heading = cfg.target.heading  # the formation's heading (uninformed, turning path)
+        self._path_heading = self._heading  # the formation's heading at the last protocol tick
         self.started = False
         self.predictor.reset()
         self._last_detections: tuple = ()
@@ -292,7 +296,8 @@ class RobotAgent:
         if not path.turns:
             return path.heading, 0.0
         if self.cfg.informed:
-            return path.frame(t)
+            heading, rate = path.frame(self.schedule.time(t))
+            return heading, rate * self.schedule.rate
         if math.hypot(target[2], target[3]) > 0.05:
             self._heading = math.atan2(target[3], target[2])
         return self._heading, 0.0
@@ -352,7 +357,8 @@ class RobotAgent:
         """
         cfg = self.cfg
         if cfg.informed:
-            return cfg.target.at(t)
+            x, y, vx, vy = cfg.target.at(self.schedule.time(t))
+            return x, y, vx * self.schedule.rate, vy * self.schedule.rate  # c(t - D), eq. 6
         pp = cfg.protocol
         fresh = [s for s in self.latest.values() if t - s.t <= pp.stale_after]
         if self.target is None:
@@ -376,6 +382,7 @@ class RobotAgent:
     ) -> NeighbourShare:
         cfg = self.cfg
         self._switch_formation(t, detections)
+        self.schedule.merge([s.behind for s in self.latest.values()])
         target = self._estimate_target(t)
         position = (state[0], state[1])
         heading = state[2 + PSI]
@@ -384,10 +391,12 @@ class RobotAgent:
         self.telemetry.target = target
         known = self.known()
         self._plan(t, position, detections, members, target, known, velocity, heading)
+        lag = 0.0 if fallen else along_path_lag(position, self.telemetry.slot, self._path_heading)
+        self.schedule.lagged(lag)  # its lag slows the team's schedule (a fallen robot's not)
         return NeighbourShare(
             tick, t, self.id, position, velocity, self.telemetry.detecting, self.formation,
             fallen, target, cfg.informed, known.known(), False, self.safe.share(),
-            self.safe.boxed,
+            self.safe.boxed, self.schedule.behind,
         )  # fmt: skip
 
     def _plan(
@@ -408,6 +417,7 @@ class RobotAgent:
         n_fallen = known.n_fallen(members)
         n_members = len(members) + (self.id not in members)  # len(members | {self.id})
         heading, turn_rate = self._frame(t, target)
+        self._path_heading = heading
         points = self._formation_points(max(n_members - n_fallen, len(ids)), heading)
         self._update_assignment(ids, P_team, points)
         d = [points[self.assignment[j]] for j in ids]

@@ -14,6 +14,7 @@ import numpy as np
 from agents.formations import Formation
 from agents.motion import MotionSpec
 from agents.navigation import NavigationParams
+from agents.pace import PaceParams
 from agents.passage import PassageParams
 from agents.safety import SafetyParams
 from agents.standoff import StandoffParams
@@ -86,6 +87,9 @@ class AgentConfig:
     # Control ticks a brain runs on a reading this old before it sends hold commands, so the
     # robot's firmware balances it on its own sensors (agents/estimate.py); None: never.
     blind_hold: int | None = None
+    # The target waits for a team that lags behind it (agents/pace.py); None: it keeps the
+    # path's schedule (eq. 6's c(t)).
+    pace: PaceParams | None = None
 
     @property
     def neighbours(self) -> tuple[int, ...]:

@@ -25,8 +25,8 @@ import numpy as np
 import numpy.typing as npt
 
 MAGIC = b"FM"
-VERSION = 5  # 3: SensorReading.walls, NeighbourShare.detour; 4: NeighbourShare.boxed (issue 9);
-# 5: SensorReading.applied
+VERSION = 6  # 3: SensorReading.walls, NeighbourShare.detour; 4: NeighbourShare.boxed (issue 9);
+# 5: SensorReading.applied; 6: NeighbourShare.behind
 _HEADER = struct.Struct("<2sBB")
 
 # Column names of the arrays carried by messages (one place, used by every reader).
@@ -141,6 +141,8 @@ class NeighbourShare(NamedTuple):
     # relax the robot barriers, robots push it from opposite sides, one within twice the
     # robot margin): neighbours do not count on it moving away.
     boxed: bool = False
+    # Its delay D on the target path's schedule, s (agents/pace.py): it tracks c(t - D).
+    behind: float = 0.0
 
 
 class ControlKind(IntEnum):
@@ -223,7 +225,7 @@ class Telemetry(NamedTuple):
 _SENSOR = struct.Struct("<qdiB8d2dIII")
 _ROSTER = struct.Struct("<Iq")
 _COMMAND = struct.Struct("<qdi2dB")
-_SHARE = struct.Struct("<qdi4dBbB4dBBIiibB")
+_SHARE = struct.Struct("<qdi4dBbB4dBBIiibBd")
 _CONTROL = struct.Struct("<Biq")
 _TELEMETRY = struct.Struct("<IHHHII")
 
@@ -308,7 +310,7 @@ def encode(msg: Message) -> bytes:
         body = _SHARE.pack(
             msg.tick, msg.t, msg.agent_id, *msg.position, *msg.velocity, msg.detecting,
             msg.formation, msg.fallen, *msg.target, msg.informed, msg.blind, n_known, *msg.detour,
-            msg.boxed,
+            msg.boxed, msg.behind,
         )  # fmt: skip
         return _H_SHARE + body + known
     if isinstance(msg, Control):
@@ -429,17 +431,17 @@ def _decode_command(payload: bytes) -> WheelCommand:
 def _decode_share(payload: bytes) -> NeighbourShare:
     f = _unpack(_SHARE, payload, "neighbour share")
     (tick, t, agent_id, x, y, vx, vy, det, form, fallen, tx, ty, tvx, tvy, informed, blind, n,
-     d_kind, d_id, d_side, boxed) = f  # fmt: skip
+     d_kind, d_id, d_side, boxed, behind) = f  # fmt: skip
     if n > MAX_ROWS:
         raise MessageError(f"neighbour share with {n} relay rows")
     if len(payload) != _SHARE_AT + 56 * n:
         raise MessageError(f"neighbour share holds {len(payload) - _SHARE_AT} bytes for {n} rows")
-    _finite((t, x, y, vx, vy, tx, ty, tvx, tvy), "neighbour share")
+    _finite((t, x, y, vx, vy, tx, ty, tvx, tvy, behind), "neighbour share")
     known = _float_rows(payload, _SHARE_AT, n, _ROW7, "neighbour share relay") if n else ()
     return NeighbourShare(
         tick, t, agent_id, (x, y), (vx, vy), det != 0, form, fallen != 0,
         (tx, ty, tvx, tvy), informed != 0, known, blind != 0, (d_kind, d_id, d_side),
-        boxed != 0,
+        boxed != 0, behind,
     )  # fmt: skip
 
 
@@ -526,3 +528,5 @@ def _validate_share(msg: NeighbourShare, n: int) -> None:
         raise MessageError(f"formation index {msg.formation}")
     if msg.detour[2] not in (-1, 0, 1):
         raise MessageError(f"detour side {msg.detour[2]!r}")
+    if not 0.0 <= msg.behind <= max(msg.t, 0.0) + 1e-9:
+        raise MessageError(f"schedule delay {msg.behind!r} s outside 0..t = {msg.t!r} s")

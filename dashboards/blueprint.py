@@ -129,6 +129,9 @@ def build_blueprint(
             f"({_legend(tm.SAFETY_MODES)})",
             [Paths.robot_plot(i, q) for i in robots for q in ("navigation", "safety")],
         ),
+        _series(
+            "Target's delay D on its path (s)", [Paths.robot_plot(i, "behind_s") for i in robots]
+        ),
         name="Protocol",
     )
     ctrl = _controller_tab(n_robots, controller, layout.controller_groups)

@@ -20,7 +20,9 @@ entity                                      what (archetype)
 ``plots/formation_error/robots/<i>``        robot i's error (Scalars)
 ``plots/robots/<i>/<q>``                    q in tilt, tilt_rate, speed, C_L, C_R (every
                                             tick), u1, u2, u3, V (x, y), formation,
-                                            detecting (protocol ticks)
+                                            detecting, navigation, safety, behind_s
+                                            (the target's delay D, agents/pace.py;
+                                            protocol ticks)
 ``plots/robots/<i>/<controller>/<group>``   the controller's columns grouped by the name
                                             before a ``_<digit>`` suffix: l1/x_tilde,
                                             l1/w_hat, ..., pid/p, pid/i, pid/d

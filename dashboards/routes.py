@@ -375,7 +375,7 @@ class Router:
         if "slot_x" in cols:
             slot = v[:, [cols["slot_x"], cols["slot_y"]]]
             self._send(Paths.slot(i), ix, [vec2(D_POSITIONS, slot)])
-        for q in ("formation", "detecting", "navigation", "safety"):
+        for q in ("formation", "detecting", "navigation", "safety", "behind_s"):
             if q in cols:
                 self._send(Paths.robot_plot(i, q), ix, [scalars(v[:, cols[q]])])
         if "target_x" in cols:

@@ -45,7 +45,7 @@ HOOK_MODULE = "formation_compiled_hook"  # this file, as the start-up hook loads
 HOT_MODULES = (
     "agents.agent", "agents.channels", "agents.dob", "agents.estimate", "agents.l1",
     "agents.motion",
-    "agents.navigation", "agents.protocol", "agents.relay", "agents.safe_motion",
+    "agents.navigation", "agents.pace", "agents.protocol", "agents.relay", "agents.safe_motion",
     "agents.safety",
     "agents.stall", "agents.standoff",
     "bus.delivery", "formation.loop", "model.robot", "model.segments", "plant.clearances",

@@ -43,6 +43,7 @@ class AgentSample(NamedTuple):
     giving_way: bool = (
         False  # it was giving way to a robot it met face to face (agents/standoff.py)
     )
+    behind: float = 0.0  # D: its delay on the target path's schedule, s (agents/pace.py)
 
 
 @dataclass
@@ -62,9 +63,10 @@ class RunHistory:
     relaxed: list[np.ndarray] = field(default_factory=list)  # (n,) AgentSample.relaxed
     boxed: list[np.ndarray] = field(default_factory=list)  # (n,) AgentSample.boxed
     giving_way: list[np.ndarray] = field(default_factory=list)  # (n,) AgentSample.giving_way
+    behind: list[float] = field(default_factory=list)  # the team's schedule delay D, s
 
     def add(self, t, positions, headings, slots, errors, formations, target, tilt,
-            team=None, relaxed=None, boxed=None, giving_way=None) -> None:  # fmt: skip
+            team=None, relaxed=None, boxed=None, giving_way=None, behind=0.0) -> None:  # fmt: skip
         self.t.append(float(t))
         self.positions.append(np.array(positions, dtype=float))
         self.headings.append(np.array(headings, dtype=float))
@@ -82,6 +84,7 @@ class RunHistory:
         self.giving_way.append(
             np.zeros(n, dtype=bool) if giving_way is None else np.array(giving_way, dtype=bool)
         )
+        self.behind.append(float(behind))
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {
@@ -97,6 +100,7 @@ class RunHistory:
             "relaxed": np.array(self.relaxed, dtype=int).reshape(-1, self.n_agents),
             "boxed": np.array(self.boxed, dtype=bool).reshape(-1, self.n_agents),
             "giving_way": np.array(self.giving_way, dtype=bool).reshape(-1, self.n_agents),
+            "behind": np.array(self.behind, dtype=float),
         }
 
     def save(self, path: str | os.PathLike[str]) -> None:
@@ -111,7 +115,8 @@ def build(
 ) -> RunHistory:
     """Join the plant's samples and each agent's (all its lives) by tick.
 
-    Robot i's slot is the true target c(t) plus the point d_i its agent chose,
+    Robot i's slot is the true target c(t - D) plus the point d_i its agent chose (D
+    the team's delay on the path's schedule, agents/pace.py),
     and its error |P_i - (c(t) + d_i)| with P_i the plant's (true) position: an
     agent that only estimates the target is measured against the real one. An
     agent without a sample at a tick (down, paused, not started) gets NaN for
@@ -124,7 +129,10 @@ def build(
     nan = (math.nan, math.nan)
     for ps in plant:
         got = [a.get(ps.tick) for a in per_agent]
-        c = target(ps.t)
+        # The team's place on the path's schedule: the largest delay D an agent holds
+        # (agents/pace.py; 0 when the target keeps its schedule).
+        behind = max((s.behind for s in got if s), default=0.0)
+        c = target(max(ps.t - behind, 0.0))
         slots = np.array([(c[0] + s.offset[0], c[1] + s.offset[1]) if s else nan for s in got])
         errors = np.hypot(*(ps.positions - slots).T)
         errors[[bool(s and s.fallen) for s in got]] = math.nan
@@ -141,6 +149,7 @@ def build(
             [s.relaxed if s else 0 for s in got],
             [s.boxed if s else False for s in got],
             [s.giving_way if s else False for s in got],
+            behind,
         )
     return h
 

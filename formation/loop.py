@@ -474,7 +474,7 @@ class AgentLoop:
             safe = self.agent.safe
             boxed, giving_way = not fallen and safe.boxed, not fallen and safe.giving_way
             self.samples.append(AgentSample(k, t, tt.offset, self.agent.formation, tt.team, fallen,
-                                            relaxed, boxed, giving_way))  # fmt: skip
+                                            relaxed, boxed, giving_way, self.agent.schedule.behind))  # fmt: skip
             if self.tel is not None:
                 self._telemetry(k, t)
         return cmd, share

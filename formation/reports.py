@@ -226,20 +226,29 @@ def _code(d: dict, where: str) -> str:
 
 def sample_row(s: AgentSample) -> list:
     """An :class:`AgentSample` as its JSON row [tick, t, offset, formation, team, fallen,
-    relaxed, boxed, giving_way] (a NaN offset as null)."""
+    relaxed, boxed, giving_way, behind] (a NaN offset as null)."""
     return [s.tick, s.t, [_num(v) for v in s.offset], s.formation, s.team, s.fallen, s.relaxed,
-            s.boxed, s.giving_way]  # fmt: skip
+            s.boxed, s.giving_way, s.behind]  # fmt: skip
+
+
+def _behind(v: Any) -> float:
+    """AgentSample.behind from its row: a finite delay >= 0 (a ValueError otherwise)."""
+    d = float(v)
+    if not (math.isfinite(d) and d >= 0.0) or isinstance(v, bool):
+        raise ValueError(f"schedule delay {v!r}")
+    return d
 
 
 def sample_from_row(row: Any, where: str) -> AgentSample:
     """An :class:`AgentSample` from its JSON row (:func:`sample_row`)."""
-    if not (isinstance(row, list) and len(row) == 9 and isinstance(row[2], list)
+    if not (isinstance(row, list) and len(row) == 10 and isinstance(row[2], list)
             and len(row[2]) == 2 and row[6] in (0, 1, 2)):  # fmt: skip
         raise ReportError(f"{where}: bad sample row")
     try:
         ox, oy = (math.nan if v is None else float(v) for v in row[2])
         return AgentSample(int(row[0]), float(row[1]), (ox, oy), int(row[3]), int(row[4]),
-                           bool(row[5]), int(row[6]), bool(row[7]), bool(row[8]))  # fmt: skip
+                           bool(row[5]), int(row[6]), bool(row[7]), bool(row[8]),
+                           _behind(row[9]))  # fmt: skip
     except (TypeError, ValueError):
         raise ReportError(f"{where}: bad sample row") from None
 

@@ -167,6 +167,11 @@ def build(
         "navigation": cfg0.protocol.navigation,
         "firmware": scenario.world.firmware.mode,  # what firmware_takeovers counts: see text()
         "fallen": stats.falls,
+        # How far the team's schedule on the target's path fell behind the path's own, at
+        # the end (agents/pace.py; None: the target kept time, target.pace = "fixed").
+        "target_delay_s": (float(h["behind"][-1]) if len(h["behind"]) else 0.0)
+        if cfg0.pace is not None
+        else None,
         "formation_switches": team_switches(result.switches, names, cfg0.reference_formation),
         "switches_by_agent": [
             [{"t": s.t, "from": names[s.from_formation], "to": names[s.to_formation]} for s in sw]
@@ -338,6 +343,13 @@ def _time_line(summary: dict) -> str:
             f"wall {_secs(summary['wall_time_s'])} s ({pace})")  # fmt: skip
 
 
+def _pace_line(delay: float | None) -> list[str]:
+    if not delay:
+        return []
+    return [f"  the target waited for the team: {delay:.2f} s behind its path's schedule at "
+            "the end (target.pace)"]  # fmt: skip
+
+
 def text(summary: dict) -> str:
     """A short readable account of a run. ``formation_error_m.rms_steady`` is said over
     the summary's ``steady_window_s``; a run shorter than it, as measured whole."""
@@ -356,6 +368,7 @@ def text(summary: dict) -> str:
         f"min clearance {_m(summary['min_clearance_m'])}",
         *_filter_line(summary.get("safety_filter")),
         f"  formation switches: {switches}",
+        *_pace_line(summary.get("target_delay_s")),
         f"  final state digest {summary['final_state_digest'][:16]}",
     ]
     causes = (summary.get("processes") or {}).get("tick_errors", {})

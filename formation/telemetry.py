@@ -56,7 +56,7 @@ WORLD_COLUMNS = ("min_clearance_obstacle", "min_clearance_robot", "min_clearance
 PROTOCOL_COLUMNS = (
     "u1_x", "u1_y", "u2_x", "u2_y", "u3_x", "u3_y", "V_x", "V_y", "slot_x", "slot_y",
     "point", "error", "formation", "detecting", "target_x", "target_y", "p_ref", "v_ref",
-    "psi_ref", "estimate_x", "estimate_y", "team", "navigation", "safety",
+    "psi_ref", "estimate_x", "estimate_y", "team", "navigation", "safety", "behind_s",
 )  # fmt: skip
 # The "navigation" and "safety" columns: indexes into these (-1: a mode not listed here),
 # the modes agents/navigation.py's NavigationResult and agents/safety.py's SafetyResult
@@ -296,7 +296,7 @@ def detection_events(tel: Telemetrist, tick: int, t: float, new: set, det_by_rob
 def agent_protocol(tel: Telemetrist, agent, tick: int, t: float) -> None:
     """An agent's protocol and controller internals at a protocol tick."""
     tt = agent.telemetry
-    true = agent.cfg.target.at(t)
+    true = agent.cfg.target.at(agent.schedule.time(t))  # on the team's schedule (agents/pace.py)
     ref = agent.X_ref
     est = tt.target
     tel.stream("protocol", PROTOCOL_COLUMNS).add(
@@ -304,7 +304,8 @@ def agent_protocol(tel: Telemetrist, agent, tick: int, t: float) -> None:
         t,
         [*tt.u1, *tt.u2, *tt.u3, *tt.V, *tt.slot, tt.point, tt.error, agent.formation,
          float(tt.detecting), true[0], true[1], ref[0], ref[2], ref[4], est[0], est[1], tt.team,
-         _NAVIGATION_INDEX.get(tt.navigation, -1), _SAFETY_INDEX.get(tt.safety, -1)],
+         _NAVIGATION_INDEX.get(tt.navigation, -1), _SAFETY_INDEX.get(tt.safety, -1),
+         agent.schedule.behind],
     )  # fmt: skip
     c = agent.controller
     if c.columns:

@@ -46,6 +46,7 @@ def short_run(duration: float = 10.0, **overrides: Any) -> Scenario:
             "obstacles": NEAR,
             "protocol.safety": "none",
             "protocol.navigation": "none",
+            "target.pace": "fixed",  # the paper's c(t): a target that waits spaces them out
             **overrides,
         },
     )

@@ -94,6 +94,17 @@ def test_lockstep_processes_equal_inprocess_bit_for_bit():
     assert s["code"] == r["code"] and not s["code"].startswith("mixed")
 
 
+def test_a_target_that_waits_for_the_team_keeps_the_modes_equal():
+    """The schedule delay D travels in the shares (agents/pace.py): the processes run ends
+    on the in-process run's digest, and the target did wait."""
+    sc = paper(4.0, **{"target.pace_lag_m": [0.5, 2.0]})  # the start's lags slow it
+    result = run(sc)
+    ref = run_inprocess(sc, 0)
+    assert ref.history.arrays()["behind"][-1] > 0.5
+    assert digest(result) == digest(ref), why_not_equal(result)
+    assert result.history.arrays()["behind"][-1] == ref.history.arrays()["behind"][-1]
+
+
 def test_a_team_large_enough_for_scipys_assignment_keeps_every_agent():
     """Eight robots: the assignment uses scipy (agents.protocol.ENUMERATE_UP_TO). Imported at
     the first protocol tick, every agent of the team missed the plant's deadline and was

@@ -290,6 +290,7 @@ def build_system(
             formation_every=timing.formation_every,
             protocol=protocol,
             blind_hold=blind_hold_ticks(x),
+            pace=target.pace,
         )
         for i in range(n)
     ]

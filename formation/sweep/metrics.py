@@ -46,6 +46,7 @@ KNOWN_METRICS: tuple[str, ...] = (
     "motion.torque_rms_nm_mean",
     "firmware_takeovers",
     "commands_not_applied",
+    "target_delay_s",
     *(
         f"bus.channels.{c}.{k}"
         for c in ("sensor", "command", "share")

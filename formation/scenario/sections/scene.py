@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass
 
 from agents.navigation import ROUTES, NavigationParams
+from agents.pace import PaceParams
 from agents.safety import BOXED_RULES, SafetyParams
 from formation.config import Table, all_of, at_most, in_range, non_negative, one_of, positive
 from formation.scenario.sections.base import known_keys
@@ -18,7 +19,8 @@ from model.trajectory import THEN, GeometryError, Motion
 
 # -- [target], [[obstacles]], [[walls]] ---------------------------------------------------------
 ROUTE_KEYS = ("waypoints", "speeds_m_s", "then", "corner_radius_m")  # a path along waypoints
-TARGET_KEYS = ("start", "speed_m_s", "heading", "informed", *ROUTE_KEYS)
+TARGET_KEYS = ("start", "speed_m_s", "heading", "informed", "pace", "pace_lag_m", *ROUTE_KEYS)
+PACES = ("team", "fixed")  # [target] pace: the target waits for a lagging team, or keeps time
 OBSTACLE_KEYS = ("center", "radius_m", "velocity", *ROUTE_KEYS)
 WALL_KEYS = ("start", "end", "thickness_m")
 
@@ -73,6 +75,7 @@ class TargetSection:
     heading_rad: float  # with waypoints: the first leg's
     informed: tuple[int, ...] | None  # robots that know the target; None: all
     motion: Motion | None = None  # along waypoints; None: start + velocity t
+    pace: PaceParams | None = PaceParams()  # None: "fixed", the path's own schedule
 
 
 def _no_repeat(t: Table, key: str, ids: list[int]) -> None:
@@ -98,22 +101,38 @@ def read_target(t: Table, to_rad: float) -> TargetSection:
         _no_repeat(t, "informed", informed)
         informed = tuple(sorted(informed))
     start = t.pair("start", (0.0, 0.0))
+    pace = _pace(t)
     motion = _route(t, start, THEN)
     if motion is not None:
         for key in ("speed_m_s", "heading"):
             if t.has(key):
                 raise t.fail(key, "give either speed_m_s and heading, or waypoints")
         _, _, vx, vy, heading, _ = motion.pose(0.0)
-        target = TargetSection(start, math.hypot(vx, vy), heading, informed, motion)
+        target = TargetSection(start, math.hypot(vx, vy), heading, informed, motion, pace)
     else:
         target = TargetSection(
             start=start,
             speed_m_s=t.number("speed_m_s", 1.0, all_of(non_negative, at_most(100.0))),
             heading_rad=t.number("heading", default_heading) * to_rad,
             informed=informed,
+            pace=pace,
         )
     t.done()
     return target
+
+
+def _pace(t: Table) -> PaceParams | None:
+    """[target] pace and pace_lag_m (agents/pace.py): "team" (default) or "fixed"."""
+    mode = t.get("pace", str, "team", one_of(PACES))
+    d = PaceParams()
+    lags = t.pair("pace_lag_m", (d.lag_slow_m, d.lag_stop_m), non_negative)
+    if mode == "fixed":
+        if t.has("pace_lag_m"):
+            raise t.fail("pace_lag_m", 'has no effect with pace = "fixed" (the target keeps time)')
+        return None
+    if not lags[0] < lags[1]:
+        raise t.fail("pace_lag_m", f"must be [slow, stop] with slow < stop, got {list(lags)}")
+    return PaceParams(*lags)
 
 
 @dataclass(frozen=True)

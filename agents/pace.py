@@ -1,0 +1,100 @@
+"""The team's pace along the target's path: the virtual navigator waits for a team that lags.
+
+A target that moves on regardless leaves a team slowed by obstacles ever further behind,
+and the robots' speed limit caps how fast they catch up (v_max - |v_target|, 0.5-1 m/s for
+the paper's robots), so the formation is not back for tens of seconds after a dense field.
+With formation feedback to the virtual leader (Egerstedt and Hu, IEEE T-RA 17(6), 2001; Ren
+and Beard, J. Guid. Control Dyn. 27(1), 2004) the target's progress slows as the team lags:
+every robot tracks c(t - D) instead of eq. 6's c(t), where D, the team's delay on the
+path's schedule, grows while a robot lags behind its slot along the path:
+
+    dD_i/dt = 1 - pace(lag_i),   D_i <- max(D_i, D_j of every neighbour heard)
+
+pace(lag) is 1 up to ``lag_slow_m``, 0 from ``lag_stop_m`` on, linear between. D only
+grows, so the target never goes back; the max over neighbours (a max-consensus: every
+robot reaches the team's largest D one graph hop per protocol tick, and a late share
+carries a D no larger than the sender's now) is the distributed part: each agent works
+from its own lag and what it hears, nothing global.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class PaceParams:
+    """[target] pace = "team": the along-path lags where the target slows and stops."""
+
+    # The paper's scenario lags at most 3.7 m behind a slot (robot 1 in the line, t = 54 s),
+    # so the default leaves it as it was; from 4 m the catch-up at v_max - v_target takes
+    # several seconds, and a robot 8 m behind holds the target until it closes in.
+    lag_slow_m: float = 4.0
+    lag_stop_m: float = 20.0
+
+    def __post_init__(self) -> None:
+        if not (0.0 <= self.lag_slow_m < self.lag_stop_m < math.inf):
+            raise ValueError(
+                f"pace lags must satisfy 0 <= slow < stop, got {self.lag_slow_m}, {self.lag_stop_m}"
+            )
+
+
+def along_path_lag(
+    position: tuple[float, float], slot: tuple[float, float], heading: float
+) -> float:
+    """How far the robot is behind its slot along the path's heading (0 when level or ahead)."""
+    lag = (slot[0] - position[0]) * math.cos(heading) + (slot[1] - position[1]) * math.sin(heading)
+    return lag if lag > 0.0 else 0.0
+
+
+def pace(lag: float, params: PaceParams) -> float:
+    """The fraction of the path's speed the target keeps for a robot ``lag`` m behind."""
+    if lag <= params.lag_slow_m:
+        return 1.0
+    if lag >= params.lag_stop_m:
+        return 0.0
+    return (params.lag_stop_m - lag) / (params.lag_stop_m - params.lag_slow_m)
+
+
+def merged_delay(own: float, heard: Iterable[float]) -> float:
+    """D_i <- max(D_i, D_j): the largest schedule delay the robot knows of."""
+    for d in heard:
+        if d > own:
+            own = d
+    return own
+
+
+class Schedule:
+    """One robot's place on the target path's schedule: its delay D (``behind``) and the
+    target's pace over the last protocol period (``rate``, d(t - D)/dt). With ``params``
+    None the target keeps the path's time: D stays 0."""
+
+    def __init__(self, params: PaceParams | None, period: float) -> None:
+        self.params = params
+        self.period = period  # s between protocol ticks
+        self.behind = 0.0
+        self.rate = 1.0
+        self._slowed = 0.0  # what its own lag adds to D by the next protocol tick
+
+    def time(self, t: float) -> float:
+        """Where on the path's schedule the team is at ``t``: t - D, never before 0."""
+        tau = t - self.behind
+        return tau if tau > 0.0 else 0.0
+
+    def merge(self, heard: Iterable[float]) -> None:
+        """At a protocol tick, before the target is taken: its own lag since the last one,
+        then the largest D of the neighbours heard."""
+        if self.params is None:
+            return
+        before = self.behind
+        self.behind = merged_delay(before + self._slowed, heard)
+        rate = 1.0 - (self.behind - before) / self.period
+        self.rate = rate if rate > 0.0 else 0.0
+
+    def lagged(self, lag: float) -> None:
+        """The robot is ``lag`` m behind its slot along the path (0 if fallen): D grows by
+        the pace it leaves the target until the next protocol tick."""
+        if self.params is not None:
+            self._slowed = self.period * (1.0 - pace(lag, self.params))

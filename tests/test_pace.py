@@ -1,0 +1,119 @@
+"""The target's pace (agents/pace.py): it waits for a team that lags behind it."""
+
+import math
+
+import numpy as np
+import pytest
+
+from agents.agent import RobotAgent
+from agents.pace import PaceParams, along_path_lag, merged_delay, pace
+from bus.messages import NeighbourShare, RunBounds, SensorReading, decode, encode, validate
+from formation.inprocess import run_inprocess
+from formation.scenario import ScenarioError, load
+
+ALL = frozenset({0, 1, 2})
+
+
+def test_pace_is_one_up_to_the_slow_lag_zero_from_the_stop_lag_linear_between():
+    p = PaceParams(4.0, 8.0)
+    assert [pace(lag, p) for lag in (0.0, 4.0, 5.0, 6.0, 8.0, 20.0)] == [1, 1, 0.75, 0.5, 0, 0]
+
+
+def test_the_lag_is_measured_along_the_paths_heading_and_never_negative():
+    h = math.radians(45.0)
+    ahead = (math.cos(h) * 3, math.sin(h) * 3)
+    assert along_path_lag((0.0, 0.0), ahead, h) == pytest.approx(3.0)  # slot 3 m ahead
+    assert along_path_lag(ahead, (0.0, 0.0), h) == 0.0  # the robot ahead of its slot
+    assert along_path_lag((0.0, 0.0), (-2.0, 2.0), h) == pytest.approx(0.0, abs=1e-12)  # beside
+
+
+def test_the_merged_delay_is_the_largest_known():
+    assert merged_delay(1.0, [0.5, 2.5, 2.0]) == 2.5
+    assert merged_delay(3.0, []) == 3.0
+
+
+def test_lags_that_do_not_rise_are_refused():
+    with pytest.raises(ValueError, match="slow < stop"):
+        PaceParams(5.0, 5.0)
+
+
+def reading(tick, t, pos):
+    return SensorReading(tick, t, 0, False, (*pos, 0.0, 0.0, 0.0, 0.0, math.pi / 4, 0.0), ())
+
+
+def test_an_agent_far_behind_its_slot_holds_the_target_and_one_near_it_does_not():
+    far = RobotAgent(load("paper", {"target.start": [20.0, 20.0]}).agents[0])
+    near = RobotAgent(load("paper").agents[0])
+    every, Ts = far.cfg.formation_every, far.cfg.control_period
+    for k in range(0, 10 * every, every):
+        far.step(k, k * Ts, reading(k, k * Ts, (0.0, 0.0)), ALL)
+        near.step(k, k * Ts, reading(k, k * Ts, (1.9, 0.7)), ALL)
+    assert far.schedule.behind == pytest.approx(
+        9 * every * Ts
+    )  # 28 m behind: stopped from the start
+    assert near.schedule.behind == 0.0
+    assert far.schedule.time(0.5) == pytest.approx(0.5 - far.schedule.behind)
+    # Its share says so, and a neighbour takes the team's largest delay.
+    _, share = far.step(10 * every, 10 * every * Ts, reading(10 * every, 0.5, (0.0, 0.0)), ALL)
+    assert share is not None and share.behind == far.schedule.behind
+    near.receive(share._replace(agent_id=1))
+    near.step(10 * every, 0.5, reading(10 * every, 0.5, (1.9, 0.7)), ALL)
+    assert near.schedule.behind == far.schedule.behind  # its own lag adds nothing
+
+
+def test_the_share_carries_the_delay_and_a_bad_one_is_refused():
+    s = NeighbourShare(10, 2.0, 1, (0.0, 0.0), (0.0, 0.0), False, 0, False, behind=1.25)
+    got = decode(encode(s))
+    assert isinstance(got, NeighbourShare) and got.behind == 1.25
+    validate(got, RunBounds(3, 100))
+    for bad in (-0.5, 2.5):  # negative, or more than the sender's time
+        with pytest.raises(ValueError, match="schedule delay"):
+            validate(decode(encode(s._replace(behind=bad))), RunBounds(3, 100))
+    with pytest.raises(ValueError, match="non-finite"):
+        decode(encode(s._replace(behind=math.nan)))
+
+
+def test_pace_keys_are_read_and_their_mistakes_refused():
+    sc = load("paper", {"target.pace_lag_m": [2.0, 6.0]})
+    assert sc.agents[0].pace == PaceParams(2.0, 6.0)
+    assert load("paper", {"target.pace": "fixed"}).agents[0].pace is None
+    with pytest.raises(ScenarioError, match=r"target.pace_lag_m.*no effect"):
+        load("paper", {"target.pace": "fixed", "target.pace_lag_m": [2.0, 6.0]})
+    with pytest.raises(ScenarioError, match=r"target.pace_lag_m.*slow < stop"):
+        load("paper", {"target.pace_lag_m": [6.0, 2.0]})
+    with pytest.raises(ScenarioError, match=r"target.pace"):
+        load("paper", {"target.pace": "wait"})
+
+
+def field(pace_mode: str):
+    """A staggered field (4 columns, discs of 0.89 m, 1.86 m gaps: a robot passes with
+    0.33 m to spare each side) across the path of a target at 1.43 m/s, the paper's team
+    and switching: the field holds a robot to a third of the target's speed for 25 s."""
+    pitch, r = 3.64, 0.89
+    dx = pitch * math.sqrt(0.75)
+    discs = [{"center": [24.0 + c * dx, (i - 1.5) * pitch + (pitch / 2 if c % 2 else 0.0)],
+              "radius_m": r} for c in range(4) for i in range(4 - c % 2)]  # fmt: skip
+    over = {"scenario.duration_s": 72.0, "obstacles": discs, "target.pace": pace_mode,
+            "target.heading": 0.0, "target.speed_m_s": 1.43,
+            "robots": [{"initial_state": [0, 0, 0, 0, 0, 0], "position": p}
+                       for p in ([1.9, 0.7], [1.0, -1.5], [-2.8, 1.0])]}  # fmt: skip
+    result = run_inprocess(load("paper", over), 0)
+    back = [s.t for s in result.switches[0] if s.to_formation == 0]  # to the triangle
+    return result.history.arrays(), back[-1] - 3.0  # the last detection: 3 s before
+
+
+def test_the_target_waits_for_a_team_a_dense_field_slows_and_it_re_forms_in_time():
+    (team, last_team), (fixed, last_fixed) = field("team"), field("fixed")
+    t = team["t"]
+    assert fixed["behind"].max() == 0.0
+    assert team["behind"][-1] > 5.0  # it waited
+    # the target the error is measured against is the path at t - D (agents/pace.py)
+    tau = np.maximum(t - team["behind"], 0.0)
+    assert np.allclose(team["target"], np.stack([1.43 * tau, 0 * tau], axis=1), atol=1e-9)
+    # 15 s after the last obstacle (issue 9's check) the team is 4 times closer to its
+    # slots, and at the end every robot is within 0.5 m of its slot; keeping time, it is not
+    assert last_team + 15.0 < t[-1] and last_fixed + 15.0 < t[-1]
+    worst_team = np.nanmax(team["errors"][t >= last_team + 15.0])
+    assert worst_team < 0.25 * np.nanmax(fixed["errors"][t >= last_fixed + 15.0])
+    assert np.nanmax(team["errors"][t >= t[-1] - 2.0]) < 0.5
+    assert np.nanmax(fixed["errors"][t >= t[-1] - 2.0]) > 2.0
