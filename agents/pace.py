@@ -77,6 +77,7 @@ class Schedule:
         self.behind = 0.0
         self.rate = 1.0
         self._slowed = 0.0  # what its own lag adds to D by the next protocol tick
+        self._synced = False  # it has heard a neighbour's D since it started
 
     def time(self, t: float) -> float:
         """Where on the path's schedule the team is at ``t``: t - D, never before 0."""
@@ -85,13 +86,24 @@ class Schedule:
 
     def merge(self, heard: Iterable[float]) -> None:
         """At a protocol tick, before the target is taken: its own lag since the last one,
-        then the largest D of the neighbours heard."""
+        then the largest D of the neighbours heard.
+
+        Once it has heard a neighbour, D grows by at most a protocol period per period: a
+        larger D heard (two parts of a partitioned team meeting again) stops its target
+        until it is caught up, and never sends it back along the path. Before that (at
+        the start, after a restart) it takes the team's D at once."""
         if self.params is None:
             return
         before = self.behind
-        self.behind = merged_delay(before + self._slowed, heard)
-        rate = 1.0 - (self.behind - before) / self.period
-        self.rate = rate if rate > 0.0 else 0.0
+        heard = list(heard)
+        most = merged_delay(before + self._slowed, heard)
+        if self._synced and most >= before + self.period:
+            self.behind, self.rate = before + self.period, 0.0
+        else:
+            self.behind = most
+            rate = 1.0 - (most - before) / self.period
+            self.rate = rate if rate > 0.0 else 0.0
+        self._synced = self._synced or bool(heard)
 
     def lagged(self, lag: float) -> None:
         """The robot is ``lag`` m behind its slot along the path (0 if fallen): D grows by

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from agents.agent import RobotAgent
-from agents.pace import PaceParams, along_path_lag, merged_delay, pace
+from agents.pace import PaceParams, Schedule, along_path_lag, merged_delay, pace
 from bus.messages import NeighbourShare, RunBounds, SensorReading, decode, encode, validate
 from formation.inprocess import run_inprocess
 from formation.scenario import ScenarioError, load
@@ -117,3 +117,19 @@ def test_the_target_waits_for_a_team_a_dense_field_slows_and_it_re_forms_in_time
     assert worst_team < 0.25 * np.nanmax(fixed["errors"][t >= last_fixed + 15.0])
     assert np.nanmax(team["errors"][t >= t[-1] - 2.0]) < 0.5
     assert np.nanmax(fixed["errors"][t >= t[-1] - 2.0]) > 2.0
+
+
+def test_a_larger_delay_heard_later_stops_the_target_and_never_sends_it_back():
+    s = Schedule(PaceParams(), 0.05)
+    s.merge([])  # nobody heard yet
+    s.merge([3.0])  # the first share: the team's D at once (a start, a restart)
+    assert s.behind == 3.0
+    for _ in range(4):  # a partition heals: the other part waited 2 s longer
+        s.merge([5.0])
+        assert s.rate == 0.0  # its target stands, it does not jump back
+    assert s.behind == pytest.approx(3.2)
+    for _ in range(36):
+        s.merge([5.0])
+    assert s.behind == pytest.approx(5.0) and s.time(10.0) == pytest.approx(5.0)
+    s.merge([5.0])
+    assert s.rate == pytest.approx(1.0)  # caught up: the target moves on with the team
