@@ -132,11 +132,10 @@ class RobotAgent:
         self.overridden = 0  # commands the plant reported it applied otherwise
         self.target = cfg.target.at(0.0) if cfg.informed else None
         self.target_t = 0.0
-        # D, the team's delay on the path's schedule, and the target's pace (agents/pace.py)
-        self.schedule = Schedule(cfg.pace, cfg.control_period * cfg.formation_every)
+        period = cfg.control_period * cfg.formation_every
+        self.schedule = Schedule(cfg.pace, period)  # the team's delay D on the path (pace.py)
         self.telemetry = AgentTelemetry()
-        self.safe = make_safe_motion(self.id, cfg.robot_radius, cfg.protocol,
-                                     cfg.control_period * cfg.formation_every)  # fmt: skip
+        self.safe = make_safe_motion(self.id, cfg.robot_radius, cfg.protocol, period)
         pp = cfg.protocol  # _advance_reference's position_window answers, its rate limit
         self._windows = tuple(position_window(pp, free, turn)
                               for turn in (0.0, 4.0) for free in (False, True))  # fmt: skip
@@ -146,7 +145,7 @@ class RobotAgent:
         self.passage = (TrailFollower(cfg.protocol.passage_params)
                         if cfg.protocol.passage == "trail" else None)  # fmt: skip
         self._heading = cfg.target.heading  # the formation's heading (uninformed, turning path)
-        self._path_heading = self._heading  # the formation's heading at the last protocol tick
+        self._path_heading, self._view_whole = self._heading, True  # see _plan
         self.started = False
         self.predictor.reset()
         self._last_detections: tuple = ()
@@ -382,7 +381,7 @@ class RobotAgent:
     ) -> NeighbourShare:
         cfg = self.cfg
         self._switch_formation(t, detections)
-        self.schedule.merge([s.behind for s in self.latest.values()])
+        self.schedule.merge(t, [s.behind for s in self.latest.values()])
         target = self._estimate_target(t)
         position = (state[0], state[1])
         heading = state[2 + PSI]
@@ -391,8 +390,9 @@ class RobotAgent:
         self.telemetry.target = target
         known = self.known()
         self._plan(t, position, detections, members, target, known, velocity, heading)
-        lag = 0.0 if fallen else along_path_lag(position, self.telemetry.slot, self._path_heading)
-        self.schedule.lagged(lag)  # its lag slows the team's schedule (a fallen robot's not)
+        moving = cfg.target.at(self.schedule.time(t))[2:] != (0.0, 0.0)  # the path's own speed
+        lag = along_path_lag(position, self.telemetry.slot, self._path_heading)
+        self.schedule.lagged(lag, moving and self._view_whole and not fallen)  # slows the team
         return NeighbourShare(
             tick, t, self.id, position, velocity, self.telemetry.detecting, self.formation,
             fallen, target, cfg.informed, known.known(), False, self.safe.share(),
@@ -417,7 +417,7 @@ class RobotAgent:
         n_fallen = known.n_fallen(members)
         n_members = len(members) + (self.id not in members)  # len(members | {self.id})
         heading, turn_rate = self._frame(t, target)
-        self._path_heading = heading
+        self._path_heading, self._view_whole = heading, len(ids) >= n_members - n_fallen
         points = self._formation_points(max(n_members - n_fallen, len(ids)), heading)
         self._update_assignment(ids, P_team, points)
         d = [points[self.assignment[j]] for j in ids]

@@ -77,36 +77,48 @@ class Schedule:
         self.behind = 0.0
         self.rate = 1.0
         self._slowed = 0.0  # what its own lag adds to D by the next protocol tick
-        self._synced = False  # it has heard a neighbour's D since it started
+        # It shares the team's D: from the run's start (every D is 0 then), or once a
+        # brain that started later (a restart) has heard a neighbour.
+        self._synced = False
 
     def time(self, t: float) -> float:
         """Where on the path's schedule the team is at ``t``: t - D, never before 0."""
         tau = t - self.behind
         return tau if tau > 0.0 else 0.0
 
-    def merge(self, heard: Iterable[float]) -> None:
-        """At a protocol tick, before the target is taken: its own lag since the last one,
-        then the largest D of the neighbours heard.
+    def merge(self, t: float, heard: Iterable[float]) -> None:
+        """At a protocol tick at ``t``, before the target is taken: its own lag since the
+        last one, then the largest D of the neighbours heard (none larger than t: a share
+        cannot be further behind than the run is long).
 
-        Once it has heard a neighbour, D grows by at most a protocol period per period: a
-        larger D heard (two parts of a partitioned team meeting again) stops its target
-        until it is caught up, and never sends it back along the path. Before that (at
-        the start, after a restart) it takes the team's D at once."""
+        Once synced, D grows by at most a protocol period per period: a larger D heard (two
+        parts of a partitioned team meeting again) stops its target until it is caught up,
+        and never sends it back along the path. A brain that starts late (a restart) takes
+        the team's D at once from the first share it hears."""
         if self.params is None:
             return
+        if t <= 0.5 * self.period:
+            self._synced = True  # the run's start: every robot's D is 0
         before = self.behind
-        heard = list(heard)
+        heard = [d if d < t else t for d in heard]
         most = merged_delay(before + self._slowed, heard)
+        if most > t:
+            most = t  # rounding over a long stop: D <= t, as every share is checked to be
         if self._synced and most >= before + self.period:
             self.behind, self.rate = before + self.period, 0.0
         else:
             self.behind = most
             rate = 1.0 - (most - before) / self.period
             self.rate = rate if rate > 0.0 else 0.0
+        if self.behind > 0.0 and t - self.behind <= 0.0:
+            self.rate = 0.0  # held at the path's start: the target stands
         self._synced = self._synced or bool(heard)
 
-    def lagged(self, lag: float) -> None:
-        """The robot is ``lag`` m behind its slot along the path (0 if fallen): D grows by
-        the pace it leaves the target until the next protocol tick."""
+    def lagged(self, lag: float, counts: bool = True) -> None:
+        """The robot is ``lag`` m behind its slot along the path: D grows by the pace it
+        leaves the target until the next protocol tick. It does not (``counts`` False)
+        for a fallen robot, a target that stands, or a robot that does not know of every
+        member of the team (on a distance-limited graph: out of reach, its D would hold
+        back only its own target, and leave it behind for good)."""
         if self.params is not None:
-            self._slowed = self.period * (1.0 - pace(lag, self.params))
+            self._slowed = self.period * (1.0 - pace(lag, self.params)) if counts else 0.0

@@ -528,5 +528,5 @@ def _validate_share(msg: NeighbourShare, n: int) -> None:
         raise MessageError(f"formation index {msg.formation}")
     if msg.detour[2] not in (-1, 0, 1):
         raise MessageError(f"detour side {msg.detour[2]!r}")
-    if not 0.0 <= msg.behind <= max(msg.t, 0.0) + 1e-9:
+    if not 0.0 <= msg.behind <= max(msg.t, 0.0) * (1.0 + 1e-12) + 1e-9:
         raise MessageError(f"schedule delay {msg.behind!r} s outside 0..t = {msg.t!r} s")

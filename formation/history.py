@@ -115,10 +115,10 @@ def build(
 ) -> RunHistory:
     """Join the plant's samples and each agent's (all its lives) by tick.
 
-    Robot i's slot is the true target c(t - D) plus the point d_i its agent chose (D
-    the team's delay on the path's schedule, agents/pace.py),
-    and its error |P_i - (c(t) + d_i)| with P_i the plant's (true) position: an
-    agent that only estimates the target is measured against the real one. An
+    Robot i's slot is the true target c(t - D) plus the point d_i its agent chose (D the
+    team's delay on the path's schedule, the largest an agent holds: agents/pace.py), and
+    its error |P_i - (c(t - D) + d_i)| with P_i the plant's (true) position: an agent
+    that only estimates the target is measured against the real one. An
     agent without a sample at a tick (down, paused, not started) gets NaN for
     its error and slot and formation -1; a fallen robot NaN for its error.
     """
@@ -155,9 +155,10 @@ def build(
 
 
 def team_error(errors: np.ndarray) -> np.ndarray:
-    """Formation error e(t) = sqrt(mean_i |P_i - (c(t) + d(P_i))|^2) over standing robots.
+    """Formation error e(t) = sqrt(mean_i |P_i - (c(t - D) + d(P_i))|^2) over standing robots.
 
-    c(t) is the virtual target, d(P_i) the world-frame point robot i is
+    c(t - D) is the virtual target on the team's schedule (agents/pace.py; D = 0 when the
+    target keeps its time), d(P_i) the world-frame point robot i is
     mapped to (Theorem 3.1) in the formation it holds. See docs/model.md.
     """
     with np.errstate(invalid="ignore"):

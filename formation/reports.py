@@ -233,8 +233,10 @@ def sample_row(s: AgentSample) -> list:
 
 def _behind(v: Any) -> float:
     """AgentSample.behind from its row: a finite delay >= 0 (a ValueError otherwise)."""
-    d = float(v)
-    if not (math.isfinite(d) and d >= 0.0) or isinstance(v, bool):
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise ValueError(f"schedule delay {v!r}")
+    d = float(v)  # an int too large for a float raises OverflowError: refused by the caller
+    if not (math.isfinite(d) and d >= 0.0):
         raise ValueError(f"schedule delay {v!r}")
     return d
 
@@ -281,7 +283,7 @@ def _refusing(where: str) -> Iterator[None]:
         yield
     except ReportError:
         raise
-    except (TypeError, ValueError, KeyError, AttributeError) as exc:
+    except (TypeError, ValueError, KeyError, AttributeError, ArithmeticError) as exc:
         raise ReportError(f"{where}: {type(exc).__name__}: {exc}") from None
 
 

@@ -344,7 +344,7 @@ def _time_line(summary: dict) -> str:
 
 
 def _pace_line(delay: float | None) -> list[str]:
-    if not delay:
+    if delay is None or delay < 0.05:  # under a protocol period: a brief lag at the start
         return []
     return [f"  the target waited for the team: {delay:.2f} s behind its path's schedule at "
             "the end (target.pace)"]  # fmt: skip

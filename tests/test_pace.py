@@ -45,20 +45,31 @@ def test_an_agent_far_behind_its_slot_holds_the_target_and_one_near_it_does_not(
     far = RobotAgent(load("paper", {"target.start": [20.0, 20.0]}).agents[0])
     near = RobotAgent(load("paper").agents[0])
     every, Ts = far.cfg.formation_every, far.cfg.control_period
+    alone = frozenset({0})  # a team of one: it knows every member, so its lag counts
     for k in range(0, 10 * every, every):
-        far.step(k, k * Ts, reading(k, k * Ts, (0.0, 0.0)), ALL)
+        far.step(k, k * Ts, reading(k, k * Ts, (0.0, 0.0)), alone)
         near.step(k, k * Ts, reading(k, k * Ts, (1.9, 0.7)), ALL)
-    assert far.schedule.behind == pytest.approx(
-        9 * every * Ts
-    )  # 28 m behind: stopped from the start
+    # 28 m behind: stopped from the start
+    assert far.schedule.behind == pytest.approx(9 * every * Ts)
     assert near.schedule.behind == 0.0
     assert far.schedule.time(0.5) == pytest.approx(0.5 - far.schedule.behind)
-    # Its share says so, and a neighbour takes the team's largest delay.
-    _, share = far.step(10 * every, 10 * every * Ts, reading(10 * every, 0.5, (0.0, 0.0)), ALL)
+    # the target it tracks is the path at t - D, moving at the team's pace (held: still)
+    t_now = 9 * every * Ts
+    x, y, _, _ = far.cfg.target.at(far.schedule.time(t_now))
+    assert far.telemetry.target == (x, y, 0.0, 0.0)
+    assert near.telemetry.target == near.cfg.target.at(t_now)
+    # Its share says so. A neighbour, in step with the team since the start, hears a D
+    # 0.5 s larger than its own: its target stands until it has caught up, never going back.
+    _, share = far.step(10 * every, 10 * every * Ts, reading(10 * every, 0.5, (0.0, 0.0)), alone)
     assert share is not None and share.behind == far.schedule.behind
     near.receive(share._replace(agent_id=1))
-    near.step(10 * every, 0.5, reading(10 * every, 0.5, (1.9, 0.7)), ALL)
-    assert near.schedule.behind == far.schedule.behind  # its own lag adds nothing
+    rates, speeds = [], []
+    for k in range(10 * every, 20 * every, every):  # 10 protocol ticks: 0.5 s
+        near.step(k, k * Ts, reading(k, k * Ts, (1.9, 0.7)), ALL)
+        rates.append(near.schedule.rate)
+        speeds.append(math.hypot(*near.telemetry.target[2:]))
+    assert max(rates) < 1e-9 and max(speeds) < 1e-9
+    assert near.schedule.behind == pytest.approx(share.behind)  # caught up
 
 
 def test_the_share_carries_the_delay_and_a_bad_one_is_refused():
@@ -121,15 +132,53 @@ def test_the_target_waits_for_a_team_a_dense_field_slows_and_it_re_forms_in_time
 
 def test_a_larger_delay_heard_later_stops_the_target_and_never_sends_it_back():
     s = Schedule(PaceParams(), 0.05)
-    s.merge([])  # nobody heard yet
-    s.merge([3.0])  # the first share: the team's D at once (a start, a restart)
-    assert s.behind == 3.0
-    for _ in range(4):  # a partition heals: the other part waited 2 s longer
-        s.merge([5.0])
+    s.merge(1.0, [])  # a brain started late (a restart) that heard nobody yet
+    s.merge(1.05, [0.5])  # the first share: the team's D at once
+    assert s.behind == 0.5
+    for k in range(4):  # a partition heals: the other part waited 2 s longer
+        s.merge(1.1 + 0.05 * k, [2.5])
         assert s.rate == 0.0  # its target stands, it does not jump back
-    assert s.behind == pytest.approx(3.2)
-    for _ in range(36):
-        s.merge([5.0])
-    assert s.behind == pytest.approx(5.0) and s.time(10.0) == pytest.approx(5.0)
-    s.merge([5.0])
+    assert s.behind == pytest.approx(0.7)
+    for k in range(36):
+        s.merge(1.3 + 0.05 * k, [2.5])
+    assert s.behind == pytest.approx(2.5) and s.time(10.0) == pytest.approx(7.5)
+    s.merge(3.2, [2.5])
     assert s.rate == pytest.approx(1.0)  # caught up: the target moves on with the team
+
+
+def test_from_the_runs_start_a_larger_delay_never_sends_the_target_back():
+    """Shares lost at the start (a partition from t = 0): every D was 0 then, so the
+    robot is synced from the start and a larger D heard later stops its target."""
+    s = Schedule(PaceParams(), 0.05)
+    s.merge(0.0, [])
+    for k in range(1, 20):
+        s.merge(0.05 * k, [])  # nobody heard
+    s.merge(1.0, [0.9])
+    assert s.behind == pytest.approx(0.05) and s.rate == 0.0
+
+
+def test_no_delay_heard_or_kept_exceeds_the_time_and_a_target_held_at_its_start_stands():
+    s = Schedule(PaceParams(), 0.05)
+    s.merge(0.0, [])
+    s.merge(0.05, [1e6])  # garbage, or rounding: capped at t
+    assert s.behind == 0.05 and s.time(0.05) == 0.0
+    assert s.rate == 0.0  # held at the path's start: no feed-forward runs on
+    for k in range(2, 100_000):  # stopped since the start, for 5000 s of protocol ticks
+        s.lagged(30.0)
+        s.merge(k * 0.05, [])
+    assert s.behind <= 99_999 * 0.05
+
+
+def test_a_robot_out_of_reach_on_a_distance_graph_does_not_hold_back_its_own_target():
+    """Robot 2 starts 17 m behind, beyond a 10 m graph radius: it hears nobody and knows of
+    no one. Were its lag to count, its own target would stop and leave it behind for good
+    (its D is nobody else's); it catches up as with a target that keeps time."""
+    over = {"scenario.duration_s": 80.0, "obstacles": [], "graph.kind": "distance",
+            "graph.radius_m": 10.0,
+            "robots": [{"initial_state": [0, 0, 0, 0, 45, 0], "position": p}
+                       for p in ([1.9, 0.7], [1.0, -1.5], [-12.0, -12.0])]}  # fmt: skip
+    team = run_inprocess(load("paper", over), 0).history.arrays()
+    fixed = run_inprocess(load("paper", {**over, "target.pace": "fixed"}), 0).history.arrays()
+    assert np.nanmax(fixed["errors"][-20:]) < 0.5
+    assert np.nanmax(team["errors"][-20:]) < 0.5
+    assert team["behind"][-1] < 5.0  # it waited only once robot 2 was within reach

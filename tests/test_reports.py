@@ -53,6 +53,10 @@ DEFECTS = [
     ("agent", {"switches": [["x", 1, 2]]}, "ValueError"),  # float("x") once escaped as a traceback
     ("agent", {"samples": [[0, 0.0, [0, 0], 0, 3, False, 7]]}, "bad sample row"),
     ("agent", {"samples": [[0, 0.0, [0, 0], 0, 3, False, 5, False]]}, "bad sample row"),
+    # the schedule delay (agents/pace.py): negative, a string, an int no float holds
+    ("agent", {"samples": [[0, 0.0, [0, 0], 0, 3, False, 0, False, False, -1.0]]}, "bad sample"),
+    ("agent", {"samples": [[0, 0.0, [0, 0], 0, 3, False, 0, False, False, "2.5"]]}, "bad sample"),
+    ("agent", {"samples": [[0, 0.0, [0, 0], 0, 3, False, 0, False, False, 10**400]]}, "Overflow"),
     ("agent", {"agent": 5}, "agent 5 outside 0..2"),
     ("agent", {"counters": {"ticks": "many"}}, "counters must be integers"),
     ("agent", {"telemetry_sent": "junk"}, "telemetry_sent must be"),
