@@ -12,7 +12,8 @@ entity                                      what (archetype)
 ``world/robots/<i>/heading``                heading arrow every tick (Arrows2D)
 ``world/robots/<i>/trail``                  path so far, one row per batch (LineStrips2D)
 ``world/slots/<i>``                         assigned formation point, protocol ticks
-``world/target``                            the virtual target, protocol ticks (Points2D)
+``world/target``                            the virtual target, protocol ticks (Points2D):
+                                            c(t - D), the team's largest D (agents/pace.py)
 ``world/obstacles``                         static obstacles (Points2D with radii)
 ``world/obstacles/detection_rings``         static detection rings, r + R_det
 ``world/collisions``, ``world/falls``       every collision / fall so far (markers)

@@ -170,6 +170,7 @@ class Router:
         self._plant_tick: dict[int, int] = {}
         self._fallen_at: dict[int, int] = {}
         self._target_tick = -1
+        self._targets: dict[int, tuple[float, float, float, float]] = {}  # tick: t, D, x, y
         self.team = TeamError()
         self._pending_markers: list[dict[str, Any]] = []
         self._markers: dict[str, list[dict[str, Any]]] = {p: [] for p in set(MARKERS.values())}
@@ -378,7 +379,15 @@ class Router:
         for q in ("formation", "detecting", "navigation", "safety", "behind_s"):
             if q in cols:
                 self._send(Paths.robot_plot(i, q), ix, [scalars(v[:, cols[q]])])
-        if "target_x" in cols:
+        if "target_x" in cols and "behind_s" in cols:
+            # The team's target, c(t - D) with the largest D an agent holds (agents/pace.py,
+            # as the history measures): sent with the team error, once every robot is in.
+            cx, cy, cb = cols["target_x"], cols["target_y"], cols["behind_s"]
+            for k, (tick, t) in enumerate(zip(msg.ticks.tolist(), msg.times.tolist())):
+                old = self._targets.get(tick)
+                if tick > self._target_tick and (old is None or v[k, cb] > old[1]):
+                    self._targets[tick] = (t, float(v[k, cb]), float(v[k, cx]), float(v[k, cy]))
+        elif "target_x" in cols:
             new = msg.ticks > self._target_tick  # every agent sends it: log each tick once
             if new.any():
                 tv = v[new][:, [cols["target_x"], cols["target_y"]]]
@@ -403,6 +412,12 @@ class Router:
         if got is not None:
             ticks, times, e = got
             self._send(Paths.TEAM_ERROR, indexes(ticks, times), [scalars(e)])
+            ready = [k for k in ticks.tolist() if k in self._targets]
+            if ready:
+                rows = [self._targets.pop(k) for k in ready]
+                at = indexes(np.array(ready), np.array([r[0] for r in rows]))
+                self._send(Paths.TARGET, at, [vec2(D_POSITIONS, np.array([r[2:] for r in rows]))])
+                self._target_tick = max(self._target_tick, ready[-1])
 
     def _controller(self, i: int, msg: Telemetry, ix: list) -> None:
         """Any controller's columns, one series group per name before ``_<digit>``."""

@@ -480,3 +480,34 @@ def test_coalescing_does_not_change_what_is_recorded(recorded: Recorded, tmp_pat
 
 def rows(table) -> list[str]:
     return sorted(repr(row) for row in table.to_pylist())
+
+
+def test_the_maps_target_is_the_teams_where_the_agents_delays_differ(tmp_path) -> None:
+    """With the target waiting for the team (agents/pace.py), agents hold different delays D
+    while a partition of their shares lasts and until they catch up: the map's target is
+    c(t - D) with the largest D, as the history measures, not whichever agent came first."""
+    sc = load("paper", {"scenario.duration_s": 12.0, "target.pace_lag_m": [0.5, 2.0],
+                        "faults.partitions": [{"links": "all", "channels": ["share"],
+                                               "start_s": 0.0, "end_s": 6.0}]})  # fmt: skip
+    path = tmp_path / "run.rrd"
+    recorder = Recorder.for_scenario(path, sc, "test-pace")
+    tee: list[Telemetry] = []
+
+    def sink(msg: Telemetry) -> None:
+        tee.append(msg)
+        recorder.on_telemetry(msg)
+
+    result = run_inprocess(sc, 0, telemetry=sink)
+    recorder.close()
+    h = result.history.arrays()
+    target = read_recording(path).entity(Paths.TARGET)
+    assert len(target) == len(h["t"])
+    assert np.allclose(target.times, h["t"]) and np.allclose(target.vec2(), h["target"], atol=1e-5)
+    # the agents' delays did differ at some tick (else this would test nothing)
+    col = tm.PROTOCOL_COLUMNS.index("behind_s")
+    by_tick: dict[int, set[float]] = {}
+    for m in tee:
+        if m.stream == "protocol":
+            for tick, d in zip(m.ticks.tolist(), m.values[:, col].tolist()):
+                by_tick.setdefault(tick, set()).add(round(d, 6))
+    assert max(len(ds) for ds in by_tick.values()) > 1
