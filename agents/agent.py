@@ -349,15 +349,11 @@ class RobotAgent:
                 self.safe.navigator.reform_from(t)  # past the obstacles: re-form without delay
 
     def _estimate_target(self, t: float) -> tuple[float, float, float, float]:
-        """The virtual navigator: known (informed robots) or a consensus estimate.
-
-        An uninformed robot tracks the leader by consensus with its fresh neighbours
-        (protocol.target_consensus). Before it has heard anyone it holds where it is.
+        """An uninformed robot's virtual navigator: it tracks the leader by consensus with
+        its fresh neighbours (protocol.target_consensus). Before it has heard anyone it holds
+        where it is.
         """
         cfg = self.cfg
-        if cfg.informed:
-            x, y, vx, vy = cfg.target.at(self.schedule.time(t))
-            return x, y, vx * self.schedule.rate, vy * self.schedule.rate  # c(t - D), eq. 6
         pp = cfg.protocol
         fresh = [s for s in self.latest.values() if t - s.t <= pp.stale_after]
         if self.target is None:
@@ -382,7 +378,9 @@ class RobotAgent:
         cfg = self.cfg
         self._switch_formation(t, detections)
         self.schedule.merge(t, [s.behind for s in self.latest.values()])
-        target = self._estimate_target(t)
+        on_path = cfg.target.at(self.schedule.time(t))  # the path's own state at t - D
+        # The virtual navigator: known (c(t - D) of eq. 6, at the team's pace), or estimated.
+        target = self.schedule.paced(on_path) if cfg.informed else self._estimate_target(t)
         position = (state[0], state[1])
         heading = state[2 + PSI]
         speed = state[2 + P_DOT]
@@ -390,7 +388,7 @@ class RobotAgent:
         self.telemetry.target = target
         known = self.known()
         self._plan(t, position, detections, members, target, known, velocity, heading)
-        moving = cfg.target.at(self.schedule.time(t))[2:] != (0.0, 0.0)  # the path's own speed
+        moving = on_path[2:] != (0.0, 0.0)  # the path's own speed, not the paced one
         lag = along_path_lag(position, self.telemetry.slot, self._path_heading)
         self.schedule.lagged(lag, moving and self._view_whole and not fallen)  # slows the team
         return NeighbourShare(

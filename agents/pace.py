@@ -58,6 +58,13 @@ def pace(lag: float, params: PaceParams) -> float:
     return (params.lag_stop_m - lag) / (params.lag_stop_m - params.lag_slow_m)
 
 
+def path_time(t: float, behind: float) -> float:
+    """Where on the path's schedule a team ``behind`` s late is at ``t``: t - D, never
+    before the path's start (what the agents track and the history measures against)."""
+    tau = t - behind
+    return tau if tau > 0.0 else 0.0
+
+
 def merged_delay(own: float, heard: Iterable[float]) -> float:
     """D_i <- max(D_i, D_j): the largest schedule delay the robot knows of."""
     for d in heard:
@@ -82,9 +89,13 @@ class Schedule:
         self._synced = False
 
     def time(self, t: float) -> float:
-        """Where on the path's schedule the team is at ``t``: t - D, never before 0."""
-        tau = t - self.behind
-        return tau if tau > 0.0 else 0.0
+        """Where on the path's schedule the team is at ``t``: :func:`path_time`."""
+        return path_time(t, self.behind)
+
+    def paced(self, state: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
+        """The path's ``state`` [x, y, vx, vy] at :meth:`time`, moving at the team's pace."""
+        x, y, vx, vy = state
+        return x, y, vx * self.rate, vy * self.rate
 
     def merge(self, t: float, heard: Iterable[float]) -> None:
         """At a protocol tick at ``t``, before the target is taken: its own lag since the
@@ -100,10 +111,12 @@ class Schedule:
         if t <= 0.5 * self.period:
             self._synced = True  # the run's start: every robot's D is 0
         before = self.behind
-        heard = [d if d < t else t for d in heard]
+        heard = list(heard)
         most = merged_delay(before + self._slowed, heard)
         if most > t:
-            most = t  # rounding over a long stop: D <= t, as every share is checked to be
+            # D <= t, as every share is checked to be: a share's D beyond it, or its own
+            # after rounding over a long stop
+            most = t
         if self._synced and most >= before + self.period:
             self.behind, self.rate = before + self.period, 0.0
         else:

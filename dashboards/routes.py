@@ -387,14 +387,6 @@ class Router:
                 old = self._targets.get(tick)
                 if tick > self._target_tick and (old is None or v[k, cb] > old[1]):
                     self._targets[tick] = (t, float(v[k, cb]), float(v[k, cx]), float(v[k, cy]))
-        elif "target_x" in cols:
-            new = msg.ticks > self._target_tick  # every agent sends it: log each tick once
-            if new.any():
-                tv = v[new][:, [cols["target_x"], cols["target_y"]]]
-                self._send(
-                    Paths.TARGET, indexes(msg.ticks[new], msg.times[new]), [vec2(D_POSITIONS, tv)]
-                )
-                self._target_tick = int(msg.ticks[new][-1])
         if "error" in cols:
             err = v[:, cols["error"]]
             self._send(Paths.robot_error(i), ix, [scalars(err)])

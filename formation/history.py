@@ -16,6 +16,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from agents.pace import path_time
+
 
 class PlantSample(NamedTuple):
     """What the plant knows at a protocol tick: every robot's pose and tilt."""
@@ -132,7 +134,7 @@ def build(
         # The team's place on the path's schedule: the largest delay D an agent holds
         # (agents/pace.py; 0 when the target keeps its schedule).
         behind = max((s.behind for s in got if s), default=0.0)
-        c = target(max(ps.t - behind, 0.0))
+        c = target(path_time(ps.t, behind))
         slots = np.array([(c[0] + s.offset[0], c[1] + s.offset[1]) if s else nan for s in got])
         errors = np.hypot(*(ps.positions - slots).T)
         errors[[bool(s and s.fallen) for s in got]] = math.nan

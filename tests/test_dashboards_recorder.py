@@ -224,7 +224,7 @@ def test_the_recorder_reads_the_columns_formation_telemetry_names() -> None:
     assert set(WORLD_SERIES) <= set(tm.WORLD_COLUMNS)
     proto = set(tm.PROTOCOL_COLUMNS)
     assert {f"{q}_{a}" for q in ("u1", "u2", "u3", "V", "slot", "target") for a in "xy"} <= proto
-    assert {"error", "formation", "detecting", "navigation", "safety"} <= proto
+    assert {"error", "formation", "detecting", "navigation", "safety", "behind_s"} <= proto
     assert {"src", "sent", "delivered", "dropped", "duplicated"} <= set(tm.BUS_COLUMNS)
     assert tm.EVENT_COLUMNS[0] == "robot"
 
