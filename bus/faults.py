@@ -299,9 +299,13 @@ class LinkStats:
         """Median, 99th percentile and max of the observed delays (s)."""
         return delay_summary(self.delays)
 
+    def counts(self) -> dict[str, int]:
+        """The counters alone (cheap: no sort of the delays)."""
+        return {k: getattr(self, k) for k in COUNTS}
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary."""
-        return {**{k: getattr(self, k) for k in COUNTS}, **self.delay_summary()}
+        return {**self.counts(), **self.delay_summary()}
 
 
 def delay_summary(delays: Sequence[float]) -> dict[str, float | None]:

@@ -76,6 +76,7 @@ class AgentProcess:
         self.handover: Fifo[SensorReading] = Fifo()
         self.handed_tick = -1  # the newest tick handed to the main thread
         self.last_tick = -1
+        self.last_of_run = sc.ticks - 1  # (a property: computed once, not every tick)
         self.last_cmd: bytes | None = None
         self.share_waits = 0
         self.share_misses = 0
@@ -186,7 +187,7 @@ class AgentProcess:
             self.errors += 1
             log.exception("agent %d: tick %d failed", self.id, reading.tick)
             self.finished.set()
-        if reading.tick >= self.sc.ticks - 1:
+        if reading.tick >= self.last_of_run:
             self.finished.set()
 
     def tick_once(self, reading: SensorReading) -> None:

@@ -17,7 +17,7 @@ import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from bus.faults import link_name
+from bus.faults import delay_summary, link_name
 from formation.history import AgentSample
 from formation.reports import AgentReport, sample_row
 
@@ -30,7 +30,9 @@ class Journal:
 
     Each line is a JSON :class:`~formation.reports.AgentReport` of everything so
     far except the delays, which are appended as they come (the file stays
-    small and a reader needs only the last line plus the delay lines).
+    small and a reader needs only the last line plus the delay lines). A line's
+    links hold their counts only: the reader summarises the delays it gathered,
+    which a writer would re-sort at every protocol tick (a run's length squared).
     """
 
     def __init__(self, path: Path) -> None:
@@ -44,8 +46,10 @@ class Journal:
         give them (AgentLoop.counter_values), so that a killed life's match a finished one's."""
         s = loop.samples[-1]
         new_delays = {}
-        for lk, st in loop.injector.all_stats().items():
+        links = {}
+        for lk, st in sorted(loop.injector.all_stats().items()):
             name = link_name(lk)
+            links[name] = st.counts()
             start = self._marks.get(name, 0)
             if len(st.delays) > start:
                 new_delays[name] = list(st.delays[start:])
@@ -54,7 +58,7 @@ class Journal:
             "tick": tick,
             "sample": sample_row(s),
             "switches": [[w.t, w.from_formation, w.to_formation] for w in loop.agent.switches],
-            "links": loop.injector.links_dict(),
+            "links": links,
             "delays": new_delays,
             "counters": counters,
             "incarnation": loop.incarnation,
@@ -85,6 +89,8 @@ def read_journal(path: Path, agent: int) -> AgentReport | None:
         last = line
     if last is None:
         return None
+    links = {name: {**counts, **delay_summary(delays.get(name, ()))}
+             for name, counts in last["links"].items()}  # fmt: skip
     return AgentReport(agent, last["incarnation"], last["joined_tick"], samples,
-                       [tuple(w) for w in last["switches"]], last["links"], delays,
+                       [tuple(w) for w in last["switches"]], links, delays,
                        last["counters"])  # fmt: skip
