@@ -15,7 +15,9 @@ a receiver can count and drop garbage instead of crashing.
 
 from __future__ import annotations
 
+import itertools
 import math
+import operator
 import struct
 from collections.abc import Iterable, Sequence
 from enum import IntEnum
@@ -340,6 +342,9 @@ def encode(msg: Message) -> bytes:
 
 
 _isfinite = math.isfinite
+_chain = itertools.chain.from_iterable
+_first = operator.itemgetter(REL_ID)
+_robot_ids: dict[int, frozenset[float]] = {}  # validate: team size -> its relay ids
 
 
 def _finite(values: Iterable[float], what: str) -> None:
@@ -358,8 +363,10 @@ def _float_rows(
     payload: bytes, offset: int, n: int, layout: struct.Struct, what: str
 ) -> tuple[Row, ...]:
     rows = tuple(layout.iter_unpack(payload[offset : offset + n * layout.size]))
-    for row in rows:
-        _finite(row, what)
+    # One pass over every value, in C (a share carries a row per robot of the team): a sum
+    # is finite unless a value is not, or finite values overflow it (then each is checked).
+    if not _isfinite(sum(_chain(rows))) and not all(map(_isfinite, _chain(rows))):
+        raise MessageError(f"non-finite value in {what}")
     return rows
 
 
@@ -520,10 +527,14 @@ def _validate_reading(msg: SensorReading, bounds: RunBounds) -> None:
 def _validate_share(msg: NeighbourShare, n: int) -> None:
     if len(msg.known) > n:
         raise MessageError(f"{len(msg.known)} relay rows for a team of {n}")
-    for row in msg.known:
-        k = row[REL_ID]
-        if not (0 <= k < n and k == int(k)):
-            raise MessageError(f"relay row naming a robot outside 0..{n - 1}: {k!r}")
+    ids = _robot_ids.get(n)
+    if ids is None:  # the ids 0.0 .. n - 1 as a relay row holds them (float64)
+        ids = _robot_ids[n] = frozenset(float(k) for k in range(n))
+    if not ids.issuperset(map(_first, msg.known)):  # one pass in C: a row per robot
+        for row in msg.known:
+            k = row[REL_ID]
+            if k not in ids:
+                raise MessageError(f"relay row naming a robot outside 0..{n - 1}: {k!r}")
     if msg.formation < 0:
         raise MessageError(f"formation index {msg.formation}")
     if msg.detour[2] not in (-1, 0, 1):

@@ -163,10 +163,20 @@ def test_non_finite_values_are_rejected(bad: float) -> None:
         WheelCommand(1, 0.0, 1, np.array([bad, 0.0])),
         NeighbourShare(1, 0.0, 1, np.array([0.0, bad]), np.zeros(2), False, 0, False),
         NeighbourShare(1, 0.0, 1, np.zeros(2), np.array([bad, 0.0]), False, 0, False),
+        # a bad value in the last of many relay rows (checked in one pass over them all)
+        NeighbourShare(1, 0.0, 1, np.zeros(2), np.zeros(2), False, 0, False,
+                       known=np.r_[np.zeros((5, 7)), [[0, 1, 2, 3, 4, 5, bad]]]),  # fmt: skip
     ]
     for msg in cases:
         with pytest.raises(MessageError):
             decode(encode(msg))
+
+
+def test_finite_rows_whose_sum_overflows_are_kept() -> None:
+    # decode sums the rows to check them at once: an overflow must fall back to each value
+    big = np.array([[0.0, 1e308, 1e308, 1e308, -1e308, 0.0, 0.0]])
+    msg = NeighbourShare(1, 0.0, 1, np.zeros(2), np.zeros(2), False, 0, False, known=big)
+    assert decode(encode(msg)).known == tuple(map(tuple, big))
 
 
 def test_bad_control_kind_and_text_are_rejected() -> None:
