@@ -115,8 +115,7 @@ BOUNDS = RunBounds(n_agents=3, ticks=1000)
         (share(1, 5000), "tick 5000"),
         (share(1, 0)._replace(known=np.array([[99.0, 0, 0, 0, 0, 0, 0]])), "relay row naming"),
         (share(1, 0)._replace(known=np.array([[0.5, 0, 0, 0, 0, 0, 0]])), "relay row naming"),
-        (share(1, 0)._replace(known=np.array([[0, 0, 0, 0, 0, 0, 0], [-1.0, 0, 0, 0, 0, 0, 0]])),
-         "relay row naming"),  # fmt: skip
+        (share(1, 0)._replace(known=np.array([[0.0] * 7, [-1.0] + [0.0] * 6])), "relay row naming"),
         (share(1, 0)._replace(known=np.array([[3.0, 0, 0, 0, 0, 0, 0]])), "relay row naming"),
         (share(1, 0)._replace(known=np.zeros((9, 7))), "9 relay rows"),
         (share(1, 0)._replace(formation=-1), "formation index"),

@@ -155,6 +155,7 @@ def test_garbage_is_rejected_never_crashes() -> None:
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 def test_non_finite_values_are_rejected(bad: float) -> None:
     s = sensor(1)
+    rows = np.r_[np.zeros((5, 7)), [[0, 1, 2, 3, 4, 5, bad]]]
     cases = [
         SensorReading(s.tick, bad, 1, False, s.state),
         SensorReading(s.tick, 0.0, 1, False, np.r_[s.state[:7], bad]),
@@ -164,8 +165,7 @@ def test_non_finite_values_are_rejected(bad: float) -> None:
         NeighbourShare(1, 0.0, 1, np.array([0.0, bad]), np.zeros(2), False, 0, False),
         NeighbourShare(1, 0.0, 1, np.zeros(2), np.array([bad, 0.0]), False, 0, False),
         # a bad value in the last of many relay rows (checked in one pass over them all)
-        NeighbourShare(1, 0.0, 1, np.zeros(2), np.zeros(2), False, 0, False,
-                       known=np.r_[np.zeros((5, 7)), [[0, 1, 2, 3, 4, 5, bad]]]),  # fmt: skip
+        NeighbourShare(1, 0.0, 1, np.zeros(2), np.zeros(2), False, 0, False, known=rows),
     ]
     for msg in cases:
         with pytest.raises(MessageError):
