@@ -299,13 +299,14 @@ class LinkStats:
         """Median, 99th percentile and max of the observed delays (s)."""
         return delay_summary(self.delays)
 
-    def counts(self) -> dict[str, int]:
-        """The counters alone (cheap: no sort of the delays)."""
-        return {k: getattr(self, k) for k in COUNTS}
+    def counts(self) -> list[int]:
+        """The counters alone, in the order of ``COUNTS`` (cheap: no sort of the delays)."""
+        return [self.sent, self.delivered, self.dropped, self.partitioned, self.duplicated,
+                self.out_of_range]  # fmt: skip
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary."""
-        return {**self.counts(), **self.delay_summary()}
+        return {**dict(zip(COUNTS, self.counts(), strict=True)), **self.delay_summary()}
 
 
 def delay_summary(delays: Sequence[float]) -> dict[str, float | None]:

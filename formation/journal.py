@@ -17,7 +17,7 @@ import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from bus.faults import delay_summary, link_name
+from bus.faults import COUNTS, delay_summary, link_name
 from formation.history import AgentSample
 from formation.reports import AgentReport, sample_row
 
@@ -31,7 +31,7 @@ class Journal:
     Each line is a JSON :class:`~formation.reports.AgentReport` of everything so
     far except the delays, which are appended as they come (the file stays
     small and a reader needs only the last line plus the delay lines). A line's
-    links hold their counts only: the reader summarises the delays it gathered,
+    links hold their counts only (in the order of ``bus.faults.COUNTS``): the reader summarises the delays it gathered,
     which a writer would re-sort at every protocol tick (a run's length squared).
     """
 
@@ -89,7 +89,8 @@ def read_journal(path: Path, agent: int) -> AgentReport | None:
         last = line
     if last is None:
         return None
-    links = {name: {**counts, **delay_summary(delays.get(name, ()))}
+    links = {name: {**dict(zip(COUNTS, counts, strict=True)),
+                    **delay_summary(delays.get(name, ()))}
              for name, counts in last["links"].items()}  # fmt: skip
     return AgentReport(agent, last["incarnation"], last["joined_tick"], samples,
                        [tuple(w) for w in last["switches"]], links, delays,
