@@ -82,6 +82,8 @@ class PlantProcess:
         self.roles = [keys.agent_role(i) for i in range(self.n)]
         self._alive_seen: frozenset[str] | None = None
         self._alive_agents: frozenset[int] = frozenset()
+        self._alive_or_out_key: tuple[frozenset[int], frozenset[int]] | None = None
+        self._alive_or_out_names: set[str] = set()
 
     def on_command(self, _sender, cmd) -> None:
         if self.trace is not None:
@@ -95,6 +97,15 @@ class PlantProcess:
             self._alive_agents = frozenset(i for i, r in enumerate(self.roles) if r in alive)
             self._alive_seen = alive
         return self._alive_agents
+
+    def _alive_or_out(self) -> set[str]:
+        """The agents a tick's wait holds on to: alive, or out by a scheduled fault (a set
+        made again only when either changed: the wait asks at every wake-up)."""
+        key = (self.alive_agents(), frozenset(self.scheduled_out))
+        if key != self._alive_or_out_key:
+            self._alive_or_out_key = key
+            self._alive_or_out_names = {str(i) for i in key[0] | key[1]}
+        return self._alive_or_out_names
 
     def run(self) -> int:
         """READY, START, every tick (membership, readings out, commands in, the world's
@@ -244,7 +255,7 @@ class PlantProcess:
         want = [str(i) for i in members]
 
         def alive() -> set[str]:
-            return {str(i) for i in self.alive_agents() | self.scheduled_out}
+            return self._alive_or_out()
 
         while True:
             left = deadline - time.perf_counter()
