@@ -28,15 +28,16 @@ from agents.pace import Schedule, along_path_lag
 from agents.passage import TrailFollower, predecessor
 from agents.protocol import (
     ENUMERATE_IN_PYTHON_UP_TO,
-    TURN_WINDOW_MIN,
     assign,
     assignment_cost,
     avoidance_term,
     centred_points,
     consensus_term,
     heading_reference,
-    position_window,
+    lead_time,
+    position_windows,
     prepare,
+    reference_window,
     target_consensus,
     tracking_term,
 )
@@ -137,9 +138,9 @@ class RobotAgent:
         self.telemetry = AgentTelemetry()
         self.safe = make_safe_motion(self.id, cfg.robot_radius, cfg.protocol, period)
         pp = cfg.protocol  # _advance_reference's position_window answers, its rate limit
-        self._windows = tuple(position_window(pp, free, turn)
-                              for turn in (0.0, 4.0) for free in (False, True))  # fmt: skip
+        self._windows = position_windows(pp)
         self._a_max = pp.accel_max * cfg.control_period
+        self._lead_s = lead_time(cfg.motion.K) if pp.reference_pull == "filter" else 0.0
         self._last_walls: tuple = ()
         self._in_open = False  # see _plan and _advance_reference (p_window_reform)
         self.passage = (TrailFollower(cfg.protocol.passage_params)
@@ -590,8 +591,9 @@ class RobotAgent:
         dv = a_max if a_max < dv else dv  # (ties and NaN) as comparisons
         ref[P_DOT] = v_ref = v_ref + dv
         p = X[P]
-        # position_window(pp, free, target - psi), its answers computed once (reset)
-        back, ahead = self._windows[(2 if abs(target - psi) > TURN_WINDOW_MIN else 0) + free]
+        # position_window(pp, free, target - psi), near barriers no lead the filter forbids
+        back, ahead = reference_window(self._windows, target - psi, free, bool(rows), lo, hi,
+                                       v_ref, self._lead_s)  # fmt: skip
         p_ref, lo_p, hi_p = ref[P] + v_ref * Ts, p - back, p + ahead
         p_ref = lo_p if lo_p > p_ref else p_ref  # min(max(p_ref, lo_p), hi_p) as comparisons
         ref[P] = hi_p if hi_p < p_ref else p_ref

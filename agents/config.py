@@ -64,6 +64,10 @@ class ProtocolParams:
     # (agents/standoff.py): "give_way" | "none".
     standoff: str = "give_way"
     standoff_params: StandoffParams = field(default_factory=StandoffParams)
+    # How far the position reference may pull near barriers (agents/protocol.py
+    # reference_window): "window" (p_window's bounds only) | "filter" (also the speeds the
+    # safety filter allows; docs/safety.md round 13).
+    reference_pull: str = "window"
 
 
 @dataclass(frozen=True)

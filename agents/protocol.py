@@ -314,3 +314,60 @@ def position_window(protocol: ProtocolParams, free: bool, turn_to_go: float) -> 
     if abs(turn_to_go) > TURN_WINDOW_MIN:
         return min(back, protocol.p_window_turn), min(ahead, protocol.p_window_turn)
     return back, ahead
+
+
+REFERENCE_PULLS = ("window", "filter")  # [protocol] reference_pull: see reference_window
+
+
+def position_windows(protocol: ProtocolParams) -> tuple[tuple[float, float], ...]:
+    """:func:`position_window`'s four answers, made once: (turn to go, free) = (no, no),
+    (no, yes), (yes, no), (yes, yes), as :func:`reference_window` indexes them."""
+    return tuple(position_window(protocol, free, turn)
+                 for turn in (0.0, 4.0) for free in (False, True))  # fmt: skip
+
+
+def lead_time(K: np.ndarray) -> float:
+    """How long a position reference ahead of the robot takes to pull it along (s): at
+    constant speed K's wheel row balances K[0, 0] (p_ref - p) against K[0, 2] (p_dot -
+    p_dot_ref), so a lead e drives the robot about e / (K[0, 2] / K[0, 0]) faster than
+    its speed reference (1.92 s for the paper's K and for python-control's lqr). 0 when
+    K holds no such pull (no position gain, or gains of opposite signs)."""
+    k_p, k_v = float(K[0][0]), float(K[0][2])
+    lead = k_v / k_p if k_p != 0.0 else 0.0
+    return lead if 0.0 < lead < math.inf else 0.0
+
+
+def reference_window(
+    windows: tuple[tuple[float, float], ...],
+    turn_to_go: float,
+    free: bool,
+    near: bool,
+    lo: float,
+    hi: float,
+    v_ref: float,
+    lead_s: float,
+) -> tuple[float, float]:
+    """(back, ahead): ``p - back <= p_ref <= p + ahead`` at this tick (``back`` or ``ahead``
+    negative: p_ref must be ahead of p, or behind it).
+
+    :func:`position_window`'s answer (``windows``, :func:`position_windows`); and with
+    ``[protocol] reference_pull = "filter"`` (``lead_s`` > 0: the agent passes 0 for
+    "window", the default) near barriers (``near``: the filter holds rows) also the speed the reference then
+    drives the robot at, about v_ref + (p_ref - p) / ``lead_s`` (:func:`lead_time`), within
+    the speeds along the heading the filter allows, ``lo <= v <= hi``, as far as the window
+    lets it. Else a robot whose reference ran ahead before the filter slowed it keeps
+    closing in at the lead's pull while its speed command is 0 (traced: 0.3 m/s into a
+    neighbour while V was 0.02 m/s), and one that overran a braking v_ref is not pulled
+    back harder (docs/safety.md round 13).
+    """
+    back, ahead = windows[(2 if abs(turn_to_go) > TURN_WINDOW_MIN else 0) + free]
+    if near and lead_s > 0.0 and lo <= hi:
+        fast = (hi - v_ref) * lead_s  # p_ref - p at which the pull reaches hi
+        slow = (lo - v_ref) * lead_s  # and lo
+        upper = fast if fast < ahead else ahead  # min(ahead, fast), as comparisons
+        lower = slow if slow > -back else -back  # max(-back, slow)
+        # Each kept within the window: where the two do not meet, its bound nearest them.
+        upper = -back if upper < -back else upper
+        lower = ahead if lower > ahead else lower
+        return -lower, upper
+    return back, ahead

@@ -530,3 +530,41 @@ def test_a_large_teams_assignment_solver_is_imported_when_the_robot_is_built(cou
     out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True,
                          check=True)  # fmt: skip
     assert out.stdout.strip() == str(imported)
+
+
+def test_near_a_barrier_the_position_reference_leads_no_further_than_the_filter_lets_it_pull():
+    # A robot whose reference ran 0.5 m ahead before the filter slowed it, 0.06 m from a disc
+    # straight ahead, still rolling at 0.3 m/s: the lead's pull (0.5 m / 1.92 s) would drive
+    # it on into the disc while its speed command is 0 (traced: r2_02_dense_n8, round 13).
+    # Near the disc the pull is held to what the filter allows: none forward, so it brakes.
+    def lead_after(a, V):
+        a.X_ref[0], a.X_ref[2], a.X_ref[4], a.psi_ref = 2.5, 0.3, math.pi / 4, math.pi / 4
+        a.V = V
+        X = [2.0, 0.0, 0.3, 0.0, math.pi / 4, 0.0]
+        a._advance_reference(X)
+        return a.X_ref[0] - X[0], a.safe.rows
+
+    ahead = [[Detected.OBSTACLE, 3, 0.75, 0.75, 0.5]]  # 1.06 m centre to centre
+    a = agent(**{"protocol.reference_pull": "filter"})
+    step(a, 0, detections=ahead)
+    lead, rows = lead_after(a, (0.02, 0.02))
+    assert rows  # the filter holds the disc
+    assert a._lead_s == pytest.approx(1.92, abs=0.01)
+    assert lead < -0.3  # behind it: the reference brakes it (was 0.5 ahead: the window's 1 m)
+    b = agent(**{"protocol.reference_pull": "filter"})
+    step(b, 0)  # nothing in reach: the lead is the window's to hold
+    assert lead_after(b, (0.02, 0.02))[0] == pytest.approx(0.5, abs=0.01)
+    c = agent()  # the default, "window": the window's bounds only, as before round 13
+    step(c, 0, detections=ahead)
+    assert c._lead_s == 0.0 and lead_after(c, (0.02, 0.02))[0] == pytest.approx(0.5, abs=0.01)
+
+
+def test_reference_pull_is_a_protocol_key_and_what_cannot_act_is_refused():
+    from formation.scenario.sections import ScenarioError
+
+    assert agent().cfg.protocol.reference_pull == "window"
+    assert agent(**{"protocol.reference_pull": "filter"})._lead_s > 0.0
+    with pytest.raises(ScenarioError, match="reference_pull: must be one of window, filter"):
+        agent(**{"protocol.reference_pull": "brake"})
+    with pytest.raises(ScenarioError, match='safety = "none"'):  # no filter: nothing to hold to
+        agent(**{"protocol.reference_pull": "filter", "protocol.safety": "none"})

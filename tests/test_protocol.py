@@ -20,9 +20,14 @@ from agents.protocol import (
     avoidance_term,
     consensus_term,
     heading_reference,
+    lead_time,
+    position_window,
+    position_windows,
+    reference_window,
     soft_unit,
     tracking_term,
 )
+from formation.scenario import load
 
 
 def test_assignment_is_invariant_to_relabelling_robots():
@@ -142,3 +147,37 @@ def test_heading_reference_faces_the_command_at_speed_and_backs_up_when_slow():
     # Unwrapped near the current heading.
     assert heading_reference(1.0, 0.0, 4 * np.pi + 0.1, 0.0, 1e-3) == pytest.approx(4 * np.pi)
     assert heading_reference(0.0, 0.0, 1.0, 0.7, 1e-3) == 0.7
+
+
+def test_the_lead_time_is_the_wheel_rows_speed_over_position_gain():
+    K = load("paper").agents[0].motion.K
+    assert lead_time(K) == pytest.approx(K[0][2] / K[0][0]) == pytest.approx(1.92, abs=0.01)
+    assert lead_time(np.zeros((2, 6))) == 0.0  # no position gain: no pull
+    flipped = np.array(K, dtype=float)
+    flipped[0][2] *= -1.0
+    assert lead_time(flipped) == 0.0
+
+
+def test_near_barriers_the_reference_window_holds_the_pull_to_speeds_the_filter_allows():
+    # The pull drives the robot at about v_ref + (p_ref - p) / lead_s: near barriers that
+    # speed is held within the filter's [lo, hi], as far as the window lets it.
+    pp = load("paper").agents[0].protocol
+    windows = position_windows(pp)
+    assert windows == tuple(position_window(pp, free, turn)
+                            for turn in (0.0, 4.0) for free in (False, True))  # fmt: skip
+    w = pp.p_window
+    full = (w, w)
+    assert reference_window(windows, 0.0, False, False, -0.1, 0.1, 0.0, 2.0) == full  # not near
+    assert reference_window(windows, 0.0, False, True, -2.0, 2.0, 0.0, 2.0) == full  # fast: safe
+    assert reference_window(windows, 0.0, False, True, -0.1, 0.05, 0.0, 2.0) == (0.2, 0.1)
+    # rolling at v_ref 0.3 where at most 0.1 is safe: p_ref 0.4-0.6 m behind p (it brakes)
+    assert reference_window(windows, 0.0, False, True, 0.0, 0.1, 0.3, 2.0) == pytest.approx(
+        (0.6, -0.4)
+    )
+    # faster than any pull the window allows: the window's bound nearest, full braking
+    assert reference_window(windows, 0.0, False, True, 0.0, 0.0, 0.56, 1.92) == (w, -w)
+    assert reference_window(windows, 0.0, False, True, 0.5, 0.6, 0.0, 2.0) == (-w, w)
+    assert reference_window(windows, 0.0, False, True, -0.1, 0.05, 0.0, 0.0) == full  # no pull
+    assert reference_window(windows, 0.0, False, True, 0.1, -0.1, 0.0, 2.0) == full  # lo > hi
+    turning = reference_window(windows, 4.0, False, True, -2.0, 2.0, 0.0, 2.0)
+    assert turning == (pp.p_window_turn, pp.p_window_turn)

@@ -13,6 +13,7 @@ from agents.graph import KINDS
 from agents.l1 import APPLIED, L1Params
 from agents.motion import CONTROLLERS, PIDGains
 from agents.passage import PASSAGES, PassageParams
+from agents.protocol import REFERENCE_PULLS
 from agents.safe_motion import NAVIGATION_MODES, SAFETY_MODES, TURN_PLANS
 from agents.standoff import STANDOFF_MODES, StandoffParams
 from formation.config import (
@@ -191,6 +192,11 @@ def read_protocol(t: Table, graph_radius: float, period: float) -> ProtocolParam
     )
     if standoff == "none" and standoff_table.data:
         raise t.fail("give_way", 'the give-way rule\'s parameters, but standoff = "none"')
+    reference_pull = t.get("reference_pull", str, d.reference_pull, one_of(REFERENCE_PULLS))
+    if safety == "none" and reference_pull != "window":
+        raise t.fail(
+            "reference_pull", 'holds the pull to the filter\'s speeds, but safety = "none"'
+        )
     p = ProtocolParams(
         k_u=t.number("k_u", d.k_u, positive),
         eps=t.number("eps_m", d.eps, positive),
@@ -216,6 +222,7 @@ def read_protocol(t: Table, graph_radius: float, period: float) -> ProtocolParam
         passage_params=read_trail(trail),
         standoff=standoff,
         standoff_params=read_standoff(standoff_table),
+        reference_pull=reference_pull,
     )
     t.done()
     return p
