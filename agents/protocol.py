@@ -350,15 +350,15 @@ def reference_window(
     """(back, ahead): ``p - back <= p_ref <= p + ahead`` at this tick (``back`` or ``ahead``
     negative: p_ref must be ahead of p, or behind it).
 
-    :func:`position_window`'s answer (``windows``, :func:`position_windows`); and with
-    ``[protocol] reference_pull = "filter"`` (``lead_s`` > 0: the agent passes 0 for
-    "window", the default) near barriers (``near``: the filter holds rows) also the speed the reference then
-    drives the robot at, about v_ref + (p_ref - p) / ``lead_s`` (:func:`lead_time`), within
-    the speeds along the heading the filter allows, ``lo <= v <= hi``, as far as the window
-    lets it. Else a robot whose reference ran ahead before the filter slowed it keeps
-    closing in at the lead's pull while its speed command is 0 (traced: 0.3 m/s into a
-    neighbour while V was 0.02 m/s), and one that overran a braking v_ref is not pulled
-    back harder (docs/safety.md round 13).
+    :func:`position_window`'s answer (``windows``, :func:`position_windows`). With
+    ``[protocol] reference_pull = "filter"`` (``lead_s`` > 0; the agent passes 0 for
+    "window", the default), near barriers (``near``: the filter holds rows) also the speed
+    the reference then drives the robot at, about v_ref + (p_ref - p) / ``lead_s``
+    (:func:`lead_time`), is held within the speeds along the heading the filter allows,
+    ``lo <= v <= hi``, as far as the window lets it. Without that, a robot whose reference
+    ran ahead before the filter slowed it keeps closing in at the lead's pull while its
+    speed command is 0 (traced: 0.3 m/s into a neighbour while V was 0.02 m/s), and one
+    that overran a braking v_ref is not pulled back harder (docs/safety.md, round 13).
     """
     back, ahead = windows[(2 if abs(turn_to_go) > TURN_WINDOW_MIN else 0) + free]
     if near and lead_s > 0.0 and lo <= hi:

@@ -18,7 +18,8 @@ Measured in this one run on this machine (a benchmark, not a test):
 * ``startup_s``: ``formation run paper --mode inprocess --no-record`` as a
   command, minus the simulation it reports (imports, set-up, summary, figures);
 * ``recorded_ratio``: a recorded in-process run's wall time over an
-  unrecorded one's (interleaved repetitions, medians);
+  unrecorded one's (interleaved repetitions, medians), 20 s of the paper; and
+  ``recorded_ratio_whole_run`` (beyond the contract): the same for the scenario's whole run;
 * ``rss_mb``: peak resident memory (VmHWM) of the launcher, plant, agents and
   recorder of ``formation run paper`` (processes, recorded) as a command;
 * ``scaling``: cost per tick against team size N in process and as processes
@@ -344,6 +345,9 @@ def main() -> int:
             rtf[c] = r.sim_time / r.wall_time
     start_s = startup(min(sc.duration, 5.0))
     rec_ratio = recorded_ratio(_load("paper", **{"scenario.duration_s": min(sc.duration, 20.0)}))
+    # The 20 s run is mostly the recorder child's fixed start-up (Rerun's import): the
+    # scenario's whole run, what `formation run paper` records, is printed beside it.
+    rec_whole = recorded_ratio(sc) if sc.duration > 20.0 else rec_ratio
     rss = peak_rss(min(sc.duration, 5.0))
     loads.append(os.getloadavg()[0])
     ns = tuple(int(x) for x in args.scaling_n.split(",") if x)
@@ -367,7 +371,8 @@ def main() -> int:
     for c, v in rtf.items():
         print(f"  in process, {c:>4}                : {v:8.1f}x real time")
     print(f"  start-up and close (inprocess)   : {start_s:8.2f} s")
-    print(f"  recorded / unrecorded (inprocess): {rec_ratio:8.2f}")
+    print(f"  recorded / unrecorded (inprocess): {rec_ratio:8.2f} ({min(sc.duration, 20.0):g} s; "
+          f"the whole {sc.duration:g} s run: {rec_whole:.2f})")  # fmt: skip
     print("  peak RSS (MB)                    : "
           + ", ".join(f"{k} {v:.0f}" for k, v in rss.items()))  # fmt: skip
     print(f"  {'N':>4} {'mode':>10} {'ticks/s':>9} {'ms/tick':>8} {'rtf':>6}")
@@ -388,6 +393,7 @@ def main() -> int:
             "inprocess_rtf": rtf,
             "startup_s": start_s,
             "recorded_ratio": rec_ratio,
+            "recorded_ratio_whole_run": rec_whole,  # beyond the contract: the scenario's run
             "rss_mb": rss,
             "scaling": rows,
             "code": compiled.status(),  # beyond the contract: which code was measured
