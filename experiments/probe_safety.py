@@ -370,9 +370,12 @@ def main(argv: list[str] | None = None) -> int:
            or not r["worst_after_15s_m"] < 0.5]  # fmt: skip
     print(f"\n{len(rows) - len(bad)}/{len(rows)} pass" + (f"; failing: {', '.join(bad)}"
                                                           if bad else ""))  # fmt: skip
-    short = [r["scene"] for r in rows
-             if r["scene"] in bad and math.isnan(r["worst_after_15s_m"])]  # fmt: skip
-    if short:  # NaN: the run ended before its window opened (a team that waits leaves later)
+    # Failing on the window alone, and NaN there: the run ended before the window opened (a
+    # team that waits leaves the field later than the case's length assumes).
+    short = [r["scene"] for r in rows if r["scene"] in bad and not (
+             r["collisions"] or r["stalled_at_end"] or r["falls"])
+             and math.isnan(r["worst_after_15s_m"])]  # fmt: skip
+    if short:
         print(f"  of them, {len(short)} ended before their 15 s window opened, so "
               f"they are inconclusive ({', '.join(short)}): run them longer, e.g. --set "
               f"scenario.duration_s=140")  # fmt: skip

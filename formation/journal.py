@@ -31,8 +31,9 @@ class Journal:
     Each line is a JSON :class:`~formation.reports.AgentReport` of everything so
     far except the delays, which are appended as they come (the file stays
     small and a reader needs only the last line plus the delay lines). A line's
-    links hold their counts only (in the order of ``bus.faults.COUNTS``): the reader summarises the delays it gathered,
-    which a writer would re-sort at every protocol tick (a run's length squared).
+    links hold their counts only (in the order of ``bus.faults.COUNTS``): the reader
+    summarises the delays it gathered, which a writer would sort again at every protocol
+    tick (a run's length squared in all).
     """
 
     def __init__(self, path: Path) -> None:

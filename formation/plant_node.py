@@ -100,7 +100,8 @@ class PlantProcess:
 
     def _alive_or_out(self) -> set[str]:
         """The agents a tick's wait holds on to: alive, or out by a scheduled fault (a set
-        made again only when either changed: the wait asks at every wake-up)."""
+        made again only when either changed: the wait asks at every wake-up). Shared: the
+        caller must not change it (wait_raw only intersects it)."""
         key = (self.alive_agents(), frozenset(self.scheduled_out))
         if key != self._alive_or_out_key:
             self._alive_or_out_key = key
