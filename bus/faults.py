@@ -306,7 +306,14 @@ class LinkStats:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary."""
-        return {**dict(zip(COUNTS, self.counts(), strict=True)), **self.delay_summary()}
+        return link_summary(self.counts(), self.delays)
+
+
+def link_summary(counts: Sequence[int], delays: Sequence[float]) -> dict[str, Any]:
+    """A link's JSON-ready summary from its counts (in the order of ``COUNTS``) and the
+    delays observed on it: what :meth:`LinkStats.to_dict` gives (the journal's reader
+    rebuilds it from the counts and delays a journal holds)."""
+    return {**dict(zip(COUNTS, counts, strict=True)), **delay_summary(delays)}
 
 
 def delay_summary(delays: Sequence[float]) -> dict[str, float | None]:

@@ -17,7 +17,7 @@ import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from bus.faults import COUNTS, delay_summary, link_name
+from bus.faults import link_name, link_summary
 from formation.history import AgentSample
 from formation.reports import AgentReport, sample_row
 
@@ -90,8 +90,7 @@ def read_journal(path: Path, agent: int) -> AgentReport | None:
         last = line
     if last is None:
         return None
-    links = {name: {**dict(zip(COUNTS, counts, strict=True)),
-                    **delay_summary(delays.get(name, ()))}
+    links = {name: link_summary(counts, delays.get(name, ()))
              for name, counts in last["links"].items()}  # fmt: skip
     return AgentReport(agent, last["incarnation"], last["joined_tick"], samples,
                        [tuple(w) for w in last["switches"]], links, delays,

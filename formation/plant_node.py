@@ -254,13 +254,10 @@ class PlantProcess:
             self.trace.mark(k, P_SENT)
         deadline = time.perf_counter() + rt.deadline_s
         want = [str(i) for i in members]
-
-        def alive() -> set[str]:
-            return self._alive_or_out()
-
         while True:
             left = deadline - time.perf_counter()
-            missing = loop.commands.wait_raw(want, k, max(0.0, min(left, RESEND_S)), alive)
+            missing = loop.commands.wait_raw(want, k, max(0.0, min(left, RESEND_S)),
+                                             self._alive_or_out)  # fmt: skip
             if not missing or left <= 0:
                 break
             if self.node.stopping.is_set():
