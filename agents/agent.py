@@ -134,7 +134,7 @@ class RobotAgent:
         self.target = cfg.target.at(0.0) if cfg.informed else None
         self.target_t = 0.0
         period = cfg.control_period * cfg.formation_every
-        self.schedule = Schedule(cfg.pace, period)  # the team's delay D on the path (pace.py)
+        self.schedule = Schedule(cfg.pace, period, cfg.protocol.v_max)  # its delay D (pace.py)
         self.telemetry = AgentTelemetry()
         self.safe = make_safe_motion(self.id, cfg.robot_radius, cfg.protocol, period)
         pp = cfg.protocol  # _advance_reference's position_window answers, its rate limit
@@ -389,9 +389,9 @@ class RobotAgent:
         self.telemetry.target = target
         known = self.known()
         self._plan(t, position, detections, members, target, known, velocity, heading)
-        moving = on_path[2:] != (0.0, 0.0)  # the path's own speed, not the paced one
+        path_speed = math.hypot(on_path[2], on_path[3])  # the path's own, not the paced one
         lag = along_path_lag(position, self.telemetry.slot, self._path_heading)
-        self.schedule.lagged(lag, moving and self._view_whole and not fallen)  # slows the team
+        self.schedule.lagged(lag, path_speed > 0.0 and self._view_whole and not fallen, path_speed)
         return NeighbourShare(
             tick, t, self.id, position, velocity, self.telemetry.detecting, self.formation,
             fallen, target, cfg.informed, known.known(), False, self.safe.share(),

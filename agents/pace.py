@@ -10,7 +10,10 @@ path's schedule, grows while a robot lags behind its slot along the path:
 
     dD_i/dt = 1 - pace(lag_i),   D_i <- max(D_i, D_j of every neighbour heard)
 
-pace(lag) is 1 up to ``lag_slow_m``, 0 from ``lag_stop_m`` on, linear between. D only
+pace(lag) is 1 up to ``lag_slow_m``, 0 from ``lag_stop_m`` on, linear between, and never
+more than lets the robot, at its speed limit, close the lag within ``catch_up_s``: the
+target's speed v_path pace <= v_max - lag / catch_up_s (a robot behind catches up at
+v_max less the target's speed, 0.5 m/s on a 1.5 m/s path). D only
 grows, so the target never goes back; the max over neighbours (a max-consensus: every
 robot reaches the team's largest D one graph hop per protocol tick, and a late share
 carries a D no larger than the sender's now) is the distributed part: each agent works
@@ -33,12 +36,17 @@ class PaceParams:
     # several seconds, and a robot 8 m behind holds the target until it closes in.
     lag_slow_m: float = 4.0
     lag_stop_m: float = 20.0
+    # The paper's path (1 m/s, lags up to 3.7 m) never meets this cap (lags above 5 m would);
+    # a 1.5 m/s path slows from 2.5 m on. 0: off.
+    catch_up_s: float = 5.0
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.lag_slow_m < self.lag_stop_m < math.inf):
             raise ValueError(
                 f"pace lags must satisfy 0 <= slow < stop, got {self.lag_slow_m}, {self.lag_stop_m}"
             )
+        if not 0.0 <= self.catch_up_s < math.inf:
+            raise ValueError(f"pace catch_up_s must be >= 0 (0: off), got {self.catch_up_s}")
 
 
 def along_path_lag(
@@ -49,13 +57,23 @@ def along_path_lag(
     return lag if lag > 0.0 else 0.0
 
 
-def pace(lag: float, params: PaceParams) -> float:
-    """The fraction of the path's speed the target keeps for a robot ``lag`` m behind."""
+def pace(
+    lag: float, params: PaceParams, path_speed: float = 0.0, speed_max: float = math.inf
+) -> float:
+    """The fraction of the path's speed the target keeps for a robot ``lag`` m behind, on a
+    path moving at ``path_speed`` for robots as fast as ``speed_max`` (the cap by
+    ``catch_up_s`` needs both; 0 turns it off)."""
     if lag <= params.lag_slow_m:
-        return 1.0
-    if lag >= params.lag_stop_m:
+        share = 1.0
+    elif lag >= params.lag_stop_m:
         return 0.0
-    return (params.lag_stop_m - lag) / (params.lag_stop_m - params.lag_slow_m)
+    else:
+        share = (params.lag_stop_m - lag) / (params.lag_stop_m - params.lag_slow_m)
+    if path_speed > 0.0 and params.catch_up_s > 0.0:
+        cap = (speed_max - lag / params.catch_up_s) / path_speed
+        if cap < share:
+            share = cap if cap > 0.0 else 0.0
+    return share
 
 
 def path_time(t: float, behind: float) -> float:
@@ -78,9 +96,12 @@ class Schedule:
     target's pace over the last protocol period (``rate``, d(t - D)/dt). With ``params``
     None the target keeps the path's time: D stays 0."""
 
-    def __init__(self, params: PaceParams | None, period: float) -> None:
+    def __init__(
+        self, params: PaceParams | None, period: float, speed_max: float = math.inf
+    ) -> None:
         self.params = params
         self.period = period  # s between protocol ticks
+        self.speed_max = speed_max  # the robots' planar speed limit (pace's catch-up cap)
         self.behind = 0.0
         self.rate = 1.0
         self._slowed = 0.0  # what its own lag adds to D by the next protocol tick
@@ -127,11 +148,12 @@ class Schedule:
             self.rate = 0.0  # held at the path's start: the target stands
         self._synced = self._synced or bool(heard)
 
-    def lagged(self, lag: float, counts: bool = True) -> None:
-        """The robot is ``lag`` m behind its slot along the path: D grows by the pace it
-        leaves the target until the next protocol tick. It does not (``counts`` False)
+    def lagged(self, lag: float, counts: bool = True, path_speed: float = 0.0) -> None:
+        """The robot is ``lag`` m behind its slot along the path, whose own speed is
+        ``path_speed``: D grows by the pace it leaves the target until the next protocol tick. It does not (``counts`` False)
         for a fallen robot, a target that stands, or a robot that does not know of every
         member of the team (on a distance-limited graph: out of reach, its D would hold
         back only its own target, and leave it behind for good)."""
         if self.params is not None:
-            self._slowed = self.period * (1.0 - pace(lag, self.params)) if counts else 0.0
+            share = pace(lag, self.params, path_speed, self.speed_max) if counts else 1.0
+            self._slowed = self.period * (1.0 - share)

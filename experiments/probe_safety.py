@@ -40,7 +40,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from experiments.scenes import row, table  # noqa: E402
+from experiments.scenes import AFTER_S, row, table  # noqa: E402
 from formation import compiled  # noqa: E402
 from formation import summary as summary_mod  # noqa: E402
 from formation.inprocess import run_inprocess  # noqa: E402
@@ -289,14 +289,35 @@ def scenario(case: Case, controller: str, seed: int, overrides: dict):
         return load(path, overrides)
 
 
-def run_case(args: tuple[Case, str, int, bool, dict]) -> dict:
-    case, controller, seed, contacts, overrides = args
-    sc = scenario(case, controller, seed, overrides)
-    start = time.perf_counter()
-    result = run_inprocess(sc, seed)
-    wall = time.perf_counter() - start
-    s = summary_mod.build(sc, result, "inprocess", seed)
-    out = row(case.name, sc, s, result.history.arrays(), wall)
+EXTEND_MAX_S = 240.0  # s: the longest a run is extended to (--extend)
+
+
+def inconclusive(r: dict) -> bool:
+    """No contact and no fall, and the run ended before the 15 s window opened (NaN there):
+    a team that waits leaves the field later than the case's length assumes, and a robot
+    stalled at such a run's end may still be on its way through."""
+    return not (r["collisions"] or r["falls"]) and math.isnan(r["worst_after_15s_m"])
+
+
+def run_case(args: tuple[Case, str, int, bool, dict, bool]) -> dict:
+    """One case; with ``extend``, a run that ends before its window is run again longer
+    (the same run, further: in process it is deterministic) up to EXTEND_MAX_S."""
+    case, controller, seed, contacts, overrides, extend = args
+    duration = case.duration
+    while True:
+        sc = scenario(case, controller, seed, {"scenario.duration_s": duration, **overrides})
+        start = time.perf_counter()
+        result = run_inprocess(sc, seed)
+        wall = time.perf_counter() - start
+        s = summary_mod.build(sc, result, "inprocess", seed)
+        out = row(case.name, sc, s, result.history.arrays(), wall)
+        out["duration_s"] = sc.duration
+        if not (extend and inconclusive(out) and duration < EXTEND_MAX_S):
+            break
+        last = out["last_obstacle_s"]  # the run's end when a robot still sees one
+        duration = min(EXTEND_MAX_S, max(1.5 * duration, last + AFTER_S + 10.0))
+        print(f"{case.name}: ended before its window; again, {duration:.0f} s long",
+              file=sys.stderr, flush=True)  # fmt: skip
     print(f"{case.name}: {out}", file=sys.stderr, flush=True)
     if contacts:
         for e in result.world_stats.events:
@@ -323,6 +344,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--team", type=int, default=None, metavar="N",
                     help="with --random: every scene with N robots (2-20)")  # fmt: skip
     ap.add_argument("--json", type=Path, default=None, help="write the rows here")
+    ap.add_argument("--no-extend", dest="extend", action="store_false",
+                    help="keep every case's own length: a run that ends before its 15 s "
+                         "window is inconclusive (by default it runs again longer, up to "
+                         f"{EXTEND_MAX_S:.0f} s, unless --set gives scenario.duration_s)")  # fmt: skip
     ap.add_argument("--trace", nargs=3, metavar=("ROBOT", "T0", "T1"), type=float,
                     help="print one robot's reference chain every protocol tick (runs in this "
                          "process)")  # fmt: skip
@@ -348,7 +373,8 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)  # fmt: skip
         return 2
     chosen = [every[n] for n in args.cases] if args.cases else list(every.values())
-    jobs = [(c, args.controller, args.seed, args.contacts, overrides) for c in chosen]
+    extend = args.extend and "scenario.duration_s" not in overrides
+    jobs = [(c, args.controller, args.seed, args.contacts, overrides, extend) for c in chosen]
     if args.trace:
         if argv is not None and compiled.running_compiled():  # called from code
             print(f"--trace wraps RobotAgent.step, which the compiled build does not allow: "
@@ -370,15 +396,15 @@ def main(argv: list[str] | None = None) -> int:
            or not r["worst_after_15s_m"] < 0.5]  # fmt: skip
     print(f"\n{len(rows) - len(bad)}/{len(rows)} pass" + (f"; failing: {', '.join(bad)}"
                                                           if bad else ""))  # fmt: skip
-    # Failing on the window alone, and NaN there: the run ended before the window opened (a
-    # team that waits leaves the field later than the case's length assumes).
-    short = [r["scene"] for r in rows if r["scene"] in bad and not (
-             r["collisions"] or r["stalled_at_end"] or r["falls"])
-             and math.isnan(r["worst_after_15s_m"])]  # fmt: skip
+    longer = [r["scene"] for r in rows if r["duration_s"] > every[r["scene"]].duration]
+    if longer:
+        print(f"  {len(longer)} ran longer than their case's length, to their window "
+              f"({', '.join(longer)}; --no-extend keeps the lengths)")  # fmt: skip
+    short = [r["scene"] for r in rows if r["scene"] in bad and inconclusive(r)]
     if short:
-        print(f"  of them, {len(short)} ended before their 15 s window opened, so "
+        print(f"  of the failing, {len(short)} ended before their 15 s window opened, so "
               f"they are inconclusive ({', '.join(short)}): run them longer, e.g. --set "
-              f"scenario.duration_s=140")  # fmt: skip
+              f"scenario.duration_s=240")  # fmt: skip
     if args.random:
         for family in FAMILIES:
             mine = [r["scene"] for r in rows if f"_{family}_" in r["scene"]]

@@ -19,6 +19,23 @@ def test_pace_is_one_up_to_the_slow_lag_zero_from_the_stop_lag_linear_between():
     assert [pace(lag, p) for lag in (0.0, 4.0, 5.0, 6.0, 8.0, 20.0)] == [1, 1, 0.75, 0.5, 0, 0]
 
 
+def test_the_target_is_never_faster_than_lets_a_robot_at_its_speed_limit_close_the_lag():
+    p = PaceParams(4.0, 20.0, catch_up_s=5.0)
+    # a 1.5 m/s path for robots of 2 m/s: v_path pace <= 2 - lag / 5 s
+    got = [pace(lag, p, 1.5, 2.0) for lag in (0.0, 2.5, 3.0, 5.0, 10.0, 12.0)]
+    assert got == pytest.approx([1.0, 1.0, 1.4 / 1.5, 1.0 / 1.5, 0.0, 0.0])
+    # the paper's 1 m/s path: the cap binds only above 5 m, where the lags' ramp is lower
+    assert [pace(lag, p, 1.0, 2.0) for lag in (3.7, 5.0)] == [1.0, pytest.approx(15 / 16)]
+    # a path faster than the robots: the target slows to what they can drive
+    assert pace(0.0, p, 4.0, 2.0) == pytest.approx(0.5)
+    # off (0), or without a path speed: the lags' ramp alone
+    off = PaceParams(4.0, 20.0, catch_up_s=0.0)
+    assert [pace(lag, off, 1.5, 2.0) for lag in (3.0, 5.0)] == [1.0, pytest.approx(15 / 16)]
+    assert pace(5.0, p) == pytest.approx(15 / 16)
+    with pytest.raises(ValueError, match="catch_up_s"):
+        PaceParams(4.0, 20.0, catch_up_s=-1.0)
+
+
 def test_the_lag_is_measured_along_the_paths_heading_and_never_negative():
     h = math.radians(45.0)
     ahead = (math.cos(h) * 3, math.sin(h) * 3)
@@ -94,17 +111,24 @@ def test_pace_keys_are_read_and_their_mistakes_refused():
         load("paper", {"target.pace_lag_m": [6.0, 2.0]})
     with pytest.raises(ScenarioError, match=r"target.pace"):
         load("paper", {"target.pace": "wait"})
+    assert load("paper").agents[0].pace.catch_up_s == 5.0
+    assert load("paper", {"target.pace_catch_up_s": 0.0}).agents[0].pace.catch_up_s == 0.0
+    with pytest.raises(ScenarioError, match=r"target.pace_catch_up_s"):
+        load("paper", {"target.pace_catch_up_s": -2.0})
+    with pytest.raises(ScenarioError, match=r"target.pace_catch_up_s.*no effect"):
+        load("paper", {"target.pace": "fixed", "target.pace_catch_up_s": 5.0})
 
 
 def field(pace_mode: str):
     """A staggered field (4 columns, discs of 0.89 m, 1.86 m gaps: a robot passes with
     0.33 m to spare each side) across the path of a target at 1.43 m/s, the paper's team
-    and switching: the field holds a robot to a third of the target's speed for 25 s."""
+    and switching: the field holds a robot to a third of the target's speed for 25 s (80 s:
+    the team that waits leaves it at 59 s)."""
     pitch, r = 3.64, 0.89
     dx = pitch * math.sqrt(0.75)
     discs = [{"center": [24.0 + c * dx, (i - 1.5) * pitch + (pitch / 2 if c % 2 else 0.0)],
               "radius_m": r} for c in range(4) for i in range(4 - c % 2)]  # fmt: skip
-    over = {"scenario.duration_s": 72.0, "obstacles": discs, "target.pace": pace_mode,
+    over = {"scenario.duration_s": 80.0, "obstacles": discs, "target.pace": pace_mode,
             "target.heading": 0.0, "target.speed_m_s": 1.43,
             "robots": [{"initial_state": [0, 0, 0, 0, 0, 0], "position": p}
                        for p in ([1.9, 0.7], [1.0, -1.5], [-2.8, 1.0])]}  # fmt: skip
@@ -126,6 +150,9 @@ def test_the_target_waits_for_a_team_a_dense_field_slows_and_it_re_forms_in_time
     assert last_team + 15.0 < t[-1] and last_fixed + 15.0 < t[-1]
     worst_team = np.nanmax(team["errors"][t >= last_team + 15.0])
     assert worst_team < 0.25 * np.nanmax(fixed["errors"][t >= last_fixed + 15.0])
+    # issue 9's check itself (0.15 m; 1.2 m without pace_catch_up_s: the 1.43 m/s target ran
+    # on at full speed with robots 4 m behind, closing at 0.57 m/s)
+    assert worst_team < 0.5
     assert np.nanmax(team["errors"][t >= t[-1] - 2.0]) < 0.5
     assert np.nanmax(fixed["errors"][t >= t[-1] - 2.0]) > 2.0
 

@@ -142,6 +142,21 @@ def test_the_probes_set_reaches_every_case_and_a_wrong_key_is_one_line(capsys):
     assert "protocol.bogus: unknown key" in err and "\n" not in err
 
 
+def test_the_probe_runs_a_case_that_ends_before_its_window_again_longer_unless_told_not_to():
+    import dataclasses
+    import math
+
+    from experiments.probe_safety import cases, inconclusive, run_case
+
+    case = dataclasses.replace({c.name: c for c in cases()}["head_r1"], duration=20.0)
+    short = run_case((case, "lqr", 0, False, {}, False))
+    assert short["duration_s"] == 20.0 and inconclusive(short)  # still in front of the disc
+    longer = run_case((case, "lqr", 0, False, {}, True))
+    assert longer["duration_s"] > longer["last_obstacle_s"] + 15.0
+    assert not inconclusive(longer) and longer["worst_after_15s_m"] < 0.5
+    assert math.isnan(short["worst_after_15s_m"])
+
+
 @pytest.mark.skipif(
     compiled.running_compiled(),
     reason="the trace wraps RobotAgent.step: a compiled class cannot be wrapped",

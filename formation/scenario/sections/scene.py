@@ -19,7 +19,8 @@ from model.trajectory import THEN, GeometryError, Motion
 
 # -- [target], [[obstacles]], [[walls]] ---------------------------------------------------------
 ROUTE_KEYS = ("waypoints", "speeds_m_s", "then", "corner_radius_m")  # a path along waypoints
-TARGET_KEYS = ("start", "speed_m_s", "heading", "informed", "pace", "pace_lag_m", *ROUTE_KEYS)
+TARGET_KEYS = ("start", "speed_m_s", "heading", "informed", "pace", "pace_lag_m",
+               "pace_catch_up_s", *ROUTE_KEYS)  # fmt: skip
 PACES = ("team", "fixed")  # [target] pace: the target waits for a lagging team, or keeps time
 OBSTACLE_KEYS = ("center", "radius_m", "velocity", *ROUTE_KEYS)
 WALL_KEYS = ("start", "end", "thickness_m")
@@ -126,13 +127,15 @@ def _pace(t: Table) -> PaceParams | None:
     mode = t.get("pace", str, "team", one_of(PACES))
     d = PaceParams()
     lags = t.pair("pace_lag_m", (d.lag_slow_m, d.lag_stop_m), non_negative)
+    catch_up = t.number("pace_catch_up_s", d.catch_up_s, non_negative)
     if mode == "fixed":
-        if t.has("pace_lag_m"):
-            raise t.fail("pace_lag_m", 'has no effect with pace = "fixed" (the target keeps time)')
+        for key in ("pace_lag_m", "pace_catch_up_s"):
+            if t.has(key):
+                raise t.fail(key, 'has no effect with pace = "fixed" (the target keeps time)')
         return None
     if not lags[0] < lags[1]:
         raise t.fail("pace_lag_m", f"must be [slow, stop] with slow < stop, got {list(lags)}")
-    return PaceParams(*lags)
+    return PaceParams(*lags, catch_up_s=catch_up)
 
 
 @dataclass(frozen=True)
