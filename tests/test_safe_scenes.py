@@ -196,13 +196,16 @@ def test_a_fast_head_on_approach_from_120_degrees_is_passed(tmp_path):
 @pytest.mark.long
 def test_a_robot_backing_along_an_offset_disc_turns_round_without_touching_it(tmp_path):
     """offset_h120_v1.5: robot 0 backs up along a disc's edge and must turn round to face
-    V; turned the short way at its speed, its backing swings into the disc (a contact at
-    0.24 m/s without the turn plan, docs/safety.md); the turn plan picks the way round."""
+    V; turned the short way at its speed, its backing swung into the disc (a contact at
+    0.24 m/s without the turn plan, docs/safety.md round 4); the turn plan picks the way
+    round. Since rounds 8-9 (the turn window, a turn round rolled out with the whole lag)
+    the run without the plan has no contact either: the key still changes the run."""
     s, r = run_probe(tmp_path, "offset_h120_v1.5")
     assert s["collisions"] == 0 and s["stalled_at_end"] == [] and s["fallen"] == 0
     assert s["min_clearance_m"] > 0.1 and r["worst_after_15s_m"] < 0.5
     s_off, _ = run_probe(tmp_path, "offset_h120_v1.5", **{"protocol.turn_plan": "none"})
-    assert s_off["collisions"] >= 1  # the key is what makes the difference
+    assert s_off["collisions"] == 0
+    assert s_off["min_clearance_m"] != s["min_clearance_m"]  # the key acts
 
 
 TEAM8 = """
