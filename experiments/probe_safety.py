@@ -21,7 +21,9 @@ turned to the heading, the starts with it. Per case: collisions (contact events)
 and robots stalled at the end, falls, the minimum clearance, and the worst robot error
 from 15 s after the last obstacle left every robot's detection range to the end (the
 issue's check: 0 collisions, none stalled, < 0.5 m). The columns are those of
-experiments/scenes.py.
+experiments/scenes.py. A run that ends before its 15 s window opens (a team that waits
+leaves the field later than the case's length assumes) runs again, longer, up to 240 s;
+``--no-extend`` keeps the cases' lengths.
 """
 
 from __future__ import annotations
