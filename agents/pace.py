@@ -150,10 +150,11 @@ class Schedule:
 
     def lagged(self, lag: float, counts: bool = True, path_speed: float = 0.0) -> None:
         """The robot is ``lag`` m behind its slot along the path, whose own speed is
-        ``path_speed``: D grows by the pace it leaves the target until the next protocol tick. It does not (``counts`` False)
-        for a fallen robot, a target that stands, or a robot that does not know of every
-        member of the team (on a distance-limited graph: out of reach, its D would hold
-        back only its own target, and leave it behind for good)."""
+        ``path_speed``: D grows by the pace it leaves the target until the next protocol
+        tick. It does not (``counts`` False) for a fallen robot, a target that stands, or a
+        robot that does not know of every member of the team (on a distance-limited graph:
+        out of reach, its D would hold back only its own target, and leave it behind for
+        good)."""
         if self.params is not None:
             share = pace(lag, self.params, path_speed, self.speed_max) if counts else 1.0
             self._slowed = self.period * (1.0 - share)
