@@ -161,3 +161,18 @@ def test_a_pid_whose_reference_model_cannot_run_is_said_to_run_one_degree_of_fre
     assert w.startswith("the PID's reference model (the LQR loop sampled at "
                         "timing.control_period_s = 20 ms) is unstable")  # fmt: skip
     assert check_warnings(load("paper", {"controller.motion": "pid"})) == []
+
+
+def test_check_warns_about_a_run_that_ends_before_the_team_can_re_form_after_the_obstacles():
+    from formation.scenario.warnings import last_in_reach
+
+    sc = load("head_on")  # a disc of 2.5 m at x = 25 on the path, the target at 1 m/s along x
+    last = last_in_reach(sc)
+    # past the disc by its radius, the detection radius 3.5 m and the formations' spread:
+    # the paper's triangle (1.33, 0), (-0.67, +-3.46) has a slot 3.53 m from its centre
+    assert last == pytest.approx(25.0 + 2.5 + 3.5 + 3.53, abs=0.1)
+    assert check_warnings(sc) == []  # 70 s
+    (w,) = check_warnings(load("head_on", {"scenario.duration_s": 40.0}))
+    assert w.startswith("scenario.duration_s = 40: the target's path has obstacles")
+    assert f"until t = {last:.1f} s" in w and "ends 5.5 s after it" in w
+    assert last_in_reach(load("swarm50")) is None  # open ground

@@ -7,7 +7,10 @@ but probably not what its author meant. Each warning is one line; none refuses t
 * a share delay (and jitter) below one formation period, with no other share fault: shares
   are read once a period, on protocol ticks, so it changes nothing;
 * a sensor delay beyond the brain's sensor timeout (``controller.blind_hold_s``): the brains
-  hold their robots (the firmware balances them) instead of driving them.
+  hold their robots (the firmware balances them) instead of driving them;
+* a run that ends less than 15 s after the target's path leaves the last obstacle or wall
+  behind: the team cannot be seen re-forming after it (issue 9's check), and a team the
+  target waits for leaves later still.
 """
 
 from __future__ import annotations
@@ -27,7 +30,8 @@ if TYPE_CHECKING:
 def scenario_warnings(sc: Scenario) -> list[str]:
     """Every warning below, in a fixed order (formations, starts, faults)."""
     return (formation_warnings(sc) + tilt_warnings(sc) + share_delay_warnings(sc)
-            + tick_delay_warnings(sc) + blind_delay_warnings(sc) + unused_key_warnings(sc))  # fmt: skip
+            + tick_delay_warnings(sc) + blind_delay_warnings(sc) + unused_key_warnings(sc)
+            + duration_warnings(sc))  # fmt: skip
 
 
 # -- formations ------------------------------------------------------------------------------
@@ -221,3 +225,53 @@ def unused_key_warnings(sc: Scenario) -> list[str]:
                    f"= {motion.control_period * 1000:g} ms) is unstable: it runs as a "
                    "one-degree-of-freedom PID, e = X_ref - X (docs/model.md, PID)")  # fmt: skip
     return out
+
+
+# -- the run's length ------------------------------------------------------------------------
+REFORM_WINDOW_S = 15.0  # s: the team is checked back in its slots this long after (issue 9)
+PATH_STEP_S = 0.1  # s between the path's points looked at
+
+
+def last_in_reach(sc: Scenario) -> float | None:
+    """The last time the target's path (on its own schedule: the earliest a team passes)
+    has an obstacle or a wall within reach of the team: the detection radius plus the
+    formations' spread (their slots' farthest from the centre) plus the obstacle's radius,
+    or the wall's half thickness. None without any, or never in reach."""
+    from model.segments import point_segment_distance
+
+    w = sc.world
+    if not len(w.obstacles) and not len(w.walls):
+        return None
+    n = sc.n_agents
+    spread = 0.0
+    for f in sc.agents[0].formations:
+        pts = f.points(n)
+        spread = max(spread, float(np.hypot(*(pts - pts.mean(axis=0)).T).max()))
+    reach = float(max(w.detection_radii)) + spread
+    path = sc.agents[0].target
+    last = None
+    for k in range(int(round(sc.duration / PATH_STEP_S)) + 1):
+        t = k * PATH_STEP_S
+        x, y = path.at(t)[:2]
+        for (cx, cy, r), motion in zip(w.obstacles, w.obstacle_motions):
+            if motion is not None:
+                cx, cy = motion.at(t)[:2]
+            if math.hypot(x - cx, y - cy) <= reach + r:
+                last = t
+        for (x1, y1, x2, y2), thick in zip(w.walls, w.wall_thickness):
+            if point_segment_distance(x, y, x1, y1, x2, y2) <= reach + 0.5 * thick:
+                last = t
+    return last
+
+
+def duration_warnings(sc: Scenario) -> list[str]:
+    """A run too short to see the team re-form after the last obstacle: it ends less than
+    ``REFORM_WINDOW_S`` after :func:`last_in_reach`."""
+    last = last_in_reach(sc)
+    if last is None or sc.duration >= last + REFORM_WINDOW_S:
+        return []
+    return [f"scenario.duration_s = {sc.duration:g}: the target's path has obstacles or walls "
+            f"within the team's reach until t = {last:.1f} s, so the run ends "
+            f"{max(sc.duration - last, 0.0):.1f} s after it, less than the "
+            f"{REFORM_WINDOW_S:g} s in which the team should re-form; a team the target waits "
+            f"for leaves later still"]  # fmt: skip
