@@ -175,6 +175,9 @@ def test_killing_the_launcher_leaves_no_process_of_the_run(tmp_path):
         [sys.executable, "-m", "formation.cli", "run", "paper", "--duration", "120",
          "--run-id", marker, "--out", str(tmp_path / "run"), "--no-record"],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+        # the launcher's temporary folder, which a killed launcher cannot remove, in the
+        # test's own (it left an empty /tmp/formation-* behind at every test run)
+        env={**os.environ, "TMPDIR": str(tmp_path)},
     )  # fmt: skip
     try:
         _wait(lambda: len(_processes_of(f"--run-id {marker}")) >= 5, 120, "the run's processes")
