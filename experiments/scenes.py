@@ -29,10 +29,13 @@ sys.path.insert(0, str(ROOT))
 from formation import summary as summary_mod  # noqa: E402
 from formation.inprocess import run_inprocess  # noqa: E402
 from formation.scenario import load  # noqa: E402
+from formation.scenario.warnings import REFORM_WINDOW_S  # noqa: E402
 
 SCENES = ("head_on", "dense_field", "corridor", "crossing", "waypoints", "eight")
 SETTLED_M = 0.5  # m from the slot: re-formed
-AFTER_S = 15.0  # s after the last obstacle: every robot within SETTLED_M (issue 9)
+# s after the last obstacle: every robot within SETTLED_M (issue 9); `formation check` warns
+# about a run shorter than the path's last obstacle plus this
+AFTER_S = REFORM_WINDOW_S
 
 
 def last_detection(sc, h: dict) -> float:
