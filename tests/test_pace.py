@@ -119,7 +119,7 @@ def test_pace_keys_are_read_and_their_mistakes_refused():
         load("paper", {"target.pace": "fixed", "target.pace_catch_up_s": 5.0})
 
 
-def field(pace_mode: str):
+def field(pace_mode: str, **more):
     """A staggered field (4 columns, discs of 0.89 m, 1.86 m gaps: a robot passes with
     0.33 m to spare each side) across the path of a target at 1.43 m/s, the paper's team
     and switching: the field holds a robot to a third of the target's speed for 25 s (80 s:
@@ -132,7 +132,7 @@ def field(pace_mode: str):
             "target.heading": 0.0, "target.speed_m_s": 1.43,
             "robots": [{"initial_state": [0, 0, 0, 0, 0, 0], "position": p}
                        for p in ([1.9, 0.7], [1.0, -1.5], [-2.8, 1.0])]}  # fmt: skip
-    result = run_inprocess(load("paper", over), 0)
+    result = run_inprocess(load("paper", {**over, **more}), 0)
     back = [s.t for s in result.switches[0] if s.to_formation == 0]  # to the triangle
     return result.history.arrays(), back[-1] - 3.0  # the last detection: 3 s before
 
@@ -153,6 +153,9 @@ def test_the_target_waits_for_a_team_a_dense_field_slows_and_it_re_forms_in_time
     # issue 9's check itself (0.15 m; 1.2 m without pace_catch_up_s: the 1.43 m/s target ran
     # on at full speed with robots 4 m behind, closing at 0.57 m/s)
     assert worst_team < 0.5
+    uncapped, last_uncapped = field("team", **{"target.pace_catch_up_s": 0.0})
+    assert last_uncapped + 15.0 < uncapped["t"][-1]
+    assert np.nanmax(uncapped["errors"][uncapped["t"] >= last_uncapped + 15.0]) > 0.5
     assert np.nanmax(team["errors"][t >= t[-1] - 2.0]) < 0.5
     assert np.nanmax(fixed["errors"][t >= t[-1] - 2.0]) > 2.0
 
