@@ -564,7 +564,7 @@ class RobotAgent:
                 # not held (brake first, if that is safe)
                 self.psi_ref = heading_reference(vx, vy, ref[PSI], self.psi_ref, 1e-3)
             psi_ref = self.psi_ref  # the speeds safe along psi and the headings it turns through:
-            v_cmd = clip_along(rows, v_along, psi, psi_ref, lo, hi)
+            v_cmd = clip_along(rows, v_along, psi, psi_ref, lo, hi, safe.n_hard)
             # In the open (p_window_reform below), and the speed clip did not change it.
             free = self._in_open and v_cmd == v_along
         target, turn = psi_ref, self._turn
@@ -575,7 +575,7 @@ class RobotAgent:
                 target += self._turn_way * 2 * math.pi  # the long way round
             elif planned and turn == "brake" and abs(X[P_DOT]) > BRAKE_SPEED:
                 target = ref[PSI]  # straight on until it has braked
-                v_cmd = clip_along(rows, 0.0, psi, psi, lo, hi) if rows else 0.0
+                v_cmd = clip_along(rows, 0.0, psi, psi, lo, hi, safe.n_hard) if rows else 0.0
                 free = False
         # First-order reference filter: psi_ref and its rate. The rate feeds the
         # K[1, 5] psi_dot_ref term, whose zero cancels the slow yaw pole (-0.31).

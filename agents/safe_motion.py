@@ -116,6 +116,7 @@ class SafeMotion:
             else None
         )
         self.rows: list[tuple[float, float, float]] = []  # barrier rows for the control ticks
+        self.n_hard = 0  # the first n_hard rows are hard (SafetyResult.binding_rows)
         self.objs: list[Obj] = []  # what the last plan saw (choose_turn rolls out against it)
         self.result: SafetyResult | None = None
         self.boxed = False  # pressed between robots at the last plan (NeighbourShare.boxed)
@@ -183,7 +184,7 @@ class SafeMotion:
         if self.filter is not None:
             self.result = self.filter.filter(position, velocity, V, objs, heading)
             V = self.result.V
-            self.rows = self.result.binding_rows(self.v_max)
+            self.rows, self.n_hard = self.result.binding_rows(self.v_max)
             self.boxed = squeezed(self.result, objs, position, self.r_self, self.safety_params)
         self.objs = objs
         return V
@@ -259,7 +260,7 @@ class SafeMotion:
         if not rows:
             return v
         lo, hi = _interval(rows, math.cos(psi), math.sin(psi))
-        return clip_along(rows, v, psi, psi_to, lo, hi)
+        return clip_along(rows, v, psi, psi_to, lo, hi, self.n_hard)
 
     def choose_turn(
         self,
@@ -353,22 +354,29 @@ def squeezed(
     result: SafetyResult, objs: list[Obj], position: tuple[float, float], r_self: float,
     params: SafetyParams,
 ) -> bool:  # fmt: skip
-    """Boxed in by robots (NeighbourShare.boxed): the filter had to relax the robot barriers
-    ("robot_slack"), and of the robots whose barriers it violates one is within twice the
-    robot margin (surface to surface) and another pushes it towards that one (opposite
-    sides): pressed against the first, it cannot get out of the way of the second.
-    (Barriers violated by stopping distances alone, robots metres apart on every side, are
-    an approach, not a jam.)"""
+    """Boxed in (NeighbourShare.boxed): the filter had to relax the robot barriers
+    ("robot_slack"), a robot whose barrier it violates pushes it, and on the opposite side
+    another such robot, or a hard barrier it holds to (an obstacle, a wall, a robot taken
+    whole), stops it; one of the two is within twice the robot margin (surface to surface).
+    Pressed against the one, it cannot get out of the way of the other, so it cannot take
+    its half of that barrier. (Barriers violated by stopping distances alone, robots metres
+    apart on every side, are an approach, not a jam.)"""
     if result.mode != "robot_slack":
         return False
     Vx, Vy = result.V
     px, py = position
     near = 2.0 * params.robot_margin + r_self
-    pushed = [(ax, ay, math.hypot(px - o[0], py - o[1]) - o[2] < near)
-              for (ax, ay), bk, o in zip(result.A, result.b, objs)
-              if o[5] == ROBOT and ax * Vx + ay * Vy > bk + 1e-6]  # fmt: skip
+    shared = result.shared or [False] * len(result.b)
+    pushed, held = [], []
+    for (ax, ay), bk, o, sh in zip(result.A, result.b, objs, shared):
+        push = ax * Vx + ay * Vy - bk
+        if sh and push > 1e-6:
+            pushed.append((ax, ay, math.hypot(px - o[0], py - o[1]) - o[2] < near))
+        elif not sh and push > -1e-6:  # a hard barrier the command holds to
+            held.append((ax, ay, math.hypot(px - o[0], py - o[1]) - o[2] < near))
     return any((a[2] or b[2]) and a[0] * b[0] + a[1] * b[1] < 0.0
-               for a, b in itertools.combinations(pushed, 2))  # fmt: skip
+               for a, b in itertools.chain(itertools.combinations(pushed, 2),
+                                           itertools.product(pushed, held)))  # fmt: skip
 
 
 def _interval(rows: list[tuple[float, float, float]], c: float, s: float) -> tuple[float, float]:
@@ -391,13 +399,14 @@ def _interval(rows: list[tuple[float, float, float]], c: float, s: float) -> tup
 
 def clip_along(
     rows: list[tuple[float, float, float]], v: float, psi: float, psi_to: float, lo: float,
-    hi: float,
+    hi: float, n_hard: int,
 ) -> float:  # fmt: skip
     """:meth:`SafeMotion.clip_speed` given ``(lo, hi) = _interval(rows, cos psi, sin psi)``
     (the agent's control tick has that interval already: :meth:`SafeMotion.hold_heading`'s,
-    from the cos and sin of the heading it computed). ``rows`` is not empty."""
-    if lo > hi:  # no safe speed along this heading: the least violating one
-        lo, hi = speed_interval([r[:2] for r in rows], [r[2] for r in rows], psi)
+    from the cos and sin of the heading it computed). ``rows`` is not empty; its first
+    ``n_hard`` are the hard ones."""
+    if lo > hi:  # no safe speed along this heading: the least violating one, hard rows first
+        lo, hi = speed_interval([r[:2] for r in rows], [r[2] for r in rows], psi, n_hard)
         return min(max(v, lo), hi)
     if abs(psi_to - psi) > 1e-3:
         # half-way, then psi_to; max/min written out (the same choice on ties and NaN)

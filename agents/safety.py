@@ -194,6 +194,9 @@ class SafetyResult:
     min_barrier: float = math.inf  # smallest h_k (m)
     A: Rows = field(default_factory=list)  # barrier rows: A V <= b
     b: list[float] = field(default_factory=list)
+    # Per row: a barrier with a robot that takes its share (the QP relaxes these first);
+    # the others (obstacles, walls, robots this one takes whole) are hard. Empty: all hard.
+    shared: list[bool] = field(default_factory=list)
 
     def speed_interval(self, heading: float) -> tuple[float, float]:
         """The speeds s along ``heading`` for which s (cos, sin)(heading) meets every barrier.
@@ -201,21 +204,41 @@ class SafetyResult:
         A two-wheeled robot moves along its heading, not along V: while it turns towards
         V, the agent clips its speed reference into this interval (docs/safety.md).
         (lo, hi) with lo <= 0 <= hi when standing still is safe; if the barriers leave
-        no such speed, the one that violates them least, as (s, s).
+        no such speed, the one that violates them least, the hard rows first, as (s, s).
         """
-        return speed_interval(self.A, self.b, heading)
+        shared = self.shared or [False] * len(self.b)
+        order = sorted(range(len(self.b)), key=shared.__getitem__)  # hard rows first
+        return speed_interval([self.A[k] for k in order], [self.b[k] for k in order], heading,
+                              len(order) - sum(shared))  # fmt: skip
 
-    def binding_rows(self, v_max: float) -> list[tuple[float, float, float]]:
+    def binding_rows(self, v_max: float) -> tuple[list[tuple[float, float, float]], int]:
         """The rows (ax, ay, b) that can bind a speed |s| <= v_max along some heading
-        (|a| = 1, so a row with b >= v_max never does): what the agent clips against at
-        every control tick."""
-        return [(ax, ay, bk) for (ax, ay), bk in zip(self.A, self.b) if bk < v_max]
+        (|a| = 1, so a row with b >= v_max never does), hard rows first, and how many of
+        them are hard: what the agent clips against at every control tick."""
+        shared = self.shared or [False] * len(self.b)
+        hard = [(ax, ay, bk) for (ax, ay), bk, sh in zip(self.A, self.b, shared)
+                if bk < v_max and not sh]  # fmt: skip
+        soft = [(ax, ay, bk) for (ax, ay), bk, sh in zip(self.A, self.b, shared)
+                if bk < v_max and sh]  # fmt: skip
+        return hard + soft, len(hard)
 
 
-def speed_interval(A, b, heading: float) -> tuple[float, float]:
-    """See :meth:`SafetyResult.speed_interval`. Plain floats: it runs every control tick."""
+def speed_interval(A, b, heading: float, n_hard: int | None = None) -> tuple[float, float]:
+    """See :meth:`SafetyResult.speed_interval`; the first ``n_hard`` rows are the hard ones
+    (None: all). Plain floats: it runs every control tick."""
     c, s = math.cos(heading), math.sin(heading)
     rows = list(zip(_as_rows(A), _as_list(b)))
+    lo, hi, violated = _bounds(rows, c, s)
+    if violated or lo > hi:
+        return _least_violating(rows, c, s, lo, hi, len(rows) if n_hard is None else n_hard)
+    return lo, hi
+
+
+def _bounds(
+    rows: list[tuple[tuple[float, float], float]], c: float, s: float
+) -> tuple[float, float, bool]:
+    """(lo, hi, violated): the speeds along (c, s) that meet every row; violated if a row
+    across the heading is broken whatever the speed."""
     lo, hi, violated = -math.inf, math.inf, False
     for (ax, ay), bk in rows:
         a = ax * c + ay * s
@@ -225,16 +248,34 @@ def speed_interval(A, b, heading: float) -> tuple[float, float]:
             lo = max(lo, bk / a)
         elif bk < 0:
             violated = True
-    if violated or lo > hi:
-        # No safe speed along this heading: the one that violates the rows least.
-        cands = [0.0] + [v for v in (lo, hi, 0.5 * (lo + hi)) if math.isfinite(v)]
+    return lo, hi, violated
 
-        def worst(v: float) -> float:
-            return max((ax * c + ay * s) * v - bk for (ax, ay), bk in rows)
 
-        v = min(cands, key=worst)
-        return v, v
-    return lo, hi
+def _least_violating(
+    rows: list[tuple[tuple[float, float], float]], c: float, s: float, lo: float, hi: float,
+    n_hard: int,
+) -> tuple[float, float]:  # fmt: skip
+    """No speed along (c, s) meets every row: the one that violates them least, as (v, v).
+
+    The hard rows (obstacles, walls, robots taken whole: the first ``n_hard``) come first, as
+    in the QP's "robot_slack" mode: where some speed meets them all, the choice stays among
+    those speeds, and only the rows of robots that take their share are violated (those
+    robots back away too). A jammed robot that traded a disc's row for a robot's drove into
+    the disc: traced, docs/safety.md round 15."""
+    if n_hard < len(rows):
+        lo_h, hi_h, violated_h = _bounds(rows[:n_hard], c, s)
+        if violated_h or lo_h > hi_h:  # the hard rows alone leave no speed: those first
+            return _least_violating(rows[:n_hard], c, s, lo_h, hi_h, n_hard)
+    else:
+        lo_h, hi_h = -math.inf, math.inf
+    cands = [0.0] + [v for v in (lo, hi, 0.5 * (lo + hi), lo_h, hi_h) if math.isfinite(v)]
+    cands = [min(max(v, lo_h), hi_h) for v in cands]
+
+    def worst(v: float) -> float:
+        return max((ax * c + ay * s) * v - bk for (ax, ay), bk in rows)
+
+    v = min(cands, key=worst)
+    return v, v
 
 
 def clip_speed(rows: list[tuple[float, float, float]], heading: float, v: float) -> float:
@@ -410,6 +451,7 @@ class SafetyFilter:
         v_self = _pair(v_self)
         v_ahead = self.committed_velocity(v_self, heading)
         A, b, h = barrier_floats(_pair(p), v_self, self.r_self, objs, pp, v_ahead)
+        shared = [o[7] < 1.0 for o in objs]
         min_h = min(h, default=math.inf)
         nominal = math.hypot(Vx, Vy) <= pp.v_max
         if nominal:
@@ -418,13 +460,13 @@ class SafetyFilter:
                     nominal = False
                     break
         if nominal:
-            return SafetyResult((Vx, Vy), False, "nominal", [], min_h, A, b)
+            return SafetyResult((Vx, Vy), False, "nominal", [], min_h, A, b, shared)
         A_np, b_np = np.array(A, dtype=float).reshape(-1, 2), np.array(b, dtype=float)
-        is_robot = np.array([o[7] < 1.0 for o in objs], dtype=bool)
+        is_robot = np.array(shared, dtype=bool)
         V, mode = self._solve(np.array([Vx, Vy]), A_np, b_np, is_robot)
         tight = A_np @ V >= b_np - 1e-6
         active = [(int(objs[i][5]), int(objs[i][6])) for i in np.flatnonzero(tight)]
-        return SafetyResult((float(V[0]), float(V[1])), True, mode, active, min_h, A, b)
+        return SafetyResult((float(V[0]), float(V[1])), True, mode, active, min_h, A, b, shared)
 
     # -- the QP, with graceful degradation ---------------------------------------------------
     def _solve(

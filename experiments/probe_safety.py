@@ -245,12 +245,15 @@ def toml(case: Case, controller: str, seed: int) -> str:
 
 
 @contextmanager
-def traced(robot: int, t0: float, t1: float, out=sys.stderr):
+def traced(robot: int, t0: float, t1: float, out=sys.stderr, rows: bool = False):
     """Print robot ``robot``'s reference chain at every protocol tick from ``t0`` to ``t1`` s:
     position, heading, the filtered and the wanted heading reference, p_dot, the speed
     reference, p_ref - p, the command V, the filter's mode and smallest barrier, the
     navigator's mode, and the speed interval of the barrier rows along the heading (the
-    round-4 traces of docs/safety.md). Wraps RobotAgent.step while the block runs."""
+    round-4 traces of docs/safety.md). With ``rows``, also every barrier row of the filter
+    along the heading: its object (O obstacle, R robot, F fallen, I inert, W wall; id),
+    hard (h) or shared (s), a . heading, b and the bound b / a it sets on the speed (the
+    round-15 traces). Wraps RobotAgent.step while the block runs."""
     from agents.agent import RobotAgent
     from agents.safety import speed_interval
     from model.robot import P_DOT, PSI, P
@@ -263,8 +266,8 @@ def traced(robot: int, t0: float, t1: float, out=sys.stderr):
                 and tick % self.cfg.formation_every == 0):  # fmt: skip
             X, ref, safe = reading.state[2:], self.X_ref, self.safe
             rows = safe.rows
-            lo, hi = (speed_interval([r[:2] for r in rows], [r[2] for r in rows], X[PSI])
-                      if rows else (-math.inf, math.inf))  # fmt: skip
+            lo, hi = (speed_interval([r[:2] for r in rows], [r[2] for r in rows], X[PSI],
+                                     safe.n_hard) if rows else (-math.inf, math.inf))  # fmt: skip
             res, nav = safe.result, safe.nav_result
             print(f"t={t:7.3f} p=({reading.state[0]:6.2f},{reading.state[1]:6.2f}) "
                   f"psi={math.degrees(X[PSI]):7.1f} ref={math.degrees(ref[PSI]):7.1f} "
@@ -274,8 +277,11 @@ def traced(robot: int, t0: float, t1: float, out=sys.stderr):
                   f"{res.mode if res else '-'} h={res.min_barrier if res else math.inf:.3f} "
                   f"{nav.mode if nav else '-'} rows={len(rows)} along psi [{lo:.2f}, {hi:.2f}]",
                   file=out)  # fmt: skip
+            if show_rows and res is not None:
+                print("   " + _rows_along(res, safe.objs, X[PSI]), file=out)
         return result
 
+    show_rows = rows
     RobotAgent.step = traced_step
     try:
         yield
@@ -329,6 +335,27 @@ def run_case(args: tuple[Case, str, int, bool, dict, bool]) -> dict:
     return out
 
 
+def _rows_along(result, objs, heading: float) -> str:
+    """The filter's rows along ``heading``, one item each (see :func:`traced`)."""
+    c, s = math.cos(heading), math.sin(heading)
+    shared = result.shared or [False] * len(result.b)
+    letters, items = _kind_letters(), []
+    for (ax, ay), bk, o, sh in zip(result.A, result.b, objs, shared):
+        a = ax * c + ay * s
+        bound = f"{bk / a:+.2f}" if abs(a) > 1e-9 else "any" if bk >= 0 else "none"
+        items.append(f"{letters.get(int(o[5]), '?')}{int(o[6])}{'s' if sh else 'h'}"
+                     f" a={a:+.2f} b={bk:+.2f} {'<=' if a > 0 else '>='} {bound}")  # fmt: skip
+    return "; ".join(items)
+
+
+def _kind_letters() -> dict[int, str]:
+    from agents.safe_motion import INERT_ROBOT
+    from agents.safety import FALLEN_ROBOT, OBSTACLE, ROBOT
+    from model.geometry import WALL
+
+    return {OBSTACLE: "O", ROBOT: "R", FALLEN_ROBOT: "F", INERT_ROBOT: "I", WALL: "W"}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("cases", nargs="*", help="case names (default: all)")
@@ -353,6 +380,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--trace", nargs=3, metavar=("ROBOT", "T0", "T1"), type=float,
                     help="print one robot's reference chain every protocol tick (runs in this "
                          "process)")  # fmt: skip
+    ap.add_argument("--trace-rows", action="store_true",
+                    help="with --trace: also each barrier row along the heading (object, "
+                         "hard or shared, a, b, bound)")  # fmt: skip
     args = ap.parse_args(argv)
     if args.team is not None and not (args.random and 2 <= args.team <= 20):
         print("--team: needs --random, and 2-20 robots", file=sys.stderr)
@@ -384,7 +414,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         compiled.run_sources_instead("--trace wraps RobotAgent.step")  # this command, again
         robot, t0, t1 = args.trace
-        with traced(int(robot), t0, t1):
+        with traced(int(robot), t0, t1, rows=args.trace_rows):
             rows = [run_case(j) for j in jobs]
     elif args.jobs > 1:
         from multiprocessing import Pool

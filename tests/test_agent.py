@@ -372,6 +372,25 @@ def test_a_robot_pressed_between_two_others_says_it_is_boxed_in():
     assert pressed(1.5, 1.5) == ("robot_slack", False)
 
 
+def test_a_robot_pressed_against_a_disc_by_another_says_it_is_boxed_in():
+    # Pressed against a disc it must not touch, it cannot take its half of the barrier with
+    # the robot behind it (docs/safety.md round 15): its neighbours must take it whole.
+    def pressed(gap, speed):  # robot 1 closing from +x, a disc's surface `gap` m behind
+        a = agent()
+        step(a, 0)
+        r = a.cfg.robot_radius
+        a.receive(NeighbourShare(1, 0.005, 1, (1.0 + gap + 0.005 * speed, 0.0),
+                                 (-speed, 0.0), False, 0, False))  # fmt: skip
+        disc = [(Detected.OBSTACLE, 7, -(r + gap + 0.5), 0.0, 0.5)]
+        _, share = a.step(10, 0.05, reading(10, 0.05, detections=disc), ALL)
+        assert share.boxed == a.safe.boxed
+        return a.safe.result.mode, a.safe.boxed
+
+    assert pressed(0.1, 1.0) == ("robot_slack", True)
+    # Both 0.5 m off (surfaces), closing fast: no command keeps both, but nothing presses yet.
+    assert pressed(0.5, 1.5) == ("robot_slack", False)
+
+
 def test_the_formation_turns_with_a_path_of_waypoints():
     from dataclasses import replace
 

@@ -14,11 +14,11 @@ from agents.safe_motion import _interval, clip_along
 from agents.safety import speed_interval
 
 
-def _clip_reference(rows, v, psi, psi_to):
+def _clip_reference(rows, v, psi, psi_to, n_hard):
     """SafeMotion.clip_speed as it was (max/min of the intervals)."""
     lo, hi = _interval(rows, math.cos(psi), math.sin(psi))
     if lo > hi:
-        lo, hi = speed_interval([r[:2] for r in rows], [r[2] for r in rows], psi)
+        lo, hi = speed_interval([r[:2] for r in rows], [r[2] for r in rows], psi, n_hard)
         return min(max(v, lo), hi)
     if abs(psi_to - psi) > 1e-3:
         for h in (0.5 * (psi + psi_to), psi_to):
@@ -38,9 +38,10 @@ def test_clip_along_equals_clip_speed():
         psi = rng.uniform(-4, 4)
         psi_to = psi + rng.choice((0.0, 1e-4, rng.uniform(-3.5, 3.5)))
         v = rng.choice((rng.uniform(-2, 2), 0.0))
+        n_hard = rng.randint(0, len(rows))
         lo, hi = _interval(rows, math.cos(psi), math.sin(psi))
-        got = clip_along(rows, v, psi, psi_to, lo, hi)
-        want = _clip_reference(rows, v, psi, psi_to)
+        got = clip_along(rows, v, psi, psi_to, lo, hi, n_hard)
+        want = _clip_reference(rows, v, psi, psi_to, n_hard)
         assert got == want or (math.isnan(got) and math.isnan(want))
         assert math.copysign(1.0, got) == math.copysign(1.0, want)
 

@@ -63,10 +63,11 @@ def test_a_team_of_eight_for_a_minute_reports_as_processes():
 
 def test_a_robot_boxed_in_a_dense_field_follows_a_route_as_processes_too(tmp_path):
     """experiments/probe_safety.py's r2_02_dense_n8 (8 robots, a staggered field of narrow
-    gaps): robot 2, boxed in a pocket, follows a grid route from t = 43 s (agents/route.py,
+    gaps): a robot boxed in a pocket follows a grid route from t = 54.4 s (agents/route.py,
     scipy imported in the agent process when first needed), and lock-step processes give
     the in-process run bit for bit. (The case was five_dense_h200_v1.5 until rounds 12-14 of
-    docs/safety.md changed how that team meets its field: nobody is boxed there now.)"""
+    docs/safety.md changed how that team meets its field: nobody is boxed there now; the
+    route started at 43 s until round 15.)"""
     from bus.messages import Telemetry
     from experiments.probe_safety import random_cases, toml
     from formation import telemetry as tm
@@ -75,7 +76,7 @@ def test_a_robot_boxed_in_a_dense_field_follows_a_route_as_processes_too(tmp_pat
     assert case.name == "r2_02_dense_n8"
     path = tmp_path / "dense.toml"
     path.write_text(toml(case, "lqr", 0))
-    sc = load(path, {"scenario.duration_s": 45.0})
+    sc = load(path, {"scenario.duration_s": 56.0})
     rows: list[Telemetry] = []
     ref = run_inprocess(sc, 0, telemetry=rows.append)
     col = tm.PROTOCOL_COLUMNS.index("navigation")
@@ -89,11 +90,12 @@ def test_a_robot_boxed_in_a_dense_field_follows_a_route_as_processes_too(tmp_pat
 
 def test_two_robots_stopped_face_to_face_in_a_gap_one_gives_way(tmp_path):
     """experiments/probe_safety.py's r2_02_dense_n8 (8 robots, a staggered field of narrow
-    gaps, LQR): robots meet face to face in the field at t = 33 s, each pushing into the
-    other. Without the give-way rule (``standoff = "none"``) robots 1, 2 and 4 stand there
-    from 45 s on; with it robots 4 and 2 give way at 33.3 s and all three are moving on
-    at 45-60 s. (The case was r2_23_dense_n8, robots 0 and 1, until rounds 12-14 of
-    docs/safety.md changed how that team meets its field.)"""
+    gaps, LQR) with the target keeping the path's time (``pace = "fixed"``): robots meet
+    face to face in the field at t = 34 s, each pushing into the other. Without the give-way
+    rule (``standoff = "none"``) robots 1, 2, 3 and 7 stand there from 45 s to the end; with
+    it they give way at 34-37 s and all four are moving on at 45-60 s. (With the target
+    waiting for the team, the default since round 12, this team no longer meets face to face
+    since round 15 of docs/safety.md; the case was r2_23_dense_n8 until rounds 12-14.)"""
     import numpy as np
 
     from experiments.probe_safety import random_cases, toml
@@ -103,16 +105,18 @@ def test_two_robots_stopped_face_to_face_in_a_gap_one_gives_way(tmp_path):
     path = tmp_path / "gap.toml"
     path.write_text(toml(case, "lqr", 0))
     speeds = {}
+    pair = [1, 2, 3, 7]
     for standoff in ("none", "give_way"):
-        sc = load(path, {"scenario.duration_s": 60.0, "protocol.standoff": standoff})
+        sc = load(path, {"scenario.duration_s": 60.0, "protocol.standoff": standoff,
+                         "target.pace": "fixed"})  # fmt: skip
         result = run_inprocess(sc, 0)
         h = result.history.arrays()
         late = h["t"] >= 45.0
         travelled = np.linalg.norm(h["positions"][late][-1] - h["positions"][late][0], axis=-1)
-        speeds[standoff] = travelled[[1, 2, 4]] / (h["t"][-1] - 45.0)
+        speeds[standoff] = travelled[pair] / (h["t"][-1] - 45.0)
         summary = summary_mod.build(sc, result, "inprocess", 0)
         assert summary["collisions"] == 0
         gave = {e["robot"] for e in summary["safety_filter"]["gave_way"]}
-        assert gave == (set() if standoff == "none" else {2, 4})
+        assert gave == (set() if standoff == "none" else set(pair))
     assert (speeds["none"] < 0.05).all(), speeds
     assert (speeds["give_way"] > 0.3).all(), speeds

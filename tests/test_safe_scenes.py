@@ -176,6 +176,24 @@ def test_the_probes_trace_prints_one_robots_chain_and_unwraps_the_agent(tmp_path
     assert RobotAgent.step is step
 
 
+def test_the_traces_rows_name_each_barriers_object_and_whether_it_is_hard():
+    import numpy as np
+
+    from agents.safety import OBSTACLE, ROBOT, SafetyFilter
+    from experiments.probe_safety import _rows_along
+
+    # A disc behind, a robot closing ahead that takes its share: (x, y, r, vx, vy, kind, id, s)
+    objs = [
+        (-1.15, 0.0, 0.5, 0.0, 0.0, OBSTACLE, 4, 1.0),
+        (1.3, 0.0, 0.5, -1.5, 0.0, ROBOT, 2, 0.5),
+    ]
+    res = SafetyFilter(0.5).filter(np.zeros(2), np.zeros(2), np.array([0.5, 0.0]), objs)
+    disc, robot = _rows_along(res, objs, 0.0).split("; ")
+    assert disc.startswith("O4h a=-1.00") and ">= -0.05" in disc  # may back 0.05 m/s at most
+    assert robot.startswith("R2s a=+1.00") and "<= -0.90" in robot
+    assert _rows_along(res, objs, math.pi / 2).split("; ")[0].endswith("any")  # across: free
+
+
 @pytest.mark.long
 def test_a_jittered_field_with_gaps_of_1_5_m_is_passed_and_the_team_re_forms(tmp_path):
     """Five staggered columns of 0.6 m discs, gaps 1.4-1.6 m (1.2 m needed): through it."""

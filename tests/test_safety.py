@@ -163,6 +163,35 @@ def test_speed_interval_along_the_heading():
     assert lo == hi == pytest.approx(0.0)
 
 
+def test_without_a_safe_speed_along_the_heading_the_hard_rows_come_first():
+    # The jam of r6_11_dense_n8 (docs/safety.md round 15), along heading 0: a disc behind
+    # (hard) asks v >= 0.03, a robot in front that takes its share (soft) v <= -0.55.
+    A, b = [(-1.0, 0.0), (0.91, 0.41)], [-0.03, -0.5]
+    v_all, _ = speed_interval(A, b, 0.0)  # every row alike: the least violation of both...
+    assert v_all < -0.2  # ...backs into the disc
+    assert speed_interval(A, b, 0.0, n_hard=1) == pytest.approx((0.03, 0.03))
+    assert speed_interval(A, b, 0.0, n_hard=2) == (v_all, v_all)  # all hard: as before
+    # The hard rows contradict each other: the least violation of them, the soft row aside.
+    A2, b2 = [(1.0, 0.0), (-1.0, 0.0), (1.0, 0.0)], [-0.2, -0.2, -1.5]
+    assert speed_interval(A2, b2, 0.0, n_hard=2) == pytest.approx((0.0, 0.0))
+
+
+def test_a_robot_pressed_against_a_disc_by_another_keeps_the_discs_barrier():
+    f = SafetyFilter(R)
+    crowd = objects([[-1.15, 0.0], [1.3, 0.0]], [0.5, 0.5], [OBSTACLE, ROBOT], [[0, 0], [-1.5, 0]])
+    res = f.filter(np.zeros(2), np.zeros(2), np.array([0.5, 0.0]), crowd)
+    assert res.mode == "robot_slack" and res.shared == [False, True]
+    rows, n_hard = res.binding_rows(f.params.v_max)
+    assert n_hard == 1 and rows[0][:2] == pytest.approx(res.A[0])  # the disc's row first
+    for heading in (0.0, 0.5, 1.2, -2.0):
+        lo, hi = res.speed_interval(heading)
+        along = np.array([math.cos(heading), math.sin(heading)])
+        assert lo == hi and np.dot(res.A[0], lo * along) <= res.b[0] + 1e-9  # the disc's kept
+        # Every row alike, the robot would back into the disc:
+        v_all, _ = speed_interval(res.A, res.b, heading)
+        assert np.dot(res.A[0], v_all * along) > res.b[0] + 0.1
+
+
 def test_stopping_distance_bounds_the_balancing_robot():
     """The paper's robot told to stop from s m/s travels no more than D(s) (docs/safety.md)."""
     A, B = linear_model()
