@@ -8,6 +8,8 @@
     .venv/bin/python experiments/probe_safety.py --set protocol.passage=trail \
         --set switching.avoid=smallest     # ordered passage (it follows the line)
     .venv/bin/python experiments/probe_safety.py --trace 1 45.4 46.3 dense_gap15_j  # robot 1
+    .venv/bin/python experiments/probe_safety.py --random 30 --random-seed 6 \
+        --trace 0 40.0 41.25 --trace-rows r6_11_dense_n8   # and each barrier row
     .venv/bin/python experiments/probe_safety.py --jobs 2 --random 30 --random-seed 2 \
         --json rows.json      # 30 scenes drawn at random instead (random_cases)
     .venv/bin/python experiments/probe_safety.py --jobs 2 --random 30 --team 4   # 4 robots each
