@@ -366,14 +366,17 @@ def squeezed(
     Vx, Vy = result.V
     px, py = position
     near = 2.0 * params.robot_margin + r_self
-    shared = result.shared or [False] * len(result.b)
-    pushed, held = [], []
-    for (ax, ay), bk, o, sh in zip(result.A, result.b, objs, shared):
+    pushed: list[tuple[float, float, bool]] = []  # shared robot rows the command violates
+    held: list[tuple[float, float, bool]] = []  # hard rows the command holds to (tight)
+    for (ax, ay), bk, o, sh in zip(result.A, result.b, objs, result.row_shared()):
         push = ax * Vx + ay * Vy - bk
         if sh and push > 1e-6:
-            pushed.append((ax, ay, math.hypot(px - o[0], py - o[1]) - o[2] < near))
-        elif not sh and push > -1e-6:  # a hard barrier the command holds to
-            held.append((ax, ay, math.hypot(px - o[0], py - o[1]) - o[2] < near))
+            side = pushed
+        elif not sh and push > -1e-6:
+            side = held
+        else:
+            continue
+        side.append((ax, ay, math.hypot(px - o[0], py - o[1]) - o[2] < near))
     return any((a[2] or b[2]) and a[0] * b[0] + a[1] * b[1] < 0.0
                for a, b in itertools.chain(itertools.combinations(pushed, 2),
                                            itertools.product(pushed, held)))  # fmt: skip

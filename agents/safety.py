@@ -206,7 +206,7 @@ class SafetyResult:
         (lo, hi) with lo <= 0 <= hi when standing still is safe; if the barriers leave
         no such speed, the one that violates them least, the hard rows first, as (s, s).
         """
-        shared = self.shared or [False] * len(self.b)
+        shared = self.row_shared()
         order = sorted(range(len(self.b)), key=shared.__getitem__)  # hard rows first
         return speed_interval([self.A[k] for k in order], [self.b[k] for k in order], heading,
                               len(order) - sum(shared))  # fmt: skip
@@ -215,12 +215,16 @@ class SafetyResult:
         """The rows (ax, ay, b) that can bind a speed |s| <= v_max along some heading
         (|a| = 1, so a row with b >= v_max never does), hard rows first, and how many of
         them are hard: what the agent clips against at every control tick."""
-        shared = self.shared or [False] * len(self.b)
-        hard = [(ax, ay, bk) for (ax, ay), bk, sh in zip(self.A, self.b, shared)
-                if bk < v_max and not sh]  # fmt: skip
-        soft = [(ax, ay, bk) for (ax, ay), bk, sh in zip(self.A, self.b, shared)
-                if bk < v_max and sh]  # fmt: skip
+        hard: list[tuple[float, float, float]] = []
+        soft: list[tuple[float, float, float]] = []
+        for (ax, ay), bk, sh in zip(self.A, self.b, self.row_shared()):
+            if bk < v_max:
+                (soft if sh else hard).append((ax, ay, bk))
         return hard + soft, len(hard)
+
+    def row_shared(self) -> list[bool]:
+        """:attr:`shared`, one flag per row (all hard when it was not given)."""
+        return self.shared or [False] * len(self.b)
 
 
 def speed_interval(A, b, heading: float, n_hard: int | None = None) -> tuple[float, float]:

@@ -247,12 +247,12 @@ def toml(case: Case, controller: str, seed: int) -> str:
 
 
 @contextmanager
-def traced(robot: int, t0: float, t1: float, out=sys.stderr, rows: bool = False):
+def traced(robot: int, t0: float, t1: float, out=sys.stderr, show_rows: bool = False):
     """Print robot ``robot``'s reference chain at every protocol tick from ``t0`` to ``t1`` s:
     position, heading, the filtered and the wanted heading reference, p_dot, the speed
     reference, p_ref - p, the command V, the filter's mode and smallest barrier, the
     navigator's mode, and the speed interval of the barrier rows along the heading (the
-    round-4 traces of docs/safety.md). With ``rows``, also every barrier row of the filter
+    round-4 traces of docs/safety.md). With ``show_rows``, also every barrier row of the filter
     along the heading: its object (O obstacle, R robot, F fallen, I inert, W wall; id),
     hard (h) or shared (s), a . heading, b and the bound b / a it sets on the speed (the
     round-15 traces). Wraps RobotAgent.step while the block runs."""
@@ -283,7 +283,6 @@ def traced(robot: int, t0: float, t1: float, out=sys.stderr, rows: bool = False)
                 print("   " + _rows_along(res, safe.objs, X[PSI]), file=out)
         return result
 
-    show_rows = rows
     RobotAgent.step = traced_step
     try:
         yield
@@ -340,13 +339,15 @@ def run_case(args: tuple[Case, str, int, bool, dict, bool]) -> dict:
 def _rows_along(result, objs, heading: float) -> str:
     """The filter's rows along ``heading``, one item each (see :func:`traced`)."""
     c, s = math.cos(heading), math.sin(heading)
-    shared = result.shared or [False] * len(result.b)
     letters, items = _kind_letters(), []
-    for (ax, ay), bk, o, sh in zip(result.A, result.b, objs, shared):
+    for (ax, ay), bk, o, sh in zip(result.A, result.b, objs, result.row_shared()):
         a = ax * c + ay * s
-        bound = f"{bk / a:+.2f}" if abs(a) > 1e-9 else "any" if bk >= 0 else "none"
+        if abs(a) > 1e-9:
+            bound = f"{'<=' if a > 0 else '>='} {bk / a:+.2f}"
+        else:  # across the heading: any speed meets it, or none does
+            bound = "any" if bk >= 0 else "none"
         items.append(f"{letters.get(int(o[5]), '?')}{int(o[6])}{'s' if sh else 'h'}"
-                     f" a={a:+.2f} b={bk:+.2f} {'<=' if a > 0 else '>='} {bound}")  # fmt: skip
+                     f" a={a:+.2f} b={bk:+.2f} {bound}")  # fmt: skip
     return "; ".join(items)
 
 
@@ -416,7 +417,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         compiled.run_sources_instead("--trace wraps RobotAgent.step")  # this command, again
         robot, t0, t1 = args.trace
-        with traced(int(robot), t0, t1, rows=args.trace_rows):
+        with traced(int(robot), t0, t1, show_rows=args.trace_rows):
             rows = [run_case(j) for j in jobs]
     elif args.jobs > 1:
         from multiprocessing import Pool
