@@ -13,8 +13,12 @@ within ``range_m`` of this one, both move slower than ``speed`` m/s, and this on
 command points into it (within 60 deg) for ``hold_s`` seconds, this robot gives way if
 moving away from the other one brings it closer to its slot, or, if not, when its id is the
 higher: for ``give_way_s`` seconds it moves away from the other robot at
-``give_way_speed``. Both robots decide alike from the same two positions, so at least one
-of a pair gives way; the filter keeps the move safe (it slides along what it touches).
+``give_way_speed``. Both robots decide alike from the same two positions, so where both
+see the standoff at least one of the pair gives way. The other's command need not point
+back into this one (its own way round may lead past it, into a disc), so the other may
+not see it: a standoff that lasts ``2 hold_s`` (the other still standing) makes this one
+give way whatever the ids (round 16). The filter keeps the move safe (it slides along
+what it touches).
 """
 
 from __future__ import annotations
@@ -101,7 +105,11 @@ class Standoff:
         if t - self.since < pp.hold_s:
             return V
         gx, gy = goal[0] - px, goal[1] - py
-        if -(ex * gx + ey * gy) > 0.0 or self.robot > oid:
+        # The other may not see the standoff (its command need not point back into this
+        # robot): if it has not moved after another hold_s, this one gives way whatever
+        # the ids (traced: r16_08_dense_n8, docs/safety.md round 16).
+        if (-(ex * gx + ey * gy) > 0.0 or self.robot > oid
+                or t - self.since >= 2.0 * pp.hold_s):  # fmt: skip
             self.until = t + pp.give_way_s
             self.since = self.until  # another standoff after it waits hold_s again
             self.count += 1

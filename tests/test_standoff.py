@@ -29,11 +29,11 @@ def test_a_pair_pushing_into_each_other_gives_way_after_hold_s():
     through it), robot 2 pushes west into robot 5. Robot 5's slot is west, so moving away
     from robot 2 brings it closer: it gives way, after hold_s, at give_way_speed, away from
     robot 2. Robot 2's slot is beyond robot 5 and its id is the lower: it keeps its
-    command."""
+    command (for the 2 hold_s after which it would give way to a robot 5 still standing)."""
     params = StandoffParams()
     a, b = Standoff(5, R, params), Standoff(2, R, params)
     out_a = run(a, (0.0, 0.0), (0.8, 0.0), (-10.0, 0.0), [robot(1.2, 0.0, 2)], 3.0)
-    out_b = run(b, (1.2, 0.0), (-0.8, 0.0), (-10.0, 0.0), [robot(0.0, 0.0, 5)], 3.0)
+    out_b = run(b, (1.2, 0.0), (-0.8, 0.0), (-10.0, 0.0), [robot(0.0, 0.0, 5)], 2 * params.hold_s)
     held = round(params.hold_s / PERIOD)
     assert all(V == (0.8, 0.0) for V in out_a[:held])
     assert all(V == pytest.approx((-params.give_way_speed, 0.0)) for V in out_a[held:])
@@ -48,6 +48,20 @@ def test_when_neither_gains_by_it_the_higher_id_gives_way():
     out_b = run(b, (1.2, 0.0), (-0.8, 0.0), (-10.0, 0.0), [robot(0.0, 0.0, 2)], 2.0)
     assert a.count == 0 and all(V == (0.8, 0.0) for V in out_a)
     assert b.count == 1 and out_b[-1] == pytest.approx((0.5, 0.0))
+
+
+def test_a_standoff_the_other_does_not_see_ends_after_twice_hold_s():
+    """Robot 0 (the lower id, its slot beyond robot 2) pushes into robot 2, which stands:
+    robot 2's own command points past robot 0 (traced in r16_08_dense_n8), so robot 2 never
+    sees the standoff and never gives way. Robot 0 waits hold_s for it, then another hold_s,
+    and gives way itself."""
+    params = StandoffParams()
+    s = Standoff(0, R, params)
+    out = run(s, (0.0, 0.0), (0.8, 0.0), (10.0, 0.0), [robot(1.2, 0.0, 2)], 3.0)
+    held = round(2 * params.hold_s / PERIOD)
+    assert all(V == (0.8, 0.0) for V in out[:held])
+    assert out[held] == pytest.approx((-params.give_way_speed, 0.0))
+    assert s.count == 1
 
 
 @pytest.mark.parametrize(
