@@ -42,7 +42,7 @@ from agents.protocol import (
     tracking_term,
 )
 from agents.relay import RelayTable, TeamRecords
-from agents.safe_motion import BRAKE_SPEED, _interval, clip_along
+from agents.safe_motion import BRAKE_SPEED, _interval, clip_along, keeps_heading
 from agents.safe_motion import make as make_safe_motion
 from bus.messages import (
     DET_KIND,
@@ -558,10 +558,7 @@ class RobotAgent:
         else:
             # hold_heading's and clip_speed's first interval (the same one), computed once
             lo, hi = _interval(rows, c, s)
-            p_dot = X[P_DOT]
-            if (abs(p_dot) <= BRAKE_SPEED or v_along * p_dot >= 0.5 * p_dot * p_dot
-                    or not lo <= p_dot <= hi):  # fmt: skip
-                # not held (brake first, if that is safe)
+            if not keeps_heading(X[P_DOT], v_along, lo, hi):  # pushed, or braking first
                 self.psi_ref = heading_reference(vx, vy, ref[PSI], self.psi_ref, 1e-3)
             psi_ref = self.psi_ref  # the speeds safe along psi and the headings it turns through:
             v_cmd = clip_along(rows, v_along, psi, psi_ref, lo, hi, safe.n_hard)

@@ -343,11 +343,32 @@ class SafeMotion:
         if braking straight on is safe (its speed is inside the barriers' interval along
         it): turning round at speed swings the velocity through everything beside the path.
         If straight on is what is unsafe (a robot ahead), it turns: the approach becomes an
-        arc away."""
-        if not self.rows or abs(p_dot) <= BRAKE_SPEED or v_along * p_dot >= 0.5 * p_dot * p_dot:
+        arc away. A robot backing as its barriers ask keeps its heading too
+        (:func:`keeps_heading`, round 16)."""
+        if not self.rows:
             return False
         lo, hi = _interval(self.rows, c, s)
-        return lo <= p_dot <= hi
+        return keeps_heading(p_dot, v_along, lo, hi)
+
+
+def keeps_heading(p_dot: float, v_along: float, lo: float, hi: float) -> bool:
+    """Whether a robot at speed ``p_dot`` along its heading, told ``v_along``, keeps its
+    heading instead of turning towards V, given the barriers' interval [lo, hi] of safe
+    speeds along it: only while its speed is in it, and either
+
+    * it is pushed back: only speeds backwards along it are safe (what it retreats from is
+      in front: a robot closing, or its own stopping distance), and the push decides its
+      motion: turning would swing that retreat into what pushes it (traced:
+      r16_07_offset_n3, a robot backing from another at 0.2 m/s turned 107 deg in 0.35 s;
+      docs/safety.md round 16). Pushed on from behind, it may turn: holding that too left
+      teams of eight metres from their slots after a field (measured, round 16); or
+    * it brakes first: it rolls faster than BRAKE_SPEED and is told to slow to less than
+      half its speed, or to reverse (:meth:`SafeMotion.hold_heading`)."""
+    if not lo <= p_dot <= hi:
+        return False
+    if hi < 0.0:
+        return True
+    return abs(p_dot) > BRAKE_SPEED and v_along * p_dot < 0.5 * p_dot * p_dot
 
 
 def squeezed(

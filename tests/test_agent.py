@@ -464,6 +464,37 @@ def test_turning_round_while_backing_fast_is_planned_with_the_filters_whole_lag(
     assert safe.choose_turn((0.0, 0.0), 0.0, -0.15, V, 0.0, psi_to) == "asked"
 
 
+def test_a_robot_pushed_back_along_its_heading_keeps_it_until_the_push_ends():
+    """keeps_heading (round 16): a robot whose barriers leave it only speeds backwards along
+    its heading (a robot or its own stopping distance closing in front), and which backs
+    as they ask, keeps its heading whatever V asks, at any speed: turning would swing that
+    retreat into what pushes it (traced: r16_07_offset_n3)."""
+    from agents.safe_motion import SafeMotion, _interval, keeps_heading
+
+    assert keeps_heading(-0.2, 1.0, -math.inf, -0.17)  # backing from a robot in front
+    assert keeps_heading(-0.1, 1.0, -math.inf, -0.05)  # slower than BRAKE_SPEED too
+    assert not keeps_heading(-0.1, 1.0, -math.inf, -0.17)  # slower than the push asks
+    assert not keeps_heading(-0.1, 1.0, -1.0, 0.5)  # 0 is safe: free to turn
+    # Pushed on from behind it may turn (measured: holding that too left teams of eight
+    # 1-4 m from their slots 15 s after a field, docs/safety.md round 16).
+    assert not keeps_heading(0.15, -0.5, 0.1, 1.0)
+    # Brake first, as before: faster than BRAKE_SPEED and told to reverse or to slow to
+    # less than half its speed; told 0.5 m/s at 0.6 m/s it turns.
+    assert keeps_heading(0.6, -0.5, -1.0, 1.0) and keeps_heading(0.6, 0.2, -1.0, 1.0)
+    assert not keeps_heading(0.6, 0.5, -1.0, 1.0)
+
+    # Wired: robot 1 closes from in front at 0.8 m/s; robot 0, its heading 0, backs at
+    # 0.6 m/s, and V asks it to turn round (back and to the left).
+    safe = SafeMotion(0, 0.5, navigation="none")
+    robots = [(1, 1.6, 0.0, -0.8, 0.0, False)]
+    safe.plan(0.0, (0.0, 0.0), (-0.6, 0.0), (-0.5, 0.3), (-5.0, 3.0), (0.0, 0.0),
+              [(Detected.ROBOT, 1, 1.6, 0.0, 0.5)], (), robots, [], True, 0.0)  # fmt: skip
+    lo, hi = _interval(safe.rows, 1.0, 0.0)
+    assert lo <= -0.6 <= hi < 0.0  # pushed back: it must back on, and does
+    assert safe.hold_heading(-0.6, -0.5, 1.0, 0.0)
+    assert not safe.hold_heading(0.0, -0.5, 1.0, 0.0)  # standing: outside the push's speeds
+
+
 def test_turns_that_are_safe_small_or_far_from_barriers_are_left_alone():
     safe, V, psi_to = pocket()
     assert safe.choose_turn((0.0, 0.0), 0.0, 0.6, V, 0.0, 0.3) == "asked"  # < TURN_MIN

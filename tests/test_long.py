@@ -62,21 +62,21 @@ def test_a_team_of_eight_for_a_minute_reports_as_processes():
 
 
 def test_a_robot_boxed_in_a_dense_field_follows_a_route_as_processes_too(tmp_path):
-    """experiments/probe_safety.py's r2_02_dense_n8 (8 robots, a staggered field of narrow
-    gaps): a robot boxed in a pocket follows a grid route from t = 54.4 s (agents/route.py,
+    """experiments/probe_safety.py's r1_29_dense_n8 (8 robots, a staggered field of narrow
+    gaps): a robot boxed in a pocket follows a grid route from t = 82.1 s (agents/route.py,
     scipy imported in the agent process when first needed), and lock-step processes give
     the in-process run bit for bit. (The case was five_dense_h200_v1.5 until rounds 12-14 of
-    docs/safety.md changed how that team meets its field: nobody is boxed there now; the
-    route started at 43 s until round 15.)"""
+    docs/safety.md changed how that team meets its field, then r2_02_dense_n8 until round
+    16: nobody follows a route there now.)"""
     from bus.messages import Telemetry
     from experiments.probe_safety import random_cases, toml
     from formation import telemetry as tm
 
-    case = random_cases(30, 2)[2]
-    assert case.name == "r2_02_dense_n8"
+    case = random_cases(30, 1)[29]
+    assert case.name == "r1_29_dense_n8"
     path = tmp_path / "dense.toml"
     path.write_text(toml(case, "lqr", 0))
-    sc = load(path, {"scenario.duration_s": 56.0})
+    sc = load(path, {"scenario.duration_s": 83.0})
     rows: list[Telemetry] = []
     ref = run_inprocess(sc, 0, telemetry=rows.append)
     col = tm.PROTOCOL_COLUMNS.index("navigation")
@@ -88,27 +88,27 @@ def test_a_robot_boxed_in_a_dense_field_follows_a_route_as_processes_too(tmp_pat
     )
 
 
-def test_two_robots_stopped_face_to_face_in_a_gap_one_gives_way(tmp_path):
-    """experiments/probe_safety.py's r2_02_dense_n8 (8 robots, a staggered field of narrow
-    gaps, LQR) with the target keeping the path's time (``pace = "fixed"``): robots meet
-    face to face in the field at t = 34 s, each pushing into the other. Without the give-way
-    rule (``standoff = "none"``) robots 1, 2, 3 and 7 stand there from 45 s to the end; with
-    it they give way at 34-37 s and all four are moving on at 45-60 s. (With the target
-    waiting for the team, the default since round 12, this team no longer meets face to face
-    since round 15 of docs/safety.md; the case was r2_23_dense_n8 until rounds 12-14.)"""
+def test_two_robots_stopped_abreast_in_a_gap_one_gives_way(tmp_path):
+    """experiments/probe_safety.py's r16_08_dense_n8 (8 robots, a staggered field of 1.8 m
+    gaps, LQR): robots 0 and 2 stand abreast in one gap from t = 38 s, each pushing into the
+    other's way round its disc. Only robot 0 sees the standoff (robot 2's command points
+    past it), and robot 0 has the lower id: round 16's fallback makes it give way after
+    2 hold_s (docs/safety.md). Without the give-way rule (``standoff = "none"``) both stand
+    there from 45 s to the end; with it robot 0 gives way at 40.45 s and both are moving on
+    at 45-60 s. (The case was r2_23_dense_n8, then r2_02_dense_n8 with a target that keeps
+    the path's time, until round 16 unjammed that one.)"""
     import numpy as np
 
     from experiments.probe_safety import random_cases, toml
 
-    case = random_cases(30, 2)[2]
-    assert case.name == "r2_02_dense_n8"
+    case = random_cases(30, 16)[8]
+    assert case.name == "r16_08_dense_n8"
     path = tmp_path / "gap.toml"
     path.write_text(toml(case, "lqr", 0))
     speeds = {}
-    pair = [1, 2, 3, 7]
+    pair = [0, 2]
     for standoff in ("none", "give_way"):
-        sc = load(path, {"scenario.duration_s": 60.0, "protocol.standoff": standoff,
-                         "target.pace": "fixed"})  # fmt: skip
+        sc = load(path, {"scenario.duration_s": 60.0, "protocol.standoff": standoff})
         result = run_inprocess(sc, 0)
         h = result.history.arrays()
         late = h["t"] >= 45.0
@@ -117,6 +117,6 @@ def test_two_robots_stopped_face_to_face_in_a_gap_one_gives_way(tmp_path):
         summary = summary_mod.build(sc, result, "inprocess", 0)
         assert summary["collisions"] == 0
         gave = {e["robot"] for e in summary["safety_filter"]["gave_way"]}
-        assert gave == (set() if standoff == "none" else set(pair))
+        assert gave == (set() if standoff == "none" else {0})
     assert (speeds["none"] < 0.05).all(), speeds
     assert (speeds["give_way"] > 0.3).all(), speeds

@@ -122,13 +122,14 @@ def test_pace_keys_are_read_and_their_mistakes_refused():
 def field(pace_mode: str, **more):
     """A staggered field (4 columns, discs of 0.89 m, 1.86 m gaps: a robot passes with
     0.33 m to spare each side) across the path of a target at 1.43 m/s, the paper's team
-    and switching: the field holds a robot to a third of the target's speed for 25 s (80 s:
-    the team that waits leaves it at 59 s)."""
+    and switching: the field holds a robot to a third of the target's speed for 25 s (95 s:
+    the team that waits leaves it at 74 s, at 61 s before round 16's heading rule of
+    docs/safety.md, a robot backing as its barriers ask)."""
     pitch, r = 3.64, 0.89
     dx = pitch * math.sqrt(0.75)
     discs = [{"center": [24.0 + c * dx, (i - 1.5) * pitch + (pitch / 2 if c % 2 else 0.0)],
               "radius_m": r} for c in range(4) for i in range(4 - c % 2)]  # fmt: skip
-    over = {"scenario.duration_s": 80.0, "obstacles": discs, "target.pace": pace_mode,
+    over = {"scenario.duration_s": 95.0, "obstacles": discs, "target.pace": pace_mode,
             "target.heading": 0.0, "target.speed_m_s": 1.43,
             "robots": [{"initial_state": [0, 0, 0, 0, 0, 0], "position": p}
                        for p in ([1.9, 0.7], [1.0, -1.5], [-2.8, 1.0])]}  # fmt: skip
