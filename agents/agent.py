@@ -558,7 +558,7 @@ class RobotAgent:
         else:
             # hold_heading's and clip_speed's first interval (the same one), computed once
             lo, hi = _interval(rows, c, s)
-            if not keeps_heading(X[P_DOT], v_along, lo, hi):  # pushed, or braking first
+            if not keeps_heading(X[P_DOT], v_along, lo, hi):  # pushed back, or braking first
                 self.psi_ref = heading_reference(vx, vy, ref[PSI], self.psi_ref, 1e-3)
             psi_ref = self.psi_ref  # the speeds safe along psi and the headings it turns through:
             v_cmd = clip_along(rows, v_along, psi, psi_ref, lo, hi, safe.n_hard)

@@ -282,14 +282,6 @@ def _least_violating(
     return v, v
 
 
-def clip_speed(rows: list[tuple[float, float, float]], heading: float, v: float) -> float:
-    """``v`` clipped into the speed interval of ``rows`` (ax, ay, b) along ``heading``."""
-    if not rows:
-        return v
-    lo, hi = speed_interval([(ax, ay) for ax, ay, _ in rows], [bk for _, _, bk in rows], heading)
-    return min(max(v, lo), hi)
-
-
 def _as_rows(A) -> Rows:
     return [(r[0], r[1]) for r in A.tolist()] if isinstance(A, np.ndarray) else A
 
